@@ -1,0 +1,112 @@
+//! Transition data as the numerics see it.
+
+use nalgebra::DMatrix;
+
+use super::CoreError;
+
+/// A set of transitions (x_t, u_t, x_{t+1}), one per row.
+///
+/// Shapes: `states` n × D, `actions` n × U, `next_states` n × D.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Transitions {
+    pub states: DMatrix<f64>,
+    pub actions: DMatrix<f64>,
+    pub next_states: DMatrix<f64>,
+}
+
+impl Transitions {
+    /// Checks shapes and finiteness.
+    pub fn new(
+        states: DMatrix<f64>,
+        actions: DMatrix<f64>,
+        next_states: DMatrix<f64>,
+    ) -> Result<Self, CoreError> {
+        let n = states.nrows();
+        if actions.nrows() != n {
+            return Err(CoreError::DimensionMismatch {
+                what: "actions rows",
+                expected: n,
+                got: actions.nrows(),
+            });
+        }
+        if next_states.nrows() != n {
+            return Err(CoreError::DimensionMismatch {
+                what: "next_states rows",
+                expected: n,
+                got: next_states.nrows(),
+            });
+        }
+        if next_states.ncols() != states.ncols() {
+            return Err(CoreError::DimensionMismatch {
+                what: "next_states columns",
+                expected: states.ncols(),
+                got: next_states.ncols(),
+            });
+        }
+        for (what, m) in [
+            ("states", &states),
+            ("actions", &actions),
+            ("next_states", &next_states),
+        ] {
+            if m.iter().any(|v| !v.is_finite()) {
+                return Err(CoreError::NonFinite { what });
+            }
+        }
+        Ok(Self {
+            states,
+            actions,
+            next_states,
+        })
+    }
+
+    /// An empty set for D states and U actions.
+    pub fn empty(state_dim: usize, action_dim: usize) -> Self {
+        Self {
+            states: DMatrix::zeros(0, state_dim),
+            actions: DMatrix::zeros(0, action_dim),
+            next_states: DMatrix::zeros(0, state_dim),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.states.nrows()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn state_dim(&self) -> usize {
+        self.states.ncols()
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.actions.ncols()
+    }
+
+    /// Appends another set with the same dimensions.
+    pub fn extend(&mut self, other: &Transitions) -> Result<(), CoreError> {
+        if other.state_dim() != self.state_dim() || other.action_dim() != self.action_dim() {
+            return Err(CoreError::DimensionMismatch {
+                what: "transition dimensions",
+                expected: self.state_dim(),
+                got: other.state_dim(),
+            });
+        }
+        let stack = |a: &DMatrix<f64>, b: &DMatrix<f64>| {
+            let mut m = DMatrix::zeros(a.nrows() + b.nrows(), a.ncols());
+            m.rows_mut(0, a.nrows()).copy_from(a);
+            m.rows_mut(a.nrows(), b.nrows()).copy_from(b);
+            m
+        };
+        self.states = stack(&self.states, &other.states);
+        self.actions = stack(&self.actions, &other.actions);
+        self.next_states = stack(&self.next_states, &other.next_states);
+        Ok(())
+    }
+
+    /// Targets Δx = x_{t+1} − x_t (n × D).
+    pub fn deltas(&self) -> DMatrix<f64> {
+        &self.next_states - &self.states
+    }
+}

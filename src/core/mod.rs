@@ -1,0 +1,13 @@
+//! Pure numerics: no tokio, sqlx, axum or serde_json in here.
+//!
+//! Every Gaussian-input block (GP moment matching, angle features, policies,
+//! sine saturation, reconstruction) shares the interface of [`moments`]:
+//! an input Gaussian N(m, s) in; output mean, covariance,
+//! C = s⁻¹ cov(in, out) and all Jacobians out.
+
+pub mod data;
+pub mod error;
+pub mod gp;
+pub mod moments;
+
+pub use error::CoreError;

@@ -1,0 +1,18 @@
+//! pilcod: Gaussian-process dynamics models with known position–velocity
+//! relationships (Hall, Rasmussen & Maciejowski, CDC 2012) and PILCO policy
+//! search, as a service.
+//!
+//! A tour of the layers, from the inside out (dependencies point inwards):
+//!
+//! - [`core`]: pure numerics. GP regression and training, exact moment
+//!   matching at Gaussian inputs with Jacobians, known state relations
+//!   (reconstruction with Σ_κ), policies, costs, multi-step propagation, the
+//!   value J(ψ) with its gradient, the optimiser and the PILCO learning loop.
+//!   It knows nothing of HTTP, SQL or JSON.
+//! - [`sim`]: built-in simulated systems (pendulum, cart-pole, unicycle)
+//!   behind one `System` trait, integrated with Dormand–Prince.
+//! - `store`, `jobs`, `http`: the service edge (SQLite repositories, the
+//!   durable job queue and worker pool, the axum API).
+
+pub mod core;
+pub mod sim;

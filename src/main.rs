@@ -1,0 +1,3 @@
+fn main() {
+    println!("pilcod: see `pilcod --help` once the CLI lands");
+}

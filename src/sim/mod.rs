@@ -1,0 +1,1 @@
+//! Built-in simulated systems behind one `System` trait (SYSTEMS.md).
