@@ -6,6 +6,7 @@
 //! C = s⁻¹ cov(in, out) and all Jacobians out.
 
 pub mod data;
+pub mod dynamics;
 pub mod error;
 pub mod gp;
 pub mod moments;
