@@ -10,5 +10,6 @@ pub mod dynamics;
 pub mod error;
 pub mod gp;
 pub mod moments;
+pub mod relations;
 
 pub use error::CoreError;

@@ -1,0 +1,608 @@
+//! What a dynamics model is asked to be: the method, the known
+//! position–velocity pairs, the angle states, Δt, the general linear relation
+//! Δŝ = M ξ + κ and how Σ_κ is chosen (MATH.md §7; the paper, section III-C
+//! and eq. 8).
+//!
+//! [`ModelSpec::validate`] turns a user's specification into a
+//! [`Structure`]: which states get a GP (the modelled states s, in
+//! increasing index order), which are reconstructed (ŝ), the F × (D + U + E)
+//! matrix M over ξ = [x_t; u_t; Δs] (E = D − F), and the layout of the GP
+//! input z = [non-angle states; (sin θ, cos θ) per angle; u] (PILCO's
+//! dynamics input convention). Every rejection is a
+//! [`CoreError::InvalidSpec`] whose message names the offending entry.
+
+use nalgebra::DMatrix;
+
+use crate::core::CoreError;
+
+/// How the state changes are modelled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Method {
+    /// One GP per state change (PILCO).
+    Standard,
+    /// GPs for the velocities' changes; each pair's position change is
+    /// reconstructed: Δp = Δt v_t + (Δt/2) Δv + κ (the paper's "position
+    /// reconstruction", eq. 8).
+    Integral,
+    /// GPs for the positions' changes; each pair's velocity change is
+    /// reconstructed: Δv = (2/Δt) Δp − 2 v_t + κ (the paper's "velocity
+    /// reconstruction", eq. 8).
+    Derivative,
+    /// A user-supplied relation Δŝ = M ξ + κ (the paper, eq. 7).
+    Linear,
+}
+
+impl Method {
+    /// The lower-case name used at the edges (`standard`, `integral`, …).
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Standard => "standard",
+            Method::Integral => "integral",
+            Method::Derivative => "derivative",
+            Method::Linear => "linear",
+        }
+    }
+}
+
+/// A known pair of state indices with v = dp/dt.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct PositionVelocityPair {
+    /// Index of the position p in x (may be an angle state, e.g. the
+    /// pendulum's θ).
+    pub position: usize,
+    /// Index of the velocity v = dp/dt in x.
+    pub velocity: usize,
+}
+
+/// How the variance σ_κ² of one reconstructed state's relation error κ is
+/// chosen (MATH.md §7, last paragraph).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Kappa {
+    /// Learned from the data (the joint likelihood of the paper's eq. 9 for
+    /// position–velocity pairs; the mean squared residual of the relation
+    /// at the observed Δs for a general linear relation).
+    Learned,
+    /// Fixed by the user: the variance σ_κ² itself (≥ 0).
+    Fixed { variance: f64 },
+    /// Learned, then multiplied by `factor` (> 0): a more cautious Σ_κ made
+    /// learning succeed more often in the paper (section VI-A).
+    Inflated { factor: f64 },
+}
+
+/// A general linear relation Δŝ = M ξ + κ, ξ = [x_t; u_t; Δs] (paper eq. 7).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinearRelation {
+    /// Indices (into x) of the F reconstructed states, in the order of M's
+    /// rows. Every other state is modelled by a GP.
+    pub reconstructed: Vec<usize>,
+    /// F × (D + U + (D − F)). Columns: x_t (D), u_t (U), then the changes Δs
+    /// of the modelled states in increasing state-index order.
+    pub m: DMatrix<f64>,
+}
+
+/// A user's description of a dynamics model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelSpec {
+    pub method: Method,
+    /// D.
+    pub state_dim: usize,
+    /// U.
+    pub action_dim: usize,
+    /// Δt in seconds (> 0; used by the integral and derivative relations).
+    pub dt: f64,
+    /// Angle states: they enter the GP input as (sin θ, cos θ) (MATH.md §3a).
+    pub angles: Vec<usize>,
+    /// Known position–velocity pairs (required by `Integral`/`Derivative`;
+    /// allowed, and unused, for `Standard`).
+    pub pairs: Vec<PositionVelocityPair>,
+    /// The relation for `Method::Linear` (None otherwise).
+    pub relation: Option<LinearRelation>,
+    /// Σ_κ, one entry per reconstructed state (in the order of
+    /// [`Structure::reconstructed`]), or a single entry applied to all.
+    /// Empty means `Learned` for all. Must be empty for `Standard`.
+    pub kappa: Vec<Kappa>,
+}
+
+/// The validated, derived form of a [`ModelSpec`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Structure {
+    /// D.
+    pub state_dim: usize,
+    /// U.
+    pub action_dim: usize,
+    /// States with a GP (E = D − F of them), increasing index: the order of
+    /// the GP outputs and of Δs in ξ.
+    pub modelled: Vec<usize>,
+    /// Reconstructed states ŝ (F), in the order of M's rows.
+    pub reconstructed: Vec<usize>,
+    /// M: F × (D + U + E) over ξ = [x_t; u_t; Δs].
+    pub m: DMatrix<f64>,
+    /// Σ_κ choice per reconstructed state (F).
+    pub kappa: Vec<Kappa>,
+    /// For each reconstructed state, the pair it comes from (index into
+    /// `ModelSpec::pairs`), if any: such states are trained with the joint
+    /// likelihood of [`super::likelihood`].
+    pub pair_of_reconstructed: Vec<Option<usize>>,
+    /// Non-angle states, increasing index: the first entries of z.
+    pub non_angle: Vec<usize>,
+    /// Angle states, increasing index: z continues with
+    /// (sin θ, cos θ) for each, interleaved (PILCO `gTrig.m`), then u.
+    pub angles: Vec<usize>,
+}
+
+impl Structure {
+    /// E = D − F, the number of GP outputs.
+    pub fn n_modelled(&self) -> usize {
+        self.modelled.len()
+    }
+
+    /// F.
+    pub fn n_reconstructed(&self) -> usize {
+        self.reconstructed.len()
+    }
+
+    /// A = dim z = (#non-angle states) + 2 (#angles) + U.
+    pub fn gp_input_dim(&self) -> usize {
+        self.non_angle.len() + 2 * self.angles.len() + self.action_dim
+    }
+
+    /// The deterministic GP input z for a known (x, u) (MATH.md §1: angles
+    /// as (sin θ, cos θ)). `x`: D, `u`: U; returns A values.
+    pub fn gp_input(&self, x: &[f64], u: &[f64]) -> Vec<f64> {
+        let mut z = Vec::with_capacity(self.gp_input_dim());
+        z.extend(self.non_angle.iter().map(|&i| x[i]));
+        for &i in &self.angles {
+            z.push(x[i].sin());
+            z.push(x[i].cos());
+        }
+        z.extend_from_slice(u);
+        z
+    }
+
+    /// Position of state `i` among the modelled states, if modelled.
+    pub fn modelled_position(&self, i: usize) -> Option<usize> {
+        self.modelled.iter().position(|&j| j == i)
+    }
+}
+
+fn invalid(msg: String) -> CoreError {
+    CoreError::InvalidSpec(msg)
+}
+
+impl ModelSpec {
+    /// The standard model: one GP per state change.
+    pub fn standard(state_dim: usize, action_dim: usize, dt: f64, angles: Vec<usize>) -> Self {
+        Self {
+            method: Method::Standard,
+            state_dim,
+            action_dim,
+            dt,
+            angles,
+            pairs: Vec::new(),
+            relation: None,
+            kappa: Vec::new(),
+        }
+    }
+
+    /// Integral or derivative reconstruction over the given pairs, with Σ_κ
+    /// learned for every pair.
+    pub fn with_pairs(
+        method: Method,
+        state_dim: usize,
+        action_dim: usize,
+        dt: f64,
+        angles: Vec<usize>,
+        pairs: Vec<PositionVelocityPair>,
+    ) -> Self {
+        Self {
+            method,
+            state_dim,
+            action_dim,
+            dt,
+            angles,
+            pairs,
+            relation: None,
+            kappa: Vec::new(),
+        }
+    }
+
+    /// Checks the specification and derives its [`Structure`].
+    pub fn validate(&self) -> Result<Structure, CoreError> {
+        let d = self.state_dim;
+        let u = self.action_dim;
+        if d == 0 {
+            return Err(invalid("state dimension must be at least 1".into()));
+        }
+        if !(self.dt.is_finite() && self.dt > 0.0) {
+            return Err(invalid(format!(
+                "dt must be a finite positive number of seconds, got {}",
+                self.dt
+            )));
+        }
+        let mut is_angle = vec![false; d];
+        for &a in &self.angles {
+            if a >= d {
+                return Err(invalid(format!(
+                    "angle state {a} is out of range for {d} states"
+                )));
+            }
+            if is_angle[a] {
+                return Err(invalid(format!("angle state {a} is listed twice")));
+            }
+            is_angle[a] = true;
+        }
+        // Pairs: in range, distinct members, each state in at most one pair.
+        let mut pair_of_state: Vec<Option<usize>> = vec![None; d];
+        for (k, p) in self.pairs.iter().enumerate() {
+            for (role, idx) in [("position", p.position), ("velocity", p.velocity)] {
+                if idx >= d {
+                    return Err(invalid(format!(
+                        "pair {k}: {role} index {idx} is out of range for {d} states"
+                    )));
+                }
+            }
+            if p.position == p.velocity {
+                return Err(invalid(format!(
+                    "pair {k}: position and velocity are the same state ({})",
+                    p.position
+                )));
+            }
+            if is_angle[p.velocity] {
+                return Err(invalid(format!(
+                    "pair {k}: velocity state {} is declared an angle; only a pair's position may be an angle",
+                    p.velocity
+                )));
+            }
+            for idx in [p.position, p.velocity] {
+                if let Some(other) = pair_of_state[idx] {
+                    return Err(invalid(format!(
+                        "state {idx} appears in pairs {other} and {k}; a state may belong to one pair only"
+                    )));
+                }
+                pair_of_state[idx] = Some(k);
+            }
+        }
+
+        // Reconstructed states, their pairs, and M.
+        let (reconstructed, pair_of_reconstructed): (Vec<usize>, Vec<Option<usize>>) = match self
+            .method
+        {
+            Method::Standard => {
+                if self.relation.is_some() {
+                    return Err(invalid(
+                            "a relation M is only used by the linear method; the standard model has none"
+                                .into(),
+                        ));
+                }
+                (Vec::new(), Vec::new())
+            }
+            Method::Integral | Method::Derivative => {
+                if self.relation.is_some() {
+                    return Err(invalid(format!(
+                        "{} reconstruction builds M from the pairs; give no relation (use the linear method for a general M)",
+                        self.method.name()
+                    )));
+                }
+                if self.pairs.is_empty() {
+                    return Err(invalid(format!(
+                        "{} reconstruction needs at least one position-velocity pair",
+                        self.method.name()
+                    )));
+                }
+                let mut rec: Vec<(usize, usize)> = self
+                    .pairs
+                    .iter()
+                    .enumerate()
+                    .map(|(k, p)| {
+                        if self.method == Method::Integral {
+                            (p.position, k)
+                        } else {
+                            (p.velocity, k)
+                        }
+                    })
+                    .collect();
+                rec.sort_unstable();
+                rec.into_iter().map(|(i, k)| (i, Some(k))).unzip()
+            }
+            Method::Linear => {
+                if !self.pairs.is_empty() {
+                    return Err(invalid(
+                            "the linear method takes its relation from M; give no position-velocity pairs (or use integral/derivative)"
+                                .into(),
+                        ));
+                }
+                let rel = self.relation.as_ref().ok_or_else(|| {
+                    invalid(
+                        "the linear method needs a relation (reconstructed states and M)".into(),
+                    )
+                })?;
+                if rel.reconstructed.is_empty() {
+                    return Err(invalid(
+                        "the linear relation reconstructs no state; use the standard method".into(),
+                    ));
+                }
+                let mut seen = vec![false; d];
+                for &i in &rel.reconstructed {
+                    if i >= d {
+                        return Err(invalid(format!(
+                            "reconstructed state {i} is out of range for {d} states"
+                        )));
+                    }
+                    if seen[i] {
+                        return Err(invalid(format!("reconstructed state {i} is listed twice")));
+                    }
+                    seen[i] = true;
+                }
+                let n = rel.reconstructed.len();
+                (rel.reconstructed.clone(), vec![None; n])
+            }
+        };
+        let f = reconstructed.len();
+        if f >= d {
+            return Err(invalid(format!(
+                "all {d} states would be reconstructed; at least one state must be modelled by a GP"
+            )));
+        }
+        let modelled: Vec<usize> = (0..d).filter(|i| !reconstructed.contains(i)).collect();
+        let e = modelled.len();
+        let xi_dim = d + u + e;
+        let pos_in_modelled = |i: usize| modelled.iter().position(|&j| j == i);
+
+        let m = match self.method {
+            Method::Standard => DMatrix::zeros(0, xi_dim),
+            Method::Integral | Method::Derivative => {
+                let mut m = DMatrix::zeros(f, xi_dim);
+                for (row, &k) in pair_of_reconstructed.iter().enumerate() {
+                    let p = self.pairs[k.expect("pair-built rows have a pair")];
+                    if self.method == Method::Integral {
+                        // Δp = Δt v_t + (Δt/2) Δv   (eq. 8, left)
+                        let vj = pos_in_modelled(p.velocity).expect("velocity is modelled");
+                        m[(row, p.velocity)] = self.dt;
+                        m[(row, d + u + vj)] = 0.5 * self.dt;
+                    } else {
+                        // Δv = (2/Δt) Δp − 2 v_t   (eq. 8, right)
+                        let pj = pos_in_modelled(p.position).expect("position is modelled");
+                        m[(row, p.velocity)] = -2.0;
+                        m[(row, d + u + pj)] = 2.0 / self.dt;
+                    }
+                }
+                m
+            }
+            Method::Linear => {
+                let rel = self.relation.as_ref().expect("checked above");
+                if rel.m.nrows() != f || rel.m.ncols() != xi_dim {
+                    return Err(invalid(format!(
+                        "M must be F x (D + U + D - F) = {f} x {xi_dim} (xi = [x_t; u_t; delta s]), got {} x {}",
+                        rel.m.nrows(),
+                        rel.m.ncols()
+                    )));
+                }
+                if let Some(k) = rel.m.iter().position(|v| !v.is_finite()) {
+                    return Err(invalid(format!(
+                        "M entry ({}, {}) is not finite",
+                        k % f,
+                        k / f
+                    )));
+                }
+                rel.m.clone()
+            }
+        };
+
+        let kappa = match (self.method, self.kappa.len()) {
+            (Method::Standard, 0) => Vec::new(),
+            (Method::Standard, _) => {
+                return Err(invalid(
+                    "the standard model reconstructs no state; kappa must be empty".into(),
+                ));
+            }
+            (_, 0) => vec![Kappa::Learned; f],
+            (_, 1) => vec![self.kappa[0]; f],
+            (_, k) if k == f => self.kappa.clone(),
+            (_, k) => {
+                return Err(invalid(format!(
+                    "kappa has {k} entries; the model reconstructs {f} states (give one entry, or one per reconstructed state)"
+                )));
+            }
+        };
+        for (j, kp) in kappa.iter().enumerate() {
+            match *kp {
+                Kappa::Learned => {}
+                Kappa::Fixed { variance } => {
+                    if !(variance.is_finite() && variance >= 0.0) {
+                        return Err(invalid(format!(
+                            "kappa {j}: fixed variance must be finite and non-negative, got {variance}"
+                        )));
+                    }
+                }
+                Kappa::Inflated { factor } => {
+                    if !(factor.is_finite() && factor > 0.0) {
+                        return Err(invalid(format!(
+                            "kappa {j}: inflation factor must be finite and positive, got {factor}"
+                        )));
+                    }
+                }
+            }
+        }
+
+        let mut angles: Vec<usize> = self.angles.clone();
+        angles.sort_unstable();
+        let non_angle: Vec<usize> = (0..d).filter(|&i| !is_angle[i]).collect();
+        Ok(Structure {
+            state_dim: d,
+            action_dim: u,
+            modelled,
+            reconstructed,
+            m,
+            kappa,
+            pair_of_reconstructed,
+            non_angle,
+            angles,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pend(method: Method) -> ModelSpec {
+        // Pendulum: x = [θ̇, θ], θ an angle, (θ, θ̇) a pair.
+        ModelSpec::with_pairs(
+            method,
+            2,
+            1,
+            0.1,
+            vec![1],
+            vec![PositionVelocityPair {
+                position: 1,
+                velocity: 0,
+            }],
+        )
+    }
+
+    fn err_of(spec: &ModelSpec) -> String {
+        match spec.validate() {
+            Err(CoreError::InvalidSpec(m)) => m,
+            other => panic!("expected InvalidSpec, got {other:?}"),
+        }
+    }
+
+    // Reference: the paper's eq. 8 and its M = [0, Δt I, 0, Δt/2 I] (position
+    // reconstruction) and [0, −2I, 0, 2/Δt I] (velocity reconstruction).
+    #[test]
+    fn pendulum_structures_match_eq8() {
+        let s = pend(Method::Integral).validate().unwrap();
+        assert_eq!(s.modelled, vec![0]);
+        assert_eq!(s.reconstructed, vec![1]);
+        assert_eq!(s.m, DMatrix::from_row_slice(1, 4, &[0.1, 0.0, 0.0, 0.05]));
+        assert_eq!(s.kappa, vec![Kappa::Learned]);
+        assert_eq!(s.non_angle, vec![0]);
+        assert_eq!(s.gp_input_dim(), 4);
+        let z = s.gp_input(&[0.5, 1.0], &[2.0]);
+        assert_eq!(z, vec![0.5, 1.0f64.sin(), 1.0f64.cos(), 2.0]);
+
+        let s = pend(Method::Derivative).validate().unwrap();
+        assert_eq!(s.modelled, vec![1]);
+        assert_eq!(s.reconstructed, vec![0]);
+        assert_eq!(s.m, DMatrix::from_row_slice(1, 4, &[-2.0, 0.0, 0.0, 20.0]));
+
+        let s = ModelSpec::standard(2, 1, 0.1, vec![1]).validate().unwrap();
+        assert_eq!(s.modelled, vec![0, 1]);
+        assert_eq!(s.n_reconstructed(), 0);
+        assert_eq!(s.m.shape(), (0, 5));
+    }
+
+    #[test]
+    fn bad_specifications_are_rejected_with_named_problems() {
+        let mut s = pend(Method::Integral);
+        s.pairs[0].velocity = 5;
+        assert!(err_of(&s).contains("velocity index 5 is out of range"));
+
+        let mut s = pend(Method::Integral);
+        s.pairs[0].velocity = 1;
+        assert!(err_of(&s).contains("same state"));
+
+        let mut s = ModelSpec::with_pairs(
+            Method::Integral,
+            4,
+            1,
+            0.1,
+            vec![],
+            vec![
+                PositionVelocityPair {
+                    position: 0,
+                    velocity: 1,
+                },
+                PositionVelocityPair {
+                    position: 2,
+                    velocity: 1,
+                },
+            ],
+        );
+        assert!(err_of(&s).contains("state 1 appears in pairs 0 and 1"));
+        s.pairs.clear();
+        assert!(err_of(&s).contains("needs at least one position-velocity pair"));
+
+        let mut s = pend(Method::Integral);
+        s.angles = vec![0];
+        assert!(err_of(&s).contains("velocity state 0 is declared an angle"));
+        s.angles = vec![3];
+        assert!(err_of(&s).contains("angle state 3 is out of range"));
+        s.angles = vec![1, 1];
+        assert!(err_of(&s).contains("listed twice"));
+
+        let mut s = pend(Method::Integral);
+        s.dt = 0.0;
+        assert!(err_of(&s).contains("dt must be"));
+        s.dt = f64::NAN;
+        assert!(err_of(&s).contains("dt must be"));
+
+        let mut s = pend(Method::Integral);
+        s.kappa = vec![Kappa::Learned, Kappa::Learned];
+        assert!(err_of(&s).contains("kappa has 2 entries"));
+        s.kappa = vec![Kappa::Fixed { variance: -1.0 }];
+        assert!(err_of(&s).contains("fixed variance"));
+        s.kappa = vec![Kappa::Inflated { factor: 0.0 }];
+        assert!(err_of(&s).contains("inflation factor"));
+
+        let mut s = ModelSpec::standard(2, 1, 0.1, vec![]);
+        s.kappa = vec![Kappa::Learned];
+        assert!(err_of(&s).contains("kappa must be empty"));
+
+        // General linear relation.
+        let mut s = ModelSpec::standard(2, 1, 0.1, vec![1]);
+        s.method = Method::Linear;
+        assert!(err_of(&s).contains("needs a relation"));
+        s.relation = Some(LinearRelation {
+            reconstructed: vec![1],
+            m: DMatrix::zeros(1, 3),
+        });
+        let msg = err_of(&s);
+        assert!(msg.contains("M must be F x (D + U + D - F) = 1 x 4") && msg.contains("got 1 x 3"));
+        s.relation = Some(LinearRelation {
+            reconstructed: vec![2],
+            m: DMatrix::zeros(1, 4),
+        });
+        assert!(err_of(&s).contains("reconstructed state 2 is out of range"));
+        s.relation = Some(LinearRelation {
+            reconstructed: vec![0, 1],
+            m: DMatrix::zeros(2, 3),
+        });
+        assert!(err_of(&s).contains("at least one state must be modelled"));
+        let mut m = DMatrix::zeros(1, 4);
+        m[(0, 2)] = f64::INFINITY;
+        s.relation = Some(LinearRelation {
+            reconstructed: vec![1],
+            m,
+        });
+        assert!(err_of(&s).contains("M entry (0, 2) is not finite"));
+
+        let mut s = pend(Method::Integral);
+        s.relation = Some(LinearRelation {
+            reconstructed: vec![1],
+            m: DMatrix::zeros(1, 4),
+        });
+        assert!(err_of(&s).contains("give no relation"));
+
+        let s = ModelSpec::standard(0, 1, 0.1, vec![]);
+        assert!(err_of(&s).contains("state dimension"));
+    }
+
+    // A general relation equal to integral reconstruction gives the same
+    // structure as the pair-built one (reference: eq. 8 written by hand).
+    #[test]
+    fn linear_relation_reproduces_integral() {
+        let mut s = ModelSpec::standard(2, 1, 0.1, vec![1]);
+        s.method = Method::Linear;
+        s.relation = Some(LinearRelation {
+            reconstructed: vec![1],
+            m: DMatrix::from_row_slice(1, 4, &[0.1, 0.0, 0.0, 0.05]),
+        });
+        s.kappa = vec![Kappa::Fixed { variance: 1e-6 }];
+        let a = s.validate().unwrap();
+        let b = pend(Method::Integral).validate().unwrap();
+        assert_eq!(a.modelled, b.modelled);
+        assert_eq!(a.m, b.m);
+        assert_eq!(a.pair_of_reconstructed, vec![None]);
+    }
+}
