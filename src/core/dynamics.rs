@@ -8,6 +8,13 @@
 
 use super::moments::GaussianBlock;
 
+pub mod model;
+mod tangent;
+pub mod training;
+
+pub use model::{DynamicsModel, PairFit, TrainingMetrics};
+pub use training::TrainOptions;
+
 /// One-step dynamics over a Gaussian (state, action).
 pub trait Dynamics: GaussianBlock + Send + Sync {
     /// D.

@@ -182,6 +182,9 @@ pub struct JointObjective {
     log_aux_std: f64,
     log_modelled_std: f64,
     log_reconstructed_std: f64,
+    /// σ_κ² held fixed (the user's value): θ's log σ_κ entry is then
+    /// ignored, its gradient is zero and it has no wall.
+    fixed_kappa_var: Option<f64>,
 }
 
 fn log_std(x: impl Iterator<Item = f64> + Clone) -> f64 {
@@ -240,7 +243,24 @@ impl JointObjective {
             log_aux_std,
             log_modelled_std,
             log_reconstructed_std,
+            fixed_kappa_var: None,
         })
+    }
+
+    /// Holds σ_κ² at `var` (finite, ≥ 0) instead of learning it.
+    pub fn with_fixed_kappa(mut self, var: f64) -> Result<Self, CoreError> {
+        if !(var.is_finite() && var >= 0.0) {
+            return Err(CoreError::InvalidSpec(format!(
+                "fixed kappa variance must be finite and non-negative, got {var}"
+            )));
+        }
+        self.fixed_kappa_var = Some(var);
+        Ok(self)
+    }
+
+    /// The fixed σ_κ², if any.
+    pub fn fixed_kappa_var(&self) -> Option<f64> {
+        self.fixed_kappa_var
     }
 
     pub fn data(&self) -> &PairData {
@@ -297,7 +317,9 @@ impl JointObjective {
         let c = self.data.coupling;
         let sm2 = h.modelled.noise_var();
         let sr2 = h.aux.noise_var();
-        let sk2 = (2.0 * h.log_kappa_std).exp();
+        let sk2 = self
+            .fixed_kappa_var
+            .unwrap_or_else(|| (2.0 * h.log_kappa_std).exp());
         let (am, b) = (sm2, sr2 + sk2);
         let sw = b + c * c * am;
         let tau2 = am * b / sw;
@@ -331,7 +353,11 @@ impl JointObjective {
             dfw_dsw * dsw + cond.d_noise_var * dtau2 + beta_w * dg
         };
         grad[a + 1] = noise_grad(2.0 * sm2, 0.0);
-        grad[a + 2] = noise_grad(0.0, 2.0 * sk2);
+        grad[a + 2] = if self.fixed_kappa_var.is_some() {
+            0.0
+        } else {
+            noise_grad(0.0, 2.0 * sk2)
+        };
         let d_log_sr_joint = noise_grad(0.0, 2.0 * sr2);
 
         // The auxiliary ordinary GP on y_aux with noise σ_r.
@@ -381,8 +407,10 @@ impl JointObjective {
             g[off + a] += dg;
             g[noise] -= dg;
         }
-        let (_, dg) = term(theta[a + 2] - self.log_aux_std, 1e6f64.ln());
-        g[a + 2] += dg;
+        if self.fixed_kappa_var.is_none() {
+            let (_, dg) = term(theta[a + 2] - self.log_aux_std, 1e6f64.ln());
+            g[a + 2] += dg;
+        }
         (v, g)
     }
 
@@ -636,6 +664,25 @@ mod tests {
         let n = d.len() as f64;
         let iid = 0.5 * d.y_reconstructed.norm_squared() / v + 0.5 * n * (v.ln() + LN_2PI);
         assert!((fast.joint - (ordinary + iid)).abs() < 1e-9 * fast.joint.abs().max(1.0));
+    }
+
+    // Fixed σ_κ: the objective equals the learned one evaluated at that σ_κ
+    // and its gradient in the (ignored) log σ_κ slot is zero.
+    #[test]
+    fn fixed_kappa_is_held() {
+        let obj = JointObjective::new(toy_data(8, 15, 0.05)).unwrap();
+        let a = obj.input_dim();
+        let mut th = some_theta(&obj, 8);
+        let fixed = obj.clone().with_fixed_kappa(0.02f64.powi(2)).unwrap();
+        let (vf, gf) = fixed.nlml_with_gradient(th.as_slice()).unwrap();
+        assert_eq!(gf[a + 2], 0.0);
+        th[a + 2] = 0.02f64.ln();
+        let (vl, gl) = obj.nlml_with_gradient(th.as_slice()).unwrap();
+        assert!((vf.total() - vl.total()).abs() < 1e-10);
+        assert!((gf.rows(0, a + 2) - gl.rows(0, a + 2)).amax() < 1e-10);
+        let zero = obj.clone().with_fixed_kappa(0.0).unwrap();
+        assert!(zero.objective(th.as_slice()).is_ok());
+        assert!(obj.with_fixed_kappa(-1.0).is_err());
     }
 
     #[test]

@@ -1,0 +1,589 @@
+//! A trained (or imported) dynamics model of any method — standard, integral,
+//! derivative or a general linear relation — as one [`Dynamics`] block.
+//!
+//! One step, input [x_t; u_t] ~ N(m, s) (A_in = D + U), output x_{t+1} (D):
+//!
+//! 1. angle features: (sin θ, cos θ) of the angle states (MATH.md §3a,
+//!    [`TrigFeatures`]), giving M_t, S_t, C_t = s⁻¹ cov([x; u], trig);
+//! 2. the GP input z = [non-angle states; trig; u] ~ N(m_z, S_z) with
+//!    C_z = s⁻¹ cov([x; u], z) = [unit columns | C_t] and
+//!    S_z = C_zᵀ s C_z except the trig block, which is S_t;
+//! 3. GP moment matching of the E = D − F modelled changes Δs (MATH.md §2,
+//!    [`GpMoments`]): M_g, S_g, C_g, so G = s⁻¹ cov([x; u], Δs) = C_z C_g;
+//! 4. reconstruction Δŝ = M ξ + κ and x_{t+1} = x_t + Δ
+//!    ([`Reconstruction::next_state`], the paper's eq. 7).
+//!
+//! Jacobians follow by the chain rule through the blocks, carried as
+//! forward-mode tangents over the A_in + A_in² directions of (m, s)
+//! (see [`super::tangent`]). Tests: every Jacobian against central finite
+//! differences for all three methods, moments against Monte Carlo through
+//! the same model, the s → 0 limit against deterministic prediction.
+
+use nalgebra::{DMatrix, DVector};
+
+use super::Dynamics;
+use super::tangent::Tan;
+use crate::core::CoreError;
+use crate::core::data::Transitions;
+use crate::core::gp::{PredictiveGp, SeArdHyper};
+use crate::core::moments::gp::{GpMoments, OutputVariance};
+use crate::core::moments::trig::TrigFeatures;
+use crate::core::moments::{Gaussian, GaussianBlock, InputJacobians, Moments, check_input};
+use crate::core::relations::{ModelSpec, Reconstruction, Structure};
+
+/// What training learned about one position–velocity pair.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PairFit {
+    /// Index into `ModelSpec::pairs`.
+    pub pair: usize,
+    /// Learned σ_κ (before any inflation or fixing).
+    pub sigma_kappa: f64,
+    /// Learned position noise σ_p.
+    pub sigma_p: f64,
+    /// Learned velocity noise σ_v.
+    pub sigma_v: f64,
+    /// The joint nlml (eq. 9) at the optimum.
+    pub nlml_joint: f64,
+    /// The auxiliary GP's nlml at the optimum.
+    pub nlml_aux: f64,
+    /// The σ_κ² the model uses (learned, inflated or fixed).
+    pub kappa_var: f64,
+}
+
+/// Training diagnostics of a model.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TrainingMetrics {
+    /// Number of transitions trained on.
+    pub n: usize,
+    /// nlml per GP output at its optimum (modelled order). For pair outputs
+    /// this is the joint objective (joint + auxiliary nlml).
+    pub output_nlml: Vec<f64>,
+    /// One entry per position–velocity pair with a learned relation.
+    pub pairs: Vec<PairFit>,
+    /// Largest jitter added to a Cholesky factor when building the
+    /// predictive GP (0 when none was needed).
+    pub max_jitter: f64,
+    /// Whether the modelled GPs are sparse (FITC).
+    pub sparse: bool,
+    /// Whether the hyperparameters were imported rather than trained.
+    pub imported: bool,
+}
+
+/// A dynamics model ready for prediction.
+#[derive(Debug, Clone)]
+pub struct DynamicsModel {
+    spec: ModelSpec,
+    structure: Structure,
+    gp: GpMoments<PredictiveGp>,
+    trig: Option<TrigFeatures>,
+    reconstruction: Reconstruction,
+    /// σ_κ² per reconstructed state (F).
+    kappa_var: DVector<f64>,
+    /// Observation noise variance of each reconstructed state (F): σ_p² or
+    /// σ_v² from the joint training, for predictive densities of observed
+    /// data; 0 when unknown.
+    reconstructed_noise_var: DVector<f64>,
+    metrics: TrainingMetrics,
+}
+
+/// GP inputs z (n × A) of a transition set (MATH.md §1; layout in
+/// [`Structure`]).
+pub fn gp_inputs(structure: &Structure, data: &Transitions) -> DMatrix<f64> {
+    let n = data.len();
+    let a = structure.gp_input_dim();
+    let mut z = DMatrix::zeros(n, a);
+    let (mut xs, mut us) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        xs.clear();
+        us.clear();
+        xs.extend(data.states.row(i).iter().copied());
+        us.extend(data.actions.row(i).iter().copied());
+        for (j, v) in structure.gp_input(&xs, &us).into_iter().enumerate() {
+            z[(i, j)] = v;
+        }
+    }
+    z
+}
+
+/// The modelled targets Δs (n × E), modelled order.
+pub fn modelled_targets(structure: &Structure, data: &Transitions) -> DMatrix<f64> {
+    let dx = data.deltas();
+    DMatrix::from_fn(data.len(), structure.n_modelled(), |i, j| {
+        dx[(i, structure.modelled[j])]
+    })
+}
+
+fn check_data(structure: &Structure, data: &Transitions) -> Result<(), CoreError> {
+    if data.state_dim() != structure.state_dim {
+        return Err(CoreError::DimensionMismatch {
+            what: "transition state dimension",
+            expected: structure.state_dim,
+            got: data.state_dim(),
+        });
+    }
+    if data.action_dim() != structure.action_dim {
+        return Err(CoreError::DimensionMismatch {
+            what: "transition action dimension",
+            expected: structure.action_dim,
+            got: data.action_dim(),
+        });
+    }
+    Ok(())
+}
+
+impl DynamicsModel {
+    /// Assembles a model from its parts. `gp`: E outputs over the GP input
+    /// z (A = [`Structure::gp_input_dim`]), in modelled order; `kappa_var`:
+    /// σ_κ² per reconstructed state (F); `reconstructed_noise_var`: F
+    /// observation-noise variances (zeros if unknown).
+    pub fn from_parts(
+        spec: ModelSpec,
+        gp: PredictiveGp,
+        kappa_var: DVector<f64>,
+        reconstructed_noise_var: DVector<f64>,
+        metrics: TrainingMetrics,
+    ) -> Result<Self, CoreError> {
+        let structure = spec.validate()?;
+        if gp.input_dim() != structure.gp_input_dim() {
+            return Err(CoreError::DimensionMismatch {
+                what: "GP input dimension (non-angle states + 2 per angle + actions)",
+                expected: structure.gp_input_dim(),
+                got: gp.input_dim(),
+            });
+        }
+        if gp.output_dim() != structure.n_modelled() {
+            return Err(CoreError::DimensionMismatch {
+                what: "GP outputs (modelled states)",
+                expected: structure.n_modelled(),
+                got: gp.output_dim(),
+            });
+        }
+        if reconstructed_noise_var.len() != structure.n_reconstructed()
+            || reconstructed_noise_var
+                .iter()
+                .any(|v| !(v.is_finite() && *v >= 0.0))
+        {
+            return Err(CoreError::InvalidSpec(format!(
+                "reconstructed noise variances: need {} finite non-negative values",
+                structure.n_reconstructed()
+            )));
+        }
+        let reconstruction = Reconstruction::new(&structure, kappa_var.as_slice())?;
+        let n_in = structure.state_dim + structure.action_dim;
+        let trig = if structure.angles.is_empty() {
+            None
+        } else {
+            Some(TrigFeatures::new(n_in, &structure.angles)?)
+        };
+        let gp = GpMoments::new(gp, OutputVariance::WithModelVariance)?;
+        Ok(Self {
+            spec,
+            structure,
+            gp,
+            trig,
+            reconstruction,
+            kappa_var,
+            reconstructed_noise_var,
+            metrics,
+        })
+    }
+
+    /// Import path: a model from given hyperparameters (one per modelled
+    /// state, modelled order, over the GP input z) and Σ_κ (F variances),
+    /// conditioned on `data` (no training).
+    pub fn from_hyperparameters(
+        spec: ModelSpec,
+        data: &Transitions,
+        hypers: &[SeArdHyper],
+        kappa_var: &[f64],
+    ) -> Result<Self, CoreError> {
+        let structure = spec.validate()?;
+        check_data(&structure, data)?;
+        let z = gp_inputs(&structure, data);
+        let y = modelled_targets(&structure, data);
+        let (gp, diag) = PredictiveGp::from_hyperparameters(&z, &y, hypers)?;
+        let metrics = TrainingMetrics {
+            n: data.len(),
+            output_nlml: diag.outputs.iter().map(|o| o.nlml).collect(),
+            max_jitter: diag.max_jitter(),
+            imported: true,
+            ..Default::default()
+        };
+        let f = structure.n_reconstructed();
+        Self::from_parts(
+            spec,
+            gp,
+            DVector::from_column_slice(kappa_var),
+            DVector::zeros(f),
+            metrics,
+        )
+    }
+
+    pub fn spec(&self) -> &ModelSpec {
+        &self.spec
+    }
+
+    pub fn structure(&self) -> &Structure {
+        &self.structure
+    }
+
+    /// The GP of the modelled changes (E outputs, modelled order).
+    pub fn gp(&self) -> &PredictiveGp {
+        self.gp.gp()
+    }
+
+    /// σ_κ² per reconstructed state (F).
+    pub fn kappa_var(&self) -> &DVector<f64> {
+        &self.kappa_var
+    }
+
+    /// Observation-noise variance per reconstructed state (F).
+    pub fn reconstructed_noise_var(&self) -> &DVector<f64> {
+        &self.reconstructed_noise_var
+    }
+
+    pub fn metrics(&self) -> &TrainingMetrics {
+        &self.metrics
+    }
+
+    fn n_in(&self) -> usize {
+        self.structure.state_dim + self.structure.action_dim
+    }
+
+    /// Index pairs (z index, input index) of the linear part of z: the
+    /// non-angle states, then (after the 2K trig features) the actions.
+    fn linear_inputs(&self) -> Vec<(usize, usize)> {
+        let st = &self.structure;
+        let k2 = 2 * st.angles.len();
+        let na = st.non_angle.len();
+        let mut v: Vec<(usize, usize)> = st.non_angle.iter().copied().enumerate().collect();
+        v.extend((0..st.action_dim).map(|j| (na + k2 + j, st.state_dim + j)));
+        v
+    }
+
+    /// Moments of z and C_z (moments-only path).
+    fn gp_input_gaussian(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(DVector<f64>, DMatrix<f64>, DMatrix<f64>), CoreError> {
+        let n = self.n_in();
+        let az = self.structure.gp_input_dim();
+        let off = self.structure.non_angle.len();
+        let mut mz = DVector::zeros(az);
+        let mut cz = DMatrix::zeros(n, az);
+        for (zi, src) in self.linear_inputs() {
+            mz[zi] = m[src];
+            cz[(src, zi)] = 1.0;
+        }
+        let trig = match &self.trig {
+            Some(t) => Some(t.moments(m, s)?),
+            None => None,
+        };
+        if let Some(t) = &trig {
+            mz.rows_mut(off, t.mean.len()).copy_from(&t.mean);
+            cz.columns_mut(off, t.mean.len()).copy_from(&t.io);
+        }
+        let mut sz = cz.transpose() * s * &cz;
+        if let Some(t) = &trig {
+            let k = t.mean.len();
+            sz.view_mut((off, off), (k, k)).copy_from(&t.cov);
+        }
+        Ok((mz, sz, cz))
+    }
+
+    /// Open-loop moments-only prediction (no gradients): x_0 ~ N(μ, Σ) and
+    /// known actions u_0 … u_{H−1}; returns the H Gaussians of x_1 … x_H.
+    pub fn predict_open_loop(
+        &self,
+        x0: &Gaussian,
+        actions: &[DVector<f64>],
+    ) -> Result<Vec<Gaussian>, CoreError> {
+        let d = self.structure.state_dim;
+        let u = self.structure.action_dim;
+        check_input(d, &x0.mean, &x0.cov)?;
+        let mut x = x0.clone();
+        let mut out = Vec::with_capacity(actions.len());
+        let mut m = DVector::zeros(d + u);
+        let mut s = DMatrix::zeros(d + u, d + u);
+        for a in actions {
+            if a.len() != u {
+                return Err(CoreError::DimensionMismatch {
+                    what: "action",
+                    expected: u,
+                    got: a.len(),
+                });
+            }
+            m.rows_mut(0, d).copy_from(&x.mean);
+            m.rows_mut(d, u).copy_from(a);
+            s.view_mut((0, 0), (d, d)).copy_from(&x.cov);
+            let mo = self.moments(&m, &s)?;
+            x = Gaussian {
+                mean: mo.mean,
+                cov: mo.cov,
+            };
+            out.push(x.clone());
+        }
+        Ok(out)
+    }
+
+    /// Deterministic one-step prediction at a known (x, u): the latent
+    /// x_{t+1} ~ N(mean, cov) (D), with the GP's posterior variance on the
+    /// modelled changes and Σ_κ on the reconstructed ones.
+    pub fn predict_point(&self, x: &[f64], u: &[f64]) -> Result<Gaussian, CoreError> {
+        let st = &self.structure;
+        if x.len() != st.state_dim || u.len() != st.action_dim {
+            return Err(CoreError::DimensionMismatch {
+                what: "state and action of a point prediction",
+                expected: st.state_dim + st.action_dim,
+                got: x.len() + u.len(),
+            });
+        }
+        if x.iter().chain(u).any(|v| !v.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "state or action",
+            });
+        }
+        let z = DMatrix::from_row_slice(1, st.gp_input_dim(), &st.gp_input(x, u));
+        let (mean, var) = self.gp().predict(&z)?;
+        let e = st.n_modelled();
+        let mg = DVector::from_iterator(e, mean.row(0).iter().copied());
+        let sg = DMatrix::from_diagonal(&DVector::from_iterator(e, var.row(0).iter().copied()));
+        let n = self.n_in();
+        let mut m = DVector::zeros(n);
+        m.rows_mut(0, st.state_dim).copy_from_slice(x);
+        m.rows_mut(st.state_dim, st.action_dim).copy_from_slice(u);
+        let mo = self.reconstruction.next_state(
+            &m,
+            &DMatrix::zeros(n, n),
+            &mg,
+            &sg,
+            &DMatrix::zeros(n, e),
+        );
+        Ok(Gaussian {
+            mean: mo.mean,
+            cov: mo.cov,
+        })
+    }
+
+    /// As [`Self::predict_point`], for an observed next state: adds each
+    /// modelled GP's noise σ_ε² and each reconstructed state's learned
+    /// observation noise (σ_p² or σ_v²) to the diagonal.
+    pub fn predict_point_observed(&self, x: &[f64], u: &[f64]) -> Result<Gaussian, CoreError> {
+        let mut g = self.predict_point(x, u)?;
+        for (j, &i) in self.structure.modelled.iter().enumerate() {
+            g.cov[(i, i)] += self.gp().outputs[j].hyper.noise_var();
+        }
+        for (j, &i) in self.structure.reconstructed.iter().enumerate() {
+            g.cov[(i, i)] += self.reconstructed_noise_var[j];
+        }
+        Ok(g)
+    }
+}
+
+/// Tangents over P = n + n² directions of a quantity given as a value and a
+/// block Jacobian pair (∂/∂m, ∂/∂s).
+fn tan_from(v: DMatrix<f64>, dm: &DMatrix<f64>, ds: &DMatrix<f64>) -> Tan {
+    let mut d = DMatrix::zeros(dm.nrows(), dm.ncols() + ds.ncols());
+    d.columns_mut(0, dm.ncols()).copy_from(dm);
+    d.columns_mut(dm.ncols(), ds.ncols()).copy_from(ds);
+    Tan::new(v, d)
+}
+
+/// Composes an inner block's Jacobians with the tangents of its input
+/// (m_z, S_z): J = ∂/∂m_z · J_{m_z} + ∂/∂S_z · J_{S_z}.
+fn chain(v: DMatrix<f64>, dm: &DMatrix<f64>, ds: &DMatrix<f64>, mz: &Tan, sz: &Tan) -> Tan {
+    let p = mz.d.as_ref().map_or(0, |d| d.ncols());
+    let d = dm * mz.d_or_zeros(p) + ds * sz.d_or_zeros(p);
+    Tan::new(v, d)
+}
+
+impl GaussianBlock for DynamicsModel {
+    fn input_dim(&self) -> usize {
+        self.n_in()
+    }
+
+    fn output_dim(&self) -> usize {
+        self.structure.state_dim
+    }
+
+    /// The moments-only fast path: x_{t+1}'s mean (D), covariance (D × D)
+    /// and C = s⁻¹ cov([x; u], x_{t+1}) ((D + U) × D).
+    fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
+        check_input(self.n_in(), m, s)?;
+        let (mz, sz, cz) = self.gp_input_gaussian(m, s)?;
+        let g = self.gp.moments(&mz, &sz)?;
+        let gmat = &cz * &g.io;
+        let out = self
+            .reconstruction
+            .next_state(m, s, &g.mean, &g.cov, &gmat);
+        finite(out)
+    }
+
+    fn moments_with_jacobians(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, InputJacobians), CoreError> {
+        check_input(self.n_in(), m, s)?;
+        let n = self.n_in();
+        let p = n + n * n;
+        let az = self.structure.gp_input_dim();
+        let off = self.structure.non_angle.len();
+        let lin = self.linear_inputs();
+
+        let mut dm_in = DMatrix::zeros(n, p);
+        for i in 0..n {
+            dm_in[(i, i)] = 1.0;
+        }
+        let t_m = Tan::new(DMatrix::from_column_slice(n, 1, m.as_slice()), dm_in);
+        let mut ds_in = DMatrix::zeros(n * n, p);
+        for k in 0..n * n {
+            ds_in[(k, n + k)] = 1.0;
+        }
+        let t_s = Tan::new(s.clone(), ds_in);
+
+        // Steps 1–2: z's mean, C_z and S_z with tangents.
+        let mut mz_v = DMatrix::zeros(az, 1);
+        let mut mz_d = DMatrix::zeros(az, p);
+        let mut cz_v = DMatrix::zeros(n, az);
+        let mut cz_d = DMatrix::zeros(n * az, p);
+        for &(zi, src) in &lin {
+            mz_v[zi] = m[src];
+            mz_d[(zi, src)] = 1.0;
+            cz_v[(src, zi)] = 1.0;
+        }
+        let trig = match &self.trig {
+            Some(t) => Some(t.moments_with_jacobians(m, s)?),
+            None => None,
+        };
+        if let Some((tm, tj)) = &trig {
+            let k = tm.mean.len();
+            for l in 0..k {
+                mz_v[off + l] = tm.mean[l];
+                mz_d.row_mut(off + l).columns_mut(0, n).copy_from(&tj.dmean_dm.row(l));
+                mz_d.row_mut(off + l)
+                    .columns_mut(n, n * n)
+                    .copy_from(&tj.dmean_ds.row(l));
+                for i in 0..n {
+                    cz_v[(i, off + l)] = tm.io[(i, l)];
+                    let (src, dst) = (i + n * l, i + n * (off + l));
+                    cz_d.row_mut(dst).columns_mut(0, n).copy_from(&tj.dio_dm.row(src));
+                    cz_d.row_mut(dst)
+                        .columns_mut(n, n * n)
+                        .copy_from(&tj.dio_ds.row(src));
+                }
+            }
+        }
+        let t_mz = Tan::new(mz_v, mz_d);
+        let t_cz = Tan::new(cz_v, cz_d);
+        let mut t_sz = t_cz.t().mul(&t_s).mul(&t_cz);
+        if let Some((tm, tj)) = &trig {
+            let k = tm.mean.len();
+            let sd = t_sz.d.as_mut().expect("S_z depends on s");
+            for b in 0..k {
+                for a in 0..k {
+                    t_sz.v[(off + a, off + b)] = tm.cov[(a, b)];
+                    let (src, dst) = (a + k * b, (off + a) + az * (off + b));
+                    sd.row_mut(dst).columns_mut(0, n).copy_from(&tj.dcov_dm.row(src));
+                    sd.row_mut(dst)
+                        .columns_mut(n, n * n)
+                        .copy_from(&tj.dcov_ds.row(src));
+                }
+            }
+        }
+
+        // Step 3: GP moment matching, chained through (m_z, S_z).
+        let mz = DVector::from_column_slice(t_mz.v.as_slice());
+        let (g, gj) = self.gp.moments_with_jacobians(&mz, &t_sz.v)?;
+        let e = g.mean.len();
+        let t_mg = chain(
+            DMatrix::from_column_slice(e, 1, g.mean.as_slice()),
+            &gj.dmean_dm,
+            &gj.dmean_ds,
+            &t_mz,
+            &t_sz,
+        );
+        let t_sg = chain(g.cov.clone(), &gj.dcov_dm, &gj.dcov_ds, &t_mz, &t_sz);
+        let t_cg = chain(g.io.clone(), &gj.dio_dm, &gj.dio_ds, &t_mz, &t_sz);
+        let t_g = t_cz.mul(&t_cg);
+
+        // Step 4: x_{t+1} = N ξ + P_r κ (relations::reconstruct).
+        let n1 = Tan::constant(self.reconstruction.n_xu.clone());
+        let n1t = Tan::constant(self.reconstruction.n_xu.transpose());
+        let n2 = Tan::constant(self.reconstruction.n_ds.clone());
+        let n2t = Tan::constant(self.reconstruction.n_ds.transpose());
+        let mean = n1.mul(&t_m).add(&n2.mul(&t_mg));
+        let n1s = n1.mul(&t_s);
+        let tt = n1s.mul(&t_g).mul(&n2t);
+        let cov = n1s
+            .mul(&n1t)
+            .add(&tt)
+            .add(&tt.t())
+            .add(&n2.mul(&t_sg).mul(&n2t))
+            .add(&Tan::constant(self.reconstruction.kappa_cov.clone()))
+            .symmetrised();
+        let io = n1t.add(&t_g.mul(&n2t));
+
+        let d = self.structure.state_dim;
+        let split = |t: &Tan| {
+            let full = t.d_or_zeros(p);
+            (
+                full.columns(0, n).into_owned(),
+                full.columns(n, n * n).into_owned(),
+            )
+        };
+        let (dmean_dm, dmean_ds) = split(&mean);
+        let (dcov_dm, dcov_ds) = split(&cov);
+        let (dio_dm, dio_ds) = split(&io);
+        let moments = finite(Moments {
+            mean: DVector::from_column_slice(mean.v.as_slice()),
+            cov: cov.v,
+            io: io.v,
+        })?;
+        debug_assert_eq!(moments.mean.len(), d);
+        let jac = InputJacobians {
+            dmean_dm,
+            dmean_ds,
+            dcov_dm,
+            dcov_ds,
+            dio_dm,
+            dio_ds,
+        };
+        if [
+            &jac.dmean_dm,
+            &jac.dmean_ds,
+            &jac.dcov_dm,
+            &jac.dcov_ds,
+            &jac.dio_dm,
+            &jac.dio_ds,
+        ]
+        .iter()
+        .any(|j| j.iter().any(|v| !v.is_finite()))
+        {
+            return Err(CoreError::NonFinite {
+                what: "dynamics Jacobians",
+            });
+        }
+        Ok((moments, jac))
+    }
+}
+
+fn finite(m: Moments) -> Result<Moments, CoreError> {
+    if m.mean.iter().chain(m.cov.iter()).chain(m.io.iter()).any(|v| !v.is_finite()) {
+        return Err(CoreError::NonFinite {
+            what: "predicted next-state moments",
+        });
+    }
+    Ok(m)
+}
+
+impl Dynamics for DynamicsModel {
+    fn state_dim(&self) -> usize {
+        self.structure.state_dim
+    }
+
+    fn action_dim(&self) -> usize {
+        self.structure.action_dim
+    }
+}

@@ -1,0 +1,359 @@
+//! Training a [`DynamicsModel`] from transitions (MATH.md §1 and §7).
+//!
+//! - Standard: one GP per state change on z = [non-angle states; (sin θ,
+//!   cos θ) per angle; u], targets Δx (PILCO's dynamics model).
+//! - Integral / derivative: for each pair the modelled member's GP (the
+//!   velocity's, or the position's) is trained jointly with σ_κ and the
+//!   other member's noise by the objective of
+//!   [`crate::core::relations::likelihood`] (paper eq. 9); states in no pair
+//!   get ordinary GPs. Σ_κ is then the learned σ_κ², that times the
+//!   inflation factor, or the user's fixed value (the joint training then
+//!   holds σ_κ at it).
+//! - Linear (general M): ordinary GPs for the modelled states; a learned
+//!   σ_κ² is the mean squared residual of Δŝ − M ξ at the observed
+//!   ξ = [x_t; u_t; Δs] (its maximum-likelihood value given ξ).
+//!
+//! The predictive GP of the modelled outputs is built with the trained
+//! hyperparameters on the modelled states' own data.
+
+use nalgebra::{DMatrix, DVector};
+
+use super::model::{DynamicsModel, PairFit, TrainingMetrics, gp_inputs, modelled_targets};
+use crate::core::CoreError;
+use crate::core::data::Transitions;
+use crate::core::gp::{PredictiveGp, SeArdHyper};
+use crate::core::relations::likelihood::{JointHyper, JointObjective, PairData, gp_nlml};
+use crate::core::relations::{Kappa, Method, ModelSpec, Structure};
+
+/// Optimiser budget and safeguards.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainOptions {
+    /// L-BFGS iterations per run.
+    pub max_iters: u64,
+    /// Restarts from the best point after a line-search failure or a
+    /// numerical error.
+    pub restarts: usize,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        Self {
+            max_iters: 150,
+            restarts: 2,
+        }
+    }
+}
+
+fn log_std_of(x: impl Iterator<Item = f64> + Clone) -> f64 {
+    let n = x.clone().count().max(1) as f64;
+    let mean = x.clone().sum::<f64>() / n;
+    let var = x.map(|v| (v - mean) * (v - mean)).sum::<f64>() / n;
+    0.5 * var.max(1e-12).ln()
+}
+
+/// The ordinary GP objective of one output: nlml (MATH.md §1) plus the soft
+/// wall, in θ = [log ℓ (A), log α, log σ_ε].
+fn ordinary_objective(
+    z: &DMatrix<f64>,
+    y: &DVector<f64>,
+    log_input_std: &DVector<f64>,
+    theta: &[f64],
+) -> Result<(f64, DVector<f64>), CoreError> {
+    let a = z.ncols();
+    let nv = (2.0 * theta[a + 1]).exp();
+    let r = gp_nlml(z, &theta[..a], theta[a], nv, y)?;
+    let mut g = DVector::zeros(a + 2);
+    g.rows_mut(0, a).copy_from(&r.d_log_ell);
+    g[a] = r.d_log_alpha;
+    g[a + 1] = r.d_noise_var * 2.0 * nv;
+    let mut v = r.value;
+    let mut wall = |x: f64, scale: f64| -> f64 {
+        let q = x / scale;
+        v += q.powi(30);
+        30.0 * q.powi(29) / scale
+    };
+    for d in 0..a {
+        g[d] += wall(theta[d] - log_input_std[d], 100f64.ln());
+    }
+    let dg = wall(theta[a] - theta[a + 1], 1000f64.ln());
+    g[a] += dg;
+    g[a + 1] -= dg;
+    if !v.is_finite() || g.iter().any(|x| !x.is_finite()) {
+        return Err(CoreError::NonFinite {
+            what: "GP training objective",
+        });
+    }
+    Ok((v, g))
+}
+
+/// Minimises a smooth objective with L-BFGS (argmin, More–Thuente), keeping
+/// the best point seen and restarting from it after a failure (the safeguard
+/// DEPENDENCIES.md describes). Returns (θ*, f(θ*)).
+pub(crate) fn minimise(
+    f: &dyn Fn(&[f64]) -> Result<(f64, DVector<f64>), CoreError>,
+    x0: DVector<f64>,
+    opts: &TrainOptions,
+) -> Result<(DVector<f64>, f64), CoreError> {
+    use argmin::core::{CostFunction, Executor, Gradient};
+    use argmin::solver::linesearch::MoreThuenteLineSearch;
+    use argmin::solver::quasinewton::LBFGS;
+    use std::cell::RefCell;
+
+    struct Problem<'a> {
+        f: &'a dyn Fn(&[f64]) -> Result<(f64, DVector<f64>), CoreError>,
+        best: RefCell<Option<(DVector<f64>, f64)>>,
+        last: RefCell<Option<(DVector<f64>, f64, DVector<f64>)>>,
+    }
+    impl Problem<'_> {
+        fn eval(&self, p: &DVector<f64>) -> Result<(f64, DVector<f64>), argmin::core::Error> {
+            if let Some((q, v, g)) = self.last.borrow().as_ref()
+                && q == p
+            {
+                return Ok((*v, g.clone()));
+            }
+            let (v, g) = (self.f)(p.as_slice()).map_err(|e| argmin::core::Error::msg(e.to_string()))?;
+            *self.last.borrow_mut() = Some((p.clone(), v, g.clone()));
+            let mut best = self.best.borrow_mut();
+            if best.as_ref().is_none_or(|(_, b)| v < *b) {
+                *best = Some((p.clone(), v));
+            }
+            Ok((v, g))
+        }
+    }
+    impl CostFunction for Problem<'_> {
+        type Param = DVector<f64>;
+        type Output = f64;
+        fn cost(&self, p: &Self::Param) -> Result<f64, argmin::core::Error> {
+            self.eval(p).map(|r| r.0)
+        }
+    }
+    impl Gradient for Problem<'_> {
+        type Param = DVector<f64>;
+        type Gradient = DVector<f64>;
+        fn gradient(&self, p: &Self::Param) -> Result<DVector<f64>, argmin::core::Error> {
+            self.eval(p).map(|r| r.1)
+        }
+    }
+
+    // The starting point must evaluate.
+    let (v0, _) = f(x0.as_slice())?;
+    let mut best = (x0, v0);
+    for _ in 0..=opts.restarts {
+        let problem = Problem {
+            f,
+            best: RefCell::new(None),
+            last: RefCell::new(None),
+        };
+        let solver = LBFGS::new(MoreThuenteLineSearch::new(), 10)
+            .with_tolerance_grad(1e-8)
+            .map_err(|e| CoreError::Optimisation(e.to_string()))?
+            .with_tolerance_cost(1e-12)
+            .map_err(|e| CoreError::Optimisation(e.to_string()))?;
+        let start = best.0.clone();
+        let result = Executor::new(problem, solver)
+            .configure(|s| s.param(start).max_iters(opts.max_iters))
+            .run();
+        let (seen, failed) = match result {
+            Ok(mut r) => {
+                let seen = r
+                    .problem
+                    .take_problem()
+                    .and_then(|p| p.best.into_inner());
+                (seen, false)
+            }
+            // The problem is consumed on error; the executor keeps no best
+            // point we can reach, so restart from the previous best.
+            Err(_) => (None, true),
+        };
+        let improved = match seen {
+            Some((p, v)) if v < best.1 - 1e-9 * best.1.abs().max(1.0) => {
+                best = (p, v);
+                true
+            }
+            Some((p, v)) if v < best.1 => {
+                best = (p, v);
+                false
+            }
+            _ => false,
+        };
+        if !failed && !improved {
+            break;
+        }
+    }
+    Ok(best)
+}
+
+/// Trains one ordinary GP output: returns its hyperparameters and objective.
+fn train_ordinary(
+    z: &DMatrix<f64>,
+    y: &DVector<f64>,
+    opts: &TrainOptions,
+) -> Result<(SeArdHyper, f64), CoreError> {
+    let a = z.ncols();
+    let lstd = DVector::from_fn(a, |d, _| log_std_of(z.column(d).iter().copied()));
+    let ly = log_std_of(y.iter().copied());
+    let mut x0 = DVector::zeros(a + 2);
+    x0.rows_mut(0, a).copy_from(&lstd);
+    x0[a] = ly;
+    x0[a + 1] = ly - 10f64.ln();
+    let f = |th: &[f64]| ordinary_objective(z, y, &lstd, th);
+    let (th, v) = minimise(&f, x0, opts)?;
+    Ok((SeArdHyper::from_slice(th.as_slice()), v))
+}
+
+/// The pair data of the pair `k` of a spec, for its method.
+fn pair_data(
+    spec: &ModelSpec,
+    k: usize,
+    z: &DMatrix<f64>,
+    data: &Transitions,
+) -> PairData {
+    let p = spec.pairs[k];
+    let dx = data.deltas();
+    let v_t = data.states.column(p.velocity).into_owned();
+    let dp = dx.column(p.position).into_owned();
+    let dv = dx.column(p.velocity).into_owned();
+    if spec.method == Method::Integral {
+        PairData::integral(z.clone(), &v_t, &dp, &dv, spec.dt)
+    } else {
+        PairData::derivative(z.clone(), &v_t, &dp, &dv, spec.dt)
+    }
+}
+
+impl DynamicsModel {
+    /// Trains a model of `spec` on `data` (n ≥ 2 transitions).
+    pub fn train(
+        spec: ModelSpec,
+        data: &Transitions,
+        opts: &TrainOptions,
+    ) -> Result<Self, CoreError> {
+        let st: Structure = spec.validate()?;
+        if data.state_dim() != st.state_dim || data.action_dim() != st.action_dim {
+            return Err(CoreError::DimensionMismatch {
+                what: "transition dimensions (states + actions)",
+                expected: st.state_dim + st.action_dim,
+                got: data.state_dim() + data.action_dim(),
+            });
+        }
+        if data.len() < 2 {
+            return Err(CoreError::NotEnoughData {
+                reason: format!("training needs at least 2 transitions, got {}", data.len()),
+            });
+        }
+        let z = gp_inputs(&st, data);
+        let y = modelled_targets(&st, data);
+        let e = st.n_modelled();
+        let f = st.n_reconstructed();
+
+        // Which pair (and reconstructed row) each modelled output belongs to.
+        let mut pair_of_output: Vec<Option<(usize, usize)>> = vec![None; e];
+        for (row, pk) in st.pair_of_reconstructed.iter().enumerate() {
+            if let Some(k) = *pk {
+                let p = spec.pairs[k];
+                let other = if spec.method == Method::Integral {
+                    p.velocity
+                } else {
+                    p.position
+                };
+                let j = st.modelled_position(other).ok_or_else(|| {
+                    CoreError::InvalidSpec(format!("pair {k}: its modelled member is not modelled"))
+                })?;
+                pair_of_output[j] = Some((k, row));
+            }
+        }
+
+        let mut hypers = Vec::with_capacity(e);
+        let mut output_nlml = Vec::with_capacity(e);
+        let mut pairs = Vec::new();
+        let mut kappa_var = DVector::zeros(f);
+        let mut rec_noise = DVector::zeros(f);
+        for j in 0..e {
+            match pair_of_output[j] {
+                None => {
+                    let (h, v) = train_ordinary(&z, &y.column(j).into_owned(), opts)?;
+                    hypers.push(h);
+                    output_nlml.push(v);
+                }
+                Some((k, row)) => {
+                    let mut obj = JointObjective::new(pair_data(&spec, k, &z, data))?;
+                    let choice = st.kappa[row];
+                    if let Kappa::Fixed { variance } = choice {
+                        obj = obj.with_fixed_kappa(variance)?;
+                    }
+                    let fobj = |th: &[f64]| obj.objective(th);
+                    let (th, v) = minimise(&fobj, obj.initial(), opts)?;
+                    let jh = JointHyper::from_slice(th.as_slice())?;
+                    let (parts, _) = obj.nlml_with_gradient(th.as_slice())?;
+                    let learned = jh.kappa_std();
+                    let used = match choice {
+                        Kappa::Learned => learned * learned,
+                        Kappa::Inflated { factor } => factor * learned * learned,
+                        Kappa::Fixed { variance } => variance,
+                    };
+                    let (sigma_p, sigma_v) = if spec.method == Method::Integral {
+                        (jh.reconstructed_noise_std(), jh.modelled_noise_std())
+                    } else {
+                        (jh.modelled_noise_std(), jh.reconstructed_noise_std())
+                    };
+                    kappa_var[row] = used;
+                    rec_noise[row] = jh.reconstructed_noise_std().powi(2);
+                    pairs.push(PairFit {
+                        pair: k,
+                        sigma_kappa: if obj.fixed_kappa_var().is_some() {
+                            used.sqrt()
+                        } else {
+                            learned
+                        },
+                        sigma_p,
+                        sigma_v,
+                        nlml_joint: parts.joint,
+                        nlml_aux: parts.aux,
+                        kappa_var: used,
+                    });
+                    hypers.push(jh.modelled);
+                    output_nlml.push(v);
+                }
+            }
+        }
+
+        // General linear relation: σ_κ² from the residuals at observed ξ.
+        if spec.method == Method::Linear {
+            let dx = data.deltas();
+            let (d, u) = (st.state_dim, st.action_dim);
+            for (row, &i) in st.reconstructed.iter().enumerate() {
+                let mut ss = 0.0;
+                for t in 0..data.len() {
+                    let mut pred = 0.0;
+                    for c in 0..d {
+                        pred += st.m[(row, c)] * data.states[(t, c)];
+                    }
+                    for c in 0..u {
+                        pred += st.m[(row, d + c)] * data.actions[(t, c)];
+                    }
+                    for c in 0..e {
+                        pred += st.m[(row, d + u + c)] * y[(t, c)];
+                    }
+                    let r = dx[(t, i)] - pred;
+                    ss += r * r;
+                }
+                let learned = ss / data.len() as f64;
+                kappa_var[row] = match st.kappa[row] {
+                    Kappa::Learned => learned,
+                    Kappa::Inflated { factor } => factor * learned,
+                    Kappa::Fixed { variance } => variance,
+                };
+            }
+        }
+
+        let (gp, diag) = PredictiveGp::from_hyperparameters(&z, &y, &hypers)?;
+        let metrics = TrainingMetrics {
+            n: data.len(),
+            output_nlml,
+            pairs,
+            max_jitter: diag.max_jitter(),
+            sparse: false,
+            imported: false,
+        };
+        DynamicsModel::from_parts(spec, gp, kappa_var, rec_noise, metrics)
+    }
+}
