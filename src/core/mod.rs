@@ -10,5 +10,6 @@ pub mod dynamics;
 pub mod error;
 pub mod gp;
 pub mod moments;
+pub mod propagate;
 
 pub use error::CoreError;

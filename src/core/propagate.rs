@@ -1,0 +1,985 @@
+//! Multi-step state propagation, the value J(ψ) and its exact gradient
+//! (MATH.md §3 and §6; PILCO `base/propagate.m`, `base/propagated.m`,
+//! `base/value.m`).
+//!
+//! One step maps x_t ~ N(μ, Σ) (D) to x_{t+1} ~ N(μ', Σ') by building one
+//! joint Gaussian block by block, exactly as `propagate.m` does:
+//!
+//! 1. the controller (a [`ParametricBlock`] from x to u, usually a
+//!    [`Controller`]: angle features → policy → sine saturation) gives
+//!    u ~ N(M_u, S_u) and C_u = Σ⁻¹ cov(x, u) (D × U);
+//! 2. the joint over [x; u] is N([μ; M_u], [[Σ, Σ C_u], [C_uᵀ Σ, S_u]]);
+//! 3. the [`Dynamics`] block maps it to x_{t+1} (the model method, with its
+//!    own features, GP moment matching and reconstruction, lives inside).
+//!
+//! Covariances are symmetrised after every block (and their derivatives with
+//! them). J(ψ) = Σ_{t=1..H} E[c(x_t)] (the cost of x_0 is reported but not
+//! counted, as in `value.m`).
+//!
+//! # Derivatives
+//!
+//! Gradients are accumulated **forward** (MATH.md §6, the paper's eq. 12):
+//! every intermediate quantity carries its derivative with respect to a set of
+//! directions (a [`Dv`]-style pair of value and Jacobian), and each block's
+//! Jacobians (fixed column-major layout of [`super::moments`]) are contracted
+//! with the derivatives of its inputs. For J(ψ) the directions are the P
+//! policy parameters, so dμ_t/dψ (D × P) and dΣ_t/dψ (D² × P) are carried
+//! from step to step; for the one-step Jacobians of
+//! [`Propagator::step_with_jacobians`] they are (μ, Σ, ψ), D + D² + P in all.
+//! Forward accumulation costs O(P) per block product; the block Jacobians
+//! themselves (GP moment matching) dominate either way, and it needs no
+//! storage of per-step Jacobians.
+//!
+//! Entries of Σ are treated as independent directions (the block convention):
+//! Jacobians with respect to Σ should be symmetrised by the caller before
+//! comparing with symmetric finite differences.
+
+use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector};
+
+use super::CoreError;
+use super::dynamics::Dynamics;
+use super::moments::{
+    Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, check_input,
+};
+
+/// A boxed Gaussian-input block that can move between threads (job workers).
+pub type BoxedBlock = Box<dyn GaussianBlock + Send + Sync>;
+/// A boxed parametric block (policy) that can move between threads.
+pub type BoxedPolicy = Box<dyn ParametricBlock + Send + Sync>;
+
+// ---------------------------------------------------------------------------
+// Forward-mode derivative tracking.
+
+/// A matrix value `v` (r × c) with its derivatives in n directions:
+/// `d` is (r·c) × n, row i + r·j holding d v_ij (column-major, as in
+/// [`super::moments`]).
+#[derive(Debug, Clone)]
+pub(crate) struct Dv {
+    pub v: DMatrix<f64>,
+    pub d: DMatrix<f64>,
+}
+
+impl Dv {
+    /// A value with zero derivatives in n directions.
+    pub fn constant(v: DMatrix<f64>, n: usize) -> Self {
+        let len = v.len();
+        Self {
+            v,
+            d: DMatrix::zeros(len, n),
+        }
+    }
+
+    /// A column vector with derivatives `d` (len × n).
+    pub fn column(v: &DVector<f64>, d: DMatrix<f64>) -> Self {
+        Self {
+            v: DMatrix::from_column_slice(v.len(), 1, v.as_slice()),
+            d,
+        }
+    }
+
+    /// Number of directions.
+    pub fn n(&self) -> usize {
+        self.d.ncols()
+    }
+
+    /// The value as a vector (for r × 1 values).
+    pub fn vector(&self) -> DVector<f64> {
+        DVector::from_column_slice(self.v.as_slice())
+    }
+
+    /// Product rule: d(AB) = dA B + A dB.
+    pub fn mul(&self, b: &Dv) -> Dv {
+        let (r, c) = self.v.shape();
+        let c2 = b.v.ncols();
+        let n = self.n();
+        let v = &self.v * &b.v;
+        let mut d = DMatrix::zeros(r * c2, n);
+        if n > 0 && r * c2 > 0 {
+            {
+                // A · dB_k for all k at once: b.d is, in memory, the
+                // c × (c2·n) matrix [dB_1 … dB_n].
+                let bd = DMatrixView::from_slice(b.d.as_slice(), c, c2 * n);
+                let mut out = DMatrixViewMut::from_slice(d.as_mut_slice(), r, c2 * n);
+                out.gemm(1.0, &self.v, &bd, 0.0);
+            }
+            if c > 0 {
+                let ad = self.d.as_slice();
+                let dd = d.as_mut_slice();
+                for k in 0..n {
+                    let dak = DMatrixView::from_slice(&ad[k * r * c..(k + 1) * r * c], r, c);
+                    let mut outk =
+                        DMatrixViewMut::from_slice(&mut dd[k * r * c2..(k + 1) * r * c2], r, c2);
+                    outk.gemm(1.0, &dak, &b.v, 1.0);
+                }
+            }
+        }
+        Dv { v, d }
+    }
+
+    /// Sum, with derivatives.
+    pub fn add(&self, b: &Dv) -> Dv {
+        Dv {
+            v: &self.v + &b.v,
+            d: &self.d + &b.d,
+        }
+    }
+
+    /// Transpose, with its derivatives.
+    pub fn transpose(&self) -> Dv {
+        let (r, c) = self.v.shape();
+        let mut d = DMatrix::zeros(r * c, self.n());
+        for i in 0..r {
+            for j in 0..c {
+                d.row_mut(j + c * i).copy_from(&self.d.row(i + r * j));
+            }
+        }
+        Dv {
+            v: self.v.transpose(),
+            d,
+        }
+    }
+
+    /// Replaces a square value by (v + vᵀ)/2 and its derivatives likewise.
+    pub fn symmetrise(&mut self) {
+        let r = self.v.nrows();
+        for j in 0..r {
+            for i in (j + 1)..r {
+                let avg = 0.5 * (self.v[(i, j)] + self.v[(j, i)]);
+                self.v[(i, j)] = avg;
+                self.v[(j, i)] = avg;
+                let a = i + r * j;
+                let b = j + r * i;
+                for k in 0..self.d.ncols() {
+                    let avg = 0.5 * (self.d[(a, k)] + self.d[(b, k)]);
+                    self.d[(a, k)] = avg;
+                    self.d[(b, k)] = avg;
+                }
+            }
+        }
+    }
+
+    /// The sub-matrix at `rows` × `cols`.
+    pub fn select(&self, rows: &[usize], cols: &[usize]) -> Dv {
+        let r0 = self.v.nrows();
+        let (r, c) = (rows.len(), cols.len());
+        let mut v = DMatrix::zeros(r, c);
+        let mut d = DMatrix::zeros(r * c, self.n());
+        for (b, &cj) in cols.iter().enumerate() {
+            for (a, &ri) in rows.iter().enumerate() {
+                v[(a, b)] = self.v[(ri, cj)];
+                d.row_mut(a + r * b).copy_from(&self.d.row(ri + r0 * cj));
+            }
+        }
+        Dv { v, d }
+    }
+
+    /// Assembles a block matrix from rows of blocks (heights agree within a
+    /// row of blocks, widths within a column).
+    pub fn grid(blocks: &[&[&Dv]]) -> Dv {
+        let n = blocks[0][0].n();
+        let heights: Vec<usize> = blocks.iter().map(|row| row[0].v.nrows()).collect();
+        let widths: Vec<usize> = blocks[0].iter().map(|b| b.v.ncols()).collect();
+        let (rt, ct) = (heights.iter().sum::<usize>(), widths.iter().sum::<usize>());
+        let mut v = DMatrix::zeros(rt, ct);
+        let mut d = DMatrix::zeros(rt * ct, n);
+        let mut r_off = 0;
+        for (bi, row) in blocks.iter().enumerate() {
+            let mut c_off = 0;
+            for (bj, blk) in row.iter().enumerate() {
+                let (r, c) = blk.v.shape();
+                v.view_mut((r_off, c_off), (r, c)).copy_from(&blk.v);
+                for j in 0..c {
+                    for i in 0..r {
+                        d.row_mut(r_off + i + rt * (c_off + j))
+                            .copy_from(&blk.d.row(i + r * j));
+                    }
+                }
+                c_off += widths[bj];
+            }
+            r_off += heights[bi];
+        }
+        Dv { v, d }
+    }
+
+    /// Seeds (m, s) with identity directions: m gets directions 0..A, the
+    /// entries of s directions A..A + A² (column-major), out of `n ≥ A + A²`.
+    pub fn seed_input(m: &DVector<f64>, s: &DMatrix<f64>, n: usize) -> (Dv, Dv) {
+        let a = m.len();
+        let mut dm = DMatrix::zeros(a, n);
+        for i in 0..a {
+            dm[(i, i)] = 1.0;
+        }
+        let mut ds = DMatrix::zeros(a * a, n);
+        for i in 0..a * a {
+            ds[(i, a + i)] = 1.0;
+        }
+        (
+            Dv::column(m, dm),
+            Dv {
+                v: s.clone(),
+                d: ds,
+            },
+        )
+    }
+}
+
+fn moments_to_dv(mo: Moments, n: usize) -> (Dv, Dv, Dv) {
+    let e = mo.mean.len();
+    (
+        Dv::constant(DMatrix::from_column_slice(e, 1, mo.mean.as_slice()), n),
+        Dv::constant(mo.cov, n),
+        Dv::constant(mo.io, n),
+    )
+}
+
+/// Pushes a tracked Gaussian (m: A × 1, s: A × A) through a block: returns
+/// (M, S, C) with derivatives by the chain rule. With zero directions only
+/// the block's cheap moments path runs. `want_io = false` skips C's
+/// derivatives.
+pub(crate) fn through(
+    block: &dyn GaussianBlock,
+    m: &Dv,
+    s: &Dv,
+    want_io: bool,
+) -> Result<(Dv, Dv, Dv), CoreError> {
+    let n = m.n();
+    let mv = m.vector();
+    if n == 0 {
+        return Ok(moments_to_dv(block.moments(&mv, &s.v)?, 0));
+    }
+    let (mo, j) = block.moments_with_jacobians(&mv, &s.v)?;
+    Ok(contract(mo, &j, None, m, s, want_io))
+}
+
+/// As [`through`] for a parametric block whose P parameters are directions
+/// `param_offset .. param_offset + P`.
+pub(crate) fn through_parametric(
+    block: &dyn ParametricBlock,
+    m: &Dv,
+    s: &Dv,
+    param_offset: usize,
+) -> Result<(Dv, Dv, Dv), CoreError> {
+    let mv = m.vector();
+    let (mo, j, pj) = block.moments_with_param_jacobians(&mv, &s.v)?;
+    let p = pj.dmean_dp.ncols();
+    if param_offset + p > m.n() {
+        return Err(CoreError::DimensionMismatch {
+            what: "parameter directions",
+            expected: param_offset + p,
+            got: m.n(),
+        });
+    }
+    Ok(contract(mo, &j, Some((&pj, param_offset)), m, s, true))
+}
+
+fn contract(
+    mo: Moments,
+    j: &InputJacobians,
+    pj: Option<(&ParamJacobians, usize)>,
+    m: &Dv,
+    s: &Dv,
+    want_io: bool,
+) -> (Dv, Dv, Dv) {
+    let n = m.n();
+    let e = mo.mean.len();
+    let mut dmean = &j.dmean_dm * &m.d + &j.dmean_ds * &s.d;
+    let mut dcov = &j.dcov_dm * &m.d + &j.dcov_ds * &s.d;
+    let mut dio = if want_io {
+        &j.dio_dm * &m.d + &j.dio_ds * &s.d
+    } else {
+        DMatrix::zeros(mo.io.len(), n)
+    };
+    if let Some((pj, off)) = pj {
+        let p = pj.dmean_dp.ncols();
+        let mut c = dmean.columns_mut(off, p);
+        c += &pj.dmean_dp;
+        let mut c = dcov.columns_mut(off, p);
+        c += &pj.dcov_dp;
+        if want_io {
+            let mut c = dio.columns_mut(off, p);
+            c += &pj.dio_dp;
+        }
+    }
+    (
+        Dv {
+            v: DMatrix::from_column_slice(e, 1, mo.mean.as_slice()),
+            d: dmean,
+        },
+        Dv { v: mo.cov, d: dcov },
+        Dv { v: mo.io, d: dio },
+    )
+}
+
+/// Reads block Jacobians off tracked outputs seeded by [`Dv::seed_input`].
+fn input_jacobians(mean: &Dv, cov: &Dv, io: &Dv, a: usize) -> InputJacobians {
+    let a2 = a * a;
+    InputJacobians {
+        dmean_dm: mean.d.columns(0, a).into_owned(),
+        dmean_ds: mean.d.columns(a, a2).into_owned(),
+        dcov_dm: cov.d.columns(0, a).into_owned(),
+        dcov_ds: cov.d.columns(a, a2).into_owned(),
+        dio_dm: io.d.columns(0, a).into_owned(),
+        dio_ds: io.d.columns(a, a2).into_owned(),
+    }
+}
+
+fn to_moments(mean: Dv, cov: Dv, io: Dv) -> Moments {
+    Moments {
+        mean: mean.vector(),
+        cov: cov.v,
+        io: io.v,
+    }
+}
+
+fn ensure_finite(what: &'static str, m: &Dv, s: &Dv) -> Result<(), CoreError> {
+    if m.v.iter().chain(s.v.iter()).any(|x| !x.is_finite()) {
+        return Err(CoreError::NonFinite { what });
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------
+// Composite blocks.
+
+/// Policy-input features: [x_keep; f(x)] for a block f over the full input
+/// (PILCO's `poli` over the state augmented by `gTrig`: the policy sees the
+/// non-angle states and sin/cos of the angles).
+///
+/// Input A; output K + E_f with K = `keep.len()`. Moments (MATH.md §3):
+/// mean [m_keep; M_f], covariance [[s_kk, (s C_f)_k·], [·ᵀ, S_f]],
+/// C = [E_keep | C_f] (A × (K + E_f)) where E_keep selects the kept inputs.
+/// Jacobians by the chain rule over the inner block's; tested against finite
+/// differences below.
+pub struct WithPassthrough {
+    keep: Vec<usize>,
+    block: BoxedBlock,
+}
+
+impl WithPassthrough {
+    /// `keep`: indices of inputs copied to the front of the output, in order.
+    pub fn new(keep: Vec<usize>, block: BoxedBlock) -> Result<Self, CoreError> {
+        let a = block.input_dim();
+        if let Some(&bad) = keep.iter().find(|&&k| k >= a) {
+            return Err(CoreError::InvalidSpec(format!(
+                "passthrough index {bad} out of range for input dimension {a}"
+            )));
+        }
+        Ok(Self { keep, block })
+    }
+
+    fn chain(&self, m: &Dv, s: &Dv) -> Result<(Dv, Dv, Dv), CoreError> {
+        let a = self.block.input_dim();
+        let n = m.n();
+        let (mf, mut sf, cf) = through(self.block.as_ref(), m, s, true)?;
+        sf.symmetrise();
+        let ef = mf.v.nrows();
+        let all_f: Vec<usize> = (0..ef).collect();
+        let mk = m.select(&self.keep, &[0]);
+        let skk = s.select(&self.keep, &self.keep);
+        let cross = s.mul(&cf).select(&self.keep, &all_f);
+        let cross_t = cross.transpose();
+        let mut sel = DMatrix::zeros(a, self.keep.len());
+        for (col, &k) in self.keep.iter().enumerate() {
+            sel[(k, col)] = 1.0;
+        }
+        let sel = Dv::constant(sel, n);
+        Ok((
+            Dv::grid(&[&[&mk], &[&mf]]),
+            Dv::grid(&[&[&skk, &cross], &[&cross_t, &sf]]),
+            Dv::grid(&[&[&sel, &cf]]),
+        ))
+    }
+}
+
+impl GaussianBlock for WithPassthrough {
+    fn input_dim(&self) -> usize {
+        self.block.input_dim()
+    }
+
+    fn output_dim(&self) -> usize {
+        self.keep.len() + self.block.output_dim()
+    }
+
+    fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
+        check_input(self.input_dim(), m, s)?;
+        let (a, b, c) = self.chain(
+            &Dv::column(m, DMatrix::zeros(m.len(), 0)),
+            &Dv::constant(s.clone(), 0),
+        )?;
+        Ok(to_moments(a, b, c))
+    }
+
+    fn moments_with_jacobians(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, InputJacobians), CoreError> {
+        let a = self.input_dim();
+        check_input(a, m, s)?;
+        let (dm, ds) = Dv::seed_input(m, s, a + a * a);
+        let (mean, cov, io) = self.chain(&dm, &ds)?;
+        let j = input_jacobians(&mean, &cov, &io, a);
+        Ok((to_moments(mean, cov, io), j))
+    }
+}
+
+/// The controller of PILCO's `propagate.m`: state → policy-input features →
+/// policy → (optional) squashing to the action bounds, as one
+/// [`ParametricBlock`] from x (D) to u (U) with C = Σ⁻¹ cov(x, u) (D × U).
+///
+/// C composes as C_features · C_policy · C_squash (MATH.md §3: each later
+/// variable's cross-covariance with x is cov(x, in) C). Its parameters are the
+/// policy's (P).
+pub struct Controller {
+    features: Option<BoxedBlock>,
+    policy: BoxedPolicy,
+    squash: Option<BoxedBlock>,
+    state_dim: usize,
+}
+
+impl Controller {
+    /// Checks that the pieces fit: features D → F, policy F → U,
+    /// squash U → U. Without features the policy sees x itself.
+    pub fn new(
+        state_dim: usize,
+        features: Option<BoxedBlock>,
+        policy: BoxedPolicy,
+        squash: Option<BoxedBlock>,
+    ) -> Result<Self, CoreError> {
+        let f = match &features {
+            Some(fb) => {
+                if fb.input_dim() != state_dim {
+                    return Err(CoreError::DimensionMismatch {
+                        what: "feature block input",
+                        expected: state_dim,
+                        got: fb.input_dim(),
+                    });
+                }
+                fb.output_dim()
+            }
+            None => state_dim,
+        };
+        if policy.input_dim() != f {
+            return Err(CoreError::DimensionMismatch {
+                what: "policy input",
+                expected: f,
+                got: policy.input_dim(),
+            });
+        }
+        if let Some(q) = &squash {
+            let u = policy.output_dim();
+            if q.input_dim() != u || q.output_dim() != u {
+                return Err(CoreError::DimensionMismatch {
+                    what: "squashing block",
+                    expected: u,
+                    got: q.input_dim(),
+                });
+            }
+        }
+        Ok(Self {
+            features,
+            policy,
+            squash,
+            state_dim,
+        })
+    }
+
+    /// The policy block (for reporting its parameters).
+    pub fn policy(&self) -> &dyn ParametricBlock {
+        self.policy.as_ref()
+    }
+
+    /// The deterministic action at a known state (zero input covariance).
+    pub fn act(&self, x: &DVector<f64>) -> Result<DVector<f64>, CoreError> {
+        let d = self.state_dim;
+        Ok(self.moments(x, &DMatrix::zeros(d, d))?.mean)
+    }
+
+    fn chain(
+        &self,
+        m: &Dv,
+        s: &Dv,
+        param_offset: Option<usize>,
+    ) -> Result<(Dv, Dv, Dv), CoreError> {
+        let n = m.n();
+        let (mp, sp, cp) = match &self.features {
+            Some(f) => {
+                let (a, mut b, c) = through(f.as_ref(), m, s, true)?;
+                b.symmetrise();
+                (a, b, c)
+            }
+            None => (
+                m.clone(),
+                s.clone(),
+                Dv::constant(DMatrix::identity(self.state_dim, self.state_dim), n),
+            ),
+        };
+        let (mt, mut st, ct) = match param_offset {
+            Some(off) => through_parametric(self.policy.as_ref(), &mp, &sp, off)?,
+            None => through(self.policy.as_ref(), &mp, &sp, true)?,
+        };
+        st.symmetrise();
+        let c = cp.mul(&ct);
+        match &self.squash {
+            Some(q) => {
+                let (mu, mut su, cs) = through(q.as_ref(), &mt, &st, true)?;
+                su.symmetrise();
+                Ok((mu, su, c.mul(&cs)))
+            }
+            None => Ok((mt, st, c)),
+        }
+    }
+}
+
+impl GaussianBlock for Controller {
+    fn input_dim(&self) -> usize {
+        self.state_dim
+    }
+
+    fn output_dim(&self) -> usize {
+        self.policy.output_dim()
+    }
+
+    fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
+        check_input(self.state_dim, m, s)?;
+        let (a, b, c) = self.chain(
+            &Dv::column(m, DMatrix::zeros(m.len(), 0)),
+            &Dv::constant(s.clone(), 0),
+            None,
+        )?;
+        Ok(to_moments(a, b, c))
+    }
+
+    fn moments_with_jacobians(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, InputJacobians), CoreError> {
+        let a = self.state_dim;
+        check_input(a, m, s)?;
+        let (dm, ds) = Dv::seed_input(m, s, a + a * a);
+        let (mean, cov, io) = self.chain(&dm, &ds, None)?;
+        let j = input_jacobians(&mean, &cov, &io, a);
+        Ok((to_moments(mean, cov, io), j))
+    }
+}
+
+impl ParametricBlock for Controller {
+    fn n_params(&self) -> usize {
+        self.policy.n_params()
+    }
+
+    fn params(&self) -> DVector<f64> {
+        self.policy.params()
+    }
+
+    fn set_params(&mut self, p: &DVector<f64>) -> Result<(), CoreError> {
+        self.policy.set_params(p)
+    }
+
+    fn moments_with_param_jacobians(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, InputJacobians, ParamJacobians), CoreError> {
+        let a = self.state_dim;
+        check_input(a, m, s)?;
+        let off = a + a * a;
+        let p = self.n_params();
+        let (dm, ds) = Dv::seed_input(m, s, off + p);
+        let (mean, cov, io) = self.chain(&dm, &ds, Some(off))?;
+        let j = input_jacobians(&mean, &cov, &io, a);
+        let pj = ParamJacobians {
+            dmean_dp: mean.d.columns(off, p).into_owned(),
+            dcov_dp: cov.d.columns(off, p).into_owned(),
+            dio_dp: io.d.columns(off, p).into_owned(),
+        };
+        Ok((to_moments(mean, cov, io), j, pj))
+    }
+}
+
+// ---------------------------------------------------------------------------
+// The propagator.
+
+/// One predicted step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepPrediction {
+    /// x_{t+1} ~ N(μ', Σ') (D, D × D).
+    pub next: Gaussian,
+    /// u_t ~ N(M_u, S_u) (U, U × U).
+    pub action: Gaussian,
+    /// cov(x_t, u_t) (D × U).
+    pub state_action_cov: DMatrix<f64>,
+}
+
+/// Jacobians of one step (block layout of [`super::moments`]; Σ entries
+/// independent, column i + D·j for Σ_ij).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepJacobians {
+    /// dμ'/dμ, D × D.
+    pub dmean_dmean: DMatrix<f64>,
+    /// dμ'/dΣ, D × D².
+    pub dmean_dcov: DMatrix<f64>,
+    /// dΣ'/dμ, D² × D.
+    pub dcov_dmean: DMatrix<f64>,
+    /// dΣ'/dΣ, D² × D².
+    pub dcov_dcov: DMatrix<f64>,
+    /// dμ'/dψ, D × P.
+    pub dmean_dparams: DMatrix<f64>,
+    /// dΣ'/dψ, D² × P.
+    pub dcov_dparams: DMatrix<f64>,
+}
+
+/// A predicted trajectory of H steps from x_0.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    /// x_0 … x_H (H + 1 Gaussians).
+    pub states: Vec<Gaussian>,
+    /// u_0 … u_{H−1} (H Gaussians).
+    pub actions: Vec<Gaussian>,
+    /// E[c(x_t)] for t = 0 … H (empty without a cost).
+    pub cost_mean: Vec<f64>,
+    /// Var[c(x_t)] for t = 0 … H (empty without a cost).
+    pub cost_var: Vec<f64>,
+}
+
+impl Trajectory {
+    /// Predicted cost-to-go Σ_{t=1..H} E[c(x_t)] = J (MATH.md §6).
+    pub fn cost_to_go(&self) -> f64 {
+        self.cost_mean.iter().skip(1).sum()
+    }
+
+    /// Σ_{t=1..H} std[c(x_t)]: the standard deviation of the cost-to-go if
+    /// the per-step costs were perfectly correlated — an upper bound on the
+    /// true spread (cross-time covariances of the costs are not propagated).
+    pub fn cost_to_go_std_bound(&self) -> f64 {
+        self.cost_var
+            .iter()
+            .skip(1)
+            .map(|v| v.max(0.0).sqrt())
+            .sum()
+    }
+}
+
+/// J(ψ), dJ/dψ (P) and the trajectory they were computed on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValueGradient {
+    pub value: f64,
+    pub gradient: DVector<f64>,
+    pub trajectory: Trajectory,
+}
+
+/// Composes a dynamics model, a controller and (optionally) a cost into
+/// PILCO's multi-step prediction.
+pub struct Propagator<'a> {
+    dynamics: &'a dyn Dynamics,
+    policy: &'a dyn ParametricBlock,
+    cost: Option<&'a dyn GaussianBlock>,
+}
+
+impl<'a> Propagator<'a> {
+    /// Checks dimensions: policy D → U, dynamics (D + U) → D, cost D → 1.
+    pub fn new(
+        dynamics: &'a dyn Dynamics,
+        policy: &'a dyn ParametricBlock,
+        cost: Option<&'a dyn GaussianBlock>,
+    ) -> Result<Self, CoreError> {
+        let d = dynamics.state_dim();
+        let u = dynamics.action_dim();
+        let checks = [
+            ("dynamics input", d + u, dynamics.input_dim()),
+            ("dynamics output", d, dynamics.output_dim()),
+            ("policy input", d, policy.input_dim()),
+            ("policy output", u, policy.output_dim()),
+        ];
+        for (what, expected, got) in checks {
+            if expected != got {
+                return Err(CoreError::DimensionMismatch {
+                    what,
+                    expected,
+                    got,
+                });
+            }
+        }
+        if let Some(c) = cost {
+            if c.input_dim() != d || c.output_dim() != 1 {
+                return Err(CoreError::DimensionMismatch {
+                    what: "cost block input",
+                    expected: d,
+                    got: c.input_dim(),
+                });
+            }
+        }
+        Ok(Self {
+            dynamics,
+            policy,
+            cost,
+        })
+    }
+
+    /// D.
+    pub fn state_dim(&self) -> usize {
+        self.dynamics.state_dim()
+    }
+
+    fn check_state(&self, x: &Gaussian) -> Result<(), CoreError> {
+        check_input(self.state_dim(), &x.mean, &x.cov)
+    }
+
+    /// One step in tracked form; `param_offset` places the policy's
+    /// parameters among the directions.
+    fn step_dv(
+        &self,
+        mu: &Dv,
+        sigma: &Dv,
+        param_offset: Option<usize>,
+    ) -> Result<StepDv, CoreError> {
+        let (mu_u, mut s_u, c_u) = match param_offset {
+            Some(off) => through_parametric(self.policy, mu, sigma, off)?,
+            None => through(self.policy, mu, sigma, true)?,
+        };
+        s_u.symmetrise();
+        let sxu = sigma.mul(&c_u);
+        let sux = sxu.transpose();
+        let m_joint = Dv::grid(&[&[mu], &[&mu_u]]);
+        let s_joint = Dv::grid(&[&[sigma, &sxu], &[&sux, &s_u]]);
+        let (mean, mut cov, _) = through(self.dynamics, &m_joint, &s_joint, false)?;
+        cov.symmetrise();
+        ensure_finite("propagated state", &mean, &cov)?;
+        Ok(StepDv {
+            mean,
+            cov,
+            action_mean: mu_u,
+            action_cov: s_u,
+            sxu,
+        })
+    }
+
+    /// One step x_t → x_{t+1}, moments only (MATH.md §3).
+    pub fn step(&self, x: &Gaussian) -> Result<StepPrediction, CoreError> {
+        self.check_state(x)?;
+        let d = self.state_dim();
+        let s = self.step_dv(
+            &Dv::column(&x.mean, DMatrix::zeros(d, 0)),
+            &Dv::constant(x.cov.clone(), 0),
+            None,
+        )?;
+        Ok(s.prediction())
+    }
+
+    /// One step with dμ'/dμ, dμ'/dΣ, dΣ'/dμ, dΣ'/dΣ, dμ'/dψ, dΣ'/dψ.
+    pub fn step_with_jacobians(
+        &self,
+        x: &Gaussian,
+    ) -> Result<(StepPrediction, StepJacobians), CoreError> {
+        self.check_state(x)?;
+        let d = self.state_dim();
+        let off = d + d * d;
+        let p = self.policy.n_params();
+        let (mu, sigma) = Dv::seed_input(&x.mean, &x.cov, off + p);
+        let s = self.step_dv(&mu, &sigma, Some(off))?;
+        let j = StepJacobians {
+            dmean_dmean: s.mean.d.columns(0, d).into_owned(),
+            dmean_dcov: s.mean.d.columns(d, d * d).into_owned(),
+            dcov_dmean: s.cov.d.columns(0, d).into_owned(),
+            dcov_dcov: s.cov.d.columns(d, d * d).into_owned(),
+            dmean_dparams: s.mean.d.columns(off, p).into_owned(),
+            dcov_dparams: s.cov.d.columns(off, p).into_owned(),
+        };
+        Ok((s.prediction(), j))
+    }
+
+    fn cost_moments(&self, x: &Gaussian) -> Result<Option<(f64, f64)>, CoreError> {
+        match self.cost {
+            Some(c) => {
+                let mo = c.moments(&x.mean, &x.cov)?;
+                Ok(Some((mo.mean[0], mo.cov[(0, 0)])))
+            }
+            None => Ok(None),
+        }
+    }
+
+    /// H steps from x_0 with per-step state, action and cost moments.
+    pub fn trajectory(&self, x0: &Gaussian, horizon: usize) -> Result<Trajectory, CoreError> {
+        self.check_state(x0)?;
+        let mut traj = Trajectory {
+            states: vec![x0.clone()],
+            actions: Vec::with_capacity(horizon),
+            cost_mean: Vec::new(),
+            cost_var: Vec::new(),
+        };
+        if let Some((m, v)) = self.cost_moments(x0)? {
+            traj.cost_mean.push(m);
+            traj.cost_var.push(v);
+        }
+        let mut x = x0.clone();
+        for _ in 0..horizon {
+            let s = self.step(&x)?;
+            x = s.next;
+            if let Some((m, v)) = self.cost_moments(&x)? {
+                traj.cost_mean.push(m);
+                traj.cost_var.push(v);
+            }
+            traj.actions.push(s.action);
+            traj.states.push(x.clone());
+        }
+        Ok(traj)
+    }
+
+    /// J(ψ) = Σ_{t=1..H} E[c(x_t)] (needs a cost).
+    pub fn value(&self, x0: &Gaussian, horizon: usize) -> Result<f64, CoreError> {
+        if self.cost.is_none() {
+            return Err(CoreError::InvalidSpec("the value needs a cost".into()));
+        }
+        let j = self.trajectory(x0, horizon)?.cost_to_go();
+        if !j.is_finite() {
+            return Err(CoreError::NonFinite { what: "value J" });
+        }
+        Ok(j)
+    }
+
+    /// J(ψ) and its exact gradient dJ/dψ (MATH.md §6), by forward
+    /// accumulation of dμ_t/dψ and dΣ_t/dψ through every step;
+    /// dJ/dψ = Σ_t ∂E[c_t]/∂μ_t dμ_t/dψ + ∂E[c_t]/∂Σ_t dΣ_t/dψ.
+    /// Tested against central differences of J (relative error < 1e-5).
+    pub fn value_and_gradient(
+        &self,
+        x0: &Gaussian,
+        horizon: usize,
+    ) -> Result<ValueGradient, CoreError> {
+        let cost = self
+            .cost
+            .ok_or_else(|| CoreError::InvalidSpec("the value needs a cost".into()))?;
+        self.check_state(x0)?;
+        let d = self.state_dim();
+        let p = self.policy.n_params();
+        let mut mu = Dv::column(&x0.mean, DMatrix::zeros(d, p));
+        let mut sigma = Dv::constant(x0.cov.clone(), p);
+        let mut traj = Trajectory {
+            states: vec![x0.clone()],
+            actions: Vec::with_capacity(horizon),
+            cost_mean: Vec::with_capacity(horizon + 1),
+            cost_var: Vec::with_capacity(horizon + 1),
+        };
+        let c0 = cost.moments(&x0.mean, &x0.cov)?;
+        traj.cost_mean.push(c0.mean[0]);
+        traj.cost_var.push(c0.cov[(0, 0)]);
+        let mut value = 0.0;
+        let mut gradient = DVector::zeros(p);
+        for _ in 0..horizon {
+            let s = self.step_dv(&mu, &sigma, Some(0))?;
+            traj.actions.push(Gaussian {
+                mean: s.action_mean.vector(),
+                cov: s.action_cov.v.clone(),
+            });
+            mu = s.mean;
+            sigma = s.cov;
+            traj.states.push(Gaussian {
+                mean: mu.vector(),
+                cov: sigma.v.clone(),
+            });
+            let (cm, cv, _) = through(cost, &mu, &sigma, false)?;
+            value += cm.v[(0, 0)];
+            gradient += cm.d.row(0).transpose();
+            traj.cost_mean.push(cm.v[(0, 0)]);
+            traj.cost_var.push(cv.v[(0, 0)]);
+        }
+        if !value.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "value gradient",
+            });
+        }
+        Ok(ValueGradient {
+            value,
+            gradient,
+            trajectory: traj,
+        })
+    }
+}
+
+struct StepDv {
+    mean: Dv,
+    cov: Dv,
+    action_mean: Dv,
+    action_cov: Dv,
+    sxu: Dv,
+}
+
+impl StepDv {
+    fn prediction(&self) -> StepPrediction {
+        StepPrediction {
+            next: Gaussian {
+                mean: self.mean.vector(),
+                cov: self.cov.v.clone(),
+            },
+            action: Gaussian {
+                mean: self.action_mean.vector(),
+                cov: self.action_cov.v.clone(),
+            },
+            state_action_cov: self.sxu.v.clone(),
+        }
+    }
+}
+
+/// H-step prediction under an open-loop action sequence: u_t ~ actions[t],
+/// independent of x_t (cov(x_t, u_t) = 0). Costs as in
+/// [`Propagator::trajectory`] when a cost is given.
+pub fn predict_open_loop(
+    dynamics: &dyn Dynamics,
+    x0: &Gaussian,
+    actions: &[Gaussian],
+    cost: Option<&dyn GaussianBlock>,
+) -> Result<Trajectory, CoreError> {
+    let d = dynamics.state_dim();
+    let u = dynamics.action_dim();
+    check_input(d, &x0.mean, &x0.cov)?;
+    let cost_of = |x: &Gaussian| -> Result<Option<(f64, f64)>, CoreError> {
+        match cost {
+            Some(c) => {
+                let mo = c.moments(&x.mean, &x.cov)?;
+                Ok(Some((mo.mean[0], mo.cov[(0, 0)])))
+            }
+            None => Ok(None),
+        }
+    };
+    let mut traj = Trajectory {
+        states: vec![x0.clone()],
+        actions: actions.to_vec(),
+        cost_mean: Vec::new(),
+        cost_var: Vec::new(),
+    };
+    if let Some((m, v)) = cost_of(x0)? {
+        traj.cost_mean.push(m);
+        traj.cost_var.push(v);
+    }
+    let mut x = x0.clone();
+    for a in actions {
+        check_input(u, &a.mean, &a.cov)?;
+        let mut m = DVector::zeros(d + u);
+        m.rows_mut(0, d).copy_from(&x.mean);
+        m.rows_mut(d, u).copy_from(&a.mean);
+        let mut s = DMatrix::zeros(d + u, d + u);
+        s.view_mut((0, 0), (d, d)).copy_from(&x.cov);
+        s.view_mut((d, d), (u, u)).copy_from(&a.cov);
+        let mo = dynamics.moments(&m, &s)?;
+        let cov = (&mo.cov + mo.cov.transpose()) * 0.5;
+        x = Gaussian { mean: mo.mean, cov };
+        if x.mean.iter().chain(x.cov.iter()).any(|v| !v.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "propagated state",
+            });
+        }
+        if let Some((cm, cv)) = cost_of(&x)? {
+            traj.cost_mean.push(cm);
+            traj.cost_var.push(cv);
+        }
+        traj.states.push(x.clone());
+    }
+    Ok(traj)
+}
+
+#[cfg(test)]
+pub(crate) mod test_blocks;
+
+#[cfg(test)]
+mod tests;
