@@ -131,5 +131,10 @@ pub(crate) fn check_input(a: usize, m: &DVector<f64>, s: &DMatrix<f64>) -> Resul
     Ok(())
 }
 
+pub mod saturate;
+pub mod trig;
+
+#[cfg(test)]
+pub mod mc;
 #[cfg(test)]
 pub mod testing;
