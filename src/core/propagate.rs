@@ -117,6 +117,7 @@ impl Dv {
     }
 
     /// Sum, with derivatives.
+    #[cfg_attr(not(test), allow(dead_code))]
     pub fn add(&self, b: &Dv) -> Dv {
         Dv {
             v: &self.v + &b.v,
@@ -701,14 +702,14 @@ impl<'a> Propagator<'a> {
                 });
             }
         }
-        if let Some(c) = cost {
-            if c.input_dim() != d || c.output_dim() != 1 {
-                return Err(CoreError::DimensionMismatch {
-                    what: "cost block input",
-                    expected: d,
-                    got: c.input_dim(),
-                });
-            }
+        if let Some(c) = cost
+            && (c.input_dim() != d || c.output_dim() != 1)
+        {
+            return Err(CoreError::DimensionMismatch {
+                what: "cost block input",
+                expected: d,
+                got: c.input_dim(),
+            });
         }
         Ok(Self {
             dynamics,
