@@ -587,3 +587,232 @@ impl Dynamics for DynamicsModel {
         self.structure.action_dim
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::cell::RefCell;
+
+    use super::*;
+    use crate::core::moments::mc::{assert_close_to_mc, monte_carlo};
+    use crate::core::moments::testing::{check_input_jacobians, random_spd, random_vector, rng};
+    use crate::core::relations::{Kappa, LinearRelation, Method, PositionVelocityPair};
+    use rand::Rng;
+    use rand_distr::StandardNormal;
+
+    /// Pendulum-like: x = [θ̇, θ], θ an angle, (θ, θ̇) a pair, U = 1.
+    fn spec(method: Method) -> ModelSpec {
+        let pair = PositionVelocityPair {
+            position: 1,
+            velocity: 0,
+        };
+        match method {
+            Method::Standard => ModelSpec::standard(2, 1, 0.1, vec![1]),
+            Method::Linear => {
+                let mut s = ModelSpec::standard(2, 1, 0.1, vec![1]);
+                s.method = Method::Linear;
+                s.relation = Some(LinearRelation {
+                    reconstructed: vec![1],
+                    m: DMatrix::from_row_slice(1, 4, &[0.1, 0.02, -0.03, 0.05]),
+                });
+                s.kappa = vec![Kappa::Fixed { variance: 1e-3 }];
+                s
+            }
+            m => ModelSpec::with_pairs(m, 2, 1, 0.1, vec![1], vec![pair]),
+        }
+    }
+
+    /// Random smooth transitions (n of them), not a physical system: the
+    /// blocks' algebra does not care.
+    fn data(n: usize, seed: u64) -> Transitions {
+        let mut r = rng(seed);
+        let x = DMatrix::from_fn(n, 2, |_, j| r.random_range(-2.0f64..2.0) * (1.0 + j as f64));
+        let u = DMatrix::from_fn(n, 1, |_, _| r.random_range(-1.0f64..1.0));
+        let next = DMatrix::from_fn(n, 2, |i, j| {
+            x[(i, j)]
+                + if j == 0 {
+                    0.3 * (x[(i, 1)]).sin() + 0.2 * u[(i, 0)]
+                } else {
+                    0.1 * x[(i, 0)] + 0.05 * x[(i, 1)].cos()
+                }
+        });
+        Transitions::new(x, u, next).unwrap()
+    }
+
+    fn model(method: Method, kappa_var: f64) -> DynamicsModel {
+        let sp = spec(method);
+        let st = sp.validate().unwrap();
+        let a = st.gp_input_dim();
+        let hypers: Vec<SeArdHyper> = (0..st.n_modelled())
+            .map(|e| {
+                let mut v = vec![0.2 + 0.1 * e as f64; a];
+                v.extend([-0.5 + 0.3 * e as f64, -2.5]);
+                SeArdHyper::from_slice(&v)
+            })
+            .collect();
+        let kv = vec![kappa_var; st.n_reconstructed()];
+        DynamicsModel::from_hyperparameters(sp, &data(25, 3), &hypers, &kv).unwrap()
+    }
+
+    const METHODS: [Method; 4] = [
+        Method::Standard,
+        Method::Integral,
+        Method::Derivative,
+        Method::Linear,
+    ];
+
+    // Reference: central finite differences of the moments (testing.rs,
+    // covariance perturbed symmetrically), relative error < 1e-6, for every
+    // method on the pendulum-like model, at several seeded inputs.
+    #[test]
+    fn jacobians_match_finite_differences() {
+        let mut r = rng(21);
+        for method in METHODS {
+            let mdl = model(method, 0.01);
+            for _ in 0..2 {
+                let m = random_vector(&mut r, 3, 1.0);
+                let s = random_spd(&mut r, 3, 0.3);
+                let worst = check_input_jacobians(&mdl, &m, &s, 1e-6);
+                assert!(worst.is_finite(), "{method:?}");
+            }
+        }
+    }
+
+    // The Jacobian path returns the same moments as the moments-only path.
+    #[test]
+    fn both_paths_agree() {
+        let mut r = rng(22);
+        for method in METHODS {
+            let mdl = model(method, 0.01);
+            let m = random_vector(&mut r, 3, 1.0);
+            let s = random_spd(&mut r, 3, 0.3);
+            let a = mdl.moments(&m, &s).unwrap();
+            let (b, _) = mdl.moments_with_jacobians(&m, &s).unwrap();
+            assert!((&a.mean - &b.mean).amax() < 1e-12);
+            assert!((&a.cov - &b.cov).amax() < 1e-12);
+            assert!((&a.io - &b.io).amax() < 1e-12);
+        }
+    }
+
+    // Reference: 2·10⁵ Monte Carlo samples through the same model — [x; u]
+    // ~ N(m, s), Δs drawn from the GP posterior at z (mean + posterior std ×
+    // noise), κ ~ N(0, Σ_κ), Δŝ = Mξ + κ, x_{t+1} = x + Δ — every entry of
+    // the mean, covariance and Lᵀ C within 5 standard errors (+1e-4).
+    // Moment matching gives these first two moments exactly, so only
+    // sampling error separates them.
+    #[test]
+    fn moments_match_monte_carlo_through_the_same_model() {
+        for (method, seed) in [
+            (Method::Standard, 31),
+            (Method::Integral, 32),
+            (Method::Derivative, 33),
+            (Method::Linear, 34),
+        ] {
+            let mdl = model(method, 0.02);
+            let st = mdl.structure().clone();
+            let mut r = rng(seed);
+            let m = random_vector(&mut r, 3, 0.7);
+            let s = random_spd(&mut r, 3, 0.2);
+            let noise = RefCell::new(rng(seed + 100));
+            let f = |xu: &DVector<f64>| {
+                let x = &xu.as_slice()[..2];
+                let u = &xu.as_slice()[2..];
+                let z = DMatrix::from_row_slice(1, st.gp_input_dim(), &st.gp_input(x, u));
+                let (mu, var) = mdl.gp().predict(&z).unwrap();
+                let mut nz = noise.borrow_mut();
+                let e = st.n_modelled();
+                let ds: Vec<f64> = (0..e)
+                    .map(|j| mu[(0, j)] + var[(0, j)].sqrt() * nz.sample::<f64, _>(StandardNormal))
+                    .collect();
+                let mut xi: Vec<f64> = xu.iter().copied().collect();
+                xi.extend_from_slice(&ds);
+                let mut next = DVector::from_column_slice(x);
+                for (j, &i) in st.modelled.iter().enumerate() {
+                    next[i] += ds[j];
+                }
+                for (row, &i) in st.reconstructed.iter().enumerate() {
+                    let mut v: f64 = (0..xi.len()).map(|c| st.m[(row, c)] * xi[c]).sum();
+                    v += mdl.kappa_var()[row].sqrt() * nz.sample::<f64, _>(StandardNormal);
+                    next[i] += v;
+                }
+                next
+            };
+            let mc = monte_carlo(&f, &m, &s, 200_000, seed);
+            let an = mdl.moments(&m, &s).unwrap();
+            assert_close_to_mc(&an, &mc, 5.0, 1e-4);
+        }
+    }
+
+    // Limit case (MATH.md §2): s → 0 gives the deterministic prediction.
+    #[test]
+    fn zero_input_variance_is_the_point_prediction() {
+        for method in METHODS {
+            let mdl = model(method, 0.01);
+            let x = [0.3, -0.8];
+            let u = [0.4];
+            let p = mdl.predict_point(&x, &u).unwrap();
+            let m = DVector::from_column_slice(&[0.3, -0.8, 0.4]);
+            let mo = mdl.moments(&m, &(DMatrix::identity(3, 3) * 1e-14)).unwrap();
+            assert!((&mo.mean - &p.mean).amax() < 1e-6, "{method:?}");
+            assert!((&mo.cov - &p.cov).amax() < 1e-6, "{method:?}");
+            // Integral: the position change is Δt θ̇ + Δt/2 Δθ̇ exactly.
+            if method == Method::Integral {
+                let dv = p.mean[0] - x[0];
+                assert!((p.mean[1] - x[1] - (0.1 * x[0] + 0.05 * dv)).abs() < 1e-12);
+                assert!((p.cov[(1, 1)] - (0.0025 * p.cov[(0, 0)] + 0.01)).abs() < 1e-12);
+                assert!((p.cov[(0, 1)] - 0.05 * p.cov[(0, 0)]).abs() < 1e-12);
+            }
+            let obs = mdl.predict_point_observed(&x, &u).unwrap();
+            assert!(obs.cov[(0, 0)] > p.cov[(0, 0)]);
+        }
+    }
+
+    // Multi-step moments-only prediction: step k is the one-step moments of
+    // step k − 1's Gaussian with the action known (zero variance).
+    #[test]
+    fn open_loop_steps_chain_one_step_moments() {
+        let mdl = model(Method::Integral, 0.01);
+        let x0 = Gaussian {
+            mean: DVector::from_column_slice(&[0.1, 0.2]),
+            cov: DMatrix::identity(2, 2) * 0.01,
+        };
+        let acts = vec![DVector::from_element(1, 0.5), DVector::from_element(1, -0.5)];
+        let path = mdl.predict_open_loop(&x0, &acts).unwrap();
+        assert_eq!(path.len(), 2);
+        let mut m = DVector::zeros(3);
+        m.rows_mut(0, 2).copy_from(&path[0].mean);
+        m[2] = -0.5;
+        let mut s = DMatrix::zeros(3, 3);
+        s.view_mut((0, 0), (2, 2)).copy_from(&path[0].cov);
+        let one = mdl.moments(&m, &s).unwrap();
+        assert!((&one.mean - &path[1].mean).amax() < 1e-14);
+        assert!(mdl.predict_open_loop(&x0, &[DVector::zeros(2)]).is_err());
+    }
+
+    #[test]
+    fn mismatched_parts_are_errors() {
+        let mdl = model(Method::Integral, 0.01);
+        let gp = mdl.gp().clone();
+        // Standard needs two outputs; this GP has one.
+        let r = DynamicsModel::from_parts(
+            spec(Method::Standard),
+            gp.clone(),
+            DVector::zeros(0),
+            DVector::zeros(0),
+            TrainingMetrics::default(),
+        );
+        assert!(matches!(r, Err(CoreError::DimensionMismatch { .. })));
+        let r = DynamicsModel::from_parts(
+            spec(Method::Integral),
+            gp,
+            DVector::zeros(2),
+            DVector::zeros(1),
+            TrainingMetrics::default(),
+        );
+        assert!(r.is_err());
+        assert!(mdl.moments(&DVector::zeros(2), &DMatrix::zeros(2, 2)).is_err());
+        let mut s = DMatrix::identity(3, 3);
+        s[(0, 1)] = f64::NAN;
+        assert!(mdl.moments(&DVector::zeros(3), &s).is_err());
+        assert!(mdl.predict_point(&[0.0, f64::INFINITY], &[0.0]).is_err());
+    }
+}

@@ -357,3 +357,147 @@ impl DynamicsModel {
         DynamicsModel::from_parts(spec, gp, kappa_var, rec_noise, metrics)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::gp::SeArdHyper;
+    use crate::core::relations::PositionVelocityPair;
+    use crate::sim::pendulum::{Pendulum, PendulumParams};
+    use crate::sim::random_rollout;
+    use crate::core::moments::testing::rng;
+
+    fn pendulum_data(rollouts: usize, steps: usize, seed: u64) -> Transitions {
+        let sys = Pendulum::new(PendulumParams::paper()).unwrap();
+        let mut r = rng(seed);
+        let mut all = Transitions::empty(2, 1);
+        for _ in 0..rollouts {
+            let ro = random_rollout(&sys, steps, &mut r).unwrap();
+            all.extend(&ro.transitions().unwrap()).unwrap();
+        }
+        all
+    }
+
+    fn spec(method: Method) -> ModelSpec {
+        let pair = PositionVelocityPair {
+            position: 1,
+            velocity: 0,
+        };
+        match method {
+            Method::Standard => ModelSpec::standard(2, 1, 0.1, vec![1]),
+            m => ModelSpec::with_pairs(m, 2, 1, 0.1, vec![1], vec![pair]),
+        }
+    }
+
+    /// Held-out one-step metrics: mean negative log predictive density of
+    /// the observed next state (2-D Gaussian, observation noise included)
+    /// and RMSE of the predicted mean per state.
+    fn held_out(model: &DynamicsModel, test: &Transitions) -> (f64, [f64; 2]) {
+        let mut nlpd = 0.0;
+        let mut se = [0.0; 2];
+        for t in 0..test.len() {
+            let x: Vec<f64> = test.states.row(t).iter().copied().collect();
+            let u: Vec<f64> = test.actions.row(t).iter().copied().collect();
+            let g = model.predict_point_observed(&x, &u).unwrap();
+            let y = test.next_states.row(t).transpose();
+            let r = &y - &g.mean;
+            let ch = g.cov.clone().cholesky().unwrap();
+            let logdet: f64 = ch.l().diagonal().iter().map(|v| 2.0 * v.ln()).sum();
+            nlpd += 0.5 * (r.dot(&ch.solve(&r)) + logdet + 2.0 * (2.0 * std::f64::consts::PI).ln());
+            for i in 0..2 {
+                se[i] += r[i] * r[i];
+            }
+        }
+        let n = test.len() as f64;
+        (nlpd / n, [(se[0] / n).sqrt(), (se[1] / n).sqrt()])
+    }
+
+    // Reference: data simulated from the paper's pendulum (crate::sim,
+    // Dormand–Prince, Δt = 0.1 s, measurement noise std 0.01) under random
+    // torques. The relation Δθ = Δt θ̇ + (Δt/2) Δθ̇ holds to O(Δt³), so the
+    // learned σ_κ must be far below the spread of Δθ, and the integral
+    // model's held-out one-step predictions must match about as well as the
+    // standard model's: NLPD within 1 nat per transition, RMSE within 1.5×
+    // per state. Derivative reconstruction is reported, not required to
+    // match (the paper finds it fragile).
+    #[test]
+    fn pendulum_integral_matches_standard_on_held_out_transitions() {
+        let train = pendulum_data(4, 40, 7);
+        let test = pendulum_data(2, 40, 8);
+        let opts = TrainOptions::default();
+        let dtheta = train.deltas().column(1).into_owned();
+        let mean = dtheta.mean();
+        let spread = (dtheta.map(|v| (v - mean).powi(2)).sum() / dtheta.len() as f64).sqrt();
+        let mut rows = Vec::new();
+        for method in [Method::Standard, Method::Integral, Method::Derivative] {
+            let model = DynamicsModel::train(spec(method), &train, &opts).unwrap();
+            let (nlpd, rmse) = held_out(&model, &test);
+            if let Some(p) = model.metrics().pairs.first() {
+                println!(
+                    "{:<10} sigma_kappa {:.3e}  sigma_p {:.3e}  sigma_v {:.3e}  (std dtheta {:.3e})",
+                    method.name(),
+                    p.sigma_kappa,
+                    p.sigma_p,
+                    p.sigma_v,
+                    spread
+                );
+            }
+            println!(
+                "{:<10} held-out NLPD {nlpd:8.3}  RMSE thetadot {:.4e}  theta {:.4e}",
+                method.name(),
+                rmse[0],
+                rmse[1]
+            );
+            rows.push((method, nlpd, rmse, model));
+        }
+        let (_, nlpd_s, rmse_s, _) = &rows[0];
+        let (_, nlpd_i, rmse_i, integral) = &rows[1];
+        let sk = integral.metrics().pairs[0].sigma_kappa;
+        assert!(sk < 0.05 * spread, "sigma_kappa {sk} vs spread {spread}");
+        assert!(nlpd_i < &(nlpd_s + 1.0), "NLPD integral {nlpd_i} vs standard {nlpd_s}");
+        for i in 0..2 {
+            assert!(rmse_i[i] < 1.5 * rmse_s[i], "RMSE state {i}: {} vs {}", rmse_i[i], rmse_s[i]);
+        }
+    }
+
+    // Reference: ordinary GP training recovers a known noise level on a
+    // smooth function (σ_ε = 0.05 → learned within a factor 1.5), and the
+    // objective at the optimum is below the starting point's.
+    #[test]
+    fn ordinary_training_finds_the_noise_level() {
+        let mut r = rng(5);
+        use rand::Rng;
+        use rand_distr::StandardNormal;
+        let n = 80;
+        let z = DMatrix::from_fn(n, 2, |_, _| r.random_range(-2.0f64..2.0));
+        let y = DVector::from_fn(n, |i, _| {
+            (z[(i, 0)]).sin() + 0.5 * z[(i, 1)] + 0.05 * r.sample::<f64, _>(StandardNormal)
+        });
+        let (h, v): (SeArdHyper, f64) = train_ordinary(&z, &y, &TrainOptions::default()).unwrap();
+        let sn = h.log_noise_std.exp();
+        assert!(sn > 0.05 / 1.5 && sn < 0.05 * 1.5, "sigma_n {sn}");
+        let lstd = DVector::from_fn(2, |d, _| log_std_of(z.column(d).iter().copied()));
+        let mut x0 = DVector::zeros(4);
+        x0.rows_mut(0, 2).copy_from(&lstd);
+        let ly = log_std_of(y.iter().copied());
+        x0[2] = ly;
+        x0[3] = ly - 10f64.ln();
+        assert!(v < ordinary_objective(&z, &y, &lstd, x0.as_slice()).unwrap().0);
+    }
+
+    // Kappa choices: inflated = factor × learned; fixed = the user's value.
+    #[test]
+    fn kappa_choices_are_applied() {
+        let train = pendulum_data(2, 30, 9);
+        let opts = TrainOptions::default();
+        let mut s = spec(Method::Integral);
+        s.kappa = vec![Kappa::Inflated { factor: 10.0 }];
+        let inflated = DynamicsModel::train(s, &train, &opts).unwrap();
+        let p = &inflated.metrics().pairs[0];
+        assert!((inflated.kappa_var()[0] - 10.0 * p.sigma_kappa.powi(2)).abs() < 1e-15);
+        let mut s = spec(Method::Integral);
+        s.kappa = vec![Kappa::Fixed { variance: 1e-8 }];
+        let fixed = DynamicsModel::train(s, &train, &opts).unwrap();
+        assert_eq!(fixed.kappa_var()[0], 1e-8);
+    }
+}
