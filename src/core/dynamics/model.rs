@@ -381,15 +381,6 @@ impl DynamicsModel {
     }
 }
 
-/// Tangents over P = n + n² directions of a quantity given as a value and a
-/// block Jacobian pair (∂/∂m, ∂/∂s).
-fn tan_from(v: DMatrix<f64>, dm: &DMatrix<f64>, ds: &DMatrix<f64>) -> Tan {
-    let mut d = DMatrix::zeros(dm.nrows(), dm.ncols() + ds.ncols());
-    d.columns_mut(0, dm.ncols()).copy_from(dm);
-    d.columns_mut(dm.ncols(), ds.ncols()).copy_from(ds);
-    Tan::new(v, d)
-}
-
 /// Composes an inner block's Jacobians with the tangents of its input
 /// (m_z, S_z): J = ∂/∂m_z · J_{m_z} + ∂/∂S_z · J_{S_z}.
 fn chain(v: DMatrix<f64>, dm: &DMatrix<f64>, ds: &DMatrix<f64>, mz: &Tan, sz: &Tan) -> Tan {
@@ -693,14 +684,45 @@ mod tests {
         }
     }
 
-    // Reference: 2·10⁵ Monte Carlo samples through the same model — [x; u]
-    // ~ N(m, s), Δs drawn from the GP posterior at z (mean + posterior std ×
-    // noise), κ ~ N(0, Σ_κ), Δŝ = Mξ + κ, x_{t+1} = x + Δ — every entry of
-    // the mean, covariance and Lᵀ C within 5 standard errors (+1e-4).
-    // Moment matching gives these first two moments exactly, so only
-    // sampling error separates them.
+    /// One sample of x_{t+1} given [x; u] and the GP input z: Δs from the GP
+    /// posterior at z (mean + posterior std × noise), κ ~ N(0, Σ_κ),
+    /// Δŝ = Mξ + κ, x_{t+1} = x + Δ.
+    fn sample_next(
+        mdl: &DynamicsModel,
+        xu: &[f64],
+        z: &[f64],
+        r: &mut rand_chacha::ChaCha8Rng,
+    ) -> DVector<f64> {
+        let st = mdl.structure();
+        let d = st.state_dim;
+        let zm = DMatrix::from_row_slice(1, z.len(), z);
+        let (mu, var) = mdl.gp().predict(&zm).unwrap();
+        let e = st.n_modelled();
+        let ds: Vec<f64> = (0..e)
+            .map(|j| mu[(0, j)] + var[(0, j)].sqrt() * r.sample::<f64, _>(StandardNormal))
+            .collect();
+        let mut xi: Vec<f64> = xu.to_vec();
+        xi.extend_from_slice(&ds);
+        let mut next = DVector::from_column_slice(&xu[..d]);
+        for (j, &i) in st.modelled.iter().enumerate() {
+            next[i] += ds[j];
+        }
+        for (row, &i) in st.reconstructed.iter().enumerate() {
+            let v: f64 = (0..xi.len()).map(|c| st.m[(row, c)] * xi[c]).sum();
+            next[i] += v + mdl.kappa_var()[row].sqrt() * r.sample::<f64, _>(StandardNormal);
+        }
+        next
+    }
+
+    // Reference: 2·10⁵ Monte Carlo samples of the model's own assumption —
+    // [x; u; sin θ; cos θ] drawn jointly Gaussian with the moment-matched
+    // angle features (TrigFeatures::augment), z assembled from them, then
+    // sample_next. Moment matching is exact for this, so every entry of the
+    // mean, covariance and cov([x; u], x_{t+1}) = s C must lie within 5
+    // standard errors (+1e-4) of the estimate: this checks the GP moments,
+    // the chain through C_z and the reconstruction (eq. 7) together.
     #[test]
-    fn moments_match_monte_carlo_through_the_same_model() {
+    fn moments_match_monte_carlo_of_the_gaussian_feature_model() {
         for (method, seed) in [
             (Method::Standard, 31),
             (Method::Integral, 32),
@@ -712,33 +734,70 @@ mod tests {
             let mut r = rng(seed);
             let m = random_vector(&mut r, 3, 0.7);
             let s = random_spd(&mut r, 3, 0.2);
+            let aug = mdl.trig.as_ref().unwrap().augment(&m, &s).unwrap();
+            let noise = RefCell::new(rng(seed + 100));
+            let f = |w: &DVector<f64>| {
+                // w = [θ̇, θ, u, sin θ, cos θ]; z = [θ̇, sin θ, cos θ, u].
+                let z = [w[0], w[3], w[4], w[2]];
+                sample_next(&mdl, &w.as_slice()[..3], &z, &mut noise.borrow_mut())
+            };
+            assert_eq!(st.gp_input_dim(), 4);
+            let mc = monte_carlo(&f, &aug.mean, &aug.cov, 200_000, seed);
+            let an = mdl.moments(&m, &s).unwrap();
+            let tol = |se: f64| 5.0 * se + 1e-4;
+            for i in 0..2 {
+                assert!((an.mean[i] - mc.mean[i]).abs() <= tol(mc.mean_se[i]), "{method:?} mean {i}");
+                for j in 0..2 {
+                    assert!(
+                        (an.cov[(i, j)] - mc.cov[(i, j)]).abs() <= tol(mc.cov_se[(i, j)]),
+                        "{method:?} cov[{i},{j}]: {} vs {} (se {})",
+                        an.cov[(i, j)],
+                        mc.cov[(i, j)],
+                        mc.cov_se[(i, j)]
+                    );
+                }
+            }
+            // cov(w, f) = L · white_io; its first three rows are cov([x; u], f).
+            let cross = &mc.chol * &mc.white_io;
+            let cross_se = mc.chol.map(|v| v * v) * mc.white_io_se.map(|v| v * v);
+            let sc = &s * &an.io;
+            for a in 0..3 {
+                for i in 0..2 {
+                    assert!(
+                        (sc[(a, i)] - cross[(a, i)]).abs() <= tol(cross_se[(a, i)].sqrt()),
+                        "{method:?} s C [{a},{i}]: {} vs {}",
+                        sc[(a, i)],
+                        cross[(a, i)]
+                    );
+                }
+            }
+        }
+    }
+
+    // Reference: 2·10⁵ Monte Carlo samples through the true model ([x; u]
+    // Gaussian, exact sin θ and cos θ, then sample_next). PILCO's moment
+    // matching treats z as Gaussian although sin θ, cos θ are not, so the
+    // agreement is approximate: stated tolerance 5 standard errors plus 3 %
+    // of the largest covariance entry. Observed largest covariance gaps:
+    // 1.2 % (standard), 0.5 % (integral), 4.6 % (derivative, where the
+    // ×2/Δt amplification inflates the sampling error alike).
+    #[test]
+    fn moments_match_monte_carlo_through_the_true_features() {
+        for (method, seed) in [(Method::Standard, 41), (Method::Integral, 42), (Method::Derivative, 43)] {
+            let mdl = model(method, 0.02);
+            let st = mdl.structure().clone();
+            let mut r = rng(seed);
+            let m = random_vector(&mut r, 3, 0.7);
+            let s = random_spd(&mut r, 3, 0.2);
             let noise = RefCell::new(rng(seed + 100));
             let f = |xu: &DVector<f64>| {
-                let x = &xu.as_slice()[..2];
-                let u = &xu.as_slice()[2..];
-                let z = DMatrix::from_row_slice(1, st.gp_input_dim(), &st.gp_input(x, u));
-                let (mu, var) = mdl.gp().predict(&z).unwrap();
-                let mut nz = noise.borrow_mut();
-                let e = st.n_modelled();
-                let ds: Vec<f64> = (0..e)
-                    .map(|j| mu[(0, j)] + var[(0, j)].sqrt() * nz.sample::<f64, _>(StandardNormal))
-                    .collect();
-                let mut xi: Vec<f64> = xu.iter().copied().collect();
-                xi.extend_from_slice(&ds);
-                let mut next = DVector::from_column_slice(x);
-                for (j, &i) in st.modelled.iter().enumerate() {
-                    next[i] += ds[j];
-                }
-                for (row, &i) in st.reconstructed.iter().enumerate() {
-                    let mut v: f64 = (0..xi.len()).map(|c| st.m[(row, c)] * xi[c]).sum();
-                    v += mdl.kappa_var()[row].sqrt() * nz.sample::<f64, _>(StandardNormal);
-                    next[i] += v;
-                }
-                next
+                let z = st.gp_input(&xu.as_slice()[..2], &xu.as_slice()[2..]);
+                sample_next(&mdl, xu.as_slice(), &z, &mut noise.borrow_mut())
             };
             let mc = monte_carlo(&f, &m, &s, 200_000, seed);
             let an = mdl.moments(&m, &s).unwrap();
-            assert_close_to_mc(&an, &mc, 5.0, 1e-4);
+            let slack = 0.03 * mc.cov.amax();
+            assert_close_to_mc(&an, &mc, 5.0, slack);
         }
     }
 
@@ -762,7 +821,8 @@ mod tests {
                 assert!((p.cov[(0, 1)] - 0.05 * p.cov[(0, 0)]).abs() < 1e-12);
             }
             let obs = mdl.predict_point_observed(&x, &u).unwrap();
-            assert!(obs.cov[(0, 0)] > p.cov[(0, 0)]);
+            let i = mdl.structure().modelled[0];
+            assert!(obs.cov[(i, i)] > p.cov[(i, i)]);
         }
     }
 

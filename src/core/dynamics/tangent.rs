@@ -126,7 +126,7 @@ mod tests {
         let b0 = DMatrix::from_fn(3, 2, |i, j| (i + 2 * j) as f64 * 0.3 - 0.5);
         let x_of = |t: &[f64]| &a0 * t[0].sin() + DMatrix::identity(3, 3) * t[1];
         let y_of = |t: &[f64]| &b0 * (t[0] * t[1]).exp();
-        let th = [0.4, -0.7];
+        let th: [f64; 2] = [0.4, -0.7];
         let dx = {
             let mut d = DMatrix::zeros(9, 2);
             d.set_column(0, &vecm(&(&a0 * th[0].cos())));

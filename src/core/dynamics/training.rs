@@ -94,14 +94,18 @@ pub(crate) fn minimise(
     x0: DVector<f64>,
     opts: &TrainOptions,
 ) -> Result<(DVector<f64>, f64), CoreError> {
-    use argmin::core::{CostFunction, Executor, Gradient};
+    use argmin::core::{
+        CostFunction, Executor, Gradient, State, TerminationReason, TerminationStatus,
+    };
     use argmin::solver::linesearch::MoreThuenteLineSearch;
     use argmin::solver::quasinewton::LBFGS;
     use std::cell::RefCell;
 
     struct Problem<'a> {
         f: &'a dyn Fn(&[f64]) -> Result<(f64, DVector<f64>), CoreError>,
-        best: RefCell<Option<(DVector<f64>, f64)>>,
+        /// Best point seen over every evaluation (outlives the executor,
+        /// which consumes the problem).
+        best: &'a RefCell<(DVector<f64>, f64)>,
         last: RefCell<Option<(DVector<f64>, f64, DVector<f64>)>>,
     }
     impl Problem<'_> {
@@ -111,11 +115,12 @@ pub(crate) fn minimise(
             {
                 return Ok((*v, g.clone()));
             }
-            let (v, g) = (self.f)(p.as_slice()).map_err(|e| argmin::core::Error::msg(e.to_string()))?;
+            let (v, g) =
+                (self.f)(p.as_slice()).map_err(|e| argmin::core::Error::msg(e.to_string()))?;
             *self.last.borrow_mut() = Some((p.clone(), v, g.clone()));
             let mut best = self.best.borrow_mut();
-            if best.as_ref().is_none_or(|(_, b)| v < *b) {
-                *best = Some((p.clone(), v));
+            if v < best.1 {
+                *best = (p.clone(), v);
             }
             Ok((v, g))
         }
@@ -137,11 +142,13 @@ pub(crate) fn minimise(
 
     // The starting point must evaluate.
     let (v0, _) = f(x0.as_slice())?;
-    let mut best = (x0, v0);
+    let best = RefCell::new((x0, v0));
     for _ in 0..=opts.restarts {
+        let before = best.borrow().1;
+        let start = best.borrow().0.clone();
         let problem = Problem {
             f,
-            best: RefCell::new(None),
+            best: &best,
             last: RefCell::new(None),
         };
         let solver = LBFGS::new(MoreThuenteLineSearch::new(), 10)
@@ -149,38 +156,26 @@ pub(crate) fn minimise(
             .map_err(|e| CoreError::Optimisation(e.to_string()))?
             .with_tolerance_cost(1e-12)
             .map_err(|e| CoreError::Optimisation(e.to_string()))?;
-        let start = best.0.clone();
-        let result = Executor::new(problem, solver)
+        // A line-search failure ("search direction must be a descent
+        // direction") or a failed evaluation ends the run early: restart
+        // from the best point, which resets the L-BFGS memory.
+        let converged = match Executor::new(problem, solver)
             .configure(|s| s.param(start).max_iters(opts.max_iters))
-            .run();
-        let (seen, failed) = match result {
-            Ok(mut r) => {
-                let seen = r
-                    .problem
-                    .take_problem()
-                    .and_then(|p| p.best.into_inner());
-                (seen, false)
-            }
-            // The problem is consumed on error; the executor keeps no best
-            // point we can reach, so restart from the previous best.
-            Err(_) => (None, true),
+            .run()
+        {
+            Ok(r) => !matches!(
+                r.state().get_termination_status(),
+                TerminationStatus::Terminated(TerminationReason::SolverExit(_))
+            ),
+            Err(_) => false,
         };
-        let improved = match seen {
-            Some((p, v)) if v < best.1 - 1e-9 * best.1.abs().max(1.0) => {
-                best = (p, v);
-                true
-            }
-            Some((p, v)) if v < best.1 => {
-                best = (p, v);
-                false
-            }
-            _ => false,
-        };
-        if !failed && !improved {
+        let after = best.borrow().1;
+        let improved = after < before - 1e-9 * before.abs().max(1.0);
+        if converged || !improved {
             break;
         }
     }
-    Ok(best)
+    Ok(best.into_inner())
 }
 
 /// Trains one ordinary GP output: returns its hyperparameters and objective.

@@ -36,6 +36,7 @@ use nalgebra::{DMatrix, DVector};
 
 use crate::core::CoreError;
 use crate::core::gp::SeArdHyper;
+use crate::core::linalg::{Cholesky, factor_shifted_into};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
@@ -475,17 +476,13 @@ pub(crate) fn gp_nlml(
     let n = z.nrows();
     let a = z.ncols();
     let k = se_ard_matrix(z, log_ell, log_alpha);
-    let mut ky = k.clone();
-    for i in 0..n {
-        ky[(i, i)] += noise_var;
-    }
-    let chol = ky.cholesky().ok_or(CoreError::NotPositiveDefinite {
-        what: "pair kernel matrix K + tau^2 I",
-        max_jitter: 0.0,
-    })?;
-    let beta = chol.solve(y);
-    let logdet_half: f64 = chol.l_dirty().diagonal().iter().map(|v| v.ln()).sum();
-    let value = 0.5 * y.dot(&beta) + logdet_half + 0.5 * n as f64 * LN_2PI;
+    let mut l = DMatrix::zeros(n, n);
+    // Jitter only when the factorisation fails (linalg's escalation); it
+    // then acts as extra noise, which the optimiser sees as a small kink.
+    let jitter = factor_shifted_into(&k, noise_var, &mut l, "pair kernel matrix K + tau^2 I")?;
+    let chol = Cholesky::from_factor(l, jitter);
+    let beta = chol.solve_vec(y);
+    let value = 0.5 * y.dot(&beta) + 0.5 * chol.log_det() + 0.5 * n as f64 * LN_2PI;
     let mut wmat = chol.inverse();
     wmat.ger(-1.0, &beta, &beta, 1.0);
     let d_noise_var = 0.5 * wmat.trace();
