@@ -10,6 +10,7 @@ pub mod dynamics;
 pub mod error;
 pub mod gp;
 pub mod moments;
+pub mod optimize;
 pub mod propagate;
 pub mod relations;
 

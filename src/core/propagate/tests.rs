@@ -5,61 +5,14 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::test_blocks::{LinPolicy, SinBlock, SinPolicy, TestDynamics};
+use super::test_blocks::{
+    LinPolicy, SinPolicy, sin, test_controller, test_cost, test_dynamics, test_x0,
+};
 use super::*;
 use crate::core::moments::testing::{
     check_input_jacobians, check_param_jacobians, compare_input_jacobians, fd_input_jacobians,
     random_spd, random_vector, rel_err, rng,
 };
-
-fn sin(a: &[f64], b: f64, w: f64, c0: f64) -> SinBlock {
-    SinBlock {
-        a: DVector::from_column_slice(a),
-        b,
-        w,
-        c0,
-    }
-}
-
-/// Pendulum-like test dynamics over x = [θ̇, θ], u: nonlinear through sin.
-pub(crate) fn test_dynamics() -> TestDynamics {
-    TestDynamics {
-        d: 2,
-        u: 1,
-        g: DMatrix::from_row_slice(2, 3, &[0.98, 0.0, 0.1, 0.1, 1.0, 0.0]),
-        e: DVector::from_column_slice(&[-0.3, 0.02]),
-        f: sin(&[0.1, 1.0, 0.2], 0.0, 1.0, 0.0),
-    }
-}
-
-/// Features [θ̇, sin θ] → sine policy → sine saturation to ±2.
-pub(crate) fn test_controller(params: Option<&DVector<f64>>) -> Controller {
-    let features =
-        WithPassthrough::new(vec![0], Box::new(sin(&[0.0, 1.0], 0.0, 1.0, 0.0))).unwrap();
-    let mut policy = SinPolicy(sin(&[0.8, -0.5], 0.3, 1.5, 0.0));
-    if let Some(p) = params {
-        policy.set_params(p).unwrap();
-    }
-    Controller::new(
-        2,
-        Some(Box::new(features)),
-        Box::new(policy),
-        Some(Box::new(sin(&[1.0], 0.0, 2.0, 0.0))),
-    )
-    .unwrap()
-}
-
-/// The pendulum cost (1 + cos θ)/2 on x = [θ̇, θ].
-pub(crate) fn test_cost() -> SinBlock {
-    sin(&[0.0, 1.0], std::f64::consts::FRAC_PI_2, 0.5, 0.5)
-}
-
-pub(crate) fn test_x0() -> Gaussian {
-    Gaussian {
-        mean: DVector::from_column_slice(&[0.1, 0.2]),
-        cov: DMatrix::from_row_slice(2, 2, &[0.02, 0.004, 0.004, 0.01]),
-    }
-}
 
 /// Central differences of a parametric block's moments in ψ.
 fn fd_params(
