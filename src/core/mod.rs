@@ -10,6 +10,7 @@ pub mod dynamics;
 pub mod error;
 pub mod gp;
 pub mod moments;
+pub mod policy;
 pub mod relations;
 
 pub use error::CoreError;

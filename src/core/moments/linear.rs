@@ -1,0 +1,176 @@
+//! A fixed linear map y = W z + b as a Gaussian-input block (MATH.md §4
+//! "Linear", §7's reconstruction [ξ; Δŝ] = [ξ; Mξ], PILCO `conlin.m`).
+//!
+//! For z ~ N(m, s) (A) and W (E × A): mean W m + b, covariance W s Wᵀ and
+//! C = s⁻¹ cov(z, y) = Wᵀ (exact, also for singular s). Jacobians
+//! (layout of [`super`]): dM/dm = W, d vec(S)/d vec(s) = W ⊗ W (because
+//! vec(W s Wᵀ) = (W ⊗ W) vec(s)); all others are zero.
+
+use nalgebra::{DMatrix, DVector};
+
+use super::{GaussianBlock, InputJacobians, Moments, check_input};
+use crate::core::CoreError;
+
+/// y = W z + b with fixed W (E × A) and b (E).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinearMap {
+    w: DMatrix<f64>,
+    b: DVector<f64>,
+}
+
+impl LinearMap {
+    /// The map z ↦ W z + b; b must have W's row count, entries finite.
+    pub fn new(w: DMatrix<f64>, b: DVector<f64>) -> Result<Self, CoreError> {
+        if b.len() != w.nrows() {
+            return Err(CoreError::DimensionMismatch {
+                what: "linear map offset",
+                expected: w.nrows(),
+                got: b.len(),
+            });
+        }
+        if w.iter().chain(b.iter()).any(|v| !v.is_finite()) {
+            return Err(CoreError::NonFinite { what: "linear map" });
+        }
+        Ok(Self { w, b })
+    }
+
+    /// The map z ↦ W z.
+    pub fn without_offset(w: DMatrix<f64>) -> Result<Self, CoreError> {
+        let e = w.nrows();
+        Self::new(w, DVector::zeros(e))
+    }
+
+    /// W (E × A).
+    pub fn matrix(&self) -> &DMatrix<f64> {
+        &self.w
+    }
+
+    /// b (E).
+    pub fn offset(&self) -> &DVector<f64> {
+        &self.b
+    }
+
+    /// W z + b at a deterministic z.
+    pub fn apply(&self, z: &DVector<f64>) -> Result<DVector<f64>, CoreError> {
+        if z.len() != self.w.ncols() {
+            return Err(CoreError::DimensionMismatch {
+                what: "linear map input",
+                expected: self.w.ncols(),
+                got: z.len(),
+            });
+        }
+        Ok(&self.w * z + &self.b)
+    }
+}
+
+/// Moments of y = W z + b at z ~ N(m, s) (shared with the linear policy).
+pub(crate) fn linear_moments(
+    w: &DMatrix<f64>,
+    b: &DVector<f64>,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+) -> Moments {
+    let ws = w * s;
+    let mut cov = &ws * w.transpose();
+    // W s Wᵀ is symmetric in exact arithmetic; make it so in floating point.
+    let e = cov.nrows();
+    for c in 0..e {
+        for r in 0..c {
+            let v = 0.5 * (cov[(r, c)] + cov[(c, r)]);
+            cov[(r, c)] = v;
+            cov[(c, r)] = v;
+        }
+    }
+    Moments {
+        mean: w * m + b,
+        cov,
+        io: w.transpose(),
+    }
+}
+
+/// Input Jacobians of the linear map: dM/dm = W, dS/ds = W ⊗ W.
+pub(crate) fn linear_input_jacobians(w: &DMatrix<f64>) -> InputJacobians {
+    let (e, a) = w.shape();
+    let mut j = InputJacobians::zeros(a, e);
+    j.dmean_dm.copy_from(w);
+    j.dcov_ds = w.kronecker(w);
+    j
+}
+
+impl GaussianBlock for LinearMap {
+    fn input_dim(&self) -> usize {
+        self.w.ncols()
+    }
+    fn output_dim(&self) -> usize {
+        self.w.nrows()
+    }
+    fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
+        check_input(self.w.ncols(), m, s)?;
+        Ok(linear_moments(&self.w, &self.b, m, s))
+    }
+    fn moments_with_jacobians(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, InputJacobians), CoreError> {
+        let mo = self.moments(m, s)?;
+        Ok((mo, linear_input_jacobians(&self.w)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::moments::mc::{assert_close_to_mc, monte_carlo};
+    use crate::core::moments::testing::{check_input_jacobians, random_spd, random_vector, rng};
+
+    fn block(seed: u64) -> LinearMap {
+        let mut r = rng(seed);
+        let w = DMatrix::from_fn(2, 4, |i, j| (i as f64 - 0.5) * (j as f64 + 1.0) * 0.3);
+        let b = random_vector(&mut r, 2, 1.0);
+        LinearMap::new(w + random_spd(&mut r, 4, 1.0).rows(0, 2), b).unwrap()
+    }
+
+    /// Reference: central finite differences (testing.rs), rel. error < 1e-6.
+    #[test]
+    fn jacobians_match_finite_differences() {
+        let b = block(31);
+        let mut r = rng(32);
+        let m = random_vector(&mut r, 4, 1.0);
+        let s = random_spd(&mut r, 4, 1.0);
+        check_input_jacobians(&b, &m, &s, 1e-6);
+    }
+
+    /// Reference: 10⁵ Monte Carlo samples, every entry within 5 standard errors.
+    #[test]
+    fn moments_match_monte_carlo() {
+        let b = block(33);
+        let mut r = rng(34);
+        let m = random_vector(&mut r, 4, 1.0);
+        let s = random_spd(&mut r, 4, 1.0);
+        let mc = monte_carlo(&|z| b.apply(z).unwrap(), &m, &s, 100_000, 35);
+        assert_close_to_mc(&b.moments(&m, &s).unwrap(), &mc, 5.0, 1e-12);
+    }
+
+    /// Limit case: s = 0 gives the deterministic map and zero covariance.
+    #[test]
+    fn zero_covariance_is_deterministic() {
+        let b = block(36);
+        let m = DVector::from_vec(vec![1.0, -2.0, 0.5, 3.0]);
+        let mo = b.moments(&m, &DMatrix::zeros(4, 4)).unwrap();
+        assert!((&mo.mean - b.apply(&m).unwrap()).amax() < 1e-15);
+        assert_eq!(mo.cov.amax(), 0.0);
+        assert_eq!(mo.io, b.matrix().transpose());
+    }
+
+    #[test]
+    fn rejects_bad_shapes() {
+        assert!(LinearMap::new(DMatrix::zeros(2, 3), DVector::zeros(3)).is_err());
+        let b = LinearMap::without_offset(DMatrix::identity(2, 3)).unwrap();
+        assert!(b.apply(&DVector::zeros(2)).is_err());
+        assert!(
+            b.moments(&DVector::zeros(2), &DMatrix::zeros(2, 2))
+                .is_err()
+        );
+    }
+}

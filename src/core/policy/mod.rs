@@ -1,0 +1,3 @@
+//! Policies: linear and RBF, with sine-saturated bounds.
+
+pub mod linear;
