@@ -131,5 +131,7 @@ pub(crate) fn check_input(a: usize, m: &DVector<f64>, s: &DMatrix<f64>) -> Resul
     Ok(())
 }
 
+pub mod gp;
+
 #[cfg(test)]
 pub mod testing;
