@@ -9,6 +9,7 @@ pub mod data;
 pub mod dynamics;
 pub mod error;
 pub mod gp;
+pub mod linalg;
 pub mod moments;
 
 pub use error::CoreError;

@@ -7,6 +7,11 @@
 //! `inv_k` = K_y⁻¹; for FITC they are the inducing inputs and `inv_k` is the
 //! FITC predictive matrix, so moment matching serves both unchanged.
 
+pub mod kernel;
+pub mod predict;
+
+pub use predict::{FitDiagnostics, OutputFit};
+
 use nalgebra::{DMatrix, DVector};
 
 /// SE-ARD hyperparameters of one output, in log space (PILCO's `hyp`
