@@ -11,5 +11,6 @@ pub mod error;
 pub mod gp;
 pub mod linalg;
 pub mod moments;
+pub mod relations;
 
 pub use error::CoreError;
