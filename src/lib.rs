@@ -16,3 +16,8 @@
 
 pub mod core;
 pub mod sim;
+pub mod config;
+pub mod http;
+pub mod jobs;
+pub mod startup;
+pub mod store;

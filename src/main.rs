@@ -1,3 +1,34 @@
-fn main() {
-    println!("pilcod: see `pilcod --help` once the CLI lands");
+//! `pilcod`: parse the command line and hand over to the library.
+
+use clap::Parser;
+use pilcod::config::{Cli, Command};
+use pilcod::startup::{Application, init_tracing, stop_on_signals};
+use tokio_util::sync::CancellationToken;
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve(config) => {
+            init_tracing(config.log_format);
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(async {
+                let app = Application::build(config).await?;
+                let stop = CancellationToken::new();
+                stop_on_signals(stop.clone());
+                app.run_until_stopped(stop).await
+            })?;
+            // Job threads still computing are not waited for.
+            rt.shutdown_background();
+            Ok(())
+        }
+        Command::Experiment(args) => {
+            let _ = args;
+            eprintln!("pilcod experiment: not available yet (the learning loop has not landed)");
+            std::process::exit(2);
+        }
+        Command::Openapi => {
+            print!("{}", pilcod::http::openapi::openapi_json());
+            Ok(())
+        }
+    }
 }

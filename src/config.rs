@@ -1,0 +1,157 @@
+//! Configuration: one [`Config`] for `pilcod serve`, every flag also an
+//! environment variable `PILCOD_*` (flags win over the environment).
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// The command line.
+#[derive(Debug, Parser)]
+#[command(name = "pilcod", version, about = "GP dynamics models with known relations and PILCO policy search, as a service")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP API and the job workers.
+    Serve(Config),
+    /// Run one learning experiment on a built-in simulated system and print its report.
+    Experiment(ExperimentCli),
+    /// Print the OpenAPI document (the committed `api/openapi.json`).
+    Openapi,
+}
+
+/// Arguments of `pilcod experiment`, passed through to the experiment runner.
+#[derive(Debug, Args)]
+pub struct ExperimentCli {
+    /// Everything after `experiment`, e.g. `pendulum --method integral --iterations 10 --seed 1`.
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+    pub args: Vec<String>,
+}
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line, for log collectors.
+    Json,
+}
+
+/// Everything `pilcod serve` needs.
+#[derive(Debug, Clone, Args)]
+pub struct Config {
+    /// SQLite database URL; the file is created and migrated on start.
+    #[arg(long, env = "PILCOD_DATABASE_URL", default_value = "sqlite://pilcod.db")]
+    pub database_url: String,
+
+    /// Address to listen on (port 0 picks a free port).
+    #[arg(long, env = "PILCOD_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+
+    /// Number of job workers (default: the number of cores).
+    #[arg(long, env = "PILCOD_WORKERS")]
+    pub workers: Option<usize>,
+
+    /// Log format.
+    #[arg(long, env = "PILCOD_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
+
+    /// How long a claimed job's lease lasts without a heartbeat, in seconds.
+    #[arg(long, env = "PILCOD_LEASE_SECS", default_value_t = 30)]
+    pub lease_secs: u64,
+
+    /// How often expired leases are looked for, in seconds.
+    #[arg(long, env = "PILCOD_REQUEUE_INTERVAL_SECS", default_value_t = 10)]
+    pub requeue_interval_secs: u64,
+
+    /// Attempts a job gets before an expired lease fails it.
+    #[arg(long, env = "PILCOD_MAX_ATTEMPTS", default_value_t = 3)]
+    pub max_attempts: u32,
+
+    /// Least time between two progress writes of one job, in milliseconds.
+    #[arg(long, env = "PILCOD_PROGRESS_INTERVAL_MS", default_value_t = 500)]
+    pub progress_interval_ms: u64,
+
+    /// Largest accepted request body, in bytes (rollout uploads can be tens of MB).
+    #[arg(long, env = "PILCOD_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+
+    /// Requests taking longer than this are answered 408, in seconds.
+    #[arg(long, env = "PILCOD_REQUEST_TIMEOUT_SECS", default_value_t = 120)]
+    pub request_timeout_secs: u64,
+
+    /// Longest prediction or optimisation horizon accepted.
+    #[arg(long, env = "PILCOD_MAX_HORIZON", default_value_t = 500)]
+    pub max_horizon: usize,
+
+    /// Most transitions one upload (trajectory or batch) may hold.
+    #[arg(long, env = "PILCOD_MAX_UPLOAD_TRANSITIONS", default_value_t = 1_000_000)]
+    pub max_upload_transitions: usize,
+
+    /// Most transitions a full (non-sparse) GP may be trained on.
+    #[arg(long, env = "PILCOD_MAX_TRAINING_POINTS", default_value_t = 3000)]
+    pub max_training_points: usize,
+
+    /// Largest state or action dimension of a dataset.
+    #[arg(long, env = "PILCOD_MAX_DIM", default_value_t = 64)]
+    pub max_dim: usize,
+
+    /// Most learning-loop iterations an experiment may ask for.
+    #[arg(long, env = "PILCOD_MAX_ITERATIONS", default_value_t = 50)]
+    pub max_iterations: usize,
+
+    /// Seconds to wait for running jobs to stop on shutdown before leaving
+    /// them to lease expiry.
+    #[arg(long, env = "PILCOD_SHUTDOWN_GRACE_SECS", default_value_t = 10)]
+    pub shutdown_grace_secs: u64,
+}
+
+impl Config {
+    /// Defaults for tests and embedding: a database URL and port 0.
+    pub fn for_database(database_url: impl Into<String>) -> Self {
+        let cli = Cli::parse_from(["pilcod", "serve", "--bind", "127.0.0.1:0"]);
+        let Command::Serve(mut c) = cli.command else {
+            unreachable!("parsed as serve")
+        };
+        c.database_url = database_url.into();
+        c
+    }
+
+    /// Workers to run: the flag, or the number of cores.
+    pub fn worker_count(&self) -> usize {
+        self.workers.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        })
+    }
+
+    pub fn lease(&self) -> Duration {
+        Duration::from_secs(self.lease_secs.max(1))
+    }
+
+    /// Heartbeats come three times per lease.
+    pub fn heartbeat(&self) -> Duration {
+        self.lease() / 3
+    }
+
+    pub fn progress_interval(&self) -> Duration {
+        Duration::from_millis(self.progress_interval_ms)
+    }
+
+    pub fn requeue_interval(&self) -> Duration {
+        Duration::from_secs(self.requeue_interval_secs.max(1))
+    }
+
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_secs(self.request_timeout_secs.max(1))
+    }
+
+    pub fn shutdown_grace(&self) -> Duration {
+        Duration::from_secs(self.shutdown_grace_secs)
+    }
+}

@@ -1,0 +1,399 @@
+//! Datasets and their rollouts.
+
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::Json;
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+use uuid::Uuid;
+
+use super::AppState;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiJson, ApiQuery, parse_id};
+use super::validate;
+use crate::store::datasets::{Dataset, DatasetSpec, NewDataset};
+use crate::store::rollouts::{RolloutData, RolloutMeta};
+
+/// A new dataset: the description of one system.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateDataset {
+    #[schema(example = "pendulum")]
+    pub name: String,
+    /// D, the number of states.
+    #[schema(example = 2)]
+    pub state_dim: usize,
+    /// U, the number of actions.
+    #[schema(example = 1)]
+    pub action_dim: usize,
+    /// Sampling interval Δt in seconds.
+    #[schema(example = 0.1)]
+    pub dt: f64,
+    /// One name per state.
+    #[schema(example = json!(["dtheta", "theta"]))]
+    pub state_names: Option<Vec<String>>,
+    /// Indices of states that are angles (models see sin and cos of them).
+    #[schema(example = json!([1]))]
+    pub angle_states: Option<Vec<usize>>,
+    /// Per action, u_max: actions lie in [−u_max, u_max].
+    #[schema(example = json!([3.0]))]
+    pub action_bounds: Option<Vec<f64>>,
+    /// Known (position index, velocity index) pairs, v = dp/dt.
+    #[schema(example = json!([[1, 0]]))]
+    pub position_velocity_pairs: Option<Vec<[usize; 2]>>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DatasetDto {
+    pub id: Uuid,
+    pub name: String,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub dt: f64,
+    pub state_names: Vec<String>,
+    pub angle_states: Vec<usize>,
+    pub action_bounds: Option<Vec<f64>>,
+    pub position_velocity_pairs: Vec<[usize; 2]>,
+    pub n_rollouts: usize,
+    pub n_transitions: usize,
+    pub created_at: DateTime<Utc>,
+}
+
+impl From<Dataset> for DatasetDto {
+    fn from(d: Dataset) -> Self {
+        Self {
+            id: d.id,
+            name: d.name,
+            state_dim: d.state_dim,
+            action_dim: d.action_dim,
+            dt: d.dt,
+            state_names: d.spec.state_names,
+            angle_states: d.spec.angle_states,
+            action_bounds: d.spec.action_bounds,
+            position_velocity_pairs: d.spec.position_velocity_pairs.into_iter().map(|(p, v)| [p, v]).collect(),
+            n_rollouts: d.n_rollouts,
+            n_transitions: d.n_transitions,
+            created_at: d.created_at,
+        }
+    }
+}
+
+impl CreateDataset {
+    /// Checks every field into a [`NewDataset`].
+    pub fn validate(self, max_dim: usize) -> ApiResult<NewDataset> {
+        let name = self.name.trim().to_string();
+        if name.is_empty() || name.len() > 200 {
+            return Err(ApiError::invalid("invalid_value", "name: must have 1 to 200 characters"));
+        }
+        let d = self.state_dim;
+        let u = self.action_dim;
+        if d == 0 {
+            return Err(ApiError::invalid("invalid_value", "state_dim: must be at least 1"));
+        }
+        validate::limit("state_dim", d, max_dim)?;
+        validate::limit("action_dim", u, max_dim)?;
+        validate::positive("dt", self.dt)?;
+        let state_names = match self.state_names {
+            Some(names) => {
+                if names.len() != d {
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        format!("state_names: has {} names, state_dim is {d}", names.len()),
+                    ));
+                }
+                names
+            }
+            None => (0..d).map(|i| format!("x{i}")).collect(),
+        };
+        let angle_states = self.angle_states.unwrap_or_default();
+        for (i, &a) in angle_states.iter().enumerate() {
+            if a >= d {
+                return Err(ApiError::invalid(
+                    "invalid_value",
+                    format!("angle_states[{i}]: state {a} does not exist (state_dim is {d})"),
+                ));
+            }
+            if angle_states[..i].contains(&a) {
+                return Err(ApiError::invalid("invalid_value", format!("angle_states[{i}]: state {a} listed twice")));
+            }
+        }
+        if let Some(b) = &self.action_bounds {
+            if b.len() != u {
+                return Err(ApiError::invalid(
+                    "invalid_shape",
+                    format!("action_bounds: has {} values, action_dim is {u}", b.len()),
+                ));
+            }
+            for (i, &v) in b.iter().enumerate() {
+                validate::positive(&format!("action_bounds[{i}]"), v)?;
+            }
+        }
+        let pairs = self.position_velocity_pairs.unwrap_or_default();
+        let mut used = Vec::new();
+        for (i, &[p, v]) in pairs.iter().enumerate() {
+            for (what, s) in [("position", p), ("velocity", v)] {
+                if s >= d {
+                    return Err(ApiError::invalid(
+                        "invalid_value",
+                        format!("position_velocity_pairs[{i}]: {what} state {s} does not exist (state_dim is {d})"),
+                    ));
+                }
+                if used.contains(&s) {
+                    return Err(ApiError::invalid(
+                        "invalid_value",
+                        format!("position_velocity_pairs[{i}]: state {s} is already in another pair"),
+                    ));
+                }
+                used.push(s);
+            }
+            if p == v {
+                return Err(ApiError::invalid(
+                    "invalid_value",
+                    format!("position_velocity_pairs[{i}]: position and velocity are the same state {p}"),
+                ));
+            }
+        }
+        Ok(NewDataset {
+            name,
+            state_dim: d,
+            action_dim: u,
+            dt: self.dt,
+            spec: DatasetSpec {
+                state_names,
+                angle_states,
+                action_bounds: self.action_bounds,
+                position_velocity_pairs: pairs.into_iter().map(|[p, v]| (p, v)).collect(),
+            },
+        })
+    }
+}
+
+/// Paging of list endpoints.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct Page {
+    /// At most this many items (default 100, at most 1000).
+    pub limit: Option<i64>,
+    /// Skip this many items.
+    pub offset: Option<i64>,
+}
+
+impl Page {
+    pub fn limit(&self) -> i64 {
+        self.limit.unwrap_or(100).clamp(1, 1000)
+    }
+    pub fn offset(&self) -> i64 {
+        self.offset.unwrap_or(0).max(0)
+    }
+}
+
+#[utoipa::path(post, path = "/v1/datasets", tag = "datasets",
+    request_body = CreateDataset,
+    responses(
+        (status = 201, description = "Created", body = DatasetDto),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 422, description = "Invalid field", body = ErrorBody),
+    ))]
+pub async fn create_dataset(
+    State(app): State<AppState>,
+    ApiJson(body): ApiJson<CreateDataset>,
+) -> ApiResult<(StatusCode, Json<DatasetDto>)> {
+    let new = body.validate(app.config.max_dim)?;
+    let d = app.store.insert_dataset(&new).await?;
+    Ok((StatusCode::CREATED, Json(d.into())))
+}
+
+#[utoipa::path(get, path = "/v1/datasets", tag = "datasets", params(Page),
+    responses((status = 200, body = Vec<DatasetDto>)))]
+pub async fn list_datasets(State(app): State<AppState>, ApiQuery(page): ApiQuery<Page>) -> ApiResult<Json<Vec<DatasetDto>>> {
+    let ds = app.store.list_datasets(page.limit(), page.offset()).await?;
+    Ok(Json(ds.into_iter().map(Into::into).collect()))
+}
+
+#[utoipa::path(get, path = "/v1/datasets/{id}", tag = "datasets",
+    params(("id" = Uuid, Path, description = "Dataset id")),
+    responses((status = 200, body = DatasetDto), (status = 404, body = ErrorBody)))]
+pub async fn get_dataset(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<DatasetDto>> {
+    let id = parse_id("dataset", &id)?;
+    Ok(Json(app.store.get_dataset(id).await?.into()))
+}
+
+/// One transition (x_t, u_t, x_{t+1}).
+#[derive(Debug, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TransitionDto {
+    pub state: Vec<f64>,
+    pub action: Vec<f64>,
+    pub next_state: Vec<f64>,
+}
+
+/// Either one trajectory (`states`: T + 1 rows of D, `actions`: T rows of U)
+/// or a batch of independent `transitions`.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateRollout {
+    #[schema(example = json!([[0.0, 0.0], [0.1, 0.01], [0.15, 0.03]]))]
+    pub states: Option<Vec<Vec<f64>>>,
+    #[schema(example = json!([[1.0], [0.5]]))]
+    pub actions: Option<Vec<Vec<f64>>>,
+    pub transitions: Option<Vec<TransitionDto>>,
+}
+
+impl CreateRollout {
+    /// Checks shapes, numbers and limits against the dataset.
+    pub fn validate(self, ds: &Dataset, max_transitions: usize) -> ApiResult<RolloutData> {
+        let (d, u) = (ds.state_dim, ds.action_dim);
+        match (self.states, self.actions, self.transitions) {
+            (Some(states), Some(actions), None) => {
+                if states.len() < 2 {
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        format!("states: has {} rows, a trajectory needs at least 2 (T + 1 with T ≥ 1)", states.len()),
+                    ));
+                }
+                validate::limit("actions (number of steps)", actions.len(), max_transitions)?;
+                if actions.len() + 1 != states.len() {
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        format!(
+                            "actions: has {} rows but states has {}; a trajectory has T + 1 states and T actions",
+                            actions.len(),
+                            states.len()
+                        ),
+                    ));
+                }
+                let states = validate::rows("states", &states, None, d, "the dataset (state_dim)")?;
+                let actions = validate::rows("actions", &actions, None, u, "the dataset (action_dim)")?;
+                Ok(RolloutData::Trajectory { states, actions })
+            }
+            (None, None, Some(ts)) => {
+                if ts.is_empty() {
+                    return Err(ApiError::invalid("invalid_shape", "transitions: must not be empty"));
+                }
+                validate::limit("transitions (number)", ts.len(), max_transitions)?;
+                let mut s = Vec::with_capacity(ts.len() * d);
+                let mut a = Vec::with_capacity(ts.len() * u);
+                let mut n = Vec::with_capacity(ts.len() * d);
+                for (i, t) in ts.iter().enumerate() {
+                    let field = |f: &str| format!("transitions[{i}].{f}");
+                    s.extend(validate::vector(&field("state"), &t.state, d, "the dataset (state_dim)")?.iter());
+                    a.extend(validate::vector(&field("action"), &t.action, u, "the dataset (action_dim)")?.iter());
+                    n.extend(validate::vector(&field("next_state"), &t.next_state, d, "the dataset (state_dim)")?.iter());
+                }
+                let m = |data, cols| crate::store::Matrix {
+                    rows: ts.len(),
+                    cols,
+                    data,
+                };
+                Ok(RolloutData::Transitions {
+                    states: m(s, d),
+                    actions: m(a, u),
+                    next_states: m(n, d),
+                })
+            }
+            (None, None, None) => Err(ApiError::invalid(
+                "invalid_shape",
+                "body: give either states and actions (one trajectory) or transitions",
+            )),
+            (_, _, Some(_)) => Err(ApiError::invalid(
+                "invalid_shape",
+                "body: give either states and actions or transitions, not both",
+            )),
+            (Some(_), None, None) => Err(ApiError::invalid("invalid_shape", "actions: missing (states given)")),
+            (None, Some(_), None) => Err(ApiError::invalid("invalid_shape", "states: missing (actions given)")),
+        }
+    }
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RolloutDto {
+    pub id: Uuid,
+    pub dataset_id: Uuid,
+    /// `trajectory` or `transitions`.
+    pub kind: String,
+    pub n_transitions: usize,
+    /// What produced it, e.g. `experiment <id> iteration 3`, if not uploaded.
+    pub source: Option<String>,
+    pub created_at: DateTime<Utc>,
+}
+
+impl From<RolloutMeta> for RolloutDto {
+    fn from(r: RolloutMeta) -> Self {
+        Self {
+            id: r.id,
+            dataset_id: r.dataset_id,
+            kind: r.kind,
+            n_transitions: r.n_transitions,
+            source: r.source,
+            created_at: r.created_at,
+        }
+    }
+}
+
+/// A rollout with its numbers.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RolloutDataDto {
+    #[serde(flatten)]
+    pub meta: RolloutDto,
+    pub states: Vec<Vec<f64>>,
+    pub actions: Vec<Vec<f64>>,
+    /// Only for `transitions`.
+    pub next_states: Option<Vec<Vec<f64>>>,
+}
+
+#[utoipa::path(post, path = "/v1/datasets/{id}/rollouts", tag = "datasets",
+    params(("id" = Uuid, Path, description = "Dataset id")),
+    request_body = CreateRollout,
+    responses(
+        (status = 201, description = "Stored whole", body = RolloutDto),
+        (status = 404, body = ErrorBody), (status = 413, body = ErrorBody), (status = 422, body = ErrorBody),
+    ))]
+pub async fn create_rollout(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    ApiJson(body): ApiJson<CreateRollout>,
+) -> ApiResult<(StatusCode, Json<RolloutDto>)> {
+    let id = parse_id("dataset", &id)?;
+    let ds = app.store.get_dataset(id).await?;
+    let data = body.validate(&ds, app.config.max_upload_transitions)?;
+    let meta = app.store.insert_rollout(id, &data).await?;
+    metrics::counter!("pilcod_transitions_uploaded_total").increment(meta.n_transitions as u64);
+    Ok((StatusCode::CREATED, Json(meta.into())))
+}
+
+#[utoipa::path(get, path = "/v1/datasets/{id}/rollouts", tag = "datasets",
+    params(("id" = Uuid, Path, description = "Dataset id")),
+    responses((status = 200, body = Vec<RolloutDto>), (status = 404, body = ErrorBody)))]
+pub async fn list_rollouts(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Vec<RolloutDto>>> {
+    let id = parse_id("dataset", &id)?;
+    app.store.get_dataset(id).await?;
+    let rs = app.store.list_rollouts(id).await?;
+    Ok(Json(rs.into_iter().map(Into::into).collect()))
+}
+
+#[utoipa::path(get, path = "/v1/datasets/{id}/rollouts/{rollout_id}", tag = "datasets",
+    params(("id" = Uuid, Path, description = "Dataset id"), ("rollout_id" = Uuid, Path, description = "Rollout id")),
+    responses((status = 200, body = RolloutDataDto), (status = 404, body = ErrorBody)))]
+pub async fn get_rollout(
+    State(app): State<AppState>,
+    Path((id, rollout_id)): Path<(String, String)>,
+) -> ApiResult<Json<RolloutDataDto>> {
+    let id = parse_id("dataset", &id)?;
+    let rid = parse_id("rollout", &rollout_id)?;
+    let r = app.store.get_rollout(id, rid).await?;
+    let (states, actions, next_states) = match r.data {
+        RolloutData::Trajectory { states, actions } => (states.to_rows(), actions.to_rows(), None),
+        RolloutData::Transitions {
+            states,
+            actions,
+            next_states,
+        } => (states.to_rows(), actions.to_rows(), Some(next_states.to_rows())),
+    };
+    Ok(Json(RolloutDataDto {
+        meta: r.meta.into(),
+        states,
+        actions,
+        next_states,
+    }))
+}

@@ -1,0 +1,151 @@
+//! Jobs: status, progress, result; cancellation.
+
+use axum::Json;
+use axum::extract::{Path, State};
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+use uuid::Uuid;
+
+use super::AppState;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiQuery, parse_id};
+use crate::store::jobs::{Job, JobStatus};
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatusDto {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl From<JobStatus> for JobStatusDto {
+    fn from(s: JobStatus) -> Self {
+        match s {
+            JobStatus::Queued => JobStatusDto::Queued,
+            JobStatus::Running => JobStatusDto::Running,
+            JobStatus::Succeeded => JobStatusDto::Succeeded,
+            JobStatus::Failed => JobStatusDto::Failed,
+            JobStatus::Cancelled => JobStatusDto::Cancelled,
+        }
+    }
+}
+
+impl From<JobStatusDto> for JobStatus {
+    fn from(s: JobStatusDto) -> Self {
+        match s {
+            JobStatusDto::Queued => JobStatus::Queued,
+            JobStatusDto::Running => JobStatus::Running,
+            JobStatusDto::Succeeded => JobStatus::Succeeded,
+            JobStatusDto::Failed => JobStatus::Failed,
+            JobStatusDto::Cancelled => JobStatus::Cancelled,
+        }
+    }
+}
+
+/// How far a running job has come.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ProgressDto {
+    /// e.g. `training`, `optimising`, `iteration`.
+    pub stage: String,
+    pub step: u64,
+    pub of: Option<u64>,
+    /// Latest objective value.
+    pub value: Option<f64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobDto {
+    pub id: Uuid,
+    /// `train_model`, `optimize_policy` or `experiment`.
+    pub kind: String,
+    pub status: JobStatusDto,
+    pub progress: Option<ProgressDto>,
+    pub attempts: u32,
+    pub max_attempts: u32,
+    pub cancel_requested: bool,
+    pub error: Option<String>,
+    /// What the job produced (ids of the model, policy, experiment; summary numbers).
+    #[schema(value_type = Option<Object>)]
+    pub result: Option<serde_json::Value>,
+    pub created_at: DateTime<Utc>,
+    pub started_at: Option<DateTime<Utc>>,
+    pub finished_at: Option<DateTime<Utc>>,
+    pub updated_at: DateTime<Utc>,
+}
+
+impl From<Job> for JobDto {
+    fn from(j: Job) -> Self {
+        Self {
+            id: j.id,
+            kind: j.kind,
+            status: j.status.into(),
+            progress: j.progress.map(|p| ProgressDto {
+                stage: p.stage,
+                step: p.step,
+                of: p.of,
+                value: p.value,
+            }),
+            attempts: j.attempts,
+            max_attempts: j.max_attempts,
+            cancel_requested: j.cancel_requested,
+            error: j.error,
+            result: j.result,
+            created_at: j.created_at,
+            started_at: j.started_at,
+            finished_at: j.finished_at,
+            updated_at: j.updated_at,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct JobQuery {
+    /// Only jobs with this status.
+    pub status: Option<JobStatusDto>,
+    /// Only jobs of this kind.
+    pub kind: Option<String>,
+    /// At most this many (default 100, at most 1000).
+    pub limit: Option<i64>,
+    pub offset: Option<i64>,
+}
+
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobQuery),
+    responses((status = 200, body = Vec<JobDto>), (status = 400, body = ErrorBody)))]
+pub async fn list_jobs(State(app): State<AppState>, ApiQuery(q): ApiQuery<JobQuery>) -> ApiResult<Json<Vec<JobDto>>> {
+    let jobs = app
+        .store
+        .list_jobs(
+            q.status.map(Into::into),
+            q.kind.as_deref(),
+            q.limit.unwrap_or(100).clamp(1, 1000),
+            q.offset.unwrap_or(0).max(0),
+        )
+        .await?;
+    Ok(Json(jobs.into_iter().map(Into::into).collect()))
+}
+
+#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = Uuid, Path, description = "Job id")),
+    responses((status = 200, body = JobDto), (status = 404, body = ErrorBody)))]
+pub async fn get_job(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobDto>> {
+    let id = parse_id("job", &id)?;
+    Ok(Json(app.store.get_job(id).await?.into()))
+}
+
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs",
+    params(("id" = Uuid, Path, description = "Job id")),
+    responses(
+        (status = 200, description = "Cancelled (queued) or cancellation requested (running)", body = JobDto),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Already finished", body = ErrorBody),
+    ))]
+pub async fn cancel_job(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobDto>> {
+    let id = parse_id("job", &id)?;
+    let job = app.store.cancel_job(id).await.map_err(ApiError::from)?;
+    Ok(Json(job.into()))
+}

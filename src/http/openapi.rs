@@ -1,0 +1,40 @@
+//! The OpenAPI 3.1 document, generated from the handlers and DTOs. The
+//! committed `api/openapi.json` must equal [`openapi_json`]; the test
+//! `tests/openapi.rs` fails when it is stale. Regenerate with
+//! `cargo run -- openapi > api/openapi.json`.
+
+use utoipa::OpenApi;
+
+use super::error::{ErrorBody, ErrorDetail};
+use super::{datasets, health, jobs};
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "pilcod", description = "Gaussian-process dynamics models with known position–velocity relations, and PILCO policy search, as a service."),
+    paths(
+        health::healthz, health::readyz, health::metrics_endpoint,
+        datasets::create_dataset, datasets::list_datasets, datasets::get_dataset,
+        datasets::create_rollout, datasets::list_rollouts, datasets::get_rollout,
+        jobs::list_jobs, jobs::get_job, jobs::cancel_job,
+    ),
+    components(schemas(ErrorBody, ErrorDetail)),
+    tags(
+        (name = "health", description = "Liveness, readiness, metrics"),
+        (name = "datasets", description = "System descriptions and their rollouts"),
+        (name = "jobs", description = "The durable job queue"),
+    )
+)]
+pub struct ApiDoc;
+
+pub fn api_doc() -> utoipa::openapi::OpenApi {
+    let mut doc = ApiDoc::openapi();
+    doc.info.version = env!("CARGO_PKG_VERSION").to_string();
+    doc
+}
+
+/// The document as committed in `api/openapi.json` (pretty, newline-terminated).
+pub fn openapi_json() -> String {
+    let mut s = api_doc().to_pretty_json().unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    s.push('\n');
+    s
+}

@@ -1,0 +1,121 @@
+//! The durable job queue and the worker pool (DESIGN.md "Jobs").
+//!
+//! - [`queue`]: the small trait the workers need of a queue, implemented by
+//!   the SQLite [`Store`](crate::store::Store) (a Postgres store with
+//!   `FOR UPDATE SKIP LOCKED` would implement the same).
+//! - [`worker`]: N workers claiming jobs, heartbeating their leases and
+//!   writing progress at a bounded rate, running the CPU work on dedicated
+//!   threads (never on the async runtime), and a reaper that requeues jobs
+//!   whose lease expired.
+//! - [`context`]: the cancellation flag and progress slot the numerics see.
+//! - one module per job kind: load inputs, compute, commit the result and
+//!   the job's status in one transaction.
+
+pub mod context;
+pub mod handlers;
+pub mod queue;
+pub mod worker;
+
+use std::fmt;
+
+pub use context::{JobContext, StopReason};
+
+/// The kinds of job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JobKind {
+    /// Train a dynamics model (payload: model id).
+    TrainModel,
+    /// Optimise a policy on a model.
+    OptimizePolicy,
+    /// Run a learning loop on a built-in simulator.
+    Experiment,
+}
+
+impl JobKind {
+    pub const ALL: [JobKind; 3] = [JobKind::TrainModel, JobKind::OptimizePolicy, JobKind::Experiment];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobKind::TrainModel => "train_model",
+            JobKind::OptimizePolicy => "optimize_policy",
+            JobKind::Experiment => "experiment",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+}
+
+impl fmt::Display for JobKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// How a job run can end other than in success.
+#[derive(Debug)]
+pub enum JobError {
+    /// The numerics stopped because the context asked them to.
+    Stopped,
+    /// The worker no longer holds the job (its lease expired and it was
+    /// requeued); nothing was committed.
+    Lost,
+    /// The job cannot succeed (bad data, numerical failure); the message is
+    /// shown to the client as the job's error.
+    Failed(String),
+    /// A fault of ours (storage, a panic): logged in full, the client sees a
+    /// generic message.
+    Internal(anyhow::Error),
+}
+
+impl From<crate::store::StoreError> for JobError {
+    fn from(e: crate::store::StoreError) -> Self {
+        match e {
+            crate::store::StoreError::Conflict(_) => JobError::Lost,
+            other => JobError::Internal(other.into()),
+        }
+    }
+}
+
+impl From<crate::core::CoreError> for JobError {
+    fn from(e: crate::core::CoreError) -> Self {
+        match e {
+            crate::core::CoreError::Cancelled => JobError::Stopped,
+            other => JobError::Failed(other.to_string()),
+        }
+    }
+}
+
+/// Runs CPU-heavy work on a dedicated OS thread, carrying the current
+/// tracing span, and awaits its result without blocking the runtime. A
+/// panic becomes an internal error. The thread is not joined at process
+/// exit, so shutdown never waits on a long computation.
+pub async fn run_cpu<T, F>(name: &str, f: F) -> Result<T, JobError>
+where
+    T: Send + 'static,
+    F: FnOnce() -> Result<T, JobError> + Send + 'static,
+{
+    let span = tracing::Span::current();
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    std::thread::Builder::new()
+        .name(format!("pilcod-{name}"))
+        .spawn(move || {
+            let _enter = span.enter();
+            let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+            let _ = tx.send(out);
+        })
+        .map_err(|e| JobError::Internal(anyhow::anyhow!("spawning a job thread: {e}")))?;
+    match rx.await {
+        Ok(Ok(r)) => r,
+        Ok(Err(panic)) => {
+            let msg = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(JobError::Internal(anyhow::anyhow!("job thread panicked: {msg}")))
+        }
+        Err(_) => Err(JobError::Internal(anyhow::anyhow!("job thread vanished"))),
+    }
+}

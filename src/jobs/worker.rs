@@ -1,0 +1,203 @@
+//! The worker pool: N workers and one lease reaper, all stopped by one
+//! cancellation token.
+//!
+//! A worker claims a job, then runs two things side by side: the job's
+//! handler (whose numerics run on a dedicated thread, see
+//! [`run_cpu`](super::run_cpu)) and a heartbeat that extends the lease,
+//! copies the latest progress to the database at most once per
+//! `progress_interval`, and turns a cancellation request, a lost lease or
+//! server shutdown into the stop flag the numerics check.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::sync::Notify;
+use tokio_util::sync::CancellationToken;
+use tracing::{Instrument, error, info, info_span, warn};
+use uuid::Uuid;
+
+use super::queue::JobQueue;
+use super::{JobContext, JobError, StopReason, handlers};
+use crate::config::Config;
+use crate::store::Store;
+use crate::store::jobs::{ClaimedJob, Heartbeat, JobStatus};
+
+/// What the workers share.
+#[derive(Debug, Clone)]
+pub struct WorkerEnv {
+    pub store: Store,
+    pub config: Arc<Config>,
+    /// Notified when a job is enqueued, so idle workers claim it at once.
+    pub wake: Arc<Notify>,
+}
+
+/// How often idle workers look for jobs even without a wake-up.
+const IDLE_POLL: Duration = Duration::from_millis(1000);
+
+/// Runs the reaper and `n` workers until `shutdown` is cancelled and every
+/// worker has stopped (running jobs are asked to stop and are released back
+/// to the queue).
+pub async fn run_pool(env: WorkerEnv, n: usize, shutdown: CancellationToken) {
+    let instance = Uuid::now_v7().simple().to_string();
+    let instance = &instance[instance.len() - 8..];
+    let mut tasks = tokio::task::JoinSet::new();
+    tasks.spawn(reaper(env.clone(), shutdown.clone()));
+    for i in 0..n {
+        let name = format!("{instance}-w{i}");
+        tasks.spawn(worker_loop(env.clone(), name, shutdown.clone()));
+    }
+    info!(workers = n, "job workers started");
+    while let Some(r) = tasks.join_next().await {
+        if let Err(e) = r {
+            error!(error = %e, "a worker task ended abnormally");
+        }
+    }
+    info!("job workers stopped");
+}
+
+/// Requeues expired leases at start and then every `requeue_interval`.
+async fn reaper(env: WorkerEnv, shutdown: CancellationToken) {
+    loop {
+        match env.store.requeue_expired().await {
+            Ok(r) => {
+                for id in &r.requeued {
+                    warn!(job = %id, "lease expired; job requeued");
+                }
+                for id in &r.failed {
+                    warn!(job = %id, "lease expired too often; job failed");
+                }
+                if !r.requeued.is_empty() {
+                    env.wake.notify_waiters();
+                }
+            }
+            Err(e) => warn!(error = %e, "requeueing expired jobs failed"),
+        }
+        tokio::select! {
+            _ = shutdown.cancelled() => return,
+            _ = tokio::time::sleep(env.config.requeue_interval()) => {}
+        }
+    }
+}
+
+async fn worker_loop(env: WorkerEnv, name: String, shutdown: CancellationToken) {
+    loop {
+        if shutdown.is_cancelled() {
+            return;
+        }
+        match env.store.claim_next(&name, env.config.lease()).await {
+            Ok(Some(job)) => {
+                run_one(&env, &name, job, &shutdown).await;
+                continue;
+            }
+            Ok(None) => {}
+            Err(e) => warn!(worker = %name, error = %e, "claiming a job failed"),
+        }
+        tokio::select! {
+            _ = shutdown.cancelled() => return,
+            _ = env.wake.notified() => {}
+            _ = tokio::time::sleep(IDLE_POLL) => {}
+        }
+    }
+}
+
+async fn run_one(env: &WorkerEnv, worker: &str, job: ClaimedJob, shutdown: &CancellationToken) {
+    let span = info_span!("job", id = %job.id, kind = %job.kind, attempt = job.attempt, worker = %worker);
+    let ctx = JobContext::new();
+    let started = Instant::now();
+    let heartbeat = tokio::spawn(
+        heartbeat_loop(env.clone(), worker.to_string(), job.id, ctx.clone(), shutdown.clone())
+            .instrument(span.clone()),
+    );
+    let outcome = handlers::run(env, worker, &job, &ctx).instrument(span.clone()).await;
+    heartbeat.abort();
+    let _enter = span.enter();
+
+    let label = match &outcome {
+        Ok(()) => {
+            info!(seconds = started.elapsed().as_secs_f64(), "job succeeded");
+            "succeeded"
+        }
+        Err(JobError::Stopped) => match ctx.stop_reason() {
+            Some(StopReason::Shutdown) => {
+                info!("job released back to the queue for shutdown");
+                let _ = env.store.release(job.id, worker).await;
+                "released"
+            }
+            Some(StopReason::LeaseLost) => {
+                warn!("job lease lost; leaving it to its new holder");
+                "lost"
+            }
+            Some(StopReason::Cancelled) | None => {
+                info!("job cancelled");
+                finish(env, worker, job.id, JobStatus::Cancelled, "cancelled by request").await;
+                "cancelled"
+            }
+        },
+        Err(JobError::Lost) => {
+            warn!("job lease lost before commit; result discarded");
+            "lost"
+        }
+        Err(JobError::Failed(msg)) => {
+            info!(error = %msg, "job failed");
+            finish(env, worker, job.id, JobStatus::Failed, msg).await;
+            "failed"
+        }
+        Err(JobError::Internal(e)) => {
+            error!(error = ?e, "job failed with an internal error");
+            finish(env, worker, job.id, JobStatus::Failed, "internal error (details in the server log)").await;
+            "failed"
+        }
+    };
+    metrics::counter!("pilcod_jobs_finished_total", "kind" => job.kind.clone(), "outcome" => label).increment(1);
+    metrics::histogram!("pilcod_job_duration_seconds", "kind" => job.kind.clone(), "outcome" => label)
+        .record(started.elapsed().as_secs_f64());
+}
+
+async fn finish(env: &WorkerEnv, worker: &str, id: Uuid, status: JobStatus, error: &str) {
+    match env.store.finish(id, worker, status, Some(error)).await {
+        Ok(true) => {}
+        Ok(false) => warn!("job was no longer held when finishing it"),
+        Err(e) => error!(error = %e, "recording the job's end failed; its lease will expire"),
+    }
+}
+
+/// Extends the lease every `heartbeat`, writes new progress at most every
+/// `progress_interval`, and raises the stop flag on cancellation, lease
+/// loss or shutdown. Runs until aborted by the worker.
+async fn heartbeat_loop(env: WorkerEnv, worker: String, id: Uuid, ctx: JobContext, shutdown: CancellationToken) {
+    let heartbeat_every = env.config.heartbeat();
+    let tick = env.config.progress_interval().min(heartbeat_every).max(Duration::from_millis(10));
+    let mut written = 0u64;
+    let mut last_beat = Instant::now();
+    let mut shutting_down = false;
+    loop {
+        tokio::select! {
+            _ = shutdown.cancelled(), if !shutting_down => {
+                shutting_down = true;
+                ctx.stop(StopReason::Shutdown);
+                continue;
+            }
+            _ = tokio::time::sleep(tick) => {}
+        }
+        let (version, progress) = ctx.latest();
+        let news = version != written;
+        if !news && last_beat.elapsed() < heartbeat_every {
+            continue;
+        }
+        let progress = if news { progress } else { None };
+        match env.store.heartbeat(id, &worker, env.config.lease(), progress.as_ref()).await {
+            Ok(Heartbeat::Held { cancel_requested }) => {
+                written = version;
+                last_beat = Instant::now();
+                if cancel_requested {
+                    ctx.stop(StopReason::Cancelled);
+                }
+            }
+            Ok(Heartbeat::Lost) => {
+                ctx.stop(StopReason::LeaseLost);
+                return;
+            }
+            Err(e) => warn!(error = %e, "heartbeat failed"),
+        }
+    }
+}

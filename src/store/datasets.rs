@@ -1,0 +1,115 @@
+//! Datasets: named system descriptions that rollouts and models belong to.
+
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+use uuid::Uuid;
+
+use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+
+/// The descriptive part of a dataset, stored as JSON.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct DatasetSpec {
+    /// One name per state (D).
+    pub state_names: Vec<String>,
+    /// Indices of states that are angles (enter models as sin, cos).
+    pub angle_states: Vec<usize>,
+    /// Per action, u_max: actions lie in [−u_max, u_max] (U), if bounded.
+    pub action_bounds: Option<Vec<f64>>,
+    /// Known (position index, velocity index) pairs.
+    pub position_velocity_pairs: Vec<(usize, usize)>,
+}
+
+/// A validated dataset, ready to store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewDataset {
+    pub name: String,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub dt: f64,
+    pub spec: DatasetSpec,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dataset {
+    pub id: Uuid,
+    pub name: String,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub dt: f64,
+    pub spec: DatasetSpec,
+    pub created_at: DateTime<Utc>,
+    /// Number of stored transitions over all rollouts.
+    pub n_transitions: usize,
+    pub n_rollouts: usize,
+}
+
+const SELECT: &str = "SELECT d.id, d.name, d.state_dim, d.action_dim, d.dt, d.spec, d.created_at,
+        COALESCE((SELECT SUM(r.n_transitions) FROM rollouts r WHERE r.dataset_id = d.id), 0) AS n_transitions,
+        (SELECT COUNT(*) FROM rollouts r WHERE r.dataset_id = d.id) AS n_rollouts
+    FROM datasets d";
+
+fn from_row(row: &SqliteRow) -> StoreResult<Dataset> {
+    Ok(Dataset {
+        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        name: row.try_get("name")?,
+        state_dim: row.try_get::<i64, _>("state_dim")? as usize,
+        action_dim: row.try_get::<i64, _>("action_dim")? as usize,
+        dt: row.try_get("dt")?,
+        spec: serde_json::from_str(row.try_get::<&str, _>("spec")?)?,
+        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        n_transitions: row.try_get::<i64, _>("n_transitions")? as usize,
+        n_rollouts: row.try_get::<i64, _>("n_rollouts")? as usize,
+    })
+}
+
+/// Inserts a dataset inside an open write transaction.
+pub async fn insert_tx(tx: &mut WriteTx, d: &NewDataset) -> StoreResult<Uuid> {
+    let id = Uuid::now_v7();
+    sqlx::query(
+        "INSERT INTO datasets (id, name, state_dim, action_dim, dt, spec, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(id.to_string())
+    .bind(&d.name)
+    .bind(d.state_dim as i64)
+    .bind(d.action_dim as i64)
+    .bind(d.dt)
+    .bind(serde_json::to_string(&d.spec)?)
+    .bind(now_text())
+    .execute(&mut **tx)
+    .await?;
+    Ok(id)
+}
+
+impl Store {
+    pub async fn insert_dataset(&self, d: &NewDataset) -> StoreResult<Dataset> {
+        let mut tx = self.begin_write().await?;
+        let id = insert_tx(&mut tx, d).await?;
+        tx.commit().await?;
+        self.get_dataset(id).await
+    }
+
+    pub async fn get_dataset(&self, id: Uuid) -> StoreResult<Dataset> {
+        let row = sqlx::query(&format!("{SELECT} WHERE d.id = ?"))
+            .bind(id.to_string())
+            .fetch_optional(self.pool())
+            .await?
+            .ok_or_else(|| StoreError::NotFound {
+                what: "dataset",
+                id: id.to_string(),
+            })?;
+        from_row(&row)
+    }
+
+    /// Datasets, newest first, at most `limit` after skipping `offset`.
+    pub async fn list_datasets(&self, limit: i64, offset: i64) -> StoreResult<Vec<Dataset>> {
+        let rows = sqlx::query(&format!("{SELECT} ORDER BY d.rowid DESC LIMIT ? OFFSET ?"))
+            .bind(limit)
+            .bind(offset)
+            .fetch_all(self.pool())
+            .await?;
+        rows.iter().map(from_row).collect()
+    }
+}

@@ -1,0 +1,125 @@
+//! Experiments: a learning loop on a built-in simulator, its spec, the
+//! dataset its rollouts went into, and (when done) the per-iteration report
+//! and the plot.
+
+use chrono::{DateTime, Utc};
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+use uuid::Uuid;
+
+use super::jobs::JobStatus;
+use super::models::json_col;
+use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Experiment {
+    pub id: Uuid,
+    pub spec: serde_json::Value,
+    pub dataset_id: Option<Uuid>,
+    pub report: Option<serde_json::Value>,
+    pub job_id: Option<Uuid>,
+    pub job_status: Option<JobStatus>,
+    pub job_error: Option<String>,
+    pub created_at: DateTime<Utc>,
+    pub updated_at: DateTime<Utc>,
+}
+
+fn from_row(row: &SqliteRow) -> StoreResult<Experiment> {
+    let opt_uuid = |col: &str| -> StoreResult<Option<Uuid>> {
+        row.try_get::<Option<String>, _>(col)?
+            .as_deref()
+            .map(parse_uuid)
+            .transpose()
+    };
+    let job_status: Option<String> = row.try_get("job_status")?;
+    Ok(Experiment {
+        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        spec: json_col(row, "spec")?.unwrap_or(serde_json::Value::Null),
+        dataset_id: opt_uuid("dataset_id")?,
+        report: json_col(row, "report")?,
+        job_id: opt_uuid("job_id")?,
+        job_status: job_status.as_deref().and_then(JobStatus::parse),
+        job_error: row.try_get("job_error")?,
+        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        updated_at: parse_time(row.try_get::<&str, _>("updated_at")?)?,
+    })
+}
+
+/// Inserts an experiment inside an open write transaction.
+pub async fn insert_tx(
+    tx: &mut WriteTx,
+    spec: &serde_json::Value,
+    dataset_id: Option<Uuid>,
+    job_id: Option<Uuid>,
+) -> StoreResult<Uuid> {
+    let id = Uuid::now_v7();
+    let now = now_text();
+    sqlx::query(
+        "INSERT INTO experiments (id, spec, dataset_id, job_id, created_at, updated_at)
+         VALUES (?, ?, ?, ?, ?, ?)",
+    )
+    .bind(id.to_string())
+    .bind(serde_json::to_string(spec)?)
+    .bind(dataset_id.map(|d| d.to_string()))
+    .bind(job_id.map(|j| j.to_string()))
+    .bind(&now)
+    .bind(&now)
+    .execute(&mut **tx)
+    .await?;
+    Ok(id)
+}
+
+/// Stores the finished report and plot (inside the job's commit).
+pub async fn set_report_tx(
+    tx: &mut WriteTx,
+    id: Uuid,
+    report: &serde_json::Value,
+    plot_svg: Option<&str>,
+) -> StoreResult<()> {
+    let n = sqlx::query("UPDATE experiments SET report = ?, plot_svg = ?, updated_at = ? WHERE id = ?")
+        .bind(serde_json::to_string(report)?)
+        .bind(plot_svg)
+        .bind(now_text())
+        .bind(id.to_string())
+        .execute(&mut **tx)
+        .await?
+        .rows_affected();
+    if n == 1 {
+        Ok(())
+    } else {
+        Err(StoreError::NotFound {
+            what: "experiment",
+            id: id.to_string(),
+        })
+    }
+}
+
+const SELECT: &str = "SELECT e.id, e.spec, e.dataset_id, e.report, e.job_id, e.created_at, e.updated_at,
+        j.status AS job_status, j.error AS job_error
+    FROM experiments e LEFT JOIN jobs j ON j.id = e.job_id";
+
+impl Store {
+    pub async fn get_experiment(&self, id: Uuid) -> StoreResult<Experiment> {
+        let row = sqlx::query(&format!("{SELECT} WHERE e.id = ?"))
+            .bind(id.to_string())
+            .fetch_optional(self.pool())
+            .await?
+            .ok_or_else(|| StoreError::NotFound {
+                what: "experiment",
+                id: id.to_string(),
+            })?;
+        from_row(&row)
+    }
+
+    /// The experiment's SVG plot, once it has one.
+    pub async fn get_experiment_plot(&self, id: Uuid) -> StoreResult<Option<String>> {
+        let row: Option<Option<String>> = sqlx::query_scalar("SELECT plot_svg FROM experiments WHERE id = ?")
+            .bind(id.to_string())
+            .fetch_optional(self.pool())
+            .await?;
+        row.ok_or_else(|| StoreError::NotFound {
+            what: "experiment",
+            id: id.to_string(),
+        })
+    }
+}

@@ -1,0 +1,432 @@
+//! The job queue table (DESIGN.md "Jobs").
+//!
+//! A job is `queued → running → succeeded | failed | cancelled`. A worker
+//! claims the oldest queued job with one `UPDATE … WHERE id = (SELECT …)
+//! RETURNING …`, and from then on every write it makes is guarded by
+//! `status = 'running' AND lease_owner = ?`: a worker whose lease expired and
+//! whose job was requeued (and perhaps claimed by another) can no longer
+//! touch it. The result and the status are committed in the same transaction
+//! as the rows the job produced (see [`complete_tx`]).
+
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+use uuid::Uuid;
+
+use super::{Store, StoreError, StoreResult, WriteTx, now_ms, now_text, parse_opt_time, parse_time, parse_uuid};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobStatus {
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Queued,
+        JobStatus::Running,
+        JobStatus::Succeeded,
+        JobStatus::Failed,
+        JobStatus::Cancelled,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Succeeded => "succeeded",
+            JobStatus::Failed => "failed",
+            JobStatus::Cancelled => "cancelled",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+
+    pub fn is_terminal(self) -> bool {
+        matches!(self, JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled)
+    }
+}
+
+/// How far a running job has come.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Progress {
+    /// What it is doing, e.g. "training", "optimising", "rollout".
+    pub stage: String,
+    /// Steps done in this stage.
+    pub step: u64,
+    /// Steps this stage has, if known.
+    pub of: Option<u64>,
+    /// The latest objective value, if any.
+    pub value: Option<f64>,
+}
+
+/// A job as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Job {
+    pub id: Uuid,
+    pub kind: String,
+    pub status: JobStatus,
+    pub payload: serde_json::Value,
+    pub result: Option<serde_json::Value>,
+    pub error: Option<String>,
+    pub progress: Option<Progress>,
+    pub attempts: u32,
+    pub max_attempts: u32,
+    pub cancel_requested: bool,
+    pub created_at: DateTime<Utc>,
+    pub started_at: Option<DateTime<Utc>>,
+    pub finished_at: Option<DateTime<Utc>>,
+    pub updated_at: DateTime<Utc>,
+}
+
+/// What a worker gets when it claims a job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClaimedJob {
+    pub id: Uuid,
+    pub kind: String,
+    pub payload: serde_json::Value,
+    /// 1 on the first run, higher after requeues.
+    pub attempt: u32,
+}
+
+/// What a heartbeat learnt.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Heartbeat {
+    /// The lease was extended.
+    Held { cancel_requested: bool },
+    /// The job is no longer ours (requeued after lease expiry, or finished).
+    Lost,
+}
+
+/// Jobs whose leases had expired, as handled by [`Store::requeue_expired`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Requeued {
+    pub requeued: Vec<Uuid>,
+    pub failed: Vec<Uuid>,
+}
+
+fn from_row(row: &SqliteRow) -> StoreResult<Job> {
+    let status: String = row.try_get("status")?;
+    let json = |col: &str| -> StoreResult<Option<serde_json::Value>> {
+        row.try_get::<Option<String>, _>(col)?
+            .map(|s| serde_json::from_str(&s).map_err(StoreError::from))
+            .transpose()
+    };
+    Ok(Job {
+        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        kind: row.try_get("kind")?,
+        status: JobStatus::parse(&status).ok_or_else(|| StoreError::Corrupt(format!("job status {status:?}")))?,
+        payload: json("payload")?.unwrap_or(serde_json::Value::Null),
+        result: json("result")?,
+        error: row.try_get("error")?,
+        progress: json("progress")?.map(serde_json::from_value).transpose()?,
+        attempts: row.try_get::<i64, _>("attempts")? as u32,
+        max_attempts: row.try_get::<i64, _>("max_attempts")? as u32,
+        cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
+        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        started_at: parse_opt_time(row.try_get("started_at")?)?,
+        finished_at: parse_opt_time(row.try_get("finished_at")?)?,
+        updated_at: parse_time(row.try_get::<&str, _>("updated_at")?)?,
+    })
+}
+
+/// Enqueues a job inside an open write transaction (so that a resource and
+/// the job that fills it are created together).
+pub async fn enqueue_tx(
+    tx: &mut WriteTx,
+    kind: &str,
+    payload: &serde_json::Value,
+    max_attempts: u32,
+) -> StoreResult<Uuid> {
+    let id = Uuid::now_v7();
+    let now = now_text();
+    sqlx::query(
+        "INSERT INTO jobs (id, kind, status, payload, max_attempts, created_at, updated_at)
+         VALUES (?, ?, 'queued', ?, ?, ?, ?)",
+    )
+    .bind(id.to_string())
+    .bind(kind)
+    .bind(serde_json::to_string(payload)?)
+    .bind(max_attempts.max(1) as i64)
+    .bind(&now)
+    .bind(&now)
+    .execute(&mut **tx)
+    .await?;
+    Ok(id)
+}
+
+/// Marks a job succeeded with its result, inside the transaction that also
+/// writes what the job produced. Fails with `Conflict` (and the caller rolls
+/// back) if the worker no longer holds the job.
+pub async fn complete_tx(
+    tx: &mut WriteTx,
+    id: Uuid,
+    worker: &str,
+    result: &serde_json::Value,
+) -> StoreResult<()> {
+    let now = now_text();
+    let done = sqlx::query(
+        "UPDATE jobs SET status = 'succeeded', result = ?, error = NULL, finished_at = ?, updated_at = ?,
+                lease_owner = NULL, lease_expires_at_ms = NULL
+         WHERE id = ? AND status = 'running' AND lease_owner = ?",
+    )
+    .bind(serde_json::to_string(result)?)
+    .bind(&now)
+    .bind(&now)
+    .bind(id.to_string())
+    .bind(worker)
+    .execute(&mut **tx)
+    .await?
+    .rows_affected();
+    if done == 1 {
+        Ok(())
+    } else {
+        Err(StoreError::Conflict(format!("job {id} is no longer held by {worker}")))
+    }
+}
+
+impl Store {
+    /// Enqueues one job on its own.
+    pub async fn enqueue_job(&self, kind: &str, payload: &serde_json::Value, max_attempts: u32) -> StoreResult<Uuid> {
+        let mut tx = self.begin_write().await?;
+        let id = enqueue_tx(&mut tx, kind, payload, max_attempts).await?;
+        tx.commit().await?;
+        Ok(id)
+    }
+
+    /// Claims the oldest queued job for `worker` with a lease of `lease_ms`:
+    /// one statement, so two workers can never claim the same job.
+    pub async fn claim_next_job(&self, worker: &str, lease_ms: i64) -> StoreResult<Option<ClaimedJob>> {
+        let now = now_text();
+        let mut tx = self.begin_write().await?;
+        let row = sqlx::query(
+            "UPDATE jobs SET status = 'running', attempts = attempts + 1, lease_owner = ?,
+                    lease_expires_at_ms = ?, started_at = COALESCE(started_at, ?), updated_at = ?
+             WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY rowid LIMIT 1)
+             RETURNING id, kind, payload, attempts",
+        )
+        .bind(worker)
+        .bind(now_ms() + lease_ms)
+        .bind(&now)
+        .bind(&now)
+        .fetch_optional(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        let Some(row) = row else { return Ok(None) };
+        Ok(Some(ClaimedJob {
+            id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+            kind: row.try_get("kind")?,
+            payload: serde_json::from_str(row.try_get::<&str, _>("payload")?)?,
+            attempt: row.try_get::<i64, _>("attempts")? as u32,
+        }))
+    }
+
+    /// Extends the lease and, if given, records progress; tells whether a
+    /// cancellation was requested or the job was lost.
+    pub async fn heartbeat_job(
+        &self,
+        id: Uuid,
+        worker: &str,
+        lease_ms: i64,
+        progress: Option<&Progress>,
+    ) -> StoreResult<Heartbeat> {
+        let progress = progress.map(serde_json::to_string).transpose()?;
+        let mut tx = self.begin_write().await?;
+        let row = sqlx::query(
+            "UPDATE jobs SET lease_expires_at_ms = ?, progress = COALESCE(?, progress), updated_at = ?
+             WHERE id = ? AND status = 'running' AND lease_owner = ?
+             RETURNING cancel_requested",
+        )
+        .bind(now_ms() + lease_ms)
+        .bind(progress)
+        .bind(now_text())
+        .bind(id.to_string())
+        .bind(worker)
+        .fetch_optional(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(match row {
+            Some(r) => Heartbeat::Held {
+                cancel_requested: r.try_get::<i64, _>("cancel_requested")? != 0,
+            },
+            None => Heartbeat::Lost,
+        })
+    }
+
+    /// Ends a held job as failed (or cancelled) with a reason. Returns false if
+    /// the job was no longer held.
+    pub async fn finish_job(&self, id: Uuid, worker: &str, status: JobStatus, error: Option<&str>) -> StoreResult<bool> {
+        debug_assert!(status.is_terminal());
+        let now = now_text();
+        let mut tx = self.begin_write().await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET status = ?, error = ?, finished_at = ?, updated_at = ?,
+                    lease_owner = NULL, lease_expires_at_ms = NULL
+             WHERE id = ? AND status = 'running' AND lease_owner = ?",
+        )
+        .bind(status.as_str())
+        .bind(error)
+        .bind(&now)
+        .bind(&now)
+        .bind(id.to_string())
+        .bind(worker)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(n == 1)
+    }
+
+    /// Gives a held job back to the queue without counting the attempt
+    /// (graceful shutdown).
+    pub async fn release_job(&self, id: Uuid, worker: &str) -> StoreResult<bool> {
+        let mut tx = self.begin_write().await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'queued', attempts = MAX(attempts - 1, 0), updated_at = ?,
+                    lease_owner = NULL, lease_expires_at_ms = NULL
+             WHERE id = ? AND status = 'running' AND lease_owner = ?",
+        )
+        .bind(now_text())
+        .bind(id.to_string())
+        .bind(worker)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(n == 1)
+    }
+
+    /// Requeues running jobs whose lease has expired; those that have used
+    /// all their attempts fail with the reason instead.
+    pub async fn requeue_expired(&self) -> StoreResult<Requeued> {
+        let now = now_text();
+        let now_ms = now_ms();
+        let mut tx = self.begin_write().await?;
+        let failed = sqlx::query(
+            "UPDATE jobs SET status = 'failed',
+                    error = 'lease expired ' || attempts || ' times (worker lost); giving up after ' || max_attempts || ' attempts',
+                    finished_at = ?, updated_at = ?, lease_owner = NULL, lease_expires_at_ms = NULL
+             WHERE status = 'running' AND lease_expires_at_ms < ? AND attempts >= max_attempts
+             RETURNING id",
+        )
+        .bind(&now)
+        .bind(&now)
+        .bind(now_ms)
+        .fetch_all(&mut *tx)
+        .await?;
+        let requeued = sqlx::query(
+            "UPDATE jobs SET status = 'queued', updated_at = ?, lease_owner = NULL, lease_expires_at_ms = NULL
+             WHERE status = 'running' AND lease_expires_at_ms < ?
+             RETURNING id",
+        )
+        .bind(&now)
+        .bind(now_ms)
+        .fetch_all(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        let ids = |rows: Vec<SqliteRow>| -> StoreResult<Vec<Uuid>> {
+            rows.iter().map(|r| parse_uuid(r.try_get::<&str, _>("id")?)).collect()
+        };
+        Ok(Requeued {
+            requeued: ids(requeued)?,
+            failed: ids(failed)?,
+        })
+    }
+
+    /// Cancels a job: a queued one at once, a running one by raising the flag
+    /// its worker checks. A finished job is a conflict.
+    pub async fn cancel_job(&self, id: Uuid) -> StoreResult<Job> {
+        let now = now_text();
+        let mut tx = self.begin_write().await?;
+        let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
+            .bind(id.to_string())
+            .fetch_optional(&mut *tx)
+            .await?;
+        let status = status.ok_or_else(|| StoreError::NotFound {
+            what: "job",
+            id: id.to_string(),
+        })?;
+        match JobStatus::parse(&status) {
+            Some(JobStatus::Queued) => {
+                sqlx::query(
+                    "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, error = 'cancelled by request',
+                            finished_at = ?, updated_at = ? WHERE id = ?",
+                )
+                .bind(&now)
+                .bind(&now)
+                .bind(id.to_string())
+                .execute(&mut *tx)
+                .await?;
+            }
+            Some(JobStatus::Running) => {
+                sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = ? WHERE id = ?")
+                    .bind(&now)
+                    .bind(id.to_string())
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            _ => {
+                return Err(StoreError::Conflict(format!("job {id} has already finished ({status})")));
+            }
+        }
+        tx.commit().await?;
+        self.get_job(id).await
+    }
+
+    pub async fn get_job(&self, id: Uuid) -> StoreResult<Job> {
+        let row = sqlx::query("SELECT * FROM jobs WHERE id = ?")
+            .bind(id.to_string())
+            .fetch_optional(self.pool())
+            .await?
+            .ok_or_else(|| StoreError::NotFound {
+                what: "job",
+                id: id.to_string(),
+            })?;
+        from_row(&row)
+    }
+
+    /// Jobs, newest first, optionally of one status and kind.
+    pub async fn list_jobs(
+        &self,
+        status: Option<JobStatus>,
+        kind: Option<&str>,
+        limit: i64,
+        offset: i64,
+    ) -> StoreResult<Vec<Job>> {
+        let rows = sqlx::query(
+            "SELECT * FROM jobs WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
+             ORDER BY rowid DESC LIMIT ?3 OFFSET ?4",
+        )
+        .bind(status.map(JobStatus::as_str))
+        .bind(kind)
+        .bind(limit)
+        .bind(offset)
+        .fetch_all(self.pool())
+        .await?;
+        rows.iter().map(from_row).collect()
+    }
+
+    /// Number of jobs per (kind, status), for the metrics gauges.
+    pub async fn job_counts(&self) -> StoreResult<Vec<(String, JobStatus, i64)>> {
+        let rows = sqlx::query("SELECT kind, status, COUNT(*) AS n FROM jobs GROUP BY kind, status")
+            .fetch_all(self.pool())
+            .await?;
+        rows.iter()
+            .map(|r| {
+                let status: String = r.try_get("status")?;
+                Ok((
+                    r.try_get("kind")?,
+                    JobStatus::parse(&status).ok_or_else(|| StoreError::Corrupt(format!("job status {status:?}")))?,
+                    r.try_get("n")?,
+                ))
+            })
+            .collect()
+    }
+}

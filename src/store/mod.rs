@@ -1,0 +1,196 @@
+//! SQLite storage: one [`Store`] holding the pool, and one repository module
+//! per resource. All SQL of the service lives here (runtime `sqlx::query`,
+//! no compile-time macros, so building needs no database).
+//!
+//! Durability: WAL journal with `synchronous = FULL`, so a write that has been
+//! acknowledged (its transaction committed) survives `kill -9` and power loss.
+//! Every write transaction starts with `BEGIN IMMEDIATE`: it takes the write
+//! lock up front, so two writers never deadlock upgrading read locks (the
+//! SQLITE_BUSY that `BEGIN DEFERRED` can raise); waiting writers queue on the
+//! busy timeout instead.
+
+pub mod datasets;
+pub mod experiments;
+pub mod jobs;
+pub mod models;
+pub mod policies;
+pub mod rollouts;
+
+use std::str::FromStr;
+use std::time::Duration;
+
+use chrono::{DateTime, SecondsFormat, Utc};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{Sqlite, SqlitePool, Transaction};
+use thiserror::Error;
+
+/// Errors of the storage layer.
+#[derive(Debug, Error)]
+pub enum StoreError {
+    #[error("{what} {id} not found")]
+    NotFound { what: &'static str, id: String },
+    #[error("conflict: {0}")]
+    Conflict(String),
+    #[error("stored data is corrupt: {0}")]
+    Corrupt(String),
+    #[error(transparent)]
+    Sqlx(#[from] sqlx::Error),
+    #[error(transparent)]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+impl From<serde_json::Error> for StoreError {
+    fn from(e: serde_json::Error) -> Self {
+        StoreError::Corrupt(format!("json: {e}"))
+    }
+}
+
+pub type StoreResult<T> = Result<T, StoreError>;
+
+/// A write transaction (started with `BEGIN IMMEDIATE`).
+pub type WriteTx = Transaction<'static, Sqlite>;
+
+/// The database: a connection pool over one SQLite file.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+impl Store {
+    /// Opens (creating if missing) and migrates the database at `url`.
+    pub async fn connect(url: &str) -> StoreResult<Self> {
+        let options = SqliteConnectOptions::from_str(url)?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(30));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .min_connections(1)
+            .acquire_timeout(Duration::from_secs(30))
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!("./migrations").run(&pool).await?;
+        Ok(Self { pool })
+    }
+
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    /// Starts a write transaction holding the write lock from its first statement.
+    pub async fn begin_write(&self) -> StoreResult<WriteTx> {
+        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    }
+
+    /// True when the database answers a query (readiness).
+    pub async fn ping(&self) -> bool {
+        sqlx::query_scalar::<_, i64>("SELECT 1")
+            .fetch_one(&self.pool)
+            .await
+            .is_ok()
+    }
+
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}
+
+/// Now, as stored: RFC 3339 with milliseconds, UTC.
+pub fn now_text() -> String {
+    Utc::now().to_rfc3339_opts(SecondsFormat::Millis, true)
+}
+
+/// Now in milliseconds since the Unix epoch (lease deadlines).
+pub fn now_ms() -> i64 {
+    Utc::now().timestamp_millis()
+}
+
+pub fn parse_time(s: &str) -> StoreResult<DateTime<Utc>> {
+    DateTime::parse_from_rfc3339(s)
+        .map(|t| t.with_timezone(&Utc))
+        .map_err(|e| StoreError::Corrupt(format!("timestamp {s:?}: {e}")))
+}
+
+pub fn parse_opt_time(s: Option<String>) -> StoreResult<Option<DateTime<Utc>>> {
+    s.as_deref().map(parse_time).transpose()
+}
+
+pub fn parse_uuid(s: &str) -> StoreResult<uuid::Uuid> {
+    uuid::Uuid::parse_str(s).map_err(|e| StoreError::Corrupt(format!("id {s:?}: {e}")))
+}
+
+/// A row-major matrix of f64, the storage form of states and actions.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Matrix {
+    pub rows: usize,
+    pub cols: usize,
+    /// rows × cols values, row after row.
+    pub data: Vec<f64>,
+}
+
+impl Matrix {
+    pub fn from_rows(rows: &[Vec<f64>], cols: usize) -> Self {
+        let mut data = Vec::with_capacity(rows.len() * cols);
+        for r in rows {
+            data.extend_from_slice(r);
+        }
+        Self {
+            rows: rows.len(),
+            cols,
+            data,
+        }
+    }
+
+    pub fn row(&self, i: usize) -> &[f64] {
+        &self.data[i * self.cols..(i + 1) * self.cols]
+    }
+
+    pub fn to_rows(&self) -> Vec<Vec<f64>> {
+        (0..self.rows).map(|i| self.row(i).to_vec()).collect()
+    }
+
+    /// As a nalgebra matrix (for the core).
+    pub fn to_dmatrix(&self) -> nalgebra::DMatrix<f64> {
+        nalgebra::DMatrix::from_row_slice(self.rows, self.cols, &self.data)
+    }
+
+    pub fn from_dmatrix(m: &nalgebra::DMatrix<f64>) -> Self {
+        let mut data = Vec::with_capacity(m.len());
+        for i in 0..m.nrows() {
+            for j in 0..m.ncols() {
+                data.push(m[(i, j)]);
+            }
+        }
+        Self {
+            rows: m.nrows(),
+            cols: m.ncols(),
+            data,
+        }
+    }
+
+    /// Little-endian f64 bytes.
+    pub fn to_blob(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.data.len() * 8);
+        for v in &self.data {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out
+    }
+
+    pub fn from_blob(blob: &[u8], rows: usize, cols: usize) -> StoreResult<Self> {
+        if blob.len() != rows * cols * 8 {
+            return Err(StoreError::Corrupt(format!(
+                "matrix blob has {} bytes, expected {} for {rows} × {cols}",
+                blob.len(),
+                rows * cols * 8
+            )));
+        }
+        let data = blob
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("chunks of 8")))
+            .collect();
+        Ok(Self { rows, cols, data })
+    }
+}

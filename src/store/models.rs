@@ -1,0 +1,155 @@
+//! Dynamics models. The store keeps a model's request (`spec`) and, once
+//! trained or imported, its fitted parameters (`params`) and training
+//! `metrics` as JSON documents whose shape the job layer owns; the training
+//! data are the dataset's rollouts named in the spec, so a model can always
+//! be rebuilt exactly.
+
+use chrono::{DateTime, Utc};
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+use uuid::Uuid;
+
+use super::jobs::JobStatus;
+use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Model {
+    pub id: Uuid,
+    pub dataset_id: Uuid,
+    pub method: String,
+    pub spec: serde_json::Value,
+    pub params: Option<serde_json::Value>,
+    pub metrics: Option<serde_json::Value>,
+    pub job_id: Option<Uuid>,
+    /// The training job's status and error, if there is a job.
+    pub job_status: Option<JobStatus>,
+    pub job_error: Option<String>,
+    pub created_at: DateTime<Utc>,
+    pub updated_at: DateTime<Utc>,
+}
+
+impl Model {
+    /// `ready` once parameters are stored; otherwise what the job says.
+    pub fn status(&self) -> &'static str {
+        if self.params.is_some() {
+            return "ready";
+        }
+        match self.job_status {
+            Some(JobStatus::Queued) | Some(JobStatus::Running) | None => "training",
+            Some(JobStatus::Succeeded) => "ready",
+            Some(JobStatus::Failed) => "failed",
+            Some(JobStatus::Cancelled) => "cancelled",
+        }
+    }
+}
+
+pub(crate) fn json_col(row: &SqliteRow, col: &str) -> StoreResult<Option<serde_json::Value>> {
+    row.try_get::<Option<String>, _>(col)?
+        .map(|s| serde_json::from_str(&s).map_err(StoreError::from))
+        .transpose()
+}
+
+fn from_row(row: &SqliteRow) -> StoreResult<Model> {
+    let job_status: Option<String> = row.try_get("job_status")?;
+    Ok(Model {
+        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        dataset_id: parse_uuid(row.try_get::<&str, _>("dataset_id")?)?,
+        method: row.try_get("method")?,
+        spec: json_col(row, "spec")?.unwrap_or(serde_json::Value::Null),
+        params: json_col(row, "params")?,
+        metrics: json_col(row, "metrics")?,
+        job_id: row
+            .try_get::<Option<String>, _>("job_id")?
+            .as_deref()
+            .map(parse_uuid)
+            .transpose()?,
+        job_status: job_status.as_deref().and_then(JobStatus::parse),
+        job_error: row.try_get("job_error")?,
+        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        updated_at: parse_time(row.try_get::<&str, _>("updated_at")?)?,
+    })
+}
+
+/// Inserts a model inside an open write transaction.
+pub async fn insert_tx(
+    tx: &mut WriteTx,
+    dataset_id: Uuid,
+    method: &str,
+    spec: &serde_json::Value,
+    params: Option<&serde_json::Value>,
+    metrics: Option<&serde_json::Value>,
+    job_id: Option<Uuid>,
+) -> StoreResult<Uuid> {
+    let id = Uuid::now_v7();
+    let now = now_text();
+    sqlx::query(
+        "INSERT INTO models (id, dataset_id, method, spec, params, metrics, job_id, created_at, updated_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(id.to_string())
+    .bind(dataset_id.to_string())
+    .bind(method)
+    .bind(serde_json::to_string(spec)?)
+    .bind(params.map(serde_json::to_string).transpose()?)
+    .bind(metrics.map(serde_json::to_string).transpose()?)
+    .bind(job_id.map(|j| j.to_string()))
+    .bind(&now)
+    .bind(&now)
+    .execute(&mut **tx)
+    .await?;
+    Ok(id)
+}
+
+/// Stores a trained model's parameters and metrics (inside the job's commit).
+pub async fn set_trained_tx(
+    tx: &mut WriteTx,
+    id: Uuid,
+    params: &serde_json::Value,
+    metrics: &serde_json::Value,
+) -> StoreResult<()> {
+    let n = sqlx::query("UPDATE models SET params = ?, metrics = ?, updated_at = ? WHERE id = ?")
+        .bind(serde_json::to_string(params)?)
+        .bind(serde_json::to_string(metrics)?)
+        .bind(now_text())
+        .bind(id.to_string())
+        .execute(&mut **tx)
+        .await?
+        .rows_affected();
+    if n == 1 {
+        Ok(())
+    } else {
+        Err(StoreError::NotFound {
+            what: "model",
+            id: id.to_string(),
+        })
+    }
+}
+
+const SELECT: &str = "SELECT m.*, j.status AS job_status, j.error AS job_error
+    FROM models m LEFT JOIN jobs j ON j.id = m.job_id";
+
+impl Store {
+    pub async fn get_model(&self, id: Uuid) -> StoreResult<Model> {
+        let row = sqlx::query(&format!("{SELECT} WHERE m.id = ?"))
+            .bind(id.to_string())
+            .fetch_optional(self.pool())
+            .await?
+            .ok_or_else(|| StoreError::NotFound {
+                what: "model",
+                id: id.to_string(),
+            })?;
+        from_row(&row)
+    }
+
+    pub async fn list_models(&self, dataset_id: Option<Uuid>, limit: i64, offset: i64) -> StoreResult<Vec<Model>> {
+        let rows = sqlx::query(&format!(
+            "{SELECT} WHERE (?1 IS NULL OR m.dataset_id = ?1) ORDER BY m.rowid DESC LIMIT ?2 OFFSET ?3"
+        ))
+        .bind(dataset_id.map(|d| d.to_string()))
+        .bind(limit)
+        .bind(offset)
+        .fetch_all(self.pool())
+        .await?;
+        rows.iter().map(from_row).collect()
+    }
+}

@@ -1,0 +1,252 @@
+//! Rollouts: uploaded trajectories (T + 1 states, T actions) or batches of
+//! independent transitions, each stored whole in one row.
+
+use chrono::{DateTime, Utc};
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+use uuid::Uuid;
+
+use super::{Matrix, Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+use crate::core::data::Transitions;
+
+/// Validated rollout data, ready to store.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RolloutData {
+    /// States (T + 1) × D and actions T × U of one trajectory.
+    Trajectory { states: Matrix, actions: Matrix },
+    /// n independent transitions: states n × D, actions n × U, next states n × D.
+    Transitions {
+        states: Matrix,
+        actions: Matrix,
+        next_states: Matrix,
+    },
+}
+
+impl RolloutData {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RolloutData::Trajectory { .. } => "trajectory",
+            RolloutData::Transitions { .. } => "transitions",
+        }
+    }
+
+    pub fn n_transitions(&self) -> usize {
+        match self {
+            RolloutData::Trajectory { actions, .. } => actions.rows,
+            RolloutData::Transitions { states, .. } => states.rows,
+        }
+    }
+
+    /// The transitions (x_t, u_t, x_{t+1}) as the core sees them.
+    pub fn to_transitions(&self) -> Result<Transitions, crate::core::CoreError> {
+        match self {
+            RolloutData::Trajectory { states, actions } => {
+                let s = states.to_dmatrix();
+                let t = actions.rows;
+                Transitions::new(
+                    s.rows(0, t).into_owned(),
+                    actions.to_dmatrix(),
+                    s.rows(1, t).into_owned(),
+                )
+            }
+            RolloutData::Transitions {
+                states,
+                actions,
+                next_states,
+            } => Transitions::new(
+                states.to_dmatrix(),
+                actions.to_dmatrix(),
+                next_states.to_dmatrix(),
+            ),
+        }
+    }
+}
+
+/// A stored rollout's description.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutMeta {
+    pub id: Uuid,
+    pub dataset_id: Uuid,
+    pub kind: String,
+    pub n_transitions: usize,
+    pub source: Option<String>,
+    pub created_at: DateTime<Utc>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rollout {
+    pub meta: RolloutMeta,
+    pub data: RolloutData,
+}
+
+fn meta_from_row(row: &SqliteRow) -> StoreResult<RolloutMeta> {
+    Ok(RolloutMeta {
+        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        dataset_id: parse_uuid(row.try_get::<&str, _>("dataset_id")?)?,
+        kind: row.try_get("kind")?,
+        n_transitions: row.try_get::<i64, _>("n_transitions")? as usize,
+        source: row.try_get("source")?,
+        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+    })
+}
+
+fn data_from_row(row: &SqliteRow, state_dim: usize, action_dim: usize) -> StoreResult<RolloutData> {
+    let kind: String = row.try_get("kind")?;
+    let n = row.try_get::<i64, _>("n_transitions")? as usize;
+    let states: Vec<u8> = row.try_get("states")?;
+    let actions: Vec<u8> = row.try_get("actions")?;
+    match kind.as_str() {
+        "trajectory" => Ok(RolloutData::Trajectory {
+            states: Matrix::from_blob(&states, n + 1, state_dim)?,
+            actions: Matrix::from_blob(&actions, n, action_dim)?,
+        }),
+        "transitions" => {
+            let next: Vec<u8> = row
+                .try_get::<Option<Vec<u8>>, _>("next_states")?
+                .ok_or_else(|| StoreError::Corrupt("transitions without next_states".into()))?;
+            Ok(RolloutData::Transitions {
+                states: Matrix::from_blob(&states, n, state_dim)?,
+                actions: Matrix::from_blob(&actions, n, action_dim)?,
+                next_states: Matrix::from_blob(&next, n, state_dim)?,
+            })
+        }
+        other => Err(StoreError::Corrupt(format!("rollout kind {other:?}"))),
+    }
+}
+
+/// Inserts one rollout inside an open write transaction (the dataset must exist).
+pub async fn insert_tx(
+    tx: &mut WriteTx,
+    dataset_id: Uuid,
+    data: &RolloutData,
+    source: Option<&str>,
+) -> StoreResult<RolloutMeta> {
+    let id = Uuid::now_v7();
+    let created = now_text();
+    let (states, actions, next) = match data {
+        RolloutData::Trajectory { states, actions } => (states.to_blob(), actions.to_blob(), None),
+        RolloutData::Transitions {
+            states,
+            actions,
+            next_states,
+        } => (states.to_blob(), actions.to_blob(), Some(next_states.to_blob())),
+    };
+    sqlx::query(
+        "INSERT INTO rollouts (id, dataset_id, kind, n_transitions, states, actions, next_states, source, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(id.to_string())
+    .bind(dataset_id.to_string())
+    .bind(data.kind())
+    .bind(data.n_transitions() as i64)
+    .bind(states)
+    .bind(actions)
+    .bind(next)
+    .bind(source)
+    .bind(&created)
+    .execute(&mut **tx)
+    .await?;
+    Ok(RolloutMeta {
+        id,
+        dataset_id,
+        kind: data.kind().to_string(),
+        n_transitions: data.n_transitions(),
+        source: source.map(str::to_string),
+        created_at: parse_time(&created)?,
+    })
+}
+
+impl Store {
+    /// Stores one rollout whole, or nothing.
+    pub async fn insert_rollout(&self, dataset_id: Uuid, data: &RolloutData) -> StoreResult<RolloutMeta> {
+        let mut tx = self.begin_write().await?;
+        let meta = insert_tx(&mut tx, dataset_id, data, None).await?;
+        tx.commit().await?;
+        Ok(meta)
+    }
+
+    pub async fn list_rollouts(&self, dataset_id: Uuid) -> StoreResult<Vec<RolloutMeta>> {
+        let rows = sqlx::query(
+            "SELECT id, dataset_id, kind, n_transitions, source, created_at FROM rollouts
+             WHERE dataset_id = ? ORDER BY rowid",
+        )
+        .bind(dataset_id.to_string())
+        .fetch_all(self.pool())
+        .await?;
+        rows.iter().map(meta_from_row).collect()
+    }
+
+    pub async fn get_rollout(&self, dataset_id: Uuid, id: Uuid) -> StoreResult<Rollout> {
+        let ds = self.get_dataset(dataset_id).await?;
+        let row = sqlx::query("SELECT * FROM rollouts WHERE dataset_id = ? AND id = ?")
+            .bind(dataset_id.to_string())
+            .bind(id.to_string())
+            .fetch_optional(self.pool())
+            .await?
+            .ok_or_else(|| StoreError::NotFound {
+                what: "rollout",
+                id: id.to_string(),
+            })?;
+        Ok(Rollout {
+            meta: meta_from_row(&row)?,
+            data: data_from_row(&row, ds.state_dim, ds.action_dim)?,
+        })
+    }
+
+    /// All transitions of a dataset (or of the chosen rollouts), in upload order.
+    /// Unknown rollout ids are an error naming the first one.
+    pub async fn load_transitions(
+        &self,
+        dataset_id: Uuid,
+        rollout_ids: Option<&[Uuid]>,
+    ) -> StoreResult<Transitions> {
+        let ds = self.get_dataset(dataset_id).await?;
+        let rows = sqlx::query("SELECT * FROM rollouts WHERE dataset_id = ? ORDER BY rowid")
+            .bind(dataset_id.to_string())
+            .fetch_all(self.pool())
+            .await?;
+        let mut parts = Vec::new();
+        let mut seen = Vec::new();
+        for row in &rows {
+            let meta = meta_from_row(row)?;
+            if let Some(ids) = rollout_ids {
+                if !ids.contains(&meta.id) {
+                    continue;
+                }
+            }
+            seen.push(meta.id);
+            let t = data_from_row(row, ds.state_dim, ds.action_dim)?
+                .to_transitions()
+                .map_err(|e| StoreError::Corrupt(format!("rollout {}: {e}", meta.id)))?;
+            parts.push(t);
+        }
+        if let Some(ids) = rollout_ids {
+            if let Some(missing) = ids.iter().find(|id| !seen.contains(id)) {
+                return Err(StoreError::NotFound {
+                    what: "rollout",
+                    id: missing.to_string(),
+                });
+            }
+        }
+        Ok(concat(ds.state_dim, ds.action_dim, &parts))
+    }
+}
+
+/// Stacks transition sets (same dimensions) with one allocation per matrix.
+fn concat(state_dim: usize, action_dim: usize, parts: &[Transitions]) -> Transitions {
+    let n: usize = parts.iter().map(Transitions::len).sum();
+    let mut out = Transitions {
+        states: nalgebra::DMatrix::zeros(n, state_dim),
+        actions: nalgebra::DMatrix::zeros(n, action_dim),
+        next_states: nalgebra::DMatrix::zeros(n, state_dim),
+    };
+    let mut at = 0;
+    for p in parts {
+        let k = p.len();
+        out.states.rows_mut(at, k).copy_from(&p.states);
+        out.actions.rows_mut(at, k).copy_from(&p.actions);
+        out.next_states.rows_mut(at, k).copy_from(&p.next_states);
+        at += k;
+    }
+    out
+}

@@ -1,0 +1,149 @@
+//! Starting a test server and talking to it.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use pilcod::config::Config;
+use pilcod::startup::Application;
+use pilcod::store::Store;
+use serde_json::{Value, json};
+use tempfile::TempDir;
+use tokio_util::sync::CancellationToken;
+
+pub struct TestApp {
+    pub addr: SocketAddr,
+    pub client: reqwest::Client,
+    pub store: Store,
+    pub stop: CancellationToken,
+    pub handle: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+    /// Keeps the database file alive for the test's duration.
+    #[allow(dead_code)]
+    pub dir: TempDir,
+}
+
+/// A server on a fresh database, with `tweak` applied to the default config.
+pub async fn spawn_app_with(tweak: impl FnOnce(&mut Config)) -> TestApp {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let url = format!("sqlite://{}", dir.path().join("pilcod.db").display());
+    let mut config = Config::for_database(url);
+    config.workers = Some(2);
+    config.lease_secs = 5;
+    config.progress_interval_ms = 50;
+    config.shutdown_grace_secs = 5;
+    tweak(&mut config);
+    let app = Application::build(config).await.expect("build app");
+    let addr = app.local_addr();
+    let store = app.store().clone();
+    let stop = CancellationToken::new();
+    let handle = tokio::spawn(app.run_until_stopped(stop.clone()));
+    TestApp {
+        addr,
+        client: reqwest::Client::new(),
+        store,
+        stop,
+        handle: Some(handle),
+        dir,
+    }
+}
+
+pub async fn spawn_app() -> TestApp {
+    spawn_app_with(|_| {}).await
+}
+
+impl TestApp {
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{}", self.addr, path)
+    }
+
+    pub async fn get(&self, path: &str) -> (u16, Value) {
+        let r = self.client.get(self.url(path)).send().await.expect("GET");
+        let status = r.status().as_u16();
+        let body = r.json::<Value>().await.unwrap_or(Value::Null);
+        (status, body)
+    }
+
+    pub async fn post(&self, path: &str, body: &Value) -> (u16, Value) {
+        let r = self.client.post(self.url(path)).json(body).send().await.expect("POST");
+        let status = r.status().as_u16();
+        let body = r.json::<Value>().await.unwrap_or(Value::Null);
+        (status, body)
+    }
+
+    /// POSTs raw bytes as JSON.
+    pub async fn post_raw(&self, path: &str, body: impl Into<reqwest::Body>) -> (u16, Value) {
+        let r = self
+            .client
+            .post(self.url(path))
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
+            .await
+            .expect("POST");
+        let status = r.status().as_u16();
+        let body = r.json::<Value>().await.unwrap_or(Value::Null);
+        (status, body)
+    }
+
+    /// Creates the pendulum-like test dataset (D = 2, U = 1, angle state 1,
+    /// pair (1, 0)) and returns its id.
+    pub async fn create_dataset(&self) -> String {
+        let (status, body) = self.post("/v1/datasets", &pendulum_dataset()).await;
+        assert_eq!(status, 201, "{body}");
+        body["id"].as_str().expect("id").to_string()
+    }
+
+    /// Polls a job until it is terminal (or the timeout passes).
+    pub async fn wait_job(&self, job_id: &str, timeout: Duration) -> Value {
+        let start = std::time::Instant::now();
+        loop {
+            let (status, job) = self.get(&format!("/v1/jobs/{job_id}")).await;
+            assert_eq!(status, 200, "{job}");
+            let s = job["status"].as_str().unwrap_or("");
+            if matches!(s, "succeeded" | "failed" | "cancelled") {
+                return job;
+            }
+            assert!(start.elapsed() < timeout, "job {job_id} still {s} after {timeout:?}: {job}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    pub async fn shutdown(mut self) {
+        self.stop.cancel();
+        if let Some(h) = self.handle.take() {
+            let _ = h.await;
+        }
+    }
+}
+
+pub fn pendulum_dataset() -> Value {
+    json!({
+        "name": "pendulum",
+        "state_dim": 2,
+        "action_dim": 1,
+        "dt": 0.1,
+        "state_names": ["dtheta", "theta"],
+        "angle_states": [1],
+        "action_bounds": [3.0],
+        "position_velocity_pairs": [[1, 0]]
+    })
+}
+
+/// A deterministic pseudo-pendulum trajectory of `t` steps (semi-implicit
+/// Euler of θ̈ = u − 4.9 sin θ − 0.1 θ̇), so that models have structure to learn.
+pub fn trajectory(t: usize, seed: u64) -> Value {
+    let mut state = [0.0f64, 0.0];
+    let mut states = vec![state.to_vec()];
+    let mut actions = Vec::new();
+    let mut r = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    for _ in 0..t {
+        r = r.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let u = ((r >> 11) as f64 / (1u64 << 53) as f64) * 6.0 - 3.0;
+        let dt = 0.1;
+        let acc = u - 4.9 * state[1].sin() - 0.1 * state[0];
+        state[0] += dt * acc;
+        state[1] += dt * state[0];
+        states.push(state.to_vec());
+        actions.push(vec![u]);
+    }
+    json!({ "states": states, "actions": actions })
+}

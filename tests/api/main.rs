@@ -1,0 +1,11 @@
+//! Integration tests against the real server: each test starts pilcod on
+//! 127.0.0.1:0 with a fresh temporary SQLite file and talks HTTP to it
+//! (zero2prod's `tests/api/helpers.rs` pattern). One test binary, so the
+//! suite links once.
+
+mod helpers;
+
+mod bad_input;
+mod datasets;
+mod jobs;
+mod openapi;
