@@ -8,7 +8,11 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 
 /// The command line.
 #[derive(Debug, Parser)]
-#[command(name = "pilcod", version, about = "GP dynamics models with known relations and PILCO policy search, as a service")]
+#[command(
+    name = "pilcod",
+    version,
+    about = "GP dynamics models with known relations and PILCO policy search, as a service"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -45,7 +49,11 @@ pub enum LogFormat {
 #[derive(Debug, Clone, Args)]
 pub struct Config {
     /// SQLite database URL; the file is created and migrated on start.
-    #[arg(long, env = "PILCOD_DATABASE_URL", default_value = "sqlite://pilcod.db")]
+    #[arg(
+        long,
+        env = "PILCOD_DATABASE_URL",
+        default_value = "sqlite://pilcod.db"
+    )]
     pub database_url: String,
 
     /// Address to listen on (port 0 picks a free port).
@@ -89,7 +97,11 @@ pub struct Config {
     pub max_horizon: usize,
 
     /// Most transitions one upload (trajectory or batch) may hold.
-    #[arg(long, env = "PILCOD_MAX_UPLOAD_TRANSITIONS", default_value_t = 1_000_000)]
+    #[arg(
+        long,
+        env = "PILCOD_MAX_UPLOAD_TRANSITIONS",
+        default_value_t = 1_000_000
+    )]
     pub max_upload_transitions: usize,
 
     /// Most transitions a full (non-sparse) GP may be trained on.

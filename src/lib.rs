@@ -14,10 +14,10 @@
 //! - `store`, `jobs`, `http`: the service edge (SQLite repositories, the
 //!   durable job queue and worker pool, the axum API).
 
-pub mod core;
-pub mod sim;
 pub mod config;
+pub mod core;
 pub mod http;
 pub mod jobs;
+pub mod sim;
 pub mod startup;
 pub mod store;

@@ -108,8 +108,13 @@ impl Application {
                 let _ = pool.await;
             }
         };
-        if tokio::time::timeout(config.shutdown_grace(), wait).await.is_err() {
-            warn!("shutdown grace elapsed; unfinished jobs will be requeued when their lease expires");
+        if tokio::time::timeout(config.shutdown_grace(), wait)
+            .await
+            .is_err()
+        {
+            warn!(
+                "shutdown grace elapsed; unfinished jobs will be requeued when their lease expires"
+            );
         }
         state.store.close().await;
         info!("stopped");
@@ -147,9 +152,15 @@ pub fn stop_on_signals(stop: CancellationToken) {
 pub fn init_tracing(format: LogFormat) {
     use tracing_subscriber::EnvFilter;
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
     let _ = match format {
         LogFormat::Text => builder.try_init(),
-        LogFormat::Json => builder.json().flatten_event(true).with_current_span(true).try_init(),
+        LogFormat::Json => builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .try_init(),
     };
 }

@@ -1,8 +1,8 @@
 //! Datasets and their rollouts.
 
+use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
-use axum::Json;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
@@ -71,7 +71,12 @@ impl From<Dataset> for DatasetDto {
             state_names: d.spec.state_names,
             angle_states: d.spec.angle_states,
             action_bounds: d.spec.action_bounds,
-            position_velocity_pairs: d.spec.position_velocity_pairs.into_iter().map(|(p, v)| [p, v]).collect(),
+            position_velocity_pairs: d
+                .spec
+                .position_velocity_pairs
+                .into_iter()
+                .map(|(p, v)| [p, v])
+                .collect(),
             n_rollouts: d.n_rollouts,
             n_transitions: d.n_transitions,
             created_at: d.created_at,
@@ -84,12 +89,18 @@ impl CreateDataset {
     pub fn validate(self, max_dim: usize) -> ApiResult<NewDataset> {
         let name = self.name.trim().to_string();
         if name.is_empty() || name.len() > 200 {
-            return Err(ApiError::invalid("invalid_value", "name: must have 1 to 200 characters"));
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "name: must have 1 to 200 characters",
+            ));
         }
         let d = self.state_dim;
         let u = self.action_dim;
         if d == 0 {
-            return Err(ApiError::invalid("invalid_value", "state_dim: must be at least 1"));
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "state_dim: must be at least 1",
+            ));
         }
         validate::limit("state_dim", d, max_dim)?;
         validate::limit("action_dim", u, max_dim)?;
@@ -115,7 +126,10 @@ impl CreateDataset {
                 ));
             }
             if angle_states[..i].contains(&a) {
-                return Err(ApiError::invalid("invalid_value", format!("angle_states[{i}]: state {a} listed twice")));
+                return Err(ApiError::invalid(
+                    "invalid_value",
+                    format!("angle_states[{i}]: state {a} listed twice"),
+                ));
             }
         }
         if let Some(b) = &self.action_bounds {
@@ -136,13 +150,17 @@ impl CreateDataset {
                 if s >= d {
                     return Err(ApiError::invalid(
                         "invalid_value",
-                        format!("position_velocity_pairs[{i}]: {what} state {s} does not exist (state_dim is {d})"),
+                        format!(
+                            "position_velocity_pairs[{i}]: {what} state {s} does not exist (state_dim is {d})"
+                        ),
                     ));
                 }
                 if used.contains(&s) {
                     return Err(ApiError::invalid(
                         "invalid_value",
-                        format!("position_velocity_pairs[{i}]: state {s} is already in another pair"),
+                        format!(
+                            "position_velocity_pairs[{i}]: state {s} is already in another pair"
+                        ),
                     ));
                 }
                 used.push(s);
@@ -150,7 +168,9 @@ impl CreateDataset {
             if p == v {
                 return Err(ApiError::invalid(
                     "invalid_value",
-                    format!("position_velocity_pairs[{i}]: position and velocity are the same state {p}"),
+                    format!(
+                        "position_velocity_pairs[{i}]: position and velocity are the same state {p}"
+                    ),
                 ));
             }
         }
@@ -206,7 +226,10 @@ pub async fn create_dataset(
 
 #[utoipa::path(get, path = "/v1/datasets", tag = "datasets", params(Page),
     responses((status = 200, body = Vec<DatasetDto>)))]
-pub async fn list_datasets(State(app): State<AppState>, ApiQuery(page): ApiQuery<Page>) -> ApiResult<Json<Vec<DatasetDto>>> {
+pub async fn list_datasets(
+    State(app): State<AppState>,
+    ApiQuery(page): ApiQuery<Page>,
+) -> ApiResult<Json<Vec<DatasetDto>>> {
     let ds = app.store.list_datasets(page.limit(), page.offset()).await?;
     Ok(Json(ds.into_iter().map(Into::into).collect()))
 }
@@ -214,7 +237,10 @@ pub async fn list_datasets(State(app): State<AppState>, ApiQuery(page): ApiQuery
 #[utoipa::path(get, path = "/v1/datasets/{id}", tag = "datasets",
     params(("id" = Uuid, Path, description = "Dataset id")),
     responses((status = 200, body = DatasetDto), (status = 404, body = ErrorBody)))]
-pub async fn get_dataset(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<DatasetDto>> {
+pub async fn get_dataset(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<DatasetDto>> {
     let id = parse_id("dataset", &id)?;
     Ok(Json(app.store.get_dataset(id).await?.into()))
 }
@@ -249,7 +275,10 @@ impl CreateRollout {
                 if states.len() < 2 {
                     return Err(ApiError::invalid(
                         "invalid_shape",
-                        format!("states: has {} rows, a trajectory needs at least 2 (T + 1 with T ≥ 1)", states.len()),
+                        format!(
+                            "states: has {} rows, a trajectory needs at least 2 (T + 1 with T ≥ 1)",
+                            states.len()
+                        ),
                     ));
                 }
                 validate::limit("actions (number of steps)", actions.len(), max_transitions)?;
@@ -264,12 +293,16 @@ impl CreateRollout {
                     ));
                 }
                 let states = validate::rows("states", &states, None, d, "the dataset (state_dim)")?;
-                let actions = validate::rows("actions", &actions, None, u, "the dataset (action_dim)")?;
+                let actions =
+                    validate::rows("actions", &actions, None, u, "the dataset (action_dim)")?;
                 Ok(RolloutData::Trajectory { states, actions })
             }
             (None, None, Some(ts)) => {
                 if ts.is_empty() {
-                    return Err(ApiError::invalid("invalid_shape", "transitions: must not be empty"));
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        "transitions: must not be empty",
+                    ));
                 }
                 validate::limit("transitions (number)", ts.len(), max_transitions)?;
                 let mut s = Vec::with_capacity(ts.len() * d);
@@ -277,9 +310,28 @@ impl CreateRollout {
                 let mut n = Vec::with_capacity(ts.len() * d);
                 for (i, t) in ts.iter().enumerate() {
                     let field = |f: &str| format!("transitions[{i}].{f}");
-                    s.extend(validate::vector(&field("state"), &t.state, d, "the dataset (state_dim)")?.iter());
-                    a.extend(validate::vector(&field("action"), &t.action, u, "the dataset (action_dim)")?.iter());
-                    n.extend(validate::vector(&field("next_state"), &t.next_state, d, "the dataset (state_dim)")?.iter());
+                    s.extend(
+                        validate::vector(&field("state"), &t.state, d, "the dataset (state_dim)")?
+                            .iter(),
+                    );
+                    a.extend(
+                        validate::vector(
+                            &field("action"),
+                            &t.action,
+                            u,
+                            "the dataset (action_dim)",
+                        )?
+                        .iter(),
+                    );
+                    n.extend(
+                        validate::vector(
+                            &field("next_state"),
+                            &t.next_state,
+                            d,
+                            "the dataset (state_dim)",
+                        )?
+                        .iter(),
+                    );
                 }
                 let m = |data, cols| crate::store::Matrix {
                     rows: ts.len(),
@@ -300,8 +352,14 @@ impl CreateRollout {
                 "invalid_shape",
                 "body: give either states and actions or transitions, not both",
             )),
-            (Some(_), None, None) => Err(ApiError::invalid("invalid_shape", "actions: missing (states given)")),
-            (None, Some(_), None) => Err(ApiError::invalid("invalid_shape", "states: missing (actions given)")),
+            (Some(_), None, None) => Err(ApiError::invalid(
+                "invalid_shape",
+                "actions: missing (states given)",
+            )),
+            (None, Some(_), None) => Err(ApiError::invalid(
+                "invalid_shape",
+                "states: missing (actions given)",
+            )),
         }
     }
 }
@@ -365,7 +423,10 @@ pub async fn create_rollout(
 #[utoipa::path(get, path = "/v1/datasets/{id}/rollouts", tag = "datasets",
     params(("id" = Uuid, Path, description = "Dataset id")),
     responses((status = 200, body = Vec<RolloutDto>), (status = 404, body = ErrorBody)))]
-pub async fn list_rollouts(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Vec<RolloutDto>>> {
+pub async fn list_rollouts(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<Vec<RolloutDto>>> {
     let id = parse_id("dataset", &id)?;
     app.store.get_dataset(id).await?;
     let rs = app.store.list_rollouts(id).await?;
@@ -388,7 +449,11 @@ pub async fn get_rollout(
             states,
             actions,
             next_states,
-        } => (states.to_rows(), actions.to_rows(), Some(next_states.to_rows())),
+        } => (
+            states.to_rows(),
+            actions.to_rows(),
+            Some(next_states.to_rows()),
+        ),
     };
     Ok(Json(RolloutDataDto {
         meta: r.meta.into(),

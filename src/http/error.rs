@@ -90,13 +90,18 @@ impl ApiError {
 
     fn code_and_message(&self) -> (&'static str, String) {
         match self {
-            ApiError::BadRequest { code, message } | ApiError::Invalid { code, message } => (code, message.clone()),
+            ApiError::BadRequest { code, message } | ApiError::Invalid { code, message } => {
+                (code, message.clone())
+            }
             ApiError::NotFound { what, id } => ("not_found", format!("{what} {id} not found")),
             ApiError::Conflict(m) => ("conflict", m.clone()),
             ApiError::PayloadTooLarge(m) => ("payload_too_large", m.clone()),
             ApiError::UnsupportedMediaType(m) => ("unsupported_media_type", m.clone()),
             ApiError::Unavailable(m) => ("unavailable", m.clone()),
-            ApiError::Internal(_) => ("internal", "internal error; details are in the server log".to_string()),
+            ApiError::Internal(_) => (
+                "internal",
+                "internal error; details are in the server log".to_string(),
+            ),
         }
     }
 }

@@ -4,11 +4,11 @@ use std::sync::OnceLock;
 use std::sync::atomic::Ordering;
 use std::time::Instant;
 
+use axum::Json;
 use axum::extract::{MatchedPath, Request, State};
 use axum::http::header;
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
-use axum::Json;
 use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -25,7 +25,9 @@ pub struct HealthDto {
 
 #[utoipa::path(get, path = "/healthz", tag = "health", responses((status = 200, body = HealthDto)))]
 pub async fn healthz() -> Json<HealthDto> {
-    Json(HealthDto { status: "ok".into() })
+    Json(HealthDto {
+        status: "ok".into(),
+    })
 }
 
 #[utoipa::path(get, path = "/readyz", tag = "health",
@@ -37,7 +39,9 @@ pub async fn readyz(State(app): State<AppState>) -> ApiResult<Json<HealthDto>> {
     if !app.store.ping().await {
         return Err(ApiError::Unavailable("database not reachable".into()));
     }
-    Ok(Json(HealthDto { status: "ready".into() }))
+    Ok(Json(HealthDto {
+        status: "ready".into(),
+    }))
 }
 
 /// The process-wide Prometheus recorder (installed once; every server in
@@ -46,9 +50,13 @@ pub fn metrics_handle() -> PrometheusHandle {
     static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
     HANDLE
         .get_or_init(|| {
-            let buckets = [0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 10.0, 60.0, 300.0, 1800.0];
+            let buckets = [
+                0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 10.0, 60.0, 300.0, 1800.0,
+            ];
             let builder = PrometheusBuilder::new();
-            let builder = builder.set_buckets(&buckets).unwrap_or_else(|_| PrometheusBuilder::new());
+            let builder = builder
+                .set_buckets(&buckets)
+                .unwrap_or_else(|_| PrometheusBuilder::new());
             let recorder = builder.build_recorder();
             let handle = recorder.handle();
             // If another recorder is already installed, this handle still renders (empty).
@@ -63,16 +71,24 @@ pub fn metrics_handle() -> PrometheusHandle {
 pub async fn metrics_endpoint(State(app): State<AppState>) -> Response {
     if let Ok(counts) = app.store.job_counts().await {
         for status in JobStatus::ALL {
-            let total: i64 = counts.iter().filter(|(_, s, _)| *s == status).map(|(_, _, n)| n).sum();
+            let total: i64 = counts
+                .iter()
+                .filter(|(_, s, _)| *s == status)
+                .map(|(_, _, n)| n)
+                .sum();
             metrics::gauge!("pilcod_jobs", "status" => status.as_str()).set(total as f64);
         }
         for (kind, status, n) in counts {
-            metrics::gauge!("pilcod_jobs_by_kind", "kind" => kind, "status" => status.as_str()).set(n as f64);
+            metrics::gauge!("pilcod_jobs_by_kind", "kind" => kind, "status" => status.as_str())
+                .set(n as f64);
         }
     }
     app.metrics.run_upkeep();
     (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
         app.metrics.render(),
     )
         .into_response()

@@ -116,7 +116,10 @@ pub struct JobQuery {
 
 #[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobQuery),
     responses((status = 200, body = Vec<JobDto>), (status = 400, body = ErrorBody)))]
-pub async fn list_jobs(State(app): State<AppState>, ApiQuery(q): ApiQuery<JobQuery>) -> ApiResult<Json<Vec<JobDto>>> {
+pub async fn list_jobs(
+    State(app): State<AppState>,
+    ApiQuery(q): ApiQuery<JobQuery>,
+) -> ApiResult<Json<Vec<JobDto>>> {
     let jobs = app
         .store
         .list_jobs(
@@ -132,7 +135,10 @@ pub async fn list_jobs(State(app): State<AppState>, ApiQuery(q): ApiQuery<JobQue
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
     params(("id" = Uuid, Path, description = "Job id")),
     responses((status = 200, body = JobDto), (status = 404, body = ErrorBody)))]
-pub async fn get_job(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobDto>> {
+pub async fn get_job(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<JobDto>> {
     let id = parse_id("job", &id)?;
     Ok(Json(app.store.get_job(id).await?.into()))
 }
@@ -144,7 +150,10 @@ pub async fn get_job(State(app): State<AppState>, Path(id): Path<String>) -> Api
         (status = 404, body = ErrorBody),
         (status = 409, description = "Already finished", body = ErrorBody),
     ))]
-pub async fn cancel_job(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobDto>> {
+pub async fn cancel_job(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<JobDto>> {
     let id = parse_id("job", &id)?;
     let job = app.store.cancel_job(id).await.map_err(ApiError::from)?;
     Ok(Json(job.into()))

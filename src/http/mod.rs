@@ -55,10 +55,19 @@ pub fn router(state: AppState) -> Router {
     let body_limit = state.config.max_body_bytes;
     let timeout = state.config.request_timeout();
     let v1 = Router::new()
-        .route("/datasets", post(datasets::create_dataset).get(datasets::list_datasets))
+        .route(
+            "/datasets",
+            post(datasets::create_dataset).get(datasets::list_datasets),
+        )
         .route("/datasets/{id}", get(datasets::get_dataset))
-        .route("/datasets/{id}/rollouts", post(datasets::create_rollout).get(datasets::list_rollouts))
-        .route("/datasets/{id}/rollouts/{rollout_id}", get(datasets::get_rollout))
+        .route(
+            "/datasets/{id}/rollouts",
+            post(datasets::create_rollout).get(datasets::list_rollouts),
+        )
+        .route(
+            "/datasets/{id}/rollouts/{rollout_id}",
+            get(datasets::get_rollout),
+        )
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel_job));
@@ -74,21 +83,28 @@ pub fn router(state: AppState) -> Router {
         .with_state(state)
         .layer(DefaultBodyLimit::max(body_limit))
         .layer(axum::middleware::from_fn(health::track_requests))
-        .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, timeout))
+        .layer(TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            timeout,
+        ))
         .layer(PropagateRequestIdLayer::x_request_id())
-        .layer(TraceLayer::new_for_http().make_span_with(|req: &Request<_>| {
-            let id = req
-                .headers()
-                .get("x-request-id")
-                .and_then(|v| v.to_str().ok())
-                .unwrap_or("-");
-            tracing::info_span!("request", id = %id, method = %req.method(), uri = %req.uri())
-        }))
+        .layer(
+            TraceLayer::new_for_http().make_span_with(|req: &Request<_>| {
+                let id = req
+                    .headers()
+                    .get("x-request-id")
+                    .and_then(|v| v.to_str().ok())
+                    .unwrap_or("-");
+                tracing::info_span!("request", id = %id, method = %req.method(), uri = %req.uri())
+            }),
+        )
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
-        .layer(CatchPanicLayer::custom(|_: Box<dyn std::any::Any + Send>| {
-            use axum::response::IntoResponse;
-            ApiError::internal(anyhow::anyhow!("handler panicked")).into_response()
-        }))
+        .layer(CatchPanicLayer::custom(
+            |_: Box<dyn std::any::Any + Send>| {
+                use axum::response::IntoResponse;
+                ApiError::internal(anyhow::anyhow!("handler panicked")).into_response()
+            },
+        ))
 }
 
 async fn not_found(uri: axum::http::Uri) -> ApiError {

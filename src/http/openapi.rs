@@ -34,7 +34,9 @@ pub fn api_doc() -> utoipa::openapi::OpenApi {
 
 /// The document as committed in `api/openapi.json` (pretty, newline-terminated).
 pub fn openapi_json() -> String {
-    let mut s = api_doc().to_pretty_json().unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    let mut s = api_doc()
+        .to_pretty_json()
+        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
     s.push('\n');
     s
 }

@@ -15,7 +15,10 @@ pub const MAX_ABS: f64 = 1e15;
 /// Checks one number.
 pub fn number(field: &str, v: f64) -> ApiResult<f64> {
     if !v.is_finite() {
-        return Err(ApiError::invalid("non_finite", format!("{field}: {v} is not a finite number")));
+        return Err(ApiError::invalid(
+            "non_finite",
+            format!("{field}: {v} is not a finite number"),
+        ));
     }
     if v.abs() > MAX_ABS {
         return Err(ApiError::invalid(
@@ -30,7 +33,10 @@ pub fn number(field: &str, v: f64) -> ApiResult<f64> {
 pub fn positive(field: &str, v: f64) -> ApiResult<f64> {
     number(field, v)?;
     if v <= 0.0 {
-        return Err(ApiError::invalid("invalid_value", format!("{field}: must be > 0, got {v}")));
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: must be > 0, got {v}"),
+        ));
     }
     Ok(v)
 }
@@ -50,20 +56,29 @@ pub fn vector(field: &str, v: &[f64], len: usize, what: &str) -> ApiResult<DVect
 }
 
 /// Checks a list of rows: `rows` rows (if given) of `cols` numbers each.
-pub fn rows(field: &str, data: &[Vec<f64>], rows: Option<usize>, cols: usize, what: &str) -> ApiResult<Matrix> {
-    if let Some(n) = rows {
-        if data.len() != n {
-            return Err(ApiError::invalid(
-                "invalid_shape",
-                format!("{field}: has {} rows, expected {n}", data.len()),
-            ));
-        }
+pub fn rows(
+    field: &str,
+    data: &[Vec<f64>],
+    rows: Option<usize>,
+    cols: usize,
+    what: &str,
+) -> ApiResult<Matrix> {
+    if let Some(n) = rows
+        && data.len() != n
+    {
+        return Err(ApiError::invalid(
+            "invalid_shape",
+            format!("{field}: has {} rows, expected {n}", data.len()),
+        ));
     }
     for (i, row) in data.iter().enumerate() {
         if row.len() != cols {
             return Err(ApiError::invalid(
                 "invalid_shape",
-                format!("{field}[{i}]: has {} values, {what} expects {cols}", row.len()),
+                format!(
+                    "{field}[{i}]: has {} values, {what} expects {cols}",
+                    row.len()
+                ),
             ));
         }
         for (j, x) in row.iter().enumerate() {
@@ -94,7 +109,10 @@ pub fn covariance(field: &str, data: &[Vec<f64>], dim: usize) -> ApiResult<DMatr
         if s[(i, i)] < 0.0 {
             return Err(ApiError::invalid(
                 "not_psd",
-                format!("{field}: not positive semi-definite: diagonal [{i}][{i}] = {} < 0", s[(i, i)]),
+                format!(
+                    "{field}: not positive semi-definite: diagonal [{i}][{i}] = {} < 0",
+                    s[(i, i)]
+                ),
             ));
         }
     }

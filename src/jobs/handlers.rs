@@ -6,10 +6,17 @@ use crate::store::jobs::ClaimedJob;
 
 /// Runs one claimed job to its commit. `Ok` means the result and the
 /// succeeded status are committed.
-pub async fn run(env: &WorkerEnv, worker: &str, job: &ClaimedJob, ctx: &JobContext) -> Result<(), JobError> {
+pub async fn run(
+    env: &WorkerEnv,
+    worker: &str,
+    job: &ClaimedJob,
+    ctx: &JobContext,
+) -> Result<(), JobError> {
     let _ = (env, worker, ctx);
     match JobKind::parse(&job.kind) {
-        Some(kind) => Err(JobError::Failed(format!("job kind {kind} is not available yet"))),
+        Some(kind) => Err(JobError::Failed(format!(
+            "job kind {kind} is not available yet"
+        ))),
         None => Err(JobError::Failed(format!("unknown job kind {:?}", job.kind))),
     }
 }

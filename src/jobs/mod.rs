@@ -32,7 +32,11 @@ pub enum JobKind {
 }
 
 impl JobKind {
-    pub const ALL: [JobKind; 3] = [JobKind::TrainModel, JobKind::OptimizePolicy, JobKind::Experiment];
+    pub const ALL: [JobKind; 3] = [
+        JobKind::TrainModel,
+        JobKind::OptimizePolicy,
+        JobKind::Experiment,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -114,7 +118,9 @@ where
                 .map(|s| s.to_string())
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".into());
-            Err(JobError::Internal(anyhow::anyhow!("job thread panicked: {msg}")))
+            Err(JobError::Internal(anyhow::anyhow!(
+                "job thread panicked: {msg}"
+            )))
         }
         Err(_) => Err(JobError::Internal(anyhow::anyhow!("job thread vanished"))),
     }

@@ -13,7 +13,11 @@ use crate::store::{Store, StoreResult};
 
 pub trait JobQueue: Send + Sync {
     /// Claims the oldest queued job atomically, with a lease.
-    fn claim_next(&self, worker: &str, lease: Duration) -> impl Future<Output = StoreResult<Option<ClaimedJob>>> + Send;
+    fn claim_next(
+        &self,
+        worker: &str,
+        lease: Duration,
+    ) -> impl Future<Output = StoreResult<Option<ClaimedJob>>> + Send;
     /// Extends the lease, records progress, reports cancellation or loss.
     fn heartbeat(
         &self,
@@ -23,7 +27,13 @@ pub trait JobQueue: Send + Sync {
         progress: Option<&Progress>,
     ) -> impl Future<Output = StoreResult<Heartbeat>> + Send;
     /// Ends a held job as failed or cancelled.
-    fn finish(&self, id: Uuid, worker: &str, status: JobStatus, error: Option<&str>) -> impl Future<Output = StoreResult<bool>> + Send;
+    fn finish(
+        &self,
+        id: Uuid,
+        worker: &str,
+        status: JobStatus,
+        error: Option<&str>,
+    ) -> impl Future<Output = StoreResult<bool>> + Send;
     /// Gives a held job back without counting the attempt.
     fn release(&self, id: Uuid, worker: &str) -> impl Future<Output = StoreResult<bool>> + Send;
     /// Requeues (or, out of attempts, fails) jobs whose lease expired.
@@ -39,11 +49,23 @@ impl JobQueue for Store {
         self.claim_next_job(worker, ms(lease)).await
     }
 
-    async fn heartbeat(&self, id: Uuid, worker: &str, lease: Duration, progress: Option<&Progress>) -> StoreResult<Heartbeat> {
+    async fn heartbeat(
+        &self,
+        id: Uuid,
+        worker: &str,
+        lease: Duration,
+        progress: Option<&Progress>,
+    ) -> StoreResult<Heartbeat> {
         self.heartbeat_job(id, worker, ms(lease), progress).await
     }
 
-    async fn finish(&self, id: Uuid, worker: &str, status: JobStatus, error: Option<&str>) -> StoreResult<bool> {
+    async fn finish(
+        &self,
+        id: Uuid,
+        worker: &str,
+        status: JobStatus,
+        error: Option<&str>,
+    ) -> StoreResult<bool> {
         self.finish_job(id, worker, status, error).await
     }
 

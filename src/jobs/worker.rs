@@ -101,14 +101,23 @@ async fn worker_loop(env: WorkerEnv, name: String, shutdown: CancellationToken) 
 }
 
 async fn run_one(env: &WorkerEnv, worker: &str, job: ClaimedJob, shutdown: &CancellationToken) {
-    let span = info_span!("job", id = %job.id, kind = %job.kind, attempt = job.attempt, worker = %worker);
+    let span =
+        info_span!("job", id = %job.id, kind = %job.kind, attempt = job.attempt, worker = %worker);
     let ctx = JobContext::new();
     let started = Instant::now();
     let heartbeat = tokio::spawn(
-        heartbeat_loop(env.clone(), worker.to_string(), job.id, ctx.clone(), shutdown.clone())
-            .instrument(span.clone()),
+        heartbeat_loop(
+            env.clone(),
+            worker.to_string(),
+            job.id,
+            ctx.clone(),
+            shutdown.clone(),
+        )
+        .instrument(span.clone()),
     );
-    let outcome = handlers::run(env, worker, &job, &ctx).instrument(span.clone()).await;
+    let outcome = handlers::run(env, worker, &job, &ctx)
+        .instrument(span.clone())
+        .await;
     heartbeat.abort();
     let _enter = span.enter();
 
@@ -129,7 +138,14 @@ async fn run_one(env: &WorkerEnv, worker: &str, job: ClaimedJob, shutdown: &Canc
             }
             Some(StopReason::Cancelled) | None => {
                 info!("job cancelled");
-                finish(env, worker, job.id, JobStatus::Cancelled, "cancelled by request").await;
+                finish(
+                    env,
+                    worker,
+                    job.id,
+                    JobStatus::Cancelled,
+                    "cancelled by request",
+                )
+                .await;
                 "cancelled"
             }
         },
@@ -144,11 +160,19 @@ async fn run_one(env: &WorkerEnv, worker: &str, job: ClaimedJob, shutdown: &Canc
         }
         Err(JobError::Internal(e)) => {
             error!(error = ?e, "job failed with an internal error");
-            finish(env, worker, job.id, JobStatus::Failed, "internal error (details in the server log)").await;
+            finish(
+                env,
+                worker,
+                job.id,
+                JobStatus::Failed,
+                "internal error (details in the server log)",
+            )
+            .await;
             "failed"
         }
     };
-    metrics::counter!("pilcod_jobs_finished_total", "kind" => job.kind.clone(), "outcome" => label).increment(1);
+    metrics::counter!("pilcod_jobs_finished_total", "kind" => job.kind.clone(), "outcome" => label)
+        .increment(1);
     metrics::histogram!("pilcod_job_duration_seconds", "kind" => job.kind.clone(), "outcome" => label)
         .record(started.elapsed().as_secs_f64());
 }
@@ -164,9 +188,19 @@ async fn finish(env: &WorkerEnv, worker: &str, id: Uuid, status: JobStatus, erro
 /// Extends the lease every `heartbeat`, writes new progress at most every
 /// `progress_interval`, and raises the stop flag on cancellation, lease
 /// loss or shutdown. Runs until aborted by the worker.
-async fn heartbeat_loop(env: WorkerEnv, worker: String, id: Uuid, ctx: JobContext, shutdown: CancellationToken) {
+async fn heartbeat_loop(
+    env: WorkerEnv,
+    worker: String,
+    id: Uuid,
+    ctx: JobContext,
+    shutdown: CancellationToken,
+) {
     let heartbeat_every = env.config.heartbeat();
-    let tick = env.config.progress_interval().min(heartbeat_every).max(Duration::from_millis(10));
+    let tick = env
+        .config
+        .progress_interval()
+        .min(heartbeat_every)
+        .max(Duration::from_millis(10));
     let mut written = 0u64;
     let mut last_beat = Instant::now();
     let mut shutting_down = false;
@@ -185,7 +219,11 @@ async fn heartbeat_loop(env: WorkerEnv, worker: String, id: Uuid, ctx: JobContex
             continue;
         }
         let progress = if news { progress } else { None };
-        match env.store.heartbeat(id, &worker, env.config.lease(), progress.as_ref()).await {
+        match env
+            .store
+            .heartbeat(id, &worker, env.config.lease(), progress.as_ref())
+            .await
+        {
             Ok(Heartbeat::Held { cancel_requested }) => {
                 written = version;
                 last_beat = Instant::now();

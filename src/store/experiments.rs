@@ -76,14 +76,15 @@ pub async fn set_report_tx(
     report: &serde_json::Value,
     plot_svg: Option<&str>,
 ) -> StoreResult<()> {
-    let n = sqlx::query("UPDATE experiments SET report = ?, plot_svg = ?, updated_at = ? WHERE id = ?")
-        .bind(serde_json::to_string(report)?)
-        .bind(plot_svg)
-        .bind(now_text())
-        .bind(id.to_string())
-        .execute(&mut **tx)
-        .await?
-        .rows_affected();
+    let n =
+        sqlx::query("UPDATE experiments SET report = ?, plot_svg = ?, updated_at = ? WHERE id = ?")
+            .bind(serde_json::to_string(report)?)
+            .bind(plot_svg)
+            .bind(now_text())
+            .bind(id.to_string())
+            .execute(&mut **tx)
+            .await?
+            .rows_affected();
     if n == 1 {
         Ok(())
     } else {
@@ -94,7 +95,8 @@ pub async fn set_report_tx(
     }
 }
 
-const SELECT: &str = "SELECT e.id, e.spec, e.dataset_id, e.report, e.job_id, e.created_at, e.updated_at,
+const SELECT: &str =
+    "SELECT e.id, e.spec, e.dataset_id, e.report, e.job_id, e.created_at, e.updated_at,
         j.status AS job_status, j.error AS job_error
     FROM experiments e LEFT JOIN jobs j ON j.id = e.job_id";
 
@@ -113,10 +115,11 @@ impl Store {
 
     /// The experiment's SVG plot, once it has one.
     pub async fn get_experiment_plot(&self, id: Uuid) -> StoreResult<Option<String>> {
-        let row: Option<Option<String>> = sqlx::query_scalar("SELECT plot_svg FROM experiments WHERE id = ?")
-            .bind(id.to_string())
-            .fetch_optional(self.pool())
-            .await?;
+        let row: Option<Option<String>> =
+            sqlx::query_scalar("SELECT plot_svg FROM experiments WHERE id = ?")
+                .bind(id.to_string())
+                .fetch_optional(self.pool())
+                .await?;
         row.ok_or_else(|| StoreError::NotFound {
             what: "experiment",
             id: id.to_string(),

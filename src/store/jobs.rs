@@ -14,7 +14,10 @@ use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
-use super::{Store, StoreError, StoreResult, WriteTx, now_ms, now_text, parse_opt_time, parse_time, parse_uuid};
+use super::{
+    Store, StoreError, StoreResult, WriteTx, now_ms, now_text, parse_opt_time, parse_time,
+    parse_uuid,
+};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -50,7 +53,10 @@ impl JobStatus {
     }
 
     pub fn is_terminal(self) -> bool {
-        matches!(self, JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled)
+        matches!(
+            self,
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled
+        )
     }
 }
 
@@ -122,7 +128,8 @@ fn from_row(row: &SqliteRow) -> StoreResult<Job> {
     Ok(Job {
         id: parse_uuid(row.try_get::<&str, _>("id")?)?,
         kind: row.try_get("kind")?,
-        status: JobStatus::parse(&status).ok_or_else(|| StoreError::Corrupt(format!("job status {status:?}")))?,
+        status: JobStatus::parse(&status)
+            .ok_or_else(|| StoreError::Corrupt(format!("job status {status:?}")))?,
         payload: json("payload")?.unwrap_or(serde_json::Value::Null),
         result: json("result")?,
         error: row.try_get("error")?,
@@ -188,13 +195,20 @@ pub async fn complete_tx(
     if done == 1 {
         Ok(())
     } else {
-        Err(StoreError::Conflict(format!("job {id} is no longer held by {worker}")))
+        Err(StoreError::Conflict(format!(
+            "job {id} is no longer held by {worker}"
+        )))
     }
 }
 
 impl Store {
     /// Enqueues one job on its own.
-    pub async fn enqueue_job(&self, kind: &str, payload: &serde_json::Value, max_attempts: u32) -> StoreResult<Uuid> {
+    pub async fn enqueue_job(
+        &self,
+        kind: &str,
+        payload: &serde_json::Value,
+        max_attempts: u32,
+    ) -> StoreResult<Uuid> {
         let mut tx = self.begin_write().await?;
         let id = enqueue_tx(&mut tx, kind, payload, max_attempts).await?;
         tx.commit().await?;
@@ -203,7 +217,11 @@ impl Store {
 
     /// Claims the oldest queued job for `worker` with a lease of `lease_ms`:
     /// one statement, so two workers can never claim the same job.
-    pub async fn claim_next_job(&self, worker: &str, lease_ms: i64) -> StoreResult<Option<ClaimedJob>> {
+    pub async fn claim_next_job(
+        &self,
+        worker: &str,
+        lease_ms: i64,
+    ) -> StoreResult<Option<ClaimedJob>> {
         let now = now_text();
         let mut tx = self.begin_write().await?;
         let row = sqlx::query(
@@ -262,7 +280,13 @@ impl Store {
 
     /// Ends a held job as failed (or cancelled) with a reason. Returns false if
     /// the job was no longer held.
-    pub async fn finish_job(&self, id: Uuid, worker: &str, status: JobStatus, error: Option<&str>) -> StoreResult<bool> {
+    pub async fn finish_job(
+        &self,
+        id: Uuid,
+        worker: &str,
+        status: JobStatus,
+        error: Option<&str>,
+    ) -> StoreResult<bool> {
         debug_assert!(status.is_terminal());
         let now = now_text();
         let mut tx = self.begin_write().await?;
@@ -332,7 +356,9 @@ impl Store {
         .await?;
         tx.commit().await?;
         let ids = |rows: Vec<SqliteRow>| -> StoreResult<Vec<Uuid>> {
-            rows.iter().map(|r| parse_uuid(r.try_get::<&str, _>("id")?)).collect()
+            rows.iter()
+                .map(|r| parse_uuid(r.try_get::<&str, _>("id")?))
+                .collect()
         };
         Ok(Requeued {
             requeued: ids(requeued)?,
@@ -373,7 +399,9 @@ impl Store {
                     .await?;
             }
             _ => {
-                return Err(StoreError::Conflict(format!("job {id} has already finished ({status})")));
+                return Err(StoreError::Conflict(format!(
+                    "job {id} has already finished ({status})"
+                )));
             }
         }
         tx.commit().await?;
@@ -415,15 +443,17 @@ impl Store {
 
     /// Number of jobs per (kind, status), for the metrics gauges.
     pub async fn job_counts(&self) -> StoreResult<Vec<(String, JobStatus, i64)>> {
-        let rows = sqlx::query("SELECT kind, status, COUNT(*) AS n FROM jobs GROUP BY kind, status")
-            .fetch_all(self.pool())
-            .await?;
+        let rows =
+            sqlx::query("SELECT kind, status, COUNT(*) AS n FROM jobs GROUP BY kind, status")
+                .fetch_all(self.pool())
+                .await?;
         rows.iter()
             .map(|r| {
                 let status: String = r.try_get("status")?;
                 Ok((
                     r.try_get("kind")?,
-                    JobStatus::parse(&status).ok_or_else(|| StoreError::Corrupt(format!("job status {status:?}")))?,
+                    JobStatus::parse(&status)
+                        .ok_or_else(|| StoreError::Corrupt(format!("job status {status:?}")))?,
                     r.try_get("n")?,
                 ))
             })

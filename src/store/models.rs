@@ -141,7 +141,12 @@ impl Store {
         from_row(&row)
     }
 
-    pub async fn list_models(&self, dataset_id: Option<Uuid>, limit: i64, offset: i64) -> StoreResult<Vec<Model>> {
+    pub async fn list_models(
+        &self,
+        dataset_id: Option<Uuid>,
+        limit: i64,
+        offset: i64,
+    ) -> StoreResult<Vec<Model>> {
         let rows = sqlx::query(&format!(
             "{SELECT} WHERE (?1 IS NULL OR m.dataset_id = ?1) ORDER BY m.rowid DESC LIMIT ?2 OFFSET ?3"
         ))

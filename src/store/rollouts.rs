@@ -129,7 +129,11 @@ pub async fn insert_tx(
             states,
             actions,
             next_states,
-        } => (states.to_blob(), actions.to_blob(), Some(next_states.to_blob())),
+        } => (
+            states.to_blob(),
+            actions.to_blob(),
+            Some(next_states.to_blob()),
+        ),
     };
     sqlx::query(
         "INSERT INTO rollouts (id, dataset_id, kind, n_transitions, states, actions, next_states, source, created_at)
@@ -158,7 +162,11 @@ pub async fn insert_tx(
 
 impl Store {
     /// Stores one rollout whole, or nothing.
-    pub async fn insert_rollout(&self, dataset_id: Uuid, data: &RolloutData) -> StoreResult<RolloutMeta> {
+    pub async fn insert_rollout(
+        &self,
+        dataset_id: Uuid,
+        data: &RolloutData,
+    ) -> StoreResult<RolloutMeta> {
         let mut tx = self.begin_write().await?;
         let meta = insert_tx(&mut tx, dataset_id, data, None).await?;
         tx.commit().await?;
@@ -209,10 +217,10 @@ impl Store {
         let mut seen = Vec::new();
         for row in &rows {
             let meta = meta_from_row(row)?;
-            if let Some(ids) = rollout_ids {
-                if !ids.contains(&meta.id) {
-                    continue;
-                }
+            if let Some(ids) = rollout_ids
+                && !ids.contains(&meta.id)
+            {
+                continue;
             }
             seen.push(meta.id);
             let t = data_from_row(row, ds.state_dim, ds.action_dim)?
@@ -220,13 +228,13 @@ impl Store {
                 .map_err(|e| StoreError::Corrupt(format!("rollout {}: {e}", meta.id)))?;
             parts.push(t);
         }
-        if let Some(ids) = rollout_ids {
-            if let Some(missing) = ids.iter().find(|id| !seen.contains(id)) {
-                return Err(StoreError::NotFound {
-                    what: "rollout",
-                    id: missing.to_string(),
-                });
-            }
+        if let Some(ids) = rollout_ids
+            && let Some(missing) = ids.iter().find(|id| !seen.contains(id))
+        {
+            return Err(StoreError::NotFound {
+                what: "rollout",
+                id: missing.to_string(),
+            });
         }
         Ok(concat(ds.state_dim, ds.action_dim, &parts))
     }

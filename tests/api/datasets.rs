@@ -26,7 +26,9 @@ async fn rollouts_round_trip_exactly() {
     let app = spawn_app().await;
     let id = app.create_dataset().await;
     let traj = trajectory(50, 1);
-    let (s, r) = app.post(&format!("/v1/datasets/{id}/rollouts"), &traj).await;
+    let (s, r) = app
+        .post(&format!("/v1/datasets/{id}/rollouts"), &traj)
+        .await;
     assert_eq!(s, 201, "{r}");
     assert_eq!(r["kind"], "trajectory");
     assert_eq!(r["n_transitions"], 50);
@@ -36,7 +38,9 @@ async fn rollouts_round_trip_exactly() {
         {"state": [0.1, 0.2], "action": [1.0], "next_state": [0.15, 0.21]},
         {"state": [-0.1, 3.0], "action": [-2.5], "next_state": [-0.2, 2.99]},
     ]});
-    let (s, b) = app.post(&format!("/v1/datasets/{id}/rollouts"), &batch).await;
+    let (s, b) = app
+        .post(&format!("/v1/datasets/{id}/rollouts"), &batch)
+        .await;
     assert_eq!(s, 201, "{b}");
     assert_eq!(b["kind"], "transitions");
     assert_eq!(b["n_transitions"], 2);
@@ -62,7 +66,10 @@ async fn rollouts_round_trip_exactly() {
         .unwrap();
     assert_eq!(t.len(), 52);
     assert_eq!(t.states[(1, 0)], traj["states"][1][0].as_f64().unwrap());
-    assert_eq!(t.next_states[(0, 1)], traj["states"][1][1].as_f64().unwrap());
+    assert_eq!(
+        t.next_states[(0, 1)],
+        traj["states"][1][1].as_f64().unwrap()
+    );
     assert_eq!(t.states[(51, 1)], 3.0);
     app.shutdown().await;
 }
@@ -75,7 +82,9 @@ async fn large_upload_is_accepted() {
     let traj = trajectory(200_000, 2);
     let body = serde_json::to_vec(&traj).unwrap();
     assert!(body.len() > 10_000_000, "{} bytes", body.len());
-    let (s, r) = app.post_raw(&format!("/v1/datasets/{id}/rollouts"), body).await;
+    let (s, r) = app
+        .post_raw(&format!("/v1/datasets/{id}/rollouts"), body)
+        .await;
     assert_eq!(s, 201, "{r}");
     assert_eq!(r["n_transitions"], 200_000);
     app.shutdown().await;

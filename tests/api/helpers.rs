@@ -63,7 +63,13 @@ impl TestApp {
     }
 
     pub async fn post(&self, path: &str, body: &Value) -> (u16, Value) {
-        let r = self.client.post(self.url(path)).json(body).send().await.expect("POST");
+        let r = self
+            .client
+            .post(self.url(path))
+            .json(body)
+            .send()
+            .await
+            .expect("POST");
         let status = r.status().as_u16();
         let body = r.json::<Value>().await.unwrap_or(Value::Null);
         (status, body)
@@ -102,7 +108,10 @@ impl TestApp {
             if matches!(s, "succeeded" | "failed" | "cancelled") {
                 return job;
             }
-            assert!(start.elapsed() < timeout, "job {job_id} still {s} after {timeout:?}: {job}");
+            assert!(
+                start.elapsed() < timeout,
+                "job {job_id} still {s} after {timeout:?}: {job}"
+            );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
@@ -134,9 +143,13 @@ pub fn trajectory(t: usize, seed: u64) -> Value {
     let mut state = [0.0f64, 0.0];
     let mut states = vec![state.to_vec()];
     let mut actions = Vec::new();
-    let mut r = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut r = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     for _ in 0..t {
-        r = r.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        r = r
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         let u = ((r >> 11) as f64 / (1u64 << 53) as f64) * 6.0 - 3.0;
         let dt = 0.1;
         let acc = u - 4.9 * state[1].sin() - 0.1 * state[0];

@@ -22,14 +22,21 @@ async fn temp_store() -> (tempfile::TempDir, Store) {
 async fn concurrent_claims_are_exclusive() {
     let (_dir, store) = temp_store().await;
     for i in 0..30 {
-        store.enqueue_job("test", &json!({ "i": i }), 3).await.unwrap();
+        store
+            .enqueue_job("test", &json!({ "i": i }), 3)
+            .await
+            .unwrap();
     }
     let mut tasks = Vec::new();
     for w in 0..6 {
         let store = store.clone();
         tasks.push(tokio::spawn(async move {
             let mut got = Vec::new();
-            while let Some(j) = store.claim_next_job(&format!("w{w}"), 60_000).await.unwrap() {
+            while let Some(j) = store
+                .claim_next_job(&format!("w{w}"), 60_000)
+                .await
+                .unwrap()
+            {
                 got.push(j.id);
             }
             got
@@ -58,8 +65,16 @@ async fn expired_leases_requeue_then_fail() {
     // A stale worker cannot touch the job once its lease expired and it was requeued.
     let r = store.requeue_expired().await.unwrap();
     assert_eq!(r.requeued, vec![first]);
-    assert!(!store.finish_job(first, "ghost", JobStatus::Succeeded, None).await.unwrap());
-    assert_eq!(store.get_job(first).await.unwrap().status, JobStatus::Queued);
+    assert!(
+        !store
+            .finish_job(first, "ghost", JobStatus::Succeeded, None)
+            .await
+            .unwrap()
+    );
+    assert_eq!(
+        store.get_job(first).await.unwrap().status,
+        JobStatus::Queued
+    );
 
     let c = store.claim_next_job("ghost", 1).await.unwrap().unwrap();
     assert_eq!((c.id, c.attempt), (first, 2));
@@ -71,7 +86,11 @@ async fn expired_leases_requeue_then_fail() {
     assert!(j.error.unwrap().contains("lease expired"));
 
     // A held lease is not touched.
-    let c = store.claim_next_job("alive", 60_000).await.unwrap().unwrap();
+    let c = store
+        .claim_next_job("alive", 60_000)
+        .await
+        .unwrap()
+        .unwrap();
     assert_eq!(c.id, second);
     let r = store.requeue_expired().await.unwrap();
     assert!(r.requeued.is_empty() && r.failed.is_empty());
@@ -80,7 +99,11 @@ async fn expired_leases_requeue_then_fail() {
 #[tokio::test]
 async fn unknown_kind_fails_with_reason() {
     let app = spawn_app().await;
-    let id = app.store.enqueue_job("no_such_kind", &json!({}), 3).await.unwrap();
+    let id = app
+        .store
+        .enqueue_job("no_such_kind", &json!({}), 3)
+        .await
+        .unwrap();
     let job = app.wait_job(&id.to_string(), Duration::from_secs(10)).await;
     assert_eq!(job["status"], "failed", "{job}");
     assert!(job["error"].as_str().unwrap().contains("no_such_kind"));
@@ -91,8 +114,16 @@ async fn unknown_kind_fails_with_reason() {
 #[tokio::test]
 async fn cancel_and_list_jobs() {
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
-    let a = app.store.enqueue_job("train_model", &json!({}), 3).await.unwrap();
-    let b = app.store.enqueue_job("train_model", &json!({}), 3).await.unwrap();
+    let a = app
+        .store
+        .enqueue_job("train_model", &json!({}), 3)
+        .await
+        .unwrap();
+    let b = app
+        .store
+        .enqueue_job("train_model", &json!({}), 3)
+        .await
+        .unwrap();
     let (s, j) = app.post(&format!("/v1/jobs/{a}/cancel"), &json!({})).await;
     assert_eq!(s, 200, "{j}");
     assert_eq!(j["status"], "cancelled");
@@ -102,7 +133,12 @@ async fn cancel_and_list_jobs() {
 
     let (s, q) = app.get("/v1/jobs?status=queued").await;
     assert_eq!(s, 200);
-    let ids: Vec<_> = q.as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap().to_string()).collect();
+    let ids: Vec<_> = q
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["id"].as_str().unwrap().to_string())
+        .collect();
     assert_eq!(ids, vec![b.to_string()]);
     let (s, all) = app.get("/v1/jobs").await;
     assert_eq!(s, 200);
