@@ -16,10 +16,12 @@
 //! gives the same rollout.
 //!
 //! Systems: [`pendulum::Pendulum`] (paper VI-A, and PILCO's variant),
-//! [`cartpole::CartPole`] (PILCO's benchmark). Look them up with [`by_name`].
+//! [`cartpole::CartPole`] (PILCO's benchmark), [`unicycle::Unicycle`]
+//! (paper VI-B). Look them up with [`by_name`].
 
 pub mod cartpole;
 pub mod pendulum;
+pub mod unicycle;
 
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;
@@ -128,7 +130,7 @@ pub trait System: Send + Sync {
 }
 
 /// The known system names (for [`by_name`]).
-pub const SYSTEM_NAMES: &[&str] = &["pendulum", "pendulum-pilco", "cartpole"];
+pub const SYSTEM_NAMES: &[&str] = &["pendulum", "pendulum-pilco", "cartpole", "unicycle"];
 
 /// Which published parameter set to use where the paper and the PILCO
 /// package differ (only the pendulum differs; SYSTEMS.md).
@@ -154,6 +156,9 @@ pub fn by_name(name: &str, variant: Variant) -> Result<Box<dyn System>, SimError
         "pendulum-pilco" => Ok(Box::new(Pendulum::new(PendulumParams::pilco())?)),
         "cartpole" => Ok(Box::new(cartpole::CartPole::new(
             cartpole::CartPoleParams::default(),
+        )?)),
+        "unicycle" => Ok(Box::new(unicycle::Unicycle::new(
+            unicycle::UnicycleParams::default(),
         )?)),
         _ => Err(SimError::UnknownSystem {
             name: name.to_string(),

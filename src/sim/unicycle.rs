@@ -1,0 +1,805 @@
+//! The robotic unicycle (the paper, section VI-B; SYSTEMS.md): a wheel, a
+//! frame (fork) and a turntable (flywheel) on top, balanced by a turntable
+//! torque u_t and a wheel torque u_w.
+//!
+//! # Geometry and coordinates
+//!
+//! World axes e1, e2 horizontal, e3 up. Rotations, each right-handed:
+//!
+//! - yaw φ about e3 gives the heading frame a: a1 forward (rolling
+//!   direction), a2 left, a3 = e3;
+//! - roll θ about a1 gives the wheel-plane frame b: b1 = a1, b2 the axle,
+//!   b3 in the wheel plane pointing from the contact point to the axle;
+//! - pitch ψ about b2 gives the frame (fork) axes c: c2 = b2, c3 along the
+//!   frame from the axle to the turntable (ψ > 0 tilts the top forward);
+//! - the wheel turns by ψ_w about b2 relative to the b frame (so the contact
+//!   point moves at r_w ψ̇_w along a1: ẋ = r_w cos φ ψ̇_w, ẏ = r_w sin φ ψ̇_w);
+//! - the turntable turns by ψ_t about c3 relative to the frame.
+//!
+//! Bodies: wheel (centre W = P + r_w b3, inertia Cw about b2, Aw across),
+//! frame (centre of mass W + h_f c3, principal inertias Af about c1, Cf about
+//! c2, Bf about c3, as in Forster's model) and turntable (centre W + h_t c3,
+//! Ct about c3, At across). The wheel rolls without slipping on the plane
+//! (the material contact point is at rest); there is no friction. The motors
+//! act between the bodies: u_w on the wheel about b2 (and −u_w on the frame),
+//! u_t on the turntable about c3 (and −u_t on the frame).
+//!
+//! # Equations of motion (derived here, Kane's method)
+//!
+//! With independent speeds s = [θ̇, φ̇, ψ̇, ψ̇_w, ψ̇_t], each body's angular
+//! velocity and centre velocity are linear in s:
+//! ω_B = φ̇ a3 + θ̇ a1, ω_frame = ω_B + ψ̇ b2, ω_wheel = ω_B + ψ̇_w b2,
+//! ω_turntable = ω_frame + ψ̇_t c3; v_W = ω_wheel × r_w b3 (rolling),
+//! v_frame = v_W + ω_frame × h_f c3, v_turntable = v_W + ω_frame × h_t c3.
+//! Kane's equations Σ_i m_i v_i,r · a_i + ω_i,r · (I_i α_i + ω_i × I_i ω_i)
+//! = Σ_i m_i g · v_i,r + Q_r (v_i,r = ∂v_i/∂s_r, ω_i,r = ∂ω_i/∂s_r; the
+//! contact force does no work) give the 5 × 5 mass-matrix system
+//!
+//!     A(θ, ψ) ṡ = b(θ, ψ, s, u),   Q = [0, 0, −u_w, u_w, u_t],
+//!
+//! where A_rs = Σ_i m_i v_i,r·v_i,s + ω_i,r·I_i ω_i,s and b collects gravity,
+//! the inputs and the velocity-product parts of the accelerations (computed
+//! exactly from the kinematics: e.g. d/dt b2 = ω_B × b2). A is symmetric in
+//! this form; it is solved by LU (as SYSTEMS.md asks for the Forster form).
+//! Everything is evaluated with the heading frame aligned with the world
+//! (φ = 0): the dynamics are invariant under yaw.
+//!
+//! # The learner's state
+//!
+//! x = [x_c, y_c, θ, φ, ψ, θ̇, φ̇, ψ̇, ψ̇_w, ψ̇_t] (D = 10, the paper's),
+//! where (x_c, y_c) = −R(φ)ᵀ (x, y) is the target (the world origin) in the
+//! unicycle's heading frame, seen from the contact point (x, y). This state is
+//! itself Markov (the wheel and turntable angles never enter the dynamics,
+//! and x_c, y_c evolve as ẋ_c = φ̇ y_c − r_w ψ̇_w, ẏ_c = −φ̇ x_c), so it is
+//! integrated directly: no hidden internal state is needed. Actions
+//! u = [u_t, u_w] (U = 2), |u_t| ≤ 10, |u_w| ≤ 50 N m.
+//!
+//! Known pairs: (θ, θ̇), (φ, φ̇), (ψ, ψ̇). No state is declared an angle for
+//! the GP inputs: the tilts stay small while balancing, and φ does not enter
+//! the dynamics at all in this frame (PILCO's settings also use no angles).
+
+use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, SVector, Vector3};
+
+use super::{Rollout, SimError, System};
+
+/// Physical and task parameters (SYSTEMS.md; PILCO `dynamics_unicycle.m`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct UnicycleParams {
+    /// Wheel mass (kg).
+    pub wheel_mass: f64,
+    /// Frame mass (kg).
+    pub frame_mass: f64,
+    /// Turntable mass (kg).
+    pub turntable_mass: f64,
+    /// Wheel radius r_w (m).
+    pub wheel_radius: f64,
+    /// Height of the frame's centre of mass above the axle, h_f (m).
+    pub frame_height: f64,
+    /// Height of the turntable above the axle, h_t (m) (0.54 + 0.27).
+    pub turntable_height: f64,
+    /// Wheel inertia about its axle, Cw (kg m²).
+    pub wheel_axial_inertia: f64,
+    /// Wheel inertia across its axle, Aw.
+    pub wheel_transverse_inertia: f64,
+    /// Frame inertia about c1 (roll axis when upright), Af.
+    pub frame_inertia_roll: f64,
+    /// Frame inertia about c2 (the axle, pitch), Cf.
+    pub frame_inertia_pitch: f64,
+    /// Frame inertia about c3 (along the frame, yaw when upright), Bf.
+    pub frame_inertia_yaw: f64,
+    /// Turntable inertia about its axle c3, Ct.
+    pub turntable_axial_inertia: f64,
+    /// Turntable inertia across its axle, At.
+    pub turntable_transverse_inertia: f64,
+    /// Gravity (m/s²).
+    pub gravity: f64,
+    /// Torque bounds [u_t, u_w] (N m).
+    pub u_max: [f64; 2],
+    /// Δt (s).
+    pub dt: f64,
+    /// Default horizon H (steps) = ceil(10 s / Δt).
+    pub horizon: usize,
+    /// Initial standard deviation of x_c and y_c (m).
+    pub initial_position_std: f64,
+    /// Initial standard deviation of the angles and rates.
+    pub initial_angle_std: f64,
+    /// Measurement noise variance on x_c, y_c and the angles.
+    pub noise_variance_position: f64,
+    /// Measurement noise variance on the rates.
+    pub noise_variance_rate: f64,
+    /// Height of the top used by the cost, above the wheel centre (m).
+    pub cost_rod_length: f64,
+    /// Wheel radius used by the cost (m) (PILCO's loss uses 0.22).
+    pub cost_wheel_radius: f64,
+    /// Width a of the saturating cost (m).
+    pub cost_width: f64,
+    /// Largest |θ| and |ψ| (rad) for which a state counts as upright in
+    /// [`System::solved`].
+    pub upright_tolerance: f64,
+}
+
+impl Default for UnicycleParams {
+    /// SYSTEMS.md's parameters; Δt = 0.15 s, H = 67 (10 s); x_0: x_c, y_c
+    /// std 0.1 m, angles and rates std 0.02 (PILCO `settings_unicycle.m`,
+    /// whose 0.1 entries are the contact position); noise 0.003² on positions
+    /// and angles, 0.01² on rates (PILCO's plant.noise).
+    fn default() -> Self {
+        let dt = 0.15;
+        Self {
+            wheel_mass: 1.0,
+            frame_mass: 23.5,
+            turntable_mass: 10.0,
+            wheel_radius: 0.225,
+            frame_height: 0.54,
+            turntable_height: 0.54 + 0.27,
+            wheel_axial_inertia: 0.0484,
+            wheel_transverse_inertia: 0.0242,
+            frame_inertia_roll: 0.4248,
+            frame_inertia_pitch: 0.8292,
+            frame_inertia_yaw: 0.4608,
+            turntable_axial_inertia: 0.2,
+            turntable_transverse_inertia: 1.3,
+            gravity: 9.82,
+            u_max: [10.0, 50.0],
+            dt,
+            horizon: (10.0f64 / dt).ceil() as usize,
+            initial_position_std: 0.1,
+            initial_angle_std: 0.02,
+            noise_variance_position: 0.003 * 0.003,
+            noise_variance_rate: 0.01 * 0.01,
+            cost_rod_length: 0.81,
+            cost_wheel_radius: 0.22,
+            cost_width: 1.0,
+            upright_tolerance: 0.3,
+        }
+    }
+}
+
+/// Index of x_c.
+pub const XC: usize = 0;
+/// Index of y_c.
+pub const YC: usize = 1;
+/// Index of the roll θ.
+pub const ROLL: usize = 2;
+/// Index of the yaw φ.
+pub const YAW: usize = 3;
+/// Index of the pitch ψ.
+pub const PITCH: usize = 4;
+/// Index of θ̇.
+pub const ROLL_RATE: usize = 5;
+/// Index of φ̇.
+pub const YAW_RATE: usize = 6;
+/// Index of ψ̇.
+pub const PITCH_RATE: usize = 7;
+/// Index of ψ̇_w.
+pub const WHEEL_RATE: usize = 8;
+/// Index of ψ̇_t.
+pub const TURNTABLE_RATE: usize = 9;
+
+/// Number of independent speeds s = [θ̇, φ̇, ψ̇, ψ̇_w, ψ̇_t].
+const NS: usize = 5;
+
+/// One rigid body's kinematics at an instant, in world coordinates with
+/// φ = 0: velocities are linear in s (v = Σ_r v_r s_r), and a0, α0 are the
+/// accelerations at ṡ = 0.
+struct Body {
+    mass: f64,
+    /// Inertia tensor about the centre of mass (world coordinates).
+    inertia: Matrix3<f64>,
+    /// Partial angular velocities ∂ω/∂s_r.
+    omega_r: [Vector3<f64>; NS],
+    /// Partial velocities of the centre of mass ∂v/∂s_r.
+    v_r: [Vector3<f64>; NS],
+    omega: Vector3<f64>,
+    v: Vector3<f64>,
+    alpha0: Vector3<f64>,
+    a0: Vector3<f64>,
+    /// Height of the centre of mass above the ground.
+    height: f64,
+}
+
+/// The unicycle (see the module docs).
+#[derive(Debug, Clone)]
+pub struct Unicycle {
+    p: UnicycleParams,
+}
+
+impl Unicycle {
+    /// Checks that the parameters are physical.
+    pub fn new(p: UnicycleParams) -> Result<Self, SimError> {
+        let positive = [
+            ("wheel_mass", p.wheel_mass),
+            ("frame_mass", p.frame_mass),
+            ("turntable_mass", p.turntable_mass),
+            ("wheel_radius", p.wheel_radius),
+            ("wheel_axial_inertia", p.wheel_axial_inertia),
+            ("wheel_transverse_inertia", p.wheel_transverse_inertia),
+            ("frame_inertia_roll", p.frame_inertia_roll),
+            ("frame_inertia_pitch", p.frame_inertia_pitch),
+            ("frame_inertia_yaw", p.frame_inertia_yaw),
+            ("turntable_axial_inertia", p.turntable_axial_inertia),
+            (
+                "turntable_transverse_inertia",
+                p.turntable_transverse_inertia,
+            ),
+            ("dt", p.dt),
+            ("initial_position_std", p.initial_position_std),
+            ("initial_angle_std", p.initial_angle_std),
+            ("cost_width", p.cost_width),
+            ("upright_tolerance", p.upright_tolerance),
+        ];
+        for (what, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(SimError::Invalid(format!(
+                    "unicycle {what} must be positive, got {v}"
+                )));
+            }
+        }
+        let non_negative = [
+            ("frame_height", p.frame_height),
+            ("turntable_height", p.turntable_height),
+            ("gravity", p.gravity),
+            ("u_max[0]", p.u_max[0]),
+            ("u_max[1]", p.u_max[1]),
+            ("noise_variance_position", p.noise_variance_position),
+            ("noise_variance_rate", p.noise_variance_rate),
+            ("cost_rod_length", p.cost_rod_length),
+            ("cost_wheel_radius", p.cost_wheel_radius),
+        ];
+        for (what, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(SimError::Invalid(format!(
+                    "unicycle {what} must be non-negative, got {v}"
+                )));
+            }
+        }
+        if p.horizon == 0 {
+            return Err(SimError::Invalid(
+                "unicycle horizon must be at least 1".into(),
+            ));
+        }
+        Ok(Self { p })
+    }
+
+    pub fn params(&self) -> &UnicycleParams {
+        &self.p
+    }
+
+    /// The three bodies' kinematics at roll θ, pitch ψ and speeds s (see the
+    /// module docs for the formulas).
+    fn bodies(&self, theta: f64, psi: f64, s: &[f64; NS]) -> [Body; 3] {
+        let p = &self.p;
+        let (st, ct) = theta.sin_cos();
+        let (sp, cp) = psi.sin_cos();
+        // Heading frame = world at this instant (φ = 0).
+        let a1 = Vector3::new(1.0, 0.0, 0.0);
+        let a3 = Vector3::new(0.0, 0.0, 1.0);
+        let b2 = Vector3::new(0.0, ct, st);
+        let b3 = Vector3::new(0.0, -st, ct);
+        let b1 = a1;
+        let c1 = b1 * cp - b3 * sp;
+        let c3 = b1 * sp + b3 * cp;
+        let [th_d, _, psi_d, w_d, t_d] = *s;
+        let zero = Vector3::zeros();
+
+        // Partial angular velocities, speeds in the order [θ̇, φ̇, ψ̇, ψ̇_w, ψ̇_t].
+        let om_b = [a1, a3, zero, zero, zero];
+        let om_frame = [a1, a3, b2, zero, zero];
+        let om_wheel = [a1, a3, zero, b2, zero];
+        let om_turn = [a1, a3, b2, zero, c3];
+        let combine = |parts: &[Vector3<f64>; NS]| {
+            parts
+                .iter()
+                .zip(s.iter())
+                .fold(Vector3::zeros(), |acc, (v, &si)| acc + v * si)
+        };
+        let w_b = combine(&om_b);
+        let w_frame = combine(&om_frame);
+        let w_wheel = combine(&om_wheel);
+        let w_turn = combine(&om_turn);
+
+        // Angular accelerations at ṡ = 0: d/dt a1 = ω_B × a1 (= φ̇ a2),
+        // d/dt b2 = ω_B × b2, d/dt c3 = ω_frame × c3.
+        let b2_dot = w_b.cross(&b2);
+        let alpha_b0 = w_b.cross(&a1) * th_d;
+        let alpha_frame0 = alpha_b0 + b2_dot * psi_d;
+        let alpha_wheel0 = alpha_b0 + b2_dot * w_d;
+        let alpha_turn0 = alpha_frame0 + w_frame.cross(&c3) * t_d;
+
+        // Wheel centre: v_W = ω_wheel × r_w b3 (the contact point is at rest).
+        let rw_b3 = b3 * p.wheel_radius;
+        let v_wheel_r = om_wheel.map(|o| o.cross(&rw_b3));
+        let v_wheel = w_wheel.cross(&rw_b3);
+        let a_wheel0 = alpha_wheel0.cross(&rw_b3) + w_wheel.cross(&w_b.cross(&rw_b3));
+
+        // A point at height h along c3 above the axle, fixed in the frame.
+        let on_frame = |h: f64| {
+            let hc3 = c3 * h;
+            let mut v_r = v_wheel_r;
+            for (vr, o) in v_r.iter_mut().zip(om_frame.iter()) {
+                *vr += o.cross(&hc3);
+            }
+            let v = v_wheel + w_frame.cross(&hc3);
+            let a0 = a_wheel0 + alpha_frame0.cross(&hc3) + w_frame.cross(&w_frame.cross(&hc3));
+            (v_r, v, a0)
+        };
+        let (v_frame_r, v_frame, a_frame0) = on_frame(p.frame_height);
+        let (v_turn_r, v_turn, a_turn0) = on_frame(p.turntable_height);
+
+        let axisymmetric = |axis: &Vector3<f64>, axial: f64, transverse: f64| {
+            Matrix3::identity() * transverse + axis * axis.transpose() * (axial - transverse)
+        };
+        let frame_inertia = c1 * c1.transpose() * p.frame_inertia_roll
+            + b2 * b2.transpose() * p.frame_inertia_pitch
+            + c3 * c3.transpose() * p.frame_inertia_yaw;
+        let base_height = p.wheel_radius * ct;
+        [
+            Body {
+                mass: p.wheel_mass,
+                inertia: axisymmetric(&b2, p.wheel_axial_inertia, p.wheel_transverse_inertia),
+                omega_r: om_wheel,
+                v_r: v_wheel_r,
+                omega: w_wheel,
+                v: v_wheel,
+                alpha0: alpha_wheel0,
+                a0: a_wheel0,
+                height: base_height,
+            },
+            Body {
+                mass: p.frame_mass,
+                inertia: frame_inertia,
+                omega_r: om_frame,
+                v_r: v_frame_r,
+                omega: w_frame,
+                v: v_frame,
+                alpha0: alpha_frame0,
+                a0: a_frame0,
+                height: base_height + p.frame_height * c3[2],
+            },
+            Body {
+                mass: p.turntable_mass,
+                inertia: axisymmetric(
+                    &c3,
+                    p.turntable_axial_inertia,
+                    p.turntable_transverse_inertia,
+                ),
+                omega_r: om_turn,
+                v_r: v_turn_r,
+                omega: w_turn,
+                v: v_turn,
+                alpha0: alpha_turn0,
+                a0: a_turn0,
+                height: base_height + p.turntable_height * c3[2],
+            },
+        ]
+    }
+
+    /// The mass matrix A (5 × 5) and right-hand side b (5) of A ṡ = b at
+    /// roll θ, pitch ψ, speeds s and torques u = [u_t, u_w].
+    pub fn mass_matrix_system(
+        &self,
+        theta: f64,
+        psi: f64,
+        s: &[f64; NS],
+        u: [f64; 2],
+    ) -> (SMatrix<f64, NS, NS>, SVector<f64, NS>) {
+        let g = Vector3::new(0.0, 0.0, -self.p.gravity);
+        let [u_t, u_w] = u;
+        let mut a = SMatrix::<f64, NS, NS>::zeros();
+        let mut b = SVector::<f64, NS>::from([0.0, 0.0, -u_w, u_w, u_t]);
+        for body in self.bodies(theta, psi, s).iter() {
+            let inertial_torque0 =
+                body.inertia * body.alpha0 + body.omega.cross(&(body.inertia * body.omega));
+            for r in 0..NS {
+                for c in 0..NS {
+                    a[(r, c)] += body.mass * body.v_r[r].dot(&body.v_r[c])
+                        + body.omega_r[r].dot(&(body.inertia * body.omega_r[c]));
+                }
+                b[r] += body.mass * body.v_r[r].dot(&(g - body.a0))
+                    - body.omega_r[r].dot(&inertial_torque0);
+            }
+        }
+        (a, b)
+    }
+
+    /// Mechanical energy (kinetic + potential, zero potential at ground
+    /// level) of a learner's state; conserved with no input.
+    pub fn energy(&self, x: &DVector<f64>) -> f64 {
+        let s = speeds(x);
+        self.bodies(x[ROLL], x[PITCH], &s)
+            .iter()
+            .map(|b| {
+                0.5 * b.mass * b.v.norm_squared()
+                    + 0.5 * b.omega.dot(&(b.inertia * b.omega))
+                    + b.mass * self.p.gravity * b.height
+            })
+            .sum()
+    }
+
+    /// Squared distance d² of the top of the unicycle (cost_wheel_radius b3 +
+    /// cost_rod_length c3 above the contact point) from its upright position
+    /// over the target (x_c, y_c), in the heading frame.
+    pub fn top_distance_squared(&self, x: &DVector<f64>) -> f64 {
+        let (rw, r) = (self.p.cost_wheel_radius, self.p.cost_rod_length);
+        let (st, ct) = x[ROLL].sin_cos();
+        let (sp, cp) = x[PITCH].sin_cos();
+        let top = Vector3::new(r * sp, -(rw + r * cp) * st, (rw + r * cp) * ct);
+        let target = Vector3::new(x[XC], x[YC], rw + r);
+        (top - target).norm_squared()
+    }
+}
+
+fn speeds(x: &DVector<f64>) -> [f64; NS] {
+    [
+        x[ROLL_RATE],
+        x[YAW_RATE],
+        x[PITCH_RATE],
+        x[WHEEL_RATE],
+        x[TURNTABLE_RATE],
+    ]
+}
+
+impl System for Unicycle {
+    fn name(&self) -> &str {
+        "unicycle"
+    }
+    fn state_names(&self) -> Vec<&'static str> {
+        vec![
+            "x_c",
+            "y_c",
+            "roll",
+            "yaw",
+            "pitch",
+            "roll_rate",
+            "yaw_rate",
+            "pitch_rate",
+            "wheel_rate",
+            "turntable_rate",
+        ]
+    }
+    fn action_names(&self) -> Vec<&'static str> {
+        vec!["turntable_torque", "wheel_torque"]
+    }
+    fn angle_states(&self) -> Vec<usize> {
+        Vec::new()
+    }
+    fn position_velocity_pairs(&self) -> Vec<(usize, usize)> {
+        vec![(ROLL, ROLL_RATE), (YAW, YAW_RATE), (PITCH, PITCH_RATE)]
+    }
+    fn action_bounds(&self) -> DVector<f64> {
+        DVector::from_column_slice(&self.p.u_max)
+    }
+    fn dt(&self) -> f64 {
+        self.p.dt
+    }
+    fn default_horizon(&self) -> usize {
+        self.p.horizon
+    }
+    fn initial_mean(&self) -> DVector<f64> {
+        DVector::zeros(10)
+    }
+    /// Diagonal: x_c, y_c variance 0.1²; angles and rates 0.02². (A
+    /// contact point (x, y) ~ N(0, 0.1² I) gives exactly this (x_c, y_c),
+    /// whatever φ, since the distribution is isotropic.)
+    fn initial_covariance(&self) -> DMatrix<f64> {
+        let mut d = DVector::from_element(10, self.p.initial_angle_std.powi(2));
+        d[XC] = self.p.initial_position_std.powi(2);
+        d[YC] = self.p.initial_position_std.powi(2);
+        DMatrix::from_diagonal(&d)
+    }
+    fn measurement_noise_variance(&self) -> DVector<f64> {
+        DVector::from_fn(10, |i, _| {
+            if i < ROLL_RATE {
+                self.p.noise_variance_position
+            } else {
+                self.p.noise_variance_rate
+            }
+        })
+    }
+    /// [ẋ_c, ẏ_c, θ̇, φ̇, ψ̇, ṡ] with ṡ = A⁻¹ b (LU) and the x_c, y_c
+    /// kinematics of the module docs. If A were singular (it is positive
+    /// definite for physical parameters) the derivative is NaN, which the
+    /// integrator reports as an error.
+    fn rhs(&self, x: &DVector<f64>, u: &DVector<f64>) -> DVector<f64> {
+        let s = speeds(x);
+        let (a, b) = self.mass_matrix_system(x[ROLL], x[PITCH], &s, [u[0], u[1]]);
+        let s_dot = a
+            .lu()
+            .solve(&b)
+            .unwrap_or_else(|| SVector::from_element(f64::NAN));
+        let mut dx = DVector::zeros(10);
+        dx[XC] = x[YAW_RATE] * x[YC] - self.p.wheel_radius * x[WHEEL_RATE];
+        dx[YC] = -x[YAW_RATE] * x[XC];
+        dx[ROLL] = x[ROLL_RATE];
+        dx[YAW] = x[YAW_RATE];
+        dx[PITCH] = x[PITCH_RATE];
+        for i in 0..NS {
+            dx[ROLL_RATE + i] = s_dot[i];
+        }
+        dx
+    }
+    /// Saturating cost 1 − exp(−d²/(2a²)), a = 1 m, on the distance d of the
+    /// top of the unicycle (0.22 + 0.81 m above the contact point when
+    /// upright) from its upright position over the target.
+    fn true_cost(&self, x: &DVector<f64>) -> f64 {
+        let a = self.p.cost_width;
+        1.0 - (-self.top_distance_squared(x) / (2.0 * a * a)).exp()
+    }
+    /// Fallen: |θ| > π/2 or |ψ| > π/2.
+    fn terminated(&self, x: &DVector<f64>) -> bool {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        x[ROLL].abs() > half_pi || x[PITCH].abs() > half_pi
+    }
+    /// Solved: not terminated, lasting at least 10 s, and every true state
+    /// upright: |θ| < 0.3 and |ψ| < 0.3 rad (`upright_tolerance`).
+    fn solved(&self, rollout: &Rollout) -> bool {
+        let tol = self.p.upright_tolerance;
+        !rollout.terminated_early
+            && rollout.duration() >= 10.0 - 1e-9
+            && (0..rollout.states.nrows()).all(|t| {
+                let x = rollout.state(t);
+                !self.terminated(&x) && x[ROLL].abs() < tol && x[PITCH].abs() < tol
+            })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::integrate;
+
+    fn sys() -> Unicycle {
+        Unicycle::new(UnicycleParams::default()).unwrap()
+    }
+
+    fn state(v: [f64; 10]) -> DVector<f64> {
+        DVector::from_column_slice(&v)
+    }
+
+    // Reference: statics — upright at rest with zero torque every force is
+    // vertical through the contact point, so ẋ = 0 exactly.
+    #[test]
+    fn upright_rest_is_an_equilibrium() {
+        let u = sys();
+        let dx = u.rhs(&DVector::zeros(10), &DVector::zeros(2));
+        assert!(dx.norm() < 1e-14, "{dx}");
+        // Also at an offset target and a yaw: positions do not matter.
+        let x = state([0.3, -0.2, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        assert!(u.rhs(&x, &DVector::zeros(2)).norm() < 1e-14);
+    }
+
+    // Reference: conservation of mechanical energy (no friction, no input)
+    // over 10 s from a tumbling, spinning state that exercises every
+    // coupling (gyroscopic wheel and turntable, roll–yaw–pitch); relative
+    // drift < 1e-8.
+    #[test]
+    fn energy_is_conserved_without_input() {
+        let u = sys();
+        let mut x = state([0.1, 0.2, 0.15, 0.3, -0.1, 0.2, 0.5, -0.3, 6.0, 4.0]);
+        let zero = DVector::zeros(2);
+        let e0 = u.energy(&x);
+        // 10 s, through the fall: the equations stay valid (A is positive
+        // definite everywhere), only the floor is ignored.
+        for _ in 0..67 {
+            x = integrate(&u, &x, &zero, 0.15).unwrap();
+        }
+        let drift = ((u.energy(&x) - e0) / e0).abs();
+        eprintln!("relative energy drift {drift:e}, final {x}");
+        assert!(drift < 1e-8, "relative energy drift {drift:e}");
+    }
+
+    // Reference: power balance — with torques, dE/dt = u_w (ψ̇_w − ψ̇) +
+    // u_t ψ̇_t (the motors' power; the contact does no work). Central
+    // difference of E along the flow, relative error < 1e-6.
+    #[test]
+    fn energy_changes_at_the_motor_power() {
+        let u = sys();
+        let x = state([0.0, 0.0, 0.1, 0.0, -0.05, 0.2, -0.4, 0.3, 2.0, -1.5]);
+        let torque = DVector::from_vec(vec![3.0, -7.0]);
+        let h = 1e-4;
+        let mid = integrate(&u, &x, &torque, h).unwrap();
+        let end = integrate(&u, &x, &torque, 2.0 * h).unwrap();
+        let de = (u.energy(&end) - u.energy(&x)) / (2.0 * h);
+        let power =
+            torque[1] * (mid[WHEEL_RATE] - mid[PITCH_RATE]) + torque[0] * mid[TURNTABLE_RATE];
+        assert!(
+            ((de - power) / power).abs() < 1e-6,
+            "dE/dt {de} vs power {power}"
+        );
+    }
+
+    // Reference: an independent planar Lagrangian. With θ = 0 and no roll,
+    // yaw or turntable motion the unicycle is a wheeled inverted pendulum in
+    // the (a1, a3) plane: coordinates ψ_w (wheel) and ψ (pitch),
+    // T = ½(M r² + Cw) ψ̇_w² + K r cos ψ ψ̇_w ψ̇ + ½ (J + Cf + At) ψ̇²,
+    // V = g K cos ψ, with M the total mass, K = m_f h_f + m_t h_t,
+    // J = m_f h_f² + m_t h_t², generalised forces (u_w, −u_w).
+    #[test]
+    fn pitch_plane_matches_planar_lagrangian() {
+        let u = sys();
+        let p = u.params();
+        let (r, g) = (p.wheel_radius, p.gravity);
+        let m_tot = p.wheel_mass + p.frame_mass + p.turntable_mass;
+        let k = p.frame_mass * p.frame_height + p.turntable_mass * p.turntable_height;
+        let j =
+            p.frame_mass * p.frame_height.powi(2) + p.turntable_mass * p.turntable_height.powi(2);
+        for (psi, psi_d, w_d, u_w) in [(0.3, 0.5, 2.0, 4.0), (-0.8, -1.2, 0.3, -20.0)] {
+            let x = state([0.0, 0.0, 0.0, 0.0, psi, 0.0, 0.0, psi_d, w_d, 0.0]);
+            let dx = u.rhs(&x, &DVector::from_vec(vec![0.0, u_w]));
+            // Lagrange: M(q) q̈ + c = Q.
+            let m11 = m_tot * r * r + p.wheel_axial_inertia;
+            let m12 = k * r * psi.cos();
+            let m22 = j + p.frame_inertia_pitch + p.turntable_transverse_inertia;
+            let rhs1 = u_w + k * r * psi.sin() * psi_d * psi_d;
+            let rhs2 = -u_w + g * k * psi.sin();
+            let det = m11 * m22 - m12 * m12;
+            let w_dd = (rhs1 * m22 - m12 * rhs2) / det;
+            let psi_dd = (m11 * rhs2 - m12 * rhs1) / det;
+            assert!((dx[WHEEL_RATE] - w_dd).abs() < 1e-10 * (1.0 + w_dd.abs()));
+            assert!((dx[PITCH_RATE] - psi_dd).abs() < 1e-10 * (1.0 + psi_dd.abs()));
+            for i in [ROLL_RATE, YAW_RATE, TURNTABLE_RATE] {
+                assert!(dx[i].abs() < 1e-12, "state {i}: {}", dx[i]);
+            }
+            // The contact point moves along the heading: ẋ_c = −r ψ̇_w.
+            assert!((dx[XC] + r * w_d).abs() < 1e-15);
+        }
+    }
+
+    // Reference: an independent hand computation of the sideways fall.
+    // At rest with roll θ and ψ = 0 the unicycle starts to rotate about the
+    // contact line (a1 through the contact point): θ̈ = g sin θ Σ m_i d_i /
+    // Σ (I_i,roll + m_i d_i²), with d_i the heights of the centres above the
+    // contact point when upright.
+    #[test]
+    fn sideways_fall_from_rest() {
+        let u = sys();
+        let p = u.params();
+        let r = p.wheel_radius;
+        let bodies = [
+            (p.wheel_mass, r, p.wheel_transverse_inertia),
+            (p.frame_mass, r + p.frame_height, p.frame_inertia_roll),
+            (
+                p.turntable_mass,
+                r + p.turntable_height,
+                p.turntable_transverse_inertia,
+            ),
+        ];
+        let moment: f64 = bodies.iter().map(|(m, d, _)| m * d).sum();
+        let inertia: f64 = bodies.iter().map(|(m, d, i)| i + m * d * d).sum();
+        for theta in [0.05, -0.4, 1.0] {
+            let x = state([0.0, 0.0, theta, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+            let dx = u.rhs(&x, &DVector::zeros(2));
+            let expected = p.gravity * theta.sin() * moment / inertia;
+            assert!((dx[ROLL_RATE] - expected).abs() < 1e-12 * expected.abs().max(1.0));
+            for i in [YAW_RATE, PITCH_RATE, WHEEL_RATE, TURNTABLE_RATE] {
+                assert!(dx[i].abs() < 1e-12, "state {i}: {}", dx[i]);
+            }
+        }
+    }
+
+    // Reference: left–right mirror symmetry. Reflecting through the wheel
+    // plane maps (x_c, y_c, θ, φ, ψ) → (x_c, −y_c, −θ, −φ, ψ), the rates
+    // likewise with ψ̇_w → ψ̇_w and ψ̇_t → −ψ̇_t, and the torques
+    // (u_t, u_w) → (−u_t, u_w); the derivative must map the same way.
+    #[test]
+    fn mirror_symmetry() {
+        let u = sys();
+        let sign =
+            DVector::from_column_slice(&[1.0, -1.0, -1.0, -1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0]);
+        let x = state([0.3, -0.2, 0.12, 0.4, -0.25, 0.3, -0.6, 0.45, 3.0, -2.0]);
+        let torque = DVector::from_vec(vec![2.0, -9.0]);
+        let xm = x.component_mul(&sign);
+        let tm = DVector::from_vec(vec![-torque[0], torque[1]]);
+        let f = u.rhs(&x, &torque);
+        let fm = u.rhs(&xm, &tm);
+        let diff = (fm - f.component_mul(&sign)).norm();
+        assert!(diff < 1e-12 * f.norm(), "mirror mismatch {diff:e}");
+        // The roll dynamics are not trivially symmetric: it does move.
+        assert!(f[ROLL_RATE].abs() > 1e-3);
+    }
+
+    // Reference: the mass matrix of a mechanical system is symmetric
+    // positive definite (kinetic energy ½ ṡᵀ A ṡ > 0), and ½ ṡᵀ A ṡ equals
+    // the kinetic energy computed directly from the bodies' velocities.
+    #[test]
+    fn mass_matrix_is_spd_and_gives_kinetic_energy() {
+        let u = sys();
+        let x = state([0.0, 0.0, 0.3, 0.0, -0.6, 0.4, 0.7, -0.2, 1.5, 2.5]);
+        let s = speeds(&x);
+        let (a, _) = u.mass_matrix_system(x[ROLL], x[PITCH], &s, [0.0, 0.0]);
+        assert!((a - a.transpose()).norm() < 1e-12);
+        assert!(a.cholesky().is_some());
+        let sv = SVector::<f64, NS>::from(s);
+        let kinetic = 0.5 * sv.dot(&(a * sv));
+        let rest = state([0.0, 0.0, 0.3, 0.0, -0.6, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let direct = u.energy(&x) - u.energy(&rest);
+        assert!((kinetic - direct).abs() < 1e-12 * direct);
+    }
+
+    // Reference: the contact kinematics ẋ = r cos φ ψ̇_w, ẏ = r sin φ ψ̇_w
+    // (SYSTEMS.md) integrated in world coordinates and mapped through
+    // (x_c, y_c) = −R(φ)ᵀ (x, y) must agree with the integrated x_c, y_c.
+    #[test]
+    fn target_coordinates_follow_the_contact_point() {
+        let u = sys();
+        // Start upright, rolling forward while yawing slowly (turntable
+        // torque turns the unicycle).
+        let mut x = state([0.5, -0.3, 0.0, 0.2, 0.0, 0.0, 0.3, 0.0, 2.0, 0.0]);
+        // World contact position from the inverse map (x, y) = −R(φ) (x_c, y_c).
+        let world = |x: &DVector<f64>| {
+            let (s, c) = x[YAW].sin_cos();
+            (-(c * x[XC] - s * x[YC]), -(s * x[XC] + c * x[YC]))
+        };
+        let (mut px, mut py) = world(&x);
+        let zero = DVector::zeros(2);
+        // Integrate the world kinematics alongside with the trapezoidal rule
+        // on a fine grid.
+        let h = 0.001;
+        for _ in 0..200 {
+            let next = integrate(&u, &x, &zero, h).unwrap();
+            let r = u.params().wheel_radius;
+            let vx = |y: &DVector<f64>| r * y[YAW].cos() * y[WHEEL_RATE];
+            let vy = |y: &DVector<f64>| r * y[YAW].sin() * y[WHEEL_RATE];
+            px += 0.5 * h * (vx(&x) + vx(&next));
+            py += 0.5 * h * (vy(&x) + vy(&next));
+            x = next;
+        }
+        let (qx, qy) = world(&x);
+        assert!(
+            (px - qx).abs() < 1e-6 && (py - qy).abs() < 1e-6,
+            "{px},{py} vs {qx},{qy}"
+        );
+    }
+
+    // Reference: the cost's geometry — upright over the target is 0; upright
+    // 1 m from the target is 1 − e^(−1/2); fallen flat sideways the top is
+    // at distance sqrt((r_w + r)² + (r_w + r)²).
+    #[test]
+    fn cost_limits() {
+        let u = sys();
+        assert!(u.true_cost(&DVector::zeros(10)).abs() < 1e-15);
+        let x = state([1.0, 0.0, 0.0, 0.7, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        assert!((u.true_cost(&x) - (1.0 - (-0.5f64).exp())).abs() < 1e-14);
+        let flat = state([
+            0.0,
+            0.0,
+            std::f64::consts::FRAC_PI_2,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ]);
+        let h: f64 = 0.22 + 0.81;
+        assert!((u.top_distance_squared(&flat) - 2.0 * h * h).abs() < 1e-12);
+    }
+
+    // Reference: the `solved` and `terminated` definitions on constructed
+    // trajectories.
+    #[test]
+    fn solved_and_terminated_on_constructed_trajectories() {
+        let u = sys();
+        let make = |n: usize, roll: f64, pitch: f64, early: bool| Rollout {
+            states: DMatrix::from_fn(n + 1, 10, |_, j| match j {
+                ROLL => roll,
+                PITCH => pitch,
+                _ => 0.0,
+            }),
+            observed: DMatrix::zeros(n + 1, 10),
+            actions: DMatrix::zeros(n, 2),
+            costs: vec![0.0; n + 1],
+            terminated_early: early,
+            dt: 0.15,
+        };
+        assert!(u.solved(&make(67, 0.1, -0.2, false)));
+        assert!(!u.solved(&make(60, 0.1, -0.2, false))); // 9 s only
+        assert!(!u.solved(&make(67, 0.31, 0.0, false)));
+        assert!(!u.solved(&make(67, 0.0, -0.31, false)));
+        assert!(!u.solved(&make(67, 0.0, 0.0, true)));
+        assert!(u.terminated(&state([0.0, 0.0, 1.6, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])));
+        assert!(u.terminated(&state([0.0, 0.0, 0.0, 0.0, -1.6, 0.0, 0.0, 0.0, 0.0, 0.0])));
+        assert!(!u.terminated(&state([0.0, 0.0, 1.5, 9.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0])));
+    }
+}
