@@ -9,7 +9,9 @@ pub mod data;
 pub mod dynamics;
 pub mod error;
 pub mod gp;
+pub mod linalg;
 pub mod moments;
+pub mod propagate;
 pub mod relations;
 
 pub use error::CoreError;
