@@ -9,7 +9,10 @@ pub mod data;
 pub mod dynamics;
 pub mod error;
 pub mod gp;
+pub mod linalg;
 pub mod moments;
+pub mod optimize;
+pub mod policy;
 pub mod propagate;
 pub mod relations;
 
