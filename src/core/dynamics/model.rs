@@ -31,6 +31,9 @@ use crate::core::moments::trig::TrigFeatures;
 use crate::core::moments::{Gaussian, GaussianBlock, InputJacobians, Moments, check_input};
 use crate::core::relations::{ModelSpec, Reconstruction, Structure};
 
+/// (m_z (A), S_z (A × A), C_z = s⁻¹ cov([x; u], z) ((D + U) × A)).
+type InputMoments = (DVector<f64>, DMatrix<f64>, DMatrix<f64>);
+
 /// What training learned about one position–velocity pair.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PairFit {
@@ -261,12 +264,12 @@ impl DynamicsModel {
         v
     }
 
-    /// Moments of z and C_z (moments-only path).
+    /// Moments of z: (m_z, S_z, C_z) (moments-only path).
     fn gp_input_gaussian(
         &self,
         m: &DVector<f64>,
         s: &DMatrix<f64>,
-    ) -> Result<(DVector<f64>, DMatrix<f64>, DMatrix<f64>), CoreError> {
+    ) -> Result<InputMoments, CoreError> {
         let n = self.n_in();
         let az = self.structure.gp_input_dim();
         let off = self.structure.non_angle.len();
@@ -405,9 +408,7 @@ impl GaussianBlock for DynamicsModel {
         let (mz, sz, cz) = self.gp_input_gaussian(m, s)?;
         let g = self.gp.moments(&mz, &sz)?;
         let gmat = &cz * &g.io;
-        let out = self
-            .reconstruction
-            .next_state(m, s, &g.mean, &g.cov, &gmat);
+        let out = self.reconstruction.next_state(m, s, &g.mean, &g.cov, &gmat);
         finite(out)
     }
 
@@ -452,14 +453,18 @@ impl GaussianBlock for DynamicsModel {
             let k = tm.mean.len();
             for l in 0..k {
                 mz_v[off + l] = tm.mean[l];
-                mz_d.row_mut(off + l).columns_mut(0, n).copy_from(&tj.dmean_dm.row(l));
+                mz_d.row_mut(off + l)
+                    .columns_mut(0, n)
+                    .copy_from(&tj.dmean_dm.row(l));
                 mz_d.row_mut(off + l)
                     .columns_mut(n, n * n)
                     .copy_from(&tj.dmean_ds.row(l));
                 for i in 0..n {
                     cz_v[(i, off + l)] = tm.io[(i, l)];
                     let (src, dst) = (i + n * l, i + n * (off + l));
-                    cz_d.row_mut(dst).columns_mut(0, n).copy_from(&tj.dio_dm.row(src));
+                    cz_d.row_mut(dst)
+                        .columns_mut(0, n)
+                        .copy_from(&tj.dio_dm.row(src));
                     cz_d.row_mut(dst)
                         .columns_mut(n, n * n)
                         .copy_from(&tj.dio_ds.row(src));
@@ -476,7 +481,9 @@ impl GaussianBlock for DynamicsModel {
                 for a in 0..k {
                     t_sz.v[(off + a, off + b)] = tm.cov[(a, b)];
                     let (src, dst) = (a + k * b, (off + a) + az * (off + b));
-                    sd.row_mut(dst).columns_mut(0, n).copy_from(&tj.dcov_dm.row(src));
+                    sd.row_mut(dst)
+                        .columns_mut(0, n)
+                        .copy_from(&tj.dcov_dm.row(src));
                     sd.row_mut(dst)
                         .columns_mut(n, n * n)
                         .copy_from(&tj.dcov_ds.row(src));
@@ -561,7 +568,12 @@ impl GaussianBlock for DynamicsModel {
 }
 
 fn finite(m: Moments) -> Result<Moments, CoreError> {
-    if m.mean.iter().chain(m.cov.iter()).chain(m.io.iter()).any(|v| !v.is_finite()) {
+    if m.mean
+        .iter()
+        .chain(m.cov.iter())
+        .chain(m.io.iter())
+        .any(|v| !v.is_finite())
+    {
         return Err(CoreError::NonFinite {
             what: "predicted next-state moments",
         });
@@ -746,7 +758,10 @@ mod tests {
             let an = mdl.moments(&m, &s).unwrap();
             let tol = |se: f64| 5.0 * se + 1e-4;
             for i in 0..2 {
-                assert!((an.mean[i] - mc.mean[i]).abs() <= tol(mc.mean_se[i]), "{method:?} mean {i}");
+                assert!(
+                    (an.mean[i] - mc.mean[i]).abs() <= tol(mc.mean_se[i]),
+                    "{method:?} mean {i}"
+                );
                 for j in 0..2 {
                     assert!(
                         (an.cov[(i, j)] - mc.cov[(i, j)]).abs() <= tol(mc.cov_se[(i, j)]),
@@ -783,7 +798,11 @@ mod tests {
     // ×2/Δt amplification inflates the sampling error alike).
     #[test]
     fn moments_match_monte_carlo_through_the_true_features() {
-        for (method, seed) in [(Method::Standard, 41), (Method::Integral, 42), (Method::Derivative, 43)] {
+        for (method, seed) in [
+            (Method::Standard, 41),
+            (Method::Integral, 42),
+            (Method::Derivative, 43),
+        ] {
             let mdl = model(method, 0.02);
             let st = mdl.structure().clone();
             let mut r = rng(seed);
@@ -835,7 +854,10 @@ mod tests {
             mean: DVector::from_column_slice(&[0.1, 0.2]),
             cov: DMatrix::identity(2, 2) * 0.01,
         };
-        let acts = vec![DVector::from_element(1, 0.5), DVector::from_element(1, -0.5)];
+        let acts = vec![
+            DVector::from_element(1, 0.5),
+            DVector::from_element(1, -0.5),
+        ];
         let path = mdl.predict_open_loop(&x0, &acts).unwrap();
         assert_eq!(path.len(), 2);
         let mut m = DVector::zeros(3);
@@ -869,7 +891,10 @@ mod tests {
             TrainingMetrics::default(),
         );
         assert!(r.is_err());
-        assert!(mdl.moments(&DVector::zeros(2), &DMatrix::zeros(2, 2)).is_err());
+        assert!(
+            mdl.moments(&DVector::zeros(2), &DMatrix::zeros(2, 2))
+                .is_err()
+        );
         let mut s = DMatrix::identity(3, 3);
         s[(0, 1)] = f64::NAN;
         assert!(mdl.moments(&DVector::zeros(3), &s).is_err());

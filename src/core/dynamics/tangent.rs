@@ -142,7 +142,12 @@ mod tests {
         };
         let x = Tan::new(x_of(&th), dx);
         let y = Tan::new(y_of(&th), dy);
-        let f = y.t().mul(&x).mul(&y).symmetrised().add(&Tan::constant(DMatrix::identity(2, 2)));
+        let f = y
+            .t()
+            .mul(&x)
+            .mul(&y)
+            .symmetrised()
+            .add(&Tan::constant(DMatrix::identity(2, 2)));
         let h = 1e-6;
         for k in 0..2 {
             let mut p = th;

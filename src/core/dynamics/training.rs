@@ -22,24 +22,26 @@ use super::model::{DynamicsModel, PairFit, TrainingMetrics, gp_inputs, modelled_
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::gp::{PredictiveGp, SeArdHyper};
+use crate::core::optimize::{Budget, minimize};
 use crate::core::relations::likelihood::{JointHyper, JointObjective, PairData, gp_nlml};
 use crate::core::relations::{Kappa, Method, ModelSpec, Structure};
 
-/// Optimiser budget and safeguards.
+/// Optimiser budget for each GP (or pair) trained.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrainOptions {
-    /// L-BFGS iterations per run.
-    pub max_iters: u64,
-    /// Restarts from the best point after a line-search failure or a
-    /// numerical error.
-    pub restarts: usize,
+    /// Line searches, evaluations and restarts per optimisation.
+    pub budget: Budget,
 }
 
 impl Default for TrainOptions {
     fn default() -> Self {
         Self {
-            max_iters: 150,
-            restarts: 2,
+            budget: Budget {
+                max_line_searches: 150,
+                max_evaluations: 300,
+                max_restarts: 3,
+                memory: 10,
+            },
         }
     }
 }
@@ -86,96 +88,22 @@ fn ordinary_objective(
     Ok((v, g))
 }
 
-/// Minimises a smooth objective with L-BFGS (argmin, More–Thuente), keeping
-/// the best point seen and restarting from it after a failure (the safeguard
-/// DEPENDENCIES.md describes). Returns (θ*, f(θ*)).
-pub(crate) fn minimise(
-    f: &dyn Fn(&[f64]) -> Result<(f64, DVector<f64>), CoreError>,
+/// A training objective: value and gradient at θ.
+type TrainObjective<'a> = dyn Fn(&[f64]) -> Result<(f64, DVector<f64>), CoreError> + 'a;
+
+/// Minimises a training objective with the shared optimiser
+/// ([`crate::core::optimize::minimize`]: L-BFGS, More–Thuente, safe first
+/// step, restarts from the best point after a failed line search,
+/// cancellation). Returns (θ*, f(θ*)).
+fn minimise(
+    f: &TrainObjective<'_>,
     x0: DVector<f64>,
     opts: &TrainOptions,
+    cancel: &dyn Fn() -> bool,
 ) -> Result<(DVector<f64>, f64), CoreError> {
-    use argmin::core::{
-        CostFunction, Executor, Gradient, State, TerminationReason, TerminationStatus,
-    };
-    use argmin::solver::linesearch::MoreThuenteLineSearch;
-    use argmin::solver::quasinewton::LBFGS;
-    use std::cell::RefCell;
-
-    struct Problem<'a> {
-        f: &'a dyn Fn(&[f64]) -> Result<(f64, DVector<f64>), CoreError>,
-        /// Best point seen over every evaluation (outlives the executor,
-        /// which consumes the problem).
-        best: &'a RefCell<(DVector<f64>, f64)>,
-        last: RefCell<Option<(DVector<f64>, f64, DVector<f64>)>>,
-    }
-    impl Problem<'_> {
-        fn eval(&self, p: &DVector<f64>) -> Result<(f64, DVector<f64>), argmin::core::Error> {
-            if let Some((q, v, g)) = self.last.borrow().as_ref()
-                && q == p
-            {
-                return Ok((*v, g.clone()));
-            }
-            let (v, g) =
-                (self.f)(p.as_slice()).map_err(|e| argmin::core::Error::msg(e.to_string()))?;
-            *self.last.borrow_mut() = Some((p.clone(), v, g.clone()));
-            let mut best = self.best.borrow_mut();
-            if v < best.1 {
-                *best = (p.clone(), v);
-            }
-            Ok((v, g))
-        }
-    }
-    impl CostFunction for Problem<'_> {
-        type Param = DVector<f64>;
-        type Output = f64;
-        fn cost(&self, p: &Self::Param) -> Result<f64, argmin::core::Error> {
-            self.eval(p).map(|r| r.0)
-        }
-    }
-    impl Gradient for Problem<'_> {
-        type Param = DVector<f64>;
-        type Gradient = DVector<f64>;
-        fn gradient(&self, p: &Self::Param) -> Result<DVector<f64>, argmin::core::Error> {
-            self.eval(p).map(|r| r.1)
-        }
-    }
-
-    // The starting point must evaluate.
-    let (v0, _) = f(x0.as_slice())?;
-    let best = RefCell::new((x0, v0));
-    for _ in 0..=opts.restarts {
-        let before = best.borrow().1;
-        let start = best.borrow().0.clone();
-        let problem = Problem {
-            f,
-            best: &best,
-            last: RefCell::new(None),
-        };
-        let solver = LBFGS::new(MoreThuenteLineSearch::new(), 10)
-            .with_tolerance_grad(1e-8)
-            .map_err(|e| CoreError::Optimisation(e.to_string()))?
-            .with_tolerance_cost(1e-12)
-            .map_err(|e| CoreError::Optimisation(e.to_string()))?;
-        // A line-search failure ("search direction must be a descent
-        // direction") or a failed evaluation ends the run early: restart
-        // from the best point, which resets the L-BFGS memory.
-        let converged = match Executor::new(problem, solver)
-            .configure(|s| s.param(start).max_iters(opts.max_iters))
-            .run()
-        {
-            Ok(r) => !matches!(
-                r.state().get_termination_status(),
-                TerminationStatus::Terminated(TerminationReason::SolverExit(_))
-            ),
-            Err(_) => false,
-        };
-        let after = best.borrow().1;
-        let improved = after < before - 1e-9 * before.abs().max(1.0);
-        if converged || !improved {
-            break;
-        }
-    }
-    Ok(best.into_inner())
+    let mut obj = |th: &DVector<f64>| f(th.as_slice());
+    let report = minimize(&mut obj, &x0, &opts.budget, &mut |_, _| {}, cancel)?;
+    Ok((report.params, report.value))
 }
 
 /// Trains one ordinary GP output: returns its hyperparameters and objective.
@@ -183,6 +111,7 @@ fn train_ordinary(
     z: &DMatrix<f64>,
     y: &DVector<f64>,
     opts: &TrainOptions,
+    cancel: &dyn Fn() -> bool,
 ) -> Result<(SeArdHyper, f64), CoreError> {
     let a = z.ncols();
     let lstd = DVector::from_fn(a, |d, _| log_std_of(z.column(d).iter().copied()));
@@ -192,17 +121,12 @@ fn train_ordinary(
     x0[a] = ly;
     x0[a + 1] = ly - 10f64.ln();
     let f = |th: &[f64]| ordinary_objective(z, y, &lstd, th);
-    let (th, v) = minimise(&f, x0, opts)?;
+    let (th, v) = minimise(&f, x0, opts, cancel)?;
     Ok((SeArdHyper::from_slice(th.as_slice()), v))
 }
 
 /// The pair data of the pair `k` of a spec, for its method.
-fn pair_data(
-    spec: &ModelSpec,
-    k: usize,
-    z: &DMatrix<f64>,
-    data: &Transitions,
-) -> PairData {
+fn pair_data(spec: &ModelSpec, k: usize, z: &DMatrix<f64>, data: &Transitions) -> PairData {
     let p = spec.pairs[k];
     let dx = data.deltas();
     let v_t = data.states.column(p.velocity).into_owned();
@@ -221,6 +145,17 @@ impl DynamicsModel {
         spec: ModelSpec,
         data: &Transitions,
         opts: &TrainOptions,
+    ) -> Result<Self, CoreError> {
+        Self::train_with_cancel(spec, data, opts, &|| false)
+    }
+
+    /// As [`Self::train`]; `cancel()` is checked before every objective
+    /// evaluation and makes training return [`CoreError::Cancelled`].
+    pub fn train_with_cancel(
+        spec: ModelSpec,
+        data: &Transitions,
+        opts: &TrainOptions,
+        cancel: &dyn Fn() -> bool,
     ) -> Result<Self, CoreError> {
         let st: Structure = spec.validate()?;
         if data.state_dim() != st.state_dim || data.action_dim() != st.action_dim {
@@ -262,10 +197,10 @@ impl DynamicsModel {
         let mut pairs = Vec::new();
         let mut kappa_var = DVector::zeros(f);
         let mut rec_noise = DVector::zeros(f);
-        for j in 0..e {
-            match pair_of_output[j] {
+        for (j, owner) in pair_of_output.iter().enumerate() {
+            match *owner {
                 None => {
-                    let (h, v) = train_ordinary(&z, &y.column(j).into_owned(), opts)?;
+                    let (h, v) = train_ordinary(&z, &y.column(j).into_owned(), opts, cancel)?;
                     hypers.push(h);
                     output_nlml.push(v);
                 }
@@ -276,7 +211,7 @@ impl DynamicsModel {
                         obj = obj.with_fixed_kappa(variance)?;
                     }
                     let fobj = |th: &[f64]| obj.objective(th);
-                    let (th, v) = minimise(&fobj, obj.initial(), opts)?;
+                    let (th, v) = minimise(&fobj, obj.initial(), opts, cancel)?;
                     let jh = JointHyper::from_slice(th.as_slice())?;
                     let (parts, _) = obj.nlml_with_gradient(th.as_slice())?;
                     let learned = jh.kappa_std();
@@ -357,10 +292,10 @@ impl DynamicsModel {
 mod tests {
     use super::*;
     use crate::core::gp::SeArdHyper;
+    use crate::core::moments::testing::rng;
     use crate::core::relations::PositionVelocityPair;
     use crate::sim::pendulum::{Pendulum, PendulumParams};
     use crate::sim::random_rollout;
-    use crate::core::moments::testing::rng;
 
     fn pendulum_data(rollouts: usize, steps: usize, seed: u64) -> Transitions {
         let sys = Pendulum::new(PendulumParams::paper()).unwrap();
@@ -449,9 +384,17 @@ mod tests {
         let (_, nlpd_i, rmse_i, integral) = &rows[1];
         let sk = integral.metrics().pairs[0].sigma_kappa;
         assert!(sk < 0.05 * spread, "sigma_kappa {sk} vs spread {spread}");
-        assert!(nlpd_i < &(nlpd_s + 1.0), "NLPD integral {nlpd_i} vs standard {nlpd_s}");
+        assert!(
+            nlpd_i < &(nlpd_s + 1.0),
+            "NLPD integral {nlpd_i} vs standard {nlpd_s}"
+        );
         for i in 0..2 {
-            assert!(rmse_i[i] < 1.5 * rmse_s[i], "RMSE state {i}: {} vs {}", rmse_i[i], rmse_s[i]);
+            assert!(
+                rmse_i[i] < 1.5 * rmse_s[i],
+                "RMSE state {i}: {} vs {}",
+                rmse_i[i],
+                rmse_s[i]
+            );
         }
     }
 
@@ -468,7 +411,8 @@ mod tests {
         let y = DVector::from_fn(n, |i, _| {
             (z[(i, 0)]).sin() + 0.5 * z[(i, 1)] + 0.05 * r.sample::<f64, _>(StandardNormal)
         });
-        let (h, v): (SeArdHyper, f64) = train_ordinary(&z, &y, &TrainOptions::default()).unwrap();
+        let (h, v): (SeArdHyper, f64) =
+            train_ordinary(&z, &y, &TrainOptions::default(), &|| false).unwrap();
         let sn = h.log_noise_std.exp();
         assert!(sn > 0.05 / 1.5 && sn < 0.05 * 1.5, "sigma_n {sn}");
         let lstd = DVector::from_fn(2, |d, _| log_std_of(z.column(d).iter().copied()));
