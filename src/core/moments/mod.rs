@@ -131,6 +131,7 @@ pub(crate) fn check_input(a: usize, m: &DVector<f64>, s: &DMatrix<f64>) -> Resul
     Ok(())
 }
 
+pub mod compose;
 pub mod gp;
 pub mod linear;
 pub mod saturate;
