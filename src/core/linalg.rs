@@ -56,6 +56,30 @@ impl Cholesky {
         Ok(Self { l, jitter })
     }
 
+    /// An n × n workspace to be filled by [`Cholesky::refactor_shifted`].
+    pub fn with_dim(n: usize) -> Self {
+        Self {
+            l: DMatrix::zeros(n, n),
+            jitter: 0.0,
+        }
+    }
+
+    /// Re-factor A + shift·I into this factor's storage (no allocation of
+    /// the n × n factor), escalating jitter as [`factor_shifted_into`].
+    /// Returns the jitter used. On error the factor is unspecified.
+    pub fn refactor_shifted(
+        &mut self,
+        a: &DMatrix<f64>,
+        shift: f64,
+        what: &'static str,
+    ) -> Result<f64, CoreError> {
+        if self.l.shape() != a.shape() {
+            self.l = DMatrix::zeros(a.nrows(), a.ncols());
+        }
+        self.jitter = factor_shifted_into(a, shift, &mut self.l, what)?;
+        Ok(self.jitter)
+    }
+
     /// Wrap a factor computed by [`factor_shifted_into`].
     pub fn from_factor(l: DMatrix<f64>, jitter: f64) -> Self {
         Self { l, jitter }

@@ -9,6 +9,7 @@
 
 pub mod kernel;
 pub mod predict;
+pub mod train;
 
 pub use predict::{FitDiagnostics, OutputFit};
 
