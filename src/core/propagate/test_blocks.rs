@@ -416,3 +416,140 @@ pub(crate) fn test_x0() -> Gaussian {
         cov: DMatrix::from_row_slice(2, 2, &[0.02, 0.004, 0.004, 0.01]),
     }
 }
+
+/// A standard GP dynamics model for tests (until the model crate's own
+/// lands): z = [x; u] → features g = [z_keep; sin/cos of z's angles] →
+/// Δ = GP(g) (moment matched, with model variance) → x_{t+1} = x + Δ, with
+/// cov(x, Δ) = (s C_g C_gp)_{x·} and C = [I; 0] + C_g C_gp (MATH.md §3c, e).
+pub struct GpDeltaDynamics {
+    pub d: usize,
+    pub u: usize,
+    pub features: WithPassthrough,
+    pub gp: crate::core::moments::gp::GpMoments,
+}
+
+impl GpDeltaDynamics {
+    fn chain(&self, m: &Dv, s: &Dv) -> Result<(Dv, Dv, Dv), CoreError> {
+        let n = m.n();
+        let d = self.d;
+        let a = d + self.u;
+        let (mg, mut sg, cg) = through(&self.features, m, s, true)?;
+        sg.symmetrise();
+        let (md, mut sd, cd) = through(&self.gp, &mg, &sg, true)?;
+        sd.symmetrise();
+        let c = cg.mul(&cd);
+        let xs: Vec<usize> = (0..d).collect();
+        let cov_xd = s.mul(&c).select(&xs, &xs);
+        let mean = m.select(&xs, &[0]).add(&md);
+        let cov = s
+            .select(&xs, &xs)
+            .add(&sd)
+            .add(&cov_xd)
+            .add(&cov_xd.transpose());
+        let mut ex = DMatrix::zeros(a, d);
+        for i in 0..d {
+            ex[(i, i)] = 1.0;
+        }
+        let io = Dv::constant(ex, n).add(&c);
+        Ok((mean, cov, io))
+    }
+}
+
+impl GaussianBlock for GpDeltaDynamics {
+    fn input_dim(&self) -> usize {
+        self.d + self.u
+    }
+    fn output_dim(&self) -> usize {
+        self.d
+    }
+    fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
+        check_input(self.input_dim(), m, s)?;
+        let (a, b, c) = self.chain(
+            &Dv::column(m, DMatrix::zeros(m.len(), 0)),
+            &Dv::constant(s.clone(), 0),
+        )?;
+        Ok(super::to_moments(a, b, c))
+    }
+    fn moments_with_jacobians(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, InputJacobians), CoreError> {
+        let a = self.input_dim();
+        check_input(a, m, s)?;
+        let (dm, ds) = Dv::seed_input(m, s, a + a * a);
+        let (mean, cov, io) = self.chain(&dm, &ds)?;
+        let j = super::input_jacobians(&mean, &cov, &io, a);
+        Ok((super::to_moments(mean, cov, io), j))
+    }
+}
+
+impl Dynamics for GpDeltaDynamics {
+    fn state_dim(&self) -> usize {
+        self.d
+    }
+    fn action_dim(&self) -> usize {
+        self.u
+    }
+}
+
+/// Pendulum-like GP dynamics over x = [θ̇, θ], u, trained (at fixed
+/// hyperparameters) on `n` seeded transitions of
+/// Δθ̇ = 0.1 (u − 4.9 sin θ − 0.1 θ̇), Δθ = 0.1 θ̇ + 0.005 (u − 4.9 sin θ);
+/// GP inputs [θ̇, u, sin θ, cos θ].
+pub(crate) fn gp_pendulum_dynamics(n: usize, seed: u64) -> GpDeltaDynamics {
+    use crate::core::gp::{PredictiveGp, SeArdHyper};
+    use crate::core::moments::gp::{GpMoments, OutputVariance};
+    use crate::core::moments::testing::{random_vector, rng};
+    use crate::core::moments::trig::TrigFeatures;
+    let mut r = rng(seed);
+    let mut inputs = DMatrix::zeros(n, 4);
+    let mut targets = DMatrix::zeros(n, 2);
+    for i in 0..n {
+        let z = random_vector(&mut r, 3, 1.0);
+        let (w, th, u) = (2.0 * z[0], 1.5 * z[1], 2.0 * z[2].tanh());
+        let acc = u - 4.9 * th.sin() - 0.1 * w;
+        inputs
+            .row_mut(i)
+            .copy_from_slice(&[w, u, th.sin(), th.cos()]);
+        targets[(i, 0)] = 0.1 * acc;
+        targets[(i, 1)] = 0.1 * w + 0.005 * acc;
+    }
+    let hyper = |l: [f64; 4], sf: f64| SeArdHyper {
+        log_lengthscales: DVector::from_column_slice(&l.map(f64::ln)),
+        log_signal_std: sf.ln(),
+        log_noise_std: (0.01f64).ln(),
+    };
+    let hypers = [
+        hyper([3.0, 4.0, 1.5, 2.0], 0.5),
+        hyper([2.0, 6.0, 2.0, 2.5], 0.3),
+    ];
+    let (gp, _) = PredictiveGp::from_hyperparameters(&inputs, &targets, &hypers).unwrap();
+    let trig = TrigFeatures::new(3, &[1]).unwrap();
+    GpDeltaDynamics {
+        d: 2,
+        u: 1,
+        features: WithPassthrough::new(vec![0, 2], Box::new(trig)).unwrap(),
+        gp: GpMoments::new(gp, OutputVariance::WithModelVariance).unwrap(),
+    }
+}
+
+/// Features [θ̇, sin θ, cos θ] (the library's angle features) → sine policy →
+/// the library's sine saturation to ±2.
+pub(crate) fn trig_controller(params: Option<&DVector<f64>>) -> Controller {
+    use crate::core::moments::saturate::SineSaturation;
+    use crate::core::moments::trig::TrigFeatures;
+    let features =
+        WithPassthrough::new(vec![0], Box::new(TrigFeatures::new(2, &[1]).unwrap())).unwrap();
+    let mut policy = SinPolicy(sin(&[0.5, -0.8, 0.4], 0.3, 1.2, 0.0));
+    if let Some(p) = params {
+        policy.set_params(p).unwrap();
+    }
+    Controller::new(
+        2,
+        Some(Box::new(features)),
+        Box::new(policy),
+        Some(Box::new(SineSaturation::new(&[2.0]).unwrap())),
+    )
+    .unwrap()
+}

@@ -6,7 +6,8 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::test_blocks::{
-    LinPolicy, SinPolicy, sin, test_controller, test_cost, test_dynamics, test_x0,
+    LinPolicy, SinPolicy, gp_pendulum_dynamics, sin, test_controller, test_cost, test_dynamics,
+    test_x0, trig_controller,
 };
 use super::*;
 use crate::core::moments::testing::{
@@ -300,4 +301,108 @@ fn bad_shapes_and_values_are_errors() {
     let mut x = test_x0();
     x.mean[0] = f64::NAN;
     assert!(matches!(prop.step(&x), Err(CoreError::NonFinite { .. })));
+}
+
+#[test]
+fn gp_dynamics_block_matches_finite_differences() {
+    // Reference: central finite differences of the test GP model's moments.
+    let dynamics = gp_pendulum_dynamics(25, 7);
+    let mut r = rng(8);
+    let m = random_vector(&mut r, 3, 0.5);
+    let s = random_spd(&mut r, 3, 0.05);
+    check_input_jacobians(&dynamics, &m, &s, 1e-5);
+}
+
+#[test]
+fn gp_value_gradient_matches_central_differences() {
+    // Reference: central differences of J(ψ), MATH.md §6 (relative < 1e-5),
+    // through a standard GP model, the library's angle features and sine
+    // saturation.
+    let dynamics = gp_pendulum_dynamics(40, 3);
+    let cost = test_cost();
+    let ctrl = trig_controller(None);
+    let x0 = test_x0();
+    let h_steps = 30;
+    let vg = Propagator::new(&dynamics, &ctrl, Some(&cost))
+        .unwrap()
+        .value_and_gradient(&x0, h_steps)
+        .unwrap();
+    let value = |p: &DVector<f64>| {
+        let c = trig_controller(Some(p));
+        Propagator::new(&dynamics, &c, Some(&cost))
+            .unwrap()
+            .value(&x0, h_steps)
+            .unwrap()
+    };
+    let fd = fd_value_gradient(&value, &ctrl.params(), 1e-6);
+    let err = rel_err(
+        &DMatrix::from_column_slice(fd.len(), 1, fd.as_slice()),
+        &DMatrix::from_column_slice(fd.len(), 1, vg.gradient.as_slice()),
+    );
+    assert!(
+        err < 1e-5,
+        "relative error {err:e}: {fd} vs {}",
+        vg.gradient
+    );
+}
+
+#[test]
+fn gp_propagation_matches_monte_carlo_rollouts() {
+    // Reference: 20 000 Monte Carlo rollouts through the same GP (posterior
+    // mean plus a latent sample of its posterior variance each step) and the
+    // same policy applied to each sampled state. Moment matching is exact per
+    // block but approximates [x; u] as Gaussian, so the stated tolerance is
+    // 4 standard errors plus 5 % of the state's standard deviation for the
+    // means, and 10 % for the standard deviations, over 4 steps.
+    use rand::Rng;
+    use rand_distr::StandardNormal;
+    let dynamics = gp_pendulum_dynamics(40, 3);
+    let ctrl = trig_controller(None);
+    let x0 = test_x0();
+    let steps = 4;
+    let traj = Propagator::new(&dynamics, &ctrl, None)
+        .unwrap()
+        .trajectory(&x0, steps)
+        .unwrap();
+    let gp = dynamics.gp.gp();
+    let n = 20_000;
+    let mut r = rng(21);
+    let l0 = x0.cov.clone().cholesky().unwrap().l();
+    let mut xs: Vec<DVector<f64>> = (0..n)
+        .map(|_| &x0.mean + &l0 * random_vector(&mut r, 2, 1.0))
+        .collect();
+    for t in 1..=steps {
+        let mut z = DMatrix::zeros(n, 4);
+        for (i, x) in xs.iter().enumerate() {
+            let u = ctrl.act(x).unwrap()[0];
+            z.row_mut(i)
+                .copy_from_slice(&[x[0], u, x[1].sin(), x[1].cos()]);
+        }
+        let (mean, var) = gp.predict(&z).unwrap();
+        for (i, x) in xs.iter_mut().enumerate() {
+            for e in 0..2 {
+                let eps: f64 = r.sample(StandardNormal);
+                x[e] += mean[(i, e)] + var[(i, e)].sqrt() * eps;
+            }
+        }
+        let mc_mean = xs.iter().fold(DVector::zeros(2), |a, x| a + x) / n as f64;
+        let mc_cov = xs.iter().fold(DMatrix::zeros(2, 2), |a, x| {
+            let d = x - &mc_mean;
+            a + &d * d.transpose()
+        }) / (n - 1) as f64;
+        let pred = &traj.states[t];
+        for e in 0..2 {
+            let sd = mc_cov[(e, e)].sqrt();
+            let se = sd / (n as f64).sqrt();
+            let dm = (pred.mean[e] - mc_mean[e]).abs();
+            assert!(
+                dm < 4.0 * se + 0.05 * sd,
+                "step {t} mean {e}: {} vs {}",
+                pred.mean[e],
+                mc_mean[e]
+            );
+            let ps = pred.cov[(e, e)].sqrt();
+            assert!((ps - sd).abs() < 0.1 * sd, "step {t} std {e}: {ps} vs {sd}");
+        }
+    }
 }
