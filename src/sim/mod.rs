@@ -333,6 +333,15 @@ pub fn sample_initial_state(
     Ok(mean + chol.l() * z)
 }
 
+/// The initial-state distribution N(μ_0, Σ_0) as the numerics' Gaussian
+/// (the starting point of the propagation, MATH.md §6).
+pub fn initial_gaussian(system: &dyn System) -> crate::core::moments::Gaussian {
+    crate::core::moments::Gaussian {
+        mean: system.initial_mean(),
+        cov: system.initial_covariance(),
+    }
+}
+
 /// y = x + ε, ε ~ N(0, diag(σ²)) (D).
 pub fn observe(system: &dyn System, x: &DVector<f64>, rng: &mut ChaCha8Rng) -> DVector<f64> {
     let var = system.measurement_noise_variance();
@@ -603,6 +612,38 @@ mod tests {
                 "{a} -> {}",
                 wrap_angle(a)
             );
+        }
+    }
+
+    // Reference: determinism again, for every built-in system, and the
+    // early stop: random torques topple the unicycle, so its rollout ends
+    // before the horizon at the first state that `terminated` flags.
+    #[test]
+    fn every_system_is_reproducible_and_stops_early_when_it_must() {
+        for name in SYSTEM_NAMES {
+            let sys = by_name(name, Variant::Paper).unwrap();
+            let run = |seed| {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                random_rollout(sys.as_ref(), sys.default_horizon(), &mut rng).unwrap()
+            };
+            let a = run(21);
+            assert_eq!(a, run(21), "{name}");
+            assert!(a.costs.iter().all(|c| (0.0..=1.0).contains(c)), "{name}");
+            let t = a.steps();
+            if a.terminated_early {
+                assert!(t < sys.default_horizon());
+                assert!(sys.terminated(&a.state(t)));
+                assert!((0..t).all(|i| !sys.terminated(&a.state(i))));
+            } else {
+                assert_eq!(t, sys.default_horizon(), "{name}");
+            }
+            if *name == "unicycle" {
+                assert!(
+                    a.terminated_early,
+                    "random torques should topple the unicycle"
+                );
+                assert!(!sys.solved(&a));
+            }
         }
     }
 }

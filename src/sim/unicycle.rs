@@ -584,7 +584,6 @@ mod tests {
             x = integrate(&u, &x, &zero, 0.15).unwrap();
         }
         let drift = ((u.energy(&x) - e0) / e0).abs();
-        eprintln!("relative energy drift {drift:e}, final {x}");
         assert!(drift < 1e-8, "relative energy drift {drift:e}");
     }
 
@@ -801,5 +800,242 @@ mod tests {
         assert!(u.terminated(&state([0.0, 0.0, 1.6, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])));
         assert!(u.terminated(&state([0.0, 0.0, 0.0, 0.0, -1.6, 0.0, 0.0, 0.0, 0.0, 0.0])));
         assert!(!u.terminated(&state([0.0, 0.0, 1.5, 9.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0])));
+    }
+
+    /// An independent model for [`matches_constrained_lagrangian`]: 7
+    /// coordinates q = [x, y, φ, θ, ψ, ψ_w, ψ_t], orientations as products of
+    /// elementary rotation matrices, kinetic energy ½ q̇ᵀ M(q) q̇ from the
+    /// bodies' position and rotation Jacobians, and the rolling constraint
+    /// imposed by Lagrange multipliers.
+    mod reference {
+        use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+
+        use super::UnicycleParams;
+
+        fn rot(axis: usize, a: f64) -> Matrix3<f64> {
+            let (s, c) = a.sin_cos();
+            match axis {
+                0 => Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c),
+                1 => Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c),
+                _ => Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0),
+            }
+        }
+
+        fn generator(axis: usize) -> Matrix3<f64> {
+            let mut e = Vector3::zeros();
+            e[axis] = 1.0;
+            e.cross_matrix()
+        }
+
+        /// R = Π_j rot(axis_j, q[idx_j]) and its 7 partial derivatives.
+        fn chain(q: &[f64; 7], factors: &[(usize, usize)]) -> (Matrix3<f64>, Vec<Matrix3<f64>>) {
+            let r = factors
+                .iter()
+                .fold(Matrix3::identity(), |acc, &(i, ax)| acc * rot(ax, q[i]));
+            let mut d = vec![Matrix3::zeros(); 7];
+            for (j, &(i, ax)) in factors.iter().enumerate() {
+                let pre = factors[..j]
+                    .iter()
+                    .fold(Matrix3::<f64>::identity(), |acc, &(k, a)| {
+                        acc * rot(a, q[k])
+                    });
+                let post = factors[j + 1..]
+                    .iter()
+                    .fold(Matrix3::<f64>::identity(), |acc, &(k, a)| {
+                        acc * rot(a, q[k])
+                    });
+                d[i] += pre * rot(ax, q[i]) * generator(ax) * post;
+            }
+            (r, d)
+        }
+
+        fn vee(m: &Matrix3<f64>) -> Vector3<f64> {
+            Vector3::new(m[(2, 1)], m[(0, 2)], m[(1, 0)])
+        }
+
+        /// M(q) (7 × 7) and the gradient of the potential (7).
+        pub fn mass_and_gravity(p: &UnicycleParams, q: &[f64; 7]) -> (DMatrix<f64>, DVector<f64>) {
+            const PHI: usize = 2;
+            const THETA: usize = 3;
+            const PSI: usize = 4;
+            const WHEEL: usize = 5;
+            const TURN: usize = 6;
+            let base = [(PHI, 2), (THETA, 0)];
+            let (_, drb) = chain(q, &base);
+            let wheel = [(PHI, 2), (THETA, 0), (WHEEL, 1)];
+            let frame = [(PHI, 2), (THETA, 0), (PSI, 1)];
+            let turn = [(PHI, 2), (THETA, 0), (PSI, 1), (TURN, 2)];
+            let (_, drf) = chain(q, &frame);
+            let e3 = Vector3::new(0.0, 0.0, 1.0);
+            // Position Jacobians: P = (x, y, 0), W = P + r R_B e3,
+            // centre = W + h R_frame e3.
+            let jac_pos = |h: f64| -> Vec<Vector3<f64>> {
+                (0..7)
+                    .map(|k| {
+                        let mut v = drb[k] * e3 * p.wheel_radius + drf[k] * e3 * h;
+                        if k < 2 {
+                            v[k] += 1.0;
+                        }
+                        v
+                    })
+                    .collect()
+            };
+            let bodies: [(f64, f64, &[(usize, usize)], Vector3<f64>); 3] = [
+                (
+                    p.wheel_mass,
+                    0.0,
+                    &wheel,
+                    Vector3::new(
+                        p.wheel_transverse_inertia,
+                        p.wheel_axial_inertia,
+                        p.wheel_transverse_inertia,
+                    ),
+                ),
+                (
+                    p.frame_mass,
+                    p.frame_height,
+                    &frame,
+                    Vector3::new(
+                        p.frame_inertia_roll,
+                        p.frame_inertia_pitch,
+                        p.frame_inertia_yaw,
+                    ),
+                ),
+                (
+                    p.turntable_mass,
+                    p.turntable_height,
+                    &turn,
+                    Vector3::new(
+                        p.turntable_transverse_inertia,
+                        p.turntable_transverse_inertia,
+                        p.turntable_axial_inertia,
+                    ),
+                ),
+            ];
+            let mut m = DMatrix::zeros(7, 7);
+            let mut dv = DVector::zeros(7);
+            for (mass, h, factors, inertia) in bodies {
+                let jp = jac_pos(h);
+                let (r, dr) = chain(q, factors);
+                // Body-frame angular velocity per unit q̇_k: vee(Rᵀ ∂R/∂q_k).
+                let jw: Vec<Vector3<f64>> = dr.iter().map(|d| vee(&(r.transpose() * d))).collect();
+                let i_body = Matrix3::from_diagonal(&inertia);
+                for a in 0..7 {
+                    for b in 0..7 {
+                        m[(a, b)] += mass * jp[a].dot(&jp[b]) + jw[a].dot(&(i_body * jw[b]));
+                    }
+                    dv[a] += mass * p.gravity * jp[a][2];
+                }
+            }
+            (m, dv)
+        }
+
+        /// q̈ (7) from Lagrange's equations with the rolling constraint
+        /// ẋ = r cos φ ψ̇_w, ẏ = r sin φ ψ̇_w (multipliers), torques [u_t, u_w].
+        pub fn accelerations(
+            p: &UnicycleParams,
+            q: &[f64; 7],
+            qd: &[f64; 7],
+            u: [f64; 2],
+        ) -> DVector<f64> {
+            let qdv = DVector::from_column_slice(qd);
+            let (m, dv) = mass_and_gravity(p, q);
+            // ∂M/∂q_k by central differences (M itself is exact).
+            let h = 1e-5;
+            let dm: Vec<DMatrix<f64>> = (0..7)
+                .map(|k| {
+                    let (mut qp, mut qm) = (*q, *q);
+                    qp[k] += h;
+                    qm[k] -= h;
+                    (mass_and_gravity(p, &qp).0 - mass_and_gravity(p, &qm).0) / (2.0 * h)
+                })
+                .collect();
+            let mut f = DVector::from_column_slice(&[0.0, 0.0, 0.0, 0.0, -u[1], u[1], u[0]]);
+            f -= dv;
+            for k in 0..7 {
+                // −Ṁ q̇ + ∂T/∂q.
+                f -= &dm[k] * &qdv * qd[k];
+                f[k] += 0.5 * qdv.dot(&(&dm[k] * &qdv));
+            }
+            let (s, c) = q[2].sin_cos();
+            let r = p.wheel_radius;
+            let mut jc = DMatrix::zeros(2, 7);
+            jc[(0, 0)] = 1.0;
+            jc[(0, 5)] = -r * c;
+            jc[(1, 1)] = 1.0;
+            jc[(1, 5)] = -r * s;
+            // d/dt (J_c) q̇.
+            let jcd_qd = [r * s * qd[2] * qd[5], -r * c * qd[2] * qd[5]];
+            let mut kkt = DMatrix::zeros(9, 9);
+            kkt.view_mut((0, 0), (7, 7)).copy_from(&m);
+            kkt.view_mut((0, 7), (7, 2)).copy_from(&(-jc.transpose()));
+            kkt.view_mut((7, 0), (2, 7)).copy_from(&jc);
+            let mut rhs = DVector::zeros(9);
+            rhs.rows_mut(0, 7).copy_from(&f);
+            rhs[7] = -jcd_qd[0];
+            rhs[8] = -jcd_qd[1];
+            kkt.lu()
+                .solve(&rhs)
+                .expect("KKT system is regular")
+                .rows(0, 7)
+                .into_owned()
+        }
+    }
+
+    // Reference: an independent derivation (`reference` above: explicit
+    // rotation matrices, Lagrange's equations in 7 coordinates with the
+    // rolling constraint by multipliers, ∂M/∂q by central differences) at
+    // generic states with torques; all five accelerations agree to 1e-7
+    // relative.
+    #[test]
+    fn matches_constrained_lagrangian() {
+        let u = sys();
+        let cases = [
+            (
+                [0.3, -0.2, 0.12, 0.4, -0.25, 0.3, -0.6, 0.45, 3.0, -2.0],
+                [2.0, -9.0],
+            ),
+            (
+                [-1.0, 0.5, -0.7, 2.0, 0.9, -1.1, 0.8, 0.2, -5.0, 7.0],
+                [-10.0, 30.0],
+            ),
+            (
+                [0.0, 0.0, 0.05, 0.0, 0.02, 0.1, 0.0, -0.1, 0.5, 0.0],
+                [0.0, 0.0],
+            ),
+        ];
+        for (xs, torque) in cases {
+            let x = state(xs);
+            let dx = u.rhs(&x, &DVector::from_column_slice(&torque));
+            // World contact point from (x_c, y_c) = −R(φ)ᵀ (x, y).
+            let (s, c) = x[YAW].sin_cos();
+            let px = -(c * x[XC] - s * x[YC]);
+            let py = -(s * x[XC] + c * x[YC]);
+            let q = [px, py, x[YAW], x[ROLL], x[PITCH], 0.4, -1.3];
+            let r = u.params().wheel_radius;
+            let qd = [
+                r * c * x[WHEEL_RATE],
+                r * s * x[WHEEL_RATE],
+                x[YAW_RATE],
+                x[ROLL_RATE],
+                x[PITCH_RATE],
+                x[WHEEL_RATE],
+                x[TURNTABLE_RATE],
+            ];
+            let qdd = reference::accelerations(u.params(), &q, &qd, torque);
+            let ours = [
+                (dx[YAW_RATE], qdd[2]),
+                (dx[ROLL_RATE], qdd[3]),
+                (dx[PITCH_RATE], qdd[4]),
+                (dx[WHEEL_RATE], qdd[5]),
+                (dx[TURNTABLE_RATE], qdd[6]),
+            ];
+            for (i, (a, b)) in ours.iter().enumerate() {
+                assert!(
+                    (a - b).abs() < 1e-7 * (1.0 + b.abs()),
+                    "case {xs:?}, speed {i}: Kane {a} vs Lagrange {b}"
+                );
+            }
+        }
     }
 }
