@@ -680,6 +680,58 @@ mod tests {
         }
     }
 
+    // Reference: central finite differences (rel. error < 1e-6) on a
+    // 4-state, 2-action model with two pairs, one of whose positions is an
+    // angle and one state order that interleaves modelled and reconstructed
+    // states, and on the same model without angles (no trig block): the
+    // index bookkeeping of z, C_z and N is exercised beyond the pendulum.
+    #[test]
+    fn jacobians_match_finite_differences_with_two_pairs() {
+        let pairs = vec![
+            PositionVelocityPair {
+                position: 0,
+                velocity: 2,
+            },
+            PositionVelocityPair {
+                position: 3,
+                velocity: 1,
+            },
+        ];
+        let mut r = rng(23);
+        let n = 20;
+        let x = DMatrix::from_fn(n, 4, |_, _| r.random_range(-1.5f64..1.5));
+        let u = DMatrix::from_fn(n, 2, |_, _| r.random_range(-1.0f64..1.0));
+        let next = DMatrix::from_fn(n, 4, |i, j| {
+            x[(i, j)] + 0.2 * x[(i, (j + 1) % 4)].sin() + 0.1 * u[(i, j % 2)]
+        });
+        let data = Transitions::new(x, u, next).unwrap();
+        for angles in [vec![3], vec![]] {
+            for method in [Method::Standard, Method::Integral, Method::Derivative] {
+                let sp = match method {
+                    Method::Standard => ModelSpec::standard(4, 2, 0.05, angles.clone()),
+                    m => ModelSpec::with_pairs(m, 4, 2, 0.05, angles.clone(), pairs.clone()),
+                };
+                let st = sp.validate().unwrap();
+                let a = st.gp_input_dim();
+                let hypers: Vec<SeArdHyper> = (0..st.n_modelled())
+                    .map(|e| {
+                        let mut v: Vec<f64> = (0..a).map(|d| 0.1 * (d + e) as f64).collect();
+                        v.extend([-0.3, -2.0]);
+                        SeArdHyper::from_slice(&v)
+                    })
+                    .collect();
+                let kv = vec![0.003; st.n_reconstructed()];
+                let mdl = DynamicsModel::from_hyperparameters(sp, &data, &hypers, &kv).unwrap();
+                let m = random_vector(&mut r, 6, 0.8);
+                let s = random_spd(&mut r, 6, 0.2);
+                check_input_jacobians(&mdl, &m, &s, 1e-6);
+                let a1 = mdl.moments(&m, &s).unwrap();
+                let (a2, _) = mdl.moments_with_jacobians(&m, &s).unwrap();
+                assert!((&a1.cov - &a2.cov).amax() < 1e-12, "{method:?} {angles:?}");
+            }
+        }
+    }
+
     // The Jacobian path returns the same moments as the moments-only path.
     #[test]
     fn both_paths_agree() {
