@@ -11,6 +11,7 @@ pub mod error;
 pub mod gp;
 pub mod linalg;
 pub mod moments;
+pub mod policy;
 pub mod propagate;
 pub mod relations;
 

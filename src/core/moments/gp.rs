@@ -92,7 +92,7 @@ impl<G: Borrow<PredictiveGp>> GaussianBlock for GpMoments<G> {
     }
 
     fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        moment_match(self.gp(), self.variance, m, s, false, None).map(|r| r.moments)
+        moment_match(self.gp(), self.variance, m, s, false).map(|r| r.moments)
     }
 
     fn moments_with_jacobians(
@@ -100,7 +100,7 @@ impl<G: Borrow<PredictiveGp>> GaussianBlock for GpMoments<G> {
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        let r = moment_match(self.gp(), self.variance, m, s, true, None)?;
+        let r = moment_match(self.gp(), self.variance, m, s, true)?;
         match r.jacobians {
             Some(j) => Ok((r.moments, j)),
             None => Err(CoreError::InvalidSpec(
@@ -165,7 +165,6 @@ pub(crate) fn validate_gp(gp: &PredictiveGp) -> Result<(), CoreError> {
 
 /// Per-output quantities of the mean part, kept for derivative code.
 #[derive(Debug, Clone)]
-#[allow(dead_code)] // parts are read by the RBF policy's parameter Jacobians
 pub(crate) struct MeanPart {
     /// diag Λ⁻¹ = ℓ⁻² (A).
     pub inv_lam: DVector<f64>,
@@ -191,30 +190,7 @@ pub(crate) struct MeanPart {
     pub dio_ds: DMatrix<f64>,
 }
 
-/// What one pair (a, b) of the covariance computation exposes to callers
-/// that need more derivatives (the RBF policy's parameter Jacobians).
-#[allow(dead_code)]
-pub(crate) struct PairView<'w> {
-    pub a: usize,
-    pub b: usize,
-    /// T = R⁻¹ s (A × A, symmetric).
-    pub t: &'w DMatrix<f64>,
-    /// R⁻¹ (A × A).
-    pub r_inv: &'w DMatrix<f64>,
-    /// P = W ∘ Q (n × n, full).
-    pub p: &'w DMatrix<f64>,
-    /// ΣP.
-    pub sum: f64,
-    /// r = P 1 (n).
-    pub row_sums: &'w DVector<f64>,
-    /// c = Pᵀ 1 (n).
-    pub col_sums: &'w DVector<f64>,
-    /// P B_b (n × A).
-    pub p_b: &'w DMatrix<f64>,
-}
-
 /// The result of [`moment_match`].
-#[allow(dead_code)]
 pub(crate) struct MatchResult {
     pub moments: Moments,
     pub jacobians: Option<InputJacobians>,
@@ -240,15 +216,13 @@ struct Workspace {
 }
 
 /// Exact moments of the GP outputs at z ~ N(m, s) and, if `jacobians`, all
-/// input Jacobians. `visit` sees every pair's P (only called when
-/// `jacobians`).
-pub(crate) fn moment_match<'v>(
+/// input Jacobians.
+pub(crate) fn moment_match(
     gp: &PredictiveGp,
     variance: OutputVariance,
     m: &DVector<f64>,
     s: &DMatrix<f64>,
     jacobians: bool,
-    mut visit: Option<&mut (dyn FnMut(&PairView<'_>) + 'v)>,
 ) -> Result<MatchResult, CoreError> {
     let a_dim = gp.input_dim();
     let e = gp.output_dim();
@@ -296,17 +270,7 @@ pub(crate) fn moment_match<'v>(
     for ia in 0..e {
         for ib in 0..=ia {
             let with_var = ia == ib && variance == OutputVariance::WithModelVariance;
-            let pair = pair_moment(
-                gp,
-                &parts,
-                ia,
-                ib,
-                with_var,
-                s,
-                &mut ws,
-                jac.as_mut(),
-                visit.as_deref_mut(),
-            )?;
+            let pair = pair_moment(gp, &parts, ia, ib, with_var, s, &mut ws, jac.as_mut())?;
             let mut sab = pair - parts[ia].mean * parts[ib].mean;
             if with_var {
                 sab += gp.outputs[ia].hyper.signal_var();
@@ -470,28 +434,29 @@ fn fill_mean_jacobians(parts: &[MeanPart], j: &mut InputJacobians) {
     }
 }
 
-/// One pair (a, b) with b ≤ a: returns ΣP = β_aᵀ Q β_b (− tr(K⁻¹Q) when
-/// `with_var`) and, if `jac` is given, writes the pair's rows of dS/dm and
-/// dS/ds (centred: the −M_a M_b terms included).
-#[allow(clippy::too_many_arguments)]
-fn pair_moment<'v>(
-    gp: &PredictiveGp,
-    parts: &[MeanPart],
-    ia: usize,
-    ib: usize,
-    with_var: bool,
+/// The A × A quantities of a pair (a, b) (MATH.md §2).
+pub(crate) struct PairGeometry {
+    /// diag D = Λ_a⁻¹ + Λ_b⁻¹ (A).
+    pub d: DVector<f64>,
+    /// T = R⁻¹ s (A × A, symmetric).
+    pub t: DMatrix<f64>,
+    /// R⁻¹, R = s D + I (A × A).
+    pub r_inv: DMatrix<f64>,
+    /// log |R|.
+    pub log_det_r: f64,
+}
+
+/// R, T and log|R| of a pair from the two inverse squared length-scale
+/// vectors, through the SPD R̃ = D^½ s D^½ + I: R = D^{-½} R̃ D^½,
+/// |R| = |R̃|, T = R⁻¹ s (symmetrised).
+pub(crate) fn pair_geometry(
+    inv_lam_a: &DVector<f64>,
+    inv_lam_b: &DVector<f64>,
     s: &DMatrix<f64>,
-    ws: &mut Workspace,
-    jac: Option<&mut InputJacobians>,
-    visit: Option<&mut (dyn FnMut(&PairView<'_>) + 'v)>,
-) -> Result<f64, CoreError> {
+) -> Result<PairGeometry, CoreError> {
     let a_dim = s.nrows();
-    let e = parts.len();
-    let n = ws.u.len();
-    let (pa, pb) = (&parts[ia], &parts[ib]);
-    let dvec = &pa.inv_lam + &pb.inv_lam;
-    let sq = dvec.map(f64::sqrt);
-    // R̃ = D^½ s D^½ + I (SPD), R = D^{-½} R̃ D^½, |R| = |R̃|.
+    let d = inv_lam_a + inv_lam_b;
+    let sq = d.map(f64::sqrt);
     let rt = DMatrix::from_fn(a_dim, a_dim, |i, j| {
         sq[i] * s[(i, j)] * sq[j] + if i == j { 1.0 } else { 0.0 }
     });
@@ -501,6 +466,38 @@ fn pair_moment<'v>(
     let r_inv = DMatrix::from_fn(a_dim, a_dim, |i, j| rt_inv[(i, j)] * sq[j] / sq[i]);
     let mut t = &r_inv * s;
     t = (&t + t.transpose()) * 0.5;
+    Ok(PairGeometry {
+        d,
+        t,
+        r_inv,
+        log_det_r,
+    })
+}
+
+/// One pair (a, b) with b ≤ a: returns ΣP = β_aᵀ Q β_b (− tr(K⁻¹Q) when
+/// `with_var`) and, if `jac` is given, writes the pair's rows of dS/dm and
+/// dS/ds (centred: the −M_a M_b terms included).
+#[allow(clippy::too_many_arguments)]
+fn pair_moment(
+    gp: &PredictiveGp,
+    parts: &[MeanPart],
+    ia: usize,
+    ib: usize,
+    with_var: bool,
+    s: &DMatrix<f64>,
+    ws: &mut Workspace,
+    jac: Option<&mut InputJacobians>,
+) -> Result<f64, CoreError> {
+    let a_dim = s.nrows();
+    let e = parts.len();
+    let n = ws.u.len();
+    let (pa, pb) = (&parts[ia], &parts[ib]);
+    let PairGeometry {
+        d: dvec,
+        t,
+        r_inv,
+        log_det_r,
+    } = pair_geometry(&pa.inv_lam, &pb.inv_lam, s)?;
 
     // Rank-one terms and the GEMM.
     ws.at.gemm(1.0, &pa.a, &t, 0.0);
@@ -586,19 +583,6 @@ fn pair_moment<'v>(
                 j.dcov_ds[(row, k + a_dim * l)] = val;
             }
         }
-    }
-    if let Some(f) = visit {
-        f(&PairView {
-            a: ia,
-            b: ib,
-            t: &t,
-            r_inv: &r_inv,
-            p: &ws.g,
-            sum,
-            row_sums: &ws.r,
-            col_sums: &ws.c,
-            p_b: &ws.pb,
-        });
     }
     Ok(sum)
 }
@@ -1026,6 +1010,30 @@ pub(crate) mod tests {
                 det.cov.norm() < 1e-9,
                 "the mean function alone has no spread at a point"
             );
+        }
+    }
+
+    #[test]
+    fn agrees_with_trained_gp_prediction_at_a_point() {
+        // Reference: PredictiveGp::from_hyperparameters + predict (the gp
+        // module's deterministic prediction, MATH.md §1) at s → 0.
+        let mut r = rng(5);
+        let own = random_gp(&mut r, 25, 4, 3);
+        let hypers: Vec<_> = own.outputs.iter().map(|o| o.hyper.clone()).collect();
+        let targets = DMatrix::from_fn(25, 3, |i, _| (i as f64 * 0.37).sin());
+        let (gp, _) = PredictiveGp::from_hyperparameters(&own.support, &targets, &hypers).unwrap();
+        let m = random_vector(&mut r, 4, 0.5);
+        let s = DMatrix::identity(4, 4) * 1e-12;
+        let mm = GpMoments::new(&gp, OutputVariance::WithModelVariance)
+            .unwrap()
+            .moments(&m, &s)
+            .unwrap();
+        let (mean, var) = gp
+            .predict(&DMatrix::from_row_slice(1, 4, m.as_slice()))
+            .unwrap();
+        for a in 0..3 {
+            assert!((mm.mean[a] - mean[(0, a)]).abs() < 1e-9);
+            assert!((mm.cov[(a, a)] - var[(0, a)]).abs() < 1e-9);
         }
     }
 
