@@ -132,6 +132,7 @@ pub(crate) fn check_input(a: usize, m: &DVector<f64>, s: &DMatrix<f64>) -> Resul
 }
 
 pub mod gp;
+pub mod linear;
 pub mod saturate;
 pub mod trig;
 
