@@ -812,6 +812,10 @@ mod tests {
 
         use super::UnicycleParams;
 
+        /// (mass, height of the centre above the axle, rotation factors
+        /// (coordinate, axis), principal inertias in body axes).
+        type BodySpec<'a> = (f64, f64, &'a [(usize, usize)], Vector3<f64>);
+
         fn rot(axis: usize, a: f64) -> Matrix3<f64> {
             let (s, c) = a.sin_cos();
             match axis {
@@ -880,7 +884,7 @@ mod tests {
                     })
                     .collect()
             };
-            let bodies: [(f64, f64, &[(usize, usize)], Vector3<f64>); 3] = [
+            let bodies: [BodySpec; 3] = [
                 (
                     p.wheel_mass,
                     0.0,
