@@ -41,6 +41,7 @@ impl Application {
             wake: Arc::new(Notify::new()),
             metrics: http::health::metrics_handle(),
             shutting_down: Arc::new(AtomicBool::new(false)),
+            models: Default::default(),
         };
         Ok(Self { listener, state })
     }
@@ -75,6 +76,7 @@ impl Application {
             store: state.store.clone(),
             config: config.clone(),
             wake: state.wake.clone(),
+            models: state.models.clone(),
         };
         let mut pool = tokio::spawn(run_pool(env, workers, stop.clone()));
 

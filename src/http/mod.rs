@@ -8,7 +8,9 @@ pub mod error;
 pub mod extract;
 pub mod health;
 pub mod jobs;
+pub mod models;
 pub mod openapi;
+pub mod policies;
 pub mod validate;
 
 use std::sync::Arc;
@@ -40,6 +42,8 @@ pub struct AppState {
     pub metrics: PrometheusHandle,
     /// Set when shutdown begins (readiness turns 503).
     pub shutting_down: Arc<AtomicBool>,
+    /// Rebuilt models, shared with the workers.
+    pub models: crate::jobs::models::ModelCache,
 }
 
 impl AppState {
@@ -68,6 +72,9 @@ pub fn router(state: AppState) -> Router {
             "/datasets/{id}/rollouts/{rollout_id}",
             get(datasets::get_rollout),
         )
+        .route("/models", post(models::create_model))
+        .route("/models/{id}", get(models::get_model))
+        .route("/models/{id}/predict", post(models::predict))
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel_job));

@@ -6,7 +6,7 @@
 use utoipa::OpenApi;
 
 use super::error::{ErrorBody, ErrorDetail};
-use super::{datasets, health, jobs};
+use super::{datasets, health, jobs, models};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -15,12 +15,14 @@ use super::{datasets, health, jobs};
         health::healthz, health::readyz, health::metrics_endpoint,
         datasets::create_dataset, datasets::list_datasets, datasets::get_dataset,
         datasets::create_rollout, datasets::list_rollouts, datasets::get_rollout,
+        models::create_model, models::get_model, models::predict,
         jobs::list_jobs, jobs::get_job, jobs::cancel_job,
     ),
     components(schemas(ErrorBody, ErrorDetail)),
     tags(
         (name = "health", description = "Liveness, readiness, metrics"),
         (name = "datasets", description = "System descriptions and their rollouts"),
+        (name = "models", description = "GP dynamics models: train, import, predict"),
         (name = "jobs", description = "The durable job queue"),
     )
 )]

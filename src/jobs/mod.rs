@@ -13,7 +13,9 @@
 
 pub mod context;
 pub mod handlers;
+pub mod models;
 pub mod queue;
+pub mod train;
 pub mod worker;
 
 use std::fmt;

@@ -29,6 +29,8 @@ pub struct WorkerEnv {
     pub config: Arc<Config>,
     /// Notified when a job is enqueued, so idle workers claim it at once.
     pub wake: Arc<Notify>,
+    /// Models built by jobs, shared with the API for predictions.
+    pub models: super::models::ModelCache,
 }
 
 /// How often idle workers look for jobs even without a wake-up.

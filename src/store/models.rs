@@ -125,6 +125,17 @@ pub async fn set_trained_tx(
     }
 }
 
+/// Links a model to the job that trains it.
+pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
+    sqlx::query("UPDATE models SET job_id = ?, updated_at = ? WHERE id = ?")
+        .bind(job_id.to_string())
+        .bind(now_text())
+        .bind(id.to_string())
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
+}
+
 const SELECT: &str = "SELECT m.*, j.status AS job_status, j.error AS job_error
     FROM models m LEFT JOIN jobs j ON j.id = m.job_id";
 

@@ -8,4 +8,5 @@ mod helpers;
 mod bad_input;
 mod datasets;
 mod jobs;
+mod models;
 mod openapi;

@@ -1,0 +1,727 @@
+//! Dynamics models: create (train as a job, or import hyperparameters),
+//! read, predict one step or H steps.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use chrono::{DateTime, Utc};
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use utoipa::ToSchema;
+use uuid::Uuid;
+
+use super::AppState;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiJson, parse_id};
+use super::jobs::JobDto;
+use super::validate;
+use crate::core::CoreError;
+use crate::core::dynamics::DynamicsModel;
+use crate::core::moments::{Gaussian, GaussianBlock};
+use crate::jobs::JobKind;
+use crate::jobs::models::{self, FittedParams, KappaChoice, MetricsDoc, ModelRequest};
+use crate::store::datasets::Dataset;
+use crate::store::models::Model;
+
+/// Default optimiser budget of model training.
+const DEFAULT_MAX_ITERS: u64 = 150;
+const DEFAULT_RESTARTS: usize = 2;
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum MethodDto {
+    /// One GP per state change (PILCO).
+    Standard,
+    /// GPs for velocity changes; positions reconstructed, Δp = Δt v + (Δt/2) Δv + κ.
+    Integral,
+    /// GPs for position changes; velocities reconstructed, Δv = (2/Δt) Δp − 2v + κ.
+    Derivative,
+}
+
+impl MethodDto {
+    fn as_str(self) -> &'static str {
+        match self {
+            MethodDto::Standard => "standard",
+            MethodDto::Integral => "integral",
+            MethodDto::Derivative => "derivative",
+        }
+    }
+}
+
+/// How Σ_κ (the relation error of reconstructed states) is chosen. Give at
+/// most one field; neither means learned from the data.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SigmaKappaDto {
+    /// Fixed σ_κ (standard deviations): one per reconstructed state
+    /// (increasing state index), or one for all.
+    pub fixed_std: Option<Vec<f64>>,
+    /// Multiply the learned σ_κ² by this factor (> 0); the paper found a
+    /// more cautious Σ_κ helped learning.
+    pub inflate: Option<f64>,
+}
+
+/// Optimiser budget of training.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingDto {
+    /// L-BFGS iterations per run (default 150, at most 2000).
+    pub max_iters: Option<u64>,
+    /// Restarts after a line-search failure (default 2, at most 10).
+    pub restarts: Option<usize>,
+}
+
+/// Sparse (FITC) training.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SparseDto {
+    /// Number of inducing inputs.
+    pub inducing: usize,
+}
+
+/// SE-ARD hyperparameters of one GP output, in natural units.
+#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct HyperparametersDto {
+    /// ℓ_d, one per GP input dimension (see `gp_inputs` of a model: the
+    /// non-angle states in index order, then sin and cos of each angle
+    /// state, then the actions; PILCO's layout).
+    pub lengthscales: Vec<f64>,
+    /// α, the signal standard deviation.
+    pub signal_std: f64,
+    /// σ_ε, the noise standard deviation.
+    pub noise_std: f64,
+}
+
+/// A new model of a dataset.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateModel {
+    pub dataset_id: Uuid,
+    pub method: MethodDto,
+    /// (position, velocity) state-index pairs to reconstruct with; default:
+    /// the dataset's pairs.
+    pub pairs: Option<Vec<[usize; 2]>>,
+    pub sigma_kappa: Option<SigmaKappaDto>,
+    pub sparse: Option<SparseDto>,
+    pub training: Option<TrainingDto>,
+    /// Train on these rollouts only (default: every rollout of the dataset now).
+    pub rollout_ids: Option<Vec<Uuid>>,
+    /// Import instead of training: one entry per GP-modelled state in
+    /// increasing state index (for `integral` the velocities and states in
+    /// no pair; for `derivative` the positions and the rest). Σ_κ must then
+    /// be given as `sigma_kappa.fixed_std` for `integral`/`derivative`.
+    pub hyperparameters: Option<Vec<HyperparametersDto>>,
+}
+
+/// One output's hyperparameters, as trained or imported.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct OutputHyperDto {
+    /// The state whose change this GP models.
+    pub state: usize,
+    pub state_name: String,
+    pub lengthscales: Vec<f64>,
+    pub signal_std: f64,
+    pub noise_std: f64,
+}
+
+/// Σ_κ of one reconstructed state.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct KappaDto {
+    pub state: usize,
+    pub state_name: String,
+    /// σ_κ.
+    pub std: f64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PairFitDto {
+    pub pair: usize,
+    pub sigma_kappa: f64,
+    pub sigma_p: f64,
+    pub sigma_v: f64,
+    pub nlml_joint: f64,
+    pub nlml_aux: f64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ModelMetricsDto {
+    /// Transitions the model is conditioned on.
+    pub n: usize,
+    /// Negative log marginal likelihood per GP output at the optimum.
+    pub output_nlml: Vec<f64>,
+    pub pairs: Vec<PairFitDto>,
+    /// Largest jitter a Cholesky factor needed (0 if none).
+    pub max_jitter: f64,
+    pub sparse: bool,
+    pub imported: bool,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ModelDto {
+    pub id: Uuid,
+    pub dataset_id: Uuid,
+    pub method: String,
+    /// `training`, `ready`, `failed` or `cancelled`.
+    pub status: String,
+    pub job_id: Option<Uuid>,
+    pub error: Option<String>,
+    pub pairs: Vec<[usize; 2]>,
+    pub rollout_ids: Vec<Uuid>,
+    /// Names of the GP input dimensions, the order of `lengthscales`.
+    pub gp_inputs: Vec<String>,
+    /// Per GP-modelled state, once ready.
+    pub hyperparameters: Option<Vec<OutputHyperDto>>,
+    /// Per reconstructed state, once ready.
+    pub sigma_kappa: Option<Vec<KappaDto>>,
+    pub metrics: Option<ModelMetricsDto>,
+    pub created_at: DateTime<Utc>,
+    pub updated_at: DateTime<Utc>,
+}
+
+/// Answer to `POST /v1/models` when training was queued.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ModelAccepted {
+    pub model: ModelDto,
+    pub job: JobDto,
+}
+
+fn spec_of(m: &Model) -> ApiResult<ModelRequest> {
+    serde_json::from_value(m.spec.clone()).map_err(|e| ApiError::internal(anyhow::anyhow!("model {} spec: {e}", m.id)))
+}
+
+fn fitted_of(m: &Model) -> ApiResult<Option<(FittedParams, MetricsDoc)>> {
+    let (Some(p), Some(me)) = (&m.params, &m.metrics) else {
+        return Ok(None);
+    };
+    let p = serde_json::from_value(p.clone()).map_err(|e| ApiError::internal(anyhow::anyhow!("model params: {e}")))?;
+    let me = serde_json::from_value(me.clone()).map_err(|e| ApiError::internal(anyhow::anyhow!("model metrics: {e}")))?;
+    Ok(Some((p, me)))
+}
+
+pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
+    let req = spec_of(&m)?;
+    let names = &ds.spec.state_names;
+    let name = |i: usize| names.get(i).cloned().unwrap_or_else(|| format!("x{i}"));
+    let fitted = fitted_of(&m)?;
+    let (hyperparameters, sigma_kappa, metrics) = match fitted {
+        Some((p, me)) => {
+            let hs = p
+                .modelled
+                .iter()
+                .zip(&p.hyper_log)
+                .map(|(&state, h)| {
+                    let a = h.len().saturating_sub(2);
+                    OutputHyperDto {
+                        state,
+                        state_name: name(state),
+                        lengthscales: h[..a].iter().map(|v| v.exp()).collect(),
+                        signal_std: h.get(a).map_or(f64::NAN, |v| v.exp()),
+                        noise_std: h.get(a + 1).map_or(f64::NAN, |v| v.exp()),
+                    }
+                })
+                .collect();
+            let ks = p
+                .reconstructed
+                .iter()
+                .zip(&p.kappa_var)
+                .map(|(&state, v)| KappaDto {
+                    state,
+                    state_name: name(state),
+                    std: v.max(0.0).sqrt(),
+                })
+                .collect();
+            let md = ModelMetricsDto {
+                n: me.n,
+                output_nlml: me.output_nlml.clone(),
+                pairs: me
+                    .pairs
+                    .iter()
+                    .map(|q| PairFitDto {
+                        pair: q.pair,
+                        sigma_kappa: q.sigma_kappa,
+                        sigma_p: q.sigma_p,
+                        sigma_v: q.sigma_v,
+                        nlml_joint: q.nlml_joint,
+                        nlml_aux: q.nlml_aux,
+                    })
+                    .collect(),
+                max_jitter: me.max_jitter,
+                sparse: me.sparse,
+                imported: me.imported,
+                seconds: me.seconds,
+            };
+            (Some(hs), Some(ks), Some(md))
+        }
+        None => (None, None, None),
+    };
+    Ok(ModelDto {
+        id: m.id,
+        dataset_id: m.dataset_id,
+        method: m.method.clone(),
+        status: m.status().to_string(),
+        job_id: m.job_id,
+        error: m.job_error.clone().filter(|_| m.params.is_none()),
+        pairs: req.pairs.iter().map(|&(p, v)| [p, v]).collect(),
+        rollout_ids: req.rollout_ids.clone(),
+        gp_inputs: models::gp_input_names(&req, names),
+        hyperparameters,
+        sigma_kappa,
+        metrics,
+        created_at: m.created_at,
+        updated_at: m.updated_at,
+    })
+}
+
+/// A core error from a user's request: 422 with the core's message.
+pub(crate) fn core_invalid(field: &str, e: CoreError) -> ApiError {
+    let code = match &e {
+        CoreError::DimensionMismatch { .. } => "invalid_shape",
+        CoreError::NonFinite { .. } => "non_finite",
+        CoreError::NotPositiveDefinite { .. } => "not_psd",
+        CoreError::NotEnoughData { .. } => "not_enough_data",
+        _ => "invalid_spec",
+    };
+    ApiError::invalid(code, format!("{field}: {e}"))
+}
+
+impl CreateModel {
+    /// Checks the request against the dataset into a [`ModelRequest`] plus,
+    /// for an import, the hyperparameters (log space) and Σ_κ (variances).
+    fn validate(&self, ds: &Dataset, rollout_ids: Vec<Uuid>) -> ApiResult<(ModelRequest, Option<(Vec<Vec<f64>>, Vec<f64>)>)> {
+        if self.sparse.is_some() {
+            return Err(ApiError::invalid(
+                "unsupported",
+                "sparse: sparse (FITC) dynamics models are not available in this version; omit `sparse`",
+            ));
+        }
+        let pairs: Vec<(usize, usize)> = match &self.pairs {
+            Some(p) => p.iter().map(|&[a, b]| (a, b)).collect(),
+            None => ds.spec.position_velocity_pairs.clone(),
+        };
+        if self.method != MethodDto::Standard && pairs.is_empty() {
+            return Err(ApiError::invalid(
+                "invalid_spec",
+                format!(
+                    "pairs: {} reconstruction needs at least one position-velocity pair (none given and the dataset has none)",
+                    self.method.as_str()
+                ),
+            ));
+        }
+        let kappa = match &self.sigma_kappa {
+            None => KappaChoice::Learned,
+            Some(SigmaKappaDto { fixed_std: Some(_), inflate: Some(_) }) => {
+                return Err(ApiError::invalid("invalid_spec", "sigma_kappa: give fixed_std or inflate, not both"));
+            }
+            Some(SigmaKappaDto { fixed_std: Some(stds), .. }) => {
+                if stds.is_empty() {
+                    return Err(ApiError::invalid("invalid_shape", "sigma_kappa.fixed_std: must not be empty"));
+                }
+                for (i, &s) in stds.iter().enumerate() {
+                    validate::number(&format!("sigma_kappa.fixed_std[{i}]"), s)?;
+                    if s < 0.0 || s > 1e6 {
+                        return Err(ApiError::invalid(
+                            "invalid_value",
+                            format!("sigma_kappa.fixed_std[{i}]: must lie in [0, 1e6], got {s}"),
+                        ));
+                    }
+                }
+                KappaChoice::FixedStd(stds.clone())
+            }
+            Some(SigmaKappaDto { inflate: Some(f), .. }) => {
+                validate::positive("sigma_kappa.inflate", *f)?;
+                if *f > 1e6 {
+                    return Err(ApiError::invalid("invalid_value", format!("sigma_kappa.inflate: at most 1e6, got {f}")));
+                }
+                KappaChoice::Inflate(*f)
+            }
+            Some(_) => KappaChoice::Learned,
+        };
+        if self.method == MethodDto::Standard && kappa != KappaChoice::Learned {
+            return Err(ApiError::invalid(
+                "invalid_spec",
+                "sigma_kappa: the standard method reconstructs nothing; omit sigma_kappa",
+            ));
+        }
+        let training = self.training.clone().unwrap_or(TrainingDto {
+            max_iters: None,
+            restarts: None,
+        });
+        let max_iters = training.max_iters.unwrap_or(DEFAULT_MAX_ITERS);
+        validate::limit("training.max_iters", max_iters as usize, 2000)?;
+        let restarts = training.restarts.unwrap_or(DEFAULT_RESTARTS);
+        validate::limit("training.restarts", restarts, 10)?;
+        let req = ModelRequest {
+            method: self.method.as_str().to_string(),
+            state_dim: ds.state_dim,
+            action_dim: ds.action_dim,
+            dt: ds.dt,
+            angles: ds.spec.angle_states.clone(),
+            pairs,
+            kappa,
+            max_iters,
+            restarts,
+            rollout_ids,
+        };
+        let spec = req.to_spec().map_err(|e| core_invalid("model", e))?;
+        let structure = spec.validate().map_err(|e| core_invalid("model", e))?;
+
+        let import = match &self.hyperparameters {
+            None => None,
+            Some(hs) => {
+                let e = structure.n_modelled();
+                let a = structure.gp_input_dim();
+                if hs.len() != e {
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        format!(
+                            "hyperparameters: has {} entries, the {} model has {e} GP outputs (states {:?})",
+                            hs.len(),
+                            req.method,
+                            structure.modelled
+                        ),
+                    ));
+                }
+                let mut logs = Vec::with_capacity(e);
+                for (k, h) in hs.iter().enumerate() {
+                    let f = |n: &str| format!("hyperparameters[{k}].{n}");
+                    if h.lengthscales.len() != a {
+                        return Err(ApiError::invalid(
+                            "invalid_shape",
+                            format!("{}: has {} values, the GP input has {a} dimensions", f("lengthscales"), h.lengthscales.len()),
+                        ));
+                    }
+                    let mut v = Vec::with_capacity(a + 2);
+                    for (d, &l) in h.lengthscales.iter().enumerate() {
+                        v.push(validate::positive(&format!("{}[{d}]", f("lengthscales")), l)?.ln());
+                    }
+                    v.push(validate::positive(&f("signal_std"), h.signal_std)?.ln());
+                    v.push(validate::positive(&f("noise_std"), h.noise_std)?.ln());
+                    logs.push(v);
+                }
+                let f = structure.n_reconstructed();
+                let kappa_var = match &req.kappa {
+                    KappaChoice::FixedStd(s) if s.len() == f => s.iter().map(|v| v * v).collect(),
+                    KappaChoice::FixedStd(s) if s.len() == 1 => vec![s[0] * s[0]; f],
+                    KappaChoice::FixedStd(s) => {
+                        return Err(ApiError::invalid(
+                            "invalid_shape",
+                            format!("sigma_kappa.fixed_std: has {} values, the model reconstructs {f} states", s.len()),
+                        ));
+                    }
+                    _ if f == 0 => Vec::new(),
+                    _ => {
+                        return Err(ApiError::invalid(
+                            "invalid_spec",
+                            "sigma_kappa.fixed_std: required when importing hyperparameters for a reconstructing method",
+                        ));
+                    }
+                };
+                Some((logs, kappa_var))
+            }
+        };
+        Ok((req, import))
+    }
+}
+
+#[utoipa::path(post, path = "/v1/models", tag = "models",
+    request_body = CreateModel,
+    responses(
+        (status = 202, description = "Training queued", body = ModelAccepted),
+        (status = 201, description = "Imported from the given hyperparameters", body = ModelDto),
+        (status = 404, description = "Unknown dataset or rollout", body = ErrorBody),
+        (status = 422, body = ErrorBody),
+    ))]
+pub async fn create_model(State(app): State<AppState>, ApiJson(body): ApiJson<CreateModel>) -> ApiResult<Response> {
+    let ds = app.store.get_dataset(body.dataset_id).await?;
+    // Snapshot the training rollouts now, so later uploads do not change the model.
+    let all = app.store.list_rollouts(ds.id).await?;
+    let rollout_ids: Vec<Uuid> = match &body.rollout_ids {
+        Some(ids) => {
+            for (i, id) in ids.iter().enumerate() {
+                if !all.iter().any(|r| r.id == *id) {
+                    return Err(ApiError::NotFound {
+                        what: "rollout",
+                        id: format!("{id} (rollout_ids[{i}]) in dataset {}", ds.id),
+                    });
+                }
+            }
+            ids.clone()
+        }
+        None => all.iter().map(|r| r.id).collect(),
+    };
+    let n: usize = all
+        .iter()
+        .filter(|r| rollout_ids.contains(&r.id))
+        .map(|r| r.n_transitions)
+        .sum();
+    let (req, import) = body.validate(&ds, rollout_ids)?;
+    if n < 2 {
+        return Err(ApiError::invalid(
+            "not_enough_data",
+            format!("dataset_id: the model would see {n} transitions; at least 2 are needed (upload rollouts first)"),
+        ));
+    }
+    validate::limit("training points (transitions)", n, app.config.max_training_points)?;
+    let spec_json = serde_json::to_value(&req).map_err(ApiError::internal)?;
+
+    match import {
+        Some((hyper_log, kappa_var)) => {
+            let data = app.store.load_transitions(ds.id, Some(&req.rollout_ids)).await?;
+            let r2 = req.clone();
+            let built = tokio::task::spawn_blocking(move || models::import(&r2, &data, hyper_log, kappa_var))
+                .await
+                .map_err(ApiError::internal)?
+                .map_err(|e| core_invalid("hyperparameters", e))?;
+            let (model, params) = built;
+            let metrics = MetricsDoc::from_core(model.metrics(), 0.0);
+            let mut tx = app.store.begin_write().await?;
+            let id = crate::store::models::insert_tx(
+                &mut tx,
+                ds.id,
+                &req.method,
+                &spec_json,
+                Some(&serde_json::to_value(&params).map_err(ApiError::internal)?),
+                Some(&serde_json::to_value(&metrics).map_err(ApiError::internal)?),
+                None,
+            )
+            .await?;
+            tx.commit().await.map_err(crate::store::StoreError::from)?;
+            app.models.put(id, Arc::new(model));
+            let m = app.store.get_model(id).await?;
+            Ok((StatusCode::CREATED, Json(model_dto(m, &ds)?)).into_response())
+        }
+        None => {
+            let mut tx = app.store.begin_write().await?;
+            let model_id = crate::store::models::insert_tx(&mut tx, ds.id, &req.method, &spec_json, None, None, None).await?;
+            let job_id = crate::store::jobs::enqueue_tx(
+                &mut tx,
+                JobKind::TrainModel.as_str(),
+                &json!({ "model_id": model_id }),
+                app.config.max_attempts,
+            )
+            .await?;
+            crate::store::models::set_job_tx(&mut tx, model_id, job_id).await?;
+            tx.commit().await.map_err(crate::store::StoreError::from)?;
+            app.job_enqueued();
+            let m = app.store.get_model(model_id).await?;
+            let job = app.store.get_job(job_id).await?;
+            Ok((
+                StatusCode::ACCEPTED,
+                Json(ModelAccepted {
+                    model: model_dto(m, &ds)?,
+                    job: job.into(),
+                }),
+            )
+                .into_response())
+        }
+    }
+}
+
+#[utoipa::path(get, path = "/v1/models/{id}", tag = "models",
+    params(("id" = Uuid, Path, description = "Model id")),
+    responses((status = 200, body = ModelDto), (status = 404, body = ErrorBody)))]
+pub async fn get_model(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<ModelDto>> {
+    let id = parse_id("model", &id)?;
+    let m = app.store.get_model(id).await?;
+    let ds = app.store.get_dataset(m.dataset_id).await?;
+    Ok(Json(model_dto(m, &ds)?))
+}
+
+/// The ready model `id`, from the cache or rebuilt from the store.
+pub(crate) async fn load_model(app: &AppState, id: Uuid) -> ApiResult<(Arc<DynamicsModel>, Model)> {
+    let m = app.store.get_model(id).await?;
+    if let Some(cached) = app.models.get(id) {
+        return Ok((cached, m));
+    }
+    let Some((params, metrics)) = fitted_of(&m)? else {
+        return Err(ApiError::Conflict(format!("model {id} is not ready (status {})", m.status())));
+    };
+    let req = spec_of(&m)?;
+    let data = app.store.load_transitions(m.dataset_id, Some(&req.rollout_ids)).await?;
+    let model = tokio::task::spawn_blocking(move || models::rebuild(&req, &params, &metrics, &data))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(|e| ApiError::internal(anyhow::anyhow!("rebuilding model {id}: {e}")))?;
+    let model = Arc::new(model);
+    app.models.put(id, model.clone());
+    Ok((model, m))
+}
+
+/// A Gaussian N(mean, cov).
+#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GaussianDto {
+    pub mean: Vec<f64>,
+    /// Symmetric positive semi-definite, rows of `mean.len()` values.
+    pub cov: Vec<Vec<f64>>,
+}
+
+impl GaussianDto {
+    pub fn from_core(g: &Gaussian) -> Self {
+        Self {
+            mean: g.mean.iter().copied().collect(),
+            cov: rows_of(&g.cov),
+        }
+    }
+
+    /// Checks dimension, numbers, symmetry and PSD-ness.
+    pub fn validate(&self, field: &str, dim: usize, what: &str) -> ApiResult<Gaussian> {
+        let mean = validate::vector(&format!("{field}.mean"), &self.mean, dim, what)?;
+        let cov = validate::covariance(&format!("{field}.cov"), &self.cov, dim)?;
+        Ok(Gaussian { mean, cov })
+    }
+}
+
+pub(crate) fn rows_of(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
+    (0..m.nrows()).map(|i| m.row(i).iter().copied().collect()).collect()
+}
+
+/// Either one step from a Gaussian over (state, action) (`input`), or H
+/// steps from a Gaussian state (`initial`, `horizon`) under a policy
+/// (`policy_id`) or an open-loop action sequence (`actions`, H rows).
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PredictRequest {
+    /// Joint Gaussian over [x_t; u_t] (D + U).
+    pub input: Option<GaussianDto>,
+    /// Gaussian over x_0 (D).
+    pub initial: Option<GaussianDto>,
+    pub horizon: Option<usize>,
+    pub policy_id: Option<Uuid>,
+    pub actions: Option<Vec<Vec<f64>>>,
+}
+
+/// One-step prediction.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct OneStepPrediction {
+    /// Δ = x_{t+1} − x_t.
+    pub delta: GaussianDto,
+    pub next_state: GaussianDto,
+    /// cov(input)⁻¹ cov(input, Δ), (D + U) × D (PILCO's convention).
+    pub input_output_cov: Vec<Vec<f64>>,
+}
+
+/// H-step prediction: the Gaussians of x_1 … x_H.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct MultiStepPrediction {
+    pub steps: Vec<GaussianDto>,
+    /// The actions' Gaussians u_0 … u_{H−1} under the policy (policy only).
+    pub actions: Option<Vec<GaussianDto>>,
+    /// Expected cost per step under the policy's stored cost (policy only).
+    pub cost: Option<Vec<f64>>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(untagged)]
+pub enum PredictResponse {
+    OneStep(OneStepPrediction),
+    MultiStep(MultiStepPrediction),
+}
+
+/// One step through the model with Δ's moments (see [`OneStepPrediction`]).
+/// With input [x; u] ~ N(m, s) and the block's x' moments (μ', S', C):
+/// C_Δ = C − [I_D; 0], cov(x, x') = (s C)[:D, :],
+/// cov(Δ) = S' + s_xx − cov(x, x') − cov(x, x')ᵀ.
+pub fn one_step(model: &DynamicsModel, input: &Gaussian) -> Result<OneStepPrediction, CoreError> {
+    let d = model.structure().state_dim;
+    let mo = model.moments(&input.mean, &input.cov)?;
+    let mut c_delta = mo.io.clone();
+    for i in 0..d {
+        c_delta[(i, i)] -= 1.0;
+    }
+    let sc = &input.cov * &mo.io;
+    let cross = sc.rows(0, d).into_owned();
+    let sxx = input.cov.view((0, 0), (d, d)).into_owned();
+    let mut cov_delta = &mo.cov + &sxx - &cross - cross.transpose();
+    cov_delta = (&cov_delta + cov_delta.transpose()) * 0.5;
+    let mean_delta: DVector<f64> = &mo.mean - input.mean.rows(0, d);
+    Ok(OneStepPrediction {
+        delta: GaussianDto {
+            mean: mean_delta.iter().copied().collect(),
+            cov: rows_of(&cov_delta),
+        },
+        next_state: GaussianDto {
+            mean: mo.mean.iter().copied().collect(),
+            cov: rows_of(&mo.cov),
+        },
+        input_output_cov: rows_of(&c_delta),
+    })
+}
+
+#[utoipa::path(post, path = "/v1/models/{id}/predict", tag = "models",
+    params(("id" = Uuid, Path, description = "Model id")),
+    request_body = PredictRequest,
+    responses(
+        (status = 200, body = PredictResponse),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Model not ready", body = ErrorBody),
+        (status = 422, body = ErrorBody),
+    ))]
+pub async fn predict(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    ApiJson(body): ApiJson<PredictRequest>,
+) -> ApiResult<Json<PredictResponse>> {
+    let id = parse_id("model", &id)?;
+    let (model, _) = load_model(&app, id).await?;
+    let d = model.structure().state_dim;
+    let u = model.structure().action_dim;
+    match (&body.input, &body.initial) {
+        (Some(input), None) => {
+            if body.horizon.is_some() || body.policy_id.is_some() || body.actions.is_some() {
+                return Err(ApiError::invalid(
+                    "invalid_shape",
+                    "input: a one-step prediction takes only `input`; horizon, policy_id and actions go with `initial`",
+                ));
+            }
+            let g = input.validate("input", d + u, "the model (state_dim + action_dim)")?;
+            let out = tokio::task::spawn_blocking(move || one_step(&model, &g))
+                .await
+                .map_err(ApiError::internal)?
+                .map_err(|e| core_invalid("input", e))?;
+            Ok(Json(PredictResponse::OneStep(out)))
+        }
+        (None, Some(initial)) => {
+            let x0 = initial.validate("initial", d, "the model (state_dim)")?;
+            let horizon = body
+                .horizon
+                .ok_or_else(|| ApiError::invalid("invalid_shape", "horizon: required with `initial`"))?;
+            if horizon == 0 {
+                return Err(ApiError::invalid("invalid_value", "horizon: must be at least 1"));
+            }
+            validate::limit("horizon", horizon, app.config.max_horizon)?;
+            match (&body.actions, body.policy_id) {
+                (Some(actions), None) => {
+                    let a = validate::rows("actions", actions, Some(horizon), u, "the model (action_dim)")?;
+                    let acts: Vec<DVector<f64>> = (0..a.rows).map(|i| DVector::from_column_slice(a.row(i))).collect();
+                    let steps = tokio::task::spawn_blocking(move || model.predict_open_loop(&x0, &acts))
+                        .await
+                        .map_err(ApiError::internal)?
+                        .map_err(|e| core_invalid("initial", e))?;
+                    Ok(Json(PredictResponse::MultiStep(MultiStepPrediction {
+                        steps: steps.iter().map(GaussianDto::from_core).collect(),
+                        actions: None,
+                        cost: None,
+                    })))
+                }
+                (None, Some(policy_id)) => {
+                    let out = super::policies::predict_under_policy(&app, model, policy_id, x0, horizon).await?;
+                    Ok(Json(PredictResponse::MultiStep(out)))
+                }
+                (Some(_), Some(_)) => Err(ApiError::invalid("invalid_shape", "actions: give actions or policy_id, not both")),
+                (None, None) => Err(ApiError::invalid(
+                    "invalid_shape",
+                    "policy_id: an H-step prediction needs a policy_id or an actions sequence",
+                )),
+            }
+        }
+        (Some(_), Some(_)) => Err(ApiError::invalid("invalid_shape", "input: give input (one step) or initial (H steps), not both")),
+        (None, None) => Err(ApiError::invalid("invalid_shape", "input: give input (one step) or initial (H steps)")),
+    }
+}

@@ -1,0 +1,299 @@
+//! Dynamics models between the store and the core: the stored form of a
+//! model request ([`ModelRequest`], the `models.spec` column) and of a fitted
+//! model ([`FittedParams`], `models.params`; [`MetricsDoc`], `models.metrics`),
+//! and the conversions to and from [`DynamicsModel`].
+//!
+//! A fitted model is stored as its hyperparameters (log space, PILCO's
+//! `hyp` layout, so nothing is lost in a round trip), its Σ_κ and the ids of
+//! the rollouts it was conditioned on. Rebuilding it
+//! ([`rebuild`]) conditions the GP on exactly those rollouts again, which
+//! is the same computation training ends with, so a rebuilt model predicts
+//! bit for bit what the trained one did.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+use uuid::Uuid;
+
+use crate::core::CoreError;
+use crate::core::data::Transitions;
+use crate::core::dynamics::model::{gp_inputs, modelled_targets};
+use crate::core::dynamics::{DynamicsModel, TrainOptions, TrainingMetrics};
+use crate::core::gp::{PredictiveGp, SeArdHyper};
+use crate::core::relations::{Kappa, Method, ModelSpec, PositionVelocityPair};
+
+/// How Σ_κ is chosen, as stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KappaChoice {
+    Learned,
+    /// σ_κ (standard deviations), one per reconstructed state or one for all.
+    FixedStd(Vec<f64>),
+    /// Learned σ_κ² times this factor.
+    Inflate(f64),
+}
+
+/// A validated model request, as stored in `models.spec`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRequest {
+    /// `standard`, `integral` or `derivative`.
+    pub method: String,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub dt: f64,
+    pub angles: Vec<usize>,
+    /// (position, velocity) state indices.
+    pub pairs: Vec<(usize, usize)>,
+    pub kappa: KappaChoice,
+    pub max_iters: u64,
+    pub restarts: usize,
+    /// The rollouts the model is trained on (resolved when it was created).
+    pub rollout_ids: Vec<Uuid>,
+}
+
+pub fn parse_method(s: &str) -> Option<Method> {
+    match s {
+        "standard" => Some(Method::Standard),
+        "integral" => Some(Method::Integral),
+        "derivative" => Some(Method::Derivative),
+        _ => None,
+    }
+}
+
+impl ModelRequest {
+    /// The core's model specification.
+    pub fn to_spec(&self) -> Result<ModelSpec, CoreError> {
+        let method = parse_method(&self.method)
+            .ok_or_else(|| CoreError::InvalidSpec(format!("unknown method {:?}", self.method)))?;
+        let pairs = self
+            .pairs
+            .iter()
+            .map(|&(position, velocity)| PositionVelocityPair { position, velocity })
+            .collect();
+        let mut spec = ModelSpec::with_pairs(
+            method,
+            self.state_dim,
+            self.action_dim,
+            self.dt,
+            self.angles.clone(),
+            pairs,
+        );
+        if method == Method::Standard {
+            spec.pairs.clear();
+        } else {
+            spec.kappa = match &self.kappa {
+                KappaChoice::Learned => Vec::new(),
+                KappaChoice::FixedStd(stds) => stds
+                    .iter()
+                    .map(|s| Kappa::Fixed { variance: s * s })
+                    .collect(),
+                KappaChoice::Inflate(factor) => vec![Kappa::Inflated { factor: *factor }],
+            };
+        }
+        Ok(spec)
+    }
+
+    pub fn train_options(&self) -> TrainOptions {
+        TrainOptions {
+            max_iters: self.max_iters,
+            restarts: self.restarts,
+        }
+    }
+}
+
+/// A fitted model's parameters, as stored in `models.params`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FittedParams {
+    /// States with a GP, increasing index (the order of `hyper_log`).
+    pub modelled: Vec<usize>,
+    /// Reconstructed states (the order of `kappa_var`).
+    pub reconstructed: Vec<usize>,
+    /// Per modelled state, PILCO's `hyp` column `[log ℓ_1 … log ℓ_A, log α, log σ_ε]`.
+    pub hyper_log: Vec<Vec<f64>>,
+    /// σ_κ² per reconstructed state.
+    pub kappa_var: Vec<f64>,
+    /// Observation-noise variance per reconstructed state (0 if unknown).
+    pub reconstructed_noise_var: Vec<f64>,
+}
+
+/// What a model is stored with for the client to see, `models.metrics`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct MetricsDoc {
+    pub n: usize,
+    pub output_nlml: Vec<f64>,
+    pub pairs: Vec<PairFitDoc>,
+    pub max_jitter: f64,
+    pub sparse: bool,
+    pub imported: bool,
+    /// Wall-clock seconds the training took.
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairFitDoc {
+    pub pair: usize,
+    pub sigma_kappa: f64,
+    pub sigma_p: f64,
+    pub sigma_v: f64,
+    pub nlml_joint: f64,
+    pub nlml_aux: f64,
+    pub kappa_var: f64,
+}
+
+impl MetricsDoc {
+    pub fn from_core(m: &TrainingMetrics, seconds: f64) -> Self {
+        Self {
+            n: m.n,
+            output_nlml: m.output_nlml.clone(),
+            pairs: m
+                .pairs
+                .iter()
+                .map(|p| PairFitDoc {
+                    pair: p.pair,
+                    sigma_kappa: p.sigma_kappa,
+                    sigma_p: p.sigma_p,
+                    sigma_v: p.sigma_v,
+                    nlml_joint: p.nlml_joint,
+                    nlml_aux: p.nlml_aux,
+                    kappa_var: p.kappa_var,
+                })
+                .collect(),
+            max_jitter: m.max_jitter,
+            sparse: m.sparse,
+            imported: m.imported,
+            seconds,
+        }
+    }
+
+    fn to_core(&self) -> TrainingMetrics {
+        TrainingMetrics {
+            n: self.n,
+            output_nlml: self.output_nlml.clone(),
+            pairs: self
+                .pairs
+                .iter()
+                .map(|p| crate::core::dynamics::PairFit {
+                    pair: p.pair,
+                    sigma_kappa: p.sigma_kappa,
+                    sigma_p: p.sigma_p,
+                    sigma_v: p.sigma_v,
+                    nlml_joint: p.nlml_joint,
+                    nlml_aux: p.nlml_aux,
+                    kappa_var: p.kappa_var,
+                })
+                .collect(),
+            max_jitter: self.max_jitter,
+            sparse: self.sparse,
+            imported: self.imported,
+        }
+    }
+}
+
+impl FittedParams {
+    pub fn from_model(model: &DynamicsModel) -> Self {
+        let st = model.structure();
+        Self {
+            modelled: st.modelled.clone(),
+            reconstructed: st.reconstructed.clone(),
+            hyper_log: model
+                .gp()
+                .outputs
+                .iter()
+                .map(|o| o.hyper.to_vec().iter().copied().collect())
+                .collect(),
+            kappa_var: model.kappa_var().iter().copied().collect(),
+            reconstructed_noise_var: model.reconstructed_noise_var().iter().copied().collect(),
+        }
+    }
+
+    pub fn hypers(&self) -> Vec<SeArdHyper> {
+        self.hyper_log.iter().map(|h| SeArdHyper::from_slice(h)).collect()
+    }
+}
+
+/// Trains a model of `req` on `data` (CPU-heavy: run it on a job thread).
+pub fn train(req: &ModelRequest, data: &Transitions) -> Result<(DynamicsModel, FittedParams), CoreError> {
+    let spec = req.to_spec()?;
+    let model = DynamicsModel::train(spec, data, &req.train_options())?;
+    let params = FittedParams::from_model(&model);
+    Ok((model, params))
+}
+
+/// Builds a model from given hyperparameters (PILCO `hyp` columns, log
+/// space) and Σ_κ, conditioned on `data`, without training (the import path).
+pub fn import(
+    req: &ModelRequest,
+    data: &Transitions,
+    hyper_log: Vec<Vec<f64>>,
+    kappa_var: Vec<f64>,
+) -> Result<(DynamicsModel, FittedParams), CoreError> {
+    let spec = req.to_spec()?;
+    let hypers: Vec<SeArdHyper> = hyper_log.iter().map(|h| SeArdHyper::from_slice(h)).collect();
+    let model = DynamicsModel::from_hyperparameters(spec, data, &hypers, &kappa_var)?;
+    let params = FittedParams::from_model(&model);
+    Ok((model, params))
+}
+
+/// Rebuilds a stored model on the data it was fitted to.
+pub fn rebuild(
+    req: &ModelRequest,
+    params: &FittedParams,
+    metrics: &MetricsDoc,
+    data: &Transitions,
+) -> Result<DynamicsModel, CoreError> {
+    let spec = req.to_spec()?;
+    let structure = spec.validate()?;
+    let z = gp_inputs(&structure, data);
+    let y = modelled_targets(&structure, data);
+    let (gp, _) = PredictiveGp::from_hyperparameters(&z, &y, &params.hypers())?;
+    DynamicsModel::from_parts(
+        spec,
+        gp,
+        DVector::from_column_slice(&params.kappa_var),
+        DVector::from_column_slice(&params.reconstructed_noise_var),
+        metrics.to_core(),
+    )
+}
+
+/// Names of the GP input dimensions z (the layout of length-scales):
+/// non-angle states, then sin and cos of each angle state, then actions.
+pub fn gp_input_names(req: &ModelRequest, state_names: &[String]) -> Vec<String> {
+    let name = |i: usize| state_names.get(i).cloned().unwrap_or_else(|| format!("x{i}"));
+    let mut angles = req.angles.clone();
+    angles.sort_unstable();
+    let mut out: Vec<String> = (0..req.state_dim).filter(|i| !angles.contains(i)).map(name).collect();
+    for &a in &angles {
+        out.push(format!("sin({})", name(a)));
+        out.push(format!("cos({})", name(a)));
+    }
+    out.extend((0..req.action_dim).map(|j| format!("u{j}")));
+    out
+}
+
+/// Rebuilt models kept in memory, so predictions do not refactor K_y.
+#[derive(Debug, Clone, Default)]
+pub struct ModelCache {
+    inner: Arc<Mutex<HashMap<Uuid, Arc<DynamicsModel>>>>,
+}
+
+/// Models kept at most; beyond that an arbitrary one is dropped.
+const CACHE_CAPACITY: usize = 32;
+
+impl ModelCache {
+    pub fn get(&self, id: Uuid) -> Option<Arc<DynamicsModel>> {
+        self.inner.lock().ok()?.get(&id).cloned()
+    }
+
+    pub fn put(&self, id: Uuid, model: Arc<DynamicsModel>) {
+        if let Ok(mut m) = self.inner.lock() {
+            if m.len() >= CACHE_CAPACITY
+                && let Some(k) = m.keys().next().copied()
+            {
+                m.remove(&k);
+            }
+            m.insert(id, model);
+        }
+    }
+}

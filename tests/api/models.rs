@@ -1,0 +1,221 @@
+//! Models over HTTP: train (standard, integral), import, predict.
+
+use std::time::Duration;
+
+use serde_json::{Value, json};
+
+use crate::helpers::{TestApp, spawn_app, trajectory};
+
+async fn dataset_with_data(app: &TestApp, rollouts: usize, steps: usize) -> String {
+    let ds = app.create_dataset().await;
+    for r in 0..rollouts {
+        let (s, b) = app
+            .post(&format!("/v1/datasets/{ds}/rollouts"), &trajectory(steps, r as u64 + 1))
+            .await;
+        assert_eq!(s, 201, "{b}");
+    }
+    ds
+}
+
+fn diag_input() -> Value {
+    json!({"input": {"mean": [0.1, 0.2, 1.0],
+                     "cov": [[0.01, 0.0, 0.0], [0.0, 0.02, 0.001], [0.0, 0.001, 0.0]]}})
+}
+
+fn assert_gaussian(g: &Value, dim: usize) {
+    let mean = g["mean"].as_array().expect("mean");
+    assert_eq!(mean.len(), dim, "{g}");
+    let cov = g["cov"].as_array().expect("cov");
+    assert_eq!(cov.len(), dim);
+    for i in 0..dim {
+        assert!(cov[i][i].as_f64().unwrap() >= 0.0, "{g}");
+        for j in 0..dim {
+            let (a, b) = (cov[i][j].as_f64().unwrap(), cov[j][i].as_f64().unwrap());
+            assert!((a - b).abs() <= 1e-12 * (1.0 + a.abs()), "asymmetric {g}");
+        }
+    }
+}
+
+async fn train(app: &TestApp, ds: &str, method: &str) -> Value {
+    let (s, acc) = app
+        .post(
+            "/v1/models",
+            &json!({"dataset_id": ds, "method": method, "training": {"max_iters": 60, "restarts": 1}}),
+        )
+        .await;
+    assert_eq!(s, 202, "{acc}");
+    assert_eq!(acc["model"]["status"], "training");
+    let job_id = acc["job"]["id"].as_str().unwrap().to_string();
+    let job = app.wait_job(&job_id, Duration::from_secs(60)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["progress"]["stage"], "training", "{job}");
+    let model_id = job["result"]["model_id"].as_str().unwrap().to_string();
+    assert_eq!(model_id, acc["model"]["id"].as_str().unwrap());
+    let (s, m) = app.get(&format!("/v1/models/{model_id}")).await;
+    assert_eq!(s, 200);
+    assert_eq!(m["status"], "ready", "{m}");
+    m
+}
+
+/// Standard and integral models train as jobs and predict one and H steps
+/// with consistent moments.
+#[tokio::test]
+async fn train_and_predict_standard_and_integral() {
+    let app = spawn_app().await;
+    let ds = dataset_with_data(&app, 2, 25).await;
+
+    let std_model = train(&app, &ds, "standard").await;
+    assert_eq!(std_model["hyperparameters"].as_array().unwrap().len(), 2);
+    assert_eq!(std_model["gp_inputs"], json!(["dtheta", "sin(theta)", "cos(theta)", "u0"]));
+    assert_eq!(std_model["hyperparameters"][0]["lengthscales"].as_array().unwrap().len(), 4);
+    assert_eq!(std_model["metrics"]["n"], 50);
+    assert_eq!(std_model["sigma_kappa"], json!([]));
+
+    let int_model = train(&app, &ds, "integral").await;
+    // Integral reconstruction: a GP for the velocity only; θ is reconstructed.
+    let hs = int_model["hyperparameters"].as_array().unwrap();
+    assert_eq!(hs.len(), 1);
+    assert_eq!(hs[0]["state"], 0);
+    assert_eq!(int_model["sigma_kappa"][0]["state"], 1);
+    assert!(int_model["sigma_kappa"][0]["std"].as_f64().unwrap() >= 0.0);
+
+    for m in [&std_model, &int_model] {
+        let id = m["id"].as_str().unwrap();
+        let (s, p) = app.post(&format!("/v1/models/{id}/predict"), &diag_input()).await;
+        assert_eq!(s, 200, "{p}");
+        assert_gaussian(&p["next_state"], 2);
+        assert_gaussian(&p["delta"], 2);
+        // next_state mean = input state mean + Δ mean.
+        for (i, x) in [0.1, 0.2].iter().enumerate() {
+            let next = p["next_state"]["mean"][i].as_f64().unwrap();
+            let delta = p["delta"]["mean"][i].as_f64().unwrap();
+            assert!((next - (x + delta)).abs() < 1e-12, "{p}");
+        }
+        assert_eq!(p["input_output_cov"].as_array().unwrap().len(), 3);
+
+        let (s, h) = app
+            .post(
+                &format!("/v1/models/{id}/predict"),
+                &json!({"initial": {"mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]},
+                        "horizon": 4, "actions": [[1.0], [1.0], [-1.0], [0.0]]}),
+            )
+            .await;
+        assert_eq!(s, 200, "{h}");
+        let steps = h["steps"].as_array().unwrap();
+        assert_eq!(steps.len(), 4);
+        for g in steps {
+            assert_gaussian(g, 2);
+        }
+    }
+    app.shutdown().await;
+}
+
+/// Importing hyperparameters gives exactly the one-step prediction the core
+/// computes directly from the same data and hyperparameters (reference:
+/// `DynamicsModel::from_hyperparameters` called in-process).
+#[tokio::test]
+async fn imported_hyperparameters_match_core() {
+    use pilcod::core::dynamics::DynamicsModel;
+    use pilcod::core::gp::SeArdHyper;
+    use pilcod::core::moments::GaussianBlock;
+    use pilcod::core::relations::{Method, ModelSpec, PositionVelocityPair};
+
+    let app = spawn_app().await;
+    let ds = dataset_with_data(&app, 1, 30).await;
+    let hyp = json!({"lengthscales": [2.0, 1.5, 0.8, 3.0], "signal_std": 0.7, "noise_std": 0.01});
+    let (s, m) = app
+        .post(
+            "/v1/models",
+            &json!({"dataset_id": ds, "method": "integral", "hyperparameters": [hyp],
+                    "sigma_kappa": {"fixed_std": [0.001]}}),
+        )
+        .await;
+    assert_eq!(s, 201, "{m}");
+    assert_eq!(m["status"], "ready");
+    assert_eq!(m["metrics"]["imported"], true);
+    assert_eq!(m["hyperparameters"][0]["signal_std"].as_f64().unwrap(), 0.7f64.ln().exp());
+    let id = m["id"].as_str().unwrap();
+    let (s, p) = app.post(&format!("/v1/models/{id}/predict"), &diag_input()).await;
+    assert_eq!(s, 200, "{p}");
+
+    // The same computation in-process.
+    let data = app
+        .store
+        .load_transitions(uuid::Uuid::parse_str(&ds).unwrap(), None)
+        .await
+        .unwrap();
+    let spec = ModelSpec::with_pairs(
+        Method::Integral,
+        2,
+        1,
+        0.1,
+        vec![1],
+        vec![PositionVelocityPair { position: 1, velocity: 0 }],
+    );
+    let h = SeArdHyper {
+        log_lengthscales: nalgebra::DVector::from_vec(vec![2.0f64.ln(), 1.5f64.ln(), 0.8f64.ln(), 3.0f64.ln()]),
+        log_signal_std: 0.7f64.ln(),
+        log_noise_std: 0.01f64.ln(),
+    };
+    let core = DynamicsModel::from_hyperparameters(spec, &data, &[h], &[0.001f64 * 0.001]).unwrap();
+    let m0 = nalgebra::DVector::from_vec(vec![0.1, 0.2, 1.0]);
+    let s0 = nalgebra::DMatrix::from_row_slice(3, 3, &[0.01, 0.0, 0.0, 0.0, 0.02, 0.001, 0.0, 0.001, 0.0]);
+    let mo = core.moments(&m0, &s0).unwrap();
+    for i in 0..2 {
+        assert_eq!(p["next_state"]["mean"][i].as_f64().unwrap(), mo.mean[i], "{p}");
+        for j in 0..2 {
+            assert_eq!(p["next_state"]["cov"][i][j].as_f64().unwrap(), mo.cov[(i, j)], "{p}");
+        }
+    }
+    app.shutdown().await;
+}
+
+/// Model requests and predictions with bad input: 4xx, right code, nothing stored.
+#[tokio::test]
+async fn bad_model_and_prediction_input() {
+    let app = spawn_app().await;
+    let ds = dataset_with_data(&app, 1, 20).await;
+    let hyp = json!({"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.1});
+    let (s, m) = app
+        .post("/v1/models", &json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp.clone(), hyp.clone()]}))
+        .await;
+    assert_eq!(s, 201, "{m}");
+    let model = m["id"].as_str().unwrap().to_string();
+    let predict = format!("/v1/models/{model}/predict");
+    let missing = uuid::Uuid::now_v7();
+    let cases: Vec<(&str, String, Value, u16, &str, &str)> = vec![
+        ("unknown dataset", "/v1/models".into(), json!({"dataset_id": missing, "method": "standard"}), 404, "not_found", "dataset"),
+        ("unknown method", "/v1/models".into(), json!({"dataset_id": ds, "method": "magic"}), 422, "invalid_field", "method"),
+        ("wrong hyper count", "/v1/models".into(), json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp]}), 422, "invalid_shape", "hyperparameters"),
+        ("bad lengthscale", "/v1/models".into(), json!({"dataset_id": ds, "method": "integral", "sigma_kappa": {"fixed_std": [0.1]},
+            "hyperparameters": [{"lengthscales": [1.0, -1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.1}]}), 422, "invalid_value", "hyperparameters[0].lengthscales[1]"),
+        ("import without kappa", "/v1/models".into(), json!({"dataset_id": ds, "method": "integral",
+            "hyperparameters": [{"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.1}]}), 422, "invalid_spec", "sigma_kappa"),
+        ("unknown rollout", "/v1/models".into(), json!({"dataset_id": ds, "method": "standard", "rollout_ids": [missing]}), 404, "not_found", "rollout_ids[0]"),
+        ("kappa on standard", "/v1/models".into(), json!({"dataset_id": ds, "method": "standard", "sigma_kappa": {"inflate": 2.0}}), 422, "invalid_spec", "sigma_kappa"),
+        ("bad pair", "/v1/models".into(), json!({"dataset_id": ds, "method": "integral", "pairs": [[0, 0]]}), 422, "invalid_spec", "same state"),
+        ("input wrong dim", predict.clone(), json!({"input": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}}), 422, "invalid_shape", "input.mean"),
+        ("not symmetric", predict.clone(), json!({"input": {"mean": [0.0, 0.0, 0.0], "cov": [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}), 422, "not_symmetric", "input.cov"),
+        ("not psd", predict.clone(), json!({"input": {"mean": [0.0, 0.0, 0.0], "cov": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}), 422, "not_psd", "input.cov"),
+        ("huge mean", predict.clone(), json!({"input": {"mean": [0.0, 1e200, 0.0], "cov": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}), 422, "out_of_range", "input.mean[1]"),
+        ("horizon over limit", predict.clone(), json!({"initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}, "horizon": 100000, "actions": []}), 422, "limit_exceeded", "horizon"),
+        ("actions wrong count", predict.clone(), json!({"initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}, "horizon": 3, "actions": [[0.0]]}), 422, "invalid_shape", "actions"),
+        ("neither form", predict.clone(), json!({}), 422, "invalid_shape", "input"),
+        ("unknown model", format!("/v1/models/{missing}/predict"), diag(), 404, "not_found", "model"),
+    ];
+    for (name, path, body, status, code, mentions) in cases {
+        let (s, b) = app.post(&path, &body).await;
+        assert_eq!(s, status, "{name}: {b}");
+        assert_eq!(b["error"]["code"], code, "{name}: {b}");
+        let msg = b["error"]["message"].as_str().unwrap_or("");
+        assert!(msg.contains(mentions), "{name}: {msg:?} should mention {mentions:?}");
+    }
+    // Only the one good model exists; no job was queued.
+    let (_, jobs) = app.get("/v1/jobs").await;
+    assert_eq!(jobs.as_array().unwrap().len(), 0);
+    app.shutdown().await;
+}
+
+fn diag() -> Value {
+    diag_input()
+}
