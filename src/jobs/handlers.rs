@@ -12,8 +12,8 @@ pub async fn run(
     job: &ClaimedJob,
     ctx: &JobContext,
 ) -> Result<(), JobError> {
-    let _ = (env, worker, ctx);
     match JobKind::parse(&job.kind) {
+        Some(JobKind::TrainModel) => super::train::run(env, worker, job, ctx).await,
         Some(kind) => Err(JobError::Failed(format!(
             "job kind {kind} is not available yet"
         ))),

@@ -54,6 +54,7 @@ pub async fn run(env: &WorkerEnv, worker: &str, job: &ClaimedJob, ctx: &JobConte
         job.id,
         worker,
         &json!({ "model_id": model.id, "n": metrics.n, "output_nlml": metrics.output_nlml }),
+        ctx.latest().1.as_ref(),
     )
     .await?;
     tx.commit().await.map_err(crate::store::StoreError::from)?;

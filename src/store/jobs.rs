@@ -177,14 +177,17 @@ pub async fn complete_tx(
     id: Uuid,
     worker: &str,
     result: &serde_json::Value,
+    progress: Option<&Progress>,
 ) -> StoreResult<()> {
     let now = now_text();
     let done = sqlx::query(
-        "UPDATE jobs SET status = 'succeeded', result = ?, error = NULL, finished_at = ?, updated_at = ?,
+        "UPDATE jobs SET status = 'succeeded', result = ?, progress = COALESCE(?, progress), error = NULL,
+                finished_at = ?, updated_at = ?,
                 lease_owner = NULL, lease_expires_at_ms = NULL
          WHERE id = ? AND status = 'running' AND lease_owner = ?",
     )
     .bind(serde_json::to_string(result)?)
+    .bind(progress.map(serde_json::to_string).transpose()?)
     .bind(&now)
     .bind(&now)
     .bind(id.to_string())

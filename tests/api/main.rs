@@ -6,6 +6,8 @@
 mod helpers;
 
 mod bad_input;
+mod concurrency;
+mod crash;
 mod datasets;
 mod jobs;
 mod models;

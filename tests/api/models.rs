@@ -19,7 +19,7 @@ async fn dataset_with_data(app: &TestApp, rollouts: usize, steps: usize) -> Stri
 
 fn diag_input() -> Value {
     json!({"input": {"mean": [0.1, 0.2, 1.0],
-                     "cov": [[0.01, 0.0, 0.0], [0.0, 0.02, 0.001], [0.0, 0.001, 0.0]]}})
+                     "cov": [[0.01, 0.0, 0.0], [0.0, 0.02, 0.00005], [0.0, 0.00005, 0.0001]]}})
 }
 
 fn assert_gaussian(g: &Value, dim: usize) {
@@ -159,7 +159,7 @@ async fn imported_hyperparameters_match_core() {
     };
     let core = DynamicsModel::from_hyperparameters(spec, &data, &[h], &[0.001f64 * 0.001]).unwrap();
     let m0 = nalgebra::DVector::from_vec(vec![0.1, 0.2, 1.0]);
-    let s0 = nalgebra::DMatrix::from_row_slice(3, 3, &[0.01, 0.0, 0.0, 0.0, 0.02, 0.001, 0.0, 0.001, 0.0]);
+    let s0 = nalgebra::DMatrix::from_row_slice(3, 3, &[0.01, 0.0, 0.0, 0.0, 0.02, 0.00005, 0.0, 0.00005, 0.0001]);
     let mo = core.moments(&m0, &s0).unwrap();
     for i in 0..2 {
         assert_eq!(p["next_state"]["mean"][i].as_f64().unwrap(), mo.mean[i], "{p}");

@@ -1,0 +1,133 @@
+//! Crash safety: the real binary is killed with SIGKILL in the middle of a
+//! job, restarted on the same file, and every acknowledged rollout is there
+//! and the job completes (its expired lease is requeued).
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+use crate::helpers::trajectory;
+
+struct Server {
+    child: Child,
+    base: String,
+}
+
+/// Starts `pilcod serve` on port 0 and reads the bound address from its
+/// JSON log.
+fn start(db: &str) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_pilcod"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--log-format", "json", "--workers", "1"])
+        .env("PILCOD_DATABASE_URL", db)
+        .env("PILCOD_LEASE_SECS", "2")
+        .env("PILCOD_REQUEUE_INTERVAL_SECS", "1")
+        .env("PILCOD_PROGRESS_INTERVAL_MS", "50")
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start pilcod");
+    let stderr = child.stderr.take().expect("stderr");
+    let mut lines = BufReader::new(stderr).lines();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let addr = loop {
+        assert!(Instant::now() < deadline, "pilcod did not report its address");
+        let Some(Ok(line)) = lines.next() else {
+            panic!("pilcod exited before serving");
+        };
+        if let Ok(v) = serde_json::from_str::<Value>(&line) {
+            if v["message"] == "pilcod serving" {
+                break v["addr"].as_str().expect("addr").to_string();
+            }
+        }
+    };
+    // Keep draining the log so the child never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    Server {
+        child,
+        base: format!("http://{addr}"),
+    }
+}
+
+async fn post(c: &reqwest::Client, url: String, body: &Value) -> (u16, Value) {
+    let r = c.post(url).json(body).send().await.expect("POST");
+    (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+}
+
+async fn get(c: &reqwest::Client, url: String) -> (u16, Value) {
+    let r = c.get(url).send().await.expect("GET");
+    (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+}
+
+#[tokio::test]
+async fn sigkill_mid_job_loses_nothing_acknowledged() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}", dir.path().join("crash.db").display());
+    let c = reqwest::Client::new();
+
+    let mut s = start(&db);
+    let (st, ds) = post(&c, format!("{}/v1/datasets", s.base), &crate::helpers::pendulum_dataset()).await;
+    assert_eq!(st, 201, "{ds}");
+    let ds = ds["id"].as_str().unwrap().to_string();
+    let mut acked = Vec::new();
+    for i in 0..12 {
+        let (st, r) = post(&c, format!("{}/v1/datasets/{ds}/rollouts", s.base), &trajectory(30, i)).await;
+        assert_eq!(st, 201, "{r}");
+        acked.push(r["id"].as_str().unwrap().to_string());
+    }
+    // A training job big enough to be caught running.
+    let (st, acc) = post(
+        &c,
+        format!("{}/v1/models", s.base),
+        &json!({"dataset_id": ds, "method": "integral", "training": {"max_iters": 400, "restarts": 3}}),
+    )
+    .await;
+    assert_eq!(st, 202, "{acc}");
+    let job = acc["job"]["id"].as_str().unwrap().to_string();
+    // Kill as soon as it runs (or, if it was very fast, after it finished:
+    // the durability checks below hold either way).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut was_running = false;
+    loop {
+        let (_, j) = get(&c, format!("{}/v1/jobs/{job}", s.base)).await;
+        if j["status"] == "running" {
+            was_running = true;
+            break;
+        }
+        if j["status"] == "succeeded" || Instant::now() > deadline {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    s.child.kill().expect("SIGKILL"); // Child::kill sends SIGKILL on Unix.
+    s.child.wait().unwrap();
+
+    let mut s = start(&db);
+    let (st, list) = get(&c, format!("{}/v1/datasets/{ds}/rollouts", s.base)).await;
+    assert_eq!(st, 200);
+    let ids: Vec<String> = list.as_array().unwrap().iter().map(|r| r["id"].as_str().unwrap().to_string()).collect();
+    assert_eq!(ids, acked, "every acknowledged rollout survives SIGKILL");
+
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let j = loop {
+        let (_, j) = get(&c, format!("{}/v1/jobs/{job}", s.base)).await;
+        if j["status"] == "succeeded" || j["status"] == "failed" {
+            break j;
+        }
+        assert!(Instant::now() < deadline, "job did not complete after restart: {j}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(j["status"], "succeeded", "{j}");
+    eprintln!("crash test: job was running when killed: {was_running}");
+    if was_running {
+        assert_eq!(j["attempts"], 2, "the killed attempt counts, the requeued one finished: {j}");
+    }
+    let model = j["result"]["model_id"].as_str().unwrap();
+    let (st, m) = get(&c, format!("{}/v1/models/{model}", s.base)).await;
+    assert_eq!(st, 200);
+    assert_eq!(m["status"], "ready", "{m}");
+    s.child.kill().unwrap();
+    s.child.wait().unwrap();
+}
