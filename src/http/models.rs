@@ -29,7 +29,7 @@ use crate::store::models::Model;
 
 /// Default optimiser budget of model training.
 const DEFAULT_MAX_ITERS: u64 = 150;
-const DEFAULT_RESTARTS: usize = 2;
+const DEFAULT_RESTARTS: usize = 3;
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
@@ -69,9 +69,11 @@ pub struct SigmaKappaDto {
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TrainingDto {
-    /// L-BFGS iterations per run (default 150, at most 2000).
+    /// L-BFGS iterations (line searches) per GP output (default 150, at most 2000).
     pub max_iters: Option<u64>,
-    /// Restarts after a line-search failure (default 2, at most 10).
+    /// Objective evaluations per GP output (default 2 × max_iters, at most 5000).
+    pub max_evaluations: Option<u64>,
+    /// Restarts after a line-search failure (default 3, at most 10).
     pub restarts: Option<usize>,
 }
 
@@ -350,10 +352,19 @@ impl CreateModel {
         }
         let training = self.training.clone().unwrap_or(TrainingDto {
             max_iters: None,
+            max_evaluations: None,
             restarts: None,
         });
         let max_iters = training.max_iters.unwrap_or(DEFAULT_MAX_ITERS);
         validate::limit("training.max_iters", max_iters as usize, 2000)?;
+        let max_evaluations = training.max_evaluations.unwrap_or(2 * max_iters);
+        validate::limit("training.max_evaluations", max_evaluations as usize, 5000)?;
+        if max_iters == 0 || max_evaluations == 0 {
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "training: max_iters and max_evaluations must be at least 1",
+            ));
+        }
         let restarts = training.restarts.unwrap_or(DEFAULT_RESTARTS);
         validate::limit("training.restarts", restarts, 10)?;
         let req = ModelRequest {
@@ -365,6 +376,7 @@ impl CreateModel {
             pairs,
             kappa,
             max_iters,
+            max_evaluations,
             restarts,
             rollout_ids,
         };

@@ -22,6 +22,7 @@ use crate::core::data::Transitions;
 use crate::core::dynamics::model::{gp_inputs, modelled_targets};
 use crate::core::dynamics::{DynamicsModel, TrainOptions, TrainingMetrics};
 use crate::core::gp::{PredictiveGp, SeArdHyper};
+use crate::core::optimize::Budget;
 use crate::core::relations::{Kappa, Method, ModelSpec, PositionVelocityPair};
 
 /// How Σ_κ is chosen, as stored.
@@ -47,7 +48,10 @@ pub struct ModelRequest {
     /// (position, velocity) state indices.
     pub pairs: Vec<(usize, usize)>,
     pub kappa: KappaChoice,
+    /// Training budget: L-BFGS line searches, objective evaluations and
+    /// restarts per optimisation.
     pub max_iters: u64,
+    pub max_evaluations: u64,
     pub restarts: usize,
     /// The rollouts the model is trained on (resolved when it was created).
     pub rollout_ids: Vec<Uuid>,
@@ -97,8 +101,12 @@ impl ModelRequest {
 
     pub fn train_options(&self) -> TrainOptions {
         TrainOptions {
-            max_iters: self.max_iters,
-            restarts: self.restarts,
+            budget: Budget {
+                max_line_searches: self.max_iters,
+                max_evaluations: self.max_evaluations,
+                max_restarts: self.restarts,
+                ..TrainOptions::default().budget
+            },
         }
     }
 }
@@ -213,10 +221,15 @@ impl FittedParams {
     }
 }
 
-/// Trains a model of `req` on `data` (CPU-heavy: run it on a job thread).
-pub fn train(req: &ModelRequest, data: &Transitions) -> Result<(DynamicsModel, FittedParams), CoreError> {
+/// Trains a model of `req` on `data` (CPU-heavy: run it on a job thread);
+/// `cancel()` is checked before every objective evaluation.
+pub fn train(
+    req: &ModelRequest,
+    data: &Transitions,
+    cancel: &dyn Fn() -> bool,
+) -> Result<(DynamicsModel, FittedParams), CoreError> {
     let spec = req.to_spec()?;
-    let model = DynamicsModel::train(spec, data, &req.train_options())?;
+    let model = DynamicsModel::train_with_cancel(spec, data, &req.train_options(), cancel)?;
     let params = FittedParams::from_model(&model);
     Ok((model, params))
 }

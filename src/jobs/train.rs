@@ -36,7 +36,8 @@ pub async fn run(env: &WorkerEnv, worker: &str, job: &ClaimedJob, ctx: &JobConte
         if cpu_ctx.should_stop() {
             return Err(JobError::Stopped);
         }
-        Ok(models::train(&req, &data)?)
+        let stop = cpu_ctx.clone();
+        Ok(models::train(&req, &data, &move || stop.should_stop())?)
     })
     .await?;
     if ctx.should_stop() {

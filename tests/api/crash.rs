@@ -131,3 +131,34 @@ async fn sigkill_mid_job_loses_nothing_acknowledged() {
     s.child.kill().unwrap();
     s.child.wait().unwrap();
 }
+
+/// SIGTERM: the server stops accepting, shuts down cleanly (exit 0) within
+/// the grace period, and what it acknowledged is there after a restart.
+#[tokio::test]
+async fn sigterm_shuts_down_gracefully() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}", dir.path().join("term.db").display());
+    let c = reqwest::Client::new();
+    let mut s = start(&db);
+    let (st, ds) = post(&c, format!("{}/v1/datasets", s.base), &crate::helpers::pendulum_dataset()).await;
+    assert_eq!(st, 201, "{ds}");
+    let status = Command::new("kill")
+        .args(["-TERM", &s.child.id().to_string()])
+        .status()
+        .expect("kill -TERM");
+    assert!(status.success());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let exit = loop {
+        if let Some(e) = s.child.try_wait().unwrap() {
+            break e;
+        }
+        assert!(Instant::now() < deadline, "pilcod did not stop on SIGTERM");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert!(exit.success(), "exit status {exit:?}");
+    let mut s = start(&db);
+    let (st, got) = get(&c, format!("{}/v1/datasets/{}", s.base, ds["id"].as_str().unwrap())).await;
+    assert_eq!(st, 200, "{got}");
+    s.child.kill().unwrap();
+    s.child.wait().unwrap();
+}
