@@ -194,15 +194,18 @@ pub struct ModelAccepted {
 }
 
 fn spec_of(m: &Model) -> ApiResult<ModelRequest> {
-    serde_json::from_value(m.spec.clone()).map_err(|e| ApiError::internal(anyhow::anyhow!("model {} spec: {e}", m.id)))
+    serde_json::from_value(m.spec.clone())
+        .map_err(|e| ApiError::internal(anyhow::anyhow!("model {} spec: {e}", m.id)))
 }
 
 fn fitted_of(m: &Model) -> ApiResult<Option<(FittedParams, MetricsDoc)>> {
     let (Some(p), Some(me)) = (&m.params, &m.metrics) else {
         return Ok(None);
     };
-    let p = serde_json::from_value(p.clone()).map_err(|e| ApiError::internal(anyhow::anyhow!("model params: {e}")))?;
-    let me = serde_json::from_value(me.clone()).map_err(|e| ApiError::internal(anyhow::anyhow!("model metrics: {e}")))?;
+    let p = serde_json::from_value(p.clone())
+        .map_err(|e| ApiError::internal(anyhow::anyhow!("model params: {e}")))?;
+    let me = serde_json::from_value(me.clone())
+        .map_err(|e| ApiError::internal(anyhow::anyhow!("model metrics: {e}")))?;
     Ok(Some((p, me)))
 }
 
@@ -292,10 +295,17 @@ pub(crate) fn core_invalid(field: &str, e: CoreError) -> ApiError {
     ApiError::invalid(code, format!("{field}: {e}"))
 }
 
+/// Imported hyperparameters (PILCO `hyp` columns, log space) and Σ_κ (variances).
+type Import = (Vec<Vec<f64>>, Vec<f64>);
+
 impl CreateModel {
     /// Checks the request against the dataset into a [`ModelRequest`] plus,
     /// for an import, the hyperparameters (log space) and Σ_κ (variances).
-    fn validate(&self, ds: &Dataset, rollout_ids: Vec<Uuid>) -> ApiResult<(ModelRequest, Option<(Vec<Vec<f64>>, Vec<f64>)>)> {
+    fn validate(
+        &self,
+        ds: &Dataset,
+        rollout_ids: Vec<Uuid>,
+    ) -> ApiResult<(ModelRequest, Option<Import>)> {
         if self.sparse.is_some() {
             return Err(ApiError::invalid(
                 "unsupported",
@@ -317,16 +327,28 @@ impl CreateModel {
         }
         let kappa = match &self.sigma_kappa {
             None => KappaChoice::Learned,
-            Some(SigmaKappaDto { fixed_std: Some(_), inflate: Some(_) }) => {
-                return Err(ApiError::invalid("invalid_spec", "sigma_kappa: give fixed_std or inflate, not both"));
+            Some(SigmaKappaDto {
+                fixed_std: Some(_),
+                inflate: Some(_),
+            }) => {
+                return Err(ApiError::invalid(
+                    "invalid_spec",
+                    "sigma_kappa: give fixed_std or inflate, not both",
+                ));
             }
-            Some(SigmaKappaDto { fixed_std: Some(stds), .. }) => {
+            Some(SigmaKappaDto {
+                fixed_std: Some(stds),
+                ..
+            }) => {
                 if stds.is_empty() {
-                    return Err(ApiError::invalid("invalid_shape", "sigma_kappa.fixed_std: must not be empty"));
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        "sigma_kappa.fixed_std: must not be empty",
+                    ));
                 }
                 for (i, &s) in stds.iter().enumerate() {
                     validate::number(&format!("sigma_kappa.fixed_std[{i}]"), s)?;
-                    if s < 0.0 || s > 1e6 {
+                    if !(0.0..=1e6).contains(&s) {
                         return Err(ApiError::invalid(
                             "invalid_value",
                             format!("sigma_kappa.fixed_std[{i}]: must lie in [0, 1e6], got {s}"),
@@ -335,10 +357,15 @@ impl CreateModel {
                 }
                 KappaChoice::FixedStd(stds.clone())
             }
-            Some(SigmaKappaDto { inflate: Some(f), .. }) => {
+            Some(SigmaKappaDto {
+                inflate: Some(f), ..
+            }) => {
                 validate::positive("sigma_kappa.inflate", *f)?;
                 if *f > 1e6 {
-                    return Err(ApiError::invalid("invalid_value", format!("sigma_kappa.inflate: at most 1e6, got {f}")));
+                    return Err(ApiError::invalid(
+                        "invalid_value",
+                        format!("sigma_kappa.inflate: at most 1e6, got {f}"),
+                    ));
                 }
                 KappaChoice::Inflate(*f)
             }
@@ -405,7 +432,11 @@ impl CreateModel {
                     if h.lengthscales.len() != a {
                         return Err(ApiError::invalid(
                             "invalid_shape",
-                            format!("{}: has {} values, the GP input has {a} dimensions", f("lengthscales"), h.lengthscales.len()),
+                            format!(
+                                "{}: has {} values, the GP input has {a} dimensions",
+                                f("lengthscales"),
+                                h.lengthscales.len()
+                            ),
                         ));
                     }
                     let mut v = Vec::with_capacity(a + 2);
@@ -423,7 +454,10 @@ impl CreateModel {
                     KappaChoice::FixedStd(s) => {
                         return Err(ApiError::invalid(
                             "invalid_shape",
-                            format!("sigma_kappa.fixed_std: has {} values, the model reconstructs {f} states", s.len()),
+                            format!(
+                                "sigma_kappa.fixed_std: has {} values, the model reconstructs {f} states",
+                                s.len()
+                            ),
                         ));
                     }
                     _ if f == 0 => Vec::new(),
@@ -449,7 +483,10 @@ impl CreateModel {
         (status = 404, description = "Unknown dataset or rollout", body = ErrorBody),
         (status = 422, body = ErrorBody),
     ))]
-pub async fn create_model(State(app): State<AppState>, ApiJson(body): ApiJson<CreateModel>) -> ApiResult<Response> {
+pub async fn create_model(
+    State(app): State<AppState>,
+    ApiJson(body): ApiJson<CreateModel>,
+) -> ApiResult<Response> {
     let ds = app.store.get_dataset(body.dataset_id).await?;
     // Snapshot the training rollouts now, so later uploads do not change the model.
     let all = app.store.list_rollouts(ds.id).await?;
@@ -476,20 +513,31 @@ pub async fn create_model(State(app): State<AppState>, ApiJson(body): ApiJson<Cr
     if n < 2 {
         return Err(ApiError::invalid(
             "not_enough_data",
-            format!("dataset_id: the model would see {n} transitions; at least 2 are needed (upload rollouts first)"),
+            format!(
+                "dataset_id: the model would see {n} transitions; at least 2 are needed (upload rollouts first)"
+            ),
         ));
     }
-    validate::limit("training points (transitions)", n, app.config.max_training_points)?;
+    validate::limit(
+        "training points (transitions)",
+        n,
+        app.config.max_training_points,
+    )?;
     let spec_json = serde_json::to_value(&req).map_err(ApiError::internal)?;
 
     match import {
         Some((hyper_log, kappa_var)) => {
-            let data = app.store.load_transitions(ds.id, Some(&req.rollout_ids)).await?;
+            let data = app
+                .store
+                .load_transitions(ds.id, Some(&req.rollout_ids))
+                .await?;
             let r2 = req.clone();
-            let built = tokio::task::spawn_blocking(move || models::import(&r2, &data, hyper_log, kappa_var))
-                .await
-                .map_err(ApiError::internal)?
-                .map_err(|e| core_invalid("hyperparameters", e))?;
+            let built = tokio::task::spawn_blocking(move || {
+                models::import(&r2, &data, hyper_log, kappa_var)
+            })
+            .await
+            .map_err(ApiError::internal)?
+            .map_err(|e| core_invalid("hyperparameters", e))?;
             let (model, params) = built;
             let metrics = MetricsDoc::from_core(model.metrics(), 0.0);
             let mut tx = app.store.begin_write().await?;
@@ -510,7 +558,16 @@ pub async fn create_model(State(app): State<AppState>, ApiJson(body): ApiJson<Cr
         }
         None => {
             let mut tx = app.store.begin_write().await?;
-            let model_id = crate::store::models::insert_tx(&mut tx, ds.id, &req.method, &spec_json, None, None, None).await?;
+            let model_id = crate::store::models::insert_tx(
+                &mut tx,
+                ds.id,
+                &req.method,
+                &spec_json,
+                None,
+                None,
+                None,
+            )
+            .await?;
             let job_id = crate::store::jobs::enqueue_tx(
                 &mut tx,
                 JobKind::TrainModel.as_str(),
@@ -538,7 +595,10 @@ pub async fn create_model(State(app): State<AppState>, ApiJson(body): ApiJson<Cr
 #[utoipa::path(get, path = "/v1/models/{id}", tag = "models",
     params(("id" = Uuid, Path, description = "Model id")),
     responses((status = 200, body = ModelDto), (status = 404, body = ErrorBody)))]
-pub async fn get_model(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<ModelDto>> {
+pub async fn get_model(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<ModelDto>> {
     let id = parse_id("model", &id)?;
     let m = app.store.get_model(id).await?;
     let ds = app.store.get_dataset(m.dataset_id).await?;
@@ -552,14 +612,21 @@ pub(crate) async fn load_model(app: &AppState, id: Uuid) -> ApiResult<(Arc<Dynam
         return Ok((cached, m));
     }
     let Some((params, metrics)) = fitted_of(&m)? else {
-        return Err(ApiError::Conflict(format!("model {id} is not ready (status {})", m.status())));
+        return Err(ApiError::Conflict(format!(
+            "model {id} is not ready (status {})",
+            m.status()
+        )));
     };
     let req = spec_of(&m)?;
-    let data = app.store.load_transitions(m.dataset_id, Some(&req.rollout_ids)).await?;
-    let model = tokio::task::spawn_blocking(move || models::rebuild(&req, &params, &metrics, &data))
-        .await
-        .map_err(ApiError::internal)?
-        .map_err(|e| ApiError::internal(anyhow::anyhow!("rebuilding model {id}: {e}")))?;
+    let data = app
+        .store
+        .load_transitions(m.dataset_id, Some(&req.rollout_ids))
+        .await?;
+    let model =
+        tokio::task::spawn_blocking(move || models::rebuild(&req, &params, &metrics, &data))
+            .await
+            .map_err(ApiError::internal)?
+            .map_err(|e| ApiError::internal(anyhow::anyhow!("rebuilding model {id}: {e}")))?;
     let model = Arc::new(model);
     app.models.put(id, model.clone());
     Ok((model, m))
@@ -591,7 +658,9 @@ impl GaussianDto {
 }
 
 pub(crate) fn rows_of(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
-    (0..m.nrows()).map(|i| m.row(i).iter().copied().collect()).collect()
+    (0..m.nrows())
+        .map(|i| m.row(i).iter().copied().collect())
+        .collect()
 }
 
 /// Either one step from a Gaussian over (state, action) (`input`), or H
@@ -701,21 +770,33 @@ pub async fn predict(
         }
         (None, Some(initial)) => {
             let x0 = initial.validate("initial", d, "the model (state_dim)")?;
-            let horizon = body
-                .horizon
-                .ok_or_else(|| ApiError::invalid("invalid_shape", "horizon: required with `initial`"))?;
+            let horizon = body.horizon.ok_or_else(|| {
+                ApiError::invalid("invalid_shape", "horizon: required with `initial`")
+            })?;
             if horizon == 0 {
-                return Err(ApiError::invalid("invalid_value", "horizon: must be at least 1"));
+                return Err(ApiError::invalid(
+                    "invalid_value",
+                    "horizon: must be at least 1",
+                ));
             }
             validate::limit("horizon", horizon, app.config.max_horizon)?;
             match (&body.actions, body.policy_id) {
                 (Some(actions), None) => {
-                    let a = validate::rows("actions", actions, Some(horizon), u, "the model (action_dim)")?;
-                    let acts: Vec<DVector<f64>> = (0..a.rows).map(|i| DVector::from_column_slice(a.row(i))).collect();
-                    let steps = tokio::task::spawn_blocking(move || model.predict_open_loop(&x0, &acts))
-                        .await
-                        .map_err(ApiError::internal)?
-                        .map_err(|e| core_invalid("initial", e))?;
+                    let a = validate::rows(
+                        "actions",
+                        actions,
+                        Some(horizon),
+                        u,
+                        "the model (action_dim)",
+                    )?;
+                    let acts: Vec<DVector<f64>> = (0..a.rows)
+                        .map(|i| DVector::from_column_slice(a.row(i)))
+                        .collect();
+                    let steps =
+                        tokio::task::spawn_blocking(move || model.predict_open_loop(&x0, &acts))
+                            .await
+                            .map_err(ApiError::internal)?
+                            .map_err(|e| core_invalid("initial", e))?;
                     Ok(Json(PredictResponse::MultiStep(MultiStepPrediction {
                         steps: steps.iter().map(GaussianDto::from_core).collect(),
                         actions: None,
@@ -723,17 +804,28 @@ pub async fn predict(
                     })))
                 }
                 (None, Some(policy_id)) => {
-                    let out = super::policies::predict_under_policy(&app, model, policy_id, x0, horizon).await?;
+                    let out =
+                        super::policies::predict_under_policy(&app, model, policy_id, x0, horizon)
+                            .await?;
                     Ok(Json(PredictResponse::MultiStep(out)))
                 }
-                (Some(_), Some(_)) => Err(ApiError::invalid("invalid_shape", "actions: give actions or policy_id, not both")),
+                (Some(_), Some(_)) => Err(ApiError::invalid(
+                    "invalid_shape",
+                    "actions: give actions or policy_id, not both",
+                )),
                 (None, None) => Err(ApiError::invalid(
                     "invalid_shape",
                     "policy_id: an H-step prediction needs a policy_id or an actions sequence",
                 )),
             }
         }
-        (Some(_), Some(_)) => Err(ApiError::invalid("invalid_shape", "input: give input (one step) or initial (H steps), not both")),
-        (None, None) => Err(ApiError::invalid("invalid_shape", "input: give input (one step) or initial (H steps)")),
+        (Some(_), Some(_)) => Err(ApiError::invalid(
+            "invalid_shape",
+            "input: give input (one step) or initial (H steps), not both",
+        )),
+        (None, None) => Err(ApiError::invalid(
+            "invalid_shape",
+            "input: give input (one step) or initial (H steps)",
+        )),
     }
 }

@@ -217,7 +217,10 @@ impl FittedParams {
     }
 
     pub fn hypers(&self) -> Vec<SeArdHyper> {
-        self.hyper_log.iter().map(|h| SeArdHyper::from_slice(h)).collect()
+        self.hyper_log
+            .iter()
+            .map(|h| SeArdHyper::from_slice(h))
+            .collect()
     }
 }
 
@@ -243,7 +246,10 @@ pub fn import(
     kappa_var: Vec<f64>,
 ) -> Result<(DynamicsModel, FittedParams), CoreError> {
     let spec = req.to_spec()?;
-    let hypers: Vec<SeArdHyper> = hyper_log.iter().map(|h| SeArdHyper::from_slice(h)).collect();
+    let hypers: Vec<SeArdHyper> = hyper_log
+        .iter()
+        .map(|h| SeArdHyper::from_slice(h))
+        .collect();
     let model = DynamicsModel::from_hyperparameters(spec, data, &hypers, &kappa_var)?;
     let params = FittedParams::from_model(&model);
     Ok((model, params))
@@ -273,10 +279,18 @@ pub fn rebuild(
 /// Names of the GP input dimensions z (the layout of length-scales):
 /// non-angle states, then sin and cos of each angle state, then actions.
 pub fn gp_input_names(req: &ModelRequest, state_names: &[String]) -> Vec<String> {
-    let name = |i: usize| state_names.get(i).cloned().unwrap_or_else(|| format!("x{i}"));
+    let name = |i: usize| {
+        state_names
+            .get(i)
+            .cloned()
+            .unwrap_or_else(|| format!("x{i}"))
+    };
     let mut angles = req.angles.clone();
     angles.sort_unstable();
-    let mut out: Vec<String> = (0..req.state_dim).filter(|i| !angles.contains(i)).map(name).collect();
+    let mut out: Vec<String> = (0..req.state_dim)
+        .filter(|i| !angles.contains(i))
+        .map(name)
+        .collect();
     for &a in &angles {
         out.push(format!("sin({})", name(a)));
         out.push(format!("cos({})", name(a)));

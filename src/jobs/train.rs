@@ -19,7 +19,12 @@ pub struct TrainPayload {
     pub model_id: Uuid,
 }
 
-pub async fn run(env: &WorkerEnv, worker: &str, job: &ClaimedJob, ctx: &JobContext) -> Result<(), JobError> {
+pub async fn run(
+    env: &WorkerEnv,
+    worker: &str,
+    job: &ClaimedJob,
+    ctx: &JobContext,
+) -> Result<(), JobError> {
     let payload: TrainPayload = serde_json::from_value(job.payload.clone())
         .map_err(|e| JobError::Internal(anyhow::anyhow!("train_model payload: {e}")))?;
     let model = env.store.get_model(payload.model_id).await?;
@@ -44,7 +49,12 @@ pub async fn run(env: &WorkerEnv, worker: &str, job: &ClaimedJob, ctx: &JobConte
         return Err(JobError::Stopped);
     }
     let metrics = MetricsDoc::from_core(trained.metrics(), started.elapsed().as_secs_f64());
-    ctx.report("training", 1, Some(1), metrics.output_nlml.iter().copied().reduce(|a, b| a + b));
+    ctx.report(
+        "training",
+        1,
+        Some(1),
+        metrics.output_nlml.iter().copied().reduce(|a, b| a + b),
+    );
     let params_json = serde_json::to_value(&params).map_err(|e| JobError::Internal(e.into()))?;
     let metrics_json = serde_json::to_value(&metrics).map_err(|e| JobError::Internal(e.into()))?;
 

@@ -12,11 +12,16 @@ async fn uploads_and_polls_during_training() {
     let app = spawn_app().await;
     let ds = app.create_dataset().await;
     for i in 0..4 {
-        let (s, b) = app.post(&format!("/v1/datasets/{ds}/rollouts"), &trajectory(40, i)).await;
+        let (s, b) = app
+            .post(&format!("/v1/datasets/{ds}/rollouts"), &trajectory(40, i))
+            .await;
         assert_eq!(s, 201, "{b}");
     }
     let (s, acc) = app
-        .post("/v1/models", &json!({"dataset_id": ds, "method": "standard", "training": {"max_iters": 200}}))
+        .post(
+            "/v1/models",
+            &json!({"dataset_id": ds, "method": "standard", "training": {"max_iters": 200}}),
+        )
         .await;
     assert_eq!(s, 202, "{acc}");
     let job = acc["job"]["id"].as_str().unwrap().to_string();

@@ -19,7 +19,15 @@ struct Server {
 /// JSON log.
 fn start(db: &str) -> Server {
     let mut child = Command::new(env!("CARGO_BIN_EXE_pilcod"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--log-format", "json", "--workers", "1"])
+        .args([
+            "serve",
+            "--bind",
+            "127.0.0.1:0",
+            "--log-format",
+            "json",
+            "--workers",
+            "1",
+        ])
         .env("PILCOD_DATABASE_URL", db)
         .env("PILCOD_LEASE_SECS", "2")
         .env("PILCOD_REQUEUE_INTERVAL_SECS", "1")
@@ -33,14 +41,17 @@ fn start(db: &str) -> Server {
     let mut lines = BufReader::new(stderr).lines();
     let deadline = Instant::now() + Duration::from_secs(60);
     let addr = loop {
-        assert!(Instant::now() < deadline, "pilcod did not report its address");
+        assert!(
+            Instant::now() < deadline,
+            "pilcod did not report its address"
+        );
         let Some(Ok(line)) = lines.next() else {
             panic!("pilcod exited before serving");
         };
-        if let Ok(v) = serde_json::from_str::<Value>(&line) {
-            if v["message"] == "pilcod serving" {
-                break v["addr"].as_str().expect("addr").to_string();
-            }
+        if let Ok(v) = serde_json::from_str::<Value>(&line)
+            && v["message"] == "pilcod serving"
+        {
+            break v["addr"].as_str().expect("addr").to_string();
         }
     };
     // Keep draining the log so the child never blocks on a full pipe.
@@ -68,12 +79,22 @@ async fn sigkill_mid_job_loses_nothing_acknowledged() {
     let c = reqwest::Client::new();
 
     let mut s = start(&db);
-    let (st, ds) = post(&c, format!("{}/v1/datasets", s.base), &crate::helpers::pendulum_dataset()).await;
+    let (st, ds) = post(
+        &c,
+        format!("{}/v1/datasets", s.base),
+        &crate::helpers::pendulum_dataset(),
+    )
+    .await;
     assert_eq!(st, 201, "{ds}");
     let ds = ds["id"].as_str().unwrap().to_string();
     let mut acked = Vec::new();
     for i in 0..12 {
-        let (st, r) = post(&c, format!("{}/v1/datasets/{ds}/rollouts", s.base), &trajectory(30, i)).await;
+        let (st, r) = post(
+            &c,
+            format!("{}/v1/datasets/{ds}/rollouts", s.base),
+            &trajectory(30, i),
+        )
+        .await;
         assert_eq!(st, 201, "{r}");
         acked.push(r["id"].as_str().unwrap().to_string());
     }
@@ -107,7 +128,12 @@ async fn sigkill_mid_job_loses_nothing_acknowledged() {
     let mut s = start(&db);
     let (st, list) = get(&c, format!("{}/v1/datasets/{ds}/rollouts", s.base)).await;
     assert_eq!(st, 200);
-    let ids: Vec<String> = list.as_array().unwrap().iter().map(|r| r["id"].as_str().unwrap().to_string()).collect();
+    let ids: Vec<String> = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["id"].as_str().unwrap().to_string())
+        .collect();
     assert_eq!(ids, acked, "every acknowledged rollout survives SIGKILL");
 
     let deadline = Instant::now() + Duration::from_secs(90);
@@ -116,13 +142,19 @@ async fn sigkill_mid_job_loses_nothing_acknowledged() {
         if j["status"] == "succeeded" || j["status"] == "failed" {
             break j;
         }
-        assert!(Instant::now() < deadline, "job did not complete after restart: {j}");
+        assert!(
+            Instant::now() < deadline,
+            "job did not complete after restart: {j}"
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
     assert_eq!(j["status"], "succeeded", "{j}");
     eprintln!("crash test: job was running when killed: {was_running}");
     if was_running {
-        assert_eq!(j["attempts"], 2, "the killed attempt counts, the requeued one finished: {j}");
+        assert_eq!(
+            j["attempts"], 2,
+            "the killed attempt counts, the requeued one finished: {j}"
+        );
     }
     let model = j["result"]["model_id"].as_str().unwrap();
     let (st, m) = get(&c, format!("{}/v1/models/{model}", s.base)).await;
@@ -140,7 +172,12 @@ async fn sigterm_shuts_down_gracefully() {
     let db = format!("sqlite://{}", dir.path().join("term.db").display());
     let c = reqwest::Client::new();
     let mut s = start(&db);
-    let (st, ds) = post(&c, format!("{}/v1/datasets", s.base), &crate::helpers::pendulum_dataset()).await;
+    let (st, ds) = post(
+        &c,
+        format!("{}/v1/datasets", s.base),
+        &crate::helpers::pendulum_dataset(),
+    )
+    .await;
     assert_eq!(st, 201, "{ds}");
     let status = Command::new("kill")
         .args(["-TERM", &s.child.id().to_string()])
@@ -157,7 +194,11 @@ async fn sigterm_shuts_down_gracefully() {
     };
     assert!(exit.success(), "exit status {exit:?}");
     let mut s = start(&db);
-    let (st, got) = get(&c, format!("{}/v1/datasets/{}", s.base, ds["id"].as_str().unwrap())).await;
+    let (st, got) = get(
+        &c,
+        format!("{}/v1/datasets/{}", s.base, ds["id"].as_str().unwrap()),
+    )
+    .await;
     assert_eq!(st, 200, "{got}");
     s.child.kill().unwrap();
     s.child.wait().unwrap();

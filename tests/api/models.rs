@@ -10,7 +10,10 @@ async fn dataset_with_data(app: &TestApp, rollouts: usize, steps: usize) -> Stri
     let ds = app.create_dataset().await;
     for r in 0..rollouts {
         let (s, b) = app
-            .post(&format!("/v1/datasets/{ds}/rollouts"), &trajectory(steps, r as u64 + 1))
+            .post(
+                &format!("/v1/datasets/{ds}/rollouts"),
+                &trajectory(steps, r as u64 + 1),
+            )
             .await;
         assert_eq!(s, 201, "{b}");
     }
@@ -22,6 +25,7 @@ fn diag_input() -> Value {
                      "cov": [[0.01, 0.0, 0.0], [0.0, 0.02, 0.00005], [0.0, 0.00005, 0.0001]]}})
 }
 
+#[allow(clippy::needless_range_loop)]
 fn assert_gaussian(g: &Value, dim: usize) {
     let mean = g["mean"].as_array().expect("mean");
     assert_eq!(mean.len(), dim, "{g}");
@@ -66,8 +70,17 @@ async fn train_and_predict_standard_and_integral() {
 
     let std_model = train(&app, &ds, "standard").await;
     assert_eq!(std_model["hyperparameters"].as_array().unwrap().len(), 2);
-    assert_eq!(std_model["gp_inputs"], json!(["dtheta", "sin(theta)", "cos(theta)", "u0"]));
-    assert_eq!(std_model["hyperparameters"][0]["lengthscales"].as_array().unwrap().len(), 4);
+    assert_eq!(
+        std_model["gp_inputs"],
+        json!(["dtheta", "sin(theta)", "cos(theta)", "u0"])
+    );
+    assert_eq!(
+        std_model["hyperparameters"][0]["lengthscales"]
+            .as_array()
+            .unwrap()
+            .len(),
+        4
+    );
     assert_eq!(std_model["metrics"]["n"], 50);
     assert_eq!(std_model["sigma_kappa"], json!([]));
 
@@ -81,7 +94,9 @@ async fn train_and_predict_standard_and_integral() {
 
     for m in [&std_model, &int_model] {
         let id = m["id"].as_str().unwrap();
-        let (s, p) = app.post(&format!("/v1/models/{id}/predict"), &diag_input()).await;
+        let (s, p) = app
+            .post(&format!("/v1/models/{id}/predict"), &diag_input())
+            .await;
         assert_eq!(s, 200, "{p}");
         assert_gaussian(&p["next_state"], 2);
         assert_gaussian(&p["delta"], 2);
@@ -133,9 +148,14 @@ async fn imported_hyperparameters_match_core() {
     assert_eq!(s, 201, "{m}");
     assert_eq!(m["status"], "ready");
     assert_eq!(m["metrics"]["imported"], true);
-    assert_eq!(m["hyperparameters"][0]["signal_std"].as_f64().unwrap(), 0.7f64.ln().exp());
+    assert_eq!(
+        m["hyperparameters"][0]["signal_std"].as_f64().unwrap(),
+        0.7f64.ln().exp()
+    );
     let id = m["id"].as_str().unwrap();
-    let (s, p) = app.post(&format!("/v1/models/{id}/predict"), &diag_input()).await;
+    let (s, p) = app
+        .post(&format!("/v1/models/{id}/predict"), &diag_input())
+        .await;
     assert_eq!(s, 200, "{p}");
 
     // The same computation in-process.
@@ -150,21 +170,41 @@ async fn imported_hyperparameters_match_core() {
         1,
         0.1,
         vec![1],
-        vec![PositionVelocityPair { position: 1, velocity: 0 }],
+        vec![PositionVelocityPair {
+            position: 1,
+            velocity: 0,
+        }],
     );
     let h = SeArdHyper {
-        log_lengthscales: nalgebra::DVector::from_vec(vec![2.0f64.ln(), 1.5f64.ln(), 0.8f64.ln(), 3.0f64.ln()]),
+        log_lengthscales: nalgebra::DVector::from_vec(vec![
+            2.0f64.ln(),
+            1.5f64.ln(),
+            0.8f64.ln(),
+            3.0f64.ln(),
+        ]),
         log_signal_std: 0.7f64.ln(),
         log_noise_std: 0.01f64.ln(),
     };
     let core = DynamicsModel::from_hyperparameters(spec, &data, &[h], &[0.001f64 * 0.001]).unwrap();
     let m0 = nalgebra::DVector::from_vec(vec![0.1, 0.2, 1.0]);
-    let s0 = nalgebra::DMatrix::from_row_slice(3, 3, &[0.01, 0.0, 0.0, 0.0, 0.02, 0.00005, 0.0, 0.00005, 0.0001]);
+    let s0 = nalgebra::DMatrix::from_row_slice(
+        3,
+        3,
+        &[0.01, 0.0, 0.0, 0.0, 0.02, 0.00005, 0.0, 0.00005, 0.0001],
+    );
     let mo = core.moments(&m0, &s0).unwrap();
     for i in 0..2 {
-        assert_eq!(p["next_state"]["mean"][i].as_f64().unwrap(), mo.mean[i], "{p}");
+        assert_eq!(
+            p["next_state"]["mean"][i].as_f64().unwrap(),
+            mo.mean[i],
+            "{p}"
+        );
         for j in 0..2 {
-            assert_eq!(p["next_state"]["cov"][i][j].as_f64().unwrap(), mo.cov[(i, j)], "{p}");
+            assert_eq!(
+                p["next_state"]["cov"][i][j].as_f64().unwrap(),
+                mo.cov[(i, j)],
+                "{p}"
+            );
         }
     }
     app.shutdown().await;
@@ -184,31 +224,146 @@ async fn bad_model_and_prediction_input() {
     let predict = format!("/v1/models/{model}/predict");
     let missing = uuid::Uuid::now_v7();
     let cases: Vec<(&str, String, Value, u16, &str, &str)> = vec![
-        ("unknown dataset", "/v1/models".into(), json!({"dataset_id": missing, "method": "standard"}), 404, "not_found", "dataset"),
-        ("unknown method", "/v1/models".into(), json!({"dataset_id": ds, "method": "magic"}), 422, "invalid_field", "method"),
-        ("wrong hyper count", "/v1/models".into(), json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp]}), 422, "invalid_shape", "hyperparameters"),
-        ("bad lengthscale", "/v1/models".into(), json!({"dataset_id": ds, "method": "integral", "sigma_kappa": {"fixed_std": [0.1]},
-            "hyperparameters": [{"lengthscales": [1.0, -1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.1}]}), 422, "invalid_value", "hyperparameters[0].lengthscales[1]"),
-        ("import without kappa", "/v1/models".into(), json!({"dataset_id": ds, "method": "integral",
-            "hyperparameters": [{"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.1}]}), 422, "invalid_spec", "sigma_kappa"),
-        ("unknown rollout", "/v1/models".into(), json!({"dataset_id": ds, "method": "standard", "rollout_ids": [missing]}), 404, "not_found", "rollout_ids[0]"),
-        ("kappa on standard", "/v1/models".into(), json!({"dataset_id": ds, "method": "standard", "sigma_kappa": {"inflate": 2.0}}), 422, "invalid_spec", "sigma_kappa"),
-        ("bad pair", "/v1/models".into(), json!({"dataset_id": ds, "method": "integral", "pairs": [[0, 0]]}), 422, "invalid_spec", "same state"),
-        ("input wrong dim", predict.clone(), json!({"input": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}}), 422, "invalid_shape", "input.mean"),
-        ("not symmetric", predict.clone(), json!({"input": {"mean": [0.0, 0.0, 0.0], "cov": [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}), 422, "not_symmetric", "input.cov"),
-        ("not psd", predict.clone(), json!({"input": {"mean": [0.0, 0.0, 0.0], "cov": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}), 422, "not_psd", "input.cov"),
-        ("huge mean", predict.clone(), json!({"input": {"mean": [0.0, 1e200, 0.0], "cov": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}), 422, "out_of_range", "input.mean[1]"),
-        ("horizon over limit", predict.clone(), json!({"initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}, "horizon": 100000, "actions": []}), 422, "limit_exceeded", "horizon"),
-        ("actions wrong count", predict.clone(), json!({"initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}, "horizon": 3, "actions": [[0.0]]}), 422, "invalid_shape", "actions"),
-        ("neither form", predict.clone(), json!({}), 422, "invalid_shape", "input"),
-        ("unknown model", format!("/v1/models/{missing}/predict"), diag(), 404, "not_found", "model"),
+        (
+            "unknown dataset",
+            "/v1/models".into(),
+            json!({"dataset_id": missing, "method": "standard"}),
+            404,
+            "not_found",
+            "dataset",
+        ),
+        (
+            "unknown method",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "magic"}),
+            422,
+            "invalid_field",
+            "method",
+        ),
+        (
+            "wrong hyper count",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp]}),
+            422,
+            "invalid_shape",
+            "hyperparameters",
+        ),
+        (
+            "bad lengthscale",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "integral", "sigma_kappa": {"fixed_std": [0.1]},
+            "hyperparameters": [{"lengthscales": [1.0, -1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.1}]}),
+            422,
+            "invalid_value",
+            "hyperparameters[0].lengthscales[1]",
+        ),
+        (
+            "import without kappa",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "integral",
+            "hyperparameters": [{"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.1}]}),
+            422,
+            "invalid_spec",
+            "sigma_kappa",
+        ),
+        (
+            "unknown rollout",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "rollout_ids": [missing]}),
+            404,
+            "not_found",
+            "rollout_ids[0]",
+        ),
+        (
+            "kappa on standard",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "sigma_kappa": {"inflate": 2.0}}),
+            422,
+            "invalid_spec",
+            "sigma_kappa",
+        ),
+        (
+            "bad pair",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "integral", "pairs": [[0, 0]]}),
+            422,
+            "invalid_spec",
+            "same state",
+        ),
+        (
+            "input wrong dim",
+            predict.clone(),
+            json!({"input": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}}),
+            422,
+            "invalid_shape",
+            "input.mean",
+        ),
+        (
+            "not symmetric",
+            predict.clone(),
+            json!({"input": {"mean": [0.0, 0.0, 0.0], "cov": [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}),
+            422,
+            "not_symmetric",
+            "input.cov",
+        ),
+        (
+            "not psd",
+            predict.clone(),
+            json!({"input": {"mean": [0.0, 0.0, 0.0], "cov": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}),
+            422,
+            "not_psd",
+            "input.cov",
+        ),
+        (
+            "huge mean",
+            predict.clone(),
+            json!({"input": {"mean": [0.0, 1e200, 0.0], "cov": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}}),
+            422,
+            "out_of_range",
+            "input.mean[1]",
+        ),
+        (
+            "horizon over limit",
+            predict.clone(),
+            json!({"initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}, "horizon": 100000, "actions": []}),
+            422,
+            "limit_exceeded",
+            "horizon",
+        ),
+        (
+            "actions wrong count",
+            predict.clone(),
+            json!({"initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}, "horizon": 3, "actions": [[0.0]]}),
+            422,
+            "invalid_shape",
+            "actions",
+        ),
+        (
+            "neither form",
+            predict.clone(),
+            json!({}),
+            422,
+            "invalid_shape",
+            "input",
+        ),
+        (
+            "unknown model",
+            format!("/v1/models/{missing}/predict"),
+            diag(),
+            404,
+            "not_found",
+            "model",
+        ),
     ];
     for (name, path, body, status, code, mentions) in cases {
         let (s, b) = app.post(&path, &body).await;
         assert_eq!(s, status, "{name}: {b}");
         assert_eq!(b["error"]["code"], code, "{name}: {b}");
         let msg = b["error"]["message"].as_str().unwrap_or("");
-        assert!(msg.contains(mentions), "{name}: {msg:?} should mention {mentions:?}");
+        assert!(
+            msg.contains(mentions),
+            "{name}: {msg:?} should mention {mentions:?}"
+        );
     }
     // Only the one good model exists; no job was queued.
     let (_, jobs) = app.get("/v1/jobs").await;
