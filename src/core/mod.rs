@@ -12,6 +12,7 @@ pub mod gp;
 pub mod linalg;
 pub mod moments;
 pub mod optimize;
+pub mod pilco;
 pub mod policy;
 pub mod propagate;
 pub mod relations;

@@ -1,0 +1,557 @@
+//! The PILCO learning loop (MATH.md §9; PILCO `base/learnPolicy.m`,
+//! `base/rollout.m` and the scenarios' `*_learn.m`).
+//!
+//! 1. `initial_rollouts` rollouts with uniformly random actions;
+//! 2. per iteration: train the dynamics model on all transitions so far;
+//!    optimise the policy on J(ψ) from x_0 ~ N(μ_0, Σ_0), warm-starting from
+//!    the previous parameters; roll the policy out on the plant; record the
+//!    actual cost-to-go (true states) beside the predicted one; add the new
+//!    transitions.
+//!
+//! The core knows nothing of the simulators: a [`Plant`] runs rollouts and a
+//! [`ModelTrainer`] trains models; `crate::experiment` adapts the built-in
+//! systems (`crate::sim`) and model methods (`crate::core::dynamics`) to them.
+//! Cancellation is checked between stages and inside training and
+//! optimisation; progress is reported per stage.
+
+use std::time::Instant;
+
+use nalgebra::{DMatrix, DVector};
+
+use super::CoreError;
+use super::data::Transitions;
+use super::dynamics::Dynamics;
+use super::moments::{Gaussian, GaussianBlock, ParametricBlock};
+use super::optimize::{Budget, OptimReport, optimize_policy};
+use super::propagate::{Propagator, Trajectory};
+
+/// One rollout on the plant.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// What the learner trains on: observed (y_t, u_t, y_{t+1}), T rows.
+    pub transitions: Transitions,
+    /// True states x_0 … x_T, (T + 1) × D.
+    pub true_states: DMatrix<f64>,
+    /// Applied actions u_0 … u_{T−1}, T × U.
+    pub actions: DMatrix<f64>,
+    /// True costs c(x_0) … c(x_T) (T + 1).
+    pub costs: Vec<f64>,
+    /// Whether the plant judged the task solved by this rollout.
+    pub solved: bool,
+}
+
+impl Episode {
+    /// T, the number of steps taken.
+    pub fn steps(&self) -> usize {
+        self.actions.nrows()
+    }
+
+    /// Actual cost-to-go over a horizon H: Σ_{t=1..T} c(x_t), plus the
+    /// maximal cost 1 for each of the H − T steps a rollout that stopped
+    /// early (a fallen unicycle) did not take, so that falling never pays.
+    pub fn cost_to_go(&self, horizon: usize) -> f64 {
+        let taken: f64 = self.costs.iter().skip(1).sum();
+        taken + horizon.saturating_sub(self.steps()) as f64
+    }
+}
+
+/// A system the loop can run policies on (a simulator, or a real plant).
+pub trait Plant {
+    /// D.
+    fn state_dim(&self) -> usize;
+    /// U.
+    fn action_dim(&self) -> usize;
+    /// The rollout horizon H (steps).
+    fn horizon(&self) -> usize;
+    /// x_0 ~ N(μ_0, Σ_0), the start of every rollout and of the prediction.
+    fn initial_state(&self) -> Gaussian;
+    /// Runs `policy` (observed state → action) for up to `horizon` steps.
+    fn rollout(
+        &mut self,
+        policy: &mut dyn FnMut(&DVector<f64>) -> Result<DVector<f64>, CoreError>,
+        horizon: usize,
+    ) -> Result<Episode, CoreError>;
+    /// A rollout with actions uniform in the bounds (MATH.md §9 step 1).
+    fn random_rollout(&mut self, horizon: usize) -> Result<Episode, CoreError>;
+}
+
+/// A trained dynamics model with what a report needs to know about it.
+pub struct TrainedModel {
+    pub dynamics: Box<dyn Dynamics>,
+    /// "standard", "integral", "derivative", …
+    pub method: String,
+    /// Per GP output, PILCO's `hyp` layout [log ℓ (A); log α; log σ_ε].
+    pub hyperparameters: Vec<Vec<f64>>,
+    /// Σ_κ diagonal (variances) of the reconstructed states; empty for the
+    /// standard model.
+    pub sigma_kappa: Vec<f64>,
+    /// Negative log marginal likelihood per output at the optimum.
+    pub nlml: Vec<f64>,
+}
+
+/// Trains a dynamics model on transitions.
+pub trait ModelTrainer {
+    /// `cancel()` may be checked during training (→ [`CoreError::Cancelled`]).
+    fn train(
+        &mut self,
+        data: &Transitions,
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<TrainedModel, CoreError>;
+}
+
+/// Everything the loop runs on. The policy is a [`ParametricBlock`] from the
+/// state x (D) to the bounded action u (U) — usually a
+/// [`super::propagate::Controller`] — and is left holding the last
+/// optimised parameters.
+pub struct LearningProblem {
+    pub plant: Box<dyn Plant + Send>,
+    pub trainer: Box<dyn ModelTrainer + Send>,
+    pub policy: Box<dyn ParametricBlock + Send + Sync>,
+    /// The learning cost c(x) as a block (D → 1).
+    pub cost: Box<dyn GaussianBlock + Send + Sync>,
+}
+
+/// Loop settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopConfig {
+    /// Learning iterations after the random rollouts (the paper: 10).
+    pub iterations: usize,
+    /// Random rollouts before the first iteration (the paper: 1).
+    pub initial_rollouts: usize,
+    /// Prediction and rollout horizon H; `None` takes the plant's.
+    pub horizon: Option<usize>,
+    /// Policy-optimisation budget per iteration.
+    pub budget: Budget,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        Self {
+            iterations: 10,
+            initial_rollouts: 1,
+            horizon: None,
+            budget: Budget::default(),
+        }
+    }
+}
+
+/// What the loop is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    RandomRollout,
+    Training,
+    Optimising,
+    Rollout,
+}
+
+impl Stage {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Stage::RandomRollout => "random_rollout",
+            Stage::Training => "training",
+            Stage::Optimising => "optimising",
+            Stage::Rollout => "rollout",
+        }
+    }
+}
+
+/// A progress report: `step` of `of` within the stage (rollouts, or
+/// optimiser evaluations out of the budget), with the latest value (the
+/// best J while optimising, the actual cost-to-go after a rollout).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    pub stage: Stage,
+    /// Learning iteration, 1-based (0 during the random rollouts).
+    pub iteration: usize,
+    pub iterations: usize,
+    pub step: u64,
+    pub of: u64,
+    pub value: Option<f64>,
+}
+
+/// Wall-clock seconds per stage of one iteration.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Timings {
+    pub train_s: f64,
+    pub optimise_s: f64,
+    pub rollout_s: f64,
+}
+
+/// One learning iteration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IterationReport {
+    /// 1-based.
+    pub iteration: usize,
+    /// Transitions the model was trained on.
+    pub training_set_size: usize,
+    pub method: String,
+    pub hyperparameters: Vec<Vec<f64>>,
+    pub sigma_kappa: Vec<f64>,
+    pub nlml: Vec<f64>,
+    pub optimisation: OptimReport,
+    /// ψ after optimisation.
+    pub policy_params: DVector<f64>,
+    /// The model's prediction under the optimised policy from x_0.
+    pub predicted: Trajectory,
+    /// J(ψ) = Σ_{t=1..H} E[c(x_t)].
+    pub predicted_cost_to_go: f64,
+    /// Σ_{t=1..H} std[c(x_t)] (an upper bound on the spread of the
+    /// cost-to-go: see [`Trajectory::cost_to_go_std_bound`]).
+    pub predicted_cost_to_go_std: f64,
+    /// The rollout of the optimised policy.
+    pub actual: Episode,
+    /// [`Episode::cost_to_go`] over H on the true states.
+    pub actual_cost_to_go: f64,
+    pub solved: bool,
+    pub timings: Timings,
+}
+
+/// The whole run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopReport {
+    pub horizon: usize,
+    pub initial_rollouts: Vec<Episode>,
+    pub iterations: Vec<IterationReport>,
+}
+
+impl LoopReport {
+    /// The actual cost-to-go of the random rollouts (mean).
+    pub fn random_cost_to_go(&self) -> f64 {
+        let n = self.initial_rollouts.len().max(1) as f64;
+        self.initial_rollouts
+            .iter()
+            .map(|e| e.cost_to_go(self.horizon))
+            .sum::<f64>()
+            / n
+    }
+}
+
+fn check_cancel(cancel: &dyn Fn() -> bool) -> Result<(), CoreError> {
+    if cancel() {
+        Err(CoreError::Cancelled)
+    } else {
+        Ok(())
+    }
+}
+
+/// Runs MATH.md §9's loop on `problem` (module documentation). `progress` is
+/// called at every stage and during optimisation; `cancel()` is checked
+/// between stages and inside training and optimisation (→
+/// [`CoreError::Cancelled`]). On return the problem's policy holds the last
+/// optimised parameters.
+pub fn run_learning_loop(
+    problem: &mut LearningProblem,
+    config: &LoopConfig,
+    progress: &mut dyn FnMut(&Progress),
+    cancel: &dyn Fn() -> bool,
+) -> Result<LoopReport, CoreError> {
+    let plant = problem.plant.as_mut();
+    let d = plant.state_dim();
+    let u = plant.action_dim();
+    if problem.policy.input_dim() != d || problem.policy.output_dim() != u {
+        return Err(CoreError::DimensionMismatch {
+            what: "policy (state → action) dimensions",
+            expected: d + u,
+            got: problem.policy.input_dim() + problem.policy.output_dim(),
+        });
+    }
+    let horizon = config.horizon.unwrap_or_else(|| plant.horizon());
+    if horizon == 0 {
+        return Err(CoreError::InvalidSpec("horizon must be at least 1".into()));
+    }
+    if config.initial_rollouts == 0 {
+        return Err(CoreError::InvalidSpec(
+            "at least one random rollout is needed to train the first model".into(),
+        ));
+    }
+    let iterations = config.iterations;
+    let x0 = plant.initial_state();
+    let mut data = Transitions::empty(d, u);
+    let mut report = LoopReport {
+        horizon,
+        initial_rollouts: Vec::new(),
+        iterations: Vec::new(),
+    };
+    for k in 0..config.initial_rollouts {
+        check_cancel(cancel)?;
+        let ep = plant.random_rollout(horizon)?;
+        data.extend(&ep.transitions)?;
+        progress(&Progress {
+            stage: Stage::RandomRollout,
+            iteration: 0,
+            iterations,
+            step: k as u64 + 1,
+            of: config.initial_rollouts as u64,
+            value: Some(ep.cost_to_go(horizon)),
+        });
+        report.initial_rollouts.push(ep);
+    }
+    for it in 1..=iterations {
+        check_cancel(cancel)?;
+        let stage = |stage, step, of, value| Progress {
+            stage,
+            iteration: it,
+            iterations,
+            step,
+            of,
+            value,
+        };
+        progress(&stage(Stage::Training, 0, 1, None));
+        let t = Instant::now();
+        let model = problem.trainer.train(&data, cancel)?;
+        let train_s = t.elapsed().as_secs_f64();
+        progress(&stage(Stage::Training, 1, 1, None));
+
+        check_cancel(cancel)?;
+        let of = config.budget.max_evaluations;
+        progress(&stage(Stage::Optimising, 0, of, None));
+        let t = Instant::now();
+        let opt = optimize_policy(
+            model.dynamics.as_ref(),
+            problem.policy.as_mut(),
+            problem.cost.as_ref(),
+            &x0,
+            horizon,
+            &config.budget,
+            &mut |k, j| progress(&stage(Stage::Optimising, k, of, Some(j))),
+            cancel,
+        )?;
+        let predicted = Propagator::new(
+            model.dynamics.as_ref(),
+            problem.policy.as_ref(),
+            Some(problem.cost.as_ref()),
+        )?
+        .trajectory(&x0, horizon)?;
+        let optimise_s = t.elapsed().as_secs_f64();
+
+        check_cancel(cancel)?;
+        progress(&stage(Stage::Rollout, 0, 1, None));
+        let t = Instant::now();
+        let policy = problem.policy.as_ref();
+        let mut act = |y: &DVector<f64>| -> Result<DVector<f64>, CoreError> {
+            Ok(policy.moments(y, &DMatrix::zeros(d, d))?.mean)
+        };
+        let ep = plant.rollout(&mut act, horizon)?;
+        let rollout_s = t.elapsed().as_secs_f64();
+        let actual_cost_to_go = ep.cost_to_go(horizon);
+        progress(&stage(Stage::Rollout, 1, 1, Some(actual_cost_to_go)));
+        let training_set_size = data.len();
+        data.extend(&ep.transitions)?;
+        report.iterations.push(IterationReport {
+            iteration: it,
+            training_set_size,
+            method: model.method,
+            hyperparameters: model.hyperparameters,
+            sigma_kappa: model.sigma_kappa,
+            nlml: model.nlml,
+            optimisation: opt,
+            policy_params: problem.policy.params(),
+            predicted_cost_to_go: predicted.cost_to_go(),
+            predicted_cost_to_go_std: predicted.cost_to_go_std_bound(),
+            predicted,
+            solved: ep.solved,
+            actual: ep,
+            actual_cost_to_go,
+            timings: Timings {
+                train_s,
+                optimise_s,
+                rollout_s,
+            },
+        });
+    }
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::cell::Cell;
+
+    use rand::Rng;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+    use crate::core::propagate::test_blocks::{test_controller, test_cost, test_dynamics};
+
+    /// The test dynamics as a plant: x' = mean of the test model at a point
+    /// (deterministic), observations with noise 0.01, cost (1 + cos θ)/2.
+    struct TestPlant {
+        rng: ChaCha8Rng,
+    }
+
+    impl TestPlant {
+        fn run(
+            &mut self,
+            policy: &mut dyn FnMut(
+                &DVector<f64>,
+                &mut ChaCha8Rng,
+            ) -> Result<DVector<f64>, CoreError>,
+            horizon: usize,
+        ) -> Result<Episode, CoreError> {
+            let dynamics = test_dynamics();
+            let mut x = DVector::from_column_slice(&[0.1, 0.2]);
+            let noise = |x: &DVector<f64>, r: &mut ChaCha8Rng| {
+                x.map(|v| v + 0.01 * r.random_range(-1.0..1.0))
+            };
+            let (mut xs, mut ys, mut us) =
+                (vec![x.clone()], vec![noise(&x, &mut self.rng)], vec![]);
+            for t in 0..horizon {
+                let u = policy(&ys[t], &mut self.rng)?;
+                let z = DVector::from_column_slice(&[x[0], x[1], u[0]]);
+                x = dynamics.moments(&z, &DMatrix::zeros(3, 3))?.mean;
+                us.push(u);
+                ys.push(noise(&x, &mut self.rng));
+                xs.push(x.clone());
+            }
+            let rows = |v: &[DVector<f64>]| DMatrix::from_fn(v.len(), v[0].len(), |i, j| v[i][j]);
+            let (xs, ys, us) = (rows(&xs), rows(&ys), rows(&us));
+            let costs: Vec<f64> = (0..xs.nrows())
+                .map(|t| (1.0 + xs[(t, 1)].cos()) / 2.0)
+                .collect();
+            Ok(Episode {
+                transitions: Transitions::new(
+                    ys.rows(0, horizon).into_owned(),
+                    us.clone(),
+                    ys.rows(1, horizon).into_owned(),
+                )?,
+                true_states: xs,
+                actions: us,
+                solved: costs.last().is_some_and(|&c| c < 0.1),
+                costs,
+            })
+        }
+    }
+
+    impl Plant for TestPlant {
+        fn state_dim(&self) -> usize {
+            2
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn horizon(&self) -> usize {
+            15
+        }
+        fn initial_state(&self) -> Gaussian {
+            Gaussian {
+                mean: DVector::from_column_slice(&[0.1, 0.2]),
+                cov: DMatrix::identity(2, 2) * 1e-4,
+            }
+        }
+        fn rollout(
+            &mut self,
+            policy: &mut dyn FnMut(&DVector<f64>) -> Result<DVector<f64>, CoreError>,
+            horizon: usize,
+        ) -> Result<Episode, CoreError> {
+            self.run(&mut |y, _| policy(y), horizon)
+        }
+        fn random_rollout(&mut self, horizon: usize) -> Result<Episode, CoreError> {
+            self.run(
+                &mut |_, r| Ok(DVector::from_element(1, r.random_range(-2.0..2.0))),
+                horizon,
+            )
+        }
+    }
+
+    /// "Trains" by returning the true test dynamics (the loop's mechanics,
+    /// not the GP, are under test here).
+    struct ExactTrainer {
+        calls: usize,
+    }
+
+    impl ModelTrainer for ExactTrainer {
+        fn train(
+            &mut self,
+            data: &Transitions,
+            _cancel: &dyn Fn() -> bool,
+        ) -> Result<TrainedModel, CoreError> {
+            self.calls += 1;
+            assert_eq!(data.len(), 15 * self.calls);
+            Ok(TrainedModel {
+                dynamics: Box::new(test_dynamics()),
+                method: "exact".into(),
+                hyperparameters: vec![],
+                sigma_kappa: vec![],
+                nlml: vec![],
+            })
+        }
+    }
+
+    fn problem() -> LearningProblem {
+        LearningProblem {
+            plant: Box::new(TestPlant {
+                rng: ChaCha8Rng::seed_from_u64(5),
+            }),
+            trainer: Box::new(ExactTrainer { calls: 0 }),
+            policy: Box::new(test_controller(None)),
+            cost: Box::new(test_cost()),
+        }
+    }
+
+    #[test]
+    fn loop_records_each_iteration_and_improves_on_the_true_model() {
+        // Reference: with the exact model, the predicted cost-to-go of the
+        // optimised policy equals the rollout's up to the small noise, and
+        // both fall below the random rollout's.
+        let mut p = problem();
+        let config = LoopConfig {
+            iterations: 2,
+            budget: Budget {
+                max_line_searches: 15,
+                ..Budget::default()
+            },
+            ..LoopConfig::default()
+        };
+        let mut stages = Vec::new();
+        let r = run_learning_loop(
+            &mut p,
+            &config,
+            &mut |g| stages.push((g.stage, g.iteration)),
+            &|| false,
+        )
+        .unwrap();
+        assert_eq!(r.horizon, 15);
+        assert_eq!(r.initial_rollouts.len(), 1);
+        assert_eq!(r.iterations.len(), 2);
+        for (k, it) in r.iterations.iter().enumerate() {
+            assert_eq!(it.iteration, k + 1);
+            assert_eq!(it.training_set_size, 15 * (k + 1));
+            assert_eq!(it.predicted.states.len(), 16);
+            assert!((it.predicted_cost_to_go - it.optimisation.value).abs() < 1e-9);
+            assert!(
+                (it.predicted_cost_to_go - it.actual_cost_to_go).abs()
+                    < 0.05 * it.actual_cost_to_go + 0.1,
+                "{} vs {}",
+                it.predicted_cost_to_go,
+                it.actual_cost_to_go
+            );
+            assert!(it.actual_cost_to_go < r.random_cost_to_go());
+        }
+        // Warm start: the second optimisation starts where the first ended.
+        let (a, b) = (&r.iterations[0], &r.iterations[1]);
+        assert!(b.optimisation.initial_value <= a.optimisation.value + 1e-9);
+        assert_eq!(p.policy.params(), b.policy_params);
+        let order: Vec<Stage> = stages.iter().map(|s| s.0).collect();
+        assert_eq!(order[0], Stage::RandomRollout);
+        assert!(order.contains(&Stage::Training) && order.contains(&Stage::Optimising));
+        assert_eq!(*order.last().unwrap(), Stage::Rollout);
+    }
+
+    #[test]
+    fn loop_stops_when_cancelled() {
+        // Cancel during the first optimisation.
+        let mut p = problem();
+        let evaluations = Cell::new(0);
+        let r = run_learning_loop(
+            &mut p,
+            &LoopConfig::default(),
+            &mut |g| {
+                if g.stage == Stage::Optimising {
+                    evaluations.set(evaluations.get() + 1)
+                }
+            },
+            &|| evaluations.get() > 3,
+        );
+        assert_eq!(r, Err(CoreError::Cancelled));
+    }
+}
