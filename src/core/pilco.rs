@@ -55,6 +55,9 @@ impl Episode {
     }
 }
 
+/// A deterministic policy as a plant runs it: observed state (D) → action (U).
+pub type PolicyFn<'a> = dyn FnMut(&DVector<f64>) -> Result<DVector<f64>, CoreError> + 'a;
+
 /// A system the loop can run policies on (a simulator, or a real plant).
 pub trait Plant {
     /// D.
@@ -66,11 +69,7 @@ pub trait Plant {
     /// x_0 ~ N(μ_0, Σ_0), the start of every rollout and of the prediction.
     fn initial_state(&self) -> Gaussian;
     /// Runs `policy` (observed state → action) for up to `horizon` steps.
-    fn rollout(
-        &mut self,
-        policy: &mut dyn FnMut(&DVector<f64>) -> Result<DVector<f64>, CoreError>,
-        horizon: usize,
-    ) -> Result<Episode, CoreError>;
+    fn rollout(&mut self, policy: &mut PolicyFn<'_>, horizon: usize) -> Result<Episode, CoreError>;
     /// A rollout with actions uniform in the bounds (MATH.md §9 step 1).
     fn random_rollout(&mut self, horizon: usize) -> Result<Episode, CoreError>;
 }
@@ -379,13 +378,13 @@ mod tests {
         rng: ChaCha8Rng,
     }
 
+    type NoisyPolicy<'a> =
+        dyn FnMut(&DVector<f64>, &mut ChaCha8Rng) -> Result<DVector<f64>, CoreError> + 'a;
+
     impl TestPlant {
         fn run(
             &mut self,
-            policy: &mut dyn FnMut(
-                &DVector<f64>,
-                &mut ChaCha8Rng,
-            ) -> Result<DVector<f64>, CoreError>,
+            policy: &mut NoisyPolicy<'_>,
             horizon: usize,
         ) -> Result<Episode, CoreError> {
             let dynamics = test_dynamics();
@@ -440,7 +439,7 @@ mod tests {
         }
         fn rollout(
             &mut self,
-            policy: &mut dyn FnMut(&DVector<f64>) -> Result<DVector<f64>, CoreError>,
+            policy: &mut PolicyFn<'_>,
             horizon: usize,
         ) -> Result<Episode, CoreError> {
             self.run(&mut |y, _| policy(y), horizon)
