@@ -21,15 +21,19 @@ use nalgebra::{DMatrix, DVector};
 use super::model::{DynamicsModel, PairFit, TrainingMetrics, gp_inputs, modelled_targets};
 use crate::core::CoreError;
 use crate::core::data::Transitions;
-use crate::core::gp::{PredictiveGp, SeArdHyper};
+use crate::core::gp::PredictiveGp;
+use crate::core::gp::train::{TrainingOptions, train_gp};
 use crate::core::optimize::{Budget, minimize};
-use crate::core::relations::likelihood::{JointHyper, JointObjective, PairData, gp_nlml};
+use crate::core::relations::likelihood::{JointHyper, JointObjective, PairData};
 use crate::core::relations::{Kappa, Method, ModelSpec, Structure};
 
 /// Optimiser budget for each GP (or pair) trained.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrainOptions {
-    /// Line searches, evaluations and restarts per optimisation.
+    /// Line searches, evaluations and restarts per optimisation: used as is
+    /// for each pair's joint objective; the ordinary GPs (trained by the GP
+    /// core, [`train_gp`]) get its line searches as their iteration budget
+    /// and its restarts.
     pub budget: Budget,
 }
 
@@ -46,46 +50,15 @@ impl Default for TrainOptions {
     }
 }
 
-fn log_std_of(x: impl Iterator<Item = f64> + Clone) -> f64 {
-    let n = x.clone().count().max(1) as f64;
-    let mean = x.clone().sum::<f64>() / n;
-    let var = x.map(|v| (v - mean) * (v - mean)).sum::<f64>() / n;
-    0.5 * var.max(1e-12).ln()
-}
-
-/// The ordinary GP objective of one output: nlml (MATH.md §1) plus the soft
-/// wall, in θ = [log ℓ (A), log α, log σ_ε].
-fn ordinary_objective(
-    z: &DMatrix<f64>,
-    y: &DVector<f64>,
-    log_input_std: &DVector<f64>,
-    theta: &[f64],
-) -> Result<(f64, DVector<f64>), CoreError> {
-    let a = z.ncols();
-    let nv = (2.0 * theta[a + 1]).exp();
-    let r = gp_nlml(z, &theta[..a], theta[a], nv, y)?;
-    let mut g = DVector::zeros(a + 2);
-    g.rows_mut(0, a).copy_from(&r.d_log_ell);
-    g[a] = r.d_log_alpha;
-    g[a + 1] = r.d_noise_var * 2.0 * nv;
-    let mut v = r.value;
-    let mut wall = |x: f64, scale: f64| -> f64 {
-        let q = x / scale;
-        v += q.powi(30);
-        30.0 * q.powi(29) / scale
-    };
-    for d in 0..a {
-        g[d] += wall(theta[d] - log_input_std[d], 100f64.ln());
+impl TrainOptions {
+    /// The GP core's settings for the ordinary GPs.
+    fn gp_options(&self) -> TrainingOptions {
+        TrainingOptions {
+            max_iterations: self.budget.max_line_searches,
+            max_restarts: self.budget.max_restarts,
+            ..TrainingOptions::default()
+        }
     }
-    let dg = wall(theta[a] - theta[a + 1], 1000f64.ln());
-    g[a] += dg;
-    g[a + 1] -= dg;
-    if !v.is_finite() || g.iter().any(|x| !x.is_finite()) {
-        return Err(CoreError::NonFinite {
-            what: "GP training objective",
-        });
-    }
-    Ok((v, g))
 }
 
 /// A training objective: value and gradient at θ.
@@ -104,25 +77,6 @@ fn minimise(
     let mut obj = |th: &DVector<f64>| f(th.as_slice());
     let report = minimize(&mut obj, &x0, &opts.budget, &mut |_, _| {}, cancel)?;
     Ok((report.params, report.value))
-}
-
-/// Trains one ordinary GP output: returns its hyperparameters and objective.
-fn train_ordinary(
-    z: &DMatrix<f64>,
-    y: &DVector<f64>,
-    opts: &TrainOptions,
-    cancel: &dyn Fn() -> bool,
-) -> Result<(SeArdHyper, f64), CoreError> {
-    let a = z.ncols();
-    let lstd = DVector::from_fn(a, |d, _| log_std_of(z.column(d).iter().copied()));
-    let ly = log_std_of(y.iter().copied());
-    let mut x0 = DVector::zeros(a + 2);
-    x0.rows_mut(0, a).copy_from(&lstd);
-    x0[a] = ly;
-    x0[a + 1] = ly - 10f64.ln();
-    let f = |th: &[f64]| ordinary_objective(z, y, &lstd, th);
-    let (th, v) = minimise(&f, x0, opts, cancel)?;
-    Ok((SeArdHyper::from_slice(th.as_slice()), v))
 }
 
 /// The pair data of the pair `k` of a spec, for its method.
@@ -149,8 +103,10 @@ impl DynamicsModel {
         Self::train_with_cancel(spec, data, opts, &|| false)
     }
 
-    /// As [`Self::train`]; `cancel()` is checked before every objective
-    /// evaluation and makes training return [`CoreError::Cancelled`].
+    /// As [`Self::train`]; `cancel()` is checked before every evaluation of
+    /// a joint objective and before and after the ordinary GPs' training
+    /// (which runs to completion once started), and makes training return
+    /// [`CoreError::Cancelled`].
     pub fn train_with_cancel(
         spec: ModelSpec,
         data: &Transitions,
@@ -192,6 +148,29 @@ impl DynamicsModel {
             }
         }
 
+        // Ordinary GPs, all at once (the GP core trains outputs in parallel).
+        let ordinary: Vec<usize> = (0..e).filter(|&j| pair_of_output[j].is_none()).collect();
+        let mut ordinary_fits = std::collections::HashMap::new();
+        if !ordinary.is_empty() {
+            let yo = DMatrix::from_fn(z.nrows(), ordinary.len(), |i, k| y[(i, ordinary[k])]);
+            if cancel() {
+                return Err(CoreError::Cancelled);
+            }
+            let trained = train_gp(&z, &yo, &opts.gp_options(), None)?;
+            if cancel() {
+                return Err(CoreError::Cancelled);
+            }
+            for (k, &j) in ordinary.iter().enumerate() {
+                ordinary_fits.insert(
+                    j,
+                    (
+                        trained.gp.outputs[k].hyper.clone(),
+                        trained.reports[k].final_nlml,
+                    ),
+                );
+            }
+        }
+
         let mut hypers = Vec::with_capacity(e);
         let mut output_nlml = Vec::with_capacity(e);
         let mut pairs = Vec::new();
@@ -200,7 +179,9 @@ impl DynamicsModel {
         for (j, owner) in pair_of_output.iter().enumerate() {
             match *owner {
                 None => {
-                    let (h, v) = train_ordinary(&z, &y.column(j).into_owned(), opts, cancel)?;
+                    let (h, v) = ordinary_fits.remove(&j).ok_or_else(|| {
+                        CoreError::Optimisation(format!("output {j} was not trained"))
+                    })?;
                     hypers.push(h);
                     output_nlml.push(v);
                 }
@@ -291,7 +272,6 @@ impl DynamicsModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::gp::SeArdHyper;
     use crate::core::moments::testing::rng;
     use crate::core::relations::PositionVelocityPair;
     use crate::sim::pendulum::{Pendulum, PendulumParams};
@@ -398,30 +378,15 @@ mod tests {
         }
     }
 
-    // Reference: ordinary GP training recovers a known noise level on a
-    // smooth function (σ_ε = 0.05 → learned within a factor 1.5), and the
-    // objective at the optimum is below the starting point's.
+    // A raised cancel flag stops training of both kinds of objective.
     #[test]
-    fn ordinary_training_finds_the_noise_level() {
-        let mut r = rng(5);
-        use rand::Rng;
-        use rand_distr::StandardNormal;
-        let n = 80;
-        let z = DMatrix::from_fn(n, 2, |_, _| r.random_range(-2.0f64..2.0));
-        let y = DVector::from_fn(n, |i, _| {
-            (z[(i, 0)]).sin() + 0.5 * z[(i, 1)] + 0.05 * r.sample::<f64, _>(StandardNormal)
-        });
-        let (h, v): (SeArdHyper, f64) =
-            train_ordinary(&z, &y, &TrainOptions::default(), &|| false).unwrap();
-        let sn = h.log_noise_std.exp();
-        assert!(sn > 0.05 / 1.5 && sn < 0.05 * 1.5, "sigma_n {sn}");
-        let lstd = DVector::from_fn(2, |d, _| log_std_of(z.column(d).iter().copied()));
-        let mut x0 = DVector::zeros(4);
-        x0.rows_mut(0, 2).copy_from(&lstd);
-        let ly = log_std_of(y.iter().copied());
-        x0[2] = ly;
-        x0[3] = ly - 10f64.ln();
-        assert!(v < ordinary_objective(&z, &y, &lstd, x0.as_slice()).unwrap().0);
+    fn cancellation_is_reported() {
+        let train = pendulum_data(1, 20, 10);
+        let opts = TrainOptions::default();
+        for method in [Method::Standard, Method::Integral] {
+            let r = DynamicsModel::train_with_cancel(spec(method), &train, &opts, &|| true);
+            assert!(matches!(r, Err(CoreError::Cancelled)), "{method:?}: {r:?}");
+        }
     }
 
     // Kappa choices: inflated = factor × learned; fixed = the user's value.
