@@ -75,6 +75,9 @@ pub fn router(state: AppState) -> Router {
         .route("/models", post(models::create_model))
         .route("/models/{id}", get(models::get_model))
         .route("/models/{id}/predict", post(models::predict))
+        .route("/policies/optimize", post(policies::optimize))
+        .route("/policies/{id}", get(policies::get_policy))
+        .route("/policies/{id}/act", post(policies::act))
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel_job));

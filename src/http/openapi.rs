@@ -6,7 +6,7 @@
 use utoipa::OpenApi;
 
 use super::error::{ErrorBody, ErrorDetail};
-use super::{datasets, health, jobs, models};
+use super::{datasets, health, jobs, models, policies};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -16,6 +16,7 @@ use super::{datasets, health, jobs, models};
         datasets::create_dataset, datasets::list_datasets, datasets::get_dataset,
         datasets::create_rollout, datasets::list_rollouts, datasets::get_rollout,
         models::create_model, models::get_model, models::predict,
+        policies::optimize, policies::get_policy, policies::act,
         jobs::list_jobs, jobs::get_job, jobs::cancel_job,
     ),
     components(schemas(ErrorBody, ErrorDetail)),
@@ -23,6 +24,7 @@ use super::{datasets, health, jobs, models};
         (name = "health", description = "Liveness, readiness, metrics"),
         (name = "datasets", description = "System descriptions and their rollouts"),
         (name = "models", description = "GP dynamics models: train, import, predict"),
+        (name = "policies", description = "PILCO policy search; evaluate a policy on a state"),
         (name = "jobs", description = "The durable job queue"),
     )
 )]

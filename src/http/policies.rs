@@ -2,15 +2,439 @@
 
 use std::sync::Arc;
 
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 use uuid::Uuid;
 
 use super::AppState;
-use super::error::{ApiError, ApiResult};
-use super::models::MultiStepPrediction;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiJson, parse_id};
+use super::jobs::JobDto;
+use super::models::{GaussianDto, MultiStepPrediction, core_invalid};
+use super::validate;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::Gaussian;
+use crate::core::propagate::Propagator;
+use crate::jobs::JobKind;
+use crate::jobs::policies::{
+    BudgetDoc, CostDoc, OptimizePayload, PolicyDoc, PolicyInit, PolicySummary, build_cost,
+    initial_policy,
+};
+use crate::store::policies::Policy;
 
-/// H steps from x_0 under a stored policy on `model`.
+/// The structure of a new policy.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySpecDto {
+    /// `rbf` (PILCO's RBF network) or `linear` (u = W z + b).
+    #[serde(rename = "type")]
+    #[schema(example = "rbf")]
+    pub kind: PolicyKindDto,
+    /// Number of RBF centres (rbf only; default 10).
+    pub centres: Option<usize>,
+    /// Seed of the random initial parameters (default 1).
+    pub seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyKindDto {
+    Rbf,
+    Linear,
+}
+
+/// A cost over the state (MATH.md §5).
+///
+/// - `saturating`: 1 − exp(−½ |g(x) − g(x*)|² / width²) where g(x) holds the
+///   non-angle states and (sin θ, cos θ) of the angle states (default: the
+///   dataset's angles), so θ and θ + 2π cost the same;
+/// - `pole_tip`: saturating on the distance of a pole's tip (length
+///   `length`, angle state `angle`, 0 hanging down, optional cart position
+///   `base`) from its position at `target` (PILCO's cart-pole loss);
+/// - `quadratic`: (x − x*)ᵀ W (x − x*), W symmetric PSD (D × D);
+/// - `pendulum`: (1 + cos θ)/2 of angle state `angle` (default the first angle).
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum CostDto {
+    Saturating {
+        target: Vec<f64>,
+        width: f64,
+        angles: Option<Vec<usize>>,
+    },
+    PoleTip {
+        target: Vec<f64>,
+        width: f64,
+        angle: usize,
+        base: Option<usize>,
+        length: f64,
+    },
+    Quadratic {
+        target: Vec<f64>,
+        weights: Vec<Vec<f64>>,
+    },
+    Pendulum {
+        angle: Option<usize>,
+    },
+}
+
+/// Optimiser budget.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BudgetDto {
+    /// L-BFGS iterations (line searches), default 50, at most 1000.
+    pub line_searches: Option<u64>,
+    /// Objective evaluations, default 3 × line_searches, at most 3000.
+    pub evaluations: Option<u64>,
+    /// Restarts after a failed line search, default 3, at most 20.
+    pub restarts: Option<usize>,
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OptimizePolicyRequest {
+    pub model_id: Uuid,
+    pub policy: PolicySpecDto,
+    pub cost: CostDto,
+    /// x_0 ~ N(mean, cov) over the state (D).
+    pub initial: GaussianDto,
+    /// H, the number of predicted steps J(ψ) sums over.
+    pub horizon: usize,
+    pub budget: Option<BudgetDto>,
+    /// Start from this policy's parameters (same structure) instead of random ones.
+    pub warm_start_policy_id: Option<Uuid>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct OptimizeAccepted {
+    pub job: JobDto,
+}
+
+/// Optimiser and prediction summary of a policy.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PolicySummaryDto {
+    pub horizon: usize,
+    /// E[c(x_t)], t = 0 … H, predicted under the model.
+    pub predicted_cost: Vec<f64>,
+    /// J = Σ_{t=1..H} E[c(x_t)].
+    pub value: f64,
+    /// J of the starting parameters.
+    pub initial_value: f64,
+    pub evaluations: u64,
+    pub line_searches: u64,
+    pub restarts: usize,
+    /// Why the optimiser stopped.
+    pub stop: String,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PolicyDto {
+    pub id: Uuid,
+    pub model_id: Option<Uuid>,
+    pub job_id: Option<Uuid>,
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub angle_states: Vec<usize>,
+    pub action_bounds: Option<Vec<f64>>,
+    /// RBF centres (0 for linear).
+    pub n_centres: usize,
+    /// ψ in the policy's documented order.
+    pub params: Vec<f64>,
+    pub summary: Option<PolicySummaryDto>,
+    pub created_at: DateTime<Utc>,
+}
+
+fn doc_of(p: &Policy) -> ApiResult<PolicyDoc> {
+    serde_json::from_value(p.params.clone())
+        .map_err(|e| ApiError::internal(anyhow::anyhow!("policy {}: {e}", p.id)))
+}
+
+fn summary_of(p: &Policy) -> ApiResult<Option<PolicySummary>> {
+    p.summary
+        .clone()
+        .map(serde_json::from_value)
+        .transpose()
+        .map_err(|e| ApiError::internal(anyhow::anyhow!("policy {} summary: {e}", p.id)))
+}
+
+fn policy_dto(p: Policy) -> ApiResult<PolicyDto> {
+    let doc = doc_of(&p)?;
+    let summary = summary_of(&p)?.map(|s| PolicySummaryDto {
+        horizon: s.horizon,
+        predicted_cost: s.predicted_cost,
+        value: s.value,
+        initial_value: s.initial_value,
+        evaluations: s.evaluations,
+        line_searches: s.line_searches,
+        restarts: s.restarts,
+        stop: s.stop,
+    });
+    Ok(PolicyDto {
+        id: p.id,
+        model_id: p.model_id,
+        job_id: p.job_id,
+        kind: doc.kind,
+        state_dim: doc.state_dim,
+        action_dim: doc.action_dim,
+        angle_states: doc.angles,
+        action_bounds: doc.action_bounds,
+        n_centres: doc.n_centres,
+        params: doc.params,
+        summary,
+        created_at: p.created_at,
+    })
+}
+
+/// Checks a cost against D states.
+pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResult<CostDoc> {
+    let doc = match c {
+        CostDto::Saturating {
+            target,
+            width,
+            angles: a,
+        } => {
+            validate::vector("cost.target", target, d, "the model (state_dim)")?;
+            CostDoc::Saturating {
+                target: target.clone(),
+                width: validate::positive("cost.width", *width)?,
+                angles: a.clone().unwrap_or_else(|| angles.to_vec()),
+            }
+        }
+        CostDto::PoleTip {
+            target,
+            width,
+            angle,
+            base,
+            length,
+        } => {
+            validate::vector("cost.target", target, d, "the model (state_dim)")?;
+            CostDoc::PoleTip {
+                target: target.clone(),
+                width: validate::positive("cost.width", *width)?,
+                angle: *angle,
+                base: *base,
+                length: validate::positive("cost.length", *length)?,
+            }
+        }
+        CostDto::Quadratic { target, weights } => {
+            validate::vector("cost.target", target, d, "the model (state_dim)")?;
+            let w = validate::covariance("cost.weights", weights, d)?;
+            CostDoc::Quadratic {
+                target: target.clone(),
+                weights: super::models::rows_of(&w),
+            }
+        }
+        CostDto::Pendulum { angle } => {
+            let angle = match angle {
+                Some(a) => *a,
+                None => *angles.first().ok_or_else(|| {
+                    ApiError::invalid(
+                        "invalid_spec",
+                        "cost.angle: the dataset has no angle state; give cost.angle",
+                    )
+                })?,
+            };
+            CostDoc::Pendulum { angle }
+        }
+    };
+    build_cost(&doc, d).map_err(|e| core_invalid("cost", e))?;
+    Ok(doc)
+}
+
+#[utoipa::path(post, path = "/v1/policies/optimize", tag = "policies",
+    request_body = OptimizePolicyRequest,
+    responses(
+        (status = 202, description = "Optimisation queued; the job's result names the policy", body = OptimizeAccepted),
+        (status = 404, body = ErrorBody), (status = 409, description = "Model not ready", body = ErrorBody),
+        (status = 422, body = ErrorBody),
+    ))]
+pub async fn optimize(
+    State(app): State<AppState>,
+    ApiJson(body): ApiJson<OptimizePolicyRequest>,
+) -> ApiResult<(StatusCode, Json<OptimizeAccepted>)> {
+    let m = app.store.get_model(body.model_id).await?;
+    if m.params.is_none() {
+        return Err(ApiError::Conflict(format!(
+            "model {}: not ready (status {})",
+            m.id,
+            m.status()
+        )));
+    }
+    let ds = app.store.get_dataset(m.dataset_id).await?;
+    let (d, u) = (ds.state_dim, ds.action_dim);
+    if u == 0 {
+        return Err(ApiError::invalid(
+            "invalid_spec",
+            "model_id: the dataset has no actions to control",
+        ));
+    }
+    let x0 = body
+        .initial
+        .validate("initial", d, "the model (state_dim)")?;
+    if body.horizon == 0 {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            "horizon: must be at least 1",
+        ));
+    }
+    validate::limit("horizon", body.horizon, app.config.max_horizon)?;
+    let cost = validate_cost(&body.cost, d, &ds.spec.angle_states)?;
+    let b = body.budget.clone().unwrap_or(BudgetDto {
+        line_searches: None,
+        evaluations: None,
+        restarts: None,
+    });
+    let line_searches = b.line_searches.unwrap_or(50);
+    validate::limit("budget.line_searches", line_searches as usize, 1000)?;
+    let evaluations = b.evaluations.unwrap_or(3 * line_searches);
+    validate::limit("budget.evaluations", evaluations as usize, 3000)?;
+    let restarts = b.restarts.unwrap_or(3);
+    validate::limit("budget.restarts", restarts, 20)?;
+    if line_searches == 0 || evaluations == 0 {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            "budget: line_searches and evaluations must be ≥ 1",
+        ));
+    }
+    let kind = match body.policy.kind {
+        PolicyKindDto::Rbf => "rbf",
+        PolicyKindDto::Linear => "linear",
+    };
+    let n_centres = body.policy.centres.unwrap_or(10);
+    if kind == "rbf" {
+        if n_centres == 0 {
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "policy.centres: must be at least 1",
+            ));
+        }
+        validate::limit("policy.centres", n_centres, 500)?;
+    }
+    let start = match body.warm_start_policy_id {
+        Some(pid) => {
+            let p = app.store.get_policy(pid).await?;
+            let doc = doc_of(&p)?;
+            if doc.kind != kind
+                || doc.state_dim != d
+                || doc.action_dim != u
+                || (kind == "rbf" && doc.n_centres != n_centres)
+            {
+                return Err(ApiError::invalid(
+                    "invalid_spec",
+                    format!(
+                        "warm_start_policy_id: policy {pid} is {} with {} centres over D = {}, U = {}; the request asks for {kind} with {n_centres} centres over D = {d}, U = {u}",
+                        doc.kind, doc.n_centres, doc.state_dim, doc.action_dim
+                    ),
+                ));
+            }
+            doc
+        }
+        None => {
+            let init = PolicyInit {
+                kind: kind.to_string(),
+                n_centres,
+                seed: body.policy.seed.unwrap_or(1),
+            };
+            initial_policy(
+                &init,
+                d,
+                u,
+                &ds.spec.angle_states,
+                &ds.spec.action_bounds,
+                &x0,
+            )
+            .map_err(|e| core_invalid("policy", e))?
+        }
+    };
+    let payload = OptimizePayload {
+        model_id: m.id,
+        start,
+        warm_start_policy_id: body.warm_start_policy_id,
+        cost,
+        initial_mean: x0.mean.iter().copied().collect(),
+        initial_cov: super::models::rows_of(&x0.cov),
+        horizon: body.horizon,
+        budget: BudgetDoc {
+            max_line_searches: line_searches,
+            max_evaluations: evaluations,
+            max_restarts: restarts,
+        },
+    };
+    let payload = serde_json::to_value(&payload).map_err(ApiError::internal)?;
+    let job_id = app
+        .store
+        .enqueue_job(
+            JobKind::OptimizePolicy.as_str(),
+            &payload,
+            app.config.max_attempts,
+        )
+        .await?;
+    app.job_enqueued();
+    let job = app.store.get_job(job_id).await?;
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(OptimizeAccepted { job: job.into() }),
+    ))
+}
+
+#[utoipa::path(get, path = "/v1/policies/{id}", tag = "policies",
+    params(("id" = Uuid, Path, description = "Policy id")),
+    responses((status = 200, body = PolicyDto), (status = 404, body = ErrorBody)))]
+pub async fn get_policy(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<PolicyDto>> {
+    let id = parse_id("policy", &id)?;
+    Ok(Json(policy_dto(app.store.get_policy(id).await?)?))
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ActRequest {
+    /// The plant's state x (D).
+    pub state: Vec<f64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ActResponse {
+    /// u = π(x) (U), within the action bounds.
+    pub action: Vec<f64>,
+}
+
+#[utoipa::path(post, path = "/v1/policies/{id}/act", tag = "policies",
+    params(("id" = Uuid, Path, description = "Policy id")),
+    request_body = ActRequest,
+    responses((status = 200, body = ActResponse), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
+pub async fn act(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    ApiJson(body): ApiJson<ActRequest>,
+) -> ApiResult<Json<ActResponse>> {
+    let id = parse_id("policy", &id)?;
+    let p = app.store.get_policy(id).await?;
+    let doc = doc_of(&p)?;
+    let x = validate::vector(
+        "state",
+        &body.state,
+        doc.state_dim,
+        "the policy (state_dim)",
+    )?;
+    let controller = doc
+        .controller()
+        .map_err(|e| ApiError::internal(anyhow::anyhow!("policy {id}: {e}")))?;
+    let u = controller.act(&x).map_err(|e| core_invalid("state", e))?;
+    Ok(Json(ActResponse {
+        action: u.iter().copied().collect(),
+    }))
+}
+
+/// H steps from x_0 under a stored policy on `model` (with the policy's
+/// cost per step, if it was optimised with one).
 pub async fn predict_under_policy(
     app: &AppState,
     model: Arc<DynamicsModel>,
@@ -18,10 +442,46 @@ pub async fn predict_under_policy(
     x0: Gaussian,
     horizon: usize,
 ) -> ApiResult<MultiStepPrediction> {
-    let _ = (model, x0, horizon);
-    app.store.get_policy(policy_id).await?;
-    Err(ApiError::invalid(
-        "unsupported",
-        "policy_id: prediction under a policy is not available yet",
-    ))
+    let p = app.store.get_policy(policy_id).await?;
+    let doc = doc_of(&p)?;
+    let d = model.structure().state_dim;
+    let u = model.structure().action_dim;
+    if doc.state_dim != d || doc.action_dim != u {
+        return Err(ApiError::invalid(
+            "invalid_shape",
+            format!(
+                "policy_id: policy {policy_id} maps {} states to {} actions, the model has {d} and {u}",
+                doc.state_dim, doc.action_dim
+            ),
+        ));
+    }
+    let cost = summary_of(&p)?.map(|s| s.cost);
+    let traj = tokio::task::spawn_blocking(move || {
+        let controller = doc.controller()?;
+        let cost = cost.map(|c| build_cost(&c, d)).transpose()?;
+        Propagator::new(
+            model.as_ref(),
+            &controller,
+            cost.as_ref()
+                .map(|c| c.as_ref() as &dyn crate::core::moments::GaussianBlock),
+        )?
+        .trajectory(&x0, horizon)
+    })
+    .await
+    .map_err(ApiError::internal)?
+    .map_err(|e| core_invalid("initial", e))?;
+    Ok(MultiStepPrediction {
+        steps: traj
+            .states
+            .iter()
+            .skip(1)
+            .map(GaussianDto::from_core)
+            .collect(),
+        actions: Some(traj.actions.iter().map(GaussianDto::from_core).collect()),
+        cost: if traj.cost_mean.is_empty() {
+            None
+        } else {
+            Some(traj.cost_mean.clone())
+        },
+    })
 }

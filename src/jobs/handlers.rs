@@ -14,6 +14,7 @@ pub async fn run(
 ) -> Result<(), JobError> {
     match JobKind::parse(&job.kind) {
         Some(JobKind::TrainModel) => super::train::run(env, worker, job, ctx).await,
+        Some(JobKind::OptimizePolicy) => super::policies::run(env, worker, job, ctx).await,
         Some(kind) => Err(JobError::Failed(format!(
             "job kind {kind} is not available yet"
         ))),

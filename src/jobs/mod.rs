@@ -14,6 +14,7 @@
 pub mod context;
 pub mod handlers;
 pub mod models;
+pub mod policies;
 pub mod queue;
 pub mod train;
 pub mod worker;

@@ -12,3 +12,4 @@ mod datasets;
 mod jobs;
 mod models;
 mod openapi;
+mod policies;

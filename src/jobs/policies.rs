@@ -1,0 +1,441 @@
+//! Policies between the store and the core: the stored form of a policy
+//! ([`PolicyDoc`], `policies.params`) and of a cost ([`CostDoc`]), building
+//! the core's [`Controller`] (angle features → policy → sine saturation, as
+//! PILCO's `propagate.m` composes them) and the `optimize_policy` job.
+
+use std::sync::Arc;
+
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use uuid::Uuid;
+
+use super::models::ModelCache;
+use super::worker::WorkerEnv;
+use super::{JobContext, JobError, run_cpu};
+use crate::core::CoreError;
+use crate::core::cost::CostSpec;
+use crate::core::dynamics::DynamicsModel;
+use crate::core::moments::saturate::SineSaturation;
+use crate::core::moments::trig::TrigFeatures;
+use crate::core::moments::{Gaussian, ParametricBlock};
+use crate::core::optimize::{Budget, optimize_policy};
+use crate::core::policy::linear::LinearPolicy;
+use crate::core::policy::rbf::RbfPolicy;
+use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller, Propagator, WithPassthrough};
+use crate::store::jobs::{ClaimedJob, complete_tx};
+use crate::store::{Store, StoreError};
+
+/// A policy's structure and parameters, as stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyDoc {
+    /// `rbf` or `linear`.
+    pub kind: String,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    /// Angle states: the policy sees (sin θ, cos θ) of them.
+    pub angles: Vec<usize>,
+    /// u_max per action (sine saturation), if bounded.
+    pub action_bounds: Option<Vec<f64>>,
+    /// N (rbf only).
+    pub n_centres: usize,
+    /// ψ in the policy's documented order (rbf: centres, pseudo-targets,
+    /// log length-scales, each column-major; linear: as `LinearPolicy`).
+    pub params: Vec<f64>,
+}
+
+/// The policy input's dimension: non-angle states plus sin, cos per angle.
+pub fn policy_input_dim(state_dim: usize, angles: &[usize]) -> usize {
+    state_dim + angles.len()
+}
+
+fn features(state_dim: usize, angles: &[usize]) -> Result<Option<BoxedBlock>, CoreError> {
+    if angles.is_empty() {
+        return Ok(None);
+    }
+    let mut sorted = angles.to_vec();
+    sorted.sort_unstable();
+    let keep: Vec<usize> = (0..state_dim).filter(|i| !sorted.contains(i)).collect();
+    let trig: BoxedBlock = Box::new(TrigFeatures::new(state_dim, &sorted)?);
+    Ok(Some(Box::new(WithPassthrough::new(keep, trig)?)))
+}
+
+fn squash(bounds: &Option<Vec<f64>>) -> Result<Option<BoxedBlock>, CoreError> {
+    match bounds {
+        Some(b) => Ok(Some(Box::new(SineSaturation::new(b)?))),
+        None => Ok(None),
+    }
+}
+
+impl PolicyDoc {
+    /// The raw policy block (over the policy input).
+    fn policy_block(&self) -> Result<BoxedPolicy, CoreError> {
+        let a = policy_input_dim(self.state_dim, &self.angles);
+        let u = self.action_dim;
+        match self.kind.as_str() {
+            "rbf" => {
+                let n = self.n_centres;
+                let want = n * a + n * u + a * u;
+                if self.params.len() != want {
+                    return Err(CoreError::DimensionMismatch {
+                        what: "rbf policy parameters",
+                        expected: want,
+                        got: self.params.len(),
+                    });
+                }
+                let c = DMatrix::from_column_slice(n, a, &self.params[..n * a]);
+                let t = DMatrix::from_column_slice(n, u, &self.params[n * a..n * a + n * u]);
+                let l = DMatrix::from_column_slice(a, u, &self.params[n * a + n * u..]);
+                Ok(Box::new(RbfPolicy::new(c, t, l)?))
+            }
+            "linear" => {
+                let mut p = LinearPolicy::new(DMatrix::zeros(u, a), DVector::zeros(u))?;
+                p.set_params(&DVector::from_column_slice(&self.params))?;
+                Ok(Box::new(p))
+            }
+            other => Err(CoreError::InvalidSpec(format!(
+                "unknown policy type {other:?}"
+            ))),
+        }
+    }
+
+    /// The controller x → u (features, policy, saturation).
+    pub fn controller(&self) -> Result<Controller, CoreError> {
+        Controller::new(
+            self.state_dim,
+            features(self.state_dim, &self.angles)?,
+            self.policy_block()?,
+            squash(&self.action_bounds)?,
+        )
+    }
+
+    /// The same structure with new parameters.
+    pub fn with_params(&self, p: &DVector<f64>) -> Self {
+        Self {
+            params: p.iter().copied().collect(),
+            ..self.clone()
+        }
+    }
+}
+
+/// How a new policy starts (PILCO practice: RBF centres drawn from the
+/// initial state distribution in policy-input space, pseudo-targets
+/// N(0, 0.1²), unit length-scales; linear weights N(0, 0.1²)).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyInit {
+    pub kind: String,
+    pub n_centres: usize,
+    pub seed: u64,
+}
+
+/// A fresh policy of `init`'s structure for a system with these dimensions.
+pub fn initial_policy(
+    init: &PolicyInit,
+    state_dim: usize,
+    action_dim: usize,
+    angles: &[usize],
+    action_bounds: &Option<Vec<f64>>,
+    x0: &Gaussian,
+) -> Result<PolicyDoc, CoreError> {
+    let a = policy_input_dim(state_dim, angles);
+    let block: BoxedPolicy = match init.kind.as_str() {
+        "rbf" => {
+            let (mean, cov) = match features(state_dim, angles)? {
+                Some(f) => {
+                    let mo = f.moments(&x0.mean, &x0.cov)?;
+                    (mo.mean, mo.cov)
+                }
+                None => (x0.mean.clone(), x0.cov.clone()),
+            };
+            // Centres need a covariance with a Cholesky factor.
+            let cov = &cov + DMatrix::identity(a, a) * 1e-8;
+            Box::new(RbfPolicy::random(
+                init.n_centres,
+                action_dim,
+                &mean,
+                &cov,
+                &DVector::zeros(a),
+                0.1,
+                init.seed,
+            )?)
+        }
+        "linear" => Box::new(LinearPolicy::random(a, action_dim, 0.1, init.seed)?),
+        other => {
+            return Err(CoreError::InvalidSpec(format!(
+                "unknown policy type {other:?}"
+            )));
+        }
+    };
+    Ok(PolicyDoc {
+        kind: init.kind.clone(),
+        state_dim,
+        action_dim,
+        angles: angles.to_vec(),
+        action_bounds: action_bounds.clone(),
+        n_centres: if init.kind == "rbf" {
+            init.n_centres
+        } else {
+            0
+        },
+        params: block.params().iter().copied().collect(),
+    })
+}
+
+/// A cost over the state, as stored (mirrors [`CostSpec`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum CostDoc {
+    /// 1 − exp(−½ |g(x) − g(x*)|² / width²), angles through (sin, cos).
+    Saturating {
+        target: Vec<f64>,
+        width: f64,
+        angles: Vec<usize>,
+    },
+    /// Saturating on the tip of a pole (PILCO `loss_cp.m`).
+    PoleTip {
+        target: Vec<f64>,
+        width: f64,
+        angle: usize,
+        base: Option<usize>,
+        length: f64,
+    },
+    /// (x − x*)ᵀ W (x − x*), W (D × D) rows.
+    Quadratic {
+        target: Vec<f64>,
+        weights: Vec<Vec<f64>>,
+    },
+    /// (1 + cos θ)/2 of the angle state `angle` (the paper's pendulum cost).
+    Pendulum { angle: usize },
+}
+
+impl CostDoc {
+    pub fn to_spec(&self) -> Result<CostSpec, CoreError> {
+        Ok(match self {
+            CostDoc::Saturating {
+                target,
+                width,
+                angles,
+            } => CostSpec::Saturating {
+                target: DVector::from_column_slice(target),
+                width: *width,
+                angles: angles.clone(),
+                map: None,
+                weights: None,
+            },
+            CostDoc::PoleTip {
+                target,
+                width,
+                angle,
+                base,
+                length,
+            } => CostSpec::pole_tip(
+                DVector::from_column_slice(target),
+                *width,
+                *angle,
+                *base,
+                *length,
+            )?,
+            CostDoc::Quadratic { target, weights } => {
+                let d = target.len();
+                let mut w = DMatrix::zeros(d, d);
+                for (i, row) in weights.iter().enumerate().take(d) {
+                    for (j, v) in row.iter().enumerate().take(d) {
+                        w[(i, j)] = *v;
+                    }
+                }
+                CostSpec::Quadratic {
+                    target: DVector::from_column_slice(target),
+                    weights: w,
+                }
+            }
+            CostDoc::Pendulum { angle } => CostSpec::Pendulum { angle: *angle },
+        })
+    }
+}
+
+/// The core's cost block for `doc` over D states.
+pub fn build_cost(doc: &CostDoc, state_dim: usize) -> Result<BoxedBlock, CoreError> {
+    Ok(Box::new(doc.to_spec()?.build(state_dim)?))
+}
+
+/// Optimiser budget, as stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BudgetDoc {
+    pub max_line_searches: u64,
+    pub max_evaluations: u64,
+    pub max_restarts: usize,
+}
+
+impl BudgetDoc {
+    pub fn to_core(&self) -> Budget {
+        Budget {
+            max_line_searches: self.max_line_searches,
+            max_evaluations: self.max_evaluations,
+            max_restarts: self.max_restarts,
+            ..Budget::default()
+        }
+    }
+}
+
+/// The `optimize_policy` job's payload (validated at the edge).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OptimizePayload {
+    pub model_id: Uuid,
+    /// The starting policy: a warm start's document or a fresh one.
+    pub start: PolicyDoc,
+    pub warm_start_policy_id: Option<Uuid>,
+    pub cost: CostDoc,
+    pub initial_mean: Vec<f64>,
+    pub initial_cov: Vec<Vec<f64>>,
+    pub horizon: usize,
+    pub budget: BudgetDoc,
+}
+
+impl OptimizePayload {
+    pub fn x0(&self) -> Gaussian {
+        let d = self.initial_mean.len();
+        let mut cov = DMatrix::zeros(d, d);
+        for (i, row) in self.initial_cov.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                cov[(i, j)] = *v;
+            }
+        }
+        Gaussian {
+            mean: DVector::from_column_slice(&self.initial_mean),
+            cov,
+        }
+    }
+}
+
+/// What a policy row's `summary` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicySummary {
+    pub cost: CostDoc,
+    pub horizon: usize,
+    pub initial_mean: Vec<f64>,
+    pub initial_cov: Vec<Vec<f64>>,
+    /// E[c(x_t)], t = 0 … H, under the model.
+    pub predicted_cost: Vec<f64>,
+    /// J = Σ_{t=1..H} E[c(x_t)].
+    pub value: f64,
+    pub initial_value: f64,
+    pub evaluations: u64,
+    pub line_searches: u64,
+    pub restarts: usize,
+    pub stop: String,
+}
+
+/// Loads the ready model `id` (cached, or rebuilt from the store).
+pub async fn load_model(
+    store: &Store,
+    cache: &ModelCache,
+    id: Uuid,
+) -> Result<Arc<DynamicsModel>, JobError> {
+    if let Some(m) = cache.get(id) {
+        return Ok(m);
+    }
+    let m = store.get_model(id).await?;
+    let (Some(p), Some(me)) = (m.params.clone(), m.metrics.clone()) else {
+        return Err(JobError::Failed(format!("model {id} is not ready")));
+    };
+    let req: super::models::ModelRequest =
+        serde_json::from_value(m.spec.clone()).map_err(|e| JobError::Internal(e.into()))?;
+    let params = serde_json::from_value(p).map_err(|e| JobError::Internal(e.into()))?;
+    let metrics = serde_json::from_value(me).map_err(|e| JobError::Internal(e.into()))?;
+    let data = store
+        .load_transitions(m.dataset_id, Some(&req.rollout_ids))
+        .await?;
+    let built = run_cpu("rebuild", move || {
+        Ok(super::models::rebuild(&req, &params, &metrics, &data)?)
+    })
+    .await?;
+    let built = Arc::new(built);
+    cache.put(id, built.clone());
+    Ok(built)
+}
+
+pub async fn run(
+    env: &WorkerEnv,
+    worker: &str,
+    job: &ClaimedJob,
+    ctx: &JobContext,
+) -> Result<(), JobError> {
+    let p: OptimizePayload = serde_json::from_value(job.payload.clone())
+        .map_err(|e| JobError::Internal(anyhow::anyhow!("optimize_policy payload: {e}")))?;
+    let model = load_model(&env.store, &env.models, p.model_id).await?;
+    let budget = p.budget.to_core();
+    ctx.report("optimising", 0, Some(budget.max_line_searches), None);
+    let cpu_ctx = ctx.clone();
+    let payload = p.clone();
+    let (doc, summary) = run_cpu("optimize", move || {
+        let p = payload;
+        let mut controller = p.start.controller()?;
+        let cost = build_cost(&p.cost, p.start.state_dim)?;
+        let x0 = p.x0();
+        let max = budget.max_line_searches;
+        let progress_ctx = cpu_ctx.clone();
+        let mut progress =
+            move |k: u64, v: f64| progress_ctx.report("optimising", k, Some(max), Some(v));
+        let stop_ctx = cpu_ctx.clone();
+        let cancel = move || stop_ctx.should_stop();
+        let report = optimize_policy(
+            model.as_ref(),
+            &mut controller,
+            cost.as_ref(),
+            &x0,
+            p.horizon,
+            &budget,
+            &mut progress,
+            &cancel,
+        )?;
+        let traj = Propagator::new(model.as_ref(), &controller, Some(cost.as_ref()))?
+            .trajectory(&x0, p.horizon)?;
+        let doc = p.start.with_params(&report.params);
+        let summary = PolicySummary {
+            cost: p.cost.clone(),
+            horizon: p.horizon,
+            initial_mean: p.initial_mean.clone(),
+            initial_cov: p.initial_cov.clone(),
+            predicted_cost: traj.cost_mean.clone(),
+            value: report.value,
+            initial_value: report.initial_value,
+            evaluations: report.evaluations,
+            line_searches: report.line_searches,
+            restarts: report.restarts,
+            stop: report.stop.as_str().to_string(),
+        };
+        Ok((doc, summary))
+    })
+    .await?;
+    if ctx.should_stop() {
+        return Err(JobError::Stopped);
+    }
+    let doc_json = serde_json::to_value(&doc).map_err(|e| JobError::Internal(e.into()))?;
+    let summary_json = serde_json::to_value(&summary).map_err(|e| JobError::Internal(e.into()))?;
+    let mut tx = env.store.begin_write().await?;
+    let policy_id = crate::store::policies::insert_tx(
+        &mut tx,
+        Some(p.model_id),
+        &doc.kind,
+        &doc_json,
+        Some(&summary_json),
+        Some(job.id),
+    )
+    .await?;
+    complete_tx(
+        &mut tx,
+        job.id,
+        worker,
+        &json!({
+            "policy_id": policy_id,
+            "value": summary.value,
+            "initial_value": summary.initial_value,
+            "predicted_cost": summary.predicted_cost,
+            "stop": summary.stop,
+        }),
+        ctx.latest().1.as_ref(),
+    )
+    .await?;
+    tx.commit().await.map_err(StoreError::from)?;
+    Ok(())
+}
