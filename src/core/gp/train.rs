@@ -97,7 +97,10 @@ pub struct OutputReport {
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrainedGp {
     pub gp: PredictiveGp,
+    /// One per output (for FITC: of the training on the subset).
     pub reports: Vec<OutputReport>,
+    /// `Some` when the model is FITC ([`super::sparse::fit`]).
+    pub sparse: Option<super::sparse::SparseSummary>,
 }
 
 /// One nlml evaluation.
@@ -510,6 +513,7 @@ pub fn train_gp(
             outputs,
         },
         reports,
+        sparse: None,
     })
 }
 
