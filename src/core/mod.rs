@@ -14,6 +14,7 @@ pub mod linalg;
 pub mod moments;
 pub mod optimize;
 pub mod optimize_lbfgs;
+pub mod pilco;
 pub mod policy;
 pub mod propagate;
 pub mod relations;
