@@ -676,6 +676,40 @@ mod tests {
         }
     }
 
+    // Reference: the textbook roll moment of a turning wheel (moments about
+    // the contact point, by hand). Upright, rolling forward at v = r_w ψ̇_w
+    // and yawing at φ̇, the centrifugal forces m_i v φ̇ at heights d_i and the
+    // wheel's gyroscopic moment Cw ψ̇_w φ̇ both lean it out of the turn:
+    // θ̈ = φ̇ ψ̇_w (r_w Σ m_i d_i + Cw) / Σ (I_i,roll + m_i d_i²) (θ > 0 leans
+    // right, so a left turn, φ̇ > 0, gives θ̈ > 0).
+    #[test]
+    fn turning_wheel_leans_out_of_the_turn() {
+        let u = sys();
+        let p = u.params();
+        let r = p.wheel_radius;
+        let bodies = [
+            (p.wheel_mass, r, p.wheel_transverse_inertia),
+            (p.frame_mass, r + p.frame_height, p.frame_inertia_roll),
+            (
+                p.turntable_mass,
+                r + p.turntable_height,
+                p.turntable_transverse_inertia,
+            ),
+        ];
+        let moment: f64 = bodies.iter().map(|(m, d, _)| m * d).sum();
+        let inertia: f64 = bodies.iter().map(|(m, d, i)| i + m * d * d).sum();
+        for (phi_d, w_d) in [(0.5, 4.0), (-0.3, 10.0), (0.2, -6.0)] {
+            let x = state([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, phi_d, 0.0, w_d, 0.0]);
+            let dx = u.rhs(&x, &DVector::zeros(2));
+            let expected = phi_d * w_d * (r * moment + p.wheel_axial_inertia) / inertia;
+            assert!(
+                (dx[ROLL_RATE] - expected).abs() < 1e-12 * expected.abs(),
+                "θ̈ {} vs {expected}",
+                dx[ROLL_RATE]
+            );
+        }
+    }
+
     // Reference: left–right mirror symmetry. Reflecting through the wheel
     // plane maps (x_c, y_c, θ, φ, ψ) → (x_c, −y_c, −θ, −φ, ψ), the rates
     // likewise with ψ̇_w → ψ̇_w and ψ̇_t → −ψ̇_t, and the torques
