@@ -5,6 +5,7 @@
 //! an input Gaussian N(m, s) in; output mean, covariance,
 //! C = s⁻¹ cov(in, out) and all Jacobians out.
 
+pub mod cost;
 pub mod data;
 pub mod dynamics;
 pub mod error;
@@ -13,6 +14,7 @@ pub mod linalg;
 pub mod moments;
 pub mod optimize;
 pub mod optimize_lbfgs;
+pub mod pilco;
 pub mod policy;
 pub mod propagate;
 pub mod relations;
