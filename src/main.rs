@@ -22,9 +22,17 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Experiment(args) => {
-            let _ = args;
-            eprintln!("pilcod experiment: not available yet (the learning loop has not landed)");
-            std::process::exit(2);
+            let args = match pilcod::experiment::ExperimentArgs::parse_cli(&args.args) {
+                Ok(a) => a,
+                Err(e) => {
+                    // clap's own help/usage text, with its exit code.
+                    if let Some(c) = e.downcast_ref::<clap::Error>() {
+                        c.exit();
+                    }
+                    return Err(e);
+                }
+            };
+            pilcod::experiment::run(args)
         }
         Command::Openapi => {
             print!("{}", pilcod::http::openapi::openapi_json());

@@ -5,6 +5,7 @@
 
 pub mod datasets;
 pub mod error;
+pub mod experiments;
 pub mod extract;
 pub mod health;
 pub mod jobs;
@@ -78,6 +79,10 @@ pub fn router(state: AppState) -> Router {
         .route("/policies/optimize", post(policies::optimize))
         .route("/policies/{id}", get(policies::get_policy))
         .route("/policies/{id}/act", post(policies::act))
+        .route("/experiments", post(experiments::create_experiment))
+        .route("/experiments/{id}", get(experiments::get_experiment))
+        .route("/experiments/{id}/report", get(experiments::get_report))
+        .route("/experiments/{id}/plot.svg", get(experiments::get_plot))
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel_job));

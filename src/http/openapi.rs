@@ -6,7 +6,7 @@
 use utoipa::OpenApi;
 
 use super::error::{ErrorBody, ErrorDetail};
-use super::{datasets, health, jobs, models, policies};
+use super::{datasets, experiments, health, jobs, models, policies};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -17,6 +17,7 @@ use super::{datasets, health, jobs, models, policies};
         datasets::create_rollout, datasets::list_rollouts, datasets::get_rollout,
         models::create_model, models::get_model, models::predict,
         policies::optimize, policies::get_policy, policies::act,
+        experiments::create_experiment, experiments::get_experiment, experiments::get_report, experiments::get_plot,
         jobs::list_jobs, jobs::get_job, jobs::cancel_job,
     ),
     components(schemas(ErrorBody, ErrorDetail)),
@@ -25,6 +26,7 @@ use super::{datasets, health, jobs, models, policies};
         (name = "datasets", description = "System descriptions and their rollouts"),
         (name = "models", description = "GP dynamics models: train, import, predict"),
         (name = "policies", description = "PILCO policy search; evaluate a policy on a state"),
+        (name = "experiments", description = "Learning loops on the built-in simulators"),
         (name = "jobs", description = "The durable job queue"),
     )
 )]

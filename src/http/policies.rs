@@ -203,6 +203,8 @@ pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResul
                 target: target.clone(),
                 width: validate::positive("cost.width", *width)?,
                 angles: a.clone().unwrap_or_else(|| angles.to_vec()),
+                map: None,
+                weights: None,
             }
         }
         CostDto::PoleTip {

@@ -15,6 +15,7 @@ pub async fn run(
     match JobKind::parse(&job.kind) {
         Some(JobKind::TrainModel) => super::train::run(env, worker, job, ctx).await,
         Some(JobKind::OptimizePolicy) => super::policies::run(env, worker, job, ctx).await,
+        Some(JobKind::Experiment) => super::experiments::run(env, worker, job, ctx).await,
         Some(kind) => Err(JobError::Failed(format!(
             "job kind {kind} is not available yet"
         ))),

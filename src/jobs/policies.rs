@@ -190,6 +190,12 @@ pub enum CostDoc {
         target: Vec<f64>,
         width: f64,
         angles: Vec<usize>,
+        /// L over g(x) (rows), if not the default.
+        #[serde(default)]
+        map: Option<Vec<Vec<f64>>>,
+        /// Q (rows), if not the identity.
+        #[serde(default)]
+        weights: Option<Vec<Vec<f64>>>,
     },
     /// Saturating on the tip of a pole (PILCO `loss_cp.m`).
     PoleTip {
@@ -215,12 +221,14 @@ impl CostDoc {
                 target,
                 width,
                 angles,
+                map,
+                weights,
             } => CostSpec::Saturating {
                 target: DVector::from_column_slice(target),
                 width: *width,
                 angles: angles.clone(),
-                map: None,
-                weights: None,
+                map: map.as_deref().map(matrix_of_rows).transpose()?,
+                weights: weights.as_deref().map(matrix_of_rows).transpose()?,
             },
             CostDoc::PoleTip {
                 target,
@@ -235,22 +243,49 @@ impl CostDoc {
                 *base,
                 *length,
             )?,
-            CostDoc::Quadratic { target, weights } => {
-                let d = target.len();
-                let mut w = DMatrix::zeros(d, d);
-                for (i, row) in weights.iter().enumerate().take(d) {
-                    for (j, v) in row.iter().enumerate().take(d) {
-                        w[(i, j)] = *v;
-                    }
-                }
-                CostSpec::Quadratic {
-                    target: DVector::from_column_slice(target),
-                    weights: w,
-                }
-            }
+            CostDoc::Quadratic { target, weights } => CostSpec::Quadratic {
+                target: DVector::from_column_slice(target),
+                weights: matrix_of_rows(weights)?,
+            },
             CostDoc::Pendulum { angle } => CostSpec::Pendulum { angle: *angle },
         })
     }
+
+    /// The stored form of a core cost specification.
+    pub fn from_spec(spec: &CostSpec) -> Self {
+        let rows = |m: &DMatrix<f64>| -> Vec<Vec<f64>> {
+            (0..m.nrows()).map(|i| m.row(i).iter().copied().collect()).collect()
+        };
+        match spec {
+            CostSpec::Saturating {
+                target,
+                width,
+                angles,
+                map,
+                weights,
+            } => CostDoc::Saturating {
+                target: target.iter().copied().collect(),
+                width: *width,
+                angles: angles.clone(),
+                map: map.as_ref().map(rows),
+                weights: weights.as_ref().map(rows),
+            },
+            CostSpec::Quadratic { target, weights } => CostDoc::Quadratic {
+                target: target.iter().copied().collect(),
+                weights: rows(weights),
+            },
+            CostSpec::Pendulum { angle } => CostDoc::Pendulum { angle: *angle },
+        }
+    }
+}
+
+/// A matrix from equally long rows.
+fn matrix_of_rows(rows: &[Vec<f64>]) -> Result<DMatrix<f64>, CoreError> {
+    let c = rows.first().map_or(0, Vec::len);
+    if rows.iter().any(|r| r.len() != c) {
+        return Err(CoreError::InvalidSpec("matrix rows differ in length".into()));
+    }
+    Ok(DMatrix::from_fn(rows.len(), c, |i, j| rows[i][j]))
 }
 
 /// The core's cost block for `doc` over D states.

@@ -126,3 +126,14 @@ impl Store {
         })
     }
 }
+
+/// Links an experiment to the job that runs it.
+pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
+    sqlx::query("UPDATE experiments SET job_id = ?, updated_at = ? WHERE id = ?")
+        .bind(job_id.to_string())
+        .bind(now_text())
+        .bind(id.to_string())
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
+}

@@ -1,0 +1,250 @@
+//! Experiments: a learning loop on a built-in simulator, run as a job; its
+//! per-iteration report and plot.
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use utoipa::ToSchema;
+use uuid::Uuid;
+
+use super::AppState;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiJson, parse_id};
+use super::jobs::{JobDto, JobStatusDto};
+use super::models::MethodDto;
+use super::validate;
+use crate::jobs::JobKind;
+use crate::jobs::experiments::ExperimentSpec;
+use crate::sim::{self, Variant};
+use crate::store::StoreError;
+use crate::store::experiments::Experiment;
+
+/// Policy-search budget per iteration.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LoopBudgetDto {
+    /// L-BFGS iterations (line searches) per optimisation.
+    pub line_searches: Option<u64>,
+    /// Objective evaluations per optimisation.
+    pub evaluations: Option<u64>,
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateExperiment {
+    /// `pendulum`, `pendulum-pilco`, `cartpole` or `unicycle`.
+    #[schema(example = "pendulum")]
+    pub system: String,
+    pub method: MethodDto,
+    /// Learning iterations after the random rollouts.
+    #[schema(example = 3)]
+    pub iterations: usize,
+    /// Seeds the simulator noise, the random rollouts and the initial policy (default 1).
+    pub seed: Option<u64>,
+    /// Prediction and rollout horizon in steps (default: the system's).
+    pub horizon: Option<usize>,
+    /// Random rollouts before the first iteration (default 1).
+    pub initial_rollouts: Option<usize>,
+    /// RBF centres (default 20 for the pendulum, 10 for the cart-pole).
+    pub centres: Option<usize>,
+    /// Policy optimisation budget per iteration (default 150 line searches, 400 evaluations).
+    pub policy_budget: Option<LoopBudgetDto>,
+    /// Budget of each GP training (default 150 line searches, 300 evaluations).
+    pub train_budget: Option<LoopBudgetDto>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ExperimentDto {
+    pub id: Uuid,
+    /// The job's status.
+    pub status: JobStatusDto,
+    pub job_id: Option<Uuid>,
+    pub error: Option<String>,
+    pub system: String,
+    pub method: String,
+    pub iterations: usize,
+    pub seed: u64,
+    /// Where the experiment's rollouts, models and policies are stored.
+    pub dataset_id: Option<Uuid>,
+    /// Per iteration: actual and predicted cost-to-go, the model's
+    /// hyperparameters and Σ_κ, the policy, the rollout, timings; and the ids
+    /// of the stored rollout, model and policy (`stored`). Present once the
+    /// experiment succeeded.
+    #[schema(value_type = Option<Object>)]
+    pub report: Option<serde_json::Value>,
+    pub created_at: DateTime<Utc>,
+    pub updated_at: DateTime<Utc>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ExperimentAccepted {
+    pub experiment: ExperimentDto,
+    pub job: JobDto,
+}
+
+fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
+    let spec: ExperimentSpec = serde_json::from_value(e.spec.clone())
+        .map_err(|err| ApiError::internal(anyhow::anyhow!("experiment {} spec: {err}", e.id)))?;
+    Ok(ExperimentDto {
+        id: e.id,
+        status: e.job_status.unwrap_or(crate::store::jobs::JobStatus::Queued).into(),
+        job_id: e.job_id,
+        error: e.job_error.clone(),
+        system: spec.system,
+        method: spec.method,
+        iterations: spec.iterations,
+        seed: spec.seed,
+        dataset_id: e.dataset_id,
+        report: e.report,
+        created_at: e.created_at,
+        updated_at: e.updated_at,
+    })
+}
+
+fn budget(field: &str, b: &Option<LoopBudgetDto>, line_searches: u64, evaluations: u64) -> ApiResult<(u64, u64)> {
+    let ls = b.as_ref().and_then(|b| b.line_searches).unwrap_or(line_searches);
+    let ev = b.as_ref().and_then(|b| b.evaluations).unwrap_or(evaluations.max(ls));
+    validate::limit(&format!("{field}.line_searches"), ls as usize, 1000)?;
+    validate::limit(&format!("{field}.evaluations"), ev as usize, 3000)?;
+    if ls == 0 || ev == 0 {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: line_searches and evaluations must be at least 1"),
+        ));
+    }
+    Ok((ls, ev))
+}
+
+#[utoipa::path(post, path = "/v1/experiments", tag = "experiments",
+    request_body = CreateExperiment,
+    responses(
+        (status = 202, description = "Queued; the job runs the learning loop", body = ExperimentAccepted),
+        (status = 422, body = ErrorBody),
+    ))]
+pub async fn create_experiment(
+    State(app): State<AppState>,
+    ApiJson(body): ApiJson<CreateExperiment>,
+) -> ApiResult<(StatusCode, Json<ExperimentAccepted>)> {
+    let system = sim::by_name(&body.system, Variant::Paper)
+        .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
+    if body.iterations == 0 {
+        return Err(ApiError::invalid("invalid_value", "iterations: must be at least 1"));
+    }
+    validate::limit("iterations", body.iterations, app.config.max_iterations)?;
+    if let Some(h) = body.horizon {
+        if h == 0 {
+            return Err(ApiError::invalid("invalid_value", "horizon: must be at least 1"));
+        }
+        validate::limit("horizon", h, app.config.max_horizon)?;
+    } else {
+        validate::limit("horizon (the system's default)", system.default_horizon(), app.config.max_horizon)?;
+    }
+    let initial_rollouts = body.initial_rollouts.unwrap_or(1);
+    if initial_rollouts == 0 {
+        return Err(ApiError::invalid("invalid_value", "initial_rollouts: must be at least 1"));
+    }
+    validate::limit("initial_rollouts", initial_rollouts, 50)?;
+    if let Some(c) = body.centres {
+        if c == 0 {
+            return Err(ApiError::invalid("invalid_value", "centres: must be at least 1"));
+        }
+        validate::limit("centres", c, 500)?;
+    }
+    let (pls, pev) = budget("policy_budget", &body.policy_budget, 150, 400)?;
+    let (tls, tev) = budget("train_budget", &body.train_budget, 150, 300)?;
+    let method = match body.method {
+        MethodDto::Standard => "standard",
+        MethodDto::Integral => "integral",
+        MethodDto::Derivative => "derivative",
+    };
+    if method != "standard" && system.position_velocity_pairs().is_empty() {
+        return Err(ApiError::invalid(
+            "invalid_spec",
+            format!("method: system {} has no position-velocity pairs to reconstruct", body.system),
+        ));
+    }
+    let spec = ExperimentSpec {
+        system: body.system.clone(),
+        method: method.to_string(),
+        iterations: body.iterations,
+        seed: body.seed.unwrap_or(1),
+        horizon: body.horizon,
+        initial_rollouts,
+        centres: body.centres,
+        policy_line_searches: pls,
+        policy_evaluations: pev,
+        train_line_searches: tls,
+        train_evaluations: tev,
+    };
+    let new_ds = spec.dataset().map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
+    let spec_json = serde_json::to_value(&spec).map_err(ApiError::internal)?;
+
+    let mut tx = app.store.begin_write().await?;
+    let dataset_id = crate::store::datasets::insert_tx(&mut tx, &new_ds).await?;
+    let exp_id = crate::store::experiments::insert_tx(&mut tx, &spec_json, Some(dataset_id), None).await?;
+    let job_id = crate::store::jobs::enqueue_tx(
+        &mut tx,
+        JobKind::Experiment.as_str(),
+        &json!({ "experiment_id": exp_id }),
+        app.config.max_attempts,
+    )
+    .await?;
+    crate::store::experiments::set_job_tx(&mut tx, exp_id, job_id).await?;
+    tx.commit().await.map_err(StoreError::from)?;
+    app.job_enqueued();
+    let e = app.store.get_experiment(exp_id).await?;
+    let job = app.store.get_job(job_id).await?;
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(ExperimentAccepted {
+            experiment: experiment_dto(e)?,
+            job: job.into(),
+        }),
+    ))
+}
+
+#[utoipa::path(get, path = "/v1/experiments/{id}", tag = "experiments",
+    params(("id" = Uuid, Path, description = "Experiment id")),
+    responses((status = 200, body = ExperimentDto), (status = 404, body = ErrorBody)))]
+pub async fn get_experiment(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<ExperimentDto>> {
+    let id = parse_id("experiment", &id)?;
+    Ok(Json(experiment_dto(app.store.get_experiment(id).await?)?))
+}
+
+#[utoipa::path(get, path = "/v1/experiments/{id}/report", tag = "experiments",
+    params(("id" = Uuid, Path, description = "Experiment id")),
+    responses(
+        (status = 200, description = "The per-iteration report", body = Object),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Not finished", body = ErrorBody),
+    ))]
+pub async fn get_report(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<serde_json::Value>> {
+    let id = parse_id("experiment", &id)?;
+    let e = app.store.get_experiment(id).await?;
+    match e.report {
+        Some(r) => Ok(Json(r)),
+        None => Err(ApiError::Conflict(format!(
+            "experiment {id} has no report yet (job {})",
+            e.job_status.map_or("unknown", |s| s.as_str())
+        ))),
+    }
+}
+
+#[utoipa::path(get, path = "/v1/experiments/{id}/plot.svg", tag = "experiments",
+    params(("id" = Uuid, Path, description = "Experiment id")),
+    responses(
+        (status = 200, description = "Actual vs predicted cost-to-go per iteration, and the last rollout", content_type = "image/svg+xml", body = String),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Not finished", body = ErrorBody),
+    ))]
+pub async fn get_plot(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+    let id = parse_id("experiment", &id)?;
+    match app.store.get_experiment_plot(id).await? {
+        Some(svg) => Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response()),
+        None => Err(ApiError::Conflict(format!("experiment {id} has no plot yet"))),
+    }
+}

@@ -1,0 +1,361 @@
+//! The `experiment` job: the PILCO learning loop
+//! ([`crate::core::pilco::run_learning_loop`]) on a built-in simulator, set
+//! up by [`crate::experiment::learning_problem`]. When it finishes, every
+//! rollout, every iteration's model and policy, the report and the plot are
+//! committed with the job's status in one transaction: an experiment is
+//! stored whole or (if it fails, is cancelled or its worker dies) not at all,
+//! and a requeued experiment starts again from its seed.
+
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use uuid::Uuid;
+
+use super::models::{FittedParams, KappaChoice, MetricsDoc, ModelRequest};
+use super::policies::{CostDoc, PolicyDoc, PolicySummary};
+use super::worker::WorkerEnv;
+use super::{JobContext, JobError, run_cpu};
+use crate::core::moments::Gaussian;
+use crate::core::optimize::Budget;
+use crate::core::pilco::{Episode, LoopReport, run_learning_loop};
+use crate::experiment::{ExperimentArgs, ExperimentReport, learning_cost, learning_problem, plotted_state, write_plot};
+use crate::sim::{self, Variant};
+use crate::store::Matrix;
+use crate::store::datasets::{DatasetSpec, NewDataset};
+use crate::store::jobs::complete_tx;
+use crate::store::rollouts::RolloutData;
+use crate::store::{StoreError, WriteTx};
+
+/// An experiment's settings, as stored in `experiments.spec`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExperimentSpec {
+    pub system: String,
+    pub method: String,
+    pub iterations: usize,
+    pub seed: u64,
+    pub horizon: Option<usize>,
+    pub initial_rollouts: usize,
+    pub centres: Option<usize>,
+    pub policy_line_searches: u64,
+    pub policy_evaluations: u64,
+    pub train_line_searches: u64,
+    pub train_evaluations: u64,
+}
+
+impl ExperimentSpec {
+    pub fn to_args(&self) -> ExperimentArgs {
+        let d = ExperimentArgs::default();
+        ExperimentArgs {
+            system: self.system.clone(),
+            method: self.method.clone(),
+            iterations: self.iterations,
+            seed: self.seed,
+            report: None,
+            plot: None,
+            horizon: self.horizon,
+            initial_rollouts: self.initial_rollouts,
+            centres: self.centres,
+            policy_budget: Budget {
+                max_line_searches: self.policy_line_searches,
+                max_evaluations: self.policy_evaluations,
+                ..d.policy_budget
+            },
+            train_budget: Budget {
+                max_line_searches: self.train_line_searches,
+                max_evaluations: self.train_evaluations,
+                ..d.train_budget
+            },
+        }
+    }
+
+    /// The dataset the experiment's rollouts go into: the system's description.
+    pub fn dataset(&self) -> Result<NewDataset, sim::SimError> {
+        let s = sim::by_name(&self.system, Variant::Paper)?;
+        Ok(NewDataset {
+            name: format!("experiment: {} / {} / seed {}", self.system, self.method, self.seed),
+            state_dim: s.state_dim(),
+            action_dim: s.action_dim(),
+            dt: s.dt(),
+            spec: DatasetSpec {
+                state_names: s.state_names().iter().map(|n| n.to_string()).collect(),
+                angle_states: s.angle_states(),
+                action_bounds: Some(s.action_bounds().iter().copied().collect()),
+                position_velocity_pairs: s.position_velocity_pairs(),
+            },
+        })
+    }
+}
+
+/// The job's payload.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ExperimentPayload {
+    pub experiment_id: Uuid,
+}
+
+/// What the stored report adds to [`ExperimentReport`]: where each
+/// iteration's rollout, model and policy went.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct IterationIds {
+    pub iteration: usize,
+    pub rollout_id: Uuid,
+    pub model_id: Uuid,
+    pub policy_id: Uuid,
+}
+
+/// A rollout as stored: the observed trajectory y_0 … y_T with its actions.
+fn episode_data(ep: &Episode) -> RolloutData {
+    let t = &ep.transitions;
+    let n = t.len();
+    if n == 0 {
+        return RolloutData::Transitions {
+            states: Matrix::from_dmatrix(&t.states),
+            actions: Matrix::from_dmatrix(&t.actions),
+            next_states: Matrix::from_dmatrix(&t.next_states),
+        };
+    }
+    let d = t.state_dim();
+    let mut states = nalgebra::DMatrix::zeros(n + 1, d);
+    states.rows_mut(0, n).copy_from(&t.states);
+    states.row_mut(n).copy_from(&t.next_states.row(n - 1));
+    RolloutData::Trajectory {
+        states: Matrix::from_dmatrix(&states),
+        actions: Matrix::from_dmatrix(&t.actions),
+    }
+}
+
+struct Outcome {
+    report: LoopReport,
+    report_json: serde_json::Value,
+    plot_svg: Option<String>,
+    cost: CostDoc,
+    x0: Gaussian,
+    angles: Vec<usize>,
+    bounds: Vec<f64>,
+}
+
+pub async fn run(env: &WorkerEnv, worker: &str, job: &crate::store::jobs::ClaimedJob, ctx: &JobContext) -> Result<(), JobError> {
+    let payload: ExperimentPayload = serde_json::from_value(job.payload.clone())
+        .map_err(|e| JobError::Internal(anyhow::anyhow!("experiment payload: {e}")))?;
+    let exp = env.store.get_experiment(payload.experiment_id).await?;
+    let spec: ExperimentSpec =
+        serde_json::from_value(exp.spec.clone()).map_err(|e| JobError::Internal(anyhow::anyhow!("experiment spec: {e}")))?;
+    let dataset_id = exp
+        .dataset_id
+        .ok_or_else(|| JobError::Internal(anyhow::anyhow!("experiment {} has no dataset", exp.id)))?;
+    let cpu_ctx = ctx.clone();
+    let cpu_spec = spec.clone();
+    let out = run_cpu("experiment", move || {
+        let spec = cpu_spec;
+        let args = spec.to_args();
+        let system = sim::by_name(&args.system, Variant::Paper).map_err(|e| JobError::Failed(e.to_string()))?;
+        let mut problem = learning_problem(&args)?;
+        let config = args.loop_config();
+        let progress_ctx = cpu_ctx.clone();
+        let mut progress = move |p: &crate::core::pilco::Progress| {
+            let stage = if p.iteration == 0 {
+                p.stage.as_str().to_string()
+            } else {
+                format!("iteration {}/{}: {}", p.iteration, p.iterations, p.stage.as_str())
+            };
+            progress_ctx.report(&stage, p.step, Some(p.of), p.value);
+        };
+        let stop = cpu_ctx.clone();
+        let report = run_learning_loop(&mut problem, &config, &mut progress, &move || stop.should_stop())?;
+        let dto = ExperimentReport::new(&args, system.as_ref(), &report);
+        let report_json = serde_json::to_value(&dto).map_err(|e| JobError::Internal(e.into()))?;
+        let plot_svg = render_plot(&dto, plotted_state(system.as_ref()));
+        let cost = CostDoc::from_spec(learning_cost(system.as_ref())?.spec());
+        Ok(Outcome {
+            report,
+            report_json,
+            plot_svg,
+            cost,
+            x0: Gaussian {
+                mean: system.initial_mean(),
+                cov: system.initial_covariance(),
+            },
+            angles: system.angle_states(),
+            bounds: system.action_bounds().iter().copied().collect(),
+        })
+    })
+    .await?;
+    if ctx.should_stop() {
+        return Err(JobError::Stopped);
+    }
+
+    let ds = env.store.get_dataset(dataset_id).await?;
+    let mut tx = env.store.begin_write().await?;
+    let ids = store_outcome(&mut tx, &spec, exp.id, dataset_id, ds.state_dim, ds.action_dim, ds.dt, job.id, &out).await?;
+    let mut report = out.report_json.clone();
+    if let Some(obj) = report.as_object_mut() {
+        obj.insert("experiment_id".into(), json!(exp.id));
+        obj.insert("dataset_id".into(), json!(dataset_id));
+        obj.insert("stored".into(), serde_json::to_value(&ids).map_err(|e| JobError::Internal(e.into()))?);
+    }
+    crate::store::experiments::set_report_tx(&mut tx, exp.id, &report, out.plot_svg.as_deref()).await?;
+    let summary: Vec<_> = out
+        .report
+        .iterations
+        .iter()
+        .map(|it| json!({"iteration": it.iteration, "actual_cost_to_go": it.actual_cost_to_go,
+                         "predicted_cost_to_go": it.predicted_cost_to_go}))
+        .collect();
+    complete_tx(
+        &mut tx,
+        job.id,
+        worker,
+        &json!({ "experiment_id": exp.id, "dataset_id": dataset_id, "iterations": summary }),
+        ctx.latest().1.as_ref(),
+    )
+    .await?;
+    tx.commit().await.map_err(StoreError::from)?;
+    Ok(())
+}
+
+/// The plot as SVG text (plotters writes to a file; a temporary one is read back).
+fn render_plot(report: &ExperimentReport, state: usize) -> Option<String> {
+    let dir = tempfile_dir()?;
+    let path = dir.join(format!("plot-{}.svg", Uuid::now_v7()));
+    let out = write_plot(&path, report, state)
+        .ok()
+        .and_then(|_| std::fs::read_to_string(&path).ok());
+    let _ = std::fs::remove_file(&path);
+    if out.is_none() {
+        tracing::warn!("rendering the experiment plot failed");
+    }
+    out
+}
+
+fn tempfile_dir() -> Option<std::path::PathBuf> {
+    let d = std::env::temp_dir();
+    d.is_dir().then_some(d)
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn store_outcome(
+    tx: &mut WriteTx,
+    spec: &ExperimentSpec,
+    experiment_id: Uuid,
+    dataset_id: Uuid,
+    state_dim: usize,
+    action_dim: usize,
+    dt: f64,
+    job_id: Uuid,
+    out: &Outcome,
+) -> Result<Vec<IterationIds>, JobError> {
+    let mut rollout_ids = Vec::new();
+    for (k, ep) in out.report.initial_rollouts.iter().enumerate() {
+        let src = format!("experiment {experiment_id}: random rollout {}", k + 1);
+        let meta = crate::store::rollouts::insert_tx(tx, dataset_id, &episode_data(ep), Some(&src)).await?;
+        rollout_ids.push(meta.id);
+    }
+    let pairs: Vec<(usize, usize)> = match sim::by_name(&spec.system, Variant::Paper) {
+        Ok(s) => s.position_velocity_pairs(),
+        Err(e) => return Err(JobError::Failed(e.to_string())),
+    };
+    let args = spec.to_args();
+    let mut ids = Vec::new();
+    for it in &out.report.iterations {
+        // The model of this iteration was trained on every rollout before it.
+        let req = ModelRequest {
+            method: spec.method.clone(),
+            state_dim,
+            action_dim,
+            dt,
+            angles: out.angles.clone(),
+            pairs: if spec.method == "standard" { Vec::new() } else { pairs.clone() },
+            kappa: KappaChoice::Learned,
+            max_iters: args.train_budget.max_line_searches,
+            max_evaluations: args.train_budget.max_evaluations,
+            restarts: args.train_budget.max_restarts,
+            rollout_ids: rollout_ids.clone(),
+        };
+        let structure = req.to_spec().and_then(|s| s.validate())?;
+        let params = FittedParams {
+            modelled: structure.modelled.clone(),
+            reconstructed: structure.reconstructed.clone(),
+            hyper_log: it.hyperparameters.clone(),
+            kappa_var: it.sigma_kappa.clone(),
+            reconstructed_noise_var: vec![0.0; structure.n_reconstructed()],
+        };
+        let metrics = MetricsDoc {
+            n: it.training_set_size,
+            output_nlml: it.nlml.clone(),
+            seconds: it.timings.train_s,
+            ..MetricsDoc::default()
+        };
+        let model_id = crate::store::models::insert_tx(
+            tx,
+            dataset_id,
+            &spec.method,
+            &to_json(&req)?,
+            Some(&to_json(&params)?),
+            Some(&to_json(&metrics)?),
+            None,
+        )
+        .await?;
+        let policy = PolicyDoc {
+            // As `experiment::controller` builds them.
+            kind: if spec.system == "unicycle" { "linear".into() } else { "rbf".into() },
+            state_dim,
+            action_dim,
+            angles: out.angles.clone(),
+            action_bounds: Some(out.bounds.clone()),
+            n_centres: 0,
+            params: it.policy_params.iter().copied().collect(),
+        };
+        let policy = with_centre_count(policy);
+        let summary = PolicySummary {
+            cost: out.cost.clone(),
+            horizon: out.report.horizon,
+            initial_mean: out.x0.mean.iter().copied().collect(),
+            initial_cov: (0..out.x0.cov.nrows())
+                .map(|i| out.x0.cov.row(i).iter().copied().collect())
+                .collect(),
+            predicted_cost: it.predicted.cost_mean.clone(),
+            value: it.optimisation.value,
+            initial_value: it.optimisation.initial_value,
+            evaluations: it.optimisation.evaluations,
+            line_searches: it.optimisation.line_searches,
+            restarts: it.optimisation.restarts,
+            stop: it.optimisation.stop.as_str().to_string(),
+        };
+        let policy_id = crate::store::policies::insert_tx(
+            tx,
+            Some(model_id),
+            &policy.kind,
+            &to_json(&policy)?,
+            Some(&to_json(&summary)?),
+            Some(job_id),
+        )
+        .await?;
+        let src = format!("experiment {experiment_id}: iteration {}", it.iteration);
+        let meta = crate::store::rollouts::insert_tx(tx, dataset_id, &episode_data(&it.actual), Some(&src)).await?;
+        rollout_ids.push(meta.id);
+        ids.push(IterationIds {
+            iteration: it.iteration,
+            rollout_id: meta.id,
+            model_id,
+            policy_id,
+        });
+    }
+    Ok(ids)
+}
+
+/// The RBF centre count follows from ψ's length: P = N·A + N·U + A·U.
+fn with_centre_count(mut p: PolicyDoc) -> PolicyDoc {
+    if p.kind == "rbf" {
+        let a = super::policies::policy_input_dim(p.state_dim, &p.angles);
+        let u = p.action_dim;
+        let len = p.params.len();
+        if len >= a * u && (len - a * u) % (a + u) == 0 {
+            p.n_centres = (len - a * u) / (a + u);
+        }
+    } else {
+        p.n_centres = 0;
+    }
+    p
+}
+
+fn to_json<T: Serialize>(v: &T) -> Result<serde_json::Value, JobError> {
+    serde_json::to_value(v).map_err(|e| JobError::Internal(e.into()))
+}
