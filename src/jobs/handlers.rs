@@ -16,9 +16,6 @@ pub async fn run(
         Some(JobKind::TrainModel) => super::train::run(env, worker, job, ctx).await,
         Some(JobKind::OptimizePolicy) => super::policies::run(env, worker, job, ctx).await,
         Some(JobKind::Experiment) => super::experiments::run(env, worker, job, ctx).await,
-        Some(kind) => Err(JobError::Failed(format!(
-            "job kind {kind} is not available yet"
-        ))),
         None => Err(JobError::Failed(format!("unknown job kind {:?}", job.kind))),
     }
 }

@@ -9,6 +9,7 @@ mod bad_input;
 mod concurrency;
 mod crash;
 mod datasets;
+mod experiments;
 mod jobs;
 mod models;
 mod openapi;
