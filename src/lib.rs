@@ -16,6 +16,7 @@
 
 pub mod config;
 pub mod core;
+pub mod experiment;
 pub mod http;
 pub mod jobs;
 pub mod sim;

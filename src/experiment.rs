@@ -1,0 +1,968 @@
+//! `pilcod experiment`: the PILCO learning loop on a built-in simulated
+//! system, with progress lines, a JSON report and an SVG plot.
+//!
+//! ```text
+//! pilcod experiment pendulum --method integral --iterations 10 --seed 1 \
+//!     [--report out.json] [--plot out.svg]
+//! ```
+//!
+//! This module is the edge between the numerical core and the simulators:
+//! [`SimPlant`] adapts a [`crate::sim::System`] to [`Plant`],
+//! [`MethodTrainer`] adapts the model methods (standard / integral /
+//! derivative, `core::dynamics`) to [`ModelTrainer`], and
+//! [`learning_problem`] sets up the policy and cost of each system the way
+//! the PILCO scenarios do. The job worker can call [`learning_problem`] and
+//! [`crate::core::pilco::run_learning_loop`] itself, and [`ExperimentReport`]
+//! is the serialisable form of a [`LoopReport`].
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use nalgebra::{DMatrix, DVector};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::core::CoreError;
+use crate::core::cost::CostSpec;
+use crate::core::dynamics::{DynamicsModel, TrainOptions};
+use crate::core::moments::Gaussian;
+use crate::core::moments::saturate::SineSaturation;
+use crate::core::moments::trig::TrigFeatures;
+use crate::core::optimize::Budget;
+use crate::core::pilco::{
+    Episode, LearningProblem, LoopConfig, LoopReport, ModelTrainer, Plant, PolicyFn, Progress,
+    Stage, TrainedModel,
+};
+use crate::core::policy::linear::LinearPolicy;
+use crate::core::policy::rbf::RbfPolicy;
+use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller, WithPassthrough};
+use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
+use crate::sim::{self, System, Variant};
+
+/// Everything an experiment run needs (a plain struct; the CLI parses into
+/// it with [`ExperimentArgs::parse_cli`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExperimentArgs {
+    /// A name known to [`crate::sim::by_name`]: pendulum, pendulum-pilco,
+    /// cartpole, unicycle.
+    pub system: String,
+    /// standard | integral | derivative.
+    pub method: String,
+    /// Learning iterations after the random rollouts.
+    pub iterations: usize,
+    /// Seeds the simulator noise, the random rollouts and the policy's
+    /// initial parameters.
+    pub seed: u64,
+    /// Where to write the JSON report.
+    pub report: Option<PathBuf>,
+    /// Where to write the SVG plot.
+    pub plot: Option<PathBuf>,
+    /// Prediction and rollout horizon (steps); `None`: the system's.
+    pub horizon: Option<usize>,
+    /// Random rollouts before the first iteration.
+    pub initial_rollouts: usize,
+    /// RBF centres; `None`: 20 for the pendulum, 10 for the cart-pole.
+    pub centres: Option<usize>,
+    /// Policy optimisation budget per iteration.
+    pub policy_budget: Budget,
+    /// Budget of each GP (or pair) training optimisation.
+    pub train_budget: Budget,
+}
+
+impl Default for ExperimentArgs {
+    fn default() -> Self {
+        Self {
+            system: "pendulum".into(),
+            method: "standard".into(),
+            iterations: 10,
+            seed: 1,
+            report: None,
+            plot: None,
+            horizon: None,
+            initial_rollouts: 1,
+            centres: None,
+            policy_budget: Budget::default(),
+            train_budget: TrainOptions::default().budget,
+        }
+    }
+}
+
+/// The command line of `pilcod experiment` (everything after the word).
+#[derive(Debug, clap::Parser)]
+#[command(
+    name = "pilcod experiment",
+    about = "Run the PILCO learning loop on a simulated system"
+)]
+struct Cli {
+    /// pendulum | pendulum-pilco | cartpole | unicycle
+    system: String,
+    /// standard | integral | derivative
+    #[arg(long, default_value = "standard")]
+    method: String,
+    #[arg(long, default_value_t = 10)]
+    iterations: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Write the JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Write the SVG plot here.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Horizon in steps (default: the system's).
+    #[arg(long)]
+    horizon: Option<usize>,
+    #[arg(long, default_value_t = 1)]
+    initial_rollouts: usize,
+    /// RBF centres (default: 20 pendulum, 10 cart-pole).
+    #[arg(long)]
+    centres: Option<usize>,
+    /// Line searches per policy optimisation.
+    #[arg(long, default_value_t = 150)]
+    policy_line_searches: u64,
+    /// Value-and-gradient evaluations per policy optimisation.
+    #[arg(long, default_value_t = 400)]
+    policy_evaluations: u64,
+    /// Line searches per GP training.
+    #[arg(long, default_value_t = 150)]
+    train_line_searches: u64,
+}
+
+impl ExperimentArgs {
+    /// Parses the words after `pilcod experiment`.
+    pub fn parse_cli<S: AsRef<str>>(args: &[S]) -> anyhow::Result<Self> {
+        use clap::Parser;
+        let words = std::iter::once("pilcod experiment").chain(args.iter().map(|s| s.as_ref()));
+        let c = Cli::try_parse_from(words)?;
+        let d = Self::default();
+        Ok(Self {
+            system: c.system,
+            method: c.method,
+            iterations: c.iterations,
+            seed: c.seed,
+            report: c.report,
+            plot: c.plot,
+            horizon: c.horizon,
+            initial_rollouts: c.initial_rollouts,
+            centres: c.centres,
+            policy_budget: Budget {
+                max_line_searches: c.policy_line_searches,
+                max_evaluations: c.policy_evaluations,
+                ..d.policy_budget
+            },
+            train_budget: Budget {
+                max_line_searches: c.train_line_searches,
+                ..d.train_budget
+            },
+        })
+    }
+
+    /// The loop settings these arguments ask for.
+    pub fn loop_config(&self) -> LoopConfig {
+        LoopConfig {
+            iterations: self.iterations,
+            initial_rollouts: self.initial_rollouts,
+            horizon: self.horizon,
+            budget: self.policy_budget.clone(),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Adapters.
+
+/// A built-in system as a [`Plant`]: rollouts with measurement noise from one
+/// seeded generator (`crate::sim::rollout`).
+pub struct SimPlant {
+    system: Box<dyn System>,
+    rng: ChaCha8Rng,
+}
+
+impl SimPlant {
+    pub fn new(system: Box<dyn System>, seed: u64) -> Self {
+        Self {
+            system,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    pub fn system(&self) -> &dyn System {
+        self.system.as_ref()
+    }
+
+    fn episode(&self, r: sim::Rollout) -> Result<Episode, CoreError> {
+        Ok(Episode {
+            transitions: r.transitions()?,
+            solved: self.system.solved(&r),
+            true_states: r.states,
+            actions: r.actions,
+            costs: r.costs,
+        })
+    }
+}
+
+impl Plant for SimPlant {
+    fn state_dim(&self) -> usize {
+        self.system.state_dim()
+    }
+    fn action_dim(&self) -> usize {
+        self.system.action_dim()
+    }
+    fn horizon(&self) -> usize {
+        self.system.default_horizon()
+    }
+    fn initial_state(&self) -> Gaussian {
+        Gaussian {
+            mean: self.system.initial_mean(),
+            cov: self.system.initial_covariance(),
+        }
+    }
+    fn rollout(&mut self, policy: &mut PolicyFn<'_>, horizon: usize) -> Result<Episode, CoreError> {
+        // The simulator's policy is infallible: keep the first error and act
+        // with zeros until the rollout ends, then report it.
+        let mut failure: Option<CoreError> = None;
+        let u_dim = self.system.action_dim();
+        let mut act = |y: &DVector<f64>| match policy(y) {
+            Ok(u) => u,
+            Err(e) => {
+                failure.get_or_insert(e);
+                DVector::zeros(u_dim)
+            }
+        };
+        let r = sim::rollout(self.system.as_ref(), &mut act, horizon, &mut self.rng)?;
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        self.episode(r)
+    }
+    fn random_rollout(&mut self, horizon: usize) -> Result<Episode, CoreError> {
+        let r = sim::random_rollout(self.system.as_ref(), horizon, &mut self.rng)?;
+        self.episode(r)
+    }
+}
+
+/// Trains a [`DynamicsModel`] of one method on all data (MATH.md §1, §7).
+pub struct MethodTrainer {
+    pub spec: ModelSpec,
+    pub options: TrainOptions,
+}
+
+impl ModelTrainer for MethodTrainer {
+    fn train(
+        &mut self,
+        data: &crate::core::data::Transitions,
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<TrainedModel, CoreError> {
+        let model =
+            DynamicsModel::train_with_cancel(self.spec.clone(), data, &self.options, cancel)?;
+        Ok(TrainedModel {
+            method: self.spec.method.name().to_string(),
+            hyperparameters: model
+                .gp()
+                .outputs
+                .iter()
+                .map(|o| o.hyper.to_vec().iter().copied().collect())
+                .collect(),
+            sigma_kappa: model.kappa_var().iter().copied().collect(),
+            nlml: model.metrics().output_nlml.clone(),
+            dynamics: Box::new(model),
+        })
+    }
+}
+
+/// The model specification of `method` for a system (its angles and known
+/// position–velocity pairs).
+pub fn model_spec(system: &dyn System, method: &str) -> Result<ModelSpec, CoreError> {
+    let (d, u, dt, angles) = (
+        system.state_dim(),
+        system.action_dim(),
+        system.dt(),
+        system.angle_states(),
+    );
+    let pairs = || {
+        system
+            .position_velocity_pairs()
+            .into_iter()
+            .map(|(position, velocity)| PositionVelocityPair { position, velocity })
+            .collect()
+    };
+    match method {
+        "standard" => Ok(ModelSpec::standard(d, u, dt, angles)),
+        "integral" => Ok(ModelSpec::with_pairs(
+            Method::Integral,
+            d,
+            u,
+            dt,
+            angles,
+            pairs(),
+        )),
+        "derivative" => Ok(ModelSpec::with_pairs(
+            Method::Derivative,
+            d,
+            u,
+            dt,
+            angles,
+            pairs(),
+        )),
+        other => Err(CoreError::InvalidSpec(format!(
+            "unknown method {other:?} (known: standard, integral, derivative)"
+        ))),
+    }
+}
+
+/// The learning cost of a system as a block (matching its `true_cost`):
+/// pendulum (1 + cos θ)/2; cart-pole the saturating pole-tip cost (width
+/// 0.25); unicycle a saturating cost (width 1) on a small-angle
+/// linearisation of the top's distance from upright over the target
+/// (rod 0.81 m on a 0.22 m wheel): the exact distance mixes products of
+/// sines and cosines that the cost blocks do not offer.
+pub fn learning_cost(system: &dyn System) -> Result<crate::core::cost::Cost, CoreError> {
+    let d = system.state_dim();
+    let spec = match system.name() {
+        "pendulum" | "pendulum-pilco" => CostSpec::Pendulum { angle: 1 },
+        "cartpole" => {
+            let mut target = DVector::zeros(d);
+            target[3] = std::f64::consts::PI;
+            CostSpec::pole_tip(target, 0.25, 3, Some(0), 0.5)?
+        }
+        "unicycle" => {
+            let (rw, r) = (0.22, 0.81);
+            let mut map = DMatrix::zeros(2, d);
+            map[(0, 0)] = -1.0; // x_c
+            map[(0, 4)] = r; // pitch ψ
+            map[(1, 1)] = 1.0; // y_c
+            map[(1, 2)] = rw + r; // roll θ
+            CostSpec::Saturating {
+                target: DVector::zeros(d),
+                width: 1.0,
+                angles: vec![],
+                map: Some(map),
+                weights: None,
+            }
+        }
+        other => {
+            return Err(CoreError::InvalidSpec(format!(
+                "no learning cost is defined for system {other:?}"
+            )));
+        }
+    };
+    spec.build(d)
+}
+
+/// The controller of a system, PILCO-style: the policy sees the non-angle
+/// states and sin/cos of the angles; an RBF network (centres drawn from the
+/// initial state's feature distribution, pseudo-targets N(0, 0.1²),
+/// length-scales 1 for non-angle inputs and 0.7 for sin/cos, as in the
+/// scenarios' settings files) for the pendulum and cart-pole, a linear
+/// policy (W ~ N(0, 0.1²)) for the unicycle; sine-saturated to the bounds.
+pub fn controller(
+    system: &dyn System,
+    centres: Option<usize>,
+    seed: u64,
+) -> Result<Controller, CoreError> {
+    let d = system.state_dim();
+    let angles = system.angle_states();
+    let keep: Vec<usize> = (0..d).filter(|i| !angles.contains(i)).collect();
+    let features: Option<BoxedBlock> = if angles.is_empty() {
+        None
+    } else {
+        Some(Box::new(WithPassthrough::new(
+            keep.clone(),
+            Box::new(TrigFeatures::new(d, &angles)?),
+        )?))
+    };
+    let u = system.action_dim();
+    let bounds: Vec<f64> = system.action_bounds().iter().copied().collect();
+    let policy: BoxedPolicy = if system.name() == "unicycle" {
+        Box::new(LinearPolicy::random(d, u, 0.1, seed)?)
+    } else {
+        let n = centres.unwrap_or(if system.name() == "cartpole" { 10 } else { 20 });
+        let x0m = system.initial_mean();
+        let x0s = system.initial_covariance();
+        let (fm, fs) = match &features {
+            Some(f) => {
+                let mo = f.moments(&x0m, &x0s)?;
+                (mo.mean, mo.cov)
+            }
+            None => (x0m, x0s),
+        };
+        // Feature covariances of sin/cos can be near-singular: a floor keeps
+        // the centre distribution proper.
+        let fs = fs + DMatrix::identity(fm.len(), fm.len()) * 1e-6;
+        let ell = DVector::from_fn(
+            fm.len(),
+            |i, _| {
+                if i < keep.len() { 0.0 } else { 0.7f64.ln() }
+            },
+        );
+        Box::new(RbfPolicy::random(n, u, &fm, &fs, &ell, 0.1, seed)?)
+    };
+    Controller::new(
+        d,
+        features,
+        policy,
+        Some(Box::new(SineSaturation::new(&bounds)?)),
+    )
+}
+
+/// The learning problem of an experiment: plant, trainer, policy, cost.
+pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreError> {
+    let system = sim::by_name(&args.system, Variant::Paper)?;
+    let spec = model_spec(system.as_ref(), &args.method)?;
+    let cost = learning_cost(system.as_ref())?;
+    let policy = controller(system.as_ref(), args.centres, args.seed)?;
+    Ok(LearningProblem {
+        plant: Box::new(SimPlant::new(system, args.seed)),
+        trainer: Box::new(MethodTrainer {
+            spec,
+            options: TrainOptions {
+                budget: args.train_budget.clone(),
+            },
+        }),
+        policy: Box::new(policy),
+        cost: Box::new(cost),
+    })
+}
+
+// ---------------------------------------------------------------------------
+// The report.
+
+/// One iteration of [`ExperimentReport`].
+#[derive(Debug, Clone, Serialize)]
+pub struct IterationDto {
+    pub iteration: usize,
+    pub training_set_size: usize,
+    pub actual_cost_to_go: f64,
+    pub predicted_cost_to_go: f64,
+    /// Σ_t std[c(x_t)], an upper bound on the predicted spread.
+    pub predicted_cost_to_go_std: f64,
+    pub solved: bool,
+    pub train_seconds: f64,
+    pub optimise_seconds: f64,
+    pub rollout_seconds: f64,
+    /// Per GP output: [log ℓ (A); log α; log σ_ε].
+    pub hyperparameters: Vec<Vec<f64>>,
+    /// Σ_κ diagonal of the reconstructed states (empty for standard).
+    pub sigma_kappa: Vec<f64>,
+    pub nlml: Vec<f64>,
+    pub optimiser: OptimiserDto,
+    pub policy_params: Vec<f64>,
+    /// E[c(x_t)], t = 0 … H.
+    pub predicted_cost_mean: Vec<f64>,
+    /// std[c(x_t)], t = 0 … H.
+    pub predicted_cost_std: Vec<f64>,
+    /// E[x_t] (H + 1 rows of D).
+    pub predicted_state_mean: Vec<Vec<f64>>,
+    /// sqrt(diag Σ_t) (H + 1 rows of D).
+    pub predicted_state_std: Vec<Vec<f64>>,
+    /// True states of the rollout (T + 1 rows of D).
+    pub actual_states: Vec<Vec<f64>>,
+    /// Applied actions (T rows of U).
+    pub actual_actions: Vec<Vec<f64>>,
+    /// True costs c(x_t), t = 0 … T.
+    pub actual_costs: Vec<f64>,
+}
+
+/// The optimiser's account of one policy optimisation.
+#[derive(Debug, Clone, Serialize)]
+pub struct OptimiserDto {
+    pub initial_value: f64,
+    pub value: f64,
+    pub evaluations: u64,
+    pub line_searches: u64,
+    pub restarts: usize,
+    pub stop: &'static str,
+}
+
+/// A whole experiment, as written to `--report`.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExperimentReport {
+    pub system: String,
+    pub method: String,
+    pub seed: u64,
+    pub horizon: usize,
+    pub dt: f64,
+    pub state_names: Vec<String>,
+    /// Mean actual cost-to-go of the random rollouts.
+    pub random_cost_to_go: f64,
+    pub iterations: Vec<IterationDto>,
+}
+
+fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
+    m.row_iter().map(|r| r.iter().copied().collect()).collect()
+}
+
+impl ExperimentReport {
+    /// The serialisable form of a loop's report.
+    pub fn new(args: &ExperimentArgs, system: &dyn System, report: &LoopReport) -> Self {
+        let iterations = report
+            .iterations
+            .iter()
+            .map(|it| IterationDto {
+                iteration: it.iteration,
+                training_set_size: it.training_set_size,
+                actual_cost_to_go: it.actual_cost_to_go,
+                predicted_cost_to_go: it.predicted_cost_to_go,
+                predicted_cost_to_go_std: it.predicted_cost_to_go_std,
+                solved: it.solved,
+                train_seconds: it.timings.train_s,
+                optimise_seconds: it.timings.optimise_s,
+                rollout_seconds: it.timings.rollout_s,
+                hyperparameters: it.hyperparameters.clone(),
+                sigma_kappa: it.sigma_kappa.clone(),
+                nlml: it.nlml.clone(),
+                optimiser: OptimiserDto {
+                    initial_value: it.optimisation.initial_value,
+                    value: it.optimisation.value,
+                    evaluations: it.optimisation.evaluations,
+                    line_searches: it.optimisation.line_searches,
+                    restarts: it.optimisation.restarts,
+                    stop: it.optimisation.stop.as_str(),
+                },
+                policy_params: it.policy_params.iter().copied().collect(),
+                predicted_cost_mean: it.predicted.cost_mean.clone(),
+                predicted_cost_std: it
+                    .predicted
+                    .cost_var
+                    .iter()
+                    .map(|v| v.max(0.0).sqrt())
+                    .collect(),
+                predicted_state_mean: it
+                    .predicted
+                    .states
+                    .iter()
+                    .map(|g| g.mean.iter().copied().collect())
+                    .collect(),
+                predicted_state_std: it
+                    .predicted
+                    .states
+                    .iter()
+                    .map(|g| g.cov.diagonal().iter().map(|v| v.max(0.0).sqrt()).collect())
+                    .collect(),
+                actual_states: rows(&it.actual.true_states),
+                actual_actions: rows(&it.actual.actions),
+                actual_costs: it.actual.costs.clone(),
+            })
+            .collect();
+        Self {
+            system: args.system.clone(),
+            method: args.method.clone(),
+            seed: args.seed,
+            horizon: report.horizon,
+            dt: system.dt(),
+            state_names: system.state_names().iter().map(|s| s.to_string()).collect(),
+            random_cost_to_go: report.random_cost_to_go(),
+            iterations,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// The plot.
+
+/// Writes the SVG: (top) actual cost-to-go per iteration against the
+/// predicted mean ± 2 std; (bottom) the last rollout's trajectory of
+/// `state` (the first angle, else the first position of a known pair)
+/// against its predicted mean ± 2 std.
+pub fn write_plot(path: &Path, report: &ExperimentReport, state: usize) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (900, 900)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (top, bottom) = root.split_vertically(450);
+    let its = &report.iterations;
+    let n = its.len().max(1) as f64;
+    let hi = its
+        .iter()
+        .map(|i| {
+            i.actual_cost_to_go
+                .max(i.predicted_cost_to_go + 2.0 * i.predicted_cost_to_go_std)
+        })
+        .chain(std::iter::once(report.random_cost_to_go))
+        .fold(1e-9, f64::max)
+        * 1.05;
+    let lo = its
+        .iter()
+        .map(|i| {
+            (i.predicted_cost_to_go - 2.0 * i.predicted_cost_to_go_std).min(i.actual_cost_to_go)
+        })
+        .fold(0.0, f64::min);
+    let mut chart = ChartBuilder::on(&top)
+        .caption(
+            format!(
+                "{} ({}): cost-to-go per iteration",
+                report.system, report.method
+            ),
+            ("sans-serif", 20),
+        )
+        .margin(15)
+        .x_label_area_size(35)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.5..n + 0.5, lo..hi)?;
+    chart
+        .configure_mesh()
+        .x_desc("iteration")
+        .y_desc("cost-to-go")
+        .draw()?;
+    chart
+        .draw_series(LineSeries::new(
+            [
+                (0.5, report.random_cost_to_go),
+                (n + 0.5, report.random_cost_to_go),
+            ],
+            BLACK.mix(0.4),
+        ))?
+        .label("random rollout")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.mix(0.4)));
+    let pred: Vec<(f64, f64)> = its
+        .iter()
+        .map(|i| (i.iteration as f64, i.predicted_cost_to_go))
+        .collect();
+    for i in its {
+        let x = i.iteration as f64;
+        let (m, s) = (i.predicted_cost_to_go, i.predicted_cost_to_go_std);
+        chart.draw_series(std::iter::once(PathElement::new(
+            [(x, m - 2.0 * s), (x, m + 2.0 * s)],
+            BLUE.mix(0.5).stroke_width(2),
+        )))?;
+    }
+    chart
+        .draw_series(LineSeries::new(pred.clone(), BLUE))?
+        .label("predicted (mean ± 2 std bound)")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE));
+    chart.draw_series(pred.iter().map(|&p| Circle::new(p, 4, BLUE.filled())))?;
+    let act: Vec<(f64, f64)> = its
+        .iter()
+        .map(|i| (i.iteration as f64, i.actual_cost_to_go))
+        .collect();
+    chart
+        .draw_series(LineSeries::new(act.clone(), RED))?
+        .label("actual")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED));
+    chart.draw_series(act.iter().map(|&p| Cross::new(p, 5, RED.stroke_width(2))))?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+
+    if let Some(last) = its.last() {
+        let dt = report.dt;
+        let name = report
+            .state_names
+            .get(state)
+            .cloned()
+            .unwrap_or_else(|| format!("x[{state}]"));
+        let actual: Vec<(f64, f64)> = last
+            .actual_states
+            .iter()
+            .enumerate()
+            .filter_map(|(t, x)| x.get(state).map(|v| (t as f64 * dt, *v)))
+            .collect();
+        let band: Vec<(f64, f64, f64)> = last
+            .predicted_state_mean
+            .iter()
+            .zip(&last.predicted_state_std)
+            .enumerate()
+            .filter_map(|(t, (m, s))| Some((t as f64 * dt, *m.get(state)?, *s.get(state)?)))
+            .collect();
+        let ys = actual
+            .iter()
+            .map(|p| p.1)
+            .chain(band.iter().flat_map(|b| [b.1 - 2.0 * b.2, b.1 + 2.0 * b.2]));
+        let (ymin, ymax) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| {
+            (a.min(y), b.max(y))
+        });
+        let (ymin, ymax) = if ymin.is_finite() && ymax > ymin {
+            (ymin - 0.05 * (ymax - ymin), ymax + 0.05 * (ymax - ymin))
+        } else {
+            (-1.0, 1.0)
+        };
+        let tmax = band.last().map_or(1.0, |b| b.0).max(dt);
+        let mut chart = ChartBuilder::on(&bottom)
+            .caption(
+                format!(
+                    "iteration {}: {name}, rollout vs prediction",
+                    last.iteration
+                ),
+                ("sans-serif", 20),
+            )
+            .margin(15)
+            .x_label_area_size(35)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..tmax, ymin..ymax)?;
+        chart
+            .configure_mesh()
+            .x_desc("time (s)")
+            .y_desc(name.as_str())
+            .draw()?;
+        let mut poly: Vec<(f64, f64)> = band.iter().map(|b| (b.0, b.1 + 2.0 * b.2)).collect();
+        poly.extend(band.iter().rev().map(|b| (b.0, b.1 - 2.0 * b.2)));
+        chart
+            .draw_series(std::iter::once(Polygon::new(poly, BLUE.mix(0.2))))?
+            .label("predicted ± 2 std")
+            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], BLUE.mix(0.2).filled()));
+        chart
+            .draw_series(LineSeries::new(band.iter().map(|b| (b.0, b.1)), BLUE))?
+            .label("predicted mean")
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE));
+        chart
+            .draw_series(LineSeries::new(actual, RED))?
+            .label("actual")
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+/// The state whose trajectory the plot shows: the first angle, else the
+/// first position of a known pair, else state 0.
+pub fn plotted_state(system: &dyn System) -> usize {
+    system
+        .angle_states()
+        .first()
+        .copied()
+        .or_else(|| system.position_velocity_pairs().first().map(|p| p.0))
+        .unwrap_or(0)
+}
+
+// ---------------------------------------------------------------------------
+// The runner.
+
+/// A progress line for a stage event, or `None` to stay quiet (optimiser
+/// evaluations are reported every 25).
+pub fn progress_line(p: &Progress) -> Option<String> {
+    let head = if p.iteration == 0 {
+        "random".to_string()
+    } else {
+        format!("iteration {}/{}", p.iteration, p.iterations)
+    };
+    match (p.stage, p.step) {
+        (Stage::RandomRollout, _) => Some(format!(
+            "{head}: rollout {}/{}: actual cost-to-go {:.3}",
+            p.step,
+            p.of,
+            p.value.unwrap_or(f64::NAN)
+        )),
+        (Stage::Training, 0) => Some(format!("{head}: training the dynamics model")),
+        (Stage::Training, _) => None,
+        (Stage::Optimising, 0) => Some(format!("{head}: optimising the policy")),
+        (Stage::Optimising, k) if k == 1 || k % 25 == 0 => Some(format!(
+            "{head}: optimising: evaluation {k}/{}, J = {:.4}",
+            p.of,
+            p.value.unwrap_or(f64::NAN)
+        )),
+        (Stage::Optimising, _) => None,
+        (Stage::Rollout, 0) => None,
+        (Stage::Rollout, _) => Some(format!(
+            "{head}: rollout: actual cost-to-go {:.3}",
+            p.value.unwrap_or(f64::NAN)
+        )),
+    }
+}
+
+/// Runs `pilcod experiment`: the loop with progress lines on stderr, a
+/// summary table on stdout, the JSON report and the SVG plot if asked.
+pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
+    let system = sim::by_name(&args.system, Variant::Paper)?;
+    let mut problem = learning_problem(&args)?;
+    let config = args.loop_config();
+    let start = Instant::now();
+    let mut stage_start = Instant::now();
+    let report = crate::core::pilco::run_learning_loop(
+        &mut problem,
+        &config,
+        &mut |p| {
+            if let Some(line) = progress_line(p) {
+                eprintln!("[{:7.1} s] {line}", start.elapsed().as_secs_f64());
+            }
+            if p.step == 0 {
+                stage_start = Instant::now();
+            } else if p.stage == Stage::Training {
+                eprintln!(
+                    "[{:7.1} s] iteration {}/{}: trained in {:.1} s",
+                    start.elapsed().as_secs_f64(),
+                    p.iteration,
+                    p.iterations,
+                    stage_start.elapsed().as_secs_f64()
+                );
+            }
+        },
+        &|| false,
+    )
+    .context("the learning loop failed")?;
+    let dto = ExperimentReport::new(&args, system.as_ref(), &report);
+    println!(
+        "{} / {} / seed {}: random rollout cost-to-go {:.3}",
+        dto.system, dto.method, dto.seed, dto.random_cost_to_go
+    );
+    println!("iter      n   actual  predicted ± 2 std   solved  train s  optim s");
+    for i in &dto.iterations {
+        println!(
+            "{:4} {:6} {:8.3} {:10.3} ± {:6.3} {:>8} {:8.1} {:8.1}",
+            i.iteration,
+            i.training_set_size,
+            i.actual_cost_to_go,
+            i.predicted_cost_to_go,
+            2.0 * i.predicted_cost_to_go_std,
+            i.solved,
+            i.train_seconds,
+            i.optimise_seconds
+        );
+    }
+    if let Some(path) = &args.report {
+        let json = serde_json::to_string_pretty(&dto)?;
+        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("report written to {}", path.display());
+    }
+    if let Some(path) = &args.plot {
+        write_plot(path, &dto, plotted_state(system.as_ref()))
+            .with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("plot written to {}", path.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_the_documented_command_line() {
+        let a = ExperimentArgs::parse_cli(&[
+            "pendulum",
+            "--method",
+            "integral",
+            "--iterations",
+            "10",
+            "--seed",
+            "1",
+            "--report",
+            "out.json",
+            "--plot",
+            "out.svg",
+        ])
+        .unwrap();
+        assert_eq!(a.system, "pendulum");
+        assert_eq!(a.method, "integral");
+        assert_eq!(a.iterations, 10);
+        assert_eq!(a.report.as_deref(), Some(Path::new("out.json")));
+        assert_eq!(a.plot.as_deref(), Some(Path::new("out.svg")));
+        assert!(ExperimentArgs::parse_cli(&["pendulum", "--bogus"]).is_err());
+        assert!(
+            learning_problem(&ExperimentArgs {
+                method: "sideways".into(),
+                ..ExperimentArgs::default()
+            })
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn every_system_gets_a_problem_whose_cost_matches_the_true_cost() {
+        // Reference: each system's own true_cost at random states (the
+        // unicycle's learning cost is a small-angle approximation: compared
+        // near upright only).
+        use crate::core::moments::testing::{random_vector, rng};
+        let mut r = rng(4);
+        for name in ["pendulum", "cartpole", "unicycle"] {
+            let args = ExperimentArgs {
+                system: name.into(),
+                ..ExperimentArgs::default()
+            };
+            let p = learning_problem(&args).unwrap();
+            let system = sim::by_name(name, Variant::Paper).unwrap();
+            let d = system.state_dim();
+            let scale = if name == "unicycle" { 0.01 } else { 1.0 };
+            for _ in 0..5 {
+                let x = random_vector(&mut r, d, scale);
+                let c = p.cost.moments(&x, &DMatrix::zeros(d, d)).unwrap().mean[0];
+                let tol = if name == "unicycle" { 1e-3 } else { 1e-12 };
+                assert!(
+                    (c - system.true_cost(&x)).abs() < tol,
+                    "{name}: {c} vs {}",
+                    system.true_cost(&x)
+                );
+            }
+            // The controller acts within the bounds.
+            let u = p
+                .policy
+                .moments(&system.initial_mean(), &DMatrix::zeros(d, d))
+                .unwrap()
+                .mean;
+            let b = system.action_bounds();
+            assert!(u.iter().zip(b.iter()).all(|(u, b)| u.abs() <= *b + 1e-12));
+        }
+    }
+
+    #[test]
+    fn pendulum_learning_improves_on_the_random_policy() {
+        // Reference: the random rollout's actual cost-to-go. A reduced budget
+        // (H = 30, two iterations, short optimisations) on the paper's
+        // pendulum, seeded: the learnt policy's actual cost-to-go must beat
+        // the random policy's by a margin, and the run must write its report
+        // and plot.
+        let dir = tempfile::tempdir().unwrap();
+        let args = ExperimentArgs {
+            system: "pendulum".into(),
+            iterations: 2,
+            seed: 3,
+            horizon: Some(30),
+            centres: Some(10),
+            policy_budget: Budget {
+                max_line_searches: 25,
+                max_evaluations: 50,
+                ..Budget::default()
+            },
+            train_budget: Budget {
+                max_line_searches: 40,
+                max_evaluations: 80,
+                ..Budget::default()
+            },
+            report: Some(dir.path().join("r.json")),
+            plot: Some(dir.path().join("p.svg")),
+            ..ExperimentArgs::default()
+        };
+        let t = Instant::now();
+        let mut problem = learning_problem(&args).unwrap();
+        let report = crate::core::pilco::run_learning_loop(
+            &mut problem,
+            &args.loop_config(),
+            &mut |_| {},
+            &|| false,
+        )
+        .unwrap();
+        eprintln!("pendulum learning test: {:.1} s", t.elapsed().as_secs_f64());
+        let random = report.random_cost_to_go();
+        let best = report
+            .iterations
+            .iter()
+            .map(|i| i.actual_cost_to_go)
+            .fold(f64::INFINITY, f64::min);
+        for i in &report.iterations {
+            eprintln!(
+                "iteration {}: actual {:.3}, predicted {:.3} ± {:.3}, J0 {:.3}, evals {}",
+                i.iteration,
+                i.actual_cost_to_go,
+                i.predicted_cost_to_go,
+                i.predicted_cost_to_go_std,
+                i.optimisation.initial_value,
+                i.optimisation.evaluations
+            );
+        }
+        assert!(best < random - 1.0, "best {best} vs random {random}");
+        run(args.clone()).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("r.json")).unwrap())
+                .unwrap();
+        assert_eq!(json["iterations"].as_array().unwrap().len(), 2);
+        let svg = std::fs::read_to_string(dir.path().join("p.svg")).unwrap();
+        assert!(svg.contains("<svg") && svg.contains("cost-to-go"));
+    }
+}
