@@ -34,6 +34,17 @@
 //! alike; pairs are visited once (b ≤ a) and Q_aa is evaluated on one triangle.
 //!
 //! The output excludes observation noise (latent prediction).
+//!
+//! Performance: the n × n buffer is a per-thread workspace reused across
+//! calls (8n² bytes per thread that predicts), the two n²-sized products go
+//! through faer, and the exponentials through [`exp_fast`] in a loop compiled
+//! for AVX-512F or AVX2 when the CPU has them (runtime detection; portable
+//! code otherwise). `benches/moments.rs` times it.
+//!
+//! Tests (below): every Jacobian against central finite differences, the
+//! fast path against a naive double loop, Monte Carlo (10⁵ samples, 5
+//! standard errors), the s → 0 limit against deterministic prediction, S
+//! symmetric PSD, and each exp-pass build against std's exp.
 
 use std::borrow::Borrow;
 
@@ -42,6 +53,7 @@ use nalgebra::{DMatrix, DVector};
 use super::{GaussianBlock, InputJacobians, Moments, check_input};
 use crate::core::CoreError;
 use crate::core::gp::PredictiveGp;
+use crate::core::linalg::{gemm, view};
 
 /// Whether S includes the expected model variance E_z[var f_a].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -176,8 +188,6 @@ pub(crate) struct MeanPart {
     pub q: DVector<f64>,
     /// Λ⁻¹ ν_i as rows (n × A).
     pub a: DMatrix<f64>,
-    /// The transpose of `a` (A × n), the right factor of the GEMM.
-    pub a_t: DMatrix<f64>,
     /// log k(z_i, m) = log α² − ½ ν_iᵀ Λ⁻¹ ν_i (n).
     pub log_k: DVector<f64>,
     /// M_a.
@@ -256,29 +266,25 @@ pub(crate) fn moment_match(
         None
     };
 
-    let mut ws = Workspace {
-        g: DMatrix::zeros(n, n),
-        at: DMatrix::zeros(n, a_dim),
-        bt: DMatrix::zeros(n, a_dim),
-        pb: DMatrix::zeros(n, a_dim),
-        u: vec![0.0; n],
-        v: vec![0.0; n],
-        r: DVector::zeros(n),
-        c: DVector::zeros(n),
+    // The n × n buffer is reused across calls on this thread (no allocation
+    // or page faults per prediction step); a nested call gets its own.
+    let mut fresh = None;
+    let mut cached = WORKSPACE.with(|w| w.try_borrow_mut().ok().map(|mut w| w.take()));
+    let ws_slot: &mut Option<Workspace> = match cached.as_mut() {
+        Some(slot) => slot,
+        None => &mut fresh,
     };
-    let mut cov = DMatrix::zeros(e, e);
-    for ia in 0..e {
-        for ib in 0..=ia {
-            let with_var = ia == ib && variance == OutputVariance::WithModelVariance;
-            let pair = pair_moment(gp, &parts, ia, ib, with_var, s, &mut ws, jac.as_mut())?;
-            let mut sab = pair - parts[ia].mean * parts[ib].mean;
-            if with_var {
-                sab += gp.outputs[ia].hyper.signal_var();
+    let ws = ws_slot.get_or_insert_with(|| Workspace::new(n, a_dim));
+    ws.resize(n, a_dim);
+    let result = pair_loop(gp, variance, &parts, s, ws, jac.as_mut());
+    if let Some(slot) = cached {
+        WORKSPACE.with(|w| {
+            if let Ok(mut w) = w.try_borrow_mut() {
+                *w = slot;
             }
-            cov[(ia, ib)] = sab;
-            cov[(ib, ia)] = sab;
-        }
+        });
     }
+    let cov = result?;
 
     let moments = Moments { mean, cov, io };
     if moments
@@ -313,6 +319,61 @@ pub(crate) fn moment_match(
         mean_parts: parts,
         nu,
     })
+}
+
+thread_local! {
+    /// The per-thread workspace of [`moment_match`], kept between calls.
+    static WORKSPACE: std::cell::RefCell<Option<Workspace>> = const { std::cell::RefCell::new(None) };
+}
+
+impl Workspace {
+    fn new(n: usize, a: usize) -> Self {
+        Self {
+            g: DMatrix::zeros(n, n),
+            at: DMatrix::zeros(n, a),
+            bt: DMatrix::zeros(n, a),
+            pb: DMatrix::zeros(n, a),
+            u: vec![0.0; n],
+            v: vec![0.0; n],
+            r: DVector::zeros(n),
+            c: DVector::zeros(n),
+        }
+    }
+
+    /// Reshapes the buffers for n support points and A inputs (contents are
+    /// overwritten before use, so only the sizes matter).
+    fn resize(&mut self, n: usize, a: usize) {
+        if self.u.len() != n || self.at.ncols() != a {
+            *self = Self::new(n, a);
+        }
+    }
+}
+
+/// All pairs b ≤ a of the output covariance (centred, with the model
+/// variance on the diagonal if asked), writing their Jacobian rows.
+fn pair_loop(
+    gp: &PredictiveGp,
+    variance: OutputVariance,
+    parts: &[MeanPart],
+    s: &DMatrix<f64>,
+    ws: &mut Workspace,
+    mut jac: Option<&mut InputJacobians>,
+) -> Result<DMatrix<f64>, CoreError> {
+    let e = parts.len();
+    let mut cov = DMatrix::zeros(e, e);
+    for ia in 0..e {
+        for ib in 0..=ia {
+            let with_var = ia == ib && variance == OutputVariance::WithModelVariance;
+            let pair = pair_moment(gp, parts, ia, ib, with_var, s, ws, jac.as_deref_mut())?;
+            let mut sab = pair - parts[ia].mean * parts[ib].mean;
+            if with_var {
+                sab += gp.outputs[ia].hyper.signal_var();
+            }
+            cov[(ia, ib)] = sab;
+            cov[(ib, ia)] = sab;
+        }
+    }
+    Ok(cov)
 }
 
 /// Cholesky of an SPD matrix, as a typed error when it fails.
@@ -401,7 +462,6 @@ fn mean_part(
         psi,
         t,
         q,
-        a_t: a.transpose(),
         a,
         log_k,
         mean,
@@ -512,7 +572,8 @@ fn pair_moment(
         ws.u[i] = pa.log_k[i] + 0.5 * qa - 0.5 * log_det_r;
         ws.v[i] = pb.log_k[i] + 0.5 * qb;
     }
-    ws.g.gemm(1.0, &ws.at, &pb.a_t, 0.0);
+    // (A_a T) B_bᵀ: faer's kernels handle the thin inner dimension A well.
+    gemm(&mut ws.g, 0.0, 1.0, view(&ws.at), view(&pb.a).transpose());
 
     let same = ia == ib;
     let beta_a = gp.outputs[ia].beta.as_slice();
@@ -550,7 +611,7 @@ fn pair_moment(
         ws.r += p.column(k);
         ws.c[k] = p.column(k).sum();
     }
-    ws.pb.gemm(1.0, p, &pb.a, 0.0);
+    gemm(&mut ws.pb, 0.0, 1.0, view(p), view(&pb.a));
 
     // g_m = A_aᵀ r + B_bᵀ c; H = A_aᵀ diag(r) A_a + B_bᵀ diag(c) B_b + X + Xᵀ, X = A_aᵀ P B_b.
     let gm = pa.a.tr_mul(&ws.r) + pb.a.tr_mul(&ws.c);
@@ -604,12 +665,33 @@ fn weighted_exp(
 ) -> f64 {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above); the
+            // callee is the portable code compiled with it enabled.
+            return unsafe { weighted_exp_avx512(g, n, u, v, beta_a, beta_b, inv_k, lower) };
+        }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above); the callee is
             // the portable code compiled with AVX2 enabled.
             return unsafe { weighted_exp_avx2(g, n, u, v, beta_a, beta_b, inv_k, lower) };
         }
     }
+    weighted_exp_body(g, n, u, v, beta_a, beta_b, inv_k, lower)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+fn weighted_exp_avx512(
+    g: &mut [f64],
+    n: usize,
+    u: &[f64],
+    v: &[f64],
+    beta_a: &[f64],
+    beta_b: &[f64],
+    inv_k: Option<&[f64]>,
+    lower: bool,
+) -> f64 {
     weighted_exp_body(g, n, u, v, beta_a, beta_b, inv_k, lower)
 }
 
@@ -656,8 +738,8 @@ fn weighted_exp_body(
     total
 }
 
-/// One column of [`weighted_exp`], eight independent accumulators so that
-/// the loop vectorises.
+/// One column of [`weighted_exp`]: a plain element-wise loop (which the
+/// compiler vectorises), then a sum with eight independent accumulators.
 #[inline(always)]
 fn column_pass(
     col: &mut [f64],
@@ -667,47 +749,30 @@ fn column_pass(
     vk: f64,
     bk: f64,
 ) -> f64 {
-    const L: usize = 8;
-    let mut acc = [0.0; L];
     let len = col.len();
-    let main = len - len % L;
+    let (u, ba) = (&u[..len], &ba[..len]);
     match ik {
         None => {
-            for ((c, uu), bb) in col[..main]
-                .chunks_exact_mut(L)
-                .zip(u[..main].chunks_exact(L))
-                .zip(ba[..main].chunks_exact(L))
-            {
-                for l in 0..L {
-                    let p = bb[l] * bk * exp_fast(c[l] + uu[l] + vk);
-                    c[l] = p;
-                    acc[l] += p;
-                }
+            for ((c, &uu), &bb) in col.iter_mut().zip(u).zip(ba) {
+                *c = bb * bk * exp_fast(*c + uu + vk);
             }
         }
         Some(ik) => {
-            for (((c, uu), bb), kk) in col[..main]
-                .chunks_exact_mut(L)
-                .zip(u[..main].chunks_exact(L))
-                .zip(ba[..main].chunks_exact(L))
-                .zip(ik[..main].chunks_exact(L))
-            {
-                for l in 0..L {
-                    let p = (bb[l] * bk - kk[l]) * exp_fast(c[l] + uu[l] + vk);
-                    c[l] = p;
-                    acc[l] += p;
-                }
+            let ik = &ik[..len];
+            for (((c, &uu), &bb), &kk) in col.iter_mut().zip(u).zip(ba).zip(ik) {
+                *c = (bb * bk - kk) * exp_fast(*c + uu + vk);
             }
         }
     }
-    let mut sum: f64 = acc.iter().sum();
-    for i in main..len {
-        let w = ba[i] * bk - ik.map_or(0.0, |k| k[i]);
-        let p = w * exp_fast(col[i] + u[i] + vk);
-        col[i] = p;
-        sum += p;
+    const L: usize = 8;
+    let mut acc = [0.0; L];
+    let mut chunks = col.chunks_exact(L);
+    for ch in &mut chunks {
+        for l in 0..L {
+            acc[l] += ch[l];
+        }
     }
-    sum
+    acc.iter().sum::<f64>() + chunks.remainder().iter().sum::<f64>()
 }
 
 /// exp(x) to within 1 ulp or so, written so that it vectorises: Cody–Waite
@@ -917,6 +982,69 @@ pub(crate) mod tests {
         assert_eq!(exp_fast(800.0), f64::INFINITY);
         assert!(exp_fast(f64::NAN).is_nan());
         assert_eq!(exp_fast(0.0), 1.0);
+    }
+
+    #[test]
+    fn every_exp_pass_variant_matches_scalar_reference() {
+        // Reference: P_ij = W_ij exp(g_ij + u_i + v_j) with std's exp, full
+        // and lower-triangle modes, for the portable, AVX2 and AVX-512 builds
+        // of the pass (whichever this CPU supports).
+        let mut r = rng(9);
+        let n = 37;
+        let g0 = DMatrix::from_fn(n, n, |_, _| r.sample::<f64, _>(StandardNormal));
+        let g0 = &g0 + g0.transpose();
+        let u = random_vector(&mut r, n, 1.0);
+        let ba = random_vector(&mut r, n, 1.0);
+        let ik = random_spd(&mut r, n, 0.1);
+        for (lower, bb) in [(false, random_vector(&mut r, n, 1.0)), (true, ba.clone())] {
+            for inv_k in [None, Some(ik.as_slice())] {
+                let v = if lower {
+                    u.clone()
+                } else {
+                    random_vector(&mut r, n, 1.0)
+                };
+                let mut want = 0.0;
+                for j in 0..n {
+                    for i in 0..n {
+                        let w = ba[i] * bb[j] - inv_k.map_or(0.0, |k| k[i + n * j]);
+                        want += w * (g0[(i, j)] + u[i] + v[j]).exp();
+                    }
+                }
+                let run = |f: &dyn Fn(&mut [f64]) -> f64| {
+                    let mut g = g0.clone();
+                    let sum = f(g.as_mut_slice());
+                    assert!(
+                        (sum - want).abs() < 1e-12 * want.abs().max(1.0),
+                        "{sum} vs {want}"
+                    );
+                    for j in 0..n {
+                        for i in if lower { j..n } else { 0..n } {
+                            let w = ba[i] * bb[j] - inv_k.map_or(0.0, |k| k[i + n * j]);
+                            let p = w * (g0[(i, j)] + u[i] + v[j]).exp();
+                            assert!((g[(i, j)] - p).abs() < 1e-13 * p.abs().max(1.0));
+                        }
+                    }
+                };
+                let (us, vs, bas, bbs) = (u.as_slice(), v.as_slice(), ba.as_slice(), bb.as_slice());
+                run(&|g| weighted_exp_body(g, n, us, vs, bas, bbs, inv_k, lower));
+                run(&|g| weighted_exp(g, n, us, vs, bas, bbs, inv_k, lower));
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if std::arch::is_x86_feature_detected!("avx2") {
+                        // SAFETY: AVX2 detected.
+                        run(&|g| unsafe {
+                            weighted_exp_avx2(g, n, us, vs, bas, bbs, inv_k, lower)
+                        });
+                    }
+                    if std::arch::is_x86_feature_detected!("avx512f") {
+                        // SAFETY: AVX-512F detected.
+                        run(&|g| unsafe {
+                            weighted_exp_avx512(g, n, us, vs, bas, bbs, inv_k, lower)
+                        });
+                    }
+                }
+            }
+        }
     }
 
     #[test]
