@@ -1,0 +1,961 @@
+//! `pilcod study`: the paper's comparison (Hall, Rasmussen & Maciejowski
+//! 2012, section VI, Fig. 4 and 5) of standard, integral and derivative
+//! reconstruction, run end to end on a built-in system.
+//!
+//! A study is the set of runs (method, Σ_κ option, seed): each run is one
+//! PILCO learning loop ([`crate::core::pilco::run_learning_loop`], MATH.md
+//! §9) from its own seeded random rollout. Runs of different methods with the
+//! same seed start from the same random data. The runs are spread over up to
+//! `--threads` worker threads (each run is single-threaded inside: faer runs
+//! sequentially, see `core::linalg`).
+//!
+//! Output directory layout:
+//!
+//! - `runs/<method>-<sigma>-seed<k>.json`: one finished run
+//!   ([`RunRecord`]), written atomically (temporary file + rename) as soon as
+//!   it finishes. A rerun with the same settings skips every run whose file
+//!   exists, so an interrupted study resumes where it stopped. A run that
+//!   failed numerically is recorded with its error and counts as unsolved.
+//! - `summary.json` ([`Summary`]): per (method, Σ_κ option) and iteration
+//!   the fraction of seeds solved (the system's `solved`), box statistics and
+//!   medians of the actual and predicted cost-to-go, the learned σ_κ, the
+//!   stage times and the one-step prediction time.
+//! - `cost_to_go.svg`: the paper's Fig. 4 / 5, box plots per iteration of
+//!   the actual cost-to-go (top row) and of the predicted mean cost-to-go
+//!   (bottom row), one column per (method, Σ_κ option);
+//!   `solved.svg`: the fraction solved per iteration.
+//!
+//! The one-step prediction time is measured after every training, on the
+//! trained model itself ([`TimedTrainer`]): the moments (and, separately,
+//! moments with all Jacobians) of x_{t+1} at a Gaussian (state, action), at
+//! the same training-set size n for every method of a seed and iteration.
+
+pub mod plot;
+pub mod problem;
+pub mod stats;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+
+use crate::core::CoreError;
+use crate::core::data::Transitions;
+use crate::core::optimize::Budget;
+use crate::core::pilco::{LoopConfig, LoopReport, ModelTrainer, Stage, TrainedModel, run_learning_loop};
+use crate::core::relations::{Kappa, Method};
+use stats::{BoxStats, median};
+
+/// Version of the run and summary files.
+pub const FORMAT: u32 = 1;
+
+/// The command line of `pilcod study`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct StudyArgs {
+    /// Built-in system: pendulum, pendulum-pilco, cartpole, unicycle.
+    pub system: String,
+    /// Model methods to compare (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "standard,integral,derivative")]
+    pub methods: Vec<String>,
+    /// Number of seeds per (method, Σ_κ option); seeds are first-seed … first-seed + K − 1.
+    #[arg(long, default_value_t = 10)]
+    pub seeds: u64,
+    /// The first seed.
+    #[arg(long, default_value_t = 1)]
+    pub first_seed: u64,
+    /// Learning iterations per run (after the random rollouts).
+    #[arg(long, default_value_t = 10)]
+    pub iterations: usize,
+    /// Σ_κ options for the reconstructed methods (comma-separated):
+    /// `learned`, a fixed variance (e.g. `1e-8`), or `x<factor>` (learned, inflated, e.g. `x10`).
+    /// The standard method has no Σ_κ and runs once per seed.
+    #[arg(long, value_delimiter = ',', default_value = "learned")]
+    pub sigma_kappa: Vec<String>,
+    /// Output directory (created; reused to resume).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Worker threads (default: the available cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Horizon H in steps (default: the system's).
+    #[arg(long)]
+    pub horizon: Option<usize>,
+    /// Random rollouts before the first iteration.
+    #[arg(long, default_value_t = 1)]
+    pub initial_rollouts: usize,
+    /// Policy optimisation: line searches per iteration.
+    #[arg(long, default_value_t = 50)]
+    pub policy_line_searches: u64,
+    /// Policy optimisation: objective evaluations per iteration.
+    #[arg(long, default_value_t = 100)]
+    pub policy_evaluations: u64,
+    /// Model training: line searches per GP (or position–velocity pair).
+    #[arg(long, default_value_t = 100)]
+    pub train_line_searches: u64,
+    /// Model training: objective evaluations per GP (or pair).
+    #[arg(long, default_value_t = 200)]
+    pub train_evaluations: u64,
+}
+
+/// How Σ_κ is chosen for the reconstructed states (MATH.md §7).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SigmaKappaOption {
+    /// Learned by the joint likelihood (paper eq. 9).
+    Learned,
+    /// A fixed variance σ_κ² (the paper's unicycle: 1e-8).
+    Fixed(f64),
+    /// Learned, then multiplied by the factor (the paper's remedy).
+    Inflated(f64),
+}
+
+impl SigmaKappaOption {
+    /// The label used in file names and the summary: `learned`, `fixed<v>`, `x<f>`.
+    pub fn label(&self) -> String {
+        match self {
+            Self::Learned => "learned".into(),
+            Self::Fixed(v) => format!("fixed{v:e}"),
+            Self::Inflated(f) => format!("x{f}"),
+        }
+    }
+
+    /// The core's Σ_κ choice.
+    pub fn kappa(&self) -> Kappa {
+        match *self {
+            Self::Learned => Kappa::Learned,
+            Self::Fixed(variance) => Kappa::Fixed { variance },
+            Self::Inflated(factor) => Kappa::Inflated { factor },
+        }
+    }
+}
+
+impl FromStr for SigmaKappaOption {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        let s = s.trim();
+        if s == "learned" {
+            return Ok(Self::Learned);
+        }
+        if let Some(f) = s.strip_prefix('x') {
+            let f: f64 = f.parse().with_context(|| format!("σ_κ factor {s:?}"))?;
+            if !(f.is_finite() && f > 0.0) {
+                bail!("σ_κ inflation factor must be positive, got {f}");
+            }
+            return Ok(Self::Inflated(f));
+        }
+        let v: f64 = s
+            .parse()
+            .with_context(|| format!("σ_κ option {s:?}: expected learned, a variance or x<factor>"))?;
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("σ_κ variance must be non-negative, got {v}");
+        }
+        Ok(Self::Fixed(v))
+    }
+}
+
+/// Parses a method name.
+pub fn parse_method(s: &str) -> anyhow::Result<Method> {
+    match s.trim() {
+        "standard" => Ok(Method::Standard),
+        "integral" => Ok(Method::Integral),
+        "derivative" => Ok(Method::Derivative),
+        other => bail!("unknown method {other:?} (known: standard, integral, derivative)"),
+    }
+}
+
+/// Optimiser limits as recorded in the run files.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BudgetSettings {
+    pub max_line_searches: u64,
+    pub max_evaluations: u64,
+    pub max_restarts: usize,
+}
+
+impl BudgetSettings {
+    pub fn budget(&self) -> Budget {
+        Budget {
+            max_line_searches: self.max_line_searches,
+            max_evaluations: self.max_evaluations,
+            max_restarts: self.max_restarts,
+            ..Budget::default()
+        }
+    }
+}
+
+/// What every run of a study shares; a run file is reused only if its
+/// settings equal the study's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSettings {
+    pub system: String,
+    pub iterations: usize,
+    /// `None`: the system's default.
+    pub horizon: Option<usize>,
+    pub initial_rollouts: usize,
+    pub policy_budget: BudgetSettings,
+    pub train_budget: BudgetSettings,
+}
+
+/// One run of a study.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunSpec {
+    pub settings: RunSettings,
+    pub method: Method,
+    /// Ignored for the standard method.
+    pub sigma_kappa: SigmaKappaOption,
+    pub seed: u64,
+}
+
+/// (method, Σ_κ label): one column of the figures.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct GroupKey {
+    pub method: String,
+    /// `none` for the standard method.
+    pub sigma_kappa: String,
+}
+
+impl GroupKey {
+    pub fn label(&self) -> String {
+        if self.sigma_kappa == "none" {
+            self.method.clone()
+        } else {
+            format!("{} (Σκ {})", self.method, self.sigma_kappa)
+        }
+    }
+}
+
+impl RunSpec {
+    pub fn group(&self) -> GroupKey {
+        GroupKey {
+            method: self.method.name().to_string(),
+            sigma_kappa: if self.method == Method::Standard {
+                "none".into()
+            } else {
+                self.sigma_kappa.label()
+            },
+        }
+    }
+
+    /// `<method>-<sigma>-seed<k>.json`.
+    pub fn file_name(&self) -> String {
+        let g = self.group();
+        format!("{}-{}-seed{}.json", g.method, g.sigma_kappa, self.seed)
+    }
+
+    pub fn loop_config(&self) -> LoopConfig {
+        LoopConfig {
+            iterations: self.settings.iterations,
+            initial_rollouts: self.settings.initial_rollouts,
+            horizon: self.settings.horizon,
+            budget: self.settings.policy_budget.budget(),
+        }
+    }
+}
+
+/// One learning iteration of a run, as recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IterationRecord {
+    pub iteration: usize,
+    /// n, the transitions the model was trained on.
+    pub training_set_size: usize,
+    /// Σ_{t=1..H} c(x_t) on the true states (+1 per step not taken after a fall).
+    pub actual_cost_to_go: f64,
+    /// J(ψ) = Σ_{t=1..H} E[c(x_t)] under the model.
+    pub predicted_cost_to_go: f64,
+    /// Σ_t std[c(x_t)] (an upper bound on the spread of the cost-to-go).
+    pub predicted_cost_to_go_std: f64,
+    pub solved: bool,
+    /// Steps the rollout took (< H if it stopped early).
+    pub rollout_steps: usize,
+    /// σ_κ (standard deviations) of the reconstructed states; empty for standard.
+    pub sigma_kappa: Vec<f64>,
+    /// Per GP output [log ℓ (A); log α; log σ_ε].
+    pub hyperparameters: Vec<Vec<f64>>,
+    pub train_s: f64,
+    pub optimise_s: f64,
+    pub rollout_s: f64,
+    /// Seconds per one-step moment matching (means and covariances) at n.
+    pub predict_step_s: Option<f64>,
+    /// Seconds per one-step moment matching with all Jacobians at n.
+    pub predict_step_jacobians_s: Option<f64>,
+    pub optimiser_evaluations: u64,
+    pub optimiser_line_searches: u64,
+    pub optimiser_stop: String,
+}
+
+/// A finished run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub format: u32,
+    pub settings: RunSettings,
+    pub method: String,
+    pub sigma_kappa: String,
+    pub seed: u64,
+    /// H used.
+    pub horizon: usize,
+    /// Actual cost-to-go of each random rollout.
+    pub random_cost_to_go: Vec<f64>,
+    pub iterations: Vec<IterationRecord>,
+    /// Set when the run stopped with an error (e.g. a matrix that stayed
+    /// indefinite); its iterations are then absent.
+    pub error: Option<String>,
+    pub wall_s: f64,
+}
+
+impl RunRecord {
+    pub fn group(&self) -> GroupKey {
+        GroupKey {
+            method: self.method.clone(),
+            sigma_kappa: self.sigma_kappa.clone(),
+        }
+    }
+}
+
+/// Builds the runs' learning problems (plant, trainer, policy, cost).
+pub trait ProblemFactory: Sync {
+    fn build(&self, spec: &RunSpec) -> Result<crate::core::pilco::LearningProblem, CoreError>;
+}
+
+/// A validated study.
+#[derive(Debug, Clone)]
+pub struct StudyPlan {
+    pub settings: RunSettings,
+    pub runs: Vec<RunSpec>,
+    pub out: PathBuf,
+    pub threads: usize,
+    /// The command line, recorded in the summary.
+    pub command: String,
+}
+
+impl StudyPlan {
+    /// Validates the arguments into the list of runs.
+    pub fn from_args(args: &StudyArgs) -> anyhow::Result<Self> {
+        crate::sim::by_name(&args.system, crate::sim::Variant::Paper)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if args.seeds == 0 || args.iterations == 0 {
+            bail!("--seeds and --iterations must be at least 1");
+        }
+        if args.methods.is_empty() {
+            bail!("--methods must name at least one method");
+        }
+        let methods = args
+            .methods
+            .iter()
+            .map(|m| parse_method(m))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let sigmas = args
+            .sigma_kappa
+            .iter()
+            .map(|s| s.parse())
+            .collect::<anyhow::Result<Vec<SigmaKappaOption>>>()?;
+        if sigmas.is_empty() {
+            bail!("--sigma-kappa must give at least one option");
+        }
+        let settings = RunSettings {
+            system: args.system.clone(),
+            iterations: args.iterations,
+            horizon: args.horizon,
+            initial_rollouts: args.initial_rollouts,
+            policy_budget: BudgetSettings {
+                max_line_searches: args.policy_line_searches,
+                max_evaluations: args.policy_evaluations,
+                max_restarts: Budget::default().max_restarts,
+            },
+            train_budget: BudgetSettings {
+                max_line_searches: args.train_line_searches,
+                max_evaluations: args.train_evaluations,
+                max_restarts: 3,
+            },
+        };
+        let mut runs = Vec::new();
+        let mut seen = std::collections::HashSet::new();
+        for seed in args.first_seed..args.first_seed + args.seeds {
+            for &method in &methods {
+                let options: &[SigmaKappaOption] = if method == Method::Standard {
+                    &[SigmaKappaOption::Learned]
+                } else {
+                    &sigmas
+                };
+                for &sigma_kappa in options {
+                    let spec = RunSpec {
+                        settings: settings.clone(),
+                        method,
+                        sigma_kappa,
+                        seed,
+                    };
+                    if seen.insert(spec.file_name()) {
+                        runs.push(spec);
+                    }
+                }
+            }
+        }
+        let threads = args
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+            .max(1);
+        Ok(Self {
+            settings,
+            runs,
+            out: args.out.clone(),
+            threads,
+            command: std::env::args().collect::<Vec<_>>().join(" "),
+        })
+    }
+
+    fn runs_dir(&self) -> PathBuf {
+        self.out.join("runs")
+    }
+}
+
+/// What [`execute`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outcome {
+    /// Runs computed in this invocation.
+    pub ran: usize,
+    /// Runs found finished on disk and reused.
+    pub reused: usize,
+    /// Every run's record, in plan order.
+    pub records: Vec<RunRecord>,
+    pub wall_s: f64,
+}
+
+/// Reads a finished run, if its file exists; errors if it was produced with
+/// other settings (mixing them would make the summary meaningless).
+fn load_finished(path: &Path, spec: &RunSpec) -> anyhow::Result<Option<RunRecord>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let rec: RunRecord =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    if rec.format != FORMAT || rec.settings != spec.settings {
+        bail!(
+            "{} was produced with other settings ({:?}); use a fresh --out directory",
+            path.display(),
+            rec.settings
+        );
+    }
+    Ok(Some(rec))
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same
+/// directory, synced, then renamed over `path`.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    use std::io::Write;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(
+        ".{name}.tmp-{}-{:?}",
+        std::process::id(),
+        std::thread::current().id()
+    ));
+    {
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+/// Runs every unfinished run of the plan on `plan.threads` threads, writing
+/// each one's file as soon as it finishes. `log` receives one line per event.
+pub fn execute(
+    plan: &StudyPlan,
+    factory: &dyn ProblemFactory,
+    log: &(dyn Fn(&str) + Sync),
+) -> anyhow::Result<Outcome> {
+    let start = Instant::now();
+    let dir = plan.runs_dir();
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut records: Vec<Option<RunRecord>> = Vec::with_capacity(plan.runs.len());
+    for spec in &plan.runs {
+        records.push(load_finished(&dir.join(spec.file_name()), spec)?);
+    }
+    let reused = records.iter().filter(|r| r.is_some()).count();
+    let pending: Vec<usize> = (0..plan.runs.len()).filter(|&i| records[i].is_none()).collect();
+    log(&format!(
+        "study {}: {} runs, {} already finished, {} to run on {} threads",
+        plan.settings.system,
+        plan.runs.len(),
+        reused,
+        pending.len(),
+        plan.threads.min(pending.len().max(1))
+    ));
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<(usize, RunRecord)>> = Mutex::new(Vec::new());
+    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    std::thread::scope(|scope| {
+        for _ in 0..plan.threads.min(pending.len()) {
+            scope.spawn(|| {
+                loop {
+                    if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
+                        return;
+                    }
+                    let k = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(&i) = pending.get(k) else { return };
+                    let spec = &plan.runs[i];
+                    let rec = run_one(spec, factory, log);
+                    let path = dir.join(spec.file_name());
+                    let written = serde_json::to_vec_pretty(&rec)
+                        .map_err(anyhow::Error::from)
+                        .and_then(|bytes| write_atomic(&path, &bytes));
+                    match written {
+                        Ok(()) => {
+                            log(&format!(
+                                "finished {} in {:.1} s{}",
+                                spec.file_name(),
+                                rec.wall_s,
+                                rec.error
+                                    .as_ref()
+                                    .map(|e| format!(" (error: {e})"))
+                                    .unwrap_or_default()
+                            ));
+                            if let Ok(mut r) = results.lock() {
+                                r.push((i, rec));
+                            }
+                        }
+                        Err(e) => {
+                            if let Ok(mut f) = failure.lock() {
+                                f.get_or_insert(e);
+                            }
+                        }
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = failure.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let computed = results.into_inner().unwrap_or_default();
+    let ran = computed.len();
+    for (i, rec) in computed {
+        records[i] = Some(rec);
+    }
+    let records = records
+        .into_iter()
+        .zip(&plan.runs)
+        .map(|(r, s)| r.ok_or_else(|| anyhow::anyhow!("run {} did not finish", s.file_name())))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(Outcome {
+        ran,
+        reused,
+        records,
+        wall_s: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// One-step prediction timings recorded by [`TimedTrainer`], per training.
+type Timings = Arc<Mutex<Vec<(Option<f64>, Option<f64>)>>>;
+
+/// Runs one learning loop and turns its report into a record (errors become
+/// a record with `error` set).
+fn run_one(spec: &RunSpec, factory: &dyn ProblemFactory, log: &(dyn Fn(&str) + Sync)) -> RunRecord {
+    let start = Instant::now();
+    let g = spec.group();
+    let name = format!("{}-{}-seed{}", g.method, g.sigma_kappa, spec.seed);
+    let timings: Timings = Arc::new(Mutex::new(Vec::new()));
+    let result = factory.build(spec).and_then(|mut problem| {
+        let inner = std::mem::replace(&mut problem.trainer, Box::new(NoTrainer));
+        problem.trainer = Box::new(TimedTrainer {
+            inner,
+            timings: timings.clone(),
+        });
+        let iterations = spec.settings.iterations;
+        run_learning_loop(
+            &mut problem,
+            &spec.loop_config(),
+            &mut |p| {
+                if p.stage == Stage::Rollout && p.step == 1 {
+                    log(&format!(
+                        "{name}: iteration {}/{iterations}: actual cost-to-go {:.2} ({:.0} s so far)",
+                        p.iteration,
+                        p.value.unwrap_or(f64::NAN),
+                        start.elapsed().as_secs_f64()
+                    ));
+                }
+            },
+            &|| false,
+        )
+    });
+    let timings = timings.lock().map(|t| t.clone()).unwrap_or_default();
+    let mut rec = RunRecord {
+        format: FORMAT,
+        settings: spec.settings.clone(),
+        method: g.method,
+        sigma_kappa: g.sigma_kappa,
+        seed: spec.seed,
+        horizon: 0,
+        random_cost_to_go: vec![],
+        iterations: vec![],
+        error: None,
+        wall_s: 0.0,
+    };
+    match result {
+        Ok(report) => fill_record(&mut rec, &report, &timings),
+        Err(e) => rec.error = Some(e.to_string()),
+    }
+    rec.wall_s = start.elapsed().as_secs_f64();
+    rec
+}
+
+fn fill_record(rec: &mut RunRecord, report: &LoopReport, timings: &[(Option<f64>, Option<f64>)]) {
+    rec.horizon = report.horizon;
+    rec.random_cost_to_go = report
+        .initial_rollouts
+        .iter()
+        .map(|e| e.cost_to_go(report.horizon))
+        .collect();
+    rec.iterations = report
+        .iterations
+        .iter()
+        .enumerate()
+        .map(|(k, it)| {
+            let (p, pj) = timings.get(k).copied().unwrap_or((None, None));
+            IterationRecord {
+                iteration: it.iteration,
+                training_set_size: it.training_set_size,
+                actual_cost_to_go: it.actual_cost_to_go,
+                predicted_cost_to_go: it.predicted_cost_to_go,
+                predicted_cost_to_go_std: it.predicted_cost_to_go_std,
+                solved: it.solved,
+                rollout_steps: it.actual.steps(),
+                sigma_kappa: it.sigma_kappa.iter().map(|v| v.max(0.0).sqrt()).collect(),
+                hyperparameters: it.hyperparameters.clone(),
+                train_s: it.timings.train_s,
+                optimise_s: it.timings.optimise_s,
+                rollout_s: it.timings.rollout_s,
+                predict_step_s: p,
+                predict_step_jacobians_s: pj,
+                optimiser_evaluations: it.optimisation.evaluations,
+                optimiser_line_searches: it.optimisation.line_searches,
+                optimiser_stop: it.optimisation.stop.as_str().to_string(),
+            }
+        })
+        .collect();
+}
+
+/// Placeholder while the real trainer is moved into [`TimedTrainer`].
+struct NoTrainer;
+
+impl ModelTrainer for NoTrainer {
+    fn train(&mut self, _: &Transitions, _: &dyn Fn() -> bool) -> Result<TrainedModel, CoreError> {
+        Err(CoreError::InvalidSpec("no trainer".into()))
+    }
+}
+
+/// Wraps a trainer and, after each training, times one-step moment matching
+/// through the trained model at the Gaussian (state, action) with the data's
+/// mean and a small covariance (0.01² I): the work of one propagation step
+/// of the value (moments) and of its gradient (moments and Jacobians).
+pub struct TimedTrainer {
+    pub inner: Box<dyn ModelTrainer + Send>,
+    timings: Timings,
+}
+
+/// Median seconds per call of `f`, over at least 3 calls and about 20 ms.
+fn time_per_call(mut f: impl FnMut() -> bool) -> Option<f64> {
+    let mut samples = Vec::new();
+    let budget = Instant::now();
+    while samples.len() < 3 || (budget.elapsed().as_secs_f64() < 0.02 && samples.len() < 200) {
+        let t = Instant::now();
+        if !f() {
+            return None;
+        }
+        samples.push(t.elapsed().as_secs_f64());
+    }
+    median(&samples)
+}
+
+impl ModelTrainer for TimedTrainer {
+    fn train(
+        &mut self,
+        data: &Transitions,
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<TrainedModel, CoreError> {
+        let model = self.inner.train(data, cancel)?;
+        let (d, u) = (data.state_dim(), data.action_dim());
+        let n = data.len().max(1) as f64;
+        let mut m = DVector::zeros(d + u);
+        for i in 0..data.len() {
+            for j in 0..d {
+                m[j] += data.states[(i, j)] / n;
+            }
+            for j in 0..u {
+                m[d + j] += data.actions[(i, j)] / n;
+            }
+        }
+        let s = DMatrix::identity(d + u, d + u) * 1e-4;
+        let dynamics = model.dynamics.as_ref();
+        let plain = time_per_call(|| dynamics.moments(&m, &s).is_ok());
+        let jac = time_per_call(|| dynamics.moments_with_jacobians(&m, &s).is_ok());
+        if let Ok(mut t) = self.timings.lock() {
+            t.push((plain, jac));
+        }
+        Ok(model)
+    }
+}
+
+/// Per iteration of one group.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IterationSummary {
+    pub iteration: usize,
+    /// Runs that reached this iteration (failed runs did not).
+    pub runs: usize,
+    /// Runs whose rollout at this iteration solved the task.
+    pub solved: usize,
+    /// solved / all runs of the group (failed runs count as unsolved).
+    pub solved_fraction: f64,
+    pub actual: Option<BoxStats>,
+    pub predicted: Option<BoxStats>,
+    pub actual_median: Option<f64>,
+    pub predicted_median: Option<f64>,
+    pub predicted_std_median: Option<f64>,
+    /// Median over runs of each reconstructed state's learned σ_κ (std).
+    pub sigma_kappa_median: Vec<f64>,
+    pub training_set_size: Option<f64>,
+    pub train_s_median: Option<f64>,
+    pub optimise_s_median: Option<f64>,
+    pub rollout_s_median: Option<f64>,
+    pub predict_step_s_median: Option<f64>,
+    pub predict_step_jacobians_s_median: Option<f64>,
+}
+
+/// One (method, Σ_κ option).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroupSummary {
+    pub method: String,
+    pub sigma_kappa: String,
+    pub runs: usize,
+    pub seeds: Vec<u64>,
+    /// (seed, error) of the runs that failed.
+    pub failed: Vec<(u64, String)>,
+    pub random_cost_to_go: Option<BoxStats>,
+    /// Median wall time of a whole run (s).
+    pub run_wall_s_median: Option<f64>,
+    pub iterations: Vec<IterationSummary>,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub format: u32,
+    pub command: String,
+    pub settings: RunSettings,
+    pub threads: usize,
+    /// Wall time of the invocation that wrote this summary (reused runs cost nothing).
+    pub invocation_wall_s: f64,
+    /// Sum of all runs' own wall times (what the study cost in total, in thread-seconds).
+    pub run_wall_s_total: f64,
+    pub runs_computed_now: usize,
+    pub runs_reused: usize,
+    pub groups: Vec<GroupSummary>,
+}
+
+/// Summarises the records (module documentation).
+pub fn summarise(plan: &StudyPlan, outcome: &Outcome) -> Summary {
+    let mut by_group: BTreeMap<GroupKey, Vec<&RunRecord>> = BTreeMap::new();
+    // Keep the plan's group order (methods as given).
+    let mut order: Vec<GroupKey> = Vec::new();
+    for r in &outcome.records {
+        let g = r.group();
+        if !order.contains(&g) {
+            order.push(g.clone());
+        }
+        by_group.entry(g).or_default().push(r);
+    }
+    let groups = order
+        .iter()
+        .map(|g| {
+            let runs = &by_group[g];
+            let iterations = (1..=plan.settings.iterations)
+                .map(|k| {
+                    let its: Vec<&IterationRecord> = runs
+                        .iter()
+                        .filter_map(|r| r.iterations.iter().find(|i| i.iteration == k))
+                        .collect();
+                    let col = |f: &dyn Fn(&IterationRecord) -> f64| -> Vec<f64> {
+                        its.iter().map(|i| f(i)).collect()
+                    };
+                    let opt_col = |f: &dyn Fn(&IterationRecord) -> Option<f64>| -> Vec<f64> {
+                        its.iter().filter_map(|i| f(i)).collect()
+                    };
+                    let actual = col(&|i| i.actual_cost_to_go);
+                    let predicted = col(&|i| i.predicted_cost_to_go);
+                    let n_kappa = its.iter().map(|i| i.sigma_kappa.len()).max().unwrap_or(0);
+                    let solved = its.iter().filter(|i| i.solved).count();
+                    IterationSummary {
+                        iteration: k,
+                        runs: its.len(),
+                        solved,
+                        solved_fraction: solved as f64 / runs.len().max(1) as f64,
+                        actual_median: median(&actual),
+                        predicted_median: median(&predicted),
+                        actual: BoxStats::of(&actual),
+                        predicted: BoxStats::of(&predicted),
+                        predicted_std_median: median(&col(&|i| i.predicted_cost_to_go_std)),
+                        sigma_kappa_median: (0..n_kappa)
+                            .filter_map(|j| median(&opt_col(&|i| i.sigma_kappa.get(j).copied())))
+                            .collect(),
+                        training_set_size: median(&col(&|i| i.training_set_size as f64)),
+                        train_s_median: median(&col(&|i| i.train_s)),
+                        optimise_s_median: median(&col(&|i| i.optimise_s)),
+                        rollout_s_median: median(&col(&|i| i.rollout_s)),
+                        predict_step_s_median: median(&opt_col(&|i| i.predict_step_s)),
+                        predict_step_jacobians_s_median: median(&opt_col(&|i| {
+                            i.predict_step_jacobians_s
+                        })),
+                    }
+                })
+                .collect();
+            let random: Vec<f64> = runs
+                .iter()
+                .flat_map(|r| r.random_cost_to_go.iter().copied())
+                .collect();
+            GroupSummary {
+                method: g.method.clone(),
+                sigma_kappa: g.sigma_kappa.clone(),
+                runs: runs.len(),
+                seeds: runs.iter().map(|r| r.seed).collect(),
+                failed: runs
+                    .iter()
+                    .filter_map(|r| r.error.clone().map(|e| (r.seed, e)))
+                    .collect(),
+                random_cost_to_go: BoxStats::of(&random),
+                run_wall_s_median: median(&runs.iter().map(|r| r.wall_s).collect::<Vec<_>>()),
+                iterations,
+            }
+        })
+        .collect();
+    Summary {
+        format: FORMAT,
+        command: plan.command.clone(),
+        settings: plan.settings.clone(),
+        threads: plan.threads,
+        invocation_wall_s: outcome.wall_s,
+        run_wall_s_total: outcome.records.iter().map(|r| r.wall_s).sum(),
+        runs_computed_now: outcome.ran,
+        runs_reused: outcome.reused,
+        groups,
+    }
+}
+
+/// Writes `summary.json`, `cost_to_go.svg` and `solved.svg` into the
+/// output directory.
+pub fn write_outputs(plan: &StudyPlan, outcome: &Outcome, summary: &Summary) -> anyhow::Result<()> {
+    write_atomic(
+        &plan.out.join("summary.json"),
+        &serde_json::to_vec_pretty(summary)?,
+    )?;
+    let horizon = outcome.records.iter().map(|r| r.horizon).max().unwrap_or(0);
+    let panels: Vec<plot::Panel> = summary
+        .groups
+        .iter()
+        .map(|g| {
+            let key = GroupKey {
+                method: g.method.clone(),
+                sigma_kappa: g.sigma_kappa.clone(),
+            };
+            let runs: Vec<&RunRecord> = outcome.records.iter().filter(|r| r.group() == key).collect();
+            let per_iteration = |f: fn(&IterationRecord) -> f64| -> Vec<Vec<f64>> {
+                (1..=plan.settings.iterations)
+                    .map(|k| {
+                        runs.iter()
+                            .filter_map(|r| r.iterations.iter().find(|i| i.iteration == k))
+                            .map(f)
+                            .collect()
+                    })
+                    .collect()
+            };
+            plot::Panel {
+                label: key.label(),
+                actual: per_iteration(|i| i.actual_cost_to_go),
+                predicted: per_iteration(|i| i.predicted_cost_to_go),
+                solved_fraction: g.iterations.iter().map(|i| i.solved_fraction).collect(),
+            }
+        })
+        .collect();
+    let title = format!(
+        "{}: {} seeds × {} iterations, H = {}",
+        plan.settings.system,
+        summary.groups.iter().map(|g| g.runs).max().unwrap_or(0),
+        plan.settings.iterations,
+        horizon
+    );
+    plot::cost_to_go_figure(&plan.out.join("cost_to_go.svg"), &title, &panels, horizon as f64)?;
+    plot::solved_figure(&plan.out.join("solved.svg"), &title, &panels)?;
+    Ok(())
+}
+
+/// Prints a compact table of the summary.
+pub fn format_table(summary: &Summary) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
+    for g in &summary.groups {
+        let _ = writeln!(
+            s,
+            "{} / Σκ {}: {} runs, {} failed",
+            g.method,
+            g.sigma_kappa,
+            g.runs,
+            g.failed.len()
+        );
+        let _ = writeln!(
+            s,
+            "  it  solved  actual(med)  predicted(med)  σκ(med)  train s  optim s  step µs  step+jac µs"
+        );
+        for i in &g.iterations {
+            let _ = writeln!(
+                s,
+                "  {:>2}  {:>4.0} %  {:>11}  {:>14}  {:>7}  {:>7}  {:>7}  {:>7}  {:>11}",
+                i.iteration,
+                100.0 * i.solved_fraction,
+                f(i.actual_median),
+                f(i.predicted_median),
+                i.sigma_kappa_median
+                    .iter()
+                    .map(|v| format!("{v:.1e}"))
+                    .collect::<Vec<_>>()
+                    .join(","),
+                f(i.train_s_median),
+                f(i.optimise_s_median),
+                f(i.predict_step_s_median.map(|v| v * 1e6)),
+                f(i.predict_step_jacobians_s_median.map(|v| v * 1e6)),
+            );
+        }
+    }
+    s
+}
+
+/// `pilcod study …`: plan, run (resuming), summarise, plot.
+pub fn run(args: StudyArgs) -> anyhow::Result<()> {
+    let plan = StudyPlan::from_args(&args)?;
+    std::fs::create_dir_all(&plan.out)?;
+    let log = |line: &str| eprintln!("[{}] {line}", chrono::Utc::now().format("%H:%M:%S"));
+    let outcome = execute(&plan, &problem::BuiltinFactory, &log)?;
+    let summary = summarise(&plan, &outcome);
+    write_outputs(&plan, &outcome, &summary)?;
+    print!("{}", format_table(&summary));
+    eprintln!(
+        "wrote {} ({} runs computed, {} reused, {:.1} s)",
+        plan.out.display(),
+        outcome.ran,
+        outcome.reused,
+        outcome.wall_s
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests;

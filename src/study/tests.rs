@@ -1,0 +1,181 @@
+//! The study machinery end to end on the pendulum with tiny budgets (the
+//! numbers are not the point: the files, their consistency and resuming are).
+
+use super::*;
+
+fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
+    StudyArgs {
+        system: "pendulum".into(),
+        methods: methods.split(',').map(String::from).collect(),
+        seeds: 2,
+        first_seed: 1,
+        iterations: 2,
+        sigma_kappa: sigma.split(',').map(String::from).collect(),
+        out: out.to_path_buf(),
+        threads: Some(2),
+        horizon: Some(12),
+        initial_rollouts: 1,
+        policy_line_searches: 2,
+        policy_evaluations: 4,
+        train_line_searches: 8,
+        train_evaluations: 16,
+    }
+}
+
+fn quiet(_: &str) {}
+
+fn mtimes(dir: &Path) -> BTreeMap<String, std::time::SystemTime> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            (
+                e.file_name().to_string_lossy().into_owned(),
+                e.metadata().unwrap().modified().unwrap(),
+            )
+        })
+        .collect()
+}
+
+// Reference: the summary must be a faithful digest of the run files — its
+// counts equal the runs', its medians lie within each iteration's min and
+// max, its boxes are ordered — and a rerun must reuse every finished run
+// (no file rewritten) while a deleted run is recomputed alone.
+#[test]
+fn smoke_study_writes_consistent_outputs_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("study");
+    let a = args(&out, "standard,integral,derivative", "learned");
+    let plan = StudyPlan::from_args(&a).unwrap();
+    assert_eq!(plan.runs.len(), 6);
+    let outcome = execute(&plan, &problem::BuiltinFactory, &quiet).unwrap();
+    assert_eq!((outcome.ran, outcome.reused), (6, 0));
+    let summary = summarise(&plan, &outcome);
+    write_outputs(&plan, &outcome, &summary).unwrap();
+
+    // Files.
+    let runs_dir = out.join("runs");
+    let names: Vec<String> = mtimes(&runs_dir).into_keys().collect();
+    for m in ["standard-none", "integral-learned", "derivative-learned"] {
+        for k in 1..=2 {
+            assert!(names.contains(&format!("{m}-seed{k}.json")), "{names:?}");
+        }
+    }
+    assert_eq!(names.len(), 6, "no temporary files left: {names:?}");
+    for svg in ["cost_to_go.svg", "solved.svg"] {
+        let text = std::fs::read_to_string(out.join(svg)).unwrap();
+        assert!(text.starts_with("<svg") && text.trim_end().ends_with("</svg>"));
+    }
+    let fig = std::fs::read_to_string(out.join("cost_to_go.svg")).unwrap();
+    for label in ["standard: actual", "integral (Σκ learned): predicted mean"] {
+        assert!(fig.contains(label), "{label} missing from the figure");
+    }
+    let on_disk: Summary =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(on_disk, summary);
+
+    // Consistency with the records.
+    assert_eq!(summary.groups.len(), 3);
+    for g in &summary.groups {
+        assert_eq!(g.runs, 2);
+        assert_eq!(g.iterations.len(), 2);
+        let recs: Vec<&RunRecord> = outcome
+            .records
+            .iter()
+            .filter(|r| r.method == g.method && r.sigma_kappa == g.sigma_kappa)
+            .collect();
+        assert_eq!(recs.len(), 2);
+        // Twelve steps of a pendulum never break the numerics.
+        assert!(g.failed.is_empty(), "{:?}", g.failed);
+        assert!(recs.iter().all(|r| r.error.is_none() && r.iterations.len() == 2));
+        for (k, it) in g.iterations.iter().enumerate() {
+            let vals: Vec<f64> = recs
+                .iter()
+                .filter_map(|r| r.iterations.get(k))
+                .map(|i| i.actual_cost_to_go)
+                .collect();
+            assert_eq!(it.runs, vals.len());
+            let solved = recs
+                .iter()
+                .filter_map(|r| r.iterations.get(k))
+                .filter(|i| i.solved)
+                .count();
+            assert_eq!(it.solved, solved);
+            assert!((it.solved_fraction - solved as f64 / 2.0).abs() < 1e-12);
+            if vals.is_empty() {
+                continue;
+            }
+            let (lo, hi) = vals
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+            let med = it.actual_median.unwrap();
+            assert!(lo <= med && med <= hi, "{lo} ≤ {med} ≤ {hi}");
+            let b = it.actual.as_ref().unwrap();
+            assert!(b.min <= b.q1 && b.q1 <= b.median && b.median <= b.q3 && b.q3 <= b.max);
+            assert_eq!((b.min, b.max), (lo, hi));
+            assert!(it.predicted_median.is_some());
+            // 12 steps per rollout: iteration k trains on (k + 1 − 1) · 12 … transitions.
+            assert_eq!(it.training_set_size, Some(12.0 * (k + 1) as f64));
+            // Costs are in [0, 1] per step, so a cost-to-go is in [0, H].
+            assert!(hi <= 12.0 + 1e-9 && lo >= 0.0);
+            assert!(it.predict_step_s_median.is_some_and(|t| t > 0.0));
+            if g.method == "standard" {
+                assert!(it.sigma_kappa_median.is_empty());
+            } else {
+                assert_eq!(it.sigma_kappa_median.len(), 1, "one pair on the pendulum");
+            }
+        }
+    }
+
+    // Resume: nothing is redone, no run file is rewritten.
+    let before = mtimes(&runs_dir);
+    let again = execute(&plan, &problem::BuiltinFactory, &quiet).unwrap();
+    assert_eq!((again.ran, again.reused), (0, 6));
+    assert_eq!(again.records, outcome.records);
+    assert_eq!(mtimes(&runs_dir), before);
+
+    // An interrupted study (one run missing) recomputes only that run, and
+    // the same seed reproduces the same run.
+    let victim = runs_dir.join("integral-learned-seed2.json");
+    let old: RunRecord = serde_json::from_str(&std::fs::read_to_string(&victim).unwrap()).unwrap();
+    std::fs::remove_file(&victim).unwrap();
+    let partial = execute(&plan, &problem::BuiltinFactory, &quiet).unwrap();
+    assert_eq!((partial.ran, partial.reused), (1, 5));
+    let new: RunRecord = serde_json::from_str(&std::fs::read_to_string(&victim).unwrap()).unwrap();
+    assert_eq!(new.iterations.len(), old.iterations.len());
+    for (a, b) in new.iterations.iter().zip(&old.iterations) {
+        assert_eq!(a.actual_cost_to_go, b.actual_cost_to_go);
+        assert_eq!(a.predicted_cost_to_go, b.predicted_cost_to_go);
+    }
+
+    // Other settings in the same directory are refused, not mixed in.
+    let mut other = args(&out, "standard", "learned");
+    other.iterations = 3;
+    let plan3 = StudyPlan::from_args(&other).unwrap();
+    assert!(execute(&plan3, &problem::BuiltinFactory, &quiet).is_err());
+}
+
+#[test]
+fn sigma_kappa_options_parse_and_name_files() {
+    assert_eq!("learned".parse::<SigmaKappaOption>().unwrap(), SigmaKappaOption::Learned);
+    assert_eq!("x10".parse::<SigmaKappaOption>().unwrap(), SigmaKappaOption::Inflated(10.0));
+    assert_eq!("1e-8".parse::<SigmaKappaOption>().unwrap(), SigmaKappaOption::Fixed(1e-8));
+    for bad in ["x0", "x-1", "-1", "often", "xx"] {
+        assert!(bad.parse::<SigmaKappaOption>().is_err(), "{bad}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let plan =
+        StudyPlan::from_args(&args(dir.path(), "standard,integral,derivative", "learned,x10"))
+            .unwrap();
+    // standard once per seed; integral and derivative once per option.
+    assert_eq!(plan.runs.len(), 2 * (1 + 2 + 2));
+    let names: Vec<String> = plan.runs.iter().map(|r| r.file_name()).collect();
+    assert!(names.contains(&"standard-none-seed1.json".to_string()));
+    assert!(names.contains(&"derivative-x10-seed2.json".to_string()));
+    assert!(names.contains(&"integral-fixed1e-8-seed1.json".to_string()) == false);
+    assert!(StudyPlan::from_args(&args(dir.path(), "standard,magic", "learned")).is_err());
+    let mut bad = args(dir.path(), "standard", "learned");
+    bad.system = "acrobot".into();
+    assert!(StudyPlan::from_args(&bad).is_err());
+}
