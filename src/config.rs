@@ -24,6 +24,8 @@ pub enum Command {
     Serve(Config),
     /// Run one learning experiment on a built-in simulated system and print its report.
     Experiment(ExperimentCli),
+    /// Compare model methods over many seeds (the paper's Fig. 4 and 5): runs, summary.json, SVG figures.
+    Study(crate::study::StudyArgs),
     /// Print the OpenAPI document (the committed `api/openapi.json`).
     Openapi,
 }

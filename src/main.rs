@@ -26,6 +26,7 @@ fn main() -> anyhow::Result<()> {
             eprintln!("pilcod experiment: not available yet (the learning loop has not landed)");
             std::process::exit(2);
         }
+        Command::Study(args) => pilcod::study::run(args),
         Command::Openapi => {
             print!("{}", pilcod::http::openapi::openapi_json());
             Ok(())

@@ -101,6 +101,10 @@ pub struct StudyArgs {
     /// Model training: objective evaluations per GP (or pair).
     #[arg(long, default_value_t = 200)]
     pub train_evaluations: u64,
+    /// Run nothing: summarise and plot the runs already finished in --out
+    /// (e.g. while a study is still running, or one that was stopped).
+    #[arg(long)]
+    pub summary_only: bool,
 }
 
 /// How Σ_κ is chosen for the reconstructed states (MATH.md §7).
@@ -329,6 +333,8 @@ pub struct StudyPlan {
     pub threads: usize,
     /// The command line, recorded in the summary.
     pub command: String,
+    /// Only summarise what is finished (`--summary-only`).
+    pub summary_only: bool,
 }
 
 impl StudyPlan {
@@ -403,6 +409,7 @@ impl StudyPlan {
             out: args.out.clone(),
             threads,
             command: std::env::args().collect::<Vec<_>>().join(" "),
+            summary_only: args.summary_only,
         })
     }
 
@@ -418,7 +425,8 @@ pub struct Outcome {
     pub ran: usize,
     /// Runs found finished on disk and reused.
     pub reused: usize,
-    /// Every run's record, in plan order.
+    /// Every run's record, in plan order (with `--summary-only`, the
+    /// finished ones only).
     pub records: Vec<RunRecord>,
     pub wall_s: f64,
 }
@@ -482,7 +490,11 @@ pub fn execute(
         records.push(load_finished(&dir.join(spec.file_name()), spec)?);
     }
     let reused = records.iter().filter(|r| r.is_some()).count();
-    let pending: Vec<usize> = (0..plan.runs.len()).filter(|&i| records[i].is_none()).collect();
+    let pending: Vec<usize> = if plan.summary_only {
+        Vec::new()
+    } else {
+        (0..plan.runs.len()).filter(|&i| records[i].is_none()).collect()
+    };
     log(&format!(
         "study {}: {} runs, {} already finished, {} to run on {} threads",
         plan.settings.system,
@@ -542,11 +554,15 @@ pub fn execute(
     for (i, rec) in computed {
         records[i] = Some(rec);
     }
-    let records = records
-        .into_iter()
-        .zip(&plan.runs)
-        .map(|(r, s)| r.ok_or_else(|| anyhow::anyhow!("run {} did not finish", s.file_name())))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+    let records = if plan.summary_only {
+        records.into_iter().flatten().collect()
+    } else {
+        records
+            .into_iter()
+            .zip(&plan.runs)
+            .map(|(r, s)| r.ok_or_else(|| anyhow::anyhow!("run {} did not finish", s.file_name())))
+            .collect::<anyhow::Result<Vec<_>>>()?
+    };
     Ok(Outcome {
         ran,
         reused,

@@ -3,7 +3,7 @@
 //! `crate::core::dynamics` behind [`ModelTrainer`], a sine-saturated policy
 //! and the system's learning cost.
 
-use nalgebra::DVector;
+use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -14,10 +14,14 @@ use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::Gaussian;
 use crate::core::pilco::{Episode, LearningProblem, ModelTrainer, Plant, PolicyFn, TrainedModel};
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
-use crate::core::moments::compose::Augment;
+use crate::core::cost::CostSpec;
+use crate::core::moments::compose::{Augment, Chain};
+use crate::core::moments::linear::LinearMap;
 use crate::core::moments::saturate::SineSaturation;
-use crate::core::moments::trig::{Harmonic, TrigFeatures, TrigPoly, TrigSeries};
+use crate::core::moments::trig::TrigFeatures;
+use crate::core::moments::GaussianBlock;
 use crate::core::policy::linear::LinearPolicy;
+use crate::core::policy::rbf::RbfPolicy;
 use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller};
 use crate::sim::{self, System};
 
@@ -152,49 +156,83 @@ impl ProblemFactory for BuiltinFactory {
     }
 }
 
+/// The RBF policy's centres (the paper's pendulum: 20).
+pub const PENDULUM_RBF_CENTRES: usize = 20;
+
 /// The policy (x → bounded u) and learning cost (x → c) of a system.
 ///
-/// Policy: a linear map of the policy input [x; sin θ_j, cos θ_j] (PILCO's
-/// convention for angle states), seeded random start, through the sine
-/// saturation to the action bounds (MATH.md §4). Cost: the pendulum's
-/// (1 + cos θ)/2 (MATH.md §5).
+/// Pendulum (paper VI-A; PILCO `scenarios/pendulum/settings_pendulum.m`):
+/// an RBF network of 20 centres on the policy input [θ̇, sin θ, cos θ],
+/// centres drawn from that input's Gaussian at x_0, pseudo-targets
+/// N(0, 0.1²), length-scales (1, 0.7, 0.7); the cost (1 + cos θ)/2
+/// (MATH.md §5).
+///
+/// Unicycle (paper VI-B): a linear policy u = W x + b on the raw state
+/// (seeded random W, std 0.01, b = 0); the learning cost is the saturating
+/// cost (width 1) on the horizontal offset of the top of the unicycle from
+/// the target, (r sin ψ − x_c, −(r_w + r) sin θ − y_c) with r_w = 0.22 m,
+/// r = 0.81 m (SYSTEMS.md), i.e. the true cost's distance without its
+/// second-order vertical term.
+///
+/// Every policy ends in the sine saturation to the action bounds (MATH.md §4).
 pub fn policy_and_cost(
     system: &dyn System,
     seed: u64,
 ) -> Result<(BoxedPolicy, BoxedBlock), CoreError> {
     let d = system.state_dim();
     let u = system.action_dim();
-    let angles = system.angle_states();
-    let features: BoxedBlock = Box::new(Augment::whole(TrigFeatures::new(d, &angles)?));
-    let f = features.output_dim();
-    let linear = LinearPolicy::random(f, u, 0.1, seed)?;
     let bounds: Vec<f64> = system.action_bounds().iter().copied().collect();
     let squash: BoxedBlock = Box::new(SineSaturation::new(&bounds)?);
-    let policy: BoxedPolicy = Box::new(Controller::new(
-        d,
-        Some(features),
-        Box::new(linear),
-        Some(squash),
-    )?);
-    let cost: BoxedBlock = match system.name() {
+    match system.name() {
         "pendulum" | "pendulum-pilco" => {
-            let theta = 1;
-            Box::new(TrigPoly::new(
+            let (theta_dot, theta) = (0, 1);
+            // [θ̇, θ, sin θ, cos θ] → [θ̇, sin θ, cos θ].
+            let trig = Augment::whole(TrigFeatures::new(d, &[theta])?);
+            let mut pick = DMatrix::zeros(3, d + 2);
+            pick[(0, theta_dot)] = 1.0;
+            pick[(1, d)] = 1.0;
+            pick[(2, d + 1)] = 1.0;
+            let features = Chain::new(trig, LinearMap::without_offset(pick)?)?;
+            let x0 = sim::initial_gaussian(system);
+            let z0 = features.moments(&x0.mean, &x0.cov)?;
+            let cov = &z0.cov + DMatrix::identity(3, 3) * 1e-6;
+            let ell = DVector::from_column_slice(&[1.0f64.ln(), 0.7f64.ln(), 0.7f64.ln()]);
+            let rbf = RbfPolicy::random(PENDULUM_RBF_CENTRES, u, &z0.mean, &cov, &ell, 0.1, seed)?;
+            let policy: BoxedPolicy = Box::new(Controller::new(
                 d,
-                vec![TrigSeries {
-                    index: theta,
-                    harmonics: vec![
-                        Harmonic { n: 0.0, a: 0.0, b: 0.5 },
-                        Harmonic { n: 1.0, a: 0.0, b: 0.5 },
-                    ],
-                }],
-            )?)
+                Some(Box::new(features)),
+                Box::new(rbf),
+                Some(squash),
+            )?);
+            let cost: BoxedBlock = Box::new(CostSpec::Pendulum { angle: theta }.build(d)?);
+            Ok((policy, cost))
         }
-        other => {
-            return Err(CoreError::InvalidSpec(format!(
-                "the study has no learning cost for {other:?} yet"
-            )));
+        "unicycle" => {
+            use crate::sim::unicycle::{PITCH, ROLL, XC, YC};
+            let linear = LinearPolicy::random(d, u, 0.01, seed)?;
+            let policy: BoxedPolicy =
+                Box::new(Controller::new(d, None, Box::new(linear), Some(squash))?);
+            let (rw, r) = (0.22, 0.81);
+            // g = [x; sin θ, cos θ, sin ψ, cos ψ].
+            let mut map = DMatrix::zeros(2, d + 4);
+            map[(0, XC)] = -1.0;
+            map[(0, d + 2)] = r;
+            map[(1, YC)] = -1.0;
+            map[(1, d)] = -(rw + r);
+            let cost: BoxedBlock = Box::new(
+                CostSpec::Saturating {
+                    target: DVector::zeros(d),
+                    width: 1.0,
+                    angles: vec![ROLL, PITCH],
+                    map: Some(map),
+                    weights: None,
+                }
+                .build(d)?,
+            );
+            Ok((policy, cost))
         }
-    };
-    Ok((policy, cost))
+        other => Err(CoreError::InvalidSpec(format!(
+            "the study has no policy and learning cost for {other:?} yet"
+        ))),
+    }
 }

@@ -19,6 +19,7 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         policy_evaluations: 4,
         train_line_searches: 8,
         train_evaluations: 16,
+        summary_only: false,
     }
 }
 
@@ -148,6 +149,18 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
         assert_eq!(a.actual_cost_to_go, b.actual_cost_to_go);
         assert_eq!(a.predicted_cost_to_go, b.predicted_cost_to_go);
     }
+
+    // Summary only: nothing runs, the finished runs are summarised.
+    std::fs::remove_file(&victim).unwrap();
+    let mut only = args(&out, "standard,integral,derivative", "learned");
+    only.summary_only = true;
+    let plan_only = StudyPlan::from_args(&only).unwrap();
+    let o = execute(&plan_only, &problem::BuiltinFactory, &quiet).unwrap();
+    assert_eq!((o.ran, o.reused, o.records.len()), (0, 5, 5));
+    assert!(!victim.exists());
+    let s = summarise(&plan_only, &o);
+    let integral = s.groups.iter().find(|g| g.method == "integral").unwrap();
+    assert_eq!(integral.runs, 1);
 
     // Other settings in the same directory are refused, not mixed in.
     let mut other = args(&out, "standard", "learned");
