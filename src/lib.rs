@@ -20,5 +20,5 @@ pub mod http;
 pub mod jobs;
 pub mod sim;
 pub mod startup;
-pub mod study;
 pub mod store;
+pub mod study;

@@ -48,7 +48,9 @@ use serde::{Deserialize, Serialize};
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::optimize::Budget;
-use crate::core::pilco::{LoopConfig, LoopReport, ModelTrainer, Stage, TrainedModel, run_learning_loop};
+use crate::core::pilco::{
+    LoopConfig, LoopReport, ModelTrainer, Stage, TrainedModel, run_learning_loop,
+};
 use crate::core::relations::{Kappa, Method};
 use stats::{BoxStats, median};
 
@@ -61,7 +63,11 @@ pub struct StudyArgs {
     /// Built-in system: pendulum, pendulum-pilco, cartpole, unicycle.
     pub system: String,
     /// Model methods to compare (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "standard,integral,derivative")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "standard,integral,derivative"
+    )]
     pub methods: Vec<String>,
     /// Number of seeds per (method, Σ_κ option); seeds are first-seed … first-seed + K − 1.
     #[arg(long, default_value_t = 10)]
@@ -152,9 +158,9 @@ impl FromStr for SigmaKappaOption {
             }
             return Ok(Self::Inflated(f));
         }
-        let v: f64 = s
-            .parse()
-            .with_context(|| format!("σ_κ option {s:?}: expected learned, a variance or x<factor>"))?;
+        let v: f64 = s.parse().with_context(|| {
+            format!("σ_κ option {s:?}: expected learned, a variance or x<factor>")
+        })?;
         if !(v.is_finite() && v >= 0.0) {
             bail!("σ_κ variance must be non-negative, got {v}");
         }
@@ -493,7 +499,9 @@ pub fn execute(
     let pending: Vec<usize> = if plan.summary_only {
         Vec::new()
     } else {
-        (0..plan.runs.len()).filter(|&i| records[i].is_none()).collect()
+        (0..plan.runs.len())
+            .filter(|&i| records[i].is_none())
+            .collect()
     };
     log(&format!(
         "study {}: {} runs, {} already finished, {} to run on {} threads",
@@ -882,7 +890,11 @@ pub fn write_outputs(plan: &StudyPlan, outcome: &Outcome, summary: &Summary) -> 
                 method: g.method.clone(),
                 sigma_kappa: g.sigma_kappa.clone(),
             };
-            let runs: Vec<&RunRecord> = outcome.records.iter().filter(|r| r.group() == key).collect();
+            let runs: Vec<&RunRecord> = outcome
+                .records
+                .iter()
+                .filter(|r| r.group() == key)
+                .collect();
             let per_iteration = |f: fn(&IterationRecord) -> f64| -> Vec<Vec<f64>> {
                 (1..=plan.settings.iterations)
                     .map(|k| {
@@ -908,7 +920,12 @@ pub fn write_outputs(plan: &StudyPlan, outcome: &Outcome, summary: &Summary) -> 
         plan.settings.iterations,
         horizon
     );
-    plot::cost_to_go_figure(&plan.out.join("cost_to_go.svg"), &title, &panels, horizon as f64)?;
+    plot::cost_to_go_figure(
+        &plan.out.join("cost_to_go.svg"),
+        &title,
+        &panels,
+        horizon as f64,
+    )?;
     plot::solved_figure(&plan.out.join("solved.svg"), &title, &panels)?;
     Ok(())
 }

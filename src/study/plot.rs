@@ -130,16 +130,24 @@ pub fn cost_to_go_figure(
         .copied()
         .filter(|v| v.is_finite())
         .fold(0.0, f64::max);
-    let y_max = if y_max > 0.0 { y_max } else { data_max.max(1.0) } * 1.02;
+    let y_max = if y_max > 0.0 {
+        y_max
+    } else {
+        data_max.max(1.0)
+    } * 1.02;
     let root = SVGBackend::new(path, (320 * g as u32 + 20, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let root = root
-        .titled(title, ("sans-serif", 18))
-        .map_err(err)?;
+    let root = root.titled(title, ("sans-serif", 18)).map_err(err)?;
     let cells = root.split_evenly((2, g));
     for (j, p) in panels.iter().enumerate() {
         let colour = COLOURS[j % COLOURS.len()];
-        box_panel(&cells[j], &format!("{}: actual", p.label), &p.actual, y_max, colour)?;
+        box_panel(
+            &cells[j],
+            &format!("{}: actual", p.label),
+            &p.actual,
+            y_max,
+            colour,
+        )?;
         box_panel(
             &cells[g + j],
             &format!("{}: predicted mean", p.label),
@@ -154,7 +162,12 @@ pub fn cost_to_go_figure(
 
 /// The fraction of seeds solved per iteration, one line per panel.
 pub fn solved_figure(path: &Path, title: &str, panels: &[Panel]) -> anyhow::Result<()> {
-    let n = panels.iter().map(|p| p.solved_fraction.len()).max().unwrap_or(1).max(1);
+    let n = panels
+        .iter()
+        .map(|p| p.solved_fraction.len())
+        .max()
+        .unwrap_or(1)
+        .max(1);
     let root = SVGBackend::new(path, (640, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
     let mut chart = ChartBuilder::on(&root)
@@ -184,7 +197,9 @@ pub fn solved_figure(path: &Path, title: &str, panels: &[Panel]) -> anyhow::Resu
             .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
             .map_err(err)?
             .label(p.label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(2))
+            });
         chart
             .draw_series(pts.into_iter().map(|q| Circle::new(q, 3, colour.filled())))
             .map_err(err)?;

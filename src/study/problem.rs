@@ -9,20 +9,20 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{ProblemFactory, RunSpec};
 use crate::core::CoreError;
+use crate::core::cost::CostSpec;
 use crate::core::data::Transitions;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::Gaussian;
-use crate::core::pilco::{Episode, LearningProblem, ModelTrainer, Plant, PolicyFn, TrainedModel};
-use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
-use crate::core::cost::CostSpec;
+use crate::core::moments::GaussianBlock;
 use crate::core::moments::compose::{Augment, Chain};
 use crate::core::moments::linear::LinearMap;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::trig::TrigFeatures;
-use crate::core::moments::GaussianBlock;
+use crate::core::pilco::{Episode, LearningProblem, ModelTrainer, Plant, PolicyFn, TrainedModel};
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
 use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller};
+use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
 use crate::sim::{self, System};
 
 /// Builds every run from `crate::sim::by_name` (the paper's parameters).

@@ -63,7 +63,10 @@ impl BoxStats {
         let q3 = quantile_sorted(&v, 0.75);
         let reach = 1.5 * (q3 - q1);
         let (lo_fence, hi_fence) = (q1 - reach, q3 + reach);
-        let inside = v.iter().copied().filter(|&x| x >= lo_fence && x <= hi_fence);
+        let inside = v
+            .iter()
+            .copied()
+            .filter(|&x| x >= lo_fence && x <= hi_fence);
         // The quartiles lie within the data's range, so at least the samples
         // nearest the median are inside the fences.
         let whisker_low = inside.clone().fold(f64::INFINITY, f64::min);

@@ -72,8 +72,7 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
         assert!(fig.contains(label), "{label} missing from the figure");
     }
     let on_disk: Summary =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(on_disk, summary);
 
     // Consistency with the records.
@@ -89,7 +88,10 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
         assert_eq!(recs.len(), 2);
         // Twelve steps of a pendulum never break the numerics.
         assert!(g.failed.is_empty(), "{:?}", g.failed);
-        assert!(recs.iter().all(|r| r.error.is_none() && r.iterations.len() == 2));
+        assert!(
+            recs.iter()
+                .all(|r| r.error.is_none() && r.iterations.len() == 2)
+        );
         for (k, it) in g.iterations.iter().enumerate() {
             let vals: Vec<f64> = recs
                 .iter()
@@ -109,7 +111,9 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
             }
             let (lo, hi) = vals
                 .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                    (a.min(v), b.max(v))
+                });
             let med = it.actual_median.unwrap();
             assert!(lo <= med && med <= hi, "{lo} ≤ {med} ≤ {hi}");
             let b = it.actual.as_ref().unwrap();
@@ -171,22 +175,35 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
 
 #[test]
 fn sigma_kappa_options_parse_and_name_files() {
-    assert_eq!("learned".parse::<SigmaKappaOption>().unwrap(), SigmaKappaOption::Learned);
-    assert_eq!("x10".parse::<SigmaKappaOption>().unwrap(), SigmaKappaOption::Inflated(10.0));
-    assert_eq!("1e-8".parse::<SigmaKappaOption>().unwrap(), SigmaKappaOption::Fixed(1e-8));
+    assert_eq!(
+        "learned".parse::<SigmaKappaOption>().unwrap(),
+        SigmaKappaOption::Learned
+    );
+    assert_eq!(
+        "x10".parse::<SigmaKappaOption>().unwrap(),
+        SigmaKappaOption::Inflated(10.0)
+    );
+    assert_eq!(
+        "1e-8".parse::<SigmaKappaOption>().unwrap(),
+        SigmaKappaOption::Fixed(1e-8)
+    );
     for bad in ["x0", "x-1", "-1", "often", "xx"] {
         assert!(bad.parse::<SigmaKappaOption>().is_err(), "{bad}");
     }
     let dir = tempfile::tempdir().unwrap();
-    let plan =
-        StudyPlan::from_args(&args(dir.path(), "standard,integral,derivative", "learned,x10"))
-            .unwrap();
+    let plan = StudyPlan::from_args(&args(
+        dir.path(),
+        "standard,integral,derivative",
+        "learned,x10",
+    ))
+    .unwrap();
     // standard once per seed; integral and derivative once per option.
     assert_eq!(plan.runs.len(), 2 * (1 + 2 + 2));
     let names: Vec<String> = plan.runs.iter().map(|r| r.file_name()).collect();
     assert!(names.contains(&"standard-none-seed1.json".to_string()));
     assert!(names.contains(&"derivative-x10-seed2.json".to_string()));
-    assert!(names.contains(&"integral-fixed1e-8-seed1.json".to_string()) == false);
+    let fixed = StudyPlan::from_args(&args(dir.path(), "integral", "1e-8")).unwrap();
+    assert_eq!(fixed.runs[0].file_name(), "integral-fixed1e-8-seed1.json");
     assert!(StudyPlan::from_args(&args(dir.path(), "standard,magic", "learned")).is_err());
     let mut bad = args(dir.path(), "standard", "learned");
     bad.system = "acrobot".into();
