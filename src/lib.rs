@@ -22,3 +22,4 @@ pub mod jobs;
 pub mod sim;
 pub mod startup;
 pub mod store;
+pub mod study;
