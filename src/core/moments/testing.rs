@@ -37,6 +37,23 @@ pub fn rel_err(a: &DMatrix<f64>, b: &DMatrix<f64>) -> f64 {
     num / den
 }
 
+/// Round-off floor of a central difference with h = 1e-5 on O(1) values
+/// (ε/h ≈ 1e-11, with margin): entries that differ by less are noise.
+pub const FD_NOISE: f64 = 1e-9;
+
+/// The error a Jacobian check asserts on: [`rel_err`], except that a
+/// Jacobian whose largest entrywise difference is below [`FD_NOISE`] counts
+/// as exact (an all-but-zero Jacobian would otherwise compare round-off with
+/// round-off).
+pub fn jacobian_err(analytic: &DMatrix<f64>, fd: &DMatrix<f64>) -> f64 {
+    let abs = (analytic - fd).amax();
+    if abs < FD_NOISE {
+        0.0
+    } else {
+        rel_err(analytic, fd)
+    }
+}
+
 fn flatten(m: &Moments) -> (DVector<f64>, DVector<f64>, DVector<f64>) {
     (
         m.mean.clone(),
@@ -140,7 +157,7 @@ pub fn compare_input_jacobians(
     ];
     let mut worst: f64 = 0.0;
     for (name, an, fd) in pairs {
-        let err = rel_err(&an, fd);
+        let err = jacobian_err(&an, fd);
         assert!(
             err < tol,
             "{name}: relative error {err:e} ≥ {tol:e}\nanalytic {an:.6}\nfinite differences {fd:.6}"
@@ -192,7 +209,7 @@ pub fn check_param_jacobians<B: ParametricBlock + Clone>(
         ("dS/dψ", &an.dcov_dp, &fd.dcov_dp),
         ("dC/dψ", &an.dio_dp, &fd.dio_dp),
     ] {
-        let err = rel_err(an, fd);
+        let err = jacobian_err(an, fd);
         assert!(
             err < tol,
             "{name}: relative error {err:e} ≥ {tol:e}\nanalytic {an:.6}\nfinite differences {fd:.6}"
