@@ -16,8 +16,10 @@
 
 pub mod config;
 pub mod core;
+pub mod experiment;
 pub mod http;
 pub mod jobs;
 pub mod sim;
 pub mod startup;
 pub mod store;
+pub mod study;

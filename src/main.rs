@@ -34,6 +34,7 @@ fn main() -> anyhow::Result<()> {
             };
             pilcod::experiment::run(args)
         }
+        Command::Study(args) => pilcod::study::run(args),
         Command::Openapi => {
             print!("{}", pilcod::http::openapi::openapi_json());
             Ok(())

@@ -1,0 +1,238 @@
+//! The built-in systems as learning problems for the study: a simulated
+//! plant (`crate::sim`) behind [`Plant`], the dynamics-model training of
+//! `crate::core::dynamics` behind [`ModelTrainer`], a sine-saturated policy
+//! and the system's learning cost.
+
+use nalgebra::{DMatrix, DVector};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::{ProblemFactory, RunSpec};
+use crate::core::CoreError;
+use crate::core::cost::CostSpec;
+use crate::core::data::Transitions;
+use crate::core::dynamics::{DynamicsModel, TrainOptions};
+use crate::core::moments::Gaussian;
+use crate::core::moments::GaussianBlock;
+use crate::core::moments::compose::{Augment, Chain};
+use crate::core::moments::linear::LinearMap;
+use crate::core::moments::saturate::SineSaturation;
+use crate::core::moments::trig::TrigFeatures;
+use crate::core::pilco::{Episode, LearningProblem, ModelTrainer, Plant, PolicyFn, TrainedModel};
+use crate::core::policy::linear::LinearPolicy;
+use crate::core::policy::rbf::RbfPolicy;
+use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller};
+use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
+use crate::sim::{self, System};
+
+/// Builds every run from `crate::sim::by_name` (the paper's parameters).
+pub struct BuiltinFactory;
+
+/// A simulated system as the loop's plant, with its own seeded generator.
+pub struct SimPlant {
+    system: Box<dyn System>,
+    rng: ChaCha8Rng,
+}
+
+impl SimPlant {
+    pub fn new(system: Box<dyn System>, seed: u64) -> Self {
+        Self {
+            system,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    fn episode(&self, r: sim::Rollout) -> Result<Episode, CoreError> {
+        Ok(Episode {
+            transitions: r.transitions()?,
+            solved: self.system.solved(&r),
+            true_states: r.states,
+            actions: r.actions,
+            costs: r.costs,
+        })
+    }
+}
+
+impl Plant for SimPlant {
+    fn state_dim(&self) -> usize {
+        self.system.state_dim()
+    }
+    fn action_dim(&self) -> usize {
+        self.system.action_dim()
+    }
+    fn horizon(&self) -> usize {
+        self.system.default_horizon()
+    }
+    fn initial_state(&self) -> Gaussian {
+        sim::initial_gaussian(self.system.as_ref())
+    }
+    fn rollout(&mut self, policy: &mut PolicyFn<'_>, horizon: usize) -> Result<Episode, CoreError> {
+        // The simulator's policy cannot fail; remember the first error.
+        let mut failure: Option<CoreError> = None;
+        let u_dim = self.system.action_dim();
+        let mut act = |y: &DVector<f64>| match policy(y) {
+            Ok(u) => u,
+            Err(e) => {
+                failure.get_or_insert(e);
+                DVector::zeros(u_dim)
+            }
+        };
+        let r = sim::rollout(self.system.as_ref(), &mut act, horizon, &mut self.rng)?;
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        self.episode(r)
+    }
+    fn random_rollout(&mut self, horizon: usize) -> Result<Episode, CoreError> {
+        let r = sim::random_rollout(self.system.as_ref(), horizon, &mut self.rng)?;
+        self.episode(r)
+    }
+}
+
+/// Trains `DynamicsModel`s of one specification.
+pub struct SpecTrainer {
+    pub spec: ModelSpec,
+    pub options: TrainOptions,
+}
+
+impl ModelTrainer for SpecTrainer {
+    fn train(
+        &mut self,
+        data: &Transitions,
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<TrainedModel, CoreError> {
+        let model =
+            DynamicsModel::train_with_cancel(self.spec.clone(), data, &self.options, cancel)?;
+        let sigma_kappa = model.kappa_var().iter().copied().collect();
+        let nlml = model.metrics().output_nlml.clone();
+        Ok(TrainedModel {
+            method: self.spec.method.name().to_string(),
+            hyperparameters: Vec::new(),
+            sigma_kappa,
+            nlml,
+            dynamics: Box::new(model),
+        })
+    }
+}
+
+/// The model specification of a run on `system`.
+pub fn model_spec(system: &dyn System, spec: &RunSpec) -> ModelSpec {
+    ModelSpec {
+        method: spec.method,
+        state_dim: system.state_dim(),
+        action_dim: system.action_dim(),
+        dt: system.dt(),
+        angles: system.angle_states(),
+        pairs: system
+            .position_velocity_pairs()
+            .into_iter()
+            .map(|(position, velocity)| PositionVelocityPair { position, velocity })
+            .collect(),
+        relation: None,
+        kappa: if spec.method == Method::Standard {
+            vec![]
+        } else {
+            vec![spec.sigma_kappa.kappa()]
+        },
+    }
+}
+
+impl ProblemFactory for BuiltinFactory {
+    fn build(&self, spec: &RunSpec) -> Result<LearningProblem, CoreError> {
+        let system = sim::by_name(&spec.settings.system, sim::Variant::Paper)?;
+        let trainer = SpecTrainer {
+            spec: model_spec(system.as_ref(), spec),
+            options: TrainOptions {
+                budget: spec.settings.train_budget.budget(),
+            },
+        };
+        let (policy, cost) = policy_and_cost(system.as_ref(), spec.seed)?;
+        Ok(LearningProblem {
+            plant: Box::new(SimPlant::new(system, spec.seed)),
+            trainer: Box::new(trainer),
+            policy,
+            cost,
+        })
+    }
+}
+
+/// The RBF policy's centres (the paper's pendulum: 20).
+pub const PENDULUM_RBF_CENTRES: usize = 20;
+
+/// The policy (x → bounded u) and learning cost (x → c) of a system.
+///
+/// Pendulum (paper VI-A; PILCO `scenarios/pendulum/settings_pendulum.m`):
+/// an RBF network of 20 centres on the policy input [θ̇, sin θ, cos θ],
+/// centres drawn from that input's Gaussian at x_0, pseudo-targets
+/// N(0, 0.1²), length-scales (1, 0.7, 0.7); the cost (1 + cos θ)/2
+/// (MATH.md §5).
+///
+/// Unicycle (paper VI-B): a linear policy u = W x + b on the raw state
+/// (seeded random W, std 0.01, b = 0); the learning cost is the saturating
+/// cost (width 1) on the horizontal offset of the top of the unicycle from
+/// the target, (r sin ψ − x_c, −(r_w + r) sin θ − y_c) with r_w = 0.22 m,
+/// r = 0.81 m (SYSTEMS.md), i.e. the true cost's distance without its
+/// second-order vertical term.
+///
+/// Every policy ends in the sine saturation to the action bounds (MATH.md §4).
+pub fn policy_and_cost(
+    system: &dyn System,
+    seed: u64,
+) -> Result<(BoxedPolicy, BoxedBlock), CoreError> {
+    let d = system.state_dim();
+    let u = system.action_dim();
+    let bounds: Vec<f64> = system.action_bounds().iter().copied().collect();
+    let squash: BoxedBlock = Box::new(SineSaturation::new(&bounds)?);
+    match system.name() {
+        "pendulum" | "pendulum-pilco" => {
+            let (theta_dot, theta) = (0, 1);
+            // [θ̇, θ, sin θ, cos θ] → [θ̇, sin θ, cos θ].
+            let trig = Augment::whole(TrigFeatures::new(d, &[theta])?);
+            let mut pick = DMatrix::zeros(3, d + 2);
+            pick[(0, theta_dot)] = 1.0;
+            pick[(1, d)] = 1.0;
+            pick[(2, d + 1)] = 1.0;
+            let features = Chain::new(trig, LinearMap::without_offset(pick)?)?;
+            let x0 = sim::initial_gaussian(system);
+            let z0 = features.moments(&x0.mean, &x0.cov)?;
+            let cov = &z0.cov + DMatrix::identity(3, 3) * 1e-6;
+            let ell = DVector::from_column_slice(&[1.0f64.ln(), 0.7f64.ln(), 0.7f64.ln()]);
+            let rbf = RbfPolicy::random(PENDULUM_RBF_CENTRES, u, &z0.mean, &cov, &ell, 0.1, seed)?;
+            let policy: BoxedPolicy = Box::new(Controller::new(
+                d,
+                Some(Box::new(features)),
+                Box::new(rbf),
+                Some(squash),
+            )?);
+            let cost: BoxedBlock = Box::new(CostSpec::Pendulum { angle: theta }.build(d)?);
+            Ok((policy, cost))
+        }
+        "unicycle" => {
+            use crate::sim::unicycle::{PITCH, ROLL, XC, YC};
+            let linear = LinearPolicy::random(d, u, 0.01, seed)?;
+            let policy: BoxedPolicy =
+                Box::new(Controller::new(d, None, Box::new(linear), Some(squash))?);
+            let (rw, r) = (0.22, 0.81);
+            // g = [x; sin θ, cos θ, sin ψ, cos ψ].
+            let mut map = DMatrix::zeros(2, d + 4);
+            map[(0, XC)] = -1.0;
+            map[(0, d + 2)] = r;
+            map[(1, YC)] = -1.0;
+            map[(1, d)] = -(rw + r);
+            let cost: BoxedBlock = Box::new(
+                CostSpec::Saturating {
+                    target: DVector::zeros(d),
+                    width: 1.0,
+                    angles: vec![ROLL, PITCH],
+                    map: Some(map),
+                    weights: None,
+                }
+                .build(d)?,
+            );
+            Ok((policy, cost))
+        }
+        other => Err(CoreError::InvalidSpec(format!(
+            "the study has no policy and learning cost for {other:?} yet"
+        ))),
+    }
+}
