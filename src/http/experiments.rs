@@ -91,7 +91,10 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         .map_err(|err| ApiError::internal(anyhow::anyhow!("experiment {} spec: {err}", e.id)))?;
     Ok(ExperimentDto {
         id: e.id,
-        status: e.job_status.unwrap_or(crate::store::jobs::JobStatus::Queued).into(),
+        status: e
+            .job_status
+            .unwrap_or(crate::store::jobs::JobStatus::Queued)
+            .into(),
         job_id: e.job_id,
         error: e.job_error.clone(),
         system: spec.system,
@@ -105,9 +108,20 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
     })
 }
 
-fn budget(field: &str, b: &Option<LoopBudgetDto>, line_searches: u64, evaluations: u64) -> ApiResult<(u64, u64)> {
-    let ls = b.as_ref().and_then(|b| b.line_searches).unwrap_or(line_searches);
-    let ev = b.as_ref().and_then(|b| b.evaluations).unwrap_or(evaluations.max(ls));
+fn budget(
+    field: &str,
+    b: &Option<LoopBudgetDto>,
+    line_searches: u64,
+    evaluations: u64,
+) -> ApiResult<(u64, u64)> {
+    let ls = b
+        .as_ref()
+        .and_then(|b| b.line_searches)
+        .unwrap_or(line_searches);
+    let ev = b
+        .as_ref()
+        .and_then(|b| b.evaluations)
+        .unwrap_or(evaluations.max(ls));
     validate::limit(&format!("{field}.line_searches"), ls as usize, 1000)?;
     validate::limit(&format!("{field}.evaluations"), ev as usize, 3000)?;
     if ls == 0 || ev == 0 {
@@ -132,25 +146,41 @@ pub async fn create_experiment(
     let system = sim::by_name(&body.system, Variant::Paper)
         .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
     if body.iterations == 0 {
-        return Err(ApiError::invalid("invalid_value", "iterations: must be at least 1"));
+        return Err(ApiError::invalid(
+            "invalid_value",
+            "iterations: must be at least 1",
+        ));
     }
     validate::limit("iterations", body.iterations, app.config.max_iterations)?;
     if let Some(h) = body.horizon {
         if h == 0 {
-            return Err(ApiError::invalid("invalid_value", "horizon: must be at least 1"));
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "horizon: must be at least 1",
+            ));
         }
         validate::limit("horizon", h, app.config.max_horizon)?;
     } else {
-        validate::limit("horizon (the system's default)", system.default_horizon(), app.config.max_horizon)?;
+        validate::limit(
+            "horizon (the system's default)",
+            system.default_horizon(),
+            app.config.max_horizon,
+        )?;
     }
     let initial_rollouts = body.initial_rollouts.unwrap_or(1);
     if initial_rollouts == 0 {
-        return Err(ApiError::invalid("invalid_value", "initial_rollouts: must be at least 1"));
+        return Err(ApiError::invalid(
+            "invalid_value",
+            "initial_rollouts: must be at least 1",
+        ));
     }
     validate::limit("initial_rollouts", initial_rollouts, 50)?;
     if let Some(c) = body.centres {
         if c == 0 {
-            return Err(ApiError::invalid("invalid_value", "centres: must be at least 1"));
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "centres: must be at least 1",
+            ));
         }
         validate::limit("centres", c, 500)?;
     }
@@ -164,7 +194,10 @@ pub async fn create_experiment(
     if method != "standard" && system.position_velocity_pairs().is_empty() {
         return Err(ApiError::invalid(
             "invalid_spec",
-            format!("method: system {} has no position-velocity pairs to reconstruct", body.system),
+            format!(
+                "method: system {} has no position-velocity pairs to reconstruct",
+                body.system
+            ),
         ));
     }
     let spec = ExperimentSpec {
@@ -180,12 +213,15 @@ pub async fn create_experiment(
         train_line_searches: tls,
         train_evaluations: tev,
     };
-    let new_ds = spec.dataset().map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
+    let new_ds = spec
+        .dataset()
+        .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
     let spec_json = serde_json::to_value(&spec).map_err(ApiError::internal)?;
 
     let mut tx = app.store.begin_write().await?;
     let dataset_id = crate::store::datasets::insert_tx(&mut tx, &new_ds).await?;
-    let exp_id = crate::store::experiments::insert_tx(&mut tx, &spec_json, Some(dataset_id), None).await?;
+    let exp_id =
+        crate::store::experiments::insert_tx(&mut tx, &spec_json, Some(dataset_id), None).await?;
     let job_id = crate::store::jobs::enqueue_tx(
         &mut tx,
         JobKind::Experiment.as_str(),
@@ -210,7 +246,10 @@ pub async fn create_experiment(
 #[utoipa::path(get, path = "/v1/experiments/{id}", tag = "experiments",
     params(("id" = Uuid, Path, description = "Experiment id")),
     responses((status = 200, body = ExperimentDto), (status = 404, body = ErrorBody)))]
-pub async fn get_experiment(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<ExperimentDto>> {
+pub async fn get_experiment(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<ExperimentDto>> {
     let id = parse_id("experiment", &id)?;
     Ok(Json(experiment_dto(app.store.get_experiment(id).await?)?))
 }
@@ -222,7 +261,10 @@ pub async fn get_experiment(State(app): State<AppState>, Path(id): Path<String>)
         (status = 404, body = ErrorBody),
         (status = 409, description = "Not finished", body = ErrorBody),
     ))]
-pub async fn get_report(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<serde_json::Value>> {
+pub async fn get_report(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
     let id = parse_id("experiment", &id)?;
     let e = app.store.get_experiment(id).await?;
     match e.report {
@@ -245,6 +287,8 @@ pub async fn get_plot(State(app): State<AppState>, Path(id): Path<String>) -> Ap
     let id = parse_id("experiment", &id)?;
     match app.store.get_experiment_plot(id).await? {
         Some(svg) => Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response()),
-        None => Err(ApiError::Conflict(format!("experiment {id} has no plot yet"))),
+        None => Err(ApiError::Conflict(format!(
+            "experiment {id} has no plot yet"
+        ))),
     }
 }

@@ -17,7 +17,9 @@ use super::{JobContext, JobError, run_cpu};
 use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
 use crate::core::pilco::{Episode, LoopReport, run_learning_loop};
-use crate::experiment::{ExperimentArgs, ExperimentReport, learning_cost, learning_problem, plotted_state, write_plot};
+use crate::experiment::{
+    ExperimentArgs, ExperimentReport, learning_cost, learning_problem, plotted_state, write_plot,
+};
 use crate::sim::{self, Variant};
 use crate::store::Matrix;
 use crate::store::datasets::{DatasetSpec, NewDataset};
@@ -71,7 +73,10 @@ impl ExperimentSpec {
     pub fn dataset(&self) -> Result<NewDataset, sim::SimError> {
         let s = sim::by_name(&self.system, Variant::Paper)?;
         Ok(NewDataset {
-            name: format!("experiment: {} / {} / seed {}", self.system, self.method, self.seed),
+            name: format!(
+                "experiment: {} / {} / seed {}",
+                self.system, self.method, self.seed
+            ),
             state_dim: s.state_dim(),
             action_dim: s.action_dim(),
             dt: s.dt(),
@@ -132,21 +137,27 @@ struct Outcome {
     bounds: Vec<f64>,
 }
 
-pub async fn run(env: &WorkerEnv, worker: &str, job: &crate::store::jobs::ClaimedJob, ctx: &JobContext) -> Result<(), JobError> {
+pub async fn run(
+    env: &WorkerEnv,
+    worker: &str,
+    job: &crate::store::jobs::ClaimedJob,
+    ctx: &JobContext,
+) -> Result<(), JobError> {
     let payload: ExperimentPayload = serde_json::from_value(job.payload.clone())
         .map_err(|e| JobError::Internal(anyhow::anyhow!("experiment payload: {e}")))?;
     let exp = env.store.get_experiment(payload.experiment_id).await?;
-    let spec: ExperimentSpec =
-        serde_json::from_value(exp.spec.clone()).map_err(|e| JobError::Internal(anyhow::anyhow!("experiment spec: {e}")))?;
-    let dataset_id = exp
-        .dataset_id
-        .ok_or_else(|| JobError::Internal(anyhow::anyhow!("experiment {} has no dataset", exp.id)))?;
+    let spec: ExperimentSpec = serde_json::from_value(exp.spec.clone())
+        .map_err(|e| JobError::Internal(anyhow::anyhow!("experiment spec: {e}")))?;
+    let dataset_id = exp.dataset_id.ok_or_else(|| {
+        JobError::Internal(anyhow::anyhow!("experiment {} has no dataset", exp.id))
+    })?;
     let cpu_ctx = ctx.clone();
     let cpu_spec = spec.clone();
     let out = run_cpu("experiment", move || {
         let spec = cpu_spec;
         let args = spec.to_args();
-        let system = sim::by_name(&args.system, Variant::Paper).map_err(|e| JobError::Failed(e.to_string()))?;
+        let system = sim::by_name(&args.system, Variant::Paper)
+            .map_err(|e| JobError::Failed(e.to_string()))?;
         let mut problem = learning_problem(&args)?;
         let config = args.loop_config();
         let progress_ctx = cpu_ctx.clone();
@@ -154,12 +165,19 @@ pub async fn run(env: &WorkerEnv, worker: &str, job: &crate::store::jobs::Claime
             let stage = if p.iteration == 0 {
                 p.stage.as_str().to_string()
             } else {
-                format!("iteration {}/{}: {}", p.iteration, p.iterations, p.stage.as_str())
+                format!(
+                    "iteration {}/{}: {}",
+                    p.iteration,
+                    p.iterations,
+                    p.stage.as_str()
+                )
             };
             progress_ctx.report(&stage, p.step, Some(p.of), p.value);
         };
         let stop = cpu_ctx.clone();
-        let report = run_learning_loop(&mut problem, &config, &mut progress, &move || stop.should_stop())?;
+        let report = run_learning_loop(&mut problem, &config, &mut progress, &move || {
+            stop.should_stop()
+        })?;
         let dto = ExperimentReport::new(&args, system.as_ref(), &report);
         let report_json = serde_json::to_value(&dto).map_err(|e| JobError::Internal(e.into()))?;
         let plot_svg = render_plot(&dto, plotted_state(system.as_ref()));
@@ -184,20 +202,37 @@ pub async fn run(env: &WorkerEnv, worker: &str, job: &crate::store::jobs::Claime
 
     let ds = env.store.get_dataset(dataset_id).await?;
     let mut tx = env.store.begin_write().await?;
-    let ids = store_outcome(&mut tx, &spec, exp.id, dataset_id, ds.state_dim, ds.action_dim, ds.dt, job.id, &out).await?;
+    let ids = store_outcome(
+        &mut tx,
+        &spec,
+        exp.id,
+        dataset_id,
+        ds.state_dim,
+        ds.action_dim,
+        ds.dt,
+        job.id,
+        &out,
+    )
+    .await?;
     let mut report = out.report_json.clone();
     if let Some(obj) = report.as_object_mut() {
         obj.insert("experiment_id".into(), json!(exp.id));
         obj.insert("dataset_id".into(), json!(dataset_id));
-        obj.insert("stored".into(), serde_json::to_value(&ids).map_err(|e| JobError::Internal(e.into()))?);
+        obj.insert(
+            "stored".into(),
+            serde_json::to_value(&ids).map_err(|e| JobError::Internal(e.into()))?,
+        );
     }
-    crate::store::experiments::set_report_tx(&mut tx, exp.id, &report, out.plot_svg.as_deref()).await?;
+    crate::store::experiments::set_report_tx(&mut tx, exp.id, &report, out.plot_svg.as_deref())
+        .await?;
     let summary: Vec<_> = out
         .report
         .iterations
         .iter()
-        .map(|it| json!({"iteration": it.iteration, "actual_cost_to_go": it.actual_cost_to_go,
-                         "predicted_cost_to_go": it.predicted_cost_to_go}))
+        .map(|it| {
+            json!({"iteration": it.iteration, "actual_cost_to_go": it.actual_cost_to_go,
+                         "predicted_cost_to_go": it.predicted_cost_to_go})
+        })
         .collect();
     complete_tx(
         &mut tx,
@@ -245,7 +280,8 @@ async fn store_outcome(
     let mut rollout_ids = Vec::new();
     for (k, ep) in out.report.initial_rollouts.iter().enumerate() {
         let src = format!("experiment {experiment_id}: random rollout {}", k + 1);
-        let meta = crate::store::rollouts::insert_tx(tx, dataset_id, &episode_data(ep), Some(&src)).await?;
+        let meta = crate::store::rollouts::insert_tx(tx, dataset_id, &episode_data(ep), Some(&src))
+            .await?;
         rollout_ids.push(meta.id);
     }
     let pairs: Vec<(usize, usize)> = match sim::by_name(&spec.system, Variant::Paper) {
@@ -262,7 +298,11 @@ async fn store_outcome(
             action_dim,
             dt,
             angles: out.angles.clone(),
-            pairs: if spec.method == "standard" { Vec::new() } else { pairs.clone() },
+            pairs: if spec.method == "standard" {
+                Vec::new()
+            } else {
+                pairs.clone()
+            },
             kappa: KappaChoice::Learned,
             max_iters: args.train_budget.max_line_searches,
             max_evaluations: args.train_budget.max_evaluations,
@@ -295,7 +335,11 @@ async fn store_outcome(
         .await?;
         let policy = PolicyDoc {
             // As `experiment::controller` builds them.
-            kind: if spec.system == "unicycle" { "linear".into() } else { "rbf".into() },
+            kind: if spec.system == "unicycle" {
+                "linear".into()
+            } else {
+                "rbf".into()
+            },
             state_dim,
             action_dim,
             angles: out.angles.clone(),
@@ -329,7 +373,13 @@ async fn store_outcome(
         )
         .await?;
         let src = format!("experiment {experiment_id}: iteration {}", it.iteration);
-        let meta = crate::store::rollouts::insert_tx(tx, dataset_id, &episode_data(&it.actual), Some(&src)).await?;
+        let meta = crate::store::rollouts::insert_tx(
+            tx,
+            dataset_id,
+            &episode_data(&it.actual),
+            Some(&src),
+        )
+        .await?;
         rollout_ids.push(meta.id);
         ids.push(IterationIds {
             iteration: it.iteration,

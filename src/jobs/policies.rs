@@ -254,7 +254,9 @@ impl CostDoc {
     /// The stored form of a core cost specification.
     pub fn from_spec(spec: &CostSpec) -> Self {
         let rows = |m: &DMatrix<f64>| -> Vec<Vec<f64>> {
-            (0..m.nrows()).map(|i| m.row(i).iter().copied().collect()).collect()
+            (0..m.nrows())
+                .map(|i| m.row(i).iter().copied().collect())
+                .collect()
         };
         match spec {
             CostSpec::Saturating {
@@ -283,7 +285,9 @@ impl CostDoc {
 fn matrix_of_rows(rows: &[Vec<f64>]) -> Result<DMatrix<f64>, CoreError> {
     let c = rows.first().map_or(0, Vec::len);
     if rows.iter().any(|r| r.len() != c) {
-        return Err(CoreError::InvalidSpec("matrix rows differ in length".into()));
+        return Err(CoreError::InvalidSpec(
+            "matrix rows differ in length".into(),
+        ));
     }
     Ok(DMatrix::from_fn(rows.len(), c, |i, j| rows[i][j]))
 }

@@ -33,15 +33,30 @@ async fn pendulum_experiment_end_to_end() {
         if j["status"] == "running" && j["progress"].is_object() {
             seen_progress.push(j["progress"]["stage"].as_str().unwrap_or("").to_string());
         }
-        if matches!(j["status"].as_str(), Some("succeeded" | "failed" | "cancelled")) {
+        if matches!(
+            j["status"].as_str(),
+            Some("succeeded" | "failed" | "cancelled")
+        ) {
             break j;
         }
-        assert!(start.elapsed() < Duration::from_secs(300), "experiment too slow: {j}");
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "experiment too slow: {j}"
+        );
         tokio::time::sleep(Duration::from_millis(20)).await;
     };
     assert_eq!(done["status"], "succeeded", "{done}");
-    assert!(!seen_progress.is_empty(), "no progress observed while running");
-    eprintln!("experiment took {:?}; stages seen: {:?}", start.elapsed(), seen_progress);
+    // Progress is written while running (at most every progress interval)
+    // and with the commit; a fast run may finish between two polls.
+    assert!(
+        done["progress"]["stage"].is_string(),
+        "no progress recorded: {done}"
+    );
+    eprintln!(
+        "experiment took {:?}; stages seen: {:?}",
+        start.elapsed(),
+        seen_progress
+    );
 
     let (s, e) = app.get(&format!("/v1/experiments/{exp}")).await;
     assert_eq!(s, 200);
@@ -63,13 +78,23 @@ async fn pendulum_experiment_end_to_end() {
     let stored = e["report"]["stored"].as_array().unwrap();
     assert_eq!(stored.len(), 2);
     let last = &stored[1];
-    let (s, m) = app.get(&format!("/v1/models/{}", last["model_id"].as_str().unwrap())).await;
+    let (s, m) = app
+        .get(&format!(
+            "/v1/models/{}",
+            last["model_id"].as_str().unwrap()
+        ))
+        .await;
     assert_eq!(s, 200, "{m}");
     assert_eq!(m["status"], "ready");
     assert_eq!(m["method"], "integral");
     assert_eq!(m["rollout_ids"].as_array().unwrap().len(), 2);
     let pid = last["policy_id"].as_str().unwrap();
-    let (s, a) = app.post(&format!("/v1/policies/{pid}/act"), &json!({"state": [0.0, 0.0]})).await;
+    let (s, a) = app
+        .post(
+            &format!("/v1/policies/{pid}/act"),
+            &json!({"state": [0.0, 0.0]}),
+        )
+        .await;
     assert_eq!(s, 200, "{a}");
     // The stored model and policy reproduce the report's prediction.
     let (s, h) = app
@@ -85,10 +110,18 @@ async fn pendulum_experiment_end_to_end() {
     assert_eq!(want.len(), got.len());
     for (w, g) in want.iter().zip(got) {
         let (w, g) = (w.as_f64().unwrap(), g.as_f64().unwrap());
-        assert!((w - g).abs() < 1e-6 * (1.0 + w.abs()), "report {w} vs stored model {g}");
+        assert!(
+            (w - g).abs() < 1e-6 * (1.0 + w.abs()),
+            "report {w} vs stored model {g}"
+        );
     }
 
-    let r = app.client.get(app.url(&format!("/v1/experiments/{exp}/plot.svg"))).send().await.unwrap();
+    let r = app
+        .client
+        .get(app.url(&format!("/v1/experiments/{exp}/plot.svg")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 200);
     assert_eq!(r.headers()["content-type"], "image/svg+xml");
     assert!(r.text().await.unwrap().contains("<svg"));
@@ -99,23 +132,49 @@ async fn pendulum_experiment_end_to_end() {
 async fn experiment_bad_input_and_cancel() {
     let app = spawn_app().await;
     for (body, code, mentions) in [
-        (json!({"system": "rocket", "method": "standard", "iterations": 1}), "invalid_value", "system"),
-        (json!({"system": "pendulum", "method": "standard", "iterations": 0}), "invalid_value", "iterations"),
-        (json!({"system": "pendulum", "method": "standard", "iterations": 1000}), "limit_exceeded", "iterations"),
-        (json!({"system": "pendulum", "method": "standard", "iterations": 1, "horizon": 100000}), "limit_exceeded", "horizon"),
-        (json!({"system": "pendulum", "method": "magic", "iterations": 1}), "invalid_field", "method"),
+        (
+            json!({"system": "rocket", "method": "standard", "iterations": 1}),
+            "invalid_value",
+            "system",
+        ),
+        (
+            json!({"system": "pendulum", "method": "standard", "iterations": 0}),
+            "invalid_value",
+            "iterations",
+        ),
+        (
+            json!({"system": "pendulum", "method": "standard", "iterations": 1000}),
+            "limit_exceeded",
+            "iterations",
+        ),
+        (
+            json!({"system": "pendulum", "method": "standard", "iterations": 1, "horizon": 100000}),
+            "limit_exceeded",
+            "horizon",
+        ),
+        (
+            json!({"system": "pendulum", "method": "magic", "iterations": 1}),
+            "invalid_field",
+            "method",
+        ),
     ] {
         let (s, b) = app.post("/v1/experiments", &body).await;
         assert_eq!(s, 422, "{b}");
         assert_eq!(b["error"]["code"], code, "{b}");
-        assert!(b["error"]["message"].as_str().unwrap().contains(mentions), "{b}");
+        assert!(
+            b["error"]["message"].as_str().unwrap().contains(mentions),
+            "{b}"
+        );
     }
     let (_, jobs) = app.get("/v1/jobs").await;
     assert_eq!(jobs.as_array().unwrap().len(), 0);
 
     // Cancel a running experiment: the numerics stop at the next check.
     let (s, acc) = app
-        .post("/v1/experiments", &json!({"system": "pendulum", "method": "standard", "iterations": 20}))
+        .post(
+            "/v1/experiments",
+            &json!({"system": "pendulum", "method": "standard", "iterations": 20}),
+        )
         .await;
     assert_eq!(s, 202, "{acc}");
     let job = acc["job"]["id"].as_str().unwrap().to_string();
@@ -128,7 +187,9 @@ async fn experiment_bad_input_and_cancel() {
         assert!(start.elapsed() < Duration::from_secs(30), "{j}");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    let (s, j) = app.post(&format!("/v1/jobs/{job}/cancel"), &json!({})).await;
+    let (s, j) = app
+        .post(&format!("/v1/jobs/{job}/cancel"), &json!({}))
+        .await;
     assert_eq!(s, 200, "{j}");
     assert_eq!(j["cancel_requested"], true);
     let j = app.wait_job(&job, Duration::from_secs(60)).await;
