@@ -8,6 +8,10 @@
 //! so that other processes sharing the cores do not inflate them; where that
 //! file is unavailable, wall-clock time.
 //!
+//! Measured 2026-12-12 (2-core Xeon with AVX-512, shared, load ≈ 6; CPU
+//! time, medians): moments n = 300: 0.16 / 0.44 / 1.66 ms for E = 1 / 2 / 4;
+//! with Jacobians 0.46 / 1.30 / 5.1 ms; n = 1000, E = 4: 22 ms / 66 ms.
+//!
 //! Run: `cargo bench --bench moments` (a filter such as `-- n300` narrows it).
 
 use std::hint::black_box;
