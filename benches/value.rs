@@ -1,0 +1,83 @@
+//! J(ψ) and dJ/dψ for H = 100 on the pendulum (MATH.md §6): a standard GP
+//! model trained on n = 300 transitions (three random rollouts of 100 steps),
+//! the 20-centre RBF policy with sine saturation, the paper's cost. Also one
+//! whole policy optimisation (25 line searches). Short criterion runs.
+//!
+//! `cargo bench --bench value`
+
+use std::time::Duration;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use pilcod::core::data::Transitions;
+use pilcod::core::dynamics::{DynamicsModel, TrainOptions};
+use pilcod::core::moments::Gaussian;
+use pilcod::core::optimize::{Budget, optimize_policy};
+use pilcod::core::propagate::Propagator;
+use pilcod::experiment::{controller, learning_cost, model_spec};
+use pilcod::sim::{self, Variant};
+
+fn bench_value(c: &mut Criterion) {
+    let system = sim::by_name("pendulum", Variant::Paper).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut data = Transitions::empty(2, 1);
+    for _ in 0..3 {
+        let r = sim::random_rollout(system.as_ref(), 100, &mut rng).unwrap();
+        data.extend(&r.transitions().unwrap()).unwrap();
+    }
+    let spec = model_spec(system.as_ref(), "standard").unwrap();
+    let opts = TrainOptions {
+        budget: Budget {
+            max_line_searches: 30,
+            max_evaluations: 60,
+            ..Budget::default()
+        },
+    };
+    let model = DynamicsModel::train(spec, &data, &opts).unwrap();
+    let cost = learning_cost(system.as_ref()).unwrap();
+    let mut policy = controller(system.as_ref(), None, 1).unwrap();
+    let x0 = Gaussian {
+        mean: system.initial_mean(),
+        cov: system.initial_covariance(),
+    };
+    let mut g = c.benchmark_group("pendulum_n300_h100");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(2))
+        .measurement_time(Duration::from_secs(10));
+    {
+        let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
+        g.bench_function("value", |b| b.iter(|| prop.value(&x0, 100).unwrap()));
+        g.bench_function("value_and_gradient", |b| {
+            b.iter(|| prop.value_and_gradient(&x0, 100).unwrap())
+        });
+    }
+    let start = pilcod::core::moments::ParametricBlock::params(&policy);
+    let budget = Budget {
+        max_line_searches: 25,
+        max_evaluations: 60,
+        ..Budget::default()
+    };
+    g.sample_size(10).measurement_time(Duration::from_secs(30));
+    g.bench_function("optimise_policy_25_line_searches", |b| {
+        b.iter(|| {
+            pilcod::core::moments::ParametricBlock::set_params(&mut policy, &start).unwrap();
+            optimize_policy(
+                &model,
+                &mut policy,
+                &cost,
+                &x0,
+                100,
+                &budget,
+                &mut |_, _| {},
+                &|| false,
+            )
+            .unwrap()
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_value);
+criterion_main!(benches);
