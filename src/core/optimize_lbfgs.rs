@@ -12,10 +12,17 @@
 //! can fail with "search direction must be a descent direction" (curvature
 //! pairs gone stale, non-smooth numerical noise), and the objective itself
 //! can fail at an extreme trial point (a Cholesky that does not exist even
-//! with jitter). Either way L-BFGS is restarted with fresh memory from the
-//! best point seen so far, up to `max_restarts` times; the result is always
+//! with jitter). A failed (or non-finite) evaluation at a trial point is
+//! reported to the line search as a high wall, f_best + 10⁶ (1 + |f_best|),
+//! so More–Thuente brackets and backtracks towards the last good point. When
+//! the line search itself fails, L-BFGS is restarted with fresh memory from
+//! the best point seen so far, up to `max_restarts` times (and given up after
+//! two restarts in a row that found nothing better). The result is always
 //! the best point seen over all evaluations, so a failed run never loses
-//! progress. Non-finite values or gradients count as objective failures.
+//! progress.
+//!
+//! (`core::optimize` holds the policy-search helper's own variant with a
+//! `minimize.m`-style first step; this one is the plain closure interface.)
 //!
 //! The `progress` callback runs after every evaluation and may stop the run
 //! ([`Control::Stop`]: return the best point so far) or cancel it
