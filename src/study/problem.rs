@@ -236,3 +236,42 @@ pub fn policy_and_cost(
         ))),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn learning_cost(cost: &BoxedBlock, x: &DVector<f64>) -> f64 {
+        let d = x.len();
+        cost.moments(x, &DMatrix::zeros(d, d)).unwrap().mean[0]
+    }
+
+    // Reference: the systems' own true costs (`sim`), written independently.
+    // The pendulum's learning cost is the same function; the unicycle's drops
+    // the second-order vertical term of the top's distance, so it agrees to
+    // O(angle²) relative error for small tilts and is exactly 0 upright.
+    #[test]
+    fn learning_costs_match_the_true_costs() {
+        let pendulum = sim::by_name("pendulum", sim::Variant::Paper).unwrap();
+        let (policy, cost) = policy_and_cost(pendulum.as_ref(), 3).unwrap();
+        assert_eq!((policy.input_dim(), policy.output_dim()), (2, 1));
+        for th in [0.0, 0.5, 2.0, std::f64::consts::PI, -2.5] {
+            let x = DVector::from_column_slice(&[0.3, th]);
+            let (a, b) = (learning_cost(&cost, &x), pendulum.true_cost(&x));
+            assert!((a - b).abs() < 1e-12, "θ = {th}: {a} vs {b}");
+        }
+        let unicycle = sim::by_name("unicycle", sim::Variant::Paper).unwrap();
+        let (policy, cost) = policy_and_cost(unicycle.as_ref(), 3).unwrap();
+        assert_eq!((policy.input_dim(), policy.output_dim()), (10, 2));
+        let upright = DVector::zeros(10);
+        assert!(learning_cost(&cost, &upright).abs() < 1e-12);
+        use crate::sim::unicycle::{PITCH, ROLL, XC, YC};
+        for (i, v) in [(ROLL, 0.05), (PITCH, -0.05), (XC, 0.3), (YC, -0.2)] {
+            let mut x = DVector::zeros(10);
+            x[i] = v;
+            let (a, b) = (learning_cost(&cost, &x), unicycle.true_cost(&x));
+            assert!(b > 1e-4, "the true cost must see the offset");
+            assert!((a - b).abs() < 0.02 * b, "state {i} = {v}: {a} vs {b}");
+        }
+    }
+}
