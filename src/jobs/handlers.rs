@@ -14,9 +14,8 @@ pub async fn run(
 ) -> Result<(), JobError> {
     match JobKind::parse(&job.kind) {
         Some(JobKind::TrainModel) => super::train::run(env, worker, job, ctx).await,
-        Some(kind) => Err(JobError::Failed(format!(
-            "job kind {kind} is not available yet"
-        ))),
+        Some(JobKind::OptimizePolicy) => super::policies::run(env, worker, job, ctx).await,
+        Some(JobKind::Experiment) => super::experiments::run(env, worker, job, ctx).await,
         None => Err(JobError::Failed(format!("unknown job kind {:?}", job.kind))),
     }
 }

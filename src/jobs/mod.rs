@@ -12,8 +12,10 @@
 //!   the job's status in one transaction.
 
 pub mod context;
+pub mod experiments;
 pub mod handlers;
 pub mod models;
+pub mod policies;
 pub mod queue;
 pub mod train;
 pub mod worker;
