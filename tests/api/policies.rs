@@ -203,7 +203,7 @@ async fn bad_policy_requests() {
             "cost width negative",
             with(
                 "cost",
-                json!({"type": "saturating", "target": [0.0, 3.14], "width": -1.0}),
+                json!({"type": "saturating", "target": [0.0, 3.0], "width": -1.0}),
             ),
             422,
             "invalid_value",
