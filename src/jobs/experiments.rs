@@ -397,7 +397,7 @@ fn with_centre_count(mut p: PolicyDoc) -> PolicyDoc {
         let a = super::policies::policy_input_dim(p.state_dim, &p.angles);
         let u = p.action_dim;
         let len = p.params.len();
-        if len >= a * u && (len - a * u) % (a + u) == 0 {
+        if len >= a * u && (len - a * u).is_multiple_of(a + u) {
             p.n_centres = (len - a * u) / (a + u);
         }
     } else {
