@@ -214,10 +214,7 @@ impl Plant for SimPlant {
         self.system.default_horizon()
     }
     fn initial_state(&self) -> Gaussian {
-        Gaussian {
-            mean: self.system.initial_mean(),
-            cov: self.system.initial_covariance(),
-        }
+        sim::initial_gaussian(self.system.as_ref())
     }
     fn rollout(&mut self, policy: &mut PolicyFn<'_>, horizon: usize) -> Result<Episode, CoreError> {
         // The simulator's policy is infallible: keep the first error and act

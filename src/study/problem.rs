@@ -4,90 +4,27 @@
 //! and the system's learning cost.
 
 use nalgebra::{DMatrix, DVector};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
 use super::{ProblemFactory, RunSpec};
 use crate::core::CoreError;
 use crate::core::cost::CostSpec;
 use crate::core::data::Transitions;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
-use crate::core::moments::Gaussian;
 use crate::core::moments::GaussianBlock;
 use crate::core::moments::compose::{Augment, Chain};
 use crate::core::moments::linear::LinearMap;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::trig::TrigFeatures;
-use crate::core::pilco::{Episode, LearningProblem, ModelTrainer, Plant, PolicyFn, TrainedModel};
+use crate::core::pilco::{LearningProblem, ModelTrainer, TrainedModel};
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
 use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller};
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
+use crate::experiment::SimPlant;
 use crate::sim::{self, System};
 
 /// Builds every run from `crate::sim::by_name` (the paper's parameters).
 pub struct BuiltinFactory;
-
-/// A simulated system as the loop's plant, with its own seeded generator.
-pub struct SimPlant {
-    system: Box<dyn System>,
-    rng: ChaCha8Rng,
-}
-
-impl SimPlant {
-    pub fn new(system: Box<dyn System>, seed: u64) -> Self {
-        Self {
-            system,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-        }
-    }
-
-    fn episode(&self, r: sim::Rollout) -> Result<Episode, CoreError> {
-        Ok(Episode {
-            transitions: r.transitions()?,
-            solved: self.system.solved(&r),
-            true_states: r.states,
-            actions: r.actions,
-            costs: r.costs,
-        })
-    }
-}
-
-impl Plant for SimPlant {
-    fn state_dim(&self) -> usize {
-        self.system.state_dim()
-    }
-    fn action_dim(&self) -> usize {
-        self.system.action_dim()
-    }
-    fn horizon(&self) -> usize {
-        self.system.default_horizon()
-    }
-    fn initial_state(&self) -> Gaussian {
-        sim::initial_gaussian(self.system.as_ref())
-    }
-    fn rollout(&mut self, policy: &mut PolicyFn<'_>, horizon: usize) -> Result<Episode, CoreError> {
-        // The simulator's policy cannot fail; remember the first error.
-        let mut failure: Option<CoreError> = None;
-        let u_dim = self.system.action_dim();
-        let mut act = |y: &DVector<f64>| match policy(y) {
-            Ok(u) => u,
-            Err(e) => {
-                failure.get_or_insert(e);
-                DVector::zeros(u_dim)
-            }
-        };
-        let r = sim::rollout(self.system.as_ref(), &mut act, horizon, &mut self.rng)?;
-        if let Some(e) = failure {
-            return Err(e);
-        }
-        self.episode(r)
-    }
-    fn random_rollout(&mut self, horizon: usize) -> Result<Episode, CoreError> {
-        let r = sim::random_rollout(self.system.as_ref(), horizon, &mut self.rng)?;
-        self.episode(r)
-    }
-}
 
 /// Trains `DynamicsModel`s of one specification.
 pub struct SpecTrainer {
