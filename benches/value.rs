@@ -16,7 +16,7 @@ use pilcod::core::dynamics::{DynamicsModel, TrainOptions};
 use pilcod::core::moments::Gaussian;
 use pilcod::core::optimize::{Budget, optimize_policy};
 use pilcod::core::propagate::Propagator;
-use pilcod::experiment::{controller, learning_cost, model_spec};
+use pilcod::experiment::{SigmaKappaOption, controller, learning_cost, model_spec};
 use pilcod::sim::{self, Variant};
 
 fn bench_value(c: &mut Criterion) {
@@ -27,13 +27,14 @@ fn bench_value(c: &mut Criterion) {
         let r = sim::random_rollout(system.as_ref(), 100, &mut rng).unwrap();
         data.extend(&r.transitions().unwrap()).unwrap();
     }
-    let spec = model_spec(system.as_ref(), "standard").unwrap();
+    let spec = model_spec(system.as_ref(), "standard", SigmaKappaOption::Learned).unwrap();
     let opts = TrainOptions {
         budget: Budget {
             max_line_searches: 30,
             max_evaluations: 60,
             ..Budget::default()
         },
+        sparse: None,
     };
     let model = DynamicsModel::train(spec, &data, &opts).unwrap();
     let cost = learning_cost(system.as_ref()).unwrap();

@@ -18,7 +18,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Context;
+use std::str::FromStr;
+
+use anyhow::{Context, bail};
 use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -27,6 +29,7 @@ use serde::Serialize;
 use crate::core::CoreError;
 use crate::core::cost::CostSpec;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
+use crate::core::gp::sparse::SparseOptions;
 use crate::core::moments::Gaussian;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::trig::TrigFeatures;
@@ -38,7 +41,7 @@ use crate::core::pilco::{
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
 use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller, WithPassthrough};
-use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
+use crate::core::relations::{Kappa, Method, ModelSpec, PositionVelocityPair};
 use crate::sim::{self, System, Variant};
 
 /// Everything an experiment run needs (a plain struct; the CLI parses into
@@ -69,6 +72,101 @@ pub struct ExperimentArgs {
     pub policy_budget: Budget,
     /// Budget of each GP (or pair) training optimisation.
     pub train_budget: Budget,
+    /// Σ_κ of the reconstructed states (ignored by the standard method).
+    pub sigma_kappa: SigmaKappaOption,
+    /// Go sparse (FITC) above a training-set size; `None`: never.
+    pub sparse: Option<SparseSettings>,
+}
+
+/// How Σ_κ is chosen for the reconstructed states (MATH.md §7).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SigmaKappaOption {
+    /// Learned by the joint likelihood (paper eq. 9).
+    Learned,
+    /// A fixed variance σ_κ² (the paper's unicycle: 1e-8).
+    Fixed(f64),
+    /// Learned, then the variance multiplied by the factor (the paper's remedy).
+    Inflated(f64),
+}
+
+impl SigmaKappaOption {
+    /// The label used in file names and summaries: `learned`, `fixed<v>`, `x<f>`.
+    pub fn label(&self) -> String {
+        match self {
+            Self::Learned => "learned".into(),
+            Self::Fixed(v) => format!("fixed{v:e}"),
+            Self::Inflated(f) => format!("x{f}"),
+        }
+    }
+
+    /// The core's Σ_κ choice.
+    pub fn kappa(&self) -> Kappa {
+        match *self {
+            Self::Learned => Kappa::Learned,
+            Self::Fixed(variance) => Kappa::Fixed { variance },
+            Self::Inflated(factor) => Kappa::Inflated { factor },
+        }
+    }
+}
+
+impl FromStr for SigmaKappaOption {
+    type Err = anyhow::Error;
+    /// `learned`, a variance (`1e-8`) or `x<factor>` (`x100`).
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        let s = s.trim();
+        if s == "learned" {
+            return Ok(Self::Learned);
+        }
+        if let Some(f) = s.strip_prefix('x') {
+            let f: f64 = f.parse().with_context(|| format!("σ_κ factor {s:?}"))?;
+            if !(f.is_finite() && f > 0.0) {
+                bail!("σ_κ inflation factor must be positive, got {f}");
+            }
+            return Ok(Self::Inflated(f));
+        }
+        let v: f64 = s.parse().with_context(|| {
+            format!("σ_κ option {s:?}: expected learned, a variance or x<factor>")
+        })?;
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("σ_κ variance must be non-negative, got {v}");
+        }
+        Ok(Self::Fixed(v))
+    }
+}
+
+/// When the learning loop's models go sparse (FITC, `core::gp::sparse`):
+/// above `threshold` transitions, hyperparameters are trained on a seeded
+/// random `subset` and the model predicts through `inducing` inducing inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct SparseSettings {
+    pub threshold: usize,
+    pub inducing: usize,
+    pub subset: usize,
+}
+
+impl Default for SparseSettings {
+    /// Above 400 transitions (the pendulum's fifth iteration), 250 inducing
+    /// inputs, hyperparameters from 400 transitions.
+    fn default() -> Self {
+        Self {
+            threshold: 400,
+            inducing: 250,
+            subset: 400,
+        }
+    }
+}
+
+impl SparseSettings {
+    /// The core's options, seeded by the run's seed.
+    pub fn options(&self, seed: u64) -> SparseOptions {
+        SparseOptions {
+            threshold: self.threshold,
+            inducing: self.inducing,
+            subset: self.subset,
+            seed,
+            ..SparseOptions::default()
+        }
+    }
 }
 
 impl Default for ExperimentArgs {
@@ -85,6 +183,8 @@ impl Default for ExperimentArgs {
             centres: None,
             policy_budget: Budget::default(),
             train_budget: TrainOptions::default().budget,
+            sigma_kappa: SigmaKappaOption::Learned,
+            sparse: Some(SparseSettings::default()),
         }
     }
 }
@@ -128,6 +228,22 @@ struct Cli {
     /// Line searches per GP training.
     #[arg(long, default_value_t = 150)]
     train_line_searches: u64,
+    /// Σ_κ of reconstructed states: `learned`, a variance (e.g. 1e-8) or
+    /// `x<factor>` (the learned variance inflated, e.g. x100).
+    #[arg(long, default_value = "learned")]
+    sigma_kappa: SigmaKappaOption,
+    /// Go sparse (FITC) above this many transitions.
+    #[arg(long, default_value_t = SparseSettings::default().threshold)]
+    sparse_threshold: usize,
+    /// Inducing inputs of the sparse model.
+    #[arg(long, default_value_t = SparseSettings::default().inducing)]
+    inducing: usize,
+    /// Transitions the sparse model's hyperparameters are trained on.
+    #[arg(long, default_value_t = SparseSettings::default().subset)]
+    sparse_subset: usize,
+    /// Always use the full GP.
+    #[arg(long)]
+    no_sparse: bool,
 }
 
 impl ExperimentArgs {
@@ -156,6 +272,12 @@ impl ExperimentArgs {
                 max_line_searches: c.train_line_searches,
                 ..d.train_budget
             },
+            sigma_kappa: c.sigma_kappa,
+            sparse: (!c.no_sparse).then_some(SparseSettings {
+                threshold: c.sparse_threshold,
+                inducing: c.inducing,
+                subset: c.sparse_subset,
+            }),
         })
     }
 
@@ -270,8 +392,13 @@ impl ModelTrainer for MethodTrainer {
 }
 
 /// The model specification of `method` for a system (its angles and known
-/// position–velocity pairs).
-pub fn model_spec(system: &dyn System, method: &str) -> Result<ModelSpec, CoreError> {
+/// position–velocity pairs), with Σ_κ chosen by `sigma_kappa` for every
+/// reconstructed state.
+pub fn model_spec(
+    system: &dyn System,
+    method: &str,
+    sigma_kappa: SigmaKappaOption,
+) -> Result<ModelSpec, CoreError> {
     let (d, u, dt, angles) = (
         system.state_dim(),
         system.action_dim(),
@@ -285,36 +412,29 @@ pub fn model_spec(system: &dyn System, method: &str) -> Result<ModelSpec, CoreEr
             .map(|(position, velocity)| PositionVelocityPair { position, velocity })
             .collect()
     };
-    match method {
-        "standard" => Ok(ModelSpec::standard(d, u, dt, angles)),
-        "integral" => Ok(ModelSpec::with_pairs(
-            Method::Integral,
-            d,
-            u,
-            dt,
-            angles,
-            pairs(),
-        )),
-        "derivative" => Ok(ModelSpec::with_pairs(
-            Method::Derivative,
-            d,
-            u,
-            dt,
-            angles,
-            pairs(),
-        )),
-        other => Err(CoreError::InvalidSpec(format!(
-            "unknown method {other:?} (known: standard, integral, derivative)"
-        ))),
-    }
+    let method = match method {
+        "standard" => return Ok(ModelSpec::standard(d, u, dt, angles)),
+        "integral" => Method::Integral,
+        "derivative" => Method::Derivative,
+        other => {
+            return Err(CoreError::InvalidSpec(format!(
+                "unknown method {other:?} (known: standard, integral, derivative)"
+            )));
+        }
+    };
+    let mut spec = ModelSpec::with_pairs(method, d, u, dt, angles, pairs());
+    spec.kappa = vec![sigma_kappa.kappa()];
+    Ok(spec)
 }
 
 /// The learning cost of a system as a block (matching its `true_cost`):
-/// pendulum (1 + cos θ)/2; cart-pole the saturating pole-tip cost (width
-/// 0.25); unicycle a saturating cost (width 1) on a small-angle
-/// linearisation of the top's distance from upright over the target
-/// (rod 0.81 m on a 0.22 m wheel): the exact distance mixes products of
-/// sines and cosines that the cost blocks do not offer.
+/// pendulum (1 + cos θ)/2 (paper VI-A, MATH.md §5); cart-pole the saturating
+/// pole-tip cost (width 0.25); unicycle (paper VI-B) the saturating cost
+/// (width 1) on the horizontal offset of the top of the unicycle from the
+/// target, (r sin ψ − x_c, −(r_w + r) sin θ − y_c) with r_w = 0.22 m,
+/// r = 0.81 m (SYSTEMS.md), i.e. the true cost's distance without its
+/// second-order vertical term (the exact one mixes products of sines and
+/// cosines that the cost blocks do not offer).
 pub fn learning_cost(system: &dyn System) -> Result<crate::core::cost::Cost, CoreError> {
     let d = system.state_dim();
     let spec = match system.name() {
@@ -325,16 +445,18 @@ pub fn learning_cost(system: &dyn System) -> Result<crate::core::cost::Cost, Cor
             CostSpec::pole_tip(target, 0.25, 3, Some(0), 0.5)?
         }
         "unicycle" => {
+            use crate::sim::unicycle::{PITCH, ROLL, XC, YC};
             let (rw, r) = (0.22, 0.81);
-            let mut map = DMatrix::zeros(2, d);
-            map[(0, 0)] = -1.0; // x_c
-            map[(0, 4)] = r; // pitch ψ
-            map[(1, 1)] = 1.0; // y_c
-            map[(1, 2)] = rw + r; // roll θ
+            // Applied to g = [x; sin θ, cos θ, sin ψ, cos ψ] (angles ROLL, PITCH).
+            let mut map = DMatrix::zeros(2, d + 4);
+            map[(0, XC)] = -1.0;
+            map[(0, d + 2)] = r;
+            map[(1, YC)] = -1.0;
+            map[(1, d)] = -(rw + r);
             CostSpec::Saturating {
                 target: DVector::zeros(d),
                 width: 1.0,
-                angles: vec![],
+                angles: vec![ROLL, PITCH],
                 map: Some(map),
                 weights: None,
             }
@@ -353,7 +475,8 @@ pub fn learning_cost(system: &dyn System) -> Result<crate::core::cost::Cost, Cor
 /// initial state's feature distribution, pseudo-targets N(0, 0.1²),
 /// length-scales 1 for non-angle inputs and 0.7 for sin/cos, as in the
 /// scenarios' settings files) for the pendulum and cart-pole, a linear
-/// policy (W ~ N(0, 0.1²)) for the unicycle; sine-saturated to the bounds.
+/// policy u = W x + b on the raw state (W ~ N(0, 0.01²), b = 0; paper VI-B)
+/// for the unicycle; sine-saturated to the bounds.
 pub fn controller(
     system: &dyn System,
     centres: Option<usize>,
@@ -373,7 +496,7 @@ pub fn controller(
     let u = system.action_dim();
     let bounds: Vec<f64> = system.action_bounds().iter().copied().collect();
     let policy: BoxedPolicy = if system.name() == "unicycle" {
-        Box::new(LinearPolicy::random(d, u, 0.1, seed)?)
+        Box::new(LinearPolicy::random(d, u, 0.01, seed)?)
     } else {
         let n = centres.unwrap_or(if system.name() == "cartpole" { 10 } else { 20 });
         let x0m = system.initial_mean();
@@ -407,7 +530,7 @@ pub fn controller(
 /// The learning problem of an experiment: plant, trainer, policy, cost.
 pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreError> {
     let system = sim::by_name(&args.system, Variant::Paper)?;
-    let spec = model_spec(system.as_ref(), &args.method)?;
+    let spec = model_spec(system.as_ref(), &args.method, args.sigma_kappa)?;
     let cost = learning_cost(system.as_ref())?;
     let policy = controller(system.as_ref(), args.centres, args.seed)?;
     Ok(LearningProblem {
@@ -416,6 +539,7 @@ pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreEr
             spec,
             options: TrainOptions {
                 budget: args.train_budget.clone(),
+                sparse: args.sparse.map(|s| s.options(args.seed)),
             },
         }),
         policy: Box::new(policy),
@@ -829,6 +953,44 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn cost_at(cost: &crate::core::cost::Cost, x: &DVector<f64>) -> f64 {
+        use crate::core::moments::GaussianBlock;
+        let d = x.len();
+        cost.moments(x, &DMatrix::zeros(d, d)).unwrap().mean[0]
+    }
+
+    // Reference: the systems' own true costs (`sim`), written independently.
+    // The pendulum's learning cost is the same function; the unicycle's drops
+    // the second-order vertical term of the top's distance, so it agrees to
+    // O(angle²) relative error for small tilts and is exactly 0 upright.
+    #[test]
+    fn learning_costs_match_the_true_costs() {
+        use crate::core::moments::GaussianBlock;
+        let pendulum = sim::by_name("pendulum", Variant::Paper).unwrap();
+        let cost = learning_cost(pendulum.as_ref()).unwrap();
+        let policy = controller(pendulum.as_ref(), None, 3).unwrap();
+        assert_eq!((policy.input_dim(), policy.output_dim()), (2, 1));
+        for th in [0.0, 0.5, 2.0, std::f64::consts::PI, -2.5] {
+            let x = DVector::from_column_slice(&[0.3, th]);
+            let (a, b) = (cost_at(&cost, &x), pendulum.true_cost(&x));
+            assert!((a - b).abs() < 1e-12, "θ = {th}: {a} vs {b}");
+        }
+        let unicycle = sim::by_name("unicycle", Variant::Paper).unwrap();
+        let cost = learning_cost(unicycle.as_ref()).unwrap();
+        let policy = controller(unicycle.as_ref(), None, 3).unwrap();
+        assert_eq!((policy.input_dim(), policy.output_dim()), (10, 2));
+        let upright = DVector::zeros(10);
+        assert!(cost_at(&cost, &upright).abs() < 1e-12);
+        use crate::sim::unicycle::{PITCH, ROLL, XC, YC};
+        for (i, v) in [(ROLL, 0.05), (PITCH, -0.05), (XC, 0.3), (YC, -0.2)] {
+            let mut x = DVector::zeros(10);
+            x[i] = v;
+            let (a, b) = (cost_at(&cost, &x), unicycle.true_cost(&x));
+            assert!(b > 1e-4, "the true cost must see the offset");
+            assert!((a - b).abs() < 0.02 * b, "state {i} = {v}: {a} vs {b}");
+        }
+    }
 
     #[test]
     fn parses_the_documented_command_line() {

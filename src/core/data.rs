@@ -105,6 +105,17 @@ impl Transitions {
         Ok(())
     }
 
+    /// The transitions at the given row indices, in that order.
+    pub fn select(&self, rows: &[usize]) -> Transitions {
+        let pick =
+            |m: &DMatrix<f64>| DMatrix::from_fn(rows.len(), m.ncols(), |r, c| m[(rows[r], c)]);
+        Transitions {
+            states: pick(&self.states),
+            actions: pick(&self.actions),
+            next_states: pick(&self.next_states),
+        }
+    }
+
     /// Targets Δx = x_{t+1} − x_t (n × D).
     pub fn deltas(&self) -> DMatrix<f64> {
         &self.next_states - &self.states

@@ -66,6 +66,8 @@ impl ExperimentSpec {
                 max_evaluations: self.train_evaluations,
                 ..d.train_budget
             },
+            sigma_kappa: d.sigma_kappa,
+            sparse: d.sparse,
         }
     }
 

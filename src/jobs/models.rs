@@ -107,6 +107,7 @@ impl ModelRequest {
                 max_restarts: self.restarts,
                 ..TrainOptions::default().budget
             },
+            sparse: None,
         }
     }
 }

@@ -36,7 +36,6 @@ pub mod stats;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
@@ -51,7 +50,8 @@ use crate::core::optimize::Budget;
 use crate::core::pilco::{
     LoopConfig, LoopReport, ModelTrainer, Stage, TrainedModel, run_learning_loop,
 };
-use crate::core::relations::{Kappa, Method};
+use crate::core::relations::Method;
+pub use crate::experiment::{SigmaKappaOption, SparseSettings};
 use stats::{BoxStats, median};
 
 /// Version of the run and summary files.
@@ -107,65 +107,22 @@ pub struct StudyArgs {
     /// Model training: objective evaluations per GP (or pair).
     #[arg(long, default_value_t = 200)]
     pub train_evaluations: u64,
+    /// Go sparse (FITC) above this many transitions.
+    #[arg(long, default_value_t = SparseSettings::default().threshold)]
+    pub sparse_threshold: usize,
+    /// Inducing inputs of the sparse models.
+    #[arg(long, default_value_t = SparseSettings::default().inducing)]
+    pub inducing: usize,
+    /// Transitions the sparse models' hyperparameters are trained on.
+    #[arg(long, default_value_t = SparseSettings::default().subset)]
+    pub sparse_subset: usize,
+    /// Always use full GPs.
+    #[arg(long)]
+    pub no_sparse: bool,
     /// Run nothing: summarise and plot the runs already finished in --out
     /// (e.g. while a study is still running, or one that was stopped).
     #[arg(long)]
     pub summary_only: bool,
-}
-
-/// How Σ_κ is chosen for the reconstructed states (MATH.md §7).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum SigmaKappaOption {
-    /// Learned by the joint likelihood (paper eq. 9).
-    Learned,
-    /// A fixed variance σ_κ² (the paper's unicycle: 1e-8).
-    Fixed(f64),
-    /// Learned, then multiplied by the factor (the paper's remedy).
-    Inflated(f64),
-}
-
-impl SigmaKappaOption {
-    /// The label used in file names and the summary: `learned`, `fixed<v>`, `x<f>`.
-    pub fn label(&self) -> String {
-        match self {
-            Self::Learned => "learned".into(),
-            Self::Fixed(v) => format!("fixed{v:e}"),
-            Self::Inflated(f) => format!("x{f}"),
-        }
-    }
-
-    /// The core's Σ_κ choice.
-    pub fn kappa(&self) -> Kappa {
-        match *self {
-            Self::Learned => Kappa::Learned,
-            Self::Fixed(variance) => Kappa::Fixed { variance },
-            Self::Inflated(factor) => Kappa::Inflated { factor },
-        }
-    }
-}
-
-impl FromStr for SigmaKappaOption {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> anyhow::Result<Self> {
-        let s = s.trim();
-        if s == "learned" {
-            return Ok(Self::Learned);
-        }
-        if let Some(f) = s.strip_prefix('x') {
-            let f: f64 = f.parse().with_context(|| format!("σ_κ factor {s:?}"))?;
-            if !(f.is_finite() && f > 0.0) {
-                bail!("σ_κ inflation factor must be positive, got {f}");
-            }
-            return Ok(Self::Inflated(f));
-        }
-        let v: f64 = s.parse().with_context(|| {
-            format!("σ_κ option {s:?}: expected learned, a variance or x<factor>")
-        })?;
-        if !(v.is_finite() && v >= 0.0) {
-            bail!("σ_κ variance must be non-negative, got {v}");
-        }
-        Ok(Self::Fixed(v))
-    }
 }
 
 /// Parses a method name.
@@ -208,6 +165,8 @@ pub struct RunSettings {
     pub initial_rollouts: usize,
     pub policy_budget: BudgetSettings,
     pub train_budget: BudgetSettings,
+    /// `None`: full GPs throughout.
+    pub sparse: Option<SparseSettings>,
 }
 
 /// One run of a study.
@@ -382,6 +341,11 @@ impl StudyPlan {
                 max_evaluations: args.train_evaluations,
                 max_restarts: 3,
             },
+            sparse: (!args.no_sparse).then_some(SparseSettings {
+                threshold: args.sparse_threshold,
+                inducing: args.inducing,
+                subset: args.sparse_subset,
+            }),
         };
         let mut runs = Vec::new();
         let mut seen = std::collections::HashSet::new();

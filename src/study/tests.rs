@@ -19,6 +19,11 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         policy_evaluations: 4,
         train_line_searches: 8,
         train_evaluations: 16,
+        // n = 12, 24: the second iteration's models are sparse (FITC).
+        sparse_threshold: 20,
+        inducing: 10,
+        sparse_subset: 15,
+        no_sparse: false,
         summary_only: false,
     }
 }

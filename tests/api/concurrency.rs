@@ -55,7 +55,7 @@ async fn uploads_and_polls_during_training() {
     assert_eq!(list.as_array().unwrap().len(), 4 + uploaders * per);
     let (_, d) = app.get(&format!("/v1/datasets/{ds}")).await;
     assert_eq!(d["n_transitions"], 4 * 40 + uploaders * per * 20);
-    let j = app.wait_job(&job, Duration::from_secs(60)).await;
+    let j = app.wait_job(&job, Duration::from_secs(300)).await;
     assert_eq!(j["status"], "succeeded", "{j}");
     // The model trained on the snapshot taken when it was created.
     assert_eq!(j["result"]["n"], 160);

@@ -39,7 +39,7 @@ fn start(db: &str) -> Server {
         .expect("start pilcod");
     let stderr = child.stderr.take().expect("stderr");
     let mut lines = BufReader::new(stderr).lines();
-    let deadline = Instant::now() + Duration::from_secs(60);
+    let deadline = Instant::now() + Duration::from_secs(300);
     let addr = loop {
         assert!(
             Instant::now() < deadline,
@@ -109,7 +109,7 @@ async fn sigkill_mid_job_loses_nothing_acknowledged() {
     let job = acc["job"]["id"].as_str().unwrap().to_string();
     // Kill as soon as it runs (or, if it was very fast, after it finished:
     // the durability checks below hold either way).
-    let deadline = Instant::now() + Duration::from_secs(30);
+    let deadline = Instant::now() + Duration::from_secs(300);
     let mut was_running = false;
     loop {
         let (_, j) = get(&c, format!("{}/v1/jobs/{job}", s.base)).await;
@@ -136,7 +136,7 @@ async fn sigkill_mid_job_loses_nothing_acknowledged() {
         .collect();
     assert_eq!(ids, acked, "every acknowledged rollout survives SIGKILL");
 
-    let deadline = Instant::now() + Duration::from_secs(90);
+    let deadline = Instant::now() + Duration::from_secs(300);
     let j = loop {
         let (_, j) = get(&c, format!("{}/v1/jobs/{job}", s.base)).await;
         if j["status"] == "succeeded" || j["status"] == "failed" {

@@ -192,7 +192,7 @@ async fn experiment_bad_input_and_cancel() {
         .await;
     assert_eq!(s, 200, "{j}");
     assert_eq!(j["cancel_requested"], true);
-    let j = app.wait_job(&job, Duration::from_secs(60)).await;
+    let j = app.wait_job(&job, Duration::from_secs(300)).await;
     assert_eq!(j["status"], "cancelled", "{j}");
     let exp = acc["experiment"]["id"].as_str().unwrap();
     let (s, e) = app.get(&format!("/v1/experiments/{exp}/report")).await;

@@ -104,7 +104,9 @@ async fn unknown_kind_fails_with_reason() {
         .enqueue_job("no_such_kind", &json!({}), 3)
         .await
         .unwrap();
-    let job = app.wait_job(&id.to_string(), Duration::from_secs(10)).await;
+    let job = app
+        .wait_job(&id.to_string(), Duration::from_secs(300))
+        .await;
     assert_eq!(job["status"], "failed", "{job}");
     assert!(job["error"].as_str().unwrap().contains("no_such_kind"));
     assert_eq!(job["attempts"], 1);

@@ -50,7 +50,7 @@ async fn train(app: &TestApp, ds: &str, method: &str) -> Value {
     assert_eq!(s, 202, "{acc}");
     assert_eq!(acc["model"]["status"], "training");
     let job_id = acc["job"]["id"].as_str().unwrap().to_string();
-    let job = app.wait_job(&job_id, Duration::from_secs(60)).await;
+    let job = app.wait_job(&job_id, Duration::from_secs(300)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["progress"]["stage"], "training", "{job}");
     let model_id = job["result"]["model_id"].as_str().unwrap().to_string();

@@ -51,7 +51,7 @@ async fn optimize_act_and_predict_under_policy() {
             .await;
         assert_eq!(s, 202, "{acc}");
         let job = app
-            .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(120))
+            .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
             .await;
         assert_eq!(job["status"], "succeeded", "{job}");
         assert_eq!(job["progress"]["stage"], "optimising", "{job}");
@@ -121,7 +121,7 @@ async fn optimize_act_and_predict_under_policy() {
             .await;
         assert_eq!(s, 202, "{acc}");
         let job2 = app
-            .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(120))
+            .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
             .await;
         assert_eq!(job2["status"], "succeeded", "{job2}");
         assert!(

@@ -15,6 +15,15 @@
 //!
 //! The predictive GP of the modelled outputs is built with the trained
 //! hyperparameters on the modelled states' own data.
+//!
+//! Sparse (with [`TrainOptions::sparse`] and n above its threshold; PILCO
+//! `gp/train.m` with `dynmodel.induce`): every hyperparameter (and σ_κ) is
+//! trained as above on a seeded random subset of the transitions, then the
+//! predictive GP is FITC on all n transitions with M inducing inputs chosen
+//! among all GP inputs by k-means++ seeding in length-scale-scaled space
+//! ([`sparse::select_inducing`], [`sparse::fitc_from_hyperparameters`]).
+//! Moment matching and every Jacobian then cost what a full GP on M points
+//! costs. σ_κ of the general linear relation uses all n residuals.
 
 use nalgebra::{DMatrix, DVector};
 
@@ -22,12 +31,13 @@ use super::model::{DynamicsModel, PairFit, TrainingMetrics, gp_inputs, modelled_
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::gp::PredictiveGp;
+use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::train::{TrainingOptions, train_gp};
 use crate::core::optimize::{Budget, minimize};
 use crate::core::relations::likelihood::{JointHyper, JointObjective, PairData};
 use crate::core::relations::{Kappa, Method, ModelSpec, Structure};
 
-/// Optimiser budget for each GP (or pair) trained.
+/// Optimiser budget for each GP (or pair) trained, and when to go sparse.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrainOptions {
     /// Line searches, evaluations and restarts per optimisation: used as is
@@ -35,6 +45,9 @@ pub struct TrainOptions {
     /// core, [`train_gp`]) get its line searches as their iteration budget
     /// and its restarts.
     pub budget: Budget,
+    /// FITC (module docs of [`crate::core::gp::sparse`]) when the data has
+    /// more than `threshold` transitions; `None`: always the full GP.
+    pub sparse: Option<SparseOptions>,
 }
 
 impl Default for TrainOptions {
@@ -46,6 +59,7 @@ impl Default for TrainOptions {
                 max_restarts: 3,
                 memory: 10,
             },
+            sparse: None,
         }
     }
 }
@@ -126,6 +140,24 @@ impl DynamicsModel {
                 reason: format!("training needs at least 2 transitions, got {}", data.len()),
             });
         }
+        // Sparse: hyperparameters from a seeded subset (module docs).
+        let sparse_opts = opts.sparse.as_ref().filter(|s| data.len() > s.threshold);
+        let subset;
+        let full_data = data;
+        let data = match sparse_opts {
+            Some(sp) => {
+                if sp.inducing == 0 || sp.subset < 2 {
+                    return Err(CoreError::InvalidSpec(
+                        "sparse training needs ≥ 1 inducing input and a subset of ≥ 2 transitions"
+                            .into(),
+                    ));
+                }
+                subset =
+                    full_data.select(&sparse::random_subset(full_data.len(), sp.subset, sp.seed));
+                &subset
+            }
+            None => full_data,
+        };
         let z = gp_inputs(&st, data);
         let y = modelled_targets(&st, data);
         let e = st.n_modelled();
@@ -228,6 +260,12 @@ impl DynamicsModel {
         }
 
         // General linear relation: σ_κ² from the residuals at observed ξ.
+        let data = full_data;
+        let (z, y) = if sparse_opts.is_some() {
+            (gp_inputs(&st, data), modelled_targets(&st, data))
+        } else {
+            (z, y)
+        };
         if spec.method == Method::Linear {
             let dx = data.deltas();
             let (d, u) = (st.state_dim, st.action_dim);
@@ -256,13 +294,27 @@ impl DynamicsModel {
             }
         }
 
-        let (gp, diag) = PredictiveGp::from_hyperparameters(&z, &y, &hypers)?;
+        let (gp, max_jitter) = match sparse_opts {
+            None => {
+                let (gp, diag) = PredictiveGp::from_hyperparameters(&z, &y, &hypers)?;
+                (gp, diag.max_jitter())
+            }
+            Some(sp) => {
+                let scale = sparse::inducing_scale(&hypers, z.ncols());
+                let inducing =
+                    sparse::select_inducing(&z, sp.inducing, &scale, sp.seed.wrapping_add(1));
+                let threads = TrainingOptions::default().threads;
+                let (gp, diag) =
+                    sparse::fitc_from_hyperparameters(&z, &y, &inducing, &hypers, threads)?;
+                (gp, diag.iter().map(|d| d.1).fold(0.0, f64::max))
+            }
+        };
         let metrics = TrainingMetrics {
             n: data.len(),
             output_nlml,
             pairs,
-            max_jitter: diag.max_jitter(),
-            sparse: false,
+            max_jitter,
+            sparse: sparse_opts.is_some(),
             imported: false,
         };
         DynamicsModel::from_parts(spec, gp, kappa_var, rec_noise, metrics)
@@ -374,6 +426,70 @@ mod tests {
                 "RMSE state {i}: {} vs {}",
                 rmse_i[i],
                 rmse_s[i]
+            );
+        }
+    }
+
+    // Reference: the full model. FITC with every training input as an
+    // inducing input (M = n, Snelson & Ghahramani 2006) is the full GP, and a
+    // subset of all n transitions trains the same hyperparameters, so the
+    // sparse model must predict what the full one does; with M < n it must
+    // stay close on held-out transitions (NLPD within 0.5 nat) while its
+    // support is the M inducing inputs.
+    #[test]
+    fn sparse_models_reproduce_the_full_model_at_m_equal_n() {
+        let train = pendulum_data(2, 40, 11);
+        let test = pendulum_data(1, 40, 12);
+        let n = train.len();
+        for method in [Method::Standard, Method::Integral] {
+            let full =
+                DynamicsModel::train(spec(method), &train, &TrainOptions::default()).unwrap();
+            let all = TrainOptions {
+                sparse: Some(SparseOptions {
+                    threshold: n - 1,
+                    inducing: n,
+                    subset: n,
+                    ..SparseOptions::default()
+                }),
+                ..TrainOptions::default()
+            };
+            let sparse = DynamicsModel::train(spec(method), &train, &all).unwrap();
+            assert!(sparse.metrics().sparse && !full.metrics().sparse);
+            for t in 0..test.len() {
+                let x: Vec<f64> = test.states.row(t).iter().copied().collect();
+                let u: Vec<f64> = test.actions.row(t).iter().copied().collect();
+                let (a, b) = (
+                    full.predict_point(&x, &u).unwrap(),
+                    sparse.predict_point(&x, &u).unwrap(),
+                );
+                assert!((&a.mean - &b.mean).amax() < 1e-6, "{method:?} mean");
+                let dc = (&a.cov - &b.cov).amax();
+                // The variance α² − k*ᵀ inv_k k* cancels about three digits
+                // here (α² ≫ the predictive variance) and FITC's inv_k goes
+                // through K_mm⁻¹, so compare at 1e-3 of the variance.
+                assert!(
+                    dc < 1e-3 * a.cov.amax(),
+                    "{method:?} cov {dc:e} vs {:e}",
+                    a.cov.amax()
+                );
+            }
+            let few = TrainOptions {
+                sparse: Some(SparseOptions {
+                    threshold: 10,
+                    inducing: 30,
+                    subset: 50,
+                    ..SparseOptions::default()
+                }),
+                ..TrainOptions::default()
+            };
+            let small = DynamicsModel::train(spec(method), &train, &few).unwrap();
+            assert_eq!(small.gp().n_support(), 30);
+            let (nlpd_full, _) = held_out(&full, &test);
+            let (nlpd_sparse, _) = held_out(&small, &test);
+            println!("{method:?}: held-out NLPD full {nlpd_full:.3}, FITC M = 30 {nlpd_sparse:.3}");
+            assert!(
+                nlpd_sparse < nlpd_full + 0.5,
+                "{nlpd_sparse} vs {nlpd_full}"
             );
         }
     }

@@ -220,8 +220,21 @@ pub fn select_inducing(
     DMatrix::from_fn(chosen.len(), a, |r, d| inputs[(chosen[r], d)])
 }
 
+/// The distance scale per input dimension used to choose inducing inputs
+/// shared by several outputs: (mean over outputs of ℓ_ed⁻²)^(−½) (A).
+pub fn inducing_scale(hypers: &[SeArdHyper], a: usize) -> DVector<f64> {
+    DVector::from_fn(a, |d, _| {
+        let mean_inv = hypers
+            .iter()
+            .map(|h| (-2.0 * h.log_lengthscales[d]).exp())
+            .sum::<f64>()
+            / hypers.len().max(1) as f64;
+        mean_inv.sqrt().recip()
+    })
+}
+
 /// A seeded random subset of `k` of the indices 0..n (sorted).
-fn random_subset(n: usize, k: usize, seed: u64) -> Vec<usize> {
+pub fn random_subset(n: usize, k: usize, seed: u64) -> Vec<usize> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut idx: Vec<usize> = rand::seq::index::sample(&mut rng, n, k.min(n)).into_vec();
     idx.sort_unstable();
@@ -311,16 +324,7 @@ pub fn fit(
     let sub_y = DMatrix::from_fn(idx.len(), targets.ncols(), |r, e| targets[(idx[r], e)]);
     let trained = train_gp(&sub_x, &sub_y, options, None)?;
     let hypers: Vec<SeArdHyper> = trained.gp.outputs.iter().map(|o| o.hyper.clone()).collect();
-    // Distance scale per dimension: (mean over outputs of ℓ_ed⁻²)^(−½).
-    let a = inputs.ncols();
-    let scale = DVector::from_fn(a, |d, _| {
-        let mean_inv = hypers
-            .iter()
-            .map(|h| (-2.0 * h.log_lengthscales[d]).exp())
-            .sum::<f64>()
-            / hypers.len() as f64;
-        mean_inv.sqrt().recip()
-    });
+    let scale = inducing_scale(&hypers, inputs.ncols());
     let inducing = select_inducing(inputs, sp.inducing, &scale, sp.seed.wrapping_add(1));
     let (gp, diag) =
         fitc_from_hyperparameters(inputs, targets, &inducing, &hypers, options.threads)?;
