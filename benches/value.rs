@@ -3,7 +3,13 @@
 //! the 20-centre RBF policy with sine saturation, the paper's cost. Also one
 //! whole policy optimisation (25 line searches). Short criterion runs.
 //!
-//! `cargo bench --bench value`
+//! The unicycle group (paper VI-B): 10 states, 2 actions, the linear
+//! sine-saturated policy on the raw state (P = 22) and the saturating cost on
+//! the top's horizontal offset; a standard (E = 10) and an integral (E = 7)
+//! model trained on 60 transitions of random rollouts; J and J + dJ/dψ for
+//! H = 67, and one step with all Jacobians.
+//!
+//! `cargo bench --bench value` (`-- unicycle` or `-- pendulum` narrows it)
 
 use std::time::Duration;
 
@@ -80,5 +86,54 @@ fn bench_value(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_value);
+fn bench_unicycle(c: &mut Criterion) {
+    let system = sim::by_name("unicycle", Variant::Paper).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut data = Transitions::empty(10, 2);
+    for _ in 0..3 {
+        let r = sim::random_rollout(system.as_ref(), 20, &mut rng).unwrap();
+        data.extend(&r.transitions().unwrap()).unwrap();
+    }
+    let cost = learning_cost(system.as_ref()).unwrap();
+    let policy = controller(system.as_ref(), None, 1).unwrap();
+    let x0 = Gaussian {
+        mean: system.initial_mean(),
+        cov: system.initial_covariance(),
+    };
+    let horizon = 67;
+    let opts = TrainOptions {
+        budget: Budget {
+            max_line_searches: 20,
+            max_evaluations: 40,
+            ..Budget::default()
+        },
+        sparse: None,
+    };
+    let mut g = c.benchmark_group(format!("unicycle_n{}_h{horizon}", data.len()));
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(5));
+    for method in ["standard", "integral"] {
+        let spec = model_spec(system.as_ref(), method, SigmaKappaOption::Learned).unwrap();
+        let model = DynamicsModel::train(spec, &data, &opts).unwrap();
+        let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
+        g.bench_function(format!("{method}/value"), |b| {
+            b.iter(|| prop.value(&x0, horizon).unwrap())
+        });
+        g.bench_function(format!("{method}/value_and_gradient"), |b| {
+            b.iter(|| prop.value_and_gradient(&x0, horizon).unwrap())
+        });
+        // A state a few steps in (correlated covariance), for one step.
+        let x5 = prop.trajectory(&x0, 5).unwrap().states[5].clone();
+        g.bench_function(format!("{method}/step_moments"), |b| {
+            b.iter(|| prop.step(&x5).unwrap())
+        });
+        g.bench_function(format!("{method}/step_with_jacobians"), |b| {
+            b.iter(|| prop.step_with_jacobians(&x5).unwrap())
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_unicycle, bench_value);
 criterion_main!(benches);

@@ -39,7 +39,8 @@ use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector};
 use super::CoreError;
 use super::dynamics::Dynamics;
 use super::moments::{
-    Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, check_input,
+    Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Tangents,
+    check_directions, check_input,
 };
 
 /// A boxed Gaussian-input block that can move between threads (job workers).
@@ -248,8 +249,8 @@ pub(crate) fn through(
     if n == 0 {
         return Ok(moments_to_dv(block.moments(&mv, &s.v)?, 0));
     }
-    let (mo, j) = block.moments_with_jacobians(&mv, &s.v)?;
-    Ok(contract(mo, &j, None, m, s, want_io))
+    let (mo, t) = block.moments_with_tangents(&mv, &s.v, &m.d, &s.d, want_io)?;
+    Ok(tangents_to_dv(mo, t))
 }
 
 /// As [`through`] for a parametric block whose P parameters are directions
@@ -261,53 +262,22 @@ pub(crate) fn through_parametric(
     param_offset: usize,
 ) -> Result<(Dv, Dv, Dv), CoreError> {
     let mv = m.vector();
-    let (mo, j, pj) = block.moments_with_param_jacobians(&mv, &s.v)?;
-    let p = pj.dmean_dp.ncols();
-    if param_offset + p > m.n() {
-        return Err(CoreError::DimensionMismatch {
-            what: "parameter directions",
-            expected: param_offset + p,
-            got: m.n(),
-        });
-    }
-    Ok(contract(mo, &j, Some((&pj, param_offset)), m, s, true))
+    let (mo, t) = block.moments_with_param_tangents(&mv, &s.v, &m.d, &s.d, param_offset)?;
+    Ok(tangents_to_dv(mo, t))
 }
 
-fn contract(
-    mo: Moments,
-    j: &InputJacobians,
-    pj: Option<(&ParamJacobians, usize)>,
-    m: &Dv,
-    s: &Dv,
-    want_io: bool,
-) -> (Dv, Dv, Dv) {
-    let n = m.n();
+fn tangents_to_dv(mo: Moments, t: Tangents) -> (Dv, Dv, Dv) {
     let e = mo.mean.len();
-    let mut dmean = &j.dmean_dm * &m.d + &j.dmean_ds * &s.d;
-    let mut dcov = &j.dcov_dm * &m.d + &j.dcov_ds * &s.d;
-    let mut dio = if want_io {
-        &j.dio_dm * &m.d + &j.dio_ds * &s.d
-    } else {
-        DMatrix::zeros(mo.io.len(), n)
-    };
-    if let Some((pj, off)) = pj {
-        let p = pj.dmean_dp.ncols();
-        let mut c = dmean.columns_mut(off, p);
-        c += &pj.dmean_dp;
-        let mut c = dcov.columns_mut(off, p);
-        c += &pj.dcov_dp;
-        if want_io {
-            let mut c = dio.columns_mut(off, p);
-            c += &pj.dio_dp;
-        }
-    }
     (
         Dv {
             v: DMatrix::from_column_slice(e, 1, mo.mean.as_slice()),
-            d: dmean,
+            d: t.dmean,
         },
-        Dv { v: mo.cov, d: dcov },
-        Dv { v: mo.io, d: dio },
+        Dv {
+            v: mo.cov,
+            d: t.dcov,
+        },
+        Dv { v: mo.io, d: t.dio },
     )
 }
 
@@ -422,6 +392,55 @@ impl GaussianBlock for WithPassthrough {
         let j = input_jacobians(&mean, &cov, &io, a);
         Ok((to_moments(mean, cov, io), j))
     }
+
+    fn moments_with_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        _want_io: bool,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        let (tm, ts) = tracked_input(self.input_dim(), m, s, dm, ds)?;
+        let (mean, cov, io) = self.chain(&tm, &ts)?;
+        Ok(split_tracked(mean, cov, io))
+    }
+}
+
+/// The input (m, s) tracked along the caller's directions.
+fn tracked_input(
+    a: usize,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+    dm: &DMatrix<f64>,
+    ds: &DMatrix<f64>,
+) -> Result<(Dv, Dv), CoreError> {
+    check_input(a, m, s)?;
+    check_directions(a, dm, ds)?;
+    Ok((
+        Dv::column(m, dm.clone()),
+        Dv {
+            v: s.clone(),
+            d: ds.clone(),
+        },
+    ))
+}
+
+/// Tracked outputs as moments and tangents.
+fn split_tracked(mean: Dv, cov: Dv, io: Dv) -> (Moments, Tangents) {
+    let t = Tangents {
+        dmean: mean.d,
+        dcov: cov.d,
+        dio: io.d,
+    };
+    (
+        Moments {
+            mean: DVector::from_column_slice(mean.v.as_slice()),
+            cov: cov.v,
+            io: io.v,
+        },
+        t,
+    )
 }
 
 /// The controller of PILCO's `propagate.m`: state → policy-input features →
@@ -563,6 +582,19 @@ impl GaussianBlock for Controller {
         let j = input_jacobians(&mean, &cov, &io, a);
         Ok((to_moments(mean, cov, io), j))
     }
+
+    fn moments_with_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        _want_io: bool,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        let (tm, ts) = tracked_input(self.state_dim, m, s, dm, ds)?;
+        let (mean, cov, io) = self.chain(&tm, &ts, None)?;
+        Ok(split_tracked(mean, cov, io))
+    }
 }
 
 impl ParametricBlock for Controller {
@@ -596,6 +628,21 @@ impl ParametricBlock for Controller {
             dio_dp: io.d.columns(off, p).into_owned(),
         };
         Ok((to_moments(mean, cov, io), j, pj))
+    }
+
+    /// The k directions pushed through features, policy and squashing
+    /// directly (no (D + D²)-column Jacobians in between).
+    fn moments_with_param_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        param_offset: usize,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        let (tm, ts) = tracked_input(self.state_dim, m, s, dm, ds)?;
+        let (mean, cov, io) = self.chain(&tm, &ts, Some(param_offset))?;
+        Ok(split_tracked(mean, cov, io))
     }
 }
 
@@ -984,3 +1031,6 @@ pub(crate) mod test_blocks;
 
 #[cfg(test)]
 mod tests;
+
+#[cfg(test)]
+mod unicycle_tests;

@@ -19,7 +19,7 @@
 //! differences for all three methods, moments against Monte Carlo through
 //! the same model, the s → 0 limit against deterministic prediction.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector};
 
 use super::Dynamics;
 use super::tangent::Tan;
@@ -28,7 +28,9 @@ use crate::core::data::Transitions;
 use crate::core::gp::{PredictiveGp, SeArdHyper};
 use crate::core::moments::gp::{GpMoments, OutputVariance};
 use crate::core::moments::trig::TrigFeatures;
-use crate::core::moments::{Gaussian, GaussianBlock, InputJacobians, Moments, check_input};
+use crate::core::moments::{
+    Gaussian, GaussianBlock, InputJacobians, Moments, Tangents, check_directions, check_input,
+};
 use crate::core::relations::{ModelSpec, Reconstruction, Structure};
 
 /// (m_z (A), S_z (A × A), C_z = s⁻¹ cov([x; u], z) ((D + U) × A)).
@@ -384,12 +386,203 @@ impl DynamicsModel {
     }
 }
 
-/// Composes an inner block's Jacobians with the tangents of its input
-/// (m_z, S_z): J = ∂/∂m_z · J_{m_z} + ∂/∂S_z · J_{S_z}.
-fn chain(v: DMatrix<f64>, dm: &DMatrix<f64>, ds: &DMatrix<f64>, mz: &Tan, sz: &Tan) -> Tan {
-    let p = mz.d.as_ref().map_or(0, |d| d.ncols());
-    let d = dm * mz.d_or_zeros(p) + ds * sz.d_or_zeros(p);
-    Tan::new(v, d)
+/// Per direction j: out_j (r × c2) = β out_j + x_j y, where x_j (r × c) is
+/// column j of `x` ((r·c) × k) reshaped and out ((r·c2) × k) likewise.
+fn right_mul_each(x: &DMatrix<f64>, r: usize, y: &DMatrix<f64>, beta: f64, out: &mut DMatrix<f64>) {
+    let (c, c2) = y.shape();
+    let k = x.ncols();
+    debug_assert_eq!(x.nrows(), r * c);
+    debug_assert_eq!(out.shape(), (r * c2, k));
+    if r * c2 == 0 {
+        return;
+    }
+    if r * c == 0 {
+        if beta != 1.0 {
+            *out *= beta;
+        }
+        return;
+    }
+    let xs = x.as_slice();
+    let os = out.as_mut_slice();
+    for j in 0..k {
+        let xj = DMatrixView::from_slice(&xs[j * r * c..(j + 1) * r * c], r, c);
+        let mut oj = DMatrixViewMut::from_slice(&mut os[j * r * c2..(j + 1) * r * c2], r, c2);
+        oj.gemm(1.0, &xj, y, beta);
+    }
+}
+
+/// out ((r·c2) × k) = β out + a x_j for every direction j at once: `x`
+/// ((c·c2) × k) is in memory the c × (c2·k) matrix [x_1 … x_k], so this is
+/// one GEMM with `a` (r × c).
+fn left_mul_all(a: &DMatrix<f64>, x: &DMatrix<f64>, beta: f64, out: &mut DMatrix<f64>) {
+    let (r, c) = a.shape();
+    let k = x.ncols();
+    if k == 0 || r == 0 {
+        return;
+    }
+    let c2k = if c == 0 { out.len() / r } else { x.len() / c };
+    debug_assert_eq!(out.len(), r * c2k);
+    let mut ov = DMatrixViewMut::from_slice(out.as_mut_slice(), r, c2k);
+    if c == 0 {
+        ov *= beta;
+        return;
+    }
+    let xv = DMatrixView::from_slice(x.as_slice(), c, c2k);
+    ov.gemm(1.0, a, &xv, beta);
+}
+
+impl DynamicsModel {
+    /// x_{t+1}'s moments and their derivatives along k directions of the
+    /// input ([x; u] ~ N(m, s), `dm`: (D + U) × k, `ds`: (D + U)² × k), by
+    /// the chain rule through the blocks of the module doc, forward mode:
+    ///
+    /// - z: without angles C_z is a constant selection, so S_z and its
+    ///   tangents are a selection of s's; with angles the trig block's
+    ///   Jacobians are contracted with the directions and S_z = C_zᵀ s C_z
+    ///   is differentiated by the product rule ([`Tan`]);
+    /// - GP: its (m_z, S_z) Jacobians contracted with z's tangents;
+    /// - G = C_z C_g: dG = dC_z C_g + C_z dC_g;
+    /// - reconstruction (module doc of [`crate::core::relations`]'s
+    ///   `reconstruct`): with F = N_1 ds (N_1ᵀ + 2 G N_2ᵀ) +
+    ///   (2 N_1 s dG + N_2 dS_g) N_2ᵀ, d cov = (F + Fᵀ)/2 (the symmetrised
+    ///   derivative of N_1 s N_1ᵀ + T + Tᵀ + N_2 S_g N_2ᵀ), dmean =
+    ///   N_1 dm + N_2 dM_g, dC = dG N_2ᵀ.
+    ///
+    /// All products with the k directions are single GEMMs on the stacked
+    /// tangents or one small GEMM per direction; nothing scales with
+    /// (D + U)² directions unless the caller asks for them (the Jacobians).
+    fn moments_and_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        want_io: bool,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        let n = self.n_in();
+        check_input(n, m, s)?;
+        check_directions(n, dm, ds)?;
+        let k = dm.ncols();
+        let az = self.structure.gp_input_dim();
+        let off = self.structure.non_angle.len();
+        let lin = self.linear_inputs();
+
+        // Steps 1–2: z's mean, C_z and S_z with their tangents.
+        let mut mz = DVector::zeros(az);
+        let mut mz_d = DMatrix::zeros(az, k);
+        let mut cz = DMatrix::zeros(n, az);
+        for &(zi, src) in &lin {
+            mz[zi] = m[src];
+            mz_d.row_mut(zi).copy_from(&dm.row(src));
+            cz[(src, zi)] = 1.0;
+        }
+        let (sz, sz_d, cz_d) = match &self.trig {
+            None => {
+                // S_z[z_i, z_j] = s[src_i, src_j] (C_z selects).
+                let mut sz = DMatrix::zeros(az, az);
+                let mut sz_d = DMatrix::zeros(az * az, k);
+                for &(zj, sj) in &lin {
+                    for &(zi, si) in &lin {
+                        sz[(zi, zj)] = s[(si, sj)];
+                        sz_d.row_mut(zi + az * zj).copy_from(&ds.row(si + n * sj));
+                    }
+                }
+                (sz, sz_d, None)
+            }
+            Some(t) => {
+                let (tm, tj) = t.moments_with_jacobians(m, s)?;
+                let tt = tj.contract(dm, ds, true)?;
+                let kk = tm.mean.len();
+                mz.rows_mut(off, kk).copy_from(&tm.mean);
+                mz_d.rows_mut(off, kk).copy_from(&tt.dmean);
+                cz.columns_mut(off, kk).copy_from(&tm.io);
+                // Columns off..off+kk of C_z are rows n·off.. of vec C_z.
+                let mut cz_d = DMatrix::zeros(n * az, k);
+                cz_d.rows_mut(n * off, n * kk).copy_from(&tt.dio);
+                let t_cz = Tan::new(cz.clone(), cz_d);
+                let t_s = Tan::new(s.clone(), ds.clone());
+                let t_sz = t_cz.t().mul(&t_s).mul(&t_cz);
+                let (mut sz, mut sz_d) =
+                    (t_sz.v, t_sz.d.unwrap_or_else(|| DMatrix::zeros(az * az, k)));
+                for b in 0..kk {
+                    for a in 0..kk {
+                        sz[(off + a, off + b)] = tm.cov[(a, b)];
+                        sz_d.row_mut((off + a) + az * (off + b))
+                            .copy_from(&tt.dcov.row(a + kk * b));
+                    }
+                }
+                (sz, sz_d, t_cz.d)
+            }
+        };
+
+        // Step 3: GP moment matching, chained through (m_z, S_z).
+        let (g, gj) = self.gp.moments_with_jacobians(&mz, &sz)?;
+        let gt = gj.contract(&mz_d, &sz_d, true)?;
+        let e = g.mean.len();
+        // G = C_z C_g (n × e), dG = C_z dC_g + dC_z C_g.
+        let gmat = &cz * &g.io;
+        let mut dg = DMatrix::zeros(n * e, k);
+        left_mul_all(&cz, &gt.dio, 0.0, &mut dg);
+        if let Some(czd) = &cz_d {
+            right_mul_each(czd, n, &g.io, 1.0, &mut dg);
+        }
+
+        // Step 4: x_{t+1} = N ξ + P_r κ.
+        let rec = &self.reconstruction;
+        let out = finite(rec.next_state(m, s, &g.mean, &g.cov, &gmat))?;
+        let (n1, n2) = (&rec.n_xu, &rec.n_ds);
+        let d = self.structure.state_dim;
+        let mut dmean = DMatrix::zeros(d, k);
+        dmean.gemm(1.0, n1, dm, 0.0);
+        dmean.gemm(1.0, n2, &gt.dmean, 1.0);
+        // F_j = (N_1 ds_j) R_1 + V_j N_2ᵀ, R_1 = N_1ᵀ + 2 G N_2ᵀ,
+        // V_j = 2 N_1 s dG_j + N_2 dS_g,j.
+        let n2t = n2.transpose();
+        let mut r1 = n1.transpose();
+        r1.gemm(2.0, &gmat, &n2t, 1.0);
+        let mut x = DMatrix::zeros(d * n, k);
+        left_mul_all(n1, ds, 0.0, &mut x);
+        let w = n1 * s;
+        let mut v = DMatrix::zeros(d * e, k);
+        left_mul_all(&w, &dg, 0.0, &mut v);
+        left_mul_all(n2, &gt.dcov, 2.0, &mut v);
+        let mut f = DMatrix::zeros(d * d, k);
+        right_mul_each(&x, d, &r1, 0.0, &mut f);
+        right_mul_each(&v, d, &n2t, 1.0, &mut f);
+        // d cov_j = (F_j + F_jᵀ)/2.
+        let mut dcov = f;
+        {
+            let ds_ = dcov.as_mut_slice();
+            for j in 0..k {
+                let col = &mut ds_[j * d * d..(j + 1) * d * d];
+                for c in 0..d {
+                    for r in 0..c {
+                        let (a, b) = (r + d * c, c + d * r);
+                        let avg = 0.5 * (col[a] + col[b]);
+                        col[a] = avg;
+                        col[b] = avg;
+                    }
+                }
+            }
+        }
+        let dio = if want_io {
+            let mut dio = DMatrix::zeros(n * d, k);
+            right_mul_each(&dg, n, &n2t, 0.0, &mut dio);
+            dio
+        } else {
+            DMatrix::zeros(n * d, k)
+        };
+        let t = Tangents { dmean, dcov, dio };
+        if [&t.dmean, &t.dcov, &t.dio]
+            .iter()
+            .any(|j| j.iter().any(|v| !v.is_finite()))
+        {
+            return Err(CoreError::NonFinite {
+                what: "dynamics Jacobians",
+            });
+        }
+        Ok((out, t))
+    }
 }
 
 impl GaussianBlock for DynamicsModel {
@@ -412,158 +605,58 @@ impl GaussianBlock for DynamicsModel {
         finite(out)
     }
 
+    /// All Jacobians: [`Self::moments_and_tangents`] along the identity
+    /// directions of (m, s) (A_in + A_in² of them).
     fn moments_with_jacobians(
         &self,
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        check_input(self.n_in(), m, s)?;
         let n = self.n_in();
+        check_input(n, m, s)?;
         let p = n + n * n;
-        let az = self.structure.gp_input_dim();
-        let off = self.structure.non_angle.len();
-        let lin = self.linear_inputs();
-
-        let mut dm_in = DMatrix::zeros(n, p);
+        let mut dm = DMatrix::zeros(n, p);
         for i in 0..n {
-            dm_in[(i, i)] = 1.0;
+            dm[(i, i)] = 1.0;
         }
-        let t_m = Tan::new(DMatrix::from_column_slice(n, 1, m.as_slice()), dm_in);
-        let mut ds_in = DMatrix::zeros(n * n, p);
-        for k in 0..n * n {
-            ds_in[(k, n + k)] = 1.0;
+        let mut ds = DMatrix::zeros(n * n, p);
+        for i in 0..n * n {
+            ds[(i, n + i)] = 1.0;
         }
-        let t_s = Tan::new(s.clone(), ds_in);
-
-        // Steps 1–2: z's mean, C_z and S_z with tangents.
-        let mut mz_v = DMatrix::zeros(az, 1);
-        let mut mz_d = DMatrix::zeros(az, p);
-        let mut cz_v = DMatrix::zeros(n, az);
-        let mut cz_d = DMatrix::zeros(n * az, p);
-        for &(zi, src) in &lin {
-            mz_v[zi] = m[src];
-            mz_d[(zi, src)] = 1.0;
-            cz_v[(src, zi)] = 1.0;
-        }
-        let trig = match &self.trig {
-            Some(t) => Some(t.moments_with_jacobians(m, s)?),
-            None => None,
-        };
-        if let Some((tm, tj)) = &trig {
-            let k = tm.mean.len();
-            for l in 0..k {
-                mz_v[off + l] = tm.mean[l];
-                mz_d.row_mut(off + l)
-                    .columns_mut(0, n)
-                    .copy_from(&tj.dmean_dm.row(l));
-                mz_d.row_mut(off + l)
-                    .columns_mut(n, n * n)
-                    .copy_from(&tj.dmean_ds.row(l));
-                for i in 0..n {
-                    cz_v[(i, off + l)] = tm.io[(i, l)];
-                    let (src, dst) = (i + n * l, i + n * (off + l));
-                    cz_d.row_mut(dst)
-                        .columns_mut(0, n)
-                        .copy_from(&tj.dio_dm.row(src));
-                    cz_d.row_mut(dst)
-                        .columns_mut(n, n * n)
-                        .copy_from(&tj.dio_ds.row(src));
-                }
-            }
-        }
-        let t_mz = Tan::new(mz_v, mz_d);
-        let t_cz = Tan::new(cz_v, cz_d);
-        let mut t_sz = t_cz.t().mul(&t_s).mul(&t_cz);
-        if let Some((tm, tj)) = &trig {
-            let k = tm.mean.len();
-            let sd = t_sz.d.as_mut().expect("S_z depends on s");
-            for b in 0..k {
-                for a in 0..k {
-                    t_sz.v[(off + a, off + b)] = tm.cov[(a, b)];
-                    let (src, dst) = (a + k * b, (off + a) + az * (off + b));
-                    sd.row_mut(dst)
-                        .columns_mut(0, n)
-                        .copy_from(&tj.dcov_dm.row(src));
-                    sd.row_mut(dst)
-                        .columns_mut(n, n * n)
-                        .copy_from(&tj.dcov_ds.row(src));
-                }
-            }
-        }
-
-        // Step 3: GP moment matching, chained through (m_z, S_z).
-        let mz = DVector::from_column_slice(t_mz.v.as_slice());
-        let (g, gj) = self.gp.moments_with_jacobians(&mz, &t_sz.v)?;
-        let e = g.mean.len();
-        let t_mg = chain(
-            DMatrix::from_column_slice(e, 1, g.mean.as_slice()),
-            &gj.dmean_dm,
-            &gj.dmean_ds,
-            &t_mz,
-            &t_sz,
-        );
-        let t_sg = chain(g.cov.clone(), &gj.dcov_dm, &gj.dcov_ds, &t_mz, &t_sz);
-        let t_cg = chain(g.io.clone(), &gj.dio_dm, &gj.dio_ds, &t_mz, &t_sz);
-        let t_g = t_cz.mul(&t_cg);
-
-        // Step 4: x_{t+1} = N ξ + P_r κ (relations::reconstruct).
-        let n1 = Tan::constant(self.reconstruction.n_xu.clone());
-        let n1t = Tan::constant(self.reconstruction.n_xu.transpose());
-        let n2 = Tan::constant(self.reconstruction.n_ds.clone());
-        let n2t = Tan::constant(self.reconstruction.n_ds.transpose());
-        let mean = n1.mul(&t_m).add(&n2.mul(&t_mg));
-        let n1s = n1.mul(&t_s);
-        let tt = n1s.mul(&t_g).mul(&n2t);
-        let cov = n1s
-            .mul(&n1t)
-            .add(&tt)
-            .add(&tt.t())
-            .add(&n2.mul(&t_sg).mul(&n2t))
-            .add(&Tan::constant(self.reconstruction.kappa_cov.clone()))
-            .symmetrised();
-        let io = n1t.add(&t_g.mul(&n2t));
-
-        let d = self.structure.state_dim;
-        let split = |t: &Tan| {
-            let full = t.d_or_zeros(p);
+        let (mo, t) = self.moments_and_tangents(m, s, &dm, &ds, true)?;
+        let split = |x: &DMatrix<f64>| {
             (
-                full.columns(0, n).into_owned(),
-                full.columns(n, n * n).into_owned(),
+                x.columns(0, n).into_owned(),
+                x.columns(n, n * n).into_owned(),
             )
         };
-        let (dmean_dm, dmean_ds) = split(&mean);
-        let (dcov_dm, dcov_ds) = split(&cov);
-        let (dio_dm, dio_ds) = split(&io);
-        let moments = finite(Moments {
-            mean: DVector::from_column_slice(mean.v.as_slice()),
-            cov: cov.v,
-            io: io.v,
-        })?;
-        debug_assert_eq!(moments.mean.len(), d);
-        let jac = InputJacobians {
-            dmean_dm,
-            dmean_ds,
-            dcov_dm,
-            dcov_ds,
-            dio_dm,
-            dio_ds,
-        };
-        if [
-            &jac.dmean_dm,
-            &jac.dmean_ds,
-            &jac.dcov_dm,
-            &jac.dcov_ds,
-            &jac.dio_dm,
-            &jac.dio_ds,
-        ]
-        .iter()
-        .any(|j| j.iter().any(|v| !v.is_finite()))
-        {
-            return Err(CoreError::NonFinite {
-                what: "dynamics Jacobians",
-            });
-        }
-        Ok((moments, jac))
+        let (dmean_dm, dmean_ds) = split(&t.dmean);
+        let (dcov_dm, dcov_ds) = split(&t.dcov);
+        let (dio_dm, dio_ds) = split(&t.dio);
+        Ok((
+            mo,
+            InputJacobians {
+                dmean_dm,
+                dmean_ds,
+                dcov_dm,
+                dcov_ds,
+                dio_dm,
+                dio_ds,
+            },
+        ))
+    }
+
+    /// Derivatives along the caller's k directions without forming the
+    /// (D + U)²-column Jacobians ([`Self::moments_and_tangents`]).
+    fn moments_with_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        want_io: bool,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        self.moments_and_tangents(m, s, dm, ds, want_io)
     }
 }
 

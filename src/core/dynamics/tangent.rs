@@ -28,13 +28,6 @@ impl Tan {
         Self { v, d: Some(d) }
     }
 
-    /// The tangent matrix, zeros for a constant.
-    pub fn d_or_zeros(&self, p: usize) -> DMatrix<f64> {
-        self.d
-            .clone()
-            .unwrap_or_else(|| DMatrix::zeros(self.v.len(), p))
-    }
-
     /// X Y with the product rule: d(XY) = dX Y + X dY.
     pub fn mul(&self, other: &Tan) -> Tan {
         let v = &self.v * &other.v;
@@ -85,6 +78,7 @@ impl Tan {
     }
 
     /// X + Y.
+    #[cfg_attr(not(test), allow(dead_code))]
     pub fn add(&self, other: &Tan) -> Tan {
         let v = &self.v + &other.v;
         let d = match (&self.d, &other.d) {
@@ -97,6 +91,7 @@ impl Tan {
     }
 
     /// (X + Xᵀ)/2 for square X, value and tangents.
+    #[cfg_attr(not(test), allow(dead_code))]
     pub fn symmetrised(&self) -> Tan {
         let tt = self.t();
         let v = (&self.v + &tt.v) * 0.5;

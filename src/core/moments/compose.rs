@@ -19,7 +19,10 @@
 
 use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector};
 
-use super::{GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, check_input};
+use super::{
+    GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Tangents,
+    check_directions, check_input,
+};
 use crate::core::CoreError;
 
 /// The joint Gaussian over [x; f(x_I)]: input x (A), output A + E.
@@ -222,6 +225,85 @@ impl<B: GaussianBlock> GaussianBlock for Augment<B> {
         }
         Ok((mo, j))
     }
+    /// The k directions restricted to x_I pushed through the inner block,
+    /// then assembled as in [`Self::moments_with_jacobians`]:
+    /// d(s_{:,I} C_f) = ds_{:,I} C_f + s_{:,I} dC_f.
+    fn moments_with_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        want_io: bool,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        let a = self.input_dim;
+        check_input(a, m, s)?;
+        check_directions(a, dm, ds)?;
+        let idx = &self.indices;
+        let (b, k) = (idx.len(), dm.ncols());
+        let (mi, si) = self.sub(m, s);
+        let mut dmi = DMatrix::zeros(b, k);
+        let mut dsi = DMatrix::zeros(b * b, k);
+        for (p, &ip) in idx.iter().enumerate() {
+            dmi.row_mut(p).copy_from(&dm.row(ip));
+            for (q, &iq) in idx.iter().enumerate() {
+                dsi.row_mut(p + b * q).copy_from(&ds.row(ip + a * iq));
+            }
+        }
+        let (f, tf) = self
+            .block
+            .moments_with_tangents(&mi, &si, &dmi, &dsi, true)?;
+        let mo = self.assemble(m, s, &f);
+        let e = f.mean.len();
+        let n = a + e;
+        let mut dmean = DMatrix::zeros(n, k);
+        dmean.rows_mut(0, a).copy_from(dm);
+        dmean.rows_mut(a, e).copy_from(&tf.dmean);
+        // Cross block dX = ds_{:,I} C_f + s_{:,I} dC_f ((A·E) × k).
+        let s_i = DMatrix::from_fn(a, b, |r, q| s[(r, idx[q])]);
+        let mut dx = DMatrix::zeros(a * e, k);
+        if k > 0 && a * e > 0 && b > 0 {
+            let view = DMatrixView::from_slice(tf.dio.as_slice(), b, e * k);
+            let mut out = DMatrixViewMut::from_slice(dx.as_mut_slice(), a, e * k);
+            out.gemm(1.0, &s_i, &view, 0.0);
+        }
+        for j in 0..k {
+            for c in 0..e {
+                for (q, &iq) in idx.iter().enumerate() {
+                    let w = f.io[(q, c)];
+                    if w == 0.0 {
+                        continue;
+                    }
+                    for r in 0..a {
+                        dx[(r + a * c, j)] += ds[(r + a * iq, j)] * w;
+                    }
+                }
+            }
+        }
+        let mut dcov = DMatrix::zeros(n * n, k);
+        for c in 0..a {
+            dcov.rows_mut(n * c, a).copy_from(&ds.rows(a * c, a));
+            for r in 0..e {
+                // Bottom-left mirror of the cross block: entry (A + r, c).
+                dcov.row_mut((a + r) + n * c).copy_from(&dx.row(c + a * r));
+            }
+        }
+        for c in 0..e {
+            dcov.rows_mut(n * (a + c), a).copy_from(&dx.rows(a * c, a));
+            dcov.rows_mut(a + n * (a + c), e)
+                .copy_from(&tf.dcov.rows(e * c, e));
+        }
+        let mut dio = DMatrix::zeros(a * n, k);
+        if want_io {
+            for c in 0..e {
+                for (q, &iq) in idx.iter().enumerate() {
+                    dio.row_mut(iq + a * (a + c))
+                        .copy_from(&tf.dio.row(q + b * c));
+                }
+            }
+        }
+        Ok((mo, Tangents { dmean, dcov, dio }))
+    }
 }
 
 /// Sequential composition g ∘ f: input f's (A), output g's (E₂).
@@ -295,9 +377,21 @@ fn push_through(
     let dmean = &j2.dmean_dm * dm1 + &j2.dmean_ds * ds1;
     let dcov = &j2.dcov_dm * dm1 + &j2.dcov_ds * ds1;
     let dc2 = &j2.dio_dm * dm1 + &j2.dio_ds * ds1;
+    let dio = compose_io(c1, c2, dc1, &dc2);
+    (dmean, dcov, dio)
+}
+
+/// d vec(C₁C₂) = (C₂ᵀ ⊗ I_A) d vec(C₁) + (I ⊗ C₁) d vec(C₂) in n directions
+/// (`dc1`: (A·E₁) × n, `dc2`: (E₁·E₂) × n).
+fn compose_io(
+    c1: &DMatrix<f64>,
+    c2: &DMatrix<f64>,
+    dc1: &DMatrix<f64>,
+    dc2: &DMatrix<f64>,
+) -> DMatrix<f64> {
     let (a, e1) = c1.shape();
     let e2 = c2.ncols();
-    let n = dm1.ncols();
+    let n = dc2.ncols();
     let mut dio = DMatrix::zeros(a * e2, n);
     if n > 0 && a * e2 > 0 {
         // (I ⊗ C₁) vec(dC₂): dC₂ is, in memory, the E₁ × (E₂·n) matrix [dC₂_1 … dC₂_n].
@@ -316,7 +410,7 @@ fn push_through(
             }
         }
     }
-    (dmean, dcov, dio)
+    dio
 }
 
 impl<F: GaussianBlock, G: GaussianBlock> Chain<F, G> {
@@ -362,6 +456,35 @@ impl<F: GaussianBlock, G: GaussianBlock> GaussianBlock for Chain<F, G> {
                 dcov_ds,
                 dio_dm,
                 dio_ds,
+            },
+        ))
+    }
+    /// The k directions pushed through f, then g (no full Jacobians of the
+    /// composite in between): the same chain rule as above.
+    fn moments_with_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        want_io: bool,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        let (mut f, mut tf) = self.first.moments_with_tangents(m, s, dm, ds, want_io)?;
+        symmetrise(&mut f.cov, &mut [&mut tf.dcov]);
+        let (g, tg) = self
+            .second
+            .moments_with_tangents(&f.mean, &f.cov, &tf.dmean, &tf.dcov, want_io)?;
+        let dio = if want_io {
+            compose_io(&f.io, &g.io, &tf.dio, &tg.dio)
+        } else {
+            DMatrix::zeros(f.io.nrows() * g.io.ncols(), dm.ncols())
+        };
+        Ok((
+            Self::finish(&f, g),
+            Tangents {
+                dmean: tg.dmean,
+                dcov: tg.dcov,
+                dio,
             },
         ))
     }

@@ -65,6 +65,74 @@ impl InputJacobians {
     }
 }
 
+impl InputJacobians {
+    /// Derivatives of the moments along k input directions: `dm` (A × k)
+    /// and `ds` (A² × k, column j = vec of ds in direction j, column-major)
+    /// give dM = J_m dm + J_s ds and likewise for S and C (the chain rule of
+    /// MATH.md §6). With `want_io = false` the C part is left zero.
+    pub fn contract(
+        &self,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        want_io: bool,
+    ) -> Result<Tangents, CoreError> {
+        let a = self.dmean_dm.ncols();
+        check_directions(a, dm, ds)?;
+        let k = dm.ncols();
+        let prod = |jm: &DMatrix<f64>, js: &DMatrix<f64>| {
+            let mut out = DMatrix::zeros(jm.nrows(), k);
+            out.gemm(1.0, jm, dm, 0.0);
+            out.gemm(1.0, js, ds, 1.0);
+            out
+        };
+        Ok(Tangents {
+            dmean: prod(&self.dmean_dm, &self.dmean_ds),
+            dcov: prod(&self.dcov_dm, &self.dcov_ds),
+            dio: if want_io {
+                prod(&self.dio_dm, &self.dio_ds)
+            } else {
+                DMatrix::zeros(self.dio_dm.nrows(), k)
+            },
+        })
+    }
+}
+
+/// Derivatives of [`Moments`] along k directions of the input (forward
+/// mode): column j of each matrix is the derivative in direction j, the
+/// rows flattened as in the Jacobians (E, E², A·E rows).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tangents {
+    /// E × k.
+    pub dmean: DMatrix<f64>,
+    /// E² × k.
+    pub dcov: DMatrix<f64>,
+    /// (A·E) × k (zero when the caller did not ask for it).
+    pub dio: DMatrix<f64>,
+}
+
+/// Checks input directions: `dm` A × k and `ds` A² × k.
+pub(crate) fn check_directions(
+    a: usize,
+    dm: &DMatrix<f64>,
+    ds: &DMatrix<f64>,
+) -> Result<(), CoreError> {
+    if dm.nrows() != a {
+        return Err(CoreError::DimensionMismatch {
+            what: "mean directions",
+            expected: a,
+            got: dm.nrows(),
+        });
+    }
+    if ds.nrows() != a * a || ds.ncols() != dm.ncols() {
+        return Err(CoreError::DimensionMismatch {
+            what: "covariance directions",
+            expected: a * a,
+            got: ds.nrows(),
+        });
+    }
+    Ok(())
+}
+
 /// Jacobians of [`Moments`] with respect to a block's P parameters.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ParamJacobians {
@@ -90,6 +158,23 @@ pub trait GaussianBlock {
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError>;
+    /// Moments and their derivatives along k given input directions
+    /// (`dm`: A × k, `ds`: A² × k; see [`InputJacobians::contract`]). The
+    /// default contracts the full Jacobians; blocks whose internal chain
+    /// rule is cheaper in k directions than in A + A² (dynamics models)
+    /// override it. `want_io = false` allows skipping C's derivatives.
+    fn moments_with_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        want_io: bool,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        let (mo, j) = self.moments_with_jacobians(m, s)?;
+        let t = j.contract(dm, ds, want_io)?;
+        Ok((mo, t))
+    }
 }
 
 /// A block with tunable parameters ψ (policies).
@@ -106,6 +191,38 @@ pub trait ParametricBlock: GaussianBlock {
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians, ParamJacobians), CoreError>;
+    /// Moments and their derivatives along k directions: the input moves
+    /// by `dm` (A × k), `ds` (A² × k) and, in directions
+    /// `param_offset .. param_offset + P`, parameter i moves with unit speed
+    /// in direction `param_offset + i` as well. The default contracts the
+    /// full Jacobians; composite blocks may push the k directions through
+    /// their parts instead.
+    fn moments_with_param_tangents(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+        dm: &DMatrix<f64>,
+        ds: &DMatrix<f64>,
+        param_offset: usize,
+    ) -> Result<(Moments, Tangents), CoreError> {
+        let (mo, j, pj) = self.moments_with_param_jacobians(m, s)?;
+        let p = pj.dmean_dp.ncols();
+        if param_offset + p > dm.ncols() {
+            return Err(CoreError::DimensionMismatch {
+                what: "parameter directions",
+                expected: param_offset + p,
+                got: dm.ncols(),
+            });
+        }
+        let mut t = j.contract(dm, ds, true)?;
+        let mut c = t.dmean.columns_mut(param_offset, p);
+        c += &pj.dmean_dp;
+        let mut c = t.dcov.columns_mut(param_offset, p);
+        c += &pj.dcov_dp;
+        let mut c = t.dio.columns_mut(param_offset, p);
+        c += &pj.dio_dp;
+        Ok((mo, t))
+    }
 }
 
 pub(crate) fn check_input(a: usize, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<(), CoreError> {
