@@ -23,7 +23,9 @@ use crate::core::CoreError;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::{Gaussian, GaussianBlock};
 use crate::jobs::JobKind;
-use crate::jobs::models::{self, FittedParams, KappaChoice, MetricsDoc, ModelRequest};
+use crate::jobs::models::{
+    self, FittedParams, KappaChoice, MetricsDoc, ModelRequest, SparseChoice,
+};
 use crate::store::datasets::Dataset;
 use crate::store::models::Model;
 
@@ -77,13 +79,42 @@ pub struct TrainingDto {
     pub restarts: Option<usize>,
 }
 
-/// Sparse (FITC) training.
-#[derive(Debug, Clone, Deserialize, ToSchema)]
+/// Sparse (FITC) training (Snelson & Ghahramani 2006; PILCO's
+/// `dynmodel.induce`): when the model sees more than `threshold`
+/// transitions, every hyperparameter (and σ_κ) is trained on a seeded
+/// random subset of `subset` transitions, and the model predicts through
+/// `inducing` inducing inputs chosen among all its training inputs (seeded
+/// k-means++), so prediction costs what a full GP on M points costs. At or
+/// below the threshold the model is the full GP.
+#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SparseDto {
-    /// Number of inducing inputs.
+    /// M, the number of inducing inputs (1 … 1000, and at most the
+    /// server's `max_training_points`).
+    #[schema(example = 250)]
     pub inducing: usize,
+    /// Go sparse above this many transitions (default: `inducing`; below
+    /// that many points the full GP is exact and no dearer). At most
+    /// `max_training_points`.
+    pub threshold: Option<usize>,
+    /// Transitions the hyperparameters are trained on (2 …
+    /// `max_training_points`; default 500, or `max_training_points` if
+    /// smaller).
+    pub subset: Option<usize>,
+    /// Seeds the subset and the inducing-input choice (default 0, so the
+    /// same request on the same rollouts gives the same model).
+    pub seed: Option<u64>,
 }
+
+/// Largest number of inducing inputs accepted (M³ per output and n M² per
+/// output and prediction step beyond that would be no cheaper than a full GP).
+const MAX_INDUCING: usize = 1000;
+/// Default size of the subset the hyperparameters are trained on
+/// (`core::gp::sparse::SparseOptions::default`).
+const DEFAULT_SPARSE_SUBSET: usize = 500;
+/// A sparse model may see this many times `max_training_points` transitions
+/// (its cost is O(n M²), not O(n³)).
+pub const SPARSE_POINTS_FACTOR: usize = 20;
 
 /// SE-ARD hyperparameters of one GP output, in natural units.
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
@@ -159,7 +190,12 @@ pub struct ModelMetricsDto {
     pub pairs: Vec<PairFitDto>,
     /// Largest jitter a Cholesky factor needed (0 if none).
     pub max_jitter: f64,
+    /// Whether the model is sparse (FITC): it was given `sparse` and saw
+    /// more than its threshold of transitions.
     pub sparse: bool,
+    /// Inducing inputs a sparse model predicts with (M; fewer than asked
+    /// if the data had fewer distinct inputs); absent for a full GP.
+    pub inducing: Option<usize>,
     pub imported: bool,
     pub seconds: f64,
 }
@@ -175,6 +211,9 @@ pub struct ModelDto {
     pub error: Option<String>,
     pub pairs: Vec<[usize; 2]>,
     pub rollout_ids: Vec<Uuid>,
+    /// The sparse settings asked for (with their defaults filled in);
+    /// whether the model went sparse is `metrics.sparse`.
+    pub sparse: Option<SparseDto>,
     /// Names of the GP input dimensions, the order of `lengthscales`.
     pub gp_inputs: Vec<String>,
     /// Per GP-modelled state, once ready.
@@ -258,6 +297,7 @@ pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
                     .collect(),
                 max_jitter: me.max_jitter,
                 sparse: me.sparse,
+                inducing: me.inducing,
                 imported: me.imported,
                 seconds: me.seconds,
             };
@@ -274,6 +314,12 @@ pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
         error: m.job_error.clone().filter(|_| m.params.is_none()),
         pairs: req.pairs.iter().map(|&(p, v)| [p, v]).collect(),
         rollout_ids: req.rollout_ids.clone(),
+        sparse: req.sparse.map(|s| SparseDto {
+            inducing: s.inducing,
+            threshold: Some(s.threshold),
+            subset: Some(s.subset),
+            seed: Some(s.seed),
+        }),
         gp_inputs: models::gp_input_names(&req, names),
         hyperparameters,
         sigma_kappa,
@@ -295,6 +341,49 @@ pub(crate) fn core_invalid(field: &str, e: CoreError) -> ApiError {
     ApiError::invalid(code, format!("{field}: {e}"))
 }
 
+impl SparseDto {
+    /// Checks the settings and fills in the defaults (see the fields).
+    fn validate(&self, max_training_points: usize) -> ApiResult<SparseChoice> {
+        if self.inducing == 0 {
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "sparse.inducing: must be at least 1",
+            ));
+        }
+        validate::limit(
+            "sparse.inducing",
+            self.inducing,
+            MAX_INDUCING.min(max_training_points),
+        )?;
+        let threshold = self.threshold.unwrap_or(self.inducing);
+        validate::limit(
+            "sparse.threshold (max_training_points)",
+            threshold,
+            max_training_points,
+        )?;
+        let subset = self
+            .subset
+            .unwrap_or(DEFAULT_SPARSE_SUBSET.min(max_training_points));
+        if subset < 2 {
+            return Err(ApiError::invalid(
+                "invalid_value",
+                format!("sparse.subset: must be at least 2, got {subset}"),
+            ));
+        }
+        validate::limit(
+            "sparse.subset (max_training_points)",
+            subset,
+            max_training_points,
+        )?;
+        Ok(SparseChoice {
+            threshold,
+            inducing: self.inducing,
+            subset,
+            seed: self.seed.unwrap_or(0),
+        })
+    }
+}
+
 /// Imported hyperparameters (PILCO `hyp` columns, log space) and Σ_κ (variances).
 type Import = (Vec<Vec<f64>>, Vec<f64>);
 
@@ -305,13 +394,18 @@ impl CreateModel {
         &self,
         ds: &Dataset,
         rollout_ids: Vec<Uuid>,
+        max_training_points: usize,
     ) -> ApiResult<(ModelRequest, Option<Import>)> {
-        if self.sparse.is_some() {
-            return Err(ApiError::invalid(
-                "unsupported",
-                "sparse: sparse (FITC) dynamics models are not available in this version; omit `sparse`",
-            ));
-        }
+        let sparse = match &self.sparse {
+            None => None,
+            Some(_) if self.hyperparameters.is_some() => {
+                return Err(ApiError::invalid(
+                    "invalid_spec",
+                    "sparse: not available when importing hyperparameters (an imported model is a full GP); omit `sparse`",
+                ));
+            }
+            Some(sp) => Some(sp.validate(max_training_points)?),
+        };
         let pairs: Vec<(usize, usize)> = match &self.pairs {
             Some(p) => p.iter().map(|&[a, b]| (a, b)).collect(),
             None => ds.spec.position_velocity_pairs.clone(),
@@ -406,6 +500,7 @@ impl CreateModel {
             max_evaluations,
             restarts,
             rollout_ids,
+            sparse,
         };
         let spec = req.to_spec().map_err(|e| core_invalid("model", e))?;
         let structure = spec.validate().map_err(|e| core_invalid("model", e))?;
@@ -509,7 +604,7 @@ pub async fn create_model(
         .filter(|r| rollout_ids.contains(&r.id))
         .map(|r| r.n_transitions)
         .sum();
-    let (req, import) = body.validate(&ds, rollout_ids)?;
+    let (req, import) = body.validate(&ds, rollout_ids, app.config.max_training_points)?;
     if n < 2 {
         return Err(ApiError::invalid(
             "not_enough_data",
@@ -518,11 +613,21 @@ pub async fn create_model(
             ),
         ));
     }
-    validate::limit(
-        "training points (transitions)",
-        n,
-        app.config.max_training_points,
-    )?;
+    match req.sparse {
+        // Above the threshold only the subset (≤ max_training_points) gets a full GP.
+        Some(sp) if n > sp.threshold => validate::limit(
+            "training points (transitions) of a sparse model",
+            n,
+            app.config
+                .max_training_points
+                .saturating_mul(SPARSE_POINTS_FACTOR),
+        )?,
+        _ => validate::limit(
+            "training points (transitions)",
+            n,
+            app.config.max_training_points,
+        )?,
+    }
     let spec_json = serde_json::to_value(&req).map_err(ApiError::internal)?;
 
     match import {
@@ -539,7 +644,7 @@ pub async fn create_model(
             .map_err(ApiError::internal)?
             .map_err(|e| core_invalid("hyperparameters", e))?;
             let (model, params) = built;
-            let metrics = MetricsDoc::from_core(model.metrics(), 0.0);
+            let metrics = MetricsDoc::from_model(&model, 0.0);
             let mut tx = app.store.begin_write().await?;
             let id = crate::store::models::insert_tx(
                 &mut tx,

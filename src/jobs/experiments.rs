@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use uuid::Uuid;
 
-use super::models::{FittedParams, KappaChoice, MetricsDoc, ModelRequest};
+use super::models::{FittedParams, KappaChoice, MetricsDoc, ModelRequest, SparseChoice};
 use super::policies::{CostDoc, PolicyDoc, PolicySummary};
 use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
@@ -18,7 +18,8 @@ use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
 use crate::core::pilco::{Episode, LoopReport, run_learning_loop};
 use crate::experiment::{
-    ExperimentArgs, ExperimentReport, learning_cost, learning_problem, plotted_state, write_plot,
+    ExperimentArgs, ExperimentReport, SigmaKappaOption, learning_cost, learning_problem,
+    plotted_state, write_plot,
 };
 use crate::sim::{self, Variant};
 use crate::store::Matrix;
@@ -305,12 +306,22 @@ async fn store_outcome(
             } else {
                 pairs.clone()
             },
-            kappa: KappaChoice::Learned,
+            kappa: kappa_choice(args.sigma_kappa),
             max_iters: args.train_budget.max_line_searches,
             max_evaluations: args.train_budget.max_evaluations,
             restarts: args.train_budget.max_restarts,
             rollout_ids: rollout_ids.clone(),
+            // As `experiment::learning_problem` seeds it: by the run's seed.
+            sparse: args.sparse.map(|s| SparseChoice {
+                threshold: s.threshold,
+                inducing: s.inducing,
+                subset: s.subset,
+                seed: spec.seed,
+            }),
         };
+        let went_sparse = req
+            .sparse
+            .is_some_and(|s| it.training_set_size > s.threshold);
         let structure = req.to_spec().and_then(|s| s.validate())?;
         let params = FittedParams {
             modelled: structure.modelled.clone(),
@@ -318,11 +329,18 @@ async fn store_outcome(
             hyper_log: it.hyperparameters.clone(),
             kappa_var: it.sigma_kappa.clone(),
             reconstructed_noise_var: vec![0.0; structure.n_reconstructed()],
+            // Rebuilt by repeating training's seeded inducing-input choice.
+            inducing: None,
         };
         let metrics = MetricsDoc {
             n: it.training_set_size,
             output_nlml: it.nlml.clone(),
             seconds: it.timings.train_s,
+            sparse: went_sparse,
+            inducing: req
+                .sparse
+                .filter(|_| went_sparse)
+                .map(|s| s.inducing.min(it.training_set_size)),
             ..MetricsDoc::default()
         };
         let model_id = crate::store::models::insert_tx(
@@ -406,6 +424,16 @@ fn with_centre_count(mut p: PolicyDoc) -> PolicyDoc {
         p.n_centres = 0;
     }
     p
+}
+
+/// The stored form of an experiment's Σ_κ option (a fixed variance is
+/// stored as its standard deviation).
+fn kappa_choice(o: SigmaKappaOption) -> KappaChoice {
+    match o {
+        SigmaKappaOption::Learned => KappaChoice::Learned,
+        SigmaKappaOption::Fixed(variance) => KappaChoice::FixedStd(vec![variance.max(0.0).sqrt()]),
+        SigmaKappaOption::Inflated(factor) => KappaChoice::Inflate(factor),
+    }
 }
 
 fn to_json<T: Serialize>(v: &T) -> Result<serde_json::Value, JobError> {

@@ -21,6 +21,7 @@ use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::dynamics::model::{gp_inputs, modelled_targets};
 use crate::core::dynamics::{DynamicsModel, TrainOptions, TrainingMetrics};
+use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::{PredictiveGp, SeArdHyper};
 use crate::core::optimize::Budget;
 use crate::core::relations::{Kappa, Method, ModelSpec, PositionVelocityPair};
@@ -55,6 +56,40 @@ pub struct ModelRequest {
     pub restarts: usize,
     /// The rollouts the model is trained on (resolved when it was created).
     pub rollout_ids: Vec<Uuid>,
+    /// Sparse (FITC) training; `None` (and rows stored before sparse
+    /// models existed): always the full GP.
+    #[serde(default)]
+    pub sparse: Option<SparseChoice>,
+}
+
+/// Sparse (FITC) settings of a model, as stored (`core::gp::sparse`): above
+/// `threshold` transitions the hyperparameters (and σ_κ) are trained on a
+/// seeded random `subset` and the model predicts through `inducing` inducing
+/// inputs chosen among all training inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SparseChoice {
+    /// Go sparse when the model sees more than this many transitions.
+    pub threshold: usize,
+    /// M, the number of inducing inputs.
+    pub inducing: usize,
+    /// Transitions the hyperparameters are trained on.
+    pub subset: usize,
+    /// Seeds the subset and the inducing-input choice (the inducing inputs
+    /// use `seed + 1`, as `core::dynamics::training` does).
+    pub seed: u64,
+}
+
+impl SparseChoice {
+    /// The core's options.
+    pub fn options(&self) -> SparseOptions {
+        SparseOptions {
+            threshold: self.threshold,
+            inducing: self.inducing,
+            subset: self.subset,
+            optimise_inducing: false,
+            seed: self.seed,
+        }
+    }
 }
 
 pub fn parse_method(s: &str) -> Option<Method> {
@@ -107,7 +142,7 @@ impl ModelRequest {
                 max_restarts: self.restarts,
                 ..TrainOptions::default().budget
             },
-            sparse: None,
+            sparse: self.sparse.map(|s| s.options()),
         }
     }
 }
@@ -125,6 +160,11 @@ pub struct FittedParams {
     pub kappa_var: Vec<f64>,
     /// Observation-noise variance per reconstructed state (0 if unknown).
     pub reconstructed_noise_var: Vec<f64>,
+    /// A sparse (FITC) model's inducing inputs (M rows over the GP input z),
+    /// so a rebuilt model predicts with exactly the trained one's; `None`
+    /// for a full GP (and for rows written before sparse models existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inducing: Option<Vec<Vec<f64>>>,
 }
 
 /// What a model is stored with for the client to see, `models.metrics`.
@@ -138,6 +178,9 @@ pub struct MetricsDoc {
     pub imported: bool,
     /// Wall-clock seconds the training took.
     pub seconds: f64,
+    /// Inducing inputs a sparse model predicts with (M); `None` for a full GP.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inducing: Option<usize>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -173,7 +216,18 @@ impl MetricsDoc {
             sparse: m.sparse,
             imported: m.imported,
             seconds,
+            inducing: None,
         }
+    }
+
+    /// As [`Self::from_core`] for a model, with the inducing-input count of
+    /// a sparse one.
+    pub fn from_model(model: &DynamicsModel, seconds: f64) -> Self {
+        let mut doc = Self::from_core(model.metrics(), seconds);
+        if model.metrics().sparse {
+            doc.inducing = Some(model.gp().support.nrows());
+        }
+        doc
     }
 
     fn to_core(&self) -> TrainingMetrics {
@@ -214,6 +268,12 @@ impl FittedParams {
                 .collect(),
             kappa_var: model.kappa_var().iter().copied().collect(),
             reconstructed_noise_var: model.reconstructed_noise_var().iter().copied().collect(),
+            inducing: model.metrics().sparse.then(|| {
+                let u = &model.gp().support;
+                (0..u.nrows())
+                    .map(|i| u.row(i).iter().copied().collect())
+                    .collect()
+            }),
         }
     }
 
@@ -256,7 +316,12 @@ pub fn import(
     Ok((model, params))
 }
 
-/// Rebuilds a stored model on the data it was fitted to.
+/// Rebuilds a stored model on the data it was fitted to. A sparse model
+/// (`metrics.sparse`) is rebuilt as FITC on its stored inducing inputs or,
+/// for rows without them (models stored by experiments), on the inducing
+/// inputs training chose: the same seeded k-means++ selection
+/// (`sparse::select_inducing` in length-scale-scaled space, seed + 1) over
+/// the same GP inputs, which is deterministic.
 pub fn rebuild(
     req: &ModelRequest,
     params: &FittedParams,
@@ -267,7 +332,37 @@ pub fn rebuild(
     let structure = spec.validate()?;
     let z = gp_inputs(&structure, data);
     let y = modelled_targets(&structure, data);
-    let (gp, _) = PredictiveGp::from_hyperparameters(&z, &y, &params.hypers())?;
+    let hypers = params.hypers();
+    let inducing = match (&params.inducing, req.sparse) {
+        _ if !metrics.sparse => None,
+        (Some(rows), _) => {
+            let a = z.ncols();
+            if rows.is_empty() || rows.iter().any(|r| r.len() != a) {
+                return Err(CoreError::InvalidSpec(format!(
+                    "stored inducing inputs: need rows of {a} values"
+                )));
+            }
+            Some(nalgebra::DMatrix::from_fn(rows.len(), a, |i, j| rows[i][j]))
+        }
+        (None, Some(sp)) => {
+            let scale = sparse::inducing_scale(&hypers, z.ncols());
+            Some(sparse::select_inducing(
+                &z,
+                sp.inducing,
+                &scale,
+                sp.seed.wrapping_add(1),
+            ))
+        }
+        (None, None) => {
+            return Err(CoreError::InvalidSpec(
+                "a sparse model without inducing inputs or sparse settings".into(),
+            ));
+        }
+    };
+    let gp = match inducing {
+        None => PredictiveGp::from_hyperparameters(&z, &y, &hypers)?.0,
+        Some(u) => sparse::fitc_from_hyperparameters(&z, &y, &u, &hypers, 1)?.0,
+    };
     DynamicsModel::from_parts(
         spec,
         gp,
@@ -323,5 +418,88 @@ impl ModelCache {
             }
             m.insert(id, model);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::moments::GaussianBlock;
+    use crate::core::moments::testing::rng;
+    use crate::sim::pendulum::{Pendulum, PendulumParams};
+    use crate::sim::random_rollout;
+
+    fn request(method: &str, sparse: Option<SparseChoice>) -> ModelRequest {
+        ModelRequest {
+            method: method.into(),
+            state_dim: 2,
+            action_dim: 1,
+            dt: 0.1,
+            angles: vec![1],
+            pairs: vec![(1, 0)],
+            kappa: KappaChoice::Learned,
+            max_iters: 40,
+            max_evaluations: 80,
+            restarts: 1,
+            rollout_ids: Vec::new(),
+            sparse,
+        }
+    }
+
+    /// Reference: the trained model's own moments. A sparse model rebuilt
+    /// from its stored parameters (inducing inputs stored, the API's path)
+    /// or without them (experiments' rows: the seeded selection repeated)
+    /// predicts exactly what the trained one does; a stored row of a full
+    /// model stays a full GP.
+    #[test]
+    fn rebuilt_sparse_model_predicts_like_the_trained_one() {
+        let sys = Pendulum::new(PendulumParams::paper()).unwrap();
+        let mut r = rng(5);
+        let mut data = Transitions::empty(2, 1);
+        for _ in 0..3 {
+            let ro = random_rollout(&sys, 30, &mut r).unwrap();
+            data.extend(&ro.transitions().unwrap()).unwrap();
+        }
+        let m = DVector::from_vec(vec![0.1, 0.2, 0.5]);
+        let s = nalgebra::DMatrix::identity(3, 3) * 1e-3;
+        let sp = SparseChoice {
+            threshold: 50,
+            inducing: 20,
+            subset: 60,
+            seed: 3,
+        };
+        for method in ["standard", "integral"] {
+            let req = request(method, Some(sp));
+            let (model, params) = train(&req, &data, &|| false).unwrap();
+            assert!(model.metrics().sparse);
+            assert_eq!(model.gp().support.nrows(), 20);
+            let metrics = MetricsDoc::from_model(&model, 0.0);
+            assert_eq!(metrics.inducing, Some(20));
+            let want = model.moments(&m, &s).unwrap();
+            let mut without = params.clone();
+            without.inducing = None;
+            for p in [&params, &without] {
+                let back: FittedParams =
+                    serde_json::from_value(serde_json::to_value(p).unwrap()).unwrap();
+                let rebuilt = rebuild(&req, &back, &metrics, &data).unwrap();
+                let got = rebuilt.moments(&m, &s).unwrap();
+                assert_eq!(rebuilt.gp().support.nrows(), 20);
+                assert!((&got.mean - &want.mean).amax() < 1e-12, "{method}");
+                assert!((&got.cov - &want.cov).amax() < 1e-12, "{method}");
+            }
+        }
+        // Below the threshold the same request trains (and rebuilds) a full GP.
+        let req = request(
+            "standard",
+            Some(SparseChoice {
+                threshold: 1000,
+                ..sp
+            }),
+        );
+        let (model, params) = train(&req, &data, &|| false).unwrap();
+        assert!(!model.metrics().sparse && params.inducing.is_none());
+        let metrics = MetricsDoc::from_model(&model, 0.0);
+        let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();
+        assert_eq!(rebuilt.gp().support.nrows(), data.len());
     }
 }

@@ -48,7 +48,7 @@ pub async fn run(
     if ctx.should_stop() {
         return Err(JobError::Stopped);
     }
-    let metrics = MetricsDoc::from_core(trained.metrics(), started.elapsed().as_secs_f64());
+    let metrics = MetricsDoc::from_model(&trained, started.elapsed().as_secs_f64());
     ctx.report(
         "training",
         1,

@@ -243,7 +243,7 @@ async fn bad_model_and_prediction_input() {
         (
             "wrong hyper count",
             "/v1/models".into(),
-            json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp]}),
+            json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp.clone()]}),
             422,
             "invalid_shape",
             "hyperparameters",
@@ -289,6 +289,71 @@ async fn bad_model_and_prediction_input() {
             422,
             "invalid_spec",
             "same state",
+        ),
+        (
+            "sparse without inducing inputs",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": 0}}),
+            422,
+            "invalid_value",
+            "sparse.inducing",
+        ),
+        (
+            "sparse absurd inducing",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": 1000000}}),
+            422,
+            "limit_exceeded",
+            "sparse.inducing",
+        ),
+        (
+            "sparse subset of one",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": 10, "subset": 1}}),
+            422,
+            "invalid_value",
+            "sparse.subset",
+        ),
+        (
+            "sparse absurd subset",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "integral", "sparse": {"inducing": 10, "subset": 10000000}}),
+            422,
+            "limit_exceeded",
+            "sparse.subset",
+        ),
+        (
+            "sparse absurd threshold",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": 10, "threshold": 10000000}}),
+            422,
+            "limit_exceeded",
+            "sparse.threshold",
+        ),
+        (
+            "sparse negative inducing",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": -3}}),
+            422,
+            "invalid_field",
+            "sparse.inducing",
+        ),
+        (
+            "sparse unknown field",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": 10, "optimise": true}}),
+            422,
+            "invalid_field",
+            "optimise",
+        ),
+        (
+            "sparse with imported hyperparameters",
+            "/v1/models".into(),
+            json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": 10},
+                   "hyperparameters": [hyp.clone(), hyp.clone()]}),
+            422,
+            "invalid_spec",
+            "sparse",
         ),
         (
             "input wrong dim",
@@ -368,9 +433,155 @@ async fn bad_model_and_prediction_input() {
     // Only the one good model exists; no job was queued.
     let (_, jobs) = app.get("/v1/jobs").await;
     assert_eq!(jobs.as_array().unwrap().len(), 0);
+    let models: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM models")
+        .fetch_one(app.store.pool())
+        .await
+        .unwrap();
+    assert_eq!(models, 1);
     app.shutdown().await;
 }
 
 fn diag() -> Value {
     diag_input()
+}
+
+/// Trains a model with the given extra request fields and returns it once ready.
+async fn train_with(app: &TestApp, ds: &str, method: &str, extra: Value) -> Value {
+    let mut body = json!({"dataset_id": ds, "method": method,
+                          "training": {"max_iters": 60, "restarts": 1}});
+    if let (Some(b), Some(e)) = (body.as_object_mut(), extra.as_object()) {
+        for (k, v) in e {
+            b.insert(k.clone(), v.clone());
+        }
+    }
+    let (s, acc) = app.post("/v1/models", &body).await;
+    assert_eq!(s, 202, "{acc}");
+    let job_id = acc["job"]["id"].as_str().unwrap().to_string();
+    let job = app.wait_job(&job_id, Duration::from_secs(300)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let id = acc["model"]["id"].as_str().unwrap();
+    let (s, m) = app.get(&format!("/v1/models/{id}")).await;
+    assert_eq!(s, 200, "{m}");
+    assert_eq!(m["status"], "ready", "{m}");
+    m
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+/// Sparse (FITC) models over HTTP. Reference: the full GP trained on the
+/// same 90 transitions. The sparse model trains its hyperparameters on a
+/// 70-transition subset and predicts through 45 inducing inputs; its
+/// one-step and 5-step predictive means must lie within 5 % of the full
+/// model's predictive standard deviation (+ 1e-3) of the full model's, and
+/// its variances within 10 % (+ 1e-5). (Observed here: mean differences
+/// ~1e-4 at std ~0.1, variances within 0.5 %; with 3 inducing inputs the
+/// check fails.) The stored
+/// sparse model, rebuilt from the database as after a restart, predicts
+/// exactly what the trained one did (reference: the HTTP answer).
+#[tokio::test]
+async fn sparse_model_predicts_like_full_model() {
+    use pilcod::core::moments::GaussianBlock;
+    use pilcod::jobs::models::{FittedParams, MetricsDoc, ModelRequest, rebuild};
+
+    const M: usize = 45;
+    let app = spawn_app().await;
+    let ds = dataset_with_data(&app, 3, 30).await;
+    for method in ["standard", "integral"] {
+        let full = train_with(&app, &ds, method, json!({})).await;
+        assert_eq!(full["metrics"]["sparse"], false, "{full}");
+        assert!(full["metrics"]["inducing"].is_null(), "{full}");
+        assert!(full["sparse"].is_null(), "{full}");
+        let sparse = train_with(
+            &app,
+            &ds,
+            method,
+            json!({"sparse": {"inducing": M, "threshold": 60, "subset": 70}}),
+        )
+        .await;
+        assert_eq!(sparse["metrics"]["n"], 90, "{sparse}");
+        assert_eq!(sparse["metrics"]["sparse"], true, "{sparse}");
+        assert_eq!(sparse["metrics"]["inducing"], M, "{sparse}");
+        assert_eq!(
+            sparse["sparse"],
+            json!({"inducing": M, "threshold": 60, "subset": 70, "seed": 0})
+        );
+        let (fid, sid) = (full["id"].as_str().unwrap(), sparse["id"].as_str().unwrap());
+
+        let close = |what: &str, f: &Value, s: &Value| {
+            let (fm, sm) = (floats(&f["mean"]), floats(&s["mean"]));
+            for i in 0..fm.len() {
+                let fv = f["cov"][i][i].as_f64().unwrap();
+                let sv = s["cov"][i][i].as_f64().unwrap();
+                assert!(
+                    (fm[i] - sm[i]).abs() <= 0.05 * fv.sqrt() + 1e-3,
+                    "{method} {what} mean[{i}]: full {} vs sparse {} (full std {})",
+                    fm[i],
+                    sm[i],
+                    fv.sqrt()
+                );
+                assert!(
+                    (sv - fv).abs() <= 0.1 * fv + 1e-5,
+                    "{method} {what} var[{i}]: full {fv} vs sparse {sv}"
+                );
+            }
+        };
+        let (s1, pf) = app
+            .post(&format!("/v1/models/{fid}/predict"), &diag_input())
+            .await;
+        let (s2, ps) = app
+            .post(&format!("/v1/models/{sid}/predict"), &diag_input())
+            .await;
+        assert_eq!((s1, s2), (200, 200), "{pf} {ps}");
+        close("one step", &pf["next_state"], &ps["next_state"]);
+
+        let h = json!({"initial": {"mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]},
+                       "horizon": 5, "actions": [[1.0], [1.0], [-1.0], [0.0], [2.0]]});
+        let (s1, hf) = app.post(&format!("/v1/models/{fid}/predict"), &h).await;
+        let (s2, hs) = app.post(&format!("/v1/models/{sid}/predict"), &h).await;
+        assert_eq!((s1, s2), (200, 200), "{hf} {hs}");
+        for t in 0..5 {
+            assert_gaussian(&hs["steps"][t], 2);
+            close(&format!("step {}", t + 1), &hf["steps"][t], &hs["steps"][t]);
+        }
+
+        // Rebuilt from the stored row (as after a restart): same prediction.
+        let row = app
+            .store
+            .get_model(uuid::Uuid::parse_str(sid).unwrap())
+            .await
+            .unwrap();
+        let req: ModelRequest = serde_json::from_value(row.spec.clone()).unwrap();
+        let params: FittedParams = serde_json::from_value(row.params.clone().unwrap()).unwrap();
+        let metrics: MetricsDoc = serde_json::from_value(row.metrics.clone().unwrap()).unwrap();
+        assert_eq!(params.inducing.as_ref().map(Vec::len), Some(M));
+        let data = app
+            .store
+            .load_transitions(row.dataset_id, Some(&req.rollout_ids))
+            .await
+            .unwrap();
+        let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();
+        assert_eq!(rebuilt.gp().support.nrows(), M);
+        let m0 = nalgebra::DVector::from_vec(vec![0.1, 0.2, 1.0]);
+        let s0 = nalgebra::DMatrix::from_row_slice(
+            3,
+            3,
+            &[0.01, 0.0, 0.0, 0.0, 0.02, 0.00005, 0.0, 0.00005, 0.0001],
+        );
+        let mo = rebuilt.moments(&m0, &s0).unwrap();
+        for i in 0..2 {
+            let got = ps["next_state"]["mean"][i].as_f64().unwrap();
+            assert!(
+                (got - mo.mean[i]).abs() <= 1e-12 * (1.0 + got.abs()),
+                "{method}: rebuilt {} vs served {got}",
+                mo.mean[i]
+            );
+        }
+    }
+    app.shutdown().await;
 }
