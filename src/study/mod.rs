@@ -717,6 +717,9 @@ pub struct IterationSummary {
     pub rollout_s_median: Option<f64>,
     pub predict_step_s_median: Option<f64>,
     pub predict_step_jacobians_s_median: Option<f64>,
+    /// Median of train + optimise + rollout seconds: one learning iteration.
+    #[serde(default)]
+    pub iteration_s_median: Option<f64>,
 }
 
 /// One (method, Σ_κ option).
@@ -731,6 +734,9 @@ pub struct GroupSummary {
     pub random_cost_to_go: Option<BoxStats>,
     /// Median wall time of a whole run (s).
     pub run_wall_s_median: Option<f64>,
+    /// (seed, the first iteration whose rollout solved the task, if any).
+    #[serde(default)]
+    pub first_solved: Vec<(u64, Option<usize>)>,
     pub iterations: Vec<IterationSummary>,
 }
 
@@ -803,6 +809,9 @@ pub fn summarise(plan: &StudyPlan, outcome: &Outcome) -> Summary {
                         predict_step_jacobians_s_median: median(&opt_col(&|i| {
                             i.predict_step_jacobians_s
                         })),
+                        iteration_s_median: median(&col(&|i| {
+                            i.train_s + i.optimise_s + i.rollout_s
+                        })),
                     }
                 })
                 .collect();
@@ -821,6 +830,13 @@ pub fn summarise(plan: &StudyPlan, outcome: &Outcome) -> Summary {
                     .collect(),
                 random_cost_to_go: BoxStats::of(&random),
                 run_wall_s_median: median(&runs.iter().map(|r| r.wall_s).collect::<Vec<_>>()),
+                first_solved: runs
+                    .iter()
+                    .map(|r| {
+                        let first = r.iterations.iter().find(|i| i.solved).map(|i| i.iteration);
+                        (r.seed, first)
+                    })
+                    .collect(),
                 iterations,
             }
         })

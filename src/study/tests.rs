@@ -97,6 +97,13 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
             recs.iter()
                 .all(|r| r.error.is_none() && r.iterations.len() == 2)
         );
+        // First solved iteration per seed, from the run files.
+        assert_eq!(g.first_solved.len(), 2);
+        for (seed, first) in &g.first_solved {
+            let r = recs.iter().find(|r| r.seed == *seed).unwrap();
+            let expect = r.iterations.iter().position(|i| i.solved).map(|p| p + 1);
+            assert_eq!(*first, expect, "seed {seed}");
+        }
         for (k, it) in g.iterations.iter().enumerate() {
             let vals: Vec<f64> = recs
                 .iter()
@@ -130,6 +137,12 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
             // Costs are in [0, 1] per step, so a cost-to-go is in [0, H].
             assert!(hi <= 12.0 + 1e-9 && lo >= 0.0);
             assert!(it.predict_step_s_median.is_some_and(|t| t > 0.0));
+            let per_iteration: Vec<f64> = recs
+                .iter()
+                .filter_map(|r| r.iterations.get(k))
+                .map(|i| i.train_s + i.optimise_s + i.rollout_s)
+                .collect();
+            assert_eq!(it.iteration_s_median, median(&per_iteration));
             if g.method == "standard" {
                 assert!(it.sigma_kappa_median.is_empty());
             } else {
