@@ -23,6 +23,37 @@ pub const MIN_RELATIVE_JITTER: f64 = 1e-10;
 /// Largest jitter tried, relative to the mean diagonal.
 pub const MAX_RELATIVE_JITTER: f64 = 1e-4;
 
+/// Leave no dirty upper SIMD state behind a faer kernel.
+///
+/// faer dispatches at run time to AVX2/AVX-512 kernels and may return with
+/// the upper halves of the vector registers dirty. Our own code is compiled
+/// for baseline x86-64 (SSE2), and on this machine (Xeon, AVX-512, under a
+/// hypervisor) every SSE instruction, and libm's `exp`, then runs ~50–100×
+/// slower until a `vzeroupper`: measured 5 ms vs 400 ms for 10⁶ `exp` calls
+/// after one faer GEMM. That penalty dominated GP training (70% of its time
+/// in `exp`). Every faer call in this module is followed by this function;
+/// it costs one cached CPU-feature check and one instruction.
+#[inline]
+pub fn clear_upper_simd_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU supports AVX (checked just above), which is all
+            // `zero_upper` requires.
+            unsafe { zero_upper() }
+        }
+    }
+}
+
+/// `vzeroupper`: zeroes bits 128 and up of ymm/zmm0–15. Code compiled
+/// without AVX never keeps values there, and the low 128 bits are preserved.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline(never)]
+fn zero_upper() {
+    std::arch::x86_64::_mm256_zeroupper();
+}
+
 /// A zero-copy faer view of a nalgebra matrix (column-major, contiguous).
 pub fn view(m: &DMatrix<f64>) -> MatRef<'_, f64> {
     MatRef::from_column_major_slice(m.as_slice(), m.nrows(), m.ncols())
@@ -120,6 +151,7 @@ impl Cholesky {
             Par::Seq,
             MemStack::new(&mut mem),
         );
+        clear_upper_simd_state();
     }
 
     /// (L Lᵀ)⁻¹ b for a vector b (n).
@@ -137,6 +169,7 @@ impl Cholesky {
             view_mut(b),
             Par::Seq,
         );
+        clear_upper_simd_state();
     }
 
     /// B ← L⁻ᵀ B in place (back substitution; B is n × k).
@@ -147,6 +180,7 @@ impl Cholesky {
             view_mut(b),
             Par::Seq,
         );
+        clear_upper_simd_state();
     }
 
     /// The symmetric inverse (L Lᵀ)⁻¹ written into `out` (n × n, both
@@ -161,12 +195,29 @@ impl Cholesky {
             Par::Seq,
             MemStack::new(&mut mem),
         );
+        clear_upper_simd_state();
         // faer fills the lower triangle only.
         for j in 1..n {
             for i in 0..j {
                 out[(i, j)] = out[(j, i)];
             }
         }
+    }
+
+    /// The lower triangle (diagonal included) of (L Lᵀ)⁻¹ written into `out`
+    /// (n × n); the strict upper triangle is left unspecified. For callers
+    /// that only traverse i ≥ j of a symmetric result (GP training).
+    pub fn inverse_lower_into(&self, out: &mut DMatrix<f64>) {
+        let n = self.dim();
+        debug_assert_eq!(out.shape(), (n, n));
+        let mut mem = MemBuffer::new(llt::inverse::inverse_scratch::<f64>(n, Par::Seq));
+        llt::inverse::inverse(
+            view_mut(out),
+            view(&self.l),
+            Par::Seq,
+            MemStack::new(&mut mem),
+        );
+        clear_upper_simd_state();
     }
 
     /// The symmetric inverse (L Lᵀ)⁻¹ (n × n).
@@ -240,6 +291,7 @@ pub fn factor_shifted_into(
             Default::default(),
         )
         .is_ok();
+        clear_upper_simd_state();
         // Also guard against a non-finite or zero pivot slipping through.
         if ok && (0..n).all(|i| dst[(i, i)].is_finite() && dst[(i, i)] > 0.0) {
             // faer uses the strict upper triangle as scratch: clear it.
@@ -272,6 +324,27 @@ pub fn gemm(c: &mut DMatrix<f64>, beta: f64, alpha: f64, a: MatRef<'_, f64>, b: 
         faer::Accum::Add
     };
     faer::linalg::matmul::matmul(view_mut(c), accum, a, b, alpha, Par::Seq);
+    clear_upper_simd_state();
+}
+
+/// Lower triangle (diagonal included) of C ← α A B with faer (sequential);
+/// the strict upper triangle of C is not touched. Shapes: A n × k, B k × n,
+/// C n × n. Half the work of [`gemm`] when only a symmetric result's lower
+/// half is needed (e.g. X Xᵀ for a kernel matrix).
+pub fn gemm_lower(c: &mut DMatrix<f64>, alpha: f64, a: MatRef<'_, f64>, b: MatRef<'_, f64>) {
+    use faer::linalg::matmul::triangular::{BlockStructure, matmul};
+    matmul(
+        view_mut(c),
+        BlockStructure::TriangularLower,
+        faer::Accum::Replace,
+        a,
+        BlockStructure::Rectangular,
+        b,
+        BlockStructure::Rectangular,
+        alpha,
+        Par::Seq,
+    );
+    clear_upper_simd_state();
 }
 
 #[cfg(test)]
@@ -293,6 +366,9 @@ mod tests {
         let inv = ch.inverse();
         let inv_ref = a.clone().try_inverse().unwrap();
         assert!(rel_err(&inv, &inv_ref) < 1e-10);
+        let mut lower = DMatrix::from_element(40, 40, f64::NAN);
+        ch.inverse_lower_into(&mut lower);
+        assert!(rel_err(&lower.lower_triangle(), &inv_ref.lower_triangle()) < 1e-10);
         let b = DMatrix::from_fn(40, 3, |i, j| (i as f64 * 0.3 + j as f64).sin());
         let mut x = b.clone();
         ch.solve_in_place(&mut x);
@@ -303,6 +379,58 @@ mod tests {
         let mut z = b.clone();
         ch.solve_upper_in_place(&mut z);
         assert!(rel_err(&(ch.l().transpose() * &z), &b) < 1e-10);
+    }
+
+    /// Reference: nalgebra's product; only the lower triangle is written
+    /// (the upper keeps its sentinel).
+    #[test]
+    fn lower_gemm_matches_nalgebra_and_leaves_upper() {
+        let x = DMatrix::from_fn(30, 4, |i, j| ((i * 7 + j * 3) as f64).sin());
+        let mut c = DMatrix::from_element(30, 30, 7.0);
+        gemm_lower(&mut c, 2.0, view(&x), view(&x).transpose());
+        let full = &x * x.transpose() * 2.0;
+        for j in 0..30 {
+            for i in 0..30 {
+                if i >= j {
+                    assert!((c[(i, j)] - full[(i, j)]).abs() < 1e-12);
+                } else {
+                    assert_eq!(c[(i, j)], 7.0);
+                }
+            }
+        }
+    }
+
+    /// Regression for the dirty-upper-state slowdown ([`clear_upper_simd_state`]):
+    /// after a faer GEMM through [`gemm`], scalar `exp` must not be orders of
+    /// magnitude slower than before it (it was ~80× here). Best of 5 timings
+    /// each and a 10× bound, so preemption on a loaded machine cannot fail it.
+    #[test]
+    fn exp_stays_fast_after_faer_kernels() {
+        let v: Vec<f64> = (0..100_000)
+            .map(|i| -30.0 * (i as f64 * 0.618).fract())
+            .collect();
+        let a = DMatrix::from_fn(100, 100, |i, j| ((i + 2 * j) as f64).cos());
+        let mut c = DMatrix::zeros(100, 100);
+        let mut best = |after_gemm: bool| {
+            (0..5)
+                .map(|_| {
+                    if after_gemm {
+                        gemm(&mut c, 0.0, 1.0, view(&a), view(&a));
+                    }
+                    let t = std::time::Instant::now();
+                    let s: f64 = v.iter().map(|x| std::hint::black_box(*x).exp()).sum();
+                    assert!(s.is_finite());
+                    t.elapsed()
+                })
+                .min()
+                .unwrap_or_default()
+        };
+        let before = best(false);
+        let after = best(true);
+        assert!(
+            after < before * 10 + std::time::Duration::from_millis(2),
+            "exp after faer: {after:?} vs before {before:?}"
+        );
     }
 
     /// A rank-one PSD matrix fails without jitter; the factor reproduces

@@ -11,7 +11,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::SeArdHyper;
-use crate::core::linalg::{gemm, view};
+use crate::core::linalg::{gemm, gemm_lower, view};
 
 /// Column means of `x` (n × A), the offset subtracted before expanding
 /// squared distances.
@@ -78,6 +78,36 @@ pub fn se_ard_gram_from_scaled_into(xs: &DMatrix<f64>, signal_var: f64, out: &mu
         out[(j, j)] = signal_var;
         for i in (j + 1)..n {
             out[(j, i)] = out[(i, j)];
+        }
+    }
+}
+
+/// Lower triangle (diagonal included) of K(X, X) (n × n) from scaled inputs
+/// `xs` (n × A) into `out`; the strict upper triangle is left unspecified.
+/// Same formula as [`se_ard_from_scaled_into`] (rank-one norms plus one
+/// GEMM, here faer's lower-triangular GEMM), half the GEMM work and half the
+/// exps; diagonal exactly α². `norms` (n) is scratch for ‖x̃_i‖², so the call
+/// allocates nothing. For GP training, which only reads i ≥ j.
+pub fn se_ard_gram_lower_from_scaled_into(
+    xs: &DMatrix<f64>,
+    signal_var: f64,
+    norms: &mut [f64],
+    out: &mut DMatrix<f64>,
+) {
+    let n = xs.nrows();
+    debug_assert_eq!(norms.len(), n);
+    gemm_lower(out, 1.0, view(xs), view(xs).transpose());
+    for (i, v) in norms.iter_mut().enumerate() {
+        *v = xs.row(i).norm_squared();
+    }
+    let o = out.as_mut_slice();
+    for j in 0..n {
+        let col = &mut o[j * n..(j + 1) * n];
+        let nj = norms[j];
+        col[j] = signal_var;
+        for (g, &ni) in col[j + 1..].iter_mut().zip(&norms[j + 1..]) {
+            let d2 = (ni + nj - 2.0 * *g).max(0.0);
+            *g = signal_var * (-0.5 * d2).exp();
         }
     }
 }
@@ -230,6 +260,31 @@ mod tests {
         assert!(rel_err(&g, &se_ard_cross(&x, &x, &h)) < 1e-12);
         assert_eq!(g, g.transpose());
         assert!(se_ard_diag(&x, &h).iter().all(|&v| v == h.signal_var()));
+    }
+
+    /// Reference: the full Gram matrix (itself checked against the naive
+    /// double loop above); the upper triangle is not written.
+    #[test]
+    fn lower_gram_matches_full_gram() {
+        let mut r = rng(9);
+        let h = hyper(3, 10);
+        let x = DMatrix::from_fn(25, 3, |_, _| random_vector(&mut r, 1, 1.0)[0]);
+        let offset = column_means(&x);
+        let mut xs = DMatrix::zeros(25, 3);
+        scale_inputs_into(&x, &offset, &h.log_lengthscales, &mut xs);
+        let mut lower = DMatrix::from_element(25, 25, -1.0);
+        let mut norms = vec![0.0; 25];
+        se_ard_gram_lower_from_scaled_into(&xs, h.signal_var(), &mut norms, &mut lower);
+        let full = se_ard_gram(&x, &h);
+        for j in 0..25 {
+            for i in 0..25 {
+                if i >= j {
+                    assert!((lower[(i, j)] - full[(i, j)]).abs() < 1e-13 * h.signal_var());
+                } else {
+                    assert_eq!(lower[(i, j)], -1.0);
+                }
+            }
+        }
     }
 
     /// Invariant: a kernel matrix is positive semi-definite (eigenvalues

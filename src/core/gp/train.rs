@@ -21,10 +21,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use nalgebra::{DMatrix, DVector};
 
-use super::kernel::{
-    TraceWorkspace, column_means, scale_inputs_into, se_ard_gram_from_scaled_into,
-    weighted_traces_from_p,
-};
+use super::kernel::{column_means, scale_inputs_into, se_ard_gram_lower_from_scaled_into};
 use super::predict::{fit_output, validate_data, validate_hyper};
 use super::{PredictiveGp, SeArdHyper};
 use crate::core::CoreError;
@@ -36,6 +33,21 @@ const LN_2PI: f64 = 1.837_877_066_409_345_3;
 /// Log hyperparameters beyond ±this are refused by the objective (the line
 /// search then backtracks): e^±30 is far outside any sensible scale.
 const MAX_ABS_LOG_HYPER: f64 = 30.0;
+
+/// Length (in log-hyperparameter space) of L-BFGS's first trial step. An
+/// unscaled first step −∇nlml is as long as the gradient (~10³ at n = 1000)
+/// and cost ~9 evaluations of backtracking from refused points; training runs
+/// L-BFGS in z with θ = θ0 + κ z, κ² = FIRST_STEP/‖∇f(θ0)‖, so its first step
+/// moves θ by exactly FIRST_STEP. Later steps are unaffected (L-BFGS's
+/// curvature scaling is invariant to a uniform rescaling of the variables).
+/// The same device as PILCO's `minimize.m` bounded first step.
+const FIRST_STEP: f64 = 1.0;
+
+/// Training stops when an iteration changes nlml + wall by less than this
+/// times max(|f(θ0)|, n, 1): nlml is a sum of n terms and changes below
+/// ~1e-10 relative are rounding noise, on which More–Thuente used to spend
+/// ~20 evaluations per line search before giving up.
+const RELATIVE_COST_TOLERANCE: f64 = 1e-10;
 
 /// Settings of GP training.
 #[derive(Debug, Clone)]
@@ -115,7 +127,14 @@ pub struct NlmlEvaluation {
 }
 
 /// Workspace for repeated nlml-and-gradient evaluations on fixed data
-/// X (n × A), y (n): all n × n buffers are allocated once.
+/// X (n × A), y (n): every buffer is allocated once, in [`FullNlml::new`],
+/// and [`FullNlml::evaluate`] allocates only its small (A + 2) result.
+///
+/// All n × n work uses only the lower triangle (i ≥ j) of the symmetric
+/// matrices K and K_y⁻¹: the kernel matrix from a lower-triangular GEMM and
+/// n(n+1)/2 exps, the inverse from faer's Cholesky inverse (lower half), and
+/// the gradient contraction tr(W ∂K/∂θ) for all A length-scales and α in one
+/// fused pass over the pairs i > j.
 #[derive(Debug, Clone)]
 pub struct FullNlml {
     /// X with column means removed (distances are shift invariant).
@@ -123,15 +142,23 @@ pub struct FullNlml {
     y: DVector<f64>,
     /// Length-scale-scaled inputs (n × A).
     xs: DMatrix<f64>,
-    /// K (n × n, noise free).
+    /// ‖x̃_i‖² (n), scratch of the kernel matrix.
+    norms: Vec<f64>,
+    /// log ℓ (A) and the zero offset (A) for [`scale_inputs_into`].
+    log_ls: DVector<f64>,
+    zero: DVector<f64>,
+    /// Lower triangle of K (n × n, noise free); upper unspecified.
     k: DMatrix<f64>,
     /// Cholesky factor of K_y.
     chol: Cholesky,
-    /// K_y⁻¹, then overwritten with P = W ∘ K.
+    /// Lower triangle of K_y⁻¹; upper unspecified.
     w: DMatrix<f64>,
     /// β = K_y⁻¹ y.
     beta: DMatrix<f64>,
-    traces: TraceWorkspace,
+    /// One column of P = W ∘ K below the diagonal (scratch, n).
+    p: Vec<f64>,
+    /// Per-length-scale sums of the fused pass (A).
+    sums: Vec<f64>,
 }
 
 impl FullNlml {
@@ -144,11 +171,15 @@ impl FullNlml {
             x,
             y: y.clone(),
             xs: DMatrix::zeros(n, a),
+            norms: vec![0.0; n],
+            log_ls: DVector::zeros(a),
+            zero: DVector::zeros(a),
             k: DMatrix::zeros(n, n),
             chol: Cholesky::with_dim(n),
             w: DMatrix::zeros(n, n),
             beta: DMatrix::zeros(n, 1),
-            traces: TraceWorkspace::new(n, a),
+            p: vec![0.0; n],
+            sums: vec![0.0; a],
         }
     }
 
@@ -168,9 +199,16 @@ impl FullNlml {
     }
 
     /// nlml and its analytic gradient at θ = `[log ℓ (A), log α, log σ_ε]`
-    /// (MATH.md §1). The length-scale entries use
-    /// ∂nlml/∂log ℓ_d = ½ Σ_ij P_ij (x_id − x_jd)²/ℓ_d², P = W ∘ K, the α entry
-    /// Σ_ij P_ij, the noise entry σ_ε² tr W.
+    /// (MATH.md §1; GPML `infExact.m`). With W = K_y⁻¹ − ββᵀ and P = W ∘ K
+    /// (both symmetric), summing each pair i ≠ j once:
+    ///
+    ///     ∂nlml/∂log ℓ_d = ½ Σ_ij P_ij (x_id − x_jd)²/ℓ_d² = Σ_{i>j} P_ij (x_id − x_jd)²/ℓ_d²
+    ///     ∂nlml/∂log α   = Σ_ij P_ij = 2 Σ_{i>j} P_ij + Σ_i P_ii
+    ///     ∂nlml/∂log σ_ε = σ_ε² tr W
+    ///
+    /// Cost: one Cholesky (n³/3), one Cholesky inverse (⅔n³), O(n²A) for
+    /// the kernel matrix and the fused pass. A jitter δ that K_y needed is
+    /// treated as part of the noise (the noise entry uses σ_ε² + δ).
     pub fn evaluate(&mut self, theta: &[f64]) -> Result<NlmlEvaluation, CoreError> {
         let (n, a) = self.x.shape();
         if theta.len() != a + 2 {
@@ -188,33 +226,24 @@ impl FullNlml {
                 what: "GP hyperparameters (out of range)",
             });
         }
-        let log_ls = DVector::from_column_slice(&theta[..a]);
+        self.log_ls.copy_from_slice(&theta[..a]);
         let signal_var = (2.0 * theta[a]).exp();
         let noise_var = (2.0 * theta[a + 1]).exp();
-        let zero = DVector::zeros(a);
-        scale_inputs_into(&self.x, &zero, &log_ls, &mut self.xs);
-        se_ard_gram_from_scaled_into(&self.xs, signal_var, &mut self.k);
+        scale_inputs_into(&self.x, &self.zero, &self.log_ls, &mut self.xs);
+        se_ard_gram_lower_from_scaled_into(&self.xs, signal_var, &mut self.norms, &mut self.k);
         let jitter = self.chol.refactor_shifted(&self.k, noise_var, "K_y")?;
         self.beta.set_column(0, &self.y);
         self.chol.solve_in_place(&mut self.beta);
-        self.chol.inverse_into(&mut self.w);
+        self.chol.inverse_lower_into(&mut self.w);
         let value = 0.5 * self.y.dot(&self.beta.column(0))
             + 0.5 * self.chol.log_det()
             + 0.5 * n as f64 * LN_2PI;
-        // tr W = tr K_y⁻¹ − ‖β‖², then P = W ∘ K in place.
-        let beta = self.beta.as_slice();
-        let tr_w =
-            (0..n).map(|i| self.w[(i, i)]).sum::<f64>() - beta.iter().map(|b| b * b).sum::<f64>();
-        for j in 0..n {
-            for i in 0..n {
-                self.w[(i, j)] = (self.w[(i, j)] - beta[i] * beta[j]) * self.k[(i, j)];
-            }
-        }
-        let t = weighted_traces_from_p(&self.w, &self.x, &log_ls, &mut self.traces);
+        let (tr_w, p_total) = self.fused_pass(signal_var);
         let mut gradient = DVector::zeros(a + 2);
-        for d in 0..=a {
-            gradient[d] = 0.5 * t[d];
+        for d in 0..a {
+            gradient[d] = self.sums[d] * (-2.0 * theta[d]).exp();
         }
+        gradient[a] = p_total;
         gradient[a + 1] = (noise_var + jitter) * tr_w;
         if !value.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
             return Err(CoreError::NonFinite {
@@ -227,6 +256,63 @@ impl FullNlml {
             jitter,
         })
     }
+
+    /// One pass over the lower triangles of K_y⁻¹ (in `w`) and K (in `k`):
+    /// P_ij = (K_y⁻¹_ij − β_i β_j) K_ij for i > j, accumulating
+    /// `sums[d]` = Σ_{i>j} P_ij (x_id − x_jd)² (centred X, differences taken
+    /// directly: no cancellation). Returns (tr W, Σ_ij P_ij over all i, j).
+    fn fused_pass(&mut self, signal_var: f64) -> (f64, f64) {
+        let (n, a) = self.x.shape();
+        let w = self.w.as_slice();
+        let k = self.k.as_slice();
+        let x = self.x.as_slice();
+        let beta = self.beta.as_slice();
+        self.sums.fill(0.0);
+        let mut tr_w = 0.0;
+        let mut off = 0.0;
+        for j in 0..n {
+            let bj = beta[j];
+            tr_w += w[j * n + j] - bj * bj;
+            let below = j + 1..n;
+            let p = &mut self.p[..n - j - 1];
+            let mut s = 0.0;
+            for ((pi, (&wi, &ki)), &bi) in p
+                .iter_mut()
+                .zip(w[j * n..][below.clone()].iter().zip(&k[j * n..][below.clone()]))
+                .zip(&beta[below.clone()])
+            {
+                *pi = (wi - bi * bj) * ki;
+                s += *pi;
+            }
+            off += s;
+            for (d, sum) in self.sums.iter_mut().enumerate().take(a) {
+                let col = &x[d * n..(d + 1) * n];
+                *sum += weighted_squared_differences(p, &col[below.clone()], col[j]);
+            }
+        }
+        (tr_w, 2.0 * off + signal_var * tr_w)
+    }
+}
+
+/// Σ_i p_i (x_i − c)², with four independent accumulators so the compiler
+/// can keep the loop in vector registers.
+fn weighted_squared_differences(p: &[f64], x: &[f64], c: f64) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let pc = p.chunks_exact(4);
+    let xc = x.chunks_exact(4);
+    let (pr, xr) = (pc.remainder(), xc.remainder());
+    for (pp, xx) in pc.zip(xc) {
+        for l in 0..4 {
+            let d = xx[l] - c;
+            acc[l] += pp[l] * d * d;
+        }
+    }
+    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    for (pp, xx) in pr.iter().zip(xr) {
+        let d = xx - c;
+        s += pp * d * d;
+    }
+    s
 }
 
 /// nlml and gradient at `hyper` for inputs X (n × A) and targets y (n)
@@ -379,24 +465,46 @@ fn train_output(
             },
         ));
     }
+    // L-BFGS runs in z with θ = θ0 + κ z (see FIRST_STEP) from z = 0, whose
+    // evaluation is the one just made.
+    let (p0, gp0) = wall.penalty(theta0.as_slice());
+    let g0 = &initial.gradient + gp0;
+    let f0 = initial.value + p0;
+    let g0_norm = g0.norm();
+    let kappa = if g0_norm.is_finite() && g0_norm > 1e-12 {
+        (FIRST_STEP / g0_norm).sqrt()
+    } else {
+        1.0
+    };
     let mut minimise_options = MinimiseOptions::with_iterations(options.max_iterations);
     minimise_options.max_restarts = options.max_restarts;
+    minimise_options.tolerance_cost =
+        RELATIVE_COST_TOLERANCE * f0.abs().max(ws.len() as f64).max(1.0);
     let cancel = options.cancel.clone();
+    let mut start = Some((f0, g0 * kappa));
+    let z0 = DVector::zeros(theta0.len());
     let report = minimise(
-        |theta: &DVector<f64>| {
+        |z: &DVector<f64>| {
+            if z.iter().all(|v| *v == 0.0)
+                && let Some(first) = start.take()
+            {
+                return Ok(first);
+            }
+            let theta = &theta0 + z * kappa;
             let e = ws.evaluate(theta.as_slice())?;
             let (p, gp) = wall.penalty(theta.as_slice());
-            Ok((e.value + p, e.gradient + gp))
+            Ok((e.value + p, (e.gradient + gp) * kappa))
         },
-        theta0,
+        z0,
         &minimise_options,
         |_: &Progress<'_>| match &cancel {
             Some(flag) if flag.load(Ordering::Relaxed) => Control::Cancel,
             _ => Control::Continue,
         },
     )?;
-    let hyper = SeArdHyper::from_slice(report.x.as_slice());
-    let (penalty, _) = wall.penalty(report.x.as_slice());
+    let theta = &theta0 + &report.x * kappa;
+    let hyper = SeArdHyper::from_slice(theta.as_slice());
+    let (penalty, _) = wall.penalty(theta.as_slice());
     Ok((
         hyper,
         OutputReport {
