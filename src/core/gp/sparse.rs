@@ -18,19 +18,28 @@
 //! Hyperparameters: trained with the full GP on a seeded random subset of the
 //! data (PILCO trains on a subset too). Inducing inputs: chosen from the data
 //! by seeded k-means++ seeding (D² sampling) in length-scale-scaled space,
-//! which spreads them over the data and never picks a duplicate. They are not
-//! optimised further (see [`SparseOptions::optimise_inducing`]).
+//! which spreads them over the data and never picks a duplicate. Optionally
+//! ([`SparseOptions::optimise_inducing`]) they are then moved to minimise
+//! the FITC nlml of all data at the fixed hyperparameters, with its analytic
+//! gradient ([`FitcInducingNlml`], [`optimise_inducing`]), as PILCO's
+//! `gp/train.m` does with `gp/fitc.m`.
+
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::kernel::se_ard_cross;
+use super::kernel::{
+    column_means, scale_inputs_into, se_ard_cross, se_ard_from_scaled_into,
+    se_ard_gram_from_scaled_into,
+};
 use super::predict::{validate_data, validate_hyper};
 use super::train::{TrainedGp, TrainingOptions, parallel_map, train_gp};
 use super::{PredictiveGp, PredictiveOutput, SeArdHyper};
 use crate::core::CoreError;
-use crate::core::linalg::{Cholesky, gemm, view};
+use crate::core::linalg::{Cholesky, gemm, gemm_lower, view};
+use crate::core::optimize_lbfgs::{Control, MinimiseOptions, Progress, minimise};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
@@ -44,9 +53,11 @@ pub struct SparseOptions {
     pub inducing: usize,
     /// Size of the random subset the hyperparameters are trained on.
     pub subset: usize,
-    /// Optimise the inducing inputs on the FITC likelihood. Not implemented
-    /// yet: `true` is refused with `InvalidSpec` rather than silently ignored.
+    /// Optimise the inducing inputs on the FITC likelihood of all data
+    /// after seeding them ([`optimise_inducing`], PILCO `gp/train.m`).
     pub optimise_inducing: bool,
+    /// L-BFGS iteration budget of that optimisation.
+    pub inducing_iterations: u64,
     /// Seed of the subset and inducing-input choice.
     pub seed: u64,
 }
@@ -58,6 +69,7 @@ impl Default for SparseOptions {
             inducing: 250,
             subset: 500,
             optimise_inducing: false,
+            inducing_iterations: 50,
             seed: 0,
         }
     }
@@ -74,6 +86,8 @@ pub struct SparseSummary {
     pub fitc_nlml: Vec<f64>,
     /// Jitter added to K_mm per output (0 if none).
     pub jitter: Vec<f64>,
+    /// What the inducing-input optimisation did (`None` if not asked for).
+    pub inducing_optimisation: Option<InducingOptimisation>,
 }
 
 /// One output's FITC predictive form (module docs) and its FITC nlml,
@@ -161,6 +175,417 @@ pub fn fitc_output(
         },
         nlml,
         lm.jitter(),
+    ))
+}
+
+/// Workspace for the FITC negative log marginal likelihood of one output and
+/// its gradient with respect to the inducing inputs U (M × A), at fixed
+/// hyperparameters, on data X (n × A), y (n). PILCO `gp/fitc.m` (after
+/// Snelson's SPGP code) computes the same quantity; this is our own
+/// derivation, O(n M² + M³ + n M A) per evaluation, never forming n × n.
+///
+/// With Σ = Q + Λ, Q = K_nm K_mm⁻¹ K_mn, Λ = diag(K_nn − Q) + σ_ε² I (the
+/// diagonal of K_nn is α², fixed), nlml = ½ yᵀΣ⁻¹y + ½ log|Σ| + (n/2) log 2π,
+/// and W = Σ⁻¹ − ββᵀ (β = Σ⁻¹y):
+///
+///     dnlml = ½ tr(W dΣ) = ½ tr(W̃ dQ),   W̃ = W − Diag(c ∘ diag W)
+///
+/// (c_i = 1 where the clamp Λ_ii ≥ σ_ε² is inactive, else 0). With
+/// R = K_mm⁻¹ K_mn (M × n), dQ = dK_nm R + Rᵀ dK_mn − Rᵀ dK_mm R, so
+///
+///     dnlml = Σ_pi F_pi dK_mn,pi − ½ Σ_pk H_pk dK_mm,pk,   F = R W̃ (M × n),  H = F Rᵀ (M × M)
+///
+/// and, with ∂K(u_p, x)/∂u_pd = K(u_p, x) (x_d − u_pd)/ℓ_d²,
+///
+///     ∂nlml/∂u_pd = [Σ_i (F∘K_mn)_pi (x_id − u_pd) + Σ_k (H∘K_mm)_pk (u_pd − u_kd)] / ℓ_d².
+///
+/// Numerically (module docs: K_mm = L_m L_mᵀ, V = L_m⁻¹K_mn, A = I + VΛ⁻¹Vᵀ):
+/// VΣ⁻¹ = T := A⁻¹VΛ⁻¹, diag Σ⁻¹_i = (1 − v_iᵀt_i)/Λ_ii, β = Λ⁻¹y − Tᵀ(VΛ⁻¹y),
+/// F = L_m⁻ᵀ G with G = V W̃ = T − (Vβ)βᵀ − V Diag(c ∘ diag W), and
+/// H = L_m⁻ᵀ (G Vᵀ) L_m⁻¹. A jitter δ that K_mm needed is held fixed (the
+/// derivative is that of the jittered K_mm + δI, whose dK_mm is the same).
+#[derive(Debug, Clone)]
+pub struct FitcInducingNlml {
+    /// Hyperparameters (fixed).
+    hyper: SeArdHyper,
+    /// Column means of X: the offset both X and U are shifted by.
+    offset: DVector<f64>,
+    /// (X − offset) ∘ ℓ⁻¹ (n × A).
+    xs: DMatrix<f64>,
+    y: DVector<f64>,
+    /// (U − offset) ∘ ℓ⁻¹ (M × A) of the current evaluation.
+    us: DMatrix<f64>,
+    /// K_mm (M × M, both triangles).
+    kmm: DMatrix<f64>,
+    lm: Cholesky,
+    /// K_mn (M × n), then F ∘ K_mn.
+    kmn: DMatrix<f64>,
+    /// V = L_m⁻¹ K_mn (M × n).
+    v: DMatrix<f64>,
+    /// V Λ^(−½), then T = A⁻¹VΛ⁻¹, then G, then F (M × n).
+    t: DMatrix<f64>,
+    /// V Λ⁻¹ Vᵀ, then factored as A = I + VΛ⁻¹Vᵀ (M × M).
+    a: DMatrix<f64>,
+    la: Cholesky,
+    /// G Vᵀ, then L_m⁻ᵀ G Vᵀ, then H ∘ K_mm (M × M).
+    s: DMatrix<f64>,
+    /// H (M × M).
+    h: DMatrix<f64>,
+    /// (F∘K_mn) X̃ and (H∘K_mm) Ũ (M × A).
+    px: DMatrix<f64>,
+    pu: DMatrix<f64>,
+}
+
+impl FitcInducingNlml {
+    /// Workspace for data X (n × A), targets y (n), hyperparameters `hyper`
+    /// and M inducing inputs. Errors: `DimensionMismatch` for inconsistent
+    /// shapes, `NonFinite` for non-finite data.
+    pub fn new(
+        inputs: &DMatrix<f64>,
+        y: &DVector<f64>,
+        hyper: &SeArdHyper,
+        m: usize,
+    ) -> Result<Self, CoreError> {
+        let (n, a) = inputs.shape();
+        if y.len() != n {
+            return Err(CoreError::DimensionMismatch {
+                what: "FITC targets",
+                expected: n,
+                got: y.len(),
+            });
+        }
+        validate_hyper(hyper, a)?;
+        if inputs.iter().chain(y.iter()).any(|v| !v.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "FITC training data",
+            });
+        }
+        let offset = column_means(inputs);
+        let mut xs = DMatrix::zeros(n, a);
+        scale_inputs_into(inputs, &offset, &hyper.log_lengthscales, &mut xs);
+        Ok(Self {
+            hyper: hyper.clone(),
+            offset,
+            xs,
+            y: y.clone(),
+            us: DMatrix::zeros(m, a),
+            kmm: DMatrix::zeros(m, m),
+            lm: Cholesky::with_dim(m),
+            kmn: DMatrix::zeros(m, n),
+            v: DMatrix::zeros(m, n),
+            t: DMatrix::zeros(m, n),
+            a: DMatrix::zeros(m, m),
+            la: Cholesky::with_dim(m),
+            s: DMatrix::zeros(m, m),
+            h: DMatrix::zeros(m, m),
+            px: DMatrix::zeros(m, a),
+            pu: DMatrix::zeros(m, a),
+        })
+    }
+
+    /// The FITC nlml at inducing inputs `u` (M × A); its gradient
+    /// ∂nlml/∂U (M × A) is added to `grad` (struct docs for the formulas).
+    /// Errors: `DimensionMismatch`, `NonFinite`, or `NotPositiveDefinite`
+    /// when K_mm cannot be factored even with jitter.
+    pub fn evaluate(
+        &mut self,
+        u: &DMatrix<f64>,
+        grad: &mut DMatrix<f64>,
+    ) -> Result<f64, CoreError> {
+        let (m, a) = self.us.shape();
+        let n = self.xs.nrows();
+        if u.shape() != (m, a) || grad.shape() != (m, a) {
+            return Err(CoreError::DimensionMismatch {
+                what: "FITC inducing inputs (M × A)",
+                expected: m * a,
+                got: u.len().min(grad.len()),
+            });
+        }
+        if u.iter().any(|v| !v.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "FITC inducing inputs",
+            });
+        }
+        let signal_var = self.hyper.signal_var();
+        let noise_var = self.hyper.noise_var();
+        scale_inputs_into(u, &self.offset, &self.hyper.log_lengthscales, &mut self.us);
+        se_ard_gram_from_scaled_into(&self.us, signal_var, &mut self.kmm);
+        self.lm
+            .refactor_shifted(&self.kmm, 0.0, "K_mm (inducing kernel matrix)")?;
+        se_ard_from_scaled_into(&self.us, &self.xs, signal_var, &mut self.kmn);
+        self.v.copy_from(&self.kmn);
+        self.lm.solve_lower_in_place(&mut self.v);
+        // Λ and the clamp indicator c; T ← V Λ^(−½) for A.
+        let mut lambda = DVector::zeros(n);
+        let mut active = vec![false; n];
+        for i in 0..n {
+            let gap = signal_var - self.v.column(i).norm_squared();
+            active[i] = gap > 0.0;
+            lambda[i] = noise_var + gap.max(0.0);
+        }
+        for i in 0..n {
+            let s = lambda[i].sqrt().recip();
+            for r in 0..m {
+                self.t[(r, i)] = self.v[(r, i)] * s;
+            }
+        }
+        gemm_lower(&mut self.a, 1.0, view(&self.t), view(&self.t).transpose());
+        self.la
+            .refactor_shifted(&self.a, 1.0, "FITC I + V Λ⁻¹ Vᵀ")?;
+        // r = V Λ⁻¹ y, c = L_a⁻¹ r: the nlml (as in `fitc_output`).
+        let y_over_l = self.y.component_div(&lambda);
+        let r = &self.v * &y_over_l;
+        let mut c = DMatrix::from_column_slice(m, 1, r.as_slice());
+        self.la.solve_lower_in_place(&mut c);
+        let quad = self.y.dot(&y_over_l) - c.norm_squared();
+        let log_det = lambda.iter().map(|l| l.ln()).sum::<f64>() + self.la.log_det();
+        let nlml = 0.5 * quad + 0.5 * log_det + 0.5 * n as f64 * LN_2PI;
+        // T = A⁻¹ V Λ⁻¹.
+        for i in 0..n {
+            let s = lambda[i].recip();
+            for r in 0..m {
+                self.t[(r, i)] = self.v[(r, i)] * s;
+            }
+        }
+        self.la.solve_in_place(&mut self.t);
+        // β = Λ⁻¹y − Tᵀr; diag W; G = T − (Vβ)βᵀ − V Diag(c ∘ diag W).
+        let beta = DVector::from_fn(n, |i, _| y_over_l[i] - self.t.column(i).dot(&r));
+        let vb = &self.v * &beta;
+        for i in 0..n {
+            let wd = if active[i] {
+                let sigma_inv_ii = (1.0 - self.v.column(i).dot(&self.t.column(i))) / lambda[i];
+                sigma_inv_ii - beta[i] * beta[i]
+            } else {
+                0.0
+            };
+            let bi = beta[i];
+            for r in 0..m {
+                self.t[(r, i)] -= vb[r] * bi + self.v[(r, i)] * wd;
+            }
+        }
+        // S = G Vᵀ, then F = L_m⁻ᵀ G and H = L_m⁻ᵀ S L_m⁻¹ (symmetric).
+        gemm(
+            &mut self.s,
+            0.0,
+            1.0,
+            view(&self.t),
+            view(&self.v).transpose(),
+        );
+        self.lm.solve_upper_in_place(&mut self.t);
+        self.lm.solve_upper_in_place(&mut self.s);
+        self.h.tr_copy_from(&self.s);
+        self.lm.solve_upper_in_place(&mut self.h);
+        // P1 = F ∘ K_mn, P2 = H ∘ K_mm (H symmetrised).
+        self.kmn.component_mul_assign(&self.t);
+        for j in 0..m {
+            for i in 0..m {
+                let hij = 0.5 * (self.h[(i, j)] + self.h[(j, i)]);
+                self.s[(i, j)] = hij * self.kmm[(i, j)];
+            }
+        }
+        gemm(&mut self.px, 0.0, 1.0, view(&self.kmn), view(&self.xs));
+        gemm(&mut self.pu, 0.0, 1.0, view(&self.s), view(&self.us));
+        for p in 0..m {
+            let row1: f64 = self.kmn.row(p).sum();
+            let row2: f64 = self.s.row(p).sum();
+            for d in 0..a {
+                let inv_l = (-self.hyper.log_lengthscales[d]).exp();
+                let up = self.us[(p, d)];
+                grad[(p, d)] += inv_l * (self.px[(p, d)] - up * row1 + up * row2 - self.pu[(p, d)]);
+            }
+        }
+        if !nlml.is_finite() || grad.iter().any(|g| !g.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "FITC nlml gradient (inducing inputs)",
+            });
+        }
+        Ok(nlml)
+    }
+}
+
+/// FITC nlml of one output and its gradient with respect to the inducing
+/// inputs (M × A) at fixed hyperparameters: a one-off over
+/// [`FitcInducingNlml`]. Shapes: `inputs` n × A, `y` n, `inducing` M × A.
+pub fn fitc_nlml_inducing_gradient(
+    inputs: &DMatrix<f64>,
+    y: &DVector<f64>,
+    inducing: &DMatrix<f64>,
+    hyper: &SeArdHyper,
+) -> Result<(f64, DMatrix<f64>), CoreError> {
+    let mut ws = FitcInducingNlml::new(inputs, y, hyper, inducing.nrows())?;
+    let mut grad = DMatrix::zeros(inducing.nrows(), inducing.ncols());
+    let v = ws.evaluate(inducing, &mut grad)?;
+    Ok((v, grad))
+}
+
+/// What [`optimise_inducing`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InducingOptimisation {
+    /// Σ over outputs of the FITC nlml at the seeded inducing inputs.
+    pub initial_nlml: f64,
+    /// Σ over outputs of the FITC nlml at the returned inducing inputs.
+    pub final_nlml: f64,
+    /// L-BFGS iterations and objective evaluations.
+    pub iterations: u64,
+    pub evaluations: u64,
+    /// Why optimisation ended.
+    pub termination: String,
+}
+
+/// RMS move of an inducing input, in length-scales, of L-BFGS's first trial
+/// step (the same device as GP training's first step, `train.rs`).
+const INDUCING_FIRST_STEP: f64 = 0.1;
+
+/// Σ_e nlml_e(U) and its gradient (M × A) over the per-output workspaces,
+/// on up to `threads` scoped threads.
+fn fitc_inducing_objective(
+    workspaces: &mut [FitcInducingNlml],
+    u: &DMatrix<f64>,
+    threads: usize,
+) -> Result<(f64, DMatrix<f64>), CoreError> {
+    let (m, a) = u.shape();
+    let run = |chunk: &mut [FitcInducingNlml]| -> Result<(f64, DMatrix<f64>), CoreError> {
+        let mut grad = DMatrix::zeros(m, a);
+        let mut total = 0.0;
+        for ws in chunk {
+            total += ws.evaluate(u, &mut grad)?;
+        }
+        Ok((total, grad))
+    };
+    let threads = threads.clamp(1, workspaces.len().max(1));
+    if threads == 1 {
+        return run(workspaces);
+    }
+    let per = workspaces.len().div_ceil(threads);
+    let parts: Vec<Result<(f64, DMatrix<f64>), CoreError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = workspaces
+            .chunks_mut(per)
+            .map(|chunk| scope.spawn(move || run(chunk)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join().unwrap_or_else(|_| {
+                    Err(CoreError::Optimisation("a FITC thread panicked".into()))
+                })
+            })
+            .collect()
+    });
+    let mut total = 0.0;
+    let mut grad = DMatrix::zeros(m, a);
+    for part in parts {
+        let (v, g) = part?;
+        total += v;
+        grad += g;
+    }
+    Ok((total, grad))
+}
+
+/// Optimise the inducing inputs U (M × A, shared by all outputs) to minimise
+/// Σ_e FITC nlml_e(U) on all data, hyperparameters held fixed: PILCO
+/// `gp/train.m` with `induce` (its `minimize(…, 'fitc', …)` step after the
+/// hyperparameters are trained on a subset), with the analytic gradient of
+/// [`FitcInducingNlml`] and the crate's L-BFGS ([`minimise`]), at most
+/// `max_iterations` iterations.
+///
+/// Shapes: `inputs` n × A, `targets` n × E, `hypers` E sets, `inducing` the
+/// start (M × A, e.g. from [`select_inducing`]), `scale` the per-dimension
+/// length scale of the optimisation variables (A, e.g. [`inducing_scale`]):
+/// L-BFGS works on (U − U₀)/scale, its first step moving each inducing input
+/// by about [`INDUCING_FIRST_STEP`] length-scales. Returns the best U seen
+/// (never worse than the start) and a report.
+///
+/// Errors: `DimensionMismatch` / `NonFinite` for bad arguments, the FITC
+/// errors at the start, `Cancelled` when `cancel` is raised.
+#[allow(clippy::too_many_arguments)]
+pub fn optimise_inducing(
+    inputs: &DMatrix<f64>,
+    targets: &DMatrix<f64>,
+    hypers: &[SeArdHyper],
+    inducing: &DMatrix<f64>,
+    scale: &DVector<f64>,
+    max_iterations: u64,
+    threads: usize,
+    cancel: Option<&AtomicBool>,
+) -> Result<(DMatrix<f64>, InducingOptimisation), CoreError> {
+    validate_data(inputs, targets)?;
+    let (m, a) = inducing.shape();
+    if hypers.len() != targets.ncols() {
+        return Err(CoreError::DimensionMismatch {
+            what: "GP hyperparameter sets (one per output)",
+            expected: targets.ncols(),
+            got: hypers.len(),
+        });
+    }
+    if a != inputs.ncols() || scale.len() != a {
+        return Err(CoreError::DimensionMismatch {
+            what: "FITC inducing input dimension",
+            expected: inputs.ncols(),
+            got: if a != inputs.ncols() { a } else { scale.len() },
+        });
+    }
+    if m == 0 {
+        return Err(CoreError::NotEnoughData {
+            reason: "FITC needs at least one inducing input".into(),
+        });
+    }
+    if scale.iter().any(|s| !s.is_finite() || *s <= 0.0) {
+        return Err(CoreError::NonFinite {
+            what: "inducing-input scale",
+        });
+    }
+    let mut workspaces = hypers
+        .iter()
+        .enumerate()
+        .map(|(e, h)| FitcInducingNlml::new(inputs, &targets.column(e).into_owned(), h, m))
+        .collect::<Result<Vec<_>, _>>()?;
+    let (f0, g0) = fitc_inducing_objective(&mut workspaces, inducing, threads)?;
+    // Variables z (M·A, column-major): U = U₀ + κ reshape(z) ∘ scale, so
+    // ∂f/∂z_pd = κ scale_d ∂f/∂U_pd; κ² makes the first step's RMS move per
+    // inducing input INDUCING_FIRST_STEP (in units of `scale`).
+    let to_z = |g: &DMatrix<f64>, kappa: f64| {
+        DVector::from_fn(m * a, |k, _| kappa * scale[k / m] * g[(k % m, k / m)])
+    };
+    let gs_norm = to_z(&g0, 1.0).norm();
+    let kappa = if gs_norm.is_finite() && gs_norm > 1e-12 {
+        (INDUCING_FIRST_STEP * (m as f64).sqrt() / gs_norm).sqrt()
+    } else {
+        1.0
+    };
+    let u_of = |z: &DVector<f64>| {
+        DMatrix::from_fn(m, a, |p, d| {
+            inducing[(p, d)] + kappa * scale[d] * z[d * m + p]
+        })
+    };
+    let mut options = MinimiseOptions::with_iterations(max_iterations);
+    options.tolerance_cost = 1e-10 * f0.abs().max(inputs.nrows() as f64).max(1.0);
+    let mut start = Some((f0, to_z(&g0, kappa)));
+    let report = minimise(
+        |z: &DVector<f64>| {
+            if z.iter().all(|v| *v == 0.0)
+                && let Some(first) = start.take()
+            {
+                return Ok(first);
+            }
+            let (f, g) = fitc_inducing_objective(&mut workspaces, &u_of(z), threads)?;
+            Ok((f, to_z(&g, kappa)))
+        },
+        DVector::zeros(m * a),
+        &options,
+        |_: &Progress<'_>| match cancel {
+            Some(flag) if flag.load(Ordering::Relaxed) => Control::Cancel,
+            _ => Control::Continue,
+        },
+    )?;
+    Ok((
+        u_of(&report.x),
+        InducingOptimisation {
+            initial_nlml: f0,
+            final_nlml: report.value,
+            iterations: report.iterations,
+            evaluations: report.evaluations,
+            termination: report.termination,
+        },
     ))
 }
 
@@ -295,9 +720,11 @@ pub fn fitc_from_hyperparameters(
 /// Fit a GP to `inputs` (n × A) and `targets` (n × E): the full GP
 /// ([`train_gp`]) when `sparse` is `None` or n ≤ `sparse.threshold`, else
 /// FITC (module docs): hyperparameters trained on a seeded subset, M
-/// inducing inputs chosen by k-means++ seeding, predictive form on all data.
-/// The reports are those of the subset training; [`TrainedGp::sparse`] says
-/// what the FITC stage did.
+/// inducing inputs chosen by k-means++ seeding and, if
+/// `sparse.optimise_inducing`, optimised on the FITC nlml of all data
+/// ([`optimise_inducing`], at most `sparse.inducing_iterations` L-BFGS
+/// iterations), predictive form on all data. The reports are those of the
+/// subset training; [`TrainedGp::sparse`] says what the FITC stage did.
 pub fn fit(
     inputs: &DMatrix<f64>,
     targets: &DMatrix<f64>,
@@ -307,11 +734,6 @@ pub fn fit(
     let Some(sp) = sparse.filter(|s| inputs.nrows() > s.threshold) else {
         return train_gp(inputs, targets, options, None);
     };
-    if sp.optimise_inducing {
-        return Err(CoreError::InvalidSpec(
-            "optimising FITC inducing inputs is not supported yet".into(),
-        ));
-    }
     if sp.inducing == 0 || sp.subset < 2 {
         return Err(CoreError::InvalidSpec(
             "FITC needs ≥ 1 inducing input and a training subset of ≥ 2 points".into(),
@@ -325,7 +747,22 @@ pub fn fit(
     let trained = train_gp(&sub_x, &sub_y, options, None)?;
     let hypers: Vec<SeArdHyper> = trained.gp.outputs.iter().map(|o| o.hyper.clone()).collect();
     let scale = inducing_scale(&hypers, inputs.ncols());
-    let inducing = select_inducing(inputs, sp.inducing, &scale, sp.seed.wrapping_add(1));
+    let seeded = select_inducing(inputs, sp.inducing, &scale, sp.seed.wrapping_add(1));
+    let (inducing, inducing_optimisation) = if sp.optimise_inducing {
+        let (u, report) = optimise_inducing(
+            inputs,
+            targets,
+            &hypers,
+            &seeded,
+            &scale,
+            sp.inducing_iterations,
+            options.threads,
+            options.cancel.as_deref(),
+        )?;
+        (u, Some(report))
+    } else {
+        (seeded, None)
+    };
     let (gp, diag) =
         fitc_from_hyperparameters(inputs, targets, &inducing, &hypers, options.threads)?;
     Ok(TrainedGp {
@@ -336,6 +773,7 @@ pub fn fit(
             inducing: inducing.nrows(),
             fitc_nlml: diag.iter().map(|d| d.0).collect(),
             jitter: diag.iter().map(|d| d.1).collect(),
+            inducing_optimisation,
         }),
     })
 }
@@ -468,15 +906,88 @@ mod tests {
         let full = fit(&xs, &ys, &options, Some(&sp)).unwrap();
         assert!(full.sparse.is_none());
         assert_eq!(full.gp.n_support(), 100);
-        let refused = fit(
+        assert!(summary.inducing_optimisation.is_none());
+    }
+
+    /// Reference: central differences of the FITC nlml computed by
+    /// [`fitc_output`] (an independent code path), perturbing each inducing
+    /// coordinate, on a small random problem (n = 30, A = 2, M = 6, inducing
+    /// inputs off the data, two hyperparameter sets). Relative error < 1e-6;
+    /// the value itself must equal `fitc_output`'s.
+    #[test]
+    fn fitc_inducing_gradient_matches_central_differences() {
+        let (x, y) = data(30, 2, 61);
+        let mut r = rng(62);
+        let u = DMatrix::from_fn(6, 2, |_, _| 1.2 * r.sample::<f64, _>(StandardNormal));
+        for (e, h) in hypers().iter().enumerate() {
+            let yv = y.column(e).into_owned();
+            let (value, grad) = fitc_nlml_inducing_gradient(&x, &yv, &u, h).unwrap();
+            let nlml = |u: &DMatrix<f64>| fitc_output(&x, &yv, u, h).unwrap().1;
+            assert!((value - nlml(&u)).abs() < 1e-10 * value.abs().max(1.0));
+            let eps = 1e-5;
+            let fd = DMatrix::from_fn(6, 2, |p, d| {
+                let (mut up, mut um) = (u.clone(), u.clone());
+                up[(p, d)] += eps;
+                um[(p, d)] -= eps;
+                (nlml(&up) - nlml(&um)) / (2.0 * eps)
+            });
+            let err = rel_err(&grad, &fd);
+            assert!(err < 1e-6, "output {e}: rel err {err}\n{grad}\n{fd}");
+            assert!(grad.amax() > 1e-3, "gradient should not be trivially small");
+        }
+    }
+
+    /// Reference: the FITC nlml of the seeded inducing inputs (the
+    /// `optimise_inducing = false` fit). Optimising must lower Σ_e nlml_e, the
+    /// report must agree with the nlml `fitc_from_hyperparameters` computes
+    /// at the returned inputs, and the budget must be respected; the
+    /// non-optimised fit is unchanged by the new option's existence (same
+    /// support as `select_inducing` gives).
+    #[test]
+    fn inducing_optimisation_lowers_fitc_nlml() {
+        let (x, y) = data(200, 2, 63);
+        let options = TrainingOptions {
+            max_iterations: 30,
+            threads: 2,
+            ..TrainingOptions::default()
+        };
+        let sp = SparseOptions {
+            threshold: 100,
+            inducing: 12,
+            subset: 80,
+            seed: 5,
+            ..SparseOptions::default()
+        };
+        let plain = fit(&x, &y, &options, Some(&sp)).unwrap();
+        let hypers: Vec<SeArdHyper> = plain.gp.outputs.iter().map(|o| o.hyper.clone()).collect();
+        let scale = inducing_scale(&hypers, 2);
+        let seeded = select_inducing(&x, 12, &scale, sp.seed.wrapping_add(1));
+        assert_eq!(plain.gp.support, seeded);
+        let optimised = fit(
             &x,
             &y,
             &options,
             Some(&SparseOptions {
                 optimise_inducing: true,
-                ..sp
+                inducing_iterations: 20,
+                ..sp.clone()
             }),
+        )
+        .unwrap();
+        let before: f64 = plain.sparse.as_ref().unwrap().fitc_nlml.iter().sum();
+        let summary = optimised.sparse.as_ref().unwrap();
+        let after: f64 = summary.fitc_nlml.iter().sum();
+        let report = summary.inducing_optimisation.as_ref().unwrap();
+        assert!((report.initial_nlml - before).abs() < 1e-8 * before.abs().max(1.0));
+        assert!((report.final_nlml - after).abs() < 1e-8 * after.abs().max(1.0));
+        assert!(after < before - 1.0, "{before} -> {after}: {report:?}");
+        assert!(
+            report.iterations <= 20 && report.iterations > 0,
+            "{report:?}"
         );
-        assert!(matches!(refused, Err(CoreError::InvalidSpec(_))));
+        assert_eq!(optimised.gp.n_support(), 12);
+        assert_ne!(optimised.gp.support, seeded);
+        // Same hyperparameters (trained on the same subset) either way.
+        assert_eq!(optimised.reports, plain.reports);
     }
 }

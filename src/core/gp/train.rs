@@ -278,7 +278,11 @@ impl FullNlml {
             let mut s = 0.0;
             for ((pi, (&wi, &ki)), &bi) in p
                 .iter_mut()
-                .zip(w[j * n..][below.clone()].iter().zip(&k[j * n..][below.clone()]))
+                .zip(
+                    w[j * n..][below.clone()]
+                        .iter()
+                        .zip(&k[j * n..][below.clone()]),
+                )
                 .zip(&beta[below.clone()])
             {
                 *pi = (wi - bi * bj) * ki;
