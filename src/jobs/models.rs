@@ -87,6 +87,7 @@ impl SparseChoice {
             inducing: self.inducing,
             subset: self.subset,
             optimise_inducing: false,
+            inducing_iterations: SparseOptions::default().inducing_iterations,
             seed: self.seed,
         }
     }

@@ -420,7 +420,7 @@ fn left_mul_all(a: &DMatrix<f64>, x: &DMatrix<f64>, beta: f64, out: &mut DMatrix
     if k == 0 || r == 0 {
         return;
     }
-    let c2k = if c == 0 { out.len() / r } else { x.len() / c };
+    let c2k = x.len().checked_div(c).unwrap_or(out.len() / r);
     debug_assert_eq!(out.len(), r * c2k);
     let mut ov = DMatrixViewMut::from_slice(out.as_mut_slice(), r, c2k);
     if c == 0 {
