@@ -6,12 +6,17 @@
 //! The unicycle group (paper VI-B): 10 states, 2 actions, the linear
 //! sine-saturated policy on the raw state (P = 22) and the saturating cost on
 //! the top's horizontal offset; a standard (E = 10) and an integral (E = 7)
-//! model trained on 60 transitions of random rollouts; J and J + dJ/dψ for
+//! model trained on ≥ 60 transitions of random rollouts; J and J + dJ/dψ for
 //! H = 67, and one step with all Jacobians.
+//!
+//! Times are this thread's CPU time (Linux `/proc/thread-self/schedstat`,
+//! as in `benches/moments.rs`), so that other processes sharing the cores
+//! do not inflate them; where that file is unavailable, wall-clock time.
 //!
 //! `cargo bench --bench value` (`-- unicycle` or `-- pendulum` narrows it)
 
-use std::time::Duration;
+use std::hint::black_box;
+use std::time::{Duration, Instant};
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::SeedableRng;
@@ -24,6 +29,25 @@ use pilcod::core::optimize::{Budget, optimize_policy};
 use pilcod::core::propagate::Propagator;
 use pilcod::experiment::{SigmaKappaOption, controller, learning_cost, model_spec};
 use pilcod::sim::{self, Variant};
+
+/// CPU time consumed by this thread so far, if the kernel reports it.
+fn thread_cpu_time() -> Option<Duration> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: u64 = text.split_whitespace().next()?.parse().ok()?;
+    Some(Duration::from_nanos(ns))
+}
+
+/// Runs `f` `iters` times and returns the CPU (or else wall-clock) time.
+fn timed<T>(iters: u64, mut f: impl FnMut() -> T) -> Duration {
+    let (cpu0, wall0) = (thread_cpu_time(), Instant::now());
+    for _ in 0..iters {
+        black_box(f());
+    }
+    match (cpu0, thread_cpu_time()) {
+        (Some(a), Some(b)) => b.saturating_sub(a),
+        _ => wall0.elapsed(),
+    }
+}
 
 fn bench_value(c: &mut Criterion) {
     let system = sim::by_name("pendulum", Variant::Paper).unwrap();
@@ -55,9 +79,11 @@ fn bench_value(c: &mut Criterion) {
         .measurement_time(Duration::from_secs(10));
     {
         let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
-        g.bench_function("value", |b| b.iter(|| prop.value(&x0, 100).unwrap()));
+        g.bench_function("value", |b| {
+            b.iter_custom(|iters| timed(iters, || prop.value(&x0, 100).unwrap()))
+        });
         g.bench_function("value_and_gradient", |b| {
-            b.iter(|| prop.value_and_gradient(&x0, 100).unwrap())
+            b.iter_custom(|iters| timed(iters, || prop.value_and_gradient(&x0, 100).unwrap()))
         });
     }
     let start = pilcod::core::moments::ParametricBlock::params(&policy);
@@ -68,19 +94,21 @@ fn bench_value(c: &mut Criterion) {
     };
     g.sample_size(10).measurement_time(Duration::from_secs(30));
     g.bench_function("optimise_policy_25_line_searches", |b| {
-        b.iter(|| {
-            pilcod::core::moments::ParametricBlock::set_params(&mut policy, &start).unwrap();
-            optimize_policy(
-                &model,
-                &mut policy,
-                &cost,
-                &x0,
-                100,
-                &budget,
-                &mut |_, _| {},
-                &|| false,
-            )
-            .unwrap()
+        b.iter_custom(|iters| {
+            timed(iters, || {
+                pilcod::core::moments::ParametricBlock::set_params(&mut policy, &start).unwrap();
+                optimize_policy(
+                    &model,
+                    &mut policy,
+                    &cost,
+                    &x0,
+                    100,
+                    &budget,
+                    &mut |_, _| {},
+                    &|| false,
+                )
+                .unwrap()
+            })
         })
     });
     g.finish();
@@ -89,8 +117,10 @@ fn bench_value(c: &mut Criterion) {
 fn bench_unicycle(c: &mut Criterion) {
     let system = sim::by_name("unicycle", Variant::Paper).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
+    // Random rollouts (the unicycle falls within a few steps) until there
+    // are at least 60 transitions.
     let mut data = Transitions::empty(10, 2);
-    for _ in 0..3 {
+    while data.len() < 60 {
         let r = sim::random_rollout(system.as_ref(), 20, &mut rng).unwrap();
         data.extend(&r.transitions().unwrap()).unwrap();
     }
@@ -118,18 +148,18 @@ fn bench_unicycle(c: &mut Criterion) {
         let model = DynamicsModel::train(spec, &data, &opts).unwrap();
         let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
         g.bench_function(format!("{method}/value"), |b| {
-            b.iter(|| prop.value(&x0, horizon).unwrap())
+            b.iter_custom(|iters| timed(iters, || prop.value(&x0, horizon).unwrap()))
         });
         g.bench_function(format!("{method}/value_and_gradient"), |b| {
-            b.iter(|| prop.value_and_gradient(&x0, horizon).unwrap())
+            b.iter_custom(|iters| timed(iters, || prop.value_and_gradient(&x0, horizon).unwrap()))
         });
         // A state a few steps in (correlated covariance), for one step.
         let x5 = prop.trajectory(&x0, 5).unwrap().states[5].clone();
         g.bench_function(format!("{method}/step_moments"), |b| {
-            b.iter(|| prop.step(&x5).unwrap())
+            b.iter_custom(|iters| timed(iters, || prop.step(&x5).unwrap()))
         });
         g.bench_function(format!("{method}/step_with_jacobians"), |b| {
-            b.iter(|| prop.step_with_jacobians(&x5).unwrap())
+            b.iter_custom(|iters| timed(iters, || prop.step_with_jacobians(&x5).unwrap()))
         });
     }
     g.finish();
