@@ -86,8 +86,11 @@ impl SparseChoice {
             threshold: self.threshold,
             inducing: self.inducing,
             subset: self.subset,
-            optimise_inducing: false,
             seed: self.seed,
+            // Inducing inputs stay where the seeded selection put them, so
+            // `rebuild` can repeat it for rows stored without them.
+            optimise_inducing: false,
+            ..SparseOptions::default()
         }
     }
 }
