@@ -2,6 +2,9 @@
 //! L-BFGS iterations, one thread (the target: under 3 s at n = 1000 on one
 //! core). Data: a smooth function of all five inputs plus noise, seeded.
 //!
+//! Also: FITC inducing-input optimisation (hyperparameters fixed) at
+//! n = 1000, A = 5, one output, M ∈ {100, 250}, 20 L-BFGS iterations.
+//!
 //! Run: `cargo bench --bench gp_train -- --sample-size 10 --warm-up-time 1 --measurement-time 5`
 
 use std::hint::black_box;
@@ -9,6 +12,8 @@ use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use nalgebra::DMatrix;
+use pilcod::core::gp::SeArdHyper;
+use pilcod::core::gp::sparse::{inducing_scale, optimise_inducing, select_inducing};
 use pilcod::core::gp::train::{TrainingOptions, train_gp};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -25,6 +30,25 @@ fn data(n: usize, a: usize) -> (DMatrix<f64>, DMatrix<f64>) {
     (x, y)
 }
 
+/// CPU time of the calling thread (Linux `/proc/thread-self/schedstat`, ns
+/// on a CPU), so that a run can be reported as single-core CPU seconds even
+/// when the machine is loaded and wall time is not; `None` elsewhere.
+fn thread_cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
+}
+
+/// Wall and CPU seconds of `f()`.
+fn timed<T>(f: impl FnOnce() -> T) -> (T, f64, Option<f64>) {
+    let c0 = thread_cpu_seconds();
+    let t0 = std::time::Instant::now();
+    let out = f();
+    let wall = t0.elapsed().as_secs_f64();
+    let cpu = c0.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
+    (out, wall, cpu)
+}
+
 fn bench_training(c: &mut Criterion) {
     let mut group = c.benchmark_group("gp_train");
     group.measurement_time(Duration::from_secs(5));
@@ -37,10 +61,11 @@ fn bench_training(c: &mut Criterion) {
         let (x, y) = data(n, 5);
         // Report what one training run did, so the timing can be read as
         // per-iteration and per-evaluation cost.
-        let t = train_gp(&x, &y, &options, None).expect("training");
+        let (t, wall, cpu) = timed(|| train_gp(&x, &y, &options, None).expect("training"));
         let r = &t.reports[0];
         eprintln!(
-            "n = {n}: {} iterations, {} evaluations, {} restarts, nlml {:.3} -> {:.3} ({})",
+            "n = {n}: {} iterations, {} evaluations, {} restarts, nlml {:.3} -> {:.3} ({}); \
+             one run: wall {wall:.3} s, cpu {cpu:.3?} s",
             r.iterations, r.evaluations, r.restarts, r.initial_nlml, r.final_nlml, r.termination
         );
         group.bench_with_input(BenchmarkId::new("A5_iter100", n), &n, |b, _| {
@@ -50,5 +75,34 @@ fn bench_training(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_training);
+fn bench_inducing(c: &mut Criterion) {
+    let mut group = c.benchmark_group("fitc_inducing");
+    group.measurement_time(Duration::from_secs(5));
+    let (x, y) = data(1000, 5);
+    // Hyperparameters near those training finds on this data.
+    let hypers = vec![SeArdHyper::from_slice(&[
+        0.84, 0.58, 0.59, 3.3, 2.0, 0.95, -2.97,
+    ])];
+    let scale = inducing_scale(&hypers, 5);
+    for m in [100usize, 250] {
+        let u0 = select_inducing(&x, m, &scale, 1);
+        let ((_, r), wall, cpu) =
+            timed(|| optimise_inducing(&x, &y, &hypers, &u0, &scale, 20, 1, None).expect("fitc"));
+        eprintln!(
+            "M = {m}: {} iterations, {} evaluations, nlml {:.3} -> {:.3} ({}); \
+             one run: wall {wall:.3} s, cpu {cpu:.3?} s",
+            r.iterations, r.evaluations, r.initial_nlml, r.final_nlml, r.termination
+        );
+        group.bench_with_input(BenchmarkId::new("n1000_A5_iter20", m), &m, |b, _| {
+            b.iter(|| {
+                black_box(
+                    optimise_inducing(&x, &y, &hypers, &u0, &scale, 20, 1, None).expect("fitc"),
+                )
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_training, bench_inducing);
 criterion_main!(benches);

@@ -717,6 +717,39 @@ pub fn fitc_from_hyperparameters(
     ))
 }
 
+/// The inducing inputs (M × A) of a FITC model of `inputs` (n × A),
+/// `targets` (n × E) with trained `hypers` (E sets): k-means++ seeding
+/// ([`select_inducing`] in the metric of [`inducing_scale`], seed
+/// `sp.seed + 1`) and, if `sp.optimise_inducing`, [`optimise_inducing`] with
+/// at most `sp.inducing_iterations` iterations on up to `threads` threads.
+/// The one place [`fit`] (and any other FITC builder) chooses them; returns
+/// the optimisation report when there was one.
+pub fn choose_inducing(
+    inputs: &DMatrix<f64>,
+    targets: &DMatrix<f64>,
+    hypers: &[SeArdHyper],
+    sp: &SparseOptions,
+    threads: usize,
+    cancel: Option<&AtomicBool>,
+) -> Result<(DMatrix<f64>, Option<InducingOptimisation>), CoreError> {
+    let scale = inducing_scale(hypers, inputs.ncols());
+    let seeded = select_inducing(inputs, sp.inducing, &scale, sp.seed.wrapping_add(1));
+    if !sp.optimise_inducing {
+        return Ok((seeded, None));
+    }
+    let (u, report) = optimise_inducing(
+        inputs,
+        targets,
+        hypers,
+        &seeded,
+        &scale,
+        sp.inducing_iterations,
+        threads,
+        cancel,
+    )?;
+    Ok((u, Some(report)))
+}
+
 /// Fit a GP to `inputs` (n × A) and `targets` (n × E): the full GP
 /// ([`train_gp`]) when `sparse` is `None` or n ≤ `sparse.threshold`, else
 /// FITC (module docs): hyperparameters trained on a seeded subset, M
@@ -746,23 +779,14 @@ pub fn fit(
     let sub_y = DMatrix::from_fn(idx.len(), targets.ncols(), |r, e| targets[(idx[r], e)]);
     let trained = train_gp(&sub_x, &sub_y, options, None)?;
     let hypers: Vec<SeArdHyper> = trained.gp.outputs.iter().map(|o| o.hyper.clone()).collect();
-    let scale = inducing_scale(&hypers, inputs.ncols());
-    let seeded = select_inducing(inputs, sp.inducing, &scale, sp.seed.wrapping_add(1));
-    let (inducing, inducing_optimisation) = if sp.optimise_inducing {
-        let (u, report) = optimise_inducing(
-            inputs,
-            targets,
-            &hypers,
-            &seeded,
-            &scale,
-            sp.inducing_iterations,
-            options.threads,
-            options.cancel.as_deref(),
-        )?;
-        (u, Some(report))
-    } else {
-        (seeded, None)
-    };
+    let (inducing, inducing_optimisation) = choose_inducing(
+        inputs,
+        targets,
+        &hypers,
+        sp,
+        options.threads,
+        options.cancel.as_deref(),
+    )?;
     let (gp, diag) =
         fitc_from_hyperparameters(inputs, targets, &inducing, &hypers, options.threads)?;
     Ok(TrainedGp {

@@ -7,10 +7,12 @@
 //!     nlml(θ) = ½ yᵀβ + Σ_i log L_ii + (n/2) log 2π
 //!     ∂nlml/∂θ_j = ½ tr(W ∂K_y/∂θ_j),   W = K_y⁻¹ − ββᵀ
 //!
-//! One evaluation costs one Cholesky, one SPD inverse (for W) and one
-//! n × n × A GEMM for all length-scale traces
-//! ([`kernel::weighted_traces_from_p`]): O(n³ + n²A), with every n × n buffer
-//! held in a reusable [`FullNlml`] workspace.
+//! One evaluation ([`FullNlml::evaluate`]) costs one Cholesky and one
+//! Cholesky inverse (lower triangles only, faer) plus O(n²A) for the kernel
+//! matrix (n(n+1)/2 exps) and one fused pass over the pairs i > j for all
+//! length-scale traces: O(n³ + n²A), with every n × n buffer held in the
+//! reusable [`FullNlml`] workspace (no allocation per evaluation beyond the
+//! (A + 2) gradient).
 //!
 //! Training minimises nlml + soft wall with L-BFGS ([`crate::core::optimize_lbfgs`])
 //! from ℓ_d = std_d, α = std(y), σ_ε = α/10 (or given hyperparameters).
