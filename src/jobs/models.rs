@@ -88,6 +88,7 @@ impl SparseChoice {
             subset: self.subset,
             optimise_inducing: false,
             seed: self.seed,
+            ..SparseOptions::default()
         }
     }
 }
