@@ -89,7 +89,6 @@ impl SparseChoice {
             optimise_inducing: false,
             inducing_iterations: SparseOptions::default().inducing_iterations,
             seed: self.seed,
-            ..SparseOptions::default()
         }
     }
 }
