@@ -984,3 +984,6 @@ pub(crate) mod test_blocks;
 
 #[cfg(test)]
 mod tests;
+
+#[cfg(test)]
+mod model_tests;
