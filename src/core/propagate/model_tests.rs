@@ -32,7 +32,7 @@ use crate::core::cost::Cost;
 use crate::core::data::Transitions;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::testing::{
-    compare_input_jacobians, fd_input_jacobians, random_vector, rel_err, rng,
+    check_input_jacobians, compare_input_jacobians, fd_input_jacobians, random_vector, rel_err, rng,
 };
 use crate::core::policy::rbf::RbfPolicy;
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
@@ -591,4 +591,80 @@ fn propagation_matches_monte_carlo_through_trained_integral_model() {
         corr: 0.05,
     };
     check_against_monte_carlo(trained(Method::Integral), "integral", 5, 20_000, &tol);
+}
+
+/// The FITC model of each method (`TrainOptions::sparse`: threshold 50,
+/// 30 inducing inputs, hyperparameters on a 100-transition subset), trained
+/// once per test binary on 240 transitions (6 rollouts × 40 steps).
+fn trained_sparse(method: Method) -> &'static DynamicsModel {
+    static MODELS: [OnceLock<DynamicsModel>; 3] =
+        [OnceLock::new(), OnceLock::new(), OnceLock::new()];
+    let k = match method {
+        Method::Standard => 0,
+        Method::Integral => 1,
+        Method::Derivative => 2,
+        other => panic!("no sparse test model for {other:?}"),
+    };
+    MODELS[k].get_or_init(|| {
+        let data = pendulum_data(6, 40, 13);
+        let opts = TrainOptions {
+            sparse: Some(crate::core::gp::sparse::SparseOptions {
+                threshold: 50,
+                inducing: 30,
+                subset: 100,
+                ..Default::default()
+            }),
+            ..TrainOptions::default()
+        };
+        let t = Instant::now();
+        let m = DynamicsModel::train(spec(method), &data, &opts).unwrap();
+        println!(
+            "{} (FITC): trained on {} transitions in {:.2} s",
+            method.name(),
+            data.len(),
+            t.elapsed().as_secs_f64()
+        );
+        assert!(m.metrics().sparse, "{method:?}: the model is not sparse");
+        assert_eq!(m.gp().n_support(), 30);
+        m
+    })
+}
+
+// Fails (relative error 2e-3 for the standard FITC model): see the
+// report in the commit landing it; run with `cargo test -- --ignored`.
+#[test]
+#[ignore = "FITC: dJ/dψ vs finite differences 2e-3, under investigation"]
+fn value_gradient_matches_central_differences_sparse_models() {
+    // Reference: sixth-order central differences of J(ψ), h = 0.02 (see
+    // FD_STEP); MATH.md §6: relative error < 1e-5, through FITC models.
+    for method in [Method::Standard, Method::Integral] {
+        check_value_gradient(trained_sparse(method), &format!("{} (FITC)", method.name()));
+    }
+}
+
+// Fails (dS/dm relative error 2.0 for the standard FITC model): see the
+// report in the commit landing it; run with `cargo test -- --ignored`.
+#[test]
+#[ignore = "FITC: one-step dS/dm vs finite differences 2.0, under investigation"]
+fn sparse_model_jacobians_match_central_differences() {
+    // Reference: central differences (moments::testing::check_input_jacobians,
+    // h = 1e-5, symmetric Σ steps) of the FITC model's own one-step moments
+    // at a Gaussian [x; u]; then sixth-order differences of
+    // `Propagator::step` through it (as for the full models), relative
+    // error < 1e-4.
+    let m = DVector::from_column_slice(&[0.3, 0.2, 0.5]);
+    let s = DMatrix::from_row_slice(
+        3,
+        3,
+        &[0.04, 0.012, 0.01, 0.012, 0.03, -0.005, 0.01, -0.005, 0.2],
+    );
+    for method in [Method::Standard, Method::Integral, Method::Derivative] {
+        let model = trained_sparse(method);
+        let worst = check_input_jacobians(model, &m, &s, 1e-4);
+        println!(
+            "{} (FITC): model Jacobians worst relative error {worst:.2e}",
+            method.name()
+        );
+        check_step_jacobians(model, &format!("{} (FITC)", method.name()), 1e-4);
+    }
 }
