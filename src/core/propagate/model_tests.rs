@@ -630,10 +630,15 @@ fn trained_sparse(method: Method) -> &'static DynamicsModel {
     })
 }
 
-// Fails (relative error 2e-3 for the standard FITC model): see the
-// report in the commit landing it; run with `cargo test -- --ignored`.
+// Fails: relative error 2e-3 for the standard FITC model, because J itself
+// is noisy there. The trained FITC GPs have signal std ≈ 55 and
+// inv_k = K_mm⁻¹ − B⁻¹ (no noise on K_mm's diagonal) with entries up to
+// 6e6, so S = ΣW∘Q + α² − M² with W = ββᵀ − inv_k cancels ~1e13-sized
+// terms: the predicted variance of Δθ̇ (0.085) jumps by ±1e-4 between
+// inputs 1e-6 apart. A numerical weakness of the FITC moment path (not of
+// the gradient, which is smooth); run with `cargo test -- --ignored`.
 #[test]
-#[ignore = "FITC: dJ/dψ vs finite differences 2e-3, under investigation"]
+#[ignore = "FITC moments carry 1e-3 relative round-off: FD cannot check dJ/dψ"]
 fn value_gradient_matches_central_differences_sparse_models() {
     // Reference: sixth-order central differences of J(ψ), h = 0.02 (see
     // FD_STEP); MATH.md §6: relative error < 1e-5, through FITC models.
@@ -642,10 +647,12 @@ fn value_gradient_matches_central_differences_sparse_models() {
     }
 }
 
-// Fails (dS/dm relative error 2.0 for the standard FITC model): see the
-// report in the commit landing it; run with `cargo test -- --ignored`.
+// Fails: dS/dm relative error 2.0 for the standard FITC model at h = 1e-5,
+// for the round-off described above (central differences of S at h = 1e-5,
+// 1e-4, 1e-3 give −2.36, 0.38, −0.060 against the analytic −2.9e-4);
+// run with `cargo test -- --ignored`.
 #[test]
-#[ignore = "FITC: one-step dS/dm vs finite differences 2.0, under investigation"]
+#[ignore = "FITC moments carry 1e-3 relative round-off: FD cannot check Jacobians"]
 fn sparse_model_jacobians_match_central_differences() {
     // Reference: central differences (moments::testing::check_input_jacobians,
     // h = 1e-5, symmetric Σ steps) of the FITC model's own one-step moments
