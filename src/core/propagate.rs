@@ -1033,4 +1033,7 @@ pub(crate) mod test_blocks;
 mod tests;
 
 #[cfg(test)]
+mod model_tests;
+
+#[cfg(test)]
 mod unicycle_tests;
