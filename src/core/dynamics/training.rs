@@ -20,8 +20,10 @@
 //! `gp/train.m` with `dynmodel.induce`): every hyperparameter (and σ_κ) is
 //! trained as above on a seeded random subset of the transitions, then the
 //! predictive GP is FITC on all n transitions with M inducing inputs chosen
-//! among all GP inputs by k-means++ seeding in length-scale-scaled space
-//! ([`sparse::select_inducing`], [`sparse::fitc_from_hyperparameters`]).
+//! among all GP inputs by k-means++ seeding in length-scale-scaled space and,
+//! with [`SparseOptions::optimise_inducing`], optimised on the FITC
+//! likelihood of all n ([`sparse::choose_inducing`],
+//! [`sparse::fitc_from_hyperparameters`]).
 //! Moment matching and every Jacobian then cost what a full GP on M points
 //! costs. σ_κ of the general linear relation uses all n residuals.
 
@@ -300,10 +302,11 @@ impl DynamicsModel {
                 (gp, diag.max_jitter())
             }
             Some(sp) => {
-                let scale = sparse::inducing_scale(&hypers, z.ncols());
-                let inducing =
-                    sparse::select_inducing(&z, sp.inducing, &scale, sp.seed.wrapping_add(1));
                 let threads = TrainingOptions::default().threads;
+                if cancel() {
+                    return Err(CoreError::Cancelled);
+                }
+                let (inducing, _) = sparse::choose_inducing(&z, &y, &hypers, sp, threads, None)?;
                 let (gp, diag) =
                     sparse::fitc_from_hyperparameters(&z, &y, &inducing, &hypers, threads)?;
                 (gp, diag.iter().map(|d| d.1).fold(0.0, f64::max))
@@ -484,6 +487,15 @@ mod tests {
             };
             let small = DynamicsModel::train(spec(method), &train, &few).unwrap();
             assert_eq!(small.gp().n_support(), 30);
+            // Optimised inducing inputs move away from the seeded ones.
+            let mut opt = few.clone();
+            if let Some(sp) = opt.sparse.as_mut() {
+                sp.optimise_inducing = true;
+                sp.inducing_iterations = 10;
+            }
+            let moved = DynamicsModel::train(spec(method), &train, &opt).unwrap();
+            assert_eq!(moved.gp().n_support(), 30);
+            assert!((&moved.gp().support - &small.gp().support).amax() > 1e-6);
             let (nlpd_full, _) = held_out(&full, &test);
             let (nlpd_sparse, _) = held_out(&small, &test);
             println!("{method:?}: held-out NLPD full {nlpd_full:.3}, FITC M = 30 {nlpd_sparse:.3}");
