@@ -325,14 +325,17 @@ impl DynamicsModel {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::core::moments::testing::rng;
     use crate::core::relations::PositionVelocityPair;
     use crate::sim::pendulum::{Pendulum, PendulumParams};
     use crate::sim::random_rollout;
 
-    fn pendulum_data(rollouts: usize, steps: usize, seed: u64) -> Transitions {
+    /// `rollouts` random-torque rollouts of `steps` transitions each from the
+    /// paper's pendulum (Dormand–Prince, Δt = 0.1 s, measurement noise std
+    /// 0.01); shared with `core::propagate`'s model tests.
+    pub(crate) fn pendulum_data(rollouts: usize, steps: usize, seed: u64) -> Transitions {
         let sys = Pendulum::new(PendulumParams::paper()).unwrap();
         let mut r = rng(seed);
         let mut all = Transitions::empty(2, 1);
@@ -343,7 +346,8 @@ mod tests {
         all
     }
 
-    fn spec(method: Method) -> ModelSpec {
+    /// x = [θ̇, θ], θ an angle, (position θ = 1, velocity θ̇ = 0) a pair.
+    pub(crate) fn spec(method: Method) -> ModelSpec {
         let pair = PositionVelocityPair {
             position: 1,
             velocity: 0,

@@ -29,15 +29,13 @@ use rand_distr::StandardNormal;
 use super::tests::fd_value_gradient;
 use super::*;
 use crate::core::cost::Cost;
-use crate::core::data::Transitions;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::testing::{
     check_input_jacobians, compare_input_jacobians, fd_input_jacobians, random_vector, rel_err, rng,
 };
 use crate::core::policy::rbf::RbfPolicy;
-use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
+use crate::core::relations::Method;
 use crate::sim::pendulum::{Pendulum, PendulumParams};
-use crate::sim::random_rollout;
 
 /// RBF centres of the test controller (the experiment uses 20; fewer keep
 /// the 6P value evaluations of the finite differences fast).
@@ -49,31 +47,7 @@ fn pendulum() -> Pendulum {
     Pendulum::new(PendulumParams::paper()).unwrap()
 }
 
-/// `rollouts` random-torque rollouts of `steps` transitions each from the
-/// paper's pendulum (Dormand–Prince, Δt = 0.1 s, measurement noise std 0.01).
-fn pendulum_data(rollouts: usize, steps: usize, seed: u64) -> Transitions {
-    let sys = pendulum();
-    let mut r = rng(seed);
-    let mut all = Transitions::empty(2, 1);
-    for _ in 0..rollouts {
-        let ro = random_rollout(&sys, steps, &mut r).unwrap();
-        all.extend(&ro.transitions().unwrap()).unwrap();
-    }
-    all
-}
-
-/// The pendulum spec of `core::dynamics::training`'s tests: x = [θ̇, θ],
-/// θ an angle, (position θ = 1, velocity θ̇ = 0) a pair.
-fn spec(method: Method) -> ModelSpec {
-    let pair = PositionVelocityPair {
-        position: 1,
-        velocity: 0,
-    };
-    match method {
-        Method::Standard => ModelSpec::standard(2, 1, 0.1, vec![1]),
-        m => ModelSpec::with_pairs(m, 2, 1, 0.1, vec![1], vec![pair]),
-    }
-}
+use crate::core::dynamics::training::tests::{pendulum_data, spec};
 
 /// The trained model of each method, trained once per test binary on 120
 /// transitions (3 rollouts × 40 steps) with the default budget.
