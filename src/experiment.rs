@@ -412,16 +412,14 @@ pub fn model_spec(
             .map(|(position, velocity)| PositionVelocityPair { position, velocity })
             .collect()
     };
-    let method = match method {
-        "standard" => return Ok(ModelSpec::standard(d, u, dt, angles)),
-        "integral" => Method::Integral,
-        "derivative" => Method::Derivative,
-        other => {
-            return Err(CoreError::InvalidSpec(format!(
-                "unknown method {other:?} (known: standard, integral, derivative)"
-            )));
-        }
-    };
+    let method = Method::from_name(method).ok_or_else(|| {
+        CoreError::InvalidSpec(format!(
+            "unknown method {method:?} (known: standard, integral, derivative)"
+        ))
+    })?;
+    if method == Method::Standard {
+        return Ok(ModelSpec::standard(d, u, dt, angles));
+    }
     let mut spec = ModelSpec::with_pairs(method, d, u, dt, angles, pairs());
     spec.kappa = vec![sigma_kappa.kappa()];
     Ok(spec)

@@ -95,19 +95,10 @@ impl SparseChoice {
     }
 }
 
-pub fn parse_method(s: &str) -> Option<Method> {
-    match s {
-        "standard" => Some(Method::Standard),
-        "integral" => Some(Method::Integral),
-        "derivative" => Some(Method::Derivative),
-        _ => None,
-    }
-}
-
 impl ModelRequest {
     /// The core's model specification.
     pub fn to_spec(&self) -> Result<ModelSpec, CoreError> {
-        let method = parse_method(&self.method)
+        let method = Method::from_name(&self.method)
             .ok_or_else(|| CoreError::InvalidSpec(format!("unknown method {:?}", self.method)))?;
         let pairs = self
             .pairs

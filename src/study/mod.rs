@@ -127,11 +127,10 @@ pub struct StudyArgs {
 
 /// Parses a method name.
 pub fn parse_method(s: &str) -> anyhow::Result<Method> {
-    match s.trim() {
-        "standard" => Ok(Method::Standard),
-        "integral" => Ok(Method::Integral),
-        "derivative" => Ok(Method::Derivative),
-        other => bail!("unknown method {other:?} (known: standard, integral, derivative)"),
+    let s = s.trim();
+    match Method::from_name(s) {
+        Some(m) => Ok(m),
+        None => bail!("unknown method {s:?} (known: standard, integral, derivative)"),
     }
 }
 

@@ -148,12 +148,7 @@ impl DynamicsModel {
         let full_data = data;
         let data = match sparse_opts {
             Some(sp) => {
-                if sp.inducing == 0 || sp.subset < 2 {
-                    return Err(CoreError::InvalidSpec(
-                        "sparse training needs ≥ 1 inducing input and a subset of ≥ 2 transitions"
-                            .into(),
-                    ));
-                }
+                sp.validate()?;
                 subset =
                     full_data.select(&sparse::random_subset(full_data.len(), sp.subset, sp.seed));
                 &subset

@@ -62,6 +62,19 @@ pub struct SparseOptions {
     pub seed: u64,
 }
 
+impl SparseOptions {
+    /// Refuses options FITC cannot run with: no inducing input, or a
+    /// hyperparameter-training subset of fewer than 2 points.
+    pub fn validate(&self) -> Result<(), CoreError> {
+        if self.inducing == 0 || self.subset < 2 {
+            return Err(CoreError::InvalidSpec(
+                "FITC needs ≥ 1 inducing input and a training subset of ≥ 2 points".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 impl Default for SparseOptions {
     fn default() -> Self {
         Self {
@@ -767,11 +780,7 @@ pub fn fit(
     let Some(sp) = sparse.filter(|s| inputs.nrows() > s.threshold) else {
         return train_gp(inputs, targets, options, None);
     };
-    if sp.inducing == 0 || sp.subset < 2 {
-        return Err(CoreError::InvalidSpec(
-            "FITC needs ≥ 1 inducing input and a training subset of ≥ 2 points".into(),
-        ));
-    }
+    sp.validate()?;
     validate_data(inputs, targets)?;
     let n = inputs.nrows();
     let idx = random_subset(n, sp.subset, sp.seed);

@@ -42,6 +42,18 @@ impl Method {
             Method::Linear => "linear",
         }
     }
+
+    /// The inverse of [`Self::name`] for the methods chosen by name alone
+    /// (`standard`, `integral`, `derivative`); `linear` needs its M, so it
+    /// is `None` like any unknown name.
+    pub fn from_name(name: &str) -> Option<Method> {
+        match name {
+            "standard" => Some(Method::Standard),
+            "integral" => Some(Method::Integral),
+            "derivative" => Some(Method::Derivative),
+            _ => None,
+        }
+    }
 }
 
 /// A known pair of state indices with v = dp/dt.
