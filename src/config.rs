@@ -2,6 +2,7 @@
 //! environment variable `PILCOD_*` (flags win over the environment).
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -118,6 +119,17 @@ pub struct Config {
     #[arg(long, env = "PILCOD_MAX_ITERATIONS", default_value_t = 50)]
     pub max_iterations: usize,
 
+    /// Where study jobs keep their run files while they run (one folder per
+    /// study, so a requeued study resumes from its finished runs); default:
+    /// `<database file>.studies` beside the SQLite file.
+    #[arg(long, env = "PILCOD_STUDIES_DIR")]
+    pub studies_dir: Option<PathBuf>,
+
+    /// Most learning iterations one study may ask for in all
+    /// (seeds × runs per seed × iterations).
+    #[arg(long, env = "PILCOD_MAX_STUDY_ITERATIONS", default_value_t = 3000)]
+    pub max_study_iterations: usize,
+
     /// Seconds to wait for running jobs to stop on shutdown before leaving
     /// them to lease expiry.
     #[arg(long, env = "PILCOD_SHUTDOWN_GRACE_SECS", default_value_t = 10)]
@@ -163,6 +175,25 @@ impl Config {
 
     pub fn request_timeout(&self) -> Duration {
         Duration::from_secs(self.request_timeout_secs.max(1))
+    }
+
+    /// The studies' folder: the flag, or `<database file>.studies` beside
+    /// the SQLite file (the system's temporary directory for an in-memory
+    /// database).
+    pub fn studies_dir(&self) -> PathBuf {
+        if let Some(d) = &self.studies_dir {
+            return d.clone();
+        }
+        let url = self.database_url.as_str();
+        let path = url
+            .strip_prefix("sqlite://")
+            .or_else(|| url.strip_prefix("sqlite:"))
+            .unwrap_or(url);
+        let path = path.split('?').next().unwrap_or(path);
+        if path.is_empty() || path.contains(":memory:") {
+            return std::env::temp_dir().join("pilcod.studies");
+        }
+        PathBuf::from(format!("{path}.studies"))
     }
 
     pub fn shutdown_grace(&self) -> Duration {

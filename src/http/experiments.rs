@@ -16,9 +16,14 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
+use super::options::{
+    SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size, present,
+    sigma_kappa_option, sigma_kappa_text, sparse_settings,
+};
 use super::validate;
+use crate::experiment::SigmaKappaOption;
 use crate::jobs::JobKind;
-use crate::jobs::experiments::ExperimentSpec;
+use crate::jobs::experiments::{ExperimentSpec, SigmaKappaSpec};
 use crate::sim::{self, Variant};
 use crate::store::StoreError;
 use crate::store::experiments::Experiment;
@@ -55,6 +60,18 @@ pub struct CreateExperiment {
     pub policy_budget: Option<LoopBudgetDto>,
     /// Budget of each GP training (default 150 line searches, 300 evaluations).
     pub train_budget: Option<LoopBudgetDto>,
+    /// Σ_κ of the reconstructed states (`pilcod experiment --sigma-kappa`):
+    /// `"learned"` (default), a fixed variance σ_κ² such as `1e-8` (the
+    /// paper's unicycle), or `{"factor": 100}` (learned, inflated). Only for
+    /// `integral` and `derivative`.
+    pub sigma_kappa: Option<SigmaKappaOptionDto>,
+    /// When the loop's models go sparse (FITC): absent or `true`: the CLI's
+    /// defaults (above 400 transitions, 250 inducing inputs, hyperparameters
+    /// from 400 transitions); `false` or `null`: full GPs throughout
+    /// (`--no-sparse`); an object: those settings.
+    #[serde(default, deserialize_with = "present")]
+    #[schema(value_type = Option<SparseOptionDto>)]
+    pub sparse: Option<Option<SparseOptionDto>>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -68,6 +85,14 @@ pub struct ExperimentDto {
     pub method: String,
     pub iterations: usize,
     pub seed: u64,
+    /// The horizon asked for (`null`: the system's).
+    pub horizon: Option<usize>,
+    /// The Σ_κ option in the CLI's form (`learned`, `1e-8`, `x100`), a
+    /// valid `sigma_kappa` again.
+    #[schema(example = "learned")]
+    pub sigma_kappa: String,
+    /// The sparse settings; `null`: full GPs throughout.
+    pub sparse: Option<SparseShownDto>,
     /// Where the experiment's rollouts, models and policies are stored.
     pub dataset_id: Option<Uuid>,
     /// Per iteration: actual and predicted cost-to-go, the model's
@@ -101,6 +126,9 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         method: spec.method,
         iterations: spec.iterations,
         seed: spec.seed,
+        horizon: spec.horizon,
+        sigma_kappa: sigma_kappa_text(spec.sigma_kappa.option()),
+        sparse: spec.sparse.map(SparseShownDto::from),
         dataset_id: e.dataset_id,
         report: e.report,
         created_at: e.created_at,
@@ -108,7 +136,7 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
     })
 }
 
-fn budget(
+pub(crate) fn budget(
     field: &str,
     b: &Option<LoopBudgetDto>,
     line_searches: u64,
@@ -191,6 +219,26 @@ pub async fn create_experiment(
         MethodDto::Integral => "integral",
         MethodDto::Derivative => "derivative",
     };
+    let sigma_kappa = match &body.sigma_kappa {
+        None => SigmaKappaOption::Learned,
+        Some(dto) => sigma_kappa_option("sigma_kappa", dto)?,
+    };
+    if body.method == MethodDto::Standard && sigma_kappa != SigmaKappaOption::Learned {
+        return Err(ApiError::invalid(
+            "invalid_spec",
+            "sigma_kappa: the standard method reconstructs nothing; omit sigma_kappa",
+        ));
+    }
+    let sparse = sparse_settings(
+        body.sparse.as_ref().map(Option::as_ref),
+        app.config.max_training_points,
+    )?;
+    check_full_gp_size(
+        sparse,
+        initial_rollouts + body.iterations - 1,
+        body.horizon.unwrap_or(system.default_horizon()),
+        app.config.max_training_points,
+    )?;
     if method != "standard" && system.position_velocity_pairs().is_empty() {
         return Err(ApiError::invalid(
             "invalid_spec",
@@ -212,6 +260,8 @@ pub async fn create_experiment(
         policy_evaluations: pev,
         train_line_searches: tls,
         train_evaluations: tev,
+        sigma_kappa: SigmaKappaSpec::from(sigma_kappa),
+        sparse,
     };
     let new_ds = spec
         .dataset()

@@ -11,7 +11,9 @@ pub mod health;
 pub mod jobs;
 pub mod models;
 pub mod openapi;
+pub mod options;
 pub mod policies;
+pub mod studies;
 pub mod validate;
 
 use std::sync::Arc;
@@ -83,6 +85,13 @@ pub fn router(state: AppState) -> Router {
         .route("/experiments/{id}", get(experiments::get_experiment))
         .route("/experiments/{id}/report", get(experiments::get_report))
         .route("/experiments/{id}/plot.svg", get(experiments::get_plot))
+        .route(
+            "/studies",
+            post(studies::create_study).get(studies::list_studies),
+        )
+        .route("/studies/{id}", get(studies::get_study))
+        .route("/studies/{id}/summary", get(studies::get_summary))
+        .route("/studies/{id}/figures/{name}", get(studies::get_figure))
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel_job));

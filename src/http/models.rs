@@ -45,7 +45,7 @@ pub enum MethodDto {
 }
 
 impl MethodDto {
-    fn as_str(self) -> &'static str {
+    pub(crate) fn as_str(self) -> &'static str {
         match self {
             MethodDto::Standard => "standard",
             MethodDto::Integral => "integral",
@@ -108,7 +108,7 @@ pub struct SparseDto {
 
 /// Largest number of inducing inputs accepted (M³ per output and n M² per
 /// output and prediction step beyond that would be no cheaper than a full GP).
-const MAX_INDUCING: usize = 1000;
+pub(crate) const MAX_INDUCING: usize = 1000;
 /// Default size of the subset the hyperparameters are trained on
 /// (`core::gp::sparse::SparseOptions::default`).
 const DEFAULT_SPARSE_SUBSET: usize = 500;

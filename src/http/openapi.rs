@@ -6,7 +6,7 @@
 use utoipa::OpenApi;
 
 use super::error::{ErrorBody, ErrorDetail};
-use super::{datasets, experiments, health, jobs, models, policies};
+use super::{datasets, experiments, health, jobs, models, policies, studies};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -18,6 +18,7 @@ use super::{datasets, experiments, health, jobs, models, policies};
         models::create_model, models::get_model, models::predict,
         policies::optimize, policies::get_policy, policies::act,
         experiments::create_experiment, experiments::get_experiment, experiments::get_report, experiments::get_plot,
+        studies::create_study, studies::list_studies, studies::get_study, studies::get_summary, studies::get_figure,
         jobs::list_jobs, jobs::get_job, jobs::cancel_job,
     ),
     components(schemas(ErrorBody, ErrorDetail)),
@@ -27,6 +28,7 @@ use super::{datasets, experiments, health, jobs, models, policies};
         (name = "models", description = "GP dynamics models: train, import, predict"),
         (name = "policies", description = "PILCO policy search; evaluate a policy on a state"),
         (name = "experiments", description = "Learning loops on the built-in simulators"),
+        (name = "studies", description = "Many learning loops compared (seeds × methods × Σ_κ options), as `pilcod study`"),
         (name = "jobs", description = "The durable job queue"),
     )
 )]

@@ -18,8 +18,8 @@ use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
 use crate::core::pilco::{Episode, LoopReport, run_learning_loop};
 use crate::experiment::{
-    ExperimentArgs, ExperimentReport, SigmaKappaOption, learning_cost, learning_problem,
-    plotted_state, write_plot,
+    ExperimentArgs, ExperimentReport, SigmaKappaOption, SparseSettings, learning_cost,
+    learning_problem, plotted_state, write_plot,
 };
 use crate::sim::{self, Variant};
 use crate::store::Matrix;
@@ -42,6 +42,51 @@ pub struct ExperimentSpec {
     pub policy_evaluations: u64,
     pub train_line_searches: u64,
     pub train_evaluations: u64,
+    /// Σ_κ of the reconstructed states (rows from before this option: learned).
+    #[serde(default)]
+    pub sigma_kappa: SigmaKappaSpec,
+    /// FITC above a training-set size; `None`: full GPs throughout. Rows from
+    /// before this option ran with [`SparseSettings::default`], so that is
+    /// their default.
+    #[serde(default = "default_sparse")]
+    pub sparse: Option<SparseSettings>,
+}
+
+fn default_sparse() -> Option<SparseSettings> {
+    Some(SparseSettings::default())
+}
+
+/// An experiment's Σ_κ option as stored ([`SigmaKappaOption`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SigmaKappaSpec {
+    /// Learned by the joint likelihood (paper eq. 9).
+    #[default]
+    Learned,
+    /// A fixed variance σ_κ² for every reconstructed state.
+    FixedVariance(f64),
+    /// The learned variance times this factor.
+    Inflate(f64),
+}
+
+impl SigmaKappaSpec {
+    pub fn option(self) -> SigmaKappaOption {
+        match self {
+            Self::Learned => SigmaKappaOption::Learned,
+            Self::FixedVariance(v) => SigmaKappaOption::Fixed(v),
+            Self::Inflate(f) => SigmaKappaOption::Inflated(f),
+        }
+    }
+}
+
+impl From<SigmaKappaOption> for SigmaKappaSpec {
+    fn from(o: SigmaKappaOption) -> Self {
+        match o {
+            SigmaKappaOption::Learned => Self::Learned,
+            SigmaKappaOption::Fixed(v) => Self::FixedVariance(v),
+            SigmaKappaOption::Inflated(f) => Self::Inflate(f),
+        }
+    }
 }
 
 impl ExperimentSpec {
@@ -67,8 +112,8 @@ impl ExperimentSpec {
                 max_evaluations: self.train_evaluations,
                 ..d.train_budget
             },
-            sigma_kappa: d.sigma_kappa,
-            sparse: d.sparse,
+            sigma_kappa: self.sigma_kappa.option(),
+            sparse: self.sparse,
         }
     }
 

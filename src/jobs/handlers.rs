@@ -16,6 +16,7 @@ pub async fn run(
         Some(JobKind::TrainModel) => super::train::run(env, worker, job, ctx).await,
         Some(JobKind::OptimizePolicy) => super::policies::run(env, worker, job, ctx).await,
         Some(JobKind::Experiment) => super::experiments::run(env, worker, job, ctx).await,
+        Some(JobKind::Study) => super::studies::run(env, worker, job, ctx).await,
         None => Err(JobError::Failed(format!("unknown job kind {:?}", job.kind))),
     }
 }

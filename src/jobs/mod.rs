@@ -17,6 +17,7 @@ pub mod handlers;
 pub mod models;
 pub mod policies;
 pub mod queue;
+pub mod studies;
 pub mod train;
 pub mod worker;
 
@@ -33,13 +34,16 @@ pub enum JobKind {
     OptimizePolicy,
     /// Run a learning loop on a built-in simulator.
     Experiment,
+    /// Run a study (many learning loops) on a built-in simulator.
+    Study,
 }
 
 impl JobKind {
-    pub const ALL: [JobKind; 3] = [
+    pub const ALL: [JobKind; 4] = [
         JobKind::TrainModel,
         JobKind::OptimizePolicy,
         JobKind::Experiment,
+        JobKind::Study,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -47,6 +51,7 @@ impl JobKind {
             JobKind::TrainModel => "train_model",
             JobKind::OptimizePolicy => "optimize_policy",
             JobKind::Experiment => "experiment",
+            JobKind::Study => "study",
         }
     }
 

@@ -15,6 +15,7 @@ pub mod jobs;
 pub mod models;
 pub mod policies;
 pub mod rollouts;
+pub mod studies;
 
 use std::str::FromStr;
 use std::time::Duration;

@@ -451,6 +451,44 @@ pub fn execute(
     factory: &dyn ProblemFactory,
     log: &(dyn Fn(&str) + Sync),
 ) -> anyhow::Result<Outcome> {
+    execute_with(plan, factory, log, &Hooks::none())
+}
+
+/// How a caller (the server's `study` job) watches and stops a study.
+pub struct Hooks<'a> {
+    /// Called with (finished runs, all runs of the plan): once at the start
+    /// (counting the runs found finished on disk) and after each run.
+    pub progress: &'a (dyn Fn(usize, usize) + Sync),
+    /// Checked before each run and inside each run's learning loop (between
+    /// iterations and optimiser steps); once true, no run starts, the runs
+    /// in progress stop unrecorded (a resumed study redoes them), and
+    /// [`execute_with`] returns [`StudyStopped`].
+    pub stop: &'a (dyn Fn() -> bool + Sync),
+}
+
+impl Hooks<'_> {
+    /// No progress reports, never stops (the command line).
+    pub fn none() -> Hooks<'static> {
+        Hooks {
+            progress: &|_: usize, _: usize| {},
+            stop: &|| false,
+        }
+    }
+}
+
+/// The error [`execute_with`] returns when its stop hook stopped the study
+/// before every run finished (the finished runs' files are kept).
+#[derive(Debug, thiserror::Error)]
+#[error("the study was stopped before all runs finished")]
+pub struct StudyStopped;
+
+/// [`execute`] with progress reports and a stop hook.
+pub fn execute_with(
+    plan: &StudyPlan,
+    factory: &dyn ProblemFactory,
+    log: &(dyn Fn(&str) + Sync),
+    hooks: &Hooks<'_>,
+) -> anyhow::Result<Outcome> {
     let start = Instant::now();
     let dir = plan.runs_dir();
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -475,19 +513,23 @@ pub fn execute(
         plan.threads.min(pending.len().max(1))
     ));
     let next = AtomicUsize::new(0);
+    let finished = AtomicUsize::new(reused);
+    (hooks.progress)(reused, plan.runs.len());
     let results: Mutex<Vec<(usize, RunRecord)>> = Mutex::new(Vec::new());
     let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
     std::thread::scope(|scope| {
         for _ in 0..plan.threads.min(pending.len()) {
             scope.spawn(|| {
                 loop {
-                    if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
+                    if failure.lock().map(|f| f.is_some()).unwrap_or(true) || (hooks.stop)() {
                         return;
                     }
                     let k = next.fetch_add(1, Ordering::SeqCst);
                     let Some(&i) = pending.get(k) else { return };
                     let spec = &plan.runs[i];
-                    let rec = run_one(spec, factory, log);
+                    let Some(rec) = run_one(spec, factory, log, hooks.stop) else {
+                        return;
+                    };
                     let path = dir.join(spec.file_name());
                     let written = serde_json::to_vec_pretty(&rec)
                         .map_err(anyhow::Error::from)
@@ -506,6 +548,8 @@ pub fn execute(
                             if let Ok(mut r) = results.lock() {
                                 r.push((i, rec));
                             }
+                            let done = finished.fetch_add(1, Ordering::SeqCst) + 1;
+                            (hooks.progress)(done, plan.runs.len());
                         }
                         Err(e) => {
                             if let Ok(mut f) = failure.lock() {
@@ -522,6 +566,9 @@ pub fn execute(
     }
     let computed = results.into_inner().unwrap_or_default();
     let ran = computed.len();
+    if !plan.summary_only && reused + ran < plan.runs.len() && (hooks.stop)() {
+        return Err(StudyStopped.into());
+    }
     for (i, rec) in computed {
         records[i] = Some(rec);
     }
@@ -546,8 +593,13 @@ pub fn execute(
 type Timings = Arc<Mutex<Vec<(Option<f64>, Option<f64>)>>>;
 
 /// Runs one learning loop and turns its report into a record (errors become
-/// a record with `error` set).
-fn run_one(spec: &RunSpec, factory: &dyn ProblemFactory, log: &(dyn Fn(&str) + Sync)) -> RunRecord {
+/// a record with `error` set); `None` if `stop` stopped it.
+fn run_one(
+    spec: &RunSpec,
+    factory: &dyn ProblemFactory,
+    log: &(dyn Fn(&str) + Sync),
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Option<RunRecord> {
     let start = Instant::now();
     let g = spec.group();
     let name = format!("{}-{}-seed{}", g.method, g.sigma_kappa, spec.seed);
@@ -572,9 +624,12 @@ fn run_one(spec: &RunSpec, factory: &dyn ProblemFactory, log: &(dyn Fn(&str) + S
                     ));
                 }
             },
-            &|| false,
+            &|| stop(),
         )
     });
+    if matches!(result, Err(CoreError::Cancelled)) {
+        return None;
+    }
     let timings = timings.lock().map(|t| t.clone()).unwrap_or_default();
     let mut rec = RunRecord {
         format: FORMAT,
@@ -593,7 +648,7 @@ fn run_one(spec: &RunSpec, factory: &dyn ProblemFactory, log: &(dyn Fn(&str) + S
         Err(e) => rec.error = Some(e.to_string()),
     }
     rec.wall_s = start.elapsed().as_secs_f64();
-    rec
+    Some(rec)
 }
 
 fn fill_record(rec: &mut RunRecord, report: &LoopReport, timings: &[(Option<f64>, Option<f64>)]) {

@@ -203,3 +203,93 @@ async fn sigterm_shuts_down_gracefully() {
     s.child.kill().unwrap();
     s.child.wait().unwrap();
 }
+
+/// A study killed (SIGKILL) after some of its runs finished resumes from
+/// them when its job is requeued: the finished runs' files in its folder
+/// beside the database are reused, not recomputed.
+#[tokio::test]
+async fn sigkill_mid_study_resumes_from_finished_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}", dir.path().join("study.db").display());
+    let c = reqwest::Client::new();
+    let mut s = start(&db);
+    let (st, acc) = post(
+        &c,
+        format!("{}/v1/studies", s.base),
+        &json!({"system": "pendulum", "methods": ["standard"], "seeds": 4, "iterations": 2,
+                "horizon": 15,
+                "policy_budget": {"line_searches": 4, "evaluations": 8},
+                "train_budget": {"line_searches": 10, "evaluations": 20}}),
+    )
+    .await;
+    assert_eq!(st, 202, "{acc}");
+    let job = acc["job"]["id"].as_str().unwrap().to_string();
+    let study = acc["study"]["id"].as_str().unwrap().to_string();
+    // Kill once a run has finished (or, if the study was very fast, after
+    // it finished: then there is nothing to resume and the check is weaker).
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let mut finished_before_kill = 0;
+    loop {
+        let (_, j) = get(&c, format!("{}/v1/jobs/{job}", s.base)).await;
+        let step = j["progress"]["step"].as_u64().unwrap_or(0);
+        if j["status"] == "succeeded" {
+            break;
+        }
+        if j["status"] == "running" && step >= 1 {
+            finished_before_kill = step;
+            break;
+        }
+        assert!(Instant::now() < deadline, "{j}");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    s.child.kill().expect("SIGKILL");
+    s.child.wait().unwrap();
+    let runs_dir = dir
+        .path()
+        .join("study.db.studies")
+        .join(&study)
+        .join("runs");
+    let on_disk = std::fs::read_dir(&runs_dir).map_or(0, |d| {
+        d.filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".json"))
+            .count()
+    });
+
+    let mut s = start(&db);
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let j = loop {
+        let (_, j) = get(&c, format!("{}/v1/jobs/{job}", s.base)).await;
+        if j["status"] == "succeeded" || j["status"] == "failed" {
+            break j;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "study did not complete after restart: {j}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(j["status"], "succeeded", "{j}");
+    eprintln!(
+        "study crash test: {finished_before_kill} runs reported and {on_disk} on disk at the kill; result {}",
+        j["result"]
+    );
+    if finished_before_kill > 0 {
+        assert_eq!(j["attempts"], 2, "{j}");
+        assert_eq!(
+            j["result"]["runs_reused"].as_u64().unwrap(),
+            on_disk as u64,
+            "every run finished before the kill is reused: {j}"
+        );
+        assert!(on_disk as u64 >= finished_before_kill, "{j}");
+        assert_eq!(
+            j["result"]["runs_computed"].as_u64().unwrap() + on_disk as u64,
+            4,
+            "{j}"
+        );
+    }
+    let (st, sum) = get(&c, format!("{}/v1/studies/{study}/summary", s.base)).await;
+    assert_eq!(st, 200, "{sum}");
+    assert_eq!(sum["groups"][0]["runs"], 4, "{sum}");
+    s.child.kill().unwrap();
+    s.child.wait().unwrap();
+}

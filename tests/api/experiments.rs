@@ -199,3 +199,269 @@ async fn experiment_bad_input_and_cancel() {
     assert_eq!(s, 409, "{e}");
     app.shutdown().await;
 }
+
+/// The Σ_κ and sparse options reach the learning loop: a fixed σ_κ² shows
+/// up as the model's Σ_κ in the report (a learned one would not be exactly
+/// 1e-6), and a threshold below the first model's 15 transitions makes that
+/// model sparse with the asked number of inducing inputs. The spec is echoed
+/// in the CLI's form.
+#[tokio::test]
+async fn experiment_options_reach_the_loop() {
+    // The server's log in the test's output, should a request fail.
+    let _ = tracing_subscriber::fmt().with_test_writer().try_init();
+    let app = spawn_app().await;
+    let (s, acc) = app
+        .post(
+            "/v1/experiments",
+            &json!({"system": "pendulum", "method": "integral", "iterations": 1, "seed": 2,
+                    "horizon": 15, "centres": 4,
+                    "policy_budget": {"line_searches": 3, "evaluations": 8},
+                    "train_budget": {"line_searches": 10},
+                    "sigma_kappa": 1e-6,
+                    "sparse": {"threshold": 10, "inducing": 8, "subset": 12}}),
+        )
+        .await;
+    assert_eq!(s, 202, "{acc}");
+    let echoed = &acc["experiment"];
+    assert_eq!(echoed["sigma_kappa"], "1e-6", "{echoed}");
+    assert_eq!(
+        echoed["sparse"],
+        json!({"threshold": 10, "inducing": 8, "subset": 12})
+    );
+    let exp = echoed["id"].as_str().unwrap().to_string();
+    let job = acc["job"]["id"].as_str().unwrap().to_string();
+    let done = app.wait_job(&job, Duration::from_secs(300)).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+
+    let (s, e) = app.get(&format!("/v1/experiments/{exp}")).await;
+    assert_eq!(s, 200, "{e}");
+    assert_eq!(e["sigma_kappa"], "1e-6");
+    assert_eq!(e["sparse"], echoed["sparse"]);
+    let it = &e["report"]["iterations"][0];
+    assert_eq!(it["training_set_size"], 15, "{it}");
+    let kappa = it["sigma_kappa"].as_array().expect("sigma_kappa");
+    assert_eq!(kappa.len(), 1, "{it}");
+    let k = kappa[0].as_f64().unwrap();
+    assert!((k - 1e-6).abs() < 1e-15, "fixed σ_κ² 1e-6 not used: {k}");
+    let model = e["report"]["stored"][0]["model_id"].as_str().unwrap();
+    let (s, m) = app.get(&format!("/v1/models/{model}")).await;
+    assert_eq!(s, 200, "{m}");
+    assert_eq!(m["metrics"]["sparse"], true, "{m}");
+    assert_eq!(m["metrics"]["inducing"], 8, "{m}");
+
+    // The other shapes are echoed in the same form (cancelled at once: only
+    // the spec matters here).
+    for (sigma, sparse, want_sigma, want_sparse) in [
+        (json!({"factor": 100}), json!(false), "x100", json!(null)),
+        (json!("x2.5"), json!(null), "x2.5", json!(null)),
+        (
+            json!("learned"),
+            json!({"inducing": 50}),
+            "learned",
+            json!({"threshold": 400, "inducing": 50, "subset": 400}),
+        ),
+    ] {
+        let (s, acc) = app
+            .post(
+                "/v1/experiments",
+                &json!({"system": "pendulum", "method": "derivative", "iterations": 1,
+                        "horizon": 10, "sigma_kappa": sigma, "sparse": sparse}),
+            )
+            .await;
+        assert_eq!(s, 202, "{acc}");
+        assert_eq!(acc["experiment"]["sigma_kappa"], want_sigma, "{acc}");
+        assert_eq!(acc["experiment"]["sparse"], want_sparse, "{acc}");
+        let job = acc["job"]["id"].as_str().unwrap();
+        let (s, _) = app
+            .post(&format!("/v1/jobs/{job}/cancel"), &json!({}))
+            .await;
+        assert_eq!(s, 200);
+    }
+    // Absent options: learned Σ_κ and the CLI's sparse defaults.
+    let (s, acc) = app
+        .post(
+            "/v1/experiments",
+            &json!({"system": "unicycle", "method": "standard", "iterations": 1, "horizon": 5}),
+        )
+        .await;
+    assert_eq!(s, 202, "{acc}");
+    assert_eq!(acc["experiment"]["sigma_kappa"], "learned");
+    assert_eq!(
+        acc["experiment"]["sparse"],
+        json!({"threshold": 400, "inducing": 250, "subset": 400})
+    );
+    let job = acc["job"]["id"].as_str().unwrap();
+    app.post(&format!("/v1/jobs/{job}/cancel"), &json!({}))
+        .await;
+    app.shutdown().await;
+}
+
+/// An experiment stored before the options existed (no `sigma_kappa`, no
+/// `sparse` in its spec) still loads, as what it ran with: learned Σ_κ and
+/// the default sparse settings.
+#[tokio::test]
+async fn experiment_stored_before_the_options_loads() {
+    let app = spawn_app().await;
+    let old_spec = json!({"system": "pendulum", "method": "integral", "iterations": 2, "seed": 1,
+        "horizon": null, "initial_rollouts": 1, "centres": null,
+        "policy_line_searches": 150, "policy_evaluations": 400,
+        "train_line_searches": 150, "train_evaluations": 300});
+    let mut tx = app.store.begin_write().await.unwrap();
+    let id = pilcod::store::experiments::insert_tx(&mut tx, &old_spec, None, None)
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    let (s, e) = app.get(&format!("/v1/experiments/{id}")).await;
+    assert_eq!(s, 200, "{e}");
+    assert_eq!(e["sigma_kappa"], "learned");
+    assert_eq!(
+        e["sparse"],
+        json!({"threshold": 400, "inducing": 250, "subset": 400})
+    );
+    app.shutdown().await;
+}
+
+/// Bad Σ_κ and sparse options: 422 naming the field, nothing stored.
+#[tokio::test]
+async fn experiment_option_bad_input() {
+    let app = spawn_app().await;
+    let base = json!({"system": "pendulum", "method": "integral", "iterations": 1});
+    let with = |k: &str, v: serde_json::Value| {
+        let mut b = base.clone();
+        b[k] = v;
+        b
+    };
+    for (body, code, mentions) in [
+        (
+            with("sigma_kappa", json!(-1.0)),
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!(1e9)),
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!({"factor": 0})),
+            "invalid_value",
+            "sigma_kappa.factor",
+        ),
+        (
+            with("sigma_kappa", json!({"factor": -3})),
+            "invalid_value",
+            "sigma_kappa.factor",
+        ),
+        (
+            with("sigma_kappa", json!("NaN")),
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!("inf")),
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!("x0")),
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!("xNaN")),
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!("magic")),
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!([1e-8])),
+            "invalid_field",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!({"fixed_std": [1e-4]})),
+            "invalid_field",
+            "sigma_kappa",
+        ),
+        (
+            json!({"system": "pendulum", "method": "standard", "iterations": 1,
+                   "sigma_kappa": {"factor": 10}}),
+            "invalid_spec",
+            "sigma_kappa",
+        ),
+        (
+            with("sparse", json!({"inducing": 0})),
+            "invalid_value",
+            "sparse.inducing",
+        ),
+        (
+            with("sparse", json!({"inducing": 300, "subset": 200})),
+            "invalid_value",
+            "sparse.inducing",
+        ),
+        (
+            with("sparse", json!({"inducing": 5000})),
+            "limit_exceeded",
+            "sparse.inducing",
+        ),
+        (
+            with("sparse", json!({"subset": 1, "inducing": 1})),
+            "invalid_value",
+            "sparse.subset",
+        ),
+        (
+            with("sparse", json!({"subset": 100000})),
+            "limit_exceeded",
+            "sparse.subset",
+        ),
+        (
+            with("sparse", json!({"threshold": 1000000})),
+            "limit_exceeded",
+            "sparse.threshold",
+        ),
+        (
+            with("sparse", json!({"inducing": -1})),
+            "invalid_field",
+            "sparse",
+        ),
+        (
+            with("sparse", json!({"bogus": 1})),
+            "invalid_field",
+            "sparse",
+        ),
+        (with("sparse", json!("yes")), "invalid_field", "sparse"),
+        (
+            with("sparse", json!([10, 8, 12])),
+            "invalid_field",
+            "sparse",
+        ),
+        (
+            json!({"system": "pendulum", "method": "integral", "iterations": 40, "horizon": 100,
+                   "sparse": false}),
+            "limit_exceeded",
+            "sparse",
+        ),
+        (
+            with("system", json!("unicycle-2")),
+            "invalid_value",
+            "system",
+        ),
+    ] {
+        let (s, b) = app.post("/v1/experiments", &body).await;
+        assert_eq!(s, 422, "{body} → {b}");
+        assert_eq!(b["error"]["code"], code, "{body} → {b}");
+        assert!(
+            b["error"]["message"].as_str().unwrap().contains(mentions),
+            "{body} → {b}"
+        );
+    }
+    let (_, jobs) = app.get("/v1/jobs").await;
+    assert_eq!(jobs.as_array().unwrap().len(), 0, "{jobs}");
+    let (_, datasets) = app.get("/v1/datasets").await;
+    assert_eq!(datasets.as_array().unwrap().len(), 0, "{datasets}");
+    app.shutdown().await;
+}

@@ -14,3 +14,4 @@ mod jobs;
 mod models;
 mod openapi;
 mod policies;
+mod studies;

@@ -1,0 +1,446 @@
+//! Studies: `pilcod study` over HTTP. Many learning loops (seeds × methods
+//! × Σ_κ options) run as one job; when it succeeds, its `summary.json` and
+//! SVG figures are served from the database.
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use utoipa::ToSchema;
+use uuid::Uuid;
+
+use super::AppState;
+use super::datasets::Page;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::experiments::{LoopBudgetDto, budget};
+use super::extract::{ApiJson, ApiQuery, parse_id};
+use super::jobs::{JobDto, JobStatusDto};
+use super::models::MethodDto;
+use super::options::{
+    SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size, present,
+    sigma_kappa_option, sigma_kappa_text, sparse_settings,
+};
+use super::validate;
+use crate::config::Config;
+use crate::jobs::JobKind;
+use crate::jobs::studies::{FIGURES, StudySpec, cli_defaults};
+use crate::sim::{self, Variant};
+use crate::store::StoreError;
+use crate::store::studies::Study;
+use crate::study::StudyPlan;
+
+/// A new study: the options of `pilcod study` (each absent one takes the
+/// command line's default).
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateStudy {
+    /// `pendulum`, `pendulum-pilco`, `cartpole` or `unicycle`.
+    #[schema(example = "pendulum")]
+    pub system: String,
+    /// Model methods to compare, in the figures' order (default all three).
+    #[schema(example = json!(["standard", "integral"]))]
+    pub methods: Option<Vec<MethodDto>>,
+    /// Seeds per (method, Σ_κ option) (default 10): seeds `first_seed` …
+    /// `first_seed + seeds − 1`; runs of different methods with the same
+    /// seed start from the same random data.
+    #[schema(example = 2)]
+    pub seeds: Option<u64>,
+    /// The first seed (default 1).
+    pub first_seed: Option<u64>,
+    /// Learning iterations per run (default 10).
+    #[schema(example = 2)]
+    pub iterations: Option<usize>,
+    /// Σ_κ options of the reconstructed methods (default `["learned"]`),
+    /// each as for experiments: `"learned"`, a fixed variance, or
+    /// `{"factor": f}`. The standard method runs once per seed.
+    #[schema(example = json!(["learned", {"factor": 100}]))]
+    pub sigma_kappa: Option<Vec<SigmaKappaOptionDto>>,
+    /// Horizon H in steps (default: the system's).
+    pub horizon: Option<usize>,
+    /// Random rollouts before the first iteration (default 1).
+    pub initial_rollouts: Option<usize>,
+    /// Policy optimisation budget per iteration (default: the CLI's, 50
+    /// line searches and 100 evaluations).
+    pub policy_budget: Option<LoopBudgetDto>,
+    /// Budget of each GP (or pair) training (default: the CLI's, 100 line
+    /// searches and 200 evaluations).
+    pub train_budget: Option<LoopBudgetDto>,
+    /// As for experiments: absent or `true`: the defaults (400, 250, 400);
+    /// `false` or `null`: full GPs; an object: those settings.
+    #[serde(default, deserialize_with = "present")]
+    #[schema(value_type = Option<SparseOptionDto>)]
+    pub sparse: Option<Option<SparseOptionDto>>,
+    /// Threads the runs are spread over (default 1; at most the machine's
+    /// cores). Each run is single-threaded.
+    pub threads: Option<usize>,
+}
+
+/// An optimiser budget as used.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct BudgetShownDto {
+    pub line_searches: u64,
+    pub evaluations: u64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct StudyDto {
+    pub id: Uuid,
+    /// The job's status.
+    pub status: JobStatusDto,
+    pub job_id: Option<Uuid>,
+    pub error: Option<String>,
+    pub system: String,
+    pub methods: Vec<String>,
+    pub seeds: u64,
+    pub first_seed: u64,
+    pub iterations: usize,
+    /// Σ_κ options in the CLI's form (`learned`, `1e-8`, `x100`).
+    pub sigma_kappa: Vec<String>,
+    /// `null`: the system's horizon.
+    pub horizon: Option<usize>,
+    pub initial_rollouts: usize,
+    pub policy_budget: BudgetShownDto,
+    pub train_budget: BudgetShownDto,
+    /// `null`: full GPs throughout.
+    pub sparse: Option<SparseShownDto>,
+    pub threads: usize,
+    /// Runs in the study (the job's progress counts them).
+    pub runs: usize,
+    /// Figures available at `/v1/studies/{id}/figures/{name}` (once succeeded).
+    #[schema(example = json!(["cost_to_go.svg", "solved.svg"]))]
+    pub figures: Vec<String>,
+    pub created_at: DateTime<Utc>,
+    pub updated_at: DateTime<Utc>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct StudyAccepted {
+    pub study: StudyDto,
+    pub job: JobDto,
+}
+
+fn study_dto(s: Study) -> ApiResult<StudyDto> {
+    let spec: StudySpec = serde_json::from_value(s.spec.clone())
+        .map_err(|err| ApiError::internal(anyhow::anyhow!("study {} spec: {err}", s.id)))?;
+    Ok(StudyDto {
+        id: s.id,
+        status: s
+            .job_status
+            .unwrap_or(crate::store::jobs::JobStatus::Queued)
+            .into(),
+        job_id: s.job_id,
+        error: s.job_error,
+        system: spec.system,
+        methods: spec.methods,
+        seeds: spec.seeds,
+        first_seed: spec.first_seed,
+        iterations: spec.iterations,
+        sigma_kappa: spec.sigma_kappa,
+        horizon: spec.horizon,
+        initial_rollouts: spec.initial_rollouts,
+        policy_budget: BudgetShownDto {
+            line_searches: spec.policy_line_searches,
+            evaluations: spec.policy_evaluations,
+        },
+        train_budget: BudgetShownDto {
+            line_searches: spec.train_line_searches,
+            evaluations: spec.train_evaluations,
+        },
+        sparse: spec.sparse.map(SparseShownDto::from),
+        threads: spec.threads,
+        runs: spec.runs,
+        figures: s.figures,
+        created_at: s.created_at,
+        updated_at: s.updated_at,
+    })
+}
+
+/// Most Σ_κ options one study compares.
+const MAX_SIGMA_KAPPA_OPTIONS: usize = 20;
+
+fn first_duplicate(names: &[String]) -> Option<&str> {
+    let mut seen = std::collections::HashSet::new();
+    names
+        .iter()
+        .find(|n| !seen.insert(n.as_str()))
+        .map(String::as_str)
+}
+
+fn at_least_one(field: &str, n: usize) -> ApiResult<()> {
+    if n == 0 {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: must be at least 1"),
+        ));
+    }
+    Ok(())
+}
+
+/// Checks a study request into its stored spec, every default resolved.
+fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
+    let system = sim::by_name(&body.system, Variant::Paper)
+        .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
+    let d = cli_defaults(&body.system, ".".into()).map_err(ApiError::internal)?;
+    let methods: Vec<String> = match &body.methods {
+        None => d.methods.clone(),
+        Some(m) if m.is_empty() => {
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "methods: must name at least one method",
+            ));
+        }
+        Some(m) => {
+            let names: Vec<String> = m.iter().map(|m| m.as_str().to_string()).collect();
+            if let Some(dup) = first_duplicate(&names) {
+                return Err(ApiError::invalid(
+                    "invalid_value",
+                    format!("methods: {dup} is given twice"),
+                ));
+            }
+            names
+        }
+    };
+    if methods.iter().any(|m| m != "standard") && system.position_velocity_pairs().is_empty() {
+        return Err(ApiError::invalid(
+            "invalid_spec",
+            format!(
+                "methods: system {} has no position-velocity pairs to reconstruct",
+                body.system
+            ),
+        ));
+    }
+    let seeds = body.seeds.unwrap_or(d.seeds);
+    at_least_one("seeds", seeds as usize)?;
+    // Every seed is at least one run of at least one iteration.
+    validate::limit(
+        "seeds (max_study_iterations)",
+        usize::try_from(seeds).unwrap_or(usize::MAX),
+        config.max_study_iterations,
+    )?;
+    let first_seed = body.first_seed.unwrap_or(d.first_seed);
+    if first_seed.checked_add(seeds).is_none() {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            "first_seed: first_seed + seeds overflows",
+        ));
+    }
+    let iterations = body.iterations.unwrap_or(d.iterations);
+    at_least_one("iterations", iterations)?;
+    validate::limit("iterations", iterations, config.max_iterations)?;
+    let sigma_kappa = match &body.sigma_kappa {
+        None => d.sigma_kappa.clone(),
+        Some(list) if list.is_empty() => {
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "sigma_kappa: give at least one option",
+            ));
+        }
+        Some(list) => list
+            .iter()
+            .enumerate()
+            .map(|(i, o)| sigma_kappa_option(&format!("sigma_kappa[{i}]"), o).map(sigma_kappa_text))
+            .collect::<ApiResult<Vec<_>>>()?,
+    };
+    validate::limit(
+        "sigma_kappa (options)",
+        sigma_kappa.len(),
+        MAX_SIGMA_KAPPA_OPTIONS,
+    )?;
+    if let Some(dup) = first_duplicate(&sigma_kappa) {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("sigma_kappa: {dup} is given twice"),
+        ));
+    }
+    let horizon = body.horizon.or(d.horizon);
+    if let Some(h) = horizon {
+        at_least_one("horizon", h)?;
+        validate::limit("horizon", h, config.max_horizon)?;
+    } else {
+        validate::limit(
+            "horizon (the system's default)",
+            system.default_horizon(),
+            config.max_horizon,
+        )?;
+    }
+    let initial_rollouts = body.initial_rollouts.unwrap_or(d.initial_rollouts);
+    at_least_one("initial_rollouts", initial_rollouts)?;
+    validate::limit("initial_rollouts", initial_rollouts, 50)?;
+    let (pls, pev) = budget(
+        "policy_budget",
+        &body.policy_budget,
+        d.policy_line_searches,
+        d.policy_evaluations,
+    )?;
+    let (tls, tev) = budget(
+        "train_budget",
+        &body.train_budget,
+        d.train_line_searches,
+        d.train_evaluations,
+    )?;
+    let sparse = sparse_settings(
+        body.sparse.as_ref().map(Option::as_ref),
+        config.max_training_points,
+    )?;
+    check_full_gp_size(
+        sparse,
+        initial_rollouts + iterations - 1,
+        horizon.unwrap_or(system.default_horizon()),
+        config.max_training_points,
+    )?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = body.threads.unwrap_or(1);
+    at_least_one("threads", threads)?;
+    validate::limit("threads (the machine's cores)", threads, cores)?;
+    let mut spec = StudySpec {
+        system: body.system.clone(),
+        methods,
+        seeds,
+        first_seed,
+        iterations,
+        sigma_kappa,
+        horizon,
+        initial_rollouts,
+        policy_line_searches: pls,
+        policy_evaluations: pev,
+        train_line_searches: tls,
+        train_evaluations: tev,
+        sparse,
+        threads,
+        runs: 0,
+    };
+    // The plan the job will run: the CLI's own checks, and the run count.
+    let args = spec.to_args(".".into()).map_err(ApiError::internal)?;
+    let plan = StudyPlan::from_args(&args)
+        .map_err(|e| ApiError::invalid("invalid_spec", format!("{e:#}")))?;
+    spec.runs = plan.runs.len();
+    let total = spec.runs.saturating_mul(iterations);
+    if total > config.max_study_iterations {
+        return Err(ApiError::invalid(
+            "limit_exceeded",
+            format!(
+                "seeds × methods × sigma_kappa × iterations: {} runs of {iterations} iterations are {total} learning iterations, above the limit of {}",
+                spec.runs, config.max_study_iterations
+            ),
+        ));
+    }
+    Ok(spec)
+}
+
+#[utoipa::path(post, path = "/v1/studies", tag = "studies",
+    request_body = CreateStudy,
+    responses(
+        (status = 202, description = "Queued; the job runs every run of the study", body = StudyAccepted),
+        (status = 422, body = ErrorBody),
+    ))]
+pub async fn create_study(
+    State(app): State<AppState>,
+    ApiJson(body): ApiJson<CreateStudy>,
+) -> ApiResult<(StatusCode, Json<StudyAccepted>)> {
+    let spec = study_spec(&body, &app.config)?;
+    let spec_json = serde_json::to_value(&spec).map_err(ApiError::internal)?;
+    let mut tx = app.store.begin_write().await?;
+    let id = crate::store::studies::insert_tx(&mut tx, &spec_json).await?;
+    let job_id = crate::store::jobs::enqueue_tx(
+        &mut tx,
+        JobKind::Study.as_str(),
+        &json!({ "study_id": id }),
+        app.config.max_attempts,
+    )
+    .await?;
+    crate::store::studies::set_job_tx(&mut tx, id, job_id).await?;
+    tx.commit().await.map_err(StoreError::from)?;
+    app.job_enqueued();
+    let s = app.store.get_study(id).await?;
+    let job = app.store.get_job(job_id).await?;
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(StudyAccepted {
+            study: study_dto(s)?,
+            job: job.into(),
+        }),
+    ))
+}
+
+#[utoipa::path(get, path = "/v1/studies", tag = "studies",
+    params(Page),
+    responses((status = 200, description = "Studies, newest first", body = [StudyDto])))]
+pub async fn list_studies(
+    State(app): State<AppState>,
+    ApiQuery(page): ApiQuery<Page>,
+) -> ApiResult<Json<Vec<StudyDto>>> {
+    let studies = app.store.list_studies(page.limit(), page.offset()).await?;
+    Ok(Json(
+        studies
+            .into_iter()
+            .map(study_dto)
+            .collect::<ApiResult<_>>()?,
+    ))
+}
+
+#[utoipa::path(get, path = "/v1/studies/{id}", tag = "studies",
+    params(("id" = Uuid, Path, description = "Study id")),
+    responses((status = 200, body = StudyDto), (status = 404, body = ErrorBody)))]
+pub async fn get_study(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<StudyDto>> {
+    let id = parse_id("study", &id)?;
+    Ok(Json(study_dto(app.store.get_study(id).await?)?))
+}
+
+#[utoipa::path(get, path = "/v1/studies/{id}/summary", tag = "studies",
+    params(("id" = Uuid, Path, description = "Study id")),
+    responses(
+        (status = 200, description = "The study's summary.json: per (method, Σ_κ option) and iteration the fraction solved, box statistics of actual and predicted cost-to-go, learned σ_κ, timings", body = Object),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Not finished", body = ErrorBody),
+    ))]
+pub async fn get_summary(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    let id = parse_id("study", &id)?;
+    let s = app.store.get_study(id).await?;
+    match s.summary {
+        Some(summary) => Ok(Json(summary)),
+        None => Err(ApiError::Conflict(format!(
+            "study {id} has no summary yet (job {})",
+            s.job_status.map_or("unknown", |s| s.as_str())
+        ))),
+    }
+}
+
+#[utoipa::path(get, path = "/v1/studies/{id}/figures/{name}", tag = "studies",
+    params(
+        ("id" = Uuid, Path, description = "Study id"),
+        ("name" = String, Path, description = "`cost_to_go.svg` (the paper's Fig. 4/5: box plots of actual and predicted cost-to-go per iteration) or `solved.svg` (fraction solved per iteration); the `.svg` may be left off"),
+    ),
+    responses(
+        (status = 200, description = "The figure", content_type = "image/svg+xml", body = String),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Not finished", body = ErrorBody),
+    ))]
+pub async fn get_figure(
+    State(app): State<AppState>,
+    Path((id, name)): Path<(String, String)>,
+) -> ApiResult<Response> {
+    let id = parse_id("study", &id)?;
+    let file = if name.ends_with(".svg") {
+        name.clone()
+    } else {
+        format!("{name}.svg")
+    };
+    if !FIGURES.contains(&file.as_str()) {
+        return Err(ApiError::not_found("figure", name));
+    }
+    match app.store.get_study_figure(id, &file).await? {
+        Some(svg) => Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response()),
+        None => Err(ApiError::Conflict(format!(
+            "study {id} has no figure {file} yet"
+        ))),
+    }
+}

@@ -1,0 +1,192 @@
+//! The `study` job: [`crate::study::execute_with`] (many PILCO learning
+//! loops, `pilcod study`) in a folder of its own under the server's studies
+//! directory ([`crate::config::Config::studies_dir`]). Each finished run's
+//! file is written as soon as it finishes, so a study whose worker died and
+//! was requeued resumes from its finished runs. Progress is runs finished /
+//! all runs; cancellation is checked between runs and inside each run's
+//! loop. On success `summary.json` and the SVG figures are stored in SQLite
+//! in the transaction that completes the job, so they outlive the folder.
+
+use std::path::PathBuf;
+
+use clap::Parser;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use uuid::Uuid;
+
+use super::worker::WorkerEnv;
+use super::{JobContext, JobError, run_cpu};
+use crate::experiment::SparseSettings;
+use crate::store::StoreError;
+use crate::store::jobs::complete_tx;
+use crate::study::problem::BuiltinFactory;
+use crate::study::{
+    Hooks, StudyArgs, StudyPlan, StudyStopped, execute_with, summarise, write_outputs,
+};
+
+/// The figures `study::write_outputs` writes, by file name: what
+/// `GET /v1/studies/{id}/figures/{name}` serves.
+pub const FIGURES: [&str; 2] = ["cost_to_go.svg", "solved.svg"];
+
+/// A study's settings, as stored in `studies.spec`: every option resolved
+/// (defaults included), so a resumed job runs with exactly the settings its
+/// finished runs were made with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StudySpec {
+    pub system: String,
+    /// Method names (standard, integral, derivative), in the figures' order.
+    pub methods: Vec<String>,
+    pub seeds: u64,
+    pub first_seed: u64,
+    pub iterations: usize,
+    /// Σ_κ options in the CLI's form (`learned`, `1e-8`, `x100`).
+    pub sigma_kappa: Vec<String>,
+    pub horizon: Option<usize>,
+    pub initial_rollouts: usize,
+    pub policy_line_searches: u64,
+    pub policy_evaluations: u64,
+    pub train_line_searches: u64,
+    pub train_evaluations: u64,
+    /// `None`: full GPs throughout.
+    pub sparse: Option<SparseSettings>,
+    /// Threads the runs are spread over.
+    pub threads: usize,
+    /// Runs in the plan (seeds × (method, Σ_κ option) pairs).
+    pub runs: usize,
+}
+
+/// `pilcod study`'s own defaults (its clap attributes), so the API's
+/// defaults cannot drift from the command line's.
+#[derive(Debug, Parser)]
+struct StudyCommand {
+    #[command(flatten)]
+    args: StudyArgs,
+}
+
+/// The arguments `pilcod study <system> --out <out>` would run with.
+pub fn cli_defaults(system: &str, out: PathBuf) -> anyhow::Result<StudyArgs> {
+    let mut args = StudyCommand::try_parse_from(["study", "pendulum", "--out", "."])?.args;
+    args.system = system.to_string();
+    args.out = out;
+    Ok(args)
+}
+
+impl StudySpec {
+    /// The command-line arguments of this study, writing into `out`.
+    pub fn to_args(&self, out: PathBuf) -> anyhow::Result<StudyArgs> {
+        let mut a = cli_defaults(&self.system, out)?;
+        a.methods = self.methods.clone();
+        a.seeds = self.seeds;
+        a.first_seed = self.first_seed;
+        a.iterations = self.iterations;
+        a.sigma_kappa = self.sigma_kappa.clone();
+        a.threads = Some(self.threads);
+        a.horizon = self.horizon;
+        a.initial_rollouts = self.initial_rollouts;
+        a.policy_line_searches = self.policy_line_searches;
+        a.policy_evaluations = self.policy_evaluations;
+        a.train_line_searches = self.train_line_searches;
+        a.train_evaluations = self.train_evaluations;
+        match self.sparse {
+            Some(s) => {
+                a.no_sparse = false;
+                a.sparse_threshold = s.threshold;
+                a.inducing = s.inducing;
+                a.sparse_subset = s.subset;
+            }
+            None => a.no_sparse = true,
+        }
+        a.summary_only = false;
+        Ok(a)
+    }
+}
+
+/// The job's payload.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StudyPayload {
+    pub study_id: Uuid,
+}
+
+struct Finished {
+    summary: serde_json::Value,
+    figures: Vec<(String, String)>,
+    runs: usize,
+    ran: usize,
+    reused: usize,
+}
+
+pub async fn run(
+    env: &WorkerEnv,
+    worker: &str,
+    job: &crate::store::jobs::ClaimedJob,
+    ctx: &JobContext,
+) -> Result<(), JobError> {
+    let payload: StudyPayload = serde_json::from_value(job.payload.clone())
+        .map_err(|e| JobError::Internal(anyhow::anyhow!("study payload: {e}")))?;
+    let study = env.store.get_study(payload.study_id).await?;
+    let spec: StudySpec = serde_json::from_value(study.spec.clone())
+        .map_err(|e| JobError::Internal(anyhow::anyhow!("study spec: {e}")))?;
+    let id = study.id;
+    let dir = env.config.studies_dir().join(id.to_string());
+    let cpu_ctx = ctx.clone();
+    let out = run_cpu("study", move || {
+        let args = spec.to_args(dir).map_err(JobError::Internal)?;
+        let mut plan =
+            StudyPlan::from_args(&args).map_err(|e| JobError::Failed(format!("{e:#}")))?;
+        plan.command = format!("pilcod serve: POST /v1/studies (study {id})");
+        std::fs::create_dir_all(&plan.out).map_err(|e| {
+            JobError::Internal(anyhow::anyhow!("creating {}: {e}", plan.out.display()))
+        })?;
+        let progress_ctx = cpu_ctx.clone();
+        let progress = move |done: usize, total: usize| {
+            progress_ctx.report("runs finished", done as u64, Some(total as u64), None);
+        };
+        let stop_ctx = cpu_ctx.clone();
+        let stop = move || stop_ctx.should_stop();
+        let log = |line: &str| tracing::info!("{line}");
+        let hooks = Hooks {
+            progress: &progress,
+            stop: &stop,
+        };
+        let outcome = match execute_with(&plan, &BuiltinFactory, &log, &hooks) {
+            Ok(o) => o,
+            Err(e) if e.is::<StudyStopped>() => return Err(JobError::Stopped),
+            // E.g. run files of other settings in the folder, or a disk error.
+            Err(e) => return Err(JobError::Failed(format!("{e:#}"))),
+        };
+        let summary = summarise(&plan, &outcome);
+        write_outputs(&plan, &outcome, &summary).map_err(JobError::Internal)?;
+        let mut figures = Vec::new();
+        for name in FIGURES {
+            let path = plan.out.join(name);
+            let svg = std::fs::read_to_string(&path).map_err(|e| {
+                JobError::Internal(anyhow::anyhow!("reading {}: {e}", path.display()))
+            })?;
+            figures.push((name.to_string(), svg));
+        }
+        Ok(Finished {
+            summary: serde_json::to_value(&summary).map_err(|e| JobError::Internal(e.into()))?,
+            figures,
+            runs: plan.runs.len(),
+            ran: outcome.ran,
+            reused: outcome.reused,
+        })
+    })
+    .await?;
+    if ctx.should_stop() {
+        return Err(JobError::Stopped);
+    }
+    let mut tx = env.store.begin_write().await?;
+    crate::store::studies::set_result_tx(&mut tx, id, &out.summary, &out.figures).await?;
+    complete_tx(
+        &mut tx,
+        job.id,
+        worker,
+        &json!({ "study_id": id, "runs": out.runs, "runs_computed": out.ran,
+                 "runs_reused": out.reused }),
+        ctx.latest().1.as_ref(),
+    )
+    .await?;
+    tx.commit().await.map_err(StoreError::from)?;
+    Ok(())
+}

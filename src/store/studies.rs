@@ -1,0 +1,153 @@
+//! Studies: the spec, the job that runs them, and (when done) the summary
+//! (`summary.json`) and the SVG figures, stored in the job's commit.
+
+use chrono::{DateTime, Utc};
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+use uuid::Uuid;
+
+use super::jobs::JobStatus;
+use super::models::json_col;
+use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Study {
+    pub id: Uuid,
+    pub spec: serde_json::Value,
+    pub summary: Option<serde_json::Value>,
+    /// Names of the stored figures (e.g. `cost_to_go.svg`), sorted.
+    pub figures: Vec<String>,
+    pub job_id: Option<Uuid>,
+    pub job_status: Option<JobStatus>,
+    pub job_error: Option<String>,
+    pub created_at: DateTime<Utc>,
+    pub updated_at: DateTime<Utc>,
+}
+
+fn from_row(row: &SqliteRow) -> StoreResult<Study> {
+    let job_id: Option<String> = row.try_get("job_id")?;
+    let job_status: Option<String> = row.try_get("job_status")?;
+    let figures: Option<String> = row.try_get("figures")?;
+    let mut figures: Vec<String> = figures
+        .map(|f| f.split('\n').map(str::to_string).collect())
+        .unwrap_or_default();
+    figures.sort();
+    Ok(Study {
+        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        spec: json_col(row, "spec")?.unwrap_or(serde_json::Value::Null),
+        summary: json_col(row, "summary")?,
+        figures,
+        job_id: job_id.as_deref().map(parse_uuid).transpose()?,
+        job_status: job_status.as_deref().and_then(JobStatus::parse),
+        job_error: row.try_get("job_error")?,
+        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        updated_at: parse_time(row.try_get::<&str, _>("updated_at")?)?,
+    })
+}
+
+/// Inserts a study inside an open write transaction.
+pub async fn insert_tx(tx: &mut WriteTx, spec: &serde_json::Value) -> StoreResult<Uuid> {
+    let id = Uuid::now_v7();
+    let now = now_text();
+    sqlx::query("INSERT INTO studies (id, spec, created_at, updated_at) VALUES (?, ?, ?, ?)")
+        .bind(id.to_string())
+        .bind(serde_json::to_string(spec)?)
+        .bind(&now)
+        .bind(&now)
+        .execute(&mut **tx)
+        .await?;
+    Ok(id)
+}
+
+/// Links a study to the job that runs it.
+pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
+    sqlx::query("UPDATE studies SET job_id = ?, updated_at = ? WHERE id = ?")
+        .bind(job_id.to_string())
+        .bind(now_text())
+        .bind(id.to_string())
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
+}
+
+/// Stores the finished summary and figures (inside the job's commit),
+/// replacing figures of an earlier attempt.
+pub async fn set_result_tx(
+    tx: &mut WriteTx,
+    id: Uuid,
+    summary: &serde_json::Value,
+    figures: &[(String, String)],
+) -> StoreResult<()> {
+    let n = sqlx::query("UPDATE studies SET summary = ?, updated_at = ? WHERE id = ?")
+        .bind(serde_json::to_string(summary)?)
+        .bind(now_text())
+        .bind(id.to_string())
+        .execute(&mut **tx)
+        .await?
+        .rows_affected();
+    if n != 1 {
+        return Err(StoreError::NotFound {
+            what: "study",
+            id: id.to_string(),
+        });
+    }
+    sqlx::query("DELETE FROM study_figures WHERE study_id = ?")
+        .bind(id.to_string())
+        .execute(&mut **tx)
+        .await?;
+    for (name, svg) in figures {
+        sqlx::query("INSERT INTO study_figures (study_id, name, svg) VALUES (?, ?, ?)")
+            .bind(id.to_string())
+            .bind(name)
+            .bind(svg)
+            .execute(&mut **tx)
+            .await?;
+    }
+    Ok(())
+}
+
+const SELECT: &str = "SELECT s.id, s.spec, s.summary, s.job_id, s.created_at, s.updated_at,
+        j.status AS job_status, j.error AS job_error,
+        (SELECT group_concat(f.name, char(10)) FROM study_figures f WHERE f.study_id = s.id)
+            AS figures
+    FROM studies s LEFT JOIN jobs j ON j.id = s.job_id";
+
+impl Store {
+    pub async fn get_study(&self, id: Uuid) -> StoreResult<Study> {
+        let row = sqlx::query(&format!("{SELECT} WHERE s.id = ?"))
+            .bind(id.to_string())
+            .fetch_optional(self.pool())
+            .await?
+            .ok_or_else(|| StoreError::NotFound {
+                what: "study",
+                id: id.to_string(),
+            })?;
+        from_row(&row)
+    }
+
+    /// Studies, newest first.
+    pub async fn list_studies(&self, limit: i64, offset: i64) -> StoreResult<Vec<Study>> {
+        let rows = sqlx::query(&format!("{SELECT} ORDER BY s.rowid DESC LIMIT ? OFFSET ?"))
+            .bind(limit)
+            .bind(offset)
+            .fetch_all(self.pool())
+            .await?;
+        rows.iter().map(from_row).collect()
+    }
+
+    /// One stored figure of a study (`None` if the study has no such figure
+    /// yet); errors if the study does not exist.
+    pub async fn get_study_figure(&self, id: Uuid, name: &str) -> StoreResult<Option<String>> {
+        let svg: Option<String> =
+            sqlx::query_scalar("SELECT svg FROM study_figures WHERE study_id = ? AND name = ?")
+                .bind(id.to_string())
+                .bind(name)
+                .fetch_optional(self.pool())
+                .await?;
+        if svg.is_none() {
+            // Tell an unknown study from an unfinished one.
+            self.get_study(id).await?;
+        }
+        Ok(svg)
+    }
+}

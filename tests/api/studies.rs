@@ -1,0 +1,317 @@
+//! Studies over HTTP: a 2-seed pendulum study with tiny budgets runs as a
+//! job; its summary and both figures are served from the database (also
+//! after its folder is deleted); bad input is a 422 naming the field with
+//! nothing stored; a running study can be cancelled.
+
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+use crate::helpers::{TestApp, spawn_app};
+
+/// Tiny budgets (as `study::tests`' smoke test): 12 steps, the second
+/// model sparse.
+fn tiny(extra: Value) -> Value {
+    let mut b = json!({"system": "pendulum", "methods": ["standard", "integral"],
+        "seeds": 2, "iterations": 1, "horizon": 12,
+        "sigma_kappa": [{"factor": 10}],
+        "policy_budget": {"line_searches": 2, "evaluations": 4},
+        "train_budget": {"line_searches": 8, "evaluations": 16},
+        "sparse": {"threshold": 20, "inducing": 10, "subset": 15}});
+    if let (Some(b), Some(e)) = (b.as_object_mut(), extra.as_object()) {
+        for (k, v) in e {
+            b.insert(k.clone(), v.clone());
+        }
+    }
+    b
+}
+
+async fn get_svg(app: &TestApp, path: &str) -> (u16, String, String) {
+    let r = app.client.get(app.url(path)).send().await.unwrap();
+    let status = r.status().as_u16();
+    let ct = r
+        .headers()
+        .get("content-type")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    (status, ct, r.text().await.unwrap_or_default())
+}
+
+#[tokio::test]
+async fn pendulum_study_end_to_end() {
+    let app = spawn_app().await;
+    let (s, acc) = app.post("/v1/studies", &tiny(json!({}))).await;
+    assert_eq!(s, 202, "{acc}");
+    let study = &acc["study"];
+    let id = study["id"].as_str().unwrap().to_string();
+    let job = acc["job"]["id"].as_str().unwrap().to_string();
+    assert_eq!(acc["job"]["kind"], "study");
+    // 2 seeds × (standard once + integral with one Σ_κ option).
+    assert_eq!(study["runs"], 4, "{study}");
+    assert_eq!(study["sigma_kappa"], json!(["x10"]));
+    assert_eq!(study["methods"], json!(["standard", "integral"]));
+    assert_eq!(study["first_seed"], 1, "the CLI's default");
+    assert_eq!(study["initial_rollouts"], 1, "the CLI's default");
+    assert_eq!(
+        study["sparse"],
+        json!({"threshold": 20, "inducing": 10, "subset": 15})
+    );
+    assert_eq!(study["figures"], json!([]));
+    let (s, e) = app.get(&format!("/v1/studies/{id}/summary")).await;
+    assert_eq!(s, 409, "not finished yet: {e}");
+
+    let done = app.wait_job(&job, Duration::from_secs(300)).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done["progress"]["step"], 4, "{done}");
+    assert_eq!(done["progress"]["of"], 4, "{done}");
+    assert_eq!(done["result"]["study_id"], id.as_str());
+    assert_eq!(done["result"]["runs_computed"], 4, "{done}");
+
+    let (s, st) = app.get(&format!("/v1/studies/{id}")).await;
+    assert_eq!(s, 200, "{st}");
+    assert_eq!(st["status"], "succeeded");
+    assert_eq!(st["figures"], json!(["cost_to_go.svg", "solved.svg"]));
+    let (s, list) = app.get("/v1/studies").await;
+    assert_eq!(s, 200);
+    assert_eq!(list.as_array().unwrap().len(), 1);
+    assert_eq!(list[0]["id"], id.as_str());
+
+    // The summary: the study's settings and one group per (method, Σ_κ).
+    let (s, sum) = app.get(&format!("/v1/studies/{id}/summary")).await;
+    assert_eq!(s, 200, "{sum}");
+    assert_eq!(sum["settings"]["system"], "pendulum");
+    assert_eq!(sum["settings"]["horizon"], 12);
+    assert_eq!(sum["settings"]["policy_budget"]["max_line_searches"], 2);
+    assert_eq!(
+        sum["settings"]["sparse"],
+        json!({"threshold": 20, "inducing": 10, "subset": 15})
+    );
+    assert_eq!(sum["runs_computed_now"], 4);
+    let groups = sum["groups"].as_array().unwrap();
+    assert_eq!(groups.len(), 2, "{sum}");
+    for (g, (method, sigma)) in groups
+        .iter()
+        .zip([("standard", "none"), ("integral", "x10")])
+    {
+        assert_eq!(g["method"], method, "{g}");
+        assert_eq!(g["sigma_kappa"], sigma, "{g}");
+        assert_eq!(g["runs"], 2, "{g}");
+        assert_eq!(g["seeds"], json!([1, 2]), "{g}");
+        assert_eq!(g["iterations"].as_array().unwrap().len(), 1, "{g}");
+        assert_eq!(g["iterations"][0]["runs"], 2, "{g}");
+    }
+
+    // The run files are in the study's folder beside the database …
+    let folder = app.dir.path().join("pilcod.db.studies").join(&id);
+    let runs = std::fs::read_dir(folder.join("runs")).unwrap().count();
+    assert_eq!(runs, 4, "one file per finished run");
+    // … and the figures are served from the database, even without it.
+    std::fs::remove_dir_all(&folder).unwrap();
+    for name in ["cost_to_go", "cost_to_go.svg", "solved", "solved.svg"] {
+        let (s, ct, body) = get_svg(&app, &format!("/v1/studies/{id}/figures/{name}")).await;
+        assert_eq!(s, 200, "{name}: {body}");
+        assert_eq!(ct, "image/svg+xml", "{name}");
+        assert!(
+            body.starts_with("<svg") && body.trim_end().ends_with("</svg>"),
+            "{name}"
+        );
+    }
+    let (_, _, fig) = get_svg(&app, &format!("/v1/studies/{id}/figures/cost_to_go.svg")).await;
+    assert!(fig.contains("integral (Σκ x10)"), "group label missing");
+    for name in ["summary.json", "other.svg", "runs", "..%2Fsummary.json"] {
+        let (s, b) = app.get(&format!("/v1/studies/{id}/figures/{name}")).await;
+        assert_eq!(s, 404, "{name}: {b}");
+    }
+    let unknown = uuid::Uuid::now_v7();
+    for path in [
+        format!("/v1/studies/{unknown}"),
+        format!("/v1/studies/{unknown}/summary"),
+        format!("/v1/studies/{unknown}/figures/solved.svg"),
+        "/v1/studies/not-a-uuid".to_string(),
+    ] {
+        let (s, b) = app.get(&path).await;
+        assert_eq!(s, 404, "{path}: {b}");
+    }
+    app.shutdown().await;
+}
+
+#[tokio::test]
+async fn study_bad_input() {
+    let app = spawn_app().await;
+    for (body, status, code, mentions) in [
+        (
+            tiny(json!({"methods": []})),
+            422,
+            "invalid_value",
+            "methods",
+        ),
+        (
+            tiny(json!({"methods": ["standard", "magic"]})),
+            422,
+            "invalid_field",
+            "methods",
+        ),
+        (
+            tiny(json!({"methods": ["integral", "integral"]})),
+            422,
+            "invalid_value",
+            "methods",
+        ),
+        (tiny(json!({"seeds": 0})), 422, "invalid_value", "seeds"),
+        (
+            tiny(json!({"seeds": 1_000_000_000_000u64})),
+            422,
+            "limit_exceeded",
+            "seeds",
+        ),
+        (
+            tiny(json!({"sigma_kappa": ["x10", {"factor": 10}]})),
+            422,
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (tiny(json!({"seeds": -1})), 422, "invalid_field", "seeds"),
+        (
+            tiny(json!({"iterations": 0})),
+            422,
+            "invalid_value",
+            "iterations",
+        ),
+        (
+            tiny(json!({"iterations": 1000})),
+            422,
+            "limit_exceeded",
+            "iterations",
+        ),
+        (
+            tiny(json!({"seeds": 100, "iterations": 40})),
+            422,
+            "limit_exceeded",
+            "seeds × methods",
+        ),
+        (
+            tiny(json!({"system": "rocket"})),
+            422,
+            "invalid_value",
+            "system",
+        ),
+        (
+            tiny(json!({"sigma_kappa": []})),
+            422,
+            "invalid_value",
+            "sigma_kappa",
+        ),
+        (
+            tiny(json!({"sigma_kappa": ["learned", -1]})),
+            422,
+            "invalid_value",
+            "sigma_kappa[1]",
+        ),
+        (
+            tiny(json!({"sigma_kappa": [{"factor": 0}]})),
+            422,
+            "invalid_value",
+            "sigma_kappa[0].factor",
+        ),
+        (
+            tiny(json!({"sigma_kappa": ["NaN"]})),
+            422,
+            "invalid_value",
+            "sigma_kappa[0]",
+        ),
+        (
+            tiny(json!({"sparse": {"inducing": 0}})),
+            422,
+            "invalid_value",
+            "sparse.inducing",
+        ),
+        (
+            tiny(json!({"sparse": {"inducing": 30, "subset": 20}})),
+            422,
+            "invalid_value",
+            "sparse.inducing",
+        ),
+        (tiny(json!({"horizon": 0})), 422, "invalid_value", "horizon"),
+        (tiny(json!({"threads": 0})), 422, "invalid_value", "threads"),
+        (
+            tiny(json!({"threads": 100000})),
+            422,
+            "limit_exceeded",
+            "threads",
+        ),
+        (
+            tiny(json!({"first_seed": u64::MAX})),
+            422,
+            "invalid_value",
+            "first_seed",
+        ),
+        (tiny(json!({"out": "/etc"})), 422, "invalid_field", "out"),
+        (
+            tiny(json!({"policy_budget": {"line_searches": 0}})),
+            422,
+            "invalid_value",
+            "policy_budget",
+        ),
+    ] {
+        let (s, b) = app.post("/v1/studies", &body).await;
+        assert_eq!(s, status, "{body} → {b}");
+        assert_eq!(b["error"]["code"], code, "{body} → {b}");
+        assert!(
+            b["error"]["message"].as_str().unwrap().contains(mentions),
+            "{body} → {b}"
+        );
+    }
+    let (s, b) = app.post_raw("/v1/studies", "{\"system\": ").await;
+    assert_eq!(s, 400, "{b}");
+    let (_, jobs) = app.get("/v1/jobs").await;
+    assert_eq!(jobs.as_array().unwrap().len(), 0, "{jobs}");
+    let (_, studies) = app.get("/v1/studies").await;
+    assert_eq!(studies.as_array().unwrap().len(), 0, "{studies}");
+    app.shutdown().await;
+}
+
+/// A study stops at a cancel request within its current run (the loop's
+/// stop hook), not after all of its runs.
+#[tokio::test]
+async fn study_cancel_stops_within_a_run() {
+    let app = spawn_app().await;
+    // CLI-default budgets, 10 seeds × 3 methods × 10 iterations: many
+    // minutes of work if the cancel were not honoured.
+    let (s, acc) = app
+        .post("/v1/studies", &json!({"system": "pendulum"}))
+        .await;
+    assert_eq!(s, 202, "{acc}");
+    assert_eq!(acc["study"]["runs"], 30, "{acc}");
+    assert_eq!(acc["study"]["seeds"], 10);
+    assert_eq!(acc["study"]["iterations"], 10);
+    let job = acc["job"]["id"].as_str().unwrap().to_string();
+    let start = Instant::now();
+    loop {
+        let (_, j) = app.get(&format!("/v1/jobs/{job}")).await;
+        if j["status"] == "running" {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "{j}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let (s, j) = app
+        .post(&format!("/v1/jobs/{job}/cancel"), &json!({}))
+        .await;
+    assert_eq!(s, 200, "{j}");
+    let cancelled_at = Instant::now();
+    let j = app.wait_job(&job, Duration::from_secs(120)).await;
+    assert_eq!(j["status"], "cancelled", "{j}");
+    eprintln!(
+        "study stopped {:?} after the cancel",
+        cancelled_at.elapsed()
+    );
+    let id = acc["study"]["id"].as_str().unwrap();
+    let (s, e) = app.get(&format!("/v1/studies/{id}/summary")).await;
+    assert_eq!(s, 409, "{e}");
+    let (s, st) = app.get(&format!("/v1/studies/{id}")).await;
+    assert_eq!(s, 200);
+    assert_eq!(st["status"], "cancelled", "{st}");
+    app.shutdown().await;
+}
