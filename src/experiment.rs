@@ -30,13 +30,13 @@ use crate::core::CoreError;
 use crate::core::cost::CostSpec;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::gp::sparse::SparseOptions;
-use crate::core::moments::Gaussian;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::trig::TrigFeatures;
+use crate::core::moments::{Gaussian, ParametricBlock};
 use crate::core::optimize::Budget;
 use crate::core::pilco::{
-    Episode, LearningProblem, LoopConfig, LoopReport, ModelTrainer, Plant, PolicyFn, Progress,
-    Stage, TrainedModel,
+    Episode, LearningProblem, LoopConfig, LoopReport, ModelTrainer, Plant, PolicyFn, PolicySampler,
+    Progress, Stage, TrainedModel,
 };
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
@@ -76,6 +76,9 @@ pub struct ExperimentArgs {
     pub sigma_kappa: SigmaKappaOption,
     /// Go sparse (FITC) above a training-set size; `None`: never.
     pub sparse: Option<SparseSettings>,
+    /// Policy optimisations per iteration from fresh random policies besides
+    /// the warm start ([`LoopConfig::fresh_starts`]).
+    pub fresh_starts: usize,
 }
 
 /// How Σ_κ is chosen for the reconstructed states (MATH.md §7).
@@ -185,6 +188,7 @@ impl Default for ExperimentArgs {
             train_budget: TrainOptions::default().budget,
             sigma_kappa: SigmaKappaOption::Learned,
             sparse: Some(SparseSettings::default()),
+            fresh_starts: 0,
         }
     }
 }
@@ -244,6 +248,10 @@ struct Cli {
     /// Always use the full GP.
     #[arg(long)]
     no_sparse: bool,
+    /// Also optimise the policy from this many fresh random policies each
+    /// iteration and keep the lowest predicted cost (0: warm start only).
+    #[arg(long, default_value_t = 0)]
+    fresh_starts: usize,
 }
 
 impl ExperimentArgs {
@@ -278,6 +286,7 @@ impl ExperimentArgs {
                 inducing: c.inducing,
                 subset: c.sparse_subset,
             }),
+            fresh_starts: c.fresh_starts,
         })
     }
 
@@ -288,6 +297,7 @@ impl ExperimentArgs {
             initial_rollouts: self.initial_rollouts,
             horizon: self.horizon,
             budget: self.policy_budget.clone(),
+            fresh_starts: self.fresh_starts,
         }
     }
 }
@@ -531,6 +541,12 @@ pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreEr
     let spec = model_spec(system.as_ref(), &args.method, args.sigma_kappa)?;
     let cost = learning_cost(system.as_ref())?;
     let policy = controller(system.as_ref(), args.centres, args.seed)?;
+    let (name, centres, seed) = (args.system.clone(), args.centres, args.seed);
+    let fresh_policy: PolicySampler = Box::new(move |k| {
+        let system = sim::by_name(&name, Variant::Paper)?;
+        let policy = controller(system.as_ref(), centres, fresh_policy_seed(seed, k))?;
+        Ok(policy.params())
+    });
     Ok(LearningProblem {
         plant: Box::new(SimPlant::new(system, args.seed)),
         trainer: Box::new(MethodTrainer {
@@ -542,7 +558,17 @@ pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreEr
         }),
         policy: Box::new(policy),
         cost: Box::new(cost),
+        fresh_policy: Some(fresh_policy),
     })
+}
+
+/// The seed of the `k`-th fresh policy of a run with `seed`: a SplitMix64
+/// mix, so that fresh policies differ from every run's initial policy.
+fn fresh_policy_seed(seed: u64, k: u64) -> u64 {
+    let mut z = seed ^ k.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }
 
 // ---------------------------------------------------------------------------
@@ -587,12 +613,19 @@ pub struct IterationDto {
 /// The optimiser's account of one policy optimisation.
 #[derive(Debug, Clone, Serialize)]
 pub struct OptimiserDto {
+    /// Of the kept start.
     pub initial_value: f64,
     pub value: f64,
     pub evaluations: u64,
     pub line_searches: u64,
     pub restarts: usize,
     pub stop: &'static str,
+    /// 0: the warm start was kept; k: the k-th fresh start.
+    pub chosen_start: usize,
+    /// The J every start reached, warm start first.
+    pub start_values: Vec<f64>,
+    /// Evaluations over all starts.
+    pub total_evaluations: u64,
 }
 
 /// A whole experiment, as written to `--report`.
@@ -639,6 +672,9 @@ impl ExperimentReport {
                     line_searches: it.optimisation.line_searches,
                     restarts: it.optimisation.restarts,
                     stop: it.optimisation.stop.as_str(),
+                    chosen_start: it.chosen_start,
+                    start_values: it.start_values.clone(),
+                    total_evaluations: it.total_evaluations,
                 },
                 policy_params: it.policy_params.iter().copied().collect(),
                 predicted_cost_mean: it.predicted.cost_mean.clone(),
@@ -1019,6 +1055,26 @@ mod tests {
             })
             .is_err()
         );
+    }
+
+    #[test]
+    fn fresh_policies_are_new_draws_of_the_initial_policy() {
+        // Reference: the controller's own initialisation — a fresh policy has
+        // the initial policy's parameter layout, and its draws differ from
+        // the initial policy and from one another, reproducibly.
+        for name in ["pendulum", "unicycle"] {
+            let args = ExperimentArgs {
+                system: name.into(),
+                ..ExperimentArgs::default()
+            };
+            let p = learning_problem(&args).unwrap();
+            let draw = p.fresh_policy.as_ref().unwrap();
+            let psi0 = p.policy.params();
+            let (a, b) = (draw(0).unwrap(), draw(1).unwrap());
+            assert_eq!(a.len(), psi0.len());
+            assert!((&a - &psi0).norm() > 1e-6 && (&a - &b).norm() > 1e-6);
+            assert_eq!(draw(1).unwrap(), b);
+        }
     }
 
     #[test]

@@ -25,9 +25,12 @@
 //!   solver's final iterate.
 
 use std::cell::RefCell;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
+use argmin::core::observers::{Observe, ObserverMode};
 use argmin::core::{
-    CostFunction, Error as ArgminError, Executor, Gradient, State, TerminationReason,
+    CostFunction, Error as ArgminError, Executor, Gradient, KV, State, TerminationReason,
 };
 use argmin::solver::linesearch::MoreThuenteLineSearch;
 use argmin::solver::quasinewton::LBFGS;
@@ -202,15 +205,41 @@ impl Gradient for Problem<'_, '_, '_> {
 /// The largest step along an L-BFGS direction (whose natural step is 1).
 const MAX_STEP: f64 = 20.0;
 
-/// How one L-BFGS run ended: iterations used and the termination, or `None`
-/// if the executor returned an error (the evaluation at the start failed).
+/// Counts finished L-BFGS iterations (one line search each) as they happen,
+/// so that a run cut short by the evaluation budget or by cancellation, whose
+/// executor returns an error and no state, still reports its line searches.
+struct IterationCounter(Arc<AtomicU64>);
+
+impl<I> Observe<I> for IterationCounter {
+    fn observe_iter(&mut self, _state: &I, _kv: &KV) -> Result<(), ArgminError> {
+        self.0.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+}
+
+/// How one L-BFGS run ended: the line searches it finished, and its
+/// termination, or `None` if the executor returned an error (an evaluation
+/// failed or was refused by the budget).
 fn run_leg(
     tracker: &RefCell<Tracker<'_, '_>>,
     start: &DVector<f64>,
     kappa: f64,
     max_iters: u64,
     memory: usize,
-) -> Option<(u64, Option<TerminationReason>)> {
+) -> (u64, Option<Option<TerminationReason>>) {
+    let iterations = Arc::new(AtomicU64::new(0));
+    let termination = run_leg_inner(tracker, start, kappa, max_iters, memory, &iterations);
+    (iterations.load(Ordering::Relaxed), termination)
+}
+
+fn run_leg_inner(
+    tracker: &RefCell<Tracker<'_, '_>>,
+    start: &DVector<f64>,
+    kappa: f64,
+    max_iters: u64,
+    memory: usize,
+    iterations: &Arc<AtomicU64>,
+) -> Option<Option<TerminationReason>> {
     let ls = MoreThuenteLineSearch::new()
         .with_bounds(f64::EPSILON.sqrt(), MAX_STEP)
         .ok()?;
@@ -225,12 +254,15 @@ fn run_leg(
     };
     let res = Executor::new(problem, solver)
         .configure(|st| st.param(DVector::zeros(start.len())).max_iters(max_iters))
+        .add_observer(
+            IterationCounter(Arc::clone(iterations)),
+            ObserverMode::Always,
+        )
         .ctrlc(false)
         .timer(false)
         .run()
         .ok()?;
-    let st = res.state();
-    Some((st.get_iter(), st.get_termination_reason().cloned()))
+    Some(res.state().get_termination_reason().cloned())
 }
 
 /// Minimises `objective` from `x0` by L-BFGS within `budget` (see the module
@@ -289,15 +321,15 @@ pub fn minimize(
         // −g/(1 + |g|²); later steps are invariant to the scaling.
         let kappa = shrink / (1.0 + g_start.norm_squared()).sqrt();
         let rest = budget.max_line_searches - line_searches;
-        let outcome = run_leg(&tracker, &start, kappa, rest, budget.memory);
+        let (done, outcome) = run_leg(&tracker, &start, kappa, rest, budget.memory);
+        line_searches += done;
         if let Some(abort) = tracker.borrow().abort {
             match abort {
                 Abort::Cancelled => return Err(CoreError::Cancelled),
                 Abort::Budget => break StopReason::EvaluationBudget,
             }
         }
-        if let Some((it, reason)) = outcome {
-            line_searches += it;
+        if let Some(reason) = outcome {
             match reason {
                 Some(TerminationReason::SolverExit(_)) => {}
                 Some(TerminationReason::MaxItersReached) | None => {
@@ -403,6 +435,33 @@ mod tests {
             200.0 * (y - x * x),
         ]);
         Ok((v, g))
+    }
+
+    #[test]
+    fn a_run_cut_by_the_evaluation_budget_still_counts_its_line_searches() {
+        // Reference: L-BFGS on Rosenbrock needs well over 30 evaluations, so
+        // the evaluation budget stops it mid-run; the line searches it
+        // finished before (at least one per few evaluations) are reported.
+        let mut f = rosenbrock;
+        let r = minimize(
+            &mut f,
+            &DVector::from_column_slice(&[-1.2, 1.0]),
+            &Budget {
+                max_line_searches: 1000,
+                max_evaluations: 30,
+                ..Budget::default()
+            },
+            &mut |_, _| {},
+            &|| false,
+        )
+        .unwrap();
+        assert_eq!(r.stop, StopReason::EvaluationBudget);
+        assert_eq!(r.evaluations, 30);
+        assert!(
+            r.line_searches >= 5 && r.line_searches < 30,
+            "{}",
+            r.line_searches
+        );
     }
 
     #[test]

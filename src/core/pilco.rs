@@ -4,9 +4,17 @@
 //! 1. `initial_rollouts` rollouts with uniformly random actions;
 //! 2. per iteration: train the dynamics model on all transitions so far;
 //!    optimise the policy on J(ψ) from x_0 ~ N(μ_0, Σ_0), warm-starting from
-//!    the previous parameters; roll the policy out on the plant; record the
-//!    actual cost-to-go (true states) beside the predicted one; add the new
-//!    transitions.
+//!    the previous parameters (and, if asked, also from `fresh_starts` newly
+//!    drawn random policies, keeping whichever reaches the lowest J); roll
+//!    the policy out on the plant; record the actual cost-to-go (true
+//!    states) beside the predicted one; add the new transitions.
+//!
+//! Fresh starts are pilcod's addition to PILCO's warm-started search: a
+//! warm start follows the previous policy into whatever local minimum of J
+//! it was near (a pendulum that swings but never catches, whose cost the
+//! model predicts correctly), while a policy drawn afresh and optimised
+//! under the current model can find the swing-up the data now supports.
+//! They cost one more policy optimisation each per iteration.
 //!
 //! The core knows nothing of the simulators: a [`Plant`] runs rollouts and a
 //! [`ModelTrainer`] trains models; `crate::experiment` adapts the built-in
@@ -98,6 +106,10 @@ pub trait ModelTrainer {
     ) -> Result<TrainedModel, CoreError>;
 }
 
+/// Draws the parameters ψ of a fresh random policy (the policy's own
+/// initialisation) from a seed.
+pub type PolicySampler = Box<dyn Fn(u64) -> Result<DVector<f64>, CoreError> + Send + Sync>;
+
 /// Everything the loop runs on. The policy is a [`ParametricBlock`] from the
 /// state x (D) to the bounded action u (U) — usually a
 /// [`super::propagate::Controller`] — and is left holding the last
@@ -108,6 +120,9 @@ pub struct LearningProblem {
     pub policy: Box<dyn ParametricBlock + Send + Sync>,
     /// The learning cost c(x) as a block (D → 1).
     pub cost: Box<dyn GaussianBlock + Send + Sync>,
+    /// Fresh random policies for [`LoopConfig::fresh_starts`]; `None`: the
+    /// loop can only warm-start.
+    pub fresh_policy: Option<PolicySampler>,
 }
 
 /// Loop settings.
@@ -119,8 +134,11 @@ pub struct LoopConfig {
     pub initial_rollouts: usize,
     /// Prediction and rollout horizon H; `None` takes the plant's.
     pub horizon: Option<usize>,
-    /// Policy-optimisation budget per iteration.
+    /// Policy-optimisation budget per start.
     pub budget: Budget,
+    /// Policy optimisations per iteration from freshly drawn random
+    /// policies, besides the warm start (0: PILCO's warm start only).
+    pub fresh_starts: usize,
 }
 
 impl Default for LoopConfig {
@@ -130,8 +148,15 @@ impl Default for LoopConfig {
             initial_rollouts: 1,
             horizon: None,
             budget: Budget::default(),
+            fresh_starts: 0,
         }
     }
+}
+
+/// The seed of fresh start `k` (0-based) of iteration `it`: distinct for
+/// every (iteration, start) and reproducible.
+fn fresh_seed(it: usize, k: usize) -> u64 {
+    (it as u64) << 16 | k as u64
 }
 
 /// What the loop is doing.
@@ -187,7 +212,14 @@ pub struct IterationReport {
     pub hyperparameters: Vec<Vec<f64>>,
     pub sigma_kappa: Vec<f64>,
     pub nlml: Vec<f64>,
+    /// The optimisation whose policy was kept.
     pub optimisation: OptimReport,
+    /// Which start it was: 0 the warm start, k the k-th fresh start.
+    pub chosen_start: usize,
+    /// The J each start reached (warm start first).
+    pub start_values: Vec<f64>,
+    /// Evaluations over all starts.
+    pub total_evaluations: u64,
     /// ψ after optimisation.
     pub policy_params: DVector<f64>,
     /// The model's prediction under the optimised policy from x_0.
@@ -263,6 +295,11 @@ pub fn run_learning_loop(
             "at least one random rollout is needed to train the first model".into(),
         ));
     }
+    if config.fresh_starts > 0 && problem.fresh_policy.is_none() {
+        return Err(CoreError::InvalidSpec(
+            "fresh policy starts were asked for but the problem cannot draw a random policy".into(),
+        ));
+    }
     let iterations = config.iterations;
     let x0 = plant.initial_state();
     let mut data = Transitions::empty(d, u);
@@ -302,19 +339,42 @@ pub fn run_learning_loop(
         progress(&stage(Stage::Training, 1, 1, None));
 
         check_cancel(cancel)?;
-        let of = config.budget.max_evaluations;
+        let starts = 1 + config.fresh_starts;
+        let per_start = config.budget.max_evaluations;
+        let of = per_start * starts as u64;
         progress(&stage(Stage::Optimising, 0, of, None));
         let t = Instant::now();
-        let opt = optimize_policy(
-            model.dynamics.as_ref(),
-            problem.policy.as_mut(),
-            problem.cost.as_ref(),
-            &x0,
-            horizon,
-            &config.budget,
-            &mut |k, j| progress(&stage(Stage::Optimising, k, of, Some(j))),
-            cancel,
-        )?;
+        let mut best: Option<(usize, OptimReport)> = None;
+        let mut start_values = Vec::with_capacity(starts);
+        let mut total_evaluations = 0;
+        for k in 0..starts {
+            if k > 0 {
+                let draw = problem.fresh_policy.as_ref().ok_or_else(|| {
+                    CoreError::InvalidSpec("no random policy to start from".into())
+                })?;
+                problem.policy.set_params(&draw(fresh_seed(it, k - 1))?)?;
+            }
+            let done = total_evaluations;
+            let opt = optimize_policy(
+                model.dynamics.as_ref(),
+                problem.policy.as_mut(),
+                problem.cost.as_ref(),
+                &x0,
+                horizon,
+                &config.budget,
+                &mut |e, j| progress(&stage(Stage::Optimising, done + e, of, Some(j))),
+                cancel,
+            )?;
+            total_evaluations += opt.evaluations;
+            start_values.push(opt.value);
+            if best.as_ref().is_none_or(|(_, b)| opt.value < b.value) {
+                best = Some((k, opt));
+            }
+        }
+        let Some((chosen_start, opt)) = best else {
+            return Err(CoreError::Optimisation("no policy optimisation ran".into()));
+        };
+        problem.policy.set_params(&opt.params)?;
         let predicted = Propagator::new(
             model.dynamics.as_ref(),
             problem.policy.as_ref(),
@@ -344,6 +404,9 @@ pub fn run_learning_loop(
             sigma_kappa: model.sigma_kappa,
             nlml: model.nlml,
             optimisation: opt,
+            chosen_start,
+            start_values,
+            total_evaluations,
             policy_params: problem.policy.params(),
             predicted_cost_to_go: predicted.cost_to_go(),
             predicted_cost_to_go_std: predicted.cost_to_go_std_bound(),
@@ -484,6 +547,7 @@ mod tests {
             trainer: Box::new(ExactTrainer { calls: 0 }),
             policy: Box::new(test_controller(None)),
             cost: Box::new(test_cost()),
+            fresh_policy: None,
         }
     }
 
@@ -534,6 +598,55 @@ mod tests {
         assert_eq!(order[0], Stage::RandomRollout);
         assert!(order.contains(&Stage::Training) && order.contains(&Stage::Optimising));
         assert_eq!(*order.last().unwrap(), Stage::Rollout);
+    }
+
+    #[test]
+    fn fresh_starts_keep_the_lowest_j_of_all_starts() {
+        // Reference: the definition — each iteration optimises from the warm
+        // start and from two drawn policies, and keeps the lowest J, which
+        // the reported prediction (recomputed from the kept ψ) must equal.
+        let mut p = problem();
+        let n_params = p.policy.params().len();
+        p.fresh_policy = Some(Box::new(move |seed| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            Ok(DVector::from_fn(n_params, |_, _| {
+                rng.random_range(-1.0..1.0)
+            }))
+        }));
+        let config = LoopConfig {
+            iterations: 2,
+            budget: Budget {
+                max_line_searches: 10,
+                ..Budget::default()
+            },
+            fresh_starts: 2,
+            ..LoopConfig::default()
+        };
+        let r = run_learning_loop(&mut p, &config, &mut |_| {}, &|| false).unwrap();
+        for it in &r.iterations {
+            assert_eq!(it.start_values.len(), 3);
+            let (k, min) = it.start_values.iter().copied().enumerate().fold(
+                (0, f64::INFINITY),
+                |a, (k, v)| if v < a.1 { (k, v) } else { a },
+            );
+            assert_eq!(it.chosen_start, k);
+            assert!((it.predicted_cost_to_go - min).abs() < 1e-9);
+            assert!(it.total_evaluations > it.optimisation.evaluations);
+            // Distinct draws: the three starts do not all end at one value.
+            assert!(it.start_values.iter().any(|v| (v - min).abs() > 1e-9));
+        }
+        assert_eq!(p.policy.params(), r.iterations[1].policy_params);
+    }
+
+    #[test]
+    fn fresh_starts_need_a_sampler() {
+        let mut p = problem();
+        let config = LoopConfig {
+            fresh_starts: 1,
+            ..LoopConfig::default()
+        };
+        let r = run_learning_loop(&mut p, &config, &mut |_| {}, &|| false);
+        assert!(matches!(r, Err(CoreError::InvalidSpec(m)) if m.contains("fresh")));
     }
 
     #[test]

@@ -69,6 +69,7 @@ impl ExperimentSpec {
             },
             sigma_kappa: d.sigma_kappa,
             sparse: d.sparse,
+            fresh_starts: d.fresh_starts,
         }
     }
 

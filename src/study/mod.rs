@@ -119,6 +119,10 @@ pub struct StudyArgs {
     /// Always use full GPs.
     #[arg(long)]
     pub no_sparse: bool,
+    /// Policy optimisations per iteration from fresh random policies besides
+    /// the warm start; the lowest predicted cost is kept (0: warm start only).
+    #[arg(long, default_value_t = 0)]
+    pub fresh_starts: usize,
     /// Run nothing: summarise and plot the runs already finished in --out
     /// (e.g. while a study is still running, or one that was stopped).
     #[arg(long)]
@@ -166,6 +170,9 @@ pub struct RunSettings {
     pub train_budget: BudgetSettings,
     /// `None`: full GPs throughout.
     pub sparse: Option<SparseSettings>,
+    /// Fresh policy starts per iteration (absent in older run files: 0).
+    #[serde(default)]
+    pub fresh_starts: usize,
 }
 
 /// One run of a study.
@@ -220,6 +227,7 @@ impl RunSpec {
             initial_rollouts: self.settings.initial_rollouts,
             horizon: self.settings.horizon,
             budget: self.settings.policy_budget.budget(),
+            fresh_starts: self.settings.fresh_starts,
         }
     }
 }
@@ -253,6 +261,12 @@ pub struct IterationRecord {
     pub optimiser_evaluations: u64,
     pub optimiser_line_searches: u64,
     pub optimiser_stop: String,
+    /// 0: the warm-started policy was kept; k: the k-th fresh start.
+    #[serde(default)]
+    pub chosen_start: usize,
+    /// J reached by every start, warm start first (older files: empty).
+    #[serde(default)]
+    pub start_values: Vec<f64>,
 }
 
 /// A finished run.
@@ -345,6 +359,7 @@ impl StudyPlan {
                 inducing: args.inducing,
                 subset: args.sparse_subset,
             }),
+            fresh_starts: args.fresh_starts,
         };
         let mut runs = Vec::new();
         let mut seen = std::collections::HashSet::new();
@@ -627,6 +642,8 @@ fn fill_record(rec: &mut RunRecord, report: &LoopReport, timings: &[(Option<f64>
                 optimiser_evaluations: it.optimisation.evaluations,
                 optimiser_line_searches: it.optimisation.line_searches,
                 optimiser_stop: it.optimisation.stop.as_str().to_string(),
+                chosen_start: it.chosen_start,
+                start_values: it.start_values.clone(),
             }
         })
         .collect();

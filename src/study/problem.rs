@@ -28,6 +28,7 @@ pub fn experiment_args(spec: &RunSpec) -> ExperimentArgs {
         train_budget: spec.settings.train_budget.budget(),
         sigma_kappa: spec.sigma_kappa,
         sparse: spec.settings.sparse,
+        fresh_starts: spec.settings.fresh_starts,
     }
 }
 

@@ -24,6 +24,7 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         inducing: 10,
         sparse_subset: 15,
         no_sparse: false,
+        fresh_starts: 0,
         summary_only: false,
     }
 }
