@@ -188,7 +188,7 @@ impl Default for ExperimentArgs {
             train_budget: TrainOptions::default().budget,
             sigma_kappa: SigmaKappaOption::Learned,
             sparse: Some(SparseSettings::default()),
-            fresh_starts: 0,
+            fresh_starts: 1,
         }
     }
 }
@@ -249,8 +249,9 @@ struct Cli {
     #[arg(long)]
     no_sparse: bool,
     /// Also optimise the policy from this many fresh random policies each
-    /// iteration and keep the lowest predicted cost (0: warm start only).
-    #[arg(long, default_value_t = 0)]
+    /// iteration and keep the lowest predicted cost (0: PILCO's warm start
+    /// only).
+    #[arg(long, default_value_t = 1)]
     fresh_starts: usize,
 }
 

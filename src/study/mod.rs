@@ -120,8 +120,9 @@ pub struct StudyArgs {
     #[arg(long)]
     pub no_sparse: bool,
     /// Policy optimisations per iteration from fresh random policies besides
-    /// the warm start; the lowest predicted cost is kept (0: warm start only).
-    #[arg(long, default_value_t = 0)]
+    /// the warm start; the lowest predicted cost is kept (0: PILCO's warm
+    /// start only).
+    #[arg(long, default_value_t = 1)]
     pub fresh_starts: usize,
     /// Run nothing: summarise and plot the runs already finished in --out
     /// (e.g. while a study is still running, or one that was stopped).

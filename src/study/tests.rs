@@ -24,7 +24,7 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         inducing: 10,
         sparse_subset: 15,
         no_sparse: false,
-        fresh_starts: 0,
+        fresh_starts: 1,
         summary_only: false,
     }
 }
@@ -98,6 +98,13 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
             recs.iter()
                 .all(|r| r.error.is_none() && r.iterations.len() == 2)
         );
+        // One fresh start: two starts recorded per iteration, the kept one
+        // being the lower.
+        for it in recs.iter().flat_map(|r| &r.iterations) {
+            assert_eq!(it.start_values.len(), 2);
+            let kept = it.start_values[it.chosen_start];
+            assert!(it.start_values.iter().all(|v| kept <= *v));
+        }
         // First solved iteration per seed, from the run files.
         assert_eq!(g.first_solved.len(), 2);
         for (seed, first) in &g.first_solved {
