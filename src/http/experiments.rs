@@ -17,8 +17,8 @@ use super::extract::{ApiJson, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
 use super::options::{
-    SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size, present,
-    sigma_kappa_option, sigma_kappa_text, sparse_settings,
+    SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size, fresh_starts,
+    present, sigma_kappa_option, sigma_kappa_text, sparse_settings,
 };
 use super::validate;
 use crate::experiment::SigmaKappaOption;
@@ -72,6 +72,10 @@ pub struct CreateExperiment {
     #[serde(default, deserialize_with = "present")]
     #[schema(value_type = Option<SparseOptionDto>)]
     pub sparse: Option<Option<SparseOptionDto>>,
+    /// Policy optimisations per iteration from fresh random policies besides
+    /// the warm start, the lowest predicted cost kept (`--fresh-starts`;
+    /// default 0: warm start only, PILCO's behaviour; at most 10).
+    pub fresh_starts: Option<usize>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -93,6 +97,7 @@ pub struct ExperimentDto {
     pub sigma_kappa: String,
     /// The sparse settings; `null`: full GPs throughout.
     pub sparse: Option<SparseShownDto>,
+    pub fresh_starts: usize,
     /// Where the experiment's rollouts, models and policies are stored.
     pub dataset_id: Option<Uuid>,
     /// Per iteration: actual and predicted cost-to-go, the model's
@@ -129,6 +134,7 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         horizon: spec.horizon,
         sigma_kappa: sigma_kappa_text(spec.sigma_kappa.option()),
         sparse: spec.sparse.map(SparseShownDto::from),
+        fresh_starts: spec.fresh_starts,
         dataset_id: e.dataset_id,
         report: e.report,
         created_at: e.created_at,
@@ -262,6 +268,7 @@ pub async fn create_experiment(
         train_evaluations: tev,
         sigma_kappa: SigmaKappaSpec::from(sigma_kappa),
         sparse,
+        fresh_starts: fresh_starts(body.fresh_starts)?,
     };
     let new_ds = spec
         .dataset()

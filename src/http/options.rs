@@ -270,3 +270,14 @@ pub fn check_full_gp_size(
     }
     Ok(())
 }
+
+/// Most fresh policy starts per iteration (each costs one more policy
+/// optimisation).
+pub const MAX_FRESH_STARTS: usize = 10;
+
+/// Checks `fresh_starts` (absent: 0).
+pub fn fresh_starts(n: Option<usize>) -> ApiResult<usize> {
+    let n = n.unwrap_or(0);
+    validate::limit("fresh_starts", n, MAX_FRESH_STARTS)?;
+    Ok(n)
+}

@@ -20,8 +20,8 @@ use super::extract::{ApiJson, ApiQuery, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
 use super::options::{
-    SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size, present,
-    sigma_kappa_option, sigma_kappa_text, sparse_settings,
+    MAX_FRESH_STARTS, SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size,
+    present, sigma_kappa_option, sigma_kappa_text, sparse_settings,
 };
 use super::validate;
 use crate::config::Config;
@@ -76,6 +76,9 @@ pub struct CreateStudy {
     /// Threads the runs are spread over (default 1; at most the machine's
     /// cores). Each run is single-threaded.
     pub threads: Option<usize>,
+    /// Policy optimisations per iteration from fresh random policies besides
+    /// the warm start (`--fresh-starts`; default: the CLI's, 0; at most 10).
+    pub fresh_starts: Option<usize>,
 }
 
 /// An optimiser budget as used.
@@ -107,6 +110,7 @@ pub struct StudyDto {
     /// `null`: full GPs throughout.
     pub sparse: Option<SparseShownDto>,
     pub threads: usize,
+    pub fresh_starts: usize,
     /// Runs in the study (the job's progress counts them).
     pub runs: usize,
     /// Figures available at `/v1/studies/{id}/figures/{name}` (once succeeded).
@@ -151,6 +155,7 @@ fn study_dto(s: Study) -> ApiResult<StudyDto> {
         },
         sparse: spec.sparse.map(SparseShownDto::from),
         threads: spec.threads,
+        fresh_starts: spec.fresh_starts,
         runs: spec.runs,
         figures: s.figures,
         created_at: s.created_at,
@@ -295,6 +300,8 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     let threads = body.threads.unwrap_or(1);
     at_least_one("threads", threads)?;
     validate::limit("threads (the machine's cores)", threads, cores)?;
+    let fresh_starts = body.fresh_starts.unwrap_or(d.fresh_starts);
+    validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
     let mut spec = StudySpec {
         system: body.system.clone(),
         methods,
@@ -310,6 +317,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         train_evaluations: tev,
         sparse,
         threads,
+        fresh_starts,
         runs: 0,
     };
     // The plan the job will run: the CLI's own checks, and the run count.

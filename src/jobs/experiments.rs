@@ -50,6 +50,10 @@ pub struct ExperimentSpec {
     /// their default.
     #[serde(default = "default_sparse")]
     pub sparse: Option<SparseSettings>,
+    /// Policy optimisations per iteration from fresh random policies besides
+    /// the warm start (rows from before this option: 0, PILCO's warm start only).
+    #[serde(default)]
+    pub fresh_starts: usize,
 }
 
 fn default_sparse() -> Option<SparseSettings> {
@@ -114,6 +118,7 @@ impl ExperimentSpec {
             },
             sigma_kappa: self.sigma_kappa.option(),
             sparse: self.sparse,
+            fresh_starts: self.fresh_starts,
         }
     }
 

@@ -51,6 +51,9 @@ pub struct StudySpec {
     pub sparse: Option<SparseSettings>,
     /// Threads the runs are spread over.
     pub threads: usize,
+    /// Fresh policy starts per iteration (specs from before this option: 0).
+    #[serde(default)]
+    pub fresh_starts: usize,
     /// Runs in the plan (seeds × (method, Σ_κ option) pairs).
     pub runs: usize,
 }
@@ -96,6 +99,7 @@ impl StudySpec {
             }
             None => a.no_sparse = true,
         }
+        a.fresh_starts = self.fresh_starts;
         a.summary_only = false;
         Ok(a)
     }

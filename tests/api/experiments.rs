@@ -217,7 +217,7 @@ async fn experiment_options_reach_the_loop() {
                     "horizon": 15, "centres": 4,
                     "policy_budget": {"line_searches": 3, "evaluations": 8},
                     "train_budget": {"line_searches": 10},
-                    "sigma_kappa": 1e-6,
+                    "sigma_kappa": 1e-6, "fresh_starts": 1,
                     "sparse": {"threshold": 10, "inducing": 8, "subset": 12}}),
         )
         .await;
@@ -228,6 +228,7 @@ async fn experiment_options_reach_the_loop() {
         echoed["sparse"],
         json!({"threshold": 10, "inducing": 8, "subset": 12})
     );
+    assert_eq!(echoed["fresh_starts"], 1);
     let exp = echoed["id"].as_str().unwrap().to_string();
     let job = acc["job"]["id"].as_str().unwrap().to_string();
     let done = app.wait_job(&job, Duration::from_secs(300)).await;
@@ -243,6 +244,9 @@ async fn experiment_options_reach_the_loop() {
     assert_eq!(kappa.len(), 1, "{it}");
     let k = kappa[0].as_f64().unwrap();
     assert!((k - 1e-6).abs() < 1e-15, "fixed σ_κ² 1e-6 not used: {k}");
+    // One fresh start beside the warm start: two optimisations' values.
+    let starts = it["optimiser"]["start_values"].as_array().expect("start_values");
+    assert_eq!(starts.len(), 2, "{it}");
     let model = e["report"]["stored"][0]["model_id"].as_str().unwrap();
     let (s, m) = app.get(&format!("/v1/models/{model}")).await;
     assert_eq!(s, 200, "{m}");
@@ -450,6 +454,7 @@ async fn experiment_option_bad_input() {
             "invalid_value",
             "system",
         ),
+        (with("fresh_starts", json!(11)), "limit_exceeded", "fresh_starts"),
     ] {
         let (s, b) = app.post("/v1/experiments", &body).await;
         assert_eq!(s, 422, "{body} → {b}");

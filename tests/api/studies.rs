@@ -14,7 +14,7 @@ use crate::helpers::{TestApp, spawn_app};
 fn tiny(extra: Value) -> Value {
     let mut b = json!({"system": "pendulum", "methods": ["standard", "integral"],
         "seeds": 2, "iterations": 1, "horizon": 12,
-        "sigma_kappa": [{"factor": 10}],
+        "sigma_kappa": [{"factor": 10}], "fresh_starts": 1,
         "policy_budget": {"line_searches": 2, "evaluations": 4},
         "train_budget": {"line_searches": 8, "evaluations": 16},
         "sparse": {"threshold": 20, "inducing": 10, "subset": 15}});
@@ -88,6 +88,7 @@ async fn pendulum_study_end_to_end() {
         json!({"threshold": 20, "inducing": 10, "subset": 15})
     );
     assert_eq!(sum["runs_computed_now"], 4);
+    assert_eq!(sum["settings"]["fresh_starts"], 1);
     let groups = sum["groups"].as_array().unwrap();
     assert_eq!(groups.len(), 2, "{sum}");
     for (g, (method, sigma)) in groups
@@ -234,6 +235,7 @@ async fn study_bad_input() {
         ),
         (tiny(json!({"horizon": 0})), 422, "invalid_value", "horizon"),
         (tiny(json!({"threads": 0})), 422, "invalid_value", "threads"),
+        (tiny(json!({"fresh_starts": 11})), 422, "limit_exceeded", "fresh_starts"),
         (
             tiny(json!({"threads": 100000})),
             422,
