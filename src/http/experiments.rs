@@ -74,7 +74,7 @@ pub struct CreateExperiment {
     pub sparse: Option<Option<SparseOptionDto>>,
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start, the lowest predicted cost kept (`--fresh-starts`;
-    /// default 0: warm start only, PILCO's behaviour; at most 10).
+    /// default: the CLI's, 1; 0 is PILCO's warm start only; at most 10).
     pub fresh_starts: Option<usize>,
 }
 

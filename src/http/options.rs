@@ -275,9 +275,10 @@ pub fn check_full_gp_size(
 /// optimisation).
 pub const MAX_FRESH_STARTS: usize = 10;
 
-/// Checks `fresh_starts` (absent: 0).
+/// Checks an experiment's `fresh_starts` (absent: `pilcod experiment`'s
+/// default).
 pub fn fresh_starts(n: Option<usize>) -> ApiResult<usize> {
-    let n = n.unwrap_or(0);
+    let n = n.unwrap_or(crate::experiment::ExperimentArgs::default().fresh_starts);
     validate::limit("fresh_starts", n, MAX_FRESH_STARTS)?;
     Ok(n)
 }

@@ -77,7 +77,8 @@ pub struct CreateStudy {
     /// cores). Each run is single-threaded.
     pub threads: Option<usize>,
     /// Policy optimisations per iteration from fresh random policies besides
-    /// the warm start (`--fresh-starts`; default: the CLI's, 0; at most 10).
+    /// the warm start (`--fresh-starts`; default: the CLI's, 1; 0 is PILCO's
+    /// warm start only; at most 10).
     pub fresh_starts: Option<usize>,
 }
 

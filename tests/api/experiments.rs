@@ -245,7 +245,9 @@ async fn experiment_options_reach_the_loop() {
     let k = kappa[0].as_f64().unwrap();
     assert!((k - 1e-6).abs() < 1e-15, "fixed σ_κ² 1e-6 not used: {k}");
     // One fresh start beside the warm start: two optimisations' values.
-    let starts = it["optimiser"]["start_values"].as_array().expect("start_values");
+    let starts = it["optimiser"]["start_values"]
+        .as_array()
+        .expect("start_values");
     assert_eq!(starts.len(), 2, "{it}");
     let model = e["report"]["stored"][0]["model_id"].as_str().unwrap();
     let (s, m) = app.get(&format!("/v1/models/{model}")).await;
@@ -454,7 +456,11 @@ async fn experiment_option_bad_input() {
             "invalid_value",
             "system",
         ),
-        (with("fresh_starts", json!(11)), "limit_exceeded", "fresh_starts"),
+        (
+            with("fresh_starts", json!(11)),
+            "limit_exceeded",
+            "fresh_starts",
+        ),
     ] {
         let (s, b) = app.post("/v1/experiments", &body).await;
         assert_eq!(s, 422, "{body} → {b}");

@@ -235,7 +235,12 @@ async fn study_bad_input() {
         ),
         (tiny(json!({"horizon": 0})), 422, "invalid_value", "horizon"),
         (tiny(json!({"threads": 0})), 422, "invalid_value", "threads"),
-        (tiny(json!({"fresh_starts": 11})), 422, "limit_exceeded", "fresh_starts"),
+        (
+            tiny(json!({"fresh_starts": 11})),
+            422,
+            "limit_exceeded",
+            "fresh_starts",
+        ),
         (
             tiny(json!({"threads": 100000})),
             422,
