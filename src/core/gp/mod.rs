@@ -77,7 +77,8 @@ pub struct PredictiveOutput {
     /// β (N): mean at z* is k*ᵀ β.
     pub beta: DVector<f64>,
     /// N × N, symmetric: variance at z* is α² − k*ᵀ `inv_k` k*.
-    /// Full GP: K_y⁻¹. FITC: K_mm⁻¹ − (K_mm + K_mn Λ⁻¹ K_nm)⁻¹.
+    /// Full GP: K_y⁻¹. FITC: K_mm⁻¹ − (K_mm + K_mn Λ⁻¹ K_nm)⁻¹, with the
+    /// ridge of `sparse::FITC_RIDGE` on K_mm.
     /// All zeros for a deterministic GP (the RBF policy).
     pub inv_k: DMatrix<f64>,
 }

@@ -2,7 +2,8 @@
 //! `gp/train.m` with `dynmodel.induce`, `gp/gp2.m`) and the one entry point
 //! [`fit`] that chooses the full GP or FITC.
 //!
-//! With M inducing inputs U, K_mm = K(U, U), K_mn = K(U, X), Q_nn = K_nm K_mm⁻¹ K_mn
+//! With M inducing inputs U, K_mm = K(U, U) + δI (a ridge δ = [`FITC_RIDGE`]
+//! α², see there), K_mn = K(U, X), Q_nn = K_nm K_mm⁻¹ K_mn
 //! and Λ = diag(K_nn − Q_nn) + σ_ε² I (n × n diagonal), the FITC predictive
 //! form used by prediction and moment matching (MATH.md §2) is
 //!
@@ -109,11 +110,55 @@ pub struct SparseSummary {
 ///
 /// Shapes: `inputs` n × A, `y` n, `inducing` M × A. Returns
 /// (output with β (M) and `inv_k` (M × M), nlml, jitter on K_mm).
+///
+/// K_mm carries the ridge δ = [`FITC_RIDGE`] α² (module docs).
 pub fn fitc_output(
     inputs: &DMatrix<f64>,
     y: &DVector<f64>,
     inducing: &DMatrix<f64>,
     hyper: &SeArdHyper,
+) -> Result<(PredictiveOutput, f64, f64), CoreError> {
+    fitc_output_with_ridge(inputs, y, inducing, hyper, FITC_RIDGE * hyper.signal_var())
+}
+
+/// The ridge δ on K_mm's diagonal, relative to α² (δ = `FITC_RIDGE` · α²),
+/// as PILCO's `gp/gp1.m` and `gp/fitc.m` (`ridge = 1e-6`, absolute) and
+/// GPflow's jitter do. Equivalently the inducing values are observed with
+/// noise variance δ, so FITC stays a proper GP approximation.
+///
+/// Why: without it, inducing inputs that are close on the scale of long
+/// length-scales make K_mm nearly singular (Cholesky pivots down to 1e-6 of
+/// α, trained pendulum models), and `inv_k` = K_mm⁻¹ − B⁻¹ gets entries of
+/// 1e7/α². Moment matching (MATH.md §2, [`crate::core::moments::gp`]) forms
+/// α² − tr(inv_k Q) with Q_ij up to α⁴, whose entries are exponentials with
+/// independent rounding errors; no re-association of that sum (for example
+/// whitening, tr(W L⁻¹QL⁻ᵀ) with W = I − A⁻¹, which is the same sum over
+/// the same rounded Q_ij) removes it, so S_aa carried relative noise of
+/// 8e-4 and finite differences of J could not check dJ/dψ. The noise is
+/// proportional to the entries of `inv_k`, which the ridge bounds by ~1/δ.
+///
+/// Why this size: measured on the FITC pendulum models of
+/// `propagate::model_tests` (M = 30, n = 240, α ≈ 7.5) with the moment code's
+/// exponent kept O(1): relative round-off of S_aa 2e-4 / 3e-6 / 9e-7 / 2e-7
+/// and FD error of dJ/dψ 9e-4 / 1.5e-5 / 5e-6 / 2e-6 at ridge
+/// 0 / 1e-10 / 1e-9 / 1e-8 · α²; the M = n model (which equals the full GP
+/// without the ridge) moves from the full GP by 2.6e-4 / 2.6e-4 / 2.6e-4 /
+/// 1.0e-3 of its variance (the 2.6e-4 is round-off). 1e-9 is the largest
+/// ridge that leaves M = n at that round-off floor; PILCO's 1e-6 would move
+/// it by 9 %. The point variance of the ridged pendulum model differs from
+/// the ridge-free one by ≤ 0.4 % (computed without `inv_k`, by whitened
+/// triangular solves; `tests::ridge_makes_fitc_moments_smooth_at_little_model_change`
+/// checks the same on a synthetic problem).
+pub const FITC_RIDGE: f64 = 1e-9;
+
+/// [`fitc_output`] with an explicit absolute ridge δ ≥ 0 added to K_mm's
+/// diagonal (δ = 0: the textbook FITC form). Same shapes and result.
+pub fn fitc_output_with_ridge(
+    inputs: &DMatrix<f64>,
+    y: &DVector<f64>,
+    inducing: &DMatrix<f64>,
+    hyper: &SeArdHyper,
+    ridge: f64,
 ) -> Result<(PredictiveOutput, f64, f64), CoreError> {
     let n = inputs.nrows();
     let m = inducing.nrows();
@@ -133,7 +178,10 @@ pub fn fitc_output(
     }
     let signal_var = hyper.signal_var();
     let noise_var = hyper.noise_var();
-    let kmm = se_ard_cross(inducing, inducing, hyper);
+    let mut kmm = se_ard_cross(inducing, inducing, hyper);
+    for i in 0..m {
+        kmm[(i, i)] += ridge;
+    }
     let lm = Cholesky::factor(&kmm, "K_mm (inducing kernel matrix)")?;
     // V = L_m⁻¹ K_mn (M × n).
     let mut v = se_ard_cross(inducing, inputs, hyper);
@@ -196,6 +244,8 @@ pub fn fitc_output(
 /// hyperparameters, on data X (n × A), y (n). PILCO `gp/fitc.m` (after
 /// Snelson's SPGP code) computes the same quantity; this is our own
 /// derivation, O(n M² + M³ + n M A) per evaluation, never forming n × n.
+/// K_mm carries the ridge of [`fitc_output`] (a constant, so dK_mm is
+/// unchanged), so the value equals `fitc_output`'s nlml.
 ///
 /// With Σ = Q + Λ, Q = K_nm K_mm⁻¹ K_mn, Λ = diag(K_nn − Q) + σ_ε² I (the
 /// diagonal of K_nn is α², fixed), nlml = ½ yᵀΣ⁻¹y + ½ log|Σ| + (n/2) log 2π,
@@ -323,8 +373,11 @@ impl FitcInducingNlml {
         let noise_var = self.hyper.noise_var();
         scale_inputs_into(u, &self.offset, &self.hyper.log_lengthscales, &mut self.us);
         se_ard_gram_from_scaled_into(&self.us, signal_var, &mut self.kmm);
-        self.lm
-            .refactor_shifted(&self.kmm, 0.0, "K_mm (inducing kernel matrix)")?;
+        self.lm.refactor_shifted(
+            &self.kmm,
+            FITC_RIDGE * signal_var,
+            "K_mm (inducing kernel matrix)",
+        )?;
         se_ard_from_scaled_into(&self.us, &self.xs, signal_var, &mut self.kmn);
         self.v.copy_from(&self.kmn);
         self.lm.solve_lower_in_place(&mut self.v);
@@ -855,8 +908,8 @@ mod tests {
     }
 
     /// Reference: the FITC formulas written densely with nalgebra (explicit
-    /// inverses of K_mm and B, n × n determinant and solve for the nlml) at
-    /// M < n.
+    /// inverses of K_mm + δI and B, n × n determinant and solve for the
+    /// nlml) at M < n, with the same ridge δ = FITC_RIDGE α².
     #[test]
     fn fitc_matches_dense_formulas() {
         let (x, y) = data(35, 2, 53);
@@ -865,7 +918,7 @@ mod tests {
         assert_eq!(u.nrows(), 8);
         let yv = y.column(0).into_owned();
         let (out, nlml, _) = fitc_output(&x, &yv, &u, h).unwrap();
-        let kmm = se_ard_cross(&u, &u, h);
+        let kmm = se_ard_cross(&u, &u, h) + DMatrix::identity(8, 8) * (FITC_RIDGE * h.signal_var());
         let kmn = se_ard_cross(&u, &x, h);
         let kmm_inv = kmm.clone().try_inverse().unwrap();
         let qnn = kmn.transpose() * &kmm_inv * &kmn;
@@ -1022,5 +1075,137 @@ mod tests {
         assert_ne!(optimised.gp.support, seeded);
         // Same hyperparameters (trained on the same subset) either way.
         assert_eq!(optimised.reports, plain.reports);
+    }
+
+    /// An ill-conditioned FITC problem like the trained pendulum models:
+    /// a nearly linear target (signal std e² ≈ 7.4, noise e⁻⁴) with a long
+    /// length-scale, n = 240, M = 30 seeded inducing inputs.
+    fn ill_conditioned() -> (DMatrix<f64>, DVector<f64>, DMatrix<f64>, SeArdHyper) {
+        let mut r = rng(71);
+        let x = DMatrix::from_fn(240, 2, |_, _| r.sample::<f64, _>(StandardNormal));
+        let y = DVector::from_fn(240, |i, _| {
+            3.0 * x[(i, 0)] + (1.3 * x[(i, 1)]).sin() + 0.02 * r.sample::<f64, _>(StandardNormal)
+        });
+        let h = SeArdHyper::from_slice(&[3.0, 0.2, 2.0, -4.0]);
+        let u = select_inducing(&x, 30, &DVector::from_element(2, 1.0), 72);
+        (x, y, u, h)
+    }
+
+    /// FITC variance at points z (k × A) computed without `inv_k`:
+    /// α² − ‖L_m⁻¹k‖² + ‖L_a⁻¹L_m⁻¹k‖² (module docs: kᵀ inv_k k =
+    /// vᵀ(I − A⁻¹)v with v = L_m⁻¹k), by nalgebra triangular solves, whose
+    /// round-off grows with cond(L_m) = cond(K_mm)^½ rather than cond(K_mm).
+    fn whitened_variance(
+        x: &DMatrix<f64>,
+        u: &DMatrix<f64>,
+        h: &SeArdHyper,
+        ridge: f64,
+        z: &DMatrix<f64>,
+    ) -> DVector<f64> {
+        let m = u.nrows();
+        let kmm = se_ard_cross(u, u, h) + DMatrix::identity(m, m) * ridge;
+        let lm = kmm.cholesky().unwrap().l();
+        let v = lm.solve_lower_triangular(&se_ard_cross(u, x, h)).unwrap();
+        let mut vs = v.clone();
+        for i in 0..x.nrows() {
+            let lam = h.noise_var() + (h.signal_var() - v.column(i).norm_squared()).max(0.0);
+            vs.column_mut(i).scale_mut(lam.sqrt().recip());
+        }
+        let la = (DMatrix::identity(m, m) + &vs * vs.transpose())
+            .cholesky()
+            .unwrap()
+            .l();
+        let vt = lm.solve_lower_triangular(&se_ard_cross(u, z, h)).unwrap();
+        let wt = la.solve_lower_triangular(&vt).unwrap();
+        DVector::from_fn(z.nrows(), |t, _| {
+            h.signal_var() - vt.column(t).norm_squared() + wt.column(t).norm_squared()
+        })
+    }
+
+    /// Relative round-off of the moment-matched variance S (largest over
+    /// outputs): rms of second differences of S_aa along input 0 at step
+    /// 1e-6 over 30 points, / √6, / S_aa. The exact S is analytic in m, so
+    /// its second differences are O(h²) ≈ 1e-12 of its curvature: what
+    /// this measures is rounding noise.
+    fn moment_noise(gp: &PredictiveGp, m: &DVector<f64>, s: &DMatrix<f64>) -> f64 {
+        use crate::core::moments::GaussianBlock;
+        use crate::core::moments::gp::{GpMoments, OutputVariance};
+        let block = GpMoments::new(gp, OutputVariance::WithModelVariance).unwrap();
+        let vals: Vec<DMatrix<f64>> = (0..32)
+            .map(|j| {
+                let mut mj = m.clone();
+                mj[0] += 1e-6 * j as f64;
+                block.moments(&mj, s).unwrap().cov
+            })
+            .collect();
+        let mut worst: f64 = 0.0;
+        for e in 0..vals[0].nrows() {
+            let ss: f64 = (1..31)
+                .map(|j| {
+                    (vals[j + 1][(e, e)] - 2.0 * vals[j][(e, e)] + vals[j - 1][(e, e)]).powi(2)
+                })
+                .sum();
+            worst = worst.max((ss / 30.0).sqrt() / 6f64.sqrt() / vals[0][(e, e)].abs());
+        }
+        worst
+    }
+
+    /// The ridge (FITC_RIDGE) is what makes FITC moments smooth: on an
+    /// ill-conditioned problem the relative round-off of S_aa (reference:
+    /// smoothness, see `moment_noise`) is below 1e-5 with it and over ten
+    /// times that without. And it changes the model little: its latent
+    /// point variance stays within 5 % of σ_ε² of the ridge-free FITC
+    /// variance (reference: `whitened_variance`, an independent route
+    /// without `inv_k`; measured 2.3 % of σ_ε², i.e. up to 10 % of latent
+    /// variances that are 1/40 of σ_ε² here, 0.4 % on the trained pendulum
+    /// models); `predict` agrees with the same reference for the ridged
+    /// model within 1 % of σ_ε² (measured 0.3 %; it forms α² − kᵀ inv_k k
+    /// directly, which cancels ~7 digits here: α² = 55 against latent
+    /// variances down to 1e-5, so it is not accurate relative to those).
+    #[test]
+    fn ridge_makes_fitc_moments_smooth_at_little_model_change() {
+        let (x, y, u, h) = ill_conditioned();
+        let m = DVector::from_column_slice(&[0.3, -0.2]);
+        let s = DMatrix::from_row_slice(2, 2, &[0.05, 0.01, 0.01, 0.08]);
+        let build = |ridge: f64| PredictiveGp {
+            support: u.clone(),
+            outputs: vec![fitc_output_with_ridge(&x, &y, &u, &h, ridge).unwrap().0],
+        };
+        let ridged = build(FITC_RIDGE * h.signal_var());
+        let bare = build(0.0);
+        let (n_ridged, n_bare) = (moment_noise(&ridged, &m, &s), moment_noise(&bare, &m, &s));
+        let mut r = rng(73);
+        let z = DMatrix::from_fn(40, 2, |_, _| r.sample::<f64, _>(StandardNormal));
+        let ref_bare = whitened_variance(&x, &u, &h, 0.0, &z);
+        let ref_ridged = whitened_variance(&x, &u, &h, FITC_RIDGE * h.signal_var(), &z);
+        let (_, pv) = ridged.predict(&z).unwrap();
+        let mut change = (0.0f64, 0.0f64);
+        let mut pred = (0.0f64, 0.0f64);
+        for t in 0..40 {
+            let (dc, dp) = (
+                (ref_ridged[t] - ref_bare[t]).abs(),
+                (pv[(t, 0)] - ref_ridged[t]).abs(),
+            );
+            change = (change.0.max(dc), change.1.max(dc / ref_bare[t]));
+            pred = (pred.0.max(dp), pred.1.max(dp / ref_ridged[t]));
+        }
+        let noise = h.noise_var();
+        println!(
+            "S_aa round-off {n_ridged:.2e} (ridge) vs {n_bare:.2e} (none); variance change \
+             {:.2e} σ² ({:.2e} relative); predict vs whitened {:.2e} σ² ({:.2e} relative); \
+             inv_k max {:.2e} vs {:.2e}; latent variances {:.2e}..{:.2e}, σ² {noise:.2e}",
+            change.0 / noise,
+            change.1,
+            pred.0 / noise,
+            pred.1,
+            ridged.outputs[0].inv_k.amax(),
+            bare.outputs[0].inv_k.amax(),
+            ref_bare.min(),
+            ref_bare.max()
+        );
+        assert!(n_ridged < 1e-5, "{n_ridged:e}");
+        assert!(n_bare > 10.0 * n_ridged, "{n_bare:e} vs {n_ridged:e}");
+        assert!(change.0 < 5e-2 * noise, "{change:?}");
+        assert!(pred.0 < 1e-2 * noise, "{pred:?}");
     }
 }

@@ -35,6 +35,14 @@
 //!
 //! The output excludes observation noise (latent prediction).
 //!
+//! Round-off: q_ai and Q_ij are formed as α² exp(…) and α_a²α_b² exp(…)
+//! (the signal variances outside the exponentials, folded into the
+//! weights), so each exponent is O(1) and so is its rounding error; with
+//! log α² inside, a GP of signal std ~50 carried ~10 ulp of error in every
+//! Q_ij, which the large entries of a FITC `inv_k` amplified into 1e-4
+//! relative noise of S_aa (see `gp::sparse::FITC_RIDGE` for the rest of
+//! that story). Same arithmetic cost.
+//!
 //! Performance: the n × n buffer is a per-thread workspace reused across
 //! calls (8n² bytes per thread that predicts), the two n²-sized products go
 //! through faer, and the exponentials through [`exp_fast`] in a loop compiled
@@ -190,6 +198,9 @@ pub(crate) struct MeanPart {
     pub a: DMatrix<f64>,
     /// log k(z_i, m) = log α² − ½ ν_iᵀ Λ⁻¹ ν_i (n).
     pub log_k: DVector<f64>,
+    /// log k(z_i, m) − log α² = −½ ν_iᵀ Λ⁻¹ ν_i (n), computed directly (not
+    /// by subtracting log α²): see [`pair_moment`] on why.
+    pub log_k_rel: DVector<f64>,
     /// M_a.
     pub mean: f64,
     /// C_a (A).
@@ -221,6 +232,9 @@ struct Workspace {
     pb: DMatrix<f64>,
     u: Vec<f64>,
     v: Vec<f64>,
+    /// α_a² β_a and α_b² β_b (n each).
+    beta_a: Vec<f64>,
+    beta_b: Vec<f64>,
     r: DVector<f64>,
     c: DVector<f64>,
 }
@@ -335,6 +349,8 @@ impl Workspace {
             pb: DMatrix::zeros(n, a),
             u: vec![0.0; n],
             v: vec![0.0; n],
+            beta_a: vec![0.0; n],
+            beta_b: vec![0.0; n],
             r: DVector::zeros(n),
             c: DVector::zeros(n),
         }
@@ -407,9 +423,10 @@ fn mean_part(
 
     let t = nu * &psi;
     let log_alpha2 = 2.0 * out.hyper.log_signal_std;
-    let log_c = log_alpha2 - 0.5 * log_det_b;
+    let alpha2 = out.hyper.signal_var();
     let mut q = DVector::zeros(n);
     let mut log_k = DVector::zeros(n);
+    let mut log_k_rel = DVector::zeros(n);
     let mut a = DMatrix::zeros(n, a_dim);
     for i in 0..n {
         let mut quad_t = 0.0;
@@ -420,8 +437,11 @@ fn mean_part(
             quad_k += v * v * inv_lam[d];
             a[(i, d)] = v * inv_lam[d];
         }
-        q[i] = (log_c - 0.5 * quad_t).exp();
-        log_k[i] = log_alpha2 - 0.5 * quad_k;
+        // α² outside the exponential: the exponent stays O(1) and its
+        // rounding error with it (see `pair_moment`).
+        q[i] = alpha2 * (-0.5 * log_det_b - 0.5 * quad_t).exp();
+        log_k_rel[i] = -0.5 * quad_k;
+        log_k[i] = log_alpha2 + log_k_rel[i];
     }
     let bq = out.beta.component_mul(&q);
     let mean = bq.sum();
@@ -464,6 +484,7 @@ fn mean_part(
         q,
         a,
         log_k,
+        log_k_rel,
         mean,
         io,
         dmean_ds,
@@ -569,15 +590,29 @@ fn pair_moment(
             qa += ws.at[(i, d)] * pa.a[(i, d)];
             qb += ws.bt[(i, d)] * pb.a[(i, d)];
         }
-        ws.u[i] = pa.log_k[i] + 0.5 * qa - 0.5 * log_det_r;
-        ws.v[i] = pb.log_k[i] + 0.5 * qb;
+        ws.u[i] = pa.log_k_rel[i] + 0.5 * qa - 0.5 * log_det_r;
+        ws.v[i] = pb.log_k_rel[i] + 0.5 * qb;
     }
     // (A_a T) B_bᵀ: faer's kernels handle the thin inner dimension A well.
     gemm(&mut ws.g, 0.0, 1.0, view(&ws.at), view(&pb.a).transpose());
 
+    // Q_ij = α_a² α_b² exp(g_ij + u_i + v_j) with the signal variances
+    // outside the exponential, folded into the weights: P_ij =
+    // (α_a²β_ai α_b²β_bj − α_a²α_b² K⁻¹_ij) exp(…). Inside it (as
+    // log α_a² + log α_b²) they would make the exponent O(10) for a GP of
+    // signal std ~50 and its rounding error ~10 ulp of every Q_ij, which
+    // the large entries of K⁻¹ (FITC) turn into visible noise of S_aa.
     let same = ia == ib;
-    let beta_a = gp.outputs[ia].beta.as_slice();
-    let beta_b = gp.outputs[ib].beta.as_slice();
+    let (sa, sb) = (
+        gp.outputs[ia].hyper.signal_var(),
+        gp.outputs[ib].hyper.signal_var(),
+    );
+    for (w, b) in ws.beta_a.iter_mut().zip(gp.outputs[ia].beta.iter()) {
+        *w = sa * b;
+    }
+    for (w, b) in ws.beta_b.iter_mut().zip(gp.outputs[ib].beta.iter()) {
+        *w = sb * b;
+    }
     let inv_k = if with_var {
         Some(gp.outputs[ia].inv_k.as_slice())
     } else {
@@ -588,9 +623,9 @@ fn pair_moment(
         n,
         &ws.u,
         &ws.v,
-        beta_a,
-        beta_b,
-        inv_k,
+        &ws.beta_a,
+        &ws.beta_b,
+        inv_k.map(|k| (k, sa * sb)),
         same,
     );
 
@@ -649,8 +684,8 @@ fn pair_moment(
 }
 
 /// Overwrites `g` (n × n, column-major, holding a_iᵀ T b_j) with
-/// P_ij = W_ij exp(g_ij + u_i + v_j), W = β_a β_bᵀ − K⁻¹ (the last only if
-/// `inv_k` is given), and returns ΣP. With `lower` (a = b, so P is
+/// P_ij = W_ij exp(g_ij + u_i + v_j), W = β_a β_bᵀ − c K⁻¹ (the last only if
+/// `inv_k` = (K⁻¹, c) is given), and returns ΣP. With `lower` (a = b, so P is
 /// symmetric) only i ≥ j is computed and the sum counts the rest by symmetry.
 #[allow(clippy::too_many_arguments)]
 fn weighted_exp(
@@ -660,7 +695,7 @@ fn weighted_exp(
     v: &[f64],
     beta_a: &[f64],
     beta_b: &[f64],
-    inv_k: Option<&[f64]>,
+    inv_k: Option<(&[f64], f64)>,
     lower: bool,
 ) -> f64 {
     #[cfg(target_arch = "x86_64")]
@@ -689,7 +724,7 @@ fn weighted_exp_avx512(
     v: &[f64],
     beta_a: &[f64],
     beta_b: &[f64],
-    inv_k: Option<&[f64]>,
+    inv_k: Option<(&[f64], f64)>,
     lower: bool,
 ) -> f64 {
     weighted_exp_body(g, n, u, v, beta_a, beta_b, inv_k, lower)
@@ -705,7 +740,7 @@ fn weighted_exp_avx2(
     v: &[f64],
     beta_a: &[f64],
     beta_b: &[f64],
-    inv_k: Option<&[f64]>,
+    inv_k: Option<(&[f64], f64)>,
     lower: bool,
 ) -> f64 {
     weighted_exp_body(g, n, u, v, beta_a, beta_b, inv_k, lower)
@@ -720,7 +755,7 @@ fn weighted_exp_body(
     v: &[f64],
     beta_a: &[f64],
     beta_b: &[f64],
-    inv_k: Option<&[f64]>,
+    inv_k: Option<(&[f64], f64)>,
     lower: bool,
 ) -> f64 {
     let mut total = 0.0;
@@ -731,7 +766,14 @@ fn weighted_exp_body(
         let (vk, bk) = (v[k], beta_b[k]);
         let sum = match inv_k {
             None => column_pass(col, us, ba, None, vk, bk),
-            Some(ik) => column_pass(col, us, ba, Some(&ik[k * n + start..(k + 1) * n]), vk, bk),
+            Some((ik, c)) => column_pass(
+                col,
+                us,
+                ba,
+                Some((&ik[k * n + start..(k + 1) * n], c)),
+                vk,
+                bk,
+            ),
         };
         total += if lower { 2.0 * sum - col[0] } else { sum };
     }
@@ -745,7 +787,7 @@ fn column_pass(
     col: &mut [f64],
     u: &[f64],
     ba: &[f64],
-    ik: Option<&[f64]>,
+    ik: Option<(&[f64], f64)>,
     vk: f64,
     bk: f64,
 ) -> f64 {
@@ -757,10 +799,10 @@ fn column_pass(
                 *c = bb * bk * exp_fast(*c + uu + vk);
             }
         }
-        Some(ik) => {
+        Some((ik, scale)) => {
             let ik = &ik[..len];
             for (((c, &uu), &bb), &kk) in col.iter_mut().zip(u).zip(ba).zip(ik) {
-                *c = (bb * bk - kk) * exp_fast(*c + uu + vk);
+                *c = (bb * bk - scale * kk) * exp_fast(*c + uu + vk);
             }
         }
     }
@@ -997,7 +1039,7 @@ pub(crate) mod tests {
         let ba = random_vector(&mut r, n, 1.0);
         let ik = random_spd(&mut r, n, 0.1);
         for (lower, bb) in [(false, random_vector(&mut r, n, 1.0)), (true, ba.clone())] {
-            for inv_k in [None, Some(ik.as_slice())] {
+            for inv_k in [None, Some((ik.as_slice(), 1.7))] {
                 let v = if lower {
                     u.clone()
                 } else {
@@ -1006,7 +1048,7 @@ pub(crate) mod tests {
                 let mut want = 0.0;
                 for j in 0..n {
                     for i in 0..n {
-                        let w = ba[i] * bb[j] - inv_k.map_or(0.0, |k| k[i + n * j]);
+                        let w = ba[i] * bb[j] - inv_k.map_or(0.0, |(k, c)| c * k[i + n * j]);
                         want += w * (g0[(i, j)] + u[i] + v[j]).exp();
                     }
                 }
@@ -1019,7 +1061,7 @@ pub(crate) mod tests {
                     );
                     for j in 0..n {
                         for i in if lower { j..n } else { 0..n } {
-                            let w = ba[i] * bb[j] - inv_k.map_or(0.0, |k| k[i + n * j]);
+                            let w = ba[i] * bb[j] - inv_k.map_or(0.0, |(k, c)| c * k[i + n * j]);
                             let p = w * (g0[(i, j)] + u[i] + v[j]).exp();
                             assert!((g[(i, j)] - p).abs() < 1e-13 * p.abs().max(1.0));
                         }

@@ -31,7 +31,7 @@ use super::*;
 use crate::core::cost::Cost;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::testing::{
-    check_input_jacobians, compare_input_jacobians, fd_input_jacobians, random_vector, rel_err, rng,
+    compare_input_jacobians, fd_input_jacobians, random_vector, rel_err, rng,
 };
 use crate::core::policy::rbf::RbfPolicy;
 use crate::core::relations::Method;
@@ -158,8 +158,10 @@ fn column(v: &DVector<f64>) -> DMatrix<f64> {
 /// for PILCO's `gp0`). Plain central differences at h = 1e-5 therefore err
 /// by δ/h ≈ 1e-3; the sixth-order stencil at h = 0.02 balances round-off
 /// (≈ 1e-6 relative) against truncation. Measured relative errors of the
-/// analytic gradient at H = 20 (standard, integral, derivative): 1.1e-6,
-/// 7e-7, 2.1e-6 at h = 0.02 and 1.1e-6, 1e-6, 3.9e-6 at h = 0.01; with the
+/// analytic gradient at H = 20 (standard, integral, derivative): 6.1e-7,
+/// 6.2e-7, 2.2e-6 at h = 0.02 (1.1e-6, 7e-7, 2.1e-6 before the moment
+/// code kept its exponents O(1)) and 1.1e-6, 1e-6, 3.9e-6 at h = 0.01
+/// (before); with the
 /// stand-in GP of `test_blocks` (signal std ≤ 0.5, J noise-free to
 /// 1e-12) the same controller and cost agree to 2e-8 (fourth order,
 /// h = 1e-3), so the floor is the trained model's round-off, not the
@@ -604,15 +606,15 @@ fn trained_sparse(method: Method) -> &'static DynamicsModel {
     })
 }
 
-// Fails: relative error 2e-3 for the standard FITC model, because J itself
-// is noisy there. The trained FITC GPs have signal std ≈ 55 and
-// inv_k = K_mm⁻¹ − B⁻¹ (no noise on K_mm's diagonal) with entries up to
-// 6e6, so S = ΣW∘Q + α² − M² with W = ββᵀ − inv_k cancels ~1e13-sized
-// terms: the predicted variance of Δθ̇ (0.085) jumps by ±1e-4 between
-// inputs 1e-6 apart. A numerical weakness of the FITC moment path (not of
-// the gradient, which is smooth); run with `cargo test -- --ignored`.
+// Through FITC models J used to be too noisy for finite differences
+// (relative error 2e-3 standard, 4.8e-3 integral): K_mm of the trained
+// models is nearly singular, inv_k = K_mm⁻¹ − B⁻¹ had entries up to 1e7
+// and S_aa = ΣW∘Q + α² − M² (W = ββᵀ − inv_k) cancelled them against
+// rounding errors of the Q_ij. Two changes made it clean: the moment code
+// keeps the exponent of Q_ij O(1) (α² factored out, `moments::gp`), and
+// K_mm carries the ridge `gp::sparse::FITC_RIDGE` α². Measured relative
+// errors now (standard, integral): 4.9e-6, 3.3e-6.
 #[test]
-#[ignore = "FITC moments carry 1e-3 relative round-off: FD cannot check dJ/dψ"]
 fn value_gradient_matches_central_differences_sparse_models() {
     // Reference: sixth-order central differences of J(ψ), h = 0.02 (see
     // FD_STEP); MATH.md §6: relative error < 1e-5, through FITC models.
@@ -621,27 +623,101 @@ fn value_gradient_matches_central_differences_sparse_models() {
     }
 }
 
-// Fails: dS/dm relative error 2.0 for the standard FITC model at h = 1e-5,
-// for the round-off described above (central differences of S at h = 1e-5,
-// 1e-4, 1e-3 give −2.36, 0.38, −0.060 against the analytic −2.9e-4);
-// run with `cargo test -- --ignored`.
+/// Relative round-off of the model's S (largest over outputs) at (m, s):
+/// rms of second differences of S_aa along θ̇ at step 1e-6 over 30 points,
+/// / √6, / S_aa. The exact moments are analytic in m, so their second
+/// differences at that step are ~1e-12 of the curvature: this measures
+/// rounding noise only.
+fn moment_noise(model: &DynamicsModel, m: &DVector<f64>, s: &DMatrix<f64>) -> f64 {
+    let vals: Vec<DMatrix<f64>> = (0..32)
+        .map(|j| {
+            let mut mj = m.clone();
+            mj[0] += 1e-6 * j as f64;
+            model.moments(&mj, s).unwrap().cov
+        })
+        .collect();
+    let mut worst: f64 = 0.0;
+    for e in 0..vals[0].nrows() {
+        let ss: f64 = (1..31)
+            .map(|j| (vals[j + 1][(e, e)] - 2.0 * vals[j][(e, e)] + vals[j - 1][(e, e)]).powi(2))
+            .sum();
+        worst = worst.max((ss / 30.0).sqrt() / 6f64.sqrt() / vals[0][(e, e)].abs());
+    }
+    worst
+}
+
+/// A Gaussian [θ̇, θ, u] for the one-model checks.
+fn model_input() -> (DVector<f64>, DMatrix<f64>) {
+    (
+        DVector::from_column_slice(&[0.3, 0.2, 0.5]),
+        DMatrix::from_row_slice(
+            3,
+            3,
+            &[0.04, 0.012, 0.01, 0.012, 0.03, -0.005, 0.01, -0.005, 0.2],
+        ),
+    )
+}
+
 #[test]
-#[ignore = "FITC moments carry 1e-3 relative round-off: FD cannot check Jacobians"]
+fn fitc_and_full_model_moments_carry_little_round_off() {
+    // Reference: smoothness (moment_noise). Measured: FITC 9e-7 (standard,
+    // integral, derivative models alike; 2e-4 … 8e-4 before the FITC
+    // ridge and the O(1) exponent), full models 2e-7 (7e-7 before). The
+    // bound 3e-6 keeps sixth-order differences at FD_STEP under 1e-5.
+    let (m, s) = model_input();
+    for method in [Method::Standard, Method::Integral, Method::Derivative] {
+        let sparse = moment_noise(trained_sparse(method), &m, &s);
+        let full = moment_noise(trained(method), &m, &s);
+        println!(
+            "{}: relative round-off of S: FITC {sparse:.2e}, full {full:.2e}",
+            method.name()
+        );
+        assert!(sparse < 3e-6, "{}: FITC {sparse:e}", method.name());
+        assert!(full < 3e-6, "{}: full {full:e}", method.name());
+    }
+}
+
+#[test]
 fn sparse_model_jacobians_match_central_differences() {
-    // Reference: central differences (moments::testing::check_input_jacobians,
-    // h = 1e-5, symmetric Σ steps) of the FITC model's own one-step moments
-    // at a Gaussian [x; u]; then sixth-order differences of
-    // `Propagator::step` through it (as for the full models), relative
-    // error < 1e-4.
-    let m = DVector::from_column_slice(&[0.3, 0.2, 0.5]);
-    let s = DMatrix::from_row_slice(
-        3,
-        3,
-        &[0.04, 0.012, 0.01, 0.012, 0.03, -0.005, 0.01, -0.005, 0.2],
-    );
+    // Reference: sixth-order central differences (fd6_input_jacobians,
+    // symmetric Σ steps, h = 0.02 in m and 0.002 in s) of the FITC model's
+    // own one-step moments at a Gaussian [x; u], relative error < 5e-4;
+    // then sixth-order differences of `Propagator::step` through it (as
+    // for the full models), relative error < 1e-4. Plain central
+    // differences at h = 1e-5 (`check_input_jacobians`, what this test
+    // used while ignored) see the ~1e-6 relative round-off of S
+    // (fitc_and_full_model_moments_carry_little_round_off) as 0.1-sized
+    // errors. Even the sixth-order stencil errs by ≈ 1.8 δS/h ≈ 4e-6 on
+    // dS/dm entries of ~1e-2 (δS ≈ 1e-6 S): measured 2.7e-4 / 2.0e-4 /
+    // 9e-5 (standard, integral, derivative) at h = 0.02, 2.5e-4 and
+    // 2.2e-4 (standard) at h = 0.01 and 0.03, while the analytic dS/dm is
+    // smooth (checked below), hence 5e-4. One-step Jacobians measured
+    // ≤ 6e-5.
+    let (m, s) = model_input();
     for method in [Method::Standard, Method::Integral, Method::Derivative] {
         let model = trained_sparse(method);
-        let worst = check_input_jacobians(model, &m, &s, 1e-4);
+        let (_, an) = model.moments_with_jacobians(&m, &s).unwrap();
+        let f = |mm: &DVector<f64>, ss: &DMatrix<f64>| model.moments(mm, ss).unwrap();
+        let fd_m = fd6_input_jacobians(&f, &m, &s, 2.0 * STEP_FD_STEP);
+        let fd_s = fd6_input_jacobians(&f, &m, &s, 0.2 * STEP_FD_STEP);
+        let fd = InputJacobians {
+            dmean_ds: fd_s.dmean_ds,
+            dcov_ds: fd_s.dcov_ds,
+            dio_ds: fd_s.dio_ds,
+            ..fd_m
+        };
+        let worst = compare_input_jacobians(&an, &fd, 3, 5e-4);
+        // The analytic Jacobian is smooth where S is not: under steps of
+        // 1e-7 in θ̇ it moves by ~3e-8 relative (measured).
+        let mut mk = m.clone();
+        mk[0] += 1e-7;
+        let (_, ak) = model.moments_with_jacobians(&mk, &s).unwrap();
+        let scatter = rel_err(&an.dcov_dm, &ak.dcov_dm);
+        assert!(
+            scatter < 1e-6,
+            "{}: dS/dm moves by {scatter:e}",
+            method.name()
+        );
         println!(
             "{} (FITC): model Jacobians worst relative error {worst:.2e}",
             method.name()
