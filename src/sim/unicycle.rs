@@ -556,6 +556,146 @@ mod tests {
         DVector::from_column_slice(&v)
     }
 
+    /// The Δt map x_{t+1} = F(x_t, u_t) linearised at x0 (10) with zero
+    /// torque by central differences (h = 1e-6): (A (10 × 10), B (10 × 2)).
+    fn linearised_step(u: &Unicycle, x0: &DVector<f64>) -> (DMatrix<f64>, DMatrix<f64>) {
+        let dt = u.dt();
+        let h = 1e-6;
+        let f = |x: &DVector<f64>, a: &DVector<f64>| integrate(u, x, a, dt).unwrap();
+        let (x0, a0) = (x0.clone(), DVector::zeros(2));
+        let mut jac_x = DMatrix::zeros(10, 10);
+        for j in 0..10 {
+            let mut e = DVector::zeros(10);
+            e[j] = h;
+            jac_x.set_column(
+                j,
+                &((f(&(&x0 + &e), &a0) - f(&(&x0 - &e), &a0)) / (2.0 * h)),
+            );
+        }
+        let mut jac_u = DMatrix::zeros(10, 2);
+        for j in 0..2 {
+            let mut e = DVector::zeros(2);
+            e[j] = h;
+            jac_u.set_column(
+                j,
+                &((f(&x0, &(&a0 + &e)) - f(&x0, &(&a0 - &e))) / (2.0 * h)),
+            );
+        }
+        (jac_x, jac_u)
+    }
+
+    /// Discrete-time LQR gain (U × n) of x⁺ = A x + B u with weights Q, R,
+    /// by Riccati iteration until the gain settles; `None` if the iteration
+    /// diverges (an unstable mode the inputs cannot reach). A marginal mode
+    /// the inputs cannot reach makes P grow linearly but leaves K converging.
+    fn lqr(
+        a: &DMatrix<f64>,
+        b: &DMatrix<f64>,
+        q: &DMatrix<f64>,
+        r: &DMatrix<f64>,
+    ) -> Option<DMatrix<f64>> {
+        let mut p = q.clone();
+        let mut k_old = DMatrix::zeros(b.ncols(), a.ncols());
+        for _ in 0..20_000 {
+            let s = r + b.transpose() * &p * b;
+            let k = s.lu().solve(&(b.transpose() * &p * a))?;
+            let next = q + a.transpose() * &p * (a - b * &k);
+            p = (&next + next.transpose()) * 0.5;
+            if !p.norm().is_finite() || p.norm() > 1e30 {
+                return None;
+            }
+            if (&k - &k_old).norm() < 1e-10 * k.norm() {
+                return Some(k);
+            }
+            k_old = k;
+        }
+        None
+    }
+
+    // Reference: linear control theory on the finite-difference
+    // linearisation of the Δt = 0.15 s map, independent of the learner.
+    // (1) At upright rest the roll mode (eigenvalue ≈ 1.63 per step) is
+    // unreachable by either torque to first order (PBH rank test): the
+    // turntable torque acts about the vertical, the wheel torque about the
+    // axle, and by left–right symmetry neither moves the roll linearly. So
+    // no linear policy balances the unicycle standing still. (2) Riding
+    // straight at a wheel rate of 6 rad/s (1.35 m/s), the roll couples to
+    // the yaw through the rolling wheel and a discrete LQR gain on the
+    // mechanical state stabilises every mode but the conserved vertical
+    // angular momentum (the turntable torque is internal); the policy
+    // u = K (x* − x), linear with a bias, then keeps the nonlinear
+    // simulator upright for 10 s with measurement noise and torque bounds.
+    // This is what PILCO's linear policy has to discover.
+    #[test]
+    fn balance_needs_riding_a_linear_policy_cannot_balance_at_rest() {
+        use rand::SeedableRng;
+        let u = sys();
+        // (1) At rest.
+        let (a, b) = linearised_step(&u, &DVector::zeros(10));
+        let roll = [ROLL, ROLL_RATE];
+        let lambda = a
+            .select_rows(&roll)
+            .select_columns(&roll)
+            .complex_eigenvalues()
+            .iter()
+            .map(|l| l.re)
+            .fold(0.0, f64::max);
+        assert!(lambda > 1.5, "roll eigenvalue {lambda}");
+        let mut pbh = DMatrix::zeros(10, 12);
+        pbh.view_mut((0, 0), (10, 10))
+            .copy_from(&(&a - DMatrix::identity(10, 10) * lambda));
+        pbh.view_mut((0, 10), (10, 2)).copy_from(&b);
+        let sv = pbh.svd(false, false).singular_values;
+        assert!(sv.min() < 1e-8 * sv.max(), "PBH singular values {sv}");
+        for i in [ROLL, ROLL_RATE] {
+            assert!(b.row(i).norm() < 1e-10, "torque reaches roll row {i}");
+        }
+        // (2) Riding.
+        let keep = [
+            ROLL,
+            PITCH,
+            ROLL_RATE,
+            YAW_RATE,
+            PITCH_RATE,
+            WHEEL_RATE,
+            TURNTABLE_RATE,
+        ];
+        let mut star = DVector::zeros(10);
+        star[WHEEL_RATE] = 6.0;
+        let (a, b) = linearised_step(&u, &star);
+        let (a, b) = (
+            a.select_rows(&keep).select_columns(&keep),
+            b.select_rows(&keep),
+        );
+        let n = keep.len();
+        let mut q = DMatrix::<f64>::identity(n, n) * 1e-2;
+        q[(0, 0)] = 10.0;
+        q[(1, 1)] = 10.0;
+        let r = DMatrix::<f64>::identity(2, 2) * 1e-3;
+        let k = lqr(&a, &b, &q, &r).expect("LQR while riding");
+        let mut eig: Vec<f64> = (&a - &b * &k)
+            .complex_eigenvalues()
+            .iter()
+            .map(|l| l.norm())
+            .collect();
+        eig.sort_by(f64::total_cmp);
+        // One marginal mode (conserved momentum), every other one stable.
+        assert!((eig[n - 1] - 1.0).abs() < 1e-6, "{eig:?}");
+        assert!(eig[n - 2] < 0.999, "{eig:?}");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for _ in 0..3 {
+            let mut policy = |y: &DVector<f64>| {
+                let dx = DVector::from_iterator(n, keep.iter().map(|&i| star[i] - y[i]));
+                &k * dx
+            };
+            let mut x0 = crate::sim::sample_initial_state(&u, &mut rng).unwrap();
+            x0[WHEEL_RATE] += star[WHEEL_RATE];
+            let r = crate::sim::rollout_from(&u, x0, &mut policy, u.default_horizon(), &mut rng)
+                .unwrap();
+            assert!(u.solved(&r), "fell after {} steps", r.steps());
+        }
+    }
+
     // Reference: statics — upright at rest with zero torque every force is
     // vertical through the contact point, so ẋ = 0 exactly.
     #[test]
