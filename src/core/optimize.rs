@@ -228,41 +228,30 @@ fn run_leg(
     memory: usize,
 ) -> (u64, Option<Option<TerminationReason>>) {
     let iterations = Arc::new(AtomicU64::new(0));
-    let termination = run_leg_inner(tracker, start, kappa, max_iters, memory, &iterations);
+    let counter = IterationCounter(Arc::clone(&iterations));
+    let termination = (|| {
+        let ls = MoreThuenteLineSearch::new()
+            .with_bounds(f64::EPSILON.sqrt(), MAX_STEP)
+            .ok()?;
+        let solver = LBFGS::new(ls, memory.max(1))
+            .with_tolerance_grad(1e-10)
+            .and_then(|s| s.with_tolerance_cost(1e-12))
+            .ok()?;
+        let problem = Problem {
+            tracker,
+            base: start.clone(),
+            kappa,
+        };
+        let res = Executor::new(problem, solver)
+            .configure(|st| st.param(DVector::zeros(start.len())).max_iters(max_iters))
+            .add_observer(counter, ObserverMode::Always)
+            .ctrlc(false)
+            .timer(false)
+            .run()
+            .ok()?;
+        Some(res.state().get_termination_reason().cloned())
+    })();
     (iterations.load(Ordering::Relaxed), termination)
-}
-
-fn run_leg_inner(
-    tracker: &RefCell<Tracker<'_, '_>>,
-    start: &DVector<f64>,
-    kappa: f64,
-    max_iters: u64,
-    memory: usize,
-    iterations: &Arc<AtomicU64>,
-) -> Option<Option<TerminationReason>> {
-    let ls = MoreThuenteLineSearch::new()
-        .with_bounds(f64::EPSILON.sqrt(), MAX_STEP)
-        .ok()?;
-    let solver = LBFGS::new(ls, memory.max(1))
-        .with_tolerance_grad(1e-10)
-        .and_then(|s| s.with_tolerance_cost(1e-12))
-        .ok()?;
-    let problem = Problem {
-        tracker,
-        base: start.clone(),
-        kappa,
-    };
-    let res = Executor::new(problem, solver)
-        .configure(|st| st.param(DVector::zeros(start.len())).max_iters(max_iters))
-        .add_observer(
-            IterationCounter(Arc::clone(iterations)),
-            ObserverMode::Always,
-        )
-        .ctrlc(false)
-        .timer(false)
-        .run()
-        .ok()?;
-    Some(res.state().get_termination_reason().cloned())
 }
 
 /// Minimises `objective` from `x0` by L-BFGS within `budget` (see the module
