@@ -466,9 +466,10 @@ pub(crate) mod tests {
                 );
                 assert!((&a.mean - &b.mean).amax() < 1e-6, "{method:?} mean");
                 let dc = (&a.cov - &b.cov).amax();
-                // The variance α² − k*ᵀ inv_k k* cancels about three digits
-                // here (α² ≫ the predictive variance) and FITC's inv_k goes
-                // through K_mm⁻¹, so compare at 1e-3 of the variance.
+                // Point prediction forms α² − k*ᵀ inv_k k*, which cancels
+                // about three digits here (α² ≫ the predictive variance),
+                // and FITC's inv_k carries the ridge 1e-9·α² on K_mm
+                // (`gp::sparse::FITC_RIDGE`): compare at 1e-3 of the variance.
                 assert!(
                     dc < 1e-3 * a.cov.amax(),
                     "{method:?} cov {dc:e} vs {:e}",
