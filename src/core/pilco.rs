@@ -295,11 +295,16 @@ pub fn run_learning_loop(
             "at least one random rollout is needed to train the first model".into(),
         ));
     }
-    if config.fresh_starts > 0 && problem.fresh_policy.is_none() {
-        return Err(CoreError::InvalidSpec(
-            "fresh policy starts were asked for but the problem cannot draw a random policy".into(),
-        ));
-    }
+    let fresh_policy = match (config.fresh_starts, problem.fresh_policy.as_ref()) {
+        (0, _) => None,
+        (_, Some(draw)) => Some(draw),
+        (_, None) => {
+            return Err(CoreError::InvalidSpec(
+                "fresh policy starts were asked for but the problem cannot draw a random policy"
+                    .into(),
+            ));
+        }
+    };
     let iterations = config.iterations;
     let x0 = plant.initial_state();
     let mut data = Transitions::empty(d, u);
@@ -348,10 +353,8 @@ pub fn run_learning_loop(
         let mut start_values = Vec::with_capacity(starts);
         let mut total_evaluations = 0;
         for k in 0..starts {
-            if k > 0 {
-                let draw = problem.fresh_policy.as_ref().ok_or_else(|| {
-                    CoreError::InvalidSpec("no random policy to start from".into())
-                })?;
+            // k > 0 only when fresh starts were asked for, hence drawable.
+            if let (true, Some(draw)) = (k > 0, fresh_policy) {
                 problem.policy.set_params(&draw(fresh_seed(it, k - 1))?)?;
             }
             let done = total_evaluations;

@@ -49,17 +49,22 @@ fn pendulum() -> Pendulum {
 
 use crate::core::dynamics::training::tests::{pendulum_data, spec};
 
+/// Which of the three cached test models belongs to `method`.
+fn model_slot(method: Method) -> usize {
+    match method {
+        Method::Standard => 0,
+        Method::Integral => 1,
+        Method::Derivative => 2,
+        other => panic!("no trained test model for {other:?}"),
+    }
+}
+
 /// The trained model of each method, trained once per test binary on 120
 /// transitions (3 rollouts × 40 steps) with the default budget.
 fn trained(method: Method) -> &'static DynamicsModel {
     static MODELS: [OnceLock<DynamicsModel>; 3] =
         [OnceLock::new(), OnceLock::new(), OnceLock::new()];
-    let k = match method {
-        Method::Standard => 0,
-        Method::Integral => 1,
-        Method::Derivative => 2,
-        other => panic!("no trained test model for {other:?}"),
-    };
+    let k = model_slot(method);
     MODELS[k].get_or_init(|| {
         let data = pendulum_data(3, 40, 11);
         let t = Instant::now();
@@ -575,12 +580,7 @@ fn propagation_matches_monte_carlo_through_trained_integral_model() {
 fn trained_sparse(method: Method) -> &'static DynamicsModel {
     static MODELS: [OnceLock<DynamicsModel>; 3] =
         [OnceLock::new(), OnceLock::new(), OnceLock::new()];
-    let k = match method {
-        Method::Standard => 0,
-        Method::Integral => 1,
-        Method::Derivative => 2,
-        other => panic!("no sparse test model for {other:?}"),
-    };
+    let k = model_slot(method);
     MODELS[k].get_or_init(|| {
         let data = pendulum_data(6, 40, 13);
         let opts = TrainOptions {
