@@ -723,8 +723,8 @@ impl RefProblem {
     /// E[c(x)] at x ~ N(μ, Σ) (MATH.md §5).
     pub fn expected_cost(&self, mu: &DVector<f64>, sigma: &DMatrix<f64>) -> f64 {
         match &self.cost {
-            CostSpec::Pendulum { angle } => {
-                0.5 * (1.0 + (-sigma[(*angle, *angle)] / 2.0).exp() * mu[*angle].cos())
+            CostSpec::Pendulum { angle, upright } => {
+                0.5 * (1.0 - (-sigma[(*angle, *angle)] / 2.0).exp() * (mu[*angle] - upright).cos())
             }
             CostSpec::Quadratic { target, weights } => {
                 let dl = mu - target;
