@@ -1,21 +1,24 @@
 //! Cost of exact GP moment matching (MATH.md §2): moments only, and with all
 //! six input Jacobians, at n ∈ {100, 300, 1000} support points, A = 5
 //! inputs, E ∈ {1, 2, 4} outputs (random data, fixed hyperparameters: the
-//! cost does not depend on their values). Targets on one core at n = 300,
-//! E = 4: moments under 2 ms, with Jacobians under 10 ms.
+//! cost does not depend on their values), one thread.
 //!
-//! Times are this thread's CPU time (Linux `/proc/thread-self/schedstat`),
-//! so that other processes sharing the cores do not inflate them; where that
-//! file is unavailable, wall-clock time.
+//! Each case first prints its own figure (min and median CPU time of 15
+//! calls) against the hardware limit of `common/limit.rs` — the case's
+//! exponentials at the measured cost of one vectorised exp plus its
+//! exponent and Jacobian dot products at the measured GEMM peak — and the
+//! ratio; then criterion's statistics. Times are this thread's CPU time
+//! (`CLOCK_THREAD_CPUTIME_ID`), so that other processes sharing the cores
+//! do not inflate them; where that clock is unavailable, wall-clock time.
 //!
-//! Measured 2026-12-12 (2-core Xeon with AVX-512, shared, load ≈ 6; CPU
-//! time, medians): moments n = 300: 0.16 / 0.44 / 1.66 ms for E = 1 / 2 / 4;
-//! with Jacobians 0.46 / 1.30 / 5.1 ms; n = 1000, E = 4: 22 ms / 66 ms.
+//! Targets (issue 13, one core): n = 300, E = 4: moments ≤ 1.2 ms, with
+//! Jacobians ≤ 2.5 ms; n = 1000, E = 4: ≤ 15 ms and ≤ 30 ms. The README's
+//! performance section lists the measured figures.
 //!
-//! Run: `cargo bench --bench moments` (a filter such as `-- n300` narrows it).
+//! Run: `cargo bench --bench moments` (a substring filter such as `-- n300`
+//! narrows it).
 
-use std::hint::black_box;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use nalgebra::{DMatrix, DVector};
@@ -25,6 +28,9 @@ use pilcod::core::moments::gp::{GpMoments, OutputVariance};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+
+#[path = "common/limit.rs"]
+mod limit;
 
 const A: usize = 5;
 
@@ -46,29 +52,15 @@ fn gp(n: usize, e: usize, seed: u64) -> PredictiveGp {
         .0
 }
 
-/// CPU time consumed by this thread so far, if the kernel reports it.
-fn thread_cpu_time() -> Option<Duration> {
-    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    let ns: u64 = text.split_whitespace().next()?.parse().ok()?;
-    Some(Duration::from_nanos(ns))
-}
-
-/// Runs `f` `iters` times and returns the CPU (or else wall-clock) time.
-fn timed(iters: u64, mut f: impl FnMut()) -> Duration {
-    let (cpu0, wall0) = (thread_cpu_time(), Instant::now());
-    for _ in 0..iters {
-        f();
-    }
-    match (cpu0, thread_cpu_time()) {
-        (Some(a), Some(b)) => b.saturating_sub(a),
-        _ => wall0.elapsed(),
-    }
-}
-
 fn bench(c: &mut Criterion) {
+    let limits = limit::Limits::measure();
     let m = DVector::from_fn(A, |i, _| 0.1 * i as f64);
     let b = DMatrix::from_fn(A, A, |i, j| ((i * 7 + j * 3) % 5) as f64 * 0.1);
     let s = &b * b.transpose() + DMatrix::identity(A, A) * 0.1;
+    let filter: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
     for (label, jac) in [("moments", false), ("jacobians", true)] {
         let mut g = c.benchmark_group(format!("gp_moment_matching/{label}"));
         g.sample_size(10)
@@ -76,23 +68,27 @@ fn bench(c: &mut Criterion) {
             .measurement_time(Duration::from_secs(1));
         for n in [100, 300, 1000] {
             for e in [1, 2, 4] {
+                let id = format!("gp_moment_matching/{label}/n{n}/E{e}");
+                if !filter.is_empty() && !filter.iter().any(|f| id.contains(f.as_str())) {
+                    continue;
+                }
                 let model = gp(n, e, 1);
                 let block =
                     GpMoments::new(&model, OutputVariance::WithModelVariance).expect("valid GP");
+                let call = || {
+                    if jac {
+                        drop(block.moments_with_jacobians(&m, &s).expect("ok"));
+                    } else {
+                        drop(block.moments(&m, &s).expect("ok"));
+                    }
+                };
+                call();
+                let (exps, flops) = limit::moment_matching(n, A, e, jac);
+                limit::report(&id, limit::min_median(15, call), limits.seconds(exps, flops));
                 g.bench_with_input(
                     BenchmarkId::new(format!("n{n}"), format!("E{e}")),
                     &(),
-                    |bch, _| {
-                        bch.iter_custom(|iters| {
-                            timed(iters, || {
-                                if jac {
-                                    black_box(block.moments_with_jacobians(&m, &s).expect("ok"));
-                                } else {
-                                    black_box(block.moments(&m, &s).expect("ok"));
-                                }
-                            })
-                        });
-                    },
+                    |bch, _| bch.iter_custom(|iters| limit::timed(iters, call)),
                 );
             }
         }
