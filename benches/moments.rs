@@ -84,7 +84,11 @@ fn bench(c: &mut Criterion) {
                 };
                 call();
                 let (exps, flops) = limit::moment_matching(n, A, e, jac);
-                limit::report(&id, limit::min_median(15, call), limits.seconds(exps, flops));
+                limit::report(
+                    &id,
+                    limit::min_median(15, call),
+                    limits.seconds(exps, flops),
+                );
                 g.bench_with_input(
                     BenchmarkId::new(format!("n{n}"), format!("E{e}")),
                     &(),

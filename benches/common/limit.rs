@@ -94,7 +94,14 @@ impl Limits {
             .map(|_| {
                 cpu_seconds(|| {
                     for _ in 0..gemms {
-                        matmul(c.as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0, Par::Seq);
+                        matmul(
+                            c.as_mut(),
+                            Accum::Replace,
+                            a.as_ref(),
+                            b.as_ref(),
+                            1.0,
+                            Par::Seq,
+                        );
                     }
                 })
                 .1

@@ -83,8 +83,8 @@ mod small;
 #[cfg(test)]
 pub(crate) mod tests;
 
-use kernel::{Isa, PairInputs, PairSums, padded_len};
 pub use kernel::exp_in_place;
+use kernel::{Isa, PairInputs, PairSums, padded_len};
 
 /// Least E(E+1)/2 · n² (entries of the pair matrices) for which the pairs
 /// are split over threads: below it (≈ 0.1 ms of work) spawning costs more
@@ -548,7 +548,12 @@ fn run(
     // ν_i = z_i − m.
     for d in 0..a_dim {
         let md = m[d];
-        for (v, &z) in ws.nu.column_mut(d).iter_mut().zip(gp.support.column(d).iter()) {
+        for (v, &z) in ws
+            .nu
+            .column_mut(d)
+            .iter_mut()
+            .zip(gp.support.column(d).iter())
+        {
             *v = z - md;
         }
     }
@@ -799,7 +804,8 @@ fn mean_part(
             p.dmean_ds[(l, k)] = v;
         }
     }
-    p.dmean_ds.zip_apply(&p.psi, |g, psi| *g -= 0.5 * mean * psi);
+    p.dmean_ds
+        .zip_apply(&p.psi, |g, psi| *g -= 0.5 * mean * psi);
     // ∂C_d/∂s_kl = ½ Σ_i β_i q_i t_id t_ik t_il − ½ Ψ_kl C_d
     //              − ½ (Ψ_dk C_l + Ψ_dl C_k); the cubic sums as one product
     // Wᵀ [t_ik t_il]_{k ≤ l}.

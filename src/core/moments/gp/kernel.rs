@@ -23,9 +23,9 @@
 //! Results differ between builds only by rounding; a build is
 //! deterministic.
 
-use super::simd::{Portable, Simd8};
 #[cfg(target_arch = "x86_64")]
 use super::simd::{Avx2, Avx512};
+use super::simd::{Portable, Simd8};
 
 /// Rows per chunk: one AVX-512 register, two AVX2 registers.
 pub(crate) const LANES: usize = 8;
@@ -239,7 +239,11 @@ fn check_shapes(inp: &PairInputs<'_>, bj: &[f64], sums: Option<&PairSums<'_>>) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-unsafe fn pair_avx512(inp: &PairInputs<'_>, bj: &mut [f64], sums: Option<&mut PairSums<'_>>) -> f64 {
+unsafe fn pair_avx512(
+    inp: &PairInputs<'_>,
+    bj: &mut [f64],
+    sums: Option<&mut PairSums<'_>>,
+) -> f64 {
     // SAFETY: this function is compiled for and only called with AVX-512F.
     unsafe { pair_body(Avx512, inp, bj, sums) }
 }
@@ -297,18 +301,24 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
 ) -> f64 {
     let (n, st) = (inp.n, inp.stride);
     let (ik, kscale) = inp.inv_k.unwrap_or((&[], 0.0));
-    let (aa, r, c, y, diag, pcol): (&[f64], &mut [f64], &mut [f64], &mut [f64], &mut [f64], &mut [f64]) =
-        match sums {
-            Some(s) => (
-                if WK { s.aa } else { s.waa },
-                &mut *s.r,
-                &mut *s.c,
-                &mut *s.y,
-                &mut *s.diag,
-                &mut *s.pcol,
-            ),
-            None => (&[], &mut [], &mut [], &mut [], &mut [], &mut []),
-        };
+    let (aa, r, c, y, diag, pcol): (
+        &[f64],
+        &mut [f64],
+        &mut [f64],
+        &mut [f64],
+        &mut [f64],
+        &mut [f64],
+    ) = match sums {
+        Some(s) => (
+            if WK { s.aa } else { s.waa },
+            &mut *s.r,
+            &mut *s.c,
+            &mut *s.y,
+            &mut *s.diag,
+            &mut *s.pcol,
+        ),
+        None => (&[], &mut [], &mut [], &mut [], &mut [], &mut []),
+    };
     let (at, u, wa) = (inp.at.as_ptr(), inp.u.as_ptr(), inp.wa.as_ptr());
     let (rp, pp) = (r.as_mut_ptr(), pcol.as_mut_ptr());
     let a_dim = bj.len();
@@ -333,7 +343,11 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
                 vj: simd.splat(inp.v[j]),
             };
             let wbj = simd.splat(wb_j);
-            let ikp = if WK { ik.as_ptr().add(j * n) } else { ik.as_ptr() };
+            let ikp = if WK {
+                ik.as_ptr().add(j * n)
+            } else {
+                ik.as_ptr()
+            };
             let mut acc = simd.splat(0.0);
             let mut first = 0.0;
             let mut i = start;
@@ -369,7 +383,11 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
                 }
                 i += LANES;
             }
-            let cj = if WK { simd.sum(acc) } else { wb_j * simd.sum(acc) };
+            let cj = if WK {
+                simd.sum(acc)
+            } else {
+                wb_j * simd.sum(acc)
+            };
             total += if inp.lower { 2.0 * cj - first } else { cj };
             if JAC {
                 c[j] = cj;
@@ -436,7 +454,11 @@ unsafe fn exponent<S: Simd8>(simd: S, c: &Column<S>, i: usize) -> S::V {
         let mut d = 0;
         while d + 1 < c.a_dim {
             g0 = simd.fma(simd.load_ptr(at.add(d * st)), simd.splat(*bj.add(d)), g0);
-            g1 = simd.fma(simd.load_ptr(at.add((d + 1) * st)), simd.splat(*bj.add(d + 1)), g1);
+            g1 = simd.fma(
+                simd.load_ptr(at.add((d + 1) * st)),
+                simd.splat(*bj.add(d + 1)),
+                g1,
+            );
             d += 2;
         }
         if d < c.a_dim {

@@ -167,7 +167,6 @@ impl Workspace {
             c: DVector::zeros(n),
         }
     }
-
 }
 
 /// All pairs b ≤ a of the output covariance (centred, with the model
@@ -662,4 +661,3 @@ pub(crate) fn exp_fast(x: f64) -> f64 {
         v
     }
 }
-

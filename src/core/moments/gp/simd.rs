@@ -277,7 +277,12 @@ mod x86 {
         }
         #[inline(always)]
         unsafe fn load(self, p: &[f64; 8]) -> Self::V {
-            unsafe { (_mm256_loadu_pd(p.as_ptr()), _mm256_loadu_pd(p.as_ptr().add(4))) }
+            unsafe {
+                (
+                    _mm256_loadu_pd(p.as_ptr()),
+                    _mm256_loadu_pd(p.as_ptr().add(4)),
+                )
+            }
         }
         #[inline(always)]
         unsafe fn store(self, p: &mut [f64; 8], v: Self::V) {
@@ -296,7 +301,12 @@ mod x86 {
         }
         #[inline(always)]
         unsafe fn fma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V {
-            unsafe { (_mm256_fmadd_pd(a.0, b.0, c.0), _mm256_fmadd_pd(a.1, b.1, c.1)) }
+            unsafe {
+                (
+                    _mm256_fmadd_pd(a.0, b.0, c.0),
+                    _mm256_fmadd_pd(a.1, b.1, c.1),
+                )
+            }
         }
         #[inline(always)]
         unsafe fn exp(self, x: Self::V) -> Self::V {
@@ -312,7 +322,10 @@ mod x86 {
     #[inline(always)]
     unsafe fn exp4(x: __m256d) -> __m256d {
         unsafe {
-            let xc = _mm256_min_pd(_mm256_set1_pd(709.0), _mm256_max_pd(_mm256_set1_pd(-708.0), x));
+            let xc = _mm256_min_pd(
+                _mm256_set1_pd(709.0),
+                _mm256_max_pd(_mm256_set1_pd(-708.0), x),
+            );
             let y = _mm256_fmadd_pd(xc, _mm256_set1_pd(LOG2E), _mm256_set1_pd(SHIFT));
             let kf = _mm256_sub_pd(y, _mm256_set1_pd(SHIFT));
             let r = _mm256_fnmadd_pd(kf, _mm256_set1_pd(LN2_HI), xc);
@@ -322,7 +335,10 @@ mod x86 {
                 p = _mm256_fmadd_pd(p, r, _mm256_set1_pd(c));
             }
             let bits = _mm256_slli_epi64::<52>(_mm256_add_epi64(
-                _mm256_sub_epi64(_mm256_castpd_si256(y), _mm256_set1_epi64x(SHIFT.to_bits() as i64)),
+                _mm256_sub_epi64(
+                    _mm256_castpd_si256(y),
+                    _mm256_set1_epi64x(SHIFT.to_bits() as i64),
+                ),
                 _mm256_set1_epi64x(1023),
             ));
             let v = _mm256_mul_pd(p, _mm256_castsi256_pd(bits));

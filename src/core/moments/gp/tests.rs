@@ -28,8 +28,7 @@ pub(crate) fn random_gp(rng: &mut ChaCha8Rng, n: usize, a: usize, e: usize) -> P
         let y = DVector::from_fn(n, |i, _| {
             (support.row(i) * &w)[0].sin() + 0.1 * i as f64 / n as f64
         });
-        let ky =
-            kernel(&support, &support, &hyper) + DMatrix::identity(n, n) * hyper.noise_var();
+        let ky = kernel(&support, &support, &hyper) + DMatrix::identity(n, n) * hyper.noise_var();
         let ch = ky.cholesky().expect("K_y is SPD");
         outputs.push(PredictiveOutput {
             beta: ch.solve(&y),
@@ -358,7 +357,12 @@ fn fused_path_equals_previous_implementation() {
     // by a GEMM and an exp pass, mirrored triangle, scalar-loop
     // contractions, nalgebra inverses), moments and all six Jacobians, at
     // shapes that exercise partial chunks, several pairs and n = 300.
-    for (seed, n, a, e) in [(31, 1, 2, 1), (32, 13, 3, 3), (33, 64, 4, 2), (34, 300, 5, 4)] {
+    for (seed, n, a, e) in [
+        (31, 1, 2, 1),
+        (32, 13, 3, 3),
+        (33, 64, 4, 2),
+        (34, 300, 5, 4),
+    ] {
         let (gp, m, s) = setup(seed, n, a, e, 0.5);
         for var in [OutputVariance::WithModelVariance, OutputVariance::MeanOnly] {
             let old = reference::moment_match(&gp, var, &m, &s, true).unwrap();
