@@ -53,7 +53,14 @@ fn gp(n: usize, e: usize, seed: u64) -> PredictiveGp {
 }
 
 fn bench(c: &mut Criterion) {
-    let limits = limit::Limits::measure();
+    let limits = if limit::benchmarking() {
+        limit::Limits::measure()
+    } else {
+        limit::Limits {
+            exp_s: f64::NAN,
+            gemm_flops: f64::NAN,
+        }
+    };
     let m = DVector::from_fn(A, |i, _| 0.1 * i as f64);
     let b = DMatrix::from_fn(A, A, |i, j| ((i * 7 + j * 3) % 5) as f64 * 0.1);
     let s = &b * b.transpose() + DMatrix::identity(A, A) * 0.1;

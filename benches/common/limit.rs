@@ -124,6 +124,13 @@ impl Limits {
     }
 }
 
+/// Whether this is a real bench run (`cargo bench` passes `--bench`);
+/// under `cargo test` criterion runs each case once as a smoke test and the
+/// limit figures are skipped.
+pub fn benchmarking() -> bool {
+    std::env::args().any(|a| a == "--bench")
+}
+
 /// The 1-minute load average.
 pub fn load() -> String {
     std::fs::read_to_string("/proc/loadavg")

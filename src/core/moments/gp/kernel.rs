@@ -275,6 +275,16 @@ unsafe fn pair_body<S: Simd8>(
     }
 }
 
+/// The slices [`columns`] writes: A_a or w_a ∘ A_a, r, c, Y, P_jj, one column.
+type KernelSlices<'a> = (
+    &'a [f64],
+    &'a mut [f64],
+    &'a mut [f64],
+    &'a mut [f64],
+    &'a mut [f64],
+    &'a mut [f64],
+);
+
 /// The column loop: JAC collects the Jacobian sums, WK subtracts c K⁻¹.
 ///
 /// Without K⁻¹ the weight factorises, P_ij = w_ai w_bj e_ij, and w_bj
@@ -301,14 +311,7 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
 ) -> f64 {
     let (n, st) = (inp.n, inp.stride);
     let (ik, kscale) = inp.inv_k.unwrap_or((&[], 0.0));
-    let (aa, r, c, y, diag, pcol): (
-        &[f64],
-        &mut [f64],
-        &mut [f64],
-        &mut [f64],
-        &mut [f64],
-        &mut [f64],
-    ) = match sums {
+    let (aa, r, c, y, diag, pcol): KernelSlices<'_> = match sums {
         Some(s) => (
             if WK { s.aa } else { s.waa },
             &mut *s.r,

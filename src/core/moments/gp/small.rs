@@ -24,7 +24,8 @@ pub(crate) fn spd_inverse(m: &mut DMatrix<f64>, l: &mut DMatrix<f64>) -> Option<
     let mut log_det = 0.0;
     for j in 0..a {
         let pivot = ms[j + a * j];
-        if !(pivot > 0.0) || !pivot.is_finite() {
+        // Written so that NaN fails too.
+        if pivot.is_nan() || pivot <= 0.0 || !pivot.is_finite() {
             return None;
         }
         let ljj = pivot.sqrt();

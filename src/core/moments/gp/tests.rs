@@ -400,7 +400,7 @@ fn results_do_not_depend_on_the_thread_count() {
     // same way, so 1, 2 and 3 threads give bit-identical moments and
     // Jacobians (n chosen so that the work exceeds PARALLEL_MIN_WORK).
     let (gp, m, s) = setup(41, 240, 4, 4, 0.5);
-    assert!(10 * 240 * 240 >= PARALLEL_MIN_WORK);
+    const { assert!(10 * 240 * 240 >= PARALLEL_MIN_WORK) };
     for var in [OutputVariance::WithModelVariance, OutputVariance::MeanOnly] {
         let one = GpMoments::new(&gp, var).unwrap();
         let (m1, j1) = one.moments_with_jacobians(&m, &s).unwrap();
