@@ -205,8 +205,9 @@ struct Cli {
     /// standard | integral | derivative
     #[arg(long, default_value = "standard")]
     method: String,
-    #[arg(long, default_value_t = 10)]
-    iterations: usize,
+    /// Learning iterations (default: the system's scenario, else 10).
+    #[arg(long)]
+    iterations: Option<usize>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Write the JSON report here.
@@ -218,30 +219,36 @@ struct Cli {
     /// Horizon in steps (default: the system's).
     #[arg(long)]
     horizon: Option<usize>,
-    #[arg(long, default_value_t = 1)]
-    initial_rollouts: usize,
+    /// Random rollouts first (default: the system's scenario, else 1).
+    #[arg(long)]
+    initial_rollouts: Option<usize>,
     /// RBF centres (default: 20 pendulum, 10 cart-pole).
     #[arg(long)]
     centres: Option<usize>,
-    /// Line searches per policy optimisation.
-    #[arg(long, default_value_t = 150)]
-    policy_line_searches: u64,
-    /// Value-and-gradient evaluations per policy optimisation.
-    #[arg(long, default_value_t = 400)]
-    policy_evaluations: u64,
-    /// Line searches per GP training.
-    #[arg(long, default_value_t = 150)]
-    train_line_searches: u64,
+    /// Line searches per policy optimisation (default: the system's
+    /// scenario, else 150).
+    #[arg(long)]
+    policy_line_searches: Option<u64>,
+    /// Value-and-gradient evaluations per policy optimisation (default: the
+    /// system's scenario, else 400).
+    #[arg(long)]
+    policy_evaluations: Option<u64>,
+    /// Line searches per GP training (default: the system's scenario, else
+    /// 150).
+    #[arg(long)]
+    train_line_searches: Option<u64>,
     /// Σ_κ of reconstructed states: `learned`, a variance (e.g. 1e-8) or
     /// `x<factor>` (the learned variance inflated, e.g. x100).
     #[arg(long, default_value = "learned")]
     sigma_kappa: SigmaKappaOption,
-    /// Go sparse (FITC) above this many transitions.
-    #[arg(long, default_value_t = SparseSettings::default().threshold)]
-    sparse_threshold: usize,
-    /// Inducing inputs of the sparse model.
-    #[arg(long, default_value_t = SparseSettings::default().inducing)]
-    inducing: usize,
+    /// Go sparse (FITC) above this many transitions (default: the system's
+    /// scenario, else 400).
+    #[arg(long)]
+    sparse_threshold: Option<usize>,
+    /// Inducing inputs of the sparse model (default: the system's scenario,
+    /// else 250).
+    #[arg(long)]
+    inducing: Option<usize>,
     /// Transitions the sparse model's hyperparameters are trained on.
     #[arg(long, default_value_t = SparseSettings::default().subset)]
     sparse_subset: usize,
@@ -250,9 +257,9 @@ struct Cli {
     no_sparse: bool,
     /// Also optimise the policy from this many fresh random policies each
     /// iteration and keep the lowest predicted cost (0: PILCO's warm start
-    /// only).
-    #[arg(long, default_value_t = 1)]
-    fresh_starts: usize,
+    /// only; default: the system's scenario, else 1).
+    #[arg(long)]
+    fresh_starts: Option<usize>,
 }
 
 impl ExperimentArgs {
@@ -262,32 +269,59 @@ impl ExperimentArgs {
         let words = std::iter::once("pilcod experiment").chain(args.iter().map(|s| s.as_ref()));
         let c = Cli::try_parse_from(words)?;
         let d = Self::default();
+        // Unset options take the system's reference scenario, then the
+        // generic defaults (an unknown system fails in `learning_problem`).
+        let sc = sim::by_name(&c.system, Variant::Paper)
+            .map(|s| s.scenario())
+            .unwrap_or_default();
+        let sparse = SparseSettings::default();
         Ok(Self {
             system: c.system,
             method: c.method,
-            iterations: c.iterations,
+            iterations: c.iterations.or(sc.iterations).unwrap_or(d.iterations),
             seed: c.seed,
             report: c.report,
             plot: c.plot,
             horizon: c.horizon,
-            initial_rollouts: c.initial_rollouts,
+            initial_rollouts: c
+                .initial_rollouts
+                .or(sc.initial_rollouts)
+                .unwrap_or(d.initial_rollouts),
             centres: c.centres,
             policy_budget: Budget {
-                max_line_searches: c.policy_line_searches,
-                max_evaluations: c.policy_evaluations,
+                max_line_searches: c
+                    .policy_line_searches
+                    .or(sc.policy_line_searches)
+                    .unwrap_or(d.policy_budget.max_line_searches),
+                max_evaluations: c
+                    .policy_evaluations
+                    .or(sc.policy_evaluations)
+                    .unwrap_or(d.policy_budget.max_evaluations),
                 ..d.policy_budget
             },
             train_budget: Budget {
-                max_line_searches: c.train_line_searches,
+                max_line_searches: c
+                    .train_line_searches
+                    .or(sc.train_line_searches)
+                    .unwrap_or(d.train_budget.max_line_searches),
+                max_evaluations: sc
+                    .train_evaluations
+                    .unwrap_or(d.train_budget.max_evaluations),
                 ..d.train_budget
             },
             sigma_kappa: c.sigma_kappa,
             sparse: (!c.no_sparse).then_some(SparseSettings {
-                threshold: c.sparse_threshold,
-                inducing: c.inducing,
+                threshold: c
+                    .sparse_threshold
+                    .or(sc.sparse.map(|s| s.threshold))
+                    .unwrap_or(sparse.threshold),
+                inducing: c
+                    .inducing
+                    .or(sc.sparse.map(|s| s.inducing))
+                    .unwrap_or(sparse.inducing),
                 subset: c.sparse_subset,
             }),
-            fresh_starts: c.fresh_starts,
+            fresh_starts: c.fresh_starts.or(sc.fresh_starts).unwrap_or(d.fresh_starts),
         })
     }
 
@@ -436,39 +470,21 @@ pub fn model_spec(
     Ok(spec)
 }
 
-/// The learning cost of a system as a block (matching its `true_cost`):
-/// pendulum (1 + cos θ)/2 (paper VI-A, MATH.md §5); cart-pole the saturating
-/// pole-tip cost (width 0.25); unicycle (paper VI-B) the saturating cost
-/// (width 1) on the horizontal offset of the top of the unicycle from the
-/// target, (r sin ψ − x_c, −(r_w + r) sin θ − y_c) with r_w = 0.22 m,
-/// r = 0.81 m (SYSTEMS.md), i.e. the true cost's distance without its
-/// second-order vertical term (the exact one mixes products of sines and
-/// cosines that the cost blocks do not offer).
+/// The learning cost of a system as a block (matching its `true_cost`): the
+/// system's own if it defines one (the unicycle: PILCO's loss,
+/// `sim::unicycle`), else pendulum (1 + cos θ)/2 (paper VI-A, MATH.md §5)
+/// and cart-pole the saturating pole-tip cost (width 0.25).
 pub fn learning_cost(system: &dyn System) -> Result<crate::core::cost::Cost, CoreError> {
     let d = system.state_dim();
+    if let Some(spec) = system.learning_cost() {
+        return spec.build(d);
+    }
     let spec = match system.name() {
         "pendulum" | "pendulum-pilco" => CostSpec::Pendulum { angle: 1 },
         "cartpole" => {
             let mut target = DVector::zeros(d);
             target[3] = std::f64::consts::PI;
             CostSpec::pole_tip(target, 0.25, 3, Some(0), 0.5)?
-        }
-        "unicycle" => {
-            use crate::sim::unicycle::{PITCH, ROLL, XC, YC};
-            let (rw, r) = (0.22, 0.81);
-            // Applied to g = [x; sin θ, cos θ, sin ψ, cos ψ] (angles ROLL, PITCH).
-            let mut map = DMatrix::zeros(2, d + 4);
-            map[(0, XC)] = -1.0;
-            map[(0, d + 2)] = r;
-            map[(1, YC)] = -1.0;
-            map[(1, d)] = -(rw + r);
-            CostSpec::Saturating {
-                target: DVector::zeros(d),
-                width: 1.0,
-                angles: vec![ROLL, PITCH],
-                map: Some(map),
-                weights: None,
-            }
         }
         other => {
             return Err(CoreError::InvalidSpec(format!(
@@ -504,7 +520,7 @@ pub fn controller(
     };
     let u = system.action_dim();
     let bounds: Vec<f64> = system.action_bounds().iter().copied().collect();
-    let policy: BoxedPolicy = if system.name() == "unicycle" {
+    let policy: BoxedPolicy = if uses_linear_policy(system) {
         Box::new(LinearPolicy::random(d, u, 0.01, seed)?)
     } else {
         let n = centres.unwrap_or(if system.name() == "cartpole" { 10 } else { 20 });
@@ -534,6 +550,12 @@ pub fn controller(
         policy,
         Some(Box::new(SineSaturation::new(&bounds)?)),
     )
+}
+
+/// Whether [`controller`] gives the system a linear policy (the unicycle
+/// set-ups) rather than an RBF network.
+pub fn uses_linear_policy(system: &dyn System) -> bool {
+    system.name().starts_with("unicycle")
 }
 
 /// The learning problem of an experiment: plant, trainer, policy, cost.
@@ -988,20 +1010,20 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::moments::GaussianBlock;
 
     fn cost_at(cost: &crate::core::cost::Cost, x: &DVector<f64>) -> f64 {
-        use crate::core::moments::GaussianBlock;
         let d = x.len();
         cost.moments(x, &DMatrix::zeros(d, d)).unwrap().mean[0]
     }
 
     // Reference: the systems' own true costs (`sim`), written independently.
-    // The pendulum's learning cost is the same function; the unicycle's drops
-    // the second-order vertical term of the top's distance, so it agrees to
-    // O(angle²) relative error for small tilts and is exactly 0 upright.
+    // The pendulum's and PILCO's unicycle's learning costs are the same
+    // functions; the earlier unicycle set-up's drops the second-order
+    // vertical term of the top's distance, so it agrees to O(angle²)
+    // relative error for small tilts and is exactly 0 upright.
     #[test]
     fn learning_costs_match_the_true_costs() {
-        use crate::core::moments::GaussianBlock;
         let pendulum = sim::by_name("pendulum", Variant::Paper).unwrap();
         let cost = learning_cost(pendulum.as_ref()).unwrap();
         let policy = controller(pendulum.as_ref(), None, 3).unwrap();
@@ -1011,13 +1033,26 @@ mod tests {
             let (a, b) = (cost_at(&cost, &x), pendulum.true_cost(&x));
             assert!((a - b).abs() < 1e-12, "θ = {th}: {a} vs {b}");
         }
+        use crate::sim::unicycle::{PITCH, ROLL, XC, YAW, YC};
         let unicycle = sim::by_name("unicycle", Variant::Paper).unwrap();
         let cost = learning_cost(unicycle.as_ref()).unwrap();
-        let policy = controller(unicycle.as_ref(), None, 3).unwrap();
-        assert_eq!((policy.input_dim(), policy.output_dim()), (10, 2));
+        for (i, v) in [
+            (ROLL, 1.2),
+            (PITCH, -0.05),
+            (XC, 0.3),
+            (YC, -0.2),
+            (YAW, 2.0),
+        ] {
+            let mut x = DVector::zeros(10);
+            x[i] = v;
+            let (a, b) = (cost_at(&cost, &x), unicycle.true_cost(&x));
+            assert!(b > 1e-4, "the true cost must see the offset");
+            assert!((a - b).abs() < 1e-14, "state {i} = {v}: {a} vs {b}");
+        }
+        let unicycle = sim::by_name("unicycle-offset", Variant::Paper).unwrap();
+        let cost = learning_cost(unicycle.as_ref()).unwrap();
         let upright = DVector::zeros(10);
         assert!(cost_at(&cost, &upright).abs() < 1e-12);
-        use crate::sim::unicycle::{PITCH, ROLL, XC, YC};
         for (i, v) in [(ROLL, 0.05), (PITCH, -0.05), (XC, 0.3), (YC, -0.2)] {
             let mut x = DVector::zeros(10);
             x[i] = v;
@@ -1025,6 +1060,91 @@ mod tests {
             assert!(b > 1e-4, "the true cost must see the offset");
             assert!((a - b).abs() < 0.02 * b, "state {i} = {v}: {a} vs {b}");
         }
+    }
+
+    // Reference: PILCO's `settings_unicycle.m` policy: `conCat(@conlin,
+    // @gSat)` on all ten states (poli = 1:10), W = 1e-2 randn(2, 10), b = 0,
+    // saturated to maxU = (10, 50) N m.
+    #[test]
+    fn unicycle_policy_is_pilcos_linear_policy_with_bias() {
+        for name in ["unicycle", "unicycle-offset"] {
+            let system = sim::by_name(name, Variant::Paper).unwrap();
+            assert!(uses_linear_policy(system.as_ref()));
+            let policy = controller(system.as_ref(), None, 3).unwrap();
+            assert_eq!((policy.input_dim(), policy.output_dim()), (10, 2));
+            let psi = policy.params();
+            // [vec(W) (2 × 10, column-major); b (2)].
+            assert_eq!(psi.len(), 22);
+            assert_eq!((psi[20], psi[21]), (0.0, 0.0));
+            let w = psi.rows(0, 20);
+            let sd = (w.norm_squared() / 20.0).sqrt();
+            assert!(sd > 0.005 && sd < 0.02, "W spread {sd}");
+            // Every state reaches the action: the policy reads all ten.
+            for i in 0..10 {
+                assert!(w[2 * i].abs() + w[2 * i + 1].abs() > 0.0, "state {i}");
+            }
+            // Sine saturation to the bounds, bias included.
+            let mut big = psi.clone();
+            big[20] = 100.0;
+            big[21] = -7.0;
+            let mut p = policy;
+            p.set_params(&big).unwrap();
+            let u = p
+                .moments(&DVector::zeros(10), &DMatrix::zeros(10, 10))
+                .unwrap()
+                .mean;
+            assert!(
+                u[0].abs() <= 10.0 && u[1].abs() <= 50.0 && u[1] < -40.0,
+                "{u}"
+            );
+        }
+    }
+
+    // Reference: `settings_unicycle.m`'s J, N, opt.length, trainOpt and
+    // induce, through `sim::unicycle`'s scenario: unset command-line options
+    // take them for the unicycle, and stay the generic defaults for the
+    // pendulum; an explicit option wins.
+    #[test]
+    fn unset_options_take_the_systems_scenario() {
+        let u = ExperimentArgs::parse_cli(&["unicycle"]).unwrap();
+        assert_eq!(
+            (u.initial_rollouts, u.iterations, u.fresh_starts),
+            (10, 40, 0)
+        );
+        assert_eq!(u.policy_budget.max_evaluations, 150);
+        assert_eq!(u.train_budget.max_line_searches, 300);
+        let sp = u.sparse.unwrap();
+        assert_eq!((sp.threshold, sp.inducing), (300, 300));
+        let p = ExperimentArgs::parse_cli(&["pendulum"]).unwrap();
+        let d = ExperimentArgs::default();
+        assert_eq!(
+            (p.initial_rollouts, p.iterations, p.fresh_starts),
+            (d.initial_rollouts, d.iterations, d.fresh_starts)
+        );
+        assert_eq!(
+            (p.policy_budget, p.train_budget),
+            (d.policy_budget, d.train_budget)
+        );
+        assert_eq!(p.sparse, Some(SparseSettings::default()));
+        let o = ExperimentArgs::parse_cli(&[
+            "unicycle",
+            "--initial-rollouts",
+            "1",
+            "--iterations",
+            "3",
+            "--fresh-starts",
+            "2",
+            "--policy-evaluations",
+            "20",
+        ])
+        .unwrap();
+        assert_eq!(
+            (o.initial_rollouts, o.iterations, o.fresh_starts),
+            (1, 3, 2)
+        );
+        assert_eq!(o.policy_budget.max_evaluations, 20);
+        let old = ExperimentArgs::parse_cli(&["unicycle-offset"]).unwrap();
+        assert_eq!((old.initial_rollouts, old.iterations), (1, 10));
     }
 
     #[test]
@@ -1081,11 +1201,11 @@ mod tests {
     #[test]
     fn every_system_gets_a_problem_whose_cost_matches_the_true_cost() {
         // Reference: each system's own true_cost at random states (the
-        // unicycle's learning cost is a small-angle approximation: compared
-        // near upright only).
+        // earlier unicycle set-up's learning cost is a small-angle
+        // approximation: compared near upright only).
         use crate::core::moments::testing::{random_vector, rng};
         let mut r = rng(4);
-        for name in ["pendulum", "cartpole", "unicycle"] {
+        for name in ["pendulum", "cartpole", "unicycle", "unicycle-offset"] {
             let args = ExperimentArgs {
                 system: name.into(),
                 ..ExperimentArgs::default()
@@ -1093,11 +1213,15 @@ mod tests {
             let p = learning_problem(&args).unwrap();
             let system = sim::by_name(name, Variant::Paper).unwrap();
             let d = system.state_dim();
-            let scale = if name == "unicycle" { 0.01 } else { 1.0 };
+            let scale = if name == "unicycle-offset" { 0.01 } else { 1.0 };
             for _ in 0..5 {
                 let x = random_vector(&mut r, d, scale);
                 let c = p.cost.moments(&x, &DMatrix::zeros(d, d)).unwrap().mean[0];
-                let tol = if name == "unicycle" { 1e-3 } else { 1e-12 };
+                let tol = if name == "unicycle-offset" {
+                    1e-3
+                } else {
+                    1e-12
+                };
                 assert!(
                     (c - system.true_cost(&x)).abs() < tol,
                     "{name}: {c} vs {}",

@@ -18,6 +18,15 @@
 //! sin/cos features. The moments follow `loss_cp.m`: the joint Gaussian over
 //! g is moment matched (MATH.md §3a, exact first and second moments), then
 //! the saturating cost's moments on that Gaussian are exact.
+//!
+//! # The unicycle
+//!
+//! [`CostSpec::Unicycle`] is PILCO's own unicycle loss
+//! (`scenarios/unicycle/loss_unicycle.m`, SYSTEMS.md): the same saturating
+//! construction on the sines and cosines of θ, θ + ψ, ψ − θ and ψ (a linear
+//! map of the state first, x ↦ [x; θ + ψ; ψ − θ]), so that the top's
+//! vertical drop r_w cos θ + (r/2)(cos(θ + ψ) + cos(ψ − θ)) − (r_w + r) is a
+//! linear function of the features.
 
 use nalgebra::{DMatrix, DVector};
 
@@ -59,6 +68,43 @@ pub enum CostSpec {
         /// Index of θ in the state.
         angle: usize,
     },
+    /// PILCO's unicycle loss ([`UnicycleLoss`]).
+    Unicycle(UnicycleLoss),
+}
+
+/// PILCO's unicycle loss (`scenarios/unicycle/loss_unicycle.m`,
+/// SYSTEMS.md): c = 1 − exp(−½ eᵀ W e / width²) with
+///
+///     ½ eᵀ W e = 4 dz² + ¼ dx² + ¼ dy² + ½ (φ / (4π))²,
+///     dz = r_w cos θ + (r/2)(cos(θ + ψ) + cos(ψ − θ)) − (r_w + r),
+///     dx = x_c − r sin ψ,     dy = y_c + (r + r_w) sin θ,
+///
+/// where θ is the roll, ψ the pitch, φ the yaw, (x_c, y_c) the target in
+/// the unicycle's frame, r_w the wheel radius and r the frame (rod) length:
+/// dz is the drop of the top below its upright height (r/2 (cos(θ + ψ) +
+/// cos(ψ − θ)) = r cos θ cos ψ) and weighs 16 times the horizontal offsets
+/// (dx, dy) of the top from the target. Roll sign: θ > 0 tilts the top
+/// towards −y_c, the convention of `crate::sim::unicycle`; PILCO's file,
+/// whose roll has the opposite sign, writes dy = y_c − (r + r_w) sin θ.
+/// The yaw enters raw (it is not compared modulo 2π).
+#[derive(Debug, Clone, PartialEq)]
+pub struct UnicycleLoss {
+    /// Index of x_c in the state.
+    pub x_c: usize,
+    /// Index of y_c.
+    pub y_c: usize,
+    /// Index of the roll θ.
+    pub roll: usize,
+    /// Index of the yaw φ.
+    pub yaw: usize,
+    /// Index of the pitch ψ.
+    pub pitch: usize,
+    /// r_w (m); PILCO's loss uses 0.22.
+    pub wheel_radius: f64,
+    /// r (m); PILCO: 0.81.
+    pub rod_length: f64,
+    /// The width of the saturating cost (PILCO: 1).
+    pub width: f64,
 }
 
 impl CostSpec {
@@ -138,6 +184,9 @@ impl CostSpec {
                     }],
                 )?)
             }
+            CostSpec::Unicycle(loss) => {
+                Kind::Unicycle(Box::new(UnicycleCost::new(state_dim, loss)?))
+            }
         };
         Ok(Cost {
             state_dim,
@@ -161,6 +210,7 @@ enum Kind {
     Saturating(Box<SaturatingCost>),
     Quadratic(QuadraticCost),
     Pendulum(TrigPoly),
+    Unicycle(Box<UnicycleCost>),
 }
 
 impl Cost {
@@ -185,6 +235,7 @@ impl Cost {
             Kind::Saturating(c) => c.eval(x),
             Kind::Quadratic(c) => c.eval(x),
             Kind::Pendulum(p) => p.eval(x)[0],
+            Kind::Unicycle(c) => c.eval(x),
         })
     }
 
@@ -193,6 +244,7 @@ impl Cost {
             Kind::Saturating(c) => &c.block,
             Kind::Quadratic(c) => c,
             Kind::Pendulum(p) => p,
+            Kind::Unicycle(c) => &c.block,
         }
     }
 }
@@ -359,7 +411,7 @@ impl GaussianBlock for SaturatingGaussian {
 struct SaturatingCost {
     trig: TrigFeatures,
     map: LinearMap,
-    block: Chain<Chain<Augment<TrigFeatures>, LinearMap>, SaturatingGaussian>,
+    block: SaturatingBlock,
 }
 
 impl SaturatingCost {
@@ -455,6 +507,94 @@ fn augmented(trig: &TrigFeatures, x: &DVector<f64>) -> DVector<f64> {
         g[d + 2 * j + 1] = c;
     }
     g
+}
+
+/// PILCO's unicycle loss as a block ([`UnicycleLoss`]): x (D) ↦ x' = [x;
+/// θ + ψ; ψ − θ] (D + 2, linear, exact) → the angle-aware saturating cost
+/// on x' with angles (θ, θ + ψ, ψ − θ, ψ) and the map L of (dz, dx, dy, φ),
+/// weights diag(8, ½, ½, 1/(4π)²) (as `loss_unicycle.m`: trig moments
+/// matched, then the saturating cost exact on that Gaussian).
+#[derive(Debug, Clone, PartialEq)]
+struct UnicycleCost {
+    pre: LinearMap,
+    sat: SaturatingCost,
+    block: Chain<LinearMap, SaturatingBlock>,
+}
+
+/// The block of [`SaturatingCost`].
+type SaturatingBlock = Chain<Chain<Augment<TrigFeatures>, LinearMap>, SaturatingGaussian>;
+
+impl UnicycleCost {
+    fn new(d: usize, loss: &UnicycleLoss) -> Result<Self, CoreError> {
+        let idx = [loss.x_c, loss.y_c, loss.roll, loss.yaw, loss.pitch];
+        if let Some(&bad) = idx.iter().find(|&&i| i >= d) {
+            return Err(CoreError::InvalidSpec(format!(
+                "unicycle loss index {bad} out of range for {d} states"
+            )));
+        }
+        for (k, i) in idx.iter().enumerate() {
+            if idx[..k].contains(i) {
+                return Err(CoreError::InvalidSpec(format!(
+                    "unicycle loss indices must be distinct (x_c, y_c, roll, yaw, pitch), got {idx:?}"
+                )));
+            }
+        }
+        for (what, v) in [
+            ("wheel radius", loss.wheel_radius),
+            ("rod length", loss.rod_length),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(CoreError::InvalidSpec(format!(
+                    "unicycle loss {what} must be finite and non-negative, got {v}"
+                )));
+            }
+        }
+        let (rw, r) = (loss.wheel_radius, loss.rod_length);
+        // x' = P x: the state, then θ + ψ (index d) and ψ − θ (index d + 1).
+        let mut p = DMatrix::zeros(d + 2, d);
+        p.view_mut((0, 0), (d, d)).fill_with_identity();
+        p[(d, loss.roll)] = 1.0;
+        p[(d, loss.pitch)] = 1.0;
+        p[(d + 1, loss.roll)] = -1.0;
+        p[(d + 1, loss.pitch)] = 1.0;
+        let angles = [loss.roll, d, d + 1, loss.pitch];
+        // g(x') = [x'; sin, cos of each angle in that order] (D + 2 + 8).
+        let t = d + 2;
+        let (cos_th, cos_sum, cos_diff) = (t + 1, t + 3, t + 5);
+        let (sin_th, sin_psi) = (t, t + 6);
+        let mut l = DMatrix::zeros(4, t + 8);
+        l[(0, cos_th)] = rw;
+        l[(0, cos_sum)] = r / 2.0;
+        l[(0, cos_diff)] = r / 2.0;
+        l[(1, loss.x_c)] = 1.0;
+        l[(1, sin_psi)] = -r;
+        l[(2, loss.y_c)] = 1.0;
+        l[(2, sin_th)] = rw + r;
+        l[(3, loss.yaw)] = 1.0;
+        let q = DMatrix::from_diagonal(&DVector::from_vec(vec![
+            8.0,
+            0.5,
+            0.5,
+            (0.25 / std::f64::consts::PI).powi(2),
+        ]));
+        // Target x' = 0 (upright, over the target, yaw 0): the offset of L
+        // g(0) removes r_w + r from dz.
+        let sat = SaturatingCost::new(
+            t,
+            &DVector::zeros(t),
+            loss.width,
+            &angles,
+            Some(&l),
+            Some(&q),
+        )?;
+        let pre = LinearMap::without_offset(p)?;
+        let block = Chain::new(pre.clone(), sat.block.clone())?;
+        Ok(Self { pre, sat, block })
+    }
+
+    fn eval(&self, x: &DVector<f64>) -> f64 {
+        self.sat.eval(&(self.pre.matrix() * x))
+    }
 }
 
 /// c = (x − x*)ᵀ W (x − x*) at x ~ N(μ, Σ) (PILCO `lossQuad.m`, MATH.md §5),
@@ -592,8 +732,40 @@ mod tests {
         .unwrap()
     }
 
+    /// PILCO's unicycle loss on pilcod's unicycle state [x_c, y_c, θ, φ, ψ,
+    /// rates…] (r_w = 0.22, r = 0.81, width 1; SYSTEMS.md).
+    fn unicycle_loss(width: f64) -> Cost {
+        CostSpec::Unicycle(UnicycleLoss {
+            x_c: 0,
+            y_c: 1,
+            roll: 2,
+            yaw: 3,
+            pitch: 4,
+            wheel_radius: 0.22,
+            rod_length: 0.81,
+            width,
+        })
+        .build(10)
+        .unwrap()
+    }
+
+    /// SYSTEMS.md's formula for the unicycle loss, with the drop of the top
+    /// written geometrically: the top is at height (r_w + r cos ψ) cos θ
+    /// above the contact point (wheel centre r_w cos θ, then the frame r
+    /// along c3, whose vertical component is cos ψ cos θ).
+    fn unicycle_formula(x: &DVector<f64>, width: f64) -> f64 {
+        let (rw, r) = (0.22, 0.81);
+        let (th, phi, psi) = (x[2], x[3], x[4]);
+        let dz = (rw + r * psi.cos()) * th.cos() - (rw + r);
+        let dx = x[0] - r * psi.sin();
+        let dy = x[1] + (r + rw) * th.sin();
+        let q = 4.0 * dz * dz + 0.25 * dx * dx + 0.25 * dy * dy + 0.5 * (phi / (4.0 * PI)).powi(2);
+        1.0 - (-q / (width * width)).exp()
+    }
+
     fn all_costs() -> Vec<(Cost, usize)> {
         vec![
+            (unicycle_loss(1.0), 10),
             (cart_pole(), 4),
             (plain_saturating(), 3),
             (quadratic(), 3),
@@ -773,6 +945,128 @@ mod tests {
         );
     }
 
+    /// Reference: SYSTEMS.md's formula (`unicycle_formula`, the drop of the
+    /// top written geometrically) at states from upright to fallen, and its
+    /// limits: upright over the target costs 0; fallen sideways (θ = π/2)
+    /// the top has dropped by r_w + r and moved r_w + r sideways, so
+    /// ½ eᵀWe = 4 (r_w + r)² + ¼ (r_w + r)²; the vertical drop weighs 16
+    /// times a horizontal offset of the same size.
+    #[test]
+    fn unicycle_loss_is_pilcos_formula() {
+        let mut r = rng(68);
+        for width in [1.0, 0.7] {
+            let c = unicycle_loss(width);
+            for scale in [0.05, 0.5, 2.0] {
+                for _ in 0..20 {
+                    let x = random_vector(&mut r, 10, scale);
+                    let (got, want) = (c.cost(&x).unwrap(), unicycle_formula(&x, width));
+                    assert!((got - want).abs() < 1e-14, "{got} vs {want} at {x}");
+                }
+            }
+        }
+        let c = unicycle_loss(1.0);
+        assert!(c.cost(&DVector::zeros(10)).unwrap().abs() < 1e-15);
+        let mut fallen = DVector::zeros(10);
+        fallen[2] = PI / 2.0;
+        let h: f64 = 0.22 + 0.81;
+        let want = 1.0 - (-(4.0 + 0.25) * h * h).exp();
+        assert!((c.cost(&fallen).unwrap() - want).abs() < 1e-14);
+        // Upright 0.5 m from the target: ¼ dx² only.
+        let mut off = DVector::zeros(10);
+        off[0] = 0.5;
+        assert!((c.cost(&off).unwrap() - (1.0 - (-0.0625f64).exp())).abs() < 1e-15);
+        // A small tilt forward: dz = O(ψ²), dx = −r ψ.
+        let mut tilt = DVector::zeros(10);
+        tilt[4] = 0.01;
+        let dx = 0.81 * 0.01f64.sin();
+        let dz = (0.22 + 0.81 * 0.01f64.cos()) - h;
+        let want = 1.0 - (-(4.0 * dz * dz + 0.25 * dx * dx)).exp();
+        assert!((c.cost(&tilt).unwrap() - want).abs() < 1e-15);
+    }
+
+    /// The unicycle loss is moment matched like `loss_unicycle.m`: the
+    /// saturating stage is exact on the Gaussian over e, so sampling e from
+    /// that Gaussian must agree within 5 standard errors (2·10⁵ samples);
+    /// against the loss of sampled states the moment-matching error is
+    /// small at the spreads of a balancing unicycle (stated tolerances,
+    /// measured values in the comments).
+    #[test]
+    fn unicycle_loss_matches_monte_carlo() {
+        let c = unicycle_loss(1.0);
+        let Kind::Unicycle(uc) = &c.kind else {
+            unreachable!()
+        };
+        let mut r = rng(69);
+        for (k, spread) in [0.05, 0.2].into_iter().enumerate() {
+            let mut m = random_vector(&mut r, 10, spread);
+            m[0] += 0.3;
+            let s = random_spd(&mut r, 10, spread * spread);
+            let mo = c.moments(&m, &s).unwrap();
+            // Stage check: the Gaussian over e and the exact saturating cost.
+            let pre = uc.pre.moments(&m, &s).unwrap();
+            let eg = uc.sat.block.first().moments(&pre.mean, &pre.cov).unwrap();
+            let sat = uc.sat.block.second();
+            let f = |e: &DVector<f64>| {
+                DVector::from_element(1, 1.0 - (-0.5 * e.dot(&(&sat.w * e))).exp())
+            };
+            let mc = monte_carlo(&f, &eg.mean, &eg.cov, 200_000, 70 + k as u64);
+            assert!((mo.mean[0] - mc.mean[0]).abs() < 5.0 * mc.mean_se[0]);
+            assert!((mo.cov[(0, 0)] - mc.cov[(0, 0)]).abs() < 5.0 * mc.cov_se[(0, 0)]);
+            // Against the loss of sampled states.
+            let t = monte_carlo(
+                &|x| DVector::from_element(1, c.cost(x).unwrap()),
+                &m,
+                &s,
+                200_000,
+                72 + k as u64,
+            );
+            eprintln!(
+                "spread {spread}: moment matched {} (var {}), Monte Carlo {} ± {} (var {})",
+                mo.mean[0],
+                mo.cov[(0, 0)],
+                t.mean[0],
+                t.mean_se[0],
+                t.cov[(0, 0)]
+            );
+            // Measured: spread 0.05 (angles ~3°), mean 0.029797 vs 0.029815 ±
+            // 0.000020, variance 8.130e-5 vs 8.143e-5; spread 0.2 (~11°), mean
+            // 0.12037 vs 0.11803 ± 0.00022, variance 0.00687 vs 0.00927.
+            let (tol_mean, tol_var) = [(1e-4, 1e-6), (5e-3, 4e-3)][k];
+            assert!(
+                (mo.mean[0] - t.mean[0]).abs() < tol_mean,
+                "{} vs {}",
+                mo.mean[0],
+                t.mean[0]
+            );
+            assert!((mo.cov[(0, 0)] - t.cov[(0, 0)]).abs() < tol_var);
+        }
+    }
+
+    /// Roll and pitch are compared modulo 2π (through sines and cosines):
+    /// shifting either by 2π changes neither the moments nor the Jacobians.
+    #[test]
+    fn unicycle_loss_is_periodic_in_roll_and_pitch() {
+        let c = unicycle_loss(1.0);
+        let mut r = rng(71);
+        let m = random_vector(&mut r, 10, 0.5);
+        let s = random_spd(&mut r, 10, 0.1);
+        let (a, ja) = c.moments_with_jacobians(&m, &s).unwrap();
+        for (i, shift) in [(2, 2.0 * PI), (4, -2.0 * PI)] {
+            let mut m2 = m.clone();
+            m2[i] += shift;
+            let (b, jb) = c.moments_with_jacobians(&m2, &s).unwrap();
+            assert!((&a.mean - &b.mean).amax() < 1e-12);
+            assert!((&a.cov - &b.cov).amax() < 1e-12);
+            assert!((&a.io - &b.io).amax() < 1e-12);
+            assert!((&ja.dmean_dm - &jb.dmean_dm).amax() < 1e-10);
+            assert!((&ja.dmean_ds - &jb.dmean_ds).amax() < 1e-10);
+        }
+        // The yaw is not periodic: a turn of 2π costs.
+        let mut turned = DVector::zeros(10);
+        turned[3] = 2.0 * PI;
+        assert!(c.cost(&turned).unwrap() > 0.1);
+    }
+
     #[test]
     fn rejects_bad_specs_and_inputs() {
         let t = DVector::zeros(3);
@@ -813,6 +1107,25 @@ mod tests {
             .is_err()
         );
         assert!(CostSpec::Pendulum { angle: 2 }.build(2).is_err());
+        let loss = |x_c, width, r: f64| {
+            CostSpec::Unicycle(UnicycleLoss {
+                x_c,
+                y_c: 1,
+                roll: 2,
+                yaw: 3,
+                pitch: 4,
+                wheel_radius: 0.22,
+                rod_length: r,
+                width,
+            })
+            .build(10)
+        };
+        assert!(loss(0, 1.0, 0.81).is_ok());
+        assert!(loss(10, 1.0, 0.81).is_err());
+        assert!(loss(2, 1.0, 0.81).is_err()); // x_c is the roll
+        assert!(loss(0, 0.0, 0.81).is_err());
+        assert!(loss(0, 1.0, -0.1).is_err());
+        assert!(loss(0, 1.0, f64::NAN).is_err());
         let c = quadratic();
         assert!(c.cost(&DVector::zeros(2)).is_err());
         assert!(c.cost(&DVector::from_element(3, f64::NAN)).is_err());

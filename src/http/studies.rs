@@ -190,6 +190,8 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     let system = sim::by_name(&body.system, Variant::Paper)
         .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
     let d = cli_defaults(&body.system, ".".into()).map_err(ApiError::internal)?;
+    // The command line's defaults for this system (its scenario's, if any).
+    let o = d.loop_options().map_err(ApiError::internal)?;
     let methods: Vec<String> = match &body.methods {
         None => d.methods.clone(),
         Some(m) if m.is_empty() => {
@@ -233,7 +235,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
             "first_seed: first_seed + seeds overflows",
         ));
     }
-    let iterations = body.iterations.unwrap_or(d.iterations);
+    let iterations = body.iterations.unwrap_or(o.iterations);
     at_least_one("iterations", iterations)?;
     validate::limit("iterations", iterations, config.max_iterations)?;
     let sigma_kappa = match &body.sigma_kappa {
@@ -272,20 +274,20 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
             config.max_horizon,
         )?;
     }
-    let initial_rollouts = body.initial_rollouts.unwrap_or(d.initial_rollouts);
+    let initial_rollouts = body.initial_rollouts.unwrap_or(o.initial_rollouts);
     at_least_one("initial_rollouts", initial_rollouts)?;
     validate::limit("initial_rollouts", initial_rollouts, 50)?;
     let (pls, pev) = budget(
         "policy_budget",
         &body.policy_budget,
-        d.policy_line_searches,
-        d.policy_evaluations,
+        o.policy_line_searches,
+        o.policy_evaluations,
     )?;
     let (tls, tev) = budget(
         "train_budget",
         &body.train_budget,
-        d.train_line_searches,
-        d.train_evaluations,
+        o.train_line_searches,
+        o.train_evaluations,
     )?;
     let sparse = sparse_settings(
         body.sparse.as_ref().map(Option::as_ref),
@@ -301,7 +303,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     let threads = body.threads.unwrap_or(1);
     at_least_one("threads", threads)?;
     validate::limit("threads (the machine's cores)", threads, cores)?;
-    let fresh_starts = body.fresh_starts.unwrap_or(d.fresh_starts);
+    let fresh_starts = body.fresh_starts.unwrap_or(o.fresh_starts);
     validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
     let mut spec = StudySpec {
         system: body.system.clone(),

@@ -405,7 +405,7 @@ async fn store_outcome(
         .await?;
         let policy = PolicyDoc {
             // As `experiment::controller` builds them.
-            kind: if spec.system == "unicycle" {
+            kind: if spec.system.starts_with("unicycle") {
                 "linear".into()
             } else {
                 "rbf".into()

@@ -14,7 +14,7 @@ use super::models::ModelCache;
 use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
 use crate::core::CoreError;
-use crate::core::cost::CostSpec;
+use crate::core::cost::{CostSpec, UnicycleLoss};
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::trig::TrigFeatures;
@@ -212,6 +212,17 @@ pub enum CostDoc {
     },
     /// (1 + cos θ)/2 of the angle state `angle` (the paper's pendulum cost).
     Pendulum { angle: usize },
+    /// PILCO's unicycle loss (`core::cost::UnicycleLoss`).
+    Unicycle {
+        x_c: usize,
+        y_c: usize,
+        roll: usize,
+        yaw: usize,
+        pitch: usize,
+        wheel_radius: f64,
+        rod_length: f64,
+        width: f64,
+    },
 }
 
 impl CostDoc {
@@ -248,6 +259,25 @@ impl CostDoc {
                 weights: matrix_of_rows(weights)?,
             },
             CostDoc::Pendulum { angle } => CostSpec::Pendulum { angle: *angle },
+            CostDoc::Unicycle {
+                x_c,
+                y_c,
+                roll,
+                yaw,
+                pitch,
+                wheel_radius,
+                rod_length,
+                width,
+            } => CostSpec::Unicycle(UnicycleLoss {
+                x_c: *x_c,
+                y_c: *y_c,
+                roll: *roll,
+                yaw: *yaw,
+                pitch: *pitch,
+                wheel_radius: *wheel_radius,
+                rod_length: *rod_length,
+                width: *width,
+            }),
         })
     }
 
@@ -277,6 +307,16 @@ impl CostDoc {
                 weights: rows(weights),
             },
             CostSpec::Pendulum { angle } => CostDoc::Pendulum { angle: *angle },
+            CostSpec::Unicycle(l) => CostDoc::Unicycle {
+                x_c: l.x_c,
+                y_c: l.y_c,
+                roll: l.roll,
+                yaw: l.yaw,
+                pitch: l.pitch,
+                wheel_radius: l.wheel_radius,
+                rod_length: l.rod_length,
+                width: l.width,
+            },
         }
     }
 }

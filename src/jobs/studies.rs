@@ -81,25 +81,25 @@ impl StudySpec {
         a.methods = self.methods.clone();
         a.seeds = self.seeds;
         a.first_seed = self.first_seed;
-        a.iterations = self.iterations;
+        a.iterations = Some(self.iterations);
         a.sigma_kappa = self.sigma_kappa.clone();
         a.threads = Some(self.threads);
         a.horizon = self.horizon;
-        a.initial_rollouts = self.initial_rollouts;
-        a.policy_line_searches = self.policy_line_searches;
-        a.policy_evaluations = self.policy_evaluations;
-        a.train_line_searches = self.train_line_searches;
-        a.train_evaluations = self.train_evaluations;
+        a.initial_rollouts = Some(self.initial_rollouts);
+        a.policy_line_searches = Some(self.policy_line_searches);
+        a.policy_evaluations = Some(self.policy_evaluations);
+        a.train_line_searches = Some(self.train_line_searches);
+        a.train_evaluations = Some(self.train_evaluations);
         match self.sparse {
             Some(s) => {
                 a.no_sparse = false;
-                a.sparse_threshold = s.threshold;
-                a.inducing = s.inducing;
+                a.sparse_threshold = Some(s.threshold);
+                a.inducing = Some(s.inducing);
                 a.sparse_subset = s.subset;
             }
             None => a.no_sparse = true,
         }
-        a.fresh_starts = self.fresh_starts;
+        a.fresh_starts = Some(self.fresh_starts);
         a.summary_only = false;
         Ok(a)
     }

@@ -8,16 +8,22 @@
 //! measurement noise and the cost on the true state.
 //!
 //! [`rollout`] runs a policy on a system: x_0 ~ N(μ_0, Σ_0); at each step the
-//! policy sees the noisy observation y_t = x_t + ε, ε ~ N(0, diag(σ²)); its
-//! action is clipped to [−u_max, u_max] and held constant (zero-order hold)
-//! while Dormand–Prince 5(4) (`ode_solvers::Dopri5`, rtol = atol = 1e-10)
-//! integrates the true state over Δt. Costs are scored on the true state.
+//! policy sees the noisy observation y_t ([`System::observation`]: by
+//! default x_t + ε, ε ~ N(0, diag(σ²))); its action is clipped to
+//! [−u_max, u_max] and held constant (zero-order hold) while Dormand–Prince
+//! 5(4) (`ode_solvers::Dopri5`, rtol = atol = 1e-10) integrates the true
+//! state over Δt. Costs are scored on the true state. A system can stop a
+//! rollout ([`System::terminated`], e.g. a fallen unicycle), keeping or
+//! discarding the step that ended it ([`System::keeps_terminal_step`]).
 //! Everything random comes from one seeded [`ChaCha8Rng`], so the same seed
 //! gives the same rollout.
 //!
 //! Systems: [`pendulum::Pendulum`] (paper VI-A, and PILCO's variant),
 //! [`cartpole::CartPole`] (PILCO's benchmark), [`unicycle::Unicycle`]
-//! (paper VI-B). Look them up with [`by_name`].
+//! (paper VI-B, as PILCO's own scenario sets it up; `unicycle-offset` is
+//! pilcod's earlier set-up). Look them up with [`by_name`]. A system may also
+//! carry the settings of its reference scenario ([`System::scenario`]) and
+//! its own learning cost ([`System::learning_cost`]).
 
 pub mod cartpole;
 pub mod pendulum;
@@ -127,10 +133,76 @@ pub trait System: Send + Sync {
     /// Whether a rollout counts as a success on the task (each system
     /// documents its criterion).
     fn solved(&self, rollout: &Rollout) -> bool;
+    /// Whether the step into a [`System::terminated`] state is recorded
+    /// (default) or discarded, as PILCO's `base/rollout.m` does (`H = i − 1`:
+    /// neither that transition nor the state it reached is kept).
+    fn keeps_terminal_step(&self) -> bool {
+        true
+    }
+    /// What the learner observes of the true state x (D): by default
+    /// y = x + ε, ε ~ N(0, diag(σ²)) with σ² = [`System::measurement_noise_variance`]
+    /// (one standard normal per state, in order, from `rng`).
+    fn observation(&self, x: &DVector<f64>, rng: &mut ChaCha8Rng) -> DVector<f64> {
+        additive_noise(&self.measurement_noise_variance(), x, rng)
+    }
+    /// Bounds of the uniformly random actions of the initial rollouts
+    /// (MATH.md §9 step 1): by default the action bounds.
+    fn random_action_bounds(&self) -> DVector<f64> {
+        self.action_bounds()
+    }
+    /// The learning-loop settings of the system's reference scenario (the
+    /// PILCO package's settings file), where it has one; unset fields take
+    /// the command line's generic defaults.
+    fn scenario(&self) -> Scenario {
+        Scenario::default()
+    }
+    /// The system's own learning cost, if it defines one (otherwise the
+    /// experiment layer chooses it).
+    fn learning_cost(&self) -> Option<crate::core::cost::CostSpec> {
+        None
+    }
+}
+
+/// A system's reference learning-loop settings ([`System::scenario`]);
+/// `None` leaves a setting to the caller's generic default.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Scenario {
+    /// Random rollouts before the first iteration (PILCO's `J`).
+    pub initial_rollouts: Option<usize>,
+    /// Learning iterations (PILCO's `N`).
+    pub iterations: Option<usize>,
+    /// Policy optimisation: line searches per optimisation.
+    pub policy_line_searches: Option<u64>,
+    /// Policy optimisation: value-and-gradient evaluations (PILCO's
+    /// `opt.length`, negative there: a count of evaluations).
+    pub policy_evaluations: Option<u64>,
+    /// GP training: line searches per GP (PILCO's `trainOpt`).
+    pub train_line_searches: Option<u64>,
+    /// GP training: evaluations per GP (or pair).
+    pub train_evaluations: Option<u64>,
+    /// Sparse (FITC) models above `threshold` transitions with `inducing`
+    /// inducing inputs (PILCO's `dynmodel.induce`).
+    pub sparse: Option<SparseScenario>,
+    /// Policy optimisations from fresh random policies per iteration besides
+    /// the warm start (PILCO: 0).
+    pub fresh_starts: Option<usize>,
+}
+
+/// When a scenario's models go sparse ([`Scenario::sparse`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SparseScenario {
+    pub threshold: usize,
+    pub inducing: usize,
 }
 
 /// The known system names (for [`by_name`]).
-pub const SYSTEM_NAMES: &[&str] = &["pendulum", "pendulum-pilco", "cartpole", "unicycle"];
+pub const SYSTEM_NAMES: &[&str] = &[
+    "pendulum",
+    "pendulum-pilco",
+    "cartpole",
+    "unicycle",
+    "unicycle-offset",
+];
 
 /// Which published parameter set to use where the paper and the PILCO
 /// package differ (only the pendulum differs; SYSTEMS.md).
@@ -144,8 +216,10 @@ pub enum Variant {
 }
 
 /// Looks up a built-in system. `"pendulum-pilco"` is the pendulum with
-/// [`Variant::Pilco`] whatever `variant` says. Cart-pole and unicycle have one
-/// parameter set each and ignore `variant`.
+/// [`Variant::Pilco`] whatever `variant` says. Cart-pole and unicycle ignore
+/// `variant`: `"unicycle"` is PILCO's own unicycle scenario,
+/// `"unicycle-offset"` pilcod's earlier set-up
+/// ([`unicycle::UnicycleSetup`]).
 pub fn by_name(name: &str, variant: Variant) -> Result<Box<dyn System>, SimError> {
     use pendulum::{Pendulum, PendulumParams};
     match name {
@@ -159,6 +233,9 @@ pub fn by_name(name: &str, variant: Variant) -> Result<Box<dyn System>, SimError
         )?)),
         "unicycle" => Ok(Box::new(unicycle::Unicycle::new(
             unicycle::UnicycleParams::default(),
+        )?)),
+        "unicycle-offset" => Ok(Box::new(unicycle::Unicycle::new(
+            unicycle::UnicycleParams::offset(),
         )?)),
         _ => Err(SimError::UnknownSystem {
             name: name.to_string(),
@@ -342,9 +419,14 @@ pub fn initial_gaussian(system: &dyn System) -> crate::core::moments::Gaussian {
     }
 }
 
-/// y = x + ε, ε ~ N(0, diag(σ²)) (D).
+/// What the learner observes of x (D): [`System::observation`].
 pub fn observe(system: &dyn System, x: &DVector<f64>, rng: &mut ChaCha8Rng) -> DVector<f64> {
-    let var = system.measurement_noise_variance();
+    system.observation(x, rng)
+}
+
+/// y = x + ε, ε ~ N(0, diag(var)) (D), one standard normal per entry in
+/// order.
+pub fn additive_noise(var: &DVector<f64>, x: &DVector<f64>, rng: &mut ChaCha8Rng) -> DVector<f64> {
     DVector::from_iterator(
         x.len(),
         x.iter().zip(var.iter()).map(|(&v, &s2)| {
@@ -358,8 +440,11 @@ pub fn observe(system: &dyn System, x: &DVector<f64>, rng: &mut ChaCha8Rng) -> D
 ///
 /// The policy sees the noisy observation y_t (D) and returns an action (U),
 /// which is clipped to the bounds and held over Δt. The rollout stops early
-/// when [`System::terminated`] holds for a new state. Random draws, in order:
-/// x_0, then y_t before each policy call, then y_T.
+/// when [`System::terminated`] holds for a new state; that last step is kept
+/// or, if the system says so ([`System::keeps_terminal_step`], PILCO's
+/// rule), discarded, so the rollout ends at the last state before it.
+/// Random draws, in order: x_0, then y_t before each policy call, then y_T
+/// (unless the discarded step's y_t is the last observation).
 pub fn rollout(
     system: &dyn System,
     policy: &mut dyn FnMut(&DVector<f64>) -> DVector<f64>,
@@ -388,11 +473,19 @@ pub fn rollout_from(
     let mut observed = Vec::with_capacity(horizon + 1);
     let mut actions = Vec::with_capacity(horizon);
     let mut terminated_early = false;
+    let mut last_observation = None;
     let mut x = x0;
     for t in 0..horizon {
         let y = observe(system, &x, rng);
         let u = clip_action(system, &policy(&y))?;
         let next = integrate(system, &x, &u, system.dt())?;
+        if system.terminated(&next) && !system.keeps_terminal_step() {
+            // PILCO's rollout.m: the step that violates the constraint is
+            // not recorded; the rollout ends at x_t, observed as y_t.
+            terminated_early = true;
+            last_observation = Some(y);
+            break;
+        }
         states.push(x);
         observed.push(y);
         actions.push(u);
@@ -402,7 +495,10 @@ pub fn rollout_from(
             break;
         }
     }
-    let y = observe(system, &x, rng);
+    let y = match last_observation {
+        Some(y) => y,
+        None => observe(system, &x, rng),
+    };
     states.push(x);
     observed.push(y);
     let costs = states.iter().map(|s| system.true_cost(s)).collect();
@@ -416,14 +512,15 @@ pub fn rollout_from(
     })
 }
 
-/// A rollout with actions drawn uniformly in [−u_max, u_max] at each step
-/// (MATH.md §9 step 1), from the same `rng`.
+/// A rollout with actions drawn uniformly in the system's random-action
+/// bounds ([`System::random_action_bounds`], by default [−u_max, u_max]) at
+/// each step (MATH.md §9 step 1), from the same `rng`.
 pub fn random_rollout(
     system: &dyn System,
     horizon: usize,
     rng: &mut ChaCha8Rng,
 ) -> Result<Rollout, SimError> {
-    let bounds = system.action_bounds();
+    let bounds = system.random_action_bounds();
     let x0 = sample_initial_state(system, rng)?;
     // The policy closure cannot borrow `rng` while `rollout_from` does, so the
     // actions come from a second generator seeded from the first.
@@ -632,12 +729,14 @@ mod tests {
             let t = a.steps();
             if a.terminated_early {
                 assert!(t < sys.default_horizon());
-                assert!(sys.terminated(&a.state(t)));
+                // The terminal state is recorded, or (PILCO's rule) the step
+                // into it is not and no recorded state has fallen.
+                assert_eq!(sys.terminated(&a.state(t)), sys.keeps_terminal_step());
                 assert!((0..t).all(|i| !sys.terminated(&a.state(i))));
             } else {
                 assert_eq!(t, sys.default_horizon(), "{name}");
             }
-            if *name == "unicycle" {
+            if name.starts_with("unicycle") {
                 assert!(
                     a.terminated_early,
                     "random torques should topple the unicycle"

@@ -57,10 +57,69 @@
 //! Known pairs: (θ, θ̇), (φ, φ̇), (ψ, ψ̇). No state is declared an angle for
 //! the GP inputs: the tilts stay small while balancing, and φ does not enter
 //! the dynamics at all in this frame (PILCO's settings also use no angles).
+//!
+//! # PILCO's scenario (the default) and the earlier set-up
+//!
+//! [`UnicycleSetup::Pilco`] (system `unicycle`) is the PILCO package's own
+//! scenario (`scenarios/unicycle/settings_unicycle.m`, `loss_unicycle.m`,
+//! `augment_unicycle.m` and `base/rollout.m`; SYSTEMS.md "The unicycle as
+//! PILCO's own scenario sets it up"):
+//!
+//! - learner state: PILCO's `dyno` (θ̇, φ̇, ψ̇_w, ψ̇_f, ψ̇_t, x_c, y_c, θ, φ,
+//!   ψ_f) in this module's order ([`PILCO_STATE_ORDER`]), all predicted as
+//!   differences;
+//! - x_0 ~ N(0, S0) with S0 = diag(0.02² on the rates and angles, 0.1² on
+//!   the contact point x, y, hence on x_c, y_c);
+//! - measurement noise as `rollout.m` adds it: std 0.01 on the five rates and
+//!   0.003 on x, y and the angles, with x_c, y_c then computed from the noisy
+//!   x, y and φ (`augment_unicycle.m`; [`System::observation`]);
+//! - random rollouts: 10, with torques uniform in ±u_max/5 = ±(2, 10) N m;
+//! - the rollout stops when |θ| or |ψ| > π/2 and, as `rollout.m` does, the
+//!   step that crossed is discarded;
+//! - the cost is PILCO's loss ([`crate::core::cost::UnicycleLoss`]: vertical
+//!   drop, horizontal offsets, yaw), both the learning cost and the true cost
+//!   (so predicted and actual cost-to-go measure the same thing);
+//! - Δt = 0.15 s, H = 67; 40 learning iterations; policy optimisation 150
+//!   evaluations; GP training 300 line searches; FITC with 300 inducing
+//!   inputs above 300 transitions ([`System::scenario`]).
+//!
+//! [`UnicycleSetup::Offset`] (system `unicycle-offset`) is pilcod's earlier
+//! set-up, the one of docs/results.md's first unicycle studies: random
+//! torques over the full bounds, the terminal step kept, noise added to x_c
+//! and y_c directly, and a cost on the horizontal offset of the top only
+//! ([`Unicycle::top_distance_squared`] for the true cost, its first-order
+//! horizontal part for learning).
 
 use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, SVector, Vector3};
+use rand_chacha::ChaCha8Rng;
 
-use super::{Rollout, SimError, System};
+use super::{Rollout, Scenario, SimError, SparseScenario, System};
+use crate::core::cost::{CostSpec, UnicycleLoss};
+
+/// Which unicycle set-up (module docs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum UnicycleSetup {
+    /// The PILCO package's own scenario (system `unicycle`).
+    #[default]
+    Pilco,
+    /// pilcod's earlier set-up (system `unicycle-offset`).
+    Offset,
+}
+
+/// PILCO's learner state `dyno` (θ̇, φ̇, ψ̇_w, ψ̇_f, ψ̇_t, x_c, y_c, θ, φ, ψ_f)
+/// as indices into this module's state.
+pub const PILCO_STATE_ORDER: [usize; 10] = [
+    ROLL_RATE,
+    YAW_RATE,
+    WHEEL_RATE,
+    PITCH_RATE,
+    TURNTABLE_RATE,
+    XC,
+    YC,
+    ROLL,
+    YAW,
+    PITCH,
+];
 
 /// Physical and task parameters (SYSTEMS.md; PILCO `dynamics_unicycle.m`).
 #[derive(Debug, Clone, PartialEq)]
@@ -116,13 +175,42 @@ pub struct UnicycleParams {
     /// Largest |θ| and |ψ| (rad) for which a state counts as upright in
     /// [`System::solved`].
     pub upright_tolerance: f64,
+    /// Fraction of the torque bounds the random rollouts' torques span
+    /// (PILCO: `policy.maxU/5`; the earlier set-up: 1).
+    pub random_torque_fraction: f64,
+    /// The true and learning cost: PILCO's loss or the earlier set-up's
+    /// offset cost.
+    pub cost: UnicycleCost,
+    /// Whether the step that fell is recorded (the earlier set-up) or
+    /// discarded (PILCO's `rollout.m`).
+    pub keep_terminal_step: bool,
+    /// Whether x_c and y_c are observed through the noisy world contact
+    /// point and yaw (PILCO's `rollout.m` + `augment_unicycle.m`) or with
+    /// noise of their own (the earlier set-up).
+    pub world_frame_observation: bool,
+    /// The set-up's name and scenario (module docs): PILCO's
+    /// (`unicycle`) or the earlier one (`unicycle-offset`). The fields above
+    /// can be varied one at a time for a study of their effects.
+    pub setup: UnicycleSetup,
+}
+
+/// Which cost a unicycle set-up scores and learns with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UnicycleCost {
+    /// PILCO's loss ([`Unicycle::pilco_loss`], [`UnicycleLoss`]) for both.
+    Pilco,
+    /// The earlier set-up: true cost on the top's distance
+    /// ([`Unicycle::top_distance_squared`]), learning cost on its horizontal
+    /// offset only.
+    Offset,
 }
 
 impl Default for UnicycleParams {
-    /// SYSTEMS.md's parameters; Δt = 0.15 s, H = 67 (10 s); x_0: x_c, y_c
-    /// std 0.1 m, angles and rates std 0.02 (PILCO `settings_unicycle.m`,
-    /// whose 0.1 entries are the contact position); noise 0.003² on positions
-    /// and angles, 0.01² on rates (PILCO's plant.noise).
+    /// SYSTEMS.md's parameters, PILCO's scenario: Δt = 0.15 s, H = 67
+    /// (10 s); x_0: x_c, y_c std 0.1 m, angles and rates std 0.02 (PILCO
+    /// `settings_unicycle.m`, whose 0.1 entries are the contact position);
+    /// noise 0.003² on positions and angles, 0.01² on rates (PILCO's
+    /// plant.noise); random torques within a fifth of the bounds.
     fn default() -> Self {
         let dt = 0.15;
         Self {
@@ -151,6 +239,26 @@ impl Default for UnicycleParams {
             cost_wheel_radius: 0.22,
             cost_width: 1.0,
             upright_tolerance: 0.3,
+            random_torque_fraction: 0.2,
+            cost: UnicycleCost::Pilco,
+            keep_terminal_step: false,
+            world_frame_observation: true,
+            setup: UnicycleSetup::Pilco,
+        }
+    }
+}
+
+impl UnicycleParams {
+    /// pilcod's earlier set-up (`unicycle-offset`): random torques over the
+    /// full bounds, otherwise the same physics and distributions.
+    pub fn offset() -> Self {
+        Self {
+            random_torque_fraction: 1.0,
+            cost: UnicycleCost::Offset,
+            keep_terminal_step: true,
+            world_frame_observation: false,
+            setup: UnicycleSetup::Offset,
+            ..Self::default()
         }
     }
 }
@@ -227,6 +335,7 @@ impl Unicycle {
             ("initial_angle_std", p.initial_angle_std),
             ("cost_width", p.cost_width),
             ("upright_tolerance", p.upright_tolerance),
+            ("random_torque_fraction", p.random_torque_fraction),
         ];
         for (what, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -427,6 +536,87 @@ impl Unicycle {
         let target = Vector3::new(x[XC], x[YC], rw + r);
         (top - target).norm_squared()
     }
+
+    /// PILCO's unicycle loss at a state (`loss_unicycle.m` at zero
+    /// variance, SYSTEMS.md) in this module's conventions:
+    /// 1 − exp(−(4 dz² + ¼ dx² + ¼ dy² + ½ (φ/(4π))²) / a²), with dz the drop
+    /// of the top below upright (r_w cos θ + r cos θ cos ψ − r_w − r),
+    /// dx = x_c − r sin ψ and dy = y_c + (r + r_w) sin θ (θ > 0 tilts the top
+    /// towards −y_c here), r_w = 0.22, r = 0.81, a = 1.
+    pub fn pilco_loss(&self, x: &DVector<f64>) -> f64 {
+        let (rw, r, a) = (
+            self.p.cost_wheel_radius,
+            self.p.cost_rod_length,
+            self.p.cost_width,
+        );
+        let (st, ct) = x[ROLL].sin_cos();
+        let (sp, cp) = x[PITCH].sin_cos();
+        let dz = rw * ct + r * ct * cp - (rw + r);
+        let dx = x[XC] - r * sp;
+        let dy = x[YC] + (r + rw) * st;
+        let yaw = x[YAW] / (4.0 * std::f64::consts::PI);
+        let q = 4.0 * dz * dz + 0.25 * dx * dx + 0.25 * dy * dy + 0.5 * yaw * yaw;
+        1.0 - (-q / (a * a)).exp()
+    }
+
+    /// The learning cost of the set-up as a cost specification over the
+    /// learner's state: PILCO's loss ([`UnicycleLoss`]), or for the earlier
+    /// set-up the saturating cost (width 1) on the horizontal offset of the
+    /// top from the target, (r sin ψ − x_c, −(r_w + r) sin θ − y_c), the true
+    /// cost's distance without its second-order vertical term.
+    pub fn learning_cost_spec(&self) -> CostSpec {
+        let (rw, r, width) = (
+            self.p.cost_wheel_radius,
+            self.p.cost_rod_length,
+            self.p.cost_width,
+        );
+        match self.p.cost {
+            UnicycleCost::Pilco => CostSpec::Unicycle(UnicycleLoss {
+                x_c: XC,
+                y_c: YC,
+                roll: ROLL,
+                yaw: YAW,
+                pitch: PITCH,
+                wheel_radius: rw,
+                rod_length: r,
+                width,
+            }),
+            UnicycleCost::Offset => {
+                let d = 10;
+                // Applied to g = [x; sin θ, cos θ, sin ψ, cos ψ] (angles ROLL, PITCH).
+                let mut map = DMatrix::zeros(2, d + 4);
+                map[(0, XC)] = -1.0;
+                map[(0, d + 2)] = r;
+                map[(1, YC)] = -1.0;
+                map[(1, d)] = -(rw + r);
+                CostSpec::Saturating {
+                    target: DVector::zeros(d),
+                    width,
+                    angles: vec![ROLL, PITCH],
+                    map: Some(map),
+                    weights: None,
+                }
+            }
+        }
+    }
+
+    /// PILCO's observation (`rollout.m` with `augment_unicycle.m`): noise on
+    /// the world contact point (x, y) = −R(φ)(x_c, y_c) and on every other
+    /// state, then (x_c, y_c) recomputed from the noisy x, y and φ. One
+    /// standard normal per state, in the state's order (x_c's for x, y_c's
+    /// for y).
+    fn pilco_observation(&self, x: &DVector<f64>, rng: &mut ChaCha8Rng) -> DVector<f64> {
+        let (s, c) = x[YAW].sin_cos();
+        let mut world = x.clone();
+        world[XC] = -(c * x[XC] - s * x[YC]);
+        world[YC] = -(s * x[XC] + c * x[YC]);
+        let mut y = super::additive_noise(&self.measurement_noise_variance(), &world, rng);
+        let (s, c) = y[YAW].sin_cos();
+        let (px, py) = (y[XC], y[YC]);
+        y[XC] = -(c * px + s * py);
+        y[YC] = -(-s * px + c * py);
+        y
+    }
 }
 
 fn speeds(x: &DVector<f64>) -> [f64; NS] {
@@ -441,7 +631,10 @@ fn speeds(x: &DVector<f64>) -> [f64; NS] {
 
 impl System for Unicycle {
     fn name(&self) -> &str {
-        "unicycle"
+        match self.p.setup {
+            UnicycleSetup::Pilco => "unicycle",
+            UnicycleSetup::Offset => "unicycle-offset",
+        }
     }
     fn state_names(&self) -> Vec<&'static str> {
         vec![
@@ -518,12 +711,18 @@ impl System for Unicycle {
         }
         dx
     }
-    /// Saturating cost 1 − exp(−d²/(2a²)), a = 1 m, on the distance d of the
-    /// top of the unicycle (0.22 + 0.81 m above the contact point when
-    /// upright) from its upright position over the target.
+    /// PILCO's loss ([`Unicycle::pilco_loss`]), or for the earlier set-up's
+    /// cost ([`UnicycleCost::Offset`]) the saturating cost 1 − exp(−d²/(2a²)), a = 1 m, on
+    /// the distance d of the top of the unicycle (0.22 + 0.81 m above the
+    /// contact point when upright) from its upright position over the target.
     fn true_cost(&self, x: &DVector<f64>) -> f64 {
-        let a = self.p.cost_width;
-        1.0 - (-self.top_distance_squared(x) / (2.0 * a * a)).exp()
+        match self.p.cost {
+            UnicycleCost::Pilco => self.pilco_loss(x),
+            UnicycleCost::Offset => {
+                let a = self.p.cost_width;
+                1.0 - (-self.top_distance_squared(x) / (2.0 * a * a)).exp()
+            }
+        }
     }
     /// Fallen: |θ| > π/2 or |ψ| > π/2.
     fn terminated(&self, x: &DVector<f64>) -> bool {
@@ -540,6 +739,56 @@ impl System for Unicycle {
                 let x = rollout.state(t);
                 !self.terminated(&x) && x[ROLL].abs() < tol && x[PITCH].abs() < tol
             })
+    }
+    /// PILCO discards the step that crossed |θ| or |ψ| = π/2; the earlier
+    /// set-up kept it (`keep_terminal_step`).
+    fn keeps_terminal_step(&self) -> bool {
+        self.p.keep_terminal_step
+    }
+    fn observation(&self, x: &DVector<f64>, rng: &mut ChaCha8Rng) -> DVector<f64> {
+        if self.p.world_frame_observation {
+            self.pilco_observation(x, rng)
+        } else {
+            super::additive_noise(&self.measurement_noise_variance(), x, rng)
+        }
+    }
+    /// ± `random_torque_fraction` × u_max (PILCO: ±(2, 10) N m).
+    fn random_action_bounds(&self) -> DVector<f64> {
+        DVector::from_iterator(
+            2,
+            self.p
+                .u_max
+                .iter()
+                .map(|m| m * self.p.random_torque_fraction),
+        )
+    }
+    /// PILCO's `settings_unicycle.m`: J = 10 random rollouts, N = 40
+    /// iterations, `opt.length = −150` (150 evaluations per policy
+    /// optimisation), `trainOpt = [300 300]` (300 line searches per GP),
+    /// `dynmodel.induce = zeros(300, 0, 1)` (FITC with 300 inducing inputs
+    /// once there are more than 300 transitions), and PILCO's warm-started
+    /// policy search only (no fresh starts). The earlier set-up has none
+    /// (the command line's generic defaults).
+    fn scenario(&self) -> Scenario {
+        match self.p.setup {
+            UnicycleSetup::Pilco => Scenario {
+                initial_rollouts: Some(10),
+                iterations: Some(40),
+                policy_line_searches: Some(150),
+                policy_evaluations: Some(150),
+                train_line_searches: Some(300),
+                train_evaluations: Some(600),
+                sparse: Some(SparseScenario {
+                    threshold: 300,
+                    inducing: 300,
+                }),
+                fresh_starts: Some(0),
+            },
+            UnicycleSetup::Offset => Scenario::default(),
+        }
+    }
+    fn learning_cost(&self) -> Option<CostSpec> {
+        Some(self.learning_cost_spec())
     }
 }
 
@@ -694,6 +943,290 @@ mod tests {
                 .unwrap();
             assert!(u.solved(&r), "fell after {} steps", r.steps());
         }
+    }
+
+    fn offset_sys() -> Unicycle {
+        Unicycle::new(UnicycleParams::offset()).unwrap()
+    }
+
+    // Reference: PILCO's `settings_unicycle.m` (SYSTEMS.md "The unicycle as
+    // PILCO's own scenario sets it up"), fact by fact: the learner's ten
+    // states are PILCO's `dyno`; S0 over them (the ODE state's variances,
+    // x_c and y_c inheriting the contact point's 0.1² because the rotation
+    // to the unicycle's frame keeps an isotropic Gaussian); the measurement
+    // noise (0.01 on the five rates, 0.003 on positions and angles); Δt,
+    // H = ceil(10/Δt); torque bounds and the random rollouts' fifth of them;
+    // J = 10, N = 40, the budgets and the sparse model; the stop rule's
+    // angles.
+    #[test]
+    fn pilco_scenario_facts() {
+        let u = sys();
+        assert_eq!(u.name(), "unicycle");
+        let mut seen = PILCO_STATE_ORDER.to_vec();
+        seen.sort_unstable();
+        assert_eq!(
+            seen,
+            (0..10).collect::<Vec<_>>(),
+            "a permutation of the state"
+        );
+        let names = u.state_names();
+        let pilco: Vec<&str> = PILCO_STATE_ORDER.iter().map(|&i| names[i]).collect();
+        assert_eq!(
+            pilco,
+            [
+                "roll_rate",
+                "yaw_rate",
+                "wheel_rate",
+                "pitch_rate",
+                "turntable_rate",
+                "x_c",
+                "y_c",
+                "roll",
+                "yaw",
+                "pitch"
+            ]
+        );
+        // PILCO's S0 and plant.noise on dyno (standard deviations).
+        let s0 = [0.02, 0.02, 0.02, 0.02, 0.02, 0.1, 0.1, 0.02, 0.02, 0.02];
+        let noise = [
+            0.01, 0.01, 0.01, 0.01, 0.01, 0.003, 0.003, 0.003, 0.003, 0.003,
+        ];
+        let (cov, var) = (u.initial_covariance(), u.measurement_noise_variance());
+        assert_eq!(u.initial_mean(), DVector::zeros(10));
+        for (k, &i) in PILCO_STATE_ORDER.iter().enumerate() {
+            assert!(
+                (cov[(i, i)] - s0[k] * s0[k]).abs() < 1e-18,
+                "S0 of {}",
+                names[i]
+            );
+            assert!(
+                (var[i] - noise[k] * noise[k]).abs() < 1e-18,
+                "noise of {}",
+                names[i]
+            );
+        }
+        assert_eq!(
+            (cov.clone() - DMatrix::from_diagonal(&cov.diagonal())).amax(),
+            0.0
+        );
+        assert_eq!(u.dt(), 0.15);
+        assert_eq!(u.default_horizon(), 67);
+        assert_eq!(u.action_bounds().as_slice(), &[10.0, 50.0]);
+        assert_eq!(u.random_action_bounds().as_slice(), &[2.0, 10.0]);
+        assert_eq!(
+            offset_sys().random_action_bounds().as_slice(),
+            &[10.0, 50.0]
+        );
+        let sc = u.scenario();
+        assert_eq!(sc.initial_rollouts, Some(10));
+        assert_eq!(sc.iterations, Some(40));
+        assert_eq!(sc.policy_evaluations, Some(150));
+        assert_eq!(sc.train_line_searches, Some(300));
+        assert_eq!(sc.fresh_starts, Some(0));
+        assert_eq!(
+            sc.sparse,
+            Some(SparseScenario {
+                threshold: 300,
+                inducing: 300
+            })
+        );
+        assert_eq!(offset_sys().scenario(), Scenario::default());
+        assert!(!u.keeps_terminal_step() && offset_sys().keeps_terminal_step());
+        let mut x = DVector::zeros(10);
+        x[ROLL] = 1.57;
+        x[PITCH] = -1.57;
+        assert!(!u.terminated(&x));
+        x[PITCH] = -1.571;
+        assert!(u.terminated(&x));
+    }
+
+    // Reference: PILCO's construction of x_0 (settings_unicycle.m and
+    // augment_unicycle.m): the ODE state with x, y ~ N(0, 0.1²) and
+    // φ ~ N(0, 0.02²), then (x_c, y_c) = A(φ)(x, y). Its Monte Carlo
+    // moments (10⁵ draws) must match the learner's N(0, S0) over (x_c, y_c,
+    // φ) within 5 standard errors: variances 0.01, 0.01, 0.02², no
+    // correlation.
+    #[test]
+    fn initial_target_position_is_pilcos() {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::StandardNormal;
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let n = 100_000;
+        let mut m = [[0.0; 3]; 3];
+        for _ in 0..n {
+            let mut z = || rng.sample::<f64, _>(StandardNormal);
+            let (px, py, phi) = (0.1 * z(), 0.1 * z(), 0.02 * z());
+            let (s, c) = phi.sin_cos();
+            let v = [-(c * px + s * py), -(-s * px + c * py), phi];
+            for a in 0..3 {
+                for b in 0..3 {
+                    m[a][b] += v[a] * v[b] / n as f64;
+                }
+            }
+        }
+        let cov = sys().initial_covariance();
+        let idx = [XC, YC, YAW];
+        for a in 0..3 {
+            for b in 0..3 {
+                let want = cov[(idx[a], idx[b])];
+                // SE of a second moment ≈ sqrt((σ_a² σ_b² + σ_ab²)/n).
+                let se = ((cov[(idx[a], idx[a])] * cov[(idx[b], idx[b])] + want * want) / n as f64)
+                    .sqrt();
+                assert!(
+                    (m[a][b] - want).abs() < 5.0 * se,
+                    "({a}, {b}): {} vs {want}",
+                    m[a][b]
+                );
+            }
+        }
+    }
+
+    // Reference: PILCO's observation (rollout.m adds noise to the ODE state,
+    // augment_unicycle.m then computes x_c, y_c from the noisy x, y, φ), to
+    // first order in the noise: (x_c', y_c') = R(−ε_φ)(x_c, y_c) + n with n
+    // isotropic 0.003², so var x_c' = 0.003² + y_c² σ_φ², cov(x_c', φ') =
+    // y_c σ_φ², cov(y_c', φ') = −x_c σ_φ²; the other states get their own
+    // noise. 10⁵ draws at a state far from the target and turned, within 5
+    // standard errors (the second-order terms are ~10⁻⁵ smaller).
+    #[test]
+    fn observation_noise_is_pilcos() {
+        use rand::SeedableRng;
+        let u = sys();
+        let x = state([0.8, -0.5, 0.1, 0.7, -0.05, 0.2, 0.3, -0.1, 4.0, 2.0]);
+        let mut rng = ChaCha8Rng::seed_from_u64(32);
+        let n = 100_000;
+        let mut mean = DVector::<f64>::zeros(10);
+        let mut second = DMatrix::<f64>::zeros(10, 10);
+        for _ in 0..n {
+            let e = u.observation(&x, &mut rng) - &x;
+            mean += &e / n as f64;
+            second += &e * e.transpose() / n as f64;
+        }
+        let cov = second - &mean * mean.transpose();
+        let sp = 0.003f64 * 0.003;
+        let mut want = DMatrix::from_diagonal(&u.measurement_noise_variance());
+        want[(XC, XC)] += x[YC] * x[YC] * sp;
+        want[(YC, YC)] += x[XC] * x[XC] * sp;
+        want[(XC, YC)] = -x[XC] * x[YC] * sp;
+        want[(YC, XC)] = want[(XC, YC)];
+        want[(XC, YAW)] = x[YC] * sp;
+        want[(YAW, XC)] = want[(XC, YAW)];
+        want[(YC, YAW)] = -x[XC] * sp;
+        want[(YAW, YC)] = want[(YC, YAW)];
+        for i in 0..10 {
+            let se_m = (want[(i, i)] / n as f64).sqrt();
+            assert!(mean[i].abs() < 5.0 * se_m, "mean {i}: {}", mean[i]);
+            for j in 0..10 {
+                let se = ((want[(i, i)] * want[(j, j)] + want[(i, j)].powi(2)) / n as f64).sqrt();
+                assert!(
+                    (cov[(i, j)] - want[(i, j)]).abs() < 5.0 * se,
+                    "cov ({i}, {j}): {} vs {}",
+                    cov[(i, j)],
+                    want[(i, j)]
+                );
+            }
+        }
+        // The earlier set-up adds independent noise to x_c, y_c.
+        let o = offset_sys();
+        let mut c = 0.0;
+        for _ in 0..20_000 {
+            let e = o.observation(&x, &mut rng) - &x;
+            c += e[XC] * e[YAW] / 20_000.0;
+        }
+        assert!(c.abs() < 5.0 * sp / (20_000f64).sqrt());
+    }
+
+    // Reference: the random rollouts' definition (PILCO's unicycle_learn.m:
+    // `struct('maxU', policy.maxU/5)`): torques uniform in ±(2, 10) N m —
+    // never beyond, and reaching near the bounds over many steps. They still
+    // topple the unicycle within the horizon.
+    #[test]
+    fn random_rollouts_use_a_fifth_of_the_torque() {
+        use rand::SeedableRng;
+        let u = sys();
+        let mut rng = ChaCha8Rng::seed_from_u64(33);
+        let mut max = [0.0f64; 2];
+        let mut steps = 0;
+        for _ in 0..10 {
+            let r = crate::sim::random_rollout(&u, 67, &mut rng).unwrap();
+            assert!(r.terminated_early);
+            steps += r.steps();
+            for (k, m) in max.iter_mut().enumerate() {
+                *m = r.actions.column(k).amax().max(*m);
+            }
+        }
+        assert!(max[0] <= 2.0 && max[0] > 1.8, "turntable {}", max[0]);
+        assert!(max[1] <= 10.0 && max[1] > 9.0, "wheel {}", max[1]);
+        assert!(steps > 20, "{steps} steps in 10 random rollouts");
+    }
+
+    // Reference: PILCO's base/rollout.m: when a step crosses |θ| or |ψ| =
+    // π/2 the rollout ends with H = i − 1 — that step is not recorded. A
+    // deterministic policy that drives the wheel at full torque topples the
+    // unicycle; the recorded states never fall, and the policy's action at
+    // the last observation (the same deterministic function) steps into a
+    // fallen state. The earlier set-up records that step.
+    #[test]
+    fn stop_rule_discards_the_step_that_fell() {
+        use rand::SeedableRng;
+        let mut push = |y: &DVector<f64>| DVector::from_vec(vec![0.0, 50.0 + 0.0 * y[0]]);
+        for (u, keeps) in [(sys(), false), (offset_sys(), true)] {
+            let mut rng = ChaCha8Rng::seed_from_u64(34);
+            let r = crate::sim::rollout(&u, &mut push, 67, &mut rng).unwrap();
+            let t = r.steps();
+            assert!(r.terminated_early && t < 67 && !u.solved(&r));
+            assert_eq!(r.states.nrows(), t + 1);
+            assert_eq!(r.observed.nrows(), t + 1);
+            assert!((0..t).all(|i| !u.terminated(&r.state(i))));
+            assert_eq!(u.terminated(&r.state(t)), keeps);
+            if !keeps {
+                let y = r.observed.row(t).transpose();
+                let next = crate::sim::step(&u, &r.state(t), &push(&y)).unwrap();
+                assert!(u.terminated(&next));
+            }
+            assert_eq!(r.transitions().unwrap().len(), t);
+        }
+    }
+
+    // Reference: two implementations of PILCO's loss — `pilco_loss` here
+    // (the drop of the top written as r_w cos θ + r cos θ cos ψ) and the
+    // cost block of `core::cost` (features cos(θ ± ψ), moment matched) at
+    // zero variance — agree at states from upright to fallen; the true cost
+    // of PILCO's scenario is that loss, and its drop term is the top's
+    // height from `top_distance_squared`'s geometry. The earlier set-up's
+    // learning cost is the horizontal offset only.
+    #[test]
+    fn true_cost_is_pilcos_loss_and_the_learning_cost_block_agrees() {
+        use crate::core::moments::testing::{random_vector, rng};
+        let u = sys();
+        let block = u.learning_cost().unwrap().build(10).unwrap();
+        let mut r = rng(35);
+        for scale in [0.02, 0.3, 1.5] {
+            for _ in 0..20 {
+                let x = random_vector(&mut r, 10, scale);
+                let (a, b) = (block.cost(&x).unwrap(), u.pilco_loss(&x));
+                assert!((a - b).abs() < 1e-14, "{a} vs {b}");
+                assert_eq!(u.true_cost(&x), b);
+            }
+        }
+        // The vertical drop: the top's height from the same geometry as
+        // `top_distance_squared` (whose target is r_w + r above the ground).
+        let x = state([0.0, 0.0, 0.4, 0.0, -0.3, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let (rw, rr) = (0.22, 0.81);
+        let height = (rw + rr * x[PITCH].cos()) * x[ROLL].cos();
+        let horizontal2 =
+            (rr * x[PITCH].sin()).powi(2) + ((rw + rr * x[PITCH].cos()) * x[ROLL].sin()).powi(2);
+        let dz = height - (rw + rr);
+        assert!((u.top_distance_squared(&x) - horizontal2 - dz * dz).abs() < 1e-14);
+        let dx = -rr * x[PITCH].sin();
+        let dy = (rr + rw) * x[ROLL].sin();
+        let q = 4.0 * dz * dz + 0.25 * dx * dx + 0.25 * dy * dy;
+        assert!((u.pilco_loss(&x) - (1.0 - (-q).exp())).abs() < 1e-15);
+        // Fallen over, PILCO's loss is nearly 1; the offset cost is not.
+        let fallen = state([0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        assert!(u.pilco_loss(&fallen) > 0.98);
+        let offset = offset_sys().learning_cost().unwrap().build(10).unwrap();
+        assert!(offset.cost(&fallen).unwrap() < 0.45);
     }
 
     // Reference: statics — upright at rest with zero torque every force is
@@ -924,12 +1457,12 @@ mod tests {
         );
     }
 
-    // Reference: the cost's geometry — upright over the target is 0; upright
-    // 1 m from the target is 1 − e^(−1/2); fallen flat sideways the top is
-    // at distance sqrt((r_w + r)² + (r_w + r)²).
+    // Reference: the earlier set-up's cost geometry — upright over the
+    // target is 0; upright 1 m from the target is 1 − e^(−1/2); fallen flat
+    // sideways the top is at distance sqrt((r_w + r)² + (r_w + r)²).
     #[test]
     fn cost_limits() {
-        let u = sys();
+        let u = offset_sys();
         assert!(u.true_cost(&DVector::zeros(10)).abs() < 1e-15);
         let x = state([1.0, 0.0, 0.0, 0.7, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         assert!((u.true_cost(&x) - (1.0 - (-0.5f64).exp())).abs() < 1e-14);

@@ -75,9 +75,10 @@ pub struct StudyArgs {
     /// The first seed.
     #[arg(long, default_value_t = 1)]
     pub first_seed: u64,
-    /// Learning iterations per run (after the random rollouts).
-    #[arg(long, default_value_t = 10)]
-    pub iterations: usize,
+    /// Learning iterations per run (after the random rollouts; default: the
+    /// system's scenario, else 10).
+    #[arg(long)]
+    pub iterations: Option<usize>,
     /// Σ_κ options for the reconstructed methods (comma-separated):
     /// `learned`, a fixed variance (e.g. `1e-8`), or `x<factor>` (learned, inflated, e.g. `x10`).
     /// The standard method has no Σ_κ and runs once per seed.
@@ -92,27 +93,34 @@ pub struct StudyArgs {
     /// Horizon H in steps (default: the system's).
     #[arg(long)]
     pub horizon: Option<usize>,
-    /// Random rollouts before the first iteration.
-    #[arg(long, default_value_t = 1)]
-    pub initial_rollouts: usize,
-    /// Policy optimisation: line searches per iteration.
-    #[arg(long, default_value_t = 50)]
-    pub policy_line_searches: u64,
-    /// Policy optimisation: objective evaluations per iteration.
-    #[arg(long, default_value_t = 100)]
-    pub policy_evaluations: u64,
-    /// Model training: line searches per GP (or position–velocity pair).
-    #[arg(long, default_value_t = 100)]
-    pub train_line_searches: u64,
-    /// Model training: objective evaluations per GP (or pair).
-    #[arg(long, default_value_t = 200)]
-    pub train_evaluations: u64,
-    /// Go sparse (FITC) above this many transitions.
-    #[arg(long, default_value_t = SparseSettings::default().threshold)]
-    pub sparse_threshold: usize,
-    /// Inducing inputs of the sparse models.
-    #[arg(long, default_value_t = SparseSettings::default().inducing)]
-    pub inducing: usize,
+    /// Random rollouts before the first iteration (default: the system's
+    /// scenario, else 1).
+    #[arg(long)]
+    pub initial_rollouts: Option<usize>,
+    /// Policy optimisation: line searches per iteration (default: the
+    /// system's scenario, else 50).
+    #[arg(long)]
+    pub policy_line_searches: Option<u64>,
+    /// Policy optimisation: objective evaluations per iteration (default:
+    /// the system's scenario, else 100).
+    #[arg(long)]
+    pub policy_evaluations: Option<u64>,
+    /// Model training: line searches per GP or position–velocity pair
+    /// (default: the system's scenario, else 100).
+    #[arg(long)]
+    pub train_line_searches: Option<u64>,
+    /// Model training: objective evaluations per GP or pair (default: the
+    /// system's scenario, else 200).
+    #[arg(long)]
+    pub train_evaluations: Option<u64>,
+    /// Go sparse (FITC) above this many transitions (default: the system's
+    /// scenario, else 400).
+    #[arg(long)]
+    pub sparse_threshold: Option<usize>,
+    /// Inducing inputs of the sparse models (default: the system's
+    /// scenario, else 250).
+    #[arg(long)]
+    pub inducing: Option<usize>,
     /// Transitions the sparse models' hyperparameters are trained on.
     #[arg(long, default_value_t = SparseSettings::default().subset)]
     pub sparse_subset: usize,
@@ -121,13 +129,69 @@ pub struct StudyArgs {
     pub no_sparse: bool,
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start; the lowest predicted cost is kept (0: PILCO's warm
-    /// start only).
-    #[arg(long, default_value_t = 1)]
-    pub fresh_starts: usize,
+    /// start only; default: the system's scenario, else 1).
+    #[arg(long)]
+    pub fresh_starts: Option<usize>,
     /// Run nothing: summarise and plot the runs already finished in --out
     /// (e.g. while a study is still running, or one that was stopped).
     #[arg(long)]
     pub summary_only: bool,
+}
+
+/// A study's loop options with every unset one resolved: the system's
+/// reference scenario ([`crate::sim::System::scenario`], e.g. PILCO's
+/// unicycle), then `pilcod study`'s generic defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LoopOptions {
+    pub iterations: usize,
+    pub initial_rollouts: usize,
+    pub policy_line_searches: u64,
+    pub policy_evaluations: u64,
+    pub train_line_searches: u64,
+    pub train_evaluations: u64,
+    pub sparse_threshold: usize,
+    pub inducing: usize,
+    pub fresh_starts: usize,
+}
+
+impl StudyArgs {
+    /// The options of this command line, resolved ([`LoopOptions`]); fails
+    /// on an unknown system.
+    pub fn loop_options(&self) -> anyhow::Result<LoopOptions> {
+        let sc = crate::sim::by_name(&self.system, crate::sim::Variant::Paper)
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .scenario();
+        let sparse = SparseSettings::default();
+        Ok(LoopOptions {
+            iterations: self.iterations.or(sc.iterations).unwrap_or(10),
+            initial_rollouts: self.initial_rollouts.or(sc.initial_rollouts).unwrap_or(1),
+            policy_line_searches: self
+                .policy_line_searches
+                .or(sc.policy_line_searches)
+                .unwrap_or(50),
+            policy_evaluations: self
+                .policy_evaluations
+                .or(sc.policy_evaluations)
+                .unwrap_or(100),
+            train_line_searches: self
+                .train_line_searches
+                .or(sc.train_line_searches)
+                .unwrap_or(100),
+            train_evaluations: self
+                .train_evaluations
+                .or(sc.train_evaluations)
+                .unwrap_or(200),
+            sparse_threshold: self
+                .sparse_threshold
+                .or(sc.sparse.map(|s| s.threshold))
+                .unwrap_or(sparse.threshold),
+            inducing: self
+                .inducing
+                .or(sc.sparse.map(|s| s.inducing))
+                .unwrap_or(sparse.inducing),
+            fresh_starts: self.fresh_starts.or(sc.fresh_starts).unwrap_or(1),
+        })
+    }
 }
 
 /// Parses a method name.
@@ -319,9 +383,8 @@ pub struct StudyPlan {
 impl StudyPlan {
     /// Validates the arguments into the list of runs.
     pub fn from_args(args: &StudyArgs) -> anyhow::Result<Self> {
-        crate::sim::by_name(&args.system, crate::sim::Variant::Paper)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        if args.seeds == 0 || args.iterations == 0 {
+        let o = args.loop_options()?;
+        if args.seeds == 0 || o.iterations == 0 {
             bail!("--seeds and --iterations must be at least 1");
         }
         if args.methods.is_empty() {
@@ -342,25 +405,25 @@ impl StudyPlan {
         }
         let settings = RunSettings {
             system: args.system.clone(),
-            iterations: args.iterations,
+            iterations: o.iterations,
             horizon: args.horizon,
-            initial_rollouts: args.initial_rollouts,
+            initial_rollouts: o.initial_rollouts,
             policy_budget: BudgetSettings {
-                max_line_searches: args.policy_line_searches,
-                max_evaluations: args.policy_evaluations,
+                max_line_searches: o.policy_line_searches,
+                max_evaluations: o.policy_evaluations,
                 max_restarts: Budget::default().max_restarts,
             },
             train_budget: BudgetSettings {
-                max_line_searches: args.train_line_searches,
-                max_evaluations: args.train_evaluations,
+                max_line_searches: o.train_line_searches,
+                max_evaluations: o.train_evaluations,
                 max_restarts: 3,
             },
             sparse: (!args.no_sparse).then_some(SparseSettings {
-                threshold: args.sparse_threshold,
-                inducing: args.inducing,
+                threshold: o.sparse_threshold,
+                inducing: o.inducing,
                 subset: args.sparse_subset,
             }),
-            fresh_starts: args.fresh_starts,
+            fresh_starts: o.fresh_starts,
         };
         let mut runs = Vec::new();
         let mut seen = std::collections::HashSet::new();
@@ -1044,3 +1107,5 @@ pub fn run(args: StudyArgs) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod unicycle_diagnosis;

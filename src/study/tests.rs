@@ -9,22 +9,22 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         methods: methods.split(',').map(String::from).collect(),
         seeds: 2,
         first_seed: 1,
-        iterations: 2,
+        iterations: Some(2),
         sigma_kappa: sigma.split(',').map(String::from).collect(),
         out: out.to_path_buf(),
         threads: Some(2),
         horizon: Some(12),
-        initial_rollouts: 1,
-        policy_line_searches: 2,
-        policy_evaluations: 4,
-        train_line_searches: 8,
-        train_evaluations: 16,
+        initial_rollouts: Some(1),
+        policy_line_searches: Some(2),
+        policy_evaluations: Some(4),
+        train_line_searches: Some(8),
+        train_evaluations: Some(16),
         // n = 12, 24: the second iteration's models are sparse (FITC).
-        sparse_threshold: 20,
-        inducing: 10,
+        sparse_threshold: Some(20),
+        inducing: Some(10),
         sparse_subset: 15,
         no_sparse: false,
-        fresh_starts: 1,
+        fresh_starts: Some(1),
         summary_only: false,
     }
 }
@@ -194,7 +194,7 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
 
     // Other settings in the same directory are refused, not mixed in.
     let mut other = args(&out, "standard", "learned");
-    other.iterations = 3;
+    other.iterations = Some(3);
     let plan3 = StudyPlan::from_args(&other).unwrap();
     assert!(execute(&plan3, &problem::BuiltinFactory, &quiet).is_err());
 }
@@ -234,4 +234,60 @@ fn sigma_kappa_options_parse_and_name_files() {
     let mut bad = args(dir.path(), "standard", "learned");
     bad.system = "acrobot".into();
     assert!(StudyPlan::from_args(&bad).is_err());
+}
+
+// Reference: `settings_unicycle.m` through `sim::unicycle`'s scenario — a
+// unicycle study with no loop options runs PILCO's scenario (J = 10, N = 40,
+// 150 evaluations per policy optimisation, 300 line searches per GP, FITC
+// with 300 inducing inputs above 300 transitions, warm starts only); the
+// pendulum keeps `pilcod study`'s generic defaults.
+#[test]
+fn unset_study_options_take_the_systems_scenario() {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Cmd {
+        #[command(flatten)]
+        args: StudyArgs,
+    }
+    let plan = |system: &str| {
+        let a = Cmd::try_parse_from(["study", system, "--out", "x"])
+            .unwrap()
+            .args;
+        StudyPlan::from_args(&a).unwrap().settings
+    };
+    let u = plan("unicycle");
+    assert_eq!(
+        (u.initial_rollouts, u.iterations, u.fresh_starts),
+        (10, 40, 0)
+    );
+    assert_eq!(u.policy_budget.max_evaluations, 150);
+    assert_eq!(
+        (
+            u.train_budget.max_line_searches,
+            u.train_budget.max_evaluations
+        ),
+        (300, 600)
+    );
+    let sp = u.sparse.unwrap();
+    assert_eq!((sp.threshold, sp.inducing), (300, 300));
+    let p = plan("pendulum");
+    assert_eq!(
+        (p.initial_rollouts, p.iterations, p.fresh_starts),
+        (1, 10, 1)
+    );
+    assert_eq!(
+        (
+            p.policy_budget.max_line_searches,
+            p.policy_budget.max_evaluations
+        ),
+        (50, 100)
+    );
+    assert_eq!(
+        (
+            p.train_budget.max_line_searches,
+            p.train_budget.max_evaluations
+        ),
+        (100, 200)
+    );
+    assert_eq!(p.sparse, Some(SparseSettings::default()));
 }
