@@ -41,7 +41,8 @@ pub struct LoopBudgetDto {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateExperiment {
-    /// `pendulum`, `pendulum-pilco`, `cartpole` or `unicycle`.
+    /// `pendulum`, `pendulum-pilco`, `cartpole`, `unicycle` (PILCO's own
+    /// scenario) or `unicycle-offset` (pilcod's earlier set-up).
     #[schema(example = "pendulum")]
     pub system: String,
     pub method: MethodDto,

@@ -37,7 +37,8 @@ use crate::study::StudyPlan;
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateStudy {
-    /// `pendulum`, `pendulum-pilco`, `cartpole` or `unicycle`.
+    /// `pendulum`, `pendulum-pilco`, `cartpole`, `unicycle` (PILCO's own
+    /// scenario) or `unicycle-offset` (pilcod's earlier set-up).
     #[schema(example = "pendulum")]
     pub system: String,
     /// Model methods to compare, in the figures' order (default all three).
