@@ -24,7 +24,14 @@
 //!   predicted standard deviations over 1 … T (calibration);
 //! - the learned noise of the roll, pitch and rate GPs against the true
 //!   measurement noise, and the length-scales at the soft wall
-//!   ((log ℓ − log std)/log 100 > 0.9).
+//!   ((log ℓ − log std)/log 100 > 0.9);
+//! - the one-step calibration of the model on the rollout it did not yet
+//!   see: the model retrained on the same data (training is deterministic),
+//!   its observed-next-state prediction at each (y_t, u_t) of the rollout
+//!   against y_{t+1}, as the share of |z| ≤ 2 and the largest |z| over θ,
+//!   ψ, θ̇, ψ̇ — low shares mean the GPs themselves are over-confident, high
+//!   ones put any over-confidence of the trajectory on the propagation;
+//! - which inputs of the roll-rate and pitch-rate GPs sit at the wall.
 
 use nalgebra::DMatrix;
 use rand::SeedableRng;
@@ -32,7 +39,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::core::CoreError;
 use crate::core::data::Transitions;
-use crate::core::dynamics::TrainOptions;
+use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::{Gaussian, GaussianBlock};
 use crate::core::optimize::Budget;
 use crate::core::pilco::{LearningProblem, LoopConfig, LoopReport, run_learning_loop};
@@ -75,6 +82,19 @@ fn configurations() -> Vec<(&'static str, UnicycleParams)> {
     ]
 }
 
+/// The earlier studies' GP training budget, full GPs.
+fn train_options() -> TrainOptions {
+    TrainOptions {
+        budget: Budget {
+            max_line_searches: 100,
+            max_evaluations: 200,
+            max_restarts: 3,
+            ..Budget::default()
+        },
+        sparse: None,
+    }
+}
+
 fn problem(params: &UnicycleParams, seed: u64) -> Result<LearningProblem, CoreError> {
     let system = Unicycle::new(params.clone())?;
     let spec = model_spec(&system, "standard", SigmaKappaOption::Learned)?;
@@ -84,15 +104,7 @@ fn problem(params: &UnicycleParams, seed: u64) -> Result<LearningProblem, CoreEr
         plant: Box::new(SimPlant::new(Box::new(system), seed)),
         trainer: Box::new(MethodTrainer {
             spec,
-            options: TrainOptions {
-                budget: Budget {
-                    max_line_searches: 100,
-                    max_evaluations: 200,
-                    max_restarts: 3,
-                    ..Budget::default()
-                },
-                sparse: None,
-            },
+            options: train_options(),
         }),
         policy: Box::new(policy),
         cost: Box::new(cost),
@@ -179,6 +191,7 @@ fn one_factor_at_a_time() {
         .ok()
         .map(|s| s.parse().unwrap());
     let pilco_loss = Unicycle::new(UnicycleParams::default()).unwrap();
+    let names = pilco_loss.state_names();
     let loss_block = learning_cost(&pilco_loss).unwrap();
     let true_noise = pilco_loss.measurement_noise_variance().map(f64::sqrt);
     for (k, (name, params)) in configurations().into_iter().enumerate() {
@@ -189,8 +202,14 @@ fn one_factor_at_a_time() {
         println!(
             "seed it   n  T | actual  pred | PILCO loss: actual  pred | \
              roll@T pred (true)      pitch@T pred (true)     | P(fall)@T @H | in 2σ | \
-             σ_ε roll pitch θ̇ ψ̇ (true .003 .003 .01 .01) | wall"
+             σ_ε roll pitch θ̇ ψ̇ (true .003 .003 .01 .01) | wall | one-step |z|≤2, max"
         );
+        let spec = model_spec(
+            &Unicycle::new(params.clone()).unwrap(),
+            "standard",
+            SigmaKappaOption::Learned,
+        )
+        .unwrap();
         for &seed in &seeds {
             let t0 = std::time::Instant::now();
             let mut p = problem(&params, seed).unwrap();
@@ -259,19 +278,50 @@ fn one_factor_at_a_time() {
                 };
                 let mut wall = 0;
                 let mut total = 0;
-                for hyp in &it.hyperparameters {
+                let mut walled: Vec<String> = Vec::new();
+                let input_names: Vec<String> = names
+                    .iter()
+                    .map(|n| n.to_string())
+                    .chain(["u_t".to_string(), "u_w".to_string()])
+                    .collect();
+                for (e, hyp) in it.hyperparameters.iter().enumerate() {
                     for (j, ll) in hyp.iter().take(inputs.ncols()).enumerate() {
                         let sd = column_std(&inputs, j);
                         total += 1;
                         if (ll - sd.ln()) / 100f64.ln() > 0.9 {
                             wall += 1;
+                            if e == ROLL_RATE || e == PITCH_RATE {
+                                walled.push(format!("{}:{}", names[e], input_names[j]));
+                            }
                         }
+                    }
+                }
+                // One-step calibration on this iteration's (unseen) rollout.
+                let before = Transitions::new(
+                    data.states.rows(0, seen).into_owned(),
+                    data.actions.rows(0, seen).into_owned(),
+                    data.next_states.rows(0, seen).into_owned(),
+                )
+                .unwrap();
+                let model = DynamicsModel::train(spec.clone(), &before, &train_options()).unwrap();
+                let tr = &it.actual.transitions;
+                let (mut within, mut count, mut zmax) = (0, 0, 0.0f64);
+                for r in 0..tr.len() {
+                    let x: Vec<f64> = tr.states.row(r).iter().copied().collect();
+                    let u: Vec<f64> = tr.actions.row(r).iter().copied().collect();
+                    let g = model.predict_point_observed(&x, &u).unwrap();
+                    for i in [ROLL, PITCH, ROLL_RATE, PITCH_RATE] {
+                        let z = (tr.next_states[(r, i)] - g.mean[i]) / g.cov[(i, i)].sqrt();
+                        within += usize::from(z.abs() <= 2.0);
+                        count += 1;
+                        zmax = zmax.max(z.abs());
                     }
                 }
                 println!(
                     "{seed:4} {:2} {:3} {t:2} | {:6.1} {:5.1} | {:17.1} {:5.1} | \
                      {rm:+5.2}±{rs:4.2} ({:+5.2})  {pm:+5.2}±{ps:4.2} ({:+5.2}) | \
-                     {:5.2} {:5.2} | {:5.2} | {:.3} {:.3} {:.3} {:.3} | {wall}/{total}",
+                     {:5.2} {:5.2} | {:5.2} | {:.3} {:.3} {:.3} {:.3} | {wall}/{total} | \
+                     {:4.2} {zmax:5.1}",
                     it.iteration,
                     it.training_set_size,
                     it.actual_cost_to_go,
@@ -287,7 +337,11 @@ fn one_factor_at_a_time() {
                     noise(PITCH),
                     noise(ROLL_RATE),
                     noise(PITCH_RATE),
+                    within as f64 / count.max(1) as f64,
                 );
+                if !walled.is_empty() {
+                    println!("          at the wall: {}", walled.join(" "));
+                }
                 seen += it.actual.transitions.len();
             }
             let fall_targets: Vec<f64> = (0..data.len())
