@@ -27,11 +27,11 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::core::CoreError;
+use crate::core::augmented::{selection_moments, trig_inputs};
 use crate::core::cost::CostSpec;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::gp::sparse::SparseOptions;
 use crate::core::moments::saturate::SineSaturation;
-use crate::core::moments::trig::TrigFeatures;
 use crate::core::moments::{Gaussian, ParametricBlock};
 use crate::core::optimize::Budget;
 use crate::core::pilco::{
@@ -40,7 +40,7 @@ use crate::core::pilco::{
 };
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
-use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller, WithPassthrough};
+use crate::core::propagate::{BoxedPolicy, Controller};
 use crate::core::relations::{Kappa, Method, ModelSpec, PositionVelocityPair};
 use crate::sim::{self, System, Variant};
 
@@ -493,9 +493,9 @@ impl ModelTrainer for MethodTrainer {
     }
 }
 
-/// The model specification of `method` for a system (its angles and known
-/// position–velocity pairs), with Σ_κ chosen by `sigma_kappa` for every
-/// reconstructed state.
+/// The model specification of `method` for a system (its angles, known
+/// position–velocity pairs and the states it leaves out of the GP input),
+/// with Σ_κ chosen by `sigma_kappa` for every reconstructed state.
 pub fn model_spec(
     system: &dyn System,
     method: &str,
@@ -519,11 +519,14 @@ pub fn model_spec(
             "unknown method {method:?} (known: standard, integral, derivative)"
         ))
     })?;
-    if method == Method::Standard {
-        return Ok(ModelSpec::standard(d, u, dt, angles));
-    }
-    let mut spec = ModelSpec::with_pairs(method, d, u, dt, angles, pairs());
-    spec.kappa = vec![sigma_kappa.kappa()];
+    let mut spec = if method == Method::Standard {
+        ModelSpec::standard(d, u, dt, angles)
+    } else {
+        let mut spec = ModelSpec::with_pairs(method, d, u, dt, angles, pairs());
+        spec.kappa = vec![sigma_kappa.kappa()];
+        spec
+    };
+    spec.excluded_inputs = system.gp_input_exclusions();
     Ok(spec)
 }
 
@@ -567,14 +570,7 @@ pub fn controller(
     let d = system.state_dim();
     let angles = system.angle_states();
     let keep: Vec<usize> = (0..d).filter(|i| !angles.contains(i)).collect();
-    let features: Option<BoxedBlock> = if angles.is_empty() {
-        None
-    } else {
-        Some(Box::new(WithPassthrough::new(
-            keep.clone(),
-            Box::new(TrigFeatures::new(d, &angles)?),
-        )?))
-    };
+    let inputs = trig_inputs(d, &angles);
     let u = system.action_dim();
     let bounds: Vec<f64> = system.action_bounds().iter().copied().collect();
     let policy: BoxedPolicy = if uses_linear_policy(system) {
@@ -583,13 +579,7 @@ pub fn controller(
         let n = centres.unwrap_or(if system.name() == "cartpole" { 10 } else { 20 });
         let x0m = system.initial_mean();
         let x0s = system.initial_covariance();
-        let (fm, fs) = match &features {
-            Some(f) => {
-                let mo = f.moments(&x0m, &x0s)?;
-                (mo.mean, mo.cov)
-            }
-            None => (x0m, x0s),
-        };
+        let Gaussian { mean: fm, cov: fs } = selection_moments(&inputs, &x0m, &x0s)?;
         // Feature covariances of sin/cos can be near-singular: a floor keeps
         // the centre distribution proper.
         let fs = fs + DMatrix::identity(fm.len(), fm.len()) * 1e-6;
@@ -603,7 +593,7 @@ pub fn controller(
     };
     Controller::new(
         d,
-        features,
+        inputs,
         policy,
         Some(Box::new(SineSaturation::new(&bounds)?)),
     )
@@ -636,7 +626,7 @@ pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreEr
                 sparse: args.sparse.map(|s| s.options(args.seed)),
             },
         }),
-        policy: Box::new(policy),
+        policy,
         cost: Box::new(cost),
         fresh_policy: Some(fresh_policy),
     })
@@ -1187,6 +1177,72 @@ mod tests {
         }
     }
 
+    // Reference: PILCO's `dyni = [1 2 3 4 5 6 7 8 10]` over `dyno` (every
+    // learner state but the yaw φ, index 9) plus the two torques: 11 GP
+    // inputs, no sin/cos features, for every method; the earlier set-up has
+    // all 12. A model trained that way predicts the same at any yaw.
+    #[test]
+    fn unicycle_gp_input_is_pilcos_dyni() {
+        use crate::core::augmented::Source;
+        use crate::sim::unicycle::{PILCO_STATE_ORDER, YAW};
+        for method in ["standard", "integral", "derivative"] {
+            let system = sim::by_name("unicycle", Variant::Paper).unwrap();
+            let st = model_spec(system.as_ref(), method, SigmaKappaOption::Fixed(1e-8))
+                .unwrap()
+                .validate()
+                .unwrap();
+            let dyni = [1, 2, 3, 4, 5, 6, 7, 8, 10].map(|k: usize| PILCO_STATE_ORDER[k - 1]);
+            let mut want: Vec<Source> = dyni.iter().map(|&i| Source::State(i)).collect();
+            want.sort_by_key(|s| match s {
+                Source::State(i) => *i,
+                _ => usize::MAX,
+            });
+            want.extend([Source::Action(0), Source::Action(1)]);
+            assert_eq!(st.gp_inputs, want, "{method}");
+            assert!(!st.gp_inputs.contains(&Source::State(YAW)));
+            let old = sim::by_name("unicycle-offset", Variant::Paper).unwrap();
+            let st = model_spec(old.as_ref(), method, SigmaKappaOption::Fixed(1e-8))
+                .unwrap()
+                .validate()
+                .unwrap();
+            assert_eq!(st.gp_input_dim(), 12);
+        }
+        let system = sim::by_name("unicycle", Variant::Paper).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut data = crate::core::data::Transitions::empty(10, 2);
+        for _ in 0..4 {
+            let r = sim::random_rollout(system.as_ref(), 10, &mut rng).unwrap();
+            data.extend(&r.transitions().unwrap()).unwrap();
+        }
+        let spec = model_spec(system.as_ref(), "standard", SigmaKappaOption::Learned).unwrap();
+        let opts = TrainOptions {
+            budget: Budget {
+                max_line_searches: 5,
+                max_evaluations: 10,
+                ..Budget::default()
+            },
+            sparse: None,
+        };
+        let model = DynamicsModel::train(spec, &data, &opts).unwrap();
+        assert!(
+            model
+                .gp()
+                .outputs
+                .iter()
+                .all(|o| o.hyper.to_vec().len() == 11 + 2)
+        );
+        let mut x: Vec<f64> = data.states.row(2).iter().copied().collect();
+        let u: Vec<f64> = data.actions.row(2).iter().copied().collect();
+        let a = model.predict_point(&x, &u).unwrap();
+        x[YAW] += 1.0;
+        let b = model.predict_point(&x, &u).unwrap();
+        // Only the yaw itself moves (by the 1.0 added to it).
+        let mut shift = DVector::zeros(10);
+        shift[YAW] = 1.0;
+        assert!((&b.mean - &a.mean - shift).amax() < 1e-12);
+        assert!((&b.cov - &a.cov).amax() < 1e-12);
+    }
+
     // Reference: `settings_unicycle.m`'s J, N, opt.length, trainOpt and
     // induce, through `sim::unicycle`'s scenario: unset command-line options
     // take them for the unicycle, and stay the generic defaults for the
@@ -1316,11 +1372,7 @@ mod tests {
                 );
             }
             // The controller acts within the bounds.
-            let u = p
-                .policy
-                .moments(&system.initial_mean(), &DMatrix::zeros(d, d))
-                .unwrap()
-                .mean;
+            let u = p.policy.act(&system.initial_mean()).unwrap();
             let b = system.action_bounds();
             assert!(u.iter().zip(b.iter()).all(|(u, b)| u.abs() <= *b + 1e-12));
         }

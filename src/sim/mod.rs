@@ -145,6 +145,11 @@ pub trait System: Send + Sync {
     fn observation(&self, x: &DVector<f64>, rng: &mut ChaCha8Rng) -> DVector<f64> {
         additive_noise(&self.measurement_noise_variance(), x, rng)
     }
+    /// States the dynamics model leaves out of its GP input (PILCO's
+    /// `dyni`); by default none.
+    fn gp_input_exclusions(&self) -> Vec<usize> {
+        Vec::new()
+    }
     /// Bounds of the uniformly random actions of the initial rollouts
     /// (MATH.md §9 step 1): by default the action bounds.
     fn random_action_bounds(&self) -> DVector<f64> {

@@ -67,7 +67,8 @@
 //!
 //! - learner state: PILCO's `dyno` (θ̇, φ̇, ψ̇_w, ψ̇_f, ψ̇_t, x_c, y_c, θ, φ,
 //!   ψ_f) in this module's order ([`PILCO_STATE_ORDER`]), all predicted as
-//!   differences;
+//!   differences; the GP input (PILCO's `dyni`) every state but the yaw,
+//!   plus the two torques (11 inputs, no sin/cos features);
 //! - x_0 ~ N(0, S0) with S0 = diag(0.02² on the rates and angles, 0.1² on
 //!   the contact point x, y, hence on x_c, y_c);
 //! - measurement noise as `rollout.m` adds it: std 0.01 on the five rates and
@@ -188,6 +189,10 @@ pub struct UnicycleParams {
     /// point and yaw (PILCO's `rollout.m` + `augment_unicycle.m`) or with
     /// noise of their own (the earlier set-up).
     pub world_frame_observation: bool,
+    /// Whether the dynamics model leaves the yaw out of its GP input
+    /// (PILCO's `dyni`: 9 states and the 2 torques, 11 inputs) or takes all
+    /// ten states (the earlier set-up, 12 inputs).
+    pub exclude_yaw_input: bool,
     /// The set-up's name and scenario (module docs): PILCO's
     /// (`unicycle`) or the earlier one (`unicycle-offset`). The fields above
     /// can be varied one at a time for a study of their effects.
@@ -243,6 +248,7 @@ impl Default for UnicycleParams {
             cost: UnicycleCost::Pilco,
             keep_terminal_step: false,
             world_frame_observation: true,
+            exclude_yaw_input: true,
             setup: UnicycleSetup::Pilco,
         }
     }
@@ -257,6 +263,7 @@ impl UnicycleParams {
             cost: UnicycleCost::Offset,
             keep_terminal_step: true,
             world_frame_observation: false,
+            exclude_yaw_input: false,
             setup: UnicycleSetup::Offset,
             ..Self::default()
         }
@@ -750,6 +757,15 @@ impl System for Unicycle {
             self.pilco_observation(x, rng)
         } else {
             super::additive_noise(&self.measurement_noise_variance(), x, rng)
+        }
+    }
+    /// PILCO's `dyni`: every state but the yaw (the dynamics are invariant
+    /// under yaw in this frame), if `exclude_yaw_input`.
+    fn gp_input_exclusions(&self) -> Vec<usize> {
+        if self.p.exclude_yaw_input {
+            vec![YAW]
+        } else {
+            Vec::new()
         }
     }
     /// ± `random_torque_fraction` × u_max (PILCO: ±(2, 10) N m).

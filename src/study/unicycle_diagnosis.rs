@@ -106,7 +106,7 @@ fn problem(params: &UnicycleParams, seed: u64) -> Result<LearningProblem, CoreEr
             spec,
             options: train_options(),
         }),
-        policy: Box::new(policy),
+        policy,
         cost: Box::new(cost),
         fresh_policy: None,
     })

@@ -14,6 +14,7 @@
 use nalgebra::DMatrix;
 
 use crate::core::CoreError;
+use crate::core::augmented::{Source, trig_inputs};
 
 /// How the state changes are modelled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -113,6 +114,11 @@ pub struct ModelSpec {
     /// [`Structure::reconstructed`]), or a single entry applied to all.
     /// Empty means `Learned` for all. Must be empty for `Standard`.
     pub kappa: Vec<Kappa>,
+    /// States left out of the GP input z (an angle loses both its sine and
+    /// cosine); their changes are still modelled or reconstructed. PILCO's
+    /// unicycle (`dyni`) leaves out the yaw, on which its dynamics do not
+    /// depend. Empty: every state is an input.
+    pub excluded_inputs: Vec<usize>,
 }
 
 /// The validated, derived form of a [`ModelSpec`].
@@ -140,6 +146,12 @@ pub struct Structure {
     /// Angle states, increasing index: z continues with
     /// (sin θ, cos θ) for each, interleaved (PILCO `gTrig.m`), then u.
     pub angles: Vec<usize>,
+    /// The GP input z as a selection of the augmented state
+    /// w = [x; sin/cos of `angles`; u] ([`crate::core::augmented`]): the
+    /// non-angle states, (sin θ, cos θ) of each angle, then the actions
+    /// (PILCO's `dyni` followed by the actions). Training inputs and the
+    /// propagation's GP input are both read off this one list.
+    pub gp_inputs: Vec<Source>,
 }
 
 impl Structure {
@@ -153,22 +165,16 @@ impl Structure {
         self.reconstructed.len()
     }
 
-    /// A = dim z = (#non-angle states) + 2 (#angles) + U.
+    /// A = dim z, the length of [`Self::gp_inputs`] (by default
+    /// (#non-angle states) + 2 (#angles) + U).
     pub fn gp_input_dim(&self) -> usize {
-        self.non_angle.len() + 2 * self.angles.len() + self.action_dim
+        self.gp_inputs.len()
     }
 
     /// The deterministic GP input z for a known (x, u) (MATH.md §1: angles
     /// as (sin θ, cos θ)). `x`: D, `u`: U; returns A values.
     pub fn gp_input(&self, x: &[f64], u: &[f64]) -> Vec<f64> {
-        let mut z = Vec::with_capacity(self.gp_input_dim());
-        z.extend(self.non_angle.iter().map(|&i| x[i]));
-        for &i in &self.angles {
-            z.push(x[i].sin());
-            z.push(x[i].cos());
-        }
-        z.extend_from_slice(u);
-        z
+        self.gp_inputs.iter().map(|s| s.eval(x, u)).collect()
     }
 
     /// Position of state `i` among the modelled states, if modelled.
@@ -193,6 +199,7 @@ impl ModelSpec {
             pairs: Vec::new(),
             relation: None,
             kappa: Vec::new(),
+            excluded_inputs: Vec::new(),
         }
     }
 
@@ -215,6 +222,7 @@ impl ModelSpec {
             pairs,
             relation: None,
             kappa: Vec::new(),
+            excluded_inputs: Vec::new(),
         }
     }
 
@@ -439,6 +447,24 @@ impl ModelSpec {
         let mut angles: Vec<usize> = self.angles.clone();
         angles.sort_unstable();
         let non_angle: Vec<usize> = (0..d).filter(|&i| !is_angle[i]).collect();
+        let mut excluded = vec![false; d];
+        for &i in &self.excluded_inputs {
+            if i >= d {
+                return Err(invalid(format!(
+                    "excluded input state {i} is out of range for {d} states"
+                )));
+            }
+            if excluded[i] {
+                return Err(invalid(format!("excluded input state {i} is listed twice")));
+            }
+            excluded[i] = true;
+        }
+        let mut gp_inputs = trig_inputs(d, &angles);
+        gp_inputs.retain(|s| match *s {
+            Source::State(i) | Source::Sin(i) | Source::Cos(i) => !excluded[i],
+            Source::Action(_) => true,
+        });
+        gp_inputs.extend((0..u).map(Source::Action));
         Ok(Structure {
             state_dim: d,
             action_dim: u,
@@ -449,6 +475,7 @@ impl ModelSpec {
             pair_of_reconstructed,
             non_angle,
             angles,
+            gp_inputs,
         })
     }
 }
@@ -477,6 +504,43 @@ mod tests {
             Err(CoreError::InvalidSpec(m)) => m,
             other => panic!("expected InvalidSpec, got {other:?}"),
         }
+    }
+
+    // Reference: the definition of `excluded_inputs` (PILCO's `dyni`): the
+    // excluded states' entries — both features of an angle — leave the GP
+    // input, the rest keep their order, the actions follow, and what is
+    // modelled does not change; bad indices are named.
+    #[test]
+    fn excluded_inputs_leave_the_gp_input() {
+        let mut spec = ModelSpec::standard(4, 2, 0.1, vec![2]);
+        let full = spec.validate().unwrap();
+        assert_eq!(full.gp_input_dim(), 3 + 2 + 2);
+        spec.excluded_inputs = vec![1, 2];
+        let s = spec.validate().unwrap();
+        assert_eq!(
+            s.gp_inputs,
+            vec![
+                Source::State(0),
+                Source::State(3),
+                Source::Action(0),
+                Source::Action(1)
+            ]
+        );
+        assert_eq!(s.modelled, full.modelled);
+        assert_eq!(
+            s.gp_input(&[1.0, 2.0, 3.0, 4.0], &[5.0, 6.0]),
+            vec![1.0, 4.0, 5.0, 6.0]
+        );
+        spec.excluded_inputs = vec![4];
+        assert!(err_of(&spec).contains("excluded input state 4 is out of range"));
+        spec.excluded_inputs = vec![0, 0];
+        assert!(err_of(&spec).contains("listed twice"));
+        // With reconstruction: the pair's position can be left out too.
+        let mut p = pend(Method::Integral);
+        p.excluded_inputs = vec![1];
+        let s = p.validate().unwrap();
+        assert_eq!(s.gp_inputs, vec![Source::State(0), Source::Action(0)]);
+        assert_eq!(s.reconstructed, vec![1]);
     }
 
     // Reference: the paper's eq. 8 and its M = [0, Δt I, 0, Δt/2 I] (position
