@@ -43,6 +43,7 @@ use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::{Gaussian, GaussianBlock};
 use crate::core::optimize::Budget;
 use crate::core::pilco::{LearningProblem, LoopConfig, LoopReport, run_learning_loop};
+use crate::core::relations::Relation;
 use crate::experiment::{
     MethodTrainer, SigmaKappaOption, SimPlant, controller, learning_cost, model_spec,
 };
@@ -97,7 +98,12 @@ fn train_options() -> TrainOptions {
 
 fn problem(params: &UnicycleParams, seed: u64) -> Result<LearningProblem, CoreError> {
     let system = Unicycle::new(params.clone())?;
-    let spec = model_spec(&system, "standard", SigmaKappaOption::Learned)?;
+    let spec = model_spec(
+        &system,
+        "standard",
+        SigmaKappaOption::Learned,
+        &Relation::Trapezoid,
+    )?;
     let cost = learning_cost(&system)?;
     let policy = controller(&system, None, seed)?;
     Ok(LearningProblem {
@@ -208,6 +214,7 @@ fn one_factor_at_a_time() {
             &Unicycle::new(params.clone()).unwrap(),
             "standard",
             SigmaKappaOption::Learned,
+            &Relation::Trapezoid,
         )
         .unwrap();
         for &seed in &seeds {
