@@ -15,7 +15,7 @@ use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
 use crate::core::CoreError;
 use crate::core::augmented::{Source, selection_moments, trig_inputs};
-use crate::core::cost::CostSpec;
+use crate::core::cost::{CostSpec, UnicycleLoss};
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::{Gaussian, ParametricBlock};
@@ -209,6 +209,17 @@ pub enum CostDoc {
         #[serde(default = "upright_default")]
         upright: f64,
     },
+    /// PILCO's unicycle loss (`core::cost::UnicycleLoss`).
+    Unicycle {
+        x_c: usize,
+        y_c: usize,
+        roll: usize,
+        yaw: usize,
+        pitch: usize,
+        wheel_radius: f64,
+        rod_length: f64,
+        width: f64,
+    },
 }
 
 fn upright_default() -> f64 {
@@ -252,6 +263,25 @@ impl CostDoc {
                 angle: *angle,
                 upright: *upright,
             },
+            CostDoc::Unicycle {
+                x_c,
+                y_c,
+                roll,
+                yaw,
+                pitch,
+                wheel_radius,
+                rod_length,
+                width,
+            } => CostSpec::Unicycle(UnicycleLoss {
+                x_c: *x_c,
+                y_c: *y_c,
+                roll: *roll,
+                yaw: *yaw,
+                pitch: *pitch,
+                wheel_radius: *wheel_radius,
+                rod_length: *rod_length,
+                width: *width,
+            }),
         })
     }
 
@@ -283,6 +313,16 @@ impl CostDoc {
             CostSpec::Pendulum { angle, upright } => CostDoc::Pendulum {
                 angle: *angle,
                 upright: *upright,
+            },
+            CostSpec::Unicycle(l) => CostDoc::Unicycle {
+                x_c: l.x_c,
+                y_c: l.y_c,
+                roll: l.roll,
+                yaw: l.yaw,
+                pitch: l.pitch,
+                wheel_radius: l.wheel_radius,
+                rod_length: l.rod_length,
+                width: l.width,
             },
         }
     }

@@ -736,46 +736,54 @@ impl RefProblem {
                 angles,
                 map,
                 weights,
-            } => {
+            } => saturating_expected(
+                mu,
+                sigma,
+                target,
+                *width,
+                angles,
+                map.as_ref(),
+                weights.as_ref(),
+            ),
+            CostSpec::Unicycle(l) => {
+                // SYSTEMS.md's loss: the state augmented with θ + ψ and
+                // ψ − θ, the saturating cost on (dz, dx, dy, φ) of the
+                // sin/cos of (θ, θ + ψ, ψ − θ, ψ), weights 8, ½, ½, 1/(4π)².
                 let d = self.d;
-                let k = angles.len();
-                let (tm, ts, tc) = trig_moments(mu, sigma, angles);
-                let mut gm = DVector::zeros(d + 2 * k);
-                gm.rows_mut(0, d).copy_from(mu);
-                gm.rows_mut(d, 2 * k).copy_from(&tm);
-                let mut gs = DMatrix::zeros(d + 2 * k, d + 2 * k);
-                gs.view_mut((0, 0), (d, d)).copy_from(sigma);
-                gs.view_mut((0, d), (d, 2 * k)).copy_from(&tc);
-                gs.view_mut((d, 0), (2 * k, d)).copy_from(&tc.transpose());
-                gs.view_mut((d, d), (2 * k, 2 * k)).copy_from(&ts);
-                let l = match map {
-                    Some(l) => l.clone(),
-                    None => {
-                        let keep: Vec<usize> = (0..d).filter(|i| !angles.contains(i)).collect();
-                        let mut l = DMatrix::zeros(keep.len() + 2 * k, d + 2 * k);
-                        for (r, &i) in keep.iter().enumerate() {
-                            l[(r, i)] = 1.0;
-                        }
-                        for f in 0..2 * k {
-                            l[(keep.len() + f, d + f)] = 1.0;
-                        }
-                        l
-                    }
-                };
-                let mut g_star = DVector::zeros(d + 2 * k);
-                g_star.rows_mut(0, d).copy_from(target);
-                for (a, &j) in angles.iter().enumerate() {
-                    g_star[d + 2 * a] = target[j].sin();
-                    g_star[d + 2 * a + 1] = target[j].cos();
+                let mut p = DMatrix::zeros(d + 2, d);
+                for i in 0..d {
+                    p[(i, i)] = 1.0;
                 }
-                let y = l.nrows();
-                let w =
-                    weights.clone().unwrap_or_else(|| DMatrix::identity(y, y)) / (width * width);
-                let dy = &l * (gm - g_star);
-                let sy = &l * gs * l.transpose();
-                let b = DMatrix::identity(y, y) + &sy * &w;
-                let binv = b.clone().try_inverse().expect("I + S W invertible");
-                1.0 - (-0.5 * dy.dot(&(&w * &binv * &dy))).exp() / b.determinant().sqrt()
+                p[(d, l.roll)] = 1.0;
+                p[(d, l.pitch)] = 1.0;
+                p[(d + 1, l.roll)] = -1.0;
+                p[(d + 1, l.pitch)] = 1.0;
+                let (rw, r) = (l.wheel_radius, l.rod_length);
+                let t = d + 2;
+                let mut map = DMatrix::zeros(4, t + 8);
+                map[(0, t + 1)] = rw;
+                map[(0, t + 3)] = r / 2.0;
+                map[(0, t + 5)] = r / 2.0;
+                map[(1, l.x_c)] = 1.0;
+                map[(1, t + 6)] = -r;
+                map[(2, l.y_c)] = 1.0;
+                map[(2, t)] = rw + r;
+                map[(3, l.yaw)] = 1.0;
+                let w = DMatrix::from_diagonal(&DVector::from_vec(vec![
+                    8.0,
+                    0.5,
+                    0.5,
+                    (0.25 / std::f64::consts::PI).powi(2),
+                ]));
+                saturating_expected(
+                    &(&p * mu),
+                    &(&p * sigma * p.transpose()),
+                    &DVector::zeros(t),
+                    l.width,
+                    &[l.roll, d, d + 1, l.pitch],
+                    Some(&map),
+                    Some(&w),
+                )
             }
         }
     }
@@ -799,4 +807,56 @@ impl RefProblem {
         }
         (steps, costs)
     }
+}
+
+/// E[1 − exp(−½ (y − y*)ᵀ W (y − y*))], y = L g(x), g(x) = [x; sin, cos of
+/// the angles], over x ~ N(μ, Σ) (D): the trig moments of MATH.md §3a, then
+/// the saturating cost's closed form (MATH.md §5), all dense.
+fn saturating_expected(
+    mu: &DVector<f64>,
+    sigma: &DMatrix<f64>,
+    target: &DVector<f64>,
+    width: f64,
+    angles: &[usize],
+    map: Option<&DMatrix<f64>>,
+    weights: Option<&DMatrix<f64>>,
+) -> f64 {
+    let d = mu.len();
+    let k = angles.len();
+    let (tm, ts, tc) = trig_moments(mu, sigma, angles);
+    let mut gm = DVector::zeros(d + 2 * k);
+    gm.rows_mut(0, d).copy_from(mu);
+    gm.rows_mut(d, 2 * k).copy_from(&tm);
+    let mut gs = DMatrix::zeros(d + 2 * k, d + 2 * k);
+    gs.view_mut((0, 0), (d, d)).copy_from(sigma);
+    gs.view_mut((0, d), (d, 2 * k)).copy_from(&tc);
+    gs.view_mut((d, 0), (2 * k, d)).copy_from(&tc.transpose());
+    gs.view_mut((d, d), (2 * k, 2 * k)).copy_from(&ts);
+    let l = match map {
+        Some(l) => l.clone(),
+        None => {
+            let keep: Vec<usize> = (0..d).filter(|i| !angles.contains(i)).collect();
+            let mut l = DMatrix::zeros(keep.len() + 2 * k, d + 2 * k);
+            for (r, &i) in keep.iter().enumerate() {
+                l[(r, i)] = 1.0;
+            }
+            for f in 0..2 * k {
+                l[(keep.len() + f, d + f)] = 1.0;
+            }
+            l
+        }
+    };
+    let mut g_star = DVector::zeros(d + 2 * k);
+    g_star.rows_mut(0, d).copy_from(target);
+    for (a, &j) in angles.iter().enumerate() {
+        g_star[d + 2 * a] = target[j].sin();
+        g_star[d + 2 * a + 1] = target[j].cos();
+    }
+    let y = l.nrows();
+    let w = weights.cloned().unwrap_or_else(|| DMatrix::identity(y, y)) / (width * width);
+    let dy = &l * (gm - g_star);
+    let sy = &l * gs * l.transpose();
+    let b = DMatrix::identity(y, y) + &sy * &w;
+    let binv = b.clone().try_inverse().expect("I + S W invertible");
+    1.0 - (-0.5 * dy.dot(&(&w * &binv * &dy))).exp() / b.determinant().sqrt()
 }

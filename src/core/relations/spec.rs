@@ -120,6 +120,11 @@ pub struct ModelSpec {
     /// [`Structure::reconstructed`]), or a single entry applied to all.
     /// Empty means `Learned` for all. Must be empty for `Standard`.
     pub kappa: Vec<Kappa>,
+    /// States left out of the GP input z (an angle loses both its sine and
+    /// cosine); their changes are still modelled or reconstructed. PILCO's
+    /// unicycle (`dyni`) leaves out the yaw, on which its dynamics do not
+    /// depend. Empty: every state is an input.
+    pub excluded_inputs: Vec<usize>,
 }
 
 /// The validated, derived form of a [`ModelSpec`].
@@ -219,6 +224,7 @@ impl ModelSpec {
             relation: None,
             relations: Vec::new(),
             kappa: Vec::new(),
+            excluded_inputs: Vec::new(),
         }
     }
 
@@ -242,6 +248,7 @@ impl ModelSpec {
             relation: None,
             relations: Vec::new(),
             kappa: Vec::new(),
+            excluded_inputs: Vec::new(),
         }
     }
 
@@ -520,7 +527,23 @@ impl ModelSpec {
         let mut angles: Vec<usize> = self.angles.clone();
         angles.sort_unstable();
         let non_angle: Vec<usize> = (0..d).filter(|&i| !is_angle[i]).collect();
+        let mut excluded = vec![false; d];
+        for &i in &self.excluded_inputs {
+            if i >= d {
+                return Err(invalid(format!(
+                    "excluded input state {i} is out of range for {d} states"
+                )));
+            }
+            if excluded[i] {
+                return Err(invalid(format!("excluded input state {i} is listed twice")));
+            }
+            excluded[i] = true;
+        }
         let mut gp_inputs = trig_inputs(d, &angles);
+        gp_inputs.retain(|s| match *s {
+            Source::State(i) | Source::Sin(i) | Source::Cos(i) => !excluded[i],
+            Source::Action(_) => true,
+        });
         gp_inputs.extend((0..u).map(Source::Action));
         Ok(Structure {
             state_dim: d,
@@ -714,6 +737,43 @@ mod tests {
             Err(CoreError::InvalidSpec(m)) => m,
             other => panic!("expected InvalidSpec, got {other:?}"),
         }
+    }
+
+    // Reference: the definition of `excluded_inputs` (PILCO's `dyni`): the
+    // excluded states' entries — both features of an angle — leave the GP
+    // input, the rest keep their order, the actions follow, and what is
+    // modelled does not change; bad indices are named.
+    #[test]
+    fn excluded_inputs_leave_the_gp_input() {
+        let mut spec = ModelSpec::standard(4, 2, 0.1, vec![2]);
+        let full = spec.validate().unwrap();
+        assert_eq!(full.gp_input_dim(), 3 + 2 + 2);
+        spec.excluded_inputs = vec![1, 2];
+        let s = spec.validate().unwrap();
+        assert_eq!(
+            s.gp_inputs,
+            vec![
+                Source::State(0),
+                Source::State(3),
+                Source::Action(0),
+                Source::Action(1)
+            ]
+        );
+        assert_eq!(s.modelled, full.modelled);
+        assert_eq!(
+            s.gp_input(&[1.0, 2.0, 3.0, 4.0], &[5.0, 6.0]),
+            vec![1.0, 4.0, 5.0, 6.0]
+        );
+        spec.excluded_inputs = vec![4];
+        assert!(err_of(&spec).contains("excluded input state 4 is out of range"));
+        spec.excluded_inputs = vec![0, 0];
+        assert!(err_of(&spec).contains("listed twice"));
+        // With reconstruction: the pair's position can be left out too.
+        let mut p = pend(Method::Integral);
+        p.excluded_inputs = vec![1];
+        let s = p.validate().unwrap();
+        assert_eq!(s.gp_inputs, vec![Source::State(0), Source::Action(0)]);
+        assert_eq!(s.reconstructed, vec![1]);
     }
 
     // Reference: the paper's eq. 8 and its M = [0, Δt I, 0, Δt/2 I] (position
