@@ -55,12 +55,20 @@ pub struct Budget {
 }
 
 impl Default for Budget {
+    /// A policy optimisation as PILCO's (`settings_*.m`: `opt.length = 150`
+    /// line searches) within 400 evaluations, with 100 L-BFGS pairs:
+    /// `minimize.m` runs full BFGS below 1 000 parameters (and L-BFGS with
+    /// min(100, n) pairs above), and a policy has tens of parameters (67 for
+    /// the cart-pole's RBF network), so 100 pairs is BFGS for all 150 line
+    /// searches. With 10 pairs the curvature model forgets most of the
+    /// 67-dimensional problem and the same budget makes a fraction of the
+    /// progress (docs/results.md, cart-pole).
     fn default() -> Self {
         Self {
             max_line_searches: 150,
             max_evaluations: 400,
             max_restarts: 5,
-            memory: 10,
+            memory: 100,
         }
     }
 }

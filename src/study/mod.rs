@@ -153,12 +153,19 @@ pub struct BudgetSettings {
 }
 
 impl BudgetSettings {
+    /// These limits over the policy optimiser's other defaults.
     pub fn budget(&self) -> Budget {
+        self.budget_over(Budget::default())
+    }
+
+    /// These limits over `base`'s other settings (e.g. the model
+    /// trainer's L-BFGS memory, `TrainOptions::default().budget`).
+    pub fn budget_over(&self, base: Budget) -> Budget {
         Budget {
             max_line_searches: self.max_line_searches,
             max_evaluations: self.max_evaluations,
             max_restarts: self.max_restarts,
-            ..Budget::default()
+            ..base
         }
     }
 }
@@ -273,6 +280,10 @@ pub struct IterationRecord {
     /// J reached by every start, warm start first (older files: empty).
     #[serde(default)]
     pub start_values: Vec<f64>,
+    /// ψ of the optimised policy, so it can be evaluated afterwards (e.g.
+    /// over many rollouts, `examples/eval_policy.rs`; older files: empty).
+    #[serde(default)]
+    pub policy_params: Vec<f64>,
 }
 
 /// A finished run.
@@ -764,6 +775,7 @@ fn fill_record(rec: &mut RunRecord, report: &LoopReport, timings: &[(Option<f64>
                 optimiser_stop: it.optimisation.stop.as_str().to_string(),
                 chosen_start: it.chosen_start,
                 start_values: it.start_values.clone(),
+                policy_params: it.policy_params.iter().copied().collect(),
             }
         })
         .collect();

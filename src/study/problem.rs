@@ -26,7 +26,10 @@ pub fn experiment_args(spec: &RunSpec) -> ExperimentArgs {
         initial_rollouts: spec.settings.initial_rollouts,
         centres: None,
         policy_budget: spec.settings.policy_budget.budget(),
-        train_budget: spec.settings.train_budget.budget(),
+        train_budget: spec
+            .settings
+            .train_budget
+            .budget_over(crate::core::dynamics::TrainOptions::default().budget),
         sigma_kappa: spec.sigma_kappa,
         sparse: spec.settings.sparse,
         fresh_starts: spec.settings.fresh_starts,
