@@ -47,6 +47,7 @@ use super::dynamics::Dynamics;
 use super::moments::{Gaussian, GaussianBlock, ParametricBlock};
 use super::optimize::{Budget, OptimReport, optimize_policy};
 use super::propagate::{Controller, Propagator, Trajectory};
+use super::relations::{LearnedFit, RelationDiagnostics};
 
 /// One rollout on the plant.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -166,6 +167,11 @@ pub struct TrainedModel {
     pub sigma_kappa: Vec<f64>,
     /// Negative log marginal likelihood per output at the optimum.
     pub nlml: Vec<f64>,
+    /// How each reconstructed state's relation fits the training data, with
+    /// warnings (empty for the standard model).
+    pub relations: Vec<RelationDiagnostics>,
+    /// Learned relations: (pair, fitted law with standard errors).
+    pub learned: Vec<(usize, LearnedFit)>,
 }
 
 /// Trains a dynamics model on transitions.
@@ -283,6 +289,12 @@ pub struct IterationReport {
     pub hyperparameters: Vec<Vec<f64>>,
     pub sigma_kappa: Vec<f64>,
     pub nlml: Vec<f64>,
+    /// The model's relation diagnostics ([`TrainedModel::relations`]).
+    #[serde(default)]
+    pub relations: Vec<RelationDiagnostics>,
+    /// The model's learned relations ([`TrainedModel::learned`]).
+    #[serde(default)]
+    pub learned: Vec<(usize, LearnedFit)>,
     /// The optimisation whose policy was kept.
     pub optimisation: OptimReport,
     /// Which start it was: 0 the warm start, k the k-th fresh start.
@@ -595,6 +607,8 @@ pub fn resume_learning_loop(
             hyperparameters: model.hyperparameters,
             sigma_kappa: model.sigma_kappa,
             nlml: model.nlml,
+            relations: model.relations,
+            learned: model.learned,
             optimisation: opt,
             chosen_start,
             start_values,
@@ -739,6 +753,8 @@ mod tests {
                 hyperparameters: vec![],
                 sigma_kappa: vec![],
                 nlml: vec![],
+                relations: vec![],
+                learned: vec![],
             })
         }
     }
