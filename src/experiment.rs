@@ -337,6 +337,7 @@ impl ExperimentArgs {
             policy_budget: self.policy_budget.clone(),
             train_budget: self.train_budget.clone(),
             sigma_kappa: self.sigma_kappa.label(),
+            relation: self.relation.clone(),
             sparse: self.sparse,
             fresh_starts: self.fresh_starts,
         }
@@ -367,6 +368,7 @@ pub struct RunIdentity {
     pub train_budget: Budget,
     /// [`SigmaKappaOption::label`].
     pub sigma_kappa: String,
+    pub relation: Relation,
     pub sparse: Option<SparseSettings>,
     pub fresh_starts: usize,
 }
