@@ -76,6 +76,69 @@ impl CostSpec {
         }
     }
 
+    /// The saturating cost with per-state weights (PILCO `lossSat.m`'s W,
+    /// over the state as it is): c = 1 − exp(−½ Σ_ij W_ij δ_i δ_j / width²)
+    /// with δ_i = x_i − x*_i for a non-angle state and, for an angle, its
+    /// chord (sin θ − sin θ*, cos θ − cos θ*), whose squared length
+    /// 2 − 2 cos(θ − θ*) ≈ (θ − θ*)² near the target and is 2π-periodic.
+    /// `weights` is D × D, symmetric positive semi-definite; an angle's
+    /// weight must sit on the diagonal (its off-diagonal entries 0), and a
+    /// zero weight leaves a state out, so W = diag(0, 1) is a cost on the
+    /// second state alone. Becomes [`CostSpec::Saturating`] with its default
+    /// map and Q in that map's layout.
+    pub fn saturating_with_state_weights(
+        target: DVector<f64>,
+        width: f64,
+        angles: Vec<usize>,
+        weights: &DMatrix<f64>,
+    ) -> Result<Self, CoreError> {
+        let d = target.len();
+        if weights.shape() != (d, d) {
+            return Err(CoreError::InvalidSpec(format!(
+                "cost weights must be {d} x {d} (one row and column per state), got {} x {}",
+                weights.nrows(),
+                weights.ncols()
+            )));
+        }
+        if let Some(&bad) = angles.iter().find(|&&i| i >= d) {
+            return Err(CoreError::InvalidSpec(format!(
+                "angle index {bad} out of range for {d} states"
+            )));
+        }
+        for &a in &angles {
+            for k in (0..d).filter(|&k| k != a) {
+                if weights[(a, k)] != 0.0 || weights[(k, a)] != 0.0 {
+                    return Err(CoreError::InvalidSpec(format!(
+                        "cost weights [{a}][{k}]: state {a} is an angle, whose weight applies to its (sin, cos) chord and must be on the diagonal"
+                    )));
+                }
+            }
+        }
+        psd_weights("cost weights", weights, d)?;
+        // The default map's layout: non-angle states, then (sin, cos) per
+        // angle in the given order.
+        let keep: Vec<usize> = (0..d).filter(|i| !angles.contains(i)).collect();
+        let y = keep.len() + 2 * angles.len();
+        let mut q = DMatrix::zeros(y, y);
+        for (r, &i) in keep.iter().enumerate() {
+            for (c, &k) in keep.iter().enumerate() {
+                q[(r, c)] = weights[(i, k)];
+            }
+        }
+        for (j, &a) in angles.iter().enumerate() {
+            let at = keep.len() + 2 * j;
+            q[(at, at)] = weights[(a, a)];
+            q[(at + 1, at + 1)] = weights[(a, a)];
+        }
+        Ok(CostSpec::Saturating {
+            target,
+            width,
+            angles,
+            map: None,
+            weights: Some(q),
+        })
+    }
+
     /// The saturating cost on the tip of a pole of length `length` whose
     /// angle θ (index `angle`, 0 hanging down) is measured from the downward
     /// vertical, with an optional horizontal base position (index
@@ -740,6 +803,55 @@ mod tests {
             }
             .build(2)
             .is_err()
+        );
+    }
+
+    /// Reference: the formula by hand at known states. W = diag(0, 4) on
+    /// [θ̇, θ] with θ an angle is a cost on the angle alone:
+    /// c = 1 − exp(−½ · 4 (2 − 2 cos(θ − θ*)) / w²), whatever θ̇; a full W
+    /// over two non-angle states gives 1 − exp(−½ δᵀWδ / w²). Jacobians
+    /// against central differences; bad weights are refused by name.
+    #[test]
+    fn saturating_cost_takes_per_state_weights() {
+        let w = DMatrix::from_row_slice(2, 2, &[0.0, 0.0, 0.0, 4.0]);
+        let target = DVector::from_vec(vec![0.0, PI]);
+        let c = CostSpec::saturating_with_state_weights(target, 0.5, vec![1], &w)
+            .unwrap()
+            .build(2)
+            .unwrap();
+        for (wdot, th) in [(0.0, 3.0), (5.0, 3.0), (-2.0, 1.0), (0.3, PI + 2.0 * PI)] {
+            let x = DVector::from_vec(vec![wdot, th]);
+            let chord2 = 2.0 - 2.0 * (th - PI).cos();
+            let want = 1.0 - (-0.5 * 4.0 * chord2 / 0.25f64).exp();
+            assert!((c.cost(&x).unwrap() - want).abs() < 1e-12, "{wdot} {th}");
+        }
+        let m = DVector::from_vec(vec![0.5, 2.5]);
+        let s = DMatrix::from_row_slice(2, 2, &[0.3, 0.05, 0.05, 0.2]);
+        check_input_jacobians(&c, &m, &s, 1e-6);
+        let full = DMatrix::from_row_slice(2, 2, &[2.0, 0.5, 0.5, 1.0]);
+        let c = CostSpec::saturating_with_state_weights(
+            DVector::from_vec(vec![1.0, -1.0]),
+            2.0,
+            vec![],
+            &full,
+        )
+        .unwrap()
+        .build(2)
+        .unwrap();
+        let x = DVector::from_vec(vec![0.2, 0.4]);
+        let dl = DVector::from_vec(vec![-0.8, 1.4]);
+        let want = 1.0 - (-0.5 * dl.dot(&(&full * &dl)) / 4.0).exp();
+        assert!((c.cost(&x).unwrap() - want).abs() < 1e-14);
+        let err = |w: DMatrix<f64>, angles: Vec<usize>| {
+            CostSpec::saturating_with_state_weights(DVector::zeros(2), 1.0, angles, &w)
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(err(DMatrix::identity(3, 3), vec![]).contains("must be 2 x 2"));
+        assert!(err(full.clone(), vec![1]).contains("cost weights [1][0]: state 1 is an angle"));
+        assert!(
+            err(DMatrix::from_row_slice(2, 2, &[1.0, 2.0, 2.0, 1.0]), vec![])
+                .contains("cost weights")
         );
     }
 

@@ -9,7 +9,10 @@
 //!
 //! the third-order Fourier truncation of a hard clip: it is monotone on
 //! [−π/2, π/2], reaches exactly ±u_max there, and is bounded by u_max
-//! everywhere. For ũ ~ N(μ, v) jointly over the U dimensions, the moments are
+//! everywhere. An asymmetric range [lo, hi] ([`SineSaturation::with_ranges`])
+//! is the same map shifted and scaled, u = c + h (9 sin ũ + sin 3ũ)/8 with
+//! c = (lo + hi)/2, h = (hi − lo)/2 (a constant harmonic added: the moments
+//! stay closed form, the covariance is h² times the symmetric one). For ũ ~ N(μ, v) jointly over the U dimensions, the moments are
 //! closed form (section 3a's identities with frequencies 1 and 3), e.g.
 //! E[u_k] = (u_max,k/8)(9 e^(−v_kk/2) sin μ_k + e^(−9 v_kk/2) sin 3μ_k),
 //! with the full U × U covariance (all cross terms between actions) and
@@ -28,59 +31,91 @@ use crate::core::CoreError;
 /// 2·10⁵-sample Monte Carlo, v → 0 limit, boundedness.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SineSaturation {
-    u_max: DVector<f64>,
+    lower: DVector<f64>,
+    upper: DVector<f64>,
     poly: TrigPoly,
 }
 
 impl SineSaturation {
     /// Saturation to |u_k| ≤ `u_max[k]` (each finite and > 0).
     pub fn new(u_max: &[f64]) -> Result<Self, CoreError> {
-        if u_max.is_empty() {
-            return Err(CoreError::InvalidSpec(
-                "sine saturation needs at least one action bound".into(),
-            ));
-        }
         if let Some(b) = u_max.iter().find(|b| !(b.is_finite() && **b > 0.0)) {
             return Err(CoreError::InvalidSpec(format!(
                 "action bound {b} must be finite and positive"
             )));
         }
-        let outputs = u_max
+        let ranges: Vec<(f64, f64)> = u_max.iter().map(|&b| (-b, b)).collect();
+        Self::with_ranges(&ranges)
+    }
+
+    /// Saturation to lo_k ≤ u_k ≤ hi_k (finite, lo_k < hi_k), module docs.
+    pub fn with_ranges(ranges: &[(f64, f64)]) -> Result<Self, CoreError> {
+        if ranges.is_empty() {
+            return Err(CoreError::InvalidSpec(
+                "sine saturation needs at least one action bound".into(),
+            ));
+        }
+        if let Some((lo, hi)) = ranges
+            .iter()
+            .find(|(lo, hi)| !(lo.is_finite() && hi.is_finite() && lo < hi))
+        {
+            return Err(CoreError::InvalidSpec(format!(
+                "action range [{lo}, {hi}] must be finite with lo < hi"
+            )));
+        }
+        let outputs = ranges
             .iter()
             .enumerate()
-            .map(|(k, &b)| TrigSeries {
-                index: k,
-                harmonics: vec![
+            .map(|(k, &(lo, hi))| {
+                let (c, h) = (0.5 * (lo + hi), 0.5 * (hi - lo));
+                let mut harmonics = vec![
                     Harmonic {
                         n: 1.0,
-                        a: 9.0 * b / 8.0,
+                        a: 9.0 * h / 8.0,
                         b: 0.0,
                     },
                     Harmonic {
                         n: 3.0,
-                        a: b / 8.0,
+                        a: h / 8.0,
                         b: 0.0,
                     },
-                ],
+                ];
+                if c != 0.0 {
+                    harmonics.push(Harmonic {
+                        n: 0.0,
+                        a: 0.0,
+                        b: c,
+                    });
+                }
+                TrigSeries {
+                    index: k,
+                    harmonics,
+                }
             })
             .collect();
         Ok(Self {
-            u_max: DVector::from_column_slice(u_max),
-            poly: TrigPoly::new(u_max.len(), outputs)?,
+            lower: ranges.iter().map(|r| r.0).collect::<Vec<_>>().into(),
+            upper: ranges.iter().map(|r| r.1).collect::<Vec<_>>().into(),
+            poly: TrigPoly::new(ranges.len(), outputs)?,
         })
     }
 
-    /// The bounds u_max (U).
+    /// The upper bounds (U): u_max for symmetric bounds.
     pub fn bounds(&self) -> &DVector<f64> {
-        &self.u_max
+        &self.upper
+    }
+
+    /// The lower bounds (U).
+    pub fn lower_bounds(&self) -> &DVector<f64> {
+        &self.lower
     }
 
     /// The deterministic map ũ ↦ u for `act` (U → U).
     pub fn saturate(&self, u_tilde: &DVector<f64>) -> Result<DVector<f64>, CoreError> {
-        if u_tilde.len() != self.u_max.len() {
+        if u_tilde.len() != self.upper.len() {
             return Err(CoreError::DimensionMismatch {
                 what: "unsaturated action",
-                expected: self.u_max.len(),
+                expected: self.upper.len(),
                 got: u_tilde.len(),
             });
         }
@@ -95,10 +130,10 @@ impl SineSaturation {
 
 impl GaussianBlock for SineSaturation {
     fn input_dim(&self) -> usize {
-        self.u_max.len()
+        self.upper.len()
     }
     fn output_dim(&self) -> usize {
-        self.u_max.len()
+        self.upper.len()
     }
     fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
         self.poly.moments(m, s)
@@ -192,6 +227,39 @@ mod tests {
             .saturate(&DVector::from_element(3, std::f64::consts::FRAC_PI_2))
             .unwrap();
         assert!((&top - b.bounds()).amax() < 1e-14);
+    }
+
+    /// Asymmetric ranges: the map is the symmetric one shifted and scaled
+    /// (reference: u = c + h s(ũ) evaluated by hand), stays in [lo, hi]
+    /// and reaches both ends; moments against 2·10⁵ Monte Carlo samples;
+    /// Jacobians against central differences.
+    #[test]
+    fn asymmetric_ranges() {
+        let b = SineSaturation::with_ranges(&[(-1.0, 3.0), (0.5, 0.7)]).unwrap();
+        let unit = SineSaturation::new(&[1.0, 1.0]).unwrap();
+        for k in 0..400 {
+            let x = -5.0 + 0.025 * k as f64;
+            let u = b.saturate(&DVector::from_vec(vec![x, -x])).unwrap();
+            let s = unit.saturate(&DVector::from_vec(vec![x, -x])).unwrap();
+            assert!((u[0] - (1.0 + 2.0 * s[0])).abs() < 1e-14);
+            assert!((u[1] - (0.6 + 0.1 * s[1])).abs() < 1e-14);
+            assert!(u[0] >= -1.0 - 1e-14 && u[0] <= 3.0 + 1e-14);
+            assert!(u[1] >= 0.5 - 1e-14 && u[1] <= 0.7 + 1e-14);
+        }
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let top = b.saturate(&DVector::from_element(2, half_pi)).unwrap();
+        let bottom = b.saturate(&DVector::from_element(2, -half_pi)).unwrap();
+        assert!((&top - b.bounds()).amax() < 1e-14);
+        assert!((&bottom - b.lower_bounds()).amax() < 1e-14);
+        let mut r = rng(24);
+        let m = random_vector(&mut r, 2, 1.0);
+        let s = random_spd(&mut r, 2, 0.8);
+        let mc = monte_carlo(&|x| b.saturate(x).unwrap(), &m, &s, 200_000, 25);
+        assert_close_to_mc(&b.moments(&m, &s).unwrap(), &mc, 5.0, 1e-12);
+        check_input_jacobians(&b, &m, &s, 1e-6);
+        assert!(SineSaturation::with_ranges(&[(1.0, 1.0)]).is_err());
+        assert!(SineSaturation::with_ranges(&[(2.0, 1.0)]).is_err());
+        assert!(SineSaturation::with_ranges(&[(f64::NEG_INFINITY, 1.0)]).is_err());
     }
 
     #[test]
