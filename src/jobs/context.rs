@@ -57,8 +57,12 @@ impl JobContext {
     }
 
     /// Records the latest progress (cheap; written out by the heartbeat).
+    /// A step beyond `of` is reported as `of`: a budget can be overrun by
+    /// the last line search's evaluations, and progress never shows more
+    /// than 100 %.
     pub fn report(&self, stage: &str, step: u64, of: Option<u64>, value: Option<f64>) {
         let value = value.filter(|v| v.is_finite());
+        let step = of.map_or(step, |of| step.min(of));
         if let Ok(mut p) = self.inner.progress.lock() {
             *p = Some(Progress {
                 stage: stage.to_string(),
@@ -75,5 +79,24 @@ impl JobContext {
         let v = self.inner.version.load(Ordering::Relaxed);
         let p = self.inner.progress.lock().ok().and_then(|p| p.clone());
         (v, p)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    // Progress never reports step > of (and a step without `of` is kept).
+    #[test]
+    fn progress_never_passes_its_total() {
+        let ctx = JobContext::new();
+        ctx.report("optimising", 412, Some(400), Some(1.0));
+        let (_, p) = ctx.latest();
+        let p = p.unwrap();
+        assert_eq!((p.step, p.of), (400, Some(400)));
+        ctx.report("optimising", 12, Some(400), None);
+        assert_eq!(ctx.latest().1.unwrap().step, 12);
+        ctx.report("runs", 7, None, None);
+        assert_eq!(ctx.latest().1.unwrap().step, 7);
     }
 }
