@@ -19,16 +19,17 @@ use crate::store::rollouts::{RolloutData, RolloutMeta};
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateDataset {
-    #[schema(example = "pendulum")]
+    /// 1 to 256 characters (trimmed), no NUL.
+    #[schema(example = "pendulum", min_length = 1, max_length = 256)]
     pub name: String,
-    /// D, the number of states.
-    #[schema(example = 2)]
+    /// D, the number of states (at most `--max-dim`, default 64).
+    #[schema(example = 2, minimum = 1)]
     pub state_dim: usize,
-    /// U, the number of actions.
-    #[schema(example = 1)]
+    /// U, the number of actions (at most `--max-dim`).
+    #[schema(example = 1, minimum = 0)]
     pub action_dim: usize,
-    /// Sampling interval Δt in seconds.
-    #[schema(example = 0.1)]
+    /// Sampling interval Δt in seconds (> 0).
+    #[schema(example = 0.1, exclusive_minimum = 0)]
     pub dt: f64,
     /// One name per state.
     #[schema(example = json!(["dtheta", "theta"]))]
@@ -87,13 +88,7 @@ impl From<Dataset> for DatasetDto {
 impl CreateDataset {
     /// Checks every field into a [`NewDataset`].
     pub fn validate(self, max_dim: usize) -> ApiResult<NewDataset> {
-        let name = self.name.trim().to_string();
-        if name.is_empty() || name.len() > 200 {
-            return Err(ApiError::invalid(
-                "invalid_value",
-                "name: must have 1 to 200 characters",
-            ));
-        }
+        let name = validate::name("name", &self.name)?;
         let d = self.state_dim;
         let u = self.action_dim;
         if d == 0 {
@@ -114,6 +109,10 @@ impl CreateDataset {
                     ));
                 }
                 names
+                    .iter()
+                    .enumerate()
+                    .map(|(i, n)| validate::name(&format!("state_names[{i}]"), n))
+                    .collect::<ApiResult<_>>()?
             }
             None => (0..d).map(|i| format!("x{i}")).collect(),
         };

@@ -3,7 +3,7 @@
 //! `{"error": {"code", "message"}}`; internal details are logged, never sent.
 
 use axum::Json;
-use axum::http::StatusCode;
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -14,9 +14,23 @@ use crate::store::StoreError;
 #[derive(Debug)]
 pub enum ApiError {
     /// The body is not JSON, or not the JSON the endpoint takes (400).
-    BadRequest { code: &'static str, message: String },
+    BadRequest {
+        code: &'static str,
+        message: String,
+    },
     /// A named resource does not exist (404).
-    NotFound { what: &'static str, id: String },
+    NotFound {
+        what: &'static str,
+        id: String,
+    },
+    /// No valid bearer token (401, with `WWW-Authenticate`); or a read-only
+    /// token on a writing route (403).
+    Unauthorized(String),
+    Forbidden(String),
+    /// The route exists but not with this method (405; axum adds `Allow`).
+    MethodNotAllowed,
+    /// The request took longer than the configured timeout (408).
+    Timeout,
     /// The request conflicts with the resource's state (409).
     Conflict(String),
     /// The body is larger than the configured limit (413).
@@ -25,9 +39,16 @@ pub enum ApiError {
     UnsupportedMediaType(String),
     /// Well-formed but invalid: wrong shapes, non-finite or out-of-range
     /// numbers, non-PSD covariances, limits exceeded (422).
-    Invalid { code: &'static str, message: String },
+    Invalid {
+        code: &'static str,
+        message: String,
+    },
     /// Not ready to serve (503).
     Unavailable(String),
+    /// Too many heavy requests at once (503 with `Retry-After`, seconds).
+    Busy {
+        retry_after_secs: u64,
+    },
     /// A fault of ours (500). Logged in full; the client sees a generic message.
     Internal(anyhow::Error),
 }
@@ -79,11 +100,15 @@ impl ApiError {
         match self {
             ApiError::BadRequest { .. } => StatusCode::BAD_REQUEST,
             ApiError::NotFound { .. } => StatusCode::NOT_FOUND,
+            ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+            ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::Timeout => StatusCode::REQUEST_TIMEOUT,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Unavailable(_) | ApiError::Busy { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -94,10 +119,24 @@ impl ApiError {
                 (code, message.clone())
             }
             ApiError::NotFound { what, id } => ("not_found", format!("{what} {id} not found")),
+            ApiError::Unauthorized(m) => ("unauthorized", m.clone()),
+            ApiError::Forbidden(m) => ("forbidden", m.clone()),
+            ApiError::MethodNotAllowed => (
+                "method_not_allowed",
+                "method not allowed on this route (see the Allow header)".to_string(),
+            ),
+            ApiError::Timeout => (
+                "timeout",
+                "the request took longer than the server's request timeout".to_string(),
+            ),
             ApiError::Conflict(m) => ("conflict", m.clone()),
             ApiError::PayloadTooLarge(m) => ("payload_too_large", m.clone()),
             ApiError::UnsupportedMediaType(m) => ("unsupported_media_type", m.clone()),
             ApiError::Unavailable(m) => ("unavailable", m.clone()),
+            ApiError::Busy { retry_after_secs } => (
+                "busy",
+                format!("too many heavy requests at once; retry after {retry_after_secs} s"),
+            ),
             ApiError::Internal(_) => (
                 "internal",
                 "internal error; details are in the server log".to_string(),
@@ -119,7 +158,21 @@ impl IntoResponse for ApiError {
                 message,
             },
         };
-        (status, Json(body)).into_response()
+        let mut response = (status, Json(body)).into_response();
+        let headers = response.headers_mut();
+        match &self {
+            ApiError::Unauthorized(_) => {
+                headers.insert(
+                    header::WWW_AUTHENTICATE,
+                    HeaderValue::from_static("Bearer realm=\"pilcod\""),
+                );
+            }
+            ApiError::Busy { retry_after_secs } => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_secs));
+            }
+            _ => {}
+        }
+        response
     }
 }
 
@@ -128,6 +181,9 @@ impl From<StoreError> for ApiError {
         match e {
             StoreError::NotFound { what, id } => ApiError::NotFound { what, id },
             StoreError::Conflict(m) => ApiError::Conflict(m),
+            StoreError::CancelRequested(id) => {
+                ApiError::Conflict(format!("job {id} was cancelled"))
+            }
             other => ApiError::Internal(other.into()),
         }
     }

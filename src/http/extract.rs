@@ -69,8 +69,50 @@ fn query_rejection(r: QueryRejection) -> ApiError {
     ApiError::bad_request("invalid_query", r.body_text())
 }
 
-/// Parses a path id; an id that is not a UUID cannot name anything, so it is
-/// a 404 like any unknown id.
+/// Parses a path id; an id that is not a UUID in its canonical hyphenated
+/// form (the only form the API writes) cannot name anything, so it is a 404
+/// like any unknown id.
 pub fn parse_id(what: &'static str, raw: &str) -> Result<Uuid, ApiError> {
-    Uuid::parse_str(raw).map_err(|_| ApiError::not_found(what, raw))
+    canonical_uuid(raw).ok_or_else(|| ApiError::not_found(what, raw))
+}
+
+/// A UUID in the canonical hyphenated form `8-4-4-4-12` only (not braced,
+/// `urn:uuid:` or unhyphenated, which `Uuid::parse_str` also takes).
+pub fn canonical_uuid(raw: &str) -> Option<Uuid> {
+    if raw.len() != 36 {
+        return None;
+    }
+    Uuid::parse_str(raw).ok()
+}
+
+/// `deserialize_with` helpers for ids in request bodies: only the
+/// canonical form (see [`canonical_uuid`]) deserializes.
+pub mod ids {
+    use serde::Deserialize;
+    use serde::de::{Deserializer, Error};
+    use uuid::Uuid;
+
+    fn parse<E: Error>(s: &str) -> Result<Uuid, E> {
+        super::canonical_uuid(s).ok_or_else(|| {
+            E::custom(format!(
+                "{s:?} is not an id (a UUID in the hyphenated form 8-4-4-4-12)"
+            ))
+        })
+    }
+
+    pub fn one<'de, D: Deserializer<'de>>(d: D) -> Result<Uuid, D::Error> {
+        parse(&String::deserialize(d)?)
+    }
+
+    pub fn optional<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Uuid>, D::Error> {
+        Option::<String>::deserialize(d)?
+            .map(|s| parse(&s))
+            .transpose()
+    }
+
+    pub fn optional_list<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<Uuid>>, D::Error> {
+        Option::<Vec<String>>::deserialize(d)?
+            .map(|v| v.iter().map(|s| parse(s)).collect())
+            .transpose()
+    }
 }

@@ -15,6 +15,7 @@ use utoipa::ToSchema;
 
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
+use crate::jobs::JobKind;
 use crate::store::jobs::JobStatus;
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -39,10 +40,17 @@ pub async fn readyz(State(app): State<AppState>) -> ApiResult<Json<HealthDto>> {
     if !app.store.ping().await {
         return Err(ApiError::Unavailable("database not reachable".into()));
     }
+    let writable = tokio::time::timeout(READY_WRITE_TIMEOUT, app.store.writable()).await;
+    if !matches!(writable, Ok(true)) {
+        return Err(ApiError::Unavailable("database not writable".into()));
+    }
     Ok(Json(HealthDto {
         status: "ready".into(),
     }))
 }
+
+/// How long readiness waits for the database's write lock.
+const READY_WRITE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// The process-wide Prometheus recorder (installed once; every server in
 /// the process shares it, as tests run several).
@@ -70,17 +78,28 @@ pub fn metrics_handle() -> PrometheusHandle {
     responses((status = 200, description = "Prometheus text exposition", body = String, content_type = "text/plain")))]
 pub async fn metrics_endpoint(State(app): State<AppState>) -> Response {
     if let Ok(counts) = app.store.job_counts().await {
-        for status in JobStatus::ALL {
-            let total: i64 = counts
-                .iter()
-                .filter(|(_, s, _)| *s == status)
-                .map(|(_, _, n)| n)
-                .sum();
-            metrics::gauge!("pilcod_jobs", "status" => status.as_str()).set(total as f64);
+        // Every (kind, status) is set, to 0 when no job has it, so a gauge
+        // never keeps the count of jobs that have since moved on.
+        let mut kinds: Vec<String> = JobKind::ALL.iter().map(|k| k.to_string()).collect();
+        for (kind, _, _) in &counts {
+            if !kinds.contains(kind) {
+                kinds.push(kind.clone());
+            }
         }
-        for (kind, status, n) in counts {
-            metrics::gauge!("pilcod_jobs_by_kind", "kind" => kind, "status" => status.as_str())
-                .set(n as f64);
+        let count = |kind: Option<&str>, status: JobStatus| -> i64 {
+            counts
+                .iter()
+                .filter(|(k, s, _)| *s == status && kind.is_none_or(|kind| kind == k))
+                .map(|(_, _, n)| n)
+                .sum()
+        };
+        for status in JobStatus::ALL {
+            metrics::gauge!("pilcod_jobs", "status" => status.as_str())
+                .set(count(None, status) as f64);
+            for kind in &kinds {
+                metrics::gauge!("pilcod_jobs_by_kind", "kind" => kind.clone(), "status" => status.as_str())
+                    .set(count(Some(kind), status) as f64);
+            }
         }
     }
     app.metrics.run_upkeep();

@@ -16,7 +16,7 @@ use uuid::Uuid;
 
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
-use super::extract::{ApiJson, parse_id};
+use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
 use super::validate;
 use crate::core::CoreError;
@@ -134,6 +134,7 @@ pub struct HyperparametersDto {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateModel {
+    #[serde(deserialize_with = "ids::one")]
     pub dataset_id: Uuid,
     pub method: MethodDto,
     /// (position, velocity) state-index pairs to reconstruct with; default:
@@ -143,6 +144,7 @@ pub struct CreateModel {
     pub sparse: Option<SparseDto>,
     pub training: Option<TrainingDto>,
     /// Train on these rollouts only (default: every rollout of the dataset now).
+    #[serde(default, deserialize_with = "ids::optional_list")]
     pub rollout_ids: Option<Vec<Uuid>>,
     /// Import instead of training: one entry per GP-modelled state in
     /// increasing state index (for `integral` the velocities and states in
@@ -778,7 +780,10 @@ pub struct PredictRequest {
     pub input: Option<GaussianDto>,
     /// Gaussian over x_0 (D).
     pub initial: Option<GaussianDto>,
+    /// H ≥ 1 (at most `--max-horizon`, default 500); with `initial`.
+    #[schema(minimum = 1)]
     pub horizon: Option<usize>,
+    #[serde(default, deserialize_with = "ids::optional")]
     pub policy_id: Option<Uuid>,
     pub actions: Option<Vec<Vec<f64>>>,
 }

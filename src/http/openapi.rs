@@ -37,7 +37,85 @@ pub struct ApiDoc;
 pub fn api_doc() -> utoipa::openapi::OpenApi {
     let mut doc = ApiDoc::openapi();
     doc.info.version = env!("CARGO_PKG_VERSION").to_string();
+    add_common_responses(&mut doc);
     doc
+}
+
+/// The error answers every operation of a kind can give, added to each
+/// (a handler's own description of the same status wins):
+/// 408 everywhere (the request timeout); 401 on `/v1` (bearer tokens);
+/// 400, 413, 415, 422 with a JSON body; 404 with a path id; 400 with query
+/// parameters; 503 + `Retry-After` on the heavy synchronous endpoints.
+fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::path::ParameterIn;
+    for (path, item) in doc.paths.paths.iter_mut() {
+        let ops = [
+            item.get.as_mut(),
+            item.post.as_mut(),
+            item.put.as_mut(),
+            item.delete.as_mut(),
+            item.patch.as_mut(),
+        ];
+        for op in ops.into_iter().flatten() {
+            let params: Vec<ParameterIn> = op
+                .parameters
+                .iter()
+                .flatten()
+                .filter_map(|p| match p {
+                    utoipa::openapi::RefOr::T(p) => Some(p.parameter_in.clone()),
+                    utoipa::openapi::RefOr::Ref(_) => None,
+                })
+                .collect();
+            let mut add = |status: &str, description: &str| {
+                op.responses
+                    .responses
+                    .entry(status.to_string())
+                    .or_insert_with(|| error_response(description));
+            };
+            add("408", "The request took longer than the request timeout");
+            if path.starts_with("/v1") {
+                add(
+                    "401",
+                    "Missing or invalid bearer token (with `WWW-Authenticate`)",
+                );
+            }
+            if params.iter().any(|p| matches!(p, ParameterIn::Path)) {
+                add("404", "No such resource");
+            }
+            if params.iter().any(|p| matches!(p, ParameterIn::Query)) {
+                add("400", "Invalid query parameter");
+            }
+            if op.request_body.is_some() {
+                add("400", "Malformed JSON or not the JSON this endpoint takes");
+                add("413", "Body larger than `--max-body-bytes`");
+                add("415", "Body not `application/json`");
+                add("422", "Invalid field (the message names it)");
+            }
+            if HEAVY_PATHS.contains(&path.as_str()) {
+                add(
+                    "503",
+                    "Too many heavy requests at once; retry after `Retry-After` seconds",
+                );
+            }
+        }
+    }
+}
+
+/// Synchronous endpoints that compute (bounded in number at once).
+pub const HEAVY_PATHS: [&str; 2] = ["/v1/models/{id}/predict", "/v1/policies/{id}/act"];
+
+fn error_response(description: &str) -> utoipa::openapi::RefOr<utoipa::openapi::Response> {
+    use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+    ResponseBuilder::new()
+        .description(description)
+        .content(
+            "application/json",
+            ContentBuilder::new()
+                .schema(Some(Ref::from_schema_name("ErrorBody")))
+                .build(),
+        )
+        .build()
+        .into()
 }
 
 /// The document as committed in `api/openapi.json` (pretty, newline-terminated).

@@ -12,7 +12,7 @@ use uuid::Uuid;
 
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
-use super::extract::{ApiJson, parse_id};
+use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
 use super::models::{GaussianDto, MultiStepPrediction, core_invalid};
 use super::validate;
@@ -96,15 +96,19 @@ pub struct BudgetDto {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OptimizePolicyRequest {
+    #[serde(deserialize_with = "ids::one")]
     pub model_id: Uuid,
     pub policy: PolicySpecDto,
     pub cost: CostDto,
     /// x_0 ~ N(mean, cov) over the state (D).
     pub initial: GaussianDto,
-    /// H, the number of predicted steps J(ψ) sums over.
+    /// H ≥ 1, the number of predicted steps J(ψ) sums over (at most
+    /// `--max-horizon`, default 500).
+    #[schema(minimum = 1)]
     pub horizon: usize,
     pub budget: Option<BudgetDto>,
     /// Start from this policy's parameters (same structure) instead of random ones.
+    #[serde(default, deserialize_with = "ids::optional")]
     pub warm_start_policy_id: Option<Uuid>,
 }
 
@@ -190,7 +194,27 @@ fn policy_dto(p: Policy) -> ApiResult<PolicyDto> {
     })
 }
 
-/// Checks a cost against D states.
+/// Checks that a cost's state index `s` names one of the dataset's angle
+/// states (a cost of sin/cos of a state that is not an angle is an error).
+fn angle_state(field: &str, s: usize, d: usize, angles: &[usize]) -> ApiResult<usize> {
+    if s >= d {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: state {s} does not exist (state_dim is {d})"),
+        ));
+    }
+    if !angles.contains(&s) {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!(
+                "{field}: state {s} is not an angle state of the dataset (angle_states {angles:?})"
+            ),
+        ));
+    }
+    Ok(s)
+}
+
+/// Checks a cost against D states, `angles` the dataset's angle states.
 pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResult<CostDoc> {
     let doc = match c {
         CostDto::Saturating {
@@ -199,6 +223,17 @@ pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResul
             angles: a,
         } => {
             validate::vector("cost.target", target, d, "the model (state_dim)")?;
+            if let Some(a) = a {
+                for (i, &s) in a.iter().enumerate() {
+                    angle_state(&format!("cost.angles[{i}]"), s, d, angles)?;
+                    if a[..i].contains(&s) {
+                        return Err(ApiError::invalid(
+                            "invalid_value",
+                            format!("cost.angles[{i}]: state {s} listed twice"),
+                        ));
+                    }
+                }
+            }
             CostDoc::Saturating {
                 target: target.clone(),
                 width: validate::positive("cost.width", *width)?,
@@ -215,6 +250,15 @@ pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResul
             length,
         } => {
             validate::vector("cost.target", target, d, "the model (state_dim)")?;
+            angle_state("cost.angle", *angle, d, angles)?;
+            if let Some(b) = base
+                && (*b >= d || angles.contains(b))
+            {
+                return Err(ApiError::invalid(
+                    "invalid_value",
+                    format!("cost.base: state {b} must be a non-angle state below state_dim {d}"),
+                ));
+            }
             CostDoc::PoleTip {
                 target: target.clone(),
                 width: validate::positive("cost.width", *width)?,
@@ -233,7 +277,7 @@ pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResul
         }
         CostDto::Pendulum { angle } => {
             let angle = match angle {
-                Some(a) => *a,
+                Some(a) => angle_state("cost.angle", *a, d, angles)?,
                 None => *angles.first().ok_or_else(|| {
                     ApiError::invalid(
                         "invalid_spec",
@@ -489,4 +533,37 @@ pub async fn predict_under_policy(
             Some(traj.cost_mean.clone())
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    // A cost's angle indices must name angle states of the dataset.
+    #[test]
+    fn cost_angles_must_be_angle_states() {
+        let angles = [1usize];
+        let pendulum = |a| CostDto::Pendulum { angle: Some(a) };
+        assert!(validate_cost(&pendulum(1), 2, &angles).is_ok());
+        assert!(validate_cost(&pendulum(0), 2, &angles).is_err());
+        assert!(validate_cost(&pendulum(2), 2, &angles).is_err());
+        let saturating = |a: Vec<usize>| CostDto::Saturating {
+            target: vec![0.0, 0.0],
+            width: 1.0,
+            angles: Some(a),
+        };
+        assert!(validate_cost(&saturating(vec![1]), 2, &angles).is_ok());
+        assert!(validate_cost(&saturating(vec![0]), 2, &angles).is_err());
+        assert!(validate_cost(&saturating(vec![1, 1]), 2, &angles).is_err());
+        let tip = |angle, base| CostDto::PoleTip {
+            target: vec![0.0, 0.0],
+            width: 1.0,
+            angle,
+            base,
+            length: 1.0,
+        };
+        assert!(validate_cost(&tip(1, Some(0)), 2, &angles).is_ok());
+        assert!(validate_cost(&tip(0, None), 2, &angles).is_err());
+        assert!(validate_cost(&tip(1, Some(1)), 2, &angles).is_err());
+    }
 }

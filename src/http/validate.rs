@@ -128,6 +128,28 @@ pub fn covariance(field: &str, data: &[Vec<f64>], dim: usize) -> ApiResult<DMatr
     Ok(s)
 }
 
+/// Longest name accepted (datasets, states), in characters.
+pub const MAX_NAME_CHARS: usize = 256;
+
+/// Checks a name: trimmed, 1 to [`MAX_NAME_CHARS`] characters, no NUL.
+pub fn name(field: &str, raw: &str) -> ApiResult<String> {
+    let name = raw.trim();
+    let chars = name.chars().count();
+    if chars == 0 || chars > MAX_NAME_CHARS {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: must have 1 to {MAX_NAME_CHARS} characters, has {chars}"),
+        ));
+    }
+    if name.contains('\0') {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: must not contain NUL characters"),
+        ));
+    }
+    Ok(name.to_string())
+}
+
 /// Checks that `n` does not exceed a configured limit.
 pub fn limit(field: &str, n: usize, max: usize) -> ApiResult<()> {
     if n > max {

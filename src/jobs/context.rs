@@ -21,7 +21,8 @@ pub enum StopReason {
 
 #[derive(Debug, Default)]
 struct Inner {
-    stop: AtomicBool,
+    /// Shared with numerics that take a plain flag (GP training's).
+    stop: Arc<AtomicBool>,
     reason: Mutex<Option<StopReason>>,
     progress: Mutex<Option<Progress>>,
     /// Bumped on every progress update, so the heartbeat writes only news.
@@ -50,6 +51,11 @@ impl JobContext {
             r.get_or_insert(reason);
         }
         self.inner.stop.store(true, Ordering::Relaxed);
+    }
+
+    /// The stop flag itself, for numerics that watch an `AtomicBool`.
+    pub fn stop_flag(&self) -> Arc<AtomicBool> {
+        self.inner.stop.clone()
     }
 
     pub fn stop_reason(&self) -> Option<StopReason> {

@@ -86,6 +86,7 @@ impl From<crate::store::StoreError> for JobError {
     fn from(e: crate::store::StoreError) -> Self {
         match e {
             crate::store::StoreError::Conflict(_) => JobError::Lost,
+            crate::store::StoreError::CancelRequested(_) => JobError::Stopped,
             other => JobError::Internal(other.into()),
         }
     }

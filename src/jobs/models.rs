@@ -20,6 +20,7 @@ use uuid::Uuid;
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::dynamics::model::{gp_inputs, modelled_targets};
+use crate::core::dynamics::training::TrainWatch;
 use crate::core::dynamics::{DynamicsModel, TrainOptions, TrainingMetrics};
 use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::{PredictiveGp, SeArdHyper};
@@ -282,14 +283,15 @@ impl FittedParams {
 }
 
 /// Trains a model of `req` on `data` (CPU-heavy: run it on a job thread);
-/// `cancel()` is checked before every objective evaluation.
+/// `watch.cancel` is checked after every objective evaluation, and
+/// `watch` counts the optimiser's steps.
 pub fn train(
     req: &ModelRequest,
     data: &Transitions,
-    cancel: &dyn Fn() -> bool,
+    watch: &TrainWatch,
 ) -> Result<(DynamicsModel, FittedParams), CoreError> {
     let spec = req.to_spec()?;
-    let model = DynamicsModel::train_with_cancel(spec, data, &req.train_options(), cancel)?;
+    let model = DynamicsModel::train_watched(spec, data, &req.train_options(), watch)?;
     let params = FittedParams::from_model(&model);
     Ok((model, params))
 }
@@ -466,7 +468,7 @@ mod tests {
         };
         for method in ["standard", "integral"] {
             let req = request(method, Some(sp));
-            let (model, params) = train(&req, &data, &|| false).unwrap();
+            let (model, params) = train(&req, &data, &TrainWatch::default()).unwrap();
             assert!(model.metrics().sparse);
             assert_eq!(model.gp().support.nrows(), 20);
             let metrics = MetricsDoc::from_model(&model, 0.0);
@@ -492,7 +494,7 @@ mod tests {
                 ..sp
             }),
         );
-        let (model, params) = train(&req, &data, &|| false).unwrap();
+        let (model, params) = train(&req, &data, &TrainWatch::default()).unwrap();
         assert!(!model.metrics().sparse && params.inducing.is_none());
         let metrics = MetricsDoc::from_model(&model, 0.0);
         let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();

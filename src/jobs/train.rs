@@ -11,12 +11,28 @@ use uuid::Uuid;
 use super::models::{self, MetricsDoc, ModelRequest};
 use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
+use crate::core::dynamics::training::TrainWatch;
 use crate::store::jobs::{ClaimedJob, complete_tx};
 
 /// The job's payload.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainPayload {
     pub model_id: Uuid,
+}
+
+/// Copies the training's step count into the job's progress every
+/// `every` until aborted.
+async fn report_training(watch: TrainWatch, ctx: JobContext, every: std::time::Duration) {
+    let every = every.max(std::time::Duration::from_millis(10));
+    let mut last = None;
+    loop {
+        tokio::time::sleep(every).await;
+        let (done, planned) = watch.progress();
+        if planned > 0 && last != Some(done) {
+            ctx.report("training", done, Some(planned), None);
+            last = Some(done);
+        }
+    }
 }
 
 pub async fn run(
@@ -34,25 +50,37 @@ pub async fn run(
         .store
         .load_transitions(model.dataset_id, Some(&req.rollout_ids))
         .await?;
-    ctx.report("training", 0, Some(1), None);
+    ctx.report("training", 0, None, None);
     let started = Instant::now();
+    // The numerics watch the job's stop flag after every objective
+    // evaluation and count their optimiser steps; a reporter copies the
+    // count into the job's progress while they run.
+    let watch = TrainWatch::with_cancel(ctx.stop_flag());
+    let reporter = tokio::spawn(report_training(
+        watch.clone(),
+        ctx.clone(),
+        env.config.progress_interval(),
+    ));
     let cpu_ctx = ctx.clone();
-    let (trained, params) = run_cpu("train", move || {
+    let cpu_watch = watch.clone();
+    let trained = run_cpu("train", move || {
         if cpu_ctx.should_stop() {
             return Err(JobError::Stopped);
         }
-        let stop = cpu_ctx.clone();
-        Ok(models::train(&req, &data, &move || stop.should_stop())?)
+        Ok(models::train(&req, &data, &cpu_watch)?)
     })
-    .await?;
+    .await;
+    reporter.abort();
+    let (trained, params) = trained?;
     if ctx.should_stop() {
         return Err(JobError::Stopped);
     }
     let metrics = MetricsDoc::from_model(&trained, started.elapsed().as_secs_f64());
+    let (_, planned) = watch.progress();
     ctx.report(
         "training",
-        1,
-        Some(1),
+        planned,
+        Some(planned),
         metrics.output_nlml.iter().copied().reduce(|a, b| a + b),
     );
     let params_json = serde_json::to_value(&params).map_err(|e| JobError::Internal(e.into()))?;

@@ -171,7 +171,10 @@ pub async fn enqueue_tx(
 
 /// Marks a job succeeded with its result, inside the transaction that also
 /// writes what the job produced. Fails with `Conflict` (and the caller rolls
-/// back) if the worker no longer holds the job.
+/// back) if the worker no longer holds the job, and with `CancelRequested`
+/// if a cancellation was accepted before this commit: a job whose cancel was
+/// answered 200 never ends `succeeded` (the cancel and this commit both take
+/// the write lock, so one of them comes first).
 pub async fn complete_tx(
     tx: &mut WriteTx,
     id: Uuid,
@@ -184,7 +187,7 @@ pub async fn complete_tx(
         "UPDATE jobs SET status = 'succeeded', result = ?, progress = COALESCE(?, progress), error = NULL,
                 finished_at = ?, updated_at = ?,
                 lease_owner = NULL, lease_expires_at_ms = NULL
-         WHERE id = ? AND status = 'running' AND lease_owner = ?",
+         WHERE id = ? AND status = 'running' AND lease_owner = ? AND cancel_requested = 0",
     )
     .bind(serde_json::to_string(result)?)
     .bind(progress.map(serde_json::to_string).transpose()?)
@@ -196,7 +199,17 @@ pub async fn complete_tx(
     .await?
     .rows_affected();
     if done == 1 {
-        Ok(())
+        return Ok(());
+    }
+    let cancelled: Option<i64> = sqlx::query_scalar(
+        "SELECT cancel_requested FROM jobs WHERE id = ? AND status = 'running' AND lease_owner = ?",
+    )
+    .bind(id.to_string())
+    .bind(worker)
+    .fetch_optional(&mut **tx)
+    .await?;
+    if cancelled == Some(1) {
+        Err(StoreError::CancelRequested(id))
     } else {
         Err(StoreError::Conflict(format!(
             "job {id} is no longer held by {worker}"
@@ -312,15 +325,21 @@ impl Store {
     }
 
     /// Gives a held job back to the queue without counting the attempt
-    /// (graceful shutdown).
+    /// (graceful shutdown); a job whose cancellation was requested ends
+    /// `cancelled` instead.
     pub async fn release_job(&self, id: Uuid, worker: &str) -> StoreResult<bool> {
+        let now = now_text();
         let mut tx = self.begin_write().await?;
         let n = sqlx::query(
-            "UPDATE jobs SET status = 'queued', attempts = MAX(attempts - 1, 0), updated_at = ?,
+            "UPDATE jobs SET
+                    status = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'queued' END,
+                    error = CASE WHEN cancel_requested = 1 THEN 'cancelled by request' ELSE error END,
+                    finished_at = CASE WHEN cancel_requested = 1 THEN ?1 ELSE finished_at END,
+                    attempts = MAX(attempts - 1, 0), updated_at = ?1,
                     lease_owner = NULL, lease_expires_at_ms = NULL
-             WHERE id = ? AND status = 'running' AND lease_owner = ?",
+             WHERE id = ?2 AND status = 'running' AND lease_owner = ?3",
         )
-        .bind(now_text())
+        .bind(&now)
         .bind(id.to_string())
         .bind(worker)
         .execute(&mut *tx)
@@ -331,11 +350,21 @@ impl Store {
     }
 
     /// Requeues running jobs whose lease has expired; those that have used
-    /// all their attempts fail with the reason instead.
+    /// all their attempts fail with the reason instead, and those whose
+    /// cancellation was requested end `cancelled`.
     pub async fn requeue_expired(&self) -> StoreResult<Requeued> {
         let now = now_text();
         let now_ms = now_ms();
         let mut tx = self.begin_write().await?;
+        sqlx::query(
+            "UPDATE jobs SET status = 'cancelled', error = 'cancelled by request',
+                    finished_at = ?1, updated_at = ?1, lease_owner = NULL, lease_expires_at_ms = NULL
+             WHERE status = 'running' AND lease_expires_at_ms < ?2 AND cancel_requested = 1",
+        )
+        .bind(&now)
+        .bind(now_ms)
+        .execute(&mut *tx)
+        .await?;
         let failed = sqlx::query(
             "UPDATE jobs SET status = 'failed',
                     error = 'lease expired ' || attempts || ' times (worker lost); giving up after ' || max_attempts || ' attempts',

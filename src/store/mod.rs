@@ -32,6 +32,10 @@ pub enum StoreError {
     NotFound { what: &'static str, id: String },
     #[error("conflict: {0}")]
     Conflict(String),
+    /// A job's result was not committed because a client asked to cancel
+    /// it first: cancellation wins over a late success.
+    #[error("job {0} was cancelled before its result was committed")]
+    CancelRequested(uuid::Uuid),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
     #[error(transparent)]
@@ -91,6 +95,24 @@ impl Store {
             .fetch_one(&self.pool)
             .await
             .is_ok()
+    }
+
+    /// True when the database takes a write (readiness): one row of
+    /// `readiness_probe` is written in a transaction that is rolled back,
+    /// so a read-only file (which answers reads) is found out.
+    pub async fn writable(&self) -> bool {
+        let Ok(mut tx) = self.begin_write().await else {
+            return false;
+        };
+        let wrote = sqlx::query(
+            "INSERT INTO readiness_probe (id, checked_at) VALUES (1, ?)
+             ON CONFLICT (id) DO UPDATE SET checked_at = excluded.checked_at",
+        )
+        .bind(now_text())
+        .execute(&mut *tx)
+        .await
+        .is_ok();
+        tx.rollback().await.is_ok() && wrote
     }
 
     pub async fn close(&self) {

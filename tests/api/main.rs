@@ -6,6 +6,7 @@
 mod helpers;
 
 mod bad_input;
+mod cancel;
 mod concurrency;
 mod crash;
 mod datasets;
@@ -15,4 +16,5 @@ mod models;
 mod openapi;
 mod policies;
 mod resume;
+mod shape;
 mod studies;

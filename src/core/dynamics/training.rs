@@ -37,6 +37,9 @@
 //! Moment matching and every Jacobian then cost what a full GP on M points
 //! costs. σ_κ of the general linear relation uses all n residuals.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
 use nalgebra::{DMatrix, DVector};
 
 use super::model::{
@@ -90,6 +93,36 @@ impl TrainOptions {
     }
 }
 
+/// A training run as another thread sees it (the job layer's cancellation
+/// flag and progress): raising `cancel` stops training at the next
+/// objective evaluation of any output or pair; `done` counts optimiser
+/// steps (L-BFGS iterations of the ordinary GPs, objective evaluations of
+/// the joint pair objectives) against `planned`, their budgets' sum.
+#[derive(Debug, Clone, Default)]
+pub struct TrainWatch {
+    pub cancel: Arc<AtomicBool>,
+    pub done: Arc<AtomicU64>,
+    pub planned: Arc<AtomicU64>,
+}
+
+impl TrainWatch {
+    /// A watch whose cancellation flag is `cancel`.
+    pub fn with_cancel(cancel: Arc<AtomicBool>) -> Self {
+        Self {
+            cancel,
+            ..Self::default()
+        }
+    }
+
+    /// (steps done, steps planned).
+    pub fn progress(&self) -> (u64, u64) {
+        (
+            self.done.load(Ordering::Relaxed),
+            self.planned.load(Ordering::Relaxed),
+        )
+    }
+}
+
 /// A training objective: value and gradient at θ.
 type TrainObjective<'a> = dyn Fn(&[f64]) -> Result<(f64, DVector<f64>), CoreError> + 'a;
 
@@ -102,9 +135,15 @@ fn minimise(
     x0: DVector<f64>,
     opts: &TrainOptions,
     cancel: &dyn Fn() -> bool,
+    watch: Option<&TrainWatch>,
 ) -> Result<(DVector<f64>, f64), CoreError> {
     let mut obj = |th: &DVector<f64>| f(th.as_slice());
-    let report = minimize(&mut obj, &x0, &opts.budget, &mut |_, _| {}, cancel)?;
+    let mut progress = |_: u64, _: f64| {
+        if let Some(w) = watch {
+            w.done.fetch_add(1, Ordering::Relaxed);
+        }
+    };
+    let report = minimize(&mut obj, &x0, &opts.budget, &mut progress, cancel)?;
     Ok((report.params, report.value))
 }
 
@@ -165,6 +204,31 @@ impl DynamicsModel {
         opts: &TrainOptions,
         cancel: &dyn Fn() -> bool,
     ) -> Result<Self, CoreError> {
+        Self::train_inner(spec, data, opts, cancel, None)
+    }
+
+    /// As [`Self::train`], watched from another thread: `watch.cancel` is
+    /// checked after every objective evaluation of every output and pair
+    /// (the ordinary GPs' L-BFGS included) and makes training return
+    /// [`CoreError::Cancelled`]; `watch.done` / `watch.planned` tell how far
+    /// it has come.
+    pub fn train_watched(
+        spec: ModelSpec,
+        data: &Transitions,
+        opts: &TrainOptions,
+        watch: &TrainWatch,
+    ) -> Result<Self, CoreError> {
+        let cancel = || watch.cancel.load(Ordering::Relaxed);
+        Self::train_inner(spec, data, opts, &cancel, Some(watch))
+    }
+
+    fn train_inner(
+        spec: ModelSpec,
+        data: &Transitions,
+        opts: &TrainOptions,
+        cancel: &dyn Fn() -> bool,
+        watch: Option<&TrainWatch>,
+    ) -> Result<Self, CoreError> {
         let asked: Structure = spec.validate()?;
         if data.state_dim() != asked.state_dim || data.action_dim() != asked.action_dim {
             return Err(CoreError::DimensionMismatch {
@@ -215,13 +279,26 @@ impl DynamicsModel {
 
         // Ordinary GPs, all at once (the GP core trains outputs in parallel).
         let ordinary: Vec<usize> = (0..e).filter(|&j| pair_of_output[j].is_none()).collect();
+        if let Some(w) = watch {
+            let joint = (e - ordinary.len()) as u64;
+            w.planned.store(
+                ordinary.len() as u64 * opts.budget.max_line_searches
+                    + joint * opts.budget.max_evaluations,
+                Ordering::Relaxed,
+            );
+        }
         let mut ordinary_fits = std::collections::HashMap::new();
         if !ordinary.is_empty() {
             let yo = DMatrix::from_fn(z.nrows(), ordinary.len(), |i, k| y[(i, ordinary[k])]);
             if cancel() {
                 return Err(CoreError::Cancelled);
             }
-            let trained = train_gp(&z, &yo, &opts.gp_options(), None)?;
+            let mut gp_options = opts.gp_options();
+            if let Some(w) = watch {
+                gp_options.cancel = Some(w.cancel.clone());
+                gp_options.iterations = Some(w.done.clone());
+            }
+            let trained = train_gp(&z, &yo, &gp_options, None)?;
             if cancel() {
                 return Err(CoreError::Cancelled);
             }
@@ -260,7 +337,7 @@ impl DynamicsModel {
                         obj = obj.with_fixed_kappa(variance)?;
                     }
                     let fobj = |th: &[f64]| obj.objective(th);
-                    let (th, v) = minimise(&fobj, obj.initial(), opts, cancel)?;
+                    let (th, v) = minimise(&fobj, obj.initial(), opts, cancel, watch)?;
                     let jh = JointHyper::from_slice(th.as_slice())?;
                     let (parts, _) = obj.nlml_with_gradient(th.as_slice())?;
                     let learned = jh.kappa_std();

@@ -19,7 +19,7 @@
 //! Outputs are independent and train in parallel threads.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
 use nalgebra::{DMatrix, DVector};
 
@@ -68,6 +68,9 @@ pub struct TrainingOptions {
     pub wall_power: i32,
     /// Set to true to cancel training (checked after every evaluation).
     pub cancel: Option<Arc<AtomicBool>>,
+    /// Counts completed L-BFGS iterations over all outputs, so another
+    /// thread can report progress while training runs.
+    pub iterations: Option<Arc<AtomicU64>>,
 }
 
 impl Default for TrainingOptions {
@@ -82,6 +85,7 @@ impl Default for TrainingOptions {
             max_snr: 1000.0,
             wall_power: 30,
             cancel: None,
+            iterations: None,
         }
     }
 }
@@ -487,6 +491,8 @@ fn train_output(
     minimise_options.tolerance_cost =
         RELATIVE_COST_TOLERANCE * f0.abs().max(ws.len() as f64).max(1.0);
     let cancel = options.cancel.clone();
+    let counter = options.iterations.clone();
+    let mut counted = 0u64;
     let mut start = Some((f0, g0 * kappa));
     let z0 = DVector::zeros(theta0.len());
     let report = minimise(
@@ -503,9 +509,17 @@ fn train_output(
         },
         z0,
         &minimise_options,
-        |_: &Progress<'_>| match &cancel {
-            Some(flag) if flag.load(Ordering::Relaxed) => Control::Cancel,
-            _ => Control::Continue,
+        |p: &Progress<'_>| {
+            if let Some(c) = &counter
+                && p.iterations > counted
+            {
+                c.fetch_add(p.iterations - counted, Ordering::Relaxed);
+                counted = p.iterations;
+            }
+            match &cancel {
+                Some(flag) if flag.load(Ordering::Relaxed) => Control::Cancel,
+                _ => Control::Continue,
+            }
         },
     )?;
     let theta = &theta0 + &report.x * kappa;
