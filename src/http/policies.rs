@@ -199,13 +199,13 @@ fn policy_dto(p: Policy) -> ApiResult<PolicyDto> {
 fn angle_state(field: &str, s: usize, d: usize, angles: &[usize]) -> ApiResult<usize> {
     if s >= d {
         return Err(ApiError::invalid(
-            "invalid_value",
+            "invalid_spec",
             format!("{field}: state {s} does not exist (state_dim is {d})"),
         ));
     }
     if !angles.contains(&s) {
         return Err(ApiError::invalid(
-            "invalid_value",
+            "invalid_spec",
             format!(
                 "{field}: state {s} is not an angle state of the dataset (angle_states {angles:?})"
             ),
