@@ -125,6 +125,11 @@ pub struct Config {
     #[arg(long, env = "PILCOD_STUDIES_DIR")]
     pub studies_dir: Option<PathBuf>,
 
+    /// Keep a study's run folder after its summary is stored (or it is
+    /// cancelled), for inspection; by default it is removed then.
+    #[arg(long, env = "PILCOD_KEEP_STUDY_RUNS")]
+    pub keep_study_runs: bool,
+
     /// Most learning iterations one study may ask for in all
     /// (seeds × runs per seed × iterations).
     #[arg(long, env = "PILCOD_MAX_STUDY_ITERATIONS", default_value_t = 3000)]

@@ -5,12 +5,13 @@ use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use utoipa::{IntoParams, ToSchema};
+use utoipa::ToSchema;
 use uuid::Uuid;
 
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiQuery, parse_id};
+use super::list::{List, PageQuery};
 use super::validate;
 use crate::store::datasets::{Dataset, DatasetSpec, NewDataset};
 use crate::store::rollouts::{RolloutData, RolloutMeta};
@@ -188,25 +189,6 @@ impl CreateDataset {
     }
 }
 
-/// Paging of list endpoints.
-#[derive(Debug, Deserialize, IntoParams)]
-#[into_params(parameter_in = Query)]
-pub struct Page {
-    /// At most this many items (default 100, at most 1000).
-    pub limit: Option<i64>,
-    /// Skip this many items.
-    pub offset: Option<i64>,
-}
-
-impl Page {
-    pub fn limit(&self) -> i64 {
-        self.limit.unwrap_or(100).clamp(1, 1000)
-    }
-    pub fn offset(&self) -> i64 {
-        self.offset.unwrap_or(0).max(0)
-    }
-}
-
 #[utoipa::path(post, path = "/v1/datasets", tag = "datasets",
     request_body = CreateDataset,
     responses(
@@ -223,14 +205,14 @@ pub async fn create_dataset(
     Ok((StatusCode::CREATED, Json(d.into())))
 }
 
-#[utoipa::path(get, path = "/v1/datasets", tag = "datasets", params(Page),
-    responses((status = 200, body = Vec<DatasetDto>)))]
+#[utoipa::path(get, path = "/v1/datasets", tag = "datasets", params(PageQuery),
+    responses((status = 200, description = "Datasets, newest first", body = List<DatasetDto>)))]
 pub async fn list_datasets(
     State(app): State<AppState>,
-    ApiQuery(page): ApiQuery<Page>,
-) -> ApiResult<Json<Vec<DatasetDto>>> {
-    let ds = app.store.list_datasets(page.limit(), page.offset()).await?;
-    Ok(Json(ds.into_iter().map(Into::into).collect()))
+    ApiQuery(q): ApiQuery<PageQuery>,
+) -> ApiResult<Json<List<DatasetDto>>> {
+    let page = app.store.list_datasets(&q.request()?).await?;
+    Ok(Json(List::of(page, |d| Ok(d.into()))?))
 }
 
 #[utoipa::path(get, path = "/v1/datasets/{id}", tag = "datasets",
@@ -420,16 +402,19 @@ pub async fn create_rollout(
 }
 
 #[utoipa::path(get, path = "/v1/datasets/{id}/rollouts", tag = "datasets",
-    params(("id" = Uuid, Path, description = "Dataset id")),
-    responses((status = 200, body = Vec<RolloutDto>), (status = 404, body = ErrorBody)))]
+    params(("id" = Uuid, Path, description = "Dataset id"), PageQuery),
+    responses((status = 200, description = "The dataset's rollouts, newest first", body = List<RolloutDto>),
+        (status = 404, body = ErrorBody)))]
 pub async fn list_rollouts(
     State(app): State<AppState>,
     Path(id): Path<String>,
-) -> ApiResult<Json<Vec<RolloutDto>>> {
+    ApiQuery(q): ApiQuery<PageQuery>,
+) -> ApiResult<Json<List<RolloutDto>>> {
     let id = parse_id("dataset", &id)?;
+    let page = q.request()?;
     app.store.get_dataset(id).await?;
-    let rs = app.store.list_rollouts(id).await?;
-    Ok(Json(rs.into_iter().map(Into::into).collect()))
+    let rs = app.store.list_rollouts_page(id, &page).await?;
+    Ok(Json(List::of(rs, |r| Ok(r.into()))?))
 }
 
 #[utoipa::path(get, path = "/v1/datasets/{id}/rollouts/{rollout_id}", tag = "datasets",
@@ -460,4 +445,37 @@ pub async fn get_rollout(
         actions,
         next_states,
     }))
+}
+
+#[utoipa::path(delete, path = "/v1/datasets/{id}", tag = "datasets",
+    params(("id" = Uuid, Path, description = "Dataset id")),
+    responses(
+        (status = 204, description = "Deleted, with its rollouts, models, their policies and finished jobs"),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "An unfinished job uses it (the message names the job), or an experiment owns it", body = ErrorBody),
+    ))]
+pub async fn delete_dataset(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
+    let id = parse_id("dataset", &id)?;
+    app.store.delete_dataset(id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[utoipa::path(delete, path = "/v1/datasets/{id}/rollouts/{rollout_id}", tag = "datasets",
+    params(("id" = Uuid, Path, description = "Dataset id"), ("rollout_id" = Uuid, Path, description = "Rollout id")),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "A model is trained on it (the message names the model)", body = ErrorBody),
+    ))]
+pub async fn delete_rollout(
+    State(app): State<AppState>,
+    Path((id, rollout_id)): Path<(String, String)>,
+) -> ApiResult<StatusCode> {
+    let id = parse_id("dataset", &id)?;
+    let rid = parse_id("rollout", &rollout_id)?;
+    app.store.delete_rollout(id, rid).await?;
+    Ok(StatusCode::NO_CONTENT)
 }

@@ -350,3 +350,46 @@ pub async fn get_plot(State(app): State<AppState>, Path(id): Path<String>) -> Ap
         ))),
     }
 }
+
+/// Filters and paging of `GET /v1/experiments`.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ExperimentQuery {
+    /// Only experiments whose job has this status.
+    pub status: Option<JobStatusDto>,
+    /// At most this many items (1 to 1000, default 100).
+    #[param(minimum = 1, maximum = 1000)]
+    pub limit: Option<i64>,
+    /// `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+#[utoipa::path(get, path = "/v1/experiments", tag = "experiments", params(ExperimentQuery),
+    responses((status = 200, description = "Experiments, newest first", body = super::list::List<ExperimentDto>)))]
+pub async fn list_experiments(
+    State(app): State<AppState>,
+    super::extract::ApiQuery(q): super::extract::ApiQuery<ExperimentQuery>,
+) -> ApiResult<Json<super::list::List<ExperimentDto>>> {
+    let page = super::list::page_request(q.limit, q.cursor.as_deref())?;
+    let es = app
+        .store
+        .list_experiments(q.status.map(Into::into), &page)
+        .await?;
+    Ok(Json(super::list::List::of(es, experiment_dto)?))
+}
+
+#[utoipa::path(delete, path = "/v1/experiments/{id}", tag = "experiments",
+    params(("id" = Uuid, Path, description = "Experiment id")),
+    responses(
+        (status = 204, description = "Deleted with its dataset (rollouts, models, policies) and its job"),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Its job is unfinished (cancel it first)", body = ErrorBody),
+    ))]
+pub async fn delete_experiment(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
+    let id = parse_id("experiment", &id)?;
+    app.store.delete_experiment(id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}

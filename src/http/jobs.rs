@@ -10,7 +10,9 @@ use uuid::Uuid;
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiQuery, parse_id};
+use super::list::{List, page_request};
 use crate::store::jobs::{Job, JobStatus};
+use axum::http::StatusCode;
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
@@ -109,27 +111,25 @@ pub struct JobQuery {
     pub status: Option<JobStatusDto>,
     /// Only jobs of this kind.
     pub kind: Option<String>,
-    /// At most this many (default 100, at most 1000).
+    /// At most this many items (1 to 1000, default 100).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
-    pub offset: Option<i64>,
+    /// `next_cursor` of the previous page.
+    pub cursor: Option<String>,
 }
 
 #[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobQuery),
-    responses((status = 200, body = Vec<JobDto>), (status = 400, body = ErrorBody)))]
+    responses((status = 200, description = "Jobs, newest first", body = List<JobDto>), (status = 400, body = ErrorBody)))]
 pub async fn list_jobs(
     State(app): State<AppState>,
     ApiQuery(q): ApiQuery<JobQuery>,
-) -> ApiResult<Json<Vec<JobDto>>> {
+) -> ApiResult<Json<List<JobDto>>> {
+    let page = page_request(q.limit, q.cursor.as_deref())?;
     let jobs = app
         .store
-        .list_jobs(
-            q.status.map(Into::into),
-            q.kind.as_deref(),
-            q.limit.unwrap_or(100).clamp(1, 1000),
-            q.offset.unwrap_or(0).max(0),
-        )
+        .list_jobs(q.status.map(Into::into), q.kind.as_deref(), &page)
         .await?;
-    Ok(Json(jobs.into_iter().map(Into::into).collect()))
+    Ok(Json(List::of(jobs, |j| Ok(j.into()))?))
 }
 
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
@@ -157,4 +157,20 @@ pub async fn cancel_job(
     let id = parse_id("job", &id)?;
     let job = app.store.cancel_job(id).await.map_err(ApiError::from)?;
     Ok(Json(job.into()))
+}
+
+#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = Uuid, Path, description = "Job id")),
+    responses(
+        (status = 204, description = "Deleted (a policy it optimised forgets it)"),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Unfinished, or the job of a model, experiment or study (delete that instead)", body = ErrorBody),
+    ))]
+pub async fn delete_job(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
+    let id = parse_id("job", &id)?;
+    app.store.delete_job(id).await?;
+    Ok(StatusCode::NO_CONTENT)
 }

@@ -10,6 +10,7 @@ pub mod extract;
 pub mod health;
 pub mod jobs;
 pub mod limits;
+pub mod list;
 pub mod models;
 pub mod openapi;
 pub mod options;
@@ -66,34 +67,56 @@ pub fn router(state: AppState) -> Router {
             "/datasets",
             post(datasets::create_dataset).get(datasets::list_datasets),
         )
-        .route("/datasets/{id}", get(datasets::get_dataset))
+        .route(
+            "/datasets/{id}",
+            get(datasets::get_dataset).delete(datasets::delete_dataset),
+        )
         .route(
             "/datasets/{id}/rollouts",
             post(datasets::create_rollout).get(datasets::list_rollouts),
         )
         .route(
             "/datasets/{id}/rollouts/{rollout_id}",
-            get(datasets::get_rollout),
+            get(datasets::get_rollout).delete(datasets::delete_rollout),
         )
-        .route("/models", post(models::create_model))
-        .route("/models/{id}", get(models::get_model))
+        .route(
+            "/models",
+            post(models::create_model).get(models::list_models),
+        )
+        .route(
+            "/models/{id}",
+            get(models::get_model).delete(models::delete_model),
+        )
         .route("/models/{id}/predict", post(models::predict))
         .route("/policies/optimize", post(policies::optimize))
-        .route("/policies/{id}", get(policies::get_policy))
+        .route("/policies", get(policies::list_policies))
+        .route(
+            "/policies/{id}",
+            get(policies::get_policy).delete(policies::delete_policy),
+        )
         .route("/policies/{id}/act", post(policies::act))
-        .route("/experiments", post(experiments::create_experiment))
-        .route("/experiments/{id}", get(experiments::get_experiment))
+        .route(
+            "/experiments",
+            post(experiments::create_experiment).get(experiments::list_experiments),
+        )
+        .route(
+            "/experiments/{id}",
+            get(experiments::get_experiment).delete(experiments::delete_experiment),
+        )
         .route("/experiments/{id}/report", get(experiments::get_report))
         .route("/experiments/{id}/plot.svg", get(experiments::get_plot))
         .route(
             "/studies",
             post(studies::create_study).get(studies::list_studies),
         )
-        .route("/studies/{id}", get(studies::get_study))
+        .route(
+            "/studies/{id}",
+            get(studies::get_study).delete(studies::delete_study),
+        )
         .route("/studies/{id}/summary", get(studies::get_summary))
         .route("/studies/{id}/figures/{name}", get(studies::get_figure))
         .route("/jobs", get(jobs::list_jobs))
-        .route("/jobs/{id}", get(jobs::get_job))
+        .route("/jobs/{id}", get(jobs::get_job).delete(jobs::delete_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel_job));
 
     Router::new()

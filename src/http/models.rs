@@ -939,3 +939,59 @@ pub async fn predict(
         )),
     }
 }
+
+/// Filters and paging of `GET /v1/models`.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ModelQuery {
+    /// Only models of this dataset.
+    pub dataset_id: Option<String>,
+    /// Only models of this method.
+    pub method: Option<MethodDto>,
+    /// At most this many items (1 to 1000, default 100).
+    #[param(minimum = 1, maximum = 1000)]
+    pub limit: Option<i64>,
+    /// `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+#[utoipa::path(get, path = "/v1/models", tag = "models", params(ModelQuery),
+    responses((status = 200, description = "Models, newest first", body = super::list::List<ModelDto>)))]
+pub async fn list_models(
+    State(app): State<AppState>,
+    super::extract::ApiQuery(q): super::extract::ApiQuery<ModelQuery>,
+) -> ApiResult<Json<super::list::List<ModelDto>>> {
+    let page = super::list::page_request(q.limit, q.cursor.as_deref())?;
+    let dataset = super::list::id_filter("dataset_id", q.dataset_id.as_deref())?;
+    let models = app
+        .store
+        .list_models(dataset, q.method.map(MethodDto::as_str), &page)
+        .await?;
+    let mut datasets = std::collections::HashMap::new();
+    for m in &models.items {
+        if let std::collections::hash_map::Entry::Vacant(e) = datasets.entry(m.dataset_id) {
+            e.insert(app.store.get_dataset(m.dataset_id).await?);
+        }
+    }
+    Ok(Json(super::list::List::of(models, |m| {
+        let ds = &datasets[&m.dataset_id];
+        model_dto(m, ds)
+    })?))
+}
+
+#[utoipa::path(delete, path = "/v1/models/{id}", tag = "models",
+    params(("id" = Uuid, Path, description = "Model id")),
+    responses(
+        (status = 204, description = "Deleted with its policies and finished jobs"),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "An unfinished job uses it (the message names the job)", body = ErrorBody),
+    ))]
+pub async fn delete_model(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
+    let id = parse_id("model", &id)?;
+    app.store.delete_model(id).await?;
+    app.models.remove(id);
+    Ok(StatusCode::NO_CONTENT)
+}

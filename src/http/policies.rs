@@ -535,6 +535,55 @@ pub async fn predict_under_policy(
     })
 }
 
+/// Filters and paging of `GET /v1/policies`.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct PolicyQuery {
+    /// Only policies optimised on this model.
+    pub model_id: Option<String>,
+    /// Only policies of this type.
+    #[serde(rename = "type")]
+    #[param(rename = "type")]
+    pub kind: Option<PolicyKindDto>,
+    /// At most this many items (1 to 1000, default 100).
+    #[param(minimum = 1, maximum = 1000)]
+    pub limit: Option<i64>,
+    /// `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+#[utoipa::path(get, path = "/v1/policies", tag = "policies", params(PolicyQuery),
+    responses((status = 200, description = "Policies, newest first", body = super::list::List<PolicyDto>)))]
+pub async fn list_policies(
+    State(app): State<AppState>,
+    super::extract::ApiQuery(q): super::extract::ApiQuery<PolicyQuery>,
+) -> ApiResult<Json<super::list::List<PolicyDto>>> {
+    let page = super::list::page_request(q.limit, q.cursor.as_deref())?;
+    let model = super::list::id_filter("model_id", q.model_id.as_deref())?;
+    let kind = q.kind.map(|k| match k {
+        PolicyKindDto::Rbf => "rbf",
+        PolicyKindDto::Linear => "linear",
+    });
+    let ps = app.store.list_policies(model, kind, &page).await?;
+    Ok(Json(super::list::List::of(ps, policy_dto)?))
+}
+
+#[utoipa::path(delete, path = "/v1/policies/{id}", tag = "policies",
+    params(("id" = Uuid, Path, description = "Policy id")),
+    responses(
+        (status = 204, description = "Deleted with the finished job that optimised it"),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "An unfinished job warm-starts from it", body = ErrorBody),
+    ))]
+pub async fn delete_policy(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
+    let id = parse_id("policy", &id)?;
+    app.store.delete_policy(id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -13,7 +13,6 @@ use utoipa::ToSchema;
 use uuid::Uuid;
 
 use super::AppState;
-use super::datasets::Page;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::experiments::{LoopBudgetDto, budget};
 use super::extract::{ApiJson, ApiQuery, parse_id};
@@ -378,19 +377,18 @@ pub async fn create_study(
 }
 
 #[utoipa::path(get, path = "/v1/studies", tag = "studies",
-    params(Page),
-    responses((status = 200, description = "Studies, newest first", body = [StudyDto])))]
+    params(StudyQuery),
+    responses((status = 200, description = "Studies, newest first", body = super::list::List<StudyDto>)))]
 pub async fn list_studies(
     State(app): State<AppState>,
-    ApiQuery(page): ApiQuery<Page>,
-) -> ApiResult<Json<Vec<StudyDto>>> {
-    let studies = app.store.list_studies(page.limit(), page.offset()).await?;
-    Ok(Json(
-        studies
-            .into_iter()
-            .map(study_dto)
-            .collect::<ApiResult<_>>()?,
-    ))
+    ApiQuery(q): ApiQuery<StudyQuery>,
+) -> ApiResult<Json<super::list::List<StudyDto>>> {
+    let page = super::list::page_request(q.limit, q.cursor.as_deref())?;
+    let studies = app
+        .store
+        .list_studies(q.status.map(Into::into), &page)
+        .await?;
+    Ok(Json(super::list::List::of(studies, study_dto)?))
 }
 
 #[utoipa::path(get, path = "/v1/studies/{id}", tag = "studies",
@@ -455,4 +453,34 @@ pub async fn get_figure(
             "study {id} has no figure {file} yet"
         ))),
     }
+}
+
+/// Filters and paging of `GET /v1/studies`.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct StudyQuery {
+    /// Only studies whose job has this status.
+    pub status: Option<JobStatusDto>,
+    /// At most this many items (1 to 1000, default 100).
+    #[param(minimum = 1, maximum = 1000)]
+    pub limit: Option<i64>,
+    /// `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+#[utoipa::path(delete, path = "/v1/studies/{id}", tag = "studies",
+    params(("id" = Uuid, Path, description = "Study id")),
+    responses(
+        (status = 204, description = "Deleted with its figures, its job and its run folder"),
+        (status = 404, body = ErrorBody),
+        (status = 409, description = "Its job is unfinished (cancel it first)", body = ErrorBody),
+    ))]
+pub async fn delete_study(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
+    let id = parse_id("study", &id)?;
+    app.store.delete_study(id).await?;
+    crate::jobs::studies::remove_folder(&app.config, id);
+    Ok(StatusCode::NO_CONTENT)
 }

@@ -407,6 +407,13 @@ impl ModelCache {
         self.inner.lock().ok()?.get(&id).cloned()
     }
 
+    /// Forgets a model (it was deleted).
+    pub fn remove(&self, id: Uuid) {
+        if let Ok(mut m) = self.inner.lock() {
+            m.remove(&id);
+        }
+    }
+
     pub fn put(&self, id: Uuid, model: Arc<DynamicsModel>) {
         if let Ok(mut m) = self.inner.lock() {
             if m.len() >= CACHE_CAPACITY

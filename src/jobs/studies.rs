@@ -17,7 +17,7 @@ use serde_json::json;
 use uuid::Uuid;
 
 use super::worker::WorkerEnv;
-use super::{JobContext, JobError, run_cpu};
+use super::{JobContext, JobError, StopReason, run_cpu};
 use crate::experiment::SparseSettings;
 use crate::store::StoreError;
 use crate::store::jobs::complete_tx;
@@ -107,6 +107,24 @@ impl StudySpec {
     }
 }
 
+/// The run folder of study `id` under the server's studies directory.
+pub fn folder(config: &crate::config::Config, id: Uuid) -> std::path::PathBuf {
+    config.studies_dir().join(id.to_string())
+}
+
+/// Removes a study's run folder (its summary and figures are in the
+/// database); a folder already gone is fine, other failures are logged.
+pub fn remove_folder(config: &crate::config::Config, id: Uuid) {
+    let dir = folder(config, id);
+    match std::fs::remove_dir_all(&dir) {
+        Ok(()) => tracing::info!(study = %id, dir = %dir.display(), "study run folder removed"),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => {
+            tracing::warn!(study = %id, dir = %dir.display(), error = %e, "removing the study run folder failed")
+        }
+    }
+}
+
 /// The job's payload.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StudyPayload {
@@ -134,7 +152,7 @@ pub async fn run(
     let spec: StudySpec = serde_json::from_value(study.spec.clone())
         .map_err(|e| JobError::Internal(anyhow::anyhow!("study spec: {e}")))?;
     let id = study.id;
-    let dir = env.config.studies_dir().join(id.to_string());
+    let dir = folder(&env.config, id);
     let cpu_ctx = ctx.clone();
     let out = run_cpu("study", move || {
         let args = spec.to_args(dir).map_err(JobError::Internal)?;
@@ -180,21 +198,43 @@ pub async fn run(
             resumed: outcome.resumed,
         })
     })
-    .await?;
-    if ctx.should_stop() {
-        return Err(JobError::Stopped);
+    .await;
+    let out = match out {
+        Ok(out) if !ctx.should_stop() => out,
+        Ok(_) | Err(JobError::Stopped) => {
+            // A cancelled study is not resumed: its partial runs go.
+            if !env.config.keep_study_runs
+                && ctx.stop_reason().is_none_or(|r| r == StopReason::Cancelled)
+            {
+                remove_folder(&env.config, id);
+            }
+            return Err(JobError::Stopped);
+        }
+        Err(e) => return Err(e),
+    };
+    let committed = async {
+        let mut tx = env.store.begin_write().await?;
+        crate::store::studies::set_result_tx(&mut tx, id, &out.summary, &out.figures).await?;
+        complete_tx(
+            &mut tx,
+            job.id,
+            worker,
+            &json!({ "study_id": id, "runs": out.runs, "runs_computed": out.ran,
+                     "runs_reused": out.reused, "runs_resumed": out.resumed }),
+            ctx.latest().1.as_ref(),
+        )
+        .await?;
+        tx.commit().await.map_err(StoreError::from)?;
+        Ok::<(), JobError>(())
     }
-    let mut tx = env.store.begin_write().await?;
-    crate::store::studies::set_result_tx(&mut tx, id, &out.summary, &out.figures).await?;
-    complete_tx(
-        &mut tx,
-        job.id,
-        worker,
-        &json!({ "study_id": id, "runs": out.runs, "runs_computed": out.ran,
-                 "runs_reused": out.reused, "runs_resumed": out.resumed }),
-        ctx.latest().1.as_ref(),
-    )
-    .await?;
-    tx.commit().await.map_err(StoreError::from)?;
-    Ok(())
+    .await;
+    match committed {
+        // Stored (the run files are not needed any more), or cancelled
+        // before the commit (not resumed either).
+        Ok(()) | Err(JobError::Stopped) if !env.config.keep_study_runs => {
+            remove_folder(&env.config, id)
+        }
+        _ => {}
+    }
+    committed
 }

@@ -6,7 +6,10 @@ use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
-use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+use super::{
+    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
+    parse_time, parse_uuid, refuse_if_in_use,
+};
 
 /// The descriptive part of a dataset, stored as JSON.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -103,13 +106,72 @@ impl Store {
         from_row(&row)
     }
 
-    /// Datasets, newest first, at most `limit` after skipping `offset`.
-    pub async fn list_datasets(&self, limit: i64, offset: i64) -> StoreResult<Vec<Dataset>> {
-        let rows = sqlx::query(&format!("{SELECT} ORDER BY d.rowid DESC LIMIT ? OFFSET ?"))
-            .bind(limit)
-            .bind(offset)
-            .fetch_all(self.pool())
-            .await?;
-        rows.iter().map(from_row).collect()
+    /// Datasets, newest first.
+    pub async fn list_datasets(&self, page: &PageRequest) -> StoreResult<Page<Dataset>> {
+        let rows = sqlx::query(&format!(
+            "{SELECT} WHERE (?1 IS NULL OR d.id < ?1) ORDER BY d.id DESC LIMIT ?2"
+        ))
+        .bind(page.before())
+        .bind(page.fetch())
+        .fetch_all(self.pool())
+        .await?;
+        let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;
+        Ok(Page::of(items, page, |d: &Dataset| d.id))
     }
+
+    /// Deletes a dataset with its rollouts, models and their policies (and
+    /// the finished jobs that trained or optimised them), in one
+    /// transaction. A conflict while an unfinished job uses any of them, or
+    /// while an experiment owns the dataset (delete the experiment).
+    pub async fn delete_dataset(&self, id: Uuid) -> StoreResult<()> {
+        let mut tx = self.begin_write().await?;
+        self.get_dataset(id).await?;
+        let owner: Option<String> =
+            sqlx::query_scalar("SELECT id FROM experiments WHERE dataset_id = ? LIMIT 1")
+                .bind(id.to_string())
+                .fetch_optional(&mut *tx)
+                .await?;
+        if let Some(e) = owner {
+            return Err(StoreError::Conflict(format!(
+                "dataset {id} belongs to experiment {e}; delete the experiment instead"
+            )));
+        }
+        delete_tx(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+}
+
+/// Deletes dataset `id` and everything of it (see [`Store::delete_dataset`])
+/// inside an open write transaction, after refusing if an unfinished job
+/// uses it.
+pub(crate) async fn delete_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<()> {
+    let ds = id.to_string();
+    refuse_if_in_use(
+        tx,
+        &format!("dataset {id}"),
+        "j.id IN (SELECT job_id FROM models WHERE dataset_id = ?1)
+         OR j.id IN (SELECT job_id FROM experiments WHERE dataset_id = ?1)
+         OR EXISTS (SELECT 1 FROM models m WHERE m.dataset_id = ?1
+                    AND j.payload LIKE '%' || m.id || '%')",
+        &ds,
+    )
+    .await?;
+    let jobs: Vec<String> = sqlx::query_scalar(
+        "SELECT job_id FROM models WHERE dataset_id = ?1 AND job_id IS NOT NULL
+         UNION SELECT p.job_id FROM policies p JOIN models m ON m.id = p.model_id
+               WHERE m.dataset_id = ?1 AND p.job_id IS NOT NULL",
+    )
+    .bind(&ds)
+    .fetch_all(&mut **tx)
+    .await?;
+    for sql in [
+        "DELETE FROM policies WHERE model_id IN (SELECT id FROM models WHERE dataset_id = ?)",
+        "DELETE FROM models WHERE dataset_id = ?",
+        "DELETE FROM rollouts WHERE dataset_id = ?",
+        "DELETE FROM datasets WHERE id = ?",
+    ] {
+        sqlx::query(sql).bind(&ds).execute(&mut **tx).await?;
+    }
+    delete_finished_jobs(tx, &jobs).await
 }

@@ -9,7 +9,10 @@ use uuid::Uuid;
 
 use super::jobs::JobStatus;
 use super::models::json_col;
-use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+use super::{
+    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
+    parse_time, parse_uuid, refuse_if_in_use,
+};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Experiment {
@@ -103,6 +106,60 @@ const SELECT: &str =
     FROM experiments e LEFT JOIN jobs j ON j.id = e.job_id";
 
 impl Store {
+    /// Experiments, newest first, optionally with one job status.
+    pub async fn list_experiments(
+        &self,
+        status: Option<JobStatus>,
+        page: &PageRequest,
+    ) -> StoreResult<Page<Experiment>> {
+        let rows = sqlx::query(&format!(
+            "{SELECT} WHERE (?1 IS NULL OR j.status = ?1) AND (?2 IS NULL OR e.id < ?2)
+             ORDER BY e.id DESC LIMIT ?3"
+        ))
+        .bind(status.map(JobStatus::as_str))
+        .bind(page.before())
+        .bind(page.fetch())
+        .fetch_all(self.pool())
+        .await?;
+        let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;
+        Ok(Page::of(items, page, |e: &Experiment| e.id))
+    }
+
+    /// Deletes a finished experiment with its dataset (rollouts, models,
+    /// policies) and its job; a conflict while its job is unfinished.
+    pub async fn delete_experiment(&self, id: Uuid) -> StoreResult<()> {
+        let mut tx = self.begin_write().await?;
+        let key = id.to_string();
+        let row: Option<(Option<String>, Option<String>)> =
+            sqlx::query_as("SELECT dataset_id, job_id FROM experiments WHERE id = ?")
+                .bind(&key)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some((dataset, job)) = row else {
+            return Err(StoreError::NotFound {
+                what: "experiment",
+                id: key,
+            });
+        };
+        refuse_if_in_use(
+            &mut tx,
+            &format!("experiment {id}"),
+            "j.id IN (SELECT job_id FROM experiments WHERE id = ?1)",
+            &key,
+        )
+        .await?;
+        sqlx::query("DELETE FROM experiments WHERE id = ?")
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?;
+        if let Some(ds) = dataset {
+            super::datasets::delete_tx(&mut tx, parse_uuid(&ds)?).await?;
+        }
+        delete_finished_jobs(&mut tx, &job.into_iter().collect::<Vec<_>>()).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
     pub async fn get_experiment(&self, id: Uuid) -> StoreResult<Experiment> {
         let row = sqlx::query(&format!("{SELECT} WHERE e.id = ?"))
             .bind(id.to_string())

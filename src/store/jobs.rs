@@ -15,8 +15,8 @@ use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
 use super::{
-    Store, StoreError, StoreResult, WriteTx, now_ms, now_text, parse_opt_time, parse_time,
-    parse_uuid,
+    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, now_ms, now_text, parse_opt_time,
+    parse_time, parse_uuid,
 };
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -457,20 +457,70 @@ impl Store {
         &self,
         status: Option<JobStatus>,
         kind: Option<&str>,
-        limit: i64,
-        offset: i64,
-    ) -> StoreResult<Vec<Job>> {
+        page: &PageRequest,
+    ) -> StoreResult<Page<Job>> {
         let rows = sqlx::query(
             "SELECT * FROM jobs WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
-             ORDER BY rowid DESC LIMIT ?3 OFFSET ?4",
+                AND (?3 IS NULL OR id < ?3) ORDER BY id DESC LIMIT ?4",
         )
         .bind(status.map(JobStatus::as_str))
         .bind(kind)
-        .bind(limit)
-        .bind(offset)
+        .bind(page.before())
+        .bind(page.fetch())
         .fetch_all(self.pool())
         .await?;
-        rows.iter().map(from_row).collect()
+        let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;
+        Ok(Page::of(items, page, |j: &Job| j.id))
+    }
+
+    /// Deletes a finished job. A conflict while it is queued or running,
+    /// and while a model, experiment or study is its product (delete that
+    /// instead: its job goes with it); a policy it optimised keeps its
+    /// parameters and forgets the job.
+    pub async fn delete_job(&self, id: Uuid) -> StoreResult<()> {
+        let mut tx = self.begin_write().await?;
+        let key = id.to_string();
+        let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
+            .bind(&key)
+            .fetch_optional(&mut *tx)
+            .await?;
+        let Some(status) = status else {
+            return Err(StoreError::NotFound {
+                what: "job",
+                id: key,
+            });
+        };
+        if !JobStatus::parse(&status).is_some_and(JobStatus::is_terminal) {
+            return Err(StoreError::Conflict(format!(
+                "job {id} is {status}; cancel it first"
+            )));
+        }
+        for (table, what) in [
+            ("models", "model"),
+            ("experiments", "experiment"),
+            ("studies", "study"),
+        ] {
+            let owner: Option<String> =
+                sqlx::query_scalar(&format!("SELECT id FROM {table} WHERE job_id = ? LIMIT 1"))
+                    .bind(&key)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+            if let Some(owner) = owner {
+                return Err(StoreError::Conflict(format!(
+                    "job {id} is the job of {what} {owner}; delete the {what} instead"
+                )));
+            }
+        }
+        sqlx::query("UPDATE policies SET job_id = NULL WHERE job_id = ?")
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM jobs WHERE id = ?")
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
     }
 
     /// Number of jobs per (kind, status), for the metrics gauges.

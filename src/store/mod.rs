@@ -120,6 +120,111 @@ impl Store {
     }
 }
 
+/// Which page of a newest-first list to read: at most `limit` items whose
+/// ids come before `before` (keyset pagination on the ids, which are UUID
+/// v7 and so ordered by creation; plain SQL, no row numbers or offsets).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PageRequest {
+    pub limit: i64,
+    pub before: Option<uuid::Uuid>,
+}
+
+impl PageRequest {
+    /// The id bound as the query's `before` parameter (NULL: from the newest).
+    fn before(&self) -> Option<String> {
+        self.before.map(|id| id.to_string())
+    }
+
+    /// Rows to fetch: one more than the page, to learn whether more follow.
+    fn fetch(&self) -> i64 {
+        self.limit.max(1) + 1
+    }
+}
+
+/// One page of a newest-first list; `next` continues after its last item
+/// when more follow.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Page<T> {
+    pub items: Vec<T>,
+    pub next: Option<uuid::Uuid>,
+}
+
+impl<T> Page<T> {
+    /// Cuts rows fetched with [`PageRequest::fetch`] to the page.
+    fn of(mut rows: Vec<T>, req: &PageRequest, id: impl Fn(&T) -> uuid::Uuid) -> Self {
+        let limit = req.limit.max(1) as usize;
+        let next = if rows.len() > limit {
+            rows.truncate(limit);
+            rows.last().map(id)
+        } else {
+            None
+        };
+        Self { items: rows, next }
+    }
+
+    pub fn map<U>(self, f: impl FnMut(T) -> U) -> Page<U> {
+        Page {
+            items: self.items.into_iter().map(f).collect(),
+            next: self.next,
+        }
+    }
+}
+
+/// SQL for "no job that is still queued or running among these": the
+/// statuses of unfinished jobs, for the in-use checks of deletions.
+const ACTIVE: &str = "('queued', 'running')";
+
+/// The first unfinished job (id, kind) that `condition` (SQL over the
+/// job `j`, with `?1` bound to `bind`) selects.
+async fn active_job(
+    tx: &mut WriteTx,
+    condition: &str,
+    bind: &str,
+) -> StoreResult<Option<(String, String)>> {
+    let row: Option<(String, String)> = sqlx::query_as(&format!(
+        "SELECT j.id, j.kind FROM jobs j WHERE j.status IN {ACTIVE} AND ({condition})
+         ORDER BY j.id LIMIT 1"
+    ))
+    .bind(bind)
+    .fetch_optional(&mut **tx)
+    .await?;
+    Ok(row)
+}
+
+/// Fails with a conflict naming the unfinished job that uses `what`.
+async fn refuse_if_in_use(
+    tx: &mut WriteTx,
+    what: &str,
+    condition: &str,
+    bind: &str,
+) -> StoreResult<()> {
+    if let Some((job, kind)) = active_job(tx, condition, bind).await? {
+        return Err(StoreError::Conflict(format!(
+            "{what} is in use by unfinished job {job} ({kind}); cancel it or wait for it to end"
+        )));
+    }
+    Ok(())
+}
+
+/// Deletes the finished jobs among `ids` that nothing refers to any more
+/// (an experiment's job, say, is also the job of the policies it stored,
+/// and goes only with the experiment).
+async fn delete_finished_jobs(tx: &mut WriteTx, ids: &[String]) -> StoreResult<()> {
+    for id in ids {
+        sqlx::query(
+            "DELETE FROM jobs WHERE id = ?1 AND status NOT IN ('queued', 'running')
+                AND NOT EXISTS (SELECT 1 FROM models WHERE job_id = ?1)
+                AND NOT EXISTS (SELECT 1 FROM policies WHERE job_id = ?1)
+                AND NOT EXISTS (SELECT 1 FROM experiments WHERE job_id = ?1)
+                AND NOT EXISTS (SELECT 1 FROM studies WHERE job_id = ?1)",
+        )
+        .bind(id)
+        .execute(&mut **tx)
+        .await?;
+    }
+    Ok(())
+}
+
 /// Now, as stored: RFC 3339 with milliseconds, UTC.
 pub fn now_text() -> String {
     Utc::now().to_rfc3339_opts(SecondsFormat::Millis, true)

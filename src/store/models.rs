@@ -10,7 +10,10 @@ use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
 use super::jobs::JobStatus;
-use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+use super::{
+    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
+    parse_time, parse_uuid, refuse_if_in_use,
+};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Model {
@@ -152,20 +155,65 @@ impl Store {
         from_row(&row)
     }
 
+    /// Models, newest first, optionally of one dataset and one method.
     pub async fn list_models(
         &self,
         dataset_id: Option<Uuid>,
-        limit: i64,
-        offset: i64,
-    ) -> StoreResult<Vec<Model>> {
+        method: Option<&str>,
+        page: &PageRequest,
+    ) -> StoreResult<Page<Model>> {
         let rows = sqlx::query(&format!(
-            "{SELECT} WHERE (?1 IS NULL OR m.dataset_id = ?1) ORDER BY m.rowid DESC LIMIT ?2 OFFSET ?3"
+            "{SELECT} WHERE (?1 IS NULL OR m.dataset_id = ?1) AND (?2 IS NULL OR m.method = ?2)
+                AND (?3 IS NULL OR m.id < ?3) ORDER BY m.id DESC LIMIT ?4"
         ))
         .bind(dataset_id.map(|d| d.to_string()))
-        .bind(limit)
-        .bind(offset)
+        .bind(method)
+        .bind(page.before())
+        .bind(page.fetch())
         .fetch_all(self.pool())
         .await?;
-        rows.iter().map(from_row).collect()
+        let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;
+        Ok(Page::of(items, page, |m: &Model| m.id))
+    }
+
+    /// Deletes a model with its policies and the finished jobs that trained
+    /// and optimised them; a conflict while an unfinished job uses it.
+    pub async fn delete_model(&self, id: Uuid) -> StoreResult<()> {
+        let mut tx = self.begin_write().await?;
+        let key = id.to_string();
+        let exists: Option<String> = sqlx::query_scalar("SELECT id FROM models WHERE id = ?")
+            .bind(&key)
+            .fetch_optional(&mut *tx)
+            .await?;
+        if exists.is_none() {
+            return Err(StoreError::NotFound {
+                what: "model",
+                id: key,
+            });
+        }
+        refuse_if_in_use(
+            &mut tx,
+            &format!("model {id}"),
+            "j.id IN (SELECT job_id FROM models WHERE id = ?1)
+             OR j.payload LIKE '%' || ?1 || '%'",
+            &key,
+        )
+        .await?;
+        let jobs: Vec<String> = sqlx::query_scalar(
+            "SELECT job_id FROM models WHERE id = ?1 AND job_id IS NOT NULL
+             UNION SELECT job_id FROM policies WHERE model_id = ?1 AND job_id IS NOT NULL",
+        )
+        .bind(&key)
+        .fetch_all(&mut *tx)
+        .await?;
+        for sql in [
+            "DELETE FROM policies WHERE model_id = ?",
+            "DELETE FROM models WHERE id = ?",
+        ] {
+            sqlx::query(sql).bind(&key).execute(&mut *tx).await?;
+        }
+        delete_finished_jobs(&mut tx, &jobs).await?;
+        tx.commit().await?;
+        Ok(())
     }
 }

@@ -7,7 +7,10 @@ use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
 use super::models::json_col;
-use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+use super::{
+    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
+    parse_time, parse_uuid, refuse_if_in_use,
+};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Policy {
@@ -66,6 +69,59 @@ pub async fn insert_tx(
 }
 
 impl Store {
+    /// Policies, newest first, optionally of one model and one kind.
+    pub async fn list_policies(
+        &self,
+        model_id: Option<Uuid>,
+        kind: Option<&str>,
+        page: &PageRequest,
+    ) -> StoreResult<Page<Policy>> {
+        let rows = sqlx::query(
+            "SELECT * FROM policies WHERE (?1 IS NULL OR model_id = ?1) AND (?2 IS NULL OR kind = ?2)
+                AND (?3 IS NULL OR id < ?3) ORDER BY id DESC LIMIT ?4",
+        )
+        .bind(model_id.map(|m| m.to_string()))
+        .bind(kind)
+        .bind(page.before())
+        .bind(page.fetch())
+        .fetch_all(self.pool())
+        .await?;
+        let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;
+        Ok(Page::of(items, page, |p: &Policy| p.id))
+    }
+
+    /// Deletes a policy and the finished job that optimised it; a conflict
+    /// while an unfinished job warm-starts from it.
+    pub async fn delete_policy(&self, id: Uuid) -> StoreResult<()> {
+        let mut tx = self.begin_write().await?;
+        let key = id.to_string();
+        let job: Option<Option<String>> =
+            sqlx::query_scalar("SELECT job_id FROM policies WHERE id = ?")
+                .bind(&key)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some(job) = job else {
+            return Err(StoreError::NotFound {
+                what: "policy",
+                id: key,
+            });
+        };
+        refuse_if_in_use(
+            &mut tx,
+            &format!("policy {id}"),
+            "j.payload LIKE '%' || ?1 || '%'",
+            &key,
+        )
+        .await?;
+        sqlx::query("DELETE FROM policies WHERE id = ?")
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?;
+        delete_finished_jobs(&mut tx, &job.into_iter().collect::<Vec<_>>()).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
     pub async fn get_policy(&self, id: Uuid) -> StoreResult<Policy> {
         let row = sqlx::query("SELECT * FROM policies WHERE id = ?")
             .bind(id.to_string())

@@ -6,7 +6,10 @@ use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
-use super::{Matrix, Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+use super::{
+    Matrix, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, now_text, parse_time,
+    parse_uuid,
+};
 use crate::core::data::Transitions;
 
 /// Validated rollout data, ready to store.
@@ -182,6 +185,57 @@ impl Store {
         .fetch_all(self.pool())
         .await?;
         rows.iter().map(meta_from_row).collect()
+    }
+
+    /// A dataset's rollouts, newest first.
+    pub async fn list_rollouts_page(
+        &self,
+        dataset_id: Uuid,
+        page: &PageRequest,
+    ) -> StoreResult<Page<RolloutMeta>> {
+        let rows = sqlx::query(
+            "SELECT id, dataset_id, kind, n_transitions, source, created_at FROM rollouts
+             WHERE dataset_id = ?1 AND (?2 IS NULL OR id < ?2) ORDER BY id DESC LIMIT ?3",
+        )
+        .bind(dataset_id.to_string())
+        .bind(page.before())
+        .bind(page.fetch())
+        .fetch_all(self.pool())
+        .await?;
+        let items = rows.iter().map(meta_from_row).collect::<StoreResult<_>>()?;
+        Ok(Page::of(items, page, |r: &RolloutMeta| r.id))
+    }
+
+    /// Deletes one rollout; a conflict while a model is trained on it (the
+    /// model could no longer be rebuilt: delete the model first).
+    pub async fn delete_rollout(&self, dataset_id: Uuid, id: Uuid) -> StoreResult<()> {
+        let mut tx = self.begin_write().await?;
+        let user: Option<String> = sqlx::query_scalar(
+            "SELECT id FROM models WHERE dataset_id = ? AND spec LIKE '%' || ? || '%' LIMIT 1",
+        )
+        .bind(dataset_id.to_string())
+        .bind(id.to_string())
+        .fetch_optional(&mut *tx)
+        .await?;
+        if let Some(m) = user {
+            return Err(StoreError::Conflict(format!(
+                "rollout {id} is training data of model {m}; delete the model first"
+            )));
+        }
+        let n = sqlx::query("DELETE FROM rollouts WHERE dataset_id = ? AND id = ?")
+            .bind(dataset_id.to_string())
+            .bind(id.to_string())
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        if n == 0 {
+            return Err(StoreError::NotFound {
+                what: "rollout",
+                id: id.to_string(),
+            });
+        }
+        tx.commit().await?;
+        Ok(())
     }
 
     pub async fn get_rollout(&self, dataset_id: Uuid, id: Uuid) -> StoreResult<Rollout> {

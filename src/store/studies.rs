@@ -8,7 +8,10 @@ use uuid::Uuid;
 
 use super::jobs::JobStatus;
 use super::models::json_col;
-use super::{Store, StoreError, StoreResult, WriteTx, now_text, parse_time, parse_uuid};
+use super::{
+    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
+    parse_time, parse_uuid, refuse_if_in_use,
+};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Study {
@@ -125,14 +128,57 @@ impl Store {
         from_row(&row)
     }
 
-    /// Studies, newest first.
-    pub async fn list_studies(&self, limit: i64, offset: i64) -> StoreResult<Vec<Study>> {
-        let rows = sqlx::query(&format!("{SELECT} ORDER BY s.rowid DESC LIMIT ? OFFSET ?"))
-            .bind(limit)
-            .bind(offset)
-            .fetch_all(self.pool())
-            .await?;
-        rows.iter().map(from_row).collect()
+    /// Studies, newest first, optionally with one job status.
+    pub async fn list_studies(
+        &self,
+        status: Option<JobStatus>,
+        page: &PageRequest,
+    ) -> StoreResult<Page<Study>> {
+        let rows = sqlx::query(&format!(
+            "{SELECT} WHERE (?1 IS NULL OR j.status = ?1) AND (?2 IS NULL OR s.id < ?2)
+             ORDER BY s.id DESC LIMIT ?3"
+        ))
+        .bind(status.map(JobStatus::as_str))
+        .bind(page.before())
+        .bind(page.fetch())
+        .fetch_all(self.pool())
+        .await?;
+        let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;
+        Ok(Page::of(items, page, |s: &Study| s.id))
+    }
+
+    /// Deletes a finished study with its figures and job; a conflict while
+    /// its job is unfinished. (Its run folder is the job layer's.)
+    pub async fn delete_study(&self, id: Uuid) -> StoreResult<()> {
+        let mut tx = self.begin_write().await?;
+        let key = id.to_string();
+        let job: Option<Option<String>> =
+            sqlx::query_scalar("SELECT job_id FROM studies WHERE id = ?")
+                .bind(&key)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some(job) = job else {
+            return Err(StoreError::NotFound {
+                what: "study",
+                id: key,
+            });
+        };
+        refuse_if_in_use(
+            &mut tx,
+            &format!("study {id}"),
+            "j.id IN (SELECT job_id FROM studies WHERE id = ?1)",
+            &key,
+        )
+        .await?;
+        for sql in [
+            "DELETE FROM study_figures WHERE study_id = ?",
+            "DELETE FROM studies WHERE id = ?",
+        ] {
+            sqlx::query(sql).bind(&key).execute(&mut *tx).await?;
+        }
+        delete_finished_jobs(&mut tx, &job.into_iter().collect::<Vec<_>>()).await?;
+        tx.commit().await?;
+        Ok(())
     }
 
     /// One stored figure of a study (`None` if the study has no such figure

@@ -236,8 +236,8 @@ async fn bad_input_table() {
 
     // Nothing was stored by any of them.
     let (_, list) = app.get("/v1/datasets").await;
-    assert_eq!(list.as_array().unwrap().len(), 1);
+    assert_eq!(list["items"].as_array().unwrap().len(), 1);
     let (_, rs) = app.get(&rollouts).await;
-    assert_eq!(rs.as_array().unwrap().len(), 0);
+    assert_eq!(rs["items"].as_array().unwrap().len(), 0);
     app.shutdown().await;
 }

@@ -52,7 +52,7 @@ async fn uploads_and_polls_during_training() {
         slowest = slowest.max(t.await.unwrap());
     }
     let (_, list) = app.get(&format!("/v1/datasets/{ds}/rollouts")).await;
-    assert_eq!(list.as_array().unwrap().len(), 4 + uploaders * per);
+    assert_eq!(list["items"].as_array().unwrap().len(), 4 + uploaders * per);
     let (_, d) = app.get(&format!("/v1/datasets/{ds}")).await;
     assert_eq!(d["n_transitions"], 4 * 40 + uploaders * per * 20);
     let j = app.wait_job(&job, Duration::from_secs(300)).await;

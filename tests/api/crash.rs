@@ -32,6 +32,8 @@ fn start(db: &str) -> Server {
         .env("PILCOD_LEASE_SECS", "2")
         .env("PILCOD_REQUEUE_INTERVAL_SECS", "1")
         .env("PILCOD_PROGRESS_INTERVAL_MS", "50")
+        // The study test compares run files after the jobs succeeded.
+        .env("PILCOD_KEEP_STUDY_RUNS", "true")
         .env("RUST_LOG", "info")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -128,12 +130,13 @@ async fn sigkill_mid_job_loses_nothing_acknowledged() {
     let mut s = start(&db);
     let (st, list) = get(&c, format!("{}/v1/datasets/{ds}/rollouts", s.base)).await;
     assert_eq!(st, 200);
-    let ids: Vec<String> = list
+    let ids: Vec<String> = list["items"]
         .as_array()
         .unwrap()
         .iter()
         .map(|r| r["id"].as_str().unwrap().to_string())
         .collect();
+    acked.reverse(); // lists are newest first
     assert_eq!(ids, acked, "every acknowledged rollout survives SIGKILL");
 
     let deadline = Instant::now() + Duration::from_secs(300);
@@ -389,7 +392,7 @@ async fn sigkill_mid_experiment_resumes_from_its_last_iteration() {
     let (_, e) = get(&c, format!("{}/v1/experiments/{exp}", s.base)).await;
     let ds = e["dataset_id"].as_str().unwrap();
     let (_, rs) = get(&c, format!("{}/v1/datasets/{ds}/rollouts", s.base)).await;
-    assert_eq!(rs.as_array().unwrap().len(), 6);
+    assert_eq!(rs["items"].as_array().unwrap().len(), 6);
     s.child.kill().unwrap();
     s.child.wait().unwrap();
 }

@@ -16,8 +16,8 @@ async fn dataset_create_list_get() {
     assert_eq!(ds["n_rollouts"], 0);
     let (s, list) = app.get("/v1/datasets").await;
     assert_eq!(s, 200);
-    assert_eq!(list.as_array().map(Vec::len), Some(1));
-    assert_eq!(list[0]["id"], id.as_str());
+    assert_eq!(list["items"].as_array().map(Vec::len), Some(1));
+    assert_eq!(list["items"][0]["id"], id.as_str());
     app.shutdown().await;
 }
 
@@ -47,7 +47,7 @@ async fn rollouts_round_trip_exactly() {
 
     let (s, list) = app.get(&format!("/v1/datasets/{id}/rollouts")).await;
     assert_eq!(s, 200);
-    assert_eq!(list.as_array().map(Vec::len), Some(2));
+    assert_eq!(list["items"].as_array().map(Vec::len), Some(2));
     let (_, ds) = app.get(&format!("/v1/datasets/{id}")).await;
     assert_eq!(ds["n_transitions"], 52);
     assert_eq!(ds["n_rollouts"], 2);

@@ -74,7 +74,11 @@ async fn pendulum_experiment_end_to_end() {
     // Every rollout, model and policy is stored and usable.
     let ds = e["dataset_id"].as_str().unwrap();
     let (_, rs) = app.get(&format!("/v1/datasets/{ds}/rollouts")).await;
-    assert_eq!(rs.as_array().unwrap().len(), 3, "1 random + 2 iterations");
+    assert_eq!(
+        rs["items"].as_array().unwrap().len(),
+        3,
+        "1 random + 2 iterations"
+    );
     let stored = e["report"]["stored"].as_array().unwrap();
     assert_eq!(stored.len(), 2);
     let last = &stored[1];
@@ -125,6 +129,34 @@ async fn pendulum_experiment_end_to_end() {
     assert_eq!(r.status().as_u16(), 200);
     assert_eq!(r.headers()["content-type"], "image/svg+xml");
     assert!(r.text().await.unwrap().contains("<svg"));
+
+    // The experiment's dataset goes only with the experiment, which takes
+    // its rollouts, models, policies and job along.
+    let (_, list) = app.get("/v1/experiments?status=succeeded").await;
+    assert_eq!(list["items"][0]["id"], exp.as_str(), "{list}");
+    let del = |path: String| {
+        let app = &app;
+        async move {
+            let r = app.client.delete(app.url(&path)).send().await.unwrap();
+            let s = r.status().as_u16();
+            (s, r.json::<serde_json::Value>().await.unwrap_or_default())
+        }
+    };
+    let (s, b) = del(format!("/v1/datasets/{ds}")).await;
+    assert_eq!(s, 409, "{b}");
+    assert!(
+        b["error"]["message"].as_str().unwrap().contains(&exp),
+        "{b}"
+    );
+    assert_eq!(del(format!("/v1/experiments/{exp}")).await.0, 204);
+    for path in [
+        format!("/v1/experiments/{exp}"),
+        format!("/v1/datasets/{ds}"),
+        format!("/v1/policies/{pid}"),
+        format!("/v1/jobs/{job}"),
+    ] {
+        assert_eq!(app.get(&path).await.0, 404, "{path}");
+    }
     app.shutdown().await;
 }
 
@@ -167,7 +199,7 @@ async fn experiment_bad_input_and_cancel() {
         );
     }
     let (_, jobs) = app.get("/v1/jobs").await;
-    assert_eq!(jobs.as_array().unwrap().len(), 0);
+    assert_eq!(jobs["items"].as_array().unwrap().len(), 0);
 
     // Cancel a running experiment: the numerics stop at the next check.
     let (s, acc) = app
@@ -471,8 +503,8 @@ async fn experiment_option_bad_input() {
         );
     }
     let (_, jobs) = app.get("/v1/jobs").await;
-    assert_eq!(jobs.as_array().unwrap().len(), 0, "{jobs}");
+    assert_eq!(jobs["items"].as_array().unwrap().len(), 0, "{jobs}");
     let (_, datasets) = app.get("/v1/datasets").await;
-    assert_eq!(datasets.as_array().unwrap().len(), 0, "{datasets}");
+    assert_eq!(datasets["items"].as_array().unwrap().len(), 0, "{datasets}");
     app.shutdown().await;
 }

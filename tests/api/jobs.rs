@@ -135,7 +135,7 @@ async fn cancel_and_list_jobs() {
 
     let (s, q) = app.get("/v1/jobs?status=queued").await;
     assert_eq!(s, 200);
-    let ids: Vec<_> = q
+    let ids: Vec<_> = q["items"]
         .as_array()
         .unwrap()
         .iter()
@@ -144,7 +144,7 @@ async fn cancel_and_list_jobs() {
     assert_eq!(ids, vec![b.to_string()]);
     let (s, all) = app.get("/v1/jobs").await;
     assert_eq!(s, 200);
-    assert_eq!(all.as_array().unwrap().len(), 2);
+    assert_eq!(all["items"].as_array().unwrap().len(), 2);
     let (s, e) = app.get("/v1/jobs?status=bogus").await;
     assert_eq!(s, 400, "{e}");
     app.shutdown().await;

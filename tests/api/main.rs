@@ -10,6 +10,7 @@ mod cancel;
 mod concurrency;
 mod crash;
 mod datasets;
+mod deletion;
 mod experiments;
 mod jobs;
 mod models;

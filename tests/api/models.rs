@@ -432,7 +432,7 @@ async fn bad_model_and_prediction_input() {
     }
     // Only the one good model exists; no job was queued.
     let (_, jobs) = app.get("/v1/jobs").await;
-    assert_eq!(jobs.as_array().unwrap().len(), 0);
+    assert_eq!(jobs["items"].as_array().unwrap().len(), 0);
     let models: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM models")
         .fetch_one(app.store.pool())
         .await

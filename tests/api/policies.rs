@@ -249,6 +249,10 @@ async fn bad_policy_requests() {
         .await;
     assert_eq!(s, 404);
     let (_, jobs) = app.get("/v1/jobs").await;
-    assert_eq!(jobs.as_array().unwrap().len(), 0, "no job was queued");
+    assert_eq!(
+        jobs["items"].as_array().unwrap().len(),
+        0,
+        "no job was queued"
+    );
     app.shutdown().await;
 }

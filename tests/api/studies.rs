@@ -74,8 +74,8 @@ async fn pendulum_study_end_to_end() {
     assert_eq!(st["figures"], json!(["cost_to_go.svg", "solved.svg"]));
     let (s, list) = app.get("/v1/studies").await;
     assert_eq!(s, 200);
-    assert_eq!(list.as_array().unwrap().len(), 1);
-    assert_eq!(list[0]["id"], id.as_str());
+    assert_eq!(list["items"].as_array().unwrap().len(), 1);
+    assert_eq!(list["items"][0]["id"], id.as_str());
 
     // The summary: the study's settings and one group per (method, Σ_κ).
     let (s, sum) = app.get(&format!("/v1/studies/{id}/summary")).await;
@@ -103,12 +103,11 @@ async fn pendulum_study_end_to_end() {
         assert_eq!(g["iterations"][0]["runs"], 2, "{g}");
     }
 
-    // The run files are in the study's folder beside the database …
+    // The run files were in the study's folder beside the database; once
+    // the summary and figures are stored the folder is removed …
     let folder = app.dir.path().join("pilcod.db.studies").join(&id);
-    let runs = std::fs::read_dir(folder.join("runs")).unwrap().count();
-    assert_eq!(runs, 4, "one file per finished run");
-    // … and the figures are served from the database, even without it.
-    std::fs::remove_dir_all(&folder).unwrap();
+    wait_gone(&folder).await;
+    // … and the figures are served from the database.
     for name in ["cost_to_go", "cost_to_go.svg", "solved", "solved.svg"] {
         let (s, ct, body) = get_svg(&app, &format!("/v1/studies/{id}/figures/{name}")).await;
         assert_eq!(s, 200, "{name}: {body}");
@@ -134,7 +133,31 @@ async fn pendulum_study_end_to_end() {
         let (s, b) = app.get(&path).await;
         assert_eq!(s, 404, "{path}: {b}");
     }
+    // Deleting the study removes it with its figures and its job.
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/studies/{id}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 204);
+    assert_eq!(app.get(&format!("/v1/studies/{id}")).await.0, 404);
+    assert_eq!(app.get(&format!("/v1/jobs/{job}")).await.0, 404);
     app.shutdown().await;
+}
+
+/// Waits (a few seconds at most) for a folder to be removed: the job
+/// removes it just after its commit, which the client may see first.
+async fn wait_gone(folder: &std::path::Path) {
+    let start = Instant::now();
+    while folder.exists() {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "{} still exists",
+            folder.display()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
 }
 
 #[tokio::test]
@@ -272,9 +295,9 @@ async fn study_bad_input() {
     let (s, b) = app.post_raw("/v1/studies", "{\"system\": ").await;
     assert_eq!(s, 400, "{b}");
     let (_, jobs) = app.get("/v1/jobs").await;
-    assert_eq!(jobs.as_array().unwrap().len(), 0, "{jobs}");
+    assert_eq!(jobs["items"].as_array().unwrap().len(), 0, "{jobs}");
     let (_, studies) = app.get("/v1/studies").await;
-    assert_eq!(studies.as_array().unwrap().len(), 0, "{studies}");
+    assert_eq!(studies["items"].as_array().unwrap().len(), 0, "{studies}");
     app.shutdown().await;
 }
 
@@ -320,5 +343,7 @@ async fn study_cancel_stops_within_a_run() {
     let (s, st) = app.get(&format!("/v1/studies/{id}")).await;
     assert_eq!(s, 200);
     assert_eq!(st["status"], "cancelled", "{st}");
+    // A cancelled study is not resumed: its partial run files go.
+    wait_gone(&app.dir.path().join("pilcod.db.studies").join(id)).await;
     app.shutdown().await;
 }
