@@ -759,7 +759,7 @@ pub struct ExperimentReport {
 
 /// How one reconstructed state's relation fits the training data
 /// ([`crate::core::relations::diagnostics`]), as reports and the API show it.
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 pub struct RelationReport {
     /// The reconstructed state.
     pub state: usize,
@@ -800,7 +800,7 @@ pub struct RelationReport {
 
 /// A learned relation Δp = a Δt v_t + b Δt Δv (+ extra terms), fitted by
 /// least squares.
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 pub struct LearnedReport {
     pub terms: Vec<String>,
     pub coefficients: Vec<f64>,

@@ -11,9 +11,80 @@ use uuid::Uuid;
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiQuery, parse_id};
+use super::relations::{RelationDto, validate_list};
 use super::validate;
-use crate::store::datasets::{Dataset, DatasetSpec, NewDataset};
+use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
+use crate::store::datasets::{ActionBound, Dataset, DatasetSpec, NewDataset};
 use crate::store::rollouts::{RolloutData, RolloutMeta};
+
+/// One action's bounds: `u_max` (a number: [−u_max, u_max]) or `[lo, hi]`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize, ToSchema)]
+#[serde(untagged)]
+pub enum ActionBoundDto {
+    /// u_max > 0: [−u_max, u_max].
+    #[schema(example = 2.0)]
+    Symmetric(f64),
+    /// [lo, hi], lo < hi (e.g. a thrust in [0, 10]).
+    #[schema(example = json!([0.0, 10.0]))]
+    Range([f64; 2]),
+}
+
+impl ActionBoundDto {
+    fn validate(&self, field: &str) -> ApiResult<ActionBound> {
+        match *self {
+            Self::Symmetric(m) => Ok(ActionBound::Symmetric(validate::positive(field, m)?)),
+            Self::Range([lo, hi]) => {
+                validate::number(&format!("{field}[0]"), lo)?;
+                validate::number(&format!("{field}[1]"), hi)?;
+                if lo >= hi {
+                    return Err(ApiError::invalid(
+                        "invalid_value",
+                        format!("{field}: [lo, hi] needs lo < hi, got [{lo}, {hi}]"),
+                    ));
+                }
+                Ok(ActionBound::Range([lo, hi]))
+            }
+        }
+    }
+
+    /// The stored bounds as shown.
+    pub fn shown(b: Vec<ActionBound>) -> Vec<Self> {
+        b.into_iter()
+            .map(|b| match b {
+                ActionBound::Symmetric(m) => Self::Symmetric(m),
+                ActionBound::Range(r) => Self::Range(r),
+            })
+            .collect()
+    }
+}
+
+/// Checks that every action (rows of U) lies within the dataset's bounds;
+/// `field(t, j)` names an entry in messages.
+fn check_action_bounds(
+    bounds: &Option<Vec<ActionBound>>,
+    actions: &crate::store::Matrix,
+    field: &dyn Fn(usize, usize) -> String,
+) -> ApiResult<()> {
+    let Some(bounds) = bounds else {
+        return Ok(());
+    };
+    for t in 0..actions.rows {
+        for (j, b) in bounds.iter().enumerate() {
+            let v = actions.data[t * actions.cols + j];
+            let (lo, hi) = b.range();
+            if !(lo..=hi).contains(&v) {
+                return Err(ApiError::invalid(
+                    "out_of_range",
+                    format!(
+                        "{}: {v} is outside the dataset's action_bounds[{j}] = [{lo}, {hi}]",
+                        field(t, j)
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
 
 /// A new dataset: the description of one system.
 #[derive(Debug, Deserialize, ToSchema)]
@@ -36,12 +107,20 @@ pub struct CreateDataset {
     /// Indices of states that are angles (models see sin and cos of them).
     #[schema(example = json!([1]))]
     pub angle_states: Option<Vec<usize>>,
-    /// Per action, u_max: actions lie in [−u_max, u_max].
+    /// Per action, its bounds: a number u_max for [−u_max, u_max], or
+    /// `[lo, hi]` (lo < hi). Uploaded actions must lie within them (422
+    /// otherwise), and policies saturate to them (sine saturation).
     #[schema(example = json!([3.0]))]
-    pub action_bounds: Option<Vec<f64>>,
+    pub action_bounds: Option<Vec<ActionBoundDto>>,
     /// Known (position index, velocity index) pairs, v = dp/dt.
     #[schema(example = json!([[1, 0]]))]
     pub position_velocity_pairs: Option<Vec<[usize; 2]>>,
+    /// The default relation of each pair (one per pair, or one for all),
+    /// used by models that give none: `"trapezoid"` (eq. 8; the default),
+    /// `"semi_implicit_euler"`, `"euler"`, `"learned"` or an explicit
+    /// `{"linear": …}` row (as `POST /v1/models` takes them).
+    #[schema(example = json!(["semi_implicit_euler"]))]
+    pub relations: Option<Vec<RelationDto>>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -53,8 +132,10 @@ pub struct DatasetDto {
     pub dt: f64,
     pub state_names: Vec<String>,
     pub angle_states: Vec<usize>,
-    pub action_bounds: Option<Vec<f64>>,
+    pub action_bounds: Option<Vec<ActionBoundDto>>,
     pub position_velocity_pairs: Vec<[usize; 2]>,
+    /// The default relation of each pair (empty: `trapezoid` for all).
+    pub relations: Vec<RelationDto>,
     pub n_rollouts: usize,
     pub n_transitions: usize,
     pub created_at: DateTime<Utc>,
@@ -70,12 +151,18 @@ impl From<Dataset> for DatasetDto {
             dt: d.dt,
             state_names: d.spec.state_names,
             angle_states: d.spec.angle_states,
-            action_bounds: d.spec.action_bounds,
+            action_bounds: d.spec.action_bounds.map(ActionBoundDto::shown),
             position_velocity_pairs: d
                 .spec
                 .position_velocity_pairs
                 .into_iter()
                 .map(|(p, v)| [p, v])
+                .collect(),
+            relations: d
+                .spec
+                .relations
+                .iter()
+                .map(RelationDto::from_core)
                 .collect(),
             n_rollouts: d.n_rollouts,
             n_transitions: d.n_transitions,
@@ -132,17 +219,23 @@ impl CreateDataset {
                 ));
             }
         }
-        if let Some(b) = &self.action_bounds {
-            if b.len() != u {
-                return Err(ApiError::invalid(
-                    "invalid_shape",
-                    format!("action_bounds: has {} values, action_dim is {u}", b.len()),
-                ));
+        let action_bounds = match &self.action_bounds {
+            None => None,
+            Some(b) => {
+                if b.len() != u {
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        format!("action_bounds: has {} values, action_dim is {u}", b.len()),
+                    ));
+                }
+                Some(
+                    b.iter()
+                        .enumerate()
+                        .map(|(i, v)| v.validate(&format!("action_bounds[{i}]")))
+                        .collect::<ApiResult<Vec<_>>>()?,
+                )
             }
-            for (i, &v) in b.iter().enumerate() {
-                validate::positive(&format!("action_bounds[{i}]"), v)?;
-            }
-        }
+        };
         let pairs = self.position_velocity_pairs.unwrap_or_default();
         let mut used = Vec::new();
         for (i, &[p, v]) in pairs.iter().enumerate() {
@@ -174,6 +267,42 @@ impl CreateDataset {
                 ));
             }
         }
+        let pairs: Vec<(usize, usize)> = pairs.into_iter().map(|[p, v]| (p, v)).collect();
+        let relations = match &self.relations {
+            None => Vec::new(),
+            Some(_) if pairs.is_empty() => {
+                return Err(ApiError::invalid(
+                    "invalid_spec",
+                    "relations: the dataset has no position_velocity_pairs to relate",
+                ));
+            }
+            Some(list) => {
+                let mut rel = validate_list("relations", list, pairs.len(), d, u)?;
+                if rel.len() == 1 {
+                    rel = vec![rel[0].clone(); pairs.len()];
+                }
+                // What the core checks beyond the shapes (terms on an
+                // angle or on the velocity, …), for integral
+                // reconstruction; a model checks them again for its method.
+                let mut spec = ModelSpec::with_pairs(
+                    Method::Integral,
+                    d,
+                    u,
+                    self.dt,
+                    angle_states.clone(),
+                    pairs
+                        .iter()
+                        .map(|&(position, velocity)| PositionVelocityPair { position, velocity })
+                        .collect(),
+                );
+                spec.validate()
+                    .map_err(|e| super::models::core_invalid("position_velocity_pairs", e))?;
+                spec.relations = rel.clone();
+                spec.validate()
+                    .map_err(|e| super::models::core_invalid("relations", e))?;
+                rel
+            }
+        };
         Ok(NewDataset {
             name,
             state_dim: d,
@@ -182,8 +311,9 @@ impl CreateDataset {
             spec: DatasetSpec {
                 state_names,
                 angle_states,
-                action_bounds: self.action_bounds,
-                position_velocity_pairs: pairs.into_iter().map(|[p, v]| (p, v)).collect(),
+                action_bounds,
+                position_velocity_pairs: pairs,
+                relations,
             },
         })
     }
@@ -295,6 +425,9 @@ impl CreateRollout {
                 let states = validate::rows("states", &states, None, d, "the dataset (state_dim)")?;
                 let actions =
                     validate::rows("actions", &actions, None, u, "the dataset (action_dim)")?;
+                check_action_bounds(&ds.spec.action_bounds, &actions, &|t, j| {
+                    format!("actions[{t}][{j}]")
+                })?;
                 Ok(RolloutData::Trajectory { states, actions })
             }
             (None, None, Some(ts)) => {
@@ -338,9 +471,13 @@ impl CreateRollout {
                     cols,
                     data,
                 };
+                let actions = m(a, u);
+                check_action_bounds(&ds.spec.action_bounds, &actions, &|t, j| {
+                    format!("transitions[{t}].action[{j}]")
+                })?;
                 Ok(RolloutData::Transitions {
                     states: m(s, d),
-                    actions: m(a, u),
+                    actions,
                     next_states: m(n, d),
                 })
             }

@@ -20,7 +20,9 @@ use super::options::{
     SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size, fresh_starts,
     present, sigma_kappa_option, sigma_kappa_text, sparse_settings,
 };
+use super::relations::RelationDto;
 use super::validate;
+use crate::core::relations::{Method, ModelSpec, PositionVelocityPair, Relation};
 use crate::experiment::SigmaKappaOption;
 use crate::jobs::JobKind;
 use crate::jobs::experiments::{ExperimentSpec, SigmaKappaSpec};
@@ -41,8 +43,9 @@ pub struct LoopBudgetDto {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateExperiment {
-    /// `pendulum`, `pendulum-pilco`, `cartpole`, `unicycle` (PILCO's own
-    /// scenario) or `unicycle-offset` (pilcod's earlier set-up).
+    /// `pendulum`, `pendulum-pilco`, `pendulum-euler` (semi-implicit Euler,
+    /// θ = 0 upright), `cartpole`, `unicycle` (PILCO's own scenario) or
+    /// `unicycle-offset` (pilcod's earlier set-up).
     #[schema(example = "pendulum")]
     pub system: String,
     pub method: MethodDto,
@@ -77,6 +80,11 @@ pub struct CreateExperiment {
     /// the warm start, the lowest predicted cost kept (`--fresh-starts`;
     /// default: the CLI's, 1; 0 is PILCO's warm start only; at most 10).
     pub fresh_starts: Option<usize>,
+    /// The relation of every position–velocity pair (`--relation`; default
+    /// `"trapezoid"`, eq. 8): any shape `POST /v1/models` takes in
+    /// `relations`, e.g. `"semi_implicit_euler"` or `"learned"`. Only for
+    /// `integral` and `derivative`.
+    pub relation: Option<RelationDto>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -99,6 +107,12 @@ pub struct ExperimentDto {
     /// The sparse settings; `null`: full GPs throughout.
     pub sparse: Option<SparseShownDto>,
     pub fresh_starts: usize,
+    /// The pairs' relation (unused by `standard`).
+    pub relation: RelationDto,
+    /// The relation warnings of the last iteration's model (empty when its
+    /// relation fits the plant, or before the experiment succeeded); each
+    /// iteration of `report` carries its own.
+    pub warnings: Vec<String>,
     /// Where the experiment's rollouts, models and policies are stored.
     pub dataset_id: Option<Uuid>,
     /// Per iteration: actual and predicted cost-to-go, the model's
@@ -136,11 +150,61 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         sigma_kappa: sigma_kappa_text(spec.sigma_kappa.option()),
         sparse: spec.sparse.map(SparseShownDto::from),
         fresh_starts: spec.fresh_starts,
+        relation: RelationDto::from_core(&spec.relation),
+        warnings: last_warnings(e.report.as_ref()),
         dataset_id: e.dataset_id,
         report: e.report,
         created_at: e.created_at,
         updated_at: e.updated_at,
     })
+}
+
+/// The `warnings` of a report's last iteration.
+fn last_warnings(report: Option<&serde_json::Value>) -> Vec<String> {
+    report
+        .and_then(|r| r.get("iterations"))
+        .and_then(|its| its.as_array())
+        .and_then(|its| its.last())
+        .and_then(|it| it.get("warnings"))
+        .and_then(|w| serde_json::from_value(w.clone()).ok())
+        .unwrap_or_default()
+}
+
+/// Checks a learning loop's relation against the system's pairs (absent:
+/// eq. 8's trapezoid); `field` names it in messages.
+pub(crate) fn loop_relation(
+    field: &str,
+    dto: Option<&RelationDto>,
+    method: MethodDto,
+    system: &dyn crate::sim::System,
+) -> ApiResult<Relation> {
+    let Some(dto) = dto else {
+        return Ok(Relation::Trapezoid);
+    };
+    if method == MethodDto::Standard {
+        return Err(ApiError::invalid(
+            "invalid_spec",
+            format!("{field}: the standard method reconstructs nothing; omit {field}"),
+        ));
+    }
+    let relation = dto.validate(field, system.state_dim(), system.action_dim())?;
+    let pairs = system
+        .position_velocity_pairs()
+        .into_iter()
+        .map(|(position, velocity)| PositionVelocityPair { position, velocity })
+        .collect();
+    let mut spec = ModelSpec::with_pairs(
+        Method::from_name(method.as_str()).expect("a reconstructing method"),
+        system.state_dim(),
+        system.action_dim(),
+        system.dt(),
+        system.angle_states(),
+        pairs,
+    );
+    spec.relations = vec![relation.clone()];
+    spec.validate()
+        .map_err(|e| super::models::core_invalid(field, e))?;
+    Ok(relation)
 }
 
 pub(crate) fn budget(
@@ -240,6 +304,12 @@ pub async fn create_experiment(
         body.sparse.as_ref().map(Option::as_ref),
         app.config.max_training_points,
     )?;
+    let relation = loop_relation(
+        "relation",
+        body.relation.as_ref(),
+        body.method,
+        system.as_ref(),
+    )?;
     check_full_gp_size(
         sparse,
         initial_rollouts + body.iterations - 1,
@@ -270,6 +340,7 @@ pub async fn create_experiment(
         sigma_kappa: SigmaKappaSpec::from(sigma_kappa),
         sparse,
         fresh_starts: fresh_starts(body.fresh_starts)?,
+        relation,
     };
     let new_ds = spec
         .dataset()

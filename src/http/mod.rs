@@ -13,6 +13,7 @@ pub mod models;
 pub mod openapi;
 pub mod options;
 pub mod policies;
+pub mod relations;
 pub mod studies;
 pub mod validate;
 

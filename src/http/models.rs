@@ -18,10 +18,13 @@ use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, parse_id};
 use super::jobs::JobDto;
+use super::relations::{RelationDto, validate_list};
 use super::validate;
 use crate::core::CoreError;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::{Gaussian, GaussianBlock};
+use crate::core::relations::Relation;
+use crate::experiment::RelationReport;
 use crate::jobs::JobKind;
 use crate::jobs::models::{
     self, FittedParams, KappaChoice, MetricsDoc, ModelRequest, SparseChoice,
@@ -38,9 +41,11 @@ const DEFAULT_RESTARTS: usize = 3;
 pub enum MethodDto {
     /// One GP per state change (PILCO).
     Standard,
-    /// GPs for velocity changes; positions reconstructed, Δp = Δt v + (Δt/2) Δv + κ.
+    /// GPs for velocity changes; positions reconstructed by each pair's
+    /// relation (default eq. 8: Δp = Δt v + (Δt/2) Δv + κ).
     Integral,
-    /// GPs for position changes; velocities reconstructed, Δv = (2/Δt) Δp − 2v + κ.
+    /// GPs for position changes; velocities reconstructed by the inverse of
+    /// each pair's relation (eq. 8: Δv = (2/Δt) Δp − 2v + κ).
     Derivative,
 }
 
@@ -139,6 +144,14 @@ pub struct CreateModel {
     /// (position, velocity) state-index pairs to reconstruct with; default:
     /// the dataset's pairs.
     pub pairs: Option<Vec<[usize; 2]>>,
+    /// The relation of each pair (in `pairs` order), or one for all:
+    /// `"trapezoid"` (eq. 8), `"semi_implicit_euler"`, `"euler"`,
+    /// `"learned"`, `{"learned": {"states": […], "actions": […]}}` or
+    /// `{"linear": {"state": [D], "action": [U], "change": [D]}}` (see
+    /// the schema of one entry). Default: the dataset's relation of each
+    /// pair (`trapezoid` where it has none). Not for `standard`.
+    #[schema(example = json!(["semi_implicit_euler"]))]
+    pub relations: Option<Vec<RelationDto>>,
     pub sigma_kappa: Option<SigmaKappaDto>,
     pub sparse: Option<SparseDto>,
     pub training: Option<TrainingDto>,
@@ -198,6 +211,15 @@ pub struct ModelMetricsDto {
     pub inducing: Option<usize>,
     pub imported: bool,
     pub seconds: f64,
+    /// Per reconstructed state: how its relation fits the training data —
+    /// the residual's mean and std, the share of it the GP inputs explain
+    /// (R² of a regression on them), σ_κ relative to the spread of the
+    /// state's change, the residual a least-squares refit of the law would
+    /// leave, and a learned relation's coefficients with standard errors.
+    pub relations: Vec<RelationReport>,
+    /// Every relation warning (empty when each relation fits the data),
+    /// e.g. a trapezoid relation on a semi-implicit Euler plant.
+    pub warnings: Vec<String>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -210,6 +232,9 @@ pub struct ModelDto {
     pub job_id: Option<Uuid>,
     pub error: Option<String>,
     pub pairs: Vec<[usize; 2]>,
+    /// The relation of each pair as asked (empty for `standard`); a
+    /// `learned` one's fit is in `metrics.relations`.
+    pub relations: Vec<RelationDto>,
     pub rollout_ids: Vec<Uuid>,
     /// The sparse settings asked for (with their defaults filled in);
     /// whether the model went sparse is `metrics.sparse`.
@@ -300,6 +325,8 @@ pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
                 inducing: me.inducing,
                 imported: me.imported,
                 seconds: me.seconds,
+                relations: RelationReport::all(&me.relations, &me.learned, names),
+                warnings: RelationReport::warnings(&me.relations, names),
             };
             (Some(hs), Some(ks), Some(md))
         }
@@ -313,6 +340,17 @@ pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
         job_id: m.job_id,
         error: m.job_error.clone().filter(|_| m.params.is_none()),
         pairs: req.pairs.iter().map(|&(p, v)| [p, v]).collect(),
+        relations: req
+            .to_spec()
+            .and_then(|s| s.pair_relations())
+            .map(|rs| {
+                if req.method == "standard" {
+                    Vec::new()
+                } else {
+                    rs.iter().map(RelationDto::from_core).collect()
+                }
+            })
+            .unwrap_or_default(),
         rollout_ids: req.rollout_ids.clone(),
         sparse: req.sparse.map(|s| SparseDto {
             inducing: s.inducing,
@@ -388,6 +426,34 @@ impl SparseDto {
 type Import = (Vec<Vec<f64>>, Vec<f64>);
 
 impl CreateModel {
+    /// The pairs' relations: the request's (one per pair or one for all),
+    /// else the dataset's relation of each pair (trapezoid where none).
+    fn relations(&self, ds: &Dataset, pairs: &[(usize, usize)]) -> ApiResult<Vec<Relation>> {
+        match &self.relations {
+            Some(_) if self.method == MethodDto::Standard => Err(ApiError::invalid(
+                "invalid_spec",
+                "relations: the standard method reconstructs nothing; omit relations",
+            )),
+            Some(list) => {
+                validate_list("relations", list, pairs.len(), ds.state_dim, ds.action_dim)
+            }
+            None if self.method == MethodDto::Standard || ds.spec.relations.is_empty() => {
+                Ok(Vec::new())
+            }
+            None => Ok(pairs
+                .iter()
+                .map(|p| {
+                    ds.spec
+                        .position_velocity_pairs
+                        .iter()
+                        .position(|q| q == p)
+                        .and_then(|k| ds.spec.relations.get(k).cloned())
+                        .unwrap_or(Relation::Trapezoid)
+                })
+                .collect()),
+        }
+    }
+
     /// Checks the request against the dataset into a [`ModelRequest`] plus,
     /// for an import, the hyperparameters (log space) and Σ_κ (variances).
     fn validate(
@@ -419,6 +485,7 @@ impl CreateModel {
                 ),
             ));
         }
+        let relations = self.relations(ds, &pairs)?;
         let kappa = match &self.sigma_kappa {
             None => KappaChoice::Learned,
             Some(SigmaKappaDto {
@@ -501,9 +568,14 @@ impl CreateModel {
             restarts,
             rollout_ids,
             sparse,
+            relations,
         };
         let spec = req.to_spec().map_err(|e| core_invalid("model", e))?;
-        let structure = spec.validate().map_err(|e| core_invalid("model", e))?;
+        // The pairs, Σ_κ and the rest first; what is left is the relations'.
+        let mut bare = spec.clone();
+        bare.relations.clear();
+        bare.validate().map_err(|e| core_invalid("model", e))?;
+        let structure = spec.validate().map_err(|e| core_invalid("relations", e))?;
 
         let import = match &self.hyperparameters {
             None => None,

@@ -11,11 +11,13 @@ use utoipa::ToSchema;
 use uuid::Uuid;
 
 use super::AppState;
+use super::datasets::ActionBoundDto;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, parse_id};
 use super::jobs::JobDto;
 use super::models::{GaussianDto, MultiStepPrediction, core_invalid};
 use super::validate;
+use crate::core::cost::CostSpec;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::Gaussian;
 use crate::core::propagate::Propagator;
@@ -47,16 +49,24 @@ pub enum PolicyKindDto {
     Linear,
 }
 
-/// A cost over the state (MATH.md §5).
+/// A cost over the state (MATH.md §5). Every cost but `quadratic` lies in
+/// [0, 1]; angles are compared modulo 2π.
 ///
-/// - `saturating`: 1 − exp(−½ |g(x) − g(x*)|² / width²) where g(x) holds the
-///   non-angle states and (sin θ, cos θ) of the angle states (default: the
-///   dataset's angles), so θ and θ + 2π cost the same;
+/// - `saturating`: 1 − exp(−½ δᵀ W δ / width²), δ_i = x_i − x*_i for a
+///   non-angle state and, for an angle state (default: the dataset's
+///   angles), its chord (sin θ − sin θ*, cos θ − cos θ*), of squared length
+///   2 − 2 cos(θ − θ*) ≈ (θ − θ*)². `weights` (PILCO's W) defaults to the
+///   identity; give a diagonal (D numbers ≥ 0) or a D × D symmetric PSD
+///   matrix (an angle's weight on the diagonal only); a zero weight leaves
+///   a state out, so `[0, 1]` is a cost on the second state alone;
 /// - `pole_tip`: saturating on the distance of a pole's tip (length
 ///   `length`, angle state `angle`, 0 hanging down, optional cart position
 ///   `base`) from its position at `target` (PILCO's cart-pole loss);
 /// - `quadratic`: (x − x*)ᵀ W (x − x*), W symmetric PSD (D × D);
-/// - `pendulum`: (1 + cos θ)/2 of angle state `angle` (default the first angle).
+/// - `pendulum`: (1 − cos(θ − upright))/2 of angle state `angle` (default
+///   the first angle): 0 at `upright`, 1 opposite it. `upright` defaults to
+///   π (the paper's pendulum, θ = 0 hanging down); give 0 for a plant with
+///   θ = 0 upright (the common RL benchmark's).
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
 pub enum CostDto {
@@ -64,6 +74,9 @@ pub enum CostDto {
         target: Vec<f64>,
         width: f64,
         angles: Option<Vec<usize>>,
+        /// W: D numbers (a diagonal) or D rows of D numbers; default I.
+        #[schema(value_type = Option<Object>, example = json!([0.0, 1.0]))]
+        weights: Option<CostWeightsDto>,
     },
     PoleTip {
         target: Vec<f64>,
@@ -78,7 +91,17 @@ pub enum CostDto {
     },
     Pendulum {
         angle: Option<usize>,
+        /// The angle of zero cost (default π).
+        upright: Option<f64>,
     },
+}
+
+/// The saturating cost's W: a diagonal or a full matrix.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum CostWeightsDto {
+    Diagonal(Vec<f64>),
+    Matrix(Vec<Vec<f64>>),
 }
 
 /// Optimiser budget.
@@ -113,10 +136,26 @@ pub struct OptimizeAccepted {
     pub job: JobDto,
 }
 
-/// Optimiser and prediction summary of a policy.
+/// What a policy was made with, and the optimiser's and the prediction's
+/// summary.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct PolicySummaryDto {
+    /// The cost it minimises, as stored (every default filled in, e.g. the
+    /// pendulum cost's `upright`; a weighted saturating cost shows its W
+    /// in the (sin, cos) layout as `weights`).
+    #[schema(value_type = Object)]
+    pub cost: serde_json::Value,
+    /// The start distribution x_0 ~ N(mean, cov) J sums from.
+    pub initial: GaussianDto,
     pub horizon: usize,
+    /// Wall-clock seconds of the optimisation (absent for policies stored
+    /// before it was recorded).
+    pub optimise_seconds: Option<f64>,
+    /// Set when the start distribution itself is the optimum (it costs
+    /// ≈ 0 without moving: E[c(x_0)] ≤ 0.01 and J ≤ 0.01 H), so the
+    /// optimisation had nothing to achieve: usually a cost whose target is
+    /// the start (e.g. a pendulum cost's `upright` at the hanging angle).
+    pub note: Option<String>,
     /// E[c(x_t)], t = 0 … H, predicted under the model.
     pub predicted_cost: Vec<f64>,
     /// J = Σ_{t=1..H} E[c(x_t)].
@@ -140,7 +179,7 @@ pub struct PolicyDto {
     pub state_dim: usize,
     pub action_dim: usize,
     pub angle_states: Vec<usize>,
-    pub action_bounds: Option<Vec<f64>>,
+    pub action_bounds: Option<Vec<ActionBoundDto>>,
     /// RBF centres (0 for linear).
     pub n_centres: usize,
     /// ψ in the policy's documented order.
@@ -165,7 +204,14 @@ fn summary_of(p: &Policy) -> ApiResult<Option<PolicySummary>> {
 fn policy_dto(p: Policy) -> ApiResult<PolicyDto> {
     let doc = doc_of(&p)?;
     let summary = summary_of(&p)?.map(|s| PolicySummaryDto {
+        cost: serde_json::to_value(&s.cost).unwrap_or_default(),
+        initial: GaussianDto {
+            mean: s.initial_mean.clone(),
+            cov: s.initial_cov.clone(),
+        },
         horizon: s.horizon,
+        optimise_seconds: s.seconds,
+        note: s.note.clone(),
         predicted_cost: s.predicted_cost,
         value: s.value,
         initial_value: s.initial_value,
@@ -182,7 +228,7 @@ fn policy_dto(p: Policy) -> ApiResult<PolicyDto> {
         state_dim: doc.state_dim,
         action_dim: doc.action_dim,
         angle_states: doc.angles,
-        action_bounds: doc.action_bounds,
+        action_bounds: doc.action_bounds.map(ActionBoundDto::shown),
         n_centres: doc.n_centres,
         params: doc.params,
         summary,
@@ -197,14 +243,47 @@ pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResul
             target,
             width,
             angles: a,
+            weights,
         } => {
-            validate::vector("cost.target", target, d, "the model (state_dim)")?;
-            CostDoc::Saturating {
-                target: target.clone(),
-                width: validate::positive("cost.width", *width)?,
-                angles: a.clone().unwrap_or_else(|| angles.to_vec()),
-                map: None,
-                weights: None,
+            let t = validate::vector("cost.target", target, d, "the model (state_dim)")?;
+            let width = validate::positive("cost.width", *width)?;
+            let angles = a.clone().unwrap_or_else(|| angles.to_vec());
+            match weights {
+                None => CostDoc::Saturating {
+                    target: target.clone(),
+                    width,
+                    angles,
+                    map: None,
+                    weights: None,
+                },
+                Some(w) => {
+                    let w = match w {
+                        CostWeightsDto::Diagonal(v) => {
+                            let v = validate::vector(
+                                "cost.weights",
+                                v,
+                                d,
+                                "the model (state_dim, a diagonal)",
+                            )?;
+                            if let Some(i) = v.iter().position(|x| *x < 0.0) {
+                                return Err(ApiError::invalid(
+                                    "invalid_value",
+                                    format!(
+                                        "cost.weights[{i}]: a weight must be ≥ 0, got {}",
+                                        v[i]
+                                    ),
+                                ));
+                            }
+                            nalgebra::DMatrix::from_diagonal(&v)
+                        }
+                        CostWeightsDto::Matrix(rows) => {
+                            validate::covariance("cost.weights", rows, d)?
+                        }
+                    };
+                    let spec = CostSpec::saturating_with_state_weights(t, width, angles, &w)
+                        .map_err(|e| core_invalid("cost.weights", e))?;
+                    CostDoc::from_spec(&spec)
+                }
             }
         }
         CostDto::PoleTip {
@@ -231,7 +310,7 @@ pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResul
                 weights: super::models::rows_of(&w),
             }
         }
-        CostDto::Pendulum { angle } => {
+        CostDto::Pendulum { angle, upright } => {
             let angle = match angle {
                 Some(a) => *a,
                 None => *angles.first().ok_or_else(|| {
@@ -243,7 +322,10 @@ pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResul
             };
             CostDoc::Pendulum {
                 angle,
-                upright: std::f64::consts::PI,
+                upright: match upright {
+                    Some(a) => validate::number("cost.upright", *a)?,
+                    None => std::f64::consts::PI,
+                },
             }
         }
     };

@@ -15,7 +15,7 @@ use uuid::Uuid;
 use super::AppState;
 use super::datasets::Page;
 use super::error::{ApiError, ApiResult, ErrorBody};
-use super::experiments::{LoopBudgetDto, budget};
+use super::experiments::{LoopBudgetDto, budget, loop_relation};
 use super::extract::{ApiJson, ApiQuery, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
@@ -23,6 +23,7 @@ use super::options::{
     MAX_FRESH_STARTS, SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size,
     present, sigma_kappa_option, sigma_kappa_text, sparse_settings,
 };
+use super::relations::RelationDto;
 use super::validate;
 use crate::config::Config;
 use crate::jobs::JobKind;
@@ -59,6 +60,13 @@ pub struct CreateStudy {
     /// `{"factor": f}`. The standard method runs once per seed.
     #[schema(example = json!(["learned", {"factor": 100}]))]
     pub sigma_kappa: Option<Vec<SigmaKappaOptionDto>>,
+    /// Relations of the reconstructed methods' position–velocity pairs
+    /// (`pilcod study --relation`; default `["trapezoid"]`), each as for
+    /// experiments (`"semi_implicit_euler"`, `"learned"`, …; a name at most
+    /// once): every reconstructing method runs with each. The standard
+    /// method runs once per seed.
+    #[schema(example = json!(["semi_implicit_euler", "learned"]))]
+    pub relations: Option<Vec<RelationDto>>,
     /// Horizon H in steps (default: the system's).
     pub horizon: Option<usize>,
     /// Random rollouts before the first iteration (default 1).
@@ -104,6 +112,8 @@ pub struct StudyDto {
     pub iterations: usize,
     /// Σ_κ options in the CLI's form (`learned`, `1e-8`, `x100`).
     pub sigma_kappa: Vec<String>,
+    /// Relations of the reconstructed methods' pairs.
+    pub relations: Vec<RelationDto>,
     /// `null`: the system's horizon.
     pub horizon: Option<usize>,
     pub initial_rollouts: usize,
@@ -145,6 +155,7 @@ fn study_dto(s: Study) -> ApiResult<StudyDto> {
         first_seed: spec.first_seed,
         iterations: spec.iterations,
         sigma_kappa: spec.sigma_kappa,
+        relations: spec.relations.iter().map(RelationDto::from_core).collect(),
         horizon: spec.horizon,
         initial_rollouts: spec.initial_rollouts,
         policy_budget: BudgetShownDto {
@@ -264,6 +275,48 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
             format!("sigma_kappa: {dup} is given twice"),
         ));
     }
+    let relations = match &body.relations {
+        None => d.relation.clone(),
+        Some(list) if list.is_empty() => {
+            return Err(ApiError::invalid(
+                "invalid_value",
+                "relations: give at least one relation",
+            ));
+        }
+        Some(list) => {
+            let reconstructing: Vec<MethodDto> = body
+                .methods
+                .clone()
+                .unwrap_or_else(|| vec![MethodDto::Integral, MethodDto::Derivative])
+                .into_iter()
+                .filter(|m| *m != MethodDto::Standard)
+                .collect();
+            if reconstructing.is_empty() {
+                return Err(ApiError::invalid(
+                    "invalid_spec",
+                    "relations: the study's only method is standard, which reconstructs nothing; omit relations",
+                ));
+            }
+            let mut out = Vec::new();
+            for (i, r) in list.iter().enumerate() {
+                let field = format!("relations[{i}]");
+                let mut rel = None;
+                for &m in &reconstructing {
+                    rel = Some(loop_relation(&field, Some(r), m, system.as_ref())?);
+                }
+                out.extend(rel);
+            }
+            let names: Vec<String> = out.iter().map(|r| r.name().to_string()).collect();
+            if let Some(dup) = first_duplicate(&names) {
+                return Err(ApiError::invalid(
+                    "invalid_value",
+                    format!("relations: {dup} is given twice"),
+                ));
+            }
+            out
+        }
+    };
+    validate::limit("relations", relations.len(), MAX_SIGMA_KAPPA_OPTIONS)?;
     let horizon = body.horizon.or(d.horizon);
     if let Some(h) = horizon {
         at_least_one("horizon", h)?;
@@ -323,6 +376,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         threads,
         fresh_starts,
         runs: 0,
+        relations,
     };
     // The plan the job will run: the CLI's own checks, and the run count.
     let args = spec.to_args(".".into()).map_err(ApiError::internal)?;
@@ -334,7 +388,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         return Err(ApiError::invalid(
             "limit_exceeded",
             format!(
-                "seeds × methods × sigma_kappa × iterations: {} runs of {iterations} iterations are {total} learning iterations, above the limit of {}",
+                "seeds × methods × sigma_kappa × relations × iterations: {} runs of {iterations} iterations are {total} learning iterations, above the limit of {}",
                 spec.runs, config.max_study_iterations
             ),
         ));

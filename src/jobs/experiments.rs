@@ -24,13 +24,14 @@ use crate::core::CoreError;
 use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
 use crate::core::pilco::{Episode, LoopCheckpoint, LoopReport, resume_learning_loop};
+use crate::core::relations::Relation;
 use crate::experiment::{
     ExperimentArgs, ExperimentReport, RunIdentity, SigmaKappaOption, SparseSettings, learning_cost,
     learning_problem, plotted_state, write_plot,
 };
 use crate::sim::{self, Variant};
 use crate::store::Matrix;
-use crate::store::datasets::{DatasetSpec, NewDataset};
+use crate::store::datasets::{ActionBound, DatasetSpec, NewDataset};
 use crate::store::jobs::complete_tx;
 use crate::store::rollouts::RolloutData;
 use crate::store::{StoreError, WriteTx};
@@ -61,6 +62,14 @@ pub struct ExperimentSpec {
     /// the warm start (rows from before this option: 0, PILCO's warm start only).
     #[serde(default)]
     pub fresh_starts: usize,
+    /// The relation of every position–velocity pair (`--relation`; rows
+    /// from before this option: eq. 8's trapezoid).
+    #[serde(default = "default_relation")]
+    pub relation: Relation,
+}
+
+fn default_relation() -> Relation {
+    Relation::Trapezoid
 }
 
 fn default_sparse() -> Option<SparseSettings> {
@@ -125,7 +134,7 @@ impl ExperimentSpec {
                 ..d.train_budget
             },
             sigma_kappa: self.sigma_kappa.option(),
-            relation: crate::core::relations::Relation::Trapezoid,
+            relation: self.relation.clone(),
             sparse: self.sparse,
             fresh_starts: self.fresh_starts,
         }
@@ -145,8 +154,9 @@ impl ExperimentSpec {
             spec: DatasetSpec {
                 state_names: s.state_names().iter().map(|n| n.to_string()).collect(),
                 angle_states: s.angle_states(),
-                action_bounds: Some(s.action_bounds().iter().copied().collect()),
+                action_bounds: Some(ActionBound::symmetric(s.action_bounds().as_slice())),
                 position_velocity_pairs: s.position_velocity_pairs(),
+                relations: Vec::new(),
             },
         })
     }
@@ -429,6 +439,11 @@ async fn store_outcome(
                 subset: s.subset,
                 seed: spec.seed,
             }),
+            relations: if spec.method == "standard" {
+                Vec::new()
+            } else {
+                vec![spec.relation.clone()]
+            },
         };
         let went_sparse = req
             .sparse
@@ -442,6 +457,17 @@ async fn store_outcome(
             reconstructed_noise_var: vec![0.0; structure.n_reconstructed()],
             // Rebuilt by repeating training's seeded inducing-input choice.
             inducing: None,
+            fitted_laws: if it.learned.is_empty() {
+                Vec::new()
+            } else {
+                let mut laws = vec![None; req.pairs.len()];
+                for (k, fit) in &it.learned {
+                    if let Some(l) = laws.get_mut(*k) {
+                        *l = Some(fit.law.clone());
+                    }
+                }
+                laws
+            },
         };
         let metrics = MetricsDoc {
             n: it.training_set_size,
@@ -452,6 +478,8 @@ async fn store_outcome(
                 .sparse
                 .filter(|_| went_sparse)
                 .map(|s| s.inducing.min(it.training_set_size)),
+            relations: it.relations.clone(),
+            learned: it.learned.clone(),
             ..MetricsDoc::default()
         };
         let model_id = crate::store::models::insert_tx(
@@ -474,7 +502,7 @@ async fn store_outcome(
             state_dim,
             action_dim,
             angles: out.angles.clone(),
-            action_bounds: Some(out.bounds.clone()),
+            action_bounds: Some(ActionBound::symmetric(&out.bounds)),
             n_centres: 0,
             params: it.policy_params.iter().copied().collect(),
         };
@@ -493,6 +521,12 @@ async fn store_outcome(
             line_searches: it.optimisation.line_searches,
             restarts: it.optimisation.restarts,
             stop: it.optimisation.stop.as_str().to_string(),
+            seconds: Some(it.timings.optimise_s),
+            note: super::policies::start_note(
+                &it.predicted.cost_mean,
+                it.optimisation.value,
+                out.report.horizon,
+            ),
         };
         let policy_id = crate::store::policies::insert_tx(
             tx,

@@ -24,7 +24,10 @@ use crate::core::dynamics::{DynamicsModel, TrainOptions, TrainingMetrics};
 use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::{PredictiveGp, SeArdHyper};
 use crate::core::optimize::Budget;
-use crate::core::relations::{Kappa, Method, ModelSpec, PositionVelocityPair};
+use crate::core::relations::{
+    Kappa, LearnedFit, Method, ModelSpec, PairLaw, PositionVelocityPair, Relation,
+    RelationDiagnostics,
+};
 
 /// How Σ_κ is chosen, as stored.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -60,6 +63,10 @@ pub struct ModelRequest {
     /// models existed): always the full GP.
     #[serde(default)]
     pub sparse: Option<SparseChoice>,
+    /// The relation of each pair as asked (one per pair, or one for all;
+    /// empty, and rows stored before relations existed: eq. 8's trapezoid).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub relations: Vec<Relation>,
 }
 
 /// Sparse (FITC) settings of a model, as stored (`core::gp::sparse`): above
@@ -116,6 +123,7 @@ impl ModelRequest {
         if method == Method::Standard {
             spec.pairs.clear();
         } else {
+            spec.relations = self.relations.clone();
             spec.kappa = match &self.kappa {
                 KappaChoice::Learned => Vec::new(),
                 KappaChoice::FixedStd(stds) => stds
@@ -159,6 +167,11 @@ pub struct FittedParams {
     /// for a full GP (and for rows written before sparse models existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inducing: Option<Vec<Vec<f64>>>,
+    /// Per pair, the law a `learned` relation was fitted to (`None` for the
+    /// other pairs), so a rebuilt model predicts with exactly the trained
+    /// one's relation; empty without learned relations.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fitted_laws: Vec<Option<PairLaw>>,
 }
 
 /// What a model is stored with for the client to see, `models.metrics`.
@@ -175,6 +188,13 @@ pub struct MetricsDoc {
     /// Inducing inputs a sparse model predicts with (M); `None` for a full GP.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inducing: Option<usize>,
+    /// Per reconstructed state: how its relation fits the training data,
+    /// with its warnings ([`crate::core::relations::diagnostics`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub relations: Vec<RelationDiagnostics>,
+    /// Per pair with a learned relation: the fit and its standard errors.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub learned: Vec<(usize, LearnedFit)>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -211,6 +231,8 @@ impl MetricsDoc {
             imported: m.imported,
             seconds,
             inducing: None,
+            relations: m.relations.clone(),
+            learned: m.learned.clone(),
         }
     }
 
@@ -244,8 +266,8 @@ impl MetricsDoc {
             max_jitter: self.max_jitter,
             sparse: self.sparse,
             imported: self.imported,
-            relations: Vec::new(),
-            learned: Vec::new(),
+            relations: self.relations.clone(),
+            learned: self.learned.clone(),
         }
     }
 }
@@ -270,6 +292,7 @@ impl FittedParams {
                     .map(|i| u.row(i).iter().copied().collect())
                     .collect()
             }),
+            fitted_laws: fitted_laws(model.spec()),
         }
     }
 
@@ -279,6 +302,25 @@ impl FittedParams {
             .map(|h| SeArdHyper::from_slice(h))
             .collect()
     }
+}
+
+/// Per pair of a trained model's specification, the law its `learned`
+/// relation was fitted to ([`ModelSpec::with_fitted_laws`] puts a
+/// [`Relation::Law`] in its place); empty when no pair has one.
+pub fn fitted_laws(spec: &ModelSpec) -> Vec<Option<PairLaw>> {
+    if !spec.relations.iter().any(|r| matches!(r, Relation::Law(_))) {
+        return Vec::new();
+    }
+    spec.pair_relations()
+        .map(|rs| {
+            rs.into_iter()
+                .map(|r| match r {
+                    Relation::Law(l) => Some(l),
+                    _ => None,
+                })
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 /// Trains a model of `req` on `data` (CPU-heavy: run it on a job thread);
@@ -324,7 +366,10 @@ pub fn rebuild(
     metrics: &MetricsDoc,
     data: &Transitions,
 ) -> Result<DynamicsModel, CoreError> {
-    let spec = req.to_spec()?;
+    let mut spec = req.to_spec()?;
+    if !params.fitted_laws.is_empty() {
+        spec = spec.with_fitted_laws(&params.fitted_laws)?;
+    }
     let structure = spec.validate()?;
     let z = gp_inputs(&structure, data);
     let y = modelled_targets(&structure, data);
@@ -439,6 +484,7 @@ mod tests {
             restarts: 1,
             rollout_ids: Vec::new(),
             sparse,
+            relations: Vec::new(),
         }
     }
 
@@ -497,5 +543,66 @@ mod tests {
         let metrics = MetricsDoc::from_model(&model, 0.0);
         let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();
         assert_eq!(rebuilt.gp().support.nrows(), data.len());
+    }
+
+    /// Reference: the trained model's own moments. A model with a learned
+    /// relation stores the fitted law (`fitted_laws`), its metrics the
+    /// diagnostics and the fit; rebuilt from the stored rows it predicts
+    /// exactly what the trained one does, with the same law. Without the
+    /// stored law the request alone cannot predict (it has no fit).
+    #[test]
+    fn a_learned_relation_is_stored_and_rebuilt_exactly() {
+        let sys = Pendulum::new(PendulumParams::paper()).unwrap();
+        let mut r = rng(8);
+        let mut data = Transitions::empty(2, 1);
+        for _ in 0..2 {
+            let ro = random_rollout(&sys, 30, &mut r).unwrap();
+            data.extend(&ro.transitions().unwrap()).unwrap();
+        }
+        let mut req = request("integral", None);
+        req.relations = vec![Relation::from_name("learned").unwrap()];
+        let back: ModelRequest =
+            serde_json::from_value(serde_json::to_value(&req).unwrap()).unwrap();
+        assert_eq!(back, req);
+        let (model, params) = train(&req, &data, &|| false).unwrap();
+        assert_eq!(params.fitted_laws.len(), 1);
+        let law = params.fitted_laws[0].clone().unwrap();
+        assert_eq!(
+            (law.a, law.b),
+            (
+                model.metrics().learned[0].1.law.a,
+                model.metrics().learned[0].1.law.b
+            )
+        );
+        let metrics = MetricsDoc::from_model(&model, 0.0);
+        assert_eq!(metrics.relations.len(), 1);
+        assert_eq!(metrics.relations[0].relation, "learned");
+        assert_eq!(metrics.learned.len(), 1);
+        let params: FittedParams =
+            serde_json::from_value(serde_json::to_value(&params).unwrap()).unwrap();
+        let metrics: MetricsDoc =
+            serde_json::from_value(serde_json::to_value(&metrics).unwrap()).unwrap();
+        let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();
+        assert_eq!(rebuilt.metrics().relations, model.metrics().relations);
+        let m = DVector::from_vec(vec![0.3, 2.9, -1.0]);
+        let s = nalgebra::DMatrix::identity(3, 3) * 1e-3;
+        let (want, got) = (
+            model.moments(&m, &s).unwrap(),
+            rebuilt.moments(&m, &s).unwrap(),
+        );
+        assert!((&got.mean - &want.mean).amax() < 1e-12);
+        assert!((&got.cov - &want.cov).amax() < 1e-12);
+        let mut without = params.clone();
+        without.fitted_laws.clear();
+        assert!(rebuild(&req, &without, &metrics, &data).is_err());
+        // Rows stored before relations existed read as trapezoid.
+        let mut old = serde_json::to_value(request("integral", None)).unwrap();
+        old.as_object_mut().unwrap().remove("relations");
+        let old: ModelRequest = serde_json::from_value(old).unwrap();
+        assert!(old.relations.is_empty());
+        assert_eq!(
+            old.to_spec().unwrap().pair_relations().unwrap(),
+            vec![Relation::Trapezoid]
+        );
     }
 }

@@ -23,6 +23,7 @@ use crate::core::optimize::{Budget, optimize_policy};
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
 use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller, Propagator};
+use crate::store::datasets::ActionBound;
 use crate::store::jobs::{ClaimedJob, complete_tx};
 use crate::store::{Store, StoreError};
 
@@ -35,8 +36,9 @@ pub struct PolicyDoc {
     pub action_dim: usize,
     /// Angle states: the policy sees (sin θ, cos θ) of them.
     pub angles: Vec<usize>,
-    /// u_max per action (sine saturation), if bounded.
-    pub action_bounds: Option<Vec<f64>>,
+    /// Each action's bounds (sine saturation to them), if bounded: u_max
+    /// or [lo, hi].
+    pub action_bounds: Option<Vec<ActionBound>>,
     /// N (rbf only).
     pub n_centres: usize,
     /// ψ in the policy's documented order (rbf: centres, pseudo-targets,
@@ -57,9 +59,12 @@ fn inputs(state_dim: usize, angles: &[usize]) -> Vec<Source> {
     trig_inputs(state_dim, &sorted)
 }
 
-fn squash(bounds: &Option<Vec<f64>>) -> Result<Option<BoxedBlock>, CoreError> {
+fn squash(bounds: &Option<Vec<ActionBound>>) -> Result<Option<BoxedBlock>, CoreError> {
     match bounds {
-        Some(b) => Ok(Some(Box::new(SineSaturation::new(b)?))),
+        Some(b) => {
+            let ranges: Vec<(f64, f64)> = b.iter().map(|b| b.range()).collect();
+            Ok(Some(Box::new(SineSaturation::with_ranges(&ranges)?)))
+        }
         None => Ok(None),
     }
 }
@@ -131,7 +136,7 @@ pub fn initial_policy(
     state_dim: usize,
     action_dim: usize,
     angles: &[usize],
-    action_bounds: &Option<Vec<f64>>,
+    action_bounds: &Option<Vec<ActionBound>>,
     x0: &Gaussian,
 ) -> Result<PolicyDoc, CoreError> {
     let a = policy_input_dim(state_dim, angles);
@@ -409,6 +414,31 @@ pub struct PolicySummary {
     pub line_searches: u64,
     pub restarts: usize,
     pub stop: String,
+    /// Wall-clock seconds of the optimisation (rows from before: absent).
+    #[serde(default)]
+    pub seconds: Option<f64>,
+    /// Set when the start distribution is itself the optimum
+    /// ([`start_note`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+}
+
+/// Largest mean predicted cost per step, and cost at x_0, below which an
+/// optimisation's start distribution counts as its optimum (every cost but
+/// the quadratic lies in [0, 1]).
+pub const START_IS_OPTIMUM: f64 = 0.01;
+
+/// A note when the optimum is the start distribution itself: it costs ≈ 0
+/// without moving (E[c(x_0)] ≤ [`START_IS_OPTIMUM`]) and so does the
+/// optimised trajectory (J ≤ [`START_IS_OPTIMUM`] · H). `predicted_cost`:
+/// E[c(x_t)], t = 0 … H; `value`: J = Σ_{t=1..H} E[c(x_t)].
+pub fn start_note(predicted_cost: &[f64], value: f64, horizon: usize) -> Option<String> {
+    let c0 = *predicted_cost.first()?;
+    (c0 <= START_IS_OPTIMUM && value <= START_IS_OPTIMUM * horizon as f64).then(|| {
+        format!(
+            "the start distribution is already the optimum: it costs E[c(x_0)] = {c0:.2e} and J = {value:.2e} over {horizon} steps, so the policy had nothing to achieve; check that the cost's target (e.g. the pendulum cost's `upright`, default π) is where the system should go, not where it starts"
+        )
+    })
 }
 
 /// Loads the ready model `id` (cached, or rebuilt from the store).
@@ -464,6 +494,7 @@ pub async fn run(
             move |k: u64, v: f64| progress_ctx.report("optimising", k, Some(max), Some(v));
         let stop_ctx = cpu_ctx.clone();
         let cancel = move || stop_ctx.should_stop();
+        let started = std::time::Instant::now();
         let report = optimize_policy(
             model.as_ref(),
             &mut controller,
@@ -489,6 +520,8 @@ pub async fn run(
             line_searches: report.line_searches,
             restarts: report.restarts,
             stop: report.stop.as_str().to_string(),
+            seconds: Some(started.elapsed().as_secs_f64()),
+            note: start_note(&traj.cost_mean, report.value, p.horizon),
         };
         Ok((doc, summary))
     })
@@ -518,6 +551,8 @@ pub async fn run(
             "initial_value": summary.initial_value,
             "predicted_cost": summary.predicted_cost,
             "stop": summary.stop,
+            "seconds": summary.seconds,
+            "note": summary.note,
         }),
         ctx.latest().1.as_ref(),
     )

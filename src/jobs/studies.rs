@@ -58,6 +58,14 @@ pub struct StudySpec {
     pub fresh_starts: usize,
     /// Runs in the plan (seeds × (method, Σ_κ option) pairs).
     pub runs: usize,
+    /// Relations of the reconstructed methods' pairs (specs from before
+    /// this option: eq. 8's trapezoid).
+    #[serde(default = "default_relations")]
+    pub relations: Vec<crate::core::relations::Relation>,
+}
+
+fn default_relations() -> Vec<crate::core::relations::Relation> {
+    vec![crate::core::relations::Relation::Trapezoid]
 }
 
 /// `pilcod study`'s own defaults (its clap attributes), so the API's
@@ -85,6 +93,7 @@ impl StudySpec {
         a.first_seed = self.first_seed;
         a.iterations = Some(self.iterations);
         a.sigma_kappa = self.sigma_kappa.clone();
+        a.relation = self.relations.clone();
         a.threads = Some(self.threads);
         a.horizon = self.horizon;
         a.initial_rollouts = Some(self.initial_rollouts);

@@ -15,10 +15,39 @@ pub struct DatasetSpec {
     pub state_names: Vec<String>,
     /// Indices of states that are angles (enter models as sin, cos).
     pub angle_states: Vec<usize>,
-    /// Per action, u_max: actions lie in [−u_max, u_max] (U), if bounded.
-    pub action_bounds: Option<Vec<f64>>,
+    /// Per action, its range (U), if bounded: u_max ([−u_max, u_max]) or
+    /// [lo, hi].
+    pub action_bounds: Option<Vec<ActionBound>>,
     /// Known (position index, velocity index) pairs.
     pub position_velocity_pairs: Vec<(usize, usize)>,
+    /// The default relation of each pair (one per pair, in their order;
+    /// empty, and rows stored before relations existed: eq. 8's trapezoid).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub relations: Vec<crate::core::relations::Relation>,
+}
+
+/// One action's bounds, as stored: a number u_max for [−u_max, u_max]
+/// (every row stored before asymmetric bounds existed), or [lo, hi].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum ActionBound {
+    Symmetric(f64),
+    Range([f64; 2]),
+}
+
+impl ActionBound {
+    /// (lo, hi).
+    pub fn range(self) -> (f64, f64) {
+        match self {
+            ActionBound::Symmetric(m) => (-m, m),
+            ActionBound::Range([lo, hi]) => (lo, hi),
+        }
+    }
+
+    /// Symmetric bounds from u_max per action.
+    pub fn symmetric(u_max: &[f64]) -> Vec<ActionBound> {
+        u_max.iter().map(|&m| ActionBound::Symmetric(m)).collect()
+    }
 }
 
 /// A validated dataset, ready to store.

@@ -55,7 +55,7 @@ use crate::core::optimize::Budget;
 use crate::core::pilco::{
     LoopConfig, LoopReport, ModelTrainer, Stage, TrainedModel, resume_learning_loop,
 };
-use crate::core::relations::Method;
+use crate::core::relations::{Method, Relation};
 pub use crate::experiment::{SigmaKappaOption, SparseSettings};
 use stats::{BoxStats, median};
 
@@ -89,6 +89,11 @@ pub struct StudyArgs {
     /// The standard method has no Σ_κ and runs once per seed.
     #[arg(long, value_delimiter = ',', default_value = "learned")]
     pub sigma_kappa: Vec<String>,
+    /// Relations of the position–velocity pairs for the reconstructed
+    /// methods (comma-separated): trapezoid (eq. 8), semi_implicit_euler,
+    /// euler, learned. The standard method has none and runs once per seed.
+    #[arg(long, value_delimiter = ',', default_value = "trapezoid", value_parser = crate::experiment::parse_relation)]
+    pub relation: Vec<Relation>,
     /// Output directory (created; reused to resume).
     #[arg(long)]
     pub out: PathBuf,
@@ -259,6 +264,8 @@ pub struct RunSpec {
     pub method: Method,
     /// Ignored for the standard method.
     pub sigma_kappa: SigmaKappaOption,
+    /// The pairs' relation; ignored for the standard method.
+    pub relation: Relation,
     pub seed: u64,
 }
 
@@ -281,9 +288,15 @@ impl GroupKey {
 }
 
 impl RunSpec {
+    /// The method's label `<method>` (trapezoid relation, as before
+    /// relations existed, and standard), else `<method>+<relation>`.
     pub fn group(&self) -> GroupKey {
         GroupKey {
-            method: self.method.name().to_string(),
+            method: if self.method == Method::Standard || self.relation == Relation::Trapezoid {
+                self.method.name().to_string()
+            } else {
+                format!("{}+{}", self.method.name(), self.relation.name())
+            },
             sigma_kappa: if self.method == Method::Standard {
                 "none".into()
             } else {
@@ -419,6 +432,13 @@ impl StudyPlan {
         if sigmas.is_empty() {
             bail!("--sigma-kappa must give at least one option");
         }
+        if args.relation.is_empty() {
+            bail!("--relation must give at least one relation");
+        }
+        let mut names = std::collections::HashSet::new();
+        if let Some(dup) = args.relation.iter().find(|r| !names.insert(r.name())) {
+            bail!("--relation: {} is given twice", dup.name());
+        }
         let settings = RunSettings {
             system: args.system.clone(),
             iterations: o.iterations,
@@ -445,20 +465,24 @@ impl StudyPlan {
         let mut seen = std::collections::HashSet::new();
         for seed in args.first_seed..args.first_seed + args.seeds {
             for &method in &methods {
-                let options: &[SigmaKappaOption] = if method == Method::Standard {
-                    &[SigmaKappaOption::Learned]
-                } else {
-                    &sigmas
-                };
-                for &sigma_kappa in options {
-                    let spec = RunSpec {
-                        settings: settings.clone(),
-                        method,
-                        sigma_kappa,
-                        seed,
+                let (options, relations): (&[SigmaKappaOption], &[Relation]) =
+                    if method == Method::Standard {
+                        (&[SigmaKappaOption::Learned], &[Relation::Trapezoid])
+                    } else {
+                        (&sigmas, &args.relation)
                     };
-                    if seen.insert(spec.file_name()) {
-                        runs.push(spec);
+                for relation in relations {
+                    for &sigma_kappa in options {
+                        let spec = RunSpec {
+                            settings: settings.clone(),
+                            method,
+                            sigma_kappa,
+                            relation: relation.clone(),
+                            seed,
+                        };
+                        if seen.insert(spec.file_name()) {
+                            runs.push(spec);
+                        }
                     }
                 }
             }

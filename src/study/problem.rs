@@ -31,7 +31,7 @@ pub fn experiment_args(spec: &RunSpec) -> ExperimentArgs {
             .train_budget
             .budget_over(crate::core::dynamics::TrainOptions::default().budget),
         sigma_kappa: spec.sigma_kappa,
-        relation: crate::core::relations::Relation::Trapezoid,
+        relation: spec.relation.clone(),
         sparse: spec.settings.sparse,
         fresh_starts: spec.settings.fresh_starts,
     }

@@ -11,6 +11,7 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         first_seed: 1,
         iterations: Some(2),
         sigma_kappa: sigma.split(',').map(String::from).collect(),
+        relation: vec![Relation::Trapezoid],
         out: out.to_path_buf(),
         threads: Some(2),
         horizon: Some(12),
@@ -290,4 +291,39 @@ fn unset_study_options_take_the_systems_scenario() {
         (100, 200)
     );
     assert_eq!(p.sparse, Some(SparseSettings::default()));
+}
+
+// The relation axis: each reconstructing method runs once per relation
+// (named `<method>+<relation>` unless trapezoid, so earlier studies' files
+// keep their names), the standard method once per seed; a relation named
+// twice is refused.
+#[test]
+fn relations_multiply_the_reconstructing_runs_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = args(dir.path(), "standard,integral", "learned");
+    a.relation = vec![
+        Relation::Trapezoid,
+        Relation::SemiImplicitEuler,
+        Relation::from_name("learned").unwrap(),
+    ];
+    let plan = StudyPlan::from_args(&a).unwrap();
+    let names: Vec<String> = plan.runs.iter().map(|r| r.file_name()).collect();
+    assert_eq!(
+        names,
+        vec![
+            "standard-none-seed1.json",
+            "integral-learned-seed1.json",
+            "integral+semi_implicit_euler-learned-seed1.json",
+            "integral+learned-learned-seed1.json",
+            "standard-none-seed2.json",
+            "integral-learned-seed2.json",
+            "integral+semi_implicit_euler-learned-seed2.json",
+            "integral+learned-learned-seed2.json",
+        ]
+    );
+    let built = problem::experiment_args(&plan.runs[2]);
+    assert_eq!(built.relation, Relation::SemiImplicitEuler);
+    a.relation = vec![Relation::Euler, Relation::Euler];
+    let e = StudyPlan::from_args(&a).unwrap_err().to_string();
+    assert!(e.contains("euler is given twice"), "{e}");
 }

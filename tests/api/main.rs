@@ -7,6 +7,7 @@ mod helpers;
 
 mod bad_input;
 mod concurrency;
+mod conventions;
 mod crash;
 mod datasets;
 mod experiments;
@@ -14,5 +15,6 @@ mod jobs;
 mod models;
 mod openapi;
 mod policies;
+mod relations;
 mod resume;
 mod studies;
