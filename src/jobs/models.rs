@@ -20,6 +20,7 @@ use uuid::Uuid;
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::dynamics::model::{gp_inputs, modelled_targets};
+use crate::core::dynamics::training::TrainWatch;
 use crate::core::dynamics::{DynamicsModel, TrainOptions, TrainingMetrics};
 use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::{PredictiveGp, SeArdHyper};
@@ -324,14 +325,15 @@ pub fn fitted_laws(spec: &ModelSpec) -> Vec<Option<PairLaw>> {
 }
 
 /// Trains a model of `req` on `data` (CPU-heavy: run it on a job thread);
-/// `cancel()` is checked before every objective evaluation.
+/// `watch.cancel` is checked after every objective evaluation, and
+/// `watch` counts the optimiser's steps.
 pub fn train(
     req: &ModelRequest,
     data: &Transitions,
-    cancel: &dyn Fn() -> bool,
+    watch: &TrainWatch,
 ) -> Result<(DynamicsModel, FittedParams), CoreError> {
     let spec = req.to_spec()?;
-    let model = DynamicsModel::train_with_cancel(spec, data, &req.train_options(), cancel)?;
+    let model = DynamicsModel::train_watched(spec, data, &req.train_options(), watch)?;
     let params = FittedParams::from_model(&model);
     Ok((model, params))
 }
@@ -512,7 +514,7 @@ mod tests {
         };
         for method in ["standard", "integral"] {
             let req = request(method, Some(sp));
-            let (model, params) = train(&req, &data, &|| false).unwrap();
+            let (model, params) = train(&req, &data, &TrainWatch::default()).unwrap();
             assert!(model.metrics().sparse);
             assert_eq!(model.gp().support.nrows(), 20);
             let metrics = MetricsDoc::from_model(&model, 0.0);
@@ -538,7 +540,7 @@ mod tests {
                 ..sp
             }),
         );
-        let (model, params) = train(&req, &data, &|| false).unwrap();
+        let (model, params) = train(&req, &data, &TrainWatch::default()).unwrap();
         assert!(!model.metrics().sparse && params.inducing.is_none());
         let metrics = MetricsDoc::from_model(&model, 0.0);
         let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();
@@ -564,7 +566,7 @@ mod tests {
         let back: ModelRequest =
             serde_json::from_value(serde_json::to_value(&req).unwrap()).unwrap();
         assert_eq!(back, req);
-        let (model, params) = train(&req, &data, &|| false).unwrap();
+        let (model, params) = train(&req, &data, &TrainWatch::default()).unwrap();
         assert_eq!(params.fitted_laws.len(), 1);
         let law = params.fitted_laws[0].clone().unwrap();
         assert_eq!(

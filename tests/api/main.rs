@@ -6,6 +6,7 @@
 mod helpers;
 
 mod bad_input;
+mod cancel;
 mod concurrency;
 mod conventions;
 mod crash;
@@ -17,4 +18,5 @@ mod openapi;
 mod policies;
 mod relations;
 mod resume;
+mod shape;
 mod studies;

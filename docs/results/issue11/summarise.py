@@ -47,13 +47,14 @@ for path in sorted(glob.glob(os.path.join(src, "*.json"))):
     key = (r["system"], r["method"], r["relation"] if r["method"] != "standard" else "-")
     rows.setdefault(key, []).append(rec)
 
-print("| system | method | relation | seeds | solved at the end | first solved iteration by seed | predicted/actual − 1 at solved iterations (max abs) | last iteration: actual, predicted (median) | warnings (iterations) | learned a, b ± se (last iteration, by seed) | median wall s |")
+print("| system | method | relation | seeds | solved at the end | first solved iteration by seed | solved iterations with predicted within 15 % of actual (worst) | last iteration: actual, predicted (median) | warnings (iterations) | learned a, b ± se (last iteration, by seed) | median wall s |")
 print("|---|---|---|---|---|---|---|---|---|---|---|")
 for key, recs in rows.items():
     recs.sort(key=lambda r: r["seed"])
     first = []
     end = 0
     dev = 0.0
+    within = solved_its = 0
     lasts = []
     warn = 0
     learned = []
@@ -65,7 +66,10 @@ for key, recs in rows.items():
         end += its[-1]["solved"] if its else 0
         for it in its:
             if it["solved"]:
-                dev = max(dev, abs(it["predicted"] / it["actual"] - 1))
+                e = abs(it["predicted"] / it["actual"] - 1)
+                dev = max(dev, e)
+                solved_its += 1
+                within += e <= 0.15
             warn += bool(it["warnings"])
         if its:
             lasts.append((its[-1]["actual"], its[-1]["predicted"]))
@@ -77,5 +81,5 @@ for key, recs in rows.items():
             walls.append(r["wall_s"])
     med = lambda v: sorted(v)[len(v) // 2] if v else float("nan")
     n_its = sum(len(r["iterations"]) for r in recs)
-    print(f"| {key[0]} | {key[1]} | {key[2]} | {len(recs)} | {end}/{len(recs)} | {', '.join(first)} | {100*dev:.1f} % | "
+    print(f"| {key[0]} | {key[1]} | {key[2]} | {len(recs)} | {end}/{len(recs)} | {', '.join(first)} | {within}/{solved_its} ({100*dev:.0f} %) | "
           f"{med([a for a, _ in lasts]):.1f}, {med([p for _, p in lasts]):.1f} | {warn}/{n_its} | {'; '.join(learned) or '—'} | {med(walls):.0f} |")
