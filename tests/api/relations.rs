@@ -528,3 +528,49 @@ async fn an_experiment_runs_with_a_learned_relation() {
     );
     app.shutdown().await;
 }
+
+/// A study multiplies its reconstructing runs by its relations (the
+/// standard method runs once per seed), runs them with those relations
+/// and shows them; each group is `<method>+<relation>` unless trapezoid.
+#[tokio::test]
+async fn a_study_compares_relations() {
+    let app = spawn_app().await;
+    let (s, acc) = app
+        .post(
+            "/v1/studies",
+            &json!({"system": "pendulum-euler", "methods": ["standard", "integral"],
+                    "relations": ["semi_implicit_euler", "learned"], "seeds": 1,
+                    "iterations": 1, "horizon": 15,
+                    "policy_budget": {"line_searches": 2, "evaluations": 4},
+                    "train_budget": {"line_searches": 8, "evaluations": 16}}),
+        )
+        .await;
+    assert_eq!(s, 202, "{acc}");
+    assert_eq!(acc["study"]["runs"], 3, "{acc}");
+    assert_eq!(
+        acc["study"]["relations"],
+        json!(["semi_implicit_euler", "learned"])
+    );
+    let job = acc["job"]["id"].as_str().unwrap();
+    let done = app.wait_job(job, Duration::from_secs(300)).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let id = acc["study"]["id"].as_str().unwrap();
+    let (s, sum) = app.get(&format!("/v1/studies/{id}/summary")).await;
+    assert_eq!(s, 200, "{sum}");
+    let methods: Vec<&str> = sum["groups"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|g| g["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        methods,
+        vec![
+            "standard",
+            "integral+semi_implicit_euler",
+            "integral+learned"
+        ],
+        "{sum}"
+    );
+    app.shutdown().await;
+}
