@@ -89,6 +89,75 @@ pub trait Dynamics: GaussianBlock + Send + Sync {
             dcov: t.dcov,
         })
     }
+
+    /// x_{t+1} from the joint over w, as [`Self::next_state`], with its
+    /// pullback for the adjoint (reverse-mode) gradient of J (MATH.md §6).
+    ///
+    /// The default differentiates [`Self::next_state`] along the W + W²
+    /// identity directions of (m, s) and pulls back through that Jacobian:
+    /// right for any model, and what the forward path pays anyway; models
+    /// with a cheaper pullback (the GP models) override it.
+    fn next_state_adjoint(
+        &self,
+        w: &AugmentedLayout,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Gaussian, Box<dyn StateAdjoint>), CoreError> {
+        let n = w.dim();
+        let k = n + n * n;
+        let mut dm = DMatrix::zeros(n, k);
+        for i in 0..n {
+            dm[(i, i)] = 1.0;
+        }
+        let mut ds = DMatrix::zeros(n * n, k);
+        for i in 0..n * n {
+            ds[(i, n + i)] = 1.0;
+        }
+        let next = self.next_state(w, m, s, &dm, &ds)?;
+        let adjoint = JacobianAdjoint {
+            w: n,
+            dmean: next.dmean,
+            dcov: next.dcov,
+        };
+        Ok((next.next, Box::new(adjoint)))
+    }
+}
+
+/// The pullback of [`Dynamics::next_state`] at one input w ~ N(m, s): the
+/// adjoints (μ̄', Σ̄') of x_{t+1}'s mean (D) and covariance (D × D, entries
+/// independent) to those of m (W) and s (W × W) — the transpose of the
+/// step's Jacobian applied to one vector, without forming it where the
+/// model can avoid that.
+pub trait StateAdjoint {
+    /// (m̄, s̄) from (μ̄', Σ̄').
+    fn pullback(&self, mean_bar: &DVector<f64>, cov_bar: &DMatrix<f64>)
+    -> (DVector<f64>, DMatrix<f64>);
+}
+
+/// [`StateAdjoint`] through an explicit Jacobian (the trait's default).
+struct JacobianAdjoint {
+    w: usize,
+    /// D × (W + W²).
+    dmean: DMatrix<f64>,
+    /// D² × (W + W²).
+    dcov: DMatrix<f64>,
+}
+
+impl StateAdjoint for JacobianAdjoint {
+    fn pullback(
+        &self,
+        mean_bar: &DVector<f64>,
+        cov_bar: &DMatrix<f64>,
+    ) -> (DVector<f64>, DMatrix<f64>) {
+        let n = self.w;
+        let mut g = self.dmean.tr_mul(mean_bar);
+        let sv = nalgebra::DVectorView::from_slice(cov_bar.as_slice(), cov_bar.len());
+        g.gemv_tr(1.0, &self.dcov, &sv, 1.0);
+        (
+            g.rows(0, n).into_owned(),
+            DMatrix::from_column_slice(n, n, &g.as_slice()[n..]),
+        )
+    }
 }
 
 /// (m_I, s_II, dm_I, ds_II) of [`select_input`].

@@ -25,18 +25,24 @@
 //!
 //! # Derivatives
 //!
-//! Gradients are accumulated **forward** (MATH.md §6, the paper's eq. 12):
-//! every intermediate quantity carries its derivative with respect to a set of
-//! directions (a [`Dv`]-style pair of value and Jacobian), and each block's
-//! Jacobians (fixed column-major layout of [`super::moments`]) are contracted
-//! with the derivatives of its inputs. For J(ψ) the directions are the P
-//! policy parameters, so dμ_t/dψ (D × P) and dΣ_t/dψ (D² × P) are carried
-//! from step to step; for the one-step Jacobians of
-//! [`Propagator::step_with_jacobians`] they are (μ, Σ, ψ), D + D² + P in all.
-//! Forward accumulation costs O(P) per block product; the block Jacobians
-//! themselves (GP moment matching) dominate either way, and it needs no
-//! storage of per-step Jacobians.
+//! dJ/dψ is accumulated **backward** (MATH.md §6, the adjoint form of the
+//! paper's eq. 12; [`Propagator::value_and_gradient`]): each step is
+//! recorded on a tape ([`adjoint`]) with its blocks' own Jacobians (at each
+//! block's input size; the dynamics model keeps its GP block's), and the
+//! backward pass carries only the adjoints (λ_μ, λ_Σ) of one state,
+//! D + D² numbers, from step to step. So the gradient costs a small
+//! constant times J whatever P is.
 //!
+//! The one-step Jacobians of [`Propagator::step_with_jacobians`] are
+//! accumulated **forward**: every intermediate quantity carries its
+//! derivative with respect to a set of directions (a [`Dv`]-style pair of
+//! value and Jacobian), and each block's Jacobians (fixed column-major
+//! layout of [`super::moments`]) are contracted with the derivatives of its
+//! inputs; the directions are (μ, Σ, ψ), D + D² + P in all. The same
+//! forward path with the P policy directions alone
+//! (`value_and_gradient_forward`, test-only) is the reference the adjoint
+//! gradient is tested against (`adjoint_tests.rs`, equal to round-off).
+
 //! Entries of Σ are treated as independent directions (the block convention):
 //! Jacobians with respect to Σ should be symmetrised by the caller before
 //! comparing with symmetric finite differences.
@@ -46,6 +52,7 @@ use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector};
 use super::CoreError;
 use super::augmented::{AugmentedLayout, Source, trig_inputs};
 use super::dynamics::Dynamics;
+use adjoint::{Tape, Var};
 use super::moments::trig::TrigFeatures;
 use super::moments::{
     Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Tangents,
@@ -273,6 +280,18 @@ pub(crate) fn through_parametric(
     let mv = m.vector();
     let (mo, t) = block.moments_with_param_tangents(&mv, &s.v, &m.d, &s.d, param_offset)?;
     Ok(tangents_to_dv(mo, t))
+}
+
+/// A block at the tape's (m, s): its moments and Jacobians recorded for
+/// the adjoint pass ([`adjoint`]).
+pub(crate) fn block_on_tape(
+    tape: &mut Tape,
+    block: &dyn GaussianBlock,
+    m: Var,
+    s: Var,
+) -> Result<(Var, Var, Var), CoreError> {
+    let (mo, j) = block.moments_with_jacobians(&tape.vector(m), tape.value(s))?;
+    Ok(tape.block(m, s, mo, j, None))
 }
 
 fn tangents_to_dv(mo: Moments, t: Tangents) -> (Dv, Dv, Dv) {
@@ -599,6 +618,37 @@ impl Controller {
         let all: Vec<usize> = (0..s.v.nrows()).collect();
         let cross = s.select(&all, &idx).mul(&cpu);
         Ok((mu, su, cross))
+    }
+
+    /// [`Self::act_on_joint`] recorded on a tape (the adjoint path): the
+    /// same blocks in the same order, each call's Jacobians kept for its
+    /// pullback, the policy's parameter Jacobians adding to the gradient.
+    pub(crate) fn act_on_tape(
+        &self,
+        v: &AugmentedLayout,
+        tape: &mut Tape,
+        m: Var,
+        s: Var,
+    ) -> Result<(Var, Var, Var), CoreError> {
+        let idx = v.indices(&self.inputs)?;
+        let mp = tape.select(m, &idx, &[0]);
+        let sp = tape.select(s, &idx, &idx);
+        let (mo, j, pj) = self
+            .policy
+            .moments_with_param_jacobians(&tape.vector(mp), tape.value(sp))?;
+        let (mt, st, ct) = tape.block(mp, sp, mo, j, Some(pj));
+        let st = tape.symmetrise(st);
+        let (mu, su, cpu) = match &self.squash {
+            Some(q) => {
+                let (mu, su, cs) = block_on_tape(tape, q.as_ref(), mt, st)?;
+                let su = tape.symmetrise(su);
+                (mu, su, tape.mul(ct, cs))
+            }
+            None => (mt, st, ct),
+        };
+        let all: Vec<usize> = (0..tape.value(s).nrows()).collect();
+        let cross = tape.select(s, &all, &idx);
+        Ok((mu, su, tape.mul(cross, cpu)))
     }
 
     /// x → u: features of x, the selection p, policy and squashing;
@@ -1005,11 +1055,135 @@ impl<'a> Propagator<'a> {
         Ok(j)
     }
 
-    /// J(ψ) and its exact gradient dJ/dψ (MATH.md §6), by forward
-    /// accumulation of dμ_t/dψ and dΣ_t/dψ through every step;
-    /// dJ/dψ = Σ_t ∂E[c_t]/∂μ_t dμ_t/dψ + ∂E[c_t]/∂Σ_t dΣ_t/dψ.
-    /// Tested against central differences of J (relative error < 1e-5).
+    /// J(ψ) and its exact gradient dJ/dψ (MATH.md §6) by the adjoint
+    /// (reverse-mode) pass: forward, each step is recorded on a [`Tape`]
+    /// with its blocks' own Jacobians; backward, from λ_H = 0,
+    /// (λ_μ,t, λ_Σ,t) = pullback of step t applied to
+    /// (λ_μ,t+1 + ∂E[c_t+1]/∂μ, λ_Σ,t+1 + ∂E[c_t+1]/∂Σ), and each step's
+    /// policy block adds its λᵀ ∂/∂ψ to dJ/dψ. Only adjoint vectors (the
+    /// size of one step's values) travel; the cost per step does not grow
+    /// with P. Equal to the forward accumulation
+    /// ([`Self::value_and_gradient_forward`], test-only) to round-off, and
+    /// tested against central differences of J (relative error < 1e-5).
     pub fn value_and_gradient(
+        &self,
+        x0: &Gaussian,
+        horizon: usize,
+    ) -> Result<ValueGradient, CoreError> {
+        let cost = self
+            .cost
+            .ok_or_else(|| CoreError::InvalidSpec("the value needs a cost".into()))?;
+        self.check_state(x0)?;
+        let d = self.state_dim();
+        let p = self.policy.n_params();
+        let mut traj = Trajectory {
+            states: vec![x0.clone()],
+            actions: Vec::with_capacity(horizon),
+            cost_mean: Vec::with_capacity(horizon + 1),
+            cost_var: Vec::with_capacity(horizon + 1),
+        };
+        let c0 = cost.moments(&x0.mean, &x0.cov)?;
+        traj.cost_mean.push(c0.mean[0]);
+        traj.cost_var.push(c0.cov[(0, 0)]);
+        let mut value = 0.0;
+        let mut steps = Vec::with_capacity(horizon);
+        let mut x = x0.clone();
+        for _ in 0..horizon {
+            let mut tape = Tape::default();
+            let mu = tape.leaf(DMatrix::from_column_slice(d, 1, x.mean.as_slice()));
+            let sigma = tape.leaf(x.cov.clone());
+            let st = self.step_on_tape(&mut tape, mu, sigma)?;
+            let (cm, cv, _) = block_on_tape(&mut tape, cost, st.mean, st.cov)?;
+            let c = tape.value(cm)[(0, 0)];
+            value += c;
+            traj.cost_mean.push(c);
+            traj.cost_var.push(tape.value(cv)[(0, 0)]);
+            traj.actions.push(Gaussian {
+                mean: tape.vector(st.action_mean),
+                cov: tape.value(st.action_cov).clone(),
+            });
+            x = Gaussian {
+                mean: tape.vector(st.mean),
+                cov: tape.value(st.cov).clone(),
+            };
+            traj.states.push(x.clone());
+            steps.push((tape, mu, sigma, st.mean, st.cov, cm));
+        }
+        let mut gradient = DVector::zeros(p);
+        let mut lambda_mu = DMatrix::zeros(d, 1);
+        let mut lambda_sigma = DMatrix::zeros(d, d);
+        for (tape, mu, sigma, mean, cov, cm) in steps.iter().rev() {
+            let seeds = [
+                (*mean, lambda_mu),
+                (*cov, lambda_sigma),
+                (*cm, DMatrix::from_element(1, 1, 1.0)),
+            ];
+            let adj = tape.backward(&seeds, &mut gradient);
+            lambda_mu = adj.get(*mu, (d, 1));
+            lambda_sigma = adj.get(*sigma, (d, d));
+        }
+        if !value.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "value gradient",
+            });
+        }
+        Ok(ValueGradient {
+            value,
+            gradient,
+            trajectory: traj,
+        })
+    }
+
+    /// One step recorded on a tape: [`Self::step_dv`]'s blocks in the same
+    /// order (MATH.md §3 a–e), the dynamics model's pullback from
+    /// [`Dynamics::next_state_adjoint`].
+    fn step_on_tape(&self, tape: &mut Tape, mu: Var, sigma: Var) -> Result<TapeStep, CoreError> {
+        let (m_v, s_v) = match &self.trig {
+            None => (mu, sigma),
+            Some(t) => {
+                let (mt, st, ct) = block_on_tape(tape, t, mu, sigma)?;
+                let st = tape.symmetrise(st);
+                let sxt = tape.mul(sigma, ct);
+                let sxt_t = tape.transpose(sxt);
+                (
+                    tape.grid(&[&[mu], &[mt]]),
+                    tape.grid(&[&[sigma, sxt], &[sxt_t, st]]),
+                )
+            }
+        };
+        let (mu_u, s_u, s_vu) = self.policy.act_on_tape(&self.layout, tape, m_v, s_v)?;
+        let s_uv = tape.transpose(s_vu);
+        let m_w = tape.grid(&[&[m_v], &[mu_u]]);
+        let s_w = tape.grid(&[&[s_v, s_vu], &[s_uv, s_u]]);
+        let (next, adjoint) =
+            self.dynamics
+                .next_state_adjoint(&self.layout, &tape.vector(m_w), tape.value(s_w))?;
+        let (mean, cov) = tape.dynamics(m_w, s_w, &next.mean, next.cov, adjoint);
+        let cov = tape.symmetrise(cov);
+        if tape
+            .value(mean)
+            .iter()
+            .chain(tape.value(cov).iter())
+            .any(|x| !x.is_finite())
+        {
+            return Err(CoreError::NonFinite {
+                what: "propagated state",
+            });
+        }
+        Ok(TapeStep {
+            mean,
+            cov,
+            action_mean: mu_u,
+            action_cov: s_u,
+        })
+    }
+
+    /// J(ψ) and dJ/dψ by forward accumulation of dμ_t/dψ and dΣ_t/dψ
+    /// through every step (the paper's eq. 12, P directions carried from
+    /// step to step); dJ/dψ = Σ_t ∂E[c_t]/∂μ_t dμ_t/dψ + ∂E[c_t]/∂Σ_t dΣ_t/dψ.
+    /// The reference of the adjoint [`Self::value_and_gradient`].
+    #[cfg(test)]
+    pub(crate) fn value_and_gradient_forward(
         &self,
         x0: &Gaussian,
         horizon: usize,
@@ -1062,6 +1236,14 @@ impl<'a> Propagator<'a> {
             trajectory: traj,
         })
     }
+}
+
+/// The values of one step on its tape.
+struct TapeStep {
+    mean: Var,
+    cov: Var,
+    action_mean: Var,
+    action_cov: Var,
 }
 
 struct StepDv {
@@ -1145,8 +1327,13 @@ pub fn predict_open_loop(
     Ok(traj)
 }
 
+mod adjoint;
+
 #[cfg(test)]
 pub(crate) mod test_blocks;
+
+#[cfg(test)]
+mod adjoint_tests;
 
 #[cfg(test)]
 mod tests;

@@ -32,7 +32,7 @@
 use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector};
 
 use super::tangent::Tan;
-use super::{Dynamics, NextState, select_input};
+use super::{Dynamics, NextState, StateAdjoint, select_input};
 use crate::core::CoreError;
 use crate::core::augmented::AugmentedLayout;
 use crate::core::data::Transitions;
@@ -918,6 +918,112 @@ impl Dynamics for DynamicsModel {
         Ok(self
             .step_on_joint(w.dim(), &z_idx, &xu_idx, m, s, dm, ds)?
             .next)
+    }
+
+    /// [`Self::next_state`]'s moments with the pullback of
+    /// [`ModelAdjoint`]: the GP block's own Jacobians (at its input size
+    /// A), nothing at W² directions.
+    fn next_state_adjoint(
+        &self,
+        w: &AugmentedLayout,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Gaussian, Box<dyn StateAdjoint>), CoreError> {
+        let st = &self.structure;
+        if w.state_dim() != st.state_dim || w.action_dim() != st.action_dim {
+            return Err(CoreError::DimensionMismatch {
+                what: "augmented state layout (states + actions)",
+                expected: st.state_dim + st.action_dim,
+                got: w.state_dim() + w.action_dim(),
+            });
+        }
+        let wdim = w.dim();
+        check_input(wdim, m, s)?;
+        let z_idx = w.indices(&st.gp_inputs)?;
+        let xu_idx = w.state_action_indices();
+        let (n, a) = (xu_idx.len(), z_idx.len());
+        let mz = DVector::from_fn(a, |i, _| m[z_idx[i]]);
+        let sz = DMatrix::from_fn(a, a, |i, j| s[(z_idx[i], z_idx[j])]);
+        let m_xu = DVector::from_fn(n, |i, _| m[xu_idx[i]]);
+        let s_xu = DMatrix::from_fn(n, n, |i, j| s[(xu_idx[i], xu_idx[j])]);
+        let s_xz = DMatrix::from_fn(n, a, |i, j| s[(xu_idx[i], z_idx[j])]);
+        let (g, gj) = self.gp.moments_with_jacobians(&mz, &sz)?;
+        let x = &s_xz * &g.io;
+        let rec = &self.reconstruction;
+        let (mean, cov) = rec.next_state_cross(&m_xu, &s_xu, &g.mean, &g.cov, &x);
+        if mean.iter().chain(cov.iter()).any(|v| !v.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "predicted next-state moments",
+            });
+        }
+        let adjoint = ModelAdjoint {
+            wdim,
+            z_idx,
+            xu_idx,
+            n1: rec.n_xu.clone(),
+            n2: rec.n_ds.clone(),
+            s_xz,
+            gp_io: g.io,
+            gj,
+        };
+        Ok((Gaussian { mean, cov }, Box::new(adjoint)))
+    }
+}
+
+/// The pullback of [`DynamicsModel::step_on_joint`] (reverse mode of its
+/// tangent rules): with G = (Σ̄' + Σ̄'ᵀ)/2 (the covariance is symmetrised),
+/// m̄_xu = N_1ᵀ μ̄', M̄_g = N_2ᵀ μ̄', s̄_xu = N_1ᵀ G N_1,
+/// X̄ = 2 N_1ᵀ G N_2 (T + Tᵀ with T = N_1 X N_2ᵀ), S̄_g = N_2ᵀ G N_2; then
+/// X = S_w[xu, z] C_g gives s̄_xz = X̄ C_gᵀ and C̄_g = S_w[xu, z]ᵀ X̄, and the
+/// GP block's Jacobians take (M̄_g, S̄_g, C̄_g) to (m̄_z, s̄_z); all scatter
+/// back to w's entries.
+struct ModelAdjoint {
+    wdim: usize,
+    z_idx: Vec<usize>,
+    xu_idx: Vec<usize>,
+    n1: DMatrix<f64>,
+    n2: DMatrix<f64>,
+    s_xz: DMatrix<f64>,
+    gp_io: DMatrix<f64>,
+    gj: InputJacobians,
+}
+
+impl StateAdjoint for ModelAdjoint {
+    fn pullback(
+        &self,
+        mean_bar: &DVector<f64>,
+        cov_bar: &DMatrix<f64>,
+    ) -> (DVector<f64>, DMatrix<f64>) {
+        let g = (cov_bar + cov_bar.transpose()) * 0.5;
+        let m_xu = self.n1.tr_mul(mean_bar);
+        let mg = DMatrix::from_column_slice(self.n2.ncols(), 1, self.n2.tr_mul(mean_bar).as_slice());
+        let gn1 = &g * &self.n1;
+        let gn2 = &g * &self.n2;
+        let s_xu = self.n1.tr_mul(&gn1);
+        let x_bar = self.n1.tr_mul(&gn2) * 2.0;
+        let sg = self.n2.tr_mul(&gn2);
+        let s_xz = &x_bar * self.gp_io.transpose();
+        let cg = self.s_xz.tr_mul(&x_bar);
+        let (mz, sz) = self.gj.pullback(Some(&mg), Some(&sg), Some(&cg));
+        let w = self.wdim;
+        let mut mbar = DVector::zeros(w);
+        let mut sbar = DMatrix::zeros(w, w);
+        for (i, &wi) in self.xu_idx.iter().enumerate() {
+            mbar[wi] += m_xu[i];
+            for (j, &wj) in self.xu_idx.iter().enumerate() {
+                sbar[(wi, wj)] += s_xu[(i, j)];
+            }
+            for (j, &wj) in self.z_idx.iter().enumerate() {
+                sbar[(wi, wj)] += s_xz[(i, j)];
+            }
+        }
+        for (i, &wi) in self.z_idx.iter().enumerate() {
+            mbar[wi] += mz[i];
+            for (j, &wj) in self.z_idx.iter().enumerate() {
+                sbar[(wi, wj)] += sz[(i, j)];
+            }
+        }
+        (mbar, sbar)
     }
 }
 

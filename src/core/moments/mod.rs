@@ -18,7 +18,7 @@
 //!
 //! and parameter Jacobians (policies) have P columns.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, DVectorView};
 
 use super::CoreError;
 
@@ -94,6 +94,59 @@ impl InputJacobians {
                 DMatrix::zeros(self.dio_dm.nrows(), k)
             },
         })
+    }
+}
+
+impl InputJacobians {
+    /// The vector–Jacobian product, the transpose of [`Self::contract`]
+    /// (reverse mode, MATH.md §6): for adjoints M̄ (E × 1), S̄ (E × E) and
+    /// C̄ (A × E) of the outputs, m̄ = J_{M,m}ᵀ M̄ + J_{S,m}ᵀ vec S̄ +
+    /// J_{C,m}ᵀ vec C̄ (A) and vec s̄ likewise with the s-Jacobians
+    /// (A × A, entries independent). A missing adjoint counts as zero.
+    pub fn pullback(
+        &self,
+        mbar: Option<&DMatrix<f64>>,
+        sbar: Option<&DMatrix<f64>>,
+        cbar: Option<&DMatrix<f64>>,
+    ) -> (DVector<f64>, DMatrix<f64>) {
+        let a = self.dmean_dm.ncols();
+        let mut gm = DVector::zeros(a);
+        let mut gs = DVector::zeros(a * a);
+        let parts = [
+            (mbar, &self.dmean_dm, &self.dmean_ds),
+            (sbar, &self.dcov_dm, &self.dcov_ds),
+            (cbar, &self.dio_dm, &self.dio_ds),
+        ];
+        for (o, jm, js) in parts {
+            let Some(o) = o else { continue };
+            let v = DVectorView::from_slice(o.as_slice(), o.len());
+            gm.gemv_tr(1.0, jm, &v, 1.0);
+            gs.gemv_tr(1.0, js, &v, 1.0);
+        }
+        (gm, DMatrix::from_column_slice(a, a, gs.as_slice()))
+    }
+}
+
+impl ParamJacobians {
+    /// Adds ψ̄ = J_{M,ψ}ᵀ M̄ + J_{S,ψ}ᵀ vec S̄ + J_{C,ψ}ᵀ vec C̄ to `grad`
+    /// (P), as [`InputJacobians::pullback`].
+    pub fn pullback_into(
+        &self,
+        mbar: Option<&DMatrix<f64>>,
+        sbar: Option<&DMatrix<f64>>,
+        cbar: Option<&DMatrix<f64>>,
+        grad: &mut DVector<f64>,
+    ) {
+        for (o, jp) in [
+            (mbar, &self.dmean_dp),
+            (sbar, &self.dcov_dp),
+            (cbar, &self.dio_dp),
+        ] {
+            if let Some(o) = o {
+                let v = DVectorView::from_slice(o.as_slice(), o.len());
+                grad.gemv_tr(1.0, jp, &v, 1.0);
+            }
+        }
     }
 }
 

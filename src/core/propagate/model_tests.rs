@@ -583,7 +583,7 @@ fn propagation_matches_monte_carlo_through_trained_integral_model() {
 /// The FITC model of each method (`TrainOptions::sparse`: threshold 50,
 /// 30 inducing inputs, hyperparameters on a 100-transition subset), trained
 /// once per test binary on 240 transitions (6 rollouts × 40 steps).
-fn trained_sparse(method: Method) -> &'static DynamicsModel {
+pub(super) fn trained_sparse(method: Method) -> &'static DynamicsModel {
     static MODELS: [OnceLock<DynamicsModel>; 3] =
         [OnceLock::new(), OnceLock::new(), OnceLock::new()];
     let k = model_slot(method);

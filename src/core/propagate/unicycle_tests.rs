@@ -38,13 +38,13 @@ fn fd_value_gradient(
     })
 }
 
-fn unicycle() -> Box<dyn System> {
+pub(super) fn unicycle() -> Box<dyn System> {
     sim::by_name("unicycle", Variant::Paper).unwrap()
 }
 
 /// A model of `method` trained (short budget) on 30 transitions of random
 /// unicycle rollouts.
-fn trained_model(method: &str) -> DynamicsModel {
+pub(super) fn trained_model(method: &str) -> DynamicsModel {
     let system = unicycle();
     let mut r = ChaCha8Rng::seed_from_u64(7);
     let mut data = Transitions::empty(10, 2);
@@ -71,14 +71,14 @@ fn trained_model(method: &str) -> DynamicsModel {
 }
 
 /// The unicycle controller (linear policy, sine saturation) with ψ set.
-fn unicycle_controller(p: &DVector<f64>) -> Controller {
+pub(super) fn unicycle_controller(p: &DVector<f64>) -> Controller {
     let mut c = controller(unicycle().as_ref(), None, 3).unwrap();
     c.set_params(p).unwrap();
     c
 }
 
 /// ψ with W entries large enough that the actions respond to the state.
-fn test_params() -> DVector<f64> {
+pub(super) fn test_params() -> DVector<f64> {
     let mut r = rng(5);
     let mut p = random_vector(&mut r, 22, 0.3);
     for i in 20..22 {
