@@ -130,8 +130,11 @@ pub trait Dynamics: GaussianBlock + Send + Sync {
 /// model can avoid that.
 pub trait StateAdjoint {
     /// (m̄, s̄) from (μ̄', Σ̄').
-    fn pullback(&self, mean_bar: &DVector<f64>, cov_bar: &DMatrix<f64>)
-    -> (DVector<f64>, DMatrix<f64>);
+    fn pullback(
+        &self,
+        mean_bar: &DVector<f64>,
+        cov_bar: &DMatrix<f64>,
+    ) -> (DVector<f64>, DMatrix<f64>);
 }
 
 /// [`StateAdjoint`] through an explicit Jacobian (the trait's default).

@@ -52,12 +52,12 @@ use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector};
 use super::CoreError;
 use super::augmented::{AugmentedLayout, Source, trig_inputs};
 use super::dynamics::Dynamics;
-use adjoint::{Tape, Var};
 use super::moments::trig::TrigFeatures;
 use super::moments::{
     Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Tangents,
     check_directions, check_input,
 };
+use adjoint::{Tape, Var};
 
 /// A boxed Gaussian-input block that can move between threads (job workers).
 pub type BoxedBlock = Box<dyn GaussianBlock + Send + Sync>;

@@ -996,7 +996,8 @@ impl StateAdjoint for ModelAdjoint {
     ) -> (DVector<f64>, DMatrix<f64>) {
         let g = (cov_bar + cov_bar.transpose()) * 0.5;
         let m_xu = self.n1.tr_mul(mean_bar);
-        let mg = DMatrix::from_column_slice(self.n2.ncols(), 1, self.n2.tr_mul(mean_bar).as_slice());
+        let mg =
+            DMatrix::from_column_slice(self.n2.ncols(), 1, self.n2.tr_mul(mean_bar).as_slice());
         let gn1 = &g * &self.n1;
         let gn2 = &g * &self.n2;
         let s_xu = self.n1.tr_mul(&gn1);

@@ -55,8 +55,8 @@ enum Pullback {
     /// A Gaussian block, inputs (m, s), outputs (M, S, C), through its
     /// Jacobians; with parameter Jacobians for the policy (ψ̄ += J_ψᵀ ȳ).
     Block {
-        jac: InputJacobians,
-        params: Option<ParamJacobians>,
+        jac: Box<InputJacobians>,
+        params: Option<Box<ParamJacobians>>,
     },
     /// The dynamics model: inputs (m_w, S_w), outputs (μ', Σ').
     Dynamics(Box<dyn StateAdjoint>),
@@ -150,7 +150,12 @@ impl Tape {
         self.push(v, Op::Symmetrise(a))
     }
 
-    fn call(&mut self, inputs: [Var; 2], outputs: Vec<DMatrix<f64>>, pullback: Pullback) -> Vec<Var> {
+    fn call(
+        &mut self,
+        inputs: [Var; 2],
+        outputs: Vec<DMatrix<f64>>,
+        pullback: Pullback,
+    ) -> Vec<Var> {
         let c = self.calls.len();
         self.calls.push(Call {
             inputs,
@@ -180,7 +185,10 @@ impl Tape {
         let out = self.call(
             [m, s],
             vec![mean, moments.cov, moments.io],
-            Pullback::Block { jac, params },
+            Pullback::Block {
+                jac: Box::new(jac),
+                params: params.map(Box::new),
+            },
         );
         (out[0], out[1], out[2])
     }
@@ -219,7 +227,7 @@ impl Tape {
                 let call = &self.calls[*c];
                 let (gm, gs) = match &call.pullback {
                     Pullback::Block { jac, params } => {
-                        block_pullback(jac, params.as_ref(), &outs, &self.values, call, grad)
+                        block_pullback(jac, params.as_deref(), &outs, &self.values, call, grad)
                     }
                     Pullback::Dynamics(a) => {
                         // The outputs (μ', Σ') are the two nodes after the call.

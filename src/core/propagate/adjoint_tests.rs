@@ -58,10 +58,24 @@ fn gap(
 #[test]
 fn adjoint_gradient_equals_forward_through_analytic_blocks() {
     let ctrl = test_controller(None);
-    gap(&test_dynamics(), &ctrl, &test_cost(), &test_x0(), 25, "test dynamics");
+    gap(
+        &test_dynamics(),
+        &ctrl,
+        &test_cost(),
+        &test_x0(),
+        25,
+        "test dynamics",
+    );
     let ctrl = trig_controller(None);
     let dynamics = gp_pendulum_dynamics(40, 3);
-    gap(&dynamics, &ctrl, &test_cost(), &test_x0(), 30, "GP with features");
+    gap(
+        &dynamics,
+        &ctrl,
+        &test_cost(),
+        &test_x0(),
+        30,
+        "GP with features",
+    );
 }
 
 #[test]
@@ -76,7 +90,14 @@ fn adjoint_gradient_equals_forward_through_trained_pendulum_models() {
     }
     for method in [Method::Standard, Method::Integral] {
         let model = super::model_tests::trained_sparse(method);
-        gap(model, &ctrl, &c, &x0, 40, &format!("{} (FITC)", method.name()));
+        gap(
+            model,
+            &ctrl,
+            &c,
+            &x0,
+            40,
+            &format!("{} (FITC)", method.name()),
+        );
     }
 }
 
