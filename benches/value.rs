@@ -7,7 +7,9 @@
 //! sine-saturated policy on the raw state (P = 22) and the saturating cost on
 //! the top's horizontal offset; a standard (E = 10) and an integral (E = 7)
 //! model trained on ≥ 60 transitions of random rollouts; J and J + dJ/dψ for
-//! H = 67, and one step with all Jacobians.
+//! H = 67, and one step with all Jacobians; the same J and J + dJ/dψ on
+//! ≥ 300 transitions. Each J + dJ/dψ case also prints its ratio to J
+//! alone (min / median of interleaved calls).
 //!
 //! Times are this thread's CPU time (Linux `/proc/thread-self/schedstat`,
 //! as in `benches/moments.rs`), so that other processes sharing the cores
@@ -72,6 +74,7 @@ fn bench_value(c: &mut Criterion) {
             ..Budget::default()
         },
         sparse: None,
+        threads: 1,
     };
     let model = DynamicsModel::train(spec, &data, &opts).unwrap();
     let cost = learning_cost(system.as_ref()).unwrap();
@@ -92,6 +95,11 @@ fn bench_value(c: &mut Criterion) {
         g.bench_function("value_and_gradient", |b| {
             b.iter_custom(|iters| timed(iters, || prop.value_and_gradient(&x0, 100).unwrap()))
         });
+        print_ratio(
+            "pendulum n = 300, H = 100",
+            || prop.value(&x0, 100).unwrap(),
+            || prop.value_and_gradient(&x0, 100).unwrap(),
+        );
     }
     let start = pilcod::core::moments::ParametricBlock::params(&policy);
     let budget = Budget {
@@ -122,12 +130,18 @@ fn bench_value(c: &mut Criterion) {
 }
 
 fn bench_unicycle(c: &mut Criterion) {
+    unicycle_group(c, 60, true);
+    unicycle_group(c, 300, false);
+}
+
+/// The unicycle group on at least `min_n` transitions (random rollouts of
+/// 20 steps; the unicycle falls within a few); with `steps`, also one step
+/// with and without Jacobians.
+fn unicycle_group(c: &mut Criterion, min_n: usize, steps: bool) {
     let system = sim::by_name("unicycle", Variant::Paper).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    // Random rollouts (the unicycle falls within a few steps) until there
-    // are at least 60 transitions.
     let mut data = Transitions::empty(10, 2);
-    while data.len() < 60 {
+    while data.len() < min_n {
         let r = sim::random_rollout(system.as_ref(), 20, &mut rng).unwrap();
         data.extend(&r.transitions().unwrap()).unwrap();
     }
@@ -145,6 +159,7 @@ fn bench_unicycle(c: &mut Criterion) {
             ..Budget::default()
         },
         sparse: None,
+        threads: 1,
     };
     let mut g = c.benchmark_group(format!("unicycle_n{}_h{horizon}", data.len()));
     g.sample_size(10)
@@ -166,6 +181,14 @@ fn bench_unicycle(c: &mut Criterion) {
         g.bench_function(format!("{method}/value_and_gradient"), |b| {
             b.iter_custom(|iters| timed(iters, || prop.value_and_gradient(&x0, horizon).unwrap()))
         });
+        print_ratio(
+            &format!("unicycle n = {}, {method}", data.len()),
+            || prop.value(&x0, horizon).unwrap(),
+            || prop.value_and_gradient(&x0, horizon).unwrap(),
+        );
+        if !steps {
+            continue;
+        }
         // A state a few steps in (correlated covariance), for one step.
         let x5 = prop.trajectory(&x0, 5).unwrap().states[5].clone();
         g.bench_function(format!("{method}/step_moments"), |b| {
@@ -176,6 +199,34 @@ fn bench_unicycle(c: &mut Criterion) {
         });
     }
     g.finish();
+}
+
+/// Prints min and median CPU time of J alone and of J + dJ/dψ over 7 calls
+/// each (interleaved) and their ratio: the constant of issue 13's "J +
+/// dJ/dψ costs a small constant times J". Skipped in smoke-test mode
+/// (`cargo bench -- --test`).
+fn print_ratio<A, B>(what: &str, mut value: impl FnMut() -> A, mut both: impl FnMut() -> B) {
+    if std::env::args().any(|a| a == "--test") {
+        return;
+    }
+    let (mut tj, mut tg) = (Vec::new(), Vec::new());
+    for _ in 0..7 {
+        tj.push(timed(1, &mut value).as_secs_f64());
+        tg.push(timed(1, &mut both).as_secs_f64());
+    }
+    tj.sort_by(f64::total_cmp);
+    tg.sort_by(f64::total_cmp);
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    println!(
+        "{what}: J {:.1} / {:.1} ms, J + dJ/dψ {:.1} / {:.1} ms (min / median CPU), \
+         ratio {:.2} (medians); load {}",
+        tj[0] * 1e3,
+        tj[3] * 1e3,
+        tg[0] * 1e3,
+        tg[3] * 1e3,
+        tg[3] / tj[3],
+        load.split_whitespace().next().unwrap_or("?")
+    );
 }
 
 criterion_group!(benches, bench_unicycle, bench_value);

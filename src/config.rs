@@ -67,6 +67,13 @@ pub struct Config {
     #[arg(long, env = "PILCOD_WORKERS")]
     pub workers: Option<usize>,
 
+    /// Threads each job's numerics may use: GP outputs trained at once,
+    /// policy starts optimised at once, moment-matching pairs split
+    /// (results do not depend on it). Default: the cores shared among the
+    /// workers, at least 1, so that workers × threads ≤ cores.
+    #[arg(long, env = "PILCOD_THREADS")]
+    pub threads: Option<usize>,
+
     /// Log format.
     #[arg(long, env = "PILCOD_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
@@ -156,6 +163,18 @@ impl Config {
         })
     }
 
+    /// Threads per job: the flag (at least 1), or cores / workers (at
+    /// least 1).
+    pub fn job_threads(&self) -> usize {
+        match self.threads {
+            Some(t) => t.max(1),
+            None => {
+                let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+                (cores / self.worker_count().max(1)).max(1)
+            }
+        }
+    }
+
     pub fn lease(&self) -> Duration {
         Duration::from_secs(self.lease_secs.max(1))
     }
@@ -198,5 +217,37 @@ impl Config {
 
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_secs(self.shutdown_grace_secs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn serve(args: &[&str]) -> Config {
+        let mut all = vec!["pilcod", "serve"];
+        all.extend_from_slice(args);
+        let Command::Serve(c) = Cli::parse_from(all).command else {
+            unreachable!("parsed as serve")
+        };
+        c
+    }
+
+    #[test]
+    fn job_threads_share_the_cores_among_the_workers() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // Default: workers × threads ≤ cores, at least one thread.
+        for workers in [1, 2, cores, 2 * cores + 1] {
+            let c = serve(&["--workers", &workers.to_string()]);
+            let t = c.job_threads();
+            assert!(
+                t >= 1 && (t == 1 || workers * t <= cores),
+                "{workers} workers: {t}"
+            );
+            assert_eq!(t, (cores / workers).max(1));
+        }
+        // The flag wins; 0 counts as 1.
+        assert_eq!(serve(&["--threads", "3"]).job_threads(), 3);
+        assert_eq!(serve(&["--threads", "0"]).job_threads(), 1);
     }
 }

@@ -385,6 +385,7 @@ impl ExperimentArgs {
             horizon: self.horizon,
             budget: self.policy_budget.clone(),
             fresh_starts: self.fresh_starts,
+            threads: 1,
         }
     }
 }
@@ -639,8 +640,17 @@ pub fn uses_linear_policy(system: &dyn System) -> bool {
     system.name().starts_with("unicycle")
 }
 
-/// The learning problem of an experiment: plant, trainer, policy, cost.
+/// The learning problem of an experiment: plant, trainer, policy, cost
+/// (training on all cores, [`TrainOptions::default`]).
 pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreError> {
+    learning_problem_with_threads(args, TrainOptions::default().threads)
+}
+
+/// As [`learning_problem`], the model trained on up to `threads` threads.
+pub fn learning_problem_with_threads(
+    args: &ExperimentArgs,
+    threads: usize,
+) -> Result<LearningProblem, CoreError> {
     let system = sim::by_name(&args.system, Variant::Paper)?;
     let spec = model_spec(
         system.as_ref(),
@@ -663,6 +673,7 @@ pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreEr
             options: TrainOptions {
                 budget: args.train_budget.clone(),
                 sparse: args.sparse.map(|s| s.options(args.seed)),
+                threads,
             },
         }),
         policy,
@@ -1395,6 +1406,7 @@ mod tests {
                 ..Budget::default()
             },
             sparse: None,
+            ..TrainOptions::default()
         };
         let model = DynamicsModel::train(spec, &data, &opts).unwrap();
         assert!(
@@ -1555,6 +1567,53 @@ mod tests {
             let b = system.action_bounds();
             assert!(u.iter().zip(b.iter()).all(|(u, b)| u.abs() <= *b + 1e-12));
         }
+    }
+
+    #[test]
+    fn a_pendulum_run_does_not_depend_on_the_thread_count() {
+        // Reference: the same run on one thread. With 2 threads the GP
+        // outputs train at once, the warm and the fresh start are optimised
+        // at once on two controllers, and (between starts) the moment
+        // matching may split its pairs; the report (timings aside) must be
+        // identical, bit for bit.
+        let args = ExperimentArgs {
+            system: "pendulum".into(),
+            iterations: 1,
+            seed: 4,
+            horizon: Some(20),
+            centres: Some(5),
+            policy_budget: Budget {
+                max_line_searches: 6,
+                max_evaluations: 12,
+                ..Budget::default()
+            },
+            train_budget: Budget {
+                max_line_searches: 15,
+                max_evaluations: 30,
+                ..Budget::default()
+            },
+            fresh_starts: 1,
+            ..ExperimentArgs::default()
+        };
+        let run_with = |threads: usize| {
+            let mut problem = learning_problem_with_threads(&args, threads).unwrap();
+            let config = LoopConfig {
+                threads,
+                ..args.loop_config()
+            };
+            let mut r =
+                crate::core::pilco::run_learning_loop(&mut problem, &config, &mut |_| {}, &|| {
+                    false
+                })
+                .unwrap();
+            for it in &mut r.iterations {
+                it.timings = Default::default();
+            }
+            r
+        };
+        let serial = run_with(1);
+        assert_eq!(serial.iterations[0].start_values.len(), 2);
+        assert_eq!(run_with(2), serial);
     }
 
     #[test]

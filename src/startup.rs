@@ -63,7 +63,8 @@ impl Application {
         let config = state.config.clone();
         let addr = listener.local_addr()?;
         let workers = config.worker_count();
-        info!(%addr, workers, database = %config.database_url, "pilcod serving");
+        let threads = config.job_threads();
+        info!(%addr, workers, threads, database = %config.database_url, "pilcod serving");
 
         let app = http::router(state.clone());
         let server_stop = stop.clone();

@@ -34,7 +34,7 @@ use super::CoreError;
 use super::moments::compose::{Augment, Chain};
 use super::moments::linear::LinearMap;
 use super::moments::trig::{Harmonic, TrigFeatures, TrigPoly, TrigSeries};
-use super::moments::{GaussianBlock, InputJacobians, Moments, check_input};
+use super::moments::{GaussianBlock, InputJacobians, Moments, Pullback, check_input};
 
 /// What a cost is, as a user or a system describes it.
 #[derive(Debug, Clone, PartialEq)]
@@ -365,6 +365,13 @@ impl GaussianBlock for Cost {
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
         self.block().moments_with_jacobians(m, s)
+    }
+    fn moments_with_pullback(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, Pullback), CoreError> {
+        self.block().moments_with_pullback(m, s)
     }
 }
 

@@ -48,6 +48,10 @@ pub trait Dynamics: GaussianBlock + Send + Sync {
         Vec::new()
     }
 
+    /// Bounds the threads each prediction may use (0 counts as 1); results
+    /// must not depend on it. Default: ignored (single-threaded models).
+    fn set_threads(&mut self, _threads: usize) {}
+
     /// x_{t+1} from the joint Gaussian over w = [x; t; u] (layout `w`,
     /// whose angles include [`Self::feature_angles`]): `m` (W), `s` (W × W)
     /// and derivatives along k directions, `dm` (W × k), `ds` (W² × k);

@@ -216,6 +216,12 @@ pub struct LoopConfig {
     /// Policy optimisations per iteration from freshly drawn random
     /// policies, besides the warm start (0: PILCO's warm start only).
     pub fresh_starts: usize,
+    /// The most threads the loop's policy search may use (≥ 1; 0 counts as
+    /// 1): up to that many starts are optimised at once, each on its own
+    /// copy of the controller, and the model's moment matching gets the
+    /// rest ([`Dynamics::set_threads`]: threads / concurrent starts).
+    /// Results do not depend on it, bit for bit.
+    pub threads: usize,
 }
 
 impl Default for LoopConfig {
@@ -226,6 +232,7 @@ impl Default for LoopConfig {
             horizon: None,
             budget: Budget::default(),
             fresh_starts: 0,
+            threads: 1,
         }
     }
 }
@@ -423,6 +430,130 @@ impl LoopCheckpoint {
 /// Receives each [`LoopCheckpoint`] (to store it); an error stops the loop.
 pub type CheckpointSink<'a> = dyn FnMut(&LoopCheckpoint) -> Result<(), CoreError> + 'a;
 
+/// What every start of one iteration's policy search shares.
+struct ParallelStarts<'a> {
+    dynamics: &'a dyn Dynamics,
+    cost: &'a (dyn GaussianBlock + Send + Sync),
+    x0: &'a Gaussian,
+    horizon: usize,
+    budget: &'a Budget,
+}
+
+/// A message from a start's thread: (start, evaluations so far, J).
+type StartProgress = (usize, u64, f64);
+
+impl ParallelStarts<'_> {
+    /// Optimises start k from `inits[k]` for every k, on 1 + `replicas.len()`
+    /// scoped threads: start k runs on controller k mod that count
+    /// (`policy` is controller 0), so which thread runs a start depends only
+    /// on k and the count, and each start's optimisation is the serial one
+    /// (results in order of k, bit for bit the serial loop's). This thread
+    /// only relays progress (the sum of the starts' evaluations) and
+    /// forwards `cancel()` to the workers through a flag. `policy` is left
+    /// at its last start's parameters (the caller sets the chosen ones).
+    fn run(
+        &self,
+        policy: &mut Controller,
+        mut replicas: Vec<Controller>,
+        inits: &[DVector<f64>],
+        progress: &mut dyn FnMut(u64, f64),
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<Vec<OptimReport>, CoreError> {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        use std::sync::mpsc;
+        let workers = 1 + replicas.len();
+        let stop = AtomicBool::new(false);
+        let (tx, rx) = mpsc::channel::<StartProgress>();
+        let mut slots: Vec<Option<Result<OptimReport, CoreError>>> =
+            (0..inits.len()).map(|_| None).collect();
+        let mut controllers: Vec<&mut Controller> = vec![policy];
+        controllers.extend(replicas.iter_mut());
+        std::thread::scope(|scope| {
+            let stop = &stop;
+            let handles: Vec<_> = controllers
+                .into_iter()
+                .enumerate()
+                .map(|(w, ctrl)| {
+                    let tx = tx.clone();
+                    scope.spawn(move || {
+                        let mut done = Vec::new();
+                        for k in (w..inits.len()).step_by(workers) {
+                            let r = ctrl.set_params(&inits[k]).and_then(|()| {
+                                optimize_policy(
+                                    self.dynamics,
+                                    ctrl,
+                                    self.cost,
+                                    self.x0,
+                                    self.horizon,
+                                    self.budget,
+                                    &mut |e, j| {
+                                        let _ = tx.send((k, e, j));
+                                    },
+                                    &|| stop.load(Ordering::Relaxed),
+                                )
+                            });
+                            let failed = r.is_err();
+                            done.push((k, r));
+                            if failed {
+                                stop.store(true, Ordering::Relaxed);
+                                break;
+                            }
+                        }
+                        done
+                    })
+                })
+                .collect();
+            drop(tx);
+            let mut evaluations = vec![0u64; inits.len()];
+            loop {
+                match rx.recv_timeout(std::time::Duration::from_millis(50)) {
+                    Ok((k, e, j)) => {
+                        evaluations[k] = e;
+                        progress(evaluations.iter().sum(), j);
+                    }
+                    Err(mpsc::RecvTimeoutError::Timeout) => {}
+                    Err(mpsc::RecvTimeoutError::Disconnected) => break,
+                }
+                if cancel() {
+                    stop.store(true, Ordering::Relaxed);
+                }
+            }
+            for h in handles {
+                match h.join() {
+                    Ok(done) => {
+                        for (k, r) in done {
+                            slots[k] = Some(r);
+                        }
+                    }
+                    Err(_) => {
+                        return Err(CoreError::Optimisation(
+                            "a policy-start thread panicked".into(),
+                        ));
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        // A start's own error wins over the cancellations it caused in the
+        // others (the first in order of k, as the serial loop meets it);
+        // then the caller's cancellation.
+        let results: Vec<Result<OptimReport, CoreError>> = slots
+            .into_iter()
+            .map(|r| r.unwrap_or(Err(CoreError::Cancelled)))
+            .collect();
+        if let Some(Err(e)) = results
+            .iter()
+            .find(|r| matches!(r, Err(e) if !matches!(e, CoreError::Cancelled)))
+        {
+            return Err(e.clone());
+        }
+        if cancel() {
+            return Err(CoreError::Cancelled);
+        }
+        results.into_iter().collect()
+    }
+}
+
 fn check_cancel(cancel: &dyn Fn() -> bool) -> Result<(), CoreError> {
     if cancel() {
         Err(CoreError::Cancelled)
@@ -540,7 +671,7 @@ pub fn resume_learning_loop(
         };
         progress(&stage(Stage::Training, 0, 1, None));
         let t = Instant::now();
-        let model = problem.trainer.train(&data, cancel)?;
+        let mut model = problem.trainer.train(&data, cancel)?;
         let train_s = t.elapsed().as_secs_f64();
         progress(&stage(Stage::Training, 1, 1, None));
 
@@ -550,25 +681,63 @@ pub fn resume_learning_loop(
         let of = per_start * starts as u64;
         progress(&stage(Stage::Optimising, 0, of, None));
         let t = Instant::now();
+        // Every start's initial ψ, drawn in order: the warm start, then the
+        // fresh draws (k > 0 only when fresh starts were asked for, hence
+        // drawable).
+        let mut inits = vec![problem.policy.params()];
+        if let Some(draw) = fresh_policy {
+            for k in 1..starts {
+                inits.push(draw(fresh_seed(it, k - 1))?);
+            }
+        }
+        let threads = config.threads.max(1);
+        let concurrent = threads.min(starts);
+        let replicas: Option<Vec<Controller>> = (1..concurrent)
+            .map(|_| problem.policy.replicate())
+            .collect();
+        let outcomes = match replicas {
+            Some(replicas) if concurrent > 1 => {
+                model.dynamics.set_threads(threads / concurrent);
+                let starts = ParallelStarts {
+                    dynamics: model.dynamics.as_ref(),
+                    cost: problem.cost.as_ref(),
+                    x0: &x0,
+                    horizon,
+                    budget: &config.budget,
+                };
+                let mut report =
+                    |e: u64, j: f64| progress(&stage(Stage::Optimising, e, of, Some(j)));
+                starts.run(&mut problem.policy, replicas, &inits, &mut report, cancel)?
+            }
+            _ => {
+                model.dynamics.set_threads(threads);
+                let mut out = Vec::with_capacity(starts);
+                let mut total = 0;
+                for (k, init) in inits.iter().enumerate() {
+                    if k > 0 {
+                        problem.policy.set_params(init)?;
+                    }
+                    let done = total;
+                    let opt = optimize_policy(
+                        model.dynamics.as_ref(),
+                        &mut problem.policy,
+                        problem.cost.as_ref(),
+                        &x0,
+                        horizon,
+                        &config.budget,
+                        &mut |e, j| progress(&stage(Stage::Optimising, done + e, of, Some(j))),
+                        cancel,
+                    )?;
+                    total += opt.evaluations;
+                    out.push(opt);
+                }
+                out
+            }
+        };
         let mut best: Option<(usize, OptimReport)> = None;
         let mut start_values = Vec::with_capacity(starts);
         let mut total_evaluations = 0;
-        for k in 0..starts {
-            // k > 0 only when fresh starts were asked for, hence drawable.
-            if let (true, Some(draw)) = (k > 0, fresh_policy) {
-                problem.policy.set_params(&draw(fresh_seed(it, k - 1))?)?;
-            }
-            let done = total_evaluations;
-            let opt = optimize_policy(
-                model.dynamics.as_ref(),
-                &mut problem.policy,
-                problem.cost.as_ref(),
-                &x0,
-                horizon,
-                &config.budget,
-                &mut |e, j| progress(&stage(Stage::Optimising, done + e, of, Some(j))),
-                cancel,
-            )?;
+        for (k, opt) in outcomes.into_iter().enumerate() {
             total_evaluations += opt.evaluations;
             start_values.push(opt.value);
             if best.as_ref().is_none_or(|(_, b)| opt.value < b.value) {
@@ -1045,6 +1214,67 @@ mod tests {
             assert!(it.start_values.iter().any(|v| (v - min).abs() > 1e-9));
         }
         assert_eq!(p.policy.params(), r.iterations[1].policy_params);
+    }
+
+    #[test]
+    fn parallel_starts_give_the_serial_run_bit_for_bit() {
+        // Reference: the serial loop (threads = 1). With 2 and 3 threads
+        // the three starts of each iteration run on two or three copies of
+        // the controller at once; the reports (timings aside) and the final
+        // policy must be identical, bit for bit.
+        let config = |threads| LoopConfig {
+            iterations: 2,
+            budget: Budget {
+                max_line_searches: 8,
+                ..Budget::default()
+            },
+            fresh_starts: 2,
+            threads,
+            ..LoopConfig::default()
+        };
+        let run = |threads| {
+            let mut p = problem_with_fresh_policies();
+            let mut evaluations = 0;
+            let r = run_learning_loop(
+                &mut p,
+                &config(threads),
+                &mut |pr| {
+                    if pr.stage == Stage::Optimising {
+                        evaluations = evaluations.max(pr.step);
+                    }
+                },
+                &|| false,
+            )
+            .unwrap();
+            (without_timings(r), p.policy.params(), evaluations)
+        };
+        let (serial, psi, evals) = run(1);
+        assert!(evals > 0);
+        for threads in [2, 3] {
+            let (r, p, e) = run(threads);
+            assert_eq!(r, serial, "threads = {threads}");
+            assert_eq!(p, psi, "threads = {threads}");
+            assert_eq!(e, evals, "threads = {threads}: progress");
+        }
+    }
+
+    #[test]
+    fn parallel_starts_stop_on_cancel() {
+        let mut p = problem_with_fresh_policies();
+        let config = LoopConfig {
+            iterations: 1,
+            fresh_starts: 3,
+            threads: 2,
+            ..LoopConfig::default()
+        };
+        let calls = std::cell::Cell::new(0u32);
+        // Cancels once the policy search is under way.
+        let cancel = || {
+            calls.set(calls.get() + 1);
+            calls.get() > 6
+        };
+        let r = run_learning_loop(&mut p, &config, &mut |_| {}, &cancel);
+        assert!(matches!(r, Err(CoreError::Cancelled)), "{r:?}");
     }
 
     #[test]

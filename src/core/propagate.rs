@@ -54,8 +54,8 @@ use super::augmented::{AugmentedLayout, Source, trig_inputs};
 use super::dynamics::Dynamics;
 use super::moments::trig::TrigFeatures;
 use super::moments::{
-    Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Tangents,
-    check_directions, check_input,
+    Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Pullback,
+    Tangents, check_directions, check_input,
 };
 use adjoint::{Tape, Var};
 
@@ -290,8 +290,8 @@ pub(crate) fn block_on_tape(
     m: Var,
     s: Var,
 ) -> Result<(Var, Var, Var), CoreError> {
-    let (mo, j) = block.moments_with_jacobians(&tape.vector(m), tape.value(s))?;
-    Ok(tape.block(m, s, mo, j, None))
+    let (mo, pb) = block.moments_with_pullback(&tape.vector(m), tape.value(s))?;
+    Ok(tape.block(m, s, mo, pb, None))
 }
 
 fn tangents_to_dv(mo: Moments, t: Tangents) -> (Dv, Dv, Dv) {
@@ -561,6 +561,26 @@ impl Controller {
         &self.inputs
     }
 
+    /// An independent copy (same structure and parameters), for a policy
+    /// optimisation on another thread; `None` if the policy or the
+    /// squashing block cannot be copied ([`GaussianBlock::boxed_copy`]).
+    pub fn replicate(&self) -> Option<Controller> {
+        let policy = self.policy.boxed_param_copy()?;
+        let squash = match &self.squash {
+            Some(q) => Some(q.boxed_copy()?),
+            None => None,
+        };
+        Some(Controller {
+            inputs: self.inputs.clone(),
+            policy,
+            squash,
+            state_dim: self.state_dim,
+            layout: self.layout.clone(),
+            trig: self.trig.clone(),
+            input_idx: self.input_idx.clone(),
+        })
+    }
+
     /// The angle states the policy reads through sin/cos, in order of first
     /// appearance in [`Self::inputs`].
     pub fn angles(&self) -> &[usize] {
@@ -636,7 +656,7 @@ impl Controller {
         let (mo, j, pj) = self
             .policy
             .moments_with_param_jacobians(&tape.vector(mp), tape.value(sp))?;
-        let (mt, st, ct) = tape.block(mp, sp, mo, j, Some(pj));
+        let (mt, st, ct) = tape.block(mp, sp, mo, Pullback::Jacobians(Box::new(j)), Some(pj));
         let st = tape.symmetrise(st);
         let (mu, su, cpu) = match &self.squash {
             Some(q) => {

@@ -23,10 +23,10 @@ use super::{JobContext, JobError, run_cpu};
 use crate::core::CoreError;
 use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
-use crate::core::pilco::{Episode, LoopCheckpoint, LoopReport, resume_learning_loop};
+use crate::core::pilco::{Episode, LoopCheckpoint, LoopConfig, LoopReport, resume_learning_loop};
 use crate::experiment::{
     ExperimentArgs, ExperimentReport, RunIdentity, SigmaKappaOption, SparseSettings, learning_cost,
-    learning_problem, plotted_state, write_plot,
+    learning_problem_with_threads, plotted_state, write_plot,
 };
 use crate::sim::{self, Variant};
 use crate::store::Matrix;
@@ -240,13 +240,17 @@ pub async fn run(
     let store = env.store.clone();
     let rt = tokio::runtime::Handle::current();
     let (exp_id, job_id, worker_name) = (exp.id, job.id, worker.to_string());
+    let threads = env.config.job_threads();
     let out = run_cpu("experiment", move || {
         let spec = cpu_spec;
         let args = spec.to_args();
         let system = sim::by_name(&args.system, Variant::Paper)
             .map_err(|e| JobError::Failed(e.to_string()))?;
-        let mut problem = learning_problem(&args)?;
-        let config = args.loop_config();
+        let mut problem = learning_problem_with_threads(&args, threads)?;
+        let config = LoopConfig {
+            threads,
+            ..args.loop_config()
+        };
         let resumed_after = resume.as_ref().map(|c| c.state.iterations_done());
         let earlier_s = resume.as_ref().map_or(0.0, |c| c.elapsed_s);
         let started = std::time::Instant::now();

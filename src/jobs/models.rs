@@ -137,6 +137,7 @@ impl ModelRequest {
                 ..TrainOptions::default().budget
             },
             sparse: self.sparse.map(|s| s.options()),
+            ..TrainOptions::default()
         }
     }
 }
@@ -281,15 +282,21 @@ impl FittedParams {
     }
 }
 
-/// Trains a model of `req` on `data` (CPU-heavy: run it on a job thread);
-/// `cancel()` is checked before every objective evaluation.
+/// Trains a model of `req` on `data` on up to `threads` threads
+/// (CPU-heavy: run it on a job thread; the model keeps the bound for its
+/// predictions); `cancel()` is checked before every objective evaluation.
 pub fn train(
     req: &ModelRequest,
     data: &Transitions,
+    threads: usize,
     cancel: &dyn Fn() -> bool,
 ) -> Result<(DynamicsModel, FittedParams), CoreError> {
     let spec = req.to_spec()?;
-    let model = DynamicsModel::train_with_cancel(spec, data, &req.train_options(), cancel)?;
+    let opts = TrainOptions {
+        threads,
+        ..req.train_options()
+    };
+    let model = DynamicsModel::train_with_cancel(spec, data, &opts, cancel)?;
     let params = FittedParams::from_model(&model);
     Ok((model, params))
 }
@@ -466,7 +473,7 @@ mod tests {
         };
         for method in ["standard", "integral"] {
             let req = request(method, Some(sp));
-            let (model, params) = train(&req, &data, &|| false).unwrap();
+            let (model, params) = train(&req, &data, 1, &|| false).unwrap();
             assert!(model.metrics().sparse);
             assert_eq!(model.gp().support.nrows(), 20);
             let metrics = MetricsDoc::from_model(&model, 0.0);
@@ -492,7 +499,7 @@ mod tests {
                 ..sp
             }),
         );
-        let (model, params) = train(&req, &data, &|| false).unwrap();
+        let (model, params) = train(&req, &data, 1, &|| false).unwrap();
         assert!(!model.metrics().sparse && params.inducing.is_none());
         let metrics = MetricsDoc::from_model(&model, 0.0);
         let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();

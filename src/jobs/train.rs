@@ -37,12 +37,15 @@ pub async fn run(
     ctx.report("training", 0, Some(1), None);
     let started = Instant::now();
     let cpu_ctx = ctx.clone();
+    let threads = env.config.job_threads();
     let (trained, params) = run_cpu("train", move || {
         if cpu_ctx.should_stop() {
             return Err(JobError::Stopped);
         }
         let stop = cpu_ctx.clone();
-        Ok(models::train(&req, &data, &move || stop.should_stop())?)
+        Ok(models::train(&req, &data, threads, &move || {
+            stop.should_stop()
+        })?)
     })
     .await?;
     if ctx.should_stop() {

@@ -305,6 +305,7 @@ impl RunSpec {
             horizon: self.settings.horizon,
             budget: self.settings.policy_budget.budget(),
             fresh_starts: self.settings.fresh_starts,
+            ..LoopConfig::default()
         }
     }
 }

@@ -93,6 +93,7 @@ fn train_options() -> TrainOptions {
             ..Budget::default()
         },
         sparse: None,
+        ..TrainOptions::default()
     }
 }
 
@@ -230,6 +231,7 @@ fn one_factor_at_a_time() {
                     ..Budget::default()
                 },
                 fresh_starts: 0,
+                ..LoopConfig::default()
             };
             let report = run_learning_loop(&mut p, &config, &mut |_| {}, &|| false).unwrap();
             let h = report.horizon;

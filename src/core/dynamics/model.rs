@@ -291,6 +291,19 @@ impl DynamicsModel {
         })
     }
 
+    /// Lets each moment-matching call split the GP's output pairs over up
+    /// to `threads` threads when the work is large enough
+    /// ([`GpMoments::set_threads`]; results do not depend on it). New
+    /// models use one thread; training sets its own bound.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.gp.set_threads(threads);
+    }
+
+    /// The moment-matching thread bound.
+    pub fn threads(&self) -> usize {
+        self.gp.threads()
+    }
+
     /// Import path: a model from given hyperparameters (one per modelled
     /// state, modelled order, over the GP input z) and Σ_κ (F variances),
     /// conditioned on `data` (no training).
@@ -892,6 +905,10 @@ impl Dynamics for DynamicsModel {
 
     fn feature_angles(&self) -> Vec<usize> {
         self.structure.angles.clone()
+    }
+
+    fn set_threads(&mut self, threads: usize) {
+        DynamicsModel::set_threads(self, threads);
     }
 
     /// Steps 3–4 of the module doc on the propagation's joint over w: the GP

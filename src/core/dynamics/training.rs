@@ -63,6 +63,16 @@ pub struct TrainOptions {
     /// FITC (module docs of [`crate::core::gp::sparse`]) when the data has
     /// more than `threshold` transitions; `None`: always the full GP.
     pub sparse: Option<SparseOptions>,
+    /// The most threads training may use (independent GP outputs trained
+    /// at once, FITC's per-output work), and the trained model's
+    /// moment-matching bound ([`DynamicsModel::set_threads`]); ≥ 1 (0 counts
+    /// as 1). Results do not depend on it. Default: the machine's cores.
+    pub threads: usize,
+}
+
+/// The machine's cores (1 if unknown).
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 impl Default for TrainOptions {
@@ -75,6 +85,7 @@ impl Default for TrainOptions {
                 memory: 10,
             },
             sparse: None,
+            threads: available_cores(),
         }
     }
 }
@@ -85,6 +96,7 @@ impl TrainOptions {
         TrainingOptions {
             max_iterations: self.budget.max_line_searches,
             max_restarts: self.budget.max_restarts,
+            threads: self.threads.max(1),
             ..TrainingOptions::default()
         }
     }
@@ -347,7 +359,7 @@ impl DynamicsModel {
                 (gp, diag.max_jitter())
             }
             Some(sp) => {
-                let threads = TrainingOptions::default().threads;
+                let threads = opts.threads.max(1);
                 if cancel() {
                     return Err(CoreError::Cancelled);
                 }
@@ -368,7 +380,9 @@ impl DynamicsModel {
             relations,
             learned,
         };
-        DynamicsModel::from_parts(spec, gp, kappa_var, rec_noise, metrics)
+        let mut model = DynamicsModel::from_parts(spec, gp, kappa_var, rec_noise, metrics)?;
+        model.set_threads(opts.threads);
+        Ok(model)
     }
 }
 
@@ -1003,6 +1017,7 @@ pub(crate) mod tests {
                 max_evaluations: 120,
                 ..TrainOptions::default().budget
             },
+            ..TrainOptions::default()
         };
         for method in [Method::Standard, Method::Integral] {
             let m = DynamicsModel::train(

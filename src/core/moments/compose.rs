@@ -20,7 +20,7 @@
 use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector};
 
 use super::{
-    GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Tangents,
+    GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Pullback, Tangents,
     check_directions, check_input,
 };
 use crate::core::CoreError;
@@ -142,6 +142,28 @@ impl<B: GaussianBlock> GaussianBlock for Augment<B> {
         let (mi, si) = self.sub(m, s);
         let f = self.block.moments(&mi, &si)?;
         Ok(self.assemble(m, s, &f))
+    }
+    /// The inner block's pullback wrapped by [`Pullback::Augment`].
+    fn moments_with_pullback(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, Pullback), CoreError> {
+        check_input(self.input_dim, m, s)?;
+        let (mi, si) = self.sub(m, s);
+        let (f, inner) = self.block.moments_with_pullback(&mi, &si)?;
+        let mo = self.assemble(m, s, &f);
+        let idx = &self.indices;
+        let s_i = DMatrix::from_fn(self.input_dim, idx.len(), |r, q| s[(r, idx[q])]);
+        Ok((
+            mo,
+            Pullback::Augment {
+                indices: idx.clone(),
+                s_i,
+                cf: f.io,
+                inner: Box::new(inner),
+            },
+        ))
     }
     // Index arithmetic between inner and outer layouts reads clearest as loops.
     #[allow(clippy::needless_range_loop)]
@@ -435,6 +457,23 @@ impl<F: GaussianBlock, G: GaussianBlock> GaussianBlock for Chain<F, G> {
         let g = self.second.moments(&f.mean, &f.cov)?;
         Ok(Self::finish(&f, g))
     }
+    /// The parts' pullbacks composed by [`Pullback::Chain`].
+    fn moments_with_pullback(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, Pullback), CoreError> {
+        let (mut f, pf) = self.first.moments_with_pullback(m, s)?;
+        symmetrise(&mut f.cov, &mut []);
+        let (g, pg) = self.second.moments_with_pullback(&f.mean, &f.cov)?;
+        let pb = Pullback::Chain {
+            first: Box::new(pf),
+            second: Box::new(pg),
+            c1: f.io.clone(),
+            c2: g.io.clone(),
+        };
+        Ok((Self::finish(&f, g), pb))
+    }
     fn moments_with_jacobians(
         &self,
         m: &DVector<f64>,
@@ -623,6 +662,50 @@ mod tests {
         let f = |z: &DVector<f64>| sat.saturate(&lin.apply(z).unwrap()).unwrap();
         let mc = monte_carlo(&f, &m, &s, 200_000, 57);
         assert_close_to_mc(&c.moments(&m, &s).unwrap(), &mc, 5.0, 1e-12);
+    }
+
+    /// Reference: the transpose of the composite's own Jacobians
+    /// (`moments_with_jacobians`, which the finite-difference tests above
+    /// cover) applied to random output adjoints: the composed pullbacks
+    /// must give the same (m̄, s̄) to round-off, and the same moments.
+    #[test]
+    fn composite_pullbacks_equal_the_jacobian_transpose() {
+        let mut r = rng(57);
+        // The saturating cost's shape: Chain(Chain(Augment(trig), linear), sat).
+        let aug = Augment::new(5, vec![3, 1], TrigFeatures::new(2, &[0, 1]).unwrap()).unwrap();
+        let w = DMatrix::from_fn(2, 9, |_, _| r.random_range(-1.0..1.0));
+        let lin = LinearMap::new(w, random_vector(&mut r, 2, 0.5)).unwrap();
+        let sat = SineSaturation::new(&[2.0, 0.7]).unwrap();
+        let block = Chain::new(Chain::new(aug, lin).unwrap(), sat).unwrap();
+        let m = random_vector(&mut r, 5, 1.0);
+        let s = random_spd(&mut r, 5, 0.5);
+        let (mo, pb) = block.moments_with_pullback(&m, &s).unwrap();
+        let (mj, j) = block.moments_with_jacobians(&m, &s).unwrap();
+        assert!((&mo.mean - &mj.mean).amax() < 1e-14);
+        assert!((&mo.cov - &mj.cov).amax() < 1e-14);
+        assert!((&mo.io - &mj.io).amax() < 1e-14);
+        let reference = Pullback::Jacobians(Box::new(j));
+        for trial in 0..3 {
+            let mbar = DMatrix::from_fn(2, 1, |_, _| r.random_range(-1.0..1.0));
+            let sbar = DMatrix::from_fn(2, 2, |_, _| r.random_range(-1.0..1.0));
+            let cbar = DMatrix::from_fn(5, 2, |_, _| r.random_range(-1.0..1.0));
+            // Each adjoint alone, then all together.
+            let cases = [
+                (Some(&mbar), None, None),
+                (None, Some(&sbar), None),
+                (None, None, Some(&cbar)),
+                (Some(&mbar), Some(&sbar), Some(&cbar)),
+            ];
+            for (k, (a, b, c)) in cases.into_iter().enumerate() {
+                let (gm, gs) = pb.apply(a, b, c);
+                let (rm, rs) = reference.apply(a, b, c);
+                let scale = rm.amax().max(rs.amax()).max(1e-3);
+                assert!(
+                    (&gm - &rm).amax() < 1e-12 * scale && (&gs - &rs).amax() < 1e-12 * scale,
+                    "trial {trial}, case {k}: {gm} vs {rm}, {gs} vs {rs}"
+                );
+            }
+        }
     }
 
     #[test]

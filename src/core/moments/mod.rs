@@ -127,6 +127,118 @@ impl InputJacobians {
     }
 }
 
+/// The vector–Jacobian product of a block at one input (reverse mode,
+/// MATH.md §6): adjoints (M̄, S̄, C̄) of its outputs to (m̄, s̄) of its
+/// input, the transpose of the block's Jacobians (entries of s
+/// independent, as in [`InputJacobians`]).
+///
+/// Leaves keep their Jacobians (small at a leaf's own size); composites
+/// pull back through their parts, so a chain of blocks never forms the
+/// product of its parts' E² × A² Jacobians (`compose.rs`: [`compose::Chain`],
+/// [`compose::Augment`]).
+#[derive(Debug, Clone)]
+pub enum Pullback {
+    /// Through the block's Jacobians ([`InputJacobians::pullback`]).
+    Jacobians(Box<InputJacobians>),
+    /// g ∘ f with C = C₁ C₂ (C₁: A × E₁, C₂: E₁ × E₂): C̄₁ = C̄ C₂ᵀ,
+    /// C̄₂ = C₁ᵀ C̄; g's pullback gives (M̄₁, S̄₁), S̄₁ symmetrised (S₁ was),
+    /// then f's.
+    Chain {
+        first: Box<Pullback>,
+        second: Box<Pullback>,
+        c1: DMatrix<f64>,
+        c2: DMatrix<f64>,
+    },
+    /// [x; f(x_I)] with cross block X = s_{:,I} C_f and C = [I | P_I C_f]:
+    /// m̄ = M̄_x, s̄ = S̄_xx + X̄ C_fᵀ at columns I, with
+    /// X̄ = S̄_{x,f} + S̄_{f,x}ᵀ; f's adjoints M̄_f, S̄_ff and
+    /// C̄_f = s_{:,I}ᵀ X̄ + C̄_{I,f} through f's pullback, scattered to I.
+    Augment {
+        indices: Vec<usize>,
+        /// s_{:,I} (A × |I|).
+        s_i: DMatrix<f64>,
+        /// C_f (|I| × E).
+        cf: DMatrix<f64>,
+        inner: Box<Pullback>,
+    },
+}
+
+impl Pullback {
+    /// (m̄ (A), s̄ (A × A)) from the outputs' adjoints M̄ (E × 1), S̄
+    /// (E × E), C̄ (A × E); a missing adjoint counts as zero.
+    pub fn apply(
+        &self,
+        mbar: Option<&DMatrix<f64>>,
+        sbar: Option<&DMatrix<f64>>,
+        cbar: Option<&DMatrix<f64>>,
+    ) -> (DVector<f64>, DMatrix<f64>) {
+        match self {
+            Pullback::Jacobians(j) => j.pullback(mbar, sbar, cbar),
+            Pullback::Chain {
+                first,
+                second,
+                c1,
+                c2,
+            } => {
+                let c2bar = cbar.map(|c| c1.tr_mul(c));
+                let c1bar = cbar.map(|c| c * c2.transpose());
+                let (m1, s1) = second.apply(mbar, sbar, c2bar.as_ref());
+                let s1 = (&s1 + s1.transpose()) * 0.5;
+                let m1 = DMatrix::from_column_slice(m1.len(), 1, m1.as_slice());
+                first.apply(Some(&m1), Some(&s1), c1bar.as_ref())
+            }
+            Pullback::Augment {
+                indices,
+                s_i,
+                cf,
+                inner,
+            } => {
+                let (a, e, b) = (s_i.nrows(), cf.ncols(), indices.len());
+                let mut gm = DVector::zeros(a);
+                let mut gs = DMatrix::zeros(a, a);
+                let mut mf = DMatrix::zeros(e, 1);
+                let mut sf = DMatrix::zeros(e, e);
+                let mut cfbar = DMatrix::zeros(b, e);
+                if let Some(mb) = mbar {
+                    for r in 0..a {
+                        gm[r] = mb[r];
+                    }
+                    for c in 0..e {
+                        mf[c] = mb[a + c];
+                    }
+                }
+                if let Some(sb) = sbar {
+                    gs.copy_from(&sb.view((0, 0), (a, a)));
+                    sf.copy_from(&sb.view((a, a), (e, e)));
+                    let xbar = sb.view((0, a), (a, e)) + sb.view((a, 0), (e, a)).transpose();
+                    let g = &xbar * cf.transpose();
+                    for (k, &ik) in indices.iter().enumerate() {
+                        for r in 0..a {
+                            gs[(r, ik)] += g[(r, k)];
+                        }
+                    }
+                    cfbar.gemm_tr(1.0, s_i, &xbar, 0.0);
+                }
+                if let Some(cb) = cbar {
+                    for (k, &ik) in indices.iter().enumerate() {
+                        for c in 0..e {
+                            cfbar[(k, c)] += cb[(ik, a + c)];
+                        }
+                    }
+                }
+                let (mi, si) = inner.apply(Some(&mf), Some(&sf), Some(&cfbar));
+                for (p, &ip) in indices.iter().enumerate() {
+                    gm[ip] += mi[p];
+                    for (q, &iq) in indices.iter().enumerate() {
+                        gs[(ip, iq)] += si[(p, q)];
+                    }
+                }
+                (gm, gs)
+            }
+        }
+    }
+}
+
 impl ParamJacobians {
     /// Adds ψ̄ = J_{M,ψ}ᵀ M̄ + J_{S,ψ}ᵀ vec S̄ + J_{C,ψ}ᵀ vec C̄ to `grad`
     /// (P), as [`InputJacobians::pullback`].
@@ -228,6 +340,25 @@ pub trait GaussianBlock {
         let t = j.contract(dm, ds, want_io)?;
         Ok((mo, t))
     }
+
+    /// Moments and their [`Pullback`] (the reverse-mode counterpart of
+    /// [`Self::moments_with_jacobians`]). The default keeps the Jacobians;
+    /// composites pull back through their parts.
+    fn moments_with_pullback(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, Pullback), CoreError> {
+        let (mo, j) = self.moments_with_jacobians(m, s)?;
+        Ok((mo, Pullback::Jacobians(Box::new(j))))
+    }
+
+    /// An independent copy of the block, for a computation on another
+    /// thread (the controller of a parallel policy start); `None` (the
+    /// default) if the block cannot be copied, and the caller stays serial.
+    fn boxed_copy(&self) -> Option<Box<dyn GaussianBlock + Send + Sync>> {
+        None
+    }
 }
 
 /// A block with tunable parameters ψ (policies).
@@ -275,6 +406,11 @@ pub trait ParametricBlock: GaussianBlock {
         let mut c = t.dio.columns_mut(param_offset, p);
         c += &pj.dio_dp;
         Ok((mo, t))
+    }
+
+    /// As [`GaussianBlock::boxed_copy`], keeping the parameters.
+    fn boxed_param_copy(&self) -> Option<Box<dyn ParametricBlock + Send + Sync>> {
+        None
     }
 }
 

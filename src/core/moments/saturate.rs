@@ -129,6 +129,10 @@ impl SineSaturation {
 }
 
 impl GaussianBlock for SineSaturation {
+    fn boxed_copy(&self) -> Option<Box<dyn GaussianBlock + Send + Sync>> {
+        Some(Box::new(self.clone()))
+    }
+
     fn input_dim(&self) -> usize {
         self.upper.len()
     }

@@ -107,6 +107,10 @@ impl LinearPolicy {
 }
 
 impl GaussianBlock for LinearPolicy {
+    fn boxed_copy(&self) -> Option<Box<dyn GaussianBlock + Send + Sync>> {
+        Some(Box::new(self.clone()))
+    }
+
     fn input_dim(&self) -> usize {
         self.w.ncols()
     }
@@ -128,6 +132,10 @@ impl GaussianBlock for LinearPolicy {
 }
 
 impl ParametricBlock for LinearPolicy {
+    fn boxed_param_copy(&self) -> Option<Box<dyn ParametricBlock + Send + Sync>> {
+        Some(Box::new(self.clone()))
+    }
+
     fn n_params(&self) -> usize {
         self.w.len() + self.b.len()
     }

@@ -450,6 +450,10 @@ impl<'p> Chain<'p> {
 }
 
 impl GaussianBlock for RbfPolicy {
+    fn boxed_copy(&self) -> Option<Box<dyn GaussianBlock + Send + Sync>> {
+        Some(Box::new(self.clone()))
+    }
+
     fn input_dim(&self) -> usize {
         self.centres.ncols()
     }
@@ -477,6 +481,10 @@ impl GaussianBlock for RbfPolicy {
 }
 
 impl ParametricBlock for RbfPolicy {
+    fn boxed_param_copy(&self) -> Option<Box<dyn ParametricBlock + Send + Sync>> {
+        Some(Box::new(self.clone()))
+    }
+
     fn n_params(&self) -> usize {
         let (n, a) = self.centres.shape();
         let u = self.targets.ncols();

@@ -23,7 +23,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use crate::core::dynamics::StateAdjoint;
-use crate::core::moments::{InputJacobians, ParamJacobians};
+use crate::core::moments::{ParamJacobians, Pullback as BlockPullback};
 
 /// A value recorded on a [`Tape`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -53,9 +53,10 @@ enum Op {
 /// How a block call maps its outputs' adjoints to its inputs'.
 enum Pullback {
     /// A Gaussian block, inputs (m, s), outputs (M, S, C), through its
-    /// Jacobians; with parameter Jacobians for the policy (ψ̄ += J_ψᵀ ȳ).
+    /// [`BlockPullback`]; with parameter Jacobians for the policy
+    /// (ψ̄ += J_ψᵀ ȳ).
     Block {
-        jac: Box<InputJacobians>,
+        pullback: BlockPullback,
         params: Option<Box<ParamJacobians>>,
     },
     /// The dynamics model: inputs (m_w, S_w), outputs (μ', Σ').
@@ -170,14 +171,15 @@ impl Tape {
             .collect()
     }
 
-    /// A Gaussian block at (m, s): its (M, S, C) and, for the policy, its
-    /// parameter Jacobians (the parameters are the gradient's entries).
+    /// A Gaussian block at (m, s): its (M, S, C), its pullback and, for the
+    /// policy, its parameter Jacobians (the parameters are the gradient's
+    /// entries).
     pub fn block(
         &mut self,
         m: Var,
         s: Var,
         moments: crate::core::moments::Moments,
-        jac: InputJacobians,
+        pullback: BlockPullback,
         params: Option<ParamJacobians>,
     ) -> (Var, Var, Var) {
         let e = moments.mean.len();
@@ -186,7 +188,7 @@ impl Tape {
             [m, s],
             vec![mean, moments.cov, moments.io],
             Pullback::Block {
-                jac: Box::new(jac),
+                pullback,
                 params: params.map(Box::new),
             },
         );
@@ -226,8 +228,8 @@ impl Tape {
                 }
                 let call = &self.calls[*c];
                 let (gm, gs) = match &call.pullback {
-                    Pullback::Block { jac, params } => {
-                        block_pullback(jac, params.as_deref(), &outs, &self.values, call, grad)
+                    Pullback::Block { pullback, params } => {
+                        block_pullback(pullback, params.as_deref(), &outs, &self.values, call, grad)
                     }
                     Pullback::Dynamics(a) => {
                         // The outputs (μ', Σ') are the two nodes after the call.
@@ -311,11 +313,10 @@ fn add_into(slot: &mut Option<DMatrix<f64>>, g: &DMatrix<f64>) {
     }
 }
 
-/// Pullback of a block through its Jacobians (layout of
-/// [`crate::core::moments`]): m̄ = J_{M,m}ᵀ M̄ + J_{S,m}ᵀ vec S̄ + J_{C,m}ᵀ vec C̄,
-/// vec s̄ likewise with the s-Jacobians, and ψ̄ with the parameter ones.
+/// Pullback of a block ([`BlockPullback::apply`]), and ψ̄ += J_ψᵀ ȳ with
+/// its parameter Jacobians if it has parameters.
 fn block_pullback(
-    jac: &InputJacobians,
+    jac: &BlockPullback,
     params: Option<&ParamJacobians>,
     outs: &[Option<DMatrix<f64>>],
     values: &[DMatrix<f64>],
@@ -324,7 +325,7 @@ fn block_pullback(
 ) -> (DMatrix<f64>, DMatrix<f64>) {
     let a = values[call.inputs[0].0].nrows();
     let (mbar, sbar, cbar) = (outs[0].as_ref(), outs[1].as_ref(), outs[2].as_ref());
-    let (gm, gs) = jac.pullback(mbar, sbar, cbar);
+    let (gm, gs) = jac.apply(mbar, sbar, cbar);
     if let Some(p) = params {
         p.pullback_into(mbar, sbar, cbar, grad);
     }

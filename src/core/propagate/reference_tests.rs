@@ -538,6 +538,7 @@ fn bench_problem_floor_and_value() {
             ..Budget::default()
         },
         sparse: None,
+        ..TrainOptions::default()
     };
     let model = DynamicsModel::train(spec, &data, &opts).unwrap();
     let ctrl = crate::experiment::controller(system.as_ref(), None, 1).unwrap();

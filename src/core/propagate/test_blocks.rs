@@ -72,6 +72,9 @@ impl SinBlock {
 }
 
 impl GaussianBlock for SinBlock {
+    fn boxed_copy(&self) -> Option<Box<dyn GaussianBlock + Send + Sync>> {
+        Some(Box::new(self.clone()))
+    }
     fn input_dim(&self) -> usize {
         self.a.len()
     }
@@ -116,6 +119,9 @@ impl GaussianBlock for SinBlock {
 pub struct SinPolicy(pub SinBlock);
 
 impl GaussianBlock for SinPolicy {
+    fn boxed_copy(&self) -> Option<Box<dyn GaussianBlock + Send + Sync>> {
+        Some(Box::new(self.clone()))
+    }
     fn input_dim(&self) -> usize {
         self.0.input_dim()
     }
@@ -135,6 +141,9 @@ impl GaussianBlock for SinPolicy {
 }
 
 impl ParametricBlock for SinPolicy {
+    fn boxed_param_copy(&self) -> Option<Box<dyn ParametricBlock + Send + Sync>> {
+        Some(Box::new(self.clone()))
+    }
     fn n_params(&self) -> usize {
         self.0.a.len() + 2
     }

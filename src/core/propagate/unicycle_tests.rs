@@ -66,6 +66,7 @@ pub(super) fn trained_model(method: &str) -> DynamicsModel {
             ..Budget::default()
         },
         sparse: None,
+        ..TrainOptions::default()
     };
     DynamicsModel::train(spec, &data, &opts).unwrap()
 }
