@@ -20,6 +20,7 @@ use uuid::Uuid;
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::dynamics::model::{gp_inputs, modelled_targets};
+use crate::core::dynamics::training::TrainWatch;
 use crate::core::dynamics::{DynamicsModel, TrainOptions, TrainingMetrics};
 use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::{PredictiveGp, SeArdHyper};
@@ -284,19 +285,20 @@ impl FittedParams {
 
 /// Trains a model of `req` on `data` on up to `threads` threads
 /// (CPU-heavy: run it on a job thread; the model keeps the bound for its
-/// predictions); `cancel()` is checked before every objective evaluation.
+/// predictions); `watch.cancel` is checked after every objective
+/// evaluation, and `watch` counts the optimiser's steps.
 pub fn train(
     req: &ModelRequest,
     data: &Transitions,
     threads: usize,
-    cancel: &dyn Fn() -> bool,
+    watch: &TrainWatch,
 ) -> Result<(DynamicsModel, FittedParams), CoreError> {
     let spec = req.to_spec()?;
     let opts = TrainOptions {
         threads,
         ..req.train_options()
     };
-    let model = DynamicsModel::train_with_cancel(spec, data, &opts, cancel)?;
+    let model = DynamicsModel::train_watched(spec, data, &opts, watch)?;
     let params = FittedParams::from_model(&model);
     Ok((model, params))
 }
@@ -473,7 +475,7 @@ mod tests {
         };
         for method in ["standard", "integral"] {
             let req = request(method, Some(sp));
-            let (model, params) = train(&req, &data, 1, &|| false).unwrap();
+            let (model, params) = train(&req, &data, 1, &TrainWatch::default()).unwrap();
             assert!(model.metrics().sparse);
             assert_eq!(model.gp().support.nrows(), 20);
             let metrics = MetricsDoc::from_model(&model, 0.0);
@@ -499,7 +501,7 @@ mod tests {
                 ..sp
             }),
         );
-        let (model, params) = train(&req, &data, 1, &|| false).unwrap();
+        let (model, params) = train(&req, &data, 1, &TrainWatch::default()).unwrap();
         assert!(!model.metrics().sparse && params.inducing.is_none());
         let metrics = MetricsDoc::from_model(&model, 0.0);
         let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();
