@@ -62,12 +62,13 @@ pub async fn run(
         env.config.progress_interval(),
     ));
     let cpu_ctx = ctx.clone();
+    let threads = env.config.job_threads();
     let cpu_watch = watch.clone();
     let trained = run_cpu("train", move || {
         if cpu_ctx.should_stop() {
             return Err(JobError::Stopped);
         }
-        Ok(models::train(&req, &data, &cpu_watch)?)
+        Ok(models::train(&req, &data, threads, &cpu_watch)?)
     })
     .await;
     reporter.abort();
