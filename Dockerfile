@@ -18,6 +18,9 @@ COPY --from=builder /usr/local/bin/pilcod /usr/local/bin/pilcod
 USER pilcod
 WORKDIR /data
 VOLUME ["/data"]
+# Listening beyond loopback needs a bearer token: run with
+#   docker run -e PILCOD_API_TOKEN=$(openssl rand -hex 32) -p 8080:8080 -v pilcod-data:/data pilcod
+# (several tokens: comma-separated; PILCOD_READ_ONLY_TOKEN for readers).
 ENV PILCOD_BIND=0.0.0.0:8080 \
     PILCOD_DATABASE_URL=sqlite:///data/pilcod.db \
     PILCOD_LOG_FORMAT=json

@@ -132,6 +132,29 @@ pub struct Config {
     #[arg(long, env = "PILCOD_STUDIES_DIR")]
     pub studies_dir: Option<PathBuf>,
 
+    /// Bearer token clients must send (`Authorization: Bearer <token>`) on
+    /// /v1; several: repeat the flag or separate them with commas. Without
+    /// any token the API is open, and only a loopback address is served
+    /// unless --insecure-no-auth is given.
+    #[arg(long, env = "PILCOD_API_TOKEN", value_delimiter = ',')]
+    pub api_token: Vec<String>,
+
+    /// Bearer tokens that may only read (GET and HEAD; anything else 403).
+    #[arg(long, env = "PILCOD_READ_ONLY_TOKEN", value_delimiter = ',')]
+    pub read_only_token: Vec<String>,
+
+    /// Serve without any token even on a non-loopback address.
+    #[arg(long, env = "PILCOD_INSECURE_NO_AUTH")]
+    pub insecure_no_auth: bool,
+
+    /// /metrics needs a token too (by default it is open, like /healthz).
+    #[arg(long, env = "PILCOD_METRICS_AUTH")]
+    pub metrics_auth: bool,
+
+    /// /docs and /api/openapi.json need a token too.
+    #[arg(long, env = "PILCOD_DOCS_AUTH")]
+    pub docs_auth: bool,
+
     /// Keep a study's run folder after its summary is stored (or it is
     /// cancelled), for inspection; by default it is removed then.
     #[arg(long, env = "PILCOD_KEEP_STUDY_RUNS")]

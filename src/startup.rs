@@ -29,6 +29,14 @@ pub struct Application {
 impl Application {
     /// Opens (creating and migrating) the database and binds the address.
     pub async fn build(config: Config) -> anyhow::Result<Self> {
+        let tokens = http::auth::Tokens::from_config(&config);
+        if !tokens.enabled() && !config.bind.ip().is_loopback() && !config.insecure_no_auth {
+            anyhow::bail!(
+                "refusing to listen on {} without an API token: set --api-token \
+                 (PILCOD_API_TOKEN), or pass --insecure-no-auth to serve it open",
+                config.bind
+            );
+        }
         let store = Store::connect(&config.database_url)
             .await
             .with_context(|| format!("opening database {}", config.database_url))?;
@@ -41,6 +49,7 @@ impl Application {
             wake: Arc::new(Notify::new()),
             metrics: http::health::metrics_handle(),
             shutting_down: Arc::new(AtomicBool::new(false)),
+            tokens: Arc::new(tokens),
             models: Default::default(),
         };
         Ok(Self { listener, state })

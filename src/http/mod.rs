@@ -3,6 +3,7 @@
 //! the store, the core or the queue, and maps the result; the SQL lives in
 //! [`crate::store`], the numerics in [`crate::core`].
 
+pub mod auth;
 pub mod datasets;
 pub mod error;
 pub mod experiments;
@@ -25,12 +26,12 @@ use std::sync::atomic::AtomicBool;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::http::Request;
-use axum::routing::{get, post};
 use metrics_exporter_prometheus::PrometheusHandle;
 use tokio::sync::Notify;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
+use utoipa_axum::router::OpenApiRouter;
 use utoipa_swagger_ui::SwaggerUi;
 
 use crate::config::Config;
@@ -47,6 +48,8 @@ pub struct AppState {
     pub metrics: PrometheusHandle,
     /// Set when shutdown begins (readiness turns 503).
     pub shutting_down: Arc<AtomicBool>,
+    /// The bearer tokens (none: the API is open).
+    pub tokens: Arc<auth::Tokens>,
     /// Rebuilt models, shared with the workers.
     pub models: crate::jobs::models::ModelCache,
 }
@@ -58,78 +61,64 @@ impl AppState {
     }
 }
 
+/// Every operation of the API, registered with its OpenAPI description
+/// (utoipa-axum): the router serves exactly the paths and methods the
+/// document lists, so a test generated from [`openapi::api_doc`] covers
+/// every route.
+pub fn api_routes() -> OpenApiRouter<AppState> {
+    use utoipa::OpenApi;
+    use utoipa_axum::routes;
+    OpenApiRouter::with_openapi(openapi::ApiDoc::openapi())
+        .routes(routes!(health::healthz))
+        .routes(routes!(health::readyz))
+        .routes(routes!(health::metrics_endpoint))
+        .routes(routes!(datasets::create_dataset, datasets::list_datasets))
+        .routes(routes!(datasets::get_dataset, datasets::delete_dataset))
+        .routes(routes!(datasets::create_rollout, datasets::list_rollouts))
+        .routes(routes!(datasets::get_rollout, datasets::delete_rollout))
+        .routes(routes!(models::create_model, models::list_models))
+        .routes(routes!(models::get_model, models::delete_model))
+        .routes(routes!(models::predict))
+        .routes(routes!(policies::optimize))
+        .routes(routes!(policies::list_policies))
+        .routes(routes!(policies::get_policy, policies::delete_policy))
+        .routes(routes!(policies::act))
+        .routes(routes!(
+            experiments::create_experiment,
+            experiments::list_experiments
+        ))
+        .routes(routes!(
+            experiments::get_experiment,
+            experiments::delete_experiment
+        ))
+        .routes(routes!(experiments::get_report))
+        .routes(routes!(experiments::get_plot))
+        .routes(routes!(studies::create_study, studies::list_studies))
+        .routes(routes!(studies::get_study, studies::delete_study))
+        .routes(routes!(studies::get_summary))
+        .routes(routes!(studies::get_figure))
+        .routes(routes!(jobs::list_jobs))
+        .routes(routes!(jobs::get_job, jobs::delete_job))
+        .routes(routes!(jobs::cancel_job))
+}
+
 /// The whole API: routes, Swagger UI at `/docs`, and the layers (request
 /// ids, tracing spans, metrics, timeout, body limit, panic → 500).
 pub fn router(state: AppState) -> Router {
     let body_limit = state.config.max_body_bytes;
     let timeout = state.config.request_timeout();
-    let v1 = Router::new()
-        .route(
-            "/datasets",
-            post(datasets::create_dataset).get(datasets::list_datasets),
-        )
-        .route(
-            "/datasets/{id}",
-            get(datasets::get_dataset).delete(datasets::delete_dataset),
-        )
-        .route(
-            "/datasets/{id}/rollouts",
-            post(datasets::create_rollout).get(datasets::list_rollouts),
-        )
-        .route(
-            "/datasets/{id}/rollouts/{rollout_id}",
-            get(datasets::get_rollout).delete(datasets::delete_rollout),
-        )
-        .route(
-            "/models",
-            post(models::create_model).get(models::list_models),
-        )
-        .route(
-            "/models/{id}",
-            get(models::get_model).delete(models::delete_model),
-        )
-        .route("/models/{id}/predict", post(models::predict))
-        .route("/policies/optimize", post(policies::optimize))
-        .route("/policies", get(policies::list_policies))
-        .route(
-            "/policies/{id}",
-            get(policies::get_policy).delete(policies::delete_policy),
-        )
-        .route("/policies/{id}/act", post(policies::act))
-        .route(
-            "/experiments",
-            post(experiments::create_experiment).get(experiments::list_experiments),
-        )
-        .route(
-            "/experiments/{id}",
-            get(experiments::get_experiment).delete(experiments::delete_experiment),
-        )
-        .route("/experiments/{id}/report", get(experiments::get_report))
-        .route("/experiments/{id}/plot.svg", get(experiments::get_plot))
-        .route(
-            "/studies",
-            post(studies::create_study).get(studies::list_studies),
-        )
-        .route(
-            "/studies/{id}",
-            get(studies::get_study).delete(studies::delete_study),
-        )
-        .route("/studies/{id}/summary", get(studies::get_summary))
-        .route("/studies/{id}/figures/{name}", get(studies::get_figure))
-        .route("/jobs", get(jobs::list_jobs))
-        .route("/jobs/{id}", get(jobs::get_job).delete(jobs::delete_job))
-        .route("/jobs/{id}/cancel", post(jobs::cancel_job));
-
+    let (api, _) = api_routes().split_for_parts();
     Router::new()
-        .route("/healthz", get(health::healthz))
-        .route("/readyz", get(health::readyz))
-        .route("/metrics", get(health::metrics_endpoint))
-        .nest("/v1", v1)
+        .merge(api)
         .merge(SwaggerUi::new("/docs").url("/api/openapi.json", openapi::api_doc()))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .with_state(state)
+        .with_state(state.clone())
         .layer(DefaultBodyLimit::max(body_limit))
+        .layer(axum::middleware::from_fn_with_state(
+            state,
+            auth::require_token,
+        ))
         .layer(axum::middleware::from_fn(health::track_requests))
         .layer(axum::middleware::from_fn_with_state(
             timeout,

@@ -6,22 +6,10 @@
 use utoipa::OpenApi;
 
 use super::error::{ErrorBody, ErrorDetail};
-use super::{datasets, experiments, health, jobs, models, policies, studies};
 
 #[derive(OpenApi)]
 #[openapi(
     info(title = "pilcod", description = "Gaussian-process dynamics models with known position–velocity relations, and PILCO policy search, as a service."),
-    paths(
-        health::healthz, health::readyz, health::metrics_endpoint,
-        datasets::create_dataset, datasets::list_datasets, datasets::get_dataset, datasets::delete_dataset,
-        datasets::create_rollout, datasets::list_rollouts, datasets::get_rollout, datasets::delete_rollout,
-        models::create_model, models::list_models, models::get_model, models::delete_model, models::predict,
-        policies::optimize, policies::list_policies, policies::get_policy, policies::delete_policy, policies::act,
-        experiments::create_experiment, experiments::list_experiments, experiments::get_experiment, experiments::delete_experiment,
-        experiments::get_report, experiments::get_plot,
-        studies::create_study, studies::list_studies, studies::get_study, studies::delete_study, studies::get_summary, studies::get_figure,
-        jobs::list_jobs, jobs::get_job, jobs::delete_job, jobs::cancel_job,
-    ),
     components(schemas(ErrorBody, ErrorDetail)),
     tags(
         (name = "health", description = "Liveness, readiness, metrics"),
@@ -36,7 +24,7 @@ use super::{datasets, experiments, health, jobs, models, policies, studies};
 pub struct ApiDoc;
 
 pub fn api_doc() -> utoipa::openapi::OpenApi {
-    let mut doc = ApiDoc::openapi();
+    let (_, mut doc) = super::api_routes().split_for_parts();
     doc.info.version = env!("CARGO_PKG_VERSION").to_string();
     add_common_responses(&mut doc);
     doc
