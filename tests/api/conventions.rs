@@ -117,7 +117,11 @@ async fn asymmetric_action_bounds_and_uploads_outside_them() {
         "{b}"
     );
     let (_, list) = app.get(&rollouts).await;
-    assert_eq!(list.as_array().unwrap().len(), 0, "nothing stored: {list}");
+    assert_eq!(
+        list["items"].as_array().unwrap().len(),
+        0,
+        "nothing stored: {list}"
+    );
     for seed in 1..=2 {
         let (s, b) = app
             .post(&rollouts, &trajectory_in(25, seed, -1.0, 3.0))
@@ -149,7 +153,7 @@ async fn asymmetric_action_bounds_and_uploads_outside_them() {
         assert!(msg.contains(mention), "{bounds}: {msg}");
     }
     let (_, all) = app.get("/v1/datasets").await;
-    assert_eq!(all.as_array().unwrap().len(), 2);
+    assert_eq!(all["items"].as_array().unwrap().len(), 2);
 
     // The policy saturates to [lo, hi] (sine saturation to the range).
     let model = standard_model(&app, &ds).await;
@@ -334,8 +338,8 @@ async fn cost_conventions_and_what_a_policy_was_made_with() {
     }
     let (_, after) = app.get("/v1/jobs").await;
     assert_eq!(
-        before.as_array().unwrap().len(),
-        after.as_array().unwrap().len()
+        before["items"].as_array().unwrap().len(),
+        after["items"].as_array().unwrap().len()
     );
     app.shutdown().await;
 }

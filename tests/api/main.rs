@@ -11,6 +11,7 @@ mod concurrency;
 mod conventions;
 mod crash;
 mod datasets;
+mod deletion;
 mod experiments;
 mod jobs;
 mod models;

@@ -466,9 +466,13 @@ async fn bad_relations_are_refused_naming_the_field() {
         );
     }
     let (_, list) = app.get("/v1/datasets").await;
-    assert_eq!(list.as_array().unwrap().len(), 1, "{list}");
+    assert_eq!(list["items"].as_array().unwrap().len(), 1, "{list}");
     let (_, jobs) = app.get("/v1/jobs").await;
-    assert_eq!(jobs.as_array().map_or(usize::MAX, Vec::len), 0, "{jobs}");
+    assert_eq!(
+        jobs["items"].as_array().map_or(usize::MAX, Vec::len),
+        0,
+        "{jobs}"
+    );
     app.shutdown().await;
 }
 
