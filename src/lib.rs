@@ -13,7 +13,8 @@
 //!   Euler twin, cart-pole, unicycle) behind one `System` trait,
 //!   integrated with Dormand–Prince (or stepped by their own map).
 //! - `store`, `jobs`, `http`: the service edge (SQLite repositories, the
-//!   durable job queue and worker pool, the axum API).
+//!   durable job queue and worker pool, the axum API with its job event
+//!   stream and the HTML dashboard that renders what the API answers).
 //! - `experiment`, `study`, `checkpoint`: the learning loop on the built-in
 //!   systems from the command line; a run checkpoints after every iteration
 //!   and a killed run resumes from its last finished one.

@@ -10,6 +10,13 @@
 //! (`/docs`, `/api/openapi.json`) need a token with `--metrics-auth` and
 //! `--docs-auth`. A read-only token may only read (GET, HEAD): anything
 //! else is 403.
+//!
+//! Browsers cannot put a header on a link, a form or an `EventSource`, so
+//! the dashboard's login form (`/ui/login`) checks a token and sets it as
+//! the `HttpOnly`, `SameSite=Strict` cookie [`COOKIE`], which every
+//! protected path accepts in place of the header (the header wins when
+//! both are sent). A write authenticated by the cookie must also come from
+//! the server's own origin (`Origin` or `Referer`), or it is 403.
 
 use axum::extract::{Request, State};
 use axum::http::{Method, header};
@@ -73,12 +80,31 @@ impl Tokens {
     }
 }
 
-/// Whether `path` needs a token (when tokens are configured).
+/// Whether `path` needs a token (when tokens are configured): `/v1`, the
+/// dashboard (all but its login page), and with `--metrics-auth` /
+/// `--docs-auth` the metrics and the documentation.
 pub fn protected(path: &str, config: &Config) -> bool {
     path == "/v1"
         || path.starts_with("/v1/")
+        || (path == "/" || (path.starts_with("/ui/") && path != LOGIN_PATH))
         || (config.metrics_auth && path == "/metrics")
         || (config.docs_auth && (path.starts_with("/docs") || path == "/api/openapi.json"))
+}
+
+/// The dashboard's login form (always open).
+pub const LOGIN_PATH: &str = "/ui/login";
+
+/// The cookie the login form sets: the token itself, `HttpOnly`,
+/// `SameSite=Strict`, for the whole site. Browsers' `EventSource` (and
+/// plain links and forms) cannot send an `Authorization` header, so the
+/// dashboard and `GET /v1/jobs/{id}/events` accept the token this way too.
+pub const COOKIE: &str = "pilcod_token";
+
+/// How a request presented its token.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Via {
+    Header,
+    Cookie,
 }
 
 /// The token of an `Authorization: Bearer <token>` header.
@@ -88,21 +114,80 @@ fn bearer(req: &Request) -> Option<&str> {
     scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
 }
 
+/// The value of cookie `name` among the request's `Cookie` headers.
+pub fn cookie<'a>(headers: &'a axum::http::HeaderMap, name: &str) -> Option<&'a str> {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|pair| pair.trim().split_once('='))
+        .find(|(k, _)| *k == name)
+        .map(|(_, v)| v.trim())
+}
+
+/// The presented token: the `Authorization` header when there is one,
+/// else the dashboard's cookie.
+fn presented(req: &Request) -> Option<(&str, Via)> {
+    if req.headers().contains_key(header::AUTHORIZATION) {
+        return bearer(req).map(|t| (t, Via::Header));
+    }
+    cookie(req.headers(), COOKIE).map(|t| (t, Via::Cookie))
+}
+
+/// Whether a request's `Origin` (else `Referer`) is this server (its
+/// `Host`): a cookie-authenticated request that changes anything must come
+/// from the dashboard's own pages (besides `SameSite=Strict`, against
+/// cross-site request forgery).
+fn same_origin(req: &Request) -> bool {
+    same_origin_headers(req.headers())
+}
+
+/// [`same_origin`] on a request's headers.
+pub fn same_origin_headers(h: &axum::http::HeaderMap) -> bool {
+    let Some(host) = h.get(header::HOST).and_then(|v| v.to_str().ok()) else {
+        return false;
+    };
+    let from = h
+        .get(header::ORIGIN)
+        .or_else(|| h.get(header::REFERER))
+        .and_then(|v| v.to_str().ok());
+    from.and_then(|o| o.split_once("://"))
+        .map(|(_, rest)| rest.split('/').next().unwrap_or(""))
+        .is_some_and(|authority| authority.eq_ignore_ascii_case(host))
+}
+
 /// Answers 401 (with `WWW-Authenticate`) without a valid token on a
-/// protected path, 403 for a read-only token on anything but GET/HEAD.
+/// protected path — the login form instead on the dashboard's pages —,
+/// 403 for a read-only token on anything but GET/HEAD, and 403 for a
+/// cookie-authenticated write from another origin.
 pub async fn require_token(State(app): State<AppState>, req: Request, next: Next) -> Response {
-    if !app.tokens.enabled() || !protected(req.uri().path(), &app.config) {
+    let path = req.uri().path();
+    if !app.tokens.enabled() || !protected(path, &app.config) {
         return next.run(req).await;
     }
-    match bearer(&req).and_then(|t| app.tokens.scope_of(t)) {
+    let reading = matches!(*req.method(), Method::GET | Method::HEAD);
+    let scope = presented(&req).and_then(|(t, via)| Some((app.tokens.scope_of(t)?, via)));
+    match scope {
+        None if !path.starts_with("/v1") && reading => {
+            super::dashboard::login_required(req.uri()).into_response()
+        }
         None => ApiError::Unauthorized(
-            "a valid bearer token is required (Authorization: Bearer <token>)".into(),
+            "a valid bearer token is required (Authorization: Bearer <token>, \
+             or the dashboard's login cookie)"
+                .into(),
         )
         .into_response(),
-        Some(Scope::ReadOnly) if !matches!(*req.method(), Method::GET | Method::HEAD) => {
+        Some((Scope::ReadOnly, _)) if !reading => {
             ApiError::Forbidden("this token is read-only (GET and HEAD only)".into())
                 .into_response()
         }
+        Some((_, Via::Cookie)) if !reading && !same_origin(&req) => ApiError::Forbidden(
+            "a cookie-authenticated write must come from this server's own pages \
+             (Origin); other clients send Authorization: Bearer <token>"
+                .into(),
+        )
+        .into_response(),
         Some(_) => next.run(req).await,
     }
 }

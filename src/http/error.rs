@@ -113,7 +113,7 @@ impl ApiError {
         }
     }
 
-    fn code_and_message(&self) -> (&'static str, String) {
+    pub fn code_and_message(&self) -> (&'static str, String) {
         match self {
             ApiError::BadRequest { code, message } | ApiError::Invalid { code, message } => {
                 (code, message.clone())

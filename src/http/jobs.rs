@@ -12,7 +12,8 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiQuery, parse_id};
 use super::list::{List, page_request};
 use crate::store::jobs::{Job, JobStatus};
-use axum::http::StatusCode;
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::Response;
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
@@ -116,6 +117,28 @@ pub struct JobQuery {
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
     pub cursor: Option<String>,
+    /// Only jobs whose `updated_at` is at or after this instant (RFC 3339,
+    /// e.g. `2026-01-01T12:00:00.000Z`): poll with the largest `updated_at`
+    /// seen so far to get what changed since (that job comes again).
+    pub updated_since: Option<String>,
+}
+
+/// Parses `updated_since` into the store's timestamp form.
+fn updated_since(raw: Option<&str>) -> ApiResult<Option<String>> {
+    raw.map(|r| {
+        DateTime::parse_from_rfc3339(r)
+            .map(|t| {
+                t.with_timezone(&Utc)
+                    .to_rfc3339_opts(chrono::SecondsFormat::Millis, true)
+            })
+            .map_err(|e| {
+                ApiError::bad_request(
+                    "invalid_query",
+                    format!("updated_since: {r:?} is not an RFC 3339 time ({e})"),
+                )
+            })
+    })
+    .transpose()
 }
 
 #[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobQuery),
@@ -125,22 +148,34 @@ pub async fn list_jobs(
     ApiQuery(q): ApiQuery<JobQuery>,
 ) -> ApiResult<Json<List<JobDto>>> {
     let page = page_request(q.limit, q.cursor.as_deref())?;
+    let since = updated_since(q.updated_since.as_deref())?;
     let jobs = app
         .store
-        .list_jobs(q.status.map(Into::into), q.kind.as_deref(), &page)
+        .list_jobs(
+            q.status.map(Into::into),
+            q.kind.as_deref(),
+            since.as_deref(),
+            &page,
+        )
         .await?;
     Ok(Json(List::of(jobs, |j| Ok(j.into()))?))
 }
 
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
     params(("id" = Uuid, Path, description = "Job id")),
-    responses((status = 200, body = JobDto), (status = 404, body = ErrorBody)))]
+    responses(
+        (status = 200, body = JobDto,
+         headers(("ETag" = String, description = "Changes whenever the job does"))),
+        (status = 304, description = "`If-None-Match` names the current `ETag`: unchanged (no body)"),
+        (status = 404, body = ErrorBody)))]
 pub async fn get_job(
     State(app): State<AppState>,
     Path(id): Path<String>,
-) -> ApiResult<Json<JobDto>> {
+    headers: HeaderMap,
+) -> ApiResult<Response> {
     let id = parse_id("job", &id)?;
-    Ok(Json(app.store.get_job(id).await?.into()))
+    let job: JobDto = app.store.get_job(id).await?.into();
+    super::events::json_with_etag(&headers, &job)
 }
 
 #[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs",

@@ -4,8 +4,10 @@
 //! [`crate::store`], the numerics in [`crate::core`].
 
 pub mod auth;
+pub mod dashboard;
 pub mod datasets;
 pub mod error;
+pub mod events;
 pub mod experiments;
 pub mod extract;
 pub mod health;
@@ -100,6 +102,7 @@ pub fn api_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(jobs::list_jobs))
         .routes(routes!(jobs::get_job, jobs::delete_job))
         .routes(routes!(jobs::cancel_job))
+        .routes(routes!(events::job_events))
 }
 
 /// The whole API: routes, Swagger UI at `/docs`, and the layers (request
@@ -110,6 +113,7 @@ pub fn router(state: AppState) -> Router {
     let (api, _) = api_routes().split_for_parts();
     Router::new()
         .merge(api)
+        .merge(dashboard::routes())
         .merge(SwaggerUi::new("/docs").url("/api/openapi.json", openapi::api_doc()))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)

@@ -878,6 +878,8 @@ pub struct MultiStepPrediction {
     pub actions: Option<Vec<GaussianDto>>,
     /// Expected cost per step under the policy's stored cost (policy only).
     pub cost: Option<Vec<f64>>,
+    /// The standard deviation of each step's cost (policy only).
+    pub cost_std: Option<Vec<f64>>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -983,6 +985,7 @@ pub async fn predict(
                         steps: steps.iter().map(GaussianDto::from_core).collect(),
                         actions: None,
                         cost: None,
+                        cost_std: None,
                     })))
                 }
                 (None, Some(policy_id)) => {

@@ -614,6 +614,11 @@ pub async fn predict_under_policy(
         } else {
             Some(traj.cost_mean.clone())
         },
+        cost_std: if traj.cost_var.is_empty() {
+            None
+        } else {
+            Some(traj.cost_var.iter().map(|v| v.max(0.0).sqrt()).collect())
+        },
     })
 }
 

@@ -457,16 +457,21 @@ impl Store {
         &self,
         status: Option<JobStatus>,
         kind: Option<&str>,
+        updated_since: Option<&str>,
         page: &PageRequest,
     ) -> StoreResult<Page<Job>> {
+        // `updated_since` is in the stored form (RFC 3339, milliseconds, Z),
+        // which sorts as text in time order.
         let rows = sqlx::query(
             "SELECT * FROM jobs WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
-                AND (?3 IS NULL OR id < ?3) ORDER BY id DESC LIMIT ?4",
+                AND (?3 IS NULL OR id < ?3) AND (?5 IS NULL OR updated_at >= ?5)
+                ORDER BY id DESC LIMIT ?4",
         )
         .bind(status.map(JobStatus::as_str))
         .bind(kind)
         .bind(page.before())
         .bind(page.fetch())
+        .bind(updated_since)
         .fetch_all(self.pool())
         .await?;
         let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;

@@ -1,0 +1,264 @@
+//! Live job progress as Server-Sent Events (`GET /v1/jobs/{id}/events`)
+//! and the cheap poll's validator (the `ETag` of `GET /v1/jobs/{id}`).
+//!
+//! The stream reads the job's row at the job's progress rate
+//! (`--progress-interval-ms`, at least 50 ms) and sends what changed:
+//!
+//! - `status`: the whole job (as `GET /v1/jobs/{id}`) first, and whenever
+//!   its status or its cancellation flag changes;
+//! - `progress`: the job's `progress` object whenever it changed;
+//! - `end`: the whole job once it is `succeeded` (with its `result`),
+//!   `failed` or `cancelled` (with its `error`); then the stream closes;
+//! - `deleted`: the job was deleted while watched; then the stream closes.
+//!
+//! A comment line (`: heartbeat`) goes out after 15 s without an event, so
+//! proxies keep the connection. Events carry increasing `id`s, and the
+//! first one a `retry` of 3 s; the stream is state, not a log, so a client
+//! that reconnects (EventSource does, unless closed) gets the job's current
+//! `status` again rather than a replay. The stream also closes when the
+//! server begins to shut down. Browsers' `EventSource` cannot send an
+//! `Authorization` header: with tokens configured they authenticate with
+//! the dashboard's cookie (see [`super::auth`]).
+
+use std::collections::VecDeque;
+use std::convert::Infallible;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use futures_util::stream::Stream;
+use sha2::{Digest, Sha256};
+use uuid::Uuid;
+
+use super::AppState;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::parse_id;
+use super::jobs::JobDto;
+use crate::store::StoreError;
+use crate::store::jobs::{Job, JobStatus, Progress};
+
+/// Idle time after which a heartbeat comment is sent.
+pub const HEARTBEAT: Duration = Duration::from_secs(15);
+/// The `retry` the first event advises (EventSource's reconnection delay).
+pub const RETRY: Duration = Duration::from_secs(3);
+/// The fastest the stream reads the job, whatever the progress rate.
+const MIN_POLL: Duration = Duration::from_millis(50);
+
+#[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
+    params(("id" = Uuid, Path, description = "Job id")),
+    responses(
+        (status = 200, content_type = "text/event-stream", body = String,
+         description = "Server-Sent Events until the job ends: `status` (data: the job, first \
+            and on every status or cancellation change), `progress` (data: the job's `progress`, \
+            on every change, at most once per progress interval), `end` (data: the finished job \
+            with its `result` or `error`; then the stream closes), `deleted` (the job was \
+            deleted; then the stream closes). A `: heartbeat` comment after 15 s without an event."),
+        (status = 404, body = ErrorBody),
+    ))]
+pub async fn job_events(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
+    let id = parse_id("job", &id)?;
+    let job = app.store.get_job(id).await?;
+    let interval = app.config.progress_interval().max(MIN_POLL);
+    let stream = Watch::new(app, id, interval, job).into_stream();
+    let mut response = Sse::new(stream)
+        .keep_alive(KeepAlive::new().interval(HEARTBEAT).text("heartbeat"))
+        .into_response();
+    // No proxy may buffer or cache the stream.
+    response.headers_mut().insert(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static("no-cache, no-store"),
+    );
+    response
+        .headers_mut()
+        .insert("x-accel-buffering", HeaderValue::from_static("no"));
+    Ok(response)
+}
+
+/// What the stream last sent about a job.
+#[derive(Debug, Clone, PartialEq)]
+struct Seen {
+    status: JobStatus,
+    cancel_requested: bool,
+    progress: Option<Progress>,
+}
+
+impl Seen {
+    fn of(job: &Job) -> Self {
+        Self {
+            status: job.status,
+            cancel_requested: job.cancel_requested,
+            progress: job.progress.clone(),
+        }
+    }
+}
+
+/// The state of one stream.
+struct Watch {
+    app: AppState,
+    id: Uuid,
+    interval: Duration,
+    seen: Option<Seen>,
+    pending: VecDeque<Event>,
+    next_id: u64,
+    done: bool,
+}
+
+impl Watch {
+    fn new(app: AppState, id: Uuid, interval: Duration, first: Job) -> Self {
+        let mut w = Self {
+            app,
+            id,
+            interval,
+            seen: None,
+            pending: VecDeque::new(),
+            next_id: 0,
+            done: false,
+        };
+        w.observe(first);
+        w
+    }
+
+    fn push(&mut self, name: &str, data: &impl serde::Serialize) {
+        let mut event = Event::default().event(name).id(self.next_id.to_string());
+        if self.next_id == 0 {
+            event = event.retry(RETRY);
+        }
+        self.next_id += 1;
+        let data = serde_json::to_string(data).unwrap_or_else(|_| "null".into());
+        self.pending.push_back(event.data(data));
+    }
+
+    /// Queues the events that tell what changed since the last look.
+    fn observe(&mut self, job: Job) {
+        let now = Seen::of(&job);
+        let before = self.seen.replace(now.clone());
+        let status_changed = before
+            .as_ref()
+            .is_none_or(|b| b.status != now.status || b.cancel_requested != now.cancel_requested);
+        let progress_changed = before
+            .as_ref()
+            .map_or(now.progress.is_some(), |b| b.progress != now.progress);
+        let dto = JobDto::from(job);
+        if status_changed {
+            self.push("status", &dto);
+        }
+        if progress_changed && let Some(p) = &dto.progress {
+            self.push("progress", p);
+        }
+        if now.status.is_terminal() {
+            self.push("end", &dto);
+            self.done = true;
+        }
+    }
+
+    /// The next event: a queued one, else the next change of the job.
+    async fn next(&mut self) -> Option<Event> {
+        loop {
+            if let Some(e) = self.pending.pop_front() {
+                return Some(e);
+            }
+            if self.done {
+                return None;
+            }
+            tokio::time::sleep(self.interval).await;
+            if self.app.shutting_down.load(Ordering::Relaxed) {
+                return None;
+            }
+            match self.app.store.get_job(self.id).await {
+                Ok(job) => self.observe(job),
+                Err(StoreError::NotFound { .. }) => {
+                    self.push("deleted", &serde_json::json!({ "id": self.id }));
+                    self.done = true;
+                }
+                // A busy or closing database: look again next time.
+                Err(e) => tracing::warn!(job = %self.id, error = %e, "job events: read failed"),
+            }
+        }
+    }
+
+    fn into_stream(self) -> impl Stream<Item = Result<Event, Infallible>> + Send + 'static {
+        futures_util::stream::unfold(self, |mut w| async move {
+            let e = w.next().await?;
+            Some((Ok(e), w))
+        })
+    }
+}
+
+/// A strong entity tag of a representation: the first 128 bits of its
+/// SHA-256, quoted.
+pub fn etag_of(body: &[u8]) -> String {
+    let d = Sha256::digest(body);
+    let hex: String = d[..16].iter().map(|b| format!("{b:02x}")).collect();
+    format!("\"{hex}\"")
+}
+
+/// Whether `If-None-Match` matches `etag` (RFC 9110 §13.1.2: weak
+/// comparison, `*` matches any current representation).
+pub fn none_match(headers: &HeaderMap, etag: &str) -> bool {
+    let strip = |t: &str| t.trim().trim_start_matches("W/").to_string();
+    let ours = strip(etag);
+    headers
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|t| t.trim() == "*" || strip(t) == ours)
+}
+
+/// A JSON body with its `ETag`, or 304 (no body, the same `ETag`) when the
+/// request's `If-None-Match` names it.
+pub fn json_with_etag(headers: &HeaderMap, value: &impl serde::Serialize) -> ApiResult<Response> {
+    let body = serde_json::to_vec(value).map_err(|e| ApiError::internal(e))?;
+    let etag = etag_of(&body);
+    let tag = HeaderValue::from_str(&etag).map_err(|e| ApiError::internal(e))?;
+    let cache = HeaderValue::from_static("no-cache");
+    if none_match(headers, &etag) {
+        return Ok((
+            StatusCode::NOT_MODIFIED,
+            [(header::ETAG, tag), (header::CACHE_CONTROL, cache)],
+        )
+            .into_response());
+    }
+    Ok((
+        [
+            (header::ETAG, tag),
+            (header::CACHE_CONTROL, cache),
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/json"),
+            ),
+        ],
+        body,
+    )
+        .into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    // RFC 9110 §13.1.2: If-None-Match uses the weak comparison and `*`.
+    #[test]
+    fn if_none_match_compares_weakly_and_takes_lists() {
+        let tag = etag_of(b"{}");
+        assert!(tag.starts_with('"') && tag.ends_with('"') && tag.len() == 34);
+        assert_ne!(tag, etag_of(b"{ }"));
+        let with = |v: &str| {
+            let mut h = HeaderMap::new();
+            h.insert(header::IF_NONE_MATCH, HeaderValue::from_str(v).unwrap());
+            h
+        };
+        assert!(none_match(&with(&tag), &tag));
+        assert!(none_match(&with(&format!("W/{tag}")), &tag));
+        assert!(none_match(&with(&format!("\"x\", {tag}")), &tag));
+        assert!(none_match(&with("*"), &tag));
+        assert!(!none_match(&with("\"x\""), &tag));
+        assert!(!none_match(&HeaderMap::new(), &tag));
+    }
+}
