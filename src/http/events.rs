@@ -214,9 +214,9 @@ pub fn none_match(headers: &HeaderMap, etag: &str) -> bool {
 /// A JSON body with its `ETag`, or 304 (no body, the same `ETag`) when the
 /// request's `If-None-Match` names it.
 pub fn json_with_etag(headers: &HeaderMap, value: &impl serde::Serialize) -> ApiResult<Response> {
-    let body = serde_json::to_vec(value).map_err(|e| ApiError::internal(e))?;
+    let body = serde_json::to_vec(value).map_err(ApiError::internal)?;
     let etag = etag_of(&body);
-    let tag = HeaderValue::from_str(&etag).map_err(|e| ApiError::internal(e))?;
+    let tag = HeaderValue::from_str(&etag).map_err(ApiError::internal)?;
     let cache = HeaderValue::from_static("no-cache");
     if none_match(headers, &etag) {
         return Ok((

@@ -448,17 +448,17 @@ pub async fn policy(State(app): State<AppState>, Path(id): Path<String>) -> Page
     let mut names: Vec<String> = Vec::new();
     let mut dt = 1.0;
     if let (Some(mid), true) = (&model_id, h > 0 && s.is_object()) {
-        if let Ok(m) = json_of(models::get_model(State(app.clone()), Path(mid.clone())).await) {
-            if let Ok(ds) = json_of(
+        if let Ok(m) = json_of(models::get_model(State(app.clone()), Path(mid.clone())).await)
+            && let Ok(ds) = json_of(
                 datasets::get_dataset(
                     State(app.clone()),
                     Path(m["dataset_id"].as_str().unwrap_or("").to_string()),
                 )
                 .await,
-            ) {
-                names = state_names(&ds);
-                dt = ds["dt"].as_f64().unwrap_or(1.0);
-            }
+            )
+        {
+            names = state_names(&ds);
+            dt = ds["dt"].as_f64().unwrap_or(1.0);
         }
         let body = json!({"initial": s["initial"], "horizon": h, "policy_id": id});
         prediction = match serde_json::from_value(body) {
