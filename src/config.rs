@@ -136,12 +136,22 @@ pub struct Config {
     /// /v1; several: repeat the flag or separate them with commas. Without
     /// any token the API is open, and only a loopback address is served
     /// unless --insecure-no-auth is given.
-    #[arg(long, env = "PILCOD_API_TOKEN", value_delimiter = ',')]
-    pub api_token: Vec<String>,
+    #[arg(
+        long,
+        env = "PILCOD_API_TOKEN",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub api_token: Vec<Secret>,
 
     /// Bearer tokens that may only read (GET and HEAD; anything else 403).
-    #[arg(long, env = "PILCOD_READ_ONLY_TOKEN", value_delimiter = ',')]
-    pub read_only_token: Vec<String>,
+    #[arg(
+        long,
+        env = "PILCOD_READ_ONLY_TOKEN",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub read_only_token: Vec<Secret>,
 
     /// Serve without any token even on a non-loopback address.
     #[arg(long, env = "PILCOD_INSECURE_NO_AUTH")]
@@ -248,6 +258,37 @@ impl Config {
     }
 }
 
+/// A bearer token as configured: its `Debug` never shows it (a logged or
+/// printed `Config` leaks nothing), and `--help` hides its environment value.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret(String);
+
+impl Secret {
+    /// The token itself, for hashing (`http::auth`).
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Secret(<redacted>)")
+    }
+}
+
+impl std::str::FromStr for Secret {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Self(s.to_string()))
+    }
+}
+
+impl From<&str> for Secret {
+    fn from(s: &str) -> Self {
+        Self(s.to_string())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -259,6 +300,25 @@ mod tests {
             unreachable!("parsed as serve")
         };
         c
+    }
+
+    // Tokens given on the command line never show in Debug (a logged
+    // Config), and are still what authentication hashes.
+    #[test]
+    fn tokens_are_redacted_in_debug() {
+        let c = serve(&[
+            "--api-token",
+            "s3cr3t-full,second",
+            "--read-only-token",
+            "r34d",
+        ]);
+        let shown = format!("{c:?}");
+        for t in ["s3cr3t-full", "second", "r34d"] {
+            assert!(!shown.contains(t), "{t} leaked: {shown}");
+        }
+        assert_eq!(c.api_token[0].expose(), "s3cr3t-full");
+        assert_eq!(c.api_token[1].expose(), "second");
+        assert_eq!(c.read_only_token[0].expose(), "r34d");
     }
 
     #[test]

@@ -48,8 +48,8 @@ impl Tokens {
         Self {
             tokens: full
                 .chain(read)
-                .filter(|(t, _)| !t.is_empty())
-                .map(|(t, s)| (digest(t), s))
+                .filter(|(t, _)| !t.expose().is_empty())
+                .map(|(t, s)| (digest(t.expose()), s))
                 .collect(),
         }
     }

@@ -360,9 +360,11 @@ pub async fn create_experiment(
     .await?;
     crate::store::experiments::set_job_tx(&mut tx, exp_id, job_id).await?;
     tx.commit().await.map_err(StoreError::from)?;
-    app.job_enqueued();
+    // The answer shows the experiment as queued: read it before waking a
+    // worker, which could otherwise claim the job first.
     let e = app.store.get_experiment(exp_id).await?;
     let job = app.store.get_job(job_id).await?;
+    app.job_enqueued();
     Ok((
         StatusCode::ACCEPTED,
         Json(ExperimentAccepted {

@@ -505,8 +505,9 @@ pub async fn optimize(
             app.config.max_attempts,
         )
         .await?;
-    app.job_enqueued();
+    // Read the queued job before waking a worker (see create_experiment).
     let job = app.store.get_job(job_id).await?;
+    app.job_enqueued();
     Ok((
         StatusCode::ACCEPTED,
         Json(OptimizeAccepted { job: job.into() }),
