@@ -146,6 +146,7 @@ impl ModelRequest {
                 ..TrainOptions::default().budget
             },
             sparse: self.sparse.map(|s| s.options()),
+            ..TrainOptions::default()
         }
     }
 }
@@ -324,16 +325,22 @@ pub fn fitted_laws(spec: &ModelSpec) -> Vec<Option<PairLaw>> {
         .unwrap_or_default()
 }
 
-/// Trains a model of `req` on `data` (CPU-heavy: run it on a job thread);
-/// `watch.cancel` is checked after every objective evaluation, and
-/// `watch` counts the optimiser's steps.
+/// Trains a model of `req` on `data` on up to `threads` threads
+/// (CPU-heavy: run it on a job thread; the model keeps the bound for its
+/// predictions); `watch.cancel` is checked after every objective
+/// evaluation, and `watch` counts the optimiser's steps.
 pub fn train(
     req: &ModelRequest,
     data: &Transitions,
+    threads: usize,
     watch: &TrainWatch,
 ) -> Result<(DynamicsModel, FittedParams), CoreError> {
     let spec = req.to_spec()?;
-    let model = DynamicsModel::train_watched(spec, data, &req.train_options(), watch)?;
+    let opts = TrainOptions {
+        threads,
+        ..req.train_options()
+    };
+    let model = DynamicsModel::train_watched(spec, data, &opts, watch)?;
     let params = FittedParams::from_model(&model);
     Ok((model, params))
 }
@@ -452,6 +459,13 @@ impl ModelCache {
         self.inner.lock().ok()?.get(&id).cloned()
     }
 
+    /// Forgets a model (it was deleted).
+    pub fn remove(&self, id: Uuid) {
+        if let Ok(mut m) = self.inner.lock() {
+            m.remove(&id);
+        }
+    }
+
     pub fn put(&self, id: Uuid, model: Arc<DynamicsModel>) {
         if let Ok(mut m) = self.inner.lock() {
             if m.len() >= CACHE_CAPACITY
@@ -514,7 +528,7 @@ mod tests {
         };
         for method in ["standard", "integral"] {
             let req = request(method, Some(sp));
-            let (model, params) = train(&req, &data, &TrainWatch::default()).unwrap();
+            let (model, params) = train(&req, &data, 1, &TrainWatch::default()).unwrap();
             assert!(model.metrics().sparse);
             assert_eq!(model.gp().support.nrows(), 20);
             let metrics = MetricsDoc::from_model(&model, 0.0);
@@ -540,7 +554,7 @@ mod tests {
                 ..sp
             }),
         );
-        let (model, params) = train(&req, &data, &TrainWatch::default()).unwrap();
+        let (model, params) = train(&req, &data, 1, &TrainWatch::default()).unwrap();
         assert!(!model.metrics().sparse && params.inducing.is_none());
         let metrics = MetricsDoc::from_model(&model, 0.0);
         let rebuilt = rebuild(&req, &params, &metrics, &data).unwrap();
@@ -566,7 +580,7 @@ mod tests {
         let back: ModelRequest =
             serde_json::from_value(serde_json::to_value(&req).unwrap()).unwrap();
         assert_eq!(back, req);
-        let (model, params) = train(&req, &data, &TrainWatch::default()).unwrap();
+        let (model, params) = train(&req, &data, 1, &TrainWatch::default()).unwrap();
         assert_eq!(params.fitted_laws.len(), 1);
         let law = params.fitted_laws[0].clone().unwrap();
         assert_eq!(
