@@ -756,9 +756,11 @@ pub async fn create_model(
             .await?;
             crate::store::models::set_job_tx(&mut tx, model_id, job_id).await?;
             tx.commit().await.map_err(crate::store::StoreError::from)?;
-            app.job_enqueued();
+            // The answer shows the model as queued: read it before waking a
+            // worker, which may finish a small training before we would.
             let m = app.store.get_model(model_id).await?;
             let job = app.store.get_job(job_id).await?;
+            app.job_enqueued();
             Ok((
                 StatusCode::ACCEPTED,
                 Json(ModelAccepted {
