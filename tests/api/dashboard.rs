@@ -108,7 +108,7 @@ async fn every_page_renders_its_data_and_escapes_names() {
     let model = models["items"][0]["id"].as_str().unwrap().to_string();
     let (s, page) = html(&app, "/ui/models").await;
     assert_eq!(s, 200);
-    assert!(page.contains(&model[..8]));
+    assert!(page.contains(&model[28..]));
     let (s, page) = html(&app, &format!("/ui/models/{model}")).await;
     assert_eq!(s, 200, "{page}");
     for key in [
@@ -150,7 +150,7 @@ async fn every_page_renders_its_data_and_escapes_names() {
     let policy = pols["items"][0]["id"].as_str().unwrap().to_string();
     let (s, page) = html(&app, "/ui/policies").await;
     assert_eq!(s, 200);
-    assert!(page.contains(&policy[..8]));
+    assert!(page.contains(&policy[28..]));
     let (s, page) = html(&app, &format!("/ui/policies/{policy}")).await;
     assert_eq!(s, 200, "{page}");
     assert!(page.contains("predicted cost per step"), "{page}");
@@ -159,7 +159,7 @@ async fn every_page_renders_its_data_and_escapes_names() {
     // Experiments: the learning curve and each iteration's rollout.
     let (s, page) = html(&app, "/ui/experiments").await;
     assert_eq!(s, 200);
-    assert!(page.contains(&exp[..8]));
+    assert!(page.contains(&exp[28..]));
     let (s, page) = html(&app, &format!("/ui/experiments/{exp}")).await;
     assert_eq!(s, 200);
     assert!(page.contains("cost-to-go per iteration"), "{page}");
@@ -228,7 +228,7 @@ async fn the_study_page_shows_its_figures_and_tables() {
     assert!(page.contains("actual (median)"));
     let (s, page) = html(&app, "/ui/studies").await;
     assert_eq!(s, 200);
-    assert!(page.contains(&id[..8]));
+    assert!(page.contains(&id[28..]));
     app.shutdown().await;
 }
 

@@ -202,9 +202,11 @@ pub fn object_table(rows: &[Value]) -> Markup {
     }
 }
 
-/// A short form of an id for tables (the link carries the whole).
+/// A short form of an id for tables (the link carries the whole): its
+/// last 8 characters, the random part (ids are UUIDv7, whose first
+/// characters are the time, shared by everything made in the same minute).
 pub fn short(id: &str) -> &str {
-    id.get(..8).unwrap_or(id)
+    id.get(id.len().saturating_sub(8)..).unwrap_or(id)
 }
 
 /// A link to whatever a job produced, from its result.
