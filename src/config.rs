@@ -102,6 +102,34 @@ pub struct Config {
     #[arg(long, env = "PILCOD_REQUEST_TIMEOUT_SECS", default_value_t = 120)]
     pub request_timeout_secs: u64,
 
+    /// A connection must send a request's complete headers within this
+    /// many seconds of its first byte; slower ones are closed.
+    #[arg(long, env = "PILCOD_HEADER_READ_TIMEOUT_SECS", default_value_t = 10)]
+    pub header_read_timeout_secs: u64,
+
+    /// A connection with no request in flight and nothing received for this
+    /// many seconds (a fresh one that sends nothing, or an idle keep-alive
+    /// one) is closed.
+    #[arg(long, env = "PILCOD_KEEP_ALIVE_TIMEOUT_SECS", default_value_t = 60)]
+    pub keep_alive_timeout_secs: u64,
+
+    /// Most connections open at once (further ones get 503 and are closed;
+    /// one log line per minute says so). Lowered at start to what the
+    /// process's descriptor limit leaves after a reserve of 64.
+    #[arg(long, env = "PILCOD_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+
+    /// Most heavy synchronous computations (predictions, policy actions) at
+    /// once; more get 503 with `Retry-After` (default: the number of cores).
+    #[arg(long, env = "PILCOD_MAX_HEAVY_REQUESTS")]
+    pub max_heavy_requests: Option<usize>,
+
+    /// Most request-body bytes buffered at once over all requests whose body
+    /// is larger than 1 MiB (or of unknown length); a large upload beyond
+    /// it gets 503 with `Retry-After`.
+    #[arg(long, env = "PILCOD_MAX_UPLOAD_BUFFER_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_upload_buffer_bytes: usize,
+
     /// Longest prediction or optimisation horizon accepted.
     #[arg(long, env = "PILCOD_MAX_HORIZON", default_value_t = 500)]
     pub max_horizon: usize,
@@ -222,6 +250,25 @@ impl Config {
 
     pub fn request_timeout(&self) -> Duration {
         Duration::from_secs(self.request_timeout_secs.max(1))
+    }
+
+    pub fn header_read_timeout(&self) -> Duration {
+        Duration::from_secs(self.header_read_timeout_secs.max(1))
+    }
+
+    pub fn keep_alive_timeout(&self) -> Duration {
+        Duration::from_secs(self.keep_alive_timeout_secs.max(1))
+    }
+
+    /// Heavy computations at once: the flag (at least 1), or the cores.
+    pub fn heavy_requests(&self) -> usize {
+        self.max_heavy_requests
+            .unwrap_or_else(|| {
+                std::thread::available_parallelism()
+                    .map(|n| n.get())
+                    .unwrap_or(1)
+            })
+            .max(1)
     }
 
     /// The studies' folder: the flag, or `<database file>.studies` beside

@@ -43,6 +43,7 @@ impl Application {
         let listener = TcpListener::bind(config.bind)
             .await
             .with_context(|| format!("binding {}", config.bind))?;
+        let config_heavy = config.heavy_requests();
         let state = AppState {
             store,
             config: Arc::new(config),
@@ -51,6 +52,7 @@ impl Application {
             shutting_down: Arc::new(AtomicBool::new(false)),
             tokens: Arc::new(tokens),
             models: Default::default(),
+            heavy: http::limits::Heavy::new(config_heavy),
         };
         Ok(Self { listener, state })
     }
@@ -73,15 +75,24 @@ impl Application {
         let addr = listener.local_addr()?;
         let workers = config.worker_count();
         let threads = config.job_threads();
-        info!(%addr, workers, threads, database = %config.database_url, "pilcod serving");
+        let limits = http::server::ServerLimits {
+            header_read_timeout: config.header_read_timeout(),
+            keep_alive_timeout: config.keep_alive_timeout(),
+            max_connections: http::server::effective_max_connections(config.max_connections),
+        };
+        if limits.max_connections < config.max_connections {
+            warn!(
+                wanted = config.max_connections,
+                max_connections = limits.max_connections,
+                "--max-connections lowered to fit the descriptor limit (ulimit -n) less a reserve"
+            );
+        }
+        info!(%addr, workers, threads, max_connections = limits.max_connections,
+            database = %config.database_url, "pilcod serving");
 
         let app = http::router(state.clone());
         let server_stop = stop.clone();
-        let mut server = tokio::spawn(async move {
-            axum::serve(listener, app)
-                .with_graceful_shutdown(server_stop.cancelled_owned())
-                .await
-        });
+        let mut server = tokio::spawn(http::server::serve(listener, app, limits, server_stop));
         let env = WorkerEnv {
             store: state.store.clone(),
             config: config.clone(),
@@ -95,10 +106,8 @@ impl Application {
         tokio::select! {
             r = &mut server => {
                 server_done = true;
-                match r {
-                    Ok(Ok(())) => {}
-                    Ok(Err(e)) => warn!(error = %e, "the HTTP server stopped with an error"),
-                    Err(e) => warn!(error = %e, "the HTTP server task failed"),
+                if let Err(e) = r {
+                    warn!(error = %e, "the HTTP server task failed");
                 }
             }
             r = &mut pool => {

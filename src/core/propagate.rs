@@ -1038,6 +1038,17 @@ impl<'a> Propagator<'a> {
 
     /// H steps from x_0 with per-step state, action and cost moments.
     pub fn trajectory(&self, x0: &Gaussian, horizon: usize) -> Result<Trajectory, CoreError> {
+        self.trajectory_until(x0, horizon, &|| false)
+    }
+
+    /// [`Self::trajectory`] that checks `cancel` before every step and
+    /// gives up with [`CoreError::Cancelled`] once it is true.
+    pub fn trajectory_until(
+        &self,
+        x0: &Gaussian,
+        horizon: usize,
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<Trajectory, CoreError> {
         self.check_state(x0)?;
         let mut traj = Trajectory {
             states: vec![x0.clone()],
@@ -1051,6 +1062,9 @@ impl<'a> Propagator<'a> {
         }
         let mut x = x0.clone();
         for _ in 0..horizon {
+            if cancel() {
+                return Err(CoreError::Cancelled);
+            }
             let s = self.step(&x)?;
             x = s.next;
             if let Some((m, v)) = self.cost_moments(&x)? {

@@ -11,6 +11,7 @@ use uuid::Uuid;
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ApiQuery, parse_id};
+use super::flat::{FlatRows, TransitionRows};
 use super::list::{List, PageQuery};
 use super::relations::{RelationDto, validate_list};
 use super::validate;
@@ -366,15 +367,18 @@ pub struct TransitionDto {
 }
 
 /// Either one trajectory (`states`: T + 1 rows of D, `actions`: T rows of U)
-/// or a batch of independent `transitions`.
+/// or a batch of independent `transitions`. Parsed straight into flat
+/// buffers ([`super::flat`]), so an upload's parsed form is smaller than
+/// its JSON text.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateRollout {
-    #[schema(example = json!([[0.0, 0.0], [0.1, 0.01], [0.15, 0.03]]))]
-    pub states: Option<Vec<Vec<f64>>>,
-    #[schema(example = json!([[1.0], [0.5]]))]
-    pub actions: Option<Vec<Vec<f64>>>,
-    pub transitions: Option<Vec<TransitionDto>>,
+    #[schema(value_type = Option<Vec<Vec<f64>>>, example = json!([[0.0, 0.0], [0.1, 0.01], [0.15, 0.03]]))]
+    pub states: Option<FlatRows>,
+    #[schema(value_type = Option<Vec<Vec<f64>>>, example = json!([[1.0], [0.5]]))]
+    pub actions: Option<FlatRows>,
+    #[schema(value_type = Option<Vec<TransitionDto>>)]
+    pub transitions: Option<TransitionRows>,
 }
 
 impl CreateRollout {
@@ -383,29 +387,37 @@ impl CreateRollout {
         let (d, u) = (ds.state_dim, ds.action_dim);
         match (self.states, self.actions, self.transitions) {
             (Some(states), Some(actions), None) => {
-                if states.len() < 2 {
+                if states.rows < 2 {
                     return Err(ApiError::invalid(
                         "invalid_shape",
                         format!(
                             "states: has {} rows, a trajectory needs at least 2 (T + 1 with T ≥ 1)",
-                            states.len()
+                            states.rows
                         ),
                     ));
                 }
-                validate::limit("actions (number of steps)", actions.len(), max_transitions)?;
-                if actions.len() + 1 != states.len() {
+                validate::limit("actions (number of steps)", actions.rows, max_transitions)?;
+                if actions.rows + 1 != states.rows {
                     return Err(ApiError::invalid(
                         "invalid_shape",
                         format!(
                             "actions: has {} rows but states has {}; a trajectory has T + 1 states and T actions",
-                            actions.len(),
-                            states.len()
+                            actions.rows, states.rows
                         ),
                     ));
                 }
-                let states = validate::rows("states", &states, None, d, "the dataset (state_dim)")?;
-                let actions =
-                    validate::rows("actions", &actions, None, u, "the dataset (action_dim)")?;
+                let states = validate::flat_rows(
+                    states,
+                    d,
+                    &|i| format!("states[{i}]"),
+                    "the dataset (state_dim)",
+                )?;
+                let actions = validate::flat_rows(
+                    actions,
+                    u,
+                    &|i| format!("actions[{i}]"),
+                    "the dataset (action_dim)",
+                )?;
                 check_action_bounds(&ds.spec.action_bounds, &actions, &|t, j| {
                     format!("actions[{t}][{j}]")
                 })?;
@@ -419,47 +431,28 @@ impl CreateRollout {
                     ));
                 }
                 validate::limit("transitions (number)", ts.len(), max_transitions)?;
-                let mut s = Vec::with_capacity(ts.len() * d);
-                let mut a = Vec::with_capacity(ts.len() * u);
-                let mut n = Vec::with_capacity(ts.len() * d);
-                for (i, t) in ts.iter().enumerate() {
-                    let field = |f: &str| format!("transitions[{i}].{f}");
-                    s.extend(
-                        validate::vector(&field("state"), &t.state, d, "the dataset (state_dim)")?
-                            .iter(),
-                    );
-                    a.extend(
-                        validate::vector(
-                            &field("action"),
-                            &t.action,
-                            u,
-                            "the dataset (action_dim)",
-                        )?
-                        .iter(),
-                    );
-                    n.extend(
-                        validate::vector(
-                            &field("next_state"),
-                            &t.next_state,
-                            d,
-                            "the dataset (state_dim)",
-                        )?
-                        .iter(),
-                    );
-                }
-                let m = |data, cols| crate::store::Matrix {
-                    rows: ts.len(),
-                    cols,
-                    data,
-                };
-                let actions = m(a, u);
+                let field = |f: &'static str| move |i: usize| format!("transitions[{i}].{f}");
+                let states =
+                    validate::flat_rows(ts.states, d, &field("state"), "the dataset (state_dim)")?;
+                let actions = validate::flat_rows(
+                    ts.actions,
+                    u,
+                    &field("action"),
+                    "the dataset (action_dim)",
+                )?;
+                let next_states = validate::flat_rows(
+                    ts.next_states,
+                    d,
+                    &field("next_state"),
+                    "the dataset (state_dim)",
+                )?;
                 check_action_bounds(&ds.spec.action_bounds, &actions, &|t, j| {
                     format!("transitions[{t}].action[{j}]")
                 })?;
                 Ok(RolloutData::Transitions {
-                    states: m(s, d),
+                    states,
                     actions,
-                    next_states: m(n, d),
+                    next_states,
                 })
             }
             (None, None, None) => Err(ApiError::invalid(
@@ -533,7 +526,7 @@ pub async fn create_rollout(
     let id = parse_id("dataset", &id)?;
     let ds = app.store.get_dataset(id).await?;
     let data = body.validate(&ds, app.config.max_upload_transitions)?;
-    let meta = app.store.insert_rollout(id, &data).await?;
+    let meta = app.store.insert_rollout(id, data).await?;
     metrics::counter!("pilcod_transitions_uploaded_total").increment(meta.n_transitions as u64);
     Ok((StatusCode::CREATED, Json(meta.into())))
 }

@@ -45,7 +45,8 @@ pub enum ApiError {
     },
     /// Not ready to serve (503).
     Unavailable(String),
-    /// Too many heavy requests at once (503 with `Retry-After`, seconds).
+    /// Too many heavy computations or large uploads at once (503 with
+    /// `Retry-After`, seconds).
     Busy {
         retry_after_secs: u64,
     },
@@ -135,7 +136,9 @@ impl ApiError {
             ApiError::Unavailable(m) => ("unavailable", m.clone()),
             ApiError::Busy { retry_after_secs } => (
                 "busy",
-                format!("too many heavy requests at once; retry after {retry_after_secs} s"),
+                format!(
+                    "the server is at capacity (heavy computations or large uploads at once); retry after {retry_after_secs} s"
+                ),
             ),
             ApiError::Internal(_) => (
                 "internal",

@@ -2,12 +2,13 @@
 //! malformed body or query gets the same error shape as everything else.
 
 use axum::extract::rejection::{JsonRejection, QueryRejection};
-use axum::extract::{FromRequest, FromRequestParts, Request};
-use axum::http::StatusCode;
+use axum::extract::{FromRef, FromRequest, FromRequestParts, Request};
 use axum::http::request::Parts;
+use axum::http::{HeaderMap, StatusCode, header};
 use serde::de::DeserializeOwned;
 use uuid::Uuid;
 
+use super::AppState;
 use super::error::ApiError;
 
 /// `Json<T>` with our error shape: 400 for syntax, 422 for a wrong type or
@@ -20,15 +21,82 @@ impl<T, S> FromRequest<S> for ApiJson<T>
 where
     T: DeserializeOwned,
     S: Send + Sync,
+    AppState: FromRef<S>,
 {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
-        match axum::Json::<T>::from_request(req, state).await {
+        if !json_content_type(req.headers()) {
+            return Err(ApiError::UnsupportedMediaType(
+                "Expected request with `Content-Type: application/json`".to_string(),
+            ));
+        }
+        let limit = AppState::from_ref(state).config.max_body_bytes;
+        let bytes = read_body(req, limit).await?;
+        match axum::Json::<T>::from_bytes(&bytes) {
             Ok(axum::Json(v)) => Ok(ApiJson(v)),
             Err(rejection) => Err(json_rejection(rejection)),
         }
     }
+}
+
+/// `application/json` or `application/<anything>+json`, parameters allowed
+/// (what axum's `Json` accepts).
+fn json_content_type(headers: &HeaderMap) -> bool {
+    let Some(v) = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+    else {
+        return false;
+    };
+    let essence = v
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    match essence.split_once('/') {
+        Some((ty, sub)) => ty == "application" && (sub == "json" || sub.ends_with("+json")),
+        None => false,
+    }
+}
+
+/// Reads the whole body into one buffer sized by `Content-Length`, each
+/// received chunk freed as it is copied in: a body costs its size once
+/// (collecting chunks and then joining them costs it twice). 413 past
+/// `limit`, 400 when the client stops sending.
+async fn read_body(req: Request, limit: usize) -> Result<Vec<u8>, ApiError> {
+    use http_body_util::BodyExt;
+    let too_large = || {
+        ApiError::PayloadTooLarge(format!(
+            "request body too large: more than {limit} bytes (--max-body-bytes)"
+        ))
+    };
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<usize>().ok());
+    if declared.is_some_and(|n| n > limit) {
+        return Err(too_large());
+    }
+    let mut buf = Vec::with_capacity(declared.unwrap_or(0));
+    let mut body = req.into_body();
+    while let Some(frame) = body.frame().await {
+        let frame = frame.map_err(|e| {
+            ApiError::bad_request(
+                "bad_request",
+                format!("reading the request body failed: {e}"),
+            )
+        })?;
+        if let Ok(chunk) = frame.into_data() {
+            if buf.len() + chunk.len() > limit {
+                return Err(too_large());
+            }
+            buf.extend_from_slice(&chunk);
+        }
+    }
+    Ok(buf)
 }
 
 fn json_rejection(r: JsonRejection) -> ApiError {

@@ -8,6 +8,7 @@ pub mod datasets;
 pub mod error;
 pub mod experiments;
 pub mod extract;
+pub mod flat;
 pub mod health;
 pub mod jobs;
 pub mod limits;
@@ -17,6 +18,7 @@ pub mod openapi;
 pub mod options;
 pub mod policies;
 pub mod relations;
+pub mod server;
 pub mod studies;
 pub mod validate;
 
@@ -52,6 +54,8 @@ pub struct AppState {
     pub tokens: Arc<auth::Tokens>,
     /// Rebuilt models, shared with the workers.
     pub models: crate::jobs::models::ModelCache,
+    /// Slots of the heavy synchronous computations (predict, act).
+    pub heavy: limits::Heavy,
 }
 
 impl AppState {
@@ -103,7 +107,8 @@ pub fn api_routes() -> OpenApiRouter<AppState> {
 }
 
 /// The whole API: routes, Swagger UI at `/docs`, and the layers (request
-/// ids, tracing spans, metrics, timeout, body limit, panic → 500).
+/// ids, tracing spans, metrics, timeout, auth, upload budget, body limit,
+/// panic → 500).
 pub fn router(state: AppState) -> Router {
     let body_limit = state.config.max_body_bytes;
     let timeout = state.config.request_timeout();
@@ -115,6 +120,10 @@ pub fn router(state: AppState) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(state.clone())
         .layer(DefaultBodyLimit::max(body_limit))
+        .layer(axum::middleware::from_fn_with_state(
+            limits::UploadBudget::new(state.config.max_upload_buffer_bytes, body_limit),
+            limits::upload_budget,
+        ))
         .layer(axum::middleware::from_fn_with_state(
             state,
             auth::require_token,

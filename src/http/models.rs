@@ -18,6 +18,7 @@ use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
+use super::limits;
 use super::relations::{RelationDto, validate_list};
 use super::validate;
 use crate::core::CoreError;
@@ -932,6 +933,7 @@ pub async fn predict(
     ApiJson(body): ApiJson<PredictRequest>,
 ) -> ApiResult<Json<PredictResponse>> {
     let id = parse_id("model", &id)?;
+    let slot = app.heavy.try_slot()?;
     let (model, _) = load_model(&app, id).await?;
     let d = model.structure().state_dim;
     let u = model.structure().action_dim;
@@ -944,9 +946,8 @@ pub async fn predict(
                 ));
             }
             let g = input.validate("input", d + u, "the model (state_dim + action_dim)")?;
-            let out = tokio::task::spawn_blocking(move || one_step(&model, &g))
-                .await
-                .map_err(ApiError::internal)?
+            let out = limits::compute(slot, move |_| one_step(&model, &g))
+                .await?
                 .map_err(|e| core_invalid("input", e))?;
             Ok(Json(PredictResponse::OneStep(out)))
         }
@@ -974,11 +975,11 @@ pub async fn predict(
                     let acts: Vec<DVector<f64>> = (0..a.rows)
                         .map(|i| DVector::from_column_slice(a.row(i)))
                         .collect();
-                    let steps =
-                        tokio::task::spawn_blocking(move || model.predict_open_loop(&x0, &acts))
-                            .await
-                            .map_err(ApiError::internal)?
-                            .map_err(|e| core_invalid("initial", e))?;
+                    let steps = limits::compute(slot, move |cancel| {
+                        model.predict_open_loop_until(&x0, &acts, cancel)
+                    })
+                    .await?
+                    .map_err(|e| core_invalid("initial", e))?;
                     Ok(Json(PredictResponse::MultiStep(MultiStepPrediction {
                         steps: steps.iter().map(GaussianDto::from_core).collect(),
                         actions: None,
@@ -986,9 +987,10 @@ pub async fn predict(
                     })))
                 }
                 (None, Some(policy_id)) => {
-                    let out =
-                        super::policies::predict_under_policy(&app, model, policy_id, x0, horizon)
-                            .await?;
+                    let out = super::policies::predict_under_policy(
+                        &app, slot, model, policy_id, x0, horizon,
+                    )
+                    .await?;
                     Ok(Json(PredictResponse::MultiStep(out)))
                 }
                 (Some(_), Some(_)) => Err(ApiError::invalid(

@@ -34,7 +34,8 @@ pub fn api_doc() -> utoipa::openapi::OpenApi {
 /// (a handler's own description of the same status wins):
 /// 408 everywhere (the request timeout); 401 on `/v1` (bearer tokens);
 /// 400, 413, 415, 422 with a JSON body; 404 with a path id; 400 with query
-/// parameters; 503 + `Retry-After` on the heavy synchronous endpoints.
+/// parameters; 503 + `Retry-After` on the heavy synchronous endpoints and
+/// wherever a body is taken (the upload budget).
 fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
     use utoipa::openapi::path::ParameterIn;
     for (path, item) in doc.paths.paths.iter_mut() {
@@ -61,7 +62,10 @@ fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
                     .entry(status.to_string())
                     .or_insert_with(|| error_response(description));
             };
-            add("408", "The request took longer than the request timeout");
+            add(
+                "408",
+                "The request took longer than `--request-timeout-secs` (a computation it started is stopped)",
+            );
             if path.starts_with("/v1") {
                 add(
                     "401",
@@ -80,11 +84,24 @@ fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
                 add("415", "Body not `application/json`");
                 add("422", "Invalid field (the message names it)");
             }
-            if HEAVY_PATHS.contains(&path.as_str()) {
-                add(
-                    "503",
-                    "Too many heavy requests at once; retry after `Retry-After` seconds",
-                );
+            let heavy = HEAVY_PATHS.contains(&path.as_str());
+            let body = op.request_body.is_some();
+            let busy = match (heavy, body) {
+                (true, _) => Some(
+                    "Busy: `--max-heavy-requests` computations already run (or large uploads \
+                     fill `--max-upload-buffer-bytes`); retry after `Retry-After` seconds",
+                ),
+                (false, true) => Some(
+                    "Busy: bodies over 1 MiB being read at once fill `--max-upload-buffer-bytes`; \
+                     retry after `Retry-After` seconds",
+                ),
+                (false, false) => None,
+            };
+            if let Some(description) = busy {
+                op.responses
+                    .responses
+                    .entry("503".to_string())
+                    .or_insert_with(|| busy_response(description));
             }
         }
     }
@@ -97,6 +114,34 @@ fn error_response(description: &str) -> utoipa::openapi::RefOr<utoipa::openapi::
     use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
     ResponseBuilder::new()
         .description(description)
+        .content(
+            "application/json",
+            ContentBuilder::new()
+                .schema(Some(Ref::from_schema_name("ErrorBody")))
+                .build(),
+        )
+        .build()
+        .into()
+}
+
+/// A 503 in the error shape with its `Retry-After` header.
+fn busy_response(description: &str) -> utoipa::openapi::RefOr<utoipa::openapi::Response> {
+    use utoipa::openapi::header::HeaderBuilder;
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+    ResponseBuilder::new()
+        .description(description)
+        .header(
+            "Retry-After",
+            HeaderBuilder::new()
+                .schema(Some(
+                    ObjectBuilder::new()
+                        .schema_type(Type::Integer)
+                        .minimum(Some(1)),
+                ))
+                .description(Some("Seconds to wait before retrying"))
+                .build(),
+        )
         .content(
             "application/json",
             ContentBuilder::new()

@@ -547,6 +547,7 @@ pub async fn act(
     ApiJson(body): ApiJson<ActRequest>,
 ) -> ApiResult<Json<ActResponse>> {
     let id = parse_id("policy", &id)?;
+    let slot = app.heavy.try_slot()?;
     let p = app.store.get_policy(id).await?;
     let doc = doc_of(&p)?;
     let x = validate::vector(
@@ -558,7 +559,9 @@ pub async fn act(
     let controller = doc
         .controller()
         .map_err(|e| ApiError::internal(anyhow::anyhow!("policy {id}: {e}")))?;
-    let u = controller.act(&x).map_err(|e| core_invalid("state", e))?;
+    let u = super::limits::compute(slot, move |_| controller.act(&x))
+        .await?
+        .map_err(|e| core_invalid("state", e))?;
     Ok(Json(ActResponse {
         action: u.iter().copied().collect(),
     }))
@@ -568,6 +571,7 @@ pub async fn act(
 /// cost per step, if it was optimised with one).
 pub async fn predict_under_policy(
     app: &AppState,
+    slot: super::limits::HeavySlot,
     model: Arc<DynamicsModel>,
     policy_id: Uuid,
     x0: Gaussian,
@@ -587,7 +591,7 @@ pub async fn predict_under_policy(
         ));
     }
     let cost = summary_of(&p)?.map(|s| s.cost);
-    let traj = tokio::task::spawn_blocking(move || {
+    let traj = super::limits::compute(slot, move |cancel| {
         let controller = doc.controller()?;
         let cost = cost.map(|c| build_cost(&c, d)).transpose()?;
         Propagator::new(
@@ -596,10 +600,9 @@ pub async fn predict_under_policy(
             cost.as_ref()
                 .map(|c| c.as_ref() as &dyn crate::core::moments::GaussianBlock),
         )?
-        .trajectory(&x0, horizon)
+        .trajectory_until(&x0, horizon, cancel)
     })
-    .await
-    .map_err(ApiError::internal)?
+    .await?
     .map_err(|e| core_invalid("initial", e))?;
     Ok(MultiStepPrediction {
         steps: traj

@@ -88,6 +88,33 @@ pub fn rows(
     Ok(Matrix::from_rows(data, cols))
 }
 
+/// Checks rows parsed flat (an upload): each of `cols` numbers; `field(i)`
+/// names row i (e.g. `states[3]` or `transitions[3].state`). The buffer
+/// becomes the matrix without a copy.
+pub fn flat_rows(
+    rows: super::flat::FlatRows,
+    cols: usize,
+    field: &dyn Fn(usize) -> String,
+    what: &str,
+) -> ApiResult<Matrix> {
+    if let Some((i, len)) = rows.mismatch(cols) {
+        return Err(ApiError::invalid(
+            "invalid_shape",
+            format!("{}: has {len} values, {what} expects {cols}", field(i)),
+        ));
+    }
+    for (k, x) in rows.data.iter().enumerate() {
+        if !x.is_finite() || x.abs() > MAX_ABS {
+            number(&format!("{}[{}]", field(k / cols), k % cols), *x)?;
+        }
+    }
+    Ok(Matrix {
+        rows: rows.rows,
+        cols,
+        data: rows.data,
+    })
+}
+
 /// Checks a covariance matrix: `dim` × `dim`, finite, symmetric (to a
 /// relative 1e-8) and positive semi-definite (Cholesky of s + εI with
 /// ε = 1e-10 · max(1, max diag) must succeed, so singular but PSD

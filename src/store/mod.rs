@@ -298,6 +298,13 @@ impl Matrix {
         }
     }
 
+    /// Little-endian f64 bytes, freeing the numbers.
+    pub fn into_blob(self) -> Vec<u8> {
+        let blob = self.to_blob();
+        drop(self);
+        blob
+    }
+
     /// Little-endian f64 bytes.
     pub fn to_blob(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(self.data.len() * 8);

@@ -124,8 +124,6 @@ pub async fn insert_tx(
     data: &RolloutData,
     source: Option<&str>,
 ) -> StoreResult<RolloutMeta> {
-    let id = Uuid::now_v7();
-    let created = now_text();
     let (states, actions, next) = match data {
         RolloutData::Trajectory { states, actions } => (states.to_blob(), actions.to_blob(), None),
         RolloutData::Transitions {
@@ -138,17 +136,74 @@ pub async fn insert_tx(
             Some(next_states.to_blob()),
         ),
     };
+    let blobs = Blobs {
+        kind: data.kind(),
+        n_transitions: data.n_transitions(),
+        states,
+        actions,
+        next,
+    };
+    insert_blobs_tx(tx, dataset_id, blobs, source).await
+}
+
+/// A rollout as the row stores it.
+struct Blobs {
+    kind: &'static str,
+    n_transitions: usize,
+    states: Vec<u8>,
+    actions: Vec<u8>,
+    next: Option<Vec<u8>>,
+}
+
+impl Blobs {
+    /// Each matrix's numbers are freed as its blob is made, so the data is
+    /// held once, not twice.
+    fn of(data: RolloutData) -> Self {
+        let kind = data.kind();
+        let n_transitions = data.n_transitions();
+        match data {
+            RolloutData::Trajectory { states, actions } => Blobs {
+                kind,
+                n_transitions,
+                states: states.into_blob(),
+                actions: actions.into_blob(),
+                next: None,
+            },
+            RolloutData::Transitions {
+                states,
+                actions,
+                next_states,
+            } => Blobs {
+                kind,
+                n_transitions,
+                states: states.into_blob(),
+                actions: actions.into_blob(),
+                next: Some(next_states.into_blob()),
+            },
+        }
+    }
+}
+
+async fn insert_blobs_tx(
+    tx: &mut WriteTx,
+    dataset_id: Uuid,
+    b: Blobs,
+    source: Option<&str>,
+) -> StoreResult<RolloutMeta> {
+    let id = Uuid::now_v7();
+    let created = now_text();
+    let (kind, n_transitions) = (b.kind, b.n_transitions);
     sqlx::query(
         "INSERT INTO rollouts (id, dataset_id, kind, n_transitions, states, actions, next_states, source, created_at)
          VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(id.to_string())
     .bind(dataset_id.to_string())
-    .bind(data.kind())
-    .bind(data.n_transitions() as i64)
-    .bind(states)
-    .bind(actions)
-    .bind(next)
+    .bind(kind)
+    .bind(n_transitions as i64)
+    .bind(b.states)
+    .bind(b.actions)
+    .bind(b.next)
     .bind(source)
     .bind(&created)
     .execute(&mut **tx)
@@ -156,8 +211,8 @@ pub async fn insert_tx(
     Ok(RolloutMeta {
         id,
         dataset_id,
-        kind: data.kind().to_string(),
-        n_transitions: data.n_transitions(),
+        kind: kind.to_string(),
+        n_transitions,
         source: source.map(str::to_string),
         created_at: parse_time(&created)?,
     })
@@ -165,13 +220,16 @@ pub async fn insert_tx(
 
 impl Store {
     /// Stores one rollout whole, or nothing.
+    /// Takes the data by value: its numbers are turned into the row's
+    /// blobs without being held twice (a large upload's memory).
     pub async fn insert_rollout(
         &self,
         dataset_id: Uuid,
-        data: &RolloutData,
+        data: RolloutData,
     ) -> StoreResult<RolloutMeta> {
+        let blobs = Blobs::of(data);
         let mut tx = self.begin_write().await?;
-        let meta = insert_tx(&mut tx, dataset_id, data, None).await?;
+        let meta = insert_blobs_tx(&mut tx, dataset_id, blobs, None).await?;
         tx.commit().await?;
         Ok(meta)
     }

@@ -14,6 +14,7 @@ mod crash;
 mod datasets;
 mod deletion;
 mod experiments;
+mod hostile;
 mod jobs;
 mod models;
 mod openapi;

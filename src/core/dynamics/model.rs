@@ -378,6 +378,17 @@ impl DynamicsModel {
         x0: &Gaussian,
         actions: &[DVector<f64>],
     ) -> Result<Vec<Gaussian>, CoreError> {
+        self.predict_open_loop_until(x0, actions, &|| false)
+    }
+
+    /// [`Self::predict_open_loop`] that checks `cancel` before every step
+    /// and gives up with [`CoreError::Cancelled`] once it is true.
+    pub fn predict_open_loop_until(
+        &self,
+        x0: &Gaussian,
+        actions: &[DVector<f64>],
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<Vec<Gaussian>, CoreError> {
         let d = self.structure.state_dim;
         let u = self.structure.action_dim;
         check_input(d, &x0.mean, &x0.cov)?;
@@ -386,6 +397,9 @@ impl DynamicsModel {
         let mut m = DVector::zeros(d + u);
         let mut s = DMatrix::zeros(d + u, d + u);
         for a in actions {
+            if cancel() {
+                return Err(CoreError::Cancelled);
+            }
             if a.len() != u {
                 return Err(CoreError::DimensionMismatch {
                     what: "action",
