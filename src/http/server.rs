@@ -1,4 +1,4 @@
-//! The accept loop: the router behind hyper (HTTP/1.1 and h2c), with what
+//! The accept loop: the router behind hyper (HTTP/1.1), with what
 //! keeps slow, idle or numerous clients from starving the others at the
 //! connection level:
 //!
@@ -29,8 +29,7 @@ use std::time::Duration;
 use axum::Router;
 use axum::body::Body;
 use hyper::body::Incoming;
-use hyper_util::rt::{TokioExecutor, TokioIo};
-use hyper_util::server::conn::auto::Builder;
+use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::Semaphore;
@@ -228,8 +227,12 @@ async fn serve_connection(
             response
         }
     });
-    let builder = Builder::new(TokioExecutor::new());
-    let conn = builder.serve_connection_with_upgrades(io, service);
+    let conn = hyper::server::conn::http1::Builder::new()
+        .timer(TokioTimer::new())
+        // Our own header deadline ([`WatchedIo`]) starts at the first byte.
+        .header_read_timeout(None)
+        .serve_connection(io, service)
+        .with_upgrades();
     tokio::pin!(conn);
     let result = tokio::select! {
         r = conn.as_mut() => r,
@@ -350,7 +353,7 @@ impl AsyncRead for WatchedIo {
                             _ => *w = Some(cx.waker().clone()),
                         }
                     }
-                    // A request on another task (h2) may have ended meanwhile.
+                    // The request may have ended meanwhile.
                     this.sync();
                     if !this.idle() {
                         return Poll::Pending;
