@@ -16,6 +16,7 @@ mod datasets;
 mod deletion;
 mod events;
 mod experiments;
+mod hostile;
 mod jobs;
 mod models;
 mod openapi;
