@@ -93,16 +93,16 @@ fn check_action_bounds(
 #[serde(deny_unknown_fields)]
 pub struct CreateDataset {
     /// 1 to 256 characters (trimmed), no NUL.
-    #[schema(example = "pendulum", min_length = 1, max_length = 256)]
+    #[schema(example = "pendulum")]
     pub name: String,
     /// D, the number of states (at most `--max-dim`, default 64).
-    #[schema(example = 2, minimum = 1)]
+    #[schema(example = 2)]
     pub state_dim: usize,
     /// U, the number of actions (at most `--max-dim`).
-    #[schema(example = 1, minimum = 0)]
+    #[schema(example = 1)]
     pub action_dim: usize,
     /// Sampling interval Δt in seconds (> 0).
-    #[schema(example = 0.1, exclusive_minimum = 0)]
+    #[schema(example = 0.1)]
     pub dt: f64,
     /// One name per state.
     #[schema(example = json!(["dtheta", "theta"]))]

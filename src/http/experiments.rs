@@ -21,7 +21,7 @@ use super::options::{
     present, sigma_kappa_option, sigma_kappa_text, sparse_settings,
 };
 use super::relations::RelationDto;
-use super::validate;
+use super::{bounds, validate};
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair, Relation};
 use crate::experiment::SigmaKappaOption;
 use crate::jobs::JobKind;
@@ -221,8 +221,16 @@ pub(crate) fn budget(
         .as_ref()
         .and_then(|b| b.evaluations)
         .unwrap_or(evaluations.max(ls));
-    validate::limit(&format!("{field}.line_searches"), ls as usize, 1000)?;
-    validate::limit(&format!("{field}.evaluations"), ev as usize, 3000)?;
+    validate::limit(
+        &format!("{field}.line_searches"),
+        ls as usize,
+        bounds::MAX_POLICY_LINE_SEARCHES as usize,
+    )?;
+    validate::limit(
+        &format!("{field}.evaluations"),
+        ev as usize,
+        bounds::MAX_POLICY_EVALUATIONS as usize,
+    )?;
     if ls == 0 || ev == 0 {
         return Err(ApiError::invalid(
             "invalid_value",
@@ -273,7 +281,11 @@ pub async fn create_experiment(
             "initial_rollouts: must be at least 1",
         ));
     }
-    validate::limit("initial_rollouts", initial_rollouts, 50)?;
+    validate::limit(
+        "initial_rollouts",
+        initial_rollouts,
+        bounds::MAX_INITIAL_ROLLOUTS,
+    )?;
     if let Some(c) = body.centres {
         if c == 0 {
             return Err(ApiError::invalid(
@@ -281,7 +293,7 @@ pub async fn create_experiment(
                 "centres: must be at least 1",
             ));
         }
-        validate::limit("centres", c, 500)?;
+        validate::limit("centres", c, bounds::MAX_CENTRES)?;
     }
     let (pls, pev) = budget("policy_budget", &body.policy_budget, 150, 400)?;
     let (tls, tev) = budget("train_budget", &body.train_budget, 150, 300)?;
@@ -431,7 +443,6 @@ pub struct ExperimentQuery {
     /// Only experiments whose job has this status.
     pub status: Option<JobStatusDto>,
     /// At most this many items (1 to 1000, default 100).
-    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
     pub cursor: Option<String>,

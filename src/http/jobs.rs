@@ -113,7 +113,6 @@ pub struct JobQuery {
     /// Only jobs of this kind.
     pub kind: Option<String>,
     /// At most this many items (1 to 1000, default 100).
-    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
     pub cursor: Option<String>,

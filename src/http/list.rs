@@ -13,7 +13,7 @@ use crate::store::{Page, PageRequest};
 /// Items per page unless `limit` says otherwise.
 pub const DEFAULT_LIMIT: i64 = 100;
 /// Most items per page.
-pub const MAX_LIMIT: i64 = 1000;
+pub const MAX_LIMIT: i64 = super::bounds::MAX_LIST_LIMIT;
 
 /// One page of a list, newest first.
 #[derive(Debug, Serialize, ToSchema)]
@@ -42,7 +42,6 @@ impl<T> List<T> {
 #[into_params(parameter_in = Query)]
 pub struct PageQuery {
     /// At most this many items (1 to 1000, default 100).
-    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
     pub cursor: Option<String>,

@@ -4,6 +4,7 @@
 //! [`crate::store`], the numerics in [`crate::core`].
 
 pub mod auth;
+pub mod bounds;
 pub mod dashboard;
 pub mod datasets;
 pub mod error;
@@ -119,7 +120,9 @@ pub fn router(state: AppState) -> Router {
     Router::new()
         .merge(api)
         .merge(dashboard::routes())
-        .merge(SwaggerUi::new("/docs").url("/api/openapi.json", openapi::api_doc()))
+        .merge(
+            SwaggerUi::new("/docs").url("/api/openapi.json", openapi::api_doc_for(&state.config)),
+        )
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(state.clone())

@@ -20,7 +20,7 @@ use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
 use super::limits;
 use super::relations::{RelationDto, validate_list};
-use super::validate;
+use super::{bounds, validate};
 use crate::core::CoreError;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::{Gaussian, GaussianBlock};
@@ -114,7 +114,7 @@ pub struct SparseDto {
 
 /// Largest number of inducing inputs accepted (M³ per output and n M² per
 /// output and prediction step beyond that would be no cheaper than a full GP).
-pub(crate) const MAX_INDUCING: usize = 1000;
+pub(crate) const MAX_INDUCING: usize = super::bounds::MAX_INDUCING;
 /// Default size of the subset the hyperparameters are trained on
 /// (`core::gp::sparse::SparseOptions::default`).
 const DEFAULT_SPARSE_SUBSET: usize = 500;
@@ -405,7 +405,7 @@ impl SparseDto {
         let subset = self
             .subset
             .unwrap_or(DEFAULT_SPARSE_SUBSET.min(max_training_points));
-        if subset < 2 {
+        if subset < bounds::MIN_SPARSE_SUBSET {
             return Err(ApiError::invalid(
                 "invalid_value",
                 format!("sparse.subset: must be at least 2, got {subset}"),
@@ -547,9 +547,17 @@ impl CreateModel {
             restarts: None,
         });
         let max_iters = training.max_iters.unwrap_or(DEFAULT_MAX_ITERS);
-        validate::limit("training.max_iters", max_iters as usize, 2000)?;
+        validate::limit(
+            "training.max_iters",
+            max_iters as usize,
+            bounds::MAX_TRAIN_ITERS as usize,
+        )?;
         let max_evaluations = training.max_evaluations.unwrap_or(2 * max_iters);
-        validate::limit("training.max_evaluations", max_evaluations as usize, 5000)?;
+        validate::limit(
+            "training.max_evaluations",
+            max_evaluations as usize,
+            bounds::MAX_TRAIN_EVALUATIONS as usize,
+        )?;
         if max_iters == 0 || max_evaluations == 0 {
             return Err(ApiError::invalid(
                 "invalid_value",
@@ -557,7 +565,7 @@ impl CreateModel {
             ));
         }
         let restarts = training.restarts.unwrap_or(DEFAULT_RESTARTS);
-        validate::limit("training.restarts", restarts, 10)?;
+        validate::limit("training.restarts", restarts, bounds::MAX_TRAIN_RESTARTS)?;
         let req = ModelRequest {
             method: self.method.as_str().to_string(),
             state_dim: ds.state_dim,
@@ -856,7 +864,6 @@ pub struct PredictRequest {
     /// Gaussian over x_0 (D).
     pub initial: Option<GaussianDto>,
     /// H ≥ 1 (at most `--max-horizon`, default 500); with `initial`.
-    #[schema(minimum = 1)]
     pub horizon: Option<usize>,
     #[serde(default, deserialize_with = "ids::optional")]
     pub policy_id: Option<Uuid>,
@@ -1028,7 +1035,6 @@ pub struct ModelQuery {
     /// Only models of this method.
     pub method: Option<MethodDto>,
     /// At most this many items (1 to 1000, default 100).
-    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
     pub cursor: Option<String>,

@@ -3,9 +3,12 @@
 //! `tests/openapi.rs` fails when it is stale. Regenerate with
 //! `cargo run -- openapi > api/openapi.json`.
 
+use serde_json::Value;
 use utoipa::OpenApi;
 
+use super::bounds::{self, Documented, Target};
 use super::error::{ErrorBody, ErrorDetail};
+use crate::config::Config;
 
 #[derive(OpenApi)]
 #[openapi(
@@ -23,30 +26,105 @@ use super::error::{ErrorBody, ErrorDetail};
 )]
 pub struct ApiDoc;
 
+/// The document of a server with the default configuration (the committed
+/// `api/openapi.json`; `PILCOD_*` variables that change a `--max-*` limit
+/// change it too, as they change what the server enforces).
 pub fn api_doc() -> utoipa::openapi::OpenApi {
+    api_doc_for(&Config::for_database("sqlite://pilcod.db"))
+}
+
+/// The document of a server with `config`: its numeric limits are the
+/// ones that server enforces ([`bounds::documented`]).
+pub fn api_doc_for(config: &Config) -> utoipa::openapi::OpenApi {
     let (_, mut doc) = super::api_routes().split_for_parts();
     doc.info.version = env!("CARGO_PKG_VERSION").to_string();
     add_common_responses(&mut doc);
-    doc
+    with_limits(doc, &bounds::documented(config))
+}
+
+/// Writes each documented limit into the schema or parameter it names
+/// (through the JSON form of the document: the limits sit on leaf
+/// schemas that utoipa's types spell differently per shape). A target the
+/// document lacks is skipped; `tests/api/shape.rs` checks every limit is
+/// in the document.
+fn with_limits(doc: utoipa::openapi::OpenApi, limits: &[Documented]) -> utoipa::openapi::OpenApi {
+    let Ok(mut v) = serde_json::to_value(&doc) else {
+        return doc;
+    };
+    for l in limits {
+        let value = number(l.value);
+        match l.target {
+            Target::Property {
+                schema,
+                property,
+                items,
+            } => {
+                let mut pointer = format!("/components/schemas/{schema}/properties/{property}");
+                if items {
+                    pointer.push_str("/items");
+                }
+                if let Some(Value::Object(o)) = v.pointer_mut(&pointer) {
+                    o.insert(l.keyword.name().to_string(), value);
+                }
+            }
+            Target::Query { name } => {
+                let Some(Value::Object(paths)) = v.get_mut("paths") else {
+                    continue;
+                };
+                for item in paths.values_mut() {
+                    let Value::Object(ops) = item else { continue };
+                    for op in ops.values_mut() {
+                        let Some(Value::Array(params)) = op.get_mut("parameters") else {
+                            continue;
+                        };
+                        for p in params {
+                            if p["name"] == name
+                                && p["in"] == "query"
+                                && let Some(Value::Object(s)) = p.get_mut("schema")
+                            {
+                                s.insert(l.keyword.name().to_string(), value.clone());
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    serde_json::from_value(v).unwrap_or(doc)
+}
+
+/// A limit as a JSON number: an integer when it is one.
+fn number(x: f64) -> Value {
+    if x.fract() == 0.0 && x.abs() < 9.0e15 {
+        Value::from(x as i64)
+    } else {
+        Value::from(x)
+    }
 }
 
 /// The error answers every operation of a kind can give, added to each
-/// (a handler's own description of the same status wins):
-/// 408 everywhere (the request timeout); 401 on `/v1` (bearer tokens);
-/// 400, 413, 415, 422 with a JSON body; 404 with a path id; 400 with query
-/// parameters; 503 + `Retry-After` on the heavy synchronous endpoints and
-/// wherever a body is taken (the upload budget).
+/// (a handler's own description of the same status wins), from the
+/// router's own list of paths and methods:
+/// 405 + `Allow` everywhere (the path's other methods), 408 everywhere
+/// (the request timeout), 503 + `Retry-After` everywhere (the connection
+/// cap; on the heavy synchronous endpoints also their slots, wherever a
+/// body is taken also the upload budget); 401 on `/v1` and `/metrics`
+/// (bearer tokens; `/metrics` with `--metrics-auth`), 403 on `/v1`'s
+/// writing operations (a read-only token, or a cookie from another
+/// origin); 400, 413, 415, 422 with a JSON body; 404 with a path id; 400
+/// with query parameters.
 fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
     use utoipa::openapi::path::ParameterIn;
     for (path, item) in doc.paths.paths.iter_mut() {
+        let allow = allowed_methods(item).join(", ");
         let ops = [
-            item.get.as_mut(),
-            item.post.as_mut(),
-            item.put.as_mut(),
-            item.delete.as_mut(),
-            item.patch.as_mut(),
+            ("GET", item.get.as_mut()),
+            ("POST", item.post.as_mut()),
+            ("PUT", item.put.as_mut()),
+            ("DELETE", item.delete.as_mut()),
+            ("PATCH", item.patch.as_mut()),
         ];
-        for op in ops.into_iter().flatten() {
+        for (method, op) in ops.into_iter().filter_map(|(m, op)| op.map(|op| (m, op))) {
             let params: Vec<ParameterIn> = op
                 .parameters
                 .iter()
@@ -71,6 +149,18 @@ fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
                     "401",
                     "Missing or invalid bearer token (with `WWW-Authenticate`)",
                 );
+                if method != "GET" {
+                    add(
+                        "403",
+                        "A read-only token, or a token cookie sent from another origin",
+                    );
+                }
+            }
+            if path == "/metrics" {
+                add(
+                    "401",
+                    "Missing or invalid bearer token (with `WWW-Authenticate`), with `--metrics-auth`",
+                );
             }
             if params.iter().any(|p| matches!(p, ParameterIn::Path)) {
                 add("404", "No such resource");
@@ -87,24 +177,80 @@ fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
             let heavy = HEAVY_PATHS.contains(&path.as_str());
             let body = op.request_body.is_some();
             let busy = match (heavy, body) {
-                (true, _) => Some(
-                    "Busy: `--max-heavy-requests` computations already run (or large uploads \
-                     fill `--max-upload-buffer-bytes`); retry after `Retry-After` seconds",
-                ),
-                (false, true) => Some(
-                    "Busy: bodies over 1 MiB being read at once fill `--max-upload-buffer-bytes`; \
-                     retry after `Retry-After` seconds",
-                ),
-                (false, false) => None,
+                (true, _) => {
+                    "Busy: `--max-heavy-requests` computations already run, large uploads \
+                     fill `--max-upload-buffer-bytes`, or `--max-connections` connections are \
+                     open; retry after `Retry-After` seconds"
+                }
+                (false, true) => {
+                    "Busy: bodies over 1 MiB being read at once fill \
+                     `--max-upload-buffer-bytes`, or `--max-connections` connections are open; \
+                     retry after `Retry-After` seconds"
+                }
+                (false, false) => {
+                    "Busy: `--max-connections` connections are open; retry after \
+                     `Retry-After` seconds"
+                }
             };
-            if let Some(description) = busy {
-                op.responses
-                    .responses
-                    .entry("503".to_string())
-                    .or_insert_with(|| busy_response(description));
-            }
+            op.responses
+                .responses
+                .entry("503".to_string())
+                .or_insert_with(|| busy_response(busy));
+            op.responses
+                .responses
+                .entry("405".to_string())
+                .or_insert_with(|| method_not_allowed_response(&allow));
         }
     }
+}
+
+/// The methods the router answers on a path item: its operations, and
+/// HEAD wherever GET is (axum answers HEAD with GET's handler).
+pub fn allowed_methods(item: &utoipa::openapi::PathItem) -> Vec<&'static str> {
+    let mut out = Vec::new();
+    for (method, on) in [
+        ("GET", item.get.is_some()),
+        ("HEAD", item.get.is_some() || item.head.is_some()),
+        ("POST", item.post.is_some()),
+        ("PUT", item.put.is_some()),
+        ("DELETE", item.delete.is_some()),
+        ("PATCH", item.patch.is_some()),
+    ] {
+        if on {
+            out.push(method);
+        }
+    }
+    out
+}
+
+/// A 405 in the error shape with the `Allow` header the router sends.
+fn method_not_allowed_response(allow: &str) -> utoipa::openapi::RefOr<utoipa::openapi::Response> {
+    use utoipa::openapi::header::HeaderBuilder;
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+    ResponseBuilder::new()
+        .description(format!(
+            "Method not allowed on this path; `Allow` lists the ones it takes ({allow})"
+        ))
+        .header(
+            "Allow",
+            HeaderBuilder::new()
+                .schema(Some(
+                    ObjectBuilder::new()
+                        .schema_type(Type::String)
+                        .examples([allow.to_string()]),
+                ))
+                .description(Some(format!("The methods this path takes: {allow}")))
+                .build(),
+        )
+        .content(
+            "application/json",
+            ContentBuilder::new()
+                .schema(Some(Ref::from_schema_name("ErrorBody")))
+                .build(),
+        )
+        .build()
+        .into()
 }
 
 /// Synchronous endpoints that compute (bounded in number at once).

@@ -219,7 +219,7 @@ pub fn sparse_settings(
         ));
     }
     validate::limit("sparse.inducing", s.inducing, MAX_INDUCING)?;
-    if s.subset < 2 {
+    if s.subset < super::bounds::MIN_SPARSE_SUBSET {
         return Err(ApiError::invalid(
             "invalid_value",
             format!("sparse.subset: must be at least 2, got {}", s.subset),
@@ -273,7 +273,7 @@ pub fn check_full_gp_size(
 
 /// Most fresh policy starts per iteration (each costs one more policy
 /// optimisation).
-pub const MAX_FRESH_STARTS: usize = 10;
+pub const MAX_FRESH_STARTS: usize = super::bounds::MAX_FRESH_STARTS;
 
 /// Checks an experiment's `fresh_starts` (absent: `pilcod experiment`'s
 /// default).

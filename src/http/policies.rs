@@ -16,7 +16,7 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
 use super::models::{GaussianDto, MultiStepPrediction, core_invalid};
-use super::validate;
+use super::{bounds, validate};
 use crate::core::cost::CostSpec;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::Gaussian;
@@ -127,7 +127,6 @@ pub struct OptimizePolicyRequest {
     pub initial: GaussianDto,
     /// H ≥ 1, the number of predicted steps J(ψ) sums over (at most
     /// `--max-horizon`, default 500).
-    #[schema(minimum = 1)]
     pub horizon: usize,
     pub budget: Option<BudgetDto>,
     /// Start from this policy's parameters (same structure) instead of random ones.
@@ -421,11 +420,19 @@ pub async fn optimize(
         restarts: None,
     });
     let line_searches = b.line_searches.unwrap_or(50);
-    validate::limit("budget.line_searches", line_searches as usize, 1000)?;
+    validate::limit(
+        "budget.line_searches",
+        line_searches as usize,
+        bounds::MAX_POLICY_LINE_SEARCHES as usize,
+    )?;
     let evaluations = b.evaluations.unwrap_or(3 * line_searches);
-    validate::limit("budget.evaluations", evaluations as usize, 3000)?;
+    validate::limit(
+        "budget.evaluations",
+        evaluations as usize,
+        bounds::MAX_POLICY_EVALUATIONS as usize,
+    )?;
     let restarts = b.restarts.unwrap_or(3);
-    validate::limit("budget.restarts", restarts, 20)?;
+    validate::limit("budget.restarts", restarts, bounds::MAX_POLICY_RESTARTS)?;
     if line_searches == 0 || evaluations == 0 {
         return Err(ApiError::invalid(
             "invalid_value",
@@ -444,7 +451,7 @@ pub async fn optimize(
                 "policy.centres: must be at least 1",
             ));
         }
-        validate::limit("policy.centres", n_centres, 500)?;
+        validate::limit("policy.centres", n_centres, bounds::MAX_CENTRES)?;
     }
     let start = match body.warm_start_policy_id {
         Some(pid) => {
@@ -637,7 +644,6 @@ pub struct PolicyQuery {
     #[param(rename = "type")]
     pub kind: Option<PolicyKindDto>,
     /// At most this many items (1 to 1000, default 100).
-    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
     pub cursor: Option<String>,

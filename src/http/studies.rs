@@ -23,7 +23,7 @@ use super::options::{
     present, sigma_kappa_option, sigma_kappa_text, sparse_settings,
 };
 use super::relations::RelationDto;
-use super::validate;
+use super::{bounds, validate};
 use crate::config::Config;
 use crate::jobs::JobKind;
 use crate::jobs::studies::{FIGURES, StudySpec, cli_defaults};
@@ -176,7 +176,7 @@ fn study_dto(s: Study) -> ApiResult<StudyDto> {
 }
 
 /// Most Σ_κ options one study compares.
-const MAX_SIGMA_KAPPA_OPTIONS: usize = 20;
+const MAX_SIGMA_KAPPA_OPTIONS: usize = bounds::MAX_STUDY_OPTIONS;
 
 fn first_duplicate(names: &[String]) -> Option<&str> {
     let mut seen = std::collections::HashSet::new();
@@ -329,7 +329,11 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     }
     let initial_rollouts = body.initial_rollouts.unwrap_or(o.initial_rollouts);
     at_least_one("initial_rollouts", initial_rollouts)?;
-    validate::limit("initial_rollouts", initial_rollouts, 50)?;
+    validate::limit(
+        "initial_rollouts",
+        initial_rollouts,
+        bounds::MAX_INITIAL_ROLLOUTS,
+    )?;
     let (pls, pev) = budget(
         "policy_budget",
         &body.policy_budget,
@@ -517,7 +521,6 @@ pub struct StudyQuery {
     /// Only studies whose job has this status.
     pub status: Option<JobStatusDto>,
     /// At most this many items (1 to 1000, default 100).
-    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
     pub cursor: Option<String>,

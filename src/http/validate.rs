@@ -155,8 +155,7 @@ pub fn covariance(field: &str, data: &[Vec<f64>], dim: usize) -> ApiResult<DMatr
     Ok(s)
 }
 
-/// Longest name accepted (datasets, states), in characters.
-pub const MAX_NAME_CHARS: usize = 256;
+pub use super::bounds::MAX_NAME_CHARS;
 
 /// Checks a name: trimmed, 1 to [`MAX_NAME_CHARS`] characters, no NUL.
 pub fn name(field: &str, raw: &str) -> ApiResult<String> {

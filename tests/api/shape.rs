@@ -8,7 +8,9 @@ use std::time::Duration;
 use serde_json::{Value, json};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-use crate::helpers::{pendulum_dataset, spawn_app, spawn_app_with};
+use pilcod::config::Config;
+
+use crate::helpers::{TestApp, pendulum_dataset, spawn_app, spawn_app_with};
 
 #[tokio::test]
 async fn wrong_method_is_405_with_allow_and_json() {
@@ -222,63 +224,297 @@ async fn readiness_needs_a_writable_database() {
     app.shutdown().await;
 }
 
-/// Every numeric limit the schema documents for a dataset is the one the
-/// validator enforces: the boundary value passes, one step beyond fails.
+/// The config of [`documented_limits_match_the_validators`]'s server:
+/// small `--max-*` limits, so the boundary of each is cheap to reach.
+fn small_limits(c: &mut Config) {
+    c.workers = Some(0);
+    c.max_horizon = 6;
+    c.max_iterations = 4;
+    c.max_training_points = 1200;
+    c.max_dim = 8;
+}
+
+/// A standard model imported with fixed hyperparameters on the pendulum
+/// dataset (ready at once, no worker needed); returns (dataset, model).
+async fn imported_model(app: &TestApp) -> (String, String) {
+    let ds = app.create_dataset().await;
+    let (s, b) = app
+        .post(
+            &format!("/v1/datasets/{ds}/rollouts"),
+            &crate::helpers::trajectory(20, 1),
+        )
+        .await;
+    assert_eq!(s, 201, "{b}");
+    let hyp = json!({"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.01});
+    let (s, m) = app
+        .post(
+            "/v1/models",
+            &json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp, hyp]}),
+        )
+        .await;
+    assert_eq!(s, 201, "{m}");
+    (ds, m["id"].as_str().unwrap().to_string())
+}
+
+/// `base` with `patch`'s fields set (one level deep: objects merge).
+fn merged(mut base: Value, patch: Value) -> Value {
+    for (k, v) in patch.as_object().unwrap() {
+        match (base.get_mut(k), v) {
+            (Some(Value::Object(b)), Value::Object(p)) => {
+                for (pk, pv) in p {
+                    b.insert(pk.clone(), pv.clone());
+                }
+            }
+            _ => base[k] = v.clone(),
+        }
+    }
+    base
+}
+
+/// Every numeric limit the OpenAPI document states is the one the
+/// validators enforce. The limits come from one table
+/// (`pilcod::http::bounds::documented`, which the validators' constants
+/// feed and `openapi::api_doc_for` writes into the document); this reads
+/// them back from the document a server with small `--max-*` limits
+/// serves, checks each equals the table's, and probes each against that
+/// server: the boundary value is accepted, one step beyond is a 422
+/// naming the field. A limit in the table without a probe here fails.
 #[tokio::test]
 async fn documented_limits_match_the_validators() {
-    let doc: Value = serde_json::from_str(&pilcod::http::openapi::openapi_json()).unwrap();
-    let props = &doc["components"]["schemas"]["CreateDataset"]["properties"];
-    let max_name = props["name"]["maxLength"].as_u64().expect("name maxLength") as usize;
-    let min_name = props["name"]["minLength"].as_u64().expect("name minLength") as usize;
-    let min_d = props["state_dim"]["minimum"]
-        .as_f64()
-        .expect("state_dim minimum");
-    let min_u = props["action_dim"]["minimum"]
-        .as_f64()
-        .expect("action_dim minimum");
-    let dt_excl = props["dt"]["exclusiveMinimum"]
-        .as_f64()
-        .expect("dt exclusiveMinimum");
-    assert_eq!(max_name, pilcod::http::validate::MAX_NAME_CHARS);
-    let app = spawn_app().await;
-    let post = |patch: Value| {
-        let app = &app;
-        async move {
-            let mut d = json!({"name": "n", "state_dim": 2, "action_dim": 1, "dt": 0.1});
-            for (k, v) in patch.as_object().unwrap() {
-                d[k] = v.clone();
+    use pilcod::http::bounds::{Keyword, Target};
+    let app = spawn_app_with(small_limits).await;
+    let mut config = Config::for_database("sqlite://unused.db");
+    small_limits(&mut config);
+    let (_, doc) = app.get("/api/openapi.json").await;
+    let (ds, model) = imported_model(&app).await;
+    let gaussian = json!({"mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]});
+    let optimize = json!({"model_id": model, "policy": {"type": "rbf", "centres": 2},
+                          "cost": {"type": "pendulum"}, "initial": gaussian, "horizon": 3});
+    let train = json!({"dataset_id": ds, "method": "standard"});
+    let experiment =
+        json!({"system": "pendulum", "method": "standard", "iterations": 1, "horizon": 3});
+    let study = json!({"system": "pendulum", "methods": ["integral"], "seeds": 1,
+                       "iterations": 1, "horizon": 3});
+    let dataset = json!({"name": "n", "state_dim": 2, "action_dim": 1, "dt": 0.1});
+    let list_paths: Vec<String> = doc["paths"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(_, item)| {
+            item["get"]["parameters"]
+                .as_array()
+                .is_some_and(|ps| ps.iter().any(|p| p["name"] == "limit"))
+        })
+        .map(|(path, _)| path.clone())
+        .collect();
+    assert!(list_paths.len() >= 6, "{list_paths:?}");
+    let limits = pilcod::http::bounds::documented(&config);
+    for l in &limits {
+        // What the document says.
+        let stated = match l.target {
+            Target::Property {
+                schema,
+                property,
+                items,
+            } => {
+                let mut p = format!("/components/schemas/{schema}/properties/{property}");
+                if items {
+                    p.push_str("/items");
+                }
+                doc.pointer(&p).map(|s| s[l.keyword.name()].clone())
             }
-            app.post("/v1/datasets", &d).await.0
+            Target::Query { name } => {
+                let item = &doc["paths"][&list_paths[0]]["get"];
+                item["parameters"]
+                    .as_array()
+                    .and_then(|ps| ps.iter().find(|p| p["name"] == name))
+                    .map(|p| p["schema"][l.keyword.name()].clone())
+            }
+        };
+        assert_eq!(
+            stated.and_then(|v| v.as_f64()),
+            Some(l.value),
+            "{l:?}: the served document states another value"
+        );
+        // Requests carrying a value: (method, path, body or none, field named on refusal).
+        let v = l.value;
+        let (ok, bad): (f64, Option<f64>) = match l.keyword {
+            Keyword::Minimum | Keyword::MinLength | Keyword::MinItems => {
+                (v, (v >= 1.0).then_some(v - 1.0))
+            }
+            Keyword::Maximum | Keyword::MaxLength | Keyword::MaxItems => (v, Some(v + 1.0)),
+            Keyword::ExclusiveMinimum => (v + 1e-6, Some(v)),
+        };
+        if let Target::Query { name } = l.target {
+            for path in &list_paths {
+                let path = path.replace("{id}", &ds);
+                let (s, b) = app.get(&format!("{path}?{name}={ok}")).await;
+                assert_eq!(s, 200, "{path} {name}={ok}: {b}");
+                if let Some(bad) = bad {
+                    let (s, b) = app.get(&format!("{path}?{name}={bad}")).await;
+                    assert_eq!(s, 400, "{path} {name}={bad}: {b}");
+                    assert!(
+                        b["error"]["message"].as_str().unwrap().contains(name),
+                        "{b}"
+                    );
+                }
+            }
+            continue;
         }
-    };
-    assert_eq!(post(json!({"name": "n".repeat(max_name)})).await, 201);
-    assert_eq!(post(json!({"name": "n".repeat(max_name + 1)})).await, 422);
-    assert_eq!(post(json!({"name": "n".repeat(min_name)})).await, 201);
-    assert_eq!(post(json!({"name": " ".repeat(min_name)})).await, 422);
-    assert_eq!(post(json!({"state_dim": min_d as u64})).await, 201);
-    assert_eq!(post(json!({"state_dim": min_d as u64 - 1})).await, 422);
-    assert_eq!(post(json!({"action_dim": min_u as u64})).await, 201);
-    assert_eq!(post(json!({"dt": dt_excl})).await, 422);
-    assert_eq!(post(json!({"dt": dt_excl + 1e-9})).await, 201);
-    // Horizons: documented minimum 1 on both endpoints that take one.
-    for schema in ["PredictRequest", "OptimizePolicyRequest"] {
-        let h = &doc["components"]["schemas"][schema]["properties"]["horizon"];
-        assert_eq!(h["minimum"].as_f64(), Some(1.0), "{schema}: {h}");
+        let Target::Property {
+            schema, property, ..
+        } = l.target
+        else {
+            unreachable!()
+        };
+        let int = |x: f64| json!(x as u64);
+        let body = |x: f64| -> (String, Value) {
+            let p = property;
+            match schema {
+                "CreateDataset" => {
+                    let value = match (p, l.keyword) {
+                        ("name", _) => json!("n".repeat(x as usize)),
+                        ("state_names", _) => json!(["a", "b".repeat(x as usize)]),
+                        ("dt", _) => json!(x),
+                        _ => int(x),
+                    };
+                    let base = if p == "state_names" {
+                        merged(dataset.clone(), json!({"state_names": ["a", "b"]}))
+                    } else {
+                        dataset.clone()
+                    };
+                    ("/v1/datasets".into(), merged(base, json!({ p: value })))
+                }
+                "PredictRequest" => (
+                    format!("/v1/models/{model}/predict"),
+                    json!({"initial": gaussian, "horizon": x as u64,
+                           "actions": vec![[0.0]; x as usize]}),
+                ),
+                "OptimizePolicyRequest" => (
+                    "/v1/policies/optimize".into(),
+                    merged(optimize.clone(), json!({ p: int(x) })),
+                ),
+                "BudgetDto" => (
+                    "/v1/policies/optimize".into(),
+                    merged(optimize.clone(), json!({"budget": { p: int(x) }})),
+                ),
+                "PolicySpecDto" => (
+                    "/v1/policies/optimize".into(),
+                    merged(optimize.clone(), json!({"policy": { p: int(x) }})),
+                ),
+                "TrainingDto" => (
+                    "/v1/models".into(),
+                    merged(train.clone(), json!({"training": { p: int(x) }})),
+                ),
+                "SparseDto" => (
+                    "/v1/models".into(),
+                    merged(
+                        train.clone(),
+                        json!({"sparse": merged(json!({"inducing": 1, "subset": 1200}), json!({ p: int(x) }))}),
+                    ),
+                ),
+                "SparseSettingsDto" => (
+                    "/v1/experiments".into(),
+                    merged(
+                        experiment.clone(),
+                        json!({"sparse": merged(json!({"inducing": 1, "subset": 1200}), json!({ p: int(x) }))}),
+                    ),
+                ),
+                "LoopBudgetDto" => (
+                    "/v1/experiments".into(),
+                    merged(experiment.clone(), json!({"policy_budget": { p: int(x) }})),
+                ),
+                "CreateExperiment" => (
+                    "/v1/experiments".into(),
+                    merged(experiment.clone(), json!({ p: int(x) })),
+                ),
+                "CreateStudy" => {
+                    let value = match p {
+                        "sigma_kappa" => json!(
+                            (0..x as usize)
+                                .map(|k| json!({"factor": k + 1}))
+                                .collect::<Vec<_>>()
+                        ),
+                        "relations" => json!(vec!["trapezoid"; x as usize]),
+                        _ => int(x),
+                    };
+                    (
+                        "/v1/studies".into(),
+                        merged(study.clone(), json!({ p: value })),
+                    )
+                }
+                other => panic!("{l:?}: no probe for schema {other}; add one"),
+            }
+        };
+        let (path, b) = body(ok);
+        let (s, r) = app.post(&path, &b).await;
+        assert!(
+            (200..300).contains(&s),
+            "{l:?}: the boundary value {ok} is refused ({s}): {r}"
+        );
+        if let Some(bad) = bad {
+            let (path, b) = body(bad);
+            let (s, r) = app.post(&path, &b).await;
+            assert_eq!(
+                s, 422,
+                "{l:?}: {bad} beyond the boundary is not refused: {r}"
+            );
+            let msg = r["error"]["message"].as_str().unwrap();
+            assert!(msg.contains(property), "{l:?}: {msg}");
+        }
     }
     app.shutdown().await;
 }
 
-/// Every operation documents the error answers it can give.
+/// Every operation documents the error answers it can give: 405 with
+/// `Allow` (the path's methods), 408 and 503 with `Retry-After` (the
+/// connection cap) everywhere; 401 on `/v1` and 403 on its writes; 400,
+/// 413, 415, 422 with a body; 404 with a path id.
 #[test]
 fn every_operation_documents_its_errors() {
     let doc: Value = serde_json::from_str(&pilcod::http::openapi::openapi_json()).unwrap();
     for (path, item) in doc["paths"].as_object().unwrap() {
+        let mut allow: Vec<String> = item
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|m| m.to_uppercase())
+            .collect();
+        if allow.iter().any(|m| m == "GET") {
+            allow.push("HEAD".into());
+        }
         for (method, op) in item.as_object().unwrap() {
             let responses = op["responses"].as_object().unwrap();
             let has = |s: &str| responses.contains_key(s);
-            assert!(has("408"), "{method} {path}");
-            if path.starts_with("/v1") {
+            for s in ["405", "408", "503"] {
+                assert!(has(s), "{method} {path}: {s}");
+                assert_eq!(
+                    responses[s]["content"]["application/json"]["schema"]["$ref"],
+                    "#/components/schemas/ErrorBody",
+                    "{method} {path}: {s}"
+                );
+            }
+            let documented: Vec<String> =
+                responses["405"]["headers"]["Allow"]["schema"]["examples"][0]
+                    .as_str()
+                    .expect("an Allow example")
+                    .split(", ")
+                    .map(String::from)
+                    .collect();
+            let mut a = allow.clone();
+            a.sort();
+            let mut d = documented.clone();
+            d.sort();
+            assert_eq!(a, d, "{method} {path}: Allow");
+            assert!(
+                responses["503"]["headers"].get("Retry-After").is_some() || path == "/readyz",
+                "{method} {path}: 503 without Retry-After"
+            );
+            if path.starts_with("/v1") || path == "/metrics" {
                 assert!(has("401"), "{method} {path}");
+            }
+            if path.starts_with("/v1") && method != "get" {
+                assert!(has("403"), "{method} {path}");
             }
             if op.get("requestBody").is_some() {
                 for s in ["400", "413", "415", "422"] {
@@ -290,4 +526,265 @@ fn every_operation_documents_its_errors() {
             }
         }
     }
+}
+
+/// Every path answers each method it does not take with 405 in the error
+/// shape and an `Allow` header listing exactly what the document says it
+/// takes (generated from the document, so a new route is covered).
+#[tokio::test]
+async fn every_path_answers_other_methods_with_405_and_allow() {
+    let app = spawn_app_with(|c| c.workers = Some(0)).await;
+    let doc: Value = serde_json::from_str(&pilcod::http::openapi::openapi_json()).unwrap();
+    let id = uuid::Uuid::now_v7().to_string();
+    let mut checked = 0;
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        let concrete = path
+            .split('/')
+            .map(|seg| match seg {
+                "{name}" => "cost_to_go.svg",
+                s if s.starts_with('{') => id.as_str(),
+                s => s,
+            })
+            .collect::<Vec<_>>()
+            .join("/");
+        let takes: Vec<String> = item
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|m| m.to_uppercase())
+            .collect();
+        let (_, first) = item.as_object().unwrap().iter().next().unwrap();
+        let documented = first["responses"]["405"]["headers"]["Allow"]["schema"]["examples"][0]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let mut want: Vec<&str> = documented.split(", ").collect();
+        want.sort();
+        for method in ["GET", "POST", "PUT", "DELETE", "PATCH"] {
+            if takes.iter().any(|m| m == method) {
+                continue;
+            }
+            let r = app
+                .client
+                .request(method.parse().unwrap(), app.url(&concrete))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status().as_u16(), 405, "{method} {concrete}");
+            let allow = r.headers()["allow"].to_str().unwrap().to_string();
+            let mut got: Vec<&str> = allow.split(',').map(str::trim).collect();
+            got.sort();
+            assert_eq!(got, want, "{method} {concrete}: Allow {allow}");
+            let body: Value = r.json().await.unwrap();
+            assert_eq!(body["error"]["code"], "method_not_allowed", "{body}");
+            checked += 1;
+        }
+    }
+    assert!(checked > 50, "{checked}");
+    app.shutdown().await;
+}
+
+/// Each kind of error a client can cause comes as `{"error": {"code",
+/// "message"}}` with a JSON content type: 400, 401 (with
+/// `WWW-Authenticate`), 403, 404 (an unknown route and an unknown id), 405,
+/// 409, 413, 415 and 422 (408 and 503 have their own tests here and in
+/// `hostile.rs`).
+#[tokio::test]
+async fn every_error_has_the_json_shape() {
+    async fn check(r: reqwest::Response, status: u16, code: &str) {
+        assert_eq!(r.status().as_u16(), status, "{code}");
+        let ct = r.headers()["content-type"].to_str().unwrap().to_string();
+        assert!(ct.starts_with("application/json"), "{code}: {ct}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["error"]["code"], code, "{body}");
+        assert!(
+            !body["error"]["message"].as_str().unwrap().is_empty(),
+            "{body}"
+        );
+    }
+    let app = spawn_app_with(|c| {
+        c.workers = Some(0);
+        c.max_body_bytes = 1000;
+    })
+    .await;
+    let c = &app.client;
+    let ds = app.create_dataset().await;
+    let post = |path: &str| {
+        c.post(app.url(path))
+            .header("content-type", "application/json")
+    };
+    check(
+        post("/v1/datasets").body("{").send().await.unwrap(),
+        400,
+        "malformed_json",
+    )
+    .await;
+    check(
+        app.client
+            .get(app.url("/v1/jobs?limit=x"))
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "invalid_query",
+    )
+    .await;
+    check(
+        app.client.get(app.url("/nowhere")).send().await.unwrap(),
+        404,
+        "not_found",
+    )
+    .await;
+    let missing = uuid::Uuid::now_v7();
+    check(
+        app.client
+            .get(app.url(&format!("/v1/models/{missing}")))
+            .send()
+            .await
+            .unwrap(),
+        404,
+        "not_found",
+    )
+    .await;
+    check(
+        app.client.patch(app.url("/v1/jobs")).send().await.unwrap(),
+        405,
+        "method_not_allowed",
+    )
+    .await;
+    check(
+        post("/v1/datasets")
+            .body("x".repeat(2000))
+            .send()
+            .await
+            .unwrap(),
+        413,
+        "payload_too_large",
+    )
+    .await;
+    check(
+        c.post(app.url("/v1/datasets"))
+            .header("content-type", "text/plain")
+            .body("{}")
+            .send()
+            .await
+            .unwrap(),
+        415,
+        "unsupported_media_type",
+    )
+    .await;
+    check(
+        post("/v1/datasets")
+            .body(r#"{"name": "x"}"#)
+            .send()
+            .await
+            .unwrap(),
+        422,
+        "invalid_field",
+    )
+    .await;
+    // A dataset a queued job uses cannot be deleted.
+    let (s, b) = app
+        .post(
+            &format!("/v1/datasets/{ds}/rollouts"),
+            &crate::helpers::trajectory(5, 1),
+        )
+        .await;
+    assert_eq!(s, 201, "{b}");
+    let (s, b) = app
+        .post(
+            "/v1/models",
+            &json!({"dataset_id": ds, "method": "standard"}),
+        )
+        .await;
+    assert_eq!(s, 202, "{b}");
+    check(
+        c.delete(app.url(&format!("/v1/datasets/{ds}")))
+            .send()
+            .await
+            .unwrap(),
+        409,
+        "conflict",
+    )
+    .await;
+    app.shutdown().await;
+
+    let app = spawn_app_with(|c| {
+        c.workers = Some(0);
+        c.api_token = vec!["full-token".into()];
+        c.read_only_token = vec!["read-token".into()];
+    })
+    .await;
+    let r = app
+        .client
+        .get(app.url("/v1/datasets"))
+        .send()
+        .await
+        .unwrap();
+    assert!(r.headers().contains_key("www-authenticate"));
+    check(r, 401, "unauthorized").await;
+    let r = app
+        .client
+        .post(app.url("/v1/datasets"))
+        .bearer_auth("read-token")
+        .json(&pendulum_dataset())
+        .send()
+        .await
+        .unwrap();
+    check(r, 403, "forbidden").await;
+    app.shutdown().await;
+}
+
+/// A cost's state indices are checked against the dataset's angle
+/// states (issue 14): `pendulum` and `pole_tip` need an angle state,
+/// `saturating`'s `angles` must be angle states listed once, a pole tip's
+/// `base` must not be one.
+#[tokio::test]
+async fn costs_check_state_indices_against_angle_states() {
+    let app = spawn_app_with(|c| c.workers = Some(0)).await;
+    let (_, model) = imported_model(&app).await;
+    let optimize = |cost: Value| {
+        json!({"model_id": model, "policy": {"type": "rbf", "centres": 2}, "cost": cost,
+               "initial": {"mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]}, "horizon": 3})
+    };
+    // The pendulum dataset: state 0 (dθ) is not an angle, state 1 (θ) is.
+    for (cost, field) in [
+        (json!({"type": "pendulum", "angle": 0}), "cost.angle"),
+        (json!({"type": "pendulum", "angle": 2}), "cost.angle"),
+        (
+            json!({"type": "saturating", "target": [0.0, 3.1], "width": 0.5, "angles": [0]}),
+            "cost.angles[0]",
+        ),
+        (
+            json!({"type": "saturating", "target": [0.0, 3.1], "width": 0.5, "angles": [1, 1]}),
+            "cost.angles[1]",
+        ),
+        (
+            json!({"type": "pole_tip", "target": [0.0, 0.0], "width": 0.25, "angle": 0, "length": 0.6}),
+            "cost.angle",
+        ),
+        (
+            json!({"type": "pole_tip", "target": [0.0, 0.0], "width": 0.25, "angle": 1, "base": 1, "length": 0.6}),
+            "cost.base",
+        ),
+    ] {
+        let (s, b) = app
+            .post("/v1/policies/optimize", &optimize(cost.clone()))
+            .await;
+        assert_eq!(s, 422, "{cost}: {b}");
+        let msg = b["error"]["message"].as_str().unwrap();
+        assert!(msg.starts_with(field), "{cost}: {msg}");
+    }
+    for cost in [
+        json!({"type": "pendulum", "angle": 1}),
+        json!({"type": "pendulum"}),
+        json!({"type": "saturating", "target": [0.0, 3.1], "width": 0.5, "angles": [1]}),
+        json!({"type": "pole_tip", "target": [0.0, 0.0], "width": 0.25, "angle": 1, "base": 0, "length": 0.6}),
+    ] {
+        let (s, b) = app
+            .post("/v1/policies/optimize", &optimize(cost.clone()))
+            .await;
+        assert_eq!(s, 202, "{cost}: {b}");
+    }
+    app.shutdown().await;
 }
