@@ -28,3 +28,6 @@ pub mod sim;
 pub mod startup;
 pub mod store;
 pub mod study;
+
+#[cfg(test)]
+mod golden;
