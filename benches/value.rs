@@ -29,8 +29,9 @@ use pilcod::core::dynamics::{DynamicsModel, TrainOptions};
 use pilcod::core::moments::Gaussian;
 use pilcod::core::optimize::{Budget, optimize_policy};
 use pilcod::core::propagate::Propagator;
+use pilcod::core::relations::Kappa;
 use pilcod::core::relations::Relation;
-use pilcod::experiment::{SigmaKappaOption, controller, learning_cost, model_spec};
+use pilcod::experiment::{controller, learning_cost, model_spec};
 use pilcod::sim::{self, Variant};
 
 /// CPU time consumed by this thread so far, if the kernel reports it.
@@ -63,7 +64,7 @@ fn bench_value(c: &mut Criterion) {
     let spec = model_spec(
         system.as_ref(),
         "standard",
-        SigmaKappaOption::Learned,
+        Kappa::Learned,
         &Relation::Trapezoid,
     )
     .unwrap();
@@ -169,7 +170,7 @@ fn unicycle_group(c: &mut Criterion, min_n: usize, steps: bool) {
         let spec = model_spec(
             system.as_ref(),
             method,
-            SigmaKappaOption::Learned,
+            Kappa::Learned,
             &Relation::Trapezoid,
         )
         .unwrap();

@@ -18,9 +18,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use std::str::FromStr;
-
-use anyhow::{Context, bail};
+use anyhow::Context;
 use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -78,7 +76,7 @@ pub struct ExperimentArgs {
     /// Budget of each GP (or pair) training optimisation.
     pub train_budget: Budget,
     /// Σ_κ of the reconstructed states (ignored by the standard method).
-    pub sigma_kappa: SigmaKappaOption,
+    pub sigma_kappa: Kappa,
     /// The relation of every position–velocity pair (ignored by the
     /// standard method): trapezoid (eq. 8), semi_implicit_euler, euler or
     /// learned.
@@ -88,62 +86,6 @@ pub struct ExperimentArgs {
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start ([`LoopConfig::fresh_starts`]).
     pub fresh_starts: usize,
-}
-
-/// How Σ_κ is chosen for the reconstructed states (MATH.md §7).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum SigmaKappaOption {
-    /// Learned by the joint likelihood (paper eq. 9).
-    Learned,
-    /// A fixed variance σ_κ² (the paper's unicycle: 1e-8).
-    Fixed(f64),
-    /// Learned, then the variance multiplied by the factor (the paper's remedy).
-    Inflated(f64),
-}
-
-impl SigmaKappaOption {
-    /// The label used in file names and summaries: `learned`, `fixed<v>`, `x<f>`.
-    pub fn label(&self) -> String {
-        match self {
-            Self::Learned => "learned".into(),
-            Self::Fixed(v) => format!("fixed{v:e}"),
-            Self::Inflated(f) => format!("x{f}"),
-        }
-    }
-
-    /// The core's Σ_κ choice.
-    pub fn kappa(&self) -> Kappa {
-        match *self {
-            Self::Learned => Kappa::Learned,
-            Self::Fixed(variance) => Kappa::Fixed { variance },
-            Self::Inflated(factor) => Kappa::Inflated { factor },
-        }
-    }
-}
-
-impl FromStr for SigmaKappaOption {
-    type Err = anyhow::Error;
-    /// `learned`, a variance (`1e-8`) or `x<factor>` (`x100`).
-    fn from_str(s: &str) -> anyhow::Result<Self> {
-        let s = s.trim();
-        if s == "learned" {
-            return Ok(Self::Learned);
-        }
-        if let Some(f) = s.strip_prefix('x') {
-            let f: f64 = f.parse().with_context(|| format!("σ_κ factor {s:?}"))?;
-            if !(f.is_finite() && f > 0.0) {
-                bail!("σ_κ inflation factor must be positive, got {f}");
-            }
-            return Ok(Self::Inflated(f));
-        }
-        let v: f64 = s.parse().with_context(|| {
-            format!("σ_κ option {s:?}: expected learned, a variance or x<factor>")
-        })?;
-        if !(v.is_finite() && v >= 0.0) {
-            bail!("σ_κ variance must be non-negative, got {v}");
-        }
-        Ok(Self::Fixed(v))
-    }
 }
 
 /// When the learning loop's models go sparse (FITC, `core::gp::sparse`):
@@ -196,7 +138,7 @@ impl Default for ExperimentArgs {
             centres: None,
             policy_budget: Budget::default(),
             train_budget: TrainOptions::default().budget,
-            sigma_kappa: SigmaKappaOption::Learned,
+            sigma_kappa: Kappa::Learned,
             relation: Relation::Trapezoid,
             sparse: Some(SparseSettings::default()),
             fresh_starts: 1,
@@ -255,7 +197,7 @@ struct Cli {
     /// Σ_κ of reconstructed states: `learned`, a variance (e.g. 1e-8) or
     /// `x<factor>` (the learned variance inflated, e.g. x100).
     #[arg(long, default_value = "learned")]
-    sigma_kappa: SigmaKappaOption,
+    sigma_kappa: Kappa,
     /// Relation of each position–velocity pair: trapezoid (eq. 8),
     /// semi_implicit_euler, euler, or learned (Δp = a Δt v + b Δt Δv fitted
     /// to the data).
@@ -401,7 +343,7 @@ pub struct RunIdentity {
     pub centres: Option<usize>,
     pub policy_budget: Budget,
     pub train_budget: Budget,
-    /// [`SigmaKappaOption::label`].
+    /// [`Kappa::label`].
     pub sigma_kappa: String,
     pub relation: Relation,
     pub sparse: Option<SparseSettings>,
@@ -528,7 +470,7 @@ impl ModelTrainer for MethodTrainer {
 pub fn model_spec(
     system: &dyn System,
     method: &str,
-    sigma_kappa: SigmaKappaOption,
+    sigma_kappa: Kappa,
     relation: &Relation,
 ) -> Result<ModelSpec, CoreError> {
     let (d, u, dt, angles) = (
@@ -553,7 +495,7 @@ pub fn model_spec(
         ModelSpec::standard(d, u, dt, angles)
     } else {
         let mut spec = ModelSpec::with_pairs(method, d, u, dt, angles, pairs());
-        spec.kappa = vec![sigma_kappa.kappa()];
+        spec.kappa = vec![sigma_kappa];
         spec.relations = vec![relation.clone()];
         spec
     };
@@ -1358,7 +1300,7 @@ mod tests {
             let st = model_spec(
                 system.as_ref(),
                 method,
-                SigmaKappaOption::Fixed(1e-8),
+                Kappa::Variance(1e-8),
                 &Relation::Trapezoid,
             )
             .unwrap()
@@ -1377,7 +1319,7 @@ mod tests {
             let st = model_spec(
                 old.as_ref(),
                 method,
-                SigmaKappaOption::Fixed(1e-8),
+                Kappa::Variance(1e-8),
                 &Relation::Trapezoid,
             )
             .unwrap()
@@ -1395,7 +1337,7 @@ mod tests {
         let spec = model_spec(
             system.as_ref(),
             "standard",
-            SigmaKappaOption::Learned,
+            Kappa::Learned,
             &Relation::Trapezoid,
         )
         .unwrap();

@@ -17,15 +17,15 @@ use super::extract::{ApiJson, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
 use super::options::{
-    SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size, fresh_starts,
-    present, sigma_kappa_option, sigma_kappa_text, sparse_settings,
+    SigmaKappaDto, SparseOptionDto, SparseShownDto, check_full_gp_size, fresh_starts, present,
+    sparse_settings,
 };
 use super::relations::RelationDto;
 use super::validate;
+use crate::core::relations::Kappa;
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair, Relation};
-use crate::experiment::SigmaKappaOption;
 use crate::jobs::JobKind;
-use crate::jobs::experiments::{ExperimentSpec, SigmaKappaSpec};
+use crate::jobs::experiments::ExperimentSpec;
 use crate::sim::{self, Variant};
 use crate::store::StoreError;
 use crate::store::experiments::Experiment;
@@ -65,10 +65,11 @@ pub struct CreateExperiment {
     /// Budget of each GP training (default 150 line searches, 300 evaluations).
     pub train_budget: Option<LoopBudgetDto>,
     /// Σ_κ of the reconstructed states (`pilcod experiment --sigma-kappa`):
-    /// `"learned"` (default), a fixed variance σ_κ² such as `1e-8` (the
-    /// paper's unicycle), or `{"factor": 100}` (learned, inflated). Only for
-    /// `integral` and `derivative`.
-    pub sigma_kappa: Option<SigmaKappaOptionDto>,
+    /// `"learned"` (default), `{"variance": 1e-8}` (a fixed σ_κ², the
+    /// paper's unicycle) or `{"factor": 100}` (learned, inflated), one for
+    /// every reconstructed state; the deprecated shapes as for models. Only
+    /// for `integral` and `derivative`.
+    pub sigma_kappa: Option<SigmaKappaDto>,
     /// When the loop's models go sparse (FITC): absent or `true`: the CLI's
     /// defaults (above 400 transitions, 250 inducing inputs, hyperparameters
     /// from 400 transitions); `false` or `null`: full GPs throughout
@@ -100,8 +101,8 @@ pub struct ExperimentDto {
     pub seed: u64,
     /// The horizon asked for (`null`: the system's).
     pub horizon: Option<usize>,
-    /// The Σ_κ option in the CLI's form (`learned`, `1e-8`, `x100`), a
-    /// valid `sigma_kappa` again.
+    /// The Σ_κ option in the CLI's form (`learned`, `1e-8` for a variance,
+    /// `x100` for a factor), a valid (deprecated) `sigma_kappa` again.
     #[schema(example = "learned")]
     pub sigma_kappa: String,
     /// The sparse settings; `null`: full GPs throughout.
@@ -147,7 +148,7 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         iterations: spec.iterations,
         seed: spec.seed,
         horizon: spec.horizon,
-        sigma_kappa: sigma_kappa_text(spec.sigma_kappa.option()),
+        sigma_kappa: spec.sigma_kappa.to_string(),
         sparse: spec.sparse.map(SparseShownDto::from),
         fresh_starts: spec.fresh_starts,
         relation: RelationDto::from_core(&spec.relation),
@@ -291,10 +292,10 @@ pub async fn create_experiment(
         MethodDto::Derivative => "derivative",
     };
     let sigma_kappa = match &body.sigma_kappa {
-        None => SigmaKappaOption::Learned,
-        Some(dto) => sigma_kappa_option("sigma_kappa", dto)?,
+        None => Kappa::Learned,
+        Some(dto) => dto.check_one("sigma_kappa")?,
     };
-    if body.method == MethodDto::Standard && sigma_kappa != SigmaKappaOption::Learned {
+    if body.method == MethodDto::Standard && sigma_kappa != Kappa::Learned {
         return Err(ApiError::invalid(
             "invalid_spec",
             "sigma_kappa: the standard method reconstructs nothing; omit sigma_kappa",
@@ -337,7 +338,7 @@ pub async fn create_experiment(
         policy_evaluations: pev,
         train_line_searches: tls,
         train_evaluations: tev,
-        sigma_kappa: SigmaKappaSpec::from(sigma_kappa),
+        sigma_kappa,
         sparse,
         fresh_starts: fresh_starts(body.fresh_starts)?,
         relation,

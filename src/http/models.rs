@@ -18,17 +18,16 @@ use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
+use super::options::SigmaKappaDto;
 use super::relations::{RelationDto, validate_list};
 use super::validate;
 use crate::core::CoreError;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::{Gaussian, GaussianBlock};
-use crate::core::relations::Relation;
+use crate::core::relations::{Kappa, Relation};
 use crate::experiment::RelationReport;
 use crate::jobs::JobKind;
-use crate::jobs::models::{
-    self, FittedParams, KappaChoice, MetricsDoc, ModelRequest, SparseChoice,
-};
+use crate::jobs::models::{self, FittedParams, MetricsDoc, ModelRequest, SparseChoice};
 use crate::store::datasets::Dataset;
 use crate::store::models::Model;
 
@@ -57,19 +56,6 @@ impl MethodDto {
             MethodDto::Derivative => "derivative",
         }
     }
-}
-
-/// How Σ_κ (the relation error of reconstructed states) is chosen. Give at
-/// most one field; neither means learned from the data.
-#[derive(Debug, Clone, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct SigmaKappaDto {
-    /// Fixed σ_κ (standard deviations): one per reconstructed state
-    /// (increasing state index), or one for all.
-    pub fixed_std: Option<Vec<f64>>,
-    /// Multiply the learned σ_κ² by this factor (> 0); the paper found a
-    /// more cautious Σ_κ helped learning.
-    pub inflate: Option<f64>,
 }
 
 /// Optimiser budget of training.
@@ -153,6 +139,12 @@ pub struct CreateModel {
     /// pair (`trapezoid` where it has none). Not for `standard`.
     #[schema(example = json!(["semi_implicit_euler"]))]
     pub relations: Option<Vec<RelationDto>>,
+    /// Σ_κ of the reconstructed states (default learned): `"learned"`,
+    /// `{"variance": v}` or `{"variance": [v…]}` (fixed σ_κ², one for all
+    /// or one per reconstructed state in increasing state index), or
+    /// `{"factor": f}` (the learned σ_κ² times f). Deprecated:
+    /// `{"fixed_std": [σ…]}`, `{"inflate": f}`. Not for `standard`.
+    #[schema(example = json!({"variance": [1e-6]}))]
     pub sigma_kappa: Option<SigmaKappaDto>,
     pub sparse: Option<SparseDto>,
     pub training: Option<TrainingDto>,
@@ -162,7 +154,7 @@ pub struct CreateModel {
     /// Import instead of training: one entry per GP-modelled state in
     /// increasing state index (for `integral` the velocities and states in
     /// no pair; for `derivative` the positions and the rest). Σ_κ must then
-    /// be given as `sigma_kappa.fixed_std` for `integral`/`derivative`.
+    /// be fixed, `{"variance": [v…]}`, for `integral`/`derivative`.
     pub hyperparameters: Option<Vec<HyperparametersDto>>,
 }
 
@@ -489,52 +481,10 @@ impl CreateModel {
         }
         let relations = self.relations(ds, &pairs)?;
         let kappa = match &self.sigma_kappa {
-            None => KappaChoice::Learned,
-            Some(SigmaKappaDto {
-                fixed_std: Some(_),
-                inflate: Some(_),
-            }) => {
-                return Err(ApiError::invalid(
-                    "invalid_spec",
-                    "sigma_kappa: give fixed_std or inflate, not both",
-                ));
-            }
-            Some(SigmaKappaDto {
-                fixed_std: Some(stds),
-                ..
-            }) => {
-                if stds.is_empty() {
-                    return Err(ApiError::invalid(
-                        "invalid_shape",
-                        "sigma_kappa.fixed_std: must not be empty",
-                    ));
-                }
-                for (i, &s) in stds.iter().enumerate() {
-                    validate::number(&format!("sigma_kappa.fixed_std[{i}]"), s)?;
-                    if !(0.0..=1e6).contains(&s) {
-                        return Err(ApiError::invalid(
-                            "invalid_value",
-                            format!("sigma_kappa.fixed_std[{i}]: must lie in [0, 1e6], got {s}"),
-                        ));
-                    }
-                }
-                KappaChoice::FixedStd(stds.clone())
-            }
-            Some(SigmaKappaDto {
-                inflate: Some(f), ..
-            }) => {
-                validate::positive("sigma_kappa.inflate", *f)?;
-                if *f > 1e6 {
-                    return Err(ApiError::invalid(
-                        "invalid_value",
-                        format!("sigma_kappa.inflate: at most 1e6, got {f}"),
-                    ));
-                }
-                KappaChoice::Inflate(*f)
-            }
-            Some(_) => KappaChoice::Learned,
+            None => Vec::new(),
+            Some(dto) => dto.check("sigma_kappa")?,
         };
-        if self.method == MethodDto::Standard && kappa != KappaChoice::Learned {
+        if self.method == MethodDto::Standard && !kappa.is_empty() {
             return Err(ApiError::invalid(
                 "invalid_spec",
                 "sigma_kappa: the standard method reconstructs nothing; omit sigma_kappa",
@@ -617,23 +567,31 @@ impl CreateModel {
                     logs.push(v);
                 }
                 let f = structure.n_reconstructed();
-                let kappa_var = match &req.kappa {
-                    KappaChoice::FixedStd(s) if s.len() == f => s.iter().map(|v| v * v).collect(),
-                    KappaChoice::FixedStd(s) if s.len() == 1 => vec![s[0] * s[0]; f],
-                    KappaChoice::FixedStd(s) => {
+                let fixed: Option<Vec<f64>> = req
+                    .kappa
+                    .iter()
+                    .map(|k| match k {
+                        Kappa::Variance(v) => Some(*v),
+                        _ => None,
+                    })
+                    .collect();
+                let kappa_var = match fixed {
+                    _ if f == 0 => Vec::new(),
+                    Some(v) if v.len() == f => v,
+                    Some(v) if v.len() == 1 => vec![v[0]; f],
+                    Some(v) if !v.is_empty() => {
                         return Err(ApiError::invalid(
                             "invalid_shape",
                             format!(
-                                "sigma_kappa.fixed_std: has {} values, the model reconstructs {f} states",
-                                s.len()
+                                "sigma_kappa.variance: has {} values, the model reconstructs {f} states",
+                                v.len()
                             ),
                         ));
                     }
-                    _ if f == 0 => Vec::new(),
                     _ => {
                         return Err(ApiError::invalid(
                             "invalid_spec",
-                            "sigma_kappa.fixed_std: required when importing hyperparameters for a reconstructing method",
+                            "sigma_kappa: fixed variances ({\"variance\": [v…]}) are required when importing hyperparameters for a reconstructing method",
                         ));
                     }
                 };

@@ -1,8 +1,8 @@
-//! Learning-loop options shared by `POST /v1/experiments` and
-//! `POST /v1/studies`: the Σ_κ option and the sparse (FITC) settings, in the
-//! JSON shapes of the CLI's `--sigma-kappa` and `--sparse-threshold
-//! --inducing --sparse-subset --no-sparse`, checked into the domain values
-//! [`SigmaKappaOption`] and [`SparseSettings`].
+//! Options shared by several routes: Σ_κ (`POST /v1/models`,
+//! `/v1/experiments`, `/v1/studies`: one shape, checked into the core's
+//! [`Kappa`]) and the learning loop's sparse (FITC) settings (the JSON shape
+//! of the CLI's `--sparse-threshold --inducing --sparse-subset
+//! --no-sparse`, checked into [`SparseSettings`]).
 
 use serde::{Deserialize, Deserializer, Serialize};
 use utoipa::ToSchema;
@@ -10,114 +10,257 @@ use utoipa::ToSchema;
 use super::error::{ApiError, ApiResult};
 use super::models::MAX_INDUCING;
 use super::validate;
-use crate::experiment::{SigmaKappaOption, SparseSettings};
+use crate::core::relations::Kappa;
+use crate::experiment::SparseSettings;
 
-/// Largest fixed σ_κ² or inflation factor accepted (σ_κ up to 1e3: far
-/// beyond any physical state's scale; larger values only overflow kernels).
+/// Largest fixed σ_κ² (or, in the deprecated `fixed_std`, σ_κ) or
+/// inflation factor accepted (σ_κ up to 1e3: far beyond any physical
+/// state's scale; larger values only overflow kernels).
 const MAX_SIGMA_KAPPA: f64 = 1e6;
 
-/// How Σ_κ of the reconstructed states is chosen (paper eq. 9; MATH.md §7),
-/// as `pilcod experiment/study --sigma-kappa` takes it:
+/// Σ_κ, the variance of the reconstructed states' relation error κ (paper
+/// eq. 9; MATH.md §7), the one shape `POST /v1/models`,
+/// `/v1/experiments` and `/v1/studies` take:
 ///
-/// - `"learned"`: learned by the joint likelihood;
-/// - a number, e.g. `1e-8`: a fixed **variance** σ_κ² (the paper's unicycle);
-/// - `{"factor": 100}`: learned, then the variance multiplied by the factor
-///   (the paper's remedy for over-confident reconstructions).
+/// - `"learned"` (the default): learned by the joint likelihood;
+/// - `{"variance": v}`: a fixed **variance** σ_κ² ≥ 0 for every
+///   reconstructed state (the paper's unicycle: 1e-8); models also take
+///   `{"variance": [v…]}`, one per reconstructed state in increasing state
+///   index;
+/// - `{"factor": f}`: learned, then the variance multiplied by f (the
+///   paper's remedy for over-confident reconstructions).
 ///
-/// The CLI's strings are accepted too: `"1e-8"`, `"x100"`.
-#[derive(Debug, Clone, Deserialize, ToSchema)]
+/// Deprecated, accepted for one release: a bare number (a variance), the
+/// command line's strings (`"1e-8"`, `"x100"`), and the models' former
+/// `{"fixed_std": [σ…]}` (standard deviations) / `{"inflate": f}` / `{}`.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 #[serde(untagged)]
-#[schema(example = json!({"factor": 100}))]
-pub enum SigmaKappaOptionDto {
-    /// A fixed variance σ_κ² ≥ 0 (at most 1e6).
-    #[schema(example = 1e-8)]
-    Variance(f64),
-    /// `learned`, or the CLI's `<variance>` / `x<factor>`.
+#[schema(example = json!({"variance": 1e-8}))]
+pub enum SigmaKappaDto {
+    /// `"learned"` (deprecated: the command line's `"1e-8"`, `"x100"`).
     #[schema(example = "learned")]
     Text(String),
-    /// Learned, inflated by a factor.
-    Inflated(SigmaKappaFactorDto),
+    /// `{"variance": v}` or, for models, `{"variance": [v…]}`: fixed
+    /// σ_κ² ≥ 0 (at most 1e6).
+    Variance { variance: OneOrMany },
+    /// `{"factor": f}`: the learned σ_κ² times f (0 < f ≤ 1e6).
+    Factor {
+        #[schema(example = 100)]
+        factor: f64,
+    },
+    /// Deprecated: a fixed variance σ_κ² as a bare number.
+    #[schema(example = 1e-8)]
+    Number(f64),
+    /// Deprecated (models' former shape): `fixed_std`, σ_κ per
+    /// reconstructed state or one for all, or `inflate`, a factor on the
+    /// learned σ_κ²; at most one of them, `{}` meaning learned.
+    Former {
+        fixed_std: Option<Vec<f64>>,
+        inflate: Option<f64>,
+    },
 }
 
-/// `{"factor": f}`: the learned σ_κ² times f (0 < f ≤ 1e6).
-#[derive(Debug, Clone, ToSchema)]
-pub struct SigmaKappaFactorDto {
-    #[schema(example = 100)]
-    pub factor: f64,
+/// One number, or one per reconstructed state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum OneOrMany {
+    One(f64),
+    Many(Vec<f64>),
 }
+
+const EXPECTED_SIGMA_KAPPA: &str = "expected \"learned\", {\"variance\": v} or {\"factor\": f}";
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct FactorFields {
-    factor: f64,
+struct FormerFields {
+    fixed_std: Option<Vec<f64>>,
+    inflate: Option<f64>,
 }
 
-impl<'de> Deserialize<'de> for SigmaKappaFactorDto {
+impl<'de> Deserialize<'de> for SigmaKappaDto {
+    /// By hand, so that a wrong shape says which one was expected (an
+    /// untagged derive only says that nothing matched).
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let f: FactorFields = object_only(d)?;
-        Ok(Self { factor: f.factor })
+        use serde::de::Error as _;
+        use serde_json::Value;
+        match Value::deserialize(d)? {
+            Value::String(s) => Ok(Self::Text(s)),
+            Value::Number(n) => n
+                .as_f64()
+                .map(Self::Number)
+                .ok_or_else(|| D::Error::custom(EXPECTED_SIGMA_KAPPA)),
+            Value::Object(mut o) => {
+                if o.len() == 1 && o.contains_key("variance") {
+                    let v = o.remove("variance").unwrap_or_default();
+                    Ok(Self::Variance {
+                        variance: inner::<D, _>("variance", v)?,
+                    })
+                } else if o.len() == 1 && o.contains_key("factor") {
+                    let v = o.remove("factor").unwrap_or_default();
+                    Ok(Self::Factor {
+                        factor: inner::<D, _>("factor", v)?,
+                    })
+                } else if o.keys().all(|k| k == "fixed_std" || k == "inflate") {
+                    let f: FormerFields = inner::<D, _>("sigma_kappa", Value::Object(o))?;
+                    Ok(Self::Former {
+                        fixed_std: f.fixed_std,
+                        inflate: f.inflate,
+                    })
+                } else {
+                    Err(D::Error::custom(EXPECTED_SIGMA_KAPPA))
+                }
+            }
+            _ => Err(D::Error::custom(EXPECTED_SIGMA_KAPPA)),
+        }
+    }
+}
+
+/// One field of an option, its errors prefixed with the field's name.
+fn inner<'de, D: Deserializer<'de>, T: serde::de::DeserializeOwned>(
+    name: &str,
+    v: serde_json::Value,
+) -> Result<T, D::Error> {
+    serde_json::from_value(v).map_err(|e| serde::de::Error::custom(format!("{name}: {e}")))
+}
+
+/// Checks a fixed variance (`kind`: what it is, for the message).
+fn fixed(field: &str, v: f64, kind: &str) -> ApiResult<f64> {
+    validate::number(field, v)?;
+    if !(0.0..=MAX_SIGMA_KAPPA).contains(&v) {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: {kind} must lie in [0, {MAX_SIGMA_KAPPA:e}], got {v}"),
+        ));
+    }
+    Ok(v)
+}
+
+/// Checks an inflation factor.
+fn factor(field: &str, f: f64) -> ApiResult<f64> {
+    validate::positive(field, f)?;
+    if f > MAX_SIGMA_KAPPA {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: at most {MAX_SIGMA_KAPPA:e}, got {f}"),
+        ));
+    }
+    Ok(f)
+}
+
+impl SigmaKappaDto {
+    /// Checks the option into the core's Σ_κ per reconstructed state, one
+    /// for all, or none for learned everywhere ([`ModelSpec::kappa`]
+    /// (crate::core::relations::ModelSpec::kappa)); `field` names it in
+    /// messages.
+    pub fn check(&self, field: &str) -> ApiResult<Vec<Kappa>> {
+        const VARIANCE: &str = "a fixed variance σ_κ²";
+        let one = |k: Kappa| if k == Kappa::Learned { vec![] } else { vec![k] };
+        Ok(match self {
+            Self::Text(s) => {
+                let k = s.parse::<Kappa>().map_err(|e| {
+                    let e = match e {
+                        crate::core::CoreError::InvalidSpec(m) => m,
+                        other => other.to_string(),
+                    };
+                    ApiError::invalid(
+                        "invalid_value",
+                        format!("{field}: {e} ({EXPECTED_SIGMA_KAPPA})"),
+                    )
+                })?;
+                one(match k {
+                    Kappa::Variance(v) => Kappa::Variance(fixed(field, v, VARIANCE)?),
+                    Kappa::Factor(f) => Kappa::Factor(factor(field, f)?),
+                    Kappa::Learned => Kappa::Learned,
+                })
+            }
+            Self::Number(v) => vec![Kappa::Variance(fixed(field, *v, VARIANCE)?)],
+            Self::Variance {
+                variance: OneOrMany::One(v),
+            } => vec![Kappa::Variance(fixed(
+                &format!("{field}.variance"),
+                *v,
+                VARIANCE,
+            )?)],
+            Self::Variance {
+                variance: OneOrMany::Many(vs),
+            } => {
+                if vs.is_empty() {
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        format!("{field}.variance: must not be empty"),
+                    ));
+                }
+                vs.iter()
+                    .enumerate()
+                    .map(|(i, &v)| {
+                        fixed(&format!("{field}.variance[{i}]"), v, VARIANCE).map(Kappa::Variance)
+                    })
+                    .collect::<ApiResult<_>>()?
+            }
+            Self::Factor { factor: f } => {
+                vec![Kappa::Factor(factor(&format!("{field}.factor"), *f)?)]
+            }
+            Self::Former {
+                fixed_std: Some(_),
+                inflate: Some(_),
+            } => {
+                return Err(ApiError::invalid(
+                    "invalid_spec",
+                    format!("{field}: give fixed_std or inflate, not both"),
+                ));
+            }
+            Self::Former {
+                fixed_std: Some(stds),
+                ..
+            } => {
+                if stds.is_empty() {
+                    return Err(ApiError::invalid(
+                        "invalid_shape",
+                        format!("{field}.fixed_std: must not be empty"),
+                    ));
+                }
+                stds.iter()
+                    .enumerate()
+                    .map(|(i, &s)| {
+                        fixed(&format!("{field}.fixed_std[{i}]"), s, "σ_κ")
+                            .map(|s| Kappa::Variance(s * s))
+                    })
+                    .collect::<ApiResult<_>>()?
+            }
+            Self::Former {
+                inflate: Some(f), ..
+            } => vec![Kappa::Factor(factor(&format!("{field}.inflate"), *f)?)],
+            Self::Former { .. } => vec![],
+        })
+    }
+
+    /// Checks an option that applies to every reconstructed state
+    /// (experiments and studies): one value, not one per state.
+    pub fn check_one(&self, field: &str) -> ApiResult<Kappa> {
+        let ks = self.check(field)?;
+        match ks.as_slice() {
+            [] => Ok(Kappa::Learned),
+            [k] => Ok(*k),
+            _ => Err(ApiError::invalid(
+                "invalid_shape",
+                format!(
+                    "{field}: gives {} values; a learning loop takes one Σ_κ for every reconstructed state (one value per state is for POST /v1/models)",
+                    ks.len()
+                ),
+            )),
+        }
     }
 }
 
 /// Deserialises `T` from a JSON object only. Serde's derived structs also
-/// take a JSON array of the field values in order (`[100]` would be
-/// `{"factor": 100}`), which inside an untagged enum would let a misplaced
-/// list pass as an option.
+/// take a JSON array of the field values in order (`[400]` would be
+/// `{"threshold": 400}`), which inside an untagged enum would let a
+/// misplaced list pass as an option.
 fn object_only<'de, D: Deserializer<'de>, T: serde::de::DeserializeOwned>(
     d: D,
 ) -> Result<T, D::Error> {
     let object = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
     serde_json::from_value(serde_json::Value::Object(object)).map_err(serde::de::Error::custom)
-}
-
-/// Checks one Σ_κ option; `field` names it in messages.
-pub fn sigma_kappa_option(field: &str, dto: &SigmaKappaOptionDto) -> ApiResult<SigmaKappaOption> {
-    let option = match dto {
-        SigmaKappaOptionDto::Variance(v) => SigmaKappaOption::Fixed(*v),
-        SigmaKappaOptionDto::Inflated(f) => SigmaKappaOption::Inflated(f.factor),
-        SigmaKappaOptionDto::Text(s) => s.parse::<SigmaKappaOption>().map_err(|e| {
-            ApiError::invalid(
-                "invalid_value",
-                format!(
-                    "{field}: {e:#} (expected \"learned\", a variance such as 1e-8, or {{\"factor\": 100}})"
-                ),
-            )
-        })?,
-    };
-    match option {
-        SigmaKappaOption::Learned => {}
-        SigmaKappaOption::Fixed(v) => {
-            validate::number(field, v)?;
-            if !(0.0..=MAX_SIGMA_KAPPA).contains(&v) {
-                return Err(ApiError::invalid(
-                    "invalid_value",
-                    format!(
-                        "{field}: a fixed variance σ_κ² must lie in [0, {MAX_SIGMA_KAPPA:e}], got {v}"
-                    ),
-                ));
-            }
-        }
-        SigmaKappaOption::Inflated(f) => {
-            validate::positive(&format!("{field}.factor"), f)?;
-            if f > MAX_SIGMA_KAPPA {
-                return Err(ApiError::invalid(
-                    "invalid_value",
-                    format!("{field}.factor: at most {MAX_SIGMA_KAPPA:e}, got {f}"),
-                ));
-            }
-        }
-    }
-    Ok(option)
-}
-
-/// The CLI's form of a Σ_κ option (`learned`, `1e-8`, `x100`): what the
-/// API shows, and a valid input again.
-pub fn sigma_kappa_text(o: SigmaKappaOption) -> String {
-    match o {
-        SigmaKappaOption::Learned => "learned".into(),
-        SigmaKappaOption::Fixed(v) => format!("{v:e}"),
-        SigmaKappaOption::Inflated(f) => format!("x{f}"),
-    }
 }
 
 /// When the learning loop's models go sparse (FITC): `false` or `null`:

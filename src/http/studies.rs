@@ -19,8 +19,8 @@ use super::extract::{ApiJson, ApiQuery, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
 use super::options::{
-    MAX_FRESH_STARTS, SigmaKappaOptionDto, SparseOptionDto, SparseShownDto, check_full_gp_size,
-    present, sigma_kappa_option, sigma_kappa_text, sparse_settings,
+    MAX_FRESH_STARTS, SigmaKappaDto, SparseOptionDto, SparseShownDto, check_full_gp_size, present,
+    sparse_settings,
 };
 use super::relations::RelationDto;
 use super::validate;
@@ -54,11 +54,12 @@ pub struct CreateStudy {
     /// Learning iterations per run (default 10).
     #[schema(example = 2)]
     pub iterations: Option<usize>,
-    /// Σ_κ options of the reconstructed methods (default `["learned"]`),
-    /// each as for experiments: `"learned"`, a fixed variance, or
-    /// `{"factor": f}`. The standard method runs once per seed.
+    /// Σ_κ options of the reconstructed methods to compare (default
+    /// `["learned"]`), each as for experiments: `"learned"`,
+    /// `{"variance": v}` or `{"factor": f}`. The standard method runs once
+    /// per seed.
     #[schema(example = json!(["learned", {"factor": 100}]))]
-    pub sigma_kappa: Option<Vec<SigmaKappaOptionDto>>,
+    pub sigma_kappa: Option<Vec<SigmaKappaDto>>,
     /// Relations of the reconstructed methods' position–velocity pairs
     /// (`pilcod study --relation`; default `["trapezoid"]`), each as for
     /// experiments (`"semi_implicit_euler"`, `"learned"`, …; a name at most
@@ -109,7 +110,8 @@ pub struct StudyDto {
     pub seeds: u64,
     pub first_seed: u64,
     pub iterations: usize,
-    /// Σ_κ options in the CLI's form (`learned`, `1e-8`, `x100`).
+    /// Σ_κ options in the CLI's form (`learned`, `1e-8` for a variance,
+    /// `x100` for a factor).
     pub sigma_kappa: Vec<String>,
     /// Relations of the reconstructed methods' pairs.
     pub relations: Vec<RelationDto>,
@@ -153,7 +155,7 @@ fn study_dto(s: Study) -> ApiResult<StudyDto> {
         seeds: spec.seeds,
         first_seed: spec.first_seed,
         iterations: spec.iterations,
-        sigma_kappa: spec.sigma_kappa,
+        sigma_kappa: spec.sigma_kappa.iter().map(ToString::to_string).collect(),
         relations: spec.relations.iter().map(RelationDto::from_core).collect(),
         horizon: spec.horizon,
         initial_rollouts: spec.initial_rollouts,
@@ -260,7 +262,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         Some(list) => list
             .iter()
             .enumerate()
-            .map(|(i, o)| sigma_kappa_option(&format!("sigma_kappa[{i}]"), o).map(sigma_kappa_text))
+            .map(|(i, o)| o.check_one(&format!("sigma_kappa[{i}]")))
             .collect::<ApiResult<Vec<_>>>()?,
     };
     validate::limit(
@@ -268,7 +270,8 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         sigma_kappa.len(),
         MAX_SIGMA_KAPPA_OPTIONS,
     )?;
-    if let Some(dup) = first_duplicate(&sigma_kappa) {
+    let shown: Vec<String> = sigma_kappa.iter().map(ToString::to_string).collect();
+    if let Some(dup) = first_duplicate(&shown) {
         return Err(ApiError::invalid(
             "invalid_value",
             format!("sigma_kappa: {dup} is given twice"),

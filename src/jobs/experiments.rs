@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use uuid::Uuid;
 
-use super::models::{FittedParams, KappaChoice, MetricsDoc, ModelRequest, SparseChoice};
+use super::models::{FittedParams, MetricsDoc, ModelRequest, SparseChoice};
 use super::policies::{CostDoc, PolicyDoc, PolicySummary};
 use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
@@ -24,9 +24,9 @@ use crate::core::CoreError;
 use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
 use crate::core::pilco::{Episode, LoopCheckpoint, LoopConfig, LoopReport, resume_learning_loop};
-use crate::core::relations::Relation;
+use crate::core::relations::{Kappa, Relation};
 use crate::experiment::{
-    ExperimentArgs, ExperimentReport, RunIdentity, SigmaKappaOption, SparseSettings, learning_cost,
+    ExperimentArgs, ExperimentReport, RunIdentity, SparseSettings, learning_cost,
     learning_problem_with_threads, plotted_state, write_plot,
 };
 use crate::sim::{self, Variant};
@@ -50,9 +50,11 @@ pub struct ExperimentSpec {
     pub policy_evaluations: u64,
     pub train_line_searches: u64,
     pub train_evaluations: u64,
-    /// Σ_κ of the reconstructed states (rows from before this option: learned).
-    #[serde(default)]
-    pub sigma_kappa: SigmaKappaSpec,
+    /// Σ_κ of the reconstructed states (rows from before this option:
+    /// learned; rows from before the one Σ_κ shape: `{"fixed_variance": v}`
+    /// and `{"inflate": f}`, read by [`super::stored::kappa`]).
+    #[serde(default, deserialize_with = "super::stored::kappa")]
+    pub sigma_kappa: Kappa,
     /// FITC above a training-set size; `None`: full GPs throughout. Rows from
     /// before this option ran with [`SparseSettings::default`], so that is
     /// their default.
@@ -74,39 +76,6 @@ fn default_relation() -> Relation {
 
 fn default_sparse() -> Option<SparseSettings> {
     Some(SparseSettings::default())
-}
-
-/// An experiment's Σ_κ option as stored ([`SigmaKappaOption`]).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum SigmaKappaSpec {
-    /// Learned by the joint likelihood (paper eq. 9).
-    #[default]
-    Learned,
-    /// A fixed variance σ_κ² for every reconstructed state.
-    FixedVariance(f64),
-    /// The learned variance times this factor.
-    Inflate(f64),
-}
-
-impl SigmaKappaSpec {
-    pub fn option(self) -> SigmaKappaOption {
-        match self {
-            Self::Learned => SigmaKappaOption::Learned,
-            Self::FixedVariance(v) => SigmaKappaOption::Fixed(v),
-            Self::Inflate(f) => SigmaKappaOption::Inflated(f),
-        }
-    }
-}
-
-impl From<SigmaKappaOption> for SigmaKappaSpec {
-    fn from(o: SigmaKappaOption) -> Self {
-        match o {
-            SigmaKappaOption::Learned => Self::Learned,
-            SigmaKappaOption::Fixed(v) => Self::FixedVariance(v),
-            SigmaKappaOption::Inflated(f) => Self::Inflate(f),
-        }
-    }
 }
 
 impl ExperimentSpec {
@@ -133,7 +102,7 @@ impl ExperimentSpec {
                 max_evaluations: self.train_evaluations,
                 ..d.train_budget
             },
-            sigma_kappa: self.sigma_kappa.option(),
+            sigma_kappa: self.sigma_kappa,
             relation: self.relation.clone(),
             sparse: self.sparse,
             fresh_starts: self.fresh_starts,
@@ -431,7 +400,10 @@ async fn store_outcome(
             } else {
                 pairs.clone()
             },
-            kappa: kappa_choice(args.sigma_kappa),
+            kappa: match args.sigma_kappa {
+                Kappa::Learned => Vec::new(),
+                k => vec![k],
+            },
             max_iters: args.train_budget.max_line_searches,
             max_evaluations: args.train_budget.max_evaluations,
             restarts: args.train_budget.max_restarts,
@@ -573,16 +545,6 @@ fn with_centre_count(mut p: PolicyDoc) -> PolicyDoc {
         p.n_centres = 0;
     }
     p
-}
-
-/// The stored form of an experiment's Σ_κ option (a fixed variance is
-/// stored as its standard deviation).
-fn kappa_choice(o: SigmaKappaOption) -> KappaChoice {
-    match o {
-        SigmaKappaOption::Learned => KappaChoice::Learned,
-        SigmaKappaOption::Fixed(variance) => KappaChoice::FixedStd(vec![variance.max(0.0).sqrt()]),
-        SigmaKappaOption::Inflated(factor) => KappaChoice::Inflate(factor),
-    }
 }
 
 fn to_json<T: Serialize>(v: &T) -> Result<serde_json::Value, JobError> {

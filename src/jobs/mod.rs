@@ -17,6 +17,7 @@ pub mod handlers;
 pub mod models;
 pub mod policies;
 pub mod queue;
+pub mod stored;
 pub mod studies;
 pub mod train;
 pub mod worker;

@@ -30,17 +30,6 @@ use crate::core::relations::{
     RelationDiagnostics,
 };
 
-/// How Σ_κ is chosen, as stored.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum KappaChoice {
-    Learned,
-    /// σ_κ (standard deviations), one per reconstructed state or one for all.
-    FixedStd(Vec<f64>),
-    /// Learned σ_κ² times this factor.
-    Inflate(f64),
-}
-
 /// A validated model request, as stored in `models.spec`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelRequest {
@@ -52,7 +41,12 @@ pub struct ModelRequest {
     pub angles: Vec<usize>,
     /// (position, velocity) state indices.
     pub pairs: Vec<(usize, usize)>,
-    pub kappa: KappaChoice,
+    /// Σ_κ per reconstructed state, one for all, or none for learned
+    /// everywhere ([`ModelSpec::kappa`]). Rows from before the one Σ_κ
+    /// shape hold `"learned"`, `{"fixed_std": [σ…]}` or `{"inflate": f}`
+    /// ([`super::stored::model_kappa`]).
+    #[serde(deserialize_with = "super::stored::model_kappa")]
+    pub kappa: Vec<Kappa>,
     /// Training budget: L-BFGS line searches, objective evaluations and
     /// restarts per optimisation.
     pub max_iters: u64,
@@ -125,14 +119,7 @@ impl ModelRequest {
             spec.pairs.clear();
         } else {
             spec.relations = self.relations.clone();
-            spec.kappa = match &self.kappa {
-                KappaChoice::Learned => Vec::new(),
-                KappaChoice::FixedStd(stds) => stds
-                    .iter()
-                    .map(|s| Kappa::Fixed { variance: s * s })
-                    .collect(),
-                KappaChoice::Inflate(factor) => vec![Kappa::Inflated { factor: *factor }],
-            };
+            spec.kappa = self.kappa.clone();
         }
         Ok(spec)
     }
@@ -494,7 +481,7 @@ mod tests {
             dt: 0.1,
             angles: vec![1],
             pairs: vec![(1, 0)],
-            kappa: KappaChoice::Learned,
+            kappa: Vec::new(),
             max_iters: 40,
             max_evaluations: 80,
             restarts: 1,

@@ -41,8 +41,10 @@ pub struct StudySpec {
     pub seeds: u64,
     pub first_seed: u64,
     pub iterations: usize,
-    /// Σ_κ options in the CLI's form (`learned`, `1e-8`, `x100`).
-    pub sigma_kappa: Vec<String>,
+    /// Σ_κ options (rows from before the one Σ_κ shape hold the CLI's
+    /// strings, `learned`, `1e-8`, `x100`: [`super::stored::kappa_list`]).
+    #[serde(deserialize_with = "super::stored::kappa_list")]
+    pub sigma_kappa: Vec<crate::core::relations::Kappa>,
     pub horizon: Option<usize>,
     pub initial_rollouts: usize,
     pub policy_line_searches: u64,

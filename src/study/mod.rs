@@ -55,8 +55,8 @@ use crate::core::optimize::Budget;
 use crate::core::pilco::{
     LoopConfig, LoopReport, ModelTrainer, Stage, TrainedModel, resume_learning_loop,
 };
-use crate::core::relations::{Method, Relation};
-pub use crate::experiment::{SigmaKappaOption, SparseSettings};
+use crate::core::relations::{Kappa, Method, Relation};
+pub use crate::experiment::SparseSettings;
 use stats::{BoxStats, median};
 
 /// Version of the run and summary files.
@@ -88,7 +88,7 @@ pub struct StudyArgs {
     /// `learned`, a fixed variance (e.g. `1e-8`), or `x<factor>` (learned, inflated, e.g. `x10`).
     /// The standard method has no Σ_κ and runs once per seed.
     #[arg(long, value_delimiter = ',', default_value = "learned")]
-    pub sigma_kappa: Vec<String>,
+    pub sigma_kappa: Vec<Kappa>,
     /// Relations of the position–velocity pairs for the reconstructed
     /// methods (comma-separated): trapezoid (eq. 8), semi_implicit_euler,
     /// euler, learned. The standard method has none and runs once per seed.
@@ -263,7 +263,7 @@ pub struct RunSpec {
     pub settings: RunSettings,
     pub method: Method,
     /// Ignored for the standard method.
-    pub sigma_kappa: SigmaKappaOption,
+    pub sigma_kappa: Kappa,
     /// The pairs' relation; ignored for the standard method.
     pub relation: Relation,
     pub seed: u64,
@@ -425,11 +425,7 @@ impl StudyPlan {
             .iter()
             .map(|m| parse_method(m))
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let sigmas = args
-            .sigma_kappa
-            .iter()
-            .map(|s| s.parse())
-            .collect::<anyhow::Result<Vec<SigmaKappaOption>>>()?;
+        let sigmas = &args.sigma_kappa;
         if sigmas.is_empty() {
             bail!("--sigma-kappa must give at least one option");
         }
@@ -466,12 +462,11 @@ impl StudyPlan {
         let mut seen = std::collections::HashSet::new();
         for seed in args.first_seed..args.first_seed + args.seeds {
             for &method in &methods {
-                let (options, relations): (&[SigmaKappaOption], &[Relation]) =
-                    if method == Method::Standard {
-                        (&[SigmaKappaOption::Learned], &[Relation::Trapezoid])
-                    } else {
-                        (&sigmas, &args.relation)
-                    };
+                let (options, relations): (&[Kappa], &[Relation]) = if method == Method::Standard {
+                    (&[Kappa::Learned], &[Relation::Trapezoid])
+                } else {
+                    (sigmas, &args.relation)
+                };
                 for relation in relations {
                     for &sigma_kappa in options {
                         let spec = RunSpec {

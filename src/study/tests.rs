@@ -10,7 +10,7 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         seeds: 2,
         first_seed: 1,
         iterations: Some(2),
-        sigma_kappa: sigma.split(',').map(String::from).collect(),
+        sigma_kappa: sigma.split(',').map(|s| s.parse().unwrap()).collect(),
         relation: vec![Relation::Trapezoid],
         out: out.to_path_buf(),
         threads: Some(2),
@@ -202,20 +202,11 @@ fn smoke_study_writes_consistent_outputs_and_resumes() {
 
 #[test]
 fn sigma_kappa_options_parse_and_name_files() {
-    assert_eq!(
-        "learned".parse::<SigmaKappaOption>().unwrap(),
-        SigmaKappaOption::Learned
-    );
-    assert_eq!(
-        "x10".parse::<SigmaKappaOption>().unwrap(),
-        SigmaKappaOption::Inflated(10.0)
-    );
-    assert_eq!(
-        "1e-8".parse::<SigmaKappaOption>().unwrap(),
-        SigmaKappaOption::Fixed(1e-8)
-    );
+    assert_eq!("learned".parse::<Kappa>().unwrap(), Kappa::Learned);
+    assert_eq!("x10".parse::<Kappa>().unwrap(), Kappa::Factor(10.0));
+    assert_eq!("1e-8".parse::<Kappa>().unwrap(), Kappa::Variance(1e-8));
     for bad in ["x0", "x-1", "-1", "often", "xx"] {
-        assert!(bad.parse::<SigmaKappaOption>().is_err(), "{bad}");
+        assert!(bad.parse::<Kappa>().is_err(), "{bad}");
     }
     let dir = tempfile::tempdir().unwrap();
     let plan = StudyPlan::from_args(&args(

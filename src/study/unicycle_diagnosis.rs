@@ -43,10 +43,8 @@ use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::{Gaussian, GaussianBlock};
 use crate::core::optimize::Budget;
 use crate::core::pilco::{LearningProblem, LoopConfig, LoopReport, run_learning_loop};
-use crate::core::relations::Relation;
-use crate::experiment::{
-    MethodTrainer, SigmaKappaOption, SimPlant, controller, learning_cost, model_spec,
-};
+use crate::core::relations::{Kappa, Relation};
+use crate::experiment::{MethodTrainer, SimPlant, controller, learning_cost, model_spec};
 use crate::sim::unicycle::{
     PITCH, PITCH_RATE, ROLL, ROLL_RATE, Unicycle, UnicycleCost, UnicycleParams,
 };
@@ -99,12 +97,7 @@ fn train_options() -> TrainOptions {
 
 fn problem(params: &UnicycleParams, seed: u64) -> Result<LearningProblem, CoreError> {
     let system = Unicycle::new(params.clone())?;
-    let spec = model_spec(
-        &system,
-        "standard",
-        SigmaKappaOption::Learned,
-        &Relation::Trapezoid,
-    )?;
+    let spec = model_spec(&system, "standard", Kappa::Learned, &Relation::Trapezoid)?;
     let cost = learning_cost(&system)?;
     let policy = controller(&system, None, seed)?;
     Ok(LearningProblem {
@@ -214,7 +207,7 @@ fn one_factor_at_a_time() {
         let spec = model_spec(
             &Unicycle::new(params.clone()).unwrap(),
             "standard",
-            SigmaKappaOption::Learned,
+            Kappa::Learned,
             &Relation::Trapezoid,
         )
         .unwrap();

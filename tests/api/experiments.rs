@@ -421,7 +421,12 @@ async fn experiment_option_bad_input() {
             "sigma_kappa",
         ),
         (
-            with("sigma_kappa", json!({"fixed_std": [1e-4]})),
+            with("sigma_kappa", json!({"fixed_std": [1e-4, 1e-4]})),
+            "invalid_shape",
+            "sigma_kappa",
+        ),
+        (
+            with("sigma_kappa", json!({"variance": "small"})),
             "invalid_field",
             "sigma_kappa",
         ),

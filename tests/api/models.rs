@@ -210,6 +210,132 @@ async fn imported_hyperparameters_match_core() {
     app.shutdown().await;
 }
 
+/// Σ_κ has one shape across models, experiments and studies (issue 12):
+/// `{"variance": …}` (σ_κ²) imports exactly what the deprecated
+/// `{"fixed_std": [σ]}` imported with σ² (reference: the same request in
+/// the former shape), a scalar variance stands for every reconstructed
+/// state, and experiments and studies take the same shapes, shown in the
+/// command line's form.
+#[tokio::test]
+async fn sigma_kappa_has_one_shape_across_the_api() {
+    let app = spawn_app().await;
+    let ds = dataset_with_data(&app, 1, 30).await;
+    let hyp = json!({"lengthscales": [2.0, 1.5, 0.8, 3.0], "signal_std": 0.7, "noise_std": 0.01});
+    let s2 = 0.001f64 * 0.001;
+    let mut predictions = Vec::new();
+    for sigma in [
+        json!({"fixed_std": [0.001]}),
+        json!({"variance": [s2]}),
+        json!({"variance": s2}),
+        json!(s2),
+    ] {
+        let (s, m) = app
+            .post(
+                "/v1/models",
+                &json!({"dataset_id": ds, "method": "integral", "hyperparameters": [hyp],
+                        "sigma_kappa": sigma}),
+            )
+            .await;
+        assert_eq!(s, 201, "{sigma}: {m}");
+        assert_eq!(
+            m["sigma_kappa"][0]["std"].as_f64().unwrap(),
+            s2.sqrt(),
+            "{m}"
+        );
+        let id = m["id"].as_str().unwrap();
+        let (s, p) = app
+            .post(&format!("/v1/models/{id}/predict"), &diag_input())
+            .await;
+        assert_eq!(s, 200, "{p}");
+        predictions.push(p);
+    }
+    assert!(
+        predictions.windows(2).all(|w| w[0] == w[1]),
+        "{predictions:?}"
+    );
+
+    for (body, code, mentions) in [
+        (
+            json!({"variance": [1e-6, 1e-6]}),
+            "invalid_shape",
+            "sigma_kappa.variance",
+        ),
+        (
+            json!({"variance": -1.0}),
+            "invalid_value",
+            "sigma_kappa.variance",
+        ),
+        (
+            json!({"variance": []}),
+            "invalid_shape",
+            "sigma_kappa.variance",
+        ),
+        (json!({"factor": 2.0}), "invalid_spec", "sigma_kappa"),
+        (json!({"std": 0.1}), "invalid_field", "sigma_kappa"),
+    ] {
+        let (s, e) = app
+            .post(
+                "/v1/models",
+                &json!({"dataset_id": ds, "method": "integral", "hyperparameters": [hyp],
+                        "sigma_kappa": body}),
+            )
+            .await;
+        assert_eq!(s, 422, "{body}: {e}");
+        assert_eq!(e["error"]["code"], code, "{body}: {e}");
+        let msg = e["error"]["message"].as_str().unwrap();
+        assert!(msg.contains(mentions), "{body}: {msg}");
+    }
+
+    // Experiments and studies: the same shapes, one value for all states.
+    for (sigma, shown) in [
+        (json!({"variance": 1e-6}), "1e-6"),
+        (json!({"variance": [1e-6]}), "1e-6"),
+        (json!({"factor": 100}), "x100"),
+        (json!({"inflate": 100}), "x100"),
+        (json!({"fixed_std": [0.5]}), "2.5e-1"),
+        (json!("learned"), "learned"),
+    ] {
+        let (s, acc) = app
+            .post(
+                "/v1/experiments",
+                &json!({"system": "pendulum", "method": "integral", "iterations": 1,
+                        "horizon": 10, "sigma_kappa": sigma}),
+            )
+            .await;
+        assert_eq!(s, 202, "{sigma}: {acc}");
+        assert_eq!(acc["experiment"]["sigma_kappa"], shown, "{acc}");
+        let job = acc["job"]["id"].as_str().unwrap();
+        app.post(&format!("/v1/jobs/{job}/cancel"), &json!({}))
+            .await;
+    }
+    let (s, e) = app
+        .post(
+            "/v1/experiments",
+            &json!({"system": "pendulum", "method": "integral", "iterations": 1,
+                    "sigma_kappa": {"variance": [1e-6, 1e-4]}}),
+        )
+        .await;
+    assert_eq!(s, 422, "{e}");
+    assert_eq!(e["error"]["code"], "invalid_shape", "{e}");
+    let (s, acc) = app
+        .post(
+            "/v1/studies",
+            &json!({"system": "pendulum", "methods": ["integral"], "seeds": 1, "iterations": 1,
+                    "horizon": 10, "sigma_kappa": [{"variance": 1e-8}, {"factor": 10}, "learned"]}),
+        )
+        .await;
+    assert_eq!(s, 202, "{acc}");
+    assert_eq!(
+        acc["study"]["sigma_kappa"],
+        json!(["1e-8", "x10", "learned"]),
+        "{acc}"
+    );
+    let job = acc["job"]["id"].as_str().unwrap();
+    app.post(&format!("/v1/jobs/{job}/cancel"), &json!({}))
+        .await;
+    app.shutdown().await;
+}
+
 /// Model requests and predictions with bad input: 4xx, right code, nothing stored.
 #[tokio::test]
 async fn bad_model_and_prediction_input() {

@@ -1071,7 +1071,7 @@ mod tests {
                     reconstructed: vec![1],
                     m: DMatrix::from_row_slice(1, 4, &[0.1, 0.02, -0.03, 0.05]),
                 });
-                s.kappa = vec![Kappa::Fixed { variance: 1e-3 }];
+                s.kappa = vec![Kappa::Variance(1e-3)];
                 s
             }
             m => ModelSpec::with_pairs(m, 2, 1, 0.1, vec![1], vec![pair]),

@@ -345,7 +345,7 @@ impl DynamicsModel {
                     })?;
                     let mut obj = JointObjective::new(pd)?;
                     let choice = st.kappa[row];
-                    if let Kappa::Fixed { variance } = choice {
+                    if let Kappa::Variance(variance) = choice {
                         obj = obj.with_fixed_kappa(variance)?;
                     }
                     let fobj = |th: &[f64]| obj.objective(th);
@@ -355,8 +355,8 @@ impl DynamicsModel {
                     let learned = jh.kappa_std();
                     let used = match choice {
                         Kappa::Learned => learned * learned,
-                        Kappa::Inflated { factor } => factor * learned * learned,
-                        Kappa::Fixed { variance } => variance,
+                        Kappa::Factor(factor) => factor * learned * learned,
+                        Kappa::Variance(variance) => variance,
                     };
                     let (sigma_p, sigma_v) = if st.reconstructed[row] == spec.pairs[k].position {
                         (jh.reconstructed_noise_std(), jh.modelled_noise_std())
@@ -424,8 +424,8 @@ impl DynamicsModel {
                 let learned = ss / data.len() as f64;
                 kappa_var[row] = match st.kappa[row] {
                     Kappa::Learned => learned,
-                    Kappa::Inflated { factor } => factor * learned,
-                    Kappa::Fixed { variance } => variance,
+                    Kappa::Factor(factor) => factor * learned,
+                    Kappa::Variance(variance) => variance,
                 };
             }
         }
@@ -709,12 +709,12 @@ pub(crate) mod tests {
         let train = pendulum_data(2, 30, 9);
         let opts = TrainOptions::default();
         let mut s = spec(Method::Integral);
-        s.kappa = vec![Kappa::Inflated { factor: 10.0 }];
+        s.kappa = vec![Kappa::Factor(10.0)];
         let inflated = DynamicsModel::train(s, &train, &opts).unwrap();
         let p = &inflated.metrics().pairs[0];
         assert!((inflated.kappa_var()[0] - 10.0 * p.sigma_kappa.powi(2)).abs() < 1e-15);
         let mut s = spec(Method::Integral);
-        s.kappa = vec![Kappa::Fixed { variance: 1e-8 }];
+        s.kappa = vec![Kappa::Variance(1e-8)];
         let fixed = DynamicsModel::train(s, &train, &opts).unwrap();
         assert_eq!(fixed.kappa_var()[0], 1e-8);
     }

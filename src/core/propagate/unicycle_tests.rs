@@ -17,8 +17,9 @@ use crate::core::data::Transitions;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::testing::{random_spd, random_vector, rel_err, rng};
 use crate::core::optimize::Budget;
+use crate::core::relations::Kappa;
 use crate::core::relations::Relation;
-use crate::experiment::{SigmaKappaOption, controller, learning_cost, model_spec};
+use crate::experiment::{controller, learning_cost, model_spec};
 use crate::sim::{self, System, Variant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -55,7 +56,7 @@ pub(super) fn trained_model(method: &str) -> DynamicsModel {
     let spec = model_spec(
         system.as_ref(),
         method,
-        SigmaKappaOption::Learned,
+        Kappa::Learned,
         &Relation::Trapezoid,
     )
     .unwrap();

@@ -69,18 +69,81 @@ pub struct PositionVelocityPair {
 }
 
 /// How the variance σ_κ² of one reconstructed state's relation error κ is
-/// chosen (MATH.md §7, last paragraph).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// chosen (MATH.md §7, last paragraph): the one type of the option from a
+/// request or the command line to the core, and its stored form
+/// (`"learned"`, `{"variance": v}`, `{"factor": f}`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Kappa {
     /// Learned from the data (the joint likelihood of the paper's eq. 9 for
     /// position–velocity pairs; the mean squared residual of the relation
     /// at the observed Δs for a general linear relation).
+    #[default]
     Learned,
-    /// Fixed by the user: the variance σ_κ² itself (≥ 0).
-    Fixed { variance: f64 },
-    /// Learned, then multiplied by `factor` (> 0): a more cautious Σ_κ made
-    /// learning succeed more often in the paper (section VI-A).
-    Inflated { factor: f64 },
+    /// Fixed by the user: the variance σ_κ² itself (≥ 0; the paper's
+    /// unicycle: 1e-8).
+    Variance(f64),
+    /// Learned, then the variance multiplied by this factor (> 0): a more
+    /// cautious Σ_κ made learning succeed more often in the paper (section
+    /// VI-A).
+    Factor(f64),
+}
+
+impl Kappa {
+    /// The label in study file names and summaries: `learned`,
+    /// `fixed<v:e>`, `x<f>`.
+    pub fn label(&self) -> String {
+        match self {
+            Self::Learned => "learned".into(),
+            Self::Variance(v) => format!("fixed{v:e}"),
+            Self::Factor(f) => format!("x{f}"),
+        }
+    }
+}
+
+impl std::fmt::Display for Kappa {
+    /// The command line's form, which [`str::parse`] reads back: `learned`,
+    /// a variance (`1e-8`), `x<factor>` (`x100`).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Learned => f.write_str("learned"),
+            Self::Variance(v) => write!(f, "{v:e}"),
+            Self::Factor(x) => write!(f, "x{x}"),
+        }
+    }
+}
+
+impl std::str::FromStr for Kappa {
+    type Err = CoreError;
+    /// `learned`, a variance (`1e-8`, ≥ 0) or `x<factor>` (`x100`, > 0).
+    fn from_str(s: &str) -> Result<Self, CoreError> {
+        let s = s.trim();
+        if s == "learned" {
+            return Ok(Self::Learned);
+        }
+        if let Some(f) = s.strip_prefix('x') {
+            let f: f64 = f
+                .parse()
+                .map_err(|e| invalid(format!("σ_κ factor {s:?}: {e}")))?;
+            if !(f.is_finite() && f > 0.0) {
+                return Err(invalid(format!(
+                    "σ_κ inflation factor must be positive, got {f}"
+                )));
+            }
+            return Ok(Self::Factor(f));
+        }
+        let v: f64 = s.parse().map_err(|e| {
+            invalid(format!(
+                "σ_κ option {s:?}: expected learned, a variance or x<factor>: {e}"
+            ))
+        })?;
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(invalid(format!(
+                "σ_κ variance must be non-negative, got {v}"
+            )));
+        }
+        Ok(Self::Variance(v))
+    }
 }
 
 /// A general linear relation Δŝ = M ξ + κ, ξ = [x_t; u_t; Δs] (paper eq. 7).
@@ -493,14 +556,14 @@ impl ModelSpec {
         for (j, kp) in kappa.iter().enumerate() {
             match *kp {
                 Kappa::Learned => {}
-                Kappa::Fixed { variance } => {
+                Kappa::Variance(variance) => {
                     if !(variance.is_finite() && variance >= 0.0) {
                         return Err(invalid(format!(
                             "kappa {j}: fixed variance must be finite and non-negative, got {variance}"
                         )));
                     }
                 }
-                Kappa::Inflated { factor } => {
+                Kappa::Factor(factor) => {
                     if !(factor.is_finite() && factor > 0.0) {
                         return Err(invalid(format!(
                             "kappa {j}: inflation factor must be finite and positive, got {factor}"
@@ -849,9 +912,9 @@ mod tests {
         let mut s = pend(Method::Integral);
         s.kappa = vec![Kappa::Learned, Kappa::Learned];
         assert!(err_of(&s).contains("kappa has 2 entries"));
-        s.kappa = vec![Kappa::Fixed { variance: -1.0 }];
+        s.kappa = vec![Kappa::Variance(-1.0)];
         assert!(err_of(&s).contains("fixed variance"));
-        s.kappa = vec![Kappa::Inflated { factor: 0.0 }];
+        s.kappa = vec![Kappa::Factor(0.0)];
         assert!(err_of(&s).contains("inflation factor"));
 
         let mut s = ModelSpec::standard(2, 1, 0.1, vec![]);
@@ -907,7 +970,7 @@ mod tests {
             reconstructed: vec![1],
             m: DMatrix::from_row_slice(1, 4, &[0.1, 0.0, 0.0, 0.05]),
         });
-        s.kappa = vec![Kappa::Fixed { variance: 1e-6 }];
+        s.kappa = vec![Kappa::Variance(1e-6)];
         let a = s.validate().unwrap();
         let b = pend(Method::Integral).validate().unwrap();
         assert_eq!(a.modelled, b.modelled);
