@@ -255,10 +255,11 @@ async fn sigma_kappa_has_one_shape_across_the_api() {
     );
 
     for (body, code, mentions) in [
+        // One value per reconstructed state or one for all (the core's check).
         (
             json!({"variance": [1e-6, 1e-6]}),
-            "invalid_shape",
-            "sigma_kappa.variance",
+            "invalid_spec",
+            "kappa has 2 entries",
         ),
         (
             json!({"variance": -1.0}),
