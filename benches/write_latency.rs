@@ -15,7 +15,8 @@
 //!
 //! Knobs (environment): `WL_WORKERS` (2), `WL_REQUESTS` (300 of each),
 //! `WL_PAUSE_MS` between requests (10), `WL_TRANSITIONS` each training
-//! sees (400). The targets: p99 < 50 ms for the POST and < 20 ms
+//! sees (1200), `WL_SERVER` another `pilcod` binary to start (e.g. an
+//! older build, for a before/after comparison). The targets: p99 < 50 ms for the POST and < 20 ms
 //! for the GET while all workers train. Under `cargo test --all-targets`
 //! (no `--bench` argument) it runs a 20-request smoke version with one
 //! worker.
@@ -139,9 +140,10 @@ async fn main() {
         env_or("WL_REQUESTS", 300)
     } else {
         20
-    } as usize;
+    };
+    let requests = requests as usize;
     let pause = Duration::from_millis(env_or("WL_PAUSE_MS", 10));
-    let transitions = env_or("WL_TRANSITIONS", 400) as usize;
+    let transitions = env_or("WL_TRANSITIONS", 1200) as usize;
 
     let server = Server::start(workers);
     let client = reqwest::Client::new();
@@ -152,8 +154,9 @@ async fn main() {
         .get(url("/readyz"))
         .send()
         .await
+        .ok()
         .map(|r| r.status().as_u16())
-        != Ok(200)
+        != Some(200)
     {
         assert!(t0.elapsed() < Duration::from_secs(30), "server not ready");
         tokio::time::sleep(Duration::from_millis(50)).await;
@@ -212,7 +215,10 @@ async fn main() {
         load_average()
     );
     let body = trajectory(10, 2);
-    let job_url = url(&format!("/v1/jobs/{}", jobs[0]));
+    let job_url = match jobs.first() {
+        Some(j) => url(&format!("/v1/jobs/{j}")),
+        None => url(&format!("/v1/datasets/{ds}")),
+    };
     let (mut post_ms, mut get_ms) = (Vec::new(), Vec::new());
     let started = Instant::now();
     for i in 0..requests {

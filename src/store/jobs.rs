@@ -263,7 +263,8 @@ impl Store {
     }
 
     /// Extends the lease and, if given, records progress; tells whether a
-    /// cancellation was requested or the job was lost.
+    /// cancellation was requested or the job was lost. A relaxed write
+    /// ([`super::Store::begin_relaxed_write`]): no fsync of its own.
     pub async fn heartbeat_job(
         &self,
         id: Uuid,
@@ -272,7 +273,7 @@ impl Store {
         progress: Option<&Progress>,
     ) -> StoreResult<Heartbeat> {
         let progress = progress.map(serde_json::to_string).transpose()?;
-        let mut tx = self.begin_write().await?;
+        let mut tx = self.begin_relaxed_write().await?;
         let row = sqlx::query(
             "UPDATE jobs SET lease_expires_at_ms = ?, progress = COALESCE(?, progress), updated_at = ?
              WHERE id = ? AND status = 'running' AND lease_owner = ?

@@ -6,8 +6,21 @@
 //! acknowledged (its transaction committed) survives `kill -9` and power loss.
 //! Every write transaction starts with `BEGIN IMMEDIATE`: it takes the write
 //! lock up front, so two writers never deadlock upgrading read locks (the
-//! SQLITE_BUSY that `BEGIN DEFERRED` can raise); waiting writers queue on the
-//! busy timeout instead.
+//! SQLITE_BUSY that `BEGIN DEFERRED` can raise).
+//!
+//! Write latency: the writers of this process take turns on an async FIFO
+//! lock ([`Store::begin_write`]) before they take a connection, so a write
+//! waits exactly as long as the writes before it take, and never meets
+//! SQLite's busy handler (which sleeps 1, 2, 5, … 100 ms between retries
+//! however soon the lock is free: the p99 of hundreds of milliseconds
+//! issue 14 measured); reads never wait for the turn (WAL readers do not
+//! block on the writer) and keep the pool's other connections. A job's
+//! heartbeats and progress ([`Store::begin_relaxed_write`]) commit on a
+//! connection of their own with `synchronous = NORMAL`: no fsync of their
+//! own; the next acknowledged (`FULL`) commit's fsync of the same WAL
+//! makes them durable too. Power loss can only lose such progress and
+//! lease extensions written after the last acknowledged write (the WAL is
+//! a log: what survives is a prefix), never an acknowledged write.
 
 pub mod datasets;
 pub mod experiments;
@@ -17,13 +30,16 @@ pub mod policies;
 pub mod rollouts;
 pub mod studies;
 
+use std::ops::{Deref, DerefMut};
 use std::str::FromStr;
+use std::sync::Arc;
 use std::time::Duration;
 
 use chrono::{DateTime, SecondsFormat, Utc};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{Sqlite, SqlitePool, Transaction};
+use sqlx::{Sqlite, SqliteConnection, SqlitePool, Transaction};
 use thiserror::Error;
+use tokio::sync::{Mutex, OwnedMutexGuard};
 
 /// Errors of the storage layer.
 #[derive(Debug, Error)]
@@ -52,13 +68,49 @@ impl From<serde_json::Error> for StoreError {
 
 pub type StoreResult<T> = Result<T, StoreError>;
 
-/// A write transaction (started with `BEGIN IMMEDIATE`).
-pub type WriteTx = Transaction<'static, Sqlite>;
+/// A write transaction (started with `BEGIN IMMEDIATE`) holding this
+/// process's write turn until it is committed, rolled back or dropped
+/// (a dropped one rolls back). Derefs to the connection, like sqlx's
+/// `Transaction`.
+#[derive(Debug)]
+pub struct WriteTx {
+    tx: Transaction<'static, Sqlite>,
+    // Dropped after `tx` (fields drop in order): the rollback of a
+    // dropped transaction is queued on its connection before the next
+    // writer gets the turn.
+    _turn: OwnedMutexGuard<()>,
+}
 
-/// The database: a connection pool over one SQLite file.
+impl WriteTx {
+    pub async fn commit(self) -> Result<(), sqlx::Error> {
+        self.tx.commit().await
+    }
+
+    pub async fn rollback(self) -> Result<(), sqlx::Error> {
+        self.tx.rollback().await
+    }
+}
+
+impl Deref for WriteTx {
+    type Target = SqliteConnection;
+    fn deref(&self) -> &SqliteConnection {
+        &self.tx
+    }
+}
+
+impl DerefMut for WriteTx {
+    fn deref_mut(&mut self) -> &mut SqliteConnection {
+        &mut self.tx
+    }
+}
+
+/// The database: a connection pool over one SQLite file, the writers'
+/// turn, and the connection of relaxed (progress) writes.
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: SqlitePool,
+    relaxed: SqlitePool,
+    turn: Arc<Mutex<()>>,
 }
 
 impl Store {
@@ -74,19 +126,44 @@ impl Store {
             .max_connections(8)
             .min_connections(1)
             .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options)
+            .connect_with(options.clone())
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
-        Ok(Self { pool })
+        let relaxed = SqlitePoolOptions::new()
+            .max_connections(1)
+            .acquire_timeout(Duration::from_secs(30))
+            .connect_with(options.synchronous(SqliteSynchronous::Normal))
+            .await?;
+        Ok(Self {
+            pool,
+            relaxed,
+            turn: Arc::new(Mutex::new(())),
+        })
     }
 
     pub fn pool(&self) -> &SqlitePool {
         &self.pool
     }
 
-    /// Starts a write transaction holding the write lock from its first statement.
+    /// Starts a write transaction holding the write lock from its first
+    /// statement, once the writes queued before it are done (FIFO).
     pub async fn begin_write(&self) -> StoreResult<WriteTx> {
-        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+        let turn = self.turn.clone().lock_owned().await;
+        Ok(WriteTx {
+            tx: self.pool.begin_with("BEGIN IMMEDIATE").await?,
+            _turn: turn,
+        })
+    }
+
+    /// As [`Store::begin_write`], committed with `synchronous = NORMAL`
+    /// (no fsync of its own; durable with the next acknowledged write):
+    /// only for what a crash may lose, a job's heartbeat and progress.
+    pub async fn begin_relaxed_write(&self) -> StoreResult<WriteTx> {
+        let turn = self.turn.clone().lock_owned().await;
+        Ok(WriteTx {
+            tx: self.relaxed.begin_with("BEGIN IMMEDIATE").await?,
+            _turn: turn,
+        })
     }
 
     /// True when the database answers a query (readiness).
@@ -116,6 +193,7 @@ impl Store {
     }
 
     pub async fn close(&self) {
+        self.relaxed.close().await;
         self.pool.close().await;
     }
 }
