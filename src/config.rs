@@ -124,6 +124,12 @@ pub struct Config {
     #[arg(long, env = "PILCOD_MAX_HEAVY_REQUESTS")]
     pub max_heavy_requests: Option<usize>,
 
+    /// Most job event streams (`GET /v1/jobs/{id}/events`, the dashboard's
+    /// live updates) open at once; more get 503 with `Retry-After`. Each
+    /// open stream reads its job from the database at the progress rate.
+    #[arg(long, env = "PILCOD_MAX_EVENT_STREAMS", default_value_t = 256)]
+    pub max_event_streams: usize,
+
     /// Most request-body bytes buffered at once over all requests whose body
     /// is larger than 1 MiB (or of unknown length); a large upload beyond
     /// it gets 503 with `Retry-After`.

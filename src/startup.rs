@@ -44,6 +44,7 @@ impl Application {
             .await
             .with_context(|| format!("binding {}", config.bind))?;
         let config_heavy = config.heavy_requests();
+        let config_streams = config.max_event_streams;
         let state = AppState {
             store,
             config: Arc::new(config),
@@ -53,6 +54,7 @@ impl Application {
             tokens: Arc::new(tokens),
             models: Default::default(),
             heavy: http::limits::Heavy::new(config_heavy),
+            event_streams: http::limits::Heavy::event_streams(config_streams),
         };
         Ok(Self { listener, state })
     }

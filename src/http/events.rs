@@ -36,6 +36,7 @@ use uuid::Uuid;
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::parse_id;
+use super::limits::HeavySlot;
 use super::jobs::JobDto;
 use crate::store::StoreError;
 use crate::store::jobs::{Job, JobStatus, Progress};
@@ -57,6 +58,8 @@ const MIN_POLL: Duration = Duration::from_millis(50);
             with its `result` or `error`; then the stream closes), `deleted` (the job was \
             deleted; then the stream closes). A `: heartbeat` comment after 15 s without an event."),
         (status = 404, body = ErrorBody),
+        (status = 503, body = ErrorBody, description = "`--max-event-streams` streams are \
+            open; retry after `Retry-After` seconds"),
     ))]
 pub async fn job_events(
     State(app): State<AppState>,
@@ -64,8 +67,9 @@ pub async fn job_events(
 ) -> ApiResult<Response> {
     let id = parse_id("job", &id)?;
     let job = app.store.get_job(id).await?;
+    let slot = app.event_streams.try_slot()?;
     let interval = app.config.progress_interval().max(MIN_POLL);
-    let stream = Watch::new(app, id, interval, job).into_stream();
+    let stream = Watch::new(app, id, interval, job, slot).into_stream();
     let mut response = Sse::new(stream)
         .keep_alive(KeepAlive::new().interval(HEARTBEAT).text("heartbeat"))
         .into_response();
@@ -107,10 +111,12 @@ struct Watch {
     pending: VecDeque<Event>,
     next_id: u64,
     done: bool,
+    /// Held while the stream is open (`--max-event-streams`).
+    _slot: HeavySlot,
 }
 
 impl Watch {
-    fn new(app: AppState, id: Uuid, interval: Duration, first: Job) -> Self {
+    fn new(app: AppState, id: Uuid, interval: Duration, first: Job, slot: HeavySlot) -> Self {
         let mut w = Self {
             app,
             id,
@@ -119,6 +125,7 @@ impl Watch {
             pending: VecDeque::new(),
             next_id: 0,
             done: false,
+            _slot: slot,
         };
         w.observe(first);
         w

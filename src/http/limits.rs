@@ -34,11 +34,16 @@ pub async fn request_timeout(
 /// Seconds a client told "busy" should wait before retrying.
 pub const RETRY_AFTER_SECS: u64 = 1;
 
-/// The slots of heavy synchronous computations (predictions, policy
-/// actions): `--max-heavy-requests` at once, further requests get 503.
+/// Bounded slots of a costly kind of request, further requests get 503
+/// `busy` with `Retry-After`: the heavy synchronous computations
+/// (predictions, policy actions; `--max-heavy-requests`) and the open job
+/// event streams (`--max-event-streams`, each reads the database at the
+/// job's progress rate).
 #[derive(Debug, Clone)]
 pub struct Heavy {
     slots: Arc<Semaphore>,
+    /// The counter of rejected requests.
+    rejected: &'static str,
 }
 
 /// One heavy slot, held until the computation's thread ends (not merely
@@ -47,9 +52,20 @@ pub struct Heavy {
 pub struct HeavySlot(#[allow(dead_code)] OwnedSemaphorePermit);
 
 impl Heavy {
+    /// `slots` heavy computations at once (at least 1).
     pub fn new(slots: usize) -> Self {
+        Self::counted(slots, "pilcod_heavy_requests_rejected_total")
+    }
+
+    /// `slots` open event streams at once (at least 1).
+    pub fn event_streams(slots: usize) -> Self {
+        Self::counted(slots, "pilcod_event_streams_rejected_total")
+    }
+
+    fn counted(slots: usize, rejected: &'static str) -> Self {
         Self {
             slots: Arc::new(Semaphore::new(slots.max(1))),
+            rejected,
         }
     }
 
@@ -58,7 +74,7 @@ impl Heavy {
         match self.slots.clone().try_acquire_owned() {
             Ok(p) => Ok(HeavySlot(p)),
             Err(_) => {
-                metrics::counter!("pilcod_heavy_requests_rejected_total").increment(1);
+                metrics::counter!(self.rejected).increment(1);
                 Err(ApiError::Busy {
                     retry_after_secs: RETRY_AFTER_SECS,
                 })

@@ -58,6 +58,8 @@ pub struct AppState {
     pub models: crate::jobs::models::ModelCache,
     /// Slots of the heavy synchronous computations (predict, act).
     pub heavy: limits::Heavy,
+    /// Slots of the open job event streams.
+    pub event_streams: limits::Heavy,
 }
 
 impl AppState {

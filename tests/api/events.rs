@@ -209,6 +209,60 @@ async fn a_cancelled_job_ends_the_stream_with_its_status() {
 }
 
 #[tokio::test]
+async fn streams_beyond_the_cap_get_503_until_one_closes() {
+    // One stream allowed, no workers: the jobs stay queued until cancelled.
+    let app = spawn_app_with(|c| {
+        c.workers = Some(0);
+        c.max_event_streams = 1;
+    })
+    .await;
+    let first = app
+        .store
+        .enqueue_job("train_model", &json!({}), 3)
+        .await
+        .unwrap();
+    let second = app
+        .store
+        .enqueue_job("train_model", &json!({}), 3)
+        .await
+        .unwrap();
+    let open = |job: uuid::Uuid| {
+        app.client
+            .get(app.url(&format!("/v1/jobs/{job}/events")))
+            .send()
+    };
+    let r = open(first).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let reader = tokio::spawn(read_stream(r, Duration::from_secs(30)));
+
+    // The cap is on open streams, whichever job they watch.
+    let full = open(second).await.unwrap();
+    assert_eq!(full.status(), 503);
+    assert_eq!(full.headers()["retry-after"], "1");
+    let body: Value = full.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "busy", "{body}");
+
+    // Cancelling the first job ends its stream, which frees the slot.
+    let (s, j) = app
+        .post(&format!("/v1/jobs/{first}/cancel"), &json!({}))
+        .await;
+    assert_eq!(s, 200, "{j}");
+    let (events, _) = reader.await.unwrap();
+    assert_eq!(events.last().unwrap().event, "end", "{events:?}");
+    let start = Instant::now();
+    loop {
+        let r = open(second).await.unwrap();
+        if r.status() == 200 {
+            break;
+        }
+        assert_eq!(r.status(), 503);
+        assert!(start.elapsed() < Duration::from_secs(5), "slot never freed");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    app.shutdown().await;
+}
+
+#[tokio::test]
 async fn the_stream_closes_when_the_server_shuts_down() {
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
     let job = app

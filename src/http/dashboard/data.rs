@@ -268,7 +268,7 @@ pub async fn model(
                 tr { th { "status" } td { (status_badge(m["status"].as_str().unwrap_or(""))) } }
                 tr { th { "dataset" } td { a href={"/ui/datasets/" (ds_id)} { (ds["name"].as_str().unwrap_or("")) } } }
                 tr { th { "relations" } td { code { (m["relations"].to_string()) } } }
-                tr { th { "sparse" } td { code { (m["sparse"].to_string()) } } " " (num(&m["metrics"]["inducing"])) " inducing" }
+                tr { th { "sparse" } td { code { (m["sparse"].to_string()) } @if !m["metrics"]["inducing"].is_null() { " " (num(&m["metrics"]["inducing"])) " inducing" } } }
                 tr { th { "trained on" } td { (num(&m["metrics"]["n"])) " transitions, " (m["rollout_ids"].as_array().map_or(0, Vec::len)) " rollouts, " (num(&m["metrics"]["seconds"])) " s" } }
                 @if let Some(job) = m["job_id"].as_str() { tr { th { "job" } td { a href={"/ui/jobs/" (job)} { code { (short(job)) } } } } }
             }
