@@ -21,7 +21,7 @@ use std::f64::consts::PI;
 
 use nalgebra::{DMatrix, DVector};
 
-use super::{Rollout, SimError, System, holds_over_last, wrap_angle};
+use super::{Rollout, Scenario, SimError, SparseScenario, System, holds_over_last, wrap_angle};
 
 /// Physical and task parameters of the cart-pole (PILCO's `cartPole`).
 #[derive(Debug, Clone, PartialEq)]
@@ -202,6 +202,30 @@ impl System for CartPole {
             / (l * den);
         DVector::from_vec(vec![v, xdd, thdd, w])
     }
+    /// PILCO's `scenarios/cartPole/settings_cp.m`: one random rollout
+    /// (`J = 1`), 15 iterations (`N`), policy optimisation with 150 line
+    /// searches (`opt.length`; within 400 evaluations here, as
+    /// [`crate::core::optimize::Budget::default`]), GP training with 300 line
+    /// searches (`trainOpt(1)`; 300 evaluations), FITC with 300 inducing
+    /// inputs above 300 transitions (`dynmodel.induce = zeros(300,0,1)`),
+    /// warm-started policy search only (no fresh starts). With the studies'
+    /// generic 50-line-search budget no standard run solved the task in 15
+    /// iterations (docs/results.md, cart-pole).
+    fn scenario(&self) -> Scenario {
+        Scenario {
+            initial_rollouts: Some(1),
+            iterations: Some(15),
+            policy_line_searches: Some(150),
+            policy_evaluations: Some(400),
+            train_line_searches: Some(300),
+            train_evaluations: Some(300),
+            sparse: Some(SparseScenario {
+                threshold: 300,
+                inducing: 300,
+            }),
+            fresh_starts: Some(0),
+        }
+    }
     /// 1 − exp(−d²/(2a²)), a = 0.25 m (module docs).
     fn true_cost(&self, x: &DVector<f64>) -> f64 {
         let a = self.p.cost_width;
@@ -222,6 +246,25 @@ impl System for CartPole {
 mod tests {
     use super::*;
     use crate::sim::integrate;
+
+    // Reference: PILCO's scenarios/cartPole/settings_cp.m (J = 1, N = 15,
+    // opt.length = 150, trainOpt = [300 500], induce = zeros(300,0,1)).
+    #[test]
+    fn the_scenario_is_pilcos_settings_cp() {
+        let sc = CartPole::new(CartPoleParams::default()).unwrap().scenario();
+        assert_eq!(sc.initial_rollouts, Some(1));
+        assert_eq!(sc.iterations, Some(15));
+        assert_eq!(sc.policy_line_searches, Some(150));
+        assert_eq!(sc.train_line_searches, Some(300));
+        assert_eq!(sc.fresh_starts, Some(0));
+        assert_eq!(
+            sc.sparse,
+            Some(SparseScenario {
+                threshold: 300,
+                inducing: 300
+            })
+        );
+    }
 
     fn free() -> CartPole {
         CartPole::new(CartPoleParams {
