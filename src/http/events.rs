@@ -36,8 +36,8 @@ use uuid::Uuid;
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::parse_id;
-use super::limits::HeavySlot;
 use super::jobs::JobDto;
+use super::limits::HeavySlot;
 use crate::store::StoreError;
 use crate::store::jobs::{Job, JobStatus, Progress};
 
