@@ -192,10 +192,22 @@ fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
                      `Retry-After` seconds"
                 }
             };
-            op.responses
-                .responses
-                .entry("503".to_string())
-                .or_insert_with(|| busy_response(busy));
+            // A handler's own 503 of being busy gets the header too (`/readyz`'s
+            // 503 is "not ready", without one).
+            match op.responses.responses.entry("503".to_string()) {
+                std::collections::btree_map::Entry::Vacant(v) => {
+                    v.insert(busy_response(busy));
+                }
+                std::collections::btree_map::Entry::Occupied(mut o) => {
+                    if let utoipa::openapi::RefOr::T(r) = o.get_mut()
+                        && path != "/readyz"
+                    {
+                        r.headers
+                            .entry("Retry-After".to_string())
+                            .or_insert_with(retry_after_header);
+                    }
+                }
+            }
             op.responses
                 .responses
                 .entry("405".to_string())
@@ -270,24 +282,26 @@ fn error_response(description: &str) -> utoipa::openapi::RefOr<utoipa::openapi::
         .into()
 }
 
-/// A 503 in the error shape with its `Retry-After` header.
-fn busy_response(description: &str) -> utoipa::openapi::RefOr<utoipa::openapi::Response> {
+/// The `Retry-After` header of a 503.
+fn retry_after_header() -> utoipa::openapi::header::Header {
     use utoipa::openapi::header::HeaderBuilder;
     use utoipa::openapi::schema::{ObjectBuilder, Type};
+    HeaderBuilder::new()
+        .schema(Some(
+            ObjectBuilder::new()
+                .schema_type(Type::Integer)
+                .minimum(Some(1)),
+        ))
+        .description(Some("Seconds to wait before retrying"))
+        .build()
+}
+
+/// A 503 in the error shape with its `Retry-After` header.
+fn busy_response(description: &str) -> utoipa::openapi::RefOr<utoipa::openapi::Response> {
     use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
     ResponseBuilder::new()
         .description(description)
-        .header(
-            "Retry-After",
-            HeaderBuilder::new()
-                .schema(Some(
-                    ObjectBuilder::new()
-                        .schema_type(Type::Integer)
-                        .minimum(Some(1)),
-                ))
-                .description(Some("Seconds to wait before retrying"))
-                .build(),
-        )
+        .header("Retry-After", retry_after_header())
         .content(
             "application/json",
             ContentBuilder::new()
