@@ -204,7 +204,7 @@ fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
                     {
                         r.headers
                             .entry("Retry-After".to_string())
-                            .or_insert_with(retry_after_header);
+                            .or_insert_with(|| retry_after_header().into());
                     }
                 }
             }
