@@ -360,11 +360,11 @@ pub async fn create_experiment(
     )
     .await?;
     crate::store::experiments::set_job_tx(&mut tx, exp_id, job_id).await?;
+    // The answer shows the experiment as accepted (queued): read inside the
+    // transaction, before any worker (woken or polling) can claim the job.
+    let e = crate::store::experiments::get_tx(&mut tx, exp_id).await?;
+    let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
     tx.commit().await.map_err(StoreError::from)?;
-    // The answer shows the experiment as queued: read it before waking a
-    // worker, which could otherwise claim the job first.
-    let e = app.store.get_experiment(exp_id).await?;
-    let job = app.store.get_job(job_id).await?;
     app.job_enqueued();
     Ok((
         StatusCode::ACCEPTED,

@@ -714,11 +714,11 @@ pub async fn create_model(
             )
             .await?;
             crate::store::models::set_job_tx(&mut tx, model_id, job_id).await?;
+            // The answer shows the model as queued: read inside the
+            // transaction (see create_experiment).
+            let m = crate::store::models::get_tx(&mut tx, model_id).await?;
+            let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
             tx.commit().await.map_err(crate::store::StoreError::from)?;
-            // The answer shows the model as queued: read it before waking a
-            // worker, which may finish a small training before we would.
-            let m = app.store.get_model(model_id).await?;
-            let job = app.store.get_job(job_id).await?;
             app.job_enqueued();
             Ok((
                 StatusCode::ACCEPTED,

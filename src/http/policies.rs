@@ -497,16 +497,17 @@ pub async fn optimize(
         },
     };
     let payload = serde_json::to_value(&payload).map_err(ApiError::internal)?;
-    let job_id = app
-        .store
-        .enqueue_job(
-            JobKind::OptimizePolicy.as_str(),
-            &payload,
-            app.config.max_attempts,
-        )
-        .await?;
-    // Read the queued job before waking a worker (see create_experiment).
-    let job = app.store.get_job(job_id).await?;
+    // Read the queued job inside its transaction (see create_experiment).
+    let mut tx = app.store.begin_write().await?;
+    let job_id = crate::store::jobs::enqueue_tx(
+        &mut tx,
+        JobKind::OptimizePolicy.as_str(),
+        &payload,
+        app.config.max_attempts,
+    )
+    .await?;
+    let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
+    tx.commit().await.map_err(crate::store::StoreError::from)?;
     app.job_enqueued();
     Ok((
         StatusCode::ACCEPTED,

@@ -420,10 +420,10 @@ pub async fn create_study(
     )
     .await?;
     crate::store::studies::set_job_tx(&mut tx, id, job_id).await?;
+    // Read the queued study inside the transaction (see create_experiment).
+    let s = crate::store::studies::get_tx(&mut tx, id).await?;
+    let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
     tx.commit().await.map_err(StoreError::from)?;
-    // Read the queued study before waking a worker (see create_experiment).
-    let s = app.store.get_study(id).await?;
-    let job = app.store.get_job(job_id).await?;
     app.job_enqueued();
     Ok((
         StatusCode::ACCEPTED,

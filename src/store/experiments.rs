@@ -161,15 +161,15 @@ impl Store {
     }
 
     pub async fn get_experiment(&self, id: Uuid) -> StoreResult<Experiment> {
-        let row = sqlx::query(&format!("{SELECT} WHERE e.id = ?"))
-            .bind(id.to_string())
-            .fetch_optional(self.pool())
-            .await?
-            .ok_or_else(|| StoreError::NotFound {
-                what: "experiment",
-                id: id.to_string(),
-            })?;
-        from_row(&row)
+        from_row(
+            &super::fetch_by_id(
+                self.pool(),
+                &format!("{SELECT} WHERE e.id = ?"),
+                "experiment",
+                id,
+            )
+            .await?,
+        )
     }
 
     /// Stores the checkpoint of a running experiment (JSON text) if the
@@ -237,4 +237,18 @@ pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult
         .execute(&mut **tx)
         .await?;
     Ok(())
+}
+
+/// The experiment `id` as a write transaction sees it (before its commit, no worker
+/// can have claimed its job).
+pub async fn get_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Experiment> {
+    from_row(
+        &super::fetch_by_id(
+            &mut **tx,
+            &format!("{SELECT} WHERE e.id = ?"),
+            "experiment",
+            id,
+        )
+        .await?,
+    )
 }

@@ -441,15 +441,9 @@ impl Store {
     }
 
     pub async fn get_job(&self, id: Uuid) -> StoreResult<Job> {
-        let row = sqlx::query("SELECT * FROM jobs WHERE id = ?")
-            .bind(id.to_string())
-            .fetch_optional(self.pool())
-            .await?
-            .ok_or_else(|| StoreError::NotFound {
-                what: "job",
-                id: id.to_string(),
-            })?;
-        from_row(&row)
+        from_row(
+            &super::fetch_by_id(self.pool(), "SELECT * FROM jobs WHERE id = ?", "job", id).await?,
+        )
     }
 
     /// Jobs, newest first, optionally of one status and kind.
@@ -546,4 +540,10 @@ impl Store {
             })
             .collect()
     }
+}
+
+/// The job `id` as a write transaction sees it (before its commit, no worker
+/// can have claimed its job).
+pub async fn get_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Job> {
+    from_row(&super::fetch_by_id(&mut **tx, "SELECT * FROM jobs WHERE id = ?", "job", id).await?)
 }

@@ -55,6 +55,25 @@ pub type StoreResult<T> = Result<T, StoreError>;
 /// A write transaction (started with `BEGIN IMMEDIATE`).
 pub type WriteTx = Transaction<'static, Sqlite>;
 
+/// The one row `sql` selects (with the id as its only `?`), from the pool
+/// or inside a write transaction (which sees its own uncommitted rows);
+/// `NotFound` naming `what` if there is none.
+pub(crate) async fn fetch_by_id<'e, E: sqlx::SqliteExecutor<'e>>(
+    ex: E,
+    sql: &str,
+    what: &'static str,
+    id: uuid::Uuid,
+) -> StoreResult<sqlx::sqlite::SqliteRow> {
+    sqlx::query(sql)
+        .bind(id.to_string())
+        .fetch_optional(ex)
+        .await?
+        .ok_or_else(|| StoreError::NotFound {
+            what,
+            id: id.to_string(),
+        })
+}
+
 /// The database: a connection pool over one SQLite file.
 #[derive(Debug, Clone)]
 pub struct Store {

@@ -144,15 +144,15 @@ const SELECT: &str = "SELECT m.*, j.status AS job_status, j.error AS job_error
 
 impl Store {
     pub async fn get_model(&self, id: Uuid) -> StoreResult<Model> {
-        let row = sqlx::query(&format!("{SELECT} WHERE m.id = ?"))
-            .bind(id.to_string())
-            .fetch_optional(self.pool())
-            .await?
-            .ok_or_else(|| StoreError::NotFound {
-                what: "model",
-                id: id.to_string(),
-            })?;
-        from_row(&row)
+        from_row(
+            &super::fetch_by_id(
+                self.pool(),
+                &format!("{SELECT} WHERE m.id = ?"),
+                "model",
+                id,
+            )
+            .await?,
+        )
     }
 
     /// Models, newest first, optionally of one dataset and one method.
@@ -216,4 +216,12 @@ impl Store {
         tx.commit().await?;
         Ok(())
     }
+}
+
+/// The model `id` as a write transaction sees it (before its commit, no worker
+/// can have claimed its job).
+pub async fn get_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Model> {
+    from_row(
+        &super::fetch_by_id(&mut **tx, &format!("{SELECT} WHERE m.id = ?"), "model", id).await?,
+    )
 }

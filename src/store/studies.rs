@@ -117,15 +117,15 @@ const SELECT: &str = "SELECT s.id, s.spec, s.summary, s.job_id, s.created_at, s.
 
 impl Store {
     pub async fn get_study(&self, id: Uuid) -> StoreResult<Study> {
-        let row = sqlx::query(&format!("{SELECT} WHERE s.id = ?"))
-            .bind(id.to_string())
-            .fetch_optional(self.pool())
-            .await?
-            .ok_or_else(|| StoreError::NotFound {
-                what: "study",
-                id: id.to_string(),
-            })?;
-        from_row(&row)
+        from_row(
+            &super::fetch_by_id(
+                self.pool(),
+                &format!("{SELECT} WHERE s.id = ?"),
+                "study",
+                id,
+            )
+            .await?,
+        )
     }
 
     /// Studies, newest first, optionally with one job status.
@@ -196,4 +196,12 @@ impl Store {
         }
         Ok(svg)
     }
+}
+
+/// The study `id` as a write transaction sees it (before its commit, no worker
+/// can have claimed its job).
+pub async fn get_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Study> {
+    from_row(
+        &super::fetch_by_id(&mut **tx, &format!("{SELECT} WHERE s.id = ?"), "study", id).await?,
+    )
 }

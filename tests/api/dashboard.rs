@@ -235,11 +235,7 @@ async fn the_study_page_shows_its_figures_and_tables() {
 #[tokio::test]
 async fn the_cancel_button_works_without_script() {
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
-    let job = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
+    let job = app.queued_job().await;
     let (s, page) = html(&app, "/").await;
     assert_eq!(s, 200);
     let form = format!("<form class=\"inline\" method=\"post\" action=\"/ui/jobs/{job}/cancel\"");

@@ -182,11 +182,7 @@ async fn the_event_stream_follows_a_job_to_its_end_and_closes() {
 async fn a_cancelled_job_ends_the_stream_with_its_status() {
     // No workers: the job stays queued until cancelled.
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
-    let job = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
+    let job = app.queued_job().await;
     let r = app
         .client
         .get(app.url(&format!("/v1/jobs/{job}/events")))
@@ -216,16 +212,8 @@ async fn streams_beyond_the_cap_get_503_until_one_closes() {
         c.max_event_streams = 1;
     })
     .await;
-    let first = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
-    let second = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
+    let first = app.queued_job().await;
+    let second = app.queued_job().await;
     let open = |job: uuid::Uuid| {
         app.client
             .get(app.url(&format!("/v1/jobs/{job}/events")))
@@ -265,11 +253,7 @@ async fn streams_beyond_the_cap_get_503_until_one_closes() {
 #[tokio::test]
 async fn the_stream_closes_when_the_server_shuts_down() {
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
-    let job = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
+    let job = app.queued_job().await;
     let r = app
         .client
         .get(app.url(&format!("/v1/jobs/{job}/events")))
@@ -293,11 +277,7 @@ async fn the_stream_closes_when_the_server_shuts_down() {
 #[tokio::test]
 async fn an_unchanged_job_is_304_and_the_list_polls_by_update_time() {
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
-    let a = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
+    let a = app.queued_job().await;
     let url = app.url(&format!("/v1/jobs/{a}"));
     let r = app.client.get(&url).send().await.unwrap();
     assert_eq!(r.status(), 200);
@@ -354,11 +334,7 @@ async fn an_unchanged_job_is_304_and_the_list_polls_by_update_time() {
     // updated_since: at `a`'s last update it comes again; after it, only
     // what changed since (a new job `b`).
     tokio::time::sleep(Duration::from_millis(5)).await;
-    let b = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
+    let b = app.queued_job().await;
     let ids = |v: &Value| -> Vec<String> {
         v["items"]
             .as_array()
@@ -418,11 +394,7 @@ async fn with_tokens_the_stream_takes_the_login_cookie() {
         c.api_token = vec![TOKEN.into()];
     })
     .await;
-    let job = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
+    let job = app.queued_job().await;
     let events = app.url(&format!("/v1/jobs/{job}/events"));
     // No token: 401; a wrong cookie: 401.
     let r = app.client.get(&events).send().await.unwrap();

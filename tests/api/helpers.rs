@@ -51,6 +51,15 @@ pub async fn spawn_app() -> TestApp {
 }
 
 impl TestApp {
+    /// A `train_model` job put straight into the queue (3 attempts): with
+    /// no workers it stays queued until cancelled.
+    pub async fn queued_job(&self) -> uuid::Uuid {
+        self.store
+            .enqueue_job("train_model", &json!({}), 3)
+            .await
+            .unwrap()
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("http://{}{}", self.addr, path)
     }

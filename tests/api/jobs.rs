@@ -116,16 +116,8 @@ async fn unknown_kind_fails_with_reason() {
 #[tokio::test]
 async fn cancel_and_list_jobs() {
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
-    let a = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
-    let b = app
-        .store
-        .enqueue_job("train_model", &json!({}), 3)
-        .await
-        .unwrap();
+    let a = app.queued_job().await;
+    let b = app.queued_job().await;
     let (s, j) = app.post(&format!("/v1/jobs/{a}/cancel"), &json!({})).await;
     assert_eq!(s, 200, "{j}");
     assert_eq!(j["status"], "cancelled");
