@@ -136,6 +136,26 @@ fn fixed(field: &str, v: f64, kind: &str) -> ApiResult<f64> {
 }
 
 /// Checks an inflation factor.
+/// One Σ_κ per reconstructed state from a non-empty list at `path`, each
+/// checked by `one` under its own name (`path[i]`).
+fn per_state(
+    path: &str,
+    values: &[f64],
+    one: impl Fn(&str, f64) -> ApiResult<Kappa>,
+) -> ApiResult<Vec<Kappa>> {
+    if values.is_empty() {
+        return Err(ApiError::invalid(
+            "invalid_shape",
+            format!("{path}: must not be empty"),
+        ));
+    }
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| one(&format!("{path}[{i}]"), v))
+        .collect()
+}
+
 fn factor(field: &str, f: f64) -> ApiResult<f64> {
     validate::positive(field, f)?;
     if f > MAX_SIGMA_KAPPA {
@@ -183,20 +203,9 @@ impl SigmaKappaDto {
             )?)],
             Self::Variance {
                 variance: OneOrMany::Many(vs),
-            } => {
-                if vs.is_empty() {
-                    return Err(ApiError::invalid(
-                        "invalid_shape",
-                        format!("{field}.variance: must not be empty"),
-                    ));
-                }
-                vs.iter()
-                    .enumerate()
-                    .map(|(i, &v)| {
-                        fixed(&format!("{field}.variance[{i}]"), v, VARIANCE).map(Kappa::Variance)
-                    })
-                    .collect::<ApiResult<_>>()?
-            }
+            } => per_state(&format!("{field}.variance"), vs, |path, v| {
+                fixed(path, v, VARIANCE).map(Kappa::Variance)
+            })?,
             Self::Factor { factor: f } => {
                 vec![Kappa::Factor(factor(&format!("{field}.factor"), *f)?)]
             }
@@ -212,21 +221,9 @@ impl SigmaKappaDto {
             Self::Former {
                 fixed_std: Some(stds),
                 ..
-            } => {
-                if stds.is_empty() {
-                    return Err(ApiError::invalid(
-                        "invalid_shape",
-                        format!("{field}.fixed_std: must not be empty"),
-                    ));
-                }
-                stds.iter()
-                    .enumerate()
-                    .map(|(i, &s)| {
-                        fixed(&format!("{field}.fixed_std[{i}]"), s, "σ_κ")
-                            .map(|s| Kappa::Variance(s * s))
-                    })
-                    .collect::<ApiResult<_>>()?
-            }
+            } => per_state(&format!("{field}.fixed_std"), stds, |path, s| {
+                fixed(path, s, "σ_κ").map(|s| Kappa::Variance(s * s))
+            })?,
             Self::Former {
                 inflate: Some(f), ..
             } => vec![Kappa::Factor(factor(&format!("{field}.inflate"), *f)?)],

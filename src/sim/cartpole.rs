@@ -252,18 +252,12 @@ mod tests {
     #[test]
     fn the_scenario_is_pilcos_settings_cp() {
         let sc = CartPole::new(CartPoleParams::default()).unwrap().scenario();
-        assert_eq!(sc.initial_rollouts, Some(1));
-        assert_eq!(sc.iterations, Some(15));
-        assert_eq!(sc.policy_line_searches, Some(150));
-        assert_eq!(sc.train_line_searches, Some(300));
-        assert_eq!(sc.fresh_starts, Some(0));
-        assert_eq!(
-            sc.sparse,
-            Some(SparseScenario {
-                threshold: 300,
-                inducing: 300
-            })
-        );
+        let budgets = (sc.policy_line_searches, sc.train_line_searches);
+        assert_eq!(budgets, (Some(150), Some(300)));
+        let loop_settings = (sc.initial_rollouts, sc.iterations, sc.fresh_starts);
+        assert_eq!(loop_settings, (Some(1), Some(15), Some(0)));
+        let fitc = sc.sparse.map(|s| (s.threshold, s.inducing));
+        assert_eq!(fitc, Some((300, 300)));
     }
 
     fn free() -> CartPole {
