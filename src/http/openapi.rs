@@ -239,47 +239,40 @@ pub fn allowed_methods(item: &utoipa::openapi::PathItem) -> Vec<&'static str> {
 fn method_not_allowed_response(allow: &str) -> utoipa::openapi::RefOr<utoipa::openapi::Response> {
     use utoipa::openapi::header::HeaderBuilder;
     use utoipa::openapi::schema::{ObjectBuilder, Type};
-    use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
-    ResponseBuilder::new()
-        .description(format!(
-            "Method not allowed on this path; `Allow` lists the ones it takes ({allow})"
-        ))
-        .header(
-            "Allow",
-            HeaderBuilder::new()
-                .schema(Some(
-                    ObjectBuilder::new()
-                        .schema_type(Type::String)
-                        .examples([allow.to_string()]),
-                ))
-                .description(Some(format!("The methods this path takes: {allow}")))
-                .build(),
-        )
-        .content(
-            "application/json",
-            ContentBuilder::new()
-                .schema(Some(Ref::from_schema_name("ErrorBody")))
-                .build(),
-        )
-        .build()
-        .into()
+    error_body(&format!(
+        "Method not allowed on this path; `Allow` lists the ones it takes ({allow})"
+    ))
+    .header(
+        "Allow",
+        HeaderBuilder::new()
+            .schema(Some(
+                ObjectBuilder::new()
+                    .schema_type(Type::String)
+                    .examples([allow.to_string()]),
+            ))
+            .description(Some(format!("The methods this path takes: {allow}")))
+            .build(),
+    )
+    .build()
+    .into()
 }
 
 /// Synchronous endpoints that compute (bounded in number at once).
 pub const HEAVY_PATHS: [&str; 2] = ["/v1/models/{id}/predict", "/v1/policies/{id}/act"];
 
 fn error_response(description: &str) -> utoipa::openapi::RefOr<utoipa::openapi::Response> {
+    error_body(description).build().into()
+}
+
+/// A response in the one error shape (`ErrorBody`), to add headers to.
+fn error_body(description: &str) -> utoipa::openapi::ResponseBuilder {
     use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
-    ResponseBuilder::new()
-        .description(description)
-        .content(
-            "application/json",
-            ContentBuilder::new()
-                .schema(Some(Ref::from_schema_name("ErrorBody")))
-                .build(),
-        )
-        .build()
-        .into()
+    ResponseBuilder::new().description(description).content(
+        "application/json",
+        ContentBuilder::new()
+            .schema(Some(Ref::from_schema_name("ErrorBody")))
+            .build(),
+    )
 }
 
 /// The `Retry-After` header of a 503.
