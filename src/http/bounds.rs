@@ -235,6 +235,12 @@ pub fn documented(config: &Config) -> Vec<Documented> {
         p("CreateExperiment", "centres", Minimum, 1.0),
         p("CreateExperiment", "centres", Maximum, MAX_CENTRES as f64),
         p("CreateStudy", "seeds", Minimum, 1.0),
+        p(
+            "CreateStudy",
+            "seeds",
+            Maximum,
+            config.max_study_iterations as f64,
+        ),
         p("CreateStudy", "threads", Minimum, 1.0),
         p("CreateStudy", "sigma_kappa", MinItems, 1.0),
         p(

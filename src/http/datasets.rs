@@ -90,7 +90,7 @@ fn check_action_bounds(
 
 /// A new dataset: the description of one system.
 #[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct CreateDataset {
     /// 1 to 256 characters (trimmed), no NUL.
     #[schema(example = "pendulum")]
@@ -359,7 +359,7 @@ pub async fn get_dataset(
 
 /// One transition (x_t, u_t, x_{t+1}).
 #[derive(Debug, Deserialize, Serialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct TransitionDto {
     pub state: Vec<f64>,
     pub action: Vec<f64>,
@@ -371,7 +371,7 @@ pub struct TransitionDto {
 /// buffers ([`super::flat`]), so an upload's parsed form is smaller than
 /// its JSON text.
 #[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct CreateRollout {
     #[schema(value_type = Option<Vec<Vec<f64>>>, example = json!([[0.0, 0.0], [0.1, 0.01], [0.15, 0.03]]))]
     pub states: Option<FlatRows>,
@@ -609,3 +609,5 @@ pub async fn delete_rollout(
     app.store.delete_rollout(id, rid).await?;
     Ok(StatusCode::NO_CONTENT)
 }
+
+crate::objects_only!(CreateDataset, serialize: TransitionDto, CreateRollout);

@@ -32,7 +32,7 @@ use crate::store::experiments::Experiment;
 
 /// Policy-search budget per iteration.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct LoopBudgetDto {
     /// L-BFGS iterations (line searches) per optimisation.
     pub line_searches: Option<u64>,
@@ -40,19 +40,38 @@ pub struct LoopBudgetDto {
     pub evaluations: Option<u64>,
 }
 
+/// The schema of a `system` field: the names of [`sim::SYSTEM_NAMES`], the
+/// one list [`sim::by_name`] knows.
+pub fn system_schema() -> utoipa::openapi::schema::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .enum_values(Some(sim::SYSTEM_NAMES.iter().copied()))
+        .description(Some(
+            "A built-in system: `pendulum` (the paper's), `pendulum-pilco` (the PILCO \
+             package's numbers), `pendulum-euler` (semi-implicit Euler, θ = 0 upright), \
+             `cartpole`, `unicycle` (PILCO's own scenario) or `unicycle-offset` (pilcod's \
+             earlier set-up)",
+        ))
+        .examples(["pendulum"])
+        .build()
+}
+
 #[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct CreateExperiment {
-    /// `pendulum`, `pendulum-pilco`, `pendulum-euler` (semi-implicit Euler,
-    /// θ = 0 upright), `cartpole`, `unicycle` (PILCO's own scenario) or
-    /// `unicycle-offset` (pilcod's earlier set-up).
-    #[schema(example = "pendulum")]
+    /// A built-in system (`sim::SYSTEM_NAMES`): `pendulum`, `pendulum-pilco`,
+    /// `pendulum-euler` (semi-implicit Euler, θ = 0 upright), `cartpole`,
+    /// `unicycle` (PILCO's own scenario) or `unicycle-offset` (pilcod's
+    /// earlier set-up).
+    #[schema(schema_with = super::experiments::system_schema)]
     pub system: String,
     pub method: MethodDto,
     /// Learning iterations after the random rollouts.
     #[schema(example = 3)]
     pub iterations: usize,
     /// Seeds the simulator noise, the random rollouts and the initial policy (default 1).
+    #[serde(default, deserialize_with = "crate::http::wire::seed")]
     pub seed: Option<u64>,
     /// Prediction and rollout horizon in steps (default: the system's).
     pub horizon: Option<usize>,
@@ -446,6 +465,7 @@ pub struct ExperimentQuery {
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
+    #[param(schema_with = super::list::cursor_schema)]
     pub cursor: Option<String>,
 }
 
@@ -478,3 +498,5 @@ pub async fn delete_experiment(
     app.store.delete_experiment(id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
+
+crate::objects_only!(LoopBudgetDto, CreateExperiment);

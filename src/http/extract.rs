@@ -13,7 +13,8 @@ use super::error::ApiError;
 
 /// `Json<T>` with our error shape: 400 for syntax, 422 for a wrong type or
 /// missing field (the message names the field), 413 for an oversized body,
-/// 415 without `Content-Type: application/json`.
+/// 415 without `Content-Type: application/json`. Integral numbers are
+/// integers ([`super::wire::integral_numbers`]).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ApiJson<T>(pub T);
 
@@ -32,7 +33,8 @@ where
             ));
         }
         let limit = AppState::from_ref(state).config.max_body_bytes;
-        let bytes = read_body(req, limit).await?;
+        let mut bytes = read_body(req, limit).await?;
+        super::wire::integral_numbers(&mut bytes);
         match axum::Json::<T>::from_bytes(&bytes) {
             Ok(axum::Json(v)) => Ok(ApiJson(v)),
             Err(rejection) => Err(json_rejection(rejection)),

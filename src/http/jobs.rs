@@ -115,10 +115,12 @@ pub struct JobQuery {
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
+    #[param(schema_with = super::list::cursor_schema)]
     pub cursor: Option<String>,
     /// Only jobs whose `updated_at` is at or after this instant (RFC 3339,
     /// e.g. `2026-01-01T12:00:00.000Z`): poll with the largest `updated_at`
     /// seen so far to get what changed since (that job comes again).
+    #[param(value_type = Option<String>, format = DateTime)]
     pub updated_since: Option<String>,
 }
 

@@ -44,6 +44,7 @@ pub struct PageQuery {
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
+    #[param(schema_with = cursor_schema)]
     pub cursor: Option<String>,
 }
 
@@ -53,20 +54,50 @@ impl PageQuery {
     }
 }
 
+/// What a cursor looks like: `c` and an item's id as 32 lowercase hex
+/// digits, or empty (the same as none). Every string of this form is a
+/// position in a list, the items older than that id (a cursor of a deleted
+/// item is still a position; one past the oldest gives an empty page), so
+/// the document's pattern and [`parse_cursor`] agree exactly.
+pub const CURSOR_PATTERN: &str = "^(c[0-9a-f]{32})?$";
+/// The longest cursor (also in the document: a generator honouring `$`
+/// loosely could otherwise add a trailing newline).
+pub const CURSOR_MAX_LEN: usize = 33;
+
+/// The schema of every `cursor` parameter.
+pub fn cursor_schema() -> utoipa::openapi::schema::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .pattern(Some(CURSOR_PATTERN))
+        .max_length(Some(CURSOR_MAX_LEN))
+        .description(Some(
+            "`next_cursor` of the previous page (empty: the first page)",
+        ))
+        .build()
+}
+
 /// The cursor that continues after item `id` (opaque to clients).
 fn cursor_of(id: Uuid) -> String {
     format!("c{}", id.simple())
 }
 
-fn parse_cursor(raw: &str) -> Option<Uuid> {
-    let hex = raw.strip_prefix('c')?;
-    if hex.len() != 32 || !hex.bytes().all(|b| b.is_ascii_hexdigit()) {
-        return None;
+/// The position a cursor names, `Ok(None)` for the empty cursor; `Err` for
+/// a string not of [`CURSOR_PATTERN`]'s form.
+fn parse_cursor(raw: &str) -> Result<Option<Uuid>, ()> {
+    if raw.is_empty() {
+        return Ok(None);
     }
-    Uuid::try_parse(hex).ok()
+    let hex = raw.strip_prefix('c').ok_or(())?;
+    let lower_hex = |b: u8| b.is_ascii_digit() || (b'a'..=b'f').contains(&b);
+    if hex.len() != 32 || !hex.bytes().all(lower_hex) {
+        return Err(());
+    }
+    Uuid::try_parse(hex).map(Some).map_err(|_| ())
 }
 
-/// Checks `limit` (1 to [`MAX_LIMIT`]) and `cursor` (one this server gave).
+/// Checks `limit` (1 to [`MAX_LIMIT`]) and `cursor` (of [`CURSOR_PATTERN`]'s
+/// form; empty is none).
 pub fn page_request(limit: Option<i64>, cursor: Option<&str>) -> ApiResult<PageRequest> {
     let limit = limit.unwrap_or(DEFAULT_LIMIT);
     if !(1..=MAX_LIMIT).contains(&limit) {
@@ -75,16 +106,18 @@ pub fn page_request(limit: Option<i64>, cursor: Option<&str>) -> ApiResult<PageR
             format!("limit: must be 1 to {MAX_LIMIT}, got {limit}"),
         ));
     }
-    let before = cursor
-        .map(|c| {
-            parse_cursor(c).ok_or_else(|| {
-                ApiError::bad_request(
-                    "invalid_query",
-                    "cursor: not a cursor this server gave (use next_cursor of a page)",
-                )
-            })
-        })
-        .transpose()?;
+    let before = match cursor.map(parse_cursor) {
+        None => None,
+        Some(Ok(before)) => before,
+        Some(Err(())) => {
+            return Err(ApiError::bad_request(
+                "invalid_query",
+                format!(
+                    "cursor: not a cursor (use next_cursor of a page; the form is {CURSOR_PATTERN})"
+                ),
+            ));
+        }
+    };
     Ok(PageRequest { limit, before })
 }
 
@@ -105,13 +138,28 @@ pub fn id_filter(name: &str, raw: Option<&str>) -> ApiResult<Option<Uuid>> {
 mod tests {
     use super::*;
 
-    // A cursor round-trips, and nothing else is taken for one.
+    // A cursor round-trips, the empty one is none, and nothing outside
+    // CURSOR_PATTERN is taken for one (uppercase hex included: the pattern
+    // is lowercase).
     #[test]
     fn cursors_round_trip_and_nothing_else_parses() {
         let id = Uuid::now_v7();
-        assert_eq!(parse_cursor(&cursor_of(id)), Some(id));
-        for bad in ["", "c", "x", &id.to_string(), &format!("c{id}"), "czz"] {
-            assert_eq!(parse_cursor(bad), None, "{bad}");
+        let c = cursor_of(id);
+        assert_eq!(parse_cursor(&c), Ok(Some(id)));
+        assert!(c.len() <= CURSOR_MAX_LEN);
+        assert_eq!(parse_cursor(""), Ok(None));
+        let upper = c.to_uppercase().replacen('C', "c", 1);
+        let newline = format!("{c}\n");
+        for bad in [
+            "c",
+            "x",
+            &id.to_string(),
+            &format!("c{id}"),
+            "czz",
+            &upper,
+            &newline,
+        ] {
+            assert_eq!(parse_cursor(bad), Err(()), "{bad}");
         }
         assert!(page_request(Some(0), None).is_err());
         assert!(page_request(Some(MAX_LIMIT + 1), None).is_err());

@@ -24,6 +24,7 @@ pub mod relations;
 pub mod server;
 pub mod studies;
 pub mod validate;
+pub mod wire;
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;

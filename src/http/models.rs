@@ -61,7 +61,7 @@ impl MethodDto {
 
 /// Optimiser budget of training.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct TrainingDto {
     /// L-BFGS iterations (line searches) per GP output (default 150, at most 2000).
     pub max_iters: Option<u64>,
@@ -79,7 +79,7 @@ pub struct TrainingDto {
 /// k-means++), so prediction costs what a full GP on M points costs. At or
 /// below the threshold the model is the full GP.
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct SparseDto {
     /// M, the number of inducing inputs (1 … 1000, and at most the
     /// server's `max_training_points`).
@@ -95,6 +95,7 @@ pub struct SparseDto {
     pub subset: Option<usize>,
     /// Seeds the subset and the inducing-input choice (default 0, so the
     /// same request on the same rollouts gives the same model).
+    #[serde(default, deserialize_with = "crate::http::wire::seed")]
     pub seed: Option<u64>,
 }
 
@@ -110,7 +111,7 @@ pub const SPARSE_POINTS_FACTOR: usize = 20;
 
 /// SE-ARD hyperparameters of one GP output, in natural units.
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct HyperparametersDto {
     /// ℓ_d, one per GP input dimension (see `gp_inputs` of a model: the
     /// non-angle states in index order, then sin and cos of each angle
@@ -124,7 +125,7 @@ pub struct HyperparametersDto {
 
 /// A new model of a dataset.
 #[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct CreateModel {
     #[serde(deserialize_with = "ids::one")]
     pub dataset_id: Uuid,
@@ -782,7 +783,7 @@ pub(crate) async fn load_model(app: &AppState, id: Uuid) -> ApiResult<(Arc<Dynam
 
 /// A Gaussian N(mean, cov).
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct GaussianDto {
     pub mean: Vec<f64>,
     /// Symmetric positive semi-definite, rows of `mean.len()` values.
@@ -815,7 +816,7 @@ pub(crate) fn rows_of(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
 /// steps from a Gaussian state (`initial`, `horizon`) under a policy
 /// (`policy_id`) or an open-loop action sequence (`actions`, H rows).
 #[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct PredictRequest {
     /// Joint Gaussian over [x_t; u_t] (D + U).
     pub input: Option<GaussianDto>,
@@ -989,12 +990,14 @@ pub async fn predict(
 #[into_params(parameter_in = Query)]
 pub struct ModelQuery {
     /// Only models of this dataset.
+    #[param(value_type = Option<Uuid>)]
     pub dataset_id: Option<String>,
     /// Only models of this method.
     pub method: Option<MethodDto>,
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
+    #[param(schema_with = super::list::cursor_schema)]
     pub cursor: Option<String>,
 }
 
@@ -1038,3 +1041,5 @@ pub async fn delete_model(
     app.models.remove(id);
     Ok(StatusCode::NO_CONTENT)
 }
+
+crate::objects_only!(TrainingDto, serialize: SparseDto, serialize: HyperparametersDto, CreateModel, serialize: GaussianDto, PredictRequest);

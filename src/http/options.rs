@@ -71,7 +71,7 @@ pub enum OneOrMany {
 const EXPECTED_SIGMA_KAPPA: &str = "expected \"learned\", {\"variance\": v} or {\"factor\": f}";
 
 #[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 struct FormerFields {
     fixed_std: Option<Vec<f64>>,
     inflate: Option<f64>,
@@ -249,17 +249,6 @@ impl SigmaKappaDto {
     }
 }
 
-/// Deserialises `T` from a JSON object only. Serde's derived structs also
-/// take a JSON array of the field values in order (`[400]` would be
-/// `{"threshold": 400}`), which inside an untagged enum would let a
-/// misplaced list pass as an option.
-fn object_only<'de, D: Deserializer<'de>, T: serde::de::DeserializeOwned>(
-    d: D,
-) -> Result<T, D::Error> {
-    let object = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
-    serde_json::from_value(serde_json::Value::Object(object)).map_err(serde::de::Error::custom)
-}
-
 /// When the learning loop's models go sparse (FITC): `false` or `null`:
 /// full GPs throughout (`--no-sparse`); `true` or absent: the CLI's
 /// defaults; an object: those settings, missing fields at their defaults.
@@ -273,7 +262,7 @@ pub enum SparseOptionDto {
 }
 
 #[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 struct SparseFields {
     threshold: Option<usize>,
     inducing: Option<usize>,
@@ -282,7 +271,7 @@ struct SparseFields {
 
 impl<'de> Deserialize<'de> for SparseSettingsDto {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let f: SparseFields = object_only(d)?;
+        let f = <SparseFields as Deserialize>::deserialize(d)?;
         Ok(Self {
             threshold: f.threshold,
             inducing: f.inducing,
@@ -422,3 +411,5 @@ pub fn fresh_starts(n: Option<usize>) -> ApiResult<usize> {
     validate::limit("fresh_starts", n, MAX_FRESH_STARTS)?;
     Ok(n)
 }
+
+crate::objects_only!(FormerFields, SparseFields);

@@ -30,7 +30,7 @@ use crate::store::policies::Policy;
 
 /// The structure of a new policy.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct PolicySpecDto {
     /// `rbf` (PILCO's RBF network) or `linear` (u = W z + b).
     #[serde(rename = "type")]
@@ -39,6 +39,7 @@ pub struct PolicySpecDto {
     /// Number of RBF centres (rbf only; default 10).
     pub centres: Option<usize>,
     /// Seed of the random initial parameters (default 1).
+    #[serde(default, deserialize_with = "crate::http::wire::seed")]
     pub seed: Option<u64>,
 }
 
@@ -68,7 +69,12 @@ pub enum PolicyKindDto {
 ///   π (the paper's pendulum, θ = 0 hanging down); give 0 for a plant with
 ///   θ = 0 upright (the common RL benchmark's).
 #[derive(Debug, Clone, Deserialize, ToSchema)]
-#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(
+    remote = "Self",
+    tag = "type",
+    rename_all = "snake_case",
+    deny_unknown_fields
+)]
 pub enum CostDto {
     Saturating {
         target: Vec<f64>,
@@ -106,7 +112,7 @@ pub enum CostWeightsDto {
 
 /// Optimiser budget.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct BudgetDto {
     /// L-BFGS iterations (line searches), default 50, at most 1000.
     pub line_searches: Option<u64>,
@@ -117,7 +123,7 @@ pub struct BudgetDto {
 }
 
 #[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct OptimizePolicyRequest {
     #[serde(deserialize_with = "ids::one")]
     pub model_id: Uuid,
@@ -534,7 +540,7 @@ pub async fn get_policy(
 }
 
 #[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct ActRequest {
     /// The plant's state x (D).
     pub state: Vec<f64>,
@@ -639,6 +645,7 @@ pub async fn predict_under_policy(
 #[into_params(parameter_in = Query)]
 pub struct PolicyQuery {
     /// Only policies optimised on this model.
+    #[param(value_type = Option<Uuid>)]
     pub model_id: Option<String>,
     /// Only policies of this type.
     #[serde(rename = "type")]
@@ -647,6 +654,7 @@ pub struct PolicyQuery {
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
+    #[param(schema_with = super::list::cursor_schema)]
     pub cursor: Option<String>,
 }
 
@@ -681,6 +689,14 @@ pub async fn delete_policy(
     app.store.delete_policy(id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
+
+crate::objects_only!(
+    PolicySpecDto,
+    CostDto,
+    BudgetDto,
+    OptimizePolicyRequest,
+    ActRequest
+);
 
 #[cfg(test)]
 mod tests {

@@ -52,7 +52,7 @@ pub enum RelationDto {
 }
 
 #[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 struct LinearFields {
     state: Vec<f64>,
     action: Vec<f64>,
@@ -60,7 +60,7 @@ struct LinearFields {
 }
 
 #[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 struct LearnedFields {
     #[serde(default)]
     states: Vec<usize>,
@@ -191,6 +191,8 @@ pub fn validate_list(
         .map(|(k, r)| r.validate(&format!("{field}[{k}]"), d, u))
         .collect()
 }
+
+crate::objects_only!(LinearFields, LearnedFields);
 
 #[cfg(test)]
 mod tests {

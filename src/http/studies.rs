@@ -35,11 +35,13 @@ use crate::study::StudyPlan;
 /// A new study: the options of `pilcod study` (each absent one takes the
 /// command line's default).
 #[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct CreateStudy {
-    /// `pendulum`, `pendulum-pilco`, `cartpole`, `unicycle` (PILCO's own
-    /// scenario) or `unicycle-offset` (pilcod's earlier set-up).
-    #[schema(example = "pendulum")]
+    /// A built-in system (`sim::SYSTEM_NAMES`): `pendulum`, `pendulum-pilco`,
+    /// `pendulum-euler` (semi-implicit Euler, θ = 0 upright), `cartpole`,
+    /// `unicycle` (PILCO's own scenario) or `unicycle-offset` (pilcod's
+    /// earlier set-up).
+    #[schema(schema_with = super::experiments::system_schema)]
     pub system: String,
     /// Model methods to compare, in the figures' order (default all three).
     #[schema(example = json!(["standard", "integral"]))]
@@ -50,6 +52,7 @@ pub struct CreateStudy {
     #[schema(example = 2)]
     pub seeds: Option<u64>,
     /// The first seed (default 1).
+    #[serde(default, deserialize_with = "crate::http::wire::seed")]
     pub first_seed: Option<u64>,
     /// Learning iterations per run (default 10).
     #[schema(example = 2)]
@@ -526,6 +529,7 @@ pub struct StudyQuery {
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
+    #[param(schema_with = super::list::cursor_schema)]
     pub cursor: Option<String>,
 }
 
@@ -545,3 +549,5 @@ pub async fn delete_study(
     crate::jobs::studies::remove_folder(&app.config, id);
     Ok(StatusCode::NO_CONTENT)
 }
+
+crate::objects_only!(CreateStudy);

@@ -5,6 +5,7 @@
 
 mod helpers;
 
+mod agreement;
 mod auth;
 mod bad_input;
 mod cancel;

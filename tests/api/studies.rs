@@ -271,9 +271,10 @@ async fn study_bad_input() {
             "threads",
         ),
         (
+            // Above 2^63 − 1, the document's int64 (tests/api/agreement.rs).
             tiny(json!({"first_seed": u64::MAX})),
             422,
-            "invalid_value",
+            "invalid_field",
             "first_seed",
         ),
         (tiny(json!({"out": "/etc"})), 422, "invalid_field", "out"),
