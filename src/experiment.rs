@@ -81,46 +81,12 @@ pub struct ExperimentArgs {
     /// standard method): trapezoid (eq. 8), semi_implicit_euler, euler or
     /// learned.
     pub relation: Relation,
-    /// Go sparse (FITC) above a training-set size; `None`: never.
-    pub sparse: Option<SparseSettings>,
+    /// Go sparse (FITC) above a training-set size; `None`: never. Its seed
+    /// is added to the run's ([`SparseOptions::seeded_by`]).
+    pub sparse: Option<SparseOptions>,
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start ([`LoopConfig::fresh_starts`]).
     pub fresh_starts: usize,
-}
-
-/// When the learning loop's models go sparse (FITC, `core::gp::sparse`):
-/// above `threshold` transitions, hyperparameters are trained on a seeded
-/// random `subset` and the model predicts through `inducing` inducing inputs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
-pub struct SparseSettings {
-    pub threshold: usize,
-    pub inducing: usize,
-    pub subset: usize,
-}
-
-impl Default for SparseSettings {
-    /// Above 400 transitions (the pendulum's fifth iteration), 250 inducing
-    /// inputs, hyperparameters from 400 transitions.
-    fn default() -> Self {
-        Self {
-            threshold: 400,
-            inducing: 250,
-            subset: 400,
-        }
-    }
-}
-
-impl SparseSettings {
-    /// The core's options, seeded by the run's seed.
-    pub fn options(&self, seed: u64) -> SparseOptions {
-        SparseOptions {
-            threshold: self.threshold,
-            inducing: self.inducing,
-            subset: self.subset,
-            seed,
-            ..SparseOptions::default()
-        }
-    }
 }
 
 impl Default for ExperimentArgs {
@@ -140,7 +106,7 @@ impl Default for ExperimentArgs {
             train_budget: TrainOptions::default().budget,
             sigma_kappa: Kappa::Learned,
             relation: Relation::Trapezoid,
-            sparse: Some(SparseSettings::default()),
+            sparse: Some(SparseOptions::default()),
             fresh_starts: 1,
         }
     }
@@ -211,9 +177,14 @@ struct Cli {
     /// else 250).
     #[arg(long)]
     inducing: Option<usize>,
-    /// Transitions the sparse model's hyperparameters are trained on.
-    #[arg(long, default_value_t = SparseSettings::default().subset)]
-    sparse_subset: usize,
+    /// Transitions the sparse model's hyperparameters are trained on
+    /// (default: the system's scenario, else 400).
+    #[arg(long)]
+    sparse_subset: Option<usize>,
+    /// Added to the run's seed to seed the sparse subset and inducing
+    /// inputs (default 0).
+    #[arg(long)]
+    sparse_seed: Option<u64>,
     /// Always use the full GP.
     #[arg(long)]
     no_sparse: bool,
@@ -246,7 +217,7 @@ impl ExperimentArgs {
         let sc = sim::by_name(&c.system, Variant::Paper)
             .map(|s| s.scenario())
             .unwrap_or_default();
-        let sparse = SparseSettings::default();
+        let sparse = sc.sparse.unwrap_or_default();
         Ok(Self {
             system: c.system,
             method: c.method,
@@ -284,16 +255,12 @@ impl ExperimentArgs {
             },
             sigma_kappa: c.sigma_kappa,
             relation: c.relation,
-            sparse: (!c.no_sparse).then_some(SparseSettings {
-                threshold: c
-                    .sparse_threshold
-                    .or(sc.sparse.map(|s| s.threshold))
-                    .unwrap_or(sparse.threshold),
-                inducing: c
-                    .inducing
-                    .or(sc.sparse.map(|s| s.inducing))
-                    .unwrap_or(sparse.inducing),
-                subset: c.sparse_subset,
+            sparse: (!c.no_sparse).then_some(SparseOptions {
+                threshold: c.sparse_threshold.unwrap_or(sparse.threshold),
+                inducing: c.inducing.unwrap_or(sparse.inducing),
+                subset: c.sparse_subset.unwrap_or(sparse.subset),
+                seed: c.sparse_seed.unwrap_or(sparse.seed),
+                ..sparse
             }),
             fresh_starts: c.fresh_starts.or(sc.fresh_starts).unwrap_or(d.fresh_starts),
         })
@@ -346,7 +313,7 @@ pub struct RunIdentity {
     /// [`Kappa::label`].
     pub sigma_kappa: String,
     pub relation: Relation,
-    pub sparse: Option<SparseSettings>,
+    pub sparse: Option<SparseOptions>,
     pub fresh_starts: usize,
 }
 
@@ -614,7 +581,7 @@ pub fn learning_problem_with_threads(
             spec,
             options: TrainOptions {
                 budget: args.train_budget.clone(),
-                sparse: args.sparse.map(|s| s.options(args.seed)),
+                sparse: args.sparse.map(|s| s.seeded_by(args.seed)),
                 threads,
             },
         }),
@@ -1395,7 +1362,7 @@ mod tests {
             (p.policy_budget, p.train_budget),
             (d.policy_budget, d.train_budget)
         );
-        assert_eq!(p.sparse, Some(SparseSettings::default()));
+        assert_eq!(p.sparse, Some(SparseOptions::default()));
         let o = ExperimentArgs::parse_cli(&[
             "unicycle",
             "--initial-rollouts",

@@ -19,7 +19,7 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
 use super::limits;
-use super::options::SigmaKappaDto;
+use super::options::{SigmaKappaDto, SparseDto, SparseShownDto};
 use super::relations::{RelationDto, validate_list};
 use super::{bounds, validate};
 use crate::core::CoreError;
@@ -28,7 +28,7 @@ use crate::core::moments::{Gaussian, GaussianBlock};
 use crate::core::relations::{Kappa, Relation};
 use crate::experiment::RelationReport;
 use crate::jobs::JobKind;
-use crate::jobs::models::{self, FittedParams, MetricsDoc, ModelRequest, SparseChoice};
+use crate::jobs::models::{self, FittedParams, MetricsDoc, ModelRequest};
 use crate::store::datasets::Dataset;
 use crate::store::models::Model;
 
@@ -71,39 +71,9 @@ pub struct TrainingDto {
     pub restarts: Option<usize>,
 }
 
-/// Sparse (FITC) training (Snelson & Ghahramani 2006; PILCO's
-/// `dynmodel.induce`): when the model sees more than `threshold`
-/// transitions, every hyperparameter (and σ_κ) is trained on a seeded
-/// random subset of `subset` transitions, and the model predicts through
-/// `inducing` inducing inputs chosen among all its training inputs (seeded
-/// k-means++), so prediction costs what a full GP on M points costs. At or
-/// below the threshold the model is the full GP.
-#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct SparseDto {
-    /// M, the number of inducing inputs (1 … 1000, and at most the
-    /// server's `max_training_points`).
-    #[schema(example = 250)]
-    pub inducing: usize,
-    /// Go sparse above this many transitions (default: `inducing`; below
-    /// that many points the full GP is exact and no dearer). At most
-    /// `max_training_points`.
-    pub threshold: Option<usize>,
-    /// Transitions the hyperparameters are trained on (2 …
-    /// `max_training_points`; default 500, or `max_training_points` if
-    /// smaller).
-    pub subset: Option<usize>,
-    /// Seeds the subset and the inducing-input choice (default 0, so the
-    /// same request on the same rollouts gives the same model).
-    pub seed: Option<u64>,
-}
-
 /// Largest number of inducing inputs accepted (M³ per output and n M² per
 /// output and prediction step beyond that would be no cheaper than a full GP).
 pub(crate) const MAX_INDUCING: usize = super::bounds::MAX_INDUCING;
-/// Default size of the subset the hyperparameters are trained on
-/// (`core::gp::sparse::SparseOptions::default`).
-const DEFAULT_SPARSE_SUBSET: usize = 500;
 /// A sparse model may see this many times `max_training_points` transitions
 /// (its cost is O(n M²), not O(n³)).
 pub const SPARSE_POINTS_FACTOR: usize = 20;
@@ -233,7 +203,7 @@ pub struct ModelDto {
     pub rollout_ids: Vec<Uuid>,
     /// The sparse settings asked for (with their defaults filled in);
     /// whether the model went sparse is `metrics.sparse`.
-    pub sparse: Option<SparseDto>,
+    pub sparse: Option<SparseShownDto>,
     /// Names of the GP input dimensions, the order of `lengthscales`.
     pub gp_inputs: Vec<String>,
     /// Per GP-modelled state, once ready.
@@ -347,12 +317,7 @@ pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
             })
             .unwrap_or_default(),
         rollout_ids: req.rollout_ids.clone(),
-        sparse: req.sparse.map(|s| SparseDto {
-            inducing: s.inducing,
-            threshold: Some(s.threshold),
-            subset: Some(s.subset),
-            seed: Some(s.seed),
-        }),
+        sparse: req.sparse.map(SparseShownDto::from),
         gp_inputs: models::gp_input_names(&req, names),
         hyperparameters,
         sigma_kappa,
@@ -372,49 +337,6 @@ pub(crate) fn core_invalid(field: &str, e: CoreError) -> ApiError {
         _ => "invalid_spec",
     };
     ApiError::invalid(code, format!("{field}: {e}"))
-}
-
-impl SparseDto {
-    /// Checks the settings and fills in the defaults (see the fields).
-    fn validate(&self, max_training_points: usize) -> ApiResult<SparseChoice> {
-        if self.inducing == 0 {
-            return Err(ApiError::invalid(
-                "invalid_value",
-                "sparse.inducing: must be at least 1",
-            ));
-        }
-        validate::limit(
-            "sparse.inducing",
-            self.inducing,
-            MAX_INDUCING.min(max_training_points),
-        )?;
-        let threshold = self.threshold.unwrap_or(self.inducing);
-        validate::limit(
-            "sparse.threshold (max_training_points)",
-            threshold,
-            max_training_points,
-        )?;
-        let subset = self
-            .subset
-            .unwrap_or(DEFAULT_SPARSE_SUBSET.min(max_training_points));
-        if subset < bounds::MIN_SPARSE_SUBSET {
-            return Err(ApiError::invalid(
-                "invalid_value",
-                format!("sparse.subset: must be at least 2, got {subset}"),
-            ));
-        }
-        validate::limit(
-            "sparse.subset (max_training_points)",
-            subset,
-            max_training_points,
-        )?;
-        Ok(SparseChoice {
-            threshold,
-            inducing: self.inducing,
-            subset,
-            seed: self.seed.unwrap_or(0),
-        })
-    }
 }
 
 /// Imported hyperparameters (PILCO `hyp` columns, log space) and Σ_κ (variances).
@@ -465,7 +387,7 @@ impl CreateModel {
                     "sparse: not available when importing hyperparameters (an imported model is a full GP); omit `sparse`",
                 ));
             }
-            Some(sp) => Some(sp.validate(max_training_points)?),
+            Some(sp) => Some(sp.options(max_training_points)?),
         };
         let pairs: Vec<(usize, usize)> = match &self.pairs {
             Some(p) => p.iter().map(|&[a, b]| (a, b)).collect(),

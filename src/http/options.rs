@@ -2,7 +2,7 @@
 //! `/v1/experiments`, `/v1/studies`: one shape, checked into the core's
 //! [`Kappa`]) and the learning loop's sparse (FITC) settings (the JSON shape
 //! of the CLI's `--sparse-threshold --inducing --sparse-subset
-//! --no-sparse`, checked into [`SparseSettings`]).
+//! --no-sparse`, checked into the core's [`SparseOptions`]).
 
 use serde::{Deserialize, Deserializer, Serialize};
 use utoipa::ToSchema;
@@ -10,8 +10,9 @@ use utoipa::ToSchema;
 use super::error::{ApiError, ApiResult};
 use super::models::MAX_INDUCING;
 use super::validate;
+use crate::core::CoreError;
+use crate::core::gp::sparse::SparseOptions;
 use crate::core::relations::Kappa;
-use crate::experiment::SparseSettings;
 
 /// Largest fixed σ_κ² (or, in the deprecated `fixed_std`, σ_κ) or
 /// inflation factor accepted (σ_κ up to 1e3: far beyond any physical
@@ -252,12 +253,21 @@ impl SigmaKappaDto {
 /// Deserialises `T` from a JSON object only. Serde's derived structs also
 /// take a JSON array of the field values in order (`[400]` would be
 /// `{"threshold": 400}`), which inside an untagged enum would let a
-/// misplaced list pass as an option.
+/// misplaced list pass as an option. An error inside the object names the
+/// field it is in (`inducing: invalid value …`).
 fn object_only<'de, D: Deserializer<'de>, T: serde::de::DeserializeOwned>(
     d: D,
 ) -> Result<T, D::Error> {
     let object = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
-    serde_json::from_value(serde_json::Value::Object(object)).map_err(serde::de::Error::custom)
+    serde_path_to_error::deserialize(serde_json::Value::Object(object)).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        if path == "." {
+            serde::de::Error::custom(inner)
+        } else {
+            serde::de::Error::custom(format!("{path}: {inner}"))
+        }
+    })
 }
 
 /// When the learning loop's models go sparse (FITC): `false` or `null`:
@@ -269,7 +279,7 @@ fn object_only<'de, D: Deserializer<'de>, T: serde::de::DeserializeOwned>(
 pub enum SparseOptionDto {
     /// `false`: full GPs; `true`: the defaults.
     Enabled(bool),
-    Settings(SparseSettingsDto),
+    Settings(SparseDto),
 }
 
 #[derive(Deserialize)]
@@ -278,50 +288,105 @@ struct SparseFields {
     threshold: Option<usize>,
     inducing: Option<usize>,
     subset: Option<usize>,
+    seed: Option<u64>,
 }
 
-impl<'de> Deserialize<'de> for SparseSettingsDto {
+impl<'de> Deserialize<'de> for SparseDto {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         let f: SparseFields = object_only(d)?;
         Ok(Self {
             threshold: f.threshold,
             inducing: f.inducing,
             subset: f.subset,
+            seed: f.seed,
         })
     }
 }
 
-/// Sparse settings; each missing field takes the CLI's default.
+/// Sparse (FITC) settings, the one shape of `POST /v1/models`,
+/// `/v1/experiments` and `/v1/studies` (Snelson & Ghahramani 2006; PILCO's
+/// `dynmodel.induce`): above `threshold` transitions every hyperparameter
+/// (and σ_κ) is trained on a seeded random subset of `subset` transitions,
+/// and the model predicts through `inducing` inducing inputs chosen among
+/// all its training inputs (seeded k-means++), so prediction costs what a
+/// full GP on M points costs. Each missing field takes its default
+/// (`core::gp::sparse::SparseOptions::default`, the only sparse defaults).
 #[derive(Debug, Clone, Default, ToSchema)]
-pub struct SparseSettingsDto {
-    /// Go sparse above this many transitions (default 400; at most the
-    /// server's `max_training_points`, below which full GPs are trained).
+pub struct SparseDto {
+    /// Go sparse above this many transitions (default 400, or the server's
+    /// `max_training_points` if smaller; at most `max_training_points`).
     #[schema(example = 400)]
     pub threshold: Option<usize>,
-    /// Inducing inputs M (default 250; 1 … 1000, at most `subset`).
+    /// M, the number of inducing inputs (default 250, or `subset` if
+    /// smaller; 1 … 1000 and at most `subset`).
     #[schema(example = 250)]
     pub inducing: Option<usize>,
     /// Transitions the hyperparameters are trained on, a seeded random
-    /// subset (default 400; 2 … `max_training_points`).
+    /// subset (default 400, or `max_training_points` if smaller; 2 …
+    /// `max_training_points`).
     #[schema(example = 400)]
     pub subset: Option<usize>,
+    /// Seeds the subset and the inducing-input choice (default 0); an
+    /// experiment's or study's runs add their own seed to it, so the same
+    /// request gives the same models.
+    pub seed: Option<u64>,
 }
 
-/// Sparse settings as shown (`null` in place of them: full GPs throughout).
+/// Sparse settings as stored and shown, every default filled in.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct SparseShownDto {
     pub threshold: usize,
     pub inducing: usize,
     pub subset: usize,
+    pub seed: u64,
 }
 
-impl From<SparseSettings> for SparseShownDto {
-    fn from(s: SparseSettings) -> Self {
+impl From<SparseOptions> for SparseShownDto {
+    fn from(s: SparseOptions) -> Self {
         Self {
             threshold: s.threshold,
             inducing: s.inducing,
             subset: s.subset,
+            seed: s.seed,
         }
+    }
+}
+
+impl SparseDto {
+    /// The one check of sparse settings: fills in the defaults (see the
+    /// fields) and refuses what FITC cannot run with
+    /// ([`SparseOptions::check`]) or what exceeds the server's limits.
+    pub fn options(&self, max_training_points: usize) -> ApiResult<SparseOptions> {
+        let d = SparseOptions::default();
+        let subset = self.subset.unwrap_or(d.subset.min(max_training_points));
+        let s = SparseOptions {
+            threshold: self
+                .threshold
+                .unwrap_or(d.threshold.min(max_training_points)),
+            inducing: self.inducing.unwrap_or(d.inducing.min(subset)),
+            subset,
+            seed: self.seed.unwrap_or(d.seed),
+            ..d
+        };
+        validate::limit("sparse.inducing", s.inducing, MAX_INDUCING)?;
+        validate::limit(
+            "sparse.subset (max_training_points)",
+            s.subset,
+            max_training_points,
+        )?;
+        validate::limit(
+            "sparse.threshold (max_training_points)",
+            s.threshold,
+            max_training_points,
+        )?;
+        s.check().map_err(|e| {
+            let message = match e {
+                CoreError::InvalidSpec(m) => m,
+                e => e.to_string(),
+            };
+            ApiError::invalid("invalid_value", message)
+        })?;
+        Ok(s)
     }
 }
 
@@ -340,58 +405,21 @@ where
 pub fn sparse_settings(
     dto: Option<Option<&SparseOptionDto>>,
     max_training_points: usize,
-) -> ApiResult<Option<SparseSettings>> {
-    let d = SparseSettings::default();
-    let given = match dto {
-        None | Some(Some(SparseOptionDto::Enabled(true))) => SparseSettingsDto::default(),
-        Some(None) | Some(Some(SparseOptionDto::Enabled(false))) => return Ok(None),
-        Some(Some(SparseOptionDto::Settings(s))) => s.clone(),
-    };
-    let s = SparseSettings {
-        threshold: given.threshold.unwrap_or(d.threshold),
-        inducing: given.inducing.unwrap_or(d.inducing),
-        subset: given.subset.unwrap_or(d.subset),
-    };
-    if s.inducing == 0 {
-        return Err(ApiError::invalid(
-            "invalid_value",
-            "sparse.inducing: must be at least 1",
-        ));
+) -> ApiResult<Option<SparseOptions>> {
+    match dto {
+        None | Some(Some(SparseOptionDto::Enabled(true))) => {
+            SparseDto::default().options(max_training_points).map(Some)
+        }
+        Some(None) | Some(Some(SparseOptionDto::Enabled(false))) => Ok(None),
+        Some(Some(SparseOptionDto::Settings(s))) => s.options(max_training_points).map(Some),
     }
-    validate::limit("sparse.inducing", s.inducing, MAX_INDUCING)?;
-    if s.subset < super::bounds::MIN_SPARSE_SUBSET {
-        return Err(ApiError::invalid(
-            "invalid_value",
-            format!("sparse.subset: must be at least 2, got {}", s.subset),
-        ));
-    }
-    validate::limit(
-        "sparse.subset (max_training_points)",
-        s.subset,
-        max_training_points,
-    )?;
-    if s.inducing > s.subset {
-        return Err(ApiError::invalid(
-            "invalid_value",
-            format!(
-                "sparse.inducing: {} inducing inputs exceed the {} transitions of sparse.subset the hyperparameters are trained on",
-                s.inducing, s.subset
-            ),
-        ));
-    }
-    validate::limit(
-        "sparse.threshold (max_training_points)",
-        s.threshold,
-        max_training_points,
-    )?;
-    Ok(Some(s))
 }
 
 /// With full GPs (`sparse: false`), the last iteration's model trains on
 /// every earlier rollout: `rollouts` × `horizon` transitions must stay
 /// within `max_training_points`.
 pub fn check_full_gp_size(
-    sparse: Option<SparseSettings>,
+    sparse: Option<SparseOptions>,
     rollouts: usize,
     horizon: usize,
     max_training_points: usize,

@@ -16,18 +16,19 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use uuid::Uuid;
 
-use super::models::{FittedParams, MetricsDoc, ModelRequest, SparseChoice};
+use super::models::{FittedParams, MetricsDoc, ModelRequest};
 use super::policies::{CostDoc, PolicyDoc, PolicySummary};
 use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
 use crate::core::CoreError;
+use crate::core::gp::sparse::SparseOptions;
 use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
 use crate::core::pilco::{Episode, LoopCheckpoint, LoopConfig, LoopReport, resume_learning_loop};
 use crate::core::relations::{Kappa, Relation};
 use crate::experiment::{
-    ExperimentArgs, ExperimentReport, RunIdentity, SparseSettings, learning_cost,
-    learning_problem_with_threads, plotted_state, write_plot,
+    ExperimentArgs, ExperimentReport, RunIdentity, learning_cost, learning_problem_with_threads,
+    plotted_state, write_plot,
 };
 use crate::sim::{self, Variant};
 use crate::store::Matrix;
@@ -56,10 +57,10 @@ pub struct ExperimentSpec {
     #[serde(default, deserialize_with = "super::stored::kappa")]
     pub sigma_kappa: Kappa,
     /// FITC above a training-set size; `None`: full GPs throughout. Rows from
-    /// before this option ran with [`SparseSettings::default`], so that is
+    /// before this option ran with [`SparseOptions::default`], so that is
     /// their default.
     #[serde(default = "default_sparse")]
-    pub sparse: Option<SparseSettings>,
+    pub sparse: Option<SparseOptions>,
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start (rows from before this option: 0, PILCO's warm start only).
     #[serde(default)]
@@ -74,8 +75,8 @@ fn default_relation() -> Relation {
     Relation::Trapezoid
 }
 
-fn default_sparse() -> Option<SparseSettings> {
-    Some(SparseSettings::default())
+fn default_sparse() -> Option<SparseOptions> {
+    Some(SparseOptions::default())
 }
 
 impl ExperimentSpec {
@@ -409,12 +410,7 @@ async fn store_outcome(
             restarts: args.train_budget.max_restarts,
             rollout_ids: rollout_ids.clone(),
             // As `experiment::learning_problem` seeds it: by the run's seed.
-            sparse: args.sparse.map(|s| SparseChoice {
-                threshold: s.threshold,
-                inducing: s.inducing,
-                subset: s.subset,
-                seed: spec.seed,
-            }),
+            sparse: args.sparse.map(|s| s.seeded_by(spec.seed)),
             relations: if spec.method == "standard" {
                 Vec::new()
             } else {

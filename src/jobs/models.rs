@@ -57,44 +57,11 @@ pub struct ModelRequest {
     /// Sparse (FITC) training; `None` (and rows stored before sparse
     /// models existed): always the full GP.
     #[serde(default)]
-    pub sparse: Option<SparseChoice>,
+    pub sparse: Option<SparseOptions>,
     /// The relation of each pair as asked (one per pair, or one for all;
     /// empty, and rows stored before relations existed: eq. 8's trapezoid).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub relations: Vec<Relation>,
-}
-
-/// Sparse (FITC) settings of a model, as stored (`core::gp::sparse`): above
-/// `threshold` transitions the hyperparameters (and σ_κ) are trained on a
-/// seeded random `subset` and the model predicts through `inducing` inducing
-/// inputs chosen among all training inputs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct SparseChoice {
-    /// Go sparse when the model sees more than this many transitions.
-    pub threshold: usize,
-    /// M, the number of inducing inputs.
-    pub inducing: usize,
-    /// Transitions the hyperparameters are trained on.
-    pub subset: usize,
-    /// Seeds the subset and the inducing-input choice (the inducing inputs
-    /// use `seed + 1`, as `core::dynamics::training` does).
-    pub seed: u64,
-}
-
-impl SparseChoice {
-    /// The core's options.
-    pub fn options(&self) -> SparseOptions {
-        SparseOptions {
-            threshold: self.threshold,
-            inducing: self.inducing,
-            subset: self.subset,
-            seed: self.seed,
-            // Inducing inputs stay where the seeded selection put them, so
-            // `rebuild` can repeat it for rows stored without them.
-            optimise_inducing: false,
-            ..SparseOptions::default()
-        }
-    }
 }
 
 impl ModelRequest {
@@ -132,7 +99,7 @@ impl ModelRequest {
                 max_restarts: self.restarts,
                 ..TrainOptions::default().budget
             },
-            sparse: self.sparse.map(|s| s.options()),
+            sparse: self.sparse,
             ..TrainOptions::default()
         }
     }
@@ -473,7 +440,7 @@ mod tests {
     use crate::sim::pendulum::{Pendulum, PendulumParams};
     use crate::sim::random_rollout;
 
-    fn request(method: &str, sparse: Option<SparseChoice>) -> ModelRequest {
+    fn request(method: &str, sparse: Option<SparseOptions>) -> ModelRequest {
         ModelRequest {
             method: method.into(),
             state_dim: 2,
@@ -507,11 +474,12 @@ mod tests {
         }
         let m = DVector::from_vec(vec![0.1, 0.2, 0.5]);
         let s = nalgebra::DMatrix::identity(3, 3) * 1e-3;
-        let sp = SparseChoice {
+        let sp = SparseOptions {
             threshold: 50,
             inducing: 20,
             subset: 60,
             seed: 3,
+            ..SparseOptions::default()
         };
         for method in ["standard", "integral"] {
             let req = request(method, Some(sp));
@@ -536,7 +504,7 @@ mod tests {
         // Below the threshold the same request trains (and rebuilds) a full GP.
         let req = request(
             "standard",
-            Some(SparseChoice {
+            Some(SparseOptions {
                 threshold: 1000,
                 ..sp
             }),
@@ -607,5 +575,33 @@ mod tests {
             old.to_spec().unwrap().pair_relations().unwrap(),
             vec![Relation::Trapezoid]
         );
+    }
+
+    /// Reference: the rows written before the one sparse type (its fields
+    /// `threshold`, `inducing`, `subset`, `seed`, as stored by the earlier
+    /// `SparseChoice`) decode into the same settings, with the inducing
+    /// inputs not optimised; a default seed is left out when written.
+    #[test]
+    fn sparse_settings_of_stored_rows_keep_decoding() {
+        let old: SparseOptions =
+            serde_json::from_str(r#"{"threshold": 60, "inducing": 12, "subset": 70, "seed": 4}"#)
+                .unwrap();
+        let want = SparseOptions {
+            threshold: 60,
+            inducing: 12,
+            subset: 70,
+            seed: 4,
+            ..SparseOptions::default()
+        };
+        assert_eq!(old, want);
+        assert!(!old.optimise_inducing);
+        let seedless: SparseOptions =
+            serde_json::from_str(r#"{"threshold": 400, "inducing": 250, "subset": 400}"#).unwrap();
+        assert_eq!(seedless, SparseOptions::default());
+        assert_eq!(
+            serde_json::to_string(&seedless).unwrap(),
+            r#"{"threshold":400,"inducing":250,"subset":400}"#
+        );
+        assert!(serde_json::from_str::<SparseOptions>(r#"{"inducng": 3}"#).is_err());
     }
 }

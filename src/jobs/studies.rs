@@ -18,7 +18,7 @@ use uuid::Uuid;
 
 use super::worker::WorkerEnv;
 use super::{JobContext, JobError, StopReason, run_cpu};
-use crate::experiment::SparseSettings;
+use crate::core::gp::sparse::SparseOptions;
 use crate::store::StoreError;
 use crate::store::jobs::complete_tx;
 use crate::study::problem::BuiltinFactory;
@@ -52,7 +52,7 @@ pub struct StudySpec {
     pub train_line_searches: u64,
     pub train_evaluations: u64,
     /// `None`: full GPs throughout.
-    pub sparse: Option<SparseSettings>,
+    pub sparse: Option<SparseOptions>,
     /// Threads the runs are spread over.
     pub threads: usize,
     /// Fresh policy starts per iteration (specs from before this option: 0).
@@ -108,7 +108,8 @@ impl StudySpec {
                 a.no_sparse = false;
                 a.sparse_threshold = Some(s.threshold);
                 a.inducing = Some(s.inducing);
-                a.sparse_subset = s.subset;
+                a.sparse_subset = Some(s.subset);
+                a.sparse_seed = Some(s.seed);
             }
             None => a.no_sparse = true,
         }

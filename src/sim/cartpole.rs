@@ -21,7 +21,8 @@ use std::f64::consts::PI;
 
 use nalgebra::{DMatrix, DVector};
 
-use super::{Rollout, Scenario, SimError, SparseScenario, System, holds_over_last, wrap_angle};
+use super::{Rollout, Scenario, SimError, System, holds_over_last, wrap_angle};
+use crate::core::gp::sparse::SparseOptions;
 
 /// Physical and task parameters of the cart-pole (PILCO's `cartPole`).
 #[derive(Debug, Clone, PartialEq)]
@@ -219,9 +220,10 @@ impl System for CartPole {
             policy_evaluations: Some(400),
             train_line_searches: Some(300),
             train_evaluations: Some(300),
-            sparse: Some(SparseScenario {
+            sparse: Some(SparseOptions {
                 threshold: 300,
                 inducing: 300,
+                ..SparseOptions::default()
             }),
             fresh_starts: Some(0),
         }

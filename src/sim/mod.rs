@@ -42,6 +42,7 @@ use rand_distr::StandardNormal;
 use thiserror::Error;
 
 use crate::core::data::Transitions;
+use crate::core::gp::sparse::SparseOptions;
 
 /// Relative and absolute tolerance of the Dormand–Prince integration
 /// (SYSTEMS.md: "tight tolerances (1e-10 or better)").
@@ -198,18 +199,12 @@ pub struct Scenario {
     /// GP training: evaluations per GP (or pair).
     pub train_evaluations: Option<u64>,
     /// Sparse (FITC) models above `threshold` transitions with `inducing`
-    /// inducing inputs (PILCO's `dynmodel.induce`).
-    pub sparse: Option<SparseScenario>,
+    /// inducing inputs (PILCO's `dynmodel.induce`); the fields a scenario
+    /// does not name take [`SparseOptions::default`].
+    pub sparse: Option<SparseOptions>,
     /// Policy optimisations from fresh random policies per iteration besides
     /// the warm start (PILCO: 0).
     pub fresh_starts: Option<usize>,
-}
-
-/// When a scenario's models go sparse ([`Scenario::sparse`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SparseScenario {
-    pub threshold: usize,
-    pub inducing: usize,
 }
 
 /// The known system names (for [`by_name`]).

@@ -94,8 +94,9 @@
 use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, SVector, Vector3};
 use rand_chacha::ChaCha8Rng;
 
-use super::{Rollout, Scenario, SimError, SparseScenario, System};
+use super::{Rollout, Scenario, SimError, System};
 use crate::core::cost::{CostSpec, UnicycleLoss};
+use crate::core::gp::sparse::SparseOptions;
 
 /// Which unicycle set-up (module docs).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -794,9 +795,10 @@ impl System for Unicycle {
                 policy_evaluations: Some(150),
                 train_line_searches: Some(300),
                 train_evaluations: Some(600),
-                sparse: Some(SparseScenario {
+                sparse: Some(SparseOptions {
                     threshold: 300,
                     inducing: 300,
+                    ..SparseOptions::default()
                 }),
                 fresh_starts: Some(0),
             },
@@ -1041,9 +1043,10 @@ mod tests {
         assert_eq!(sc.fresh_starts, Some(0));
         assert_eq!(
             sc.sparse,
-            Some(SparseScenario {
+            Some(SparseOptions {
                 threshold: 300,
-                inducing: 300
+                inducing: 300,
+                ..SparseOptions::default()
             })
         );
         assert_eq!(offset_sys().scenario(), Scenario::default());

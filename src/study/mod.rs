@@ -51,12 +51,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::core::CoreError;
 use crate::core::data::Transitions;
+pub use crate::core::gp::sparse::SparseOptions;
 use crate::core::optimize::Budget;
 use crate::core::pilco::{
     LoopConfig, LoopReport, ModelTrainer, Stage, TrainedModel, resume_learning_loop,
 };
 use crate::core::relations::{Kappa, Method, Relation};
-pub use crate::experiment::SparseSettings;
 use stats::{BoxStats, median};
 
 /// Version of the run and summary files.
@@ -131,9 +131,14 @@ pub struct StudyArgs {
     /// scenario, else 250).
     #[arg(long)]
     pub inducing: Option<usize>,
-    /// Transitions the sparse models' hyperparameters are trained on.
-    #[arg(long, default_value_t = SparseSettings::default().subset)]
-    pub sparse_subset: usize,
+    /// Transitions the sparse models' hyperparameters are trained on
+    /// (default: the system's scenario, else 400).
+    #[arg(long)]
+    pub sparse_subset: Option<usize>,
+    /// Added to each run's seed to seed its sparse subset and inducing
+    /// inputs (default 0).
+    #[arg(long)]
+    pub sparse_seed: Option<u64>,
     /// Always use full GPs.
     #[arg(long)]
     pub no_sparse: bool,
@@ -159,8 +164,9 @@ pub struct LoopOptions {
     pub policy_evaluations: u64,
     pub train_line_searches: u64,
     pub train_evaluations: u64,
-    pub sparse_threshold: usize,
-    pub inducing: usize,
+    /// The sparse settings if the models go sparse (flags, else the
+    /// system's scenario, else [`SparseOptions::default`]).
+    pub sparse: SparseOptions,
     pub fresh_starts: usize,
 }
 
@@ -171,7 +177,7 @@ impl StudyArgs {
         let sc = crate::sim::by_name(&self.system, crate::sim::Variant::Paper)
             .map_err(|e| anyhow::anyhow!("{e}"))?
             .scenario();
-        let sparse = SparseSettings::default();
+        let sparse = sc.sparse.unwrap_or_default();
         Ok(LoopOptions {
             iterations: self.iterations.or(sc.iterations).unwrap_or(10),
             initial_rollouts: self.initial_rollouts.or(sc.initial_rollouts).unwrap_or(1),
@@ -191,14 +197,13 @@ impl StudyArgs {
                 .train_evaluations
                 .or(sc.train_evaluations)
                 .unwrap_or(200),
-            sparse_threshold: self
-                .sparse_threshold
-                .or(sc.sparse.map(|s| s.threshold))
-                .unwrap_or(sparse.threshold),
-            inducing: self
-                .inducing
-                .or(sc.sparse.map(|s| s.inducing))
-                .unwrap_or(sparse.inducing),
+            sparse: SparseOptions {
+                threshold: self.sparse_threshold.unwrap_or(sparse.threshold),
+                inducing: self.inducing.unwrap_or(sparse.inducing),
+                subset: self.sparse_subset.unwrap_or(sparse.subset),
+                seed: self.sparse_seed.unwrap_or(sparse.seed),
+                ..sparse
+            },
             fresh_starts: self.fresh_starts.or(sc.fresh_starts).unwrap_or(1),
         })
     }
@@ -251,7 +256,7 @@ pub struct RunSettings {
     pub policy_budget: BudgetSettings,
     pub train_budget: BudgetSettings,
     /// `None`: full GPs throughout.
-    pub sparse: Option<SparseSettings>,
+    pub sparse: Option<SparseOptions>,
     /// Fresh policy starts per iteration (absent in older run files: 0).
     #[serde(default)]
     pub fresh_starts: usize,
@@ -451,11 +456,7 @@ impl StudyPlan {
                 max_evaluations: o.train_evaluations,
                 max_restarts: 3,
             },
-            sparse: (!args.no_sparse).then_some(SparseSettings {
-                threshold: o.sparse_threshold,
-                inducing: o.inducing,
-                subset: args.sparse_subset,
-            }),
+            sparse: (!args.no_sparse).then_some(o.sparse),
             fresh_starts: o.fresh_starts,
         };
         let mut runs = Vec::new();

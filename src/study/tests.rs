@@ -23,7 +23,8 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         // n = 12, 24: the second iteration's models are sparse (FITC).
         sparse_threshold: Some(20),
         inducing: Some(10),
-        sparse_subset: 15,
+        sparse_subset: Some(15),
+        sparse_seed: None,
         no_sparse: false,
         fresh_starts: Some(1),
         summary_only: false,
@@ -281,7 +282,7 @@ fn unset_study_options_take_the_systems_scenario() {
         ),
         (100, 200)
     );
-    assert_eq!(p.sparse, Some(SparseSettings::default()));
+    assert_eq!(p.sparse, Some(SparseOptions::default()));
 }
 
 // The relation axis: each reconstructing method runs once per relation

@@ -258,7 +258,7 @@ async fn experiment_options_reach_the_loop() {
     assert_eq!(echoed["sigma_kappa"], "1e-6", "{echoed}");
     assert_eq!(
         echoed["sparse"],
-        json!({"threshold": 10, "inducing": 8, "subset": 12})
+        json!({"threshold": 10, "inducing": 8, "subset": 12, "seed": 0})
     );
     assert_eq!(echoed["fresh_starts"], 1);
     let exp = echoed["id"].as_str().unwrap().to_string();
@@ -296,7 +296,15 @@ async fn experiment_options_reach_the_loop() {
             json!("learned"),
             json!({"inducing": 50}),
             "learned",
-            json!({"threshold": 400, "inducing": 50, "subset": 400}),
+            json!({"threshold": 400, "inducing": 50, "subset": 400, "seed": 0}),
+        ),
+        // The one set of sparse defaults (`SparseOptions::default`), the
+        // same as POST /v1/models fills in (`sparse_defaults_are_one_set`).
+        (
+            json!("learned"),
+            json!({}),
+            "learned",
+            json!({"threshold": 400, "inducing": 250, "subset": 400, "seed": 0}),
         ),
     ] {
         let (s, acc) = app
@@ -326,7 +334,7 @@ async fn experiment_options_reach_the_loop() {
     assert_eq!(acc["experiment"]["sigma_kappa"], "learned");
     assert_eq!(
         acc["experiment"]["sparse"],
-        json!({"threshold": 400, "inducing": 250, "subset": 400})
+        json!({"threshold": 400, "inducing": 250, "subset": 400, "seed": 0})
     );
     let job = acc["job"]["id"].as_str().unwrap();
     app.post(&format!("/v1/jobs/{job}/cancel"), &json!({}))
@@ -354,7 +362,7 @@ async fn experiment_stored_before_the_options_loads() {
     assert_eq!(e["sigma_kappa"], "learned");
     assert_eq!(
         e["sparse"],
-        json!({"threshold": 400, "inducing": 250, "subset": 400})
+        json!({"threshold": 400, "inducing": 250, "subset": 400, "seed": 0})
     );
     app.shutdown().await;
 }

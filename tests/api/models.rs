@@ -463,7 +463,7 @@ async fn bad_model_and_prediction_input() {
             json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": -3}}),
             422,
             "invalid_field",
-            "sparse.inducing",
+            "sparse: inducing",
         ),
         (
             "sparse unknown field",
@@ -599,6 +599,33 @@ fn floats(v: &Value) -> Vec<f64> {
         .iter()
         .map(|x| x.as_f64().unwrap())
         .collect()
+}
+
+/// Reference: `core::gp::sparse::SparseOptions::default`, the one set of
+/// sparse defaults; `/v1/experiments` fills in the same (its echo test).
+#[tokio::test]
+async fn sparse_defaults_are_one_set() {
+    let app = spawn_app().await;
+    let ds = dataset_with_data(&app, 1, 10).await;
+    for (asked, shown) in [
+        (
+            json!({}),
+            json!({"threshold": 400, "inducing": 250, "subset": 400, "seed": 0}),
+        ),
+        (
+            json!({"inducing": 20, "seed": 7}),
+            json!({"threshold": 400, "inducing": 20, "subset": 400, "seed": 7}),
+        ),
+    ] {
+        let (s, acc) = app
+            .post(
+                "/v1/models",
+                &json!({"dataset_id": ds, "method": "standard", "sparse": asked}),
+            )
+            .await;
+        assert_eq!(s, 202, "{acc}");
+        assert_eq!(acc["model"]["sparse"], shown, "{acc}");
+    }
 }
 
 /// Sparse (FITC) models over HTTP. Reference: the full GP trained on the

@@ -413,13 +413,6 @@ async fn documented_limits_match_the_validators() {
                         json!({"sparse": merged(json!({"inducing": 1, "subset": 1200}), json!({ p: int(x) }))}),
                     ),
                 ),
-                "SparseSettingsDto" => (
-                    "/v1/experiments".into(),
-                    merged(
-                        experiment.clone(),
-                        json!({"sparse": merged(json!({"inducing": 1, "subset": 1200}), json!({ p: int(x) }))}),
-                    ),
-                ),
                 "LoopBudgetDto" => (
                     "/v1/experiments".into(),
                     merged(experiment.clone(), json!({"policy_budget": { p: int(x) }})),

@@ -55,7 +55,7 @@ async fn pendulum_study_end_to_end() {
     assert_eq!(study["initial_rollouts"], 1, "the CLI's default");
     assert_eq!(
         study["sparse"],
-        json!({"threshold": 20, "inducing": 10, "subset": 15})
+        json!({"threshold": 20, "inducing": 10, "subset": 15, "seed": 0})
     );
     assert_eq!(study["figures"], json!([]));
     let (s, e) = app.get(&format!("/v1/studies/{id}/summary")).await;

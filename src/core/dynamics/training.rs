@@ -263,7 +263,7 @@ impl DynamicsModel {
         let full_data = data;
         let data = match sparse_opts {
             Some(sp) => {
-                sp.validate()?;
+                sp.check()?;
                 subset =
                     full_data.select(&sparse::random_subset(full_data.len(), sp.subset, sp.seed));
                 &subset

@@ -44,8 +44,17 @@ use crate::core::optimize_lbfgs::{Control, MinimiseOptions, Progress, minimise};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
-/// When and how [`fit`] goes sparse.
-#[derive(Debug, Clone, PartialEq)]
+/// When and how [`fit`] goes sparse: the one sparse-settings type from
+/// request to core (HTTP bodies, CLI flags, stored rows and checkpoints all
+/// convert into it once; its defaults are the only sparse defaults).
+///
+/// Stored as JSON with every field optional (missing ones take
+/// [`SparseOptions::default`]), so rows written before a field existed keep
+/// decoding; fields at their default that only some callers set
+/// (`optimise_inducing`, `inducing_iterations`, `seed`) are left out when
+/// serialised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SparseOptions {
     /// Use FITC when n exceeds this.
     pub threshold: usize,
@@ -56,34 +65,77 @@ pub struct SparseOptions {
     pub subset: usize,
     /// Optimise the inducing inputs on the FITC likelihood of all data
     /// after seeding them ([`optimise_inducing`], PILCO `gp/train.m`).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub optimise_inducing: bool,
     /// L-BFGS iteration budget of that optimisation.
+    #[serde(skip_serializing_if = "is_default_inducing_iterations")]
     pub inducing_iterations: u64,
-    /// Seed of the subset and inducing-input choice.
+    /// Seed of the subset and inducing-input choice (the inducing inputs use
+    /// `seed + 1`). A learning run adds its own seed to it
+    /// ([`SparseOptions::seeded_by`]), so the default 0 gives each run its
+    /// own choice.
+    #[serde(skip_serializing_if = "is_zero")]
     pub seed: u64,
 }
 
+/// The default L-BFGS budget of the inducing-input optimisation.
+const DEFAULT_INDUCING_ITERATIONS: u64 = 50;
+
+fn is_default_inducing_iterations(n: &u64) -> bool {
+    *n == DEFAULT_INDUCING_ITERATIONS
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
+}
+
 impl SparseOptions {
-    /// Refuses options FITC cannot run with: no inducing input, or a
-    /// hyperparameter-training subset of fewer than 2 points.
-    pub fn validate(&self) -> Result<(), CoreError> {
-        if self.inducing == 0 || self.subset < 2 {
+    /// Refuses options FITC cannot run with, naming the field: no inducing
+    /// input, a hyperparameter-training subset of fewer than 2 points, or
+    /// more inducing inputs than that subset (M inducing inputs are worth
+    /// no more than the points their hyperparameters were fitted on).
+    pub fn check(&self) -> Result<(), CoreError> {
+        if self.inducing == 0 {
             return Err(CoreError::InvalidSpec(
-                "FITC needs ≥ 1 inducing input and a training subset of ≥ 2 points".into(),
+                "sparse.inducing: must be at least 1".into(),
             ));
         }
+        if self.subset < 2 {
+            return Err(CoreError::InvalidSpec(format!(
+                "sparse.subset: must be at least 2, got {}",
+                self.subset
+            )));
+        }
+        if self.inducing > self.subset {
+            return Err(CoreError::InvalidSpec(format!(
+                "sparse.inducing: {} inducing inputs exceed the {} transitions of sparse.subset the hyperparameters are trained on",
+                self.inducing, self.subset
+            )));
+        }
         Ok(())
+    }
+
+    /// These options in a learning run with `run_seed`: the seed becomes
+    /// `run_seed + seed` (wrapping), the other fields stay.
+    pub fn seeded_by(self, run_seed: u64) -> Self {
+        Self {
+            seed: run_seed.wrapping_add(self.seed),
+            ..self
+        }
     }
 }
 
 impl Default for SparseOptions {
+    /// Above 400 transitions (the pendulum's fifth iteration), 250 inducing
+    /// inputs, hyperparameters from a subset of 400, seeded inducing inputs
+    /// not optimised.
     fn default() -> Self {
         Self {
-            threshold: 800,
+            threshold: 400,
             inducing: 250,
-            subset: 500,
+            subset: 400,
             optimise_inducing: false,
-            inducing_iterations: 50,
+            inducing_iterations: DEFAULT_INDUCING_ITERATIONS,
             seed: 0,
         }
     }
@@ -833,7 +885,7 @@ pub fn fit(
     let Some(sp) = sparse.filter(|s| inputs.nrows() > s.threshold) else {
         return train_gp(inputs, targets, options, None);
     };
-    sp.validate()?;
+    sp.check()?;
     validate_data(inputs, targets)?;
     let n = inputs.nrows();
     let idx = random_subset(n, sp.subset, sp.seed);
@@ -869,6 +921,29 @@ mod tests {
     use super::*;
     use crate::core::moments::testing::{rel_err, rng};
     use rand_distr::StandardNormal;
+
+    /// Reference: the rules [`SparseOptions::check`] documents, each
+    /// refused with the field it names; `seeded_by` adds the run's seed.
+    #[test]
+    fn sparse_options_check_names_the_field() {
+        assert!(SparseOptions::default().check().is_ok());
+        let err = |o: SparseOptions| o.check().unwrap_err().to_string();
+        let d = SparseOptions::default();
+        assert!(err(SparseOptions { inducing: 0, ..d }).contains("sparse.inducing"));
+        assert!(
+            err(SparseOptions {
+                subset: 1,
+                inducing: 1,
+                ..d
+            })
+            .contains("sparse.subset")
+        );
+        assert!(err(SparseOptions { inducing: 401, ..d }).contains("sparse.inducing"));
+        assert!(SparseOptions { inducing: 400, ..d }.check().is_ok());
+        let s = SparseOptions { seed: 5, ..d }.seeded_by(3);
+        assert_eq!((s.seed, s.threshold), (8, d.threshold));
+        assert_eq!(d.seeded_by(u64::MAX).seed, u64::MAX);
+    }
 
     fn data(n: usize, a: usize, seed: u64) -> (DMatrix<f64>, DMatrix<f64>) {
         let mut r = rng(seed);
@@ -1056,7 +1131,7 @@ mod tests {
             Some(&SparseOptions {
                 optimise_inducing: true,
                 inducing_iterations: 20,
-                ..sp.clone()
+                ..sp
             }),
         )
         .unwrap();
