@@ -21,8 +21,14 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Run the HTTP API and the job workers.
+    /// Run the HTTP API and the job workers (`--workers 0`: the API only).
     Serve(Config),
+    /// Run job workers only, no API: they claim jobs from the same database
+    /// as a `pilcod serve` (SQLite: processes on this machine sharing the
+    /// file). Takes serve's options; those of the API (bind, tokens,
+    /// request limits) have no effect. SIGTERM or ctrl-c releases their
+    /// leases.
+    Worker(Config),
     /// Run one learning experiment on a built-in simulated system and print its report.
     Experiment(ExperimentCli),
     /// Compare model methods over many seeds (the paper's Fig. 4 and 5): runs, summary.json, SVG figures.
@@ -63,7 +69,8 @@ pub struct Config {
     #[arg(long, env = "PILCOD_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
 
-    /// Number of job workers (default: the number of cores).
+    /// Number of job workers (default: the number of cores; 0 with `serve`:
+    /// the API only, jobs left to `pilcod worker` processes).
     #[arg(long, env = "PILCOD_WORKERS")]
     pub workers: Option<usize>,
 

@@ -2,7 +2,7 @@
 
 use clap::Parser;
 use pilcod::config::{Cli, Command};
-use pilcod::startup::{Application, init_tracing, stop_on_signals};
+use pilcod::startup::{Application, init_tracing, run_workers, stop_on_signals};
 use tokio_util::sync::CancellationToken;
 
 fn main() -> anyhow::Result<()> {
@@ -18,6 +18,17 @@ fn main() -> anyhow::Result<()> {
                 app.run_until_stopped(stop).await
             })?;
             // Job threads still computing are not waited for.
+            rt.shutdown_background();
+            Ok(())
+        }
+        Command::Worker(config) => {
+            init_tracing(config.log_format);
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(async {
+                let stop = CancellationToken::new();
+                stop_on_signals(stop.clone());
+                run_workers(config, stop).await
+            })?;
             rt.shutdown_background();
             Ok(())
         }

@@ -145,6 +145,53 @@ impl Application {
     }
 }
 
+/// `pilcod worker`: opens (creating and migrating) the database and runs
+/// the worker pool, without the API, until `stop` is cancelled; then asks
+/// running jobs to stop and go back to the queue, waiting at most the
+/// shutdown grace (later ones are requeued when their lease expires).
+pub async fn run_workers(config: Config, stop: CancellationToken) -> anyhow::Result<()> {
+    let store = Store::connect(&config.database_url)
+        .await
+        .with_context(|| format!("opening database {}", config.database_url))?;
+    let workers = config.worker_count();
+    if workers == 0 {
+        anyhow::bail!("pilcod worker needs at least one worker (--workers)");
+    }
+    let config = Arc::new(config);
+    info!(workers, threads = config.job_threads(), process = %crate::jobs::worker::process_name(),
+        database = %config.database_url, "pilcod worker running");
+    let env = WorkerEnv {
+        store: store.clone(),
+        config: config.clone(),
+        // No API in this process: nothing enqueues here, so idle workers
+        // find new jobs by polling.
+        wake: Arc::new(Notify::new()),
+        models: Default::default(),
+    };
+    let mut pool = tokio::spawn(run_pool(env, workers, stop.clone()));
+    let pool_done = tokio::select! {
+        r = &mut pool => {
+            if let Err(e) = r {
+                warn!(error = %e, "the worker pool failed");
+            }
+            true
+        }
+        _ = stop.cancelled() => false,
+    };
+    info!("shutting down");
+    stop.cancel();
+    if !pool_done
+        && tokio::time::timeout(config.shutdown_grace(), pool)
+            .await
+            .is_err()
+    {
+        warn!("shutdown grace elapsed; unfinished jobs will be requeued when their lease expires");
+    }
+    store.close().await;
+    info!("stopped");
+    Ok(())
+}
+
 /// Cancels `stop` on SIGTERM or ctrl-c.
 pub fn stop_on_signals(stop: CancellationToken) {
     tokio::spawn(async move {

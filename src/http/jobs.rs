@@ -71,6 +71,13 @@ pub struct JobDto {
     pub max_attempts: u32,
     pub cancel_requested: bool,
     pub error: Option<String>,
+    /// While the job runs, the worker holding its lease:
+    /// `host/pid.pool/wN` (the machine, the `pilcod serve` or
+    /// `pilcod worker` process, the worker slot); `null` otherwise.
+    pub lease_owner: Option<String>,
+    /// The worker that claimed the latest attempt (same form), kept after
+    /// the job ends; `null` before any worker claimed it.
+    pub worker: Option<String>,
     /// What the job produced (ids of the model, policy, experiment; summary numbers).
     #[schema(value_type = Option<Object>)]
     pub result: Option<serde_json::Value>,
@@ -96,6 +103,8 @@ impl From<Job> for JobDto {
             max_attempts: j.max_attempts,
             cancel_requested: j.cancel_requested,
             error: j.error,
+            lease_owner: j.lease_owner,
+            worker: j.worker,
             result: j.result,
             created_at: j.created_at,
             started_at: j.started_at,

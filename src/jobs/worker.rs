@@ -40,12 +40,15 @@ const IDLE_POLL: Duration = Duration::from_millis(1000);
 /// worker has stopped (running jobs are asked to stop and are released back
 /// to the queue).
 pub async fn run_pool(env: WorkerEnv, n: usize, shutdown: CancellationToken) {
-    let instance = Uuid::now_v7().simple().to_string();
-    let instance = &instance[instance.len() - 8..];
+    // Workers are named `host/pid.pool/wN`: 8 hex digits drawn per pool, so
+    // a restarted process (in a container every pid may be 1), or a second
+    // pool in one process, never takes over another's leases.
+    let pool = Uuid::now_v7().simple().to_string();
+    let pool = format!("{}.{}", process_name(), &pool[pool.len() - 8..]);
     let mut tasks = tokio::task::JoinSet::new();
     tasks.spawn(reaper(env.clone(), shutdown.clone()));
     for i in 0..n {
-        let name = format!("{instance}-w{i}");
+        let name = format!("{pool}/w{i}");
         tasks.spawn(worker_loop(env.clone(), name, shutdown.clone()));
     }
     info!(workers = n, "job workers started");
@@ -55,6 +58,26 @@ pub async fn run_pool(env: WorkerEnv, n: usize, shutdown: CancellationToken) {
         }
     }
     info!("job workers stopped");
+}
+
+/// This process as lease owners name it: `host/pid`, the host name and
+/// the process id.
+pub fn process_name() -> &'static str {
+    static NAME: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    NAME.get_or_init(|| format!("{}/{}", host_name(), std::process::id()))
+}
+
+/// The machine's host name (`gethostname(2)`), or `localhost`.
+fn host_name() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: the buffer is valid for its length; gethostname writes at most
+    // that many bytes and the result is cut at the first NUL below.
+    let rc = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) };
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+    match std::str::from_utf8(&buf[..end]) {
+        Ok(h) if rc == 0 && !h.is_empty() => h.replace('/', "_"),
+        _ => "localhost".into(),
+    }
 }
 
 /// Requeues expired leases at start and then every `requeue_interval`.

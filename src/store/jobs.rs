@@ -86,6 +86,10 @@ pub struct Job {
     pub attempts: u32,
     pub max_attempts: u32,
     pub cancel_requested: bool,
+    /// The worker holding the lease while the job runs (`host/pid.pool/wN`).
+    pub lease_owner: Option<String>,
+    /// The worker that claimed the latest attempt, kept after the job ends.
+    pub worker: Option<String>,
     pub created_at: DateTime<Utc>,
     pub started_at: Option<DateTime<Utc>>,
     pub finished_at: Option<DateTime<Utc>>,
@@ -137,6 +141,8 @@ fn from_row(row: &SqliteRow) -> StoreResult<Job> {
         attempts: row.try_get::<i64, _>("attempts")? as u32,
         max_attempts: row.try_get::<i64, _>("max_attempts")? as u32,
         cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
+        lease_owner: row.try_get("lease_owner")?,
+        worker: row.try_get("worker")?,
         created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
         started_at: parse_opt_time(row.try_get("started_at")?)?,
         finished_at: parse_opt_time(row.try_get("finished_at")?)?,
@@ -242,10 +248,12 @@ impl Store {
         let mut tx = self.begin_write().await?;
         let row = sqlx::query(
             "UPDATE jobs SET status = 'running', attempts = attempts + 1, lease_owner = ?,
-                    lease_expires_at_ms = ?, started_at = COALESCE(started_at, ?), updated_at = ?
+                    worker = ?, lease_expires_at_ms = ?, started_at = COALESCE(started_at, ?),
+                    updated_at = ?
              WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY rowid LIMIT 1)
              RETURNING id, kind, payload, attempts",
         )
+        .bind(worker)
         .bind(worker)
         .bind(now_ms() + lease_ms)
         .bind(&now)

@@ -18,16 +18,21 @@ struct Server {
 /// Starts `pilcod serve` on port 0 and reads the bound address from its
 /// JSON log.
 fn start(db: &str) -> Server {
+    let args = ["serve", "--bind", "127.0.0.1:0", "--workers", "1"];
+    let (child, ready) = start_process(&args, db, "pilcod serving");
+    Server {
+        child,
+        base: format!("http://{}", ready["addr"].as_str().expect("addr")),
+    }
+}
+
+/// Starts the real binary with `args` (and JSON logs, 2 s leases, requeues
+/// every second) on `db`, and waits for the log line whose message is
+/// `ready`; returns the process and that line.
+pub(crate) fn start_process(args: &[&str], db: &str, ready: &str) -> (Child, Value) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_pilcod"))
-        .args([
-            "serve",
-            "--bind",
-            "127.0.0.1:0",
-            "--log-format",
-            "json",
-            "--workers",
-            "1",
-        ])
+        .args(args)
+        .args(["--log-format", "json"])
         .env("PILCOD_DATABASE_URL", db)
         .env("PILCOD_LEASE_SECS", "2")
         .env("PILCOD_REQUEUE_INTERVAL_SECS", "1")
@@ -42,34 +47,28 @@ fn start(db: &str) -> Server {
     let stderr = child.stderr.take().expect("stderr");
     let mut lines = BufReader::new(stderr).lines();
     let deadline = Instant::now() + Duration::from_secs(300);
-    let addr = loop {
-        assert!(
-            Instant::now() < deadline,
-            "pilcod did not report its address"
-        );
+    let line = loop {
+        assert!(Instant::now() < deadline, "pilcod did not log {ready:?}");
         let Some(Ok(line)) = lines.next() else {
-            panic!("pilcod exited before serving");
+            panic!("pilcod exited before logging {ready:?}");
         };
         if let Ok(v) = serde_json::from_str::<Value>(&line)
-            && v["message"] == "pilcod serving"
+            && v["message"] == ready
         {
-            break v["addr"].as_str().expect("addr").to_string();
+            break v;
         }
     };
     // Keep draining the log so the child never blocks on a full pipe.
     std::thread::spawn(move || for _ in lines {});
-    Server {
-        child,
-        base: format!("http://{addr}"),
-    }
+    (child, line)
 }
 
-async fn post(c: &reqwest::Client, url: String, body: &Value) -> (u16, Value) {
+pub(crate) async fn post(c: &reqwest::Client, url: String, body: &Value) -> (u16, Value) {
     let r = c.post(url).json(body).send().await.expect("POST");
     (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
 }
 
-async fn get(c: &reqwest::Client, url: String) -> (u16, Value) {
+pub(crate) async fn get(c: &reqwest::Client, url: String) -> (u16, Value) {
     let r = c.get(url).send().await.expect("GET");
     (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
 }

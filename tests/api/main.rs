@@ -25,3 +25,4 @@ mod relations;
 mod resume;
 mod shape;
 mod studies;
+mod workers;

@@ -1,0 +1,140 @@
+//! Roles (issue 15, item 2): one `pilcod serve --workers 0` (the API only)
+//! and two `pilcod worker` processes on one SQLite file. Jobs posted to the
+//! API are run by the worker processes; one worker is SIGKILLed while it
+//! runs a job; every job still succeeds exactly once (the dead worker's
+//! lease expires and the other worker reruns that job), and both workers
+//! appear as lease owners, named by host, process and slot.
+
+use std::process::Child;
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+use crate::crash::{get, post, start_process};
+use crate::helpers::trajectory;
+
+fn pid_in(owner: &Value, pid: u32) -> bool {
+    // `host/pid.pool/wN`
+    owner
+        .as_str()
+        .and_then(|o| o.split('/').nth(1))
+        .and_then(|p| p.split('.').next())
+        .is_some_and(|p| p == pid.to_string())
+}
+
+fn stop(mut c: Child) {
+    let _ = c.kill();
+    let _ = c.wait();
+}
+
+#[tokio::test]
+async fn worker_processes_share_the_queue_and_survive_a_sigkill() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}", dir.path().join("roles.db").display());
+    let c = reqwest::Client::new();
+    let (api, ready) = start_process(
+        &["serve", "--bind", "127.0.0.1:0", "--workers", "0"],
+        &db,
+        "pilcod serving",
+    );
+    let base = format!("http://{}", ready["addr"].as_str().expect("addr"));
+    let (w1, _) = start_process(&["worker", "--workers", "1"], &db, "pilcod worker running");
+    let (w2, _) = start_process(&["worker", "--workers", "1"], &db, "pilcod worker running");
+    let (p1, p2) = (w1.id(), w2.id());
+
+    let (st, ds) = post(
+        &c,
+        format!("{base}/v1/datasets"),
+        &crate::helpers::pendulum_dataset(),
+    )
+    .await;
+    assert_eq!(st, 201, "{ds}");
+    let ds = ds["id"].as_str().unwrap().to_string();
+    for i in 0..12 {
+        let (st, r) = post(
+            &c,
+            format!("{base}/v1/datasets/{ds}/rollouts"),
+            &trajectory(30, i),
+        )
+        .await;
+        assert_eq!(st, 201, "{r}");
+    }
+    // Training jobs big enough to be caught running (as the crash test's).
+    let mut jobs = Vec::new();
+    for _ in 0..6 {
+        let (st, acc) = post(
+            &c,
+            format!("{base}/v1/models"),
+            &json!({"dataset_id": ds, "method": "integral",
+                    "training": {"max_iters": 400, "restarts": 3}}),
+        )
+        .await;
+        assert_eq!(st, 202, "{acc}");
+        jobs.push(acc["job"]["id"].as_str().unwrap().to_string());
+    }
+
+    // Wait until each worker process holds a lease, then kill the first
+    // while it runs its job.
+    let mut seen = (false, false);
+    let mut victim = None;
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while victim.is_none() {
+        assert!(
+            Instant::now() < deadline,
+            "the workers never both ran a job"
+        );
+        let (st, list) = get(&c, format!("{base}/v1/jobs?status=running")).await;
+        assert_eq!(st, 200, "{list}");
+        for j in list["items"].as_array().unwrap() {
+            seen.0 |= pid_in(&j["lease_owner"], p1);
+            seen.1 |= pid_in(&j["lease_owner"], p2);
+            if seen.1 && pid_in(&j["lease_owner"], p1) {
+                victim = Some(j["id"].as_str().unwrap().to_string());
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    stop(w1);
+    let victim = victim.unwrap();
+
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let mut finished = Vec::new();
+    for job in &jobs {
+        let j = loop {
+            let (_, j) = get(&c, format!("{base}/v1/jobs/{job}")).await;
+            if j["status"] == "succeeded" || j["status"] == "failed" {
+                break j;
+            }
+            assert!(Instant::now() < deadline, "job did not complete: {j}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        };
+        assert_eq!(j["status"], "succeeded", "{j}");
+        assert!(j["lease_owner"].is_null(), "{j}");
+        finished.push(j);
+    }
+    let killed = finished
+        .iter()
+        .find(|j| j["id"] == victim.as_str())
+        .unwrap();
+    assert_eq!(killed["attempts"], 2, "killed once, rerun once: {killed}");
+    assert!(
+        pid_in(&killed["worker"], p2),
+        "the surviving worker reran it: {killed}"
+    );
+    for j in &finished {
+        assert!(pid_in(&j["worker"], p1) || pid_in(&j["worker"], p2), "{j}");
+        // One model per job, ready, with its result stored once.
+        let model = j["result"]["model_id"].as_str().unwrap();
+        let (st, m) = get(&c, format!("{base}/v1/models/{model}")).await;
+        assert_eq!(st, 200, "{m}");
+        assert_eq!(m["status"], "ready", "{m}");
+    }
+    let (_, models) = get(&c, format!("{base}/v1/models?dataset_id={ds}&limit=100")).await;
+    assert_eq!(
+        models["items"].as_array().unwrap().len(),
+        jobs.len(),
+        "{models}"
+    );
+    stop(w2);
+    stop(api);
+}
