@@ -26,3 +26,4 @@ mod relations;
 mod resume;
 mod shape;
 mod studies;
+mod workers;
