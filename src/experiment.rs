@@ -87,6 +87,10 @@ pub struct ExperimentArgs {
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start ([`LoopConfig::fresh_starts`]).
     pub fresh_starts: usize,
+    /// Threads the loop's policy starts run on ([`LoopConfig::threads`];
+    /// default 1, `pilcod experiment`: `--threads`). Results do not depend
+    /// on it.
+    pub threads: usize,
 }
 
 impl Default for ExperimentArgs {
@@ -108,6 +112,7 @@ impl Default for ExperimentArgs {
             relation: Relation::Trapezoid,
             sparse: Some(SparseOptions::default()),
             fresh_starts: 1,
+            threads: 1,
         }
     }
 }
@@ -193,6 +198,12 @@ struct Cli {
     /// only; default: the system's scenario, else 1).
     #[arg(long)]
     fresh_starts: Option<usize>,
+    /// Threads the run's numerics may use: GP outputs trained at once,
+    /// policy starts (the warm start and the fresh ones) optimised at once,
+    /// moment-matching pairs split (default: the cores). Results do not
+    /// depend on it.
+    #[arg(long, env = "PILCOD_THREADS")]
+    threads: Option<usize>,
 }
 
 /// A relation by name (`--relation`): the core's own names.
@@ -263,6 +274,10 @@ impl ExperimentArgs {
                 ..sparse
             }),
             fresh_starts: c.fresh_starts.or(sc.fresh_starts).unwrap_or(d.fresh_starts),
+            threads: c
+                .threads
+                .unwrap_or_else(crate::core::dynamics::training::available_cores)
+                .max(1),
         })
     }
 
@@ -294,7 +309,7 @@ impl ExperimentArgs {
             horizon: self.horizon,
             budget: self.policy_budget.clone(),
             fresh_starts: self.fresh_starts,
-            threads: 1,
+            threads: self.threads,
         }
     }
 }
@@ -1073,7 +1088,7 @@ pub fn progress_line(p: &Progress) -> Option<String> {
 /// uninterrupted run writes (wall-clock timings aside).
 pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     let system = sim::by_name(&args.system, Variant::Paper)?;
-    let mut problem = learning_problem(&args)?;
+    let mut problem = learning_problem_with_threads(&args, args.threads)?;
     let config = args.loop_config();
     let identity = args.identity();
     let resume = match &args.checkpoint {
@@ -1353,6 +1368,10 @@ mod tests {
         let sp = u.sparse.unwrap();
         assert_eq!((sp.threshold, sp.inducing), (300, 300));
         let p = ExperimentArgs::parse_cli(&["pendulum"]).unwrap();
+        assert!(p.threads >= 1 && p.loop_config().threads == p.threads);
+        let t = ExperimentArgs::parse_cli(&["pendulum", "--threads", "3"]).unwrap();
+        assert_eq!((t.threads, t.loop_config().threads), (3, 3));
+        assert_eq!(ExperimentArgs::default().threads, 1);
         let d = ExperimentArgs::default();
         assert_eq!(
             (p.initial_rollouts, p.iterations, p.fresh_starts),

@@ -107,6 +107,8 @@ impl ExperimentSpec {
             relation: self.relation.clone(),
             sparse: self.sparse,
             fresh_starts: self.fresh_starts,
+            // The worker passes its own thread share to the loop.
+            threads: d.threads,
         }
     }
 

@@ -34,6 +34,8 @@ pub fn experiment_args(spec: &RunSpec) -> ExperimentArgs {
         relation: spec.relation.clone(),
         sparse: spec.settings.sparse,
         fresh_starts: spec.settings.fresh_starts,
+        // Runs share the study's threads; each runs its starts in turn.
+        threads: 1,
     }
 }
 
