@@ -42,7 +42,7 @@ use crate::core::propagate::{BoxedPolicy, Controller};
 use crate::core::relations::{
     Kappa, LearnedFit, Method, ModelSpec, PositionVelocityPair, Relation, RelationDiagnostics,
 };
-use crate::sim::{self, System, Variant};
+use crate::sim::{self, PolicyClass, System, Variant};
 
 /// Everything an experiment run needs (a plain struct; the CLI parses into
 /// it with [`ExperimentArgs::parse_cli`]).
@@ -532,23 +532,23 @@ pub fn controller(
     let inputs = trig_inputs(d, &angles);
     let u = system.action_dim();
     let bounds: Vec<f64> = system.action_bounds().iter().copied().collect();
-    let policy: BoxedPolicy = if uses_linear_policy(system) {
-        Box::new(LinearPolicy::random(d, u, 0.01, seed)?)
-    } else {
-        let n = centres.unwrap_or(if system.name() == "cartpole" { 10 } else { 20 });
-        let x0m = system.initial_mean();
-        let x0s = system.initial_covariance();
-        let Gaussian { mean: fm, cov: fs } = selection_moments(&inputs, &x0m, &x0s)?;
-        // Feature covariances of sin/cos can be near-singular: a floor keeps
-        // the centre distribution proper.
-        let fs = fs + DMatrix::identity(fm.len(), fm.len()) * 1e-6;
-        let ell = DVector::from_fn(
-            fm.len(),
-            |i, _| {
-                if i < keep.len() { 0.0 } else { 0.7f64.ln() }
-            },
-        );
-        Box::new(RbfPolicy::random(n, u, &fm, &fs, &ell, 0.1, seed)?)
+    let policy: BoxedPolicy = match policy_class(system, centres) {
+        PolicyClass::Linear => Box::new(LinearPolicy::random(d, u, 0.01, seed)?),
+        PolicyClass::Rbf { centres: n } => {
+            let x0m = system.initial_mean();
+            let x0s = system.initial_covariance();
+            let Gaussian { mean: fm, cov: fs } = selection_moments(&inputs, &x0m, &x0s)?;
+            // Feature covariances of sin/cos can be near-singular: a floor keeps
+            // the centre distribution proper.
+            let fs = fs + DMatrix::identity(fm.len(), fm.len()) * 1e-6;
+            let ell = DVector::from_fn(
+                fm.len(),
+                |i, _| {
+                    if i < keep.len() { 0.0 } else { 0.7f64.ln() }
+                },
+            );
+            Box::new(RbfPolicy::random(n, u, &fm, &fs, &ell, 0.1, seed)?)
+        }
     };
     Controller::new(
         d,
@@ -558,10 +558,14 @@ pub fn controller(
     )
 }
 
-/// Whether [`controller`] gives the system a linear policy (the unicycle
-/// set-ups) rather than an RBF network.
-pub fn uses_linear_policy(system: &dyn System) -> bool {
-    system.name().starts_with("unicycle")
+/// The policy class [`controller`] builds for `system`: the system's own
+/// ([`System::policy_class`]), an RBF network's centre count replaced by
+/// `centres` when given.
+pub fn policy_class(system: &dyn System, centres: Option<usize>) -> PolicyClass {
+    match (system.policy_class(), centres) {
+        (PolicyClass::Rbf { .. }, Some(n)) => PolicyClass::Rbf { centres: n },
+        (class, _) => class,
+    }
 }
 
 /// The learning problem of an experiment: plant, trainer, policy, cost
@@ -1186,6 +1190,33 @@ mod tests {
         cost.moments(x, &DMatrix::zeros(d, d)).unwrap().mean[0]
     }
 
+    // Reference: the parameter count of each policy class (RBF, PILCO's
+    // `conGauss`: P = N·A + N·U + A·U over the A policy inputs; linear
+    // `conLin`: (D + 1)·U), against the controller actually built, for
+    // every system, with and without a centre count.
+    #[test]
+    fn policy_class_describes_the_controller() {
+        for name in sim::SYSTEM_NAMES {
+            let system = sim::by_name(name, Variant::Paper).unwrap();
+            for centres in [None, Some(7)] {
+                let p = controller(system.as_ref(), centres, 3)
+                    .unwrap()
+                    .params()
+                    .len();
+                let (d, u) = (system.state_dim(), system.action_dim());
+                let a = d + system.angle_states().len();
+                let want = match policy_class(system.as_ref(), centres) {
+                    PolicyClass::Linear => (d + 1) * u,
+                    PolicyClass::Rbf { centres: n } => n * a + n * u + a * u,
+                };
+                assert_eq!(p, want, "{name} {centres:?}");
+            }
+        }
+        let cartpole = sim::by_name("cartpole", Variant::Paper).unwrap();
+        assert_eq!(cartpole.policy_class(), PolicyClass::Rbf { centres: 10 });
+        assert_eq!(policy_class(cartpole.as_ref(), Some(7)).kind(), "rbf");
+    }
+
     // Reference: the systems' own true costs (`sim`), written independently.
     // The pendulum's and PILCO's unicycle's learning costs are the same
     // functions; the earlier unicycle set-up's drops the second-order
@@ -1238,7 +1269,7 @@ mod tests {
     fn unicycle_policy_is_pilcos_linear_policy_with_bias() {
         for name in ["unicycle", "unicycle-offset"] {
             let system = sim::by_name(name, Variant::Paper).unwrap();
-            assert!(uses_linear_policy(system.as_ref()));
+            assert_eq!(policy_class(system.as_ref(), Some(5)), PolicyClass::Linear);
             let policy = controller(system.as_ref(), None, 3).unwrap();
             assert_eq!((policy.input_dim(), policy.output_dim()), (10, 2));
             let psi = policy.params();

@@ -30,7 +30,7 @@ use crate::experiment::{
     ExperimentArgs, ExperimentReport, RunIdentity, learning_cost, learning_problem_with_threads,
     plotted_state, write_plot,
 };
-use crate::sim::{self, Variant};
+use crate::sim::{self, PolicyClass, Variant};
 use crate::store::Matrix;
 use crate::store::datasets::{ActionBound, DatasetSpec, NewDataset};
 use crate::store::jobs::complete_tx;
@@ -384,10 +384,11 @@ async fn store_outcome(
             .await?;
         rollout_ids.push(meta.id);
     }
-    let pairs: Vec<(usize, usize)> = match sim::by_name(&spec.system, Variant::Paper) {
-        Ok(s) => s.position_velocity_pairs(),
-        Err(e) => return Err(JobError::Failed(e.to_string())),
-    };
+    let system =
+        sim::by_name(&spec.system, Variant::Paper).map_err(|e| JobError::Failed(e.to_string()))?;
+    let pairs = system.position_velocity_pairs();
+    // The policies' class as `experiment::controller` built them.
+    let class = crate::experiment::policy_class(system.as_ref(), spec.centres);
     let args = spec.to_args();
     let mut ids = Vec::new();
     for it in &out.report.iterations {
@@ -467,20 +468,17 @@ async fn store_outcome(
         )
         .await?;
         let policy = PolicyDoc {
-            // As `experiment::controller` builds them.
-            kind: if spec.system.starts_with("unicycle") {
-                "linear".into()
-            } else {
-                "rbf".into()
-            },
+            kind: class.kind().into(),
             state_dim,
             action_dim,
             angles: out.angles.clone(),
             action_bounds: Some(ActionBound::symmetric(&out.bounds)),
-            n_centres: 0,
+            n_centres: match class {
+                PolicyClass::Rbf { centres } => centres,
+                PolicyClass::Linear => 0,
+            },
             params: it.policy_params.iter().copied().collect(),
         };
-        let policy = with_centre_count(policy);
         let summary = PolicySummary {
             cost: out.cost.clone(),
             horizon: out.report.horizon,
@@ -528,21 +526,6 @@ async fn store_outcome(
         });
     }
     Ok(ids)
-}
-
-/// The RBF centre count follows from ψ's length: P = N·A + N·U + A·U.
-fn with_centre_count(mut p: PolicyDoc) -> PolicyDoc {
-    if p.kind == "rbf" {
-        let a = super::policies::policy_input_dim(p.state_dim, &p.angles);
-        let u = p.action_dim;
-        let len = p.params.len();
-        if len >= a * u && (len - a * u).is_multiple_of(a + u) {
-            p.n_centres = (len - a * u) / (a + u);
-        }
-    } else {
-        p.n_centres = 0;
-    }
-    p
 }
 
 fn to_json<T: Serialize>(v: &T) -> Result<serde_json::Value, JobError> {

@@ -203,6 +203,10 @@ impl System for CartPole {
             / (l * den);
         DVector::from_vec(vec![v, xdd, thdd, w])
     }
+    /// An RBF network of 10 centres (the studies' cart-pole setting).
+    fn policy_class(&self) -> super::PolicyClass {
+        super::PolicyClass::Rbf { centres: 10 }
+    }
     /// PILCO's `scenarios/cartPole/settings_cp.m`: one random rollout
     /// (`J = 1`), 15 iterations (`N`), policy optimisation with 150 line
     /// searches (`opt.length`; within 400 evaluations here, as

@@ -168,6 +168,11 @@ pub trait System: Send + Sync {
     fn random_action_bounds(&self) -> DVector<f64> {
         self.action_bounds()
     }
+    /// The policy class PILCO's scenario for this system uses (an RBF
+    /// network of 20 centres unless the system says otherwise).
+    fn policy_class(&self) -> PolicyClass {
+        PolicyClass::Rbf { centres: 20 }
+    }
     /// The learning-loop settings of the system's reference scenario (the
     /// PILCO package's settings file), where it has one; unset fields take
     /// the command line's generic defaults.
@@ -205,6 +210,26 @@ pub struct Scenario {
     /// Policy optimisations from fresh random policies per iteration besides
     /// the warm start (PILCO: 0).
     pub fresh_starts: Option<usize>,
+}
+
+/// The controller family of a system's learner ([`System::policy_class`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PolicyClass {
+    /// u = W x + b on the raw state (PILCO's unicycle, paper VI-B).
+    Linear,
+    /// An RBF network over the policy inputs with this many centres by
+    /// default (PILCO's pendulum: 20 here, cart-pole: 10).
+    Rbf { centres: usize },
+}
+
+impl PolicyClass {
+    /// The kind name stored policies carry (`linear`, `rbf`).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            PolicyClass::Linear => "linear",
+            PolicyClass::Rbf { .. } => "rbf",
+        }
+    }
 }
 
 /// The known system names (for [`by_name`]).

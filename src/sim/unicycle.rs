@@ -779,6 +779,11 @@ impl System for Unicycle {
                 .map(|m| m * self.p.random_torque_fraction),
         )
     }
+    /// A linear policy u = W x + b on the raw state (paper VI-B; PILCO's
+    /// `conLin`), for both set-ups.
+    fn policy_class(&self) -> super::PolicyClass {
+        super::PolicyClass::Linear
+    }
     /// PILCO's `settings_unicycle.m`: J = 10 random rollouts, N = 40
     /// iterations, `opt.length = −150` (150 evaluations per policy
     /// optimisation), `trainOpt = [300 300]` (300 line searches per GP),
