@@ -131,14 +131,7 @@ impl Application {
                 let _ = pool.await;
             }
         };
-        if tokio::time::timeout(config.shutdown_grace(), wait)
-            .await
-            .is_err()
-        {
-            warn!(
-                "shutdown grace elapsed; unfinished jobs will be requeued when their lease expires"
-            );
-        }
+        within_grace(config.shutdown_grace(), wait).await;
         state.store.close().await;
         info!("stopped");
         Ok(())
@@ -180,16 +173,23 @@ pub async fn run_workers(config: Config, stop: CancellationToken) -> anyhow::Res
     };
     info!("shutting down");
     stop.cancel();
-    if !pool_done
-        && tokio::time::timeout(config.shutdown_grace(), pool)
-            .await
-            .is_err()
-    {
-        warn!("shutdown grace elapsed; unfinished jobs will be requeued when their lease expires");
+    if !pool_done {
+        within_grace(config.shutdown_grace(), async {
+            let _ = pool.await;
+        })
+        .await;
     }
     store.close().await;
     info!("stopped");
     Ok(())
+}
+
+/// Waits for `stopping` (servers and workers winding down) at most `grace`;
+/// jobs still running then are left to lease expiry.
+async fn within_grace(grace: std::time::Duration, stopping: impl std::future::Future<Output = ()>) {
+    if tokio::time::timeout(grace, stopping).await.is_err() {
+        warn!("shutdown grace elapsed; unfinished jobs will be requeued when their lease expires");
+    }
 }
 
 /// Cancels `stop` on SIGTERM or ctrl-c.

@@ -143,20 +143,6 @@ pub fn documented(config: &Config) -> Vec<Documented> {
         p("PredictRequest", "horizon", Maximum, max_horizon),
         p("OptimizePolicyRequest", "horizon", Minimum, 1.0),
         p("OptimizePolicyRequest", "horizon", Maximum, max_horizon),
-        p("BudgetDto", "line_searches", Minimum, 1.0),
-        p(
-            "BudgetDto",
-            "line_searches",
-            Maximum,
-            MAX_POLICY_LINE_SEARCHES as f64,
-        ),
-        p("BudgetDto", "evaluations", Minimum, 1.0),
-        p(
-            "BudgetDto",
-            "evaluations",
-            Maximum,
-            MAX_POLICY_EVALUATIONS as f64,
-        ),
         p("BudgetDto", "restarts", Maximum, MAX_POLICY_RESTARTS as f64),
         p("PolicySpecDto", "centres", Minimum, 1.0),
         p("PolicySpecDto", "centres", Maximum, MAX_CENTRES as f64),
@@ -180,21 +166,27 @@ pub fn documented(config: &Config) -> Vec<Documented> {
         p("SparseDto", "threshold", Maximum, max_points),
         p("SparseDto", "subset", Minimum, MIN_SPARSE_SUBSET as f64),
         p("SparseDto", "subset", Maximum, max_points),
-        p("LoopBudgetDto", "line_searches", Minimum, 1.0),
-        p(
-            "LoopBudgetDto",
-            "line_searches",
-            Maximum,
-            MAX_POLICY_LINE_SEARCHES as f64,
-        ),
-        p("LoopBudgetDto", "evaluations", Minimum, 1.0),
-        p(
-            "LoopBudgetDto",
-            "evaluations",
-            Maximum,
-            MAX_POLICY_EVALUATIONS as f64,
-        ),
     ];
+    // A policy optimisation's budget, on its own (`POST /v1/policies/optimize`)
+    // and per learning-loop iteration (experiments, studies): the same limits.
+    for schema in ["BudgetDto", "LoopBudgetDto"] {
+        out.extend([
+            p(schema, "line_searches", Minimum, 1.0),
+            p(
+                schema,
+                "line_searches",
+                Maximum,
+                MAX_POLICY_LINE_SEARCHES as f64,
+            ),
+            p(schema, "evaluations", Minimum, 1.0),
+            p(
+                schema,
+                "evaluations",
+                Maximum,
+                MAX_POLICY_EVALUATIONS as f64,
+            ),
+        ]);
+    }
     for schema in ["CreateExperiment", "CreateStudy"] {
         out.extend([
             p(schema, "iterations", Minimum, 1.0),

@@ -250,26 +250,6 @@ impl SigmaKappaDto {
     }
 }
 
-/// Deserialises `T` from a JSON object only. Serde's derived structs also
-/// take a JSON array of the field values in order (`[400]` would be
-/// `{"threshold": 400}`), which inside an untagged enum would let a
-/// misplaced list pass as an option. An error inside the object names the
-/// field it is in (`inducing: invalid value …`).
-fn object_only<'de, D: Deserializer<'de>, T: serde::de::DeserializeOwned>(
-    d: D,
-) -> Result<T, D::Error> {
-    let object = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
-    serde_path_to_error::deserialize(serde_json::Value::Object(object)).map_err(|e| {
-        let path = e.path().to_string();
-        let inner = e.into_inner();
-        if path == "." {
-            serde::de::Error::custom(inner)
-        } else {
-            serde::de::Error::custom(format!("{path}: {inner}"))
-        }
-    })
-}
-
 /// When the learning loop's models go sparse (FITC): `false` or `null`:
 /// full GPs throughout (`--no-sparse`); `true` or absent: the CLI's
 /// defaults; an object: those settings, missing fields at their defaults.
@@ -294,7 +274,9 @@ struct SparseFields {
 
 impl<'de> Deserialize<'de> for SparseDto {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let f: SparseFields = object_only(d)?;
+        // A JSON object only (`objects_only!` below), streamed, so an error
+        // names its field's path (`sparse.inducing: …`).
+        let f = <SparseFields as Deserialize>::deserialize(d)?;
         Ok(Self {
             threshold: f.threshold,
             inducing: f.inducing,

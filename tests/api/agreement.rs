@@ -172,14 +172,7 @@ async fn integral_numbers_are_integers() {
         .post(&format!("/v1/datasets/{ds}/rollouts"), &trajectory(20, 1))
         .await;
     assert_eq!(s, 201, "{b}");
-    let hyp = json!({"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.01});
-    let (s, m) = app
-        .post(
-            "/v1/models",
-            &json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp, hyp]}),
-        )
-        .await;
-    assert_eq!(s, 201, "{m}");
+    let m = app.import_standard_model(&ds).await;
     let predict = format!("/v1/models/{}/predict", m["id"].as_str().unwrap());
     let body = |h: &str| {
         format!(

@@ -107,6 +107,23 @@ impl TestApp {
         body["id"].as_str().expect("id").to_string()
     }
 
+    /// Imports a standard model on dataset `ds` of the pendulum-like shape
+    /// (SE-ARD length-scales 1, signal std 1, noise std 0.01 for both GPs;
+    /// ready at once, no worker needed) and returns its JSON.
+    pub async fn import_standard_model(&self, ds: &str) -> Value {
+        let hyp = json!({"lengthscales": [1.0, 1.0, 1.0, 1.0],
+                                     "signal_std": 1.0, "noise_std": 0.01});
+        let (s, m) = self
+            .post(
+                "/v1/models",
+                &json!({"dataset_id": ds, "method": "standard",
+                                    "hyperparameters": [hyp, hyp]}),
+            )
+            .await;
+        assert_eq!(s, 201, "{m}");
+        m
+    }
+
     /// Polls a job until it is terminal (or the timeout passes).
     pub async fn wait_job(&self, job_id: &str, timeout: Duration) -> Value {
         let start = std::time::Instant::now();

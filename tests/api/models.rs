@@ -463,7 +463,7 @@ async fn bad_model_and_prediction_input() {
             json!({"dataset_id": ds, "method": "standard", "sparse": {"inducing": -3}}),
             422,
             "invalid_field",
-            "sparse: inducing",
+            "sparse.inducing",
         ),
         (
             "sparse unknown field",

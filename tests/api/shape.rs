@@ -245,14 +245,7 @@ async fn imported_model(app: &TestApp) -> (String, String) {
         )
         .await;
     assert_eq!(s, 201, "{b}");
-    let hyp = json!({"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.01});
-    let (s, m) = app
-        .post(
-            "/v1/models",
-            &json!({"dataset_id": ds, "method": "standard", "hyperparameters": [hyp, hyp]}),
-        )
-        .await;
-    assert_eq!(s, 201, "{m}");
+    let m = app.import_standard_model(&ds).await;
     (ds, m["id"].as_str().unwrap().to_string())
 }
 
