@@ -14,7 +14,6 @@ pub mod gp;
 pub mod linalg;
 pub mod moments;
 pub mod optimize;
-pub mod optimize_lbfgs;
 pub mod pilco;
 pub mod policy;
 pub mod propagate;

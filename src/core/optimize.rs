@@ -1,45 +1,62 @@
-//! Gradient-based minimisation with budgets, restarts and cancellation, and
-//! policy optimisation over J(ψ) (MATH.md §6, §9; PILCO `base/learnPolicy.m`
-//! with `util/minimize.m`).
+//! Gradient-based minimisation: one L-BFGS wrapper for every optimisation
+//! in pilcod — GP hyperparameters (`core::gp::train`), inducing inputs
+//! (`core::gp::sparse`), the joint likelihood of learned relations
+//! (`core::dynamics::training`) and policies ([`crate::core::pilco`]'s
+//! `optimize_policy`, MATH.md §6, §9; PILCO `util/minimize.m`).
 //!
 //! [`minimize`] runs argmin's L-BFGS with a More–Thuente line search on an
-//! objective returning (value, gradient). Around it:
+//! objective returning (value, gradient) together (they share almost all
+//! work; argmin asks for them separately at the same point, so the last
+//! evaluation is cached). Common to every use:
 //!
-//! - **Budgets**: at most `max_line_searches` L-BFGS iterations (one line
-//!   search each, PILCO's `opt.length`) and at most `max_evaluations`
-//!   objective evaluations overall.
-//! - **A safe first step**: each run optimises over z with ψ = ψ_start + κ z,
-//!   κ² = 1/(1 + |g|²), so that L-BFGS's first trial step is
-//!   −g/(1 + |g|²), the initial step of `minimize.m`: a large gradient cannot
-//!   throw the first trial point far away. Later L-BFGS steps are invariant
-//!   to this uniform scaling. Line-search steps are capped at 20× the natural
-//!   one.
-//! - **Restarts**: when a line search fails ("search direction must be a
-//!   descent direction", a trial point the objective cannot evaluate, …)
-//!   L-BFGS restarts from the best point seen with an empty memory; if
-//!   nothing improved, from the same point with a first step 16× shorter;
-//!   at most `max_restarts` times.
-//! - **Cancellation**: `cancel()` is checked before every evaluation; when it
-//!   says stop, [`minimize`] returns [`CoreError::Cancelled`].
+//! - **Budgets** ([`Budget`]): at most `max_line_searches` L-BFGS
+//!   iterations (one line search each, PILCO's `opt.length`) over all
+//!   restarts, and at most `max_evaluations` objective evaluations.
+//! - **Cancellation**: `cancel()` is checked before every evaluation (an
+//!   objective may also return [`CoreError::Cancelled`]); [`minimize`] then
+//!   returns [`CoreError::Cancelled`].
+//! - **Progress**: after every evaluation, the evaluations and line
+//!   searches so far and the best value.
 //! - **Result**: the best evaluated point (lowest value), whatever the
-//!   solver's final iterate.
+//!   solver's final iterate, and one [`StopReason`].
+//!
+//! Where the uses differ, [`Strategy`] names the difference:
+//!
+//! - [`Strategy::SafeFirstStep`] (policies, learned relations): each L-BFGS
+//!   run optimises over z with x = x_start + κ z, κ² = 1/(1 + |g|²), so
+//!   that its first trial step is −g/(1 + |g|²), `minimize.m`'s initial step
+//!   (a large gradient cannot throw the first trial point far away; later
+//!   steps are invariant to the uniform scaling); line-search steps are
+//!   capped at 20× the natural one. A failed evaluation ends the run; L-BFGS
+//!   restarts from the best point seen with an empty memory, or, if nothing
+//!   improved, from the same point with a first step 4× shorter
+//!   (`minimize.m` shrinks its step when an evaluation fails), at most
+//!   `max_restarts` times.
+//! - [`Strategy::FailureWall`] (GP training, whose callers scale their own
+//!   first step): the caller's coordinates and argmin's default line-search
+//!   bounds. A failed (or non-finite) evaluation at a trial point — a
+//!   Cholesky that does not exist even with jitter at an extreme
+//!   hyperparameter — is reported to the line search as a high wall,
+//!   f_best + 10⁶ (1 + |f_best|), so More–Thuente brackets and backtracks
+//!   towards the last good point. When a line search itself fails ("search
+//!   direction must be a descent direction": curvature pairs gone stale,
+//!   numerical noise), L-BFGS restarts from the best point with fresh
+//!   memory, up to `max_restarts` times, and gives up after two restarts in
+//!   a row that found nothing better.
 
-use std::cell::RefCell;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::cell::{Cell, RefCell};
+use std::rc::Rc;
 
 use argmin::core::observers::{Observe, ObserverMode};
 use argmin::core::{
     CostFunction, Error as ArgminError, Executor, Gradient, KV, State, TerminationReason,
+    TerminationStatus,
 };
 use argmin::solver::linesearch::MoreThuenteLineSearch;
 use argmin::solver::quasinewton::LBFGS;
 use nalgebra::DVector;
 
 use super::CoreError;
-use super::dynamics::Dynamics;
-use super::moments::{Gaussian, GaussianBlock, ParametricBlock};
-use super::propagate::{Controller, Propagator};
 
 /// Limits of one optimisation.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -69,6 +86,57 @@ impl Default for Budget {
             max_evaluations: 400,
             max_restarts: 5,
             memory: 100,
+        }
+    }
+}
+
+/// How a use of [`minimize`] differs from the others (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Strategy {
+    /// `minimize.m`'s first step; a failed evaluation ends the L-BFGS run.
+    SafeFirstStep,
+    /// The caller's coordinates; a failed evaluation is a high wall.
+    FailureWall,
+}
+
+/// Everything [`minimize`] is told: the budget, L-BFGS's tolerances and
+/// the [`Strategy`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Options {
+    pub budget: Budget,
+    /// Stop when ‖∇f‖ falls below this.
+    pub tolerance_grad: f64,
+    /// Stop when |Δf| between iterations falls below this.
+    pub tolerance_cost: f64,
+    pub strategy: Strategy,
+}
+
+impl Options {
+    /// Policy search's settings (and the learned relations'): `budget`,
+    /// tolerances 1e-10 (gradient) and 1e-12 (cost), the safe first step.
+    pub fn safe_first_step(budget: &Budget) -> Self {
+        Self {
+            budget: budget.clone(),
+            tolerance_grad: 1e-10,
+            tolerance_cost: 1e-12,
+            strategy: Strategy::SafeFirstStep,
+        }
+    }
+
+    /// GP training's settings: `max_line_searches` iterations within
+    /// 4 × that + 20 evaluations, 10 L-BFGS pairs, 5 restarts, tolerances
+    /// 1e-8 (gradient) and 1e-12 (cost), failures as a wall.
+    pub fn failure_wall(max_line_searches: u64) -> Self {
+        Self {
+            budget: Budget {
+                max_line_searches,
+                max_evaluations: 4 * max_line_searches + 20,
+                max_restarts: 5,
+                memory: 10,
+            },
+            tolerance_grad: 1e-8,
+            tolerance_cost: 1e-12,
+            strategy: Strategy::FailureWall,
         }
     }
 }
@@ -108,9 +176,24 @@ pub struct OptimReport {
     /// The objective at the start.
     pub initial_value: f64,
     pub evaluations: u64,
+    /// L-BFGS iterations over all restarts.
     pub line_searches: u64,
     pub restarts: usize,
+    /// Evaluations where the objective failed (or was not finite).
+    #[serde(default)]
+    pub failed_evaluations: u64,
     pub stop: StopReason,
+}
+
+/// What the progress callback sees after each evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    /// Objective evaluations so far (this one included).
+    pub evaluations: u64,
+    /// Finished L-BFGS iterations so far, over all restarts.
+    pub line_searches: u64,
+    /// The best value so far.
+    pub best_value: f64,
 }
 
 /// An objective: value and gradient at a point.
@@ -122,13 +205,28 @@ enum Abort {
     Budget,
 }
 
+/// How far above the best value a failed evaluation is reported to argmin
+/// under [`Strategy::FailureWall`], relative to 1 + |f_best|.
+const FAILURE_PENALTY: f64 = 1e6;
+
+/// The largest step along an L-BFGS direction (whose natural step is 1)
+/// under [`Strategy::SafeFirstStep`].
+const MAX_STEP: f64 = 20.0;
+
+/// Every evaluation goes through here: cache, budget, cancellation, best
+/// point, progress, and what a failure becomes.
 struct Tracker<'a, 'b> {
     objective: &'a mut Objective<'b>,
-    progress: &'a mut dyn FnMut(u64, f64),
+    progress: &'a mut dyn FnMut(&Progress),
     cancel: &'a dyn Fn() -> bool,
+    wall: bool,
     max_evaluations: u64,
     evaluations: u64,
-    best: Option<(f64, DVector<f64>)>,
+    failed_evaluations: u64,
+    /// Finished L-BFGS iterations, counted by the observer as they happen.
+    line_searches: Rc<Cell<u64>>,
+    /// (value, point, gradient) of the best evaluation.
+    best: Option<(f64, DVector<f64>, DVector<f64>)>,
     cache: Option<(DVector<f64>, f64, DVector<f64>)>,
     abort: Option<Abort>,
     last_error: Option<CoreError>,
@@ -153,42 +251,75 @@ impl Tracker<'_, '_> {
             return Err(ArgminError::msg("evaluation budget exhausted"));
         }
         self.evaluations += 1;
-        match (self.objective)(p) {
-            Ok((v, g)) if v.is_finite() && g.iter().all(|x| x.is_finite()) => {
-                if self.best.as_ref().is_none_or(|(b, _)| v < *b) {
-                    self.best = Some((v, p.clone()));
-                }
+        let result = match (self.objective)(p) {
+            Ok((_, g)) if g.len() != p.len() => Err(CoreError::DimensionMismatch {
+                what: "objective gradient",
+                expected: p.len(),
+                got: g.len(),
+            }),
+            Ok((v, g)) if v.is_finite() && g.iter().all(|x| x.is_finite()) => Ok((v, g)),
+            Ok(_) => Err(CoreError::NonFinite {
+                what: "objective or gradient",
+            }),
+            Err(e) => Err(e),
+        };
+        if let Ok((v, g)) = &result
+            && self.best.as_ref().is_none_or(|(b, _, _)| v < b)
+        {
+            self.best = Some((*v, p.clone(), g.clone()));
+        }
+        if let Some((best, _, _)) = &self.best {
+            (self.progress)(&Progress {
+                evaluations: self.evaluations,
+                line_searches: self.line_searches.get(),
+                best_value: *best,
+            });
+        }
+        match result {
+            Ok((v, g)) => {
                 self.cache = Some((p.clone(), v, g.clone()));
-                let best = self.best.as_ref().map_or(v, |(b, _)| *b);
-                (self.progress)(self.evaluations, best);
                 Ok((v, g))
             }
-            Ok(_) => {
-                self.last_error = Some(CoreError::NonFinite {
-                    what: "objective or gradient",
-                });
-                Err(ArgminError::msg("non-finite objective"))
-            }
             Err(e) => {
+                self.failed_evaluations += 1;
+                if e == CoreError::Cancelled {
+                    self.abort = Some(Abort::Cancelled);
+                }
                 let msg = e.to_string();
                 self.last_error = Some(e);
-                Err(ArgminError::msg(msg))
+                match (&self.abort, &self.best) {
+                    // A failed trial point acts as a high wall: the value is
+                    // far above the best, so More–Thuente brackets the step
+                    // and backtracks towards the last good point.
+                    (None, Some((fb, _, gb))) if self.wall => {
+                        let f = fb + FAILURE_PENALTY * (1.0 + fb.abs());
+                        let g = gb.clone();
+                        self.cache = Some((p.clone(), f, g.clone()));
+                        Ok((f, g))
+                    }
+                    _ => Err(ArgminError::msg(msg)),
+                }
             }
         }
     }
 }
 
-/// The argmin problem, in scaled coordinates z with ψ = base + κ z: a view
-/// of the shared tracker.
+/// The argmin problem: a view of the shared tracker, in the caller's
+/// coordinates (`scale: None`) or in z with x = base + κ z.
 struct Problem<'t, 'a, 'b> {
     tracker: &'t RefCell<Tracker<'a, 'b>>,
-    base: DVector<f64>,
-    kappa: f64,
+    scale: Option<(DVector<f64>, f64)>,
 }
 
 impl Problem<'_, '_, '_> {
-    fn psi(&self, z: &DVector<f64>) -> DVector<f64> {
-        &self.base + z * self.kappa
+    fn eval(&self, z: &DVector<f64>) -> Result<(f64, DVector<f64>), ArgminError> {
+        match &self.scale {
+            None => self.tracker.borrow_mut().eval(z),
+            Some((base, kappa)) => {
+                let (v, g) = self.tracker.borrow_mut().eval(&(base + z * *kappa))?;
+                Ok((v, g * *kappa))
+            }
+        }
     }
 }
 
@@ -196,7 +327,7 @@ impl CostFunction for Problem<'_, '_, '_> {
     type Param = DVector<f64>;
     type Output = f64;
     fn cost(&self, z: &DVector<f64>) -> Result<f64, ArgminError> {
-        self.tracker.borrow_mut().eval(&self.psi(z)).map(|(v, _)| v)
+        self.eval(z).map(|(v, _)| v)
     }
 }
 
@@ -204,146 +335,183 @@ impl Gradient for Problem<'_, '_, '_> {
     type Param = DVector<f64>;
     type Gradient = DVector<f64>;
     fn gradient(&self, z: &DVector<f64>) -> Result<DVector<f64>, ArgminError> {
-        self.tracker
-            .borrow_mut()
-            .eval(&self.psi(z))
-            .map(|(_, g)| g * self.kappa)
+        self.eval(z).map(|(_, g)| g)
     }
 }
-
-/// The largest step along an L-BFGS direction (whose natural step is 1).
-const MAX_STEP: f64 = 20.0;
 
 /// Counts finished L-BFGS iterations (one line search each) as they happen,
 /// so that a run cut short by the evaluation budget or by cancellation, whose
 /// executor returns an error and no state, still reports its line searches.
-struct IterationCounter(Arc<AtomicU64>);
+struct IterationCounter(Rc<Cell<u64>>);
 
 impl<I> Observe<I> for IterationCounter {
     fn observe_iter(&mut self, _state: &I, _kv: &KV) -> Result<(), ArgminError> {
-        self.0.fetch_add(1, Ordering::Relaxed);
+        self.0.set(self.0.get() + 1);
         Ok(())
     }
 }
 
-/// How one L-BFGS run ended: the line searches it finished, and its
-/// termination, or `None` if the executor returned an error (an evaluation
-/// failed or was refused by the budget).
+/// One L-BFGS run of at most `max_iters` iterations from `start` (in the
+/// caller's coordinates, or scaled by κ): its termination status, or the
+/// executor's error (an evaluation failed or was refused) as text.
 fn run_leg(
     tracker: &RefCell<Tracker<'_, '_>>,
     start: &DVector<f64>,
-    kappa: f64,
+    kappa: Option<f64>,
     max_iters: u64,
-    memory: usize,
-) -> (u64, Option<Option<TerminationReason>>) {
-    let iterations = Arc::new(AtomicU64::new(0));
-    let counter = IterationCounter(Arc::clone(&iterations));
-    let termination = (|| {
-        let ls = MoreThuenteLineSearch::new()
+    options: &Options,
+) -> Result<TerminationStatus, String> {
+    let memory = options.budget.memory.max(1);
+    let ls = match kappa {
+        Some(_) => MoreThuenteLineSearch::new()
             .with_bounds(f64::EPSILON.sqrt(), MAX_STEP)
-            .ok()?;
-        let solver = LBFGS::new(ls, memory.max(1))
-            .with_tolerance_grad(1e-10)
-            .and_then(|s| s.with_tolerance_cost(1e-12))
-            .ok()?;
-        let problem = Problem {
-            tracker,
-            base: start.clone(),
-            kappa,
-        };
-        let res = Executor::new(problem, solver)
-            .configure(|st| st.param(DVector::zeros(start.len())).max_iters(max_iters))
-            .add_observer(counter, ObserverMode::Always)
-            .ctrlc(false)
-            .timer(false)
-            .run()
-            .ok()?;
-        Some(res.state().get_termination_reason().cloned())
-    })();
-    (iterations.load(Ordering::Relaxed), termination)
+            .map_err(|e| e.to_string())?,
+        None => MoreThuenteLineSearch::new(),
+    };
+    let solver = LBFGS::new(ls, memory)
+        .with_tolerance_grad(options.tolerance_grad)
+        .and_then(|s| s.with_tolerance_cost(options.tolerance_cost))
+        .map_err(|e| e.to_string())?;
+    let counter = IterationCounter(tracker.borrow().line_searches.clone());
+    let (problem, param) = match kappa {
+        Some(k) => (
+            Problem {
+                tracker,
+                scale: Some((start.clone(), k)),
+            },
+            DVector::zeros(start.len()),
+        ),
+        None => (
+            Problem {
+                tracker,
+                scale: None,
+            },
+            start.clone(),
+        ),
+    };
+    let res = Executor::new(problem, solver)
+        .configure(|st| st.param(param).max_iters(max_iters))
+        .add_observer(counter, ObserverMode::Always)
+        .ctrlc(false)
+        .timer(false)
+        .run()
+        .map_err(|e| e.to_string())?;
+    Ok(res.state().get_termination_status().clone())
 }
 
-/// Minimises `objective` from `x0` by L-BFGS within `budget` (see the module
-/// documentation). `progress(evaluation, best value so far)` is called after
-/// every successful evaluation; `cancel()` before every evaluation.
+/// Minimises `objective` from `x0` by L-BFGS within `options` (see the
+/// module documentation). `progress` is called after every evaluation,
+/// `cancel()` before every evaluation.
 ///
 /// Errors: [`CoreError::Cancelled`]; the objective's own error if it fails
 /// at `x0`.
 pub fn minimize(
     objective: &mut Objective<'_>,
     x0: &DVector<f64>,
-    budget: &Budget,
-    progress: &mut dyn FnMut(u64, f64),
+    options: &Options,
+    progress: &mut dyn FnMut(&Progress),
     cancel: &dyn Fn() -> bool,
 ) -> Result<OptimReport, CoreError> {
+    let budget = &options.budget;
     let tracker = RefCell::new(Tracker {
         objective,
         progress,
         cancel,
+        wall: options.strategy == Strategy::FailureWall,
         max_evaluations: budget.max_evaluations.max(1),
         evaluations: 0,
+        failed_evaluations: 0,
+        line_searches: Rc::new(Cell::new(0)),
         best: None,
         cache: None,
         abort: None,
         last_error: None,
     });
-    // The value and gradient at the start (cached for the first run).
+    // The value and gradient at the start (cached for the first run); a
+    // failure there is the caller's error.
     let first = tracker.borrow_mut().eval(x0);
     let (initial_value, g0) = match first {
         Ok(vg) => vg,
         Err(_) => {
-            let t = tracker.borrow();
+            let mut t = tracker.borrow_mut();
             if t.abort == Some(Abort::Cancelled) {
                 return Err(CoreError::Cancelled);
             }
-            return Err(t.last_error.clone().unwrap_or_else(|| {
+            return Err(t.last_error.take().unwrap_or_else(|| {
                 CoreError::Optimisation("could not evaluate the objective at the start".into())
             }));
         }
     };
-    let mut line_searches = 0u64;
+    let (stop, restarts) = match options.strategy {
+        Strategy::SafeFirstStep => safe_first_step(&tracker, x0, initial_value, g0, options)?,
+        Strategy::FailureWall => failure_wall(&tracker, x0, options)?,
+    };
+    let t = tracker.into_inner();
+    let line_searches = t.line_searches.get();
+    let (value, params) = t
+        .best
+        .map_or((initial_value, x0.clone()), |(v, p, _)| (v, p));
+    Ok(OptimReport {
+        params,
+        value,
+        initial_value,
+        evaluations: t.evaluations,
+        line_searches,
+        restarts,
+        failed_evaluations: t.failed_evaluations,
+        stop,
+    })
+}
+
+/// The runs and restarts of [`Strategy::SafeFirstStep`].
+fn safe_first_step(
+    tracker: &RefCell<Tracker<'_, '_>>,
+    x0: &DVector<f64>,
+    initial_value: f64,
+    g0: DVector<f64>,
+    options: &Options,
+) -> Result<(StopReason, usize), CoreError> {
+    let budget = &options.budget;
+    let line_searches = || tracker.borrow().line_searches.get();
     let mut restarts = 0usize;
     let mut start = x0.clone();
     let mut start_value = initial_value;
     let mut g_start = g0;
     let mut shrink = 1.0;
     let stop = loop {
-        if line_searches >= budget.max_line_searches {
+        if line_searches() >= budget.max_line_searches {
             break StopReason::LineSearchBudget;
         }
         if g_start.norm() < 1e-300 {
             break StopReason::Converged;
         }
-        // Scale ψ = start + κ z with κ² = 1/(1 + |g|²): L-BFGS's first step
+        // Scale x = start + κ z with κ² = 1/(1 + |g|²): L-BFGS's first step
         // (−∇_z along z, step 1) is then minimize.m's first step
         // −g/(1 + |g|²); later steps are invariant to the scaling.
         let kappa = shrink / (1.0 + g_start.norm_squared()).sqrt();
-        let rest = budget.max_line_searches - line_searches;
-        let (done, outcome) = run_leg(&tracker, &start, kappa, rest, budget.memory);
-        line_searches += done;
+        let rest = budget.max_line_searches - line_searches();
+        let outcome = run_leg(tracker, &start, Some(kappa), rest, options);
         if let Some(abort) = tracker.borrow().abort {
             match abort {
                 Abort::Cancelled => return Err(CoreError::Cancelled),
                 Abort::Budget => break StopReason::EvaluationBudget,
             }
         }
-        if let Some(reason) = outcome {
-            match reason {
-                Some(TerminationReason::SolverExit(_)) => {}
-                Some(TerminationReason::MaxItersReached) | None => {
-                    break StopReason::LineSearchBudget;
-                }
-                Some(_) => break StopReason::Converged,
-            }
+        match outcome {
+            Ok(TerminationStatus::Terminated(TerminationReason::SolverExit(_))) | Err(_) => {}
+            Ok(
+                TerminationStatus::Terminated(TerminationReason::MaxItersReached)
+                | TerminationStatus::NotTerminated,
+            ) => break StopReason::LineSearchBudget,
+            Ok(TerminationStatus::Terminated(_)) => break StopReason::Converged,
         }
         // A failed line search: restart from the best point if it improved,
-        // else from the same point with a first step 16× shorter
-        // (minimize.m shrinks its step when an evaluation fails).
+        // else from the same point with a first step 4× shorter.
         if restarts >= budget.max_restarts {
             break StopReason::LineSearchFailed;
         }
         let best = tracker.borrow().best.clone();
-        let Some((best_value, best_param)) = best else {
+        let Some((best_value, best_param, _)) = best else {
             break StopReason::LineSearchFailed;
         };
         restarts += 1;
@@ -367,55 +535,65 @@ pub fn minimize(
             shrink /= 4.0;
         }
     };
-    let t = tracker.into_inner();
-    let (value, params) = t.best.unwrap_or((initial_value, x0.clone()));
-    Ok(OptimReport {
-        params,
-        value,
-        initial_value,
-        evaluations: t.evaluations,
-        line_searches,
-        restarts,
-        stop,
-    })
+    Ok((stop, restarts))
 }
 
-/// Optimises a policy's parameters ψ to minimise J(ψ) = Σ_{t=1..H} E[c(x_t)]
-/// under `dynamics` from x_0 (PILCO `learnPolicy.m`), warm-starting from the
-/// policy's current parameters. On success the policy holds the best ψ
-/// found; on error (including cancellation) its parameters are restored.
-#[allow(clippy::too_many_arguments)]
-pub fn optimize_policy(
-    dynamics: &dyn Dynamics,
-    policy: &mut Controller,
-    cost: &dyn GaussianBlock,
-    x0: &Gaussian,
-    horizon: usize,
-    budget: &Budget,
-    progress: &mut dyn FnMut(u64, f64),
-    cancel: &dyn Fn() -> bool,
-) -> Result<OptimReport, CoreError> {
-    let start = policy.params();
-    let result = {
-        let policy = &mut *policy;
-        let mut objective = |p: &DVector<f64>| -> Result<(f64, DVector<f64>), CoreError> {
-            policy.set_params(p)?;
-            let vg =
-                Propagator::new(dynamics, &*policy, Some(cost))?.value_and_gradient(x0, horizon)?;
-            Ok((vg.value, vg.gradient))
+/// The runs and restarts of [`Strategy::FailureWall`].
+fn failure_wall(
+    tracker: &RefCell<Tracker<'_, '_>>,
+    x0: &DVector<f64>,
+    options: &Options,
+) -> Result<(StopReason, usize), CoreError> {
+    let budget = &options.budget;
+    let line_searches = || tracker.borrow().line_searches.get();
+    let mut x = x0.clone();
+    let mut restarts = 0usize;
+    let mut stop = StopReason::LineSearchBudget;
+    let mut stale_failures = 0usize;
+    while line_searches() < budget.max_line_searches && tracker.borrow().abort.is_none() {
+        let remaining = budget.max_line_searches - line_searches();
+        let best_before = tracker.borrow().best.as_ref().map(|b| b.0);
+        // argmin reports a failed line search as a normal exit with a
+        // solver-specific reason; it is treated like an error.
+        let failure = match run_leg(tracker, &x, None, remaining, options) {
+            Ok(TerminationStatus::Terminated(TerminationReason::SolverExit(why))) => Some(why),
+            Ok(status) => {
+                stop = match status {
+                    TerminationStatus::Terminated(TerminationReason::MaxItersReached)
+                    | TerminationStatus::NotTerminated => StopReason::LineSearchBudget,
+                    TerminationStatus::Terminated(_) => StopReason::Converged,
+                };
+                None
+            }
+            Err(e) => Some(e),
         };
-        minimize(&mut objective, &start, budget, progress, cancel)
-    };
-    match result {
-        Ok(r) => {
-            policy.set_params(&r.params)?;
-            Ok(r)
+        let Some(_why) = failure else { break };
+        let t = tracker.borrow();
+        match t.abort {
+            Some(Abort::Cancelled) => return Err(CoreError::Cancelled),
+            Some(Abort::Budget) => {
+                stop = StopReason::EvaluationBudget;
+                break;
+            }
+            None => {}
         }
-        Err(e) => {
-            policy.set_params(&start)?;
-            Err(e)
+        let best_after = t.best.as_ref().map(|b| b.0);
+        if best_after >= best_before {
+            stale_failures += 1;
+        } else {
+            stale_failures = 0;
+        }
+        if restarts >= budget.max_restarts || stale_failures >= 2 {
+            stop = StopReason::LineSearchFailed;
+            break;
+        }
+        stop = StopReason::LineSearchBudget;
+        restarts += 1;
+        if let Some(b) = &t.best {
+            x = b.1.clone();
         }
     }
+    Ok((stop, restarts))
 }
 
 #[cfg(test)]
@@ -423,7 +601,6 @@ mod tests {
     use std::cell::Cell;
 
     use super::*;
-    use crate::core::propagate::test_blocks::{test_controller, test_cost, test_dynamics, test_x0};
 
     fn rosenbrock(p: &DVector<f64>) -> Result<(f64, DVector<f64>), CoreError> {
         let (x, y) = (p[0], p[1]);
@@ -444,12 +621,12 @@ mod tests {
         let r = minimize(
             &mut f,
             &DVector::from_column_slice(&[-1.2, 1.0]),
-            &Budget {
+            &Options::safe_first_step(&Budget {
                 max_line_searches: 1000,
                 max_evaluations: 30,
                 ..Budget::default()
-            },
-            &mut |_, _| {},
+            }),
+            &mut |_| {},
             &|| false,
         )
         .unwrap();
@@ -470,8 +647,8 @@ mod tests {
         let r = minimize(
             &mut f,
             &DVector::from_column_slice(&[-1.2, 1.0]),
-            &Budget::default(),
-            &mut |k, v| seen.push((k, v)),
+            &Options::safe_first_step(&Budget::default()),
+            &mut |p| seen.push((p.evaluations, p.best_value)),
             &|| false,
         )
         .unwrap();
@@ -494,7 +671,14 @@ mod tests {
             max_evaluations: 7,
             ..Budget::default()
         };
-        let r = minimize(&mut f, &x0, &b, &mut |_, _| {}, &|| false).unwrap();
+        let r = minimize(
+            &mut f,
+            &x0,
+            &Options::safe_first_step(&b),
+            &mut |_| {},
+            &|| false,
+        )
+        .unwrap();
         assert_eq!(r.stop, StopReason::EvaluationBudget);
         assert!(r.evaluations <= 7);
         assert!(r.value < r.initial_value);
@@ -502,7 +686,14 @@ mod tests {
             max_line_searches: 3,
             ..Budget::default()
         };
-        let r = minimize(&mut f, &x0, &b, &mut |_, _| {}, &|| false).unwrap();
+        let r = minimize(
+            &mut f,
+            &x0,
+            &Options::safe_first_step(&b),
+            &mut |_| {},
+            &|| false,
+        )
+        .unwrap();
         assert_eq!(r.stop, StopReason::LineSearchBudget);
         assert_eq!(r.line_searches, 3);
     }
@@ -517,8 +708,8 @@ mod tests {
         let r = minimize(
             &mut f,
             &DVector::from_column_slice(&[-1.2, 1.0]),
-            &Budget::default(),
-            &mut |_, _| {},
+            &Options::safe_first_step(&Budget::default()),
+            &mut |_| {},
             &|| calls.get() >= 5,
         );
         assert_eq!(r, Err(CoreError::Cancelled));
@@ -542,8 +733,8 @@ mod tests {
         let r = minimize(
             &mut f,
             &DVector::from_column_slice(&[0.0, 0.0]),
-            &Budget::default(),
-            &mut |_, _| {},
+            &Options::safe_first_step(&Budget::default()),
+            &mut |_| {},
             &|| false,
         )
         .unwrap();
@@ -556,61 +747,96 @@ mod tests {
         let r = minimize(
             &mut g,
             &DVector::from_column_slice(&[3.0, 0.0]),
-            &Budget::default(),
-            &mut |_, _| {},
+            &Options::safe_first_step(&Budget::default()),
+            &mut |_| {},
             &|| false,
         );
         assert_eq!(r, Err(CoreError::NonFinite { what: "test" }));
     }
 
+    // The failure-wall strategy (GP training's).
+
+    /// Reference: the Rosenbrock minimum (1, 1).
     #[test]
-    fn policy_optimisation_lowers_the_value() {
-        // Reference: J at the start, recomputed independently after the
-        // optimisation at the parameters the policy ends with.
-        let dynamics = test_dynamics();
-        let cost = test_cost();
-        let x0 = test_x0();
-        let mut ctrl = test_controller(None);
-        let h = 20;
-        let j0 = Propagator::new(&dynamics, &ctrl, Some(&cost))
-            .unwrap()
-            .value(&x0, h)
-            .unwrap();
-        let budget = Budget {
-            max_line_searches: 20,
-            ..Budget::default()
-        };
-        let r = optimize_policy(
-            &dynamics,
-            &mut ctrl,
-            &cost,
-            &x0,
-            h,
-            &budget,
-            &mut |_, _| {},
+    fn failure_wall_finds_the_rosenbrock_minimum() {
+        let mut f = rosenbrock;
+        let r = minimize(
+            &mut f,
+            &DVector::from_vec(vec![-1.2, 1.0]),
+            &Options::failure_wall(200),
+            &mut |_| {},
             &|| false,
         )
         .unwrap();
-        assert_eq!(r.initial_value, j0);
-        let j1 = Propagator::new(&dynamics, &ctrl, Some(&cost))
-            .unwrap()
-            .value(&x0, h)
-            .unwrap();
-        assert!((j1 - r.value).abs() < 1e-12);
-        assert!(j1 < j0 - 0.1, "J went from {j0} to {j1}");
-        // Cancelled: the parameters are restored.
-        let before = ctrl.params();
-        let r = optimize_policy(
-            &dynamics,
-            &mut ctrl,
-            &cost,
-            &x0,
-            h,
-            &budget,
-            &mut |_, _| {},
-            &|| true,
+        assert!(
+            (r.params[0] - 1.0).abs() < 1e-5 && (r.params[1] - 1.0).abs() < 1e-5,
+            "{r:?}"
         );
-        assert_eq!(r, Err(CoreError::Cancelled));
-        assert_eq!(ctrl.params(), before);
+        assert!(r.value < r.initial_value);
+        assert!(r.line_searches <= 200);
+    }
+
+    /// The budget is respected and the best point is returned (its value
+    /// recomputed independently).
+    #[test]
+    fn failure_wall_keeps_its_budget_and_the_best_point() {
+        let mut f = rosenbrock;
+        let r = minimize(
+            &mut f,
+            &DVector::from_vec(vec![-1.2, 1.0]),
+            &Options::failure_wall(3),
+            &mut |_| {},
+            &|| false,
+        )
+        .unwrap();
+        assert!(r.line_searches <= 3);
+        assert_eq!(r.stop, StopReason::LineSearchBudget);
+        assert!(r.value <= r.initial_value);
+        assert_eq!(rosenbrock(&r.params).unwrap().0, r.value);
+    }
+
+    /// An objective that fails in a region: the failures are walls, the run
+    /// still returns the best finite point; cancellation is an error.
+    #[test]
+    fn failure_wall_backs_off_failures_and_cancels() {
+        // f = (x − 3)² but "fails" for x > 2.5: the minimum over the feasible
+        // set is approached from below.
+        let mut f = |x: &DVector<f64>| {
+            if x[0] > 2.5 {
+                Err(CoreError::NotPositiveDefinite {
+                    what: "test",
+                    max_jitter: 0.0,
+                })
+            } else {
+                Ok((
+                    (x[0] - 3.0).powi(2),
+                    DVector::from_element(1, 2.0 * (x[0] - 3.0)),
+                ))
+            }
+        };
+        let r = minimize(
+            &mut f,
+            &DVector::from_element(1, 0.0),
+            &Options::failure_wall(50),
+            &mut |_| {},
+            &|| false,
+        )
+        .unwrap();
+        assert!(r.params[0] <= 2.5 && r.value < 9.0, "{r:?}");
+        assert!(r.failed_evaluations >= 1, "{r:?}");
+        let calls = Cell::new(0);
+        let mut g = |x: &DVector<f64>| {
+            calls.set(calls.get() + 1);
+            rosenbrock(x)
+        };
+        let c = minimize(
+            &mut g,
+            &DVector::from_vec(vec![-1.2, 1.0]),
+            &Options::failure_wall(50),
+            &mut |_| {},
+            &|| calls.get() >= 3,
+        );
+        assert_eq!(c, Err(CoreError::Cancelled));
+        assert_eq!(calls.get(), 3);
     }
 }

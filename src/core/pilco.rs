@@ -45,9 +45,55 @@ use super::CoreError;
 use super::data::Transitions;
 use super::dynamics::Dynamics;
 use super::moments::{Gaussian, GaussianBlock, ParametricBlock};
-use super::optimize::{Budget, OptimReport, optimize_policy};
+use super::optimize::{Budget, OptimReport, Options, minimize};
 use super::propagate::{Controller, Propagator, Trajectory};
 use super::relations::{LearnedFit, RelationDiagnostics};
+
+/// Optimises a policy's parameters ψ to minimise J(ψ) = Σ_{t=1..H} E[c(x_t)]
+/// under `dynamics` from x_0 (PILCO `learnPolicy.m`), warm-starting from the
+/// policy's current parameters, with the shared optimiser
+/// ([`minimize`], its safe first step). `progress(evaluations, best J)`
+/// follows every evaluation. On success the policy holds the best ψ
+/// found; on error (including cancellation) its parameters are restored.
+#[allow(clippy::too_many_arguments)]
+pub fn optimize_policy(
+    dynamics: &dyn Dynamics,
+    policy: &mut Controller,
+    cost: &dyn GaussianBlock,
+    x0: &Gaussian,
+    horizon: usize,
+    budget: &Budget,
+    progress: &mut dyn FnMut(u64, f64),
+    cancel: &dyn Fn() -> bool,
+) -> Result<OptimReport, CoreError> {
+    let start = policy.params();
+    let result = {
+        let policy = &mut *policy;
+        let mut objective = |p: &DVector<f64>| -> Result<(f64, DVector<f64>), CoreError> {
+            policy.set_params(p)?;
+            let vg =
+                Propagator::new(dynamics, &*policy, Some(cost))?.value_and_gradient(x0, horizon)?;
+            Ok((vg.value, vg.gradient))
+        };
+        minimize(
+            &mut objective,
+            &start,
+            &Options::safe_first_step(budget),
+            &mut |p| progress(p.evaluations, p.best_value),
+            cancel,
+        )
+    };
+    match result {
+        Ok(r) => {
+            policy.set_params(&r.params)?;
+            Ok(r)
+        }
+        Err(e) => {
+            policy.set_params(&start)?;
+            Err(e)
+        }
+    }
+}
 
 /// One rollout on the plant.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -811,7 +857,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
-    use crate::core::propagate::test_blocks::{test_controller, test_cost, test_dynamics};
+    use crate::core::propagate::test_blocks::{test_controller, test_cost, test_dynamics, test_x0};
 
     /// The test dynamics as a plant: x' = mean of the test model at a point
     /// (deterministic), observations with noise 0.01, cost (1 + cos θ)/2.
@@ -1304,5 +1350,56 @@ mod tests {
             &|| evaluations.get() > 3,
         );
         assert_eq!(r, Err(CoreError::Cancelled));
+    }
+
+    #[test]
+    fn policy_optimisation_lowers_the_value() {
+        // Reference: J at the start, recomputed independently after the
+        // optimisation at the parameters the policy ends with.
+        let dynamics = test_dynamics();
+        let cost = test_cost();
+        let x0 = test_x0();
+        let mut ctrl = test_controller(None);
+        let h = 20;
+        let j0 = Propagator::new(&dynamics, &ctrl, Some(&cost))
+            .unwrap()
+            .value(&x0, h)
+            .unwrap();
+        let budget = Budget {
+            max_line_searches: 20,
+            ..Budget::default()
+        };
+        let r = optimize_policy(
+            &dynamics,
+            &mut ctrl,
+            &cost,
+            &x0,
+            h,
+            &budget,
+            &mut |_, _| {},
+            &|| false,
+        )
+        .unwrap();
+        assert_eq!(r.initial_value, j0);
+        let j1 = Propagator::new(&dynamics, &ctrl, Some(&cost))
+            .unwrap()
+            .value(&x0, h)
+            .unwrap();
+        assert!((j1 - r.value).abs() < 1e-12);
+        assert!(j1 < j0 - 0.1, "J went from {j0} to {j1}");
+        // Cancelled: the parameters are restored.
+        let before = ctrl.params();
+        let r = optimize_policy(
+            &dynamics,
+            &mut ctrl,
+            &cost,
+            &x0,
+            h,
+            &budget,
+            &mut |_, _| {},
+            &|| true,
+        );
+        assert_eq!(r, Err(CoreError::Cancelled));
+        assert_eq!(ctrl.params(), before);
     }
 }

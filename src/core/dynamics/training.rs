@@ -51,7 +51,7 @@ use crate::core::data::Transitions;
 use crate::core::gp::PredictiveGp;
 use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::train::{TrainingOptions, train_gp};
-use crate::core::optimize::{Budget, minimize};
+use crate::core::optimize::{Budget, Options, minimize};
 use crate::core::relations::likelihood::{JointHyper, JointObjective, PairData};
 use crate::core::relations::{Kappa, ModelSpec, Structure};
 
@@ -150,12 +150,18 @@ fn minimise(
     watch: Option<&TrainWatch>,
 ) -> Result<(DVector<f64>, f64), CoreError> {
     let mut obj = |th: &DVector<f64>| f(th.as_slice());
-    let mut progress = |_: u64, _: f64| {
+    let mut progress = |_: &crate::core::optimize::Progress| {
         if let Some(w) = watch {
             w.done.fetch_add(1, Ordering::Relaxed);
         }
     };
-    let report = minimize(&mut obj, &x0, &opts.budget, &mut progress, cancel)?;
+    let report = minimize(
+        &mut obj,
+        &x0,
+        &Options::safe_first_step(&opts.budget),
+        &mut progress,
+        cancel,
+    )?;
     Ok((report.params, report.value))
 }
 

@@ -40,7 +40,7 @@ use super::train::{TrainedGp, TrainingOptions, parallel_map, train_gp};
 use super::{PredictiveGp, PredictiveOutput, SeArdHyper};
 use crate::core::CoreError;
 use crate::core::linalg::{Cholesky, gemm, gemm_lower, view};
-use crate::core::optimize_lbfgs::{Control, MinimiseOptions, Progress, minimise};
+use crate::core::optimize::{Options, minimize};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
@@ -546,7 +546,9 @@ pub struct InducingOptimisation {
     /// L-BFGS iterations and objective evaluations.
     pub iterations: u64,
     pub evaluations: u64,
-    /// Why optimisation ended.
+    /// Why optimisation ended: a [`crate::core::optimize::StopReason`]'s
+    /// name (`converged`, `line_search_budget`, `evaluation_budget`,
+    /// `line_search_failed`), or why it did not run.
     pub termination: String,
 }
 
@@ -603,7 +605,7 @@ fn fitc_inducing_objective(
 /// Σ_e FITC nlml_e(U) on all data, hyperparameters held fixed: PILCO
 /// `gp/train.m` with `induce` (its `minimize(…, 'fitc', …)` step after the
 /// hyperparameters are trained on a subset), with the analytic gradient of
-/// [`FitcInducingNlml`] and the crate's L-BFGS ([`minimise`]), at most
+/// [`FitcInducingNlml`] and the crate's L-BFGS ([`minimize`]), at most
 /// `max_iterations` iterations.
 ///
 /// Shapes: `inputs` n × A, `targets` n × E, `hypers` E sets, `inducing` the
@@ -675,34 +677,33 @@ pub fn optimise_inducing(
             inducing[(p, d)] + kappa * scale[d] * z[d * m + p]
         })
     };
-    let mut options = MinimiseOptions::with_iterations(max_iterations);
+    let mut options = Options::failure_wall(max_iterations);
     options.tolerance_cost = 1e-10 * f0.abs().max(inputs.nrows() as f64).max(1.0);
     let mut start = Some((f0, to_z(&g0, kappa)));
-    let report = minimise(
-        |z: &DVector<f64>| {
-            if z.iter().all(|v| *v == 0.0)
-                && let Some(first) = start.take()
-            {
-                return Ok(first);
-            }
-            let (f, g) = fitc_inducing_objective(&mut workspaces, &u_of(z), threads)?;
-            Ok((f, to_z(&g, kappa)))
-        },
-        DVector::zeros(m * a),
+    let mut objective = |z: &DVector<f64>| {
+        if z.iter().all(|v| *v == 0.0)
+            && let Some(first) = start.take()
+        {
+            return Ok(first);
+        }
+        let (f, g) = fitc_inducing_objective(&mut workspaces, &u_of(z), threads)?;
+        Ok((f, to_z(&g, kappa)))
+    };
+    let report = minimize(
+        &mut objective,
+        &DVector::zeros(m * a),
         &options,
-        |_: &Progress<'_>| match cancel {
-            Some(flag) if flag.load(Ordering::Relaxed) => Control::Cancel,
-            _ => Control::Continue,
-        },
+        &mut |_| {},
+        &|| cancel.is_some_and(|flag| flag.load(Ordering::Relaxed)),
     )?;
     Ok((
-        u_of(&report.x),
+        u_of(&report.params),
         InducingOptimisation {
             initial_nlml: f0,
             final_nlml: report.value,
-            iterations: report.iterations,
+            iterations: report.line_searches,
             evaluations: report.evaluations,
-            termination: report.termination,
+            termination: report.stop.as_str().to_string(),
         },
     ))
 }

@@ -14,7 +14,7 @@
 //! reusable [`FullNlml`] workspace (no allocation per evaluation beyond the
 //! (A + 2) gradient).
 //!
-//! Training minimises nlml + soft wall with L-BFGS ([`crate::core::optimize_lbfgs`])
+//! Training minimises nlml + soft wall with L-BFGS ([`crate::core::optimize::minimize`], its failure wall)
 //! from ℓ_d = std_d, α = std(y), σ_ε = α/10 (or given hyperparameters).
 //! Outputs are independent and train in parallel threads.
 
@@ -28,7 +28,7 @@ use super::predict::{fit_output, validate_data, validate_hyper};
 use super::{PredictiveGp, SeArdHyper};
 use crate::core::CoreError;
 use crate::core::linalg::Cholesky;
-use crate::core::optimize_lbfgs::{Control, MinimiseOptions, Progress, minimise};
+use crate::core::optimize::{Options, Progress, minimize};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
@@ -107,7 +107,9 @@ pub struct OutputReport {
     pub restarts: usize,
     /// Jitter added to K_y in the final predictive form (0 if none).
     pub jitter: f64,
-    /// Why optimisation ended.
+    /// Why optimisation ended: a [`crate::core::optimize::StopReason`]'s
+    /// name (`converged`, `line_search_budget`, `evaluation_budget`,
+    /// `line_search_failed`), or why it did not run.
     pub termination: String,
 }
 
@@ -486,43 +488,45 @@ fn train_output(
     } else {
         1.0
     };
-    let mut minimise_options = MinimiseOptions::with_iterations(options.max_iterations);
-    minimise_options.max_restarts = options.max_restarts;
-    minimise_options.tolerance_cost =
+    let mut minimize_options = Options::failure_wall(options.max_iterations);
+    minimize_options.budget.max_restarts = options.max_restarts;
+    minimize_options.tolerance_cost =
         RELATIVE_COST_TOLERANCE * f0.abs().max(ws.len() as f64).max(1.0);
     let cancel = options.cancel.clone();
     let counter = options.iterations.clone();
     let mut counted = 0u64;
     let mut start = Some((f0, g0 * kappa));
     let z0 = DVector::zeros(theta0.len());
-    let report = minimise(
-        |z: &DVector<f64>| {
-            if z.iter().all(|v| *v == 0.0)
-                && let Some(first) = start.take()
-            {
-                return Ok(first);
-            }
-            let theta = &theta0 + z * kappa;
-            let e = ws.evaluate(theta.as_slice())?;
-            let (p, gp) = wall.penalty(theta.as_slice());
-            Ok((e.value + p, (e.gradient + gp) * kappa))
-        },
-        z0,
-        &minimise_options,
-        |p: &Progress<'_>| {
+    let mut objective = |z: &DVector<f64>| {
+        if z.iter().all(|v| *v == 0.0)
+            && let Some(first) = start.take()
+        {
+            return Ok(first);
+        }
+        let theta = &theta0 + z * kappa;
+        let e = ws.evaluate(theta.as_slice())?;
+        let (p, gp) = wall.penalty(theta.as_slice());
+        Ok((e.value + p, (e.gradient + gp) * kappa))
+    };
+    let report = minimize(
+        &mut objective,
+        &z0,
+        &minimize_options,
+        &mut |p: &Progress| {
             if let Some(c) = &counter
-                && p.iterations > counted
+                && p.line_searches > counted
             {
-                c.fetch_add(p.iterations - counted, Ordering::Relaxed);
-                counted = p.iterations;
+                c.fetch_add(p.line_searches - counted, Ordering::Relaxed);
+                counted = p.line_searches;
             }
-            match &cancel {
-                Some(flag) if flag.load(Ordering::Relaxed) => Control::Cancel,
-                _ => Control::Continue,
-            }
+        },
+        &|| {
+            cancel
+                .as_ref()
+                .is_some_and(|flag| flag.load(Ordering::Relaxed))
         },
     )?;
-    let theta = &theta0 + &report.x * kappa;
+    let theta = &theta0 + &report.params * kappa;
     let hyper = SeArdHyper::from_slice(theta.as_slice());
     let (penalty, _) = wall.penalty(theta.as_slice());
     Ok((
@@ -531,11 +535,11 @@ fn train_output(
             initial_nlml: initial.value,
             final_nlml: report.value - penalty,
             final_penalty: penalty,
-            iterations: report.iterations,
+            iterations: report.line_searches,
             evaluations: report.evaluations,
             restarts: report.restarts,
             jitter: 0.0,
-            termination: report.termination,
+            termination: report.stop.as_str().to_string(),
         },
     ))
 }
