@@ -63,7 +63,8 @@ pub struct ProgressDto {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct JobDto {
     pub id: Uuid,
-    /// `train_model`, `optimize_policy` or `experiment`.
+    /// `train_model`, `optimize_policy`, `experiment`, `study` or
+    /// `study_run` (one run of a study, a part of the study's job).
     pub kind: String,
     pub status: JobStatusDto,
     pub progress: Option<ProgressDto>,
@@ -78,6 +79,9 @@ pub struct JobDto {
     /// The worker that claimed the latest attempt (same form), kept after
     /// the job ends; `null` before any worker claimed it.
     pub worker: Option<String>,
+    /// The job this one is a part of (a `study_run`'s study job); `null`
+    /// for a job of its own. `GET /v1/jobs?parent_id=…` lists the parts.
+    pub parent_id: Option<Uuid>,
     /// What the job produced (ids of the model, policy, experiment; summary numbers).
     #[schema(value_type = Option<Object>)]
     pub result: Option<serde_json::Value>,
@@ -105,6 +109,7 @@ impl From<Job> for JobDto {
             error: j.error,
             lease_owner: j.lease_owner,
             worker: j.worker,
+            parent_id: j.parent_id,
             result: j.result,
             created_at: j.created_at,
             started_at: j.started_at,
@@ -121,6 +126,9 @@ pub struct JobQuery {
     pub status: Option<JobStatusDto>,
     /// Only jobs of this kind.
     pub kind: Option<String>,
+    /// Only the parts of this job (a study's job: its `study_run` jobs).
+    #[param(value_type = Option<String>, format = Uuid)]
+    pub parent_id: Option<String>,
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
@@ -159,11 +167,24 @@ pub async fn list_jobs(
 ) -> ApiResult<Json<List<JobDto>>> {
     let page = page_request(q.limit, q.cursor.as_deref())?;
     let since = updated_since(q.updated_since.as_deref())?;
+    let parent = q
+        .parent_id
+        .as_deref()
+        .map(|p| {
+            super::extract::canonical_uuid(p).ok_or_else(|| {
+                ApiError::bad_request(
+                    "invalid_query",
+                    format!("parent_id: {p:?} is not a job id (a hyphenated UUID)"),
+                )
+            })
+        })
+        .transpose()?;
     let jobs = app
         .store
         .list_jobs(
             q.status.map(Into::into),
             q.kind.as_deref(),
+            parent,
             since.as_deref(),
             &page,
         )

@@ -85,8 +85,9 @@ pub struct CreateStudy {
     #[serde(default, deserialize_with = "present")]
     #[schema(value_type = Option<SparseOptionDto>)]
     pub sparse: Option<Option<SparseOptionDto>>,
-    /// Threads the runs are spread over (default 1; at most the machine's
-    /// cores). Each run is single-threaded.
+    /// Deprecated, no effect (default 1; at most the machine's cores): a
+    /// study's runs are separate `study_run` jobs spread over the workers
+    /// (`pilcod serve --workers`, `pilcod worker`), each single-threaded.
     pub threads: Option<usize>,
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start (`--fresh-starts`; default: the CLI's, 1; 0 is PILCO's
@@ -408,7 +409,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
 #[utoipa::path(post, path = "/v1/studies", tag = "studies",
     request_body = CreateStudy,
     responses(
-        (status = 202, description = "Queued; the job runs every run of the study", body = StudyAccepted),
+        (status = 202, description = "Queued; the job fans out into one `study_run` job per run and aggregates them", body = StudyAccepted),
         (status = 422, body = ErrorBody),
     ))]
 pub async fn create_study(

@@ -1,22 +1,27 @@
 //! Dispatch from a claimed job to the code of its kind.
 
 use super::worker::WorkerEnv;
-use super::{JobContext, JobError, JobKind};
+use super::{Done, JobContext, JobError, JobKind};
 use crate::store::jobs::ClaimedJob;
 
-/// Runs one claimed job to its commit. `Ok` means the result and the
-/// succeeded status are committed.
+/// Runs one claimed job to its commit (see [`Done`]).
 pub async fn run(
     env: &WorkerEnv,
     worker: &str,
     job: &ClaimedJob,
     ctx: &JobContext,
-) -> Result<(), JobError> {
+) -> Result<Done, JobError> {
+    let completed = |r: Result<(), JobError>| r.map(|()| Done::Completed);
     match JobKind::parse(&job.kind) {
-        Some(JobKind::TrainModel) => super::train::run(env, worker, job, ctx).await,
-        Some(JobKind::OptimizePolicy) => super::policies::run(env, worker, job, ctx).await,
-        Some(JobKind::Experiment) => super::experiments::run(env, worker, job, ctx).await,
+        Some(JobKind::TrainModel) => completed(super::train::run(env, worker, job, ctx).await),
+        Some(JobKind::OptimizePolicy) => {
+            completed(super::policies::run(env, worker, job, ctx).await)
+        }
+        Some(JobKind::Experiment) => {
+            completed(super::experiments::run(env, worker, job, ctx).await)
+        }
         Some(JobKind::Study) => super::studies::run(env, worker, job, ctx).await,
+        Some(JobKind::StudyRun) => completed(super::studies::run_one(env, worker, job, ctx).await),
         None => Err(JobError::Failed(format!("unknown job kind {:?}", job.kind))),
     }
 }

@@ -35,16 +35,20 @@ pub enum JobKind {
     OptimizePolicy,
     /// Run a learning loop on a built-in simulator.
     Experiment,
-    /// Run a study (many learning loops) on a built-in simulator.
+    /// Run a study (many learning loops) on a built-in simulator: fans out
+    /// into one `study_run` child per run, then aggregates them.
     Study,
+    /// One run of a study (payload: study id and run index).
+    StudyRun,
 }
 
 impl JobKind {
-    pub const ALL: [JobKind; 4] = [
+    pub const ALL: [JobKind; 5] = [
         JobKind::TrainModel,
         JobKind::OptimizePolicy,
         JobKind::Experiment,
         JobKind::Study,
+        JobKind::StudyRun,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -53,6 +57,7 @@ impl JobKind {
             JobKind::OptimizePolicy => "optimize_policy",
             JobKind::Experiment => "experiment",
             JobKind::Study => "study",
+            JobKind::StudyRun => "study_run",
         }
     }
 
@@ -65,6 +70,17 @@ impl fmt::Display for JobKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.as_str())
     }
+}
+
+/// How a job run that did not fail ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Done {
+    /// Its result and the succeeded status are committed.
+    Completed,
+    /// It enqueued children and parked until they finish
+    /// ([`crate::store::jobs::wait_for_children_tx`]); the last one to
+    /// finish queues it again.
+    Waiting { children: usize },
 }
 
 /// How a job run can end other than in success.

@@ -17,7 +17,7 @@ use tracing::{Instrument, error, info, info_span, warn};
 use uuid::Uuid;
 
 use super::queue::JobQueue;
-use super::{JobContext, JobError, StopReason, handlers};
+use super::{Done, JobContext, JobError, StopReason, handlers};
 use crate::config::Config;
 use crate::store::Store;
 use crate::store::jobs::{ClaimedJob, Heartbeat, JobStatus};
@@ -147,9 +147,15 @@ async fn run_one(env: &WorkerEnv, worker: &str, job: ClaimedJob, shutdown: &Canc
     let _enter = span.enter();
 
     let label = match &outcome {
-        Ok(()) => {
+        Ok(Done::Completed) => {
             info!(seconds = started.elapsed().as_secs_f64(), "job succeeded");
             "succeeded"
+        }
+        Ok(Done::Waiting { children }) => {
+            info!(children, "job waits for its parts");
+            // Wake idle workers for the children just enqueued.
+            env.wake.notify_waiters();
+            "waiting"
         }
         Err(JobError::Stopped) => match ctx.stop_reason() {
             Some(StopReason::Shutdown) => {

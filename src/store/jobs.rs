@@ -7,6 +7,13 @@
 //! whose job was requeued (and perhaps claimed by another) can no longer
 //! touch it. The result and the status are committed in the same transaction
 //! as the rows the job produced (see [`complete_tx`]).
+//!
+//! A job can have children (a study's runs, `parent_id`): it enqueues them
+//! and parks ([`wait_for_children_tx`]: still `running`, but with no lease,
+//! so no worker holds it and the reaper leaves it alone); the commit that
+//! finishes the last child puts it back in the queue ([`wake_parent_tx`])
+//! for its final step. Cancelling a job cancels its children; a child that
+//! fails fails its parent and cancels its siblings.
 
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
@@ -90,6 +97,8 @@ pub struct Job {
     pub lease_owner: Option<String>,
     /// The worker that claimed the latest attempt, kept after the job ends.
     pub worker: Option<String>,
+    /// The job this one is a part of (a study's job, for its runs).
+    pub parent_id: Option<Uuid>,
     pub created_at: DateTime<Utc>,
     pub started_at: Option<DateTime<Utc>>,
     pub finished_at: Option<DateTime<Utc>>,
@@ -143,6 +152,10 @@ fn from_row(row: &SqliteRow) -> StoreResult<Job> {
         cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
         lease_owner: row.try_get("lease_owner")?,
         worker: row.try_get("worker")?,
+        parent_id: row
+            .try_get::<Option<&str>, _>("parent_id")?
+            .map(parse_uuid)
+            .transpose()?,
         created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
         started_at: parse_opt_time(row.try_get("started_at")?)?,
         finished_at: parse_opt_time(row.try_get("finished_at")?)?,
@@ -158,21 +171,178 @@ pub async fn enqueue_tx(
     payload: &serde_json::Value,
     max_attempts: u32,
 ) -> StoreResult<Uuid> {
+    enqueue_child_tx(tx, kind, payload, max_attempts, None).await
+}
+
+/// [`enqueue_tx`] for a part of job `parent` (`None`: a job of its own).
+pub async fn enqueue_child_tx(
+    tx: &mut WriteTx,
+    kind: &str,
+    payload: &serde_json::Value,
+    max_attempts: u32,
+    parent: Option<Uuid>,
+) -> StoreResult<Uuid> {
     let id = Uuid::now_v7();
     let now = now_text();
     sqlx::query(
-        "INSERT INTO jobs (id, kind, status, payload, max_attempts, created_at, updated_at)
-         VALUES (?, ?, 'queued', ?, ?, ?, ?)",
+        "INSERT INTO jobs (id, kind, status, payload, max_attempts, parent_id, created_at, updated_at)
+         VALUES (?, ?, 'queued', ?, ?, ?, ?, ?)",
     )
     .bind(id.to_string())
     .bind(kind)
     .bind(serde_json::to_string(payload)?)
     .bind(max_attempts.max(1) as i64)
+    .bind(parent.map(|p| p.to_string()))
     .bind(&now)
     .bind(&now)
     .execute(&mut **tx)
     .await?;
     Ok(id)
+}
+
+/// A child job as its parent sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Child {
+    pub id: Uuid,
+    pub status: JobStatus,
+    pub payload: serde_json::Value,
+}
+
+/// The children of job `id`, oldest first.
+pub async fn children_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Vec<Child>> {
+    let rows: Vec<(String, String, String)> =
+        sqlx::query_as("SELECT id, status, payload FROM jobs WHERE parent_id = ? ORDER BY rowid")
+            .bind(id.to_string())
+            .fetch_all(&mut **tx)
+            .await?;
+    rows.into_iter()
+        .map(|(id, status, payload)| {
+            Ok(Child {
+                id: parse_uuid(&id)?,
+                status: JobStatus::parse(&status)
+                    .ok_or_else(|| StoreError::Corrupt(format!("job status {status:?}")))?,
+                payload: serde_json::from_str(&payload)?,
+            })
+        })
+        .collect()
+}
+
+/// Parks held job `id` until its children have finished: it stays
+/// `running` (its progress set to `progress`) but gives up its lease, so no
+/// worker holds it and the reaper does not requeue it; [`wake_parent_tx`]
+/// queues it again. Fails like [`complete_tx`] if the worker no longer
+/// holds it or a cancellation came first.
+pub async fn wait_for_children_tx(
+    tx: &mut WriteTx,
+    id: Uuid,
+    worker: &str,
+    progress: &Progress,
+) -> StoreResult<()> {
+    let n = sqlx::query(
+        "UPDATE jobs SET lease_owner = NULL, lease_expires_at_ms = NULL, progress = ?, updated_at = ?
+         WHERE id = ? AND status = 'running' AND lease_owner = ? AND cancel_requested = 0",
+    )
+    .bind(serde_json::to_string(progress)?)
+    .bind(now_text())
+    .bind(id.to_string())
+    .bind(worker)
+    .execute(&mut **tx)
+    .await?
+    .rows_affected();
+    if n == 1 {
+        return Ok(());
+    }
+    let cancelled: Option<i64> = sqlx::query_scalar(
+        "SELECT cancel_requested FROM jobs WHERE id = ? AND status = 'running' AND lease_owner = ?",
+    )
+    .bind(id.to_string())
+    .bind(worker)
+    .fetch_optional(&mut **tx)
+    .await?;
+    if cancelled == Some(1) {
+        Err(StoreError::CancelRequested(id))
+    } else {
+        Err(StoreError::Conflict(format!(
+            "job {id} is no longer held by {worker}"
+        )))
+    }
+}
+
+/// Records the progress of parked job `id` (e.g. its children finished so
+/// far) and, if `wake`, queues it again for its final step; returns whether
+/// it was parked (false: it ended meanwhile, e.g. cancelled). The attempt
+/// it parked in is not counted twice.
+pub async fn wake_parent_tx(
+    tx: &mut WriteTx,
+    id: Uuid,
+    progress: &Progress,
+    wake: bool,
+) -> StoreResult<bool> {
+    let n = sqlx::query(
+        "UPDATE jobs SET progress = ?1, updated_at = ?2,
+                status = CASE WHEN ?3 THEN 'queued' ELSE status END,
+                attempts = CASE WHEN ?3 THEN MAX(attempts - 1, 0) ELSE attempts END
+         WHERE id = ?4 AND status = 'running' AND lease_owner IS NULL AND cancel_requested = 0",
+    )
+    .bind(serde_json::to_string(progress)?)
+    .bind(now_text())
+    .bind(wake)
+    .bind(id.to_string())
+    .execute(&mut **tx)
+    .await?
+    .rows_affected();
+    Ok(n == 1)
+}
+
+/// Cancels the unfinished children of job `id`: queued ones at once,
+/// running ones by raising the flag their workers check.
+async fn cancel_children_tx(tx: &mut WriteTx, id: Uuid, reason: &str) -> StoreResult<()> {
+    let now = now_text();
+    sqlx::query(
+        "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, error = ?1,
+                finished_at = ?2, updated_at = ?2
+         WHERE parent_id = ?3 AND status = 'queued'",
+    )
+    .bind(reason)
+    .bind(&now)
+    .bind(id.to_string())
+    .execute(&mut **tx)
+    .await?;
+    sqlx::query(
+        "UPDATE jobs SET cancel_requested = 1, updated_at = ?1
+         WHERE parent_id = ?2 AND status = 'running'",
+    )
+    .bind(&now)
+    .bind(id.to_string())
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+/// A child that failed fails its parent (if unfinished) with `error`, and
+/// the parent's other children are cancelled.
+async fn fail_parent_tx(tx: &mut WriteTx, child: Uuid, error: &str) -> StoreResult<()> {
+    let now = now_text();
+    let parent: Option<String> = sqlx::query_scalar(
+        "UPDATE jobs SET status = 'failed', error = ?1, finished_at = ?2, updated_at = ?2,
+                lease_owner = NULL, lease_expires_at_ms = NULL
+         WHERE id = (SELECT parent_id FROM jobs WHERE id = ?3) AND status IN ('queued', 'running')
+         RETURNING id",
+    )
+    .bind(format!("part {child} failed: {error}"))
+    .bind(&now)
+    .bind(child.to_string())
+    .fetch_optional(&mut **tx)
+    .await?;
+    if let Some(parent) = parent {
+        cancel_children_tx(
+            tx,
+            parse_uuid(&parent)?,
+            "cancelled: another part of its job failed",
+        )
+        .await?;
+    }
+    Ok(())
 }
 
 /// Marks a job succeeded with its result, inside the transaction that also
@@ -329,6 +499,9 @@ impl Store {
         .execute(&mut *tx)
         .await?
         .rows_affected();
+        if n == 1 && status == JobStatus::Failed {
+            fail_parent_tx(&mut tx, id, error.unwrap_or("failed")).await?;
+        }
         tx.commit().await?;
         Ok(n == 1)
     }
@@ -395,20 +568,25 @@ impl Store {
         .bind(now_ms)
         .fetch_all(&mut *tx)
         .await?;
-        tx.commit().await?;
         let ids = |rows: Vec<SqliteRow>| -> StoreResult<Vec<Uuid>> {
             rows.iter()
                 .map(|r| parse_uuid(r.try_get::<&str, _>("id")?))
                 .collect()
         };
+        let failed = ids(failed)?;
+        for &id in &failed {
+            fail_parent_tx(&mut tx, id, "its lease expired too often (worker lost)").await?;
+        }
+        tx.commit().await?;
         Ok(Requeued {
             requeued: ids(requeued)?,
-            failed: ids(failed)?,
+            failed,
         })
     }
 
-    /// Cancels a job: a queued one at once, a running one by raising the flag
-    /// its worker checks. A finished job is a conflict.
+    /// Cancels a job: a queued one (or one parked while its children run)
+    /// at once, a running one by raising the flag its worker checks; its
+    /// unfinished children likewise. A finished job is a conflict.
     pub async fn cancel_job(&self, id: Uuid) -> StoreResult<Job> {
         let now = now_text();
         let mut tx = self.begin_write().await?;
@@ -433,11 +611,18 @@ impl Store {
                 .await?;
             }
             Some(JobStatus::Running) => {
-                sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = ? WHERE id = ?")
-                    .bind(&now)
-                    .bind(id.to_string())
-                    .execute(&mut *tx)
-                    .await?;
+                // Parked (no lease): no worker would see the flag.
+                sqlx::query(
+                    "UPDATE jobs SET cancel_requested = 1, updated_at = ?1,
+                            status = CASE WHEN lease_owner IS NULL THEN 'cancelled' ELSE status END,
+                            error = CASE WHEN lease_owner IS NULL THEN 'cancelled by request' ELSE error END,
+                            finished_at = CASE WHEN lease_owner IS NULL THEN ?1 ELSE finished_at END
+                     WHERE id = ?2",
+                )
+                .bind(&now)
+                .bind(id.to_string())
+                .execute(&mut *tx)
+                .await?;
             }
             _ => {
                 return Err(StoreError::Conflict(format!(
@@ -445,6 +630,12 @@ impl Store {
                 )));
             }
         }
+        cancel_children_tx(
+            &mut tx,
+            id,
+            "cancelled by request (its parent job was cancelled)",
+        )
+        .await?;
         tx.commit().await?;
         self.get_job(id).await
     }
@@ -455,11 +646,13 @@ impl Store {
         )
     }
 
-    /// Jobs, newest first, optionally of one status and kind.
+    /// Jobs, newest first, optionally of one status and kind, or the parts
+    /// of one parent job.
     pub async fn list_jobs(
         &self,
         status: Option<JobStatus>,
         kind: Option<&str>,
+        parent: Option<Uuid>,
         updated_since: Option<&str>,
         page: &PageRequest,
     ) -> StoreResult<Page<Job>> {
@@ -468,6 +661,7 @@ impl Store {
         let rows = sqlx::query(
             "SELECT * FROM jobs WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
                 AND (?3 IS NULL OR id < ?3) AND (?5 IS NULL OR updated_at >= ?5)
+                AND (?6 IS NULL OR parent_id = ?6)
                 ORDER BY id DESC LIMIT ?4",
         )
         .bind(status.map(JobStatus::as_str))
@@ -475,6 +669,7 @@ impl Store {
         .bind(page.before())
         .bind(page.fetch())
         .bind(updated_since)
+        .bind(parent.map(|p| p.to_string()))
         .fetch_all(self.pool())
         .await?;
         let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;

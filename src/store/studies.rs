@@ -109,6 +109,57 @@ pub async fn set_result_tx(
     Ok(())
 }
 
+/// Stores run `run`'s record (the transaction that completes its job);
+/// false, storing nothing, if the run is already stored (a re-executed
+/// run is never counted twice).
+pub async fn insert_run_tx(
+    tx: &mut WriteTx,
+    study: Uuid,
+    run: usize,
+    record: &serde_json::Value,
+    resumed: bool,
+    job: Option<(Uuid, &str)>,
+) -> StoreResult<bool> {
+    let n = sqlx::query(
+        "INSERT INTO study_runs (study_id, run, record, resumed, job_id, worker, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (study_id, run) DO NOTHING",
+    )
+    .bind(study.to_string())
+    .bind(run as i64)
+    .bind(serde_json::to_string(record)?)
+    .bind(resumed)
+    .bind(job.map(|(id, _)| id.to_string()))
+    .bind(job.map(|(_, w)| w))
+    .bind(now_text())
+    .execute(&mut **tx)
+    .await?
+    .rows_affected();
+    Ok(n == 1)
+}
+
+/// The stored runs of a study: (run index, resumed) in plan order.
+pub async fn stored_runs_tx(tx: &mut WriteTx, study: Uuid) -> StoreResult<Vec<(usize, bool)>> {
+    let rows: Vec<(i64, i64)> =
+        sqlx::query_as("SELECT run, resumed FROM study_runs WHERE study_id = ? ORDER BY run")
+            .bind(study.to_string())
+            .fetch_all(&mut **tx)
+            .await?;
+    Ok(rows
+        .into_iter()
+        .map(|(r, x)| (r as usize, x != 0))
+        .collect())
+}
+
+/// A stored run of a study, for the study's final step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredRun {
+    pub run: usize,
+    pub record: serde_json::Value,
+    pub resumed: bool,
+    /// Imported from a run folder (no job of its own produced it).
+    pub imported: bool,
+}
+
 const SELECT: &str = "SELECT s.id, s.spec, s.summary, s.job_id, s.created_at, s.updated_at,
         j.status AS job_status, j.error AS job_error,
         (SELECT group_concat(f.name, char(10)) FROM study_figures f WHERE f.study_id = s.id)
@@ -147,8 +198,8 @@ impl Store {
         Ok(Page::of(items, page, |s: &Study| s.id))
     }
 
-    /// Deletes a finished study with its figures and job; a conflict while
-    /// its job is unfinished. (Its run folder is the job layer's.)
+    /// Deletes a finished study with its figures, runs and job (its runs'
+    /// jobs go with it); a conflict while its job or a run's is unfinished. (Its run folder is the job layer's.)
     pub async fn delete_study(&self, id: Uuid) -> StoreResult<()> {
         let mut tx = self.begin_write().await?;
         let key = id.to_string();
@@ -166,12 +217,14 @@ impl Store {
         refuse_if_in_use(
             &mut tx,
             &format!("study {id}"),
-            "j.id IN (SELECT job_id FROM studies WHERE id = ?1)",
+            "j.id IN (SELECT job_id FROM studies WHERE id = ?1)
+             OR j.parent_id IN (SELECT job_id FROM studies WHERE id = ?1)",
             &key,
         )
         .await?;
         for sql in [
             "DELETE FROM study_figures WHERE study_id = ?",
+            "DELETE FROM study_runs WHERE study_id = ?",
             "DELETE FROM studies WHERE id = ?",
         ] {
             sqlx::query(sql).bind(&key).execute(&mut *tx).await?;
@@ -179,6 +232,27 @@ impl Store {
         delete_finished_jobs(&mut tx, &job.into_iter().collect::<Vec<_>>()).await?;
         tx.commit().await?;
         Ok(())
+    }
+
+    /// Every stored run of a study, in plan order.
+    pub async fn study_runs(&self, id: Uuid) -> StoreResult<Vec<StoredRun>> {
+        let rows = sqlx::query(
+            "SELECT run, record, resumed, job_id IS NULL AS imported FROM study_runs
+             WHERE study_id = ? ORDER BY run",
+        )
+        .bind(id.to_string())
+        .fetch_all(self.pool())
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(StoredRun {
+                    run: r.try_get::<i64, _>("run")? as usize,
+                    record: json_col(r, "record")?.unwrap_or(serde_json::Value::Null),
+                    resumed: r.try_get::<i64, _>("resumed")? != 0,
+                    imported: r.try_get::<i64, _>("imported")? != 0,
+                })
+            })
+            .collect()
     }
 
     /// One stored figure of a study (`None` if the study has no such figure

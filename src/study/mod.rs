@@ -670,8 +670,15 @@ pub fn execute_with(
                     let spec = &plan.runs[i];
                     let resume = resumes[i].lock().ok().and_then(|mut r| r.take());
                     let checkpoint = checkpoints.join(spec.file_name());
-                    let Some(rec) = run_one(spec, factory, log, hooks.stop, &checkpoint, resume)
-                    else {
+                    let Some(rec) = run_one(
+                        spec,
+                        factory,
+                        log,
+                        &|_, _| {},
+                        hooks.stop,
+                        &checkpoint,
+                        resume,
+                    ) else {
                         return;
                     };
                     let path = dir.join(spec.file_name());
@@ -741,6 +748,81 @@ pub fn execute_with(
     })
 }
 
+/// What [`execute_run`] produced: the run's record, and whether it
+/// continued from a checkpoint of an earlier attempt.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SingleRun {
+    pub record: RunRecord,
+    pub resumed: bool,
+}
+
+/// Runs run `index` of the plan on its own (a server study's child job,
+/// on whichever worker takes it): continues from its checkpoint in the
+/// plan's folder if an earlier attempt on this machine left one, and
+/// checkpoints after every iteration; `on_iteration` gets each finished
+/// iteration's number and actual cost-to-go. `None` if `stop` stopped it (the
+/// checkpoint stays for the attempt that continues it). The caller removes
+/// the checkpoint ([`StudyPlan::checkpoint_path`]) once the record is safe.
+pub fn execute_run(
+    plan: &StudyPlan,
+    index: usize,
+    factory: &dyn ProblemFactory,
+    log: &(dyn Fn(&str) + Sync),
+    on_iteration: &(dyn Fn(usize, f64) + Sync),
+    stop: &(dyn Fn() -> bool + Sync),
+) -> anyhow::Result<Option<SingleRun>> {
+    let spec = plan.runs.get(index).ok_or_else(|| {
+        anyhow::anyhow!("run {index} is not in the plan ({} runs)", plan.runs.len())
+    })?;
+    let checkpoint = plan.checkpoint_path(index)?;
+    if let Some(dir) = checkpoint.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let resume = crate::checkpoint::load(&checkpoint, &spec.identity())?;
+    let resumed = resume.is_some();
+    Ok(
+        run_one(spec, factory, log, on_iteration, stop, &checkpoint, resume)
+            .map(|record| SingleRun { record, resumed }),
+    )
+}
+
+impl StudyPlan {
+    /// Where run `index` checkpoints: `checkpoints/<run file name>`.
+    pub fn checkpoint_path(&self, index: usize) -> anyhow::Result<PathBuf> {
+        let spec = self
+            .runs
+            .get(index)
+            .ok_or_else(|| anyhow::anyhow!("run {index} is not in the plan"))?;
+        Ok(self.checkpoints_dir().join(spec.file_name()))
+    }
+
+    /// Run `index`'s file in `runs/`, if a study of these settings left one
+    /// there (e.g. one begun by `execute_with`); errors if it holds a run
+    /// of other settings.
+    pub fn finished_on_disk(&self, index: usize) -> anyhow::Result<Option<RunRecord>> {
+        let spec = self
+            .runs
+            .get(index)
+            .ok_or_else(|| anyhow::anyhow!("run {index} is not in the plan"))?;
+        load_finished(&self.runs_dir().join(spec.file_name()), spec)
+    }
+
+    /// Writes run `index`'s file into `runs/` (atomically), as
+    /// [`execute_with`] does when a run finishes.
+    pub fn write_run_file(&self, index: usize, record: &RunRecord) -> anyhow::Result<()> {
+        let spec = self
+            .runs
+            .get(index)
+            .ok_or_else(|| anyhow::anyhow!("run {index} is not in the plan"))?;
+        let dir = self.runs_dir();
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        write_atomic(
+            &dir.join(spec.file_name()),
+            &serde_json::to_vec_pretty(record)?,
+        )
+    }
+}
+
 /// One-step prediction timings recorded by [`TimedTrainer`], per training.
 type Timings = Arc<Mutex<Vec<(Option<f64>, Option<f64>)>>>;
 
@@ -751,6 +833,7 @@ fn run_one(
     spec: &RunSpec,
     factory: &dyn ProblemFactory,
     log: &(dyn Fn(&str) + Sync),
+    on_iteration: &(dyn Fn(usize, f64) + Sync),
     stop: &(dyn Fn() -> bool + Sync),
     checkpoint: &Path,
     resume: Option<RunCheckpoint>,
@@ -790,6 +873,7 @@ fn run_one(
             resume.map(|r| r.state),
             &mut |p| {
                 if p.stage == Stage::Rollout && p.step == 1 {
+                    on_iteration(p.iteration, p.value.unwrap_or(f64::NAN));
                     log(&format!(
                         "{name}: iteration {}/{iterations}: actual cost-to-go {:.2} ({:.0} s so far)",
                         p.iteration,

@@ -206,11 +206,20 @@ async fn sigterm_shuts_down_gracefully() {
     s.child.wait().unwrap();
 }
 
-/// A study killed (SIGKILL) after some of its runs finished resumes from
-/// them when its job is requeued: the finished runs' files in its folder
-/// beside the database are reused, not recomputed.
+/// The parts of study job `job` (its `study_run` jobs).
+pub(crate) async fn study_runs(c: &reqwest::Client, base: &str, job: &str) -> Vec<Value> {
+    let (st, list) = get(c, format!("{base}/v1/jobs?parent_id={job}&limit=1000")).await;
+    assert_eq!(st, 200, "{list}");
+    list["items"].as_array().unwrap().clone()
+}
+
+/// A study killed (SIGKILL) after some of its runs finished (issue 15:
+/// a study fans out into one job per run): the finished runs stay stored
+/// and are not recomputed (their jobs keep their first attempt and finish
+/// time), the run in progress is retried, the study completes with each
+/// run counted once.
 #[tokio::test]
-async fn sigkill_mid_study_resumes_from_finished_runs() {
+async fn sigkill_mid_study_keeps_its_finished_runs() {
     let dir = tempfile::tempdir().unwrap();
     let db = format!("sqlite://{}", dir.path().join("study.db").display());
     let c = reqwest::Client::new();
@@ -227,68 +236,61 @@ async fn sigkill_mid_study_resumes_from_finished_runs() {
     assert_eq!(st, 202, "{acc}");
     let job = acc["job"]["id"].as_str().unwrap().to_string();
     let study = acc["study"]["id"].as_str().unwrap().to_string();
-    // Kill once a run has finished (or, if the study was very fast, after
-    // it finished: then there is nothing to resume and the check is weaker).
+    // Kill once a run has finished and before the last has.
     let deadline = Instant::now() + Duration::from_secs(300);
-    let mut finished_before_kill = 0;
-    loop {
-        let (_, j) = get(&c, format!("{}/v1/jobs/{job}", s.base)).await;
-        let step = j["progress"]["step"].as_u64().unwrap_or(0);
-        if j["status"] == "succeeded" {
-            break;
+    let finished_before: Vec<Value> = loop {
+        let runs = study_runs(&c, &s.base, &job).await;
+        let done: Vec<Value> = runs
+            .iter()
+            .filter(|r| r["status"] == "succeeded")
+            .cloned()
+            .collect();
+        if !done.is_empty() {
+            assert!(
+                done.len() < 4,
+                "every run finished before the kill: {runs:?}"
+            );
+            break done;
         }
-        if j["status"] == "running" && step >= 1 {
-            finished_before_kill = step;
-            break;
-        }
-        assert!(Instant::now() < deadline, "{j}");
+        assert!(Instant::now() < deadline, "{runs:?}");
         tokio::time::sleep(Duration::from_millis(5)).await;
-    }
+    };
     s.child.kill().expect("SIGKILL");
     s.child.wait().unwrap();
-    let runs_dir = dir
-        .path()
-        .join("study.db.studies")
-        .join(&study)
-        .join("runs");
-    let on_disk = std::fs::read_dir(&runs_dir).map_or(0, |d| {
-        d.filter_map(Result::ok)
-            .filter(|e| e.file_name().to_string_lossy().ends_with(".json"))
-            .count()
-    });
 
     let mut s = start(&db);
-    let deadline = Instant::now() + Duration::from_secs(300);
-    let j = loop {
-        let (_, j) = get(&c, format!("{}/v1/jobs/{job}", s.base)).await;
-        if j["status"] == "succeeded" || j["status"] == "failed" {
-            break j;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "study did not complete after restart: {j}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    let j = wait_done(&c, &s, &job).await;
     assert_eq!(j["status"], "succeeded", "{j}");
-    eprintln!(
-        "study crash test: {finished_before_kill} runs reported and {on_disk} on disk at the kill; result {}",
-        j["result"]
+    assert_eq!(
+        j["attempts"], 1,
+        "the study's own job was parked, not held: {j}"
     );
-    if finished_before_kill > 0 {
-        assert_eq!(j["attempts"], 2, "{j}");
+    assert_eq!(j["result"]["runs"], 4, "{j}");
+    assert_eq!(j["result"]["runs_computed"], 4, "{j}");
+    assert_eq!(j["progress"]["step"], 4, "{j}");
+    let runs = study_runs(&c, &s.base, &job).await;
+    assert_eq!(runs.len(), 4, "one job per run, none added: {runs:?}");
+    for r in &runs {
+        assert_eq!(r["status"], "succeeded", "{r}");
+        assert_eq!(r["kind"], "study_run", "{r}");
+        assert_eq!(r["parent_id"], job.as_str(), "{r}");
+        assert_eq!(r["result"]["stored"], true, "each run stored once: {r}");
+    }
+    for before in &finished_before {
+        let after = runs.iter().find(|r| r["id"] == before["id"]).unwrap();
+        assert_eq!(after["attempts"], 1, "{after}");
         assert_eq!(
-            j["result"]["runs_reused"].as_u64().unwrap(),
-            on_disk as u64,
-            "every run finished before the kill is reused: {j}"
-        );
-        assert!(on_disk as u64 >= finished_before_kill, "{j}");
-        assert_eq!(
-            j["result"]["runs_computed"].as_u64().unwrap() + on_disk as u64,
-            4,
-            "{j}"
+            after["finished_at"], before["finished_at"],
+            "not recomputed: {after}"
         );
     }
+    eprintln!(
+        "study crash test: {} of 4 runs finished at the kill; attempts {:?}",
+        finished_before.len(),
+        runs.iter()
+            .map(|r| r["attempts"].as_u64())
+            .collect::<Vec<_>>()
+    );
     let (st, sum) = get(&c, format!("{}/v1/studies/{study}/summary", s.base)).await;
     assert_eq!(st, 200, "{sum}");
     assert_eq!(sum["groups"][0]["runs"], 4, "{sum}");
@@ -438,8 +440,11 @@ async fn sigkill_mid_study_run_resumes_from_its_checkpoint() {
     let mut s = start(&db);
     let j = wait_done(&c, &s, &job).await;
     assert_eq!(j["status"], "succeeded", "{j}");
-    assert_eq!(j["attempts"], 2, "{j}");
     assert_eq!(j["result"]["runs_resumed"], 1, "{j}");
+    let runs = study_runs(&c, &s.base, &job).await;
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    assert_eq!(runs[0]["attempts"], 2, "{runs:?}");
+    assert_eq!(runs[0]["result"]["resumed"], true, "{runs:?}");
     assert!(!checkpoint.exists());
 
     let (st, acc) = post(&c, format!("{}/v1/studies", s.base), &spec).await;

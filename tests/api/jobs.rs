@@ -141,3 +141,150 @@ async fn cancel_and_list_jobs() {
     assert_eq!(s, 400, "{e}");
     app.shutdown().await;
 }
+
+/// Parts (issue 15, item 3; the protocol of a study's runs): a parent that
+/// enqueued its children and parked holds no lease, so the reaper leaves it
+/// alone however long its children take; the commit of the last child
+/// queues it again, without counting a second attempt. Reference: the job
+/// state machine in `store::jobs`' module docs.
+#[tokio::test]
+async fn a_parked_parent_is_woken_by_its_last_child() {
+    use pilcod::store::jobs::{
+        Progress, children_tx, complete_tx, enqueue_child_tx, wait_for_children_tx, wake_parent_tx,
+    };
+    let (_dir, store) = temp_store().await;
+    let parent = store.enqueue_job("parent", &json!({}), 2).await.unwrap();
+    let p = store.claim_next_job("wp", 1).await.unwrap().unwrap();
+    assert_eq!((p.id, p.attempt), (parent, 1));
+    let progress = |step| Progress {
+        stage: "parts finished".into(),
+        step,
+        of: Some(2),
+        value: None,
+    };
+    let mut tx = store.begin_write().await.unwrap();
+    let mut kids = Vec::new();
+    for i in 0..2 {
+        kids.push(
+            enqueue_child_tx(&mut tx, "child", &json!({ "i": i }), 3, Some(parent))
+                .await
+                .unwrap(),
+        );
+    }
+    wait_for_children_tx(&mut tx, parent, "wp", &progress(0))
+        .await
+        .unwrap();
+    let children = children_tx(&mut tx, parent).await.unwrap();
+    assert_eq!(children.iter().map(|c| c.id).collect::<Vec<_>>(), kids);
+    assert_eq!(children[1].payload, json!({ "i": 1 }));
+    tx.commit().await.unwrap();
+
+    // Parked: running, no lease; its 1 ms lease is long gone, yet the
+    // reaper does not requeue (or fail) it.
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    let r = store.requeue_expired().await.unwrap();
+    assert!(r.requeued.is_empty() && r.failed.is_empty(), "{r:?}");
+    let j = store.get_job(parent).await.unwrap();
+    assert_eq!(j.status, JobStatus::Running);
+    assert_eq!(j.lease_owner, None);
+    assert_eq!(j.parent_id, None);
+
+    for (k, &kid) in kids.iter().enumerate() {
+        let c = store.claim_next_job("wc", 60_000).await.unwrap().unwrap();
+        assert_eq!(c.id, kid, "children are claimed in order");
+        assert_eq!(store.get_job(kid).await.unwrap().parent_id, Some(parent));
+        let mut tx = store.begin_write().await.unwrap();
+        complete_tx(&mut tx, kid, "wc", &json!({}), None)
+            .await
+            .unwrap();
+        let last = k == kids.len() - 1;
+        assert!(
+            wake_parent_tx(&mut tx, parent, &progress(k as u64 + 1), last)
+                .await
+                .unwrap()
+        );
+        tx.commit().await.unwrap();
+        let j = store.get_job(parent).await.unwrap();
+        assert_eq!(j.progress.unwrap().step, k as u64 + 1);
+        let want = if last {
+            JobStatus::Queued
+        } else {
+            JobStatus::Running
+        };
+        assert_eq!(j.status, want);
+    }
+    // Claimed again for its final step, still on its first attempt.
+    let p = store.claim_next_job("wp2", 60_000).await.unwrap().unwrap();
+    assert_eq!((p.id, p.attempt), (parent, 1));
+}
+
+/// Cancelling a parked parent ends it at once (no worker holds it to see
+/// the flag) and cancels its parts: a queued one at once, a running one by
+/// its flag; a part that fails fails its parent and cancels the others.
+#[tokio::test]
+async fn parts_follow_their_parent_and_fail_it() {
+    use pilcod::store::jobs::{Progress, enqueue_child_tx, wait_for_children_tx};
+    let (_dir, store) = temp_store().await;
+    let park = |store: Store, parts: usize| async move {
+        let parent = store.enqueue_job("parent", &json!({}), 2).await.unwrap();
+        let p = store.claim_next_job("wp", 60_000).await.unwrap().unwrap();
+        assert_eq!(p.id, parent);
+        let mut tx = store.begin_write().await.unwrap();
+        let mut kids = Vec::new();
+        for i in 0..parts {
+            kids.push(
+                enqueue_child_tx(&mut tx, "child", &json!({ "i": i }), 3, Some(parent))
+                    .await
+                    .unwrap(),
+            );
+        }
+        wait_for_children_tx(&mut tx, parent, "wp", &Progress::default())
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+        (parent, kids)
+    };
+
+    // Cancel: one part running, one queued.
+    let (parent, kids) = park(store.clone(), 2).await;
+    let c = store.claim_next_job("wc", 60_000).await.unwrap().unwrap();
+    assert_eq!(c.id, kids[0]);
+    let j = store.cancel_job(parent).await.unwrap();
+    assert_eq!(j.status, JobStatus::Cancelled);
+    let running = store.get_job(kids[0]).await.unwrap();
+    assert_eq!(running.status, JobStatus::Running);
+    assert!(running.cancel_requested);
+    let queued = store.get_job(kids[1]).await.unwrap();
+    assert_eq!(queued.status, JobStatus::Cancelled);
+    assert!(
+        store
+            .finish_job(kids[0], "wc", JobStatus::Cancelled, None)
+            .await
+            .unwrap()
+    );
+
+    // Failure: the first part fails, the parent fails naming it, the other
+    // part (queued) is cancelled.
+    let (parent, kids) = park(store.clone(), 2).await;
+    let c = store.claim_next_job("wc", 60_000).await.unwrap().unwrap();
+    assert_eq!(c.id, kids[0]);
+    assert!(
+        store
+            .finish_job(kids[0], "wc", JobStatus::Failed, Some("disk full"))
+            .await
+            .unwrap()
+    );
+    let p = store.get_job(parent).await.unwrap();
+    assert_eq!(p.status, JobStatus::Failed);
+    let err = p.error.unwrap();
+    assert!(
+        err.contains(&kids[0].to_string()) && err.contains("disk full"),
+        "{err}"
+    );
+    assert_eq!(
+        store.get_job(kids[1]).await.unwrap().status,
+        JobStatus::Cancelled
+    );
+    // Nothing is left for a worker.
+    assert!(store.claim_next_job("wc", 60_000).await.unwrap().is_none());
+}

@@ -138,3 +138,99 @@ async fn worker_processes_share_the_queue_and_survive_a_sigkill() {
     stop(w2);
     stop(api);
 }
+
+/// Studies fan out (issue 15, item 3): one API process and two worker
+/// processes on one SQLite file run a 6-run study; one worker is SIGKILLed
+/// while it runs a run. The study completes, every run is one job that
+/// succeeded with its record stored exactly once, the killed run was rerun
+/// by the other worker, and both workers held runs' leases.
+#[tokio::test]
+async fn a_study_fans_out_over_worker_processes_and_survives_a_sigkill() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}", dir.path().join("fan.db").display());
+    let c = reqwest::Client::new();
+    let (api, ready) = start_process(
+        &["serve", "--bind", "127.0.0.1:0", "--workers", "0"],
+        &db,
+        "pilcod serving",
+    );
+    let base = format!("http://{}", ready["addr"].as_str().expect("addr"));
+    let (w1, _) = start_process(&["worker", "--workers", "1"], &db, "pilcod worker running");
+    let (w2, _) = start_process(&["worker", "--workers", "1"], &db, "pilcod worker running");
+    let (p1, p2) = (w1.id(), w2.id());
+    let (st, acc) = post(
+        &c,
+        format!("{base}/v1/studies"),
+        &json!({"system": "pendulum", "methods": ["standard"], "seeds": 6, "iterations": 3,
+                "horizon": 15,
+                "policy_budget": {"line_searches": 6, "evaluations": 12},
+                "train_budget": {"line_searches": 20, "evaluations": 40}}),
+    )
+    .await;
+    assert_eq!(st, 202, "{acc}");
+    let job = acc["job"]["id"].as_str().unwrap().to_string();
+    let study = acc["study"]["id"].as_str().unwrap().to_string();
+
+    // Both workers hold a run's lease at some point; kill the first while
+    // it holds one (after the second was seen).
+    let mut seen = (false, false);
+    let mut victim = None;
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while victim.is_none() {
+        assert!(
+            Instant::now() < deadline,
+            "the workers never both ran a run"
+        );
+        let runs = crate::crash::study_runs(&c, &base, &job).await;
+        for j in runs.iter().filter(|j| j["status"] == "running") {
+            seen.0 |= pid_in(&j["lease_owner"], p1);
+            seen.1 |= pid_in(&j["lease_owner"], p2);
+            if seen.1 && pid_in(&j["lease_owner"], p1) {
+                victim = Some(j["id"].as_str().unwrap().to_string());
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    stop(w1);
+    let victim = victim.unwrap();
+
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let j = loop {
+        let (_, j) = get(&c, format!("{base}/v1/jobs/{job}")).await;
+        if matches!(
+            j["status"].as_str(),
+            Some("succeeded" | "failed" | "cancelled")
+        ) {
+            break j;
+        }
+        assert!(Instant::now() < deadline, "study did not complete: {j}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(j["status"], "succeeded", "{j}");
+    assert_eq!(j["result"]["runs"], 6, "{j}");
+    assert_eq!(j["progress"]["step"], 6, "{j}");
+    assert!(pid_in(&j["worker"], p2), "the survivor aggregated: {j}");
+    let runs = crate::crash::study_runs(&c, &base, &job).await;
+    assert_eq!(runs.len(), 6, "one job per run: {runs:?}");
+    let mut indices: Vec<u64> = Vec::new();
+    for r in &runs {
+        assert_eq!(r["status"], "succeeded", "{r}");
+        assert_eq!(r["result"]["stored"], true, "stored once: {r}");
+        indices.push(r["result"]["run"].as_u64().unwrap());
+    }
+    indices.sort();
+    assert_eq!(indices, (0..6).collect::<Vec<_>>(), "every run once");
+    let killed = runs.iter().find(|r| r["id"] == victim.as_str()).unwrap();
+    assert_eq!(killed["attempts"], 2, "killed once, rerun once: {killed}");
+    assert!(pid_in(&killed["worker"], p2), "{killed}");
+    let (st, sum) = get(&c, format!("{base}/v1/studies/{study}/summary")).await;
+    assert_eq!(st, 200, "{sum}");
+    assert_eq!(sum["groups"][0]["runs"], 6, "{sum}");
+    assert_eq!(
+        sum["groups"][0]["seeds"],
+        json!([1, 2, 3, 4, 5, 6]),
+        "{sum}"
+    );
+    stop(w2);
+    stop(api);
+}

@@ -99,6 +99,7 @@ pub async fn list(State(app): State<AppState>) -> PageResult {
             None,
             None,
             None,
+            None,
             &PageRequest {
                 limit: LIST_LIMIT,
                 before: None,
