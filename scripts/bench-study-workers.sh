@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# Issue 15's speed check: a study of 8 short runs with one and with two
+# single-slot `pilcod worker` processes (and an API-only `pilcod serve
+# --workers 0`) on one SQLite file; prints the wall time of each and the
+# speed-up. The study fans out into one job per run, so two workers should
+# take about half the time on a machine with two free cores.
+#
+#   scripts/bench-study-workers.sh                 # 1 and 2 workers, 8 runs
+#   WORKERS="1 2 4" RUNS=8 scripts/bench-study-workers.sh
+#
+# Uses $PILCOD if set, else target/release/pilcod (build it first with
+# `cargo build --release`; a debug binary works too, slower).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bin=${PILCOD:-target/release/pilcod}
+[ -x "$bin" ] || { echo "no pilcod binary at $bin (cargo build --release, or set PILCOD)" >&2; exit 2; }
+workers=${WORKERS:-"1 2"}
+runs=${RUNS:-8}
+study='{"system": "pendulum", "methods": ["standard"], "seeds": '"$runs"', "iterations": 3,
+        "horizon": 30, "policy_budget": {"line_searches": 15, "evaluations": 30},
+        "train_budget": {"line_searches": 50, "evaluations": 100}}'
+
+pids=()
+cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; wait 2>/dev/null || true; }
+trap cleanup EXIT
+
+# Starts "$@" with JSON logs into $log and waits for the line whose message is $ready.
+start() {
+    local ready=$1 log=$2; shift 2
+    "$bin" "$@" --log-format json 2>"$log" >/dev/null &
+    pids+=($!)
+    for _ in $(seq 600); do
+        grep -q "\"message\":\"$ready\"" "$log" 2>/dev/null && return 0
+        sleep 0.1
+    done
+    echo "pilcod $* did not log '$ready' (see $log)" >&2; exit 1
+}
+
+declare -A wall
+for n in $workers; do
+    dir=$(mktemp -d)
+    export PILCOD_DATABASE_URL="sqlite://$dir/bench.db"
+    start "pilcod serving" "$dir/api.log" serve --bind 127.0.0.1:0 --workers 0
+    addr=$(grep '"message":"pilcod serving"' "$dir/api.log" | head -1 | jq -r '.addr // .fields.addr')
+    for i in $(seq "$n"); do
+        start "pilcod worker running" "$dir/worker$i.log" worker --workers 1
+    done
+    t0=$(date +%s.%N)
+    job=$(curl -sf "http://$addr/v1/studies" -H 'content-type: application/json' -d "$study" | jq -r .job.id)
+    while :; do
+        status=$(curl -sf "http://$addr/v1/jobs/$job" | jq -r .status)
+        case $status in
+            succeeded) break ;;
+            failed|cancelled) echo "study $status" >&2; curl -s "http://$addr/v1/jobs/$job" >&2; exit 1 ;;
+        esac
+        sleep 0.2
+    done
+    t1=$(date +%s.%N)
+    wall[$n]=$(echo "$t1 - $t0" | bc -l)
+    owners=$(curl -sf "http://$addr/v1/jobs?parent_id=$job&limit=1000" | jq -r '[.items[].worker | split("/")[1] | split(".")[0]] | unique | length')
+    printf '%s worker process(es): %d runs in %.1f s (runs taken by %s processes)\n' "$n" "$runs" "${wall[$n]}" "$owners"
+    cleanup; pids=()
+    rm -rf "$dir"
+done
+first=${workers%% *}
+for n in $workers; do
+    [ "$n" = "$first" ] && continue
+    printf 'speed-up %s → %s workers: %.2f×\n' "$first" "$n" "$(echo "${wall[$first]} / ${wall[$n]}" | bc -l)"
+done
