@@ -33,8 +33,10 @@ pub struct WorkerEnv {
     pub models: super::models::ModelCache,
 }
 
-/// How often idle workers look for jobs even without a wake-up.
-const IDLE_POLL: Duration = Duration::from_millis(1000);
+/// How often idle workers look for jobs even without a wake-up: what
+/// finds the jobs another process enqueued (a study's runs, for the worker
+/// processes beside the one that fanned it out). An idle poll is one read.
+const IDLE_POLL: Duration = Duration::from_millis(250);
 
 /// Runs the reaper and `n` workers until `shutdown` is cancelled and every
 /// worker has stopped (running jobs are asked to stop and are released back

@@ -408,12 +408,22 @@ impl Store {
     }
 
     /// Claims the oldest queued job for `worker` with a lease of `lease_ms`:
-    /// one statement, so two workers can never claim the same job.
+    /// one statement, so two workers can never claim the same job (a read
+    /// first, so an empty queue costs no write transaction).
     pub async fn claim_next_job(
         &self,
         worker: &str,
         lease_ms: i64,
     ) -> StoreResult<Option<ClaimedJob>> {
+        // An idle queue is seen with a read, so that polling workers never
+        // take the write lock (and never delay a client's write) for nothing.
+        let queued: Option<i64> =
+            sqlx::query_scalar("SELECT 1 FROM jobs WHERE status = 'queued' LIMIT 1")
+                .fetch_optional(self.pool())
+                .await?;
+        if queued.is_none() {
+            return Ok(None);
+        }
         let now = now_text();
         let mut tx = self.begin_write().await?;
         let row = sqlx::query(
