@@ -17,7 +17,7 @@ use tracing::{Instrument, error, info, info_span, warn};
 use uuid::Uuid;
 
 use super::queue::JobQueue;
-use super::{JobContext, JobError, StopReason, handlers};
+use super::{Done, JobContext, JobError, StopReason, handlers};
 use crate::config::Config;
 use crate::store::Store;
 use crate::store::jobs::{ClaimedJob, Heartbeat, JobStatus};
@@ -33,8 +33,10 @@ pub struct WorkerEnv {
     pub models: super::models::ModelCache,
 }
 
-/// How often idle workers look for jobs even without a wake-up.
-const IDLE_POLL: Duration = Duration::from_millis(1000);
+/// How often idle workers look for jobs even without a wake-up: what
+/// finds the jobs another process enqueued (a study's runs, for the worker
+/// processes beside the one that fanned it out). An idle poll is one read.
+const IDLE_POLL: Duration = Duration::from_millis(250);
 
 /// Runs the reaper and `n` workers until `shutdown` is cancelled and every
 /// worker has stopped (running jobs are asked to stop and are released back
@@ -147,9 +149,15 @@ async fn run_one(env: &WorkerEnv, worker: &str, job: ClaimedJob, shutdown: &Canc
     let _enter = span.enter();
 
     let label = match &outcome {
-        Ok(()) => {
+        Ok(Done::Completed) => {
             info!(seconds = started.elapsed().as_secs_f64(), "job succeeded");
             "succeeded"
+        }
+        Ok(Done::Waiting { children }) => {
+            info!(children, "job waits for its parts");
+            // Wake idle workers for the children just enqueued.
+            env.wake.notify_waiters();
+            "waiting"
         }
         Err(JobError::Stopped) => match ctx.stop_reason() {
             Some(StopReason::Shutdown) => {
