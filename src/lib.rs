@@ -17,7 +17,10 @@
 //!   stream and the HTML dashboard that renders what the API answers).
 //! - `experiment`, `study`, `checkpoint`: the learning loop on the built-in
 //!   systems from the command line; a run checkpoints after every iteration
-//!   and a killed run resumes from its last finished one.
+//!   and a killed run resumes from its last finished one. A study's
+//!   options are one [`study::StudySpec`], from the command line or a
+//!   request alike.
+//! - `stored`: decoding the Σ_κ options of rows written by earlier versions.
 
 pub mod checkpoint;
 pub mod config;
@@ -28,6 +31,7 @@ pub mod jobs;
 pub mod sim;
 pub mod startup;
 pub mod store;
+pub mod stored;
 pub mod study;
 
 #[cfg(test)]

@@ -26,11 +26,11 @@ use super::relations::RelationDto;
 use super::{bounds, validate};
 use crate::config::Config;
 use crate::jobs::JobKind;
-use crate::jobs::studies::{FIGURES, StudySpec, cli_defaults};
+use crate::jobs::studies::FIGURES;
 use crate::sim::{self, Variant};
 use crate::store::StoreError;
 use crate::store::studies::Study;
-use crate::study::StudyPlan;
+use crate::study::{StudyPlan, StudySpec};
 
 /// A new study: the options of `pilcod study` (each absent one takes the
 /// command line's default).
@@ -206,9 +206,8 @@ fn at_least_one(field: &str, n: usize) -> ApiResult<()> {
 fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     let system = sim::by_name(&body.system, Variant::Paper)
         .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
-    let d = cli_defaults(&body.system, ".".into()).map_err(ApiError::internal)?;
     // The command line's defaults for this system (its scenario's, if any).
-    let o = d.loop_options().map_err(ApiError::internal)?;
+    let d = StudySpec::defaults(&body.system).map_err(ApiError::internal)?;
     let methods: Vec<String> = match &body.methods {
         None => d.methods.clone(),
         Some(m) if m.is_empty() => {
@@ -252,7 +251,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
             "first_seed: first_seed + seeds overflows",
         ));
     }
-    let iterations = body.iterations.unwrap_or(o.iterations);
+    let iterations = body.iterations.unwrap_or(d.iterations);
     at_least_one("iterations", iterations)?;
     validate::limit("iterations", iterations, config.max_iterations)?;
     let sigma_kappa = match &body.sigma_kappa {
@@ -282,7 +281,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         ));
     }
     let relations = match &body.relations {
-        None => d.relation.clone(),
+        None => d.relations.clone(),
         Some(list) if list.is_empty() => {
             return Err(ApiError::invalid(
                 "invalid_value",
@@ -334,7 +333,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
             config.max_horizon,
         )?;
     }
-    let initial_rollouts = body.initial_rollouts.unwrap_or(o.initial_rollouts);
+    let initial_rollouts = body.initial_rollouts.unwrap_or(d.initial_rollouts);
     at_least_one("initial_rollouts", initial_rollouts)?;
     validate::limit(
         "initial_rollouts",
@@ -344,14 +343,14 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     let (pls, pev) = budget(
         "policy_budget",
         &body.policy_budget,
-        o.policy_line_searches,
-        o.policy_evaluations,
+        d.policy_line_searches,
+        d.policy_evaluations,
     )?;
     let (tls, tev) = budget(
         "train_budget",
         &body.train_budget,
-        o.train_line_searches,
-        o.train_evaluations,
+        d.train_line_searches,
+        d.train_evaluations,
     )?;
     let sparse = sparse_settings(
         body.sparse.as_ref().map(Option::as_ref),
@@ -367,7 +366,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     let threads = body.threads.unwrap_or(1);
     at_least_one("threads", threads)?;
     validate::limit("threads (the machine's cores)", threads, cores)?;
-    let fresh_starts = body.fresh_starts.unwrap_or(o.fresh_starts);
+    let fresh_starts = body.fresh_starts.unwrap_or(d.fresh_starts);
     validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
     let mut spec = StudySpec {
         system: body.system.clone(),
@@ -389,8 +388,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         relations,
     };
     // The plan the job will run: the CLI's own checks, and the run count.
-    let args = spec.to_args(".".into()).map_err(ApiError::internal)?;
-    let plan = StudyPlan::from_args(&args)
+    let plan = StudyPlan::new(&spec, ".".into())
         .map_err(|e| ApiError::invalid("invalid_spec", format!("{e:#}")))?;
     spec.runs = plan.runs.len();
     let total = spec.runs.saturating_mul(iterations);

@@ -53,8 +53,8 @@ pub struct ExperimentSpec {
     pub train_evaluations: u64,
     /// Σ_κ of the reconstructed states (rows from before this option:
     /// learned; rows from before the one Σ_κ shape: `{"fixed_variance": v}`
-    /// and `{"inflate": f}`, read by [`super::stored::kappa`]).
-    #[serde(default, deserialize_with = "super::stored::kappa")]
+    /// and `{"inflate": f}`, read by [`crate::stored::kappa`]).
+    #[serde(default, deserialize_with = "crate::stored::kappa")]
     pub sigma_kappa: Kappa,
     /// FITC above a training-set size; `None`: full GPs throughout. Rows from
     /// before this option ran with [`SparseOptions::default`], so that is

@@ -17,7 +17,6 @@ pub mod handlers;
 pub mod models;
 pub mod policies;
 pub mod queue;
-pub mod stored;
 pub mod studies;
 pub mod train;
 pub mod worker;

@@ -44,8 +44,8 @@ pub struct ModelRequest {
     /// Σ_κ per reconstructed state, one for all, or none for learned
     /// everywhere ([`ModelSpec::kappa`]). Rows from before the one Σ_κ
     /// shape hold `"learned"`, `{"fixed_std": [σ…]}` or `{"inflate": f}`
-    /// ([`super::stored::model_kappa`]).
-    #[serde(deserialize_with = "super::stored::model_kappa")]
+    /// ([`crate::stored::model_kappa`]).
+    #[serde(deserialize_with = "crate::stored::model_kappa")]
     pub kappa: Vec<Kappa>,
     /// Training budget: L-BFGS line searches, objective evaluations and
     /// restarts per optimisation.

@@ -25,116 +25,23 @@
 //! A study begun by a server from before the fan-out resumes from the run
 //! files its folder holds (`runs/`), imported on the first claim.
 
-use std::path::PathBuf;
-
-use clap::Parser;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use uuid::Uuid;
 
 use super::worker::WorkerEnv;
 use super::{Done, JobContext, JobError, JobKind, StopReason, run_cpu};
-use crate::core::gp::sparse::SparseOptions;
 use crate::store::StoreError;
 use crate::store::jobs::{Progress, complete_tx};
 use crate::store::studies::{Study, insert_run_tx, stored_runs_tx};
 use crate::study::problem::BuiltinFactory;
 use crate::study::{
-    Outcome, RunRecord, StudyArgs, StudyPlan, execute_run, summarise, write_outputs,
+    Outcome, RunRecord, StudyPlan, StudySpec, execute_run, summarise, write_outputs,
 };
 
 /// The figures `study::write_outputs` writes, by file name: what
 /// `GET /v1/studies/{id}/figures/{name}` serves.
 pub const FIGURES: [&str; 2] = ["cost_to_go.svg", "solved.svg"];
-
-/// A study's settings, as stored in `studies.spec`: every option resolved
-/// (defaults included), so a resumed job runs with exactly the settings its
-/// finished runs were made with.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StudySpec {
-    pub system: String,
-    /// Method names (standard, integral, derivative), in the figures' order.
-    pub methods: Vec<String>,
-    pub seeds: u64,
-    pub first_seed: u64,
-    pub iterations: usize,
-    /// Σ_κ options (rows from before the one Σ_κ shape hold the CLI's
-    /// strings, `learned`, `1e-8`, `x100`: [`super::stored::kappa_list`]).
-    #[serde(deserialize_with = "super::stored::kappa_list")]
-    pub sigma_kappa: Vec<crate::core::relations::Kappa>,
-    pub horizon: Option<usize>,
-    pub initial_rollouts: usize,
-    pub policy_line_searches: u64,
-    pub policy_evaluations: u64,
-    pub train_line_searches: u64,
-    pub train_evaluations: u64,
-    /// `None`: full GPs throughout.
-    pub sparse: Option<SparseOptions>,
-    /// Threads the runs are spread over.
-    pub threads: usize,
-    /// Fresh policy starts per iteration (specs from before this option: 0).
-    #[serde(default)]
-    pub fresh_starts: usize,
-    /// Runs in the plan (seeds × (method, Σ_κ option) pairs).
-    pub runs: usize,
-    /// Relations of the reconstructed methods' pairs (specs from before
-    /// this option: eq. 8's trapezoid).
-    #[serde(default = "default_relations")]
-    pub relations: Vec<crate::core::relations::Relation>,
-}
-
-fn default_relations() -> Vec<crate::core::relations::Relation> {
-    vec![crate::core::relations::Relation::Trapezoid]
-}
-
-/// `pilcod study`'s own defaults (its clap attributes), so the API's
-/// defaults cannot drift from the command line's.
-#[derive(Debug, Parser)]
-struct StudyCommand {
-    #[command(flatten)]
-    args: StudyArgs,
-}
-
-/// The arguments `pilcod study <system> --out <out>` would run with.
-pub fn cli_defaults(system: &str, out: PathBuf) -> anyhow::Result<StudyArgs> {
-    let mut args = StudyCommand::try_parse_from(["study", "pendulum", "--out", "."])?.args;
-    args.system = system.to_string();
-    args.out = out;
-    Ok(args)
-}
-
-impl StudySpec {
-    /// The command-line arguments of this study, writing into `out`.
-    pub fn to_args(&self, out: PathBuf) -> anyhow::Result<StudyArgs> {
-        let mut a = cli_defaults(&self.system, out)?;
-        a.methods = self.methods.clone();
-        a.seeds = self.seeds;
-        a.first_seed = self.first_seed;
-        a.iterations = Some(self.iterations);
-        a.sigma_kappa = self.sigma_kappa.clone();
-        a.relation = self.relations.clone();
-        a.threads = Some(self.threads);
-        a.horizon = self.horizon;
-        a.initial_rollouts = Some(self.initial_rollouts);
-        a.policy_line_searches = Some(self.policy_line_searches);
-        a.policy_evaluations = Some(self.policy_evaluations);
-        a.train_line_searches = Some(self.train_line_searches);
-        a.train_evaluations = Some(self.train_evaluations);
-        match self.sparse {
-            Some(s) => {
-                a.no_sparse = false;
-                a.sparse_threshold = Some(s.threshold);
-                a.inducing = Some(s.inducing);
-                a.sparse_subset = Some(s.subset);
-                a.sparse_seed = Some(s.seed);
-            }
-            None => a.no_sparse = true,
-        }
-        a.fresh_starts = Some(self.fresh_starts);
-        a.summary_only = false;
-        Ok(a)
-    }
-}
 
 /// The run folder of study `id` under the server's studies directory.
 pub fn folder(config: &crate::config::Config, id: Uuid) -> std::path::PathBuf {
@@ -185,10 +92,8 @@ async fn load_plan(env: &WorkerEnv, id: Uuid) -> Result<(Study, StudyPlan), JobE
     let study = env.store.get_study(id).await?;
     let spec: StudySpec =
         serde_json::from_value(study.spec.clone()).map_err(internal("study spec"))?;
-    let args = spec
-        .to_args(folder(&env.config, id))
-        .map_err(JobError::Internal)?;
-    let mut plan = StudyPlan::from_args(&args).map_err(|e| JobError::Failed(format!("{e:#}")))?;
+    let mut plan = StudyPlan::new(&spec, folder(&env.config, id))
+        .map_err(|e| JobError::Failed(format!("{e:#}")))?;
     plan.command = format!("pilcod serve: POST /v1/studies (study {id})");
     Ok((study, plan))
 }

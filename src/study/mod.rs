@@ -68,32 +68,31 @@ pub struct StudyArgs {
     /// Built-in system: pendulum, pendulum-pilco, cartpole, unicycle.
     pub system: String,
     /// Model methods to compare (comma-separated).
-    #[arg(
-        long,
-        value_delimiter = ',',
-        default_value = "standard,integral,derivative"
-    )]
-    pub methods: Vec<String>,
-    /// Number of seeds per (method, Σ_κ option); seeds are first-seed … first-seed + K − 1.
-    #[arg(long, default_value_t = 10)]
-    pub seeds: u64,
-    /// The first seed.
-    #[arg(long, default_value_t = 1)]
-    pub first_seed: u64,
+    /// [default: standard,integral,derivative]
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Option<Vec<String>>,
+    /// Number of seeds per (method, Σ_κ option); seeds are first-seed …
+    /// first-seed + K − 1 [default: 10].
+    #[arg(long)]
+    pub seeds: Option<u64>,
+    /// The first seed [default: 1].
+    #[arg(long)]
+    pub first_seed: Option<u64>,
     /// Learning iterations per run (after the random rollouts; default: the
     /// system's scenario, else 10).
     #[arg(long)]
     pub iterations: Option<usize>,
     /// Σ_κ options for the reconstructed methods (comma-separated):
     /// `learned`, a fixed variance (e.g. `1e-8`), or `x<factor>` (learned, inflated, e.g. `x10`).
-    /// The standard method has no Σ_κ and runs once per seed.
-    #[arg(long, value_delimiter = ',', default_value = "learned")]
-    pub sigma_kappa: Vec<Kappa>,
+    /// The standard method has no Σ_κ and runs once per seed [default: learned].
+    #[arg(long, value_delimiter = ',')]
+    pub sigma_kappa: Option<Vec<Kappa>>,
     /// Relations of the position–velocity pairs for the reconstructed
     /// methods (comma-separated): trapezoid (eq. 8), semi_implicit_euler,
-    /// euler, learned. The standard method has none and runs once per seed.
-    #[arg(long, value_delimiter = ',', default_value = "trapezoid", value_parser = crate::experiment::parse_relation)]
-    pub relation: Vec<Relation>,
+    /// euler, learned. The standard method has none and runs once per seed
+    /// [default: trapezoid].
+    #[arg(long, value_delimiter = ',', value_parser = crate::experiment::parse_relation)]
+    pub relation: Option<Vec<Relation>>,
     /// Output directory (created; reused to resume).
     #[arg(long)]
     pub out: PathBuf,
@@ -153,58 +152,116 @@ pub struct StudyArgs {
     pub summary_only: bool,
 }
 
-/// A study's loop options with every unset one resolved: the system's
-/// reference scenario ([`crate::sim::System::scenario`], e.g. PILCO's
-/// unicycle), then `pilcod study`'s generic defaults.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct LoopOptions {
+/// A study's settings with every option resolved (defaults included): the
+/// one form of a study's options, which `pilcod study`'s command line
+/// ([`StudySpec::from_args`]) and `POST /v1/studies` each convert into once,
+/// and [`StudyPlan::new`] turns into the runs. Stored as `studies.spec`, so a
+/// requeued study runs with exactly the settings its finished runs were
+/// made with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StudySpec {
+    pub system: String,
+    /// Method names (standard, integral, derivative), in the figures' order.
+    pub methods: Vec<String>,
+    pub seeds: u64,
+    pub first_seed: u64,
     pub iterations: usize,
+    /// Σ_κ options (rows from before the one Σ_κ shape hold the CLI's
+    /// strings, `learned`, `1e-8`, `x100`: [`crate::stored::kappa_list`]).
+    #[serde(deserialize_with = "crate::stored::kappa_list")]
+    pub sigma_kappa: Vec<Kappa>,
+    /// `None`: the system's horizon.
+    pub horizon: Option<usize>,
     pub initial_rollouts: usize,
     pub policy_line_searches: u64,
     pub policy_evaluations: u64,
     pub train_line_searches: u64,
     pub train_evaluations: u64,
-    /// The sparse settings if the models go sparse (flags, else the
-    /// system's scenario, else [`SparseOptions::default`]).
-    pub sparse: SparseOptions,
+    /// `None`: full GPs throughout.
+    pub sparse: Option<SparseOptions>,
+    /// Threads `pilcod study` spreads the runs over (the server spreads
+    /// them over its workers instead).
+    pub threads: usize,
+    /// Fresh policy starts per iteration (specs from before this option: 0).
+    #[serde(default)]
     pub fresh_starts: usize,
+    /// Runs in the plan (seeds × (method, Σ_κ option) pairs; 0 until
+    /// counted by [`StudyPlan::new`]).
+    pub runs: usize,
+    /// Relations of the reconstructed methods' pairs (specs from before
+    /// this option: eq. 8's trapezoid).
+    #[serde(default = "default_relations")]
+    pub relations: Vec<Relation>,
 }
 
-impl StudyArgs {
-    /// The options of this command line, resolved ([`LoopOptions`]); fails
-    /// on an unknown system.
-    pub fn loop_options(&self) -> anyhow::Result<LoopOptions> {
-        let sc = crate::sim::by_name(&self.system, crate::sim::Variant::Paper)
+fn default_relations() -> Vec<Relation> {
+    vec![Relation::Trapezoid]
+}
+
+impl StudySpec {
+    /// A study of `system` with no option given: the system's reference
+    /// scenario ([`crate::sim::System::scenario`], e.g. PILCO's unicycle),
+    /// then the generic defaults — all three methods, 10 seeds from seed 1,
+    /// 10 iterations, learned Σ_κ, eq. 8's trapezoid, the system's horizon,
+    /// 1 random rollout, 50 line searches / 100 evaluations per policy
+    /// optimisation and 100 / 200 per GP training, sparse models with
+    /// [`SparseOptions::default`], 1 fresh start, the machine's cores.
+    /// Fails on an unknown system.
+    pub fn defaults(system: &str) -> anyhow::Result<Self> {
+        let sc = crate::sim::by_name(system, crate::sim::Variant::Paper)
             .map_err(|e| anyhow::anyhow!("{e}"))?
             .scenario();
-        let sparse = sc.sparse.unwrap_or_default();
-        Ok(LoopOptions {
-            iterations: self.iterations.or(sc.iterations).unwrap_or(10),
-            initial_rollouts: self.initial_rollouts.or(sc.initial_rollouts).unwrap_or(1),
-            policy_line_searches: self
-                .policy_line_searches
-                .or(sc.policy_line_searches)
-                .unwrap_or(50),
-            policy_evaluations: self
-                .policy_evaluations
-                .or(sc.policy_evaluations)
-                .unwrap_or(100),
-            train_line_searches: self
-                .train_line_searches
-                .or(sc.train_line_searches)
-                .unwrap_or(100),
-            train_evaluations: self
-                .train_evaluations
-                .or(sc.train_evaluations)
-                .unwrap_or(200),
-            sparse: SparseOptions {
-                threshold: self.sparse_threshold.unwrap_or(sparse.threshold),
-                inducing: self.inducing.unwrap_or(sparse.inducing),
-                subset: self.sparse_subset.unwrap_or(sparse.subset),
-                seed: self.sparse_seed.unwrap_or(sparse.seed),
-                ..sparse
-            },
-            fresh_starts: self.fresh_starts.or(sc.fresh_starts).unwrap_or(1),
+        Ok(Self {
+            system: system.to_string(),
+            methods: ["standard", "integral", "derivative"]
+                .map(String::from)
+                .to_vec(),
+            seeds: 10,
+            first_seed: 1,
+            iterations: sc.iterations.unwrap_or(10),
+            sigma_kappa: vec![Kappa::Learned],
+            horizon: None,
+            initial_rollouts: sc.initial_rollouts.unwrap_or(1),
+            policy_line_searches: sc.policy_line_searches.unwrap_or(50),
+            policy_evaluations: sc.policy_evaluations.unwrap_or(100),
+            train_line_searches: sc.train_line_searches.unwrap_or(100),
+            train_evaluations: sc.train_evaluations.unwrap_or(200),
+            sparse: Some(sc.sparse.unwrap_or_default()),
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            fresh_starts: sc.fresh_starts.unwrap_or(1),
+            runs: 0,
+            relations: default_relations(),
+        })
+    }
+
+    /// `pilcod study`'s command line: each option given, else
+    /// [`StudySpec::defaults`].
+    pub fn from_args(args: &StudyArgs) -> anyhow::Result<Self> {
+        let d = Self::defaults(&args.system)?;
+        let ds = d.sparse.unwrap_or_default();
+        Ok(Self {
+            methods: args.methods.clone().unwrap_or(d.methods),
+            seeds: args.seeds.unwrap_or(d.seeds),
+            first_seed: args.first_seed.unwrap_or(d.first_seed),
+            iterations: args.iterations.unwrap_or(d.iterations),
+            sigma_kappa: args.sigma_kappa.clone().unwrap_or(d.sigma_kappa),
+            relations: args.relation.clone().unwrap_or(d.relations),
+            horizon: args.horizon,
+            initial_rollouts: args.initial_rollouts.unwrap_or(d.initial_rollouts),
+            policy_line_searches: args.policy_line_searches.unwrap_or(d.policy_line_searches),
+            policy_evaluations: args.policy_evaluations.unwrap_or(d.policy_evaluations),
+            train_line_searches: args.train_line_searches.unwrap_or(d.train_line_searches),
+            train_evaluations: args.train_evaluations.unwrap_or(d.train_evaluations),
+            sparse: (!args.no_sparse).then_some(SparseOptions {
+                threshold: args.sparse_threshold.unwrap_or(ds.threshold),
+                inducing: args.inducing.unwrap_or(ds.inducing),
+                subset: args.sparse_subset.unwrap_or(ds.subset),
+                seed: args.sparse_seed.unwrap_or(ds.seed),
+                ..ds
+            }),
+            threads: args.threads.unwrap_or(d.threads),
+            fresh_starts: args.fresh_starts.unwrap_or(d.fresh_starts),
+            ..d
         })
     }
 }
@@ -416,57 +473,57 @@ pub struct StudyPlan {
 }
 
 impl StudyPlan {
-    /// Validates the arguments into the list of runs.
-    pub fn from_args(args: &StudyArgs) -> anyhow::Result<Self> {
-        let o = args.loop_options()?;
-        if args.seeds == 0 || o.iterations == 0 {
+    /// Validates a study's settings into its list of runs, writing into
+    /// `out`; the plan's command is this process's command line.
+    pub fn new(spec: &StudySpec, out: PathBuf) -> anyhow::Result<Self> {
+        if spec.seeds == 0 || spec.iterations == 0 {
             bail!("--seeds and --iterations must be at least 1");
         }
-        if args.methods.is_empty() {
+        if spec.methods.is_empty() {
             bail!("--methods must name at least one method");
         }
-        let methods = args
+        let methods = spec
             .methods
             .iter()
             .map(|m| parse_method(m))
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let sigmas = &args.sigma_kappa;
+        let sigmas = &spec.sigma_kappa;
         if sigmas.is_empty() {
             bail!("--sigma-kappa must give at least one option");
         }
-        if args.relation.is_empty() {
+        if spec.relations.is_empty() {
             bail!("--relation must give at least one relation");
         }
         let mut names = std::collections::HashSet::new();
-        if let Some(dup) = args.relation.iter().find(|r| !names.insert(r.name())) {
+        if let Some(dup) = spec.relations.iter().find(|r| !names.insert(r.name())) {
             bail!("--relation: {} is given twice", dup.name());
         }
         let settings = RunSettings {
-            system: args.system.clone(),
-            iterations: o.iterations,
-            horizon: args.horizon,
-            initial_rollouts: o.initial_rollouts,
+            system: spec.system.clone(),
+            iterations: spec.iterations,
+            horizon: spec.horizon,
+            initial_rollouts: spec.initial_rollouts,
             policy_budget: BudgetSettings {
-                max_line_searches: o.policy_line_searches,
-                max_evaluations: o.policy_evaluations,
+                max_line_searches: spec.policy_line_searches,
+                max_evaluations: spec.policy_evaluations,
                 max_restarts: Budget::default().max_restarts,
             },
             train_budget: BudgetSettings {
-                max_line_searches: o.train_line_searches,
-                max_evaluations: o.train_evaluations,
+                max_line_searches: spec.train_line_searches,
+                max_evaluations: spec.train_evaluations,
                 max_restarts: 3,
             },
-            sparse: (!args.no_sparse).then_some(o.sparse),
-            fresh_starts: o.fresh_starts,
+            sparse: spec.sparse,
+            fresh_starts: spec.fresh_starts,
         };
         let mut runs = Vec::new();
         let mut seen = std::collections::HashSet::new();
-        for seed in args.first_seed..args.first_seed + args.seeds {
+        for seed in spec.first_seed..spec.first_seed + spec.seeds {
             for &method in &methods {
                 let (options, relations): (&[Kappa], &[Relation]) = if method == Method::Standard {
                     (&[Kappa::Learned], &[Relation::Trapezoid])
                 } else {
-                    (sigmas, &args.relation)
+                    (sigmas, &spec.relations)
                 };
                 for relation in relations {
                     for &sigma_kappa in options {
@@ -484,18 +541,21 @@ impl StudyPlan {
                 }
             }
         }
-        let threads = args
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-            .max(1);
         Ok(Self {
             settings,
             runs,
-            out: args.out.clone(),
-            threads,
+            out,
+            threads: spec.threads.max(1),
             command: std::env::args().collect::<Vec<_>>().join(" "),
-            summary_only: args.summary_only,
+            summary_only: false,
         })
+    }
+
+    /// `pilcod study`'s plan: [`StudySpec::from_args`], then [`StudyPlan::new`].
+    pub fn from_args(args: &StudyArgs) -> anyhow::Result<Self> {
+        let mut plan = Self::new(&StudySpec::from_args(args)?, args.out.clone())?;
+        plan.summary_only = args.summary_only;
+        Ok(plan)
     }
 
     fn runs_dir(&self) -> PathBuf {

@@ -6,12 +6,12 @@ use super::*;
 fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
     StudyArgs {
         system: "pendulum".into(),
-        methods: methods.split(',').map(String::from).collect(),
-        seeds: 2,
-        first_seed: 1,
+        methods: Some(methods.split(',').map(String::from).collect()),
+        seeds: Some(2),
+        first_seed: Some(1),
         iterations: Some(2),
-        sigma_kappa: sigma.split(',').map(|s| s.parse().unwrap()).collect(),
-        relation: vec![Relation::Trapezoid],
+        sigma_kappa: Some(sigma.split(',').map(|s| s.parse().unwrap()).collect()),
+        relation: Some(vec![Relation::Trapezoid]),
         out: out.to_path_buf(),
         threads: Some(2),
         horizon: Some(12),
@@ -293,11 +293,11 @@ fn unset_study_options_take_the_systems_scenario() {
 fn relations_multiply_the_reconstructing_runs_only() {
     let dir = tempfile::tempdir().unwrap();
     let mut a = args(dir.path(), "standard,integral", "learned");
-    a.relation = vec![
+    a.relation = Some(vec![
         Relation::Trapezoid,
         Relation::SemiImplicitEuler,
         Relation::from_name("learned").unwrap(),
-    ];
+    ]);
     let plan = StudyPlan::from_args(&a).unwrap();
     let names: Vec<String> = plan.runs.iter().map(|r| r.file_name()).collect();
     assert_eq!(
@@ -315,7 +315,31 @@ fn relations_multiply_the_reconstructing_runs_only() {
     );
     let built = problem::experiment_args(&plan.runs[2]);
     assert_eq!(built.relation, Relation::SemiImplicitEuler);
-    a.relation = vec![Relation::Euler, Relation::Euler];
+    a.relation = Some(vec![Relation::Euler, Relation::Euler]);
     let e = StudyPlan::from_args(&a).unwrap_err().to_string();
     assert!(e.contains("euler is given twice"), "{e}");
+}
+
+// One set of defaults: `pilcod study <system>` with no option given is
+// exactly StudySpec::defaults (what POST /v1/studies fills absent options
+// from), for every system; so the command line and the API cannot drift.
+#[test]
+fn the_command_line_adds_no_defaults_of_its_own() {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Cmd {
+        #[command(flatten)]
+        args: StudyArgs,
+    }
+    for &system in crate::sim::SYSTEM_NAMES {
+        let a = Cmd::try_parse_from(["study", system, "--out", "x"])
+            .unwrap()
+            .args;
+        assert_eq!(
+            StudySpec::from_args(&a).unwrap(),
+            StudySpec::defaults(system).unwrap(),
+            "{system}"
+        );
+    }
+    assert!(StudySpec::defaults("acrobot").is_err());
 }
