@@ -36,6 +36,13 @@ start() {
     echo "pilcod $* did not log '$ready' (see $log)" >&2; exit 1
 }
 
+# The machine's own ceiling: two CPU-bound loops side by side against one
+# (a VM's two vCPUs, or a busy neighbour, can give well under 2×).
+loop() { awk 'BEGIN { for (i = 0; i < 3e7; i++) s += i }'; }
+c0=$(date +%s.%N); loop; c1=$(date +%s.%N); loop & loop & wait; c2=$(date +%s.%N)
+printf 'machine ceiling: two CPU-bound processes run %.2f× the work of one per unit time\n' \
+    "$(echo "2 * ($c1 - $c0) / ($c2 - $c1)" | bc -l)"
+
 declare -A wall
 for n in $workers; do
     dir=$(mktemp -d)
