@@ -252,20 +252,7 @@ pub async fn wait_for_children_tx(
     if n == 1 {
         return Ok(());
     }
-    let cancelled: Option<i64> = sqlx::query_scalar(
-        "SELECT cancel_requested FROM jobs WHERE id = ? AND status = 'running' AND lease_owner = ?",
-    )
-    .bind(id.to_string())
-    .bind(worker)
-    .fetch_optional(&mut **tx)
-    .await?;
-    if cancelled == Some(1) {
-        Err(StoreError::CancelRequested(id))
-    } else {
-        Err(StoreError::Conflict(format!(
-            "job {id} is no longer held by {worker}"
-        )))
-    }
+    Err(why_not_held(tx, id, worker).await)
 }
 
 /// Records the progress of parked job `id` (e.g. its children finished so
@@ -377,19 +364,25 @@ pub async fn complete_tx(
     if done == 1 {
         return Ok(());
     }
-    let cancelled: Option<i64> = sqlx::query_scalar(
+    Err(why_not_held(tx, id, worker).await)
+}
+
+/// Why a guarded write to job `id` by `worker` matched no row:
+/// `CancelRequested` if the worker still holds it but a cancellation was
+/// accepted, else `Conflict` (its lease expired and it was requeued, or it
+/// ended).
+async fn why_not_held(tx: &mut WriteTx, id: Uuid, worker: &str) -> StoreError {
+    let cancelled: Result<Option<i64>, sqlx::Error> = sqlx::query_scalar(
         "SELECT cancel_requested FROM jobs WHERE id = ? AND status = 'running' AND lease_owner = ?",
     )
     .bind(id.to_string())
     .bind(worker)
     .fetch_optional(&mut **tx)
-    .await?;
-    if cancelled == Some(1) {
-        Err(StoreError::CancelRequested(id))
-    } else {
-        Err(StoreError::Conflict(format!(
-            "job {id} is no longer held by {worker}"
-        )))
+    .await;
+    match cancelled {
+        Ok(Some(1)) => StoreError::CancelRequested(id),
+        Ok(_) => StoreError::Conflict(format!("job {id} is no longer held by {worker}")),
+        Err(e) => e.into(),
     }
 }
 

@@ -22,6 +22,43 @@ fn pid_in(owner: &Value, pid: u32) -> bool {
         .is_some_and(|p| p == pid.to_string())
 }
 
+/// One `pilcod serve --workers 0` and two single-slot `pilcod worker`
+/// processes on `db`: (API, its base URL, worker 1, worker 2).
+fn start_roles(db: &str) -> (Child, String, Child, Child) {
+    let (api, ready) = start_process(
+        &["serve", "--bind", "127.0.0.1:0", "--workers", "0"],
+        db,
+        "pilcod serving",
+    );
+    let base = format!("http://{}", ready["addr"].as_str().expect("addr"));
+    let (w1, _) = start_process(&["worker", "--workers", "1"], db, "pilcod worker running");
+    let (w2, _) = start_process(&["worker", "--workers", "1"], db, "pilcod worker running");
+    (api, base, w1, w2)
+}
+
+/// Polls the running jobs that `running` lists until worker process `p2`
+/// was seen holding one and `p1` holds one: that one's id (the job to kill
+/// `p1` in).
+async fn victim_of(c: &reqwest::Client, running: &str, p1: u32, p2: u32) -> String {
+    let mut seen_p2 = false;
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        assert!(
+            Instant::now() < deadline,
+            "the workers never both ran a job"
+        );
+        let (st, list) = get(c, running.to_string()).await;
+        assert_eq!(st, 200, "{list}");
+        for j in list["items"].as_array().unwrap() {
+            seen_p2 |= pid_in(&j["lease_owner"], p2);
+            if seen_p2 && pid_in(&j["lease_owner"], p1) {
+                return j["id"].as_str().unwrap().to_string();
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
 fn stop(mut c: Child) {
     let _ = c.kill();
     let _ = c.wait();
@@ -32,14 +69,7 @@ async fn worker_processes_share_the_queue_and_survive_a_sigkill() {
     let dir = tempfile::tempdir().unwrap();
     let db = format!("sqlite://{}", dir.path().join("roles.db").display());
     let c = reqwest::Client::new();
-    let (api, ready) = start_process(
-        &["serve", "--bind", "127.0.0.1:0", "--workers", "0"],
-        &db,
-        "pilcod serving",
-    );
-    let base = format!("http://{}", ready["addr"].as_str().expect("addr"));
-    let (w1, _) = start_process(&["worker", "--workers", "1"], &db, "pilcod worker running");
-    let (w2, _) = start_process(&["worker", "--workers", "1"], &db, "pilcod worker running");
+    let (api, base, w1, w2) = start_roles(&db);
     let (p1, p2) = (w1.id(), w2.id());
 
     let (st, ds) = post(
@@ -75,27 +105,8 @@ async fn worker_processes_share_the_queue_and_survive_a_sigkill() {
 
     // Wait until each worker process holds a lease, then kill the first
     // while it runs its job.
-    let mut seen = (false, false);
-    let mut victim = None;
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while victim.is_none() {
-        assert!(
-            Instant::now() < deadline,
-            "the workers never both ran a job"
-        );
-        let (st, list) = get(&c, format!("{base}/v1/jobs?status=running")).await;
-        assert_eq!(st, 200, "{list}");
-        for j in list["items"].as_array().unwrap() {
-            seen.0 |= pid_in(&j["lease_owner"], p1);
-            seen.1 |= pid_in(&j["lease_owner"], p2);
-            if seen.1 && pid_in(&j["lease_owner"], p1) {
-                victim = Some(j["id"].as_str().unwrap().to_string());
-            }
-        }
-        tokio::time::sleep(Duration::from_millis(5)).await;
-    }
+    let victim = victim_of(&c, &format!("{base}/v1/jobs?status=running"), p1, p2).await;
     stop(w1);
-    let victim = victim.unwrap();
 
     let deadline = Instant::now() + Duration::from_secs(300);
     let mut finished = Vec::new();
@@ -149,14 +160,7 @@ async fn a_study_fans_out_over_worker_processes_and_survives_a_sigkill() {
     let dir = tempfile::tempdir().unwrap();
     let db = format!("sqlite://{}", dir.path().join("fan.db").display());
     let c = reqwest::Client::new();
-    let (api, ready) = start_process(
-        &["serve", "--bind", "127.0.0.1:0", "--workers", "0"],
-        &db,
-        "pilcod serving",
-    );
-    let base = format!("http://{}", ready["addr"].as_str().expect("addr"));
-    let (w1, _) = start_process(&["worker", "--workers", "1"], &db, "pilcod worker running");
-    let (w2, _) = start_process(&["worker", "--workers", "1"], &db, "pilcod worker running");
+    let (api, base, w1, w2) = start_roles(&db);
     let (p1, p2) = (w1.id(), w2.id());
     let (st, acc) = post(
         &c,
@@ -173,26 +177,9 @@ async fn a_study_fans_out_over_worker_processes_and_survives_a_sigkill() {
 
     // Both workers hold a run's lease at some point; kill the first while
     // it holds one (after the second was seen).
-    let mut seen = (false, false);
-    let mut victim = None;
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while victim.is_none() {
-        assert!(
-            Instant::now() < deadline,
-            "the workers never both ran a run"
-        );
-        let runs = crate::crash::study_runs(&c, &base, &job).await;
-        for j in runs.iter().filter(|j| j["status"] == "running") {
-            seen.0 |= pid_in(&j["lease_owner"], p1);
-            seen.1 |= pid_in(&j["lease_owner"], p2);
-            if seen.1 && pid_in(&j["lease_owner"], p1) {
-                victim = Some(j["id"].as_str().unwrap().to_string());
-            }
-        }
-        tokio::time::sleep(Duration::from_millis(5)).await;
-    }
+    let running = format!("{base}/v1/jobs?parent_id={job}&status=running");
+    let victim = victim_of(&c, &running, p1, p2).await;
     stop(w1);
-    let victim = victim.unwrap();
 
     let deadline = Instant::now() + Duration::from_secs(600);
     let j = loop {
