@@ -206,7 +206,7 @@ pub async fn get_job(
 ) -> ApiResult<Response> {
     let id = parse_id("job", &id)?;
     let job: JobDto = app.store.get_job(id).await?.into();
-    super::events::json_with_etag(&headers, &job)
+    super::etag::json_with_etag(&headers, &job)
 }
 
 #[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs",

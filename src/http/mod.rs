@@ -8,6 +8,7 @@ pub mod bounds;
 pub mod dashboard;
 pub mod datasets;
 pub mod error;
+pub mod etag;
 pub mod events;
 pub mod experiments;
 pub mod extract;

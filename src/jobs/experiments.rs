@@ -16,9 +16,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use uuid::Uuid;
 
+use super::env::WorkerEnv;
 use super::models::{FittedParams, MetricsDoc, ModelRequest};
 use super::policies::{CostDoc, PolicyDoc, PolicySummary};
-use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
 use crate::core::CoreError;
 use crate::core::gp::sparse::SparseOptions;

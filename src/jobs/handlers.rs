@@ -1,6 +1,6 @@
 //! Dispatch from a claimed job to the code of its kind.
 
-use super::worker::WorkerEnv;
+use super::env::WorkerEnv;
 use super::{Done, JobContext, JobError, JobKind};
 use crate::store::jobs::ClaimedJob;
 

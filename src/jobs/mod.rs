@@ -12,6 +12,7 @@
 //!   the job's status in one transaction.
 
 pub mod context;
+pub mod env;
 pub mod experiments;
 pub mod handlers;
 pub mod models;

@@ -10,8 +10,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use uuid::Uuid;
 
+use super::env::WorkerEnv;
 use super::models::ModelCache;
-use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
 use crate::core::CoreError;
 use crate::core::augmented::{Source, selection_moments, trig_inputs};

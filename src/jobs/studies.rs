@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use uuid::Uuid;
 
-use super::worker::WorkerEnv;
+use super::env::WorkerEnv;
 use super::{Done, JobContext, JobError, JobKind, StopReason, run_cpu};
 use crate::store::StoreError;
 use crate::store::jobs::{Progress, complete_tx};

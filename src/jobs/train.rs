@@ -8,8 +8,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use uuid::Uuid;
 
+use super::env::WorkerEnv;
 use super::models::{self, MetricsDoc, ModelRequest};
-use super::worker::WorkerEnv;
 use super::{JobContext, JobError, run_cpu};
 use crate::core::dynamics::training::TrainWatch;
 use crate::store::jobs::{ClaimedJob, complete_tx};

@@ -8,30 +8,16 @@
 //! `progress_interval`, and turns a cancellation request, a lost lease or
 //! server shutdown into the stop flag the numerics check.
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
 use tracing::{Instrument, error, info, info_span, warn};
 use uuid::Uuid;
 
+pub use super::env::WorkerEnv;
 use super::queue::JobQueue;
 use super::{Done, JobContext, JobError, StopReason, handlers};
-use crate::config::Config;
-use crate::store::Store;
 use crate::store::jobs::{ClaimedJob, Heartbeat, JobStatus};
-
-/// What the workers share.
-#[derive(Debug, Clone)]
-pub struct WorkerEnv {
-    pub store: Store,
-    pub config: Arc<Config>,
-    /// Notified when a job is enqueued, so idle workers claim it at once.
-    pub wake: Arc<Notify>,
-    /// Models built by jobs, shared with the API for predictions.
-    pub models: super::models::ModelCache,
-}
 
 /// How often idle workers look for jobs even without a wake-up: what
 /// finds the jobs another process enqueued (a study's runs, for the worker

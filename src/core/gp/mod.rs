@@ -9,6 +9,7 @@
 
 pub mod kernel;
 pub mod predict;
+pub mod report;
 pub mod sparse;
 pub mod train;
 

@@ -36,6 +36,7 @@ use super::kernel::{
     se_ard_gram_from_scaled_into,
 };
 use super::predict::{validate_data, validate_hyper};
+pub use super::report::{InducingOptimisation, SparseSummary};
 use super::train::{TrainedGp, TrainingOptions, parallel_map, train_gp};
 use super::{PredictiveGp, PredictiveOutput, SeArdHyper};
 use crate::core::CoreError;
@@ -139,21 +140,6 @@ impl Default for SparseOptions {
             seed: 0,
         }
     }
-}
-
-/// What the FITC stage of [`fit`] did.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SparseSummary {
-    /// Points the hyperparameters were trained on.
-    pub subset: usize,
-    /// Inducing inputs actually used (M).
-    pub inducing: usize,
-    /// FITC negative log marginal likelihood on all n points, per output.
-    pub fitc_nlml: Vec<f64>,
-    /// Jitter added to K_mm per output (0 if none).
-    pub jitter: Vec<f64>,
-    /// What the inducing-input optimisation did (`None` if not asked for).
-    pub inducing_optimisation: Option<InducingOptimisation>,
 }
 
 /// One output's FITC predictive form (module docs) and its FITC nlml,
@@ -534,22 +520,6 @@ pub fn fitc_nlml_inducing_gradient(
     let mut grad = DMatrix::zeros(inducing.nrows(), inducing.ncols());
     let v = ws.evaluate(inducing, &mut grad)?;
     Ok((v, grad))
-}
-
-/// What [`optimise_inducing`] did.
-#[derive(Debug, Clone, PartialEq)]
-pub struct InducingOptimisation {
-    /// Σ over outputs of the FITC nlml at the seeded inducing inputs.
-    pub initial_nlml: f64,
-    /// Σ over outputs of the FITC nlml at the returned inducing inputs.
-    pub final_nlml: f64,
-    /// L-BFGS iterations and objective evaluations.
-    pub iterations: u64,
-    pub evaluations: u64,
-    /// Why optimisation ended: a [`crate::core::optimize::StopReason`]'s
-    /// name (`converged`, `line_search_budget`, `evaluation_budget`,
-    /// `line_search_failed`), or why it did not run.
-    pub termination: String,
 }
 
 /// RMS move of an inducing input, in length-scales, of L-BFGS's first trial

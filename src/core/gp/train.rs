@@ -120,7 +120,7 @@ pub struct TrainedGp {
     /// One per output (for FITC: of the training on the subset).
     pub reports: Vec<OutputReport>,
     /// `Some` when the model is FITC ([`super::sparse::fit`]).
-    pub sparse: Option<super::sparse::SparseSummary>,
+    pub sparse: Option<super::report::SparseSummary>,
 }
 
 /// One nlml evaluation.
