@@ -382,6 +382,35 @@ pub struct CreateRollout {
 }
 
 impl CreateRollout {
+    /// "Either `states` and `actions`, or `transitions`, not both" as JSON
+    /// Schema: the document's `CreateRollout` is the derived fields `allOf`
+    /// this `oneOf` ([`super::openapi`]); a field given as `null` is absent,
+    /// as for serde.
+    pub fn shape_schema() -> utoipa::openapi::schema::Schema {
+        use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, Type};
+        let is = |t: Type| ObjectBuilder::new().schema_type(t);
+        OneOfBuilder::new()
+            .item(
+                ObjectBuilder::new()
+                    .description(Some("One trajectory"))
+                    .property("states", is(Type::Array))
+                    .property("actions", is(Type::Array))
+                    .property("transitions", is(Type::Null))
+                    .required("states")
+                    .required("actions"),
+            )
+            .item(
+                ObjectBuilder::new()
+                    .description(Some("A batch of transitions"))
+                    .property("transitions", is(Type::Array))
+                    .property("states", is(Type::Null))
+                    .property("actions", is(Type::Null))
+                    .required("transitions"),
+            )
+            .build()
+            .into()
+    }
+
     /// Checks shapes, numbers and limits against the dataset.
     pub fn validate(self, ds: &Dataset, max_transitions: usize) -> ApiResult<RolloutData> {
         let (d, u) = (ds.state_dim, ds.action_dim);

@@ -48,10 +48,88 @@ pub const RETRY: Duration = Duration::from_secs(3);
 /// The fastest the stream reads the job, whatever the progress rate.
 const MIN_POLL: Duration = Duration::from_millis(50);
 
+/// One event of the stream as the document describes it (OpenAPI 3.1: the
+/// `text/event-stream` schema is one event's fields): `event`, `id`,
+/// `retry` (the first event only) and `data`, a JSON text whose schema
+/// depends on the event (`contentMediaType` + `contentSchema`): the job for
+/// `status` and `end`, its progress for `progress`, the job's id for
+/// `deleted`.
+pub struct JobEvent;
+
+impl utoipa::PartialSchema for JobEvent {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, Type};
+        use utoipa::openapi::{Ref, RefOr, Schema};
+        let string = || ObjectBuilder::new().schema_type(Type::String);
+        let event = |names: &[&str], data: RefOr<Schema>, description: &str| {
+            ObjectBuilder::new()
+                .schema_type(Type::Object)
+                .description(Some(description))
+                .property("event", string().enum_values(Some(names.iter().copied())))
+                .required("event")
+                .property("id", string().description(Some("Increasing from 0")))
+                .required("id")
+                .property(
+                    "retry",
+                    ObjectBuilder::new()
+                        .schema_type(Type::Integer)
+                        .minimum(Some(0))
+                        .description(Some("Reconnection delay in ms (first event only)")),
+                )
+                .property(
+                    "data",
+                    string()
+                        .content_media_type("application/json")
+                        .content_schema(Some(data)),
+                )
+                .required("data")
+        };
+        let deleted = ObjectBuilder::new()
+            .schema_type(Type::Object)
+            .property(
+                "id",
+                string().format(Some(utoipa::openapi::SchemaFormat::KnownFormat(
+                    utoipa::openapi::KnownFormat::Uuid,
+                ))),
+            )
+            .required("id");
+        OneOfBuilder::new()
+            .item(event(
+                &["status", "end"],
+                Ref::from_schema_name("JobDto").into(),
+                "The job: first, on a status or cancellation change, and at its end",
+            ))
+            .item(event(
+                &["progress"],
+                Ref::from_schema_name("ProgressDto").into(),
+                "The job's progress, when it changed",
+            ))
+            .item(event(
+                &["deleted"],
+                deleted.into(),
+                "The job was deleted while watched",
+            ))
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for JobEvent {
+    fn schemas(
+        schemas: &mut Vec<(
+            String,
+            utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>,
+        )>,
+    ) {
+        use utoipa::PartialSchema;
+        schemas.push(("JobDto".into(), JobDto::schema()));
+        <JobDto as utoipa::ToSchema>::schemas(schemas);
+    }
+}
+
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
     params(("id" = Uuid, Path, description = "Job id")),
     responses(
-        (status = 200, content_type = "text/event-stream", body = String,
+        (status = 200, content_type = "text/event-stream", body = JobEvent,
          description = "Server-Sent Events until the job ends: `status` (data: the job, first \
             and on every status or cancellation change), `progress` (data: the job's `progress`, \
             on every change, at most once per progress interval), `end` (data: the finished job \

@@ -37,7 +37,7 @@ where
         super::wire::integral_numbers(&mut bytes);
         match axum::Json::<T>::from_bytes(&bytes) {
             Ok(axum::Json(v)) => Ok(ApiJson(v)),
-            Err(rejection) => Err(json_rejection(rejection)),
+            Err(rejection) => Err(json_rejection(rejection, &bytes)),
         }
     }
 }
@@ -101,7 +101,7 @@ async fn read_body(req: Request, limit: usize) -> Result<Vec<u8>, ApiError> {
     Ok(buf)
 }
 
-fn json_rejection(r: JsonRejection) -> ApiError {
+fn json_rejection(r: JsonRejection, body: &[u8]) -> ApiError {
     let text = r.body_text();
     match r.status() {
         StatusCode::PAYLOAD_TOO_LARGE => {
@@ -110,6 +110,14 @@ fn json_rejection(r: JsonRejection) -> ApiError {
         StatusCode::UNSUPPORTED_MEDIA_TYPE => ApiError::UnsupportedMediaType(text),
         StatusCode::UNPROCESSABLE_ENTITY => ApiError::invalid("invalid_field", text),
         _ => match r {
+            // serde_json calls an array longer than its Rust type (a pair
+            // of three) "trailing characters", a syntax error; the body is
+            // JSON, only its shape is wrong.
+            JsonRejection::JsonSyntaxError(_)
+                if serde_json::from_slice::<serde::de::IgnoredAny>(body).is_ok() =>
+            {
+                ApiError::invalid("invalid_field", text)
+            }
             JsonRejection::JsonSyntaxError(_) => ApiError::bad_request("malformed_json", text),
             _ => ApiError::bad_request("bad_request", text),
         },

@@ -38,8 +38,31 @@ pub fn api_doc() -> utoipa::openapi::OpenApi {
 pub fn api_doc_for(config: &Config) -> utoipa::openapi::OpenApi {
     let (_, mut doc) = super::api_routes().split_for_parts();
     doc.info.version = env!("CARGO_PKG_VERSION").to_string();
+    with_one_of(
+        &mut doc,
+        "CreateRollout",
+        super::datasets::CreateRollout::shape_schema(),
+    );
     add_common_responses(&mut doc);
     with_limits(doc, &bounds::documented(config))
+}
+
+/// Makes the component `name` its derived schema `allOf` `rule`: a rule
+/// across its fields that the derive cannot state.
+fn with_one_of(
+    doc: &mut utoipa::openapi::OpenApi,
+    name: &str,
+    rule: utoipa::openapi::schema::Schema,
+) {
+    use utoipa::openapi::schema::AllOfBuilder;
+    let Some(components) = doc.components.as_mut() else {
+        return;
+    };
+    if let Some(derived) = components.schemas.remove(name) {
+        let all = AllOfBuilder::new().item(derived).item(rule).build();
+        let all = utoipa::openapi::RefOr::T(utoipa::openapi::schema::Schema::AllOf(all));
+        components.schemas.insert(name.to_string(), all);
+    }
 }
 
 /// Writes each documented limit into the schema or parameter it names

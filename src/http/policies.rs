@@ -81,7 +81,7 @@ pub enum CostDto {
         width: f64,
         angles: Option<Vec<usize>>,
         /// W: D numbers (a diagonal) or D rows of D numbers; default I.
-        #[schema(value_type = Option<Object>, example = json!([0.0, 1.0]))]
+        #[schema(example = json!([0.0, 1.0]))]
         weights: Option<CostWeightsDto>,
     },
     PoleTip {

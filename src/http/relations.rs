@@ -33,40 +33,78 @@ use crate::core::relations::{LearnedTerms, LinearRow, Relation};
 /// and actions), or `{"linear": {"state": [D numbers], "action": [U],
 /// "change": [D]}}` (M's row of the reconstructed member over x_t, u_t and
 /// the state changes; `change` is 0 at reconstructed states).
-#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+///
+/// The schema is written by hand (below) from [`Relation::NAMES`] and the
+/// two objects' field structs, so that it is exactly what
+/// [`Deserialize`] and [`RelationDto::validate`] take.
+#[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(untagged)]
-#[schema(example = "semi_implicit_euler")]
 pub enum RelationDto {
     /// `trapezoid`, `semi_implicit_euler`, `euler` or `learned`.
     Named(String),
     /// `{"linear": {"state": [D], "action": [U], "change": [D]}}`.
-    Linear {
-        #[schema(value_type = Object, example = json!({"state": [0.05, 0.0], "action": [0.0], "change": [0.05, 0.0]}))]
-        linear: LinearRow,
-    },
+    Linear { linear: LinearRow },
     /// `{"learned": {"states": [i…], "actions": [j…]}}`.
-    Learned {
-        #[schema(value_type = Object, example = json!({"states": [], "actions": [0]}))]
-        learned: LearnedTerms,
-    },
+    Learned { learned: LearnedTerms },
 }
 
-#[derive(Deserialize)]
+/// `linear`: M's row of the reconstructed member over x_t (`state`, D
+/// numbers), u_t (`action`, U) and the state changes (`change`, D; 0 at
+/// reconstructed states).
+#[derive(Deserialize, ToSchema)]
 #[serde(remote = "Self", deny_unknown_fields)]
-struct LinearFields {
+#[schema(example = json!({"state": [0.05, 0.0], "action": [0.0], "change": [0.05, 0.0]}))]
+pub struct LinearRowDto {
     state: Vec<f64>,
     action: Vec<f64>,
     change: Vec<f64>,
 }
 
-#[derive(Deserialize)]
+/// `learned`: extra terms on these non-angle states and actions.
+#[derive(Deserialize, ToSchema)]
 #[serde(remote = "Self", deny_unknown_fields)]
-struct LearnedFields {
+#[schema(example = json!({"states": [], "actions": [0]}))]
+pub struct LearnedTermsDto {
     #[serde(default)]
     states: Vec<usize>,
     #[serde(default)]
     actions: Vec<usize>,
 }
+
+impl utoipa::PartialSchema for RelationDto {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{AdditionalProperties, ObjectBuilder, OneOfBuilder, Type};
+        let wrapper =
+            |key: &str, inner: utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>| {
+                ObjectBuilder::new()
+                    .schema_type(Type::Object)
+                    .property(key, inner)
+                    .required(key)
+                    .additional_properties(Some(AdditionalProperties::FreeForm(false)))
+            };
+        OneOfBuilder::new()
+            .item(
+                ObjectBuilder::new()
+                    .schema_type(Type::String)
+                    .enum_values(Some(Relation::NAMES.iter().copied())),
+            )
+            .item(wrapper("linear", LinearRowDto::schema()))
+            .item(wrapper("learned", LearnedTermsDto::schema()))
+            .description(Some(
+                "A pair's relation: `\"trapezoid\"` (eq. 8, default), `\"semi_implicit_euler\"` \
+                 (Δp = Δt v_{t+1}), `\"euler\"` (Δp = Δt v_t), `\"learned\"` (Δp = a Δt v_t + \
+                 b Δt Δv fitted by least squares), `{\"learned\": {\"states\": [i…], \
+                 \"actions\": [j…]}}` (learned with extra terms on those non-angle states and \
+                 actions), or `{\"linear\": {\"state\": [D numbers], \"action\": [U], \
+                 \"change\": [D]}}` (M's row of the reconstructed member over x_t, u_t and the \
+                 state changes; `change` is 0 at reconstructed states).",
+            ))
+            .examples([serde_json::json!("semi_implicit_euler")])
+            .into()
+    }
+}
+
+impl ToSchema for RelationDto {}
 
 const EXPECTED: &str = "expected \"trapezoid\", \"semi_implicit_euler\", \"euler\", \"learned\", {\"learned\": {\"states\": […], \"actions\": […]}} or {\"linear\": {\"state\": […], \"action\": […], \"change\": […]}}";
 
@@ -79,7 +117,7 @@ impl<'de> Deserialize<'de> for RelationDto {
             serde_json::Value::String(s) => Ok(Self::Named(s)),
             serde_json::Value::Object(mut o) if o.len() == 1 => {
                 if let Some(body) = o.remove("linear") {
-                    let f: LinearFields = serde_json::from_value(body)
+                    let f: LinearRowDto = serde_json::from_value(body)
                         .map_err(|e| D::Error::custom(format!("linear: {e}")))?;
                     Ok(Self::Linear {
                         linear: LinearRow {
@@ -89,7 +127,7 @@ impl<'de> Deserialize<'de> for RelationDto {
                         },
                     })
                 } else if let Some(body) = o.remove("learned") {
-                    let f: LearnedFields = serde_json::from_value(body)
+                    let f: LearnedTermsDto = serde_json::from_value(body)
                         .map_err(|e| D::Error::custom(format!("learned: {e}")))?;
                     Ok(Self::Learned {
                         learned: LearnedTerms {
@@ -124,7 +162,7 @@ impl RelationDto {
     /// core checks when the model is specified.
     pub fn validate(&self, field: &str, d: usize, u: usize) -> ApiResult<Relation> {
         match self {
-            Self::Named(name) => Relation::from_name(name.trim()).ok_or_else(|| {
+            Self::Named(name) => Relation::from_name(name).ok_or_else(|| {
                 ApiError::invalid(
                     "invalid_value",
                     format!("{field}: unknown relation {name:?}; {EXPECTED}"),
@@ -192,7 +230,7 @@ pub fn validate_list(
         .collect()
 }
 
-crate::objects_only!(LinearFields, LearnedFields);
+crate::objects_only!(LinearRowDto, LearnedTermsDto);
 
 #[cfg(test)]
 mod tests {
