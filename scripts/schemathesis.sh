@@ -16,8 +16,9 @@
 # PILCOD_ST_*), then again on the same file with no workers, so the
 # experiments and studies schemathesis creates stay queued instead of
 # taking the machine. Stops the server at the end. schemathesis.toml (at
-# the repository root, read from the working directory) also holds the
-# one relaxation, and says why.
+# the repository root, read from the working directory) loads
+# scripts/schemathesis_hooks.py, which puts those ids into the by-id
+# requests and holds the one relaxation (cross-field rules), and says why.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

@@ -92,7 +92,7 @@ fn check_action_bounds(
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(remote = "Self", deny_unknown_fields)]
 pub struct CreateDataset {
-    /// 1 to 256 characters (trimmed), no NUL.
+    /// 1 to 256 characters, not all whitespace (kept trimmed), no NUL.
     #[schema(example = "pendulum")]
     pub name: String,
     /// D, the number of states (at most `--max-dim`, default 64).

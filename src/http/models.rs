@@ -711,6 +711,18 @@ pub struct GaussianDto {
     pub cov: Vec<Vec<f64>>,
 }
 
+/// [`GaussianDto`] as requests take it, for the document only: the same
+/// fields, every number within ±1e15 (`validate::MAX_ABS`, which the
+/// document states on every request number); the Gaussians of responses
+/// (predictions) carry no such bound.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct GaussianInputDto {
+    pub mean: Vec<f64>,
+    /// Symmetric positive semi-definite, rows of `mean.len()` values.
+    pub cov: Vec<Vec<f64>>,
+}
+
 impl GaussianDto {
     pub fn from_core(g: &Gaussian) -> Self {
         Self {
@@ -740,14 +752,66 @@ pub(crate) fn rows_of(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
 #[serde(remote = "Self", deny_unknown_fields)]
 pub struct PredictRequest {
     /// Joint Gaussian over [x_t; u_t] (D + U).
+    #[schema(value_type = Option<GaussianInputDto>)]
     pub input: Option<GaussianDto>,
     /// Gaussian over x_0 (D).
+    #[schema(value_type = Option<GaussianInputDto>)]
     pub initial: Option<GaussianDto>,
     /// H ≥ 1 (at most `--max-horizon`, default 500); with `initial`.
     pub horizon: Option<usize>,
     #[serde(default, deserialize_with = "ids::optional")]
     pub policy_id: Option<Uuid>,
     pub actions: Option<Vec<Vec<f64>>>,
+}
+
+impl PredictRequest {
+    /// "`input` alone (one step), or `initial` and `horizon` with
+    /// `policy_id` or `actions` (H steps)" as JSON Schema: the document's
+    /// `PredictRequest` is the derived fields `allOf` this `oneOf`
+    /// ([`super::openapi`]); a field given as `null` is absent, as for
+    /// serde. [`predict`] refuses every other combination with a 422.
+    pub fn shape_schema() -> utoipa::openapi::schema::Schema {
+        use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, Type};
+        let is = |t: Type| ObjectBuilder::new().schema_type(t);
+        let h_steps = |description: &'static str, with: &str, without: &str| {
+            ObjectBuilder::new()
+                .description(Some(description))
+                .property("initial", is(Type::Object))
+                .property("horizon", is(Type::Integer))
+                .property(
+                    with,
+                    is(if with == "actions" {
+                        Type::Array
+                    } else {
+                        Type::String
+                    }),
+                )
+                .property("input", is(Type::Null))
+                .property(without, is(Type::Null))
+                .required("initial")
+                .required("horizon")
+                .required(with)
+        };
+        OneOfBuilder::new()
+            .item(
+                ObjectBuilder::new()
+                    .description(Some("One step"))
+                    .property("input", is(Type::Object))
+                    .property("initial", is(Type::Null))
+                    .property("horizon", is(Type::Null))
+                    .property("policy_id", is(Type::Null))
+                    .property("actions", is(Type::Null))
+                    .required("input"),
+            )
+            .item(h_steps("H steps under a policy", "policy_id", "actions"))
+            .item(h_steps(
+                "H steps of an open-loop action sequence",
+                "actions",
+                "policy_id",
+            ))
+            .build()
+            .into()
+    }
 }
 
 /// One-step prediction.

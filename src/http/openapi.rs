@@ -36,19 +36,171 @@ pub fn api_doc() -> utoipa::openapi::OpenApi {
 /// The document of a server with `config`: its numeric limits are the
 /// ones that server enforces ([`bounds::documented`]).
 pub fn api_doc_for(config: &Config) -> utoipa::openapi::OpenApi {
-    let (_, mut doc) = super::api_routes().split_for_parts();
-    doc.info.version = env!("CARGO_PKG_VERSION").to_string();
-    with_one_of(
-        &mut doc,
-        "CreateRollout",
-        super::datasets::CreateRollout::shape_schema(),
-    );
-    add_common_responses(&mut doc);
-    with_limits(doc, &bounds::documented(config))
+    document(config).0
 }
 
-/// Makes the component `name` its derived schema `allOf` `rule`: a rule
-/// across its fields that the derive cannot state.
+/// [`api_doc_for`], and the targets of [`with_shapes`] it did not find.
+fn document(config: &Config) -> (utoipa::openapi::OpenApi, Vec<String>) {
+    let (_, mut doc) = super::api_routes().split_for_parts();
+    doc.info.version = env!("CARGO_PKG_VERSION").to_string();
+    add_common_responses(&mut doc);
+    for (name, rule) in rules() {
+        with_one_of(&mut doc, name, rule);
+    }
+    let doc = with_limits(doc, &bounds::documented(config));
+    with_shapes(doc, config)
+}
+
+/// Schemas whose deserializer takes no field but theirs (a tagged enum's
+/// `deny_unknown_fields`, a hand-written `Deserialize`) where the derive
+/// does not say so: the component itself when it is an object, else each
+/// object among its `oneOf`, gets `additionalProperties: false`.
+pub const CLOSED: [&str; 4] = ["CostDto", "SigmaKappaDto", "SparseDto", "GaussianInputDto"];
+
+/// The `[T; 2]` fields (serde takes exactly two items): the array schemas,
+/// as JSON pointers below `/components/schemas`, that get `minItems` and
+/// `maxItems` 2, and `uniqueItems` (a pair's position and velocity are two
+/// states; a range's lo < hi).
+pub const PAIRS: [&str; 5] = [
+    "CreateDataset/properties/position_velocity_pairs/items",
+    "DatasetDto/properties/position_velocity_pairs/items",
+    "CreateModel/properties/pairs/items",
+    "ModelDto/properties/pairs/items",
+    "ActionBoundDto/oneOf/1",
+];
+
+/// Ranges of numbers the validators check one by one, where the derive
+/// cannot state them (below `/components/schemas`): `validate::positive`
+/// (> 0), the saturating cost's diagonal weights (≥ 0), Σ_κ's variances
+/// (0 … 1e6) and factors (> 0, ≤ 1e6). Every other request number gets
+/// ±`validate::MAX_ABS` ([`with_shapes`]).
+pub const RANGES: [(&str, &str, f64); 22] = {
+    use super::options::MAX_SIGMA_KAPPA as K;
+    [
+        ("ActionBoundDto/oneOf/0", "exclusiveMinimum", 0.0),
+        (
+            "HyperparametersDto/properties/lengthscales/items",
+            "exclusiveMinimum",
+            0.0,
+        ),
+        (
+            "HyperparametersDto/properties/signal_std",
+            "exclusiveMinimum",
+            0.0,
+        ),
+        (
+            "HyperparametersDto/properties/noise_std",
+            "exclusiveMinimum",
+            0.0,
+        ),
+        ("CostDto/oneOf/0/properties/width", "exclusiveMinimum", 0.0),
+        ("CostDto/oneOf/1/properties/width", "exclusiveMinimum", 0.0),
+        ("CostDto/oneOf/1/properties/length", "exclusiveMinimum", 0.0),
+        ("CostWeightsDto/oneOf/0/items", "minimum", 0.0),
+        ("OneOrMany/oneOf/0", "minimum", 0.0),
+        ("OneOrMany/oneOf/0", "maximum", K),
+        ("OneOrMany/oneOf/1/items", "minimum", 0.0),
+        ("OneOrMany/oneOf/1/items", "maximum", K),
+        (
+            "SigmaKappaDto/oneOf/2/properties/factor",
+            "exclusiveMinimum",
+            0.0,
+        ),
+        ("SigmaKappaDto/oneOf/2/properties/factor", "maximum", K),
+        ("SigmaKappaDto/oneOf/3", "minimum", 0.0),
+        ("SigmaKappaDto/oneOf/3", "maximum", K),
+        (
+            "SigmaKappaDto/oneOf/4/properties/fixed_std/items",
+            "minimum",
+            0.0,
+        ),
+        (
+            "SigmaKappaDto/oneOf/4/properties/fixed_std/items",
+            "maximum",
+            K,
+        ),
+        (
+            "SigmaKappaDto/oneOf/4/properties/inflate",
+            "exclusiveMinimum",
+            0.0,
+        ),
+        ("SigmaKappaDto/oneOf/4/properties/inflate", "maximum", K),
+        // Lists of one Σ_κ per reconstructed state: not empty.
+        ("OneOrMany/oneOf/1", "minItems", 1.0),
+        (
+            "SigmaKappaDto/oneOf/4/properties/fixed_std",
+            "minItems",
+            1.0,
+        ),
+    ]
+};
+
+/// State (or action) indices of requests: at most `--max-dim` − 1, the
+/// largest index any dataset has (whether it is one of the dataset's or
+/// the model's is a cross-field rule the document cannot state).
+pub const INDICES: [&str; 9] = [
+    "CreateDataset/properties/angle_states/items",
+    "CreateDataset/properties/position_velocity_pairs/items/items",
+    "CreateModel/properties/pairs/items/items",
+    "CostDto/oneOf/0/properties/angles/items",
+    "CostDto/oneOf/1/properties/angle",
+    "CostDto/oneOf/1/properties/base",
+    "CostDto/oneOf/3/properties/angle",
+    "RelationDto/oneOf/2/properties/learned/properties/states/items",
+    "RelationDto/oneOf/2/properties/learned/properties/actions/items",
+];
+
+/// Lists whose validator refuses a repeated entry that JSON equality
+/// finds (indices, enum names): `uniqueItems`.
+pub const UNIQUE: [&str; 3] = [
+    "CreateDataset/properties/angle_states",
+    "CostDto/oneOf/0/properties/angles",
+    "CreateStudy/properties/methods",
+];
+
+/// Seeds: int64, at most `wire::MAX_SEED` (2^63 − 1).
+pub const SEEDS: [&str; 4] = [
+    "CreateExperiment/properties/seed",
+    "CreateStudy/properties/first_seed",
+    "PolicySpecDto/properties/seed",
+    "SparseDto/properties/seed",
+];
+
+/// Where a string's `pattern` is what its parser takes (below
+/// `/components/schemas`).
+pub const PATTERNS: [(&str, &str); 3] = [
+    (
+        "SigmaKappaDto/oneOf/0",
+        super::options::SIGMA_KAPPA_TEXT_PATTERN,
+    ),
+    (
+        "CreateDataset/properties/name",
+        super::validate::NAME_PATTERN,
+    ),
+    (
+        "CreateDataset/properties/state_names/items",
+        super::validate::NAME_PATTERN,
+    ),
+];
+
+/// Rules across a request's fields that the derive cannot state, each a
+/// `oneOf` of the field combinations the handler takes: the component
+/// becomes its derived schema `allOf` the rule ([`with_one_of`]).
+fn rules() -> [(&'static str, utoipa::openapi::schema::Schema); 2] {
+    [
+        (
+            "CreateRollout",
+            super::datasets::CreateRollout::shape_schema(),
+        ),
+        (
+            "PredictRequest",
+            super::models::PredictRequest::shape_schema(),
+        ),
+    ]
+}
+
+/// Makes the component `name` its derived schema `allOf` `rule`; a
+/// missing component is reported by [`with_shapes`].
 fn with_one_of(
     doc: &mut utoipa::openapi::OpenApi,
     name: &str,
@@ -62,6 +214,216 @@ fn with_one_of(
         let all = AllOfBuilder::new().item(derived).item(rule).build();
         let all = utoipa::openapi::RefOr::T(utoipa::openapi::schema::Schema::AllOf(all));
         components.schemas.insert(name.to_string(), all);
+    }
+}
+
+/// The JSON pointer of `property` of the component `schema`: under its
+/// derived part when [`with_one_of`] made it an `allOf`.
+pub fn property_pointer(doc: &Value, schema: &str, property: &str) -> String {
+    let base = format!("/components/schemas/{schema}");
+    if doc.pointer(&format!("{base}/allOf/0")).is_some() {
+        format!("{base}/allOf/0/properties/{property}")
+    } else {
+        format!("{base}/properties/{property}")
+    }
+}
+
+/// Writes [`CLOSED`], [`PAIRS`], [`RANGES`], [`UNIQUE`], [`INDICES`],
+/// [`SEEDS`], [`PATTERNS`] and the bound
+/// ±`validate::MAX_ABS` of every other number a request body reaches into the document (through
+/// its JSON form, as [`with_limits`]); also returns the targets it did not
+/// find (a renamed field or variant), which the tests refuse.
+fn with_shapes(
+    doc: utoipa::openapi::OpenApi,
+    config: &Config,
+) -> (utoipa::openapi::OpenApi, Vec<String>) {
+    let mut missing = Vec::new();
+    let Ok(mut v) = serde_json::to_value(&doc) else {
+        return (doc, vec!["the document as JSON".into()]);
+    };
+    let schema = |name: &str| format!("/components/schemas/{name}");
+    let is_object = |o: &serde_json::Map<String, Value>| {
+        o.get("type") == Some(&Value::from("object")) || o.contains_key("properties")
+    };
+    for (name, _) in rules() {
+        if v.pointer(&schema(&format!("{name}/allOf/1/oneOf")))
+            .is_none()
+        {
+            missing.push(format!("{name} (derived allOf a oneOf rule)"));
+        }
+    }
+    for name in CLOSED {
+        let Some(Value::Object(o)) = v.pointer_mut(&schema(name)) else {
+            missing.push(name.to_string());
+            continue;
+        };
+        if is_object(o) {
+            o.insert("additionalProperties".into(), Value::Bool(false));
+        } else if let Some(Value::Array(items)) = o.get_mut("oneOf") {
+            for item in items {
+                if let Value::Object(i) = item
+                    && is_object(i)
+                {
+                    i.insert("additionalProperties".into(), Value::Bool(false));
+                }
+            }
+        } else {
+            missing.push(format!("{name} (an object or a oneOf)"));
+        }
+    }
+    for pointer in PAIRS {
+        match v.pointer_mut(&schema(pointer)) {
+            Some(Value::Object(o)) if o.get("type") == Some(&Value::from("array")) => {
+                o.insert("minItems".into(), Value::from(2));
+                o.insert("maxItems".into(), Value::from(2));
+                o.insert("uniqueItems".into(), Value::Bool(true));
+            }
+            _ => missing.push(format!("{pointer} (an array)")),
+        }
+    }
+    let is_number = |o: &serde_json::Map<String, Value>| match o.get("type") {
+        Some(Value::String(t)) => t == "number",
+        Some(Value::Array(ts)) => ts.contains(&Value::from("number")),
+        _ => false,
+    };
+    let is_integer = |o: &serde_json::Map<String, Value>| match o.get("type") {
+        Some(Value::String(t)) => t == "integer",
+        Some(Value::Array(ts)) => ts.contains(&Value::from("integer")),
+        _ => false,
+    };
+    let is_array = |o: &serde_json::Map<String, Value>| match o.get("type") {
+        Some(Value::String(t)) => t == "array",
+        Some(Value::Array(ts)) => ts.contains(&Value::from("array")),
+        _ => false,
+    };
+    for (pointer, keyword, value) in RANGES {
+        match v.pointer_mut(&schema(pointer)) {
+            Some(Value::Object(o)) if is_number(o) || (keyword == "minItems" && is_array(o)) => {
+                o.insert(keyword.into(), number(value));
+            }
+            _ => missing.push(format!("{pointer} (a number, or an array for minItems)")),
+        }
+    }
+    for pointer in UNIQUE {
+        match v.pointer_mut(&schema(pointer)) {
+            Some(Value::Object(o)) if is_array(o) => {
+                o.insert("uniqueItems".into(), Value::Bool(true));
+            }
+            _ => missing.push(format!("{pointer} (an array)")),
+        }
+    }
+    let last_index = config.max_dim.saturating_sub(1);
+    for (pointers, max) in [
+        (&INDICES[..], last_index as u64),
+        (&SEEDS[..], super::wire::MAX_SEED),
+    ] {
+        for pointer in pointers {
+            match v.pointer_mut(&schema(pointer)) {
+                Some(Value::Object(o)) if is_integer(o) => {
+                    o.insert("maximum".into(), Value::from(max));
+                }
+                _ => missing.push(format!("{pointer} (an integer)")),
+            }
+        }
+    }
+    bound_request_numbers(&mut v, super::validate::MAX_ABS);
+    for (pointer, pattern) in PATTERNS {
+        match v.pointer_mut(&schema(pointer)) {
+            Some(Value::Object(o)) if o.get("type") == Some(&Value::from("string")) => {
+                o.insert("pattern".into(), Value::from(pattern));
+            }
+            _ => missing.push(format!("{pointer} (a string)")),
+        }
+    }
+    match serde_json::from_value(v) {
+        Ok(doc) => (doc, missing),
+        Err(e) => {
+            missing.push(format!("the document back from JSON: {e}"));
+            (doc, missing)
+        }
+    }
+}
+
+/// Gives every number schema a request body reaches (through `$ref`s, so
+/// the components it shares with responses too: those echo validated
+/// input, e.g. a dataset's `action_bounds`) the bound ±`max_abs` that
+/// `validate::number` enforces, where it states no tighter one.
+fn bound_request_numbers(v: &mut Value, max_abs: f64) {
+    fn refs(s: &Value, out: &mut Vec<String>) {
+        match s {
+            Value::Object(o) => {
+                if let Some(Value::String(r)) = o.get("$ref") {
+                    out.push(r.rsplit('/').next().unwrap_or_default().to_string());
+                }
+                o.values().for_each(|x| refs(x, out));
+            }
+            Value::Array(a) => a.iter().for_each(|x| refs(x, out)),
+            _ => {}
+        }
+    }
+    fn bound(s: &mut Value, max_abs: f64) {
+        match s {
+            Value::Object(o) => {
+                let is_number = match o.get("type") {
+                    Some(Value::String(t)) => t == "number",
+                    Some(Value::Array(ts)) => ts.contains(&Value::from("number")),
+                    _ => false,
+                };
+                if is_number {
+                    if !o.contains_key("maximum") {
+                        o.insert("maximum".into(), number(max_abs));
+                    }
+                    if !o.contains_key("minimum") && !o.contains_key("exclusiveMinimum") {
+                        o.insert("minimum".into(), number(-max_abs));
+                    }
+                }
+                for (k, x) in o.iter_mut() {
+                    if !matches!(k.as_str(), "example" | "examples" | "default") {
+                        bound(x, max_abs);
+                    }
+                }
+            }
+            Value::Array(a) => a.iter_mut().for_each(|x| bound(x, max_abs)),
+            _ => {}
+        }
+    }
+    // The components request bodies reach, transitively.
+    let mut todo = Vec::new();
+    if let Some(Value::Object(paths)) = v.get("paths") {
+        for item in paths.values() {
+            if let Value::Object(ops) = item {
+                for op in ops.values() {
+                    if let Some(body) = op.get("requestBody") {
+                        refs(body, &mut todo);
+                    }
+                }
+            }
+        }
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    while let Some(name) = todo.pop() {
+        if seen.insert(name.clone())
+            && let Some(s) = v.pointer(&format!("/components/schemas/{name}"))
+        {
+            refs(s, &mut todo);
+        }
+    }
+    for name in &seen {
+        if let Some(s) = v.pointer_mut(&format!("/components/schemas/{name}")) {
+            bound(s, max_abs);
+        }
+    }
+    // Inline request-body schemas (none today; every body is a component).
+    if let Some(Value::Object(paths)) = v.get_mut("paths") {
+        for item in paths.values_mut() {
+            if let Value::Object(ops) = item {
+                for op in ops.values_mut() {
+                    if let Some(body) = op.get_mut("requestBody") {
+                        bound(body, max_abs);
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -82,7 +444,7 @@ fn with_limits(doc: utoipa::openapi::OpenApi, limits: &[Documented]) -> utoipa::
                 property,
                 items,
             } => {
-                let mut pointer = format!("/components/schemas/{schema}/properties/{property}");
+                let mut pointer = property_pointer(&v, schema, property);
                 if items {
                     pointer.push_str("/items");
                 }
@@ -335,4 +697,80 @@ pub fn openapi_json() -> String {
         .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
     s.push('\n');
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_shape_target_is_in_the_document() {
+        let (_, missing) = document(&Config::for_database("sqlite://pilcod.db"));
+        assert!(missing.is_empty(), "not in the document: {missing:?}");
+    }
+
+    /// Every request DTO refuses unknown fields (`deny_unknown_fields` or a
+    /// hand-written `Deserialize`), so every object schema a request body
+    /// reaches must say `additionalProperties: false`, or a fuzzer's
+    /// schema-valid extra field gets a 422. The one exception: the items of
+    /// a cross-field rule ([`rules`]: `allOf` [derived, rule]), whose
+    /// derived part is closed.
+    #[test]
+    fn every_request_object_is_closed() {
+        let doc = serde_json::to_value(api_doc()).unwrap();
+        let schemas = &doc["components"]["schemas"];
+        let mut open = Vec::new();
+        let mut seen = std::collections::BTreeSet::new();
+        let mut stack: Vec<(String, &Value)> = Vec::new();
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            for (method, op) in item.as_object().unwrap() {
+                if let Some(content) = op.pointer("/requestBody/content")
+                    && let Some(c) = content.as_object()
+                {
+                    for body in c.values() {
+                        stack.push((format!("{method} {path}"), &body["schema"]));
+                    }
+                }
+            }
+        }
+        while let Some((at, s)) = stack.pop() {
+            match s {
+                Value::Object(o) => {
+                    if let Some(Value::String(r)) = o.get("$ref") {
+                        let name = r.rsplit('/').next().unwrap().to_string();
+                        if seen.insert(name.clone()) {
+                            stack.push((name.clone(), &schemas[&name]));
+                        }
+                        continue;
+                    }
+                    let object = o.get("type") == Some(&Value::from("object"))
+                        || o.contains_key("properties");
+                    if object && o.get("additionalProperties") != Some(&Value::Bool(false)) {
+                        open.push(at.clone());
+                    }
+                    for (k, v) in o {
+                        if k == "allOf" {
+                            // [derived, rule]: only the derived part.
+                            if let Some(first) = v.get(0) {
+                                stack.push((format!("{at}/allOf/0"), first));
+                            }
+                        } else if k == "properties" {
+                            for (p, ps) in v.as_object().unwrap() {
+                                stack.push((format!("{at}.{p}"), ps));
+                            }
+                        } else if !matches!(k.as_str(), "example" | "examples" | "default") {
+                            stack.push((format!("{at}/{k}"), v));
+                        }
+                    }
+                }
+                Value::Array(a) => {
+                    for (i, x) in a.iter().enumerate() {
+                        stack.push((format!("{at}[{i}]"), x));
+                    }
+                }
+                _ => {}
+            }
+        }
+        assert!(open.is_empty(), "open request objects: {open:?}");
+    }
 }

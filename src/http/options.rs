@@ -17,7 +17,7 @@ use crate::core::relations::Kappa;
 /// Largest fixed σ_κ² (or, in the deprecated `fixed_std`, σ_κ) or
 /// inflation factor accepted (σ_κ up to 1e3: far beyond any physical
 /// state's scale; larger values only overflow kernels).
-const MAX_SIGMA_KAPPA: f64 = 1e6;
+pub const MAX_SIGMA_KAPPA: f64 = 1e6;
 
 /// Σ_κ, the variance of the reconstructed states' relation error κ (paper
 /// eq. 9; MATH.md §7), the one shape `POST /v1/models`,
@@ -68,6 +68,22 @@ pub enum OneOrMany {
     One(f64),
     Many(Vec<f64>),
 }
+
+/// The strings [`SigmaKappaDto::check`] takes, as the document's `pattern`
+/// of the string form: `learned`, a variance (`1e-8`; 0 ≤ v ≤ 1e6) or
+/// `x<factor>` (`x100`; 0 < f ≤ 1e6), with surrounding spaces, tabs or
+/// newlines (trimmed). The numbers are written so that every match is in
+/// range: at most six integer digits, or one digit with an exponent up to
+/// 5 (the factor's negative exponent at most 99, so it stays above 0),
+/// or exactly 1e6. A few other spellings the parser also takes (`-0`,
+/// `+1`, `0.5e1`) are left out; the tests check both directions on
+/// samples.
+pub const SIGMA_KAPPA_TEXT_PATTERN: &str = concat!(
+    r"^[ \t\n\r]*(learned",
+    r"|0*([0-9]{1,6}(\.[0-9]*)?|\.[0-9]+|1000000(\.0*)?|[0-9](\.[0-9]*)?[eE](-[0-9]+|\+?0*[0-5])|1(\.0*)?[eE]\+?0*6)",
+    r"|x0*([1-9][0-9]{0,5}(\.[0-9]*)?|1000000(\.0*)?|\.0{0,300}[1-9][0-9]*|[1-9](\.[0-9]*)?[eE](-[0-9]{1,2}|\+?0*[0-5])|1(\.0*)?[eE]\+?0*6)",
+    r")[ \t\n\r]*$"
+);
 
 const EXPECTED_SIGMA_KAPPA: &str = "expected \"learned\", {\"variance\": v} or {\"factor\": f}";
 
@@ -453,3 +469,63 @@ pub fn fresh_starts(n: Option<usize>) -> ApiResult<usize> {
 }
 
 crate::objects_only!(FormerFields, SparseFields);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both directions of [`SIGMA_KAPPA_TEXT_PATTERN`] on samples (the
+    /// crate has no regex engine; the samples' matching was checked with
+    /// Python's `re`, which scripts/schemathesis.sh's generator uses, and
+    /// is restated here): every string the pattern matches is taken, and
+    /// these non-matching ones are refused.
+    #[test]
+    fn the_sigma_kappa_pattern_is_what_the_parser_takes() {
+        let matching = [
+            "learned",
+            "1e-8",
+            "x100",
+            "0",
+            "999999",
+            "1e6",
+            "x1e6",
+            "1000000",
+            "x0.5",
+            "0.05",
+            ".5",
+            "1.",
+            "x1e-99",
+            " learned\n",
+            "1E+05",
+            "x000001",
+            "0.0e0",
+        ];
+        for s in matching {
+            let dto = SigmaKappaDto::Text(s.to_string());
+            assert!(
+                dto.check("sigma_kappa").is_ok(),
+                "{s:?} matches but is refused"
+            );
+        }
+        let not_matching = [
+            "",
+            "x0",
+            "1e7",
+            "-1",
+            "x",
+            "1e",
+            "x0.0",
+            "1000001",
+            "learned x",
+            "nan",
+            "inf",
+            "x1e-400",
+            "x1e7",
+            "2e6",
+        ];
+        for s in not_matching {
+            let dto = SigmaKappaDto::Text(s.to_string());
+            assert!(dto.check("sigma_kappa").is_err(), "{s:?} is taken");
+        }
+    }
+}

@@ -130,6 +130,7 @@ pub struct OptimizePolicyRequest {
     pub policy: PolicySpecDto,
     pub cost: CostDto,
     /// x_0 ~ N(mean, cov) over the state (D).
+    #[schema(value_type = super::models::GaussianInputDto)]
     pub initial: GaussianDto,
     /// H ≥ 1, the number of predicted steps J(ψ) sums over (at most
     /// `--max-horizon`, default 500).

@@ -159,12 +159,16 @@ pub use super::bounds::MAX_NAME_CHARS;
 
 /// Checks a name: trimmed, 1 to [`MAX_NAME_CHARS`] characters, no NUL.
 pub fn name(field: &str, raw: &str) -> ApiResult<String> {
+    // The limit counts what was sent (the document's `maxLength`); the
+    // name kept is trimmed, and must not be blank.
+    let chars = raw.chars().count();
     let name = raw.trim();
-    let chars = name.chars().count();
-    if chars == 0 || chars > MAX_NAME_CHARS {
+    if name.is_empty() || chars > MAX_NAME_CHARS {
         return Err(ApiError::invalid(
             "invalid_value",
-            format!("{field}: must have 1 to {MAX_NAME_CHARS} characters, has {chars}"),
+            format!(
+                "{field}: must have 1 to {MAX_NAME_CHARS} characters, not all whitespace, has {chars}"
+            ),
         ));
     }
     if name.contains('\0') {
@@ -176,6 +180,15 @@ pub fn name(field: &str, raw: &str) -> ApiResult<String> {
     Ok(name.to_string())
 }
 
+/// [`name`] as the document's `pattern`: no NUL, and at least one
+/// character that is not whitespace (Rust's `char::is_whitespace`, which
+/// `trim` removes, spelled out: regex engines disagree on `\s`).
+pub const NAME_PATTERN: &str = concat!(
+    r"^[^\u0000]*",
+    r"[^\u0000\t\n\u000b\u000c\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]",
+    r"[^\u0000]*$"
+);
+
 /// Checks that `n` does not exceed a configured limit.
 pub fn limit(field: &str, n: usize, max: usize) -> ApiResult<()> {
     if n > max {
@@ -185,4 +198,25 @@ pub fn limit(field: &str, n: usize, max: usize) -> ApiResult<()> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// [`NAME_PATTERN`] and [`name`] agree on samples (the crate has no
+    /// regex engine; the samples' matching was checked with Python's `re`,
+    /// which scripts/schemathesis.sh's generator uses).
+    #[test]
+    fn the_name_pattern_is_what_name_takes() {
+        for ok in ["pendulum", " a ", "x\u{1c}", "\u{feff}"] {
+            assert!(name("n", ok).is_ok(), "{ok:?} matches but is refused");
+        }
+        for bad in ["", " ", "\t\n", "\u{a0}\u{3000}", "a\0b", "\u{85}"] {
+            assert!(name("n", bad).is_err(), "{bad:?} is taken");
+        }
+        // The limit counts what was sent, surrounding spaces too.
+        assert!(name("n", &"a".repeat(MAX_NAME_CHARS)).is_ok());
+        assert!(name("n", &format!(" {}", "a".repeat(MAX_NAME_CHARS))).is_err());
+    }
 }

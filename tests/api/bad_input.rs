@@ -94,6 +94,61 @@ async fn bad_input_table() {
             mentions: "position_velocity_pairs[1]",
         },
         Case {
+            // JSON, but a pair of three: the shape is wrong, not the syntax
+            // (serde_json calls it "trailing characters").
+            name: "pair of three",
+            path: "/v1/datasets".into(),
+            body: Body::Json(
+                json!({"name": "x", "state_dim": 3, "action_dim": 1, "dt": 0.1, "position_velocity_pairs": [[1, 0, 2]]}),
+            ),
+            status: 422,
+            code: "invalid_field",
+            mentions: "position_velocity_pairs",
+        },
+        Case {
+            name: "pair of one",
+            path: "/v1/datasets".into(),
+            body: Body::Json(
+                json!({"name": "x", "state_dim": 3, "action_dim": 1, "dt": 0.1, "position_velocity_pairs": [[1]]}),
+            ),
+            status: 422,
+            code: "invalid_field",
+            mentions: "position_velocity_pairs",
+        },
+        Case {
+            name: "action bound of three",
+            path: "/v1/datasets".into(),
+            body: Body::Json(
+                json!({"name": "x", "state_dim": 2, "action_dim": 1, "dt": 0.1, "action_bounds": [[0.0, 1.0, 2.0]]}),
+            ),
+            status: 422,
+            code: "invalid_field",
+            mentions: "action_bounds",
+        },
+        Case {
+            // The body is read before the model is looked up.
+            name: "unknown field of a cost variant",
+            path: "/v1/policies/optimize".into(),
+            body: Body::Json(json!({
+                "model_id": uuid::Uuid::now_v7(), "policy": {"type": "rbf", "centres": 2},
+                "cost": {"type": "pendulum", "colour": 3}, "horizon": 3,
+                "initial": {"mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]},
+            })),
+            status: 422,
+            code: "invalid_field",
+            mentions: "colour",
+        },
+        Case {
+            name: "unknown field of sparse settings",
+            path: "/v1/experiments".into(),
+            body: Body::Json(
+                json!({"system": "pendulum", "sparse": {"inducing": 10, "colour": 3}}),
+            ),
+            status: 422,
+            code: "invalid_field",
+            mentions: "sparse",
+        },
+        Case {
             name: "dimension over limit",
             path: "/v1/datasets".into(),
             body: Body::Json(json!({"name": "x", "state_dim": 100000, "action_dim": 1, "dt": 0.1})),
@@ -128,14 +183,15 @@ async fn bad_input_table() {
             mentions: "states[1][1]",
         },
         Case {
+            // Valid JSON (the grammar has no range), a value f64 cannot hold.
             name: "number overflowing f64",
             path: rollouts.clone(),
             body: Body::Raw(
                 b"{\"states\": [[0.0, 0.0], [0.1, 1e400]], \"actions\": [[1.0]]}".to_vec(),
             ),
-            status: 400,
-            code: "malformed_json",
-            mentions: "",
+            status: 422,
+            code: "invalid_field",
+            mentions: "states[1][1]",
         },
         Case {
             name: "null in states",

@@ -317,7 +317,8 @@ async fn documented_limits_match_the_validators() {
                 property,
                 items,
             } => {
-                let mut p = format!("/components/schemas/{schema}/properties/{property}");
+                // Under `allOf/0` where a cross-field rule wraps the derived schema.
+                let mut p = pilcod::http::openapi::property_pointer(&doc, schema, property);
                 if items {
                     p.push_str("/items");
                 }
