@@ -92,7 +92,7 @@ fn check_action_bounds(
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(remote = "Self", deny_unknown_fields)]
 pub struct CreateDataset {
-    /// 1 to 256 characters (trimmed), no NUL.
+    /// 1 to 256 characters, not all whitespace (kept trimmed), no NUL.
     #[schema(example = "pendulum")]
     pub name: String,
     /// D, the number of states (at most `--max-dim`, default 64).
@@ -382,6 +382,35 @@ pub struct CreateRollout {
 }
 
 impl CreateRollout {
+    /// "Either `states` and `actions`, or `transitions`, not both" as JSON
+    /// Schema: the document's `CreateRollout` is the derived fields `allOf`
+    /// this `oneOf` ([`super::openapi`]); a field given as `null` is absent,
+    /// as for serde.
+    pub fn shape_schema() -> utoipa::openapi::schema::Schema {
+        use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, Type};
+        let is = |t: Type| ObjectBuilder::new().schema_type(t);
+        OneOfBuilder::new()
+            .item(
+                ObjectBuilder::new()
+                    .description(Some("One trajectory"))
+                    .property("states", is(Type::Array))
+                    .property("actions", is(Type::Array))
+                    .property("transitions", is(Type::Null))
+                    .required("states")
+                    .required("actions"),
+            )
+            .item(
+                ObjectBuilder::new()
+                    .description(Some("A batch of transitions"))
+                    .property("transitions", is(Type::Array))
+                    .property("states", is(Type::Null))
+                    .property("actions", is(Type::Null))
+                    .required("transitions"),
+            )
+            .build()
+            .into()
+    }
+
     /// Checks shapes, numbers and limits against the dataset.
     pub fn validate(self, ds: &Dataset, max_transitions: usize) -> ApiResult<RolloutData> {
         let (d, u) = (ds.state_dim, ds.action_dim);

@@ -81,7 +81,7 @@ pub enum CostDto {
         width: f64,
         angles: Option<Vec<usize>>,
         /// W: D numbers (a diagonal) or D rows of D numbers; default I.
-        #[schema(value_type = Option<Object>, example = json!([0.0, 1.0]))]
+        #[schema(example = json!([0.0, 1.0]))]
         weights: Option<CostWeightsDto>,
     },
     PoleTip {
@@ -130,6 +130,7 @@ pub struct OptimizePolicyRequest {
     pub policy: PolicySpecDto,
     pub cost: CostDto,
     /// x_0 ~ N(mean, cov) over the state (D).
+    #[schema(value_type = super::models::GaussianInputDto)]
     pub initial: GaussianDto,
     /// H ≥ 1, the number of predicted steps J(ψ) sums over (at most
     /// `--max-horizon`, default 500).
