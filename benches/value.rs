@@ -30,8 +30,8 @@ use pilcod::core::moments::Gaussian;
 use pilcod::core::optimize::Budget;
 use pilcod::core::pilco::optimize_policy;
 use pilcod::core::propagate::Propagator;
-use pilcod::core::relations::Kappa;
 use pilcod::core::relations::Relation;
+use pilcod::core::relations::{Kappa, Method};
 use pilcod::experiment::{controller, learning_cost, model_spec};
 use pilcod::sim::{self, Variant};
 
@@ -64,7 +64,7 @@ fn bench_value(c: &mut Criterion) {
     }
     let spec = model_spec(
         system.as_ref(),
-        "standard",
+        Method::Standard,
         Kappa::Learned,
         &Relation::Trapezoid,
     )
@@ -167,7 +167,8 @@ fn unicycle_group(c: &mut Criterion, min_n: usize, steps: bool) {
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(5));
-    for method in ["standard", "integral"] {
+    for method in [Method::Standard, Method::Integral] {
+        let name = method.name();
         let spec = model_spec(
             system.as_ref(),
             method,
@@ -177,14 +178,14 @@ fn unicycle_group(c: &mut Criterion, min_n: usize, steps: bool) {
         .unwrap();
         let model = DynamicsModel::train(spec, &data, &opts).unwrap();
         let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
-        g.bench_function(format!("{method}/value"), |b| {
+        g.bench_function(format!("{name}/value"), |b| {
             b.iter_custom(|iters| timed(iters, || prop.value(&x0, horizon).unwrap()))
         });
-        g.bench_function(format!("{method}/value_and_gradient"), |b| {
+        g.bench_function(format!("{name}/value_and_gradient"), |b| {
             b.iter_custom(|iters| timed(iters, || prop.value_and_gradient(&x0, horizon).unwrap()))
         });
         print_ratio(
-            &format!("unicycle n = {}, {method}", data.len()),
+            &format!("unicycle n = {}, {name}", data.len()),
             || prop.value(&x0, horizon).unwrap(),
             || prop.value_and_gradient(&x0, horizon).unwrap(),
         );
@@ -193,10 +194,10 @@ fn unicycle_group(c: &mut Criterion, min_n: usize, steps: bool) {
         }
         // A state a few steps in (correlated covariance), for one step.
         let x5 = prop.trajectory(&x0, 5).unwrap().states[5].clone();
-        g.bench_function(format!("{method}/step_moments"), |b| {
+        g.bench_function(format!("{name}/step_moments"), |b| {
             b.iter_custom(|iters| timed(iters, || prop.step(&x5).unwrap()))
         });
-        g.bench_function(format!("{method}/step_with_jacobians"), |b| {
+        g.bench_function(format!("{name}/step_with_jacobians"), |b| {
             b.iter_custom(|iters| timed(iters, || prop.step_with_jacobians(&x5).unwrap()))
         });
     }

@@ -20,7 +20,7 @@ use pilcod::core::optimize::Budget;
 use pilcod::core::pilco::optimize_policy;
 use pilcod::core::pilco::{LoopCheckpoint, Plant};
 use pilcod::core::propagate::Controller;
-use pilcod::experiment::{ExperimentArgs, SimPlant, learning_problem};
+use pilcod::experiment::{ExperimentSpec, SimPlant, learning_problem, parse_method};
 use pilcod::sim::{Variant, by_name, initial_gaussian};
 use serde_json::Value;
 
@@ -43,11 +43,10 @@ fn main() -> anyhow::Result<()> {
     let fresh = arg(5, 0)?;
     let n = arg(6, 100)? as usize;
     let id = &v["identity"];
-    let args = ExperimentArgs {
-        system: id["system"].as_str().context("system")?.into(),
-        method: id["method"].as_str().context("method")?.into(),
+    let args = ExperimentSpec {
+        method: parse_method(id["method"].as_str().context("method")?)?,
         seed: id["seed"].as_u64().context("seed")?,
-        ..ExperimentArgs::default()
+        ..ExperimentSpec::generic(id["system"].as_str().context("system")?)
     };
     let state: LoopCheckpoint = serde_json::from_value(v["state"].clone())?;
     let sys = by_name(&args.system, Variant::Paper)?;

@@ -18,8 +18,9 @@
 //! - `experiment`, `study`, `checkpoint`: the learning loop on the built-in
 //!   systems from the command line; a run checkpoints after every iteration
 //!   and a killed run resumes from its last finished one. A study's
-//!   options are one [`study::StudySpec`], from the command line or a
-//!   request alike.
+//!   options are one [`study::StudySpec`], an experiment's one
+//!   [`experiment::ExperimentSpec`], from the command line or a request
+//!   alike; the experiment job runs the stored spec as it is.
 //! - `stored`: decoding the Σ_κ options of rows written by earlier versions.
 
 pub mod checkpoint;

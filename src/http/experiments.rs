@@ -17,15 +17,17 @@ use super::extract::{ApiJson, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
 use super::options::{
-    SigmaKappaDto, SparseOptionDto, SparseShownDto, check_full_gp_size, fresh_starts, present,
+    MAX_FRESH_STARTS, SigmaKappaDto, SparseOptionDto, SparseShownDto, check_full_gp_size, present,
     sparse_settings,
 };
 use super::relations::RelationDto;
 use super::{bounds, validate};
+use crate::config::Config;
+use crate::core::optimize::Budget;
 use crate::core::relations::Kappa;
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair, Relation};
+use crate::experiment::ExperimentSpec;
 use crate::jobs::JobKind;
-use crate::jobs::experiments::ExperimentSpec;
 use crate::sim::{self, Variant};
 use crate::store::StoreError;
 use crate::store::experiments::Experiment;
@@ -163,7 +165,7 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         job_id: e.job_id,
         error: e.job_error.clone(),
         system: spec.system,
-        method: spec.method,
+        method: spec.method.name().to_string(),
         iterations: spec.iterations,
         seed: spec.seed,
         horizon: spec.horizon,
@@ -214,7 +216,7 @@ pub(crate) fn loop_relation(
         .map(|(position, velocity)| PositionVelocityPair { position, velocity })
         .collect();
     let mut spec = ModelSpec::with_pairs(
-        Method::from_name(method.as_str()).expect("a reconstructing method"),
+        method.core(),
         system.state_dim(),
         system.action_dim(),
         system.dt(),
@@ -237,6 +239,7 @@ pub(crate) fn budget(
         .as_ref()
         .and_then(|b| b.line_searches)
         .unwrap_or(line_searches);
+    // An absent evaluation limit is at least the line searches asked for.
     let ev = b
         .as_ref()
         .and_then(|b| b.evaluations)
@@ -260,25 +263,31 @@ pub(crate) fn budget(
     Ok((ls, ev))
 }
 
-#[utoipa::path(post, path = "/v1/experiments", tag = "experiments",
-    request_body = CreateExperiment,
-    responses(
-        (status = 202, description = "Queued; the job runs the learning loop", body = ExperimentAccepted),
-        (status = 422, body = ErrorBody),
-    ))]
-pub async fn create_experiment(
-    State(app): State<AppState>,
-    ApiJson(body): ApiJson<CreateExperiment>,
-) -> ApiResult<(StatusCode, Json<ExperimentAccepted>)> {
+/// A budget's limits as asked over `d`'s (`field` names it in messages).
+fn loop_budget(field: &str, dto: &Option<LoopBudgetDto>, d: &Budget) -> ApiResult<Budget> {
+    let (max_line_searches, max_evaluations) =
+        budget(field, dto, d.max_line_searches, d.max_evaluations)?;
+    Ok(Budget {
+        max_line_searches,
+        max_evaluations,
+        ..d.clone()
+    })
+}
+
+/// Checks an experiment request into the spec it runs with, absent
+/// options from [`ExperimentSpec::generic`] (the sparse defaults capped by
+/// `max_training_points`).
+fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<ExperimentSpec> {
     let system = sim::by_name(&body.system, Variant::Paper)
         .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
+    let d = ExperimentSpec::generic(&body.system);
     if body.iterations == 0 {
         return Err(ApiError::invalid(
             "invalid_value",
             "iterations: must be at least 1",
         ));
     }
-    validate::limit("iterations", body.iterations, app.config.max_iterations)?;
+    validate::limit("iterations", body.iterations, config.max_iterations)?;
     if let Some(h) = body.horizon {
         if h == 0 {
             return Err(ApiError::invalid(
@@ -286,15 +295,15 @@ pub async fn create_experiment(
                 "horizon: must be at least 1",
             ));
         }
-        validate::limit("horizon", h, app.config.max_horizon)?;
+        validate::limit("horizon", h, config.max_horizon)?;
     } else {
         validate::limit(
             "horizon (the system's default)",
             system.default_horizon(),
-            app.config.max_horizon,
+            config.max_horizon,
         )?;
     }
-    let initial_rollouts = body.initial_rollouts.unwrap_or(1);
+    let initial_rollouts = body.initial_rollouts.unwrap_or(d.initial_rollouts);
     if initial_rollouts == 0 {
         return Err(ApiError::invalid(
             "invalid_value",
@@ -315,18 +324,14 @@ pub async fn create_experiment(
         }
         validate::limit("centres", c, bounds::MAX_CENTRES)?;
     }
-    let (pls, pev) = budget("policy_budget", &body.policy_budget, 150, 400)?;
-    let (tls, tev) = budget("train_budget", &body.train_budget, 150, 300)?;
-    let method = match body.method {
-        MethodDto::Standard => "standard",
-        MethodDto::Integral => "integral",
-        MethodDto::Derivative => "derivative",
-    };
+    let policy_budget = loop_budget("policy_budget", &body.policy_budget, &d.policy_budget)?;
+    let train_budget = loop_budget("train_budget", &body.train_budget, &d.train_budget)?;
+    let method = body.method.core();
     let sigma_kappa = match &body.sigma_kappa {
-        None => Kappa::Learned,
+        None => d.sigma_kappa,
         Some(dto) => dto.check_one("sigma_kappa")?,
     };
-    if body.method == MethodDto::Standard && sigma_kappa != Kappa::Learned {
+    if method == Method::Standard && sigma_kappa != Kappa::Learned {
         return Err(ApiError::invalid(
             "invalid_spec",
             "sigma_kappa: the standard method reconstructs nothing; omit sigma_kappa",
@@ -334,21 +339,19 @@ pub async fn create_experiment(
     }
     let sparse = sparse_settings(
         body.sparse.as_ref().map(Option::as_ref),
-        app.config.max_training_points,
+        config.max_training_points,
     )?;
-    let relation = loop_relation(
-        "relation",
-        body.relation.as_ref(),
-        body.method,
-        system.as_ref(),
-    )?;
+    let relation = match &body.relation {
+        None => d.relation.clone(),
+        Some(dto) => loop_relation("relation", Some(dto), body.method, system.as_ref())?,
+    };
     check_full_gp_size(
         sparse,
         initial_rollouts + body.iterations - 1,
         body.horizon.unwrap_or(system.default_horizon()),
-        app.config.max_training_points,
+        config.max_training_points,
     )?;
-    if method != "standard" && system.position_velocity_pairs().is_empty() {
+    if method != Method::Standard && system.position_velocity_pairs().is_empty() {
         return Err(ApiError::invalid(
             "invalid_spec",
             format!(
@@ -357,25 +360,37 @@ pub async fn create_experiment(
             ),
         ));
     }
-    let spec = ExperimentSpec {
-        system: body.system.clone(),
-        method: method.to_string(),
+    let fresh_starts = body.fresh_starts.unwrap_or(d.fresh_starts);
+    validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
+    Ok(ExperimentSpec {
+        method,
         iterations: body.iterations,
-        seed: body.seed.unwrap_or(1),
+        seed: body.seed.unwrap_or(d.seed),
         horizon: body.horizon,
         initial_rollouts,
         centres: body.centres,
-        policy_line_searches: pls,
-        policy_evaluations: pev,
-        train_line_searches: tls,
-        train_evaluations: tev,
+        policy_budget,
+        train_budget,
         sigma_kappa,
-        sparse,
-        fresh_starts: fresh_starts(body.fresh_starts)?,
         relation,
-    };
-    let new_ds = spec
-        .dataset()
+        sparse,
+        fresh_starts,
+        ..d
+    })
+}
+
+#[utoipa::path(post, path = "/v1/experiments", tag = "experiments",
+    request_body = CreateExperiment,
+    responses(
+        (status = 202, description = "Queued; the job runs the learning loop", body = ExperimentAccepted),
+        (status = 422, body = ErrorBody),
+    ))]
+pub async fn create_experiment(
+    State(app): State<AppState>,
+    ApiJson(body): ApiJson<CreateExperiment>,
+) -> ApiResult<(StatusCode, Json<ExperimentAccepted>)> {
+    let spec = experiment_spec(&body, &app.config)?;
+    let new_ds = crate::jobs::experiments::dataset(&spec)
         .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
     let spec_json = serde_json::to_value(&spec).map_err(ApiError::internal)?;
 

@@ -25,7 +25,7 @@ use super::{bounds, validate};
 use crate::core::CoreError;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::{Gaussian, GaussianBlock};
-use crate::core::relations::{Kappa, Relation};
+use crate::core::relations::{Kappa, Method, Relation};
 use crate::experiment::RelationReport;
 use crate::jobs::JobKind;
 use crate::jobs::models::{self, FittedParams, MetricsDoc, ModelRequest};
@@ -55,6 +55,15 @@ impl MethodDto {
             MethodDto::Standard => "standard",
             MethodDto::Integral => "integral",
             MethodDto::Derivative => "derivative",
+        }
+    }
+
+    /// The core's method.
+    pub(crate) fn core(self) -> Method {
+        match self {
+            MethodDto::Standard => Method::Standard,
+            MethodDto::Integral => Method::Integral,
+            MethodDto::Derivative => Method::Derivative,
         }
     }
 }

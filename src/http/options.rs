@@ -442,14 +442,6 @@ pub fn check_full_gp_size(
 /// optimisation).
 pub const MAX_FRESH_STARTS: usize = super::bounds::MAX_FRESH_STARTS;
 
-/// Checks an experiment's `fresh_starts` (absent: `pilcod experiment`'s
-/// default).
-pub fn fresh_starts(n: Option<usize>) -> ApiResult<usize> {
-    let n = n.unwrap_or(crate::experiment::ExperimentArgs::default().fresh_starts);
-    validate::limit("fresh_starts", n, MAX_FRESH_STARTS)?;
-    Ok(n)
-}
-
 crate::objects_only!(FormerFields, SparseFields);
 
 #[cfg(test)]

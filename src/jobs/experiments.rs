@@ -21,14 +21,13 @@ use super::models::{FittedParams, MetricsDoc, ModelRequest};
 use super::policies::{CostDoc, PolicyDoc, PolicySummary};
 use super::{JobContext, JobError, run_cpu};
 use crate::core::CoreError;
-use crate::core::gp::sparse::SparseOptions;
 use crate::core::moments::Gaussian;
-use crate::core::optimize::Budget;
-use crate::core::pilco::{Episode, LoopCheckpoint, LoopConfig, LoopReport, resume_learning_loop};
-use crate::core::relations::{Kappa, Relation};
+use crate::core::pilco::{Episode, LoopCheckpoint, LoopReport, resume_learning_loop};
+use crate::core::relations::{Kappa, Method};
+pub use crate::experiment::ExperimentSpec;
 use crate::experiment::{
-    ExperimentArgs, ExperimentReport, RunIdentity, learning_cost, learning_problem_with_threads,
-    plotted_state, write_plot,
+    ExperimentReport, RunIdentity, learning_cost, learning_problem_with_threads, plotted_state,
+    write_plot,
 };
 use crate::sim::{self, PolicyClass, Variant};
 use crate::store::Matrix;
@@ -37,103 +36,28 @@ use crate::store::jobs::complete_tx;
 use crate::store::rollouts::RolloutData;
 use crate::store::{StoreError, WriteTx};
 
-/// An experiment's settings, as stored in `experiments.spec`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ExperimentSpec {
-    pub system: String,
-    pub method: String,
-    pub iterations: usize,
-    pub seed: u64,
-    pub horizon: Option<usize>,
-    pub initial_rollouts: usize,
-    pub centres: Option<usize>,
-    pub policy_line_searches: u64,
-    pub policy_evaluations: u64,
-    pub train_line_searches: u64,
-    pub train_evaluations: u64,
-    /// Σ_κ of the reconstructed states (rows from before this option:
-    /// learned; rows from before the one Σ_κ shape: `{"fixed_variance": v}`
-    /// and `{"inflate": f}`, read by [`crate::stored::kappa`]).
-    #[serde(default, deserialize_with = "crate::stored::kappa")]
-    pub sigma_kappa: Kappa,
-    /// FITC above a training-set size; `None`: full GPs throughout. Rows from
-    /// before this option ran with [`SparseOptions::default`], so that is
-    /// their default.
-    #[serde(default = "default_sparse")]
-    pub sparse: Option<SparseOptions>,
-    /// Policy optimisations per iteration from fresh random policies besides
-    /// the warm start (rows from before this option: 0, PILCO's warm start only).
-    #[serde(default)]
-    pub fresh_starts: usize,
-    /// The relation of every position–velocity pair (`--relation`; rows
-    /// from before this option: eq. 8's trapezoid).
-    #[serde(default = "default_relation")]
-    pub relation: Relation,
+/// The dataset an experiment's rollouts go into: its system's description.
+pub fn dataset(spec: &ExperimentSpec) -> Result<NewDataset, sim::SimError> {
+    let s = sim::by_name(&spec.system, Variant::Paper)?;
+    Ok(NewDataset {
+        name: format!(
+            "experiment: {} / {} / seed {}",
+            spec.system,
+            spec.method.name(),
+            spec.seed
+        ),
+        state_dim: s.state_dim(),
+        action_dim: s.action_dim(),
+        dt: s.dt(),
+        spec: DatasetSpec {
+            state_names: s.state_names().iter().map(|n| n.to_string()).collect(),
+            angle_states: s.angle_states(),
+            action_bounds: Some(ActionBound::symmetric(s.action_bounds().as_slice())),
+            position_velocity_pairs: s.position_velocity_pairs(),
+            relations: Vec::new(),
+        },
+    })
 }
-
-fn default_relation() -> Relation {
-    Relation::Trapezoid
-}
-
-fn default_sparse() -> Option<SparseOptions> {
-    Some(SparseOptions::default())
-}
-
-impl ExperimentSpec {
-    pub fn to_args(&self) -> ExperimentArgs {
-        let d = ExperimentArgs::default();
-        ExperimentArgs {
-            system: self.system.clone(),
-            method: self.method.clone(),
-            iterations: self.iterations,
-            seed: self.seed,
-            report: None,
-            plot: None,
-            checkpoint: None,
-            horizon: self.horizon,
-            initial_rollouts: self.initial_rollouts,
-            centres: self.centres,
-            policy_budget: Budget {
-                max_line_searches: self.policy_line_searches,
-                max_evaluations: self.policy_evaluations,
-                ..d.policy_budget
-            },
-            train_budget: Budget {
-                max_line_searches: self.train_line_searches,
-                max_evaluations: self.train_evaluations,
-                ..d.train_budget
-            },
-            sigma_kappa: self.sigma_kappa,
-            relation: self.relation.clone(),
-            sparse: self.sparse,
-            fresh_starts: self.fresh_starts,
-            // The worker passes its own thread share to the loop.
-            threads: d.threads,
-        }
-    }
-
-    /// The dataset the experiment's rollouts go into: the system's description.
-    pub fn dataset(&self) -> Result<NewDataset, sim::SimError> {
-        let s = sim::by_name(&self.system, Variant::Paper)?;
-        Ok(NewDataset {
-            name: format!(
-                "experiment: {} / {} / seed {}",
-                self.system, self.method, self.seed
-            ),
-            state_dim: s.state_dim(),
-            action_dim: s.action_dim(),
-            dt: s.dt(),
-            spec: DatasetSpec {
-                state_names: s.state_names().iter().map(|n| n.to_string()).collect(),
-                angle_states: s.angle_states(),
-                action_bounds: Some(ActionBound::symmetric(s.action_bounds().as_slice())),
-                position_velocity_pairs: s.position_velocity_pairs(),
-                relations: Vec::new(),
-            },
-        })
-    }
-}
-
 /// The job's payload.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ExperimentPayload {
@@ -200,7 +124,7 @@ pub async fn run(
     let dataset_id = exp.dataset_id.ok_or_else(|| {
         JobError::Internal(anyhow::anyhow!("experiment {} has no dataset", exp.id))
     })?;
-    let identity = spec.to_args().identity();
+    let identity = spec.identity();
     let resume: Option<Checkpoint> = match env.store.get_experiment_checkpoint(exp.id).await? {
         None => None,
         Some(text) => match crate::checkpoint::from_json(&text, &identity) {
@@ -225,14 +149,10 @@ pub async fn run(
     let threads = env.config.job_threads();
     let out = run_cpu("experiment", move || {
         let spec = cpu_spec;
-        let args = spec.to_args();
-        let system = sim::by_name(&args.system, Variant::Paper)
+        let system = sim::by_name(&spec.system, Variant::Paper)
             .map_err(|e| JobError::Failed(e.to_string()))?;
-        let mut problem = learning_problem_with_threads(&args, threads)?;
-        let config = LoopConfig {
-            threads,
-            ..args.loop_config()
-        };
+        let mut problem = learning_problem_with_threads(&spec, threads)?;
+        let config = spec.loop_config(threads);
         let resumed_after = resume.as_ref().map(|c| c.state.iterations_done());
         let earlier_s = resume.as_ref().map_or(0.0, |c| c.elapsed_s);
         let started = std::time::Instant::now();
@@ -276,7 +196,7 @@ pub async fn run(
             &mut save,
             &move || stop.should_stop(),
         )?;
-        let dto = ExperimentReport::new(&args, system.as_ref(), &report);
+        let dto = ExperimentReport::new(&spec, system.as_ref(), &report);
         let report_json = serde_json::to_value(&dto).map_err(|e| JobError::Internal(e.into()))?;
         let plot_svg = render_plot(&dto, plotted_state(system.as_ref()));
         let cost = CostDoc::from_spec(learning_cost(system.as_ref())?.spec());
@@ -389,32 +309,31 @@ async fn store_outcome(
     let pairs = system.position_velocity_pairs();
     // The policies' class as `experiment::controller` built them.
     let class = crate::experiment::policy_class(system.as_ref(), spec.centres);
-    let args = spec.to_args();
     let mut ids = Vec::new();
     for it in &out.report.iterations {
         // The model of this iteration was trained on every rollout before it.
         let req = ModelRequest {
-            method: spec.method.clone(),
+            method: spec.method.name().to_string(),
             state_dim,
             action_dim,
             dt,
             angles: out.angles.clone(),
-            pairs: if spec.method == "standard" {
+            pairs: if spec.method == Method::Standard {
                 Vec::new()
             } else {
                 pairs.clone()
             },
-            kappa: match args.sigma_kappa {
+            kappa: match spec.sigma_kappa {
                 Kappa::Learned => Vec::new(),
                 k => vec![k],
             },
-            max_iters: args.train_budget.max_line_searches,
-            max_evaluations: args.train_budget.max_evaluations,
-            restarts: args.train_budget.max_restarts,
+            max_iters: spec.train_budget.max_line_searches,
+            max_evaluations: spec.train_budget.max_evaluations,
+            restarts: spec.train_budget.max_restarts,
             rollout_ids: rollout_ids.clone(),
             // As `experiment::learning_problem` seeds it: by the run's seed.
-            sparse: args.sparse.map(|s| s.seeded_by(spec.seed)),
-            relations: if spec.method == "standard" {
+            sparse: spec.sparse.map(|s| s.seeded_by(spec.seed)),
+            relations: if spec.method == Method::Standard {
                 Vec::new()
             } else {
                 vec![spec.relation.clone()]
@@ -460,7 +379,7 @@ async fn store_outcome(
         let model_id = crate::store::models::insert_tx(
             tx,
             dataset_id,
-            &spec.method,
+            spec.method.name(),
             &to_json(&req)?,
             Some(&to_json(&params)?),
             Some(&to_json(&metrics)?),

@@ -7,21 +7,18 @@
 use super::{ProblemFactory, RunSpec};
 use crate::core::CoreError;
 use crate::core::pilco::LearningProblem;
-use crate::experiment::{ExperimentArgs, learning_problem};
+use crate::experiment::{ExperimentSpec, learning_problem};
 
 /// Builds every run from `crate::sim::by_name` (the paper's parameters).
 pub struct BuiltinFactory;
 
-/// The experiment arguments of one study run.
-pub fn experiment_args(spec: &RunSpec) -> ExperimentArgs {
-    ExperimentArgs {
+/// One study run as an experiment (the system's own policy size).
+pub fn experiment_spec(spec: &RunSpec) -> ExperimentSpec {
+    ExperimentSpec {
         system: spec.settings.system.clone(),
-        method: spec.method.name().to_string(),
+        method: spec.method,
         iterations: spec.settings.iterations,
         seed: spec.seed,
-        report: None,
-        plot: None,
-        checkpoint: None,
         horizon: spec.settings.horizon,
         initial_rollouts: spec.settings.initial_rollouts,
         centres: None,
@@ -34,13 +31,11 @@ pub fn experiment_args(spec: &RunSpec) -> ExperimentArgs {
         relation: spec.relation.clone(),
         sparse: spec.settings.sparse,
         fresh_starts: spec.settings.fresh_starts,
-        // Runs share the study's threads; each runs its starts in turn.
-        threads: 1,
     }
 }
 
 impl ProblemFactory for BuiltinFactory {
     fn build(&self, spec: &RunSpec) -> Result<LearningProblem, CoreError> {
-        learning_problem(&experiment_args(spec))
+        learning_problem(&experiment_spec(spec))
     }
 }

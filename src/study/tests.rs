@@ -313,7 +313,7 @@ fn relations_multiply_the_reconstructing_runs_only() {
             "integral+learned-learned-seed2.json",
         ]
     );
-    let built = problem::experiment_args(&plan.runs[2]);
+    let built = problem::experiment_spec(&plan.runs[2]);
     assert_eq!(built.relation, Relation::SemiImplicitEuler);
     a.relation = Some(vec![Relation::Euler, Relation::Euler]);
     let e = StudyPlan::from_args(&a).unwrap_err().to_string();

@@ -43,7 +43,7 @@ use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::{Gaussian, GaussianBlock};
 use crate::core::optimize::Budget;
 use crate::core::pilco::{LearningProblem, LoopConfig, LoopReport, run_learning_loop};
-use crate::core::relations::{Kappa, Relation};
+use crate::core::relations::{Kappa, Method, Relation};
 use crate::experiment::{MethodTrainer, SimPlant, controller, learning_cost, model_spec};
 use crate::sim::unicycle::{
     PITCH, PITCH_RATE, ROLL, ROLL_RATE, Unicycle, UnicycleCost, UnicycleParams,
@@ -97,7 +97,12 @@ fn train_options() -> TrainOptions {
 
 fn problem(params: &UnicycleParams, seed: u64) -> Result<LearningProblem, CoreError> {
     let system = Unicycle::new(params.clone())?;
-    let spec = model_spec(&system, "standard", Kappa::Learned, &Relation::Trapezoid)?;
+    let spec = model_spec(
+        &system,
+        Method::Standard,
+        Kappa::Learned,
+        &Relation::Trapezoid,
+    )?;
     let cost = learning_cost(&system)?;
     let policy = controller(&system, None, seed)?;
     Ok(LearningProblem {
@@ -206,7 +211,7 @@ fn one_factor_at_a_time() {
         );
         let spec = model_spec(
             &Unicycle::new(params.clone()).unwrap(),
-            "standard",
+            Method::Standard,
             Kappa::Learned,
             &Relation::Trapezoid,
         )

@@ -55,7 +55,7 @@ pub(super) fn trained_model(method: &str) -> DynamicsModel {
     }
     let spec = model_spec(
         system.as_ref(),
-        method,
+        crate::core::relations::Method::from_name(method).unwrap(),
         Kappa::Learned,
         &Relation::Trapezoid,
     )

@@ -17,8 +17,9 @@ use super::relation::{PairLaw, Relation};
 use crate::core::CoreError;
 use crate::core::augmented::{Source, trig_inputs};
 
-/// How the state changes are modelled.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+/// How the state changes are modelled. Serialised as its [`Method::name`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Method {
     /// One GP per state change (PILCO).
     Standard,

@@ -11,11 +11,16 @@
 //! [`MethodTrainer`] adapts the model methods (standard / integral /
 //! derivative, `core::dynamics`) to [`ModelTrainer`], and
 //! [`learning_problem`] sets up the policy and cost of each system the way
-//! the PILCO scenarios do. The job worker can call [`learning_problem`] and
-//! [`crate::core::pilco::run_learning_loop`] itself, and [`ExperimentReport`]
-//! is the serialisable form of a [`LoopReport`].
+//! the PILCO scenarios do. An experiment's options are one
+//! [`ExperimentSpec`] (`spec.rs`): the command line ([`ExperimentArgs`],
+//! `args.rs`: the spec plus where the outputs go) and `POST
+//! /v1/experiments` each convert into it once, and the job worker runs the
+//! stored spec as it is ([`learning_problem`],
+//! [`ExperimentSpec::loop_config`], [`ExperimentSpec::identity`] for its
+//! checkpoint). [`ExperimentReport`] is the serialisable form of a
+//! [`LoopReport`].
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -28,13 +33,11 @@ use crate::core::CoreError;
 use crate::core::augmented::{selection_moments, trig_inputs};
 use crate::core::cost::CostSpec;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
-use crate::core::gp::sparse::SparseOptions;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::{Gaussian, ParametricBlock};
-use crate::core::optimize::Budget;
 use crate::core::pilco::{
-    Episode, LearningProblem, LoopConfig, LoopReport, ModelTrainer, Plant, PlantState, PolicyFn,
-    PolicySampler, Progress, RngState, Stage, TrainedModel, resume_learning_loop,
+    Episode, LearningProblem, LoopReport, ModelTrainer, Plant, PlantState, PolicyFn, PolicySampler,
+    Progress, RngState, Stage, TrainedModel, resume_learning_loop,
 };
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
@@ -44,293 +47,11 @@ use crate::core::relations::{
 };
 use crate::sim::{self, PolicyClass, System, Variant};
 
-/// Everything an experiment run needs (a plain struct; the CLI parses into
-/// it with [`ExperimentArgs::parse_cli`]).
-#[derive(Debug, Clone, PartialEq)]
-pub struct ExperimentArgs {
-    /// A name known to [`crate::sim::by_name`]: pendulum, pendulum-pilco,
-    /// pendulum-euler, cartpole, unicycle.
-    pub system: String,
-    /// standard | integral | derivative.
-    pub method: String,
-    /// Learning iterations after the random rollouts.
-    pub iterations: usize,
-    /// Seeds the simulator noise, the random rollouts and the policy's
-    /// initial parameters.
-    pub seed: u64,
-    /// Where to write the JSON report.
-    pub report: Option<PathBuf>,
-    /// Where to write the SVG plot.
-    pub plot: Option<PathBuf>,
-    /// Where to keep the run's checkpoint (written after every iteration;
-    /// if it exists at the start, the run resumes from it).
-    pub checkpoint: Option<PathBuf>,
-    /// Prediction and rollout horizon (steps); `None`: the system's.
-    pub horizon: Option<usize>,
-    /// Random rollouts before the first iteration.
-    pub initial_rollouts: usize,
-    /// RBF centres; `None`: 20 for the pendulum, 10 for the cart-pole.
-    pub centres: Option<usize>,
-    /// Policy optimisation budget per iteration.
-    pub policy_budget: Budget,
-    /// Budget of each GP (or pair) training optimisation.
-    pub train_budget: Budget,
-    /// Σ_κ of the reconstructed states (ignored by the standard method).
-    pub sigma_kappa: Kappa,
-    /// The relation of every position–velocity pair (ignored by the
-    /// standard method): trapezoid (eq. 8), semi_implicit_euler, euler or
-    /// learned.
-    pub relation: Relation,
-    /// Go sparse (FITC) above a training-set size; `None`: never. Its seed
-    /// is added to the run's ([`SparseOptions::seeded_by`]).
-    pub sparse: Option<SparseOptions>,
-    /// Policy optimisations per iteration from fresh random policies besides
-    /// the warm start ([`LoopConfig::fresh_starts`]).
-    pub fresh_starts: usize,
-    /// Threads the loop's policy starts run on ([`LoopConfig::threads`];
-    /// default 1, `pilcod experiment`: `--threads`). Results do not depend
-    /// on it.
-    pub threads: usize,
-}
+mod args;
+mod spec;
 
-impl Default for ExperimentArgs {
-    fn default() -> Self {
-        Self {
-            system: "pendulum".into(),
-            method: "standard".into(),
-            iterations: 10,
-            seed: 1,
-            report: None,
-            plot: None,
-            checkpoint: None,
-            horizon: None,
-            initial_rollouts: 1,
-            centres: None,
-            policy_budget: Budget::default(),
-            train_budget: TrainOptions::default().budget,
-            sigma_kappa: Kappa::Learned,
-            relation: Relation::Trapezoid,
-            sparse: Some(SparseOptions::default()),
-            fresh_starts: 1,
-            threads: 1,
-        }
-    }
-}
-
-/// The command line of `pilcod experiment` (everything after the word).
-#[derive(Debug, clap::Parser)]
-#[command(
-    name = "pilcod experiment",
-    about = "Run the PILCO learning loop on a simulated system"
-)]
-struct Cli {
-    /// pendulum | pendulum-pilco | pendulum-euler | cartpole | unicycle
-    system: String,
-    /// standard | integral | derivative
-    #[arg(long, default_value = "standard")]
-    method: String,
-    /// Learning iterations (default: the system's scenario, else 10).
-    #[arg(long)]
-    iterations: Option<usize>,
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Write the JSON report here.
-    #[arg(long)]
-    report: Option<PathBuf>,
-    /// Write the SVG plot here.
-    #[arg(long)]
-    plot: Option<PathBuf>,
-    /// Keep a checkpoint here after every iteration; if the file exists, the
-    /// run resumes from it (and may be continued to more iterations).
-    #[arg(long)]
-    checkpoint: Option<PathBuf>,
-    /// Horizon in steps (default: the system's).
-    #[arg(long)]
-    horizon: Option<usize>,
-    /// Random rollouts first (default: the system's scenario, else 1).
-    #[arg(long)]
-    initial_rollouts: Option<usize>,
-    /// RBF centres (default: 20 pendulum, 10 cart-pole).
-    #[arg(long)]
-    centres: Option<usize>,
-    /// Line searches per policy optimisation (default: the system's
-    /// scenario, else 150).
-    #[arg(long)]
-    policy_line_searches: Option<u64>,
-    /// Value-and-gradient evaluations per policy optimisation (default: the
-    /// system's scenario, else 400).
-    #[arg(long)]
-    policy_evaluations: Option<u64>,
-    /// Line searches per GP training (default: the system's scenario, else
-    /// 150).
-    #[arg(long)]
-    train_line_searches: Option<u64>,
-    /// Σ_κ of reconstructed states: `learned`, a variance (e.g. 1e-8) or
-    /// `x<factor>` (the learned variance inflated, e.g. x100).
-    #[arg(long, default_value = "learned")]
-    sigma_kappa: Kappa,
-    /// Relation of each position–velocity pair: trapezoid (eq. 8),
-    /// semi_implicit_euler, euler, or learned (Δp = a Δt v + b Δt Δv fitted
-    /// to the data).
-    #[arg(long, default_value = "trapezoid", value_parser = parse_relation)]
-    relation: Relation,
-    /// Go sparse (FITC) above this many transitions (default: the system's
-    /// scenario, else 400).
-    #[arg(long)]
-    sparse_threshold: Option<usize>,
-    /// Inducing inputs of the sparse model (default: the system's scenario,
-    /// else 250).
-    #[arg(long)]
-    inducing: Option<usize>,
-    /// Transitions the sparse model's hyperparameters are trained on
-    /// (default: the system's scenario, else 400).
-    #[arg(long)]
-    sparse_subset: Option<usize>,
-    /// Added to the run's seed to seed the sparse subset and inducing
-    /// inputs (default 0).
-    #[arg(long)]
-    sparse_seed: Option<u64>,
-    /// Always use the full GP.
-    #[arg(long)]
-    no_sparse: bool,
-    /// Also optimise the policy from this many fresh random policies each
-    /// iteration and keep the lowest predicted cost (0: PILCO's warm start
-    /// only; default: the system's scenario, else 1).
-    #[arg(long)]
-    fresh_starts: Option<usize>,
-    /// Threads the run's numerics may use: GP outputs trained at once,
-    /// policy starts (the warm start and the fresh ones) optimised at once,
-    /// moment-matching pairs split (default: the cores). Results do not
-    /// depend on it.
-    #[arg(long, env = "PILCOD_THREADS")]
-    threads: Option<usize>,
-}
-
-/// A relation by name (`--relation`): the core's own names.
-pub fn parse_relation(s: &str) -> anyhow::Result<Relation> {
-    Relation::from_name(s.trim()).ok_or_else(|| {
-        anyhow::anyhow!(
-            "unknown relation {s:?} (known: {})",
-            Relation::NAMES.join(", ")
-        )
-    })
-}
-
-impl ExperimentArgs {
-    /// Parses the words after `pilcod experiment`.
-    pub fn parse_cli<S: AsRef<str>>(args: &[S]) -> anyhow::Result<Self> {
-        use clap::Parser;
-        let words = std::iter::once("pilcod experiment").chain(args.iter().map(|s| s.as_ref()));
-        let c = Cli::try_parse_from(words)?;
-        let d = Self::default();
-        // Unset options take the system's reference scenario, then the
-        // generic defaults (an unknown system fails in `learning_problem`).
-        let sc = sim::by_name(&c.system, Variant::Paper)
-            .map(|s| s.scenario())
-            .unwrap_or_default();
-        let sparse = sc.sparse.unwrap_or_default();
-        Ok(Self {
-            system: c.system,
-            method: c.method,
-            iterations: c.iterations.or(sc.iterations).unwrap_or(d.iterations),
-            seed: c.seed,
-            report: c.report,
-            plot: c.plot,
-            checkpoint: c.checkpoint,
-            horizon: c.horizon,
-            initial_rollouts: c
-                .initial_rollouts
-                .or(sc.initial_rollouts)
-                .unwrap_or(d.initial_rollouts),
-            centres: c.centres,
-            policy_budget: Budget {
-                max_line_searches: c
-                    .policy_line_searches
-                    .or(sc.policy_line_searches)
-                    .unwrap_or(d.policy_budget.max_line_searches),
-                max_evaluations: c
-                    .policy_evaluations
-                    .or(sc.policy_evaluations)
-                    .unwrap_or(d.policy_budget.max_evaluations),
-                ..d.policy_budget
-            },
-            train_budget: Budget {
-                max_line_searches: c
-                    .train_line_searches
-                    .or(sc.train_line_searches)
-                    .unwrap_or(d.train_budget.max_line_searches),
-                max_evaluations: sc
-                    .train_evaluations
-                    .unwrap_or(d.train_budget.max_evaluations),
-                ..d.train_budget
-            },
-            sigma_kappa: c.sigma_kappa,
-            relation: c.relation,
-            sparse: (!c.no_sparse).then_some(SparseOptions {
-                threshold: c.sparse_threshold.unwrap_or(sparse.threshold),
-                inducing: c.inducing.unwrap_or(sparse.inducing),
-                subset: c.sparse_subset.unwrap_or(sparse.subset),
-                seed: c.sparse_seed.unwrap_or(sparse.seed),
-                ..sparse
-            }),
-            fresh_starts: c.fresh_starts.or(sc.fresh_starts).unwrap_or(d.fresh_starts),
-            threads: c
-                .threads
-                .unwrap_or_else(crate::core::dynamics::training::available_cores)
-                .max(1),
-        })
-    }
-
-    /// What a checkpoint of this run must agree with: every setting that
-    /// changes its numbers, except the number of iterations (a run may be
-    /// continued further than first asked).
-    pub fn identity(&self) -> RunIdentity {
-        RunIdentity {
-            system: self.system.clone(),
-            method: self.method.clone(),
-            seed: self.seed,
-            horizon: self.horizon,
-            initial_rollouts: self.initial_rollouts,
-            centres: self.centres,
-            policy_budget: self.policy_budget.clone(),
-            train_budget: self.train_budget.clone(),
-            sigma_kappa: self.sigma_kappa.label(),
-            relation: self.relation.clone(),
-            sparse: self.sparse,
-            fresh_starts: self.fresh_starts,
-        }
-    }
-
-    /// The loop settings these arguments ask for.
-    pub fn loop_config(&self) -> LoopConfig {
-        LoopConfig {
-            iterations: self.iterations,
-            initial_rollouts: self.initial_rollouts,
-            horizon: self.horizon,
-            budget: self.policy_budget.clone(),
-            fresh_starts: self.fresh_starts,
-            threads: self.threads,
-        }
-    }
-}
-
-/// The settings a run's checkpoint is tied to ([`ExperimentArgs::identity`]).
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
-pub struct RunIdentity {
-    pub system: String,
-    pub method: String,
-    pub seed: u64,
-    pub horizon: Option<usize>,
-    pub initial_rollouts: usize,
-    pub centres: Option<usize>,
-    pub policy_budget: Budget,
-    pub train_budget: Budget,
-    /// [`Kappa::label`].
-    pub sigma_kappa: String,
-    pub relation: Relation,
-    pub sparse: Option<SparseOptions>,
-    pub fresh_starts: usize,
-}
+pub use args::{ExperimentArgs, parse_method, parse_relation};
+pub use spec::{ExperimentSpec, RunIdentity};
 
 // ---------------------------------------------------------------------------
 // Adapters.
@@ -451,7 +172,7 @@ impl ModelTrainer for MethodTrainer {
 /// reconstructed state.
 pub fn model_spec(
     system: &dyn System,
-    method: &str,
+    method: Method,
     sigma_kappa: Kappa,
     relation: &Relation,
 ) -> Result<ModelSpec, CoreError> {
@@ -468,11 +189,6 @@ pub fn model_spec(
             .map(|(position, velocity)| PositionVelocityPair { position, velocity })
             .collect()
     };
-    let method = Method::from_name(method).ok_or_else(|| {
-        CoreError::InvalidSpec(format!(
-            "unknown method {method:?} (known: standard, integral, derivative)"
-        ))
-    })?;
     let mut spec = if method == Method::Standard {
         ModelSpec::standard(d, u, dt, angles)
     } else {
@@ -570,37 +286,37 @@ pub fn policy_class(system: &dyn System, centres: Option<usize>) -> PolicyClass 
 
 /// The learning problem of an experiment: plant, trainer, policy, cost
 /// (training on all cores, [`TrainOptions::default`]).
-pub fn learning_problem(args: &ExperimentArgs) -> Result<LearningProblem, CoreError> {
-    learning_problem_with_threads(args, TrainOptions::default().threads)
+pub fn learning_problem(spec: &ExperimentSpec) -> Result<LearningProblem, CoreError> {
+    learning_problem_with_threads(spec, TrainOptions::default().threads)
 }
 
 /// As [`learning_problem`], the model trained on up to `threads` threads.
 pub fn learning_problem_with_threads(
-    args: &ExperimentArgs,
+    spec: &ExperimentSpec,
     threads: usize,
 ) -> Result<LearningProblem, CoreError> {
-    let system = sim::by_name(&args.system, Variant::Paper)?;
-    let spec = model_spec(
+    let system = sim::by_name(&spec.system, Variant::Paper)?;
+    let model = model_spec(
         system.as_ref(),
-        &args.method,
-        args.sigma_kappa,
-        &args.relation,
+        spec.method,
+        spec.sigma_kappa,
+        &spec.relation,
     )?;
     let cost = learning_cost(system.as_ref())?;
-    let policy = controller(system.as_ref(), args.centres, args.seed)?;
-    let (name, centres, seed) = (args.system.clone(), args.centres, args.seed);
+    let policy = controller(system.as_ref(), spec.centres, spec.seed)?;
+    let (name, centres, seed) = (spec.system.clone(), spec.centres, spec.seed);
     let fresh_policy: PolicySampler = Box::new(move |k| {
         let system = sim::by_name(&name, Variant::Paper)?;
         let policy = controller(system.as_ref(), centres, fresh_policy_seed(seed, k))?;
         Ok(policy.params())
     });
     Ok(LearningProblem {
-        plant: Box::new(SimPlant::new(system, args.seed)),
+        plant: Box::new(SimPlant::new(system, spec.seed)),
         trainer: Box::new(MethodTrainer {
-            spec,
+            spec: model,
             options: TrainOptions {
-                budget: args.train_budget.clone(),
-                sparse: args.sparse.map(|s| s.seeded_by(args.seed)),
+                budget: spec.train_budget.clone(),
+                sparse: spec.sparse.map(|s| s.seeded_by(spec.seed)),
                 threads,
             },
         }),
@@ -805,7 +521,7 @@ fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
 
 impl ExperimentReport {
     /// The serialisable form of a loop's report.
-    pub fn new(args: &ExperimentArgs, system: &dyn System, report: &LoopReport) -> Self {
+    pub fn new(spec: &ExperimentSpec, system: &dyn System, report: &LoopReport) -> Self {
         let names: Vec<String> = system.state_names().iter().map(|s| s.to_string()).collect();
         let iterations = report
             .iterations
@@ -862,10 +578,10 @@ impl ExperimentReport {
             })
             .collect();
         Self {
-            system: args.system.clone(),
-            method: args.method.clone(),
-            relation: args.relation.name().to_string(),
-            seed: args.seed,
+            system: spec.system.clone(),
+            method: spec.method.name().to_string(),
+            relation: spec.relation.name().to_string(),
+            seed: spec.seed,
             horizon: report.horizon,
             dt: system.dt(),
             state_names: system.state_names().iter().map(|s| s.to_string()).collect(),
@@ -1091,10 +807,10 @@ pub fn progress_line(p: &Progress) -> Option<String> {
 /// continues from the last finished iteration and ends with the report an
 /// uninterrupted run writes (wall-clock timings aside).
 pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
-    let system = sim::by_name(&args.system, Variant::Paper)?;
-    let mut problem = learning_problem_with_threads(&args, args.threads)?;
+    let system = sim::by_name(&args.spec.system, Variant::Paper)?;
+    let mut problem = learning_problem_with_threads(&args.spec, args.threads)?;
     let config = args.loop_config();
-    let identity = args.identity();
+    let identity = args.spec.identity();
     let resume = match &args.checkpoint {
         Some(path) => crate::checkpoint::load::<RunIdentity, ()>(path, &identity)?,
         None => None,
@@ -1105,7 +821,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
             "resuming from {}: {} of {} iterations done ({:.1} s spent before)",
             path.display(),
             r.state.iterations_done(),
-            args.iterations,
+            args.spec.iterations,
             r.elapsed_s
         );
     }
@@ -1143,7 +859,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         &|| false,
     )
     .context("the learning loop failed")?;
-    let dto = ExperimentReport::new(&args, system.as_ref(), &report);
+    let dto = ExperimentReport::new(&args.spec, system.as_ref(), &report);
     println!(
         "{} / {} / seed {}: random rollout cost-to-go {:.3}",
         dto.system, dto.method, dto.seed, dto.random_cost_to_go
@@ -1184,6 +900,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
     use crate::core::moments::GaussianBlock;
+    use crate::core::optimize::Budget;
 
     fn cost_at(cost: &crate::core::cost::Cost, x: &DVector<f64>) -> f64 {
         let d = x.len();
@@ -1308,7 +1025,7 @@ mod tests {
     fn unicycle_gp_input_is_pilcos_dyni() {
         use crate::core::augmented::Source;
         use crate::sim::unicycle::{PILCO_STATE_ORDER, YAW};
-        for method in ["standard", "integral", "derivative"] {
+        for method in [Method::Standard, Method::Integral, Method::Derivative] {
             let system = sim::by_name("unicycle", Variant::Paper).unwrap();
             let st = model_spec(
                 system.as_ref(),
@@ -1326,7 +1043,7 @@ mod tests {
                 _ => usize::MAX,
             });
             want.extend([Source::Action(0), Source::Action(1)]);
-            assert_eq!(st.gp_inputs, want, "{method}");
+            assert_eq!(st.gp_inputs, want, "{method:?}");
             assert!(!st.gp_inputs.contains(&Source::State(YAW)));
             let old = sim::by_name("unicycle-offset", Variant::Paper).unwrap();
             let st = model_spec(
@@ -1349,7 +1066,7 @@ mod tests {
         }
         let spec = model_spec(
             system.as_ref(),
-            "standard",
+            Method::Standard,
             Kappa::Learned,
             &Relation::Trapezoid,
         )
@@ -1383,98 +1100,13 @@ mod tests {
         assert!((&b.cov - &a.cov).amax() < 1e-12);
     }
 
-    // Reference: `settings_unicycle.m`'s J, N, opt.length, trainOpt and
-    // induce, through `sim::unicycle`'s scenario: unset command-line options
-    // take them for the unicycle, and stay the generic defaults for the
-    // pendulum; an explicit option wins.
-    #[test]
-    fn unset_options_take_the_systems_scenario() {
-        let u = ExperimentArgs::parse_cli(&["unicycle"]).unwrap();
-        assert_eq!(
-            (u.initial_rollouts, u.iterations, u.fresh_starts),
-            (10, 40, 0)
-        );
-        assert_eq!(u.policy_budget.max_evaluations, 150);
-        assert_eq!(u.train_budget.max_line_searches, 300);
-        let sp = u.sparse.unwrap();
-        assert_eq!((sp.threshold, sp.inducing), (300, 300));
-        let p = ExperimentArgs::parse_cli(&["pendulum"]).unwrap();
-        assert!(p.threads >= 1 && p.loop_config().threads == p.threads);
-        let t = ExperimentArgs::parse_cli(&["pendulum", "--threads", "3"]).unwrap();
-        assert_eq!((t.threads, t.loop_config().threads), (3, 3));
-        assert_eq!(ExperimentArgs::default().threads, 1);
-        let d = ExperimentArgs::default();
-        assert_eq!(
-            (p.initial_rollouts, p.iterations, p.fresh_starts),
-            (d.initial_rollouts, d.iterations, d.fresh_starts)
-        );
-        assert_eq!(
-            (p.policy_budget, p.train_budget),
-            (d.policy_budget, d.train_budget)
-        );
-        assert_eq!(p.sparse, Some(SparseOptions::default()));
-        let o = ExperimentArgs::parse_cli(&[
-            "unicycle",
-            "--initial-rollouts",
-            "1",
-            "--iterations",
-            "3",
-            "--fresh-starts",
-            "2",
-            "--policy-evaluations",
-            "20",
-        ])
-        .unwrap();
-        assert_eq!(
-            (o.initial_rollouts, o.iterations, o.fresh_starts),
-            (1, 3, 2)
-        );
-        assert_eq!(o.policy_budget.max_evaluations, 20);
-        let old = ExperimentArgs::parse_cli(&["unicycle-offset"]).unwrap();
-        assert_eq!((old.initial_rollouts, old.iterations), (1, 10));
-    }
-
-    #[test]
-    fn parses_the_documented_command_line() {
-        let a = ExperimentArgs::parse_cli(&[
-            "pendulum",
-            "--method",
-            "integral",
-            "--iterations",
-            "10",
-            "--seed",
-            "1",
-            "--report",
-            "out.json",
-            "--plot",
-            "out.svg",
-        ])
-        .unwrap();
-        assert_eq!(a.system, "pendulum");
-        assert_eq!(a.method, "integral");
-        assert_eq!(a.iterations, 10);
-        assert_eq!(a.report.as_deref(), Some(Path::new("out.json")));
-        assert_eq!(a.plot.as_deref(), Some(Path::new("out.svg")));
-        assert!(ExperimentArgs::parse_cli(&["pendulum", "--bogus"]).is_err());
-        assert!(
-            learning_problem(&ExperimentArgs {
-                method: "sideways".into(),
-                ..ExperimentArgs::default()
-            })
-            .is_err()
-        );
-    }
-
     #[test]
     fn fresh_policies_are_new_draws_of_the_initial_policy() {
         // Reference: the controller's own initialisation — a fresh policy has
         // the initial policy's parameter layout, and its draws differ from
         // the initial policy and from one another, reproducibly.
         for name in ["pendulum", "unicycle"] {
-            let args = ExperimentArgs {
-                system: name.into(),
-                ..ExperimentArgs::default()
-            };
+            let args = ExperimentSpec::generic(name);
             let p = learning_problem(&args).unwrap();
             let draw = p.fresh_policy.as_ref().unwrap();
             let psi0 = p.policy.params();
@@ -1499,10 +1131,7 @@ mod tests {
             "unicycle",
             "unicycle-offset",
         ] {
-            let args = ExperimentArgs {
-                system: name.into(),
-                ..ExperimentArgs::default()
-            };
+            let args = ExperimentSpec::generic(name);
             let p = learning_problem(&args).unwrap();
             let system = sim::by_name(name, Variant::Paper).unwrap();
             let d = system.state_dim();
@@ -1535,8 +1164,7 @@ mod tests {
         // at once on two controllers, and (between starts) the moment
         // matching may split its pairs; the report (timings aside) must be
         // identical, bit for bit.
-        let args = ExperimentArgs {
-            system: "pendulum".into(),
+        let args = ExperimentSpec {
             iterations: 1,
             seed: 4,
             horizon: Some(20),
@@ -1552,14 +1180,11 @@ mod tests {
                 ..Budget::default()
             },
             fresh_starts: 1,
-            ..ExperimentArgs::default()
+            ..ExperimentSpec::generic("pendulum")
         };
         let run_with = |threads: usize| {
             let mut problem = learning_problem_with_threads(&args, threads).unwrap();
-            let config = LoopConfig {
-                threads,
-                ..args.loop_config()
-            };
+            let config = args.loop_config(threads);
             let mut r =
                 crate::core::pilco::run_learning_loop(&mut problem, &config, &mut |_| {}, &|| {
                     false
@@ -1583,8 +1208,7 @@ mod tests {
         // the random policy's by a margin, and the run must write its report
         // and plot.
         let dir = tempfile::tempdir().unwrap();
-        let args = ExperimentArgs {
-            system: "pendulum".into(),
+        let spec = ExperimentSpec {
             iterations: 2,
             seed: 3,
             horizon: Some(30),
@@ -1599,12 +1223,15 @@ mod tests {
                 max_evaluations: 80,
                 ..Budget::default()
             },
+            ..ExperimentSpec::generic("pendulum")
+        };
+        let args = ExperimentArgs {
             report: Some(dir.path().join("r.json")),
             plot: Some(dir.path().join("p.svg")),
-            ..ExperimentArgs::default()
+            ..ExperimentArgs::new(spec)
         };
         let t = Instant::now();
-        let mut problem = learning_problem(&args).unwrap();
+        let mut problem = learning_problem(&args.spec).unwrap();
         let report = crate::core::pilco::run_learning_loop(
             &mut problem,
             &args.loop_config(),
