@@ -23,8 +23,9 @@ use super::options::{SigmaKappaDto, SparseDto, SparseShownDto};
 use super::relations::{RelationDto, validate_list};
 use super::{bounds, validate};
 use crate::core::CoreError;
-use crate::core::dynamics::DynamicsModel;
+use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::{Gaussian, GaussianBlock};
+use crate::core::optimize::Budget;
 use crate::core::relations::{Kappa, Method, Relation};
 use crate::experiment::RelationReport;
 use crate::jobs::JobKind;
@@ -447,20 +448,18 @@ impl CreateModel {
         }
         let restarts = training.restarts.unwrap_or(DEFAULT_RESTARTS);
         validate::limit("training.restarts", restarts, bounds::MAX_TRAIN_RESTARTS)?;
+        let budget = Budget {
+            max_line_searches: max_iters,
+            max_evaluations,
+            max_restarts: restarts,
+            ..TrainOptions::default().budget
+        };
         let req = ModelRequest {
-            method: self.method.as_str().to_string(),
-            state_dim: ds.state_dim,
-            action_dim: ds.action_dim,
-            dt: ds.dt,
-            angles: ds.spec.angle_states.clone(),
             pairs,
             kappa,
-            max_iters,
-            max_evaluations,
-            restarts,
-            rollout_ids,
             sparse,
             relations,
+            ..ModelRequest::new(self.method.core(), ds, rollout_ids, &budget)
         };
         let spec = req.to_spec().map_err(|e| core_invalid("model", e))?;
         // The pairs, Σ_κ and the rest first; what is left is the relations'.

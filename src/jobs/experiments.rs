@@ -29,9 +29,9 @@ use crate::experiment::{
     ExperimentReport, RunIdentity, learning_cost, learning_problem_with_threads, plotted_state,
     write_plot,
 };
-use crate::sim::{self, PolicyClass, Variant};
+use crate::sim::{self, Variant};
 use crate::store::Matrix;
-use crate::store::datasets::{ActionBound, DatasetSpec, NewDataset};
+use crate::store::datasets::{ActionBound, Dataset, DatasetSpec, NewDataset};
 use crate::store::jobs::complete_tx;
 use crate::store::rollouts::RolloutData;
 use crate::store::{StoreError, WriteTx};
@@ -221,18 +221,7 @@ pub async fn run(
 
     let ds = env.store.get_dataset(dataset_id).await?;
     let mut tx = env.store.begin_write().await?;
-    let ids = store_outcome(
-        &mut tx,
-        &spec,
-        exp.id,
-        dataset_id,
-        ds.state_dim,
-        ds.action_dim,
-        ds.dt,
-        job.id,
-        &out,
-    )
-    .await?;
+    let ids = store_outcome(&mut tx, &spec, exp.id, &ds, job.id, &out).await?;
     let mut report = out.report_json.clone();
     if let Some(obj) = report.as_object_mut() {
         obj.insert("experiment_id".into(), json!(exp.id));
@@ -285,18 +274,42 @@ fn tempfile_dir() -> Option<std::path::PathBuf> {
     d.is_dir().then_some(d)
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The request of an iteration's model, as [`crate::experiment::learning_problem`]
+/// trained it: the spec's method, Σ_κ and relation (the standard method
+/// has no pairs to reconstruct), its training budget and its sparse
+/// settings seeded by the run's seed, on `rollout_ids`.
+fn model_request(spec: &ExperimentSpec, ds: &Dataset, rollout_ids: Vec<Uuid>) -> ModelRequest {
+    let reconstructs = spec.method != Method::Standard;
+    let base = ModelRequest::new(spec.method, ds, rollout_ids, &spec.train_budget);
+    ModelRequest {
+        pairs: if reconstructs {
+            base.pairs.clone()
+        } else {
+            Vec::new()
+        },
+        kappa: match spec.sigma_kappa {
+            Kappa::Learned => Vec::new(),
+            k => vec![k],
+        },
+        sparse: spec.sparse.map(|s| s.seeded_by(spec.seed)),
+        relations: if reconstructs {
+            vec![spec.relation.clone()]
+        } else {
+            Vec::new()
+        },
+        ..base
+    }
+}
+
 async fn store_outcome(
     tx: &mut WriteTx,
     spec: &ExperimentSpec,
     experiment_id: Uuid,
-    dataset_id: Uuid,
-    state_dim: usize,
-    action_dim: usize,
-    dt: f64,
+    ds: &Dataset,
     job_id: Uuid,
     out: &Outcome,
 ) -> Result<Vec<IterationIds>, JobError> {
+    let dataset_id = ds.id;
     let mut rollout_ids = Vec::new();
     for (k, ep) in out.report.initial_rollouts.iter().enumerate() {
         let src = format!("experiment {experiment_id}: random rollout {}", k + 1);
@@ -306,39 +319,12 @@ async fn store_outcome(
     }
     let system =
         sim::by_name(&spec.system, Variant::Paper).map_err(|e| JobError::Failed(e.to_string()))?;
-    let pairs = system.position_velocity_pairs();
     // The policies' class as `experiment::controller` built them.
     let class = crate::experiment::policy_class(system.as_ref(), spec.centres);
     let mut ids = Vec::new();
     for it in &out.report.iterations {
         // The model of this iteration was trained on every rollout before it.
-        let req = ModelRequest {
-            method: spec.method.name().to_string(),
-            state_dim,
-            action_dim,
-            dt,
-            angles: out.angles.clone(),
-            pairs: if spec.method == Method::Standard {
-                Vec::new()
-            } else {
-                pairs.clone()
-            },
-            kappa: match spec.sigma_kappa {
-                Kappa::Learned => Vec::new(),
-                k => vec![k],
-            },
-            max_iters: spec.train_budget.max_line_searches,
-            max_evaluations: spec.train_budget.max_evaluations,
-            restarts: spec.train_budget.max_restarts,
-            rollout_ids: rollout_ids.clone(),
-            // As `experiment::learning_problem` seeds it: by the run's seed.
-            sparse: spec.sparse.map(|s| s.seeded_by(spec.seed)),
-            relations: if spec.method == Method::Standard {
-                Vec::new()
-            } else {
-                vec![spec.relation.clone()]
-            },
-        };
+        let req = model_request(spec, ds, rollout_ids.clone());
         let went_sparse = req
             .sparse
             .is_some_and(|s| it.training_set_size > s.threshold);
@@ -379,46 +365,32 @@ async fn store_outcome(
         let model_id = crate::store::models::insert_tx(
             tx,
             dataset_id,
-            spec.method.name(),
+            &req.method,
             &to_json(&req)?,
             Some(&to_json(&params)?),
             Some(&to_json(&metrics)?),
             None,
         )
         .await?;
-        let policy = PolicyDoc {
-            kind: class.kind().into(),
-            state_dim,
-            action_dim,
-            angles: out.angles.clone(),
-            action_bounds: Some(ActionBound::symmetric(&out.bounds)),
-            n_centres: match class {
-                PolicyClass::Rbf { centres } => centres,
-                PolicyClass::Linear => 0,
-            },
-            params: it.policy_params.iter().copied().collect(),
-        };
-        let summary = PolicySummary {
-            cost: out.cost.clone(),
-            horizon: out.report.horizon,
-            initial_mean: out.x0.mean.iter().copied().collect(),
-            initial_cov: (0..out.x0.cov.nrows())
+        let policy = PolicyDoc::new(
+            class,
+            ds.state_dim,
+            ds.action_dim,
+            &out.angles,
+            Some(ActionBound::symmetric(&out.bounds)),
+            it.policy_params.iter().copied().collect(),
+        );
+        let summary = PolicySummary::new(
+            out.cost.clone(),
+            out.report.horizon,
+            out.x0.mean.iter().copied().collect(),
+            (0..out.x0.cov.nrows())
                 .map(|i| out.x0.cov.row(i).iter().copied().collect())
                 .collect(),
-            predicted_cost: it.predicted.cost_mean.clone(),
-            value: it.optimisation.value,
-            initial_value: it.optimisation.initial_value,
-            evaluations: it.optimisation.evaluations,
-            line_searches: it.optimisation.line_searches,
-            restarts: it.optimisation.restarts,
-            stop: it.optimisation.stop.as_str().to_string(),
-            seconds: Some(it.timings.optimise_s),
-            note: super::policies::start_note(
-                &it.predicted.cost_mean,
-                it.optimisation.value,
-                out.report.horizon,
-            ),
-        };
+            it.predicted.cost_mean.clone(),
+            &it.optimisation,
+            Some(it.timings.optimise_s),
+        );
         let policy_id = crate::store::policies::insert_tx(
             tx,
             Some(model_id),
@@ -449,4 +421,81 @@ async fn store_outcome(
 
 fn to_json<T: Serialize>(v: &T) -> Result<serde_json::Value, JobError> {
     serde_json::to_value(v).map_err(|e| JobError::Internal(e.into()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::gp::sparse::SparseOptions;
+    use crate::core::relations::Relation;
+
+    /// The dataset row `POST /v1/experiments` stores for `spec`.
+    fn stored_dataset(spec: &ExperimentSpec) -> Dataset {
+        let d = dataset(spec).unwrap();
+        Dataset {
+            id: Uuid::now_v7(),
+            name: d.name,
+            state_dim: d.state_dim,
+            action_dim: d.action_dim,
+            dt: d.dt,
+            spec: d.spec,
+            created_at: chrono::Utc::now(),
+            n_transitions: 0,
+            n_rollouts: 0,
+        }
+    }
+
+    // Reference: the request `store_outcome` wrote by hand before it went
+    // through `ModelRequest::new` (commit 9253210): the system's dimensions,
+    // Δt, angles and pairs (none for standard), Σ_κ as one option unless
+    // learned, the spec's training budget, its sparse settings seeded by the
+    // run's seed, its relation (none for standard).
+    #[test]
+    fn an_iterations_model_request_is_what_the_loop_trained() {
+        let system = sim::by_name("cartpole", Variant::Paper).unwrap();
+        for (method, kappa) in [
+            (Method::Standard, Kappa::Learned),
+            (Method::Integral, Kappa::Factor(100.0)),
+            (Method::Derivative, Kappa::Learned),
+        ] {
+            let spec = ExperimentSpec {
+                method,
+                sigma_kappa: kappa,
+                relation: Relation::SemiImplicitEuler,
+                seed: 5,
+                ..ExperimentSpec::generic("cartpole")
+            };
+            let ds = stored_dataset(&spec);
+            let ids = vec![Uuid::now_v7(), Uuid::now_v7()];
+            let standard = method == Method::Standard;
+            let want = ModelRequest {
+                method: method.name().to_string(),
+                state_dim: system.state_dim(),
+                action_dim: system.action_dim(),
+                dt: system.dt(),
+                angles: system.angle_states(),
+                pairs: if standard {
+                    Vec::new()
+                } else {
+                    system.position_velocity_pairs()
+                },
+                kappa: if kappa == Kappa::Learned {
+                    Vec::new()
+                } else {
+                    vec![kappa]
+                },
+                max_iters: 150,
+                max_evaluations: 300,
+                restarts: 3,
+                rollout_ids: ids.clone(),
+                sparse: Some(SparseOptions::default().seeded_by(5)),
+                relations: if standard {
+                    Vec::new()
+                } else {
+                    vec![Relation::SemiImplicitEuler]
+                },
+            };
+            assert_eq!(model_request(&spec, &ds, ids), want, "{method:?}");
+        }
+    }
 }

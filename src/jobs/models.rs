@@ -29,6 +29,7 @@ use crate::core::relations::{
     Kappa, LearnedFit, Method, ModelSpec, PairLaw, PositionVelocityPair, Relation,
     RelationDiagnostics,
 };
+use crate::store::datasets::Dataset;
 
 /// A validated model request, as stored in `models.spec`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -65,6 +66,29 @@ pub struct ModelRequest {
 }
 
 impl ModelRequest {
+    /// A `method` model of dataset `ds` (its dimensions, Δt, angles and
+    /// position–velocity pairs) trained on `rollout_ids` within `budget`'s
+    /// line searches, evaluations and restarts: learned Σ_κ, the default
+    /// relations, full GPs, until the caller sets them. The one way the API
+    /// and an experiment's stored models make a request.
+    pub fn new(method: Method, ds: &Dataset, rollout_ids: Vec<Uuid>, budget: &Budget) -> Self {
+        Self {
+            method: method.name().to_string(),
+            state_dim: ds.state_dim,
+            action_dim: ds.action_dim,
+            dt: ds.dt,
+            angles: ds.spec.angle_states.clone(),
+            pairs: ds.spec.position_velocity_pairs.clone(),
+            kappa: Vec::new(),
+            max_iters: budget.max_line_searches,
+            max_evaluations: budget.max_evaluations,
+            restarts: budget.max_restarts,
+            rollout_ids,
+            sparse: None,
+            relations: Vec::new(),
+        }
+    }
+
     /// The core's model specification.
     pub fn to_spec(&self) -> Result<ModelSpec, CoreError> {
         let method = Method::from_name(&self.method)

@@ -19,11 +19,12 @@ use crate::core::cost::{CostSpec, UnicycleLoss};
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::{Gaussian, ParametricBlock};
-use crate::core::optimize::Budget;
+use crate::core::optimize::{Budget, OptimReport};
 use crate::core::pilco::optimize_policy;
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
 use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller, Propagator};
+use crate::sim::PolicyClass;
 use crate::store::datasets::ActionBound;
 use crate::store::jobs::{ClaimedJob, complete_tx};
 use crate::store::{Store, StoreError};
@@ -71,6 +72,32 @@ fn squash(bounds: &Option<Vec<ActionBound>>) -> Result<Option<BoxedBlock>, CoreE
 }
 
 impl PolicyDoc {
+    /// A policy of `class` over `state_dim` states (the policy sees sin and
+    /// cos of the `angles`) and `action_dim` actions, sine-saturated to
+    /// `action_bounds` if any, with parameters ψ = `params`. The one way the
+    /// API's new policies and an experiment's stored ones are made.
+    pub fn new(
+        class: PolicyClass,
+        state_dim: usize,
+        action_dim: usize,
+        angles: &[usize],
+        action_bounds: Option<Vec<ActionBound>>,
+        params: Vec<f64>,
+    ) -> Self {
+        Self {
+            kind: class.kind().to_string(),
+            state_dim,
+            action_dim,
+            angles: angles.to_vec(),
+            action_bounds,
+            n_centres: match class {
+                PolicyClass::Rbf { centres } => centres,
+                PolicyClass::Linear => 0,
+            },
+            params,
+        }
+    }
+
     /// The raw policy block (over the policy input).
     fn policy_block(&self) -> Result<BoxedPolicy, CoreError> {
         let a = policy_input_dim(self.state_dim, &self.angles);
@@ -141,42 +168,45 @@ pub fn initial_policy(
     x0: &Gaussian,
 ) -> Result<PolicyDoc, CoreError> {
     let a = policy_input_dim(state_dim, angles);
-    let block: BoxedPolicy = match init.kind.as_str() {
+    let (class, block): (PolicyClass, BoxedPolicy) = match init.kind.as_str() {
         "rbf" => {
             let Gaussian { mean, cov } =
                 selection_moments(&inputs(state_dim, angles), &x0.mean, &x0.cov)?;
             // Centres need a covariance with a Cholesky factor.
             let cov = &cov + DMatrix::identity(a, a) * 1e-8;
-            Box::new(RbfPolicy::random(
-                init.n_centres,
-                action_dim,
-                &mean,
-                &cov,
-                &DVector::zeros(a),
-                0.1,
-                init.seed,
-            )?)
+            (
+                PolicyClass::Rbf {
+                    centres: init.n_centres,
+                },
+                Box::new(RbfPolicy::random(
+                    init.n_centres,
+                    action_dim,
+                    &mean,
+                    &cov,
+                    &DVector::zeros(a),
+                    0.1,
+                    init.seed,
+                )?),
+            )
         }
-        "linear" => Box::new(LinearPolicy::random(a, action_dim, 0.1, init.seed)?),
+        "linear" => (
+            PolicyClass::Linear,
+            Box::new(LinearPolicy::random(a, action_dim, 0.1, init.seed)?),
+        ),
         other => {
             return Err(CoreError::InvalidSpec(format!(
                 "unknown policy type {other:?}"
             )));
         }
     };
-    Ok(PolicyDoc {
-        kind: init.kind.clone(),
+    Ok(PolicyDoc::new(
+        class,
         state_dim,
         action_dim,
-        angles: angles.to_vec(),
-        action_bounds: action_bounds.clone(),
-        n_centres: if init.kind == "rbf" {
-            init.n_centres
-        } else {
-            0
-        },
-        params: block.params().iter().copied().collect(),
-    })
+        angles,
+        action_bounds.clone(),
+        block.params().iter().copied().collect(),
+    ))
 }
 
 /// A cost over the state, as stored (mirrors [`CostSpec`]).
@@ -424,6 +454,39 @@ pub struct PolicySummary {
     pub note: Option<String>,
 }
 
+impl PolicySummary {
+    /// The summary of an optimisation (`report`, taking `seconds` if timed)
+    /// of `cost` over `horizon` steps from x_0 ~ N(`initial_mean`,
+    /// `initial_cov`), whose optimised policy predicts E[c(x_t)] =
+    /// `predicted_cost`, t = 0 … H; with [`start_note`]'s note. The one way
+    /// the optimisation job and an experiment's stored policies make one.
+    pub fn new(
+        cost: CostDoc,
+        horizon: usize,
+        initial_mean: Vec<f64>,
+        initial_cov: Vec<Vec<f64>>,
+        predicted_cost: Vec<f64>,
+        report: &OptimReport,
+        seconds: Option<f64>,
+    ) -> Self {
+        Self {
+            note: start_note(&predicted_cost, report.value, horizon),
+            cost,
+            horizon,
+            initial_mean,
+            initial_cov,
+            predicted_cost,
+            value: report.value,
+            initial_value: report.initial_value,
+            evaluations: report.evaluations,
+            line_searches: report.line_searches,
+            restarts: report.restarts,
+            stop: report.stop.as_str().to_string(),
+            seconds,
+        }
+    }
+}
+
 /// Largest mean predicted cost per step, and cost at x_0, below which an
 /// optimisation's start distribution counts as its optimum (every cost but
 /// the quadratic lies in [0, 1]).
@@ -509,21 +572,15 @@ pub async fn run(
         let traj = Propagator::new(model.as_ref(), &controller, Some(cost.as_ref()))?
             .trajectory(&x0, p.horizon)?;
         let doc = p.start.with_params(&report.params);
-        let summary = PolicySummary {
-            cost: p.cost.clone(),
-            horizon: p.horizon,
-            initial_mean: p.initial_mean.clone(),
-            initial_cov: p.initial_cov.clone(),
-            predicted_cost: traj.cost_mean.clone(),
-            value: report.value,
-            initial_value: report.initial_value,
-            evaluations: report.evaluations,
-            line_searches: report.line_searches,
-            restarts: report.restarts,
-            stop: report.stop.as_str().to_string(),
-            seconds: Some(started.elapsed().as_secs_f64()),
-            note: start_note(&traj.cost_mean, report.value, p.horizon),
-        };
+        let summary = PolicySummary::new(
+            p.cost.clone(),
+            p.horizon,
+            p.initial_mean.clone(),
+            p.initial_cov.clone(),
+            traj.cost_mean.clone(),
+            &report,
+            Some(started.elapsed().as_secs_f64()),
+        );
         Ok((doc, summary))
     })
     .await?;
