@@ -89,6 +89,13 @@ def map_case(context, case):
 # a stored resource (see 2. above), each with the rule. A key starting with
 # `^` is a regex of the whole message instead, for a field with other,
 # single-field rules (which the schema states and the run must check).
+# Experiments' and studies' rule for full GPs (`options::check_full_gp_size`).
+FULL_GP = (
+    "with sparse false or null, (initial_rollouts + iterations − 1) × horizon (absent: the "
+    "system's) at most --max-training-points: the last model's full GP trains on every earlier rollout"
+)
+# The sparse settings' one cross-field rule (`SparseOptions::check`).
+INDUCING = r"^sparse\.inducing: \d+ inducing inputs exceed the \d+ transitions of sparse\.subset"
 CROSS_FIELD: dict[str, dict[str, str]] = {
     "POST /v1/datasets": {
         "state_names": "one name per state: state_dim entries",
@@ -108,7 +115,8 @@ CROSS_FIELD: dict[str, dict[str, str]] = {
         "pairs": "indices of the dataset's states; integral/derivative need one (or the dataset's)",
         r"^model: invalid specification: pair \d+: ": "a pair's states against the dataset's (its velocity no angle)",
         "relations": "one per pair; terms on the dataset's non-angle states and actions",
-        "sparse": "not with imported hyperparameters (an imported model is a full GP)",
+        "^sparse: not available when importing hyperparameters": "not with imported hyperparameters (an imported model is a full GP)",
+        INDUCING: "at most sparse.subset (absent: its default)",
         r"^dataset_id: the model would see \d+ transitions": "the dataset (or rollout_ids) must hold at least 2 transitions",
         "hyperparameters": "one per GP-modelled state of the dataset, lengthscales per GP input",
     },
@@ -132,19 +140,19 @@ CROSS_FIELD: dict[str, dict[str, str]] = {
     },
     "POST /v1/experiments": {
         r"^sigma_kappa: the standard method reconstructs nothing": "not with method standard",
-        "sparse.inducing": "at most sparse.subset",
+        INDUCING: "at most sparse.subset (absent: its default)",
         "relation": "terms on the system's non-angle states and actions",
-        r"^sigma_kappa: gives \d+ values; a learning loop takes one": "one Σ_κ for all states (lists are for models; the routes share one schema)",
         "^sigma_kappa: give fixed_std or inflate, not both$": "(deprecated form) one of two fields",
+        r"^sparse: false: the last model would train a full GP on up to \d+ transitions": FULL_GP,
     },
     "POST /v1/studies": {
-        "sparse.inducing": "at most sparse.subset",
-        "relations": "terms on the system's non-angle states and actions",
+        INDUCING: "at most sparse.subset (absent: its default)",
+        "relations": "terms on the system's non-angle states and actions; none when methods are only standard",
         r"^seeds × methods × sigma_kappa × relations × iterations: ": "the product of five fields at most --max-study-iterations",
         r"^(sigma_kappa|relations): .+ is given twice$": "distinct by meaning (`1e-8` and {\"variance\": 1e-8} are one option)",
         r"^threads \(the machine's cores\): ": "at most the machine's cores (the document is the same on every machine)",
         r"^sigma_kappa\[\d+\]: give fixed_std or inflate, not both$": "(deprecated form) one of two fields",
-        r"^sigma_kappa\[\d+\]: gives \d+ values; a learning loop takes one": "one Σ_κ for all states (lists are for models; the routes share one schema)",
+        r"^sparse: false: the last model would train a full GP on up to \d+ transitions": FULL_GP,
     },
 }
 _VALIDATOR_CODES = {"invalid_shape", "invalid_value", "invalid_spec", "limit_exceeded", "not_enough_data"}

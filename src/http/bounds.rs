@@ -6,6 +6,11 @@
 //! validator stops using its constant, which `tests/api/shape.rs`
 //! (`documented_limits_match_the_validators`) catches by probing every
 //! entry of [`documented`] at its boundary and one step beyond.
+//!
+//! Besides these, `openapi` writes a few bounds that are one value over a
+//! list of places, each stated once there: ±`validate::MAX_ABS` on every
+//! other request number, `--max-dim` − 1 on state indices, `MAX_SEED` on
+//! seeds, two items in a pair.
 
 use crate::config::Config;
 
@@ -38,6 +43,10 @@ pub const MAX_INDUCING: usize = 1000;
 pub const MIN_SPARSE_SUBSET: usize = 2;
 /// Most Σ_κ options, and most relations, of one study.
 pub const MAX_STUDY_OPTIONS: usize = 20;
+/// Largest fixed σ_κ² (or, in the deprecated `fixed_std`, σ_κ) or
+/// inflation factor accepted (σ_κ up to 1e3: far beyond any physical
+/// state's scale; larger values only overflow kernels).
+pub const MAX_SIGMA_KAPPA: f64 = 1e6;
 
 /// A JSON Schema keyword that bounds a value.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -78,6 +87,10 @@ pub enum Target {
     },
     /// The query parameter `name` of every operation that takes it.
     Query { name: &'static str },
+    /// The schema at `pointer` below `/components/schemas`, where the
+    /// limit sits on no property of a component: a `oneOf` variant, a
+    /// variant's property, an array's items.
+    Schema { pointer: &'static str },
 }
 
 /// One limit as the document states it.
@@ -107,6 +120,11 @@ pub fn documented(config: &Config) -> Vec<Documented> {
             property,
             items: true,
         },
+        keyword,
+        value,
+    };
+    let s = |pointer, keyword, value: f64| Documented {
+        target: Target::Schema { pointer },
         keyword,
         value,
     };
@@ -166,7 +184,45 @@ pub fn documented(config: &Config) -> Vec<Documented> {
         p("SparseDto", "threshold", Maximum, max_points),
         p("SparseDto", "subset", Minimum, MIN_SPARSE_SUBSET as f64),
         p("SparseDto", "subset", Maximum, max_points),
+        // `validate::positive` (> 0) where the derive cannot say so.
+        items("HyperparametersDto", "lengthscales", ExclusiveMinimum, 0.0),
+        p("HyperparametersDto", "signal_std", ExclusiveMinimum, 0.0),
+        p("HyperparametersDto", "noise_std", ExclusiveMinimum, 0.0),
+        s("ActionBoundDto/oneOf/0", ExclusiveMinimum, 0.0),
+        s("CostDto/oneOf/0/properties/width", ExclusiveMinimum, 0.0),
+        s("CostDto/oneOf/1/properties/width", ExclusiveMinimum, 0.0),
+        s("CostDto/oneOf/1/properties/length", ExclusiveMinimum, 0.0),
+        // The saturating cost's diagonal weights (≥ 0).
+        s("CostWeightsDto/oneOf/0/items", Minimum, 0.0),
     ];
+    // Σ_κ (`options::SigmaKappaDto`): fixed variances (and the deprecated
+    // standard deviations) in [0, MAX_SIGMA_KAPPA], factors in
+    // (0, MAX_SIGMA_KAPPA]; lists of one value per reconstructed state not
+    // empty.
+    for pointer in [
+        "OneOrMany/oneOf/0",
+        "OneOrMany/oneOf/1/items",
+        "SigmaKappaDto/oneOf/3",
+        "SigmaKappaDto/oneOf/4/properties/fixed_std/items",
+    ] {
+        out.extend([
+            s(pointer, Minimum, 0.0),
+            s(pointer, Maximum, MAX_SIGMA_KAPPA),
+        ]);
+    }
+    for pointer in [
+        "SigmaKappaDto/oneOf/2/properties/factor",
+        "SigmaKappaDto/oneOf/4/properties/inflate",
+    ] {
+        out.extend([
+            s(pointer, ExclusiveMinimum, 0.0),
+            s(pointer, Maximum, MAX_SIGMA_KAPPA),
+        ]);
+    }
+    out.extend([
+        s("OneOrMany/oneOf/1", MinItems, 1.0),
+        s("SigmaKappaDto/oneOf/4/properties/fixed_std", MinItems, 1.0),
+    ]);
     // A policy optimisation's budget, on its own (`POST /v1/policies/optimize`)
     // and per learning-loop iteration (experiments, studies): the same limits.
     for schema in ["BudgetDto", "LoopBudgetDto"] {
@@ -222,6 +278,7 @@ pub fn documented(config: &Config) -> Vec<Documented> {
             MAX_STUDY_OPTIONS as f64,
         ),
         p("CreateStudy", "relations", MinItems, 1.0),
+        p("CreateStudy", "methods", MinItems, 1.0),
     ]);
     out
 }

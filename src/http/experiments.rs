@@ -86,8 +86,9 @@ pub struct CreateExperiment {
     /// Σ_κ of the reconstructed states (`pilcod experiment --sigma-kappa`):
     /// `"learned"` (default), `{"variance": 1e-8}` (a fixed σ_κ², the
     /// paper's unicycle) or `{"factor": 100}` (learned, inflated), one for
-    /// every reconstructed state; the deprecated shapes as for models. Only
-    /// for `integral` and `derivative`.
+    /// every reconstructed state (a list, `{"variance": [v]}`, holds one
+    /// value); the deprecated shapes as for models. Only for `integral` and
+    /// `derivative`.
     pub sigma_kappa: Option<SigmaKappaDto>,
     /// When the loop's models go sparse (FITC): absent or `true`: the CLI's
     /// defaults (above 400 transitions, 250 inducing inputs, hyperparameters

@@ -47,8 +47,10 @@ fn document(config: &Config) -> (utoipa::openapi::OpenApi, Vec<String>) {
     for (name, rule) in rules() {
         with_one_of(&mut doc, name, rule);
     }
-    let doc = with_limits(doc, &bounds::documented(config));
-    with_shapes(doc, config)
+    let (doc, mut missing) = with_limits(doc, &bounds::documented(config));
+    let (doc, more) = with_shapes(doc, config);
+    missing.extend(more);
+    (doc, missing)
 }
 
 /// Schemas whose deserializer takes no field but theirs (a tagged enum's
@@ -68,72 +70,6 @@ pub const PAIRS: [&str; 5] = [
     "ModelDto/properties/pairs/items",
     "ActionBoundDto/oneOf/1",
 ];
-
-/// Ranges of numbers the validators check one by one, where the derive
-/// cannot state them (below `/components/schemas`): `validate::positive`
-/// (> 0), the saturating cost's diagonal weights (≥ 0), Σ_κ's variances
-/// (0 … 1e6) and factors (> 0, ≤ 1e6). Every other request number gets
-/// ±`validate::MAX_ABS` ([`with_shapes`]).
-pub const RANGES: [(&str, &str, f64); 22] = {
-    use super::options::MAX_SIGMA_KAPPA as K;
-    [
-        ("ActionBoundDto/oneOf/0", "exclusiveMinimum", 0.0),
-        (
-            "HyperparametersDto/properties/lengthscales/items",
-            "exclusiveMinimum",
-            0.0,
-        ),
-        (
-            "HyperparametersDto/properties/signal_std",
-            "exclusiveMinimum",
-            0.0,
-        ),
-        (
-            "HyperparametersDto/properties/noise_std",
-            "exclusiveMinimum",
-            0.0,
-        ),
-        ("CostDto/oneOf/0/properties/width", "exclusiveMinimum", 0.0),
-        ("CostDto/oneOf/1/properties/width", "exclusiveMinimum", 0.0),
-        ("CostDto/oneOf/1/properties/length", "exclusiveMinimum", 0.0),
-        ("CostWeightsDto/oneOf/0/items", "minimum", 0.0),
-        ("OneOrMany/oneOf/0", "minimum", 0.0),
-        ("OneOrMany/oneOf/0", "maximum", K),
-        ("OneOrMany/oneOf/1/items", "minimum", 0.0),
-        ("OneOrMany/oneOf/1/items", "maximum", K),
-        (
-            "SigmaKappaDto/oneOf/2/properties/factor",
-            "exclusiveMinimum",
-            0.0,
-        ),
-        ("SigmaKappaDto/oneOf/2/properties/factor", "maximum", K),
-        ("SigmaKappaDto/oneOf/3", "minimum", 0.0),
-        ("SigmaKappaDto/oneOf/3", "maximum", K),
-        (
-            "SigmaKappaDto/oneOf/4/properties/fixed_std/items",
-            "minimum",
-            0.0,
-        ),
-        (
-            "SigmaKappaDto/oneOf/4/properties/fixed_std/items",
-            "maximum",
-            K,
-        ),
-        (
-            "SigmaKappaDto/oneOf/4/properties/inflate",
-            "exclusiveMinimum",
-            0.0,
-        ),
-        ("SigmaKappaDto/oneOf/4/properties/inflate", "maximum", K),
-        // Lists of one Σ_κ per reconstructed state: not empty.
-        ("OneOrMany/oneOf/1", "minItems", 1.0),
-        (
-            "SigmaKappaDto/oneOf/4/properties/fixed_std",
-            "minItems",
-            1.0,
-        ),
-    ]
-};
 
 /// State (or action) indices of requests: at most `--max-dim` − 1, the
 /// largest index any dataset has (whether it is one of the dataset's or
@@ -228,7 +164,7 @@ pub fn property_pointer(doc: &Value, schema: &str, property: &str) -> String {
     }
 }
 
-/// Writes [`CLOSED`], [`PAIRS`], [`RANGES`], [`UNIQUE`], [`INDICES`],
+/// Writes [`CLOSED`], [`PAIRS`], [`UNIQUE`], [`INDICES`],
 /// [`SEEDS`], [`PATTERNS`] and the bound
 /// ±`validate::MAX_ABS` of every other number a request body reaches into the document (through
 /// its JSON form, as [`with_limits`]); also returns the targets it did not
@@ -281,11 +217,6 @@ fn with_shapes(
             _ => missing.push(format!("{pointer} (an array)")),
         }
     }
-    let is_number = |o: &serde_json::Map<String, Value>| match o.get("type") {
-        Some(Value::String(t)) => t == "number",
-        Some(Value::Array(ts)) => ts.contains(&Value::from("number")),
-        _ => false,
-    };
     let is_integer = |o: &serde_json::Map<String, Value>| match o.get("type") {
         Some(Value::String(t)) => t == "integer",
         Some(Value::Array(ts)) => ts.contains(&Value::from("integer")),
@@ -296,14 +227,6 @@ fn with_shapes(
         Some(Value::Array(ts)) => ts.contains(&Value::from("array")),
         _ => false,
     };
-    for (pointer, keyword, value) in RANGES {
-        match v.pointer_mut(&schema(pointer)) {
-            Some(Value::Object(o)) if is_number(o) || (keyword == "minItems" && is_array(o)) => {
-                o.insert(keyword.into(), number(value));
-            }
-            _ => missing.push(format!("{pointer} (a number, or an array for minItems)")),
-        }
-    }
     for pointer in UNIQUE {
         match v.pointer_mut(&schema(pointer)) {
             Some(Value::Object(o)) if is_array(o) => {
@@ -335,11 +258,91 @@ fn with_shapes(
             _ => missing.push(format!("{pointer} (a string)")),
         }
     }
+    with_loop_sigma_kappa(&mut v, &mut missing);
     match serde_json::from_value(v) {
         Ok(doc) => (doc, missing),
         Err(e) => {
             missing.push(format!("the document back from JSON: {e}"));
             (doc, missing)
+        }
+    }
+}
+
+/// The component of experiments' and studies' Σ_κ
+/// (`SigmaKappaDto::check_one`): the one shape of `SigmaKappaDto`, taking
+/// one value for every reconstructed state, so that its lists
+/// (`{"variance": [v]}`, the deprecated `{"fixed_std": [σ]}`) hold one
+/// item (one value per state is for `POST /v1/models`).
+pub const LOOP_SIGMA_KAPPA: &str = "LoopSigmaKappaDto";
+
+/// The request fields (below `/components/schemas`) that take
+/// [`LOOP_SIGMA_KAPPA`] instead of `SigmaKappaDto`.
+pub const LOOP_SIGMA_KAPPA_FIELDS: [&str; 2] = [
+    "CreateExperiment/properties/sigma_kappa/oneOf/0",
+    "CreateStudy/properties/sigma_kappa/items",
+];
+
+/// Adds [`LOOP_SIGMA_KAPPA`], a copy of the finished `SigmaKappaDto`
+/// (limits, pattern, closed objects) whose lists get `maxItems: 1`, and
+/// points [`LOOP_SIGMA_KAPPA_FIELDS`] at it; reports what it did not find.
+fn with_loop_sigma_kappa(v: &mut Value, missing: &mut Vec<String>) {
+    let schema = |name: &str| format!("/components/schemas/{name}");
+    let (Some(mut kappa), Some(mut many)) = (
+        v.pointer(&schema("SigmaKappaDto")).cloned(),
+        v.pointer(&schema("OneOrMany")).cloned(),
+    ) else {
+        missing.push("SigmaKappaDto and OneOrMany (for LoopSigmaKappaDto)".into());
+        return;
+    };
+    let is_array = |o: &serde_json::Map<String, Value>| match o.get("type") {
+        Some(Value::String(t)) => t == "array",
+        Some(Value::Array(ts)) => ts.contains(&Value::from("array")),
+        _ => false,
+    };
+    let mut one_item = |x: Option<&mut Value>, name: &str| match x {
+        Some(Value::Object(o)) if is_array(o) => {
+            o.insert("maxItems".into(), Value::from(1));
+        }
+        _ => missing.push(format!("{name} (an array, for LoopSigmaKappaDto)")),
+    };
+    one_item(many.pointer_mut("/oneOf/1"), "OneOrMany/oneOf/1");
+    one_item(
+        kappa.pointer_mut("/oneOf/4/properties/fixed_std"),
+        "SigmaKappaDto/oneOf/4/properties/fixed_std",
+    );
+    many["description"] = Value::from("One number, or a list of that one number.");
+    match kappa.pointer_mut("/oneOf/1") {
+        Some(x)
+            if x.pointer("/properties/variance/$ref")
+                == Some(&Value::from("#/components/schemas/OneOrMany")) =>
+        {
+            x["description"] = Value::from(
+                "`{\"variance\": v}` (or `[v]`): a fixed σ_κ² ≥ 0 (at most 1e6) for every \
+                 reconstructed state.",
+            );
+            x["properties"]["variance"] = many;
+        }
+        _ => missing.push("SigmaKappaDto/oneOf/1/properties/variance (OneOrMany)".into()),
+    }
+    kappa["description"] = Value::from(
+        "Σ_κ of a learning loop: the shapes of `SigmaKappaDto`, one value for every \
+         reconstructed state, so a list (`{\"variance\": [v]}`, the deprecated \
+         `{\"fixed_std\": [σ]}`) holds one item; one value per state is for `POST /v1/models`.",
+    );
+    if let Some(Value::Object(schemas)) = v.pointer_mut("/components/schemas") {
+        schemas.insert(LOOP_SIGMA_KAPPA.into(), kappa);
+    }
+    for field in LOOP_SIGMA_KAPPA_FIELDS {
+        match v.pointer_mut(&schema(field)) {
+            Some(Value::Object(o))
+                if o.get("$ref") == Some(&Value::from("#/components/schemas/SigmaKappaDto")) =>
+            {
+                o.insert(
+                    "$ref".into(),
+                    Value::from(format!("#/components/schemas/{LOOP_SIGMA_KAPPA}")),
+                );
+            }
+            _ => missing.push(format!("{field} (a $ref to SigmaKappaDto)")),
         }
     }
 }
@@ -429,16 +432,21 @@ fn bound_request_numbers(v: &mut Value, max_abs: f64) {
 
 /// Writes each documented limit into the schema or parameter it names
 /// (through the JSON form of the document: the limits sit on leaf
-/// schemas that utoipa's types spell differently per shape). A target the
-/// document lacks is skipped; `tests/api/shape.rs` checks every limit is
-/// in the document.
-fn with_limits(doc: utoipa::openapi::OpenApi, limits: &[Documented]) -> utoipa::openapi::OpenApi {
+/// schemas that utoipa's types spell differently per shape); also returns
+/// the schema targets it did not find (a renamed field or variant), which
+/// the tests refuse, as `tests/api/shape.rs` checks every limit's value in
+/// the served document.
+fn with_limits(
+    doc: utoipa::openapi::OpenApi,
+    limits: &[Documented],
+) -> (utoipa::openapi::OpenApi, Vec<String>) {
+    let mut missing = Vec::new();
     let Ok(mut v) = serde_json::to_value(&doc) else {
-        return doc;
+        return (doc, vec!["the document as JSON".into()]);
     };
     for l in limits {
         let value = number(l.value);
-        match l.target {
+        let pointer = match l.target {
             Target::Property {
                 schema,
                 property,
@@ -448,10 +456,9 @@ fn with_limits(doc: utoipa::openapi::OpenApi, limits: &[Documented]) -> utoipa::
                 if items {
                     pointer.push_str("/items");
                 }
-                if let Some(Value::Object(o)) = v.pointer_mut(&pointer) {
-                    o.insert(l.keyword.name().to_string(), value);
-                }
+                pointer
             }
+            Target::Schema { pointer } => format!("/components/schemas/{pointer}"),
             Target::Query { name } => {
                 let Some(Value::Object(paths)) = v.get_mut("paths") else {
                     continue;
@@ -472,10 +479,23 @@ fn with_limits(doc: utoipa::openapi::OpenApi, limits: &[Documented]) -> utoipa::
                         }
                     }
                 }
+                continue;
             }
+        };
+        match v.pointer_mut(&pointer) {
+            Some(Value::Object(o)) if o.contains_key("type") => {
+                o.insert(l.keyword.name().to_string(), value);
+            }
+            _ => missing.push(format!("{pointer} (a typed schema, for {l:?})")),
         }
     }
-    serde_json::from_value(v).unwrap_or(doc)
+    match serde_json::from_value(v) {
+        Ok(doc) => (doc, missing),
+        Err(e) => {
+            missing.push(format!("the document back from JSON: {e}"));
+            (doc, missing)
+        }
+    }
 }
 
 /// A limit as a JSON number: an integer when it is one.

@@ -14,10 +14,8 @@ use crate::core::CoreError;
 use crate::core::gp::sparse::SparseOptions;
 use crate::core::relations::Kappa;
 
-/// Largest fixed σ_κ² (or, in the deprecated `fixed_std`, σ_κ) or
-/// inflation factor accepted (σ_κ up to 1e3: far beyond any physical
-/// state's scale; larger values only overflow kernels).
-pub const MAX_SIGMA_KAPPA: f64 = 1e6;
+/// Largest fixed σ_κ² (or σ_κ) or inflation factor accepted.
+pub const MAX_SIGMA_KAPPA: f64 = super::bounds::MAX_SIGMA_KAPPA;
 
 /// Σ_κ, the variance of the reconstructed states' relation error κ (paper
 /// eq. 9; MATH.md §7), the one shape `POST /v1/models`,

@@ -303,8 +303,8 @@ async fn documented_limits_match_the_validators() {
     assert!(list_paths.len() >= 6, "{list_paths:?}");
     let limits = pilcod::http::bounds::documented(&config);
     for l in &limits {
-        // What the document says.
-        let stated = match l.target {
+        // What the document says: the schema that carries the limit.
+        let carrier = match l.target {
             Target::Property {
                 schema,
                 property,
@@ -315,26 +315,34 @@ async fn documented_limits_match_the_validators() {
                 if items {
                     p.push_str("/items");
                 }
-                doc.pointer(&p).map(|s| s[l.keyword.name()].clone())
+                doc.pointer(&p)
             }
+            Target::Schema { pointer } => doc.pointer(&format!("/components/schemas/{pointer}")),
             Target::Query { name } => {
                 let item = &doc["paths"][&list_paths[0]]["get"];
                 item["parameters"]
                     .as_array()
                     .and_then(|ps| ps.iter().find(|p| p["name"] == name))
-                    .map(|p| p["schema"][l.keyword.name()].clone())
+                    .map(|p| &p["schema"])
             }
         };
         assert_eq!(
-            stated.and_then(|v| v.as_f64()),
+            carrier.and_then(|s| s[l.keyword.name()].as_f64()),
             Some(l.value),
             "{l:?}: the served document states another value"
         );
+        // A real number (not a count) has values below a minimum of 0.
+        let real = carrier.is_some_and(|s| {
+            s["type"] == "number"
+                || s["type"]
+                    .as_array()
+                    .is_some_and(|t| t.contains(&json!("number")))
+        });
         // Requests carrying a value: (method, path, body or none, field named on refusal).
         let v = l.value;
         let (ok, bad): (f64, Option<f64>) = match l.keyword {
             Keyword::Minimum | Keyword::MinLength | Keyword::MinItems => {
-                (v, (v >= 1.0).then_some(v - 1.0))
+                (v, (real || v >= 1.0).then_some(v - 1.0))
             }
             Keyword::Maximum | Keyword::MaxLength | Keyword::MaxItems => (v, Some(v + 1.0)),
             Keyword::ExclusiveMinimum => (v + 1e-6, Some(v)),
@@ -355,16 +363,78 @@ async fn documented_limits_match_the_validators() {
             }
             continue;
         }
-        let Target::Property {
-            schema, property, ..
-        } = l.target
-        else {
-            unreachable!()
+        // (component or pointer, the field the refusal names)
+        let (schema, property) = match l.target {
+            Target::Property {
+                schema, property, ..
+            } => (schema, property),
+            Target::Schema { pointer } => (pointer, schema_field(pointer)),
+            Target::Query { .. } => unreachable!(),
         };
         let int = |x: f64| json!(x as u64);
+        let hyp =
+            json!({"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.01});
+        let import =
+            |h: Value| json!({"dataset_id": ds, "method": "standard", "hyperparameters": [h, hyp]});
+        // A Σ_κ on an integral model of the pendulum dataset (one
+        // reconstructed state, so a list takes one value).
+        let kappa = |k: Value| json!({"dataset_id": ds, "method": "integral", "sigma_kappa": k});
+        let cost = |c: Value| merged(optimize.clone(), json!({"cost": c}));
+        let saturating = json!({"type": "saturating", "target": [0.0, 0.0], "width": 1.0});
+        let pole_tip = json!({"type": "pole_tip", "target": [0.0, 0.0], "width": 1.0, "angle": 1, "length": 1.0});
         let body = |x: f64| -> (String, Value) {
             let p = property;
             match schema {
+                "HyperparametersDto" => {
+                    let value = if p == "lengthscales" {
+                        json!([x, 1.0, 1.0, 1.0])
+                    } else {
+                        json!(x)
+                    };
+                    (
+                        "/v1/models".into(),
+                        import(merged(hyp.clone(), json!({ p: value }))),
+                    )
+                }
+                "ActionBoundDto/oneOf/0" => (
+                    "/v1/datasets".into(),
+                    merged(dataset.clone(), json!({"action_bounds": [x]})),
+                ),
+                "CostDto/oneOf/0/properties/width" => (
+                    "/v1/policies/optimize".into(),
+                    cost(merged(saturating.clone(), json!({"width": x}))),
+                ),
+                "CostWeightsDto/oneOf/0/items" => (
+                    "/v1/policies/optimize".into(),
+                    cost(merged(saturating.clone(), json!({"weights": [x, 1.0]}))),
+                ),
+                "CostDto/oneOf/1/properties/width" | "CostDto/oneOf/1/properties/length" => (
+                    "/v1/policies/optimize".into(),
+                    cost(merged(
+                        pole_tip.clone(),
+                        json!({ schema.rsplit('/').next().unwrap(): x }),
+                    )),
+                ),
+                "OneOrMany/oneOf/0" => ("/v1/models".into(), kappa(json!({"variance": x}))),
+                "OneOrMany/oneOf/1/items" => ("/v1/models".into(), kappa(json!({"variance": [x]}))),
+                "OneOrMany/oneOf/1" => (
+                    "/v1/models".into(),
+                    kappa(json!({"variance": vec![0.1; x as usize]})),
+                ),
+                "SigmaKappaDto/oneOf/2/properties/factor" => {
+                    ("/v1/models".into(), kappa(json!({"factor": x})))
+                }
+                "SigmaKappaDto/oneOf/3" => ("/v1/models".into(), kappa(json!(x))),
+                "SigmaKappaDto/oneOf/4/properties/fixed_std/items" => {
+                    ("/v1/models".into(), kappa(json!({"fixed_std": [x]})))
+                }
+                "SigmaKappaDto/oneOf/4/properties/fixed_std" => (
+                    "/v1/models".into(),
+                    kappa(json!({"fixed_std": vec![0.1; x as usize]})),
+                ),
+                "SigmaKappaDto/oneOf/4/properties/inflate" => {
+                    ("/v1/models".into(), kappa(json!({"inflate": x})))
+                }
                 "CreateDataset" => {
                     let value = match (p, l.keyword) {
                         ("name", _) => json!("n".repeat(x as usize)),
@@ -423,6 +493,7 @@ async fn documented_limits_match_the_validators() {
                                 .collect::<Vec<_>>()
                         ),
                         "relations" => json!(vec!["trapezoid"; x as usize]),
+                        "methods" => json!(vec!["integral"; x as usize]),
                         _ => int(x),
                     };
                     (
@@ -451,6 +522,152 @@ async fn documented_limits_match_the_validators() {
         }
     }
     app.shutdown().await;
+}
+
+/// Σ_κ is one shape on the three routes (issue 12), and the document says
+/// exactly what each takes: a model's lists hold one value per
+/// reconstructed state (`SigmaKappaDto`, any length ≥ 1), a learning
+/// loop's one value for every state (`LoopSigmaKappaDto`, the same shape
+/// with its lists capped at one item). Checked on the served document and
+/// against the server: a list of one is taken by every route, a list of two
+/// by a model with two reconstructed states only.
+#[tokio::test]
+async fn sigma_kappa_lists_are_documented_per_route() {
+    let app = spawn_app_with(|c| c.workers = Some(0)).await;
+    let (_, doc) = app.get("/api/openapi.json").await;
+    let schemas = &doc["components"]["schemas"];
+    let refs = |pointer: &str| doc.pointer(pointer).cloned().unwrap_or(Value::Null);
+    assert_eq!(
+        refs("/components/schemas/CreateModel/properties/sigma_kappa/oneOf/0/$ref"),
+        "#/components/schemas/SigmaKappaDto"
+    );
+    assert_eq!(
+        refs("/components/schemas/CreateExperiment/properties/sigma_kappa/oneOf/0/$ref"),
+        "#/components/schemas/LoopSigmaKappaDto"
+    );
+    assert_eq!(
+        refs("/components/schemas/CreateStudy/properties/sigma_kappa/items/$ref"),
+        "#/components/schemas/LoopSigmaKappaDto"
+    );
+    // The loop's shape is the model's, its two lists capped at one item.
+    let mut model = schemas["SigmaKappaDto"].clone();
+    let mut looped = schemas["LoopSigmaKappaDto"].clone();
+    assert_eq!(
+        looped.pointer("/oneOf/1/properties/variance/oneOf/1/maxItems"),
+        Some(&json!(1))
+    );
+    assert_eq!(
+        looped.pointer("/oneOf/4/properties/fixed_std/maxItems"),
+        Some(&json!(1))
+    );
+    model["oneOf"][1]["properties"]["variance"] = schemas["OneOrMany"].clone();
+    for s in [&mut model, &mut looped] {
+        let variance = &mut s["oneOf"][1]["properties"]["variance"];
+        variance["oneOf"][1]
+            .as_object_mut()
+            .unwrap()
+            .remove("maxItems");
+        for p in ["/oneOf/1", "/oneOf/1/properties/variance", ""] {
+            s.pointer_mut(p)
+                .unwrap()
+                .as_object_mut()
+                .unwrap()
+                .remove("description");
+        }
+        s["oneOf"][4]["properties"]["fixed_std"]
+            .as_object_mut()
+            .unwrap()
+            .remove("maxItems");
+    }
+    assert_eq!(
+        model, looped,
+        "the loop's Σ_κ differs beyond its lists' length"
+    );
+
+    let loops = [
+        (
+            "/v1/experiments",
+            json!({"system": "pendulum", "method": "integral", "iterations": 1, "horizon": 3}),
+            "sigma_kappa",
+        ),
+        (
+            "/v1/studies",
+            json!({"system": "pendulum", "methods": ["integral"], "seeds": 1, "iterations": 1,
+                   "horizon": 3}),
+            "sigma_kappa[0]",
+        ),
+    ];
+    for (list, n, ok) in [
+        (json!({"variance": [1e-6]}), 1, true),
+        (json!({"fixed_std": [1e-3]}), 1, true),
+        (json!({"variance": [1e-6, 1e-4]}), 2, false),
+        (json!({"fixed_std": [1e-3, 1e-2]}), 2, false),
+    ] {
+        for (path, base, field) in &loops {
+            let sigma = if *path == "/v1/studies" {
+                json!([list.clone()])
+            } else {
+                list.clone()
+            };
+            let (s, b) = app
+                .post(path, &merged(base.clone(), json!({"sigma_kappa": sigma})))
+                .await;
+            if ok {
+                assert_eq!(s, 202, "{path} {list}: {b}");
+            } else {
+                assert_eq!(s, 422, "{path} {list}: {b}");
+                let msg = b["error"]["message"].as_str().unwrap();
+                assert!(
+                    msg.starts_with(field) && msg.contains(&format!("gives {n} values")),
+                    "{msg}"
+                );
+            }
+        }
+    }
+    // A model with two reconstructed states takes a list of two.
+    let (s, ds) = app
+        .post(
+            "/v1/datasets",
+            &json!({"name": "two pairs", "state_dim": 4, "action_dim": 1, "dt": 0.1,
+                    "position_velocity_pairs": [[0, 1], [2, 3]]}),
+        )
+        .await;
+    assert_eq!(s, 201, "{ds}");
+    let ds = ds["id"].as_str().unwrap();
+    let (s, b) = app
+        .post(
+            &format!("/v1/datasets/{ds}/rollouts"),
+            &json!({"states": [[0.0, 0.0, 0.0, 0.0], [0.1, 0.1, 0.1, 0.1], [0.2, 0.1, 0.2, 0.1]],
+                    "actions": [[0.0], [0.1]]}),
+        )
+        .await;
+    assert_eq!(s, 201, "{b}");
+    for list in [
+        json!({"variance": [1e-6, 1e-4]}),
+        json!({"fixed_std": [1e-3, 1e-2]}),
+    ] {
+        let (s, b) = app
+            .post(
+                "/v1/models",
+                &json!({"dataset_id": ds, "method": "integral", "sigma_kappa": list}),
+            )
+            .await;
+        assert_eq!(s, 202, "{list}: {b}");
+    }
+    app.shutdown().await;
+}
+
+/// The field a refusal of the limit at `pointer` (a
+/// `bounds::Target::Schema`) names.
+fn schema_field(pointer: &str) -> &'static str {
+    match pointer {
+        "ActionBoundDto/oneOf/0" => "action_bounds",
+        p if p.ends_with("/width") => "cost.width",
+        p if p.ends_with("/length") => "cost.length",
+        p if p.starts_with("CostWeightsDto/") => "weights",
+        p if p.starts_with("OneOrMany/") || p.starts_with("SigmaKappaDto/") => "sigma_kappa",
+        other => panic!("{other}: no probe for this schema; add one"),
+    }
 }
 
 /// Every operation documents the error answers it can give: 405 with
