@@ -23,8 +23,8 @@ use super::options::{SigmaKappaDto, SparseDto, SparseShownDto};
 use super::relations::{RelationDto, validate_list};
 use super::{bounds, validate};
 use crate::core::CoreError;
-use crate::core::dynamics::{DynamicsModel, TrainOptions};
-use crate::core::moments::{Gaussian, GaussianBlock};
+use crate::core::dynamics::{DeltaPrediction, DynamicsModel, TrainOptions};
+use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
 use crate::core::relations::{Kappa, Method, Relation};
 use crate::experiment::RelationReport;
@@ -851,34 +851,15 @@ pub enum PredictResponse {
     MultiStep(MultiStepPrediction),
 }
 
-/// One step through the model with Δ's moments (see [`OneStepPrediction`]).
-/// With input [x; u] ~ N(m, s) and the block's x' moments (μ', S', C):
-/// C_Δ = C − [I_D; 0], cov(x, x') = (s C)[:D, :],
-/// cov(Δ) = S' + s_xx − cov(x, x') − cov(x, x')ᵀ.
-pub fn one_step(model: &DynamicsModel, input: &Gaussian) -> Result<OneStepPrediction, CoreError> {
-    let d = model.structure().state_dim;
-    let mo = model.moments(&input.mean, &input.cov)?;
-    let mut c_delta = mo.io.clone();
-    for i in 0..d {
-        c_delta[(i, i)] -= 1.0;
+impl OneStepPrediction {
+    /// The response form of [`DynamicsModel::predict_delta`]'s step.
+    fn from_core(p: &DeltaPrediction) -> Self {
+        Self {
+            delta: GaussianDto::from_core(&p.delta),
+            next_state: GaussianDto::from_core(&p.next_state),
+            input_output_cov: rows_of(&p.input_output_cov),
+        }
     }
-    let sc = &input.cov * &mo.io;
-    let cross = sc.rows(0, d).into_owned();
-    let sxx = input.cov.view((0, 0), (d, d)).into_owned();
-    let mut cov_delta = &mo.cov + &sxx - &cross - cross.transpose();
-    cov_delta = (&cov_delta + cov_delta.transpose()) * 0.5;
-    let mean_delta: DVector<f64> = &mo.mean - input.mean.rows(0, d);
-    Ok(OneStepPrediction {
-        delta: GaussianDto {
-            mean: mean_delta.iter().copied().collect(),
-            cov: rows_of(&cov_delta),
-        },
-        next_state: GaussianDto {
-            mean: mo.mean.iter().copied().collect(),
-            cov: rows_of(&mo.cov),
-        },
-        input_output_cov: rows_of(&c_delta),
-    })
 }
 
 #[utoipa::path(post, path = "/v1/models/{id}/predict", tag = "models",
@@ -909,10 +890,12 @@ pub async fn predict(
                 ));
             }
             let g = input.validate("input", d + u, "the model (state_dim + action_dim)")?;
-            let out = limits::compute(slot, move |_| one_step(&model, &g))
+            let out = limits::compute(slot, move |_| model.predict_delta(&g))
                 .await?
                 .map_err(|e| core_invalid("input", e))?;
-            Ok(Json(PredictResponse::OneStep(out)))
+            Ok(Json(PredictResponse::OneStep(
+                OneStepPrediction::from_core(&out),
+            )))
         }
         (None, Some(initial)) => {
             let x0 = initial.validate("initial", d, "the model (state_dim)")?;

@@ -472,6 +472,58 @@ impl DynamicsModel {
         }
         Ok(g)
     }
+
+    /// One step from a Gaussian (state, action) with the moments of the
+    /// change Δ = x_{t+1} − x_t, the form PILCO's GPs predict in (`gp0.m`
+    /// returns Δ's moments and `propagate.m` adds them to the state's).
+    ///
+    /// With the input [x; u] ~ N(m, s) (m: D + U, s: (D + U) × (D + U)) and
+    /// this block's moments of x' = x_{t+1} (μ': D, S': D × D, C = s⁻¹
+    /// cov([x; u], x'): (D + U) × D), since x' = x + Δ:
+    ///
+    /// - E[Δ] = μ' − m_x (m_x = m[:D]);
+    /// - cov(Δ) = S' + s_xx − cov(x, x') − cov(x, x')ᵀ, where cov(x, x') =
+    ///   (s C)[:D, :] and s_xx = s[:D, :D] (the variance of a difference,
+    ///   `propagate.m`'s S' = s_xx + S_Δ + cov(x, Δ) + cov(x, Δ)ᵀ solved
+    ///   for S_Δ), symmetrised against rounding;
+    /// - C_Δ = s⁻¹ cov([x; u], Δ) = C − [I_D; 0] ((D + U) × D, PILCO's
+    ///   convention for the input–output covariance).
+    pub fn predict_delta(&self, input: &Gaussian) -> Result<DeltaPrediction, CoreError> {
+        let d = self.structure.state_dim;
+        let mo = self.moments(&input.mean, &input.cov)?;
+        let mut input_output_cov = mo.io.clone();
+        for i in 0..d {
+            input_output_cov[(i, i)] -= 1.0;
+        }
+        let sc = &input.cov * &mo.io;
+        let cross = sc.rows(0, d).into_owned();
+        let sxx = input.cov.view((0, 0), (d, d)).into_owned();
+        let mut cov_delta = &mo.cov + &sxx - &cross - cross.transpose();
+        cov_delta = (&cov_delta + cov_delta.transpose()) * 0.5;
+        let mean_delta: DVector<f64> = &mo.mean - input.mean.rows(0, d);
+        Ok(DeltaPrediction {
+            delta: Gaussian {
+                mean: mean_delta,
+                cov: cov_delta,
+            },
+            next_state: Gaussian {
+                mean: mo.mean,
+                cov: mo.cov,
+            },
+            input_output_cov,
+        })
+    }
+}
+
+/// One step as [`DynamicsModel::predict_delta`] gives it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeltaPrediction {
+    /// Δ = x_{t+1} − x_t ~ N(mean: D, cov: D × D).
+    pub delta: Gaussian,
+    /// x_{t+1} ~ N(mean: D, cov: D × D).
+    pub next_state: Gaussian,
+    /// C_Δ = cov([x; u])⁻¹ cov([x; u], Δ), (D + U) × D.
+    pub input_output_cov: DMatrix<f64>,
 }
 
 /// Per direction j: out_j (r × c2) = β out_j + x_j y, where x_j (r × c) is
@@ -1563,6 +1615,81 @@ mod tests {
             let an = mdl.moments(&m, &s).unwrap();
             let slack = 0.03 * mc.cov.amax();
             assert_close_to_mc(&an, &mc, 5.0, slack);
+        }
+    }
+
+    // Reference: 2·10⁵ Monte Carlo samples of Δ = x' − x under the model's
+    // own assumption, as `moments_match_monte_carlo_of_the_gaussian_feature_model`
+    // samples x' ([x; u; sin θ; cos θ] jointly Gaussian with the
+    // moment-matched features, then sample_next): moment matching is exact
+    // for it, so E[Δ], cov(Δ) and cov([x; u], Δ) = s C_Δ must lie within 5
+    // standard errors (+1e-4) of the estimate. And exactly: x' = x + Δ in
+    // the mean, C_Δ = C − [I; 0], against the block's own moments.
+    #[test]
+    fn delta_moments_match_monte_carlo_and_the_next_state() {
+        for (method, seed) in [
+            (Method::Standard, 51),
+            (Method::Integral, 52),
+            (Method::Derivative, 53),
+        ] {
+            let mdl = model(method, 0.02);
+            let mut r = rng(seed);
+            let m = random_vector(&mut r, 3, 0.7);
+            let s = random_spd(&mut r, 3, 0.2);
+            let input = Gaussian {
+                mean: m.clone(),
+                cov: s.clone(),
+            };
+            let p = mdl.predict_delta(&input).unwrap();
+            let one = mdl.moments(&m, &s).unwrap();
+            assert_eq!(p.next_state.mean, one.mean);
+            assert_eq!(p.next_state.cov, one.cov);
+            assert!((&p.next_state.mean - m.rows(0, 2) - &p.delta.mean).amax() < 1e-14);
+            let mut c = one.io.clone();
+            c[(0, 0)] -= 1.0;
+            c[(1, 1)] -= 1.0;
+            assert_eq!(p.input_output_cov, c);
+            assert_eq!(p.input_output_cov.shape(), (3, 2));
+            assert_eq!(p.delta.cov, p.delta.cov.transpose());
+
+            let aug = mdl.trig.as_ref().unwrap().augment(&m, &s).unwrap();
+            let noise = RefCell::new(rng(seed + 100));
+            let f = |w: &DVector<f64>| {
+                // w = [θ̇, θ, u, sin θ, cos θ]; z = [θ̇, sin θ, cos θ, u].
+                let z = [w[0], w[3], w[4], w[2]];
+                sample_next(&mdl, &w.as_slice()[..3], &z, &mut noise.borrow_mut()) - w.rows(0, 2)
+            };
+            let mc = monte_carlo(&f, &aug.mean, &aug.cov, 200_000, seed);
+            let tol = |se: f64| 5.0 * se + 1e-4;
+            for i in 0..2 {
+                assert!(
+                    (p.delta.mean[i] - mc.mean[i]).abs() <= tol(mc.mean_se[i]),
+                    "{method:?} mean {i}"
+                );
+                for j in 0..2 {
+                    assert!(
+                        (p.delta.cov[(i, j)] - mc.cov[(i, j)]).abs() <= tol(mc.cov_se[(i, j)]),
+                        "{method:?} cov[{i},{j}]: {} vs {} (se {})",
+                        p.delta.cov[(i, j)],
+                        mc.cov[(i, j)],
+                        mc.cov_se[(i, j)]
+                    );
+                }
+            }
+            // cov(w, Δ) = L · white_io; its first three rows are cov([x; u], Δ).
+            let cross = &mc.chol * &mc.white_io;
+            let cross_se = mc.chol.map(|v| v * v) * mc.white_io_se.map(|v| v * v);
+            let sc = &s * &p.input_output_cov;
+            for a in 0..3 {
+                for i in 0..2 {
+                    assert!(
+                        (sc[(a, i)] - cross[(a, i)]).abs() <= tol(cross_se[(a, i)].sqrt()),
+                        "{method:?} s C_Δ [{a},{i}]: {} vs {}",
+                        sc[(a, i)],
+                        cross[(a, i)]
+                    );
+                }
+            }
         }
     }
 
