@@ -1554,35 +1554,56 @@ mod tests {
             assert_eq!(st.gp_input_dim(), 4);
             let mc = monte_carlo(&f, &aug.mean, &aug.cov, 200_000, seed);
             let an = mdl.moments(&m, &s).unwrap();
-            let tol = |se: f64| 5.0 * se + 1e-4;
-            for i in 0..2 {
+            assert_within_5_se(
+                &format!("{method:?}"),
+                &an.mean,
+                &an.cov,
+                &(&s * &an.io),
+                &mc,
+            );
+        }
+    }
+
+    /// Analytic moments of a D-vector against a Monte Carlo estimate over
+    /// w = [x; u; features]: mean (D), covariance (D × D) and cov([x; u], ·)
+    /// = s C (`sc`, (D + U) × D; the first rows of cov(w, ·) = L · white_io),
+    /// each entry within 5 standard errors + 1e-4.
+    fn assert_within_5_se(
+        what: &str,
+        mean: &DVector<f64>,
+        cov: &DMatrix<f64>,
+        sc: &DMatrix<f64>,
+        mc: &crate::core::moments::mc::McMoments,
+    ) {
+        let tol = |se: f64| 5.0 * se + 1e-4;
+        let d = mean.len();
+        for i in 0..d {
+            assert!(
+                (mean[i] - mc.mean[i]).abs() <= tol(mc.mean_se[i]),
+                "{what} mean {i}: {} vs {}",
+                mean[i],
+                mc.mean[i]
+            );
+            for j in 0..d {
                 assert!(
-                    (an.mean[i] - mc.mean[i]).abs() <= tol(mc.mean_se[i]),
-                    "{method:?} mean {i}"
+                    (cov[(i, j)] - mc.cov[(i, j)]).abs() <= tol(mc.cov_se[(i, j)]),
+                    "{what} cov[{i},{j}]: {} vs {} (se {})",
+                    cov[(i, j)],
+                    mc.cov[(i, j)],
+                    mc.cov_se[(i, j)]
                 );
-                for j in 0..2 {
-                    assert!(
-                        (an.cov[(i, j)] - mc.cov[(i, j)]).abs() <= tol(mc.cov_se[(i, j)]),
-                        "{method:?} cov[{i},{j}]: {} vs {} (se {})",
-                        an.cov[(i, j)],
-                        mc.cov[(i, j)],
-                        mc.cov_se[(i, j)]
-                    );
-                }
             }
-            // cov(w, f) = L · white_io; its first three rows are cov([x; u], f).
-            let cross = &mc.chol * &mc.white_io;
-            let cross_se = mc.chol.map(|v| v * v) * mc.white_io_se.map(|v| v * v);
-            let sc = &s * &an.io;
-            for a in 0..3 {
-                for i in 0..2 {
-                    assert!(
-                        (sc[(a, i)] - cross[(a, i)]).abs() <= tol(cross_se[(a, i)].sqrt()),
-                        "{method:?} s C [{a},{i}]: {} vs {}",
-                        sc[(a, i)],
-                        cross[(a, i)]
-                    );
-                }
+        }
+        let cross = &mc.chol * &mc.white_io;
+        let cross_se = mc.chol.map(|v| v * v) * mc.white_io_se.map(|v| v * v);
+        for a in 0..sc.nrows() {
+            for i in 0..d {
+                assert!(
+                    (sc[(a, i)] - cross[(a, i)]).abs() <= tol(cross_se[(a, i)].sqrt()),
+                    "{what} s C [{a},{i}]: {} vs {}",
+                    sc[(a, i)],
+                    cross[(a, i)]
+                );
             }
         }
     }
@@ -1660,36 +1681,13 @@ mod tests {
                 sample_next(&mdl, &w.as_slice()[..3], &z, &mut noise.borrow_mut()) - w.rows(0, 2)
             };
             let mc = monte_carlo(&f, &aug.mean, &aug.cov, 200_000, seed);
-            let tol = |se: f64| 5.0 * se + 1e-4;
-            for i in 0..2 {
-                assert!(
-                    (p.delta.mean[i] - mc.mean[i]).abs() <= tol(mc.mean_se[i]),
-                    "{method:?} mean {i}"
-                );
-                for j in 0..2 {
-                    assert!(
-                        (p.delta.cov[(i, j)] - mc.cov[(i, j)]).abs() <= tol(mc.cov_se[(i, j)]),
-                        "{method:?} cov[{i},{j}]: {} vs {} (se {})",
-                        p.delta.cov[(i, j)],
-                        mc.cov[(i, j)],
-                        mc.cov_se[(i, j)]
-                    );
-                }
-            }
-            // cov(w, Δ) = L · white_io; its first three rows are cov([x; u], Δ).
-            let cross = &mc.chol * &mc.white_io;
-            let cross_se = mc.chol.map(|v| v * v) * mc.white_io_se.map(|v| v * v);
-            let sc = &s * &p.input_output_cov;
-            for a in 0..3 {
-                for i in 0..2 {
-                    assert!(
-                        (sc[(a, i)] - cross[(a, i)]).abs() <= tol(cross_se[(a, i)].sqrt()),
-                        "{method:?} s C_Δ [{a},{i}]: {} vs {}",
-                        sc[(a, i)],
-                        cross[(a, i)]
-                    );
-                }
-            }
+            assert_within_5_se(
+                &format!("{method:?} Δ"),
+                &p.delta.mean,
+                &p.delta.cov,
+                &(&s * &p.input_output_cov),
+                &mc,
+            );
         }
     }
 
