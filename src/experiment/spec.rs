@@ -62,9 +62,8 @@ impl ExperimentSpec {
     /// GP training (150, 300), learned Σ_κ, eq. 8's trapezoid, sparse
     /// models with [`SparseOptions::default`], 1 fresh start.
     ///
-    /// `POST /v1/experiments` fills absent options from these (its sparse
-    /// defaults capped by the server's `max_training_points`); the command
-    /// line from [`Self::defaults`], which also takes the system's scenario.
+    /// The command line and `POST /v1/experiments` fill absent options from
+    /// [`Self::defaults`], which takes the system's scenario over these.
     pub fn generic(system: &str) -> Self {
         Self {
             system: system.to_string(),
@@ -84,7 +83,9 @@ impl ExperimentSpec {
     }
 
     /// An experiment on `system` with no option given, as `pilcod
-    /// experiment <system>` runs it: the system's reference scenario
+    /// experiment <system>` and `POST /v1/experiments` (its sparse settings
+    /// capped by the server's `max_training_points`) run it: the system's
+    /// reference scenario
     /// ([`crate::sim::System::scenario`], e.g. PILCO's unicycle), then
     /// [`Self::generic`]. Fails on an unknown system.
     pub fn defaults(system: &str) -> Result<Self, sim::SimError> {

@@ -59,6 +59,12 @@ pub fn system_schema() -> utoipa::openapi::schema::Object {
         .build()
 }
 
+/// A learning loop on a built-in system. Every option left out takes what
+/// `pilcod experiment SYSTEM` takes (`ExperimentSpec::defaults`): the
+/// system's reference scenario where it sets one (`cartpole`, `unicycle`:
+/// PILCO's settings, listed in `pilcod experiment --help` and the README's
+/// "The experiment command"), else the generic defaults named per field,
+/// so the same request and the same command line run the same experiment.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(remote = "Self", deny_unknown_fields)]
 pub struct CreateExperiment {
@@ -69,21 +75,27 @@ pub struct CreateExperiment {
     #[schema(schema_with = super::experiments::system_schema)]
     pub system: String,
     pub method: MethodDto,
-    /// Learning iterations after the random rollouts.
+    /// Learning iterations after the random rollouts (default: the system's
+    /// scenario, e.g. 15 for `cartpole`, 40 for `unicycle`; else 10).
     #[schema(example = 3)]
-    pub iterations: usize,
+    pub iterations: Option<usize>,
     /// Seeds the simulator noise, the random rollouts and the initial policy (default 1).
     #[serde(default, deserialize_with = "crate::http::wire::seed")]
     pub seed: Option<u64>,
     /// Prediction and rollout horizon in steps (default: the system's).
     pub horizon: Option<usize>,
-    /// Random rollouts before the first iteration (default 1).
+    /// Random rollouts before the first iteration (default: the system's
+    /// scenario, e.g. 10 for `unicycle`; else 1).
     pub initial_rollouts: Option<usize>,
     /// RBF centres (default 20 for the pendulum, 10 for the cart-pole).
     pub centres: Option<usize>,
-    /// Policy optimisation budget per iteration (default 150 line searches, 400 evaluations).
+    /// Policy optimisation budget per iteration (default: the system's
+    /// scenario, e.g. 150 line searches and 150 evaluations for `unicycle`;
+    /// else 150 line searches, 400 evaluations).
     pub policy_budget: Option<LoopBudgetDto>,
-    /// Budget of each GP training (default 150 line searches, 300 evaluations).
+    /// Budget of each GP training (default: the system's scenario, e.g. 300
+    /// line searches and 300 evaluations for `cartpole`; else 150 line
+    /// searches, 300 evaluations).
     pub train_budget: Option<LoopBudgetDto>,
     /// Σ_κ of the reconstructed states (`pilcod experiment --sigma-kappa`):
     /// `"learned"` (default), `{"variance": 1e-8}` (a fixed σ_κ², the
@@ -93,15 +105,19 @@ pub struct CreateExperiment {
     /// `derivative`.
     pub sigma_kappa: Option<SigmaKappaDto>,
     /// When the loop's models go sparse (FITC): absent or `true`: the CLI's
-    /// defaults (above 400 transitions, 250 inducing inputs, hyperparameters
-    /// from 400 transitions); `false` or `null`: full GPs throughout
-    /// (`--no-sparse`); an object: those settings.
+    /// defaults (the system's scenario, e.g. above 300 transitions with 300
+    /// inducing inputs for `cartpole` and `unicycle`; else above 400
+    /// transitions, 250 inducing inputs, hyperparameters from 400
+    /// transitions; each capped by the server's `max_training_points`);
+    /// `false` or `null`: full GPs throughout (`--no-sparse`); an object:
+    /// those settings, the missing ones as when absent.
     #[serde(default, deserialize_with = "present")]
     #[schema(value_type = Option<SparseOptionDto>)]
     pub sparse: Option<Option<SparseOptionDto>>,
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start, the lowest predicted cost kept (`--fresh-starts`;
-    /// default: the CLI's, 1; 0 is PILCO's warm start only; at most 10).
+    /// default: the CLI's, the system's scenario (0, PILCO's warm start
+    /// only, for `cartpole` and `unicycle`), else 1; at most 10).
     pub fresh_starts: Option<usize>,
     /// The relation of every position–velocity pair (`--relation`; default
     /// `"trapezoid"`, eq. 8): any shape `POST /v1/models` takes in
@@ -276,19 +292,25 @@ fn loop_budget(field: &str, dto: &Option<LoopBudgetDto>, d: &Budget) -> ApiResul
 }
 
 /// Checks an experiment request into the spec it runs with, absent
-/// options from [`ExperimentSpec::generic`] (the sparse defaults capped by
-/// `max_training_points`).
+/// options from [`ExperimentSpec::defaults`] as `pilcod experiment` takes
+/// them (the system's scenario over the generic defaults; the sparse
+/// settings capped by `max_training_points`).
 fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<ExperimentSpec> {
-    let system = sim::by_name(&body.system, Variant::Paper)
-        .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
-    let d = ExperimentSpec::generic(&body.system);
-    if body.iterations == 0 {
+    let unknown = |e: sim::SimError| ApiError::invalid("invalid_value", format!("system: {e}"));
+    let system = sim::by_name(&body.system, Variant::Paper).map_err(unknown)?;
+    let d = ExperimentSpec::defaults(&body.system).map_err(unknown)?;
+    let iterations = body.iterations.unwrap_or(d.iterations);
+    if iterations == 0 {
         return Err(ApiError::invalid(
             "invalid_value",
             "iterations: must be at least 1",
         ));
     }
-    validate::limit("iterations", body.iterations, config.max_iterations)?;
+    let field = match body.iterations {
+        Some(_) => "iterations",
+        None => "iterations (the system's default)",
+    };
+    validate::limit(field, iterations, config.max_iterations)?;
     if let Some(h) = body.horizon {
         if h == 0 {
             return Err(ApiError::invalid(
@@ -340,6 +362,7 @@ fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<Experi
     }
     let sparse = sparse_settings(
         body.sparse.as_ref().map(Option::as_ref),
+        d.sparse.unwrap_or_default(),
         config.max_training_points,
     )?;
     let relation = match &body.relation {
@@ -348,7 +371,7 @@ fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<Experi
     };
     check_full_gp_size(
         sparse,
-        initial_rollouts + body.iterations - 1,
+        initial_rollouts + iterations - 1,
         body.horizon.unwrap_or(system.default_horizon()),
         config.max_training_points,
     )?;
@@ -365,7 +388,7 @@ fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<Experi
     validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
     Ok(ExperimentSpec {
         method,
-        iterations: body.iterations,
+        iterations,
         seed: body.seed.unwrap_or(d.seed),
         horizon: body.horizon,
         initial_rollouts,

@@ -354,7 +354,17 @@ impl SparseDto {
     /// fields) and refuses what FITC cannot run with
     /// ([`SparseOptions::check`]) or what exceeds the server's limits.
     pub fn options(&self, max_training_points: usize) -> ApiResult<SparseOptions> {
-        let d = SparseOptions::default();
+        self.options_over(SparseOptions::default(), max_training_points)
+    }
+
+    /// [`Self::options`] with the missing fields from `d` (an experiment's:
+    /// the system's scenario over [`SparseOptions::default`]) instead of
+    /// the generic defaults, capped as there.
+    pub fn options_over(
+        &self,
+        d: SparseOptions,
+        max_training_points: usize,
+    ) -> ApiResult<SparseOptions> {
         let subset = self.subset.unwrap_or(d.subset.min(max_training_points));
         let s = SparseOptions {
             threshold: self
@@ -398,17 +408,22 @@ where
 }
 
 /// Checks the sparse option (absent: `None`; `null`: `Some(None)`) into the
-/// loop's settings (`None`: full GPs throughout).
+/// loop's settings (`None`: full GPs throughout); absent, `true` and an
+/// object's missing fields take `defaults` (capped by
+/// `max_training_points`).
 pub fn sparse_settings(
     dto: Option<Option<&SparseOptionDto>>,
+    defaults: SparseOptions,
     max_training_points: usize,
 ) -> ApiResult<Option<SparseOptions>> {
     match dto {
-        None | Some(Some(SparseOptionDto::Enabled(true))) => {
-            SparseDto::default().options(max_training_points).map(Some)
-        }
+        None | Some(Some(SparseOptionDto::Enabled(true))) => SparseDto::default()
+            .options_over(defaults, max_training_points)
+            .map(Some),
         Some(None) | Some(Some(SparseOptionDto::Enabled(false))) => Ok(None),
-        Some(Some(SparseOptionDto::Settings(s))) => s.options(max_training_points).map(Some),
+        Some(Some(SparseOptionDto::Settings(s))) => {
+            s.options_over(defaults, max_training_points).map(Some)
+        }
     }
 }
 

@@ -25,6 +25,7 @@ use super::options::{
 use super::relations::RelationDto;
 use super::{bounds, validate};
 use crate::config::Config;
+use crate::core::gp::sparse::SparseOptions;
 use crate::jobs::JobKind;
 use crate::jobs::studies::FIGURES;
 use crate::sim::{self, Variant};
@@ -80,8 +81,9 @@ pub struct CreateStudy {
     /// Budget of each GP (or pair) training (default: the CLI's, 100 line
     /// searches and 200 evaluations).
     pub train_budget: Option<LoopBudgetDto>,
-    /// As for experiments: absent or `true`: the defaults (400, 250, 400);
-    /// `false` or `null`: full GPs; an object: those settings.
+    /// Absent or `true`: the generic defaults (400, 250, 400; unlike
+    /// experiments, not the system's scenario's); `false` or `null`: full
+    /// GPs; an object: those settings.
     #[serde(default, deserialize_with = "present")]
     #[schema(value_type = Option<SparseOptionDto>)]
     pub sparse: Option<Option<SparseOptionDto>>,
@@ -354,6 +356,9 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     )?;
     let sparse = sparse_settings(
         body.sparse.as_ref().map(Option::as_ref),
+        // The generic sparse defaults, not the scenario's (which `pilcod
+        // study` and POST /v1/experiments take): a difference kept for now.
+        SparseOptions::default(),
         config.max_training_points,
     )?;
     check_full_gp_size(

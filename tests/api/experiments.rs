@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::json;
 
-use crate::helpers::spawn_app;
+use crate::helpers::{spawn_app, spawn_app_with};
 
 #[tokio::test]
 async fn pendulum_experiment_end_to_end() {
@@ -323,22 +323,88 @@ async fn experiment_options_reach_the_loop() {
             .await;
         assert_eq!(s, 200);
     }
-    // Absent options: learned Σ_κ and the CLI's sparse defaults.
+    // Absent options: learned Σ_κ and the CLI's sparse defaults, the
+    // unicycle's scenario's (`settings_unicycle.m`'s induce: 300 inducing
+    // inputs above 300 transitions, through `sim::unicycle`'s scenario).
     let (s, acc) = app
         .post(
             "/v1/experiments",
-            &json!({"system": "unicycle", "method": "standard", "iterations": 1, "horizon": 5}),
+            &json!({"system": "unicycle", "method": "standard", "iterations": 1, "horizon": 5,
+                    "initial_rollouts": 1}),
         )
         .await;
     assert_eq!(s, 202, "{acc}");
     assert_eq!(acc["experiment"]["sigma_kappa"], "learned");
     assert_eq!(
         acc["experiment"]["sparse"],
-        json!({"threshold": 400, "inducing": 250, "subset": 400, "seed": 0})
+        json!({"threshold": 300, "inducing": 300, "subset": 400, "seed": 0})
     );
     let job = acc["job"]["id"].as_str().unwrap();
     app.post(&format!("/v1/jobs/{job}/cancel"), &json!({}))
         .await;
+    app.shutdown().await;
+}
+
+/// The same experiment from both doors: for every system and method, `POST
+/// /v1/experiments` with only `system` and `method` stores exactly the spec
+/// `pilcod experiment SYSTEM --method METHOD` runs (reference:
+/// `ExperimentArgs::parse_cli`, i.e. `ExperimentSpec::defaults`, the
+/// system's scenario over the generic defaults), and GET shows it. No
+/// workers: nothing runs.
+#[tokio::test]
+async fn a_bare_request_is_the_command_lines_experiment() {
+    use pilcod::experiment::{ExperimentArgs, ExperimentSpec};
+    use pilcod::sim::{self, Variant};
+
+    let app = spawn_app_with(|c| c.workers = Some(0)).await;
+    let mut checked = 0;
+    for &system in sim::SYSTEM_NAMES {
+        let pairs = !sim::by_name(system, Variant::Paper)
+            .unwrap()
+            .position_velocity_pairs()
+            .is_empty();
+        for method in ["standard", "integral", "derivative"] {
+            if method != "standard" && !pairs {
+                continue;
+            }
+            let (s, acc) = app
+                .post(
+                    "/v1/experiments",
+                    &json!({"system": system, "method": method}),
+                )
+                .await;
+            assert_eq!(s, 202, "{system} {method}: {acc}");
+            let id = acc["experiment"]["id"].as_str().unwrap();
+            let stored: ExperimentSpec = serde_json::from_value(
+                app.store
+                    .get_experiment(id.parse().unwrap())
+                    .await
+                    .unwrap()
+                    .spec,
+            )
+            .unwrap();
+            let cli = ExperimentArgs::parse_cli(&[system, "--method", method])
+                .unwrap()
+                .spec;
+            assert_eq!(stored, cli, "{system} {method}");
+            let (s, e) = app.get(&format!("/v1/experiments/{id}")).await;
+            assert_eq!(s, 200, "{e}");
+            assert_eq!(e["iterations"], cli.iterations, "{system} {method}: {e}");
+            assert_eq!(e["fresh_starts"], cli.fresh_starts, "{system} {method}");
+            assert_eq!(e["sparse"]["threshold"], cli.sparse.unwrap().threshold);
+            assert_eq!(e["status"], "queued", "{e}");
+            checked += 1;
+        }
+    }
+    // The scenarios are in it: PILCO's unicycle runs 40 iterations.
+    assert!(checked >= sim::SYSTEM_NAMES.len(), "{checked}");
+    assert_eq!(
+        ExperimentArgs::parse_cli(&["unicycle"])
+            .unwrap()
+            .spec
+            .iterations,
+        40
+    );
     app.shutdown().await;
 }
 
