@@ -555,19 +555,21 @@ fn failure_wall(
         let best_before = tracker.borrow().best.as_ref().map(|b| b.0);
         // argmin reports a failed line search as a normal exit with a
         // solver-specific reason; it is treated like an error.
-        let failure = match run_leg(tracker, &x, None, remaining, options) {
-            Ok(TerminationStatus::Terminated(TerminationReason::SolverExit(why))) => Some(why),
+        let failed = match run_leg(tracker, &x, None, remaining, options) {
+            Ok(TerminationStatus::Terminated(TerminationReason::SolverExit(_))) => true,
             Ok(status) => {
                 stop = match status {
                     TerminationStatus::Terminated(TerminationReason::MaxItersReached)
                     | TerminationStatus::NotTerminated => StopReason::LineSearchBudget,
                     TerminationStatus::Terminated(_) => StopReason::Converged,
                 };
-                None
+                false
             }
-            Err(e) => Some(e),
+            Err(_) => true,
         };
-        let Some(_why) = failure else { break };
+        if !failed {
+            break;
+        }
         let t = tracker.borrow();
         match t.abort {
             Some(Abort::Cancelled) => return Err(CoreError::Cancelled),

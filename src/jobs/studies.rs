@@ -33,7 +33,7 @@ use super::env::WorkerEnv;
 use super::{Done, JobContext, JobError, JobKind, StopReason, run_cpu};
 use crate::store::StoreError;
 use crate::store::jobs::{Progress, complete_tx};
-use crate::store::studies::{Study, insert_run_tx, stored_runs_tx};
+use crate::store::studies::{Study, count_runs_tx, insert_run_tx, stored_runs_tx};
 use crate::study::problem::BuiltinFactory;
 use crate::study::{
     Outcome, RunRecord, StudyPlan, StudySpec, execute_run, summarise, write_outputs,
@@ -121,8 +121,12 @@ pub async fn run(
     let id = study.id;
     let total = plan.runs.len();
 
-    // Runs finished by a server from before the fan-out, in the folder.
-    let on_disk = {
+    // Runs finished by a server from before the fan-out, in the folder: only
+    // a study with no run stored yet can have any (once one is stored, every
+    // later claim skips the folder).
+    let on_disk = if env.store.study_run_count(id).await? > 0 {
+        Vec::new()
+    } else {
         let plan = plan.clone();
         run_cpu("study-import", move || {
             (0..plan.runs.len())
@@ -322,7 +326,7 @@ pub async fn run_one(
         ctx.latest().1.as_ref(),
     )
     .await?;
-    let done = stored_runs_tx(&mut tx, id).await?.len();
+    let done = count_runs_tx(&mut tx, id).await?;
     let woke = crate::store::jobs::wake_parent_tx(
         &mut tx,
         parent,

@@ -150,6 +150,15 @@ pub async fn stored_runs_tx(tx: &mut WriteTx, study: Uuid) -> StoreResult<Vec<(u
         .collect())
 }
 
+/// How many runs of a study are stored, in the transaction that stores one.
+pub async fn count_runs_tx(tx: &mut WriteTx, study: Uuid) -> StoreResult<usize> {
+    let (n,): (i64,) = sqlx::query_as("SELECT COUNT(*) FROM study_runs WHERE study_id = ?")
+        .bind(study.to_string())
+        .fetch_one(&mut **tx)
+        .await?;
+    Ok(n as usize)
+}
+
 /// A stored run of a study, for the study's final step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StoredRun {
@@ -232,6 +241,15 @@ impl Store {
         delete_finished_jobs(&mut tx, &job.into_iter().collect::<Vec<_>>()).await?;
         tx.commit().await?;
         Ok(())
+    }
+
+    /// How many runs of a study are stored (a read, no write lock).
+    pub async fn study_run_count(&self, id: Uuid) -> StoreResult<usize> {
+        let (n,): (i64,) = sqlx::query_as("SELECT COUNT(*) FROM study_runs WHERE study_id = ?")
+            .bind(id.to_string())
+            .fetch_one(self.pool())
+            .await?;
+        Ok(n as usize)
     }
 
     /// Every stored run of a study, in plan order.
