@@ -11,7 +11,7 @@ use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiQuery, parse_id};
 use super::list::{List, page_request};
-use crate::store::jobs::{Job, JobStatus};
+use crate::store::jobs::{Job, JobStatus, Parent};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
 
@@ -129,6 +129,9 @@ pub struct JobQuery {
     /// Only the parts of this job (a study's job: its `study_run` jobs).
     #[param(value_type = Option<String>, format = Uuid)]
     pub parent_id: Option<String>,
+    /// `true`: only jobs that are no other job's part (a study's job, not
+    /// its `study_run` jobs; what the dashboard lists). Not with `parent_id`.
+    pub top_level: Option<bool>,
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
     /// `next_cursor` of the previous page.
@@ -179,6 +182,17 @@ pub async fn list_jobs(
             })
         })
         .transpose()?;
+    let parent = match (parent, q.top_level) {
+        (Some(_), Some(true)) => {
+            return Err(ApiError::bad_request(
+                "invalid_query",
+                "top_level: a job's parts (parent_id) are never top-level jobs; give one of the two",
+            ));
+        }
+        (Some(p), _) => Parent::Of(p),
+        (None, Some(true)) => Parent::None,
+        (None, _) => Parent::Any,
+    };
     let jobs = app
         .store
         .list_jobs(

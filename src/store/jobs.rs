@@ -67,6 +67,18 @@ impl JobStatus {
     }
 }
 
+/// Which jobs a list holds by their parent ([`Store::list_jobs`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Parent {
+    /// Every job.
+    #[default]
+    Any,
+    /// Only jobs that are no other job's part (a study's job, not its runs).
+    None,
+    /// Only the parts of this job.
+    Of(Uuid),
+}
+
 /// How far a running job has come.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct Progress {
@@ -655,16 +667,21 @@ impl Store {
         &self,
         status: Option<JobStatus>,
         kind: Option<&str>,
-        parent: Option<Uuid>,
+        parent: Parent,
         updated_since: Option<&str>,
         page: &PageRequest,
     ) -> StoreResult<Page<Job>> {
         // `updated_since` is in the stored form (RFC 3339, milliseconds, Z),
         // which sorts as text in time order.
+        let (of, top_level) = match parent {
+            Parent::Any => (None, false),
+            Parent::None => (None, true),
+            Parent::Of(p) => (Some(p.to_string()), false),
+        };
         let rows = sqlx::query(
             "SELECT * FROM jobs WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
                 AND (?3 IS NULL OR id < ?3) AND (?5 IS NULL OR updated_at >= ?5)
-                AND (?6 IS NULL OR parent_id = ?6)
+                AND (?6 IS NULL OR parent_id = ?6) AND (NOT ?7 OR parent_id IS NULL)
                 ORDER BY id DESC LIMIT ?4",
         )
         .bind(status.map(JobStatus::as_str))
@@ -672,7 +689,8 @@ impl Store {
         .bind(page.before())
         .bind(page.fetch())
         .bind(updated_since)
-        .bind(parent.map(|p| p.to_string()))
+        .bind(of)
+        .bind(top_level)
         .fetch_all(self.pool())
         .await?;
         let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;

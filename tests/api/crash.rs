@@ -294,6 +294,28 @@ async fn sigkill_mid_study_keeps_its_finished_runs() {
     let (st, sum) = get(&c, format!("{}/v1/studies/{study}/summary", s.base)).await;
     assert_eq!(st, 200, "{sum}");
     assert_eq!(sum["groups"][0]["runs"], 4, "{sum}");
+    // The top-level list (the dashboard's) holds the study's job, not its runs.
+    let (st, all) = get(&c, format!("{}/v1/jobs?limit=1000", s.base)).await;
+    assert_eq!(st, 200, "{all}");
+    assert_eq!(all["items"].as_array().unwrap().len(), 5, "{all}");
+    let (st, top) = get(&c, format!("{}/v1/jobs?top_level=true", s.base)).await;
+    assert_eq!(st, 200, "{top}");
+    let top = top["items"].as_array().unwrap();
+    assert_eq!(top.len(), 1, "{top:?}");
+    assert_eq!(top[0]["id"], job.as_str(), "{top:?}");
+    let (st, err) = get(
+        &c,
+        format!("{}/v1/jobs?top_level=true&parent_id={job}", s.base),
+    )
+    .await;
+    assert_eq!(st, 400, "{err}");
+    assert!(
+        err["error"]["message"]
+            .as_str()
+            .unwrap()
+            .starts_with("top_level:"),
+        "{err}"
+    );
     s.child.kill().unwrap();
     s.child.wait().unwrap();
 }

@@ -12,6 +12,7 @@ use crate::http::extract::parse_id;
 use crate::http::jobs::JobDto;
 use crate::http::{AppState, auth};
 use crate::store::PageRequest;
+use crate::store::jobs::Parent;
 
 /// Jobs shown on the list.
 const LIST_LIMIT: i64 = 100;
@@ -91,14 +92,15 @@ fn cancel_button(job: &Value) -> Markup {
     }
 }
 
-/// `GET /`: the jobs, newest first.
+/// `GET /`: the top-level jobs, newest first (a study's runs are on its
+/// job's page).
 pub async fn list(State(app): State<AppState>) -> PageResult {
     let jobs = app
         .store
         .list_jobs(
             None,
             None,
-            None,
+            Parent::None,
             None,
             &PageRequest {
                 limit: LIST_LIMIT,

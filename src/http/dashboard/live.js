@@ -122,7 +122,7 @@
   if (table && window.fetch) {
     var since = table.getAttribute("data-poll-since") || "1970-01-01T00:00:00Z";
     setInterval(function () {
-      fetch("/v1/jobs?limit=20&updated_since=" + encodeURIComponent(since), { credentials: "same-origin" })
+      fetch("/v1/jobs?limit=20&top_level=true&updated_since=" + encodeURIComponent(since), { credentials: "same-origin" })
         .then(function (r) { return r.ok ? r.json() : null; })
         .then(function (list) {
           if (!list) return;
