@@ -32,6 +32,34 @@
 //!   ψ, θ̇, ψ̇ — low shares mean the GPs themselves are over-confident, high
 //!   ones put any over-confidence of the trajectory on the propagation;
 //! - which inputs of the roll-rate and pitch-rate GPs sit at the wall.
+//!
+//! `from_a_checkpoint` asks the same question of a finished (or paused)
+//! long run, from its checkpoint file (`pilcod experiment unicycle
+//! --checkpoint FILE`): for each chosen iteration it retrains the model on
+//! the data that iteration had (and checks the hyperparameters equal the
+//! run's, so it is the run's model), takes that iteration's policy, and
+//! compares four answers to "how often does this policy let it fall?":
+//!
+//! - moment matching (what the learner optimised): J and the largest
+//!   Gaussian-marginal P(|θ| or |ψ| > π/2) over the horizon;
+//! - particles through the same GPs, each step's next state drawn from
+//!   the GP's point prediction, the policy seeing it through the learned
+//!   measurement noise (PILCO's generative model without the Gaussian
+//!   approximation of the whole state distribution), and, as a pessimistic
+//!   bound, with the learned noise added to the state at every step;
+//! - particles through the GP means only (only x_0's spread and no model
+//!   uncertainty: whether the model's mean dynamics under the policy are
+//!   stable);
+//! - the plant, over many rollouts from x_0 ~ N(μ_0, Σ_0);
+//!
+//! and, along the iteration's own rollout, the one-step z-scores of every
+//! state under the model (the model's calibration where the plant went,
+//! split into the steps before the last three and the last three).
+//!
+//! ```text
+//! DIAG_CHECKPOINT=run.ck DIAG_ITERATIONS=10,20,34 DIAG_PARTICLES=200 DIAG_ROLLOUTS=200 \
+//!     cargo test --release --lib from_a_checkpoint -- --ignored --nocapture
+//! ```
 
 use nalgebra::DMatrix;
 use rand::SeedableRng;
@@ -46,7 +74,8 @@ use crate::core::pilco::{LearningProblem, LoopConfig, LoopReport, run_learning_l
 use crate::core::relations::{Kappa, Relation};
 use crate::experiment::{MethodTrainer, SimPlant, controller, learning_cost, model_spec};
 use crate::sim::unicycle::{
-    PITCH, PITCH_RATE, ROLL, ROLL_RATE, Unicycle, UnicycleCost, UnicycleParams,
+    PITCH, PITCH_RATE, ROLL, ROLL_RATE, TURNTABLE_RATE, Unicycle, UnicycleCost, UnicycleParams,
+    YAW, YAW_RATE,
 };
 use crate::sim::{self, System};
 
@@ -362,6 +391,309 @@ fn one_factor_at_a_time() {
                 data.len(),
                 true_noise[ROLL],
                 t0.elapsed().as_secs_f64()
+            );
+        }
+    }
+}
+
+/// How a particle goes through the model (see [`particle`]).
+enum Draw<'a> {
+    /// u = π(x), x' = the GP mean: no noise, no model uncertainty.
+    Means,
+    /// PILCO's generative model: x is the latent state, the policy sees
+    /// y = x + ε with ε ~ N(0, σ_ε²/2) (σ_ε² the learned noise of the
+    /// difference targets, half of it the measurement's, as PILCO's
+    /// propagate.m), and x' ~ N(GP mean, GP latent variance).
+    Latent(&'a [f64], &'a mut ChaCha8Rng),
+    /// As if the learned noise were process noise: x' ~ N(mean, latent
+    /// variance + σ_ε²), the policy on x' (a pessimistic bound).
+    Observed(&'a mut ChaCha8Rng),
+}
+
+/// One particle through the model from `x`: the step at which |θ| or |ψ|
+/// passed π/2 (`None`: it stayed up over `h` steps), its cost-to-go (each
+/// step not taken costing 1, as [`crate::core::pilco::Episode::cost_to_go`])
+/// and its states x_1 … up to the fall.
+fn particle(
+    model: &DynamicsModel,
+    policy: &crate::core::propagate::Controller,
+    cost: &dyn GaussianBlock,
+    mut x: nalgebra::DVector<f64>,
+    h: usize,
+    mut draw: Draw<'_>,
+) -> (Option<usize>, f64, Vec<nalgebra::DVector<f64>>) {
+    use rand_distr::{Distribution, StandardNormal};
+    let d = x.len();
+    let mut total = 0.0;
+    let mut path = Vec::with_capacity(h);
+    for t in 1..=h {
+        let seen = match &mut draw {
+            Draw::Latent(noise, rng) => nalgebra::DVector::from_fn(d, |i, _| {
+                let z: f64 = StandardNormal.sample(&mut **rng);
+                x[i] + z * noise[i] * std::f64::consts::FRAC_1_SQRT_2
+            }),
+            _ => x.clone(),
+        };
+        let u = policy.moments(&seen, &DMatrix::zeros(d, d)).unwrap().mean;
+        let g = match draw {
+            Draw::Observed(_) => model.predict_point_observed(x.as_slice(), u.as_slice()),
+            _ => model.predict_point(x.as_slice(), u.as_slice()),
+        }
+        .unwrap();
+        x = g.mean.clone();
+        let rng = match &mut draw {
+            Draw::Means => None,
+            Draw::Latent(_, rng) | Draw::Observed(rng) => Some(rng),
+        };
+        if let Some(r) = rng {
+            // The point prediction's covariance (diagonal for the standard
+            // model; a Cholesky factor in general, with a jitter).
+            let mut c = g.cov.clone();
+            for i in 0..d {
+                c[(i, i)] = c[(i, i)].max(0.0) + 1e-12;
+            }
+            let l = c
+                .clone()
+                .cholesky()
+                .map(|f| f.l())
+                .unwrap_or_else(|| DMatrix::from_diagonal(&c.diagonal().map(f64::sqrt)));
+            let z = nalgebra::DVector::from_fn(d, |_, _| StandardNormal.sample(&mut **r));
+            x += l * z;
+        }
+        let half = std::f64::consts::FRAC_PI_2;
+        if x[ROLL].abs() > half || x[PITCH].abs() > half {
+            return (Some(t), total + (h - t + 1) as f64, path);
+        }
+        total += cost.moments(&x, &DMatrix::zeros(d, d)).unwrap().mean[0];
+        path.push(x.clone());
+    }
+    (None, total, path)
+}
+
+fn env_list(name: &str) -> Option<Vec<usize>> {
+    std::env::var(name)
+        .ok()
+        .map(|s| s.split(',').map(|v| v.trim().parse().unwrap()).collect())
+}
+
+fn env_usize(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .map_or(default, |s| s.parse().unwrap())
+}
+
+#[test]
+#[ignore = "a measurement, not a check: run by name with DIAG_CHECKPOINT (module docs)"]
+fn from_a_checkpoint() {
+    use crate::core::moments::ParametricBlock;
+    use crate::core::propagate::Propagator;
+    use crate::experiment::{ExperimentArgs, RunIdentity};
+    use rand_distr::{Distribution, StandardNormal};
+
+    let path = std::env::var("DIAG_CHECKPOINT").expect("DIAG_CHECKPOINT=FILE (module docs)");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let loaded: crate::checkpoint::Loaded<RunIdentity, serde_json::Value> =
+        serde_json::from_str(&text).unwrap();
+    let id = &loaded.identity;
+    assert_eq!(id.system, "unicycle", "a unicycle run's checkpoint");
+    // The run's settings as `pilcod experiment` gave them (checked against
+    // the checkpoint's identity, so a run with other options is refused).
+    let seed = id.seed.to_string();
+    let args =
+        ExperimentArgs::parse_cli(&["unicycle", "--method", id.method.as_str(), "--seed", &seed])
+            .unwrap();
+    assert_eq!(
+        &args.identity(),
+        id,
+        "this run used the scenario's defaults"
+    );
+    let report = &loaded.state.report;
+    let h = report.horizon;
+    let system = Unicycle::new(UnicycleParams::default()).unwrap();
+    let spec = model_spec(&system, &args.method, args.sigma_kappa, &args.relation).unwrap();
+    // As `experiment::learning_problem_with_threads` trains (asserted below
+    // through the hyperparameters).
+    let options = TrainOptions {
+        budget: args.train_budget.clone(),
+        sparse: args.sparse.map(|s| s.seeded_by(args.seed)),
+        threads: crate::core::dynamics::training::available_cores(),
+    };
+    let cost = learning_cost(&system).unwrap();
+    let mut policy = controller(&system, args.centres, args.seed).unwrap();
+    let x0 = crate::core::pilco::Plant::initial_state(&SimPlant::new(
+        Box::new(Unicycle::new(UnicycleParams::default()).unwrap()),
+        0,
+    ));
+    let l0 = x0.cov.clone().cholesky().unwrap().l();
+    let d = x0.mean.len();
+    let particles = env_usize("DIAG_PARTICLES", 200);
+    let rollouts = env_usize("DIAG_ROLLOUTS", 200);
+    let chosen =
+        env_list("DIAG_ITERATIONS").unwrap_or_else(|| (1..=report.iterations.len()).collect());
+    let names = system.state_names();
+    let data = dataset(report);
+    let mut steps_table = Vec::new();
+    println!(
+        "{path}: {} iterations, H = {h}; {particles} particles, {rollouts} plant rollouts",
+        report.iterations.len()
+    );
+    println!(
+        "  it    n   T | J run  J mm | max P(fall) mm | fell: GP latent  GP noisy  GP means  plant \
+         | J: GP latent  plant | one-step |z|≤2 before, max |z| last 3 (state)"
+    );
+    for k in chosen {
+        let t0 = std::time::Instant::now();
+        let it = &report.iterations[k - 1];
+        let n = it.training_set_size;
+        let before = Transitions::new(
+            data.states.rows(0, n).into_owned(),
+            data.actions.rows(0, n).into_owned(),
+            data.next_states.rows(0, n).into_owned(),
+        )
+        .unwrap();
+        let model = DynamicsModel::train(spec.clone(), &before, &options).unwrap();
+        let hyp: Vec<Vec<f64>> = model
+            .gp()
+            .outputs
+            .iter()
+            .map(|o| o.hyper.to_vec().iter().copied().collect())
+            .collect();
+        assert_eq!(hyp, it.hyperparameters, "iteration {k}: the run's model");
+        policy.set_params(&it.policy_params).unwrap();
+        let pred = Propagator::new(&model, &policy, Some(&cost))
+            .unwrap()
+            .trajectory(&x0, h)
+            .unwrap();
+        let j_mm: f64 = pred.states[1..]
+            .iter()
+            .map(|g| cost.moments(&g.mean, &g.cov).unwrap().mean[0])
+            .sum();
+        let p_fall = pred
+            .states
+            .iter()
+            .map(|g| {
+                let m = |i: usize| (g.mean[i], g.cov[(i, i)].max(0.0).sqrt());
+                let (a, b) = (m(ROLL), m(PITCH));
+                p_beyond_half_pi(a.0, a.1).max(p_beyond_half_pi(b.0, b.1))
+            })
+            .fold(0.0, f64::max);
+        let mut rng = ChaCha8Rng::seed_from_u64(1_000 + k as u64);
+        let draw = |rng: &mut ChaCha8Rng| {
+            let z = nalgebra::DVector::from_fn(d, |_, _| StandardNormal.sample(&mut *rng));
+            &x0.mean + &l0 * z
+        };
+        // The learned noise std of each state's GP (the standard model: one
+        // GP per state, [log ℓ; log α; log σ_ε]).
+        let noise: Vec<f64> = it
+            .hyperparameters
+            .iter()
+            .map(|hyp| hyp.last().unwrap().exp())
+            .collect();
+        assert_eq!(noise.len(), d, "one GP per state (the standard model)");
+        let (mut fell_gp, mut fell_obs, mut fell_mean, mut j_gp) = (0, 0, 0, 0.0);
+        let mut paths = Vec::with_capacity(particles);
+        for _ in 0..particles {
+            let x = draw(&mut rng);
+            let latent = Draw::Latent(&noise, &mut rng);
+            let (f, j, path) = particle(&model, &policy, &cost, x.clone(), h, latent);
+            fell_gp += usize::from(f.is_some());
+            j_gp += j;
+            paths.push(path);
+            let observed = Draw::Observed(&mut rng);
+            let (f, _, _) = particle(&model, &policy, &cost, x.clone(), h, observed);
+            fell_obs += usize::from(f.is_some());
+            let (f, _, _) = particle(&model, &policy, &cost, x, h, Draw::Means);
+            fell_mean += usize::from(f.is_some());
+        }
+        steps_table.push((k, pred.states.clone(), paths));
+        let mut plant = SimPlant::new(
+            Box::new(Unicycle::new(UnicycleParams::default()).unwrap()),
+            2_000_000 + k as u64,
+        );
+        let (mut fell_plant, mut j_plant) = (0, 0.0);
+        for _ in 0..rollouts {
+            let mut act = |y: &nalgebra::DVector<f64>| -> Result<_, CoreError> {
+                Ok(policy.moments(y, &DMatrix::zeros(d, d))?.mean)
+            };
+            let ep = crate::core::pilco::Plant::rollout(&mut plant, &mut act, h).unwrap();
+            fell_plant += usize::from(ep.steps() < h);
+            j_plant += ep.cost_to_go(h);
+        }
+        // One-step calibration along this iteration's rollout.
+        let tr = &it.actual.transitions;
+        let (mut within, mut count) = (0, 0);
+        let (mut zlast, mut zname) = (0.0f64, "");
+        for r in 0..tr.len() {
+            let x: Vec<f64> = tr.states.row(r).iter().copied().collect();
+            let u: Vec<f64> = tr.actions.row(r).iter().copied().collect();
+            let g = model.predict_point_observed(&x, &u).unwrap();
+            for i in 0..d {
+                let z = (tr.next_states[(r, i)] - g.mean[i]) / g.cov[(i, i)].sqrt();
+                if r + 3 >= tr.len() {
+                    if z.abs() > zlast {
+                        (zlast, zname) = (z.abs(), names[i]);
+                    }
+                } else {
+                    within += usize::from(z.abs() <= 2.0);
+                    count += 1;
+                }
+            }
+        }
+        let share = |a: usize, b: usize| a as f64 / b.max(1) as f64;
+        println!(
+            "  {k:2} {n:4} {:3} | {:5.1} {:5.1} | {p_fall:14.2} | {:15.2} {:9.2} {:9.2} {:6.2} \
+             | {:12.1} {:6.1} | {:.2}, {zlast:.1} ({zname}); {:.0} s",
+            it.actual.steps(),
+            it.predicted_cost_to_go,
+            j_mm,
+            share(fell_gp, particles),
+            share(fell_obs, particles),
+            share(fell_mean, particles),
+            share(fell_plant, rollouts),
+            j_gp / particles as f64,
+            j_plant / rollouts as f64,
+            share(within, count),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    // Step by step: moment matching's Gaussian against the GP particles
+    // (PILCO's generative model) still up at that step: where they part.
+    let shown = [ROLL, PITCH, YAW, YAW_RATE, TURNTABLE_RATE];
+    for (k, states, paths) in steps_table {
+        println!(
+            "\niteration {k}: moment matching mean ± std | particles still up: mean ± std (share up)"
+        );
+        println!(
+            "   t  {}",
+            shown
+                .iter()
+                .map(|&i| format!("{:>31}", names[i]))
+                .collect::<String>()
+        );
+        for t in [1, 2, 3, 5, 8, 10, 15, 20, 25, 30, 40, 50, h] {
+            if t > h {
+                continue;
+            }
+            let up: Vec<&nalgebra::DVector<f64>> =
+                paths.iter().filter_map(|p| p.get(t - 1)).collect();
+            let mut line = format!("  {t:2}  ");
+            for &i in &shown {
+                let g = &states[t];
+                let n = up.len().max(1) as f64;
+                let m = up.iter().map(|x| x[i]).sum::<f64>() / n;
+                let sd = (up.iter().map(|x| (x[i] - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0))
+                    .sqrt();
+                line += &format!(
+                    "  {:+6.2}±{:5.2} | {:+6.2}±{:5.2}",
+                    g.mean[i],
+                    g.cov[(i, i)].max(0.0).sqrt(),
+                    m,
+                    sd
+                );
+            }
+            println!(
+                "{line}  ({:.2} up)",
+                up.len() as f64 / paths.len().max(1) as f64
             );
         }
     }
