@@ -508,23 +508,29 @@ fn from_a_checkpoint() {
         ExperimentArgs::parse_cli(&["unicycle", "--method", id.method.as_str(), "--seed", &seed])
             .unwrap();
     assert_eq!(
-        &args.identity(),
+        &args.spec.identity(),
         id,
         "this run used the scenario's defaults"
     );
     let report = &loaded.state.report;
     let h = report.horizon;
     let system = Unicycle::new(UnicycleParams::default()).unwrap();
-    let spec = model_spec(&system, &args.method, args.sigma_kappa, &args.relation).unwrap();
+    let spec = model_spec(
+        &system,
+        args.spec.method,
+        args.spec.sigma_kappa,
+        &args.spec.relation,
+    )
+    .unwrap();
     // As `experiment::learning_problem_with_threads` trains (asserted below
     // through the hyperparameters).
     let options = TrainOptions {
-        budget: args.train_budget.clone(),
-        sparse: args.sparse.map(|s| s.seeded_by(args.seed)),
+        budget: args.spec.train_budget.clone(),
+        sparse: args.spec.sparse.map(|s| s.seeded_by(args.spec.seed)),
         threads: crate::core::dynamics::training::available_cores(),
     };
     let cost = learning_cost(&system).unwrap();
-    let mut policy = controller(&system, args.centres, args.seed).unwrap();
+    let mut policy = controller(&system, args.spec.centres, args.spec.seed).unwrap();
     let x0 = crate::core::pilco::Plant::initial_state(&SimPlant::new(
         Box::new(Unicycle::new(UnicycleParams::default()).unwrap()),
         0,
@@ -632,11 +638,11 @@ fn from_a_checkpoint() {
             let x: Vec<f64> = tr.states.row(r).iter().copied().collect();
             let u: Vec<f64> = tr.actions.row(r).iter().copied().collect();
             let g = model.predict_point_observed(&x, &u).unwrap();
-            for i in 0..d {
+            for (i, name) in names.iter().enumerate().take(d) {
                 let z = (tr.next_states[(r, i)] - g.mean[i]) / g.cov[(i, i)].sqrt();
                 if r + 3 >= tr.len() {
                     if z.abs() > zlast {
-                        (zlast, zname) = (z.abs(), names[i]);
+                        (zlast, zname) = (z.abs(), *name);
                     }
                 } else {
                     within += usize::from(z.abs() <= 2.0);
