@@ -23,8 +23,9 @@ use super::options::{SigmaKappaDto, SparseDto, SparseShownDto};
 use super::relations::{RelationDto, validate_list};
 use super::{bounds, validate};
 use crate::core::CoreError;
-use crate::core::dynamics::DynamicsModel;
-use crate::core::moments::{Gaussian, GaussianBlock};
+use crate::core::dynamics::{DeltaPrediction, DynamicsModel, TrainOptions};
+use crate::core::moments::Gaussian;
+use crate::core::optimize::Budget;
 use crate::core::relations::{Kappa, Method, Relation};
 use crate::experiment::RelationReport;
 use crate::jobs::JobKind;
@@ -447,20 +448,18 @@ impl CreateModel {
         }
         let restarts = training.restarts.unwrap_or(DEFAULT_RESTARTS);
         validate::limit("training.restarts", restarts, bounds::MAX_TRAIN_RESTARTS)?;
+        let budget = Budget {
+            max_line_searches: max_iters,
+            max_evaluations,
+            max_restarts: restarts,
+            ..TrainOptions::default().budget
+        };
         let req = ModelRequest {
-            method: self.method.as_str().to_string(),
-            state_dim: ds.state_dim,
-            action_dim: ds.action_dim,
-            dt: ds.dt,
-            angles: ds.spec.angle_states.clone(),
             pairs,
             kappa,
-            max_iters,
-            max_evaluations,
-            restarts,
-            rollout_ids,
             sparse,
             relations,
+            ..ModelRequest::new(self.method.core(), ds, rollout_ids, &budget)
         };
         let spec = req.to_spec().map_err(|e| core_invalid("model", e))?;
         // The pairs, Σ_κ and the rest first; what is left is the relations'.
@@ -852,34 +851,15 @@ pub enum PredictResponse {
     MultiStep(MultiStepPrediction),
 }
 
-/// One step through the model with Δ's moments (see [`OneStepPrediction`]).
-/// With input [x; u] ~ N(m, s) and the block's x' moments (μ', S', C):
-/// C_Δ = C − [I_D; 0], cov(x, x') = (s C)[:D, :],
-/// cov(Δ) = S' + s_xx − cov(x, x') − cov(x, x')ᵀ.
-pub fn one_step(model: &DynamicsModel, input: &Gaussian) -> Result<OneStepPrediction, CoreError> {
-    let d = model.structure().state_dim;
-    let mo = model.moments(&input.mean, &input.cov)?;
-    let mut c_delta = mo.io.clone();
-    for i in 0..d {
-        c_delta[(i, i)] -= 1.0;
+impl OneStepPrediction {
+    /// The response form of [`DynamicsModel::predict_delta`]'s step.
+    fn from_core(p: &DeltaPrediction) -> Self {
+        Self {
+            delta: GaussianDto::from_core(&p.delta),
+            next_state: GaussianDto::from_core(&p.next_state),
+            input_output_cov: rows_of(&p.input_output_cov),
+        }
     }
-    let sc = &input.cov * &mo.io;
-    let cross = sc.rows(0, d).into_owned();
-    let sxx = input.cov.view((0, 0), (d, d)).into_owned();
-    let mut cov_delta = &mo.cov + &sxx - &cross - cross.transpose();
-    cov_delta = (&cov_delta + cov_delta.transpose()) * 0.5;
-    let mean_delta: DVector<f64> = &mo.mean - input.mean.rows(0, d);
-    Ok(OneStepPrediction {
-        delta: GaussianDto {
-            mean: mean_delta.iter().copied().collect(),
-            cov: rows_of(&cov_delta),
-        },
-        next_state: GaussianDto {
-            mean: mo.mean.iter().copied().collect(),
-            cov: rows_of(&mo.cov),
-        },
-        input_output_cov: rows_of(&c_delta),
-    })
 }
 
 #[utoipa::path(post, path = "/v1/models/{id}/predict", tag = "models",
@@ -910,10 +890,12 @@ pub async fn predict(
                 ));
             }
             let g = input.validate("input", d + u, "the model (state_dim + action_dim)")?;
-            let out = limits::compute(slot, move |_| one_step(&model, &g))
+            let out = limits::compute(slot, move |_| model.predict_delta(&g))
                 .await?
                 .map_err(|e| core_invalid("input", e))?;
-            Ok(Json(PredictResponse::OneStep(out)))
+            Ok(Json(PredictResponse::OneStep(
+                OneStepPrediction::from_core(&out),
+            )))
         }
         (None, Some(initial)) => {
             let x0 = initial.validate("initial", d, "the model (state_dim)")?;
