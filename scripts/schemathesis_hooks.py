@@ -25,7 +25,11 @@ schemathesis.toml). Two things, each as narrow as it can be made:
    `limit_exceeded`, `not_enough_data`; never `invalid_field`, the deserializer's: where the deserializer and
    the schema disagree, the schema is fixed instead) and its message starts
    with one of the fields listed for that operation (the messages name the
-   field). Every other ST202, and every other check, is reported.
+   field). The same holds for a rule across one matrix's entries (a
+   covariance, a cost's weights: symmetric positive semi-definite), with
+   that rule's own two codes (`not_symmetric`, `not_psd`) and only for the
+   matrices listed in `MATRICES`. Every other ST202, and every other
+   check, is reported.
 """
 
 from __future__ import annotations
@@ -105,17 +109,18 @@ CROSS_FIELD: dict[str, dict[str, str]] = {
         "relations": "one per pair (or one for all); terms only on non-angle states",
     },
     "POST /v1/datasets/{id}/rollouts": {
-        "states": "rows of the dataset's state_dim numbers",
-        "actions": "rows of the dataset's action_dim numbers within its action_bounds, one fewer than states",
-        "transitions": "state, action, next_state of the dataset's dimensions and bounds",
+        r"^states\[\d+\]: has \d+ values, the dataset \(state_dim\)": "rows of the dataset's state_dim numbers",
+        r"^actions\[\d+\]: has \d+ values, the dataset \(action_dim\)": "rows of the dataset's action_dim numbers",
+        r"^actions\[\d+\]\[\d+\]: \S+ is outside the dataset's action_bounds": "within the dataset's action_bounds",
+        r"^actions: has \d+ rows but states has \d+": "one row fewer than states",
+        r"^transitions\[\d+\]\.(state|action|next_state): has \d+ values, the dataset": "state, action, next_state of the dataset's dimensions",
+        r"^transitions\[\d+\]\.action\[\d+\]: \S+ is outside the dataset's action_bounds": "within the dataset's action_bounds",
     },
     "POST /v1/models": {
         r"^sigma_kappa: the standard method reconstructs nothing": "not with method standard",
-        "^sigma_kappa: give fixed_std or inflate, not both$": "(deprecated form) one of two fields",
         "pairs": "indices of the dataset's states; integral/derivative need one (or the dataset's)",
         r"^model: invalid specification: pair \d+: ": "a pair's states against the dataset's (its velocity no angle)",
         "relations": "one per pair; terms on the dataset's non-angle states and actions",
-        "^sparse: not available when importing hyperparameters": "not with imported hyperparameters (an imported model is a full GP)",
         INDUCING: "at most sparse.subset (absent: its default)",
         r"^dataset_id: the model would see \d+ transitions": "the dataset (or rollout_ids) must hold at least 2 transitions",
         "hyperparameters": "one per GP-modelled state of the dataset, lengthscales per GP input",
@@ -142,7 +147,6 @@ CROSS_FIELD: dict[str, dict[str, str]] = {
         r"^sigma_kappa: the standard method reconstructs nothing": "not with method standard",
         INDUCING: "at most sparse.subset (absent: its default)",
         "relation": "terms on the system's non-angle states and actions",
-        "^sigma_kappa: give fixed_std or inflate, not both$": "(deprecated form) one of two fields",
         r"^sparse: false: the last model would train a full GP on up to \d+ transitions": FULL_GP,
     },
     "POST /v1/studies": {
@@ -151,11 +155,21 @@ CROSS_FIELD: dict[str, dict[str, str]] = {
         r"^seeds × methods × sigma_kappa × relations × iterations: ": "the product of five fields at most --max-study-iterations",
         r"^(sigma_kappa|relations): .+ is given twice$": "distinct by meaning (`1e-8` and {\"variance\": 1e-8} are one option)",
         r"^threads \(the machine's cores\): ": "at most the machine's cores (the document is the same on every machine)",
-        r"^sigma_kappa\[\d+\]: give fixed_std or inflate, not both$": "(deprecated form) one of two fields",
         r"^sparse: false: the last model would train a full GP on up to \d+ transitions": FULL_GP,
     },
 }
 _VALIDATOR_CODES = {"invalid_shape", "invalid_value", "invalid_spec", "limit_exceeded", "not_enough_data"}
+
+# Per operation, the matrices that must be symmetric positive semi-definite
+# (`validate::covariance`): a rule across a matrix's entries, which JSON
+# Schema cannot state either. Only the validator's two codes of that rule
+# (`not_symmetric`, `not_psd`) are dropped, and only for these fields.
+MATRICES: dict[str, list[str]] = {
+    "POST /v1/models/{id}/predict": ["initial.cov", "input.cov"],
+    "POST /v1/policies/optimize": ["initial.cov", "cost.weights"],
+}
+_MATRIX_CODES = {"not_symmetric", "not_psd"}
+_MATRIX_RULE = r": not (symmetric|positive semi-definite)"
 
 
 def _error(response) -> tuple[str, str] | None:
@@ -171,11 +185,14 @@ def filter_failure(context, failure, case, response):
     """False (drop) only for an ST202 that breaks a listed cross-field rule."""
     if getattr(failure, "code", None) != "ST202" or response.status_code != 422:
         return True
-    fields = CROSS_FIELD.get(case.operation.label)
+    fields = CROSS_FIELD.get(case.operation.label, {})
     error = _error(response)
-    if not fields or error is None:
+    if error is None:
         return True
     code, message = error
+    if code in _MATRIX_CODES:
+        matrices = MATRICES.get(case.operation.label, [])
+        return not any(re.match(re.escape(m) + _MATRIX_RULE, message) for m in matrices)
     if code not in _VALIDATOR_CODES:
         return True
     for field in fields:

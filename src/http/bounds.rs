@@ -132,6 +132,7 @@ pub fn documented(config: &Config) -> Vec<Documented> {
     let max_horizon = config.max_horizon as f64;
     let max_points = config.max_training_points as f64;
     let max_iterations = config.max_iterations as f64;
+    let max_upload = config.max_upload_transitions as f64;
     let mut out = vec![
         Documented {
             target: Target::Query { name: "limit" },
@@ -157,6 +158,15 @@ pub fn documented(config: &Config) -> Vec<Documented> {
         p("CreateDataset", "action_dim", Minimum, 0.0),
         p("CreateDataset", "action_dim", Maximum, max_dim),
         p("CreateDataset", "dt", ExclusiveMinimum, 0.0),
+        // A rollout: a trajectory of T + 1 states and T actions, 1 ≤ T ≤
+        // --max-upload-transitions (T = states − 1 is a cross-field rule),
+        // or 1 … --max-upload-transitions transitions.
+        p("CreateRollout", "states", MinItems, 2.0),
+        p("CreateRollout", "states", MaxItems, max_upload + 1.0),
+        p("CreateRollout", "actions", MinItems, 1.0),
+        p("CreateRollout", "actions", MaxItems, max_upload),
+        p("CreateRollout", "transitions", MinItems, 1.0),
+        p("CreateRollout", "transitions", MaxItems, max_upload),
         p("PredictRequest", "horizon", Minimum, 1.0),
         p("PredictRequest", "horizon", Maximum, max_horizon),
         p("OptimizePolicyRequest", "horizon", Minimum, 1.0),
@@ -203,7 +213,7 @@ pub fn documented(config: &Config) -> Vec<Documented> {
         "OneOrMany/oneOf/0",
         "OneOrMany/oneOf/1/items",
         "SigmaKappaDto/oneOf/3",
-        "SigmaKappaDto/oneOf/4/properties/fixed_std/items",
+        "SigmaKappaDto/oneOf/4/anyOf/0/properties/fixed_std/items",
     ] {
         out.extend([
             s(pointer, Minimum, 0.0),
@@ -212,7 +222,7 @@ pub fn documented(config: &Config) -> Vec<Documented> {
     }
     for pointer in [
         "SigmaKappaDto/oneOf/2/properties/factor",
-        "SigmaKappaDto/oneOf/4/properties/inflate",
+        "SigmaKappaDto/oneOf/4/anyOf/1/properties/inflate",
     ] {
         out.extend([
             s(pointer, ExclusiveMinimum, 0.0),
@@ -221,7 +231,11 @@ pub fn documented(config: &Config) -> Vec<Documented> {
     }
     out.extend([
         s("OneOrMany/oneOf/1", MinItems, 1.0),
-        s("SigmaKappaDto/oneOf/4/properties/fixed_std", MinItems, 1.0),
+        s(
+            "SigmaKappaDto/oneOf/4/anyOf/0/properties/fixed_std",
+            MinItems,
+            1.0,
+        ),
     ]);
     // A policy optimisation's budget, on its own (`POST /v1/policies/optimize`)
     // and per learning-loop iteration (experiments, studies): the same limits.

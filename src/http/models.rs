@@ -352,6 +352,24 @@ pub(crate) fn core_invalid(field: &str, e: CoreError) -> ApiError {
 type Import = (Vec<Vec<f64>>, Vec<f64>);
 
 impl CreateModel {
+    /// The rule across fields the derive cannot state: an imported model
+    /// (`hyperparameters`) is a full GP, so `sparse` is not with it (a
+    /// `null` field is absent). Schema: the document's `CreateModel` is the
+    /// derived fields `allOf` this `anyOf` ([`super::openapi`]).
+    pub fn shape_schema() -> utoipa::openapi::schema::Schema {
+        use utoipa::openapi::schema::{AnyOfBuilder, ObjectBuilder, Type};
+        let without = |field: &str, description: &'static str| {
+            ObjectBuilder::new()
+                .description(Some(description))
+                .property(field, ObjectBuilder::new().schema_type(Type::Null))
+        };
+        AnyOfBuilder::new()
+            .item(without("hyperparameters", "Trained (sparse or full)"))
+            .item(without("sparse", "A full GP (trained or imported)"))
+            .build()
+            .into()
+    }
+
     /// The pairs' relations: the request's (one per pair or one for all),
     /// else the dataset's relation of each pair (trapezoid where none).
     fn relations(&self, ds: &Dataset, pairs: &[(usize, usize)]) -> ApiResult<Vec<Relation>> {

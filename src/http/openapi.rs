@@ -47,7 +47,9 @@ fn document(config: &Config) -> (utoipa::openapi::OpenApi, Vec<String>) {
     for (name, rule) in rules() {
         with_one_of(&mut doc, name, rule);
     }
-    let (doc, mut missing) = with_limits(doc, &bounds::documented(config));
+    let (doc, mut missing) = with_former_sigma_kappa(doc);
+    let (doc, more) = with_limits(doc, &bounds::documented(config));
+    missing.extend(more);
     let (doc, more) = with_shapes(doc, config);
     missing.extend(more);
     (doc, missing)
@@ -66,7 +68,7 @@ pub const CLOSED: [&str; 4] = ["CostDto", "SigmaKappaDto", "SparseDto", "Gaussia
 pub const PAIRS: [&str; 5] = [
     "CreateDataset/properties/position_velocity_pairs/items",
     "DatasetDto/properties/position_velocity_pairs/items",
-    "CreateModel/properties/pairs/items",
+    "CreateModel/allOf/0/properties/pairs/items",
     "ModelDto/properties/pairs/items",
     "ActionBoundDto/oneOf/1",
 ];
@@ -77,7 +79,7 @@ pub const PAIRS: [&str; 5] = [
 pub const INDICES: [&str; 9] = [
     "CreateDataset/properties/angle_states/items",
     "CreateDataset/properties/position_velocity_pairs/items/items",
-    "CreateModel/properties/pairs/items/items",
+    "CreateModel/allOf/0/properties/pairs/items/items",
     "CostDto/oneOf/0/properties/angles/items",
     "CostDto/oneOf/1/properties/angle",
     "CostDto/oneOf/1/properties/base",
@@ -93,6 +95,12 @@ pub const UNIQUE: [&str; 3] = [
     "CostDto/oneOf/0/properties/angles",
     "CreateStudy/properties/methods",
 ];
+
+/// Integers whose only bound the document can state is their type's (the
+/// validator's, at most the machine's cores, is not the same on every
+/// machine, as the committed document is): at most `usize::MAX`, where
+/// the deserializer stops.
+pub const MACHINE_BOUND: [&str; 1] = ["CreateStudy/properties/threads"];
 
 /// Seeds: int64, at most `wire::MAX_SEED` (2^63 − 1).
 pub const SEEDS: [&str; 4] = [
@@ -120,9 +128,9 @@ pub const PATTERNS: [(&str, &str); 3] = [
 ];
 
 /// Rules across a request's fields that the derive cannot state, each a
-/// `oneOf` of the field combinations the handler takes: the component
-/// becomes its derived schema `allOf` the rule ([`with_one_of`]).
-fn rules() -> [(&'static str, utoipa::openapi::schema::Schema); 2] {
+/// `oneOf` (or `anyOf`) of the field combinations the handler takes: the
+/// component becomes its derived schema `allOf` the rule ([`with_one_of`]).
+fn rules() -> [(&'static str, utoipa::openapi::schema::Schema); 3] {
     [
         (
             "CreateRollout",
@@ -132,6 +140,7 @@ fn rules() -> [(&'static str, utoipa::openapi::schema::Schema); 2] {
             "PredictRequest",
             super::models::PredictRequest::shape_schema(),
         ),
+        ("CreateModel", super::models::CreateModel::shape_schema()),
     ]
 }
 
@@ -165,7 +174,7 @@ pub fn property_pointer(doc: &Value, schema: &str, property: &str) -> String {
 }
 
 /// Writes [`CLOSED`], [`PAIRS`], [`UNIQUE`], [`INDICES`],
-/// [`SEEDS`], [`PATTERNS`] and the bound
+/// [`SEEDS`], [`MACHINE_BOUND`], [`PATTERNS`] and the bound
 /// ±`validate::MAX_ABS` of every other number a request body reaches into the document (through
 /// its JSON form, as [`with_limits`]); also returns the targets it did not
 /// find (a renamed field or variant), which the tests refuse.
@@ -182,10 +191,9 @@ fn with_shapes(
         o.get("type") == Some(&Value::from("object")) || o.contains_key("properties")
     };
     for (name, _) in rules() {
-        if v.pointer(&schema(&format!("{name}/allOf/1/oneOf")))
-            .is_none()
-        {
-            missing.push(format!("{name} (derived allOf a oneOf rule)"));
+        let rule = |of: &str| v.pointer(&schema(&format!("{name}/allOf/1/{of}")));
+        if rule("oneOf").or(rule("anyOf")).is_none() {
+            missing.push(format!("{name} (derived allOf a oneOf or anyOf rule)"));
         }
     }
     for name in CLOSED {
@@ -239,6 +247,7 @@ fn with_shapes(
     for (pointers, max) in [
         (&INDICES[..], last_index as u64),
         (&SEEDS[..], super::wire::MAX_SEED),
+        (&MACHINE_BOUND[..], usize::MAX as u64),
     ] {
         for pointer in pointers {
             match v.pointer_mut(&schema(pointer)) {
@@ -265,6 +274,50 @@ fn with_shapes(
             missing.push(format!("the document back from JSON: {e}"));
             (doc, missing)
         }
+    }
+}
+
+/// `SigmaKappaDto`'s deprecated former shape (`{"fixed_std": [σ…]}`,
+/// `{"inflate": f}`, `{}`) takes at most one of its two fields
+/// (`SigmaKappaDto::check`; a `null` one is absent): its variant becomes
+/// an `anyOf` of the two closed objects with `inflate`, or `fixed_std`,
+/// null or absent. Before [`with_limits`], whose targets are the fields'
+/// places in the branches. Returns what it did not find.
+fn with_former_sigma_kappa(
+    doc: utoipa::openapi::OpenApi,
+) -> (utoipa::openapi::OpenApi, Vec<String>) {
+    let Ok(mut v) = serde_json::to_value(&doc) else {
+        return (doc, vec!["the document as JSON".into()]);
+    };
+    let pointer = "/components/schemas/SigmaKappaDto/oneOf/4";
+    let former = v.pointer_mut(pointer);
+    let fields = former
+        .as_ref()
+        .and_then(|f| {
+            Some((
+                f.pointer("/properties/fixed_std")?,
+                f.pointer("/properties/inflate")?,
+            ))
+        })
+        .map(|(a, b)| (a.clone(), b.clone()));
+    let (Some(former), Some((fixed_std, inflate))) = (former, fields) else {
+        return (doc, vec![format!("{pointer} (fixed_std and inflate)")]);
+    };
+    let null = serde_json::json!({"type": "null"});
+    let branch = |fixed_std: &Value, inflate: &Value| {
+        serde_json::json!({
+            "type": "object",
+            "properties": {"fixed_std": fixed_std, "inflate": inflate},
+            "additionalProperties": false,
+        })
+    };
+    *former = serde_json::json!({
+        "description": former.get("description").cloned().unwrap_or_default(),
+        "anyOf": [branch(&fixed_std, &null), branch(&null, &inflate)],
+    });
+    match serde_json::from_value(v) {
+        Ok(doc) => (doc, vec![]),
+        Err(e) => (doc, vec![format!("the document back from JSON: {e}")]),
     }
 }
 
@@ -307,8 +360,8 @@ fn with_loop_sigma_kappa(v: &mut Value, missing: &mut Vec<String>) {
     };
     one_item(many.pointer_mut("/oneOf/1"), "OneOrMany/oneOf/1");
     one_item(
-        kappa.pointer_mut("/oneOf/4/properties/fixed_std"),
-        "SigmaKappaDto/oneOf/4/properties/fixed_std",
+        kappa.pointer_mut("/oneOf/4/anyOf/0/properties/fixed_std"),
+        "SigmaKappaDto/oneOf/4/anyOf/0/properties/fixed_std",
     );
     many["description"] = Value::from("One number, or a list of that one number.");
     match kappa.pointer_mut("/oneOf/1") {

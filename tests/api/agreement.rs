@@ -238,3 +238,164 @@ async fn systems_are_enumerated_from_the_simulators() {
     }
     app.shutdown().await;
 }
+
+/// Two rules across fields that the document states with an `anyOf`: the
+/// deprecated Σ_κ form (`SigmaKappaDto`'s last variant) takes `fixed_std`
+/// or `inflate`, not both, and an imported model (`hyperparameters`) takes
+/// no `sparse` (`CreateModel` `allOf` the rule); a `null` field is absent,
+/// as for serde. Each combination the document allows is accepted, each it
+/// refuses is a 422 naming the field.
+#[tokio::test]
+async fn fields_that_exclude_each_other_are_an_any_of() {
+    let app = app().await;
+    let (_, doc) = app.get("/api/openapi.json").await;
+    let branches = |p: &str| doc.pointer(p).and_then(Value::as_array).map(Vec::len);
+    assert_eq!(
+        branches("/components/schemas/SigmaKappaDto/oneOf/4/anyOf"),
+        Some(2)
+    );
+    assert_eq!(
+        branches("/components/schemas/CreateModel/allOf/1/anyOf"),
+        Some(2)
+    );
+    for (sigma, ok) in [
+        (json!({"fixed_std": [0.1], "inflate": null}), true),
+        (json!({"fixed_std": null, "inflate": 2.0}), true),
+        (json!({"fixed_std": null, "inflate": null}), true),
+        (json!({}), true),
+        (json!({"fixed_std": [0.1], "inflate": 2.0}), false),
+    ] {
+        let (s, b) = app
+            .post(
+                "/v1/experiments",
+                &json!({"system": "pendulum", "method": "integral", "iterations": 1,
+                        "horizon": 3, "sigma_kappa": sigma}),
+            )
+            .await;
+        if ok {
+            assert_eq!(s, 202, "{sigma}: {b}");
+        } else {
+            assert_eq!(s, 422, "{sigma}: {b}");
+            let msg = b["error"]["message"].as_str().unwrap();
+            assert!(msg.starts_with("sigma_kappa"), "{msg}");
+        }
+    }
+    let ds = app.create_dataset().await;
+    let (s, b) = app
+        .post(&format!("/v1/datasets/{ds}/rollouts"), &trajectory(20, 1))
+        .await;
+    assert_eq!(s, 201, "{b}");
+    let hyp = json!({"lengthscales": [1.0, 1.0, 1.0, 1.0], "signal_std": 1.0, "noise_std": 0.01});
+    for (body, status) in [
+        (json!({"hyperparameters": [hyp, hyp], "sparse": null}), 201),
+        (
+            json!({"hyperparameters": null, "sparse": {"inducing": 5}}),
+            202,
+        ),
+        (
+            json!({"hyperparameters": [hyp, hyp], "sparse": {"inducing": 5}}),
+            422,
+        ),
+    ] {
+        let mut req = json!({"dataset_id": ds, "method": "standard"});
+        for (k, v) in body.as_object().unwrap() {
+            req[k] = v.clone();
+        }
+        let (s, b) = app.post("/v1/models", &req).await;
+        assert_eq!(s, status, "{body}: {b}");
+        if status == 422 {
+            let msg = b["error"]["message"].as_str().unwrap();
+            assert!(msg.starts_with("sparse"), "{msg}");
+        }
+    }
+    app.shutdown().await;
+}
+
+/// Every integer a request takes has a `maximum` in the document, so a
+/// schema-valid number is never one the deserializer cannot hold (a study's
+/// `threads`, 1.06e28, was a 422 `invalid_field` to a schema-valid request).
+/// `threads` is at most the machine's cores, which the committed document
+/// cannot state: its maximum is `usize::MAX`, where the value is the
+/// validator's to refuse (naming it), and one beyond is refused too.
+#[tokio::test]
+async fn every_request_integer_has_a_maximum() {
+    let app = app().await;
+    let (_, doc) = app.get("/api/openapi.json").await;
+    let threads = &doc["components"]["schemas"]["CreateStudy"]["properties"]["threads"];
+    assert_eq!(threads["maximum"], json!(u64::MAX), "{threads}");
+    let study = |threads: &str| {
+        format!(
+            r#"{{"system": "pendulum", "methods": ["integral"], "seeds": 1, "iterations": 1, "horizon": 3, "threads": {threads}}}"#
+        )
+    };
+    for (threads, code) in [
+        (u64::MAX.to_string(), "limit_exceeded"),
+        ("18446744073709551616".to_string(), "invalid_field"),
+        ("10584544398705567333233983488".to_string(), "invalid_field"),
+    ] {
+        let (s, b) = app.post_raw("/v1/studies", study(&threads)).await;
+        assert_eq!(s, 422, "{threads}: {b}");
+        assert_eq!(b["error"]["code"], code, "{threads}: {b}");
+        assert!(
+            b["error"]["message"].as_str().unwrap().contains("threads"),
+            "{b}"
+        );
+    }
+    // Every other integer of a request body: a maximum of its own.
+    fn open_integers(s: &Value, at: &str, out: &mut Vec<String>) {
+        match s {
+            Value::Object(o) => {
+                let t = &o.get("type").cloned().unwrap_or_default();
+                let integer = t == "integer"
+                    || t.as_array()
+                        .is_some_and(|ts| ts.contains(&json!("integer")));
+                if integer && !o.contains_key("maximum") {
+                    out.push(at.to_string());
+                }
+                for (k, v) in o {
+                    if !matches!(k.as_str(), "example" | "examples" | "default") {
+                        open_integers(v, &format!("{at}/{k}"), out);
+                    }
+                }
+            }
+            Value::Array(a) => {
+                for (i, v) in a.iter().enumerate() {
+                    open_integers(v, &format!("{at}/{i}"), out);
+                }
+            }
+            _ => {}
+        }
+    }
+    fn refs(s: &Value, out: &mut Vec<String>) {
+        match s {
+            Value::Object(o) => {
+                if let Some(Value::String(r)) = o.get("$ref") {
+                    out.push(r.rsplit('/').next().unwrap().to_string());
+                }
+                o.values().for_each(|v| refs(v, out));
+            }
+            Value::Array(a) => a.iter().for_each(|v| refs(v, out)),
+            _ => {}
+        }
+    }
+    // The components request bodies reach.
+    let mut todo = Vec::new();
+    for item in doc["paths"].as_object().unwrap().values() {
+        for op in item.as_object().unwrap().values() {
+            refs(&op["requestBody"], &mut todo);
+        }
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    let mut open = Vec::new();
+    while let Some(name) = todo.pop() {
+        if seen.insert(name.clone()) {
+            let s = &doc["components"]["schemas"][&name];
+            refs(s, &mut todo);
+            // The cross-field rules' branches (`allOf/1`) restate a field's type only.
+            open_integers(s.pointer("/allOf/0").unwrap_or(s), &name, &mut open);
+        }
+    }
+    assert!(seen.len() > 20, "{seen:?}");
+    assert!(open.is_empty(), "integers without a maximum: {open:?}");
+    app.shutdown().await;
+}

@@ -232,6 +232,7 @@ fn small_limits(c: &mut Config) {
     c.max_iterations = 4;
     c.max_training_points = 1200;
     c.max_dim = 8;
+    c.max_upload_transitions = 20;
 }
 
 /// A standard model imported with fixed hyperparameters on the pendulum
@@ -425,14 +426,14 @@ async fn documented_limits_match_the_validators() {
                     ("/v1/models".into(), kappa(json!({"factor": x})))
                 }
                 "SigmaKappaDto/oneOf/3" => ("/v1/models".into(), kappa(json!(x))),
-                "SigmaKappaDto/oneOf/4/properties/fixed_std/items" => {
+                "SigmaKappaDto/oneOf/4/anyOf/0/properties/fixed_std/items" => {
                     ("/v1/models".into(), kappa(json!({"fixed_std": [x]})))
                 }
-                "SigmaKappaDto/oneOf/4/properties/fixed_std" => (
+                "SigmaKappaDto/oneOf/4/anyOf/0/properties/fixed_std" => (
                     "/v1/models".into(),
                     kappa(json!({"fixed_std": vec![0.1; x as usize]})),
                 ),
-                "SigmaKappaDto/oneOf/4/properties/inflate" => {
+                "SigmaKappaDto/oneOf/4/anyOf/1/properties/inflate" => {
                     ("/v1/models".into(), kappa(json!({"inflate": x})))
                 }
                 "CreateDataset" => {
@@ -448,6 +449,24 @@ async fn documented_limits_match_the_validators() {
                         dataset.clone()
                     };
                     ("/v1/datasets".into(), merged(base, json!({ p: value })))
+                }
+                "CreateRollout" => {
+                    let n = x as usize;
+                    let max = config.max_upload_transitions;
+                    let rows = |k: usize, row: Value| json!(vec![row; k]);
+                    let value = match p {
+                        // T = states − 1 actions (at most the limit: a refusal
+                        // beyond it then names states).
+                        "states" => json!({"states": rows(n, json!([0.0, 0.0])),
+                                           "actions": rows(n.saturating_sub(1).min(max), json!([0.0]))}),
+                        // Two states at least: a refusal below one action
+                        // then names actions.
+                        "actions" => json!({"states": rows((n + 1).max(2), json!([0.0, 0.0])),
+                                            "actions": rows(n, json!([0.0]))}),
+                        _ => json!({"transitions": rows(n, json!({"state": [0.0, 0.0],
+                                     "action": [0.0], "next_state": [0.0, 0.0]}))}),
+                    };
+                    (format!("/v1/datasets/{ds}/rollouts"), value)
                 }
                 "PredictRequest" => (
                     format!("/v1/models/{model}/predict"),
@@ -538,7 +557,7 @@ async fn sigma_kappa_lists_are_documented_per_route() {
     let schemas = &doc["components"]["schemas"];
     let refs = |pointer: &str| doc.pointer(pointer).cloned().unwrap_or(Value::Null);
     assert_eq!(
-        refs("/components/schemas/CreateModel/properties/sigma_kappa/oneOf/0/$ref"),
+        refs("/components/schemas/CreateModel/allOf/0/properties/sigma_kappa/oneOf/0/$ref"),
         "#/components/schemas/SigmaKappaDto"
     );
     assert_eq!(
@@ -557,7 +576,7 @@ async fn sigma_kappa_lists_are_documented_per_route() {
         Some(&json!(1))
     );
     assert_eq!(
-        looped.pointer("/oneOf/4/properties/fixed_std/maxItems"),
+        looped.pointer("/oneOf/4/anyOf/0/properties/fixed_std/maxItems"),
         Some(&json!(1))
     );
     model["oneOf"][1]["properties"]["variance"] = schemas["OneOrMany"].clone();
@@ -574,7 +593,7 @@ async fn sigma_kappa_lists_are_documented_per_route() {
                 .unwrap()
                 .remove("description");
         }
-        s["oneOf"][4]["properties"]["fixed_std"]
+        s["oneOf"][4]["anyOf"][0]["properties"]["fixed_std"]
             .as_object_mut()
             .unwrap()
             .remove("maxItems");
