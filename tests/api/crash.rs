@@ -316,6 +316,33 @@ async fn sigkill_mid_study_keeps_its_finished_runs() {
             .starts_with("top_level:"),
         "{err}"
     );
+    // The study job's dashboard page lists its runs; each run's page links back.
+    let page = c
+        .get(format!("{}/ui/jobs/{job}", s.base))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains("Parts (4)"), "{page}");
+    for r in &runs {
+        let id = r["id"].as_str().unwrap();
+        assert!(
+            page.contains(&format!("data-part=\"{id}\"")),
+            "{id}: {page}"
+        );
+    }
+    let run = runs[0]["id"].as_str().unwrap();
+    let page = c
+        .get(format!("{}/ui/jobs/{run}", s.base))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains(&format!("href=\"/ui/jobs/{job}\"")), "{page}");
     s.child.kill().unwrap();
     s.child.wait().unwrap();
 }

@@ -149,7 +149,29 @@ pub async fn list(State(app): State<AppState>) -> PageResult {
 /// `GET /ui/jobs/{id}`: one job in full.
 pub async fn show(State(app): State<AppState>, Path(id): Path<String>) -> PageResult {
     let id = parse_id("job", &id)?;
-    let j = value(app.store.get_job(id).await?.into());
+    let job = app.store.get_job(id).await?;
+    let parent = job.parent_id.map(|p| p.to_string());
+    // A study's runs (its parts), newest first; static rows (no live
+    // events per part: a browser holds only a few connections per server),
+    // refreshed when the page reloads at the study's end.
+    let parts: Vec<Value> = app
+        .store
+        .list_jobs(
+            None,
+            None,
+            Parent::Of(id),
+            None,
+            &PageRequest {
+                limit: LIST_LIMIT,
+                before: None,
+            },
+        )
+        .await?
+        .items
+        .into_iter()
+        .map(|p| value(p.into()))
+        .collect();
+    let j = value(job.into());
     let id = j["id"].as_str().unwrap_or("").to_string();
     let status = j["status"].as_str().unwrap_or("").to_string();
     Ok(page(
@@ -167,6 +189,9 @@ pub async fn show(State(app): State<AppState>, Path(id): Path<String>) -> PageRe
                     tr { th { "started" } td { (j["started_at"].as_str().unwrap_or("—")) } }
                     tr { th { "finished" } td { (j["finished_at"].as_str().unwrap_or("—")) } }
                     tr { th { "result" } td { (product_links(&j["result"])) } }
+                    @if let Some(p) = &parent {
+                        tr { th { "part of" } td { a href={"/ui/jobs/" (p)} { code { (short(p)) } } } }
+                    }
                 }
                 @if let Some(e) = j["error"].as_str() {
                     h2 { "Error" }
@@ -175,6 +200,24 @@ pub async fn show(State(app): State<AppState>, Path(id): Path<String>) -> PageRe
                 @if !j["result"].is_null() {
                     h2 { "Result" }
                     pre { (serde_json::to_string_pretty(&j["result"]).unwrap_or_default()) }
+                }
+            }
+            @if !parts.is_empty() {
+                h2 { "Parts (" (parts.len()) ")" }
+                p.muted { "This job's runs, newest first (as of the page's load; " code { "/v1/jobs?parent_id=" (id) } " has them all)." }
+                table #parts {
+                    tr { th { "job" } th { "kind" } th { "status" } th { "attempts" } th { "finished" } th { "result" } }
+                    @for p in &parts {
+                        @let pid = p["id"].as_str().unwrap_or("");
+                        tr data-part=(pid) {
+                            td { a href={"/ui/jobs/" (pid)} { code { (short(pid)) } } }
+                            td { (p["kind"].as_str().unwrap_or("")) }
+                            td { (status_badge(p["status"].as_str().unwrap_or(""))) }
+                            td { (p["attempts"]) }
+                            td { (p["finished_at"].as_str().unwrap_or("—")) }
+                            td { (product_links(&p["result"])) }
+                        }
+                    }
                 }
             }
             p.muted { "As JSON: " a href={"/v1/jobs/" (id)} { "/v1/jobs/" (id) } "; live: " code { "/v1/jobs/" (id) "/events" } }
