@@ -130,7 +130,8 @@ pub struct JobQuery {
     #[param(value_type = Option<String>, format = Uuid)]
     pub parent_id: Option<String>,
     /// `true`: only jobs that are no other job's part (a study's job, not
-    /// its `study_run` jobs; what the dashboard lists). Not with `parent_id`.
+    /// its `study_run` jobs; what the dashboard lists). Filters combine, so
+    /// with `parent_id` the list is empty.
     pub top_level: Option<bool>,
     /// At most this many items (1 to 1000, default 100).
     pub limit: Option<i64>,
@@ -183,11 +184,12 @@ pub async fn list_jobs(
         })
         .transpose()?;
     let parent = match (parent, q.top_level) {
+        // Filters combine: a job's parts are never top-level jobs.
         (Some(_), Some(true)) => {
-            return Err(ApiError::bad_request(
-                "invalid_query",
-                "top_level: a job's parts (parent_id) are never top-level jobs; give one of the two",
-            ));
+            return Ok(Json(List {
+                items: Vec::new(),
+                next_cursor: None,
+            }));
         }
         (Some(p), _) => Parent::Of(p),
         (None, Some(true)) => Parent::None,

@@ -303,19 +303,14 @@ async fn sigkill_mid_study_keeps_its_finished_runs() {
     let top = top["items"].as_array().unwrap();
     assert_eq!(top.len(), 1, "{top:?}");
     assert_eq!(top[0]["id"], job.as_str(), "{top:?}");
-    let (st, err) = get(
+    // Filters combine: a job's parts are never top-level.
+    let (st, none) = get(
         &c,
         format!("{}/v1/jobs?top_level=true&parent_id={job}", s.base),
     )
     .await;
-    assert_eq!(st, 400, "{err}");
-    assert!(
-        err["error"]["message"]
-            .as_str()
-            .unwrap()
-            .starts_with("top_level:"),
-        "{err}"
-    );
+    assert_eq!(st, 200, "{none}");
+    assert_eq!(none["items"], json!([]), "{none}");
     // The study job's dashboard page lists its runs; each run's page links back.
     let page = c
         .get(format!("{}/ui/jobs/{job}", s.base))
