@@ -206,6 +206,11 @@ async fn sigterm_shuts_down_gracefully() {
     s.child.wait().unwrap();
 }
 
+/// The body of a page (a dashboard page: HTML, not JSON).
+async fn get_text(c: &reqwest::Client, url: String) -> String {
+    c.get(url).send().await.unwrap().text().await.unwrap()
+}
+
 /// The parts of study job `job` (its `study_run` jobs).
 pub(crate) async fn study_runs(c: &reqwest::Client, base: &str, job: &str) -> Vec<Value> {
     let (st, list) = get(c, format!("{base}/v1/jobs?parent_id={job}&limit=1000")).await;
@@ -312,14 +317,7 @@ async fn sigkill_mid_study_keeps_its_finished_runs() {
     assert_eq!(st, 200, "{none}");
     assert_eq!(none["items"], json!([]), "{none}");
     // The study job's dashboard page lists its runs; each run's page links back.
-    let page = c
-        .get(format!("{}/ui/jobs/{job}", s.base))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let page = get_text(&c, format!("{}/ui/jobs/{job}", s.base)).await;
     assert!(page.contains("Parts (4)"), "{page}");
     for r in &runs {
         let id = r["id"].as_str().unwrap();
@@ -329,14 +327,7 @@ async fn sigkill_mid_study_keeps_its_finished_runs() {
         );
     }
     let run = runs[0]["id"].as_str().unwrap();
-    let page = c
-        .get(format!("{}/ui/jobs/{run}", s.base))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let page = get_text(&c, format!("{}/ui/jobs/{run}", s.base)).await;
     assert!(page.contains(&format!("href=\"/ui/jobs/{job}\"")), "{page}");
     s.child.kill().unwrap();
     s.child.wait().unwrap();
