@@ -57,7 +57,9 @@ pub enum LogFormat {
 /// Everything `pilcod serve` needs.
 #[derive(Debug, Clone, Args)]
 pub struct Config {
-    /// SQLite database URL; the file is created and migrated on start.
+    /// Database URL: `sqlite://FILE` (the file is created if missing) or
+    /// `postgres://USER@HOST:PORT/DB` (a database many machines share; it
+    /// must exist). Either is migrated on start.
     #[arg(
         long,
         env = "PILCOD_DATABASE_URL",
@@ -169,7 +171,10 @@ pub struct Config {
 
     /// Where study jobs keep their run files while they run (one folder per
     /// study, so a requeued study resumes from its finished runs); default:
-    /// `<database file>.studies` beside the SQLite file.
+    /// `<database file>.studies` beside the SQLite file (with PostgreSQL:
+    /// `pilcod.studies` in the system's temporary directory, on each
+    /// machine: run files are a worker's local scratch, the records that
+    /// count are in the database).
     #[arg(long, env = "PILCOD_STUDIES_DIR")]
     pub studies_dir: Option<PathBuf>,
 
@@ -302,6 +307,9 @@ impl Config {
             return d.clone();
         }
         let url = self.database_url.as_str();
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            return std::env::temp_dir().join("pilcod.studies");
+        }
         let path = url
             .strip_prefix("sqlite://")
             .or_else(|| url.strip_prefix("sqlite:"))

@@ -12,7 +12,8 @@
 //! - [`sim`]: built-in simulated systems (pendulum, its semi-implicit
 //!   Euler twin, cart-pole, unicycle) behind one `System` trait,
 //!   integrated with Dormand–Prince (or stepped by their own map).
-//! - `store`, `jobs`, `http`: the service edge (SQLite repositories, the
+//! - `store`, `jobs`, `http`: the service edge (repositories on SQLite or
+//!   PostgreSQL, one set of statements through sqlx's `Any` driver, the
 //!   durable job queue and worker pool, the axum API with its job event
 //!   stream and the HTML dashboard that renders what the API answers).
 //! - `experiment`, `study`, `checkpoint`: the learning loop on the built-in

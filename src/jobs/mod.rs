@@ -1,8 +1,9 @@
 //! The durable job queue and the worker pool (DESIGN.md "Jobs").
 //!
 //! - [`queue`]: the small trait the workers need of a queue, implemented by
-//!   the SQLite [`Store`](crate::store::Store) (a Postgres store with
-//!   `FOR UPDATE SKIP LOCKED` would implement the same).
+//!   the [`Store`](crate::store::Store) on SQLite or PostgreSQL (where
+//!   many machines' workers share the queue; the claim is `FOR UPDATE
+//!   SKIP LOCKED`).
 //! - [`worker`]: N workers claiming jobs, heartbeating their leases and
 //!   writing progress at a bounded rate, running the CPU work on dedicated
 //!   threads (never on the async runtime), and a reaper that requeues jobs

@@ -1,7 +1,8 @@
-//! The queue as the workers see it. The SQLite [`Store`] implements it; a
-//! store for a shared Postgres database (claiming with
-//! `FOR UPDATE SKIP LOCKED`) would implement the same five operations and
-//! let many worker processes share one queue.
+//! The queue as the workers see it. The [`Store`] implements it on either
+//! backend: on one SQLite file, the processes of one machine share the
+//! queue; on PostgreSQL (claims `FOR UPDATE SKIP LOCKED`), worker
+//! processes on many machines do. Idle workers poll it (bounded: see
+//! `worker`), one read per poll while it is empty.
 
 use std::future::Future;
 use std::time::Duration;

@@ -3,7 +3,7 @@
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::{
@@ -78,11 +78,12 @@ pub struct Dataset {
 }
 
 const SELECT: &str = "SELECT d.id, d.name, d.state_dim, d.action_dim, d.dt, d.spec, d.created_at,
-        COALESCE((SELECT SUM(r.n_transitions) FROM rollouts r WHERE r.dataset_id = d.id), 0) AS n_transitions,
+        CAST(COALESCE((SELECT SUM(r.n_transitions) FROM rollouts r WHERE r.dataset_id = d.id), 0) AS BIGINT)
+            AS n_transitions,
         (SELECT COUNT(*) FROM rollouts r WHERE r.dataset_id = d.id) AS n_rollouts
     FROM datasets d";
 
-fn from_row(row: &SqliteRow) -> StoreResult<Dataset> {
+fn from_row(row: &AnyRow) -> StoreResult<Dataset> {
     Ok(Dataset {
         id: parse_uuid(row.try_get::<&str, _>("id")?)?,
         name: row.try_get("name")?,
@@ -101,7 +102,7 @@ pub async fn insert_tx(tx: &mut WriteTx, d: &NewDataset) -> StoreResult<Uuid> {
     let id = Uuid::now_v7();
     sqlx::query(
         "INSERT INTO datasets (id, name, state_dim, action_dim, dt, spec, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7)",
     )
     .bind(id.to_string())
     .bind(&d.name)
@@ -124,7 +125,7 @@ impl Store {
     }
 
     pub async fn get_dataset(&self, id: Uuid) -> StoreResult<Dataset> {
-        let row = sqlx::query(&format!("{SELECT} WHERE d.id = ?"))
+        let row = sqlx::query(&format!("{SELECT} WHERE d.id = $1"))
             .bind(id.to_string())
             .fetch_optional(self.pool())
             .await?
@@ -138,7 +139,7 @@ impl Store {
     /// Datasets, newest first.
     pub async fn list_datasets(&self, page: &PageRequest) -> StoreResult<Page<Dataset>> {
         let rows = sqlx::query(&format!(
-            "{SELECT} WHERE (?1 IS NULL OR d.id < ?1) ORDER BY d.id DESC LIMIT ?2"
+            "{SELECT} WHERE ($1 IS NULL OR d.id < $1) ORDER BY d.id DESC LIMIT $2"
         ))
         .bind(page.before())
         .bind(page.fetch())
@@ -156,7 +157,7 @@ impl Store {
         let mut tx = self.begin_write().await?;
         self.get_dataset(id).await?;
         let owner: Option<String> =
-            sqlx::query_scalar("SELECT id FROM experiments WHERE dataset_id = ? LIMIT 1")
+            sqlx::query_scalar("SELECT id FROM experiments WHERE dataset_id = $1 LIMIT 1")
                 .bind(id.to_string())
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -179,26 +180,26 @@ pub(crate) async fn delete_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<()> {
     refuse_if_in_use(
         tx,
         &format!("dataset {id}"),
-        "j.id IN (SELECT job_id FROM models WHERE dataset_id = ?1)
-         OR j.id IN (SELECT job_id FROM experiments WHERE dataset_id = ?1)
-         OR EXISTS (SELECT 1 FROM models m WHERE m.dataset_id = ?1
+        "j.id IN (SELECT job_id FROM models WHERE dataset_id = $1)
+         OR j.id IN (SELECT job_id FROM experiments WHERE dataset_id = $1)
+         OR EXISTS (SELECT 1 FROM models m WHERE m.dataset_id = $1
                     AND j.payload LIKE '%' || m.id || '%')",
         &ds,
     )
     .await?;
     let jobs: Vec<String> = sqlx::query_scalar(
-        "SELECT job_id FROM models WHERE dataset_id = ?1 AND job_id IS NOT NULL
+        "SELECT job_id FROM models WHERE dataset_id = $1 AND job_id IS NOT NULL
          UNION SELECT p.job_id FROM policies p JOIN models m ON m.id = p.model_id
-               WHERE m.dataset_id = ?1 AND p.job_id IS NOT NULL",
+               WHERE m.dataset_id = $1 AND p.job_id IS NOT NULL",
     )
     .bind(&ds)
     .fetch_all(&mut **tx)
     .await?;
     for sql in [
-        "DELETE FROM policies WHERE model_id IN (SELECT id FROM models WHERE dataset_id = ?)",
-        "DELETE FROM models WHERE dataset_id = ?",
-        "DELETE FROM rollouts WHERE dataset_id = ?",
-        "DELETE FROM datasets WHERE id = ?",
+        "DELETE FROM policies WHERE model_id IN (SELECT id FROM models WHERE dataset_id = $1)",
+        "DELETE FROM models WHERE dataset_id = $1",
+        "DELETE FROM rollouts WHERE dataset_id = $1",
+        "DELETE FROM datasets WHERE id = $1",
     ] {
         sqlx::query(sql).bind(&ds).execute(&mut **tx).await?;
     }

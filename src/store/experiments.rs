@@ -4,7 +4,7 @@
 
 use chrono::{DateTime, Utc};
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::jobs::JobStatus;
@@ -27,7 +27,7 @@ pub struct Experiment {
     pub updated_at: DateTime<Utc>,
 }
 
-fn from_row(row: &SqliteRow) -> StoreResult<Experiment> {
+fn from_row(row: &AnyRow) -> StoreResult<Experiment> {
     let opt_uuid = |col: &str| -> StoreResult<Option<Uuid>> {
         row.try_get::<Option<String>, _>(col)?
             .as_deref()
@@ -59,7 +59,7 @@ pub async fn insert_tx(
     let now = now_text();
     sqlx::query(
         "INSERT INTO experiments (id, spec, dataset_id, job_id, created_at, updated_at)
-         VALUES (?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6)",
     )
     .bind(id.to_string())
     .bind(serde_json::to_string(spec)?)
@@ -80,8 +80,8 @@ pub async fn set_report_tx(
     plot_svg: Option<&str>,
 ) -> StoreResult<()> {
     let n = sqlx::query(
-        "UPDATE experiments SET report = ?, plot_svg = ?, checkpoint = NULL, updated_at = ?
-             WHERE id = ?",
+        "UPDATE experiments SET report = $1, plot_svg = $2, checkpoint = NULL, updated_at = $3
+             WHERE id = $4",
     )
     .bind(serde_json::to_string(report)?)
     .bind(plot_svg)
@@ -113,8 +113,8 @@ impl Store {
         page: &PageRequest,
     ) -> StoreResult<Page<Experiment>> {
         let rows = sqlx::query(&format!(
-            "{SELECT} WHERE (?1 IS NULL OR j.status = ?1) AND (?2 IS NULL OR e.id < ?2)
-             ORDER BY e.id DESC LIMIT ?3"
+            "{SELECT} WHERE ($1 IS NULL OR j.status = $1) AND ($2 IS NULL OR e.id < $2)
+             ORDER BY e.id DESC LIMIT $3"
         ))
         .bind(status.map(JobStatus::as_str))
         .bind(page.before())
@@ -131,7 +131,7 @@ impl Store {
         let mut tx = self.begin_write().await?;
         let key = id.to_string();
         let row: Option<(Option<String>, Option<String>)> =
-            sqlx::query_as("SELECT dataset_id, job_id FROM experiments WHERE id = ?")
+            sqlx::query_as("SELECT dataset_id, job_id FROM experiments WHERE id = $1")
                 .bind(&key)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -144,11 +144,11 @@ impl Store {
         refuse_if_in_use(
             &mut tx,
             &format!("experiment {id}"),
-            "j.id IN (SELECT job_id FROM experiments WHERE id = ?1)",
+            "j.id IN (SELECT job_id FROM experiments WHERE id = $1)",
             &key,
         )
         .await?;
-        sqlx::query("DELETE FROM experiments WHERE id = ?")
+        sqlx::query("DELETE FROM experiments WHERE id = $1")
             .bind(&key)
             .execute(&mut *tx)
             .await?;
@@ -164,7 +164,7 @@ impl Store {
         from_row(
             &super::fetch_by_id(
                 self.pool(),
-                &format!("{SELECT} WHERE e.id = ?"),
+                &format!("{SELECT} WHERE e.id = $1"),
                 "experiment",
                 id,
             )
@@ -184,9 +184,9 @@ impl Store {
     ) -> StoreResult<bool> {
         let mut tx = self.begin_write().await?;
         let n = sqlx::query(
-            "UPDATE experiments SET checkpoint = ?, updated_at = ?
-             WHERE id = ? AND job_id = ? AND EXISTS (
-                 SELECT 1 FROM jobs WHERE id = ? AND status = 'running' AND lease_owner = ?)",
+            "UPDATE experiments SET checkpoint = $1, updated_at = $2
+             WHERE id = $3 AND job_id = $4 AND EXISTS (
+                 SELECT 1 FROM jobs WHERE id = $5 AND status = 'running' AND lease_owner = $6)",
         )
         .bind(checkpoint)
         .bind(now_text())
@@ -204,7 +204,7 @@ impl Store {
     /// The checkpoint of an experiment in progress, if one was stored.
     pub async fn get_experiment_checkpoint(&self, id: Uuid) -> StoreResult<Option<String>> {
         let row: Option<Option<String>> =
-            sqlx::query_scalar("SELECT checkpoint FROM experiments WHERE id = ?")
+            sqlx::query_scalar("SELECT checkpoint FROM experiments WHERE id = $1")
                 .bind(id.to_string())
                 .fetch_optional(self.pool())
                 .await?;
@@ -217,7 +217,7 @@ impl Store {
     /// The experiment's SVG plot, once it has one.
     pub async fn get_experiment_plot(&self, id: Uuid) -> StoreResult<Option<String>> {
         let row: Option<Option<String>> =
-            sqlx::query_scalar("SELECT plot_svg FROM experiments WHERE id = ?")
+            sqlx::query_scalar("SELECT plot_svg FROM experiments WHERE id = $1")
                 .bind(id.to_string())
                 .fetch_optional(self.pool())
                 .await?;
@@ -230,7 +230,7 @@ impl Store {
 
 /// Links an experiment to the job that runs it.
 pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
-    sqlx::query("UPDATE experiments SET job_id = ?, updated_at = ? WHERE id = ?")
+    sqlx::query("UPDATE experiments SET job_id = $1, updated_at = $2 WHERE id = $3")
         .bind(job_id.to_string())
         .bind(now_text())
         .bind(id.to_string())
@@ -245,7 +245,7 @@ pub async fn get_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Experiment> {
     from_row(
         &super::fetch_by_id(
             &mut **tx,
-            &format!("{SELECT} WHERE e.id = ?"),
+            &format!("{SELECT} WHERE e.id = $1"),
             "experiment",
             id,
         )

@@ -18,7 +18,7 @@
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::{
@@ -143,7 +143,7 @@ pub struct Requeued {
     pub failed: Vec<Uuid>,
 }
 
-fn from_row(row: &SqliteRow) -> StoreResult<Job> {
+fn from_row(row: &AnyRow) -> StoreResult<Job> {
     let status: String = row.try_get("status")?;
     let json = |col: &str| -> StoreResult<Option<serde_json::Value>> {
         row.try_get::<Option<String>, _>(col)?
@@ -198,7 +198,7 @@ pub async fn enqueue_child_tx(
     let now = now_text();
     sqlx::query(
         "INSERT INTO jobs (id, kind, status, payload, max_attempts, parent_id, created_at, updated_at)
-         VALUES (?, ?, 'queued', ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7)",
     )
     .bind(id.to_string())
     .bind(kind)
@@ -223,7 +223,7 @@ pub struct Child {
 /// The children of job `id`, oldest first.
 pub async fn children_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Vec<Child>> {
     let rows: Vec<(String, String, String)> =
-        sqlx::query_as("SELECT id, status, payload FROM jobs WHERE parent_id = ? ORDER BY rowid")
+        sqlx::query_as("SELECT id, status, payload FROM jobs WHERE parent_id = $1 ORDER BY rowid")
             .bind(id.to_string())
             .fetch_all(&mut **tx)
             .await?;
@@ -251,8 +251,8 @@ pub async fn wait_for_children_tx(
     progress: &Progress,
 ) -> StoreResult<()> {
     let n = sqlx::query(
-        "UPDATE jobs SET lease_owner = NULL, lease_expires_at_ms = NULL, progress = ?, updated_at = ?
-         WHERE id = ? AND status = 'running' AND lease_owner = ? AND cancel_requested = 0",
+        "UPDATE jobs SET lease_owner = NULL, lease_expires_at_ms = NULL, progress = $1, updated_at = $2
+         WHERE id = $3 AND status = 'running' AND lease_owner = $4 AND cancel_requested = 0",
     )
     .bind(serde_json::to_string(progress)?)
     .bind(now_text())
@@ -278,10 +278,10 @@ pub async fn wake_parent_tx(
     wake: bool,
 ) -> StoreResult<bool> {
     let n = sqlx::query(
-        "UPDATE jobs SET progress = ?1, updated_at = ?2,
-                status = CASE WHEN ?3 THEN 'queued' ELSE status END,
-                attempts = CASE WHEN ?3 THEN MAX(attempts - 1, 0) ELSE attempts END
-         WHERE id = ?4 AND status = 'running' AND lease_owner IS NULL AND cancel_requested = 0",
+        "UPDATE jobs SET progress = $1, updated_at = $2,
+                status = CASE WHEN $3 THEN 'queued' ELSE status END,
+                attempts = CASE WHEN $3 THEN CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END ELSE attempts END
+         WHERE id = $4 AND status = 'running' AND lease_owner IS NULL AND cancel_requested = 0",
     )
     .bind(serde_json::to_string(progress)?)
     .bind(now_text())
@@ -298,9 +298,9 @@ pub async fn wake_parent_tx(
 async fn cancel_children_tx(tx: &mut WriteTx, id: Uuid, reason: &str) -> StoreResult<()> {
     let now = now_text();
     sqlx::query(
-        "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, error = ?1,
-                finished_at = ?2, updated_at = ?2
-         WHERE parent_id = ?3 AND status = 'queued'",
+        "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, error = $1,
+                finished_at = $2, updated_at = $2
+         WHERE parent_id = $3 AND status = 'queued'",
     )
     .bind(reason)
     .bind(&now)
@@ -308,8 +308,8 @@ async fn cancel_children_tx(tx: &mut WriteTx, id: Uuid, reason: &str) -> StoreRe
     .execute(&mut **tx)
     .await?;
     sqlx::query(
-        "UPDATE jobs SET cancel_requested = 1, updated_at = ?1
-         WHERE parent_id = ?2 AND status = 'running'",
+        "UPDATE jobs SET cancel_requested = 1, updated_at = $1
+         WHERE parent_id = $2 AND status = 'running'",
     )
     .bind(&now)
     .bind(id.to_string())
@@ -323,9 +323,9 @@ async fn cancel_children_tx(tx: &mut WriteTx, id: Uuid, reason: &str) -> StoreRe
 async fn fail_parent_tx(tx: &mut WriteTx, child: Uuid, error: &str) -> StoreResult<()> {
     let now = now_text();
     let parent: Option<String> = sqlx::query_scalar(
-        "UPDATE jobs SET status = 'failed', error = ?1, finished_at = ?2, updated_at = ?2,
+        "UPDATE jobs SET status = 'failed', error = $1, finished_at = $2, updated_at = $2,
                 lease_owner = NULL, lease_expires_at_ms = NULL
-         WHERE id = (SELECT parent_id FROM jobs WHERE id = ?3) AND status IN ('queued', 'running')
+         WHERE id = (SELECT parent_id FROM jobs WHERE id = $3) AND status IN ('queued', 'running')
          RETURNING id",
     )
     .bind(format!("part {child} failed: {error}"))
@@ -359,10 +359,10 @@ pub async fn complete_tx(
 ) -> StoreResult<()> {
     let now = now_text();
     let done = sqlx::query(
-        "UPDATE jobs SET status = 'succeeded', result = ?, progress = COALESCE(?, progress), error = NULL,
-                finished_at = ?, updated_at = ?,
+        "UPDATE jobs SET status = 'succeeded', result = $1, progress = COALESCE($2, progress), error = NULL,
+                finished_at = $3, updated_at = $4,
                 lease_owner = NULL, lease_expires_at_ms = NULL
-         WHERE id = ? AND status = 'running' AND lease_owner = ? AND cancel_requested = 0",
+         WHERE id = $5 AND status = 'running' AND lease_owner = $6 AND cancel_requested = 0",
     )
     .bind(serde_json::to_string(result)?)
     .bind(progress.map(serde_json::to_string).transpose()?)
@@ -385,7 +385,7 @@ pub async fn complete_tx(
 /// ended).
 async fn why_not_held(tx: &mut WriteTx, id: Uuid, worker: &str) -> StoreError {
     let cancelled: Result<Option<i64>, sqlx::Error> = sqlx::query_scalar(
-        "SELECT cancel_requested FROM jobs WHERE id = ? AND status = 'running' AND lease_owner = ?",
+        "SELECT cancel_requested FROM jobs WHERE id = $1 AND status = 'running' AND lease_owner = $2",
     )
     .bind(id.to_string())
     .bind(worker)
@@ -431,20 +431,22 @@ impl Store {
         }
         let now = now_text();
         let mut tx = self.begin_write().await?;
-        let row = sqlx::query(
-            "UPDATE jobs SET status = 'running', attempts = attempts + 1, lease_owner = ?,
-                    worker = ?, lease_expires_at_ms = ?, started_at = COALESCE(started_at, ?),
-                    updated_at = ?
-             WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY rowid LIMIT 1)
+        let claim = format!(
+            "UPDATE jobs SET status = 'running', attempts = attempts + 1, lease_owner = $1,
+                    worker = $2, lease_expires_at_ms = $3, started_at = COALESCE(started_at, $4),
+                    updated_at = $5
+             WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY rowid LIMIT 1{})
              RETURNING id, kind, payload, attempts",
-        )
-        .bind(worker)
-        .bind(worker)
-        .bind(now_ms() + lease_ms)
-        .bind(&now)
-        .bind(&now)
-        .fetch_optional(&mut *tx)
-        .await?;
+            self.backend().claim_lock()
+        );
+        let row = sqlx::query(&claim)
+            .bind(worker)
+            .bind(worker)
+            .bind(now_ms() + lease_ms)
+            .bind(&now)
+            .bind(&now)
+            .fetch_optional(&mut *tx)
+            .await?;
         tx.commit().await?;
         let Some(row) = row else { return Ok(None) };
         Ok(Some(ClaimedJob {
@@ -468,8 +470,8 @@ impl Store {
         let progress = progress.map(serde_json::to_string).transpose()?;
         let mut tx = self.begin_relaxed_write().await?;
         let row = sqlx::query(
-            "UPDATE jobs SET lease_expires_at_ms = ?, progress = COALESCE(?, progress), updated_at = ?
-             WHERE id = ? AND status = 'running' AND lease_owner = ?
+            "UPDATE jobs SET lease_expires_at_ms = $1, progress = COALESCE($2, progress), updated_at = $3
+             WHERE id = $4 AND status = 'running' AND lease_owner = $5
              RETURNING cancel_requested",
         )
         .bind(now_ms() + lease_ms)
@@ -501,9 +503,9 @@ impl Store {
         let now = now_text();
         let mut tx = self.begin_write().await?;
         let n = sqlx::query(
-            "UPDATE jobs SET status = ?, error = ?, finished_at = ?, updated_at = ?,
+            "UPDATE jobs SET status = $1, error = $2, finished_at = $3, updated_at = $4,
                     lease_owner = NULL, lease_expires_at_ms = NULL
-             WHERE id = ? AND status = 'running' AND lease_owner = ?",
+             WHERE id = $5 AND status = 'running' AND lease_owner = $6",
         )
         .bind(status.as_str())
         .bind(error)
@@ -531,10 +533,10 @@ impl Store {
             "UPDATE jobs SET
                     status = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'queued' END,
                     error = CASE WHEN cancel_requested = 1 THEN 'cancelled by request' ELSE error END,
-                    finished_at = CASE WHEN cancel_requested = 1 THEN ?1 ELSE finished_at END,
-                    attempts = MAX(attempts - 1, 0), updated_at = ?1,
+                    finished_at = CASE WHEN cancel_requested = 1 THEN $1 ELSE finished_at END,
+                    attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END, updated_at = $1,
                     lease_owner = NULL, lease_expires_at_ms = NULL
-             WHERE id = ?2 AND status = 'running' AND lease_owner = ?3",
+             WHERE id = $2 AND status = 'running' AND lease_owner = $3",
         )
         .bind(&now)
         .bind(id.to_string())
@@ -555,8 +557,8 @@ impl Store {
         let mut tx = self.begin_write().await?;
         sqlx::query(
             "UPDATE jobs SET status = 'cancelled', error = 'cancelled by request',
-                    finished_at = ?1, updated_at = ?1, lease_owner = NULL, lease_expires_at_ms = NULL
-             WHERE status = 'running' AND lease_expires_at_ms < ?2 AND cancel_requested = 1",
+                    finished_at = $1, updated_at = $1, lease_owner = NULL, lease_expires_at_ms = NULL
+             WHERE status = 'running' AND lease_expires_at_ms < $2 AND cancel_requested = 1",
         )
         .bind(&now)
         .bind(now_ms)
@@ -565,8 +567,8 @@ impl Store {
         let failed = sqlx::query(
             "UPDATE jobs SET status = 'failed',
                     error = 'lease expired ' || attempts || ' times (worker lost); giving up after ' || max_attempts || ' attempts',
-                    finished_at = ?, updated_at = ?, lease_owner = NULL, lease_expires_at_ms = NULL
-             WHERE status = 'running' AND lease_expires_at_ms < ? AND attempts >= max_attempts
+                    finished_at = $1, updated_at = $2, lease_owner = NULL, lease_expires_at_ms = NULL
+             WHERE status = 'running' AND lease_expires_at_ms < $3 AND attempts >= max_attempts
              RETURNING id",
         )
         .bind(&now)
@@ -575,15 +577,15 @@ impl Store {
         .fetch_all(&mut *tx)
         .await?;
         let requeued = sqlx::query(
-            "UPDATE jobs SET status = 'queued', updated_at = ?, lease_owner = NULL, lease_expires_at_ms = NULL
-             WHERE status = 'running' AND lease_expires_at_ms < ?
+            "UPDATE jobs SET status = 'queued', updated_at = $1, lease_owner = NULL, lease_expires_at_ms = NULL
+             WHERE status = 'running' AND lease_expires_at_ms < $2
              RETURNING id",
         )
         .bind(&now)
         .bind(now_ms)
         .fetch_all(&mut *tx)
         .await?;
-        let ids = |rows: Vec<SqliteRow>| -> StoreResult<Vec<Uuid>> {
+        let ids = |rows: Vec<AnyRow>| -> StoreResult<Vec<Uuid>> {
             rows.iter()
                 .map(|r| parse_uuid(r.try_get::<&str, _>("id")?))
                 .collect()
@@ -605,7 +607,7 @@ impl Store {
     pub async fn cancel_job(&self, id: Uuid) -> StoreResult<Job> {
         let now = now_text();
         let mut tx = self.begin_write().await?;
-        let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
+        let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = $1")
             .bind(id.to_string())
             .fetch_optional(&mut *tx)
             .await?;
@@ -617,7 +619,7 @@ impl Store {
             Some(JobStatus::Queued) => {
                 sqlx::query(
                     "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, error = 'cancelled by request',
-                            finished_at = ?, updated_at = ? WHERE id = ?",
+                            finished_at = $1, updated_at = $2 WHERE id = $3",
                 )
                 .bind(&now)
                 .bind(&now)
@@ -628,11 +630,11 @@ impl Store {
             Some(JobStatus::Running) => {
                 // Parked (no lease): no worker would see the flag.
                 sqlx::query(
-                    "UPDATE jobs SET cancel_requested = 1, updated_at = ?1,
+                    "UPDATE jobs SET cancel_requested = 1, updated_at = $1,
                             status = CASE WHEN lease_owner IS NULL THEN 'cancelled' ELSE status END,
                             error = CASE WHEN lease_owner IS NULL THEN 'cancelled by request' ELSE error END,
-                            finished_at = CASE WHEN lease_owner IS NULL THEN ?1 ELSE finished_at END
-                     WHERE id = ?2",
+                            finished_at = CASE WHEN lease_owner IS NULL THEN $1 ELSE finished_at END
+                     WHERE id = $2",
                 )
                 .bind(&now)
                 .bind(id.to_string())
@@ -657,7 +659,7 @@ impl Store {
 
     pub async fn get_job(&self, id: Uuid) -> StoreResult<Job> {
         from_row(
-            &super::fetch_by_id(self.pool(), "SELECT * FROM jobs WHERE id = ?", "job", id).await?,
+            &super::fetch_by_id(self.pool(), "SELECT * FROM jobs WHERE id = $1", "job", id).await?,
         )
     }
 
@@ -679,10 +681,10 @@ impl Store {
             Parent::Of(p) => (Some(p.to_string()), false),
         };
         let rows = sqlx::query(
-            "SELECT * FROM jobs WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
-                AND (?3 IS NULL OR id < ?3) AND (?5 IS NULL OR updated_at >= ?5)
-                AND (?6 IS NULL OR parent_id = ?6) AND (NOT ?7 OR parent_id IS NULL)
-                ORDER BY id DESC LIMIT ?4",
+            "SELECT * FROM jobs WHERE ($1 IS NULL OR status = $1) AND ($2 IS NULL OR kind = $2)
+                AND ($3 IS NULL OR id < $3) AND ($5 IS NULL OR updated_at >= $5)
+                AND ($6 IS NULL OR parent_id = $6) AND (NOT $7 OR parent_id IS NULL)
+                ORDER BY id DESC LIMIT $4",
         )
         .bind(status.map(JobStatus::as_str))
         .bind(kind)
@@ -704,7 +706,7 @@ impl Store {
     pub async fn delete_job(&self, id: Uuid) -> StoreResult<()> {
         let mut tx = self.begin_write().await?;
         let key = id.to_string();
-        let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
+        let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = $1")
             .bind(&key)
             .fetch_optional(&mut *tx)
             .await?;
@@ -725,7 +727,7 @@ impl Store {
             ("studies", "study"),
         ] {
             let owner: Option<String> =
-                sqlx::query_scalar(&format!("SELECT id FROM {table} WHERE job_id = ? LIMIT 1"))
+                sqlx::query_scalar(&format!("SELECT id FROM {table} WHERE job_id = $1 LIMIT 1"))
                     .bind(&key)
                     .fetch_optional(&mut *tx)
                     .await?;
@@ -735,11 +737,11 @@ impl Store {
                 )));
             }
         }
-        sqlx::query("UPDATE policies SET job_id = NULL WHERE job_id = ?")
+        sqlx::query("UPDATE policies SET job_id = NULL WHERE job_id = $1")
             .bind(&key)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("DELETE FROM jobs WHERE id = ?")
+        sqlx::query("DELETE FROM jobs WHERE id = $1")
             .bind(&key)
             .execute(&mut *tx)
             .await?;
@@ -770,5 +772,5 @@ impl Store {
 /// The job `id` as a write transaction sees it (before its commit, no worker
 /// can have claimed its job).
 pub async fn get_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Job> {
-    from_row(&super::fetch_by_id(&mut **tx, "SELECT * FROM jobs WHERE id = ?", "job", id).await?)
+    from_row(&super::fetch_by_id(&mut **tx, "SELECT * FROM jobs WHERE id = $1", "job", id).await?)
 }

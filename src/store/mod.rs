@@ -1,12 +1,37 @@
-//! SQLite storage: one [`Store`] holding the pool, and one repository module
-//! per resource. All SQL of the service lives here (runtime `sqlx::query`,
-//! no compile-time macros, so building needs no database).
+//! Storage: one [`Store`] holding the pool, and one repository module per
+//! resource. All SQL of the service lives here (runtime `sqlx::query`, no
+//! compile-time macros, so building needs no database).
 //!
-//! Durability: WAL journal with `synchronous = FULL`, so a write that has been
-//! acknowledged (its transaction committed) survives `kill -9` and power loss.
-//! Every write transaction starts with `BEGIN IMMEDIATE`: it takes the write
-//! lock up front, so two writers never deadlock upgrading read locks (the
-//! SQLITE_BUSY that `BEGIN DEFERRED` can raise).
+//! # Two backends, one set of statements
+//!
+//! The URL picks the backend ([`Backend`]): `sqlite:…` (the embedded
+//! default, one machine) or `postgres://…` (a database many machines
+//! share, issue 15). Both run behind sqlx's `Any` driver, so each
+//! repository has ONE statement per query, not a copy per backend: the
+//! schema already stores only what `Any` carries (ids and timestamps as
+//! TEXT, numbers as 64-bit integers and doubles, matrices as byte
+//! blobs, JSON as TEXT), and the statements use `$N` placeholders, which
+//! PostgreSQL numbers natively and sqlx-sqlite binds by number too
+//! (`$1` twice is one argument). An enum of two typed pools would have
+//! needed every query written (or macro-expanded) twice and every row
+//! decoded twice; `Any` costs one copy of each row into its own value
+//! type, small next to the queries. What must differ is named in
+//! [`Backend`] and in [`Store::begin_write`]: the write transaction's
+//! start, the claim's `FOR UPDATE SKIP LOCKED`, one string aggregate.
+//! The schemas live in `migrations/sqlite` (unchanged files, so the
+//! checksums sqlx recorded in existing databases still match) and
+//! `migrations/postgres` (the same versions, PostgreSQL types: BIGINT,
+//! DOUBLE PRECISION, BYTEA, ids in the "C" collation so they sort as in
+//! SQLite, and an identity column `rowid` where SQLite's implicit one
+//! orders rows).
+//!
+//! # SQLite
+//!
+//! Durability: WAL journal with `synchronous = FULL`, so a write that has
+//! been acknowledged (its transaction committed) survives `kill -9` and
+//! power loss. Every write transaction starts with `BEGIN IMMEDIATE`: it
+//! takes the write lock up front, so two writers never deadlock upgrading
+//! read locks (the SQLITE_BUSY that `BEGIN DEFERRED` can raise).
 //!
 //! Write latency: the writers of this process take turns on an async FIFO
 //! lock ([`Store::begin_write`]) before they take a connection, so a write
@@ -21,6 +46,26 @@
 //! makes them durable too. Power loss can only lose such progress and
 //! lease extensions written after the last acknowledged write (the WAL is
 //! a log: what survives is a prefix), never an acknowledged write.
+//!
+//! # PostgreSQL
+//!
+//! Every write transaction is `BEGIN` (READ COMMITTED) followed by
+//! `pg_advisory_xact_lock` on one key ([`PG_WRITE_LOCK`]), held until
+//! its commit or rollback: the writers of every process on every machine
+//! take turns, exactly as SQLite's `BEGIN IMMEDIATE` makes them, so each
+//! repository's read-check-write (in-use checks of deletions, the
+//! cancel-or-complete race, the last child waking its parent) stays
+//! atomic without re-arguing each one under a weaker isolation; every
+//! statement after the lock sees every write committed before it. Reads
+//! outside write transactions never wait (MVCC). The claim is also
+//! `FOR UPDATE SKIP LOCKED`, so it stays correct on its own should the
+//! claim ever leave the shared turn. The FIFO turn of this process is
+//! kept (it queues this process's writers before they hold a pooled
+//! connection). Commits are durable with PostgreSQL's defaults (`fsync`,
+//! `synchronous_commit = on`); relaxed writes set `synchronous_commit =
+//! off` for their transaction (the analogue of SQLite's `NORMAL`: the
+//! commit does not wait for its WAL flush; the next acknowledged commit
+//! flushes the WAL up to itself, this one included).
 
 pub mod datasets;
 pub mod experiments;
@@ -36,12 +81,13 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use chrono::{DateTime, SecondsFormat, Utc};
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{Sqlite, SqliteConnection, SqlitePool, Transaction};
+use sqlx::any::{AnyConnectOptions, AnyPoolOptions, AnyRow};
+use sqlx::error::ErrorKind;
+use sqlx::{Any, AnyConnection, AnyPool, Transaction};
 use thiserror::Error;
 use tokio::sync::{Mutex, OwnedMutexGuard};
 
-/// Errors of the storage layer.
+/// Errors of the storage layer (both backends' errors map into it).
 #[derive(Debug, Error)]
 pub enum StoreError {
     #[error("{what} {id} not found")]
@@ -54,10 +100,34 @@ pub enum StoreError {
     CancelRequested(uuid::Uuid),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    #[error("unsupported database URL {0:?}: use sqlite:… or postgres://…")]
+    UnsupportedUrl(String),
     #[error(transparent)]
-    Sqlx(#[from] sqlx::Error),
+    Sqlx(sqlx::Error),
     #[error(transparent)]
     Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+impl From<sqlx::Error> for StoreError {
+    /// A unique or foreign-key violation (SQLite's or PostgreSQL's) is a
+    /// conflict with what is stored, not a failure of the store.
+    fn from(e: sqlx::Error) -> Self {
+        if let Some(db) = e.as_database_error() {
+            match db.kind() {
+                ErrorKind::UniqueViolation => {
+                    return StoreError::Conflict(format!("already stored: {}", db.message()));
+                }
+                ErrorKind::ForeignKeyViolation => {
+                    return StoreError::Conflict(format!(
+                        "refers to a missing or still referenced row: {}",
+                        db.message()
+                    ));
+                }
+                _ => {}
+            }
+        }
+        StoreError::Sqlx(e)
+    }
 }
 
 impl From<serde_json::Error> for StoreError {
@@ -68,13 +138,57 @@ impl From<serde_json::Error> for StoreError {
 
 pub type StoreResult<T> = Result<T, StoreError>;
 
-/// A write transaction (started with `BEGIN IMMEDIATE`) holding this
-/// process's write turn until it is committed, rolled back or dropped
-/// (a dropped one rolls back). Derefs to the connection, like sqlx's
-/// `Transaction`.
+/// Which database a [`Store`] runs on, and the few places where their SQL
+/// differs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+impl Backend {
+    /// The backend a database URL names: `postgres://` or `postgresql://`
+    /// is PostgreSQL; `sqlite:…` and (as before) a bare file path SQLite;
+    /// any other `scheme://` is refused.
+    pub fn of_url(url: &str) -> StoreResult<Self> {
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            Ok(Backend::Postgres)
+        } else if url.starts_with("sqlite:") || !url.contains("://") {
+            Ok(Backend::Sqlite)
+        } else {
+            Err(StoreError::UnsupportedUrl(url.to_string()))
+        }
+    }
+
+    /// What follows the claim's `SELECT … LIMIT 1` of the oldest queued job.
+    pub(crate) fn claim_lock(self) -> &'static str {
+        match self {
+            Backend::Sqlite => "",
+            Backend::Postgres => " FOR UPDATE SKIP LOCKED",
+        }
+    }
+
+    /// The aggregate joining the texts of `expr` with newlines.
+    pub(crate) fn lines_agg(self, expr: &str) -> String {
+        match self {
+            Backend::Sqlite => format!("group_concat({expr}, char(10))"),
+            Backend::Postgres => format!("string_agg({expr}, chr(10))"),
+        }
+    }
+}
+
+/// The PostgreSQL advisory lock every write transaction holds (the ASCII of
+/// "pilcod"): one writer at a time across all processes sharing the database.
+pub const PG_WRITE_LOCK: i64 = 0x7069_6c63_6f64;
+
+/// A write transaction (started with `BEGIN IMMEDIATE` on SQLite, holding
+/// [`PG_WRITE_LOCK`] on PostgreSQL) holding this process's write turn until
+/// it is committed, rolled back or dropped (a dropped one rolls back).
+/// Derefs to the connection, like sqlx's `Transaction`.
 #[derive(Debug)]
 pub struct WriteTx {
-    tx: Transaction<'static, Sqlite>,
+    tx: Transaction<'static, Any>,
+    backend: Backend,
     // Dropped after `tx` (fields drop in order): the rollback of a
     // dropped transaction is queued on its connection before the next
     // writer gets the turn.
@@ -89,30 +203,34 @@ impl WriteTx {
     pub async fn rollback(self) -> Result<(), sqlx::Error> {
         self.tx.rollback().await
     }
+
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
 }
 
 impl Deref for WriteTx {
-    type Target = SqliteConnection;
-    fn deref(&self) -> &SqliteConnection {
+    type Target = AnyConnection;
+    fn deref(&self) -> &AnyConnection {
         &self.tx
     }
 }
 
 impl DerefMut for WriteTx {
-    fn deref_mut(&mut self) -> &mut SqliteConnection {
+    fn deref_mut(&mut self) -> &mut AnyConnection {
         &mut self.tx
     }
 }
 
-/// The one row `sql` selects (with the id as its only `?`), from the pool
-/// or inside a write transaction (which sees its own uncommitted rows);
-/// `NotFound` naming `what` if there is none.
-pub(crate) async fn fetch_by_id<'e, E: sqlx::SqliteExecutor<'e>>(
+/// The one row `sql` selects (with the id as its only parameter), from the
+/// pool or inside a write transaction (which sees its own uncommitted
+/// rows); `NotFound` naming `what` if there is none.
+pub(crate) async fn fetch_by_id<'e, E: sqlx::Executor<'e, Database = Any>>(
     ex: E,
     sql: &str,
     what: &'static str,
     id: uuid::Uuid,
-) -> StoreResult<sqlx::sqlite::SqliteRow> {
+) -> StoreResult<AnyRow> {
     sqlx::query(sql)
         .bind(id.to_string())
         .fetch_optional(ex)
@@ -123,64 +241,133 @@ pub(crate) async fn fetch_by_id<'e, E: sqlx::SqliteExecutor<'e>>(
         })
 }
 
-/// The database: a connection pool over one SQLite file, the writers'
-/// turn, and the connection of relaxed (progress) writes.
+/// The database: a connection pool, the writers' turn, and the pool of
+/// relaxed (progress) writes (SQLite: a connection of its own; PostgreSQL:
+/// the same pool).
 #[derive(Debug, Clone)]
 pub struct Store {
-    pool: SqlitePool,
-    relaxed: SqlitePool,
+    pool: AnyPool,
+    relaxed: AnyPool,
     turn: Arc<Mutex<()>>,
+    backend: Backend,
+}
+
+/// The SQLite URL as the `Any` driver opens it: creating a missing file
+/// (today's `create_if_missing`) unless the URL names a mode itself.
+fn sqlite_url(url: &str) -> String {
+    let url = if url.starts_with("sqlite:") {
+        url.to_string()
+    } else {
+        format!("sqlite://{url}")
+    };
+    if url.contains(":memory:") || url.contains("mode=") {
+        return url;
+    }
+    let sep = if url.contains('?') { '&' } else { '?' };
+    format!("{url}{sep}mode=rwc")
+}
+
+/// The pragmas every SQLite connection starts with (`synchronous` FULL,
+/// or NORMAL for the relaxed connection).
+async fn sqlite_pragmas(conn: &mut AnyConnection, synchronous: &str) -> Result<(), sqlx::Error> {
+    for pragma in [
+        "PRAGMA foreign_keys = ON".to_string(),
+        "PRAGMA busy_timeout = 30000".to_string(),
+        "PRAGMA journal_mode = WAL".to_string(),
+        format!("PRAGMA synchronous = {synchronous}"),
+    ] {
+        sqlx::query(&pragma).execute(&mut *conn).await?;
+    }
+    Ok(())
 }
 
 impl Store {
-    /// Opens (creating if missing) and migrates the database at `url`.
+    /// Opens (creating if missing, for SQLite) and migrates the database at
+    /// `url`: `sqlite:…` or `postgres://…`.
     pub async fn connect(url: &str) -> StoreResult<Self> {
-        let options = SqliteConnectOptions::from_str(url)?
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Full)
-            .foreign_keys(true)
-            .busy_timeout(Duration::from_secs(30));
-        let pool = SqlitePoolOptions::new()
-            .max_connections(8)
-            .min_connections(1)
-            .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options.clone())
-            .await?;
-        sqlx::migrate!("./migrations").run(&pool).await?;
-        let relaxed = SqlitePoolOptions::new()
-            .max_connections(1)
-            .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options.synchronous(SqliteSynchronous::Normal))
-            .await?;
+        sqlx::any::install_default_drivers();
+        let backend = Backend::of_url(url)?;
+        let (pool, relaxed) = match backend {
+            Backend::Sqlite => {
+                let options = AnyConnectOptions::from_str(&sqlite_url(url))?;
+                let pool = AnyPoolOptions::new()
+                    .max_connections(8)
+                    .min_connections(1)
+                    .acquire_timeout(Duration::from_secs(30))
+                    .after_connect(|conn, _| Box::pin(sqlite_pragmas(conn, "FULL")))
+                    .connect_with(options.clone())
+                    .await?;
+                sqlx::migrate!("./migrations/sqlite").run(&pool).await?;
+                let relaxed = AnyPoolOptions::new()
+                    .max_connections(1)
+                    .acquire_timeout(Duration::from_secs(30))
+                    .after_connect(|conn, _| Box::pin(sqlite_pragmas(conn, "NORMAL")))
+                    .connect_with(options)
+                    .await?;
+                (pool, relaxed)
+            }
+            Backend::Postgres => {
+                let pool = AnyPoolOptions::new()
+                    .max_connections(8)
+                    .min_connections(1)
+                    .acquire_timeout(Duration::from_secs(30))
+                    .connect_with(AnyConnectOptions::from_str(url)?)
+                    .await?;
+                sqlx::migrate!("./migrations/postgres").run(&pool).await?;
+                (pool.clone(), pool)
+            }
+        };
         Ok(Self {
             pool,
             relaxed,
             turn: Arc::new(Mutex::new(())),
+            backend,
         })
     }
 
-    pub fn pool(&self) -> &SqlitePool {
+    pub fn pool(&self) -> &AnyPool {
         &self.pool
+    }
+
+    pub fn backend(&self) -> Backend {
+        self.backend
     }
 
     /// Starts a write transaction holding the write lock from its first
     /// statement, once the writes queued before it are done (FIFO).
     pub async fn begin_write(&self) -> StoreResult<WriteTx> {
-        let turn = self.turn.clone().lock_owned().await;
-        Ok(WriteTx {
-            tx: self.pool.begin_with("BEGIN IMMEDIATE").await?,
-            _turn: turn,
-        })
+        self.begin_on(&self.pool, false).await
     }
 
-    /// As [`Store::begin_write`], committed with `synchronous = NORMAL`
-    /// (no fsync of its own; durable with the next acknowledged write):
-    /// only for what a crash may lose, a job's heartbeat and progress.
+    /// As [`Store::begin_write`], committed without waiting for its own
+    /// flush (SQLite `synchronous = NORMAL`, PostgreSQL `synchronous_commit
+    /// = off`; durable with the next acknowledged write): only for what a
+    /// crash may lose, a job's heartbeat and progress.
     pub async fn begin_relaxed_write(&self) -> StoreResult<WriteTx> {
+        self.begin_on(&self.relaxed, true).await
+    }
+
+    async fn begin_on(&self, pool: &AnyPool, relaxed: bool) -> StoreResult<WriteTx> {
         let turn = self.turn.clone().lock_owned().await;
+        let tx = match self.backend {
+            Backend::Sqlite => pool.begin_with("BEGIN IMMEDIATE").await?,
+            Backend::Postgres => {
+                let mut tx = pool.begin().await?;
+                if relaxed {
+                    sqlx::query("SET LOCAL synchronous_commit = off")
+                        .execute(&mut *tx)
+                        .await?;
+                }
+                sqlx::query("SELECT 1 FROM (SELECT pg_advisory_xact_lock($1)) AS turn")
+                    .bind(PG_WRITE_LOCK)
+                    .execute(&mut *tx)
+                    .await?;
+                tx
+            }
+        };
         Ok(WriteTx {
-            tx: self.relaxed.begin_with("BEGIN IMMEDIATE").await?,
+            tx,
+            backend: self.backend,
             _turn: turn,
         })
     }
@@ -201,7 +388,7 @@ impl Store {
             return false;
         };
         let wrote = sqlx::query(
-            "INSERT INTO readiness_probe (id, checked_at) VALUES (1, ?)
+            "INSERT INTO readiness_probe (id, checked_at) VALUES (1, $1)
              ON CONFLICT (id) DO UPDATE SET checked_at = excluded.checked_at",
         )
         .bind(now_text())
@@ -309,11 +496,11 @@ async fn refuse_if_in_use(
 async fn delete_finished_jobs(tx: &mut WriteTx, ids: &[String]) -> StoreResult<()> {
     for id in ids {
         sqlx::query(
-            "DELETE FROM jobs WHERE id = ?1 AND status NOT IN ('queued', 'running')
-                AND NOT EXISTS (SELECT 1 FROM models WHERE job_id = ?1)
-                AND NOT EXISTS (SELECT 1 FROM policies WHERE job_id = ?1)
-                AND NOT EXISTS (SELECT 1 FROM experiments WHERE job_id = ?1)
-                AND NOT EXISTS (SELECT 1 FROM studies WHERE job_id = ?1)",
+            "DELETE FROM jobs WHERE id = $1 AND status NOT IN ('queued', 'running')
+                AND NOT EXISTS (SELECT 1 FROM models WHERE job_id = $1)
+                AND NOT EXISTS (SELECT 1 FROM policies WHERE job_id = $1)
+                AND NOT EXISTS (SELECT 1 FROM experiments WHERE job_id = $1)
+                AND NOT EXISTS (SELECT 1 FROM studies WHERE job_id = $1)",
         )
         .bind(id)
         .execute(&mut **tx)

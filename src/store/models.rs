@@ -6,7 +6,7 @@
 
 use chrono::{DateTime, Utc};
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::jobs::JobStatus;
@@ -46,13 +46,13 @@ impl Model {
     }
 }
 
-pub(crate) fn json_col(row: &SqliteRow, col: &str) -> StoreResult<Option<serde_json::Value>> {
+pub(crate) fn json_col(row: &AnyRow, col: &str) -> StoreResult<Option<serde_json::Value>> {
     row.try_get::<Option<String>, _>(col)?
         .map(|s| serde_json::from_str(&s).map_err(StoreError::from))
         .transpose()
 }
 
-fn from_row(row: &SqliteRow) -> StoreResult<Model> {
+fn from_row(row: &AnyRow) -> StoreResult<Model> {
     let job_status: Option<String> = row.try_get("job_status")?;
     Ok(Model {
         id: parse_uuid(row.try_get::<&str, _>("id")?)?,
@@ -87,7 +87,7 @@ pub async fn insert_tx(
     let now = now_text();
     sqlx::query(
         "INSERT INTO models (id, dataset_id, method, spec, params, metrics, job_id, created_at, updated_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(id.to_string())
     .bind(dataset_id.to_string())
@@ -110,14 +110,15 @@ pub async fn set_trained_tx(
     params: &serde_json::Value,
     metrics: &serde_json::Value,
 ) -> StoreResult<()> {
-    let n = sqlx::query("UPDATE models SET params = ?, metrics = ?, updated_at = ? WHERE id = ?")
-        .bind(serde_json::to_string(params)?)
-        .bind(serde_json::to_string(metrics)?)
-        .bind(now_text())
-        .bind(id.to_string())
-        .execute(&mut **tx)
-        .await?
-        .rows_affected();
+    let n =
+        sqlx::query("UPDATE models SET params = $1, metrics = $2, updated_at = $3 WHERE id = $4")
+            .bind(serde_json::to_string(params)?)
+            .bind(serde_json::to_string(metrics)?)
+            .bind(now_text())
+            .bind(id.to_string())
+            .execute(&mut **tx)
+            .await?
+            .rows_affected();
     if n == 1 {
         Ok(())
     } else {
@@ -130,7 +131,7 @@ pub async fn set_trained_tx(
 
 /// Links a model to the job that trains it.
 pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
-    sqlx::query("UPDATE models SET job_id = ?, updated_at = ? WHERE id = ?")
+    sqlx::query("UPDATE models SET job_id = $1, updated_at = $2 WHERE id = $3")
         .bind(job_id.to_string())
         .bind(now_text())
         .bind(id.to_string())
@@ -147,7 +148,7 @@ impl Store {
         from_row(
             &super::fetch_by_id(
                 self.pool(),
-                &format!("{SELECT} WHERE m.id = ?"),
+                &format!("{SELECT} WHERE m.id = $1"),
                 "model",
                 id,
             )
@@ -163,8 +164,8 @@ impl Store {
         page: &PageRequest,
     ) -> StoreResult<Page<Model>> {
         let rows = sqlx::query(&format!(
-            "{SELECT} WHERE (?1 IS NULL OR m.dataset_id = ?1) AND (?2 IS NULL OR m.method = ?2)
-                AND (?3 IS NULL OR m.id < ?3) ORDER BY m.id DESC LIMIT ?4"
+            "{SELECT} WHERE ($1 IS NULL OR m.dataset_id = $1) AND ($2 IS NULL OR m.method = $2)
+                AND ($3 IS NULL OR m.id < $3) ORDER BY m.id DESC LIMIT $4"
         ))
         .bind(dataset_id.map(|d| d.to_string()))
         .bind(method)
@@ -181,7 +182,7 @@ impl Store {
     pub async fn delete_model(&self, id: Uuid) -> StoreResult<()> {
         let mut tx = self.begin_write().await?;
         let key = id.to_string();
-        let exists: Option<String> = sqlx::query_scalar("SELECT id FROM models WHERE id = ?")
+        let exists: Option<String> = sqlx::query_scalar("SELECT id FROM models WHERE id = $1")
             .bind(&key)
             .fetch_optional(&mut *tx)
             .await?;
@@ -194,21 +195,21 @@ impl Store {
         refuse_if_in_use(
             &mut tx,
             &format!("model {id}"),
-            "j.id IN (SELECT job_id FROM models WHERE id = ?1)
-             OR j.payload LIKE '%' || ?1 || '%'",
+            "j.id IN (SELECT job_id FROM models WHERE id = $1)
+             OR j.payload LIKE '%' || $1 || '%'",
             &key,
         )
         .await?;
         let jobs: Vec<String> = sqlx::query_scalar(
-            "SELECT job_id FROM models WHERE id = ?1 AND job_id IS NOT NULL
-             UNION SELECT job_id FROM policies WHERE model_id = ?1 AND job_id IS NOT NULL",
+            "SELECT job_id FROM models WHERE id = $1 AND job_id IS NOT NULL
+             UNION SELECT job_id FROM policies WHERE model_id = $1 AND job_id IS NOT NULL",
         )
         .bind(&key)
         .fetch_all(&mut *tx)
         .await?;
         for sql in [
-            "DELETE FROM policies WHERE model_id = ?",
-            "DELETE FROM models WHERE id = ?",
+            "DELETE FROM policies WHERE model_id = $1",
+            "DELETE FROM models WHERE id = $1",
         ] {
             sqlx::query(sql).bind(&key).execute(&mut *tx).await?;
         }
@@ -222,6 +223,6 @@ impl Store {
 /// can have claimed its job).
 pub async fn get_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Model> {
     from_row(
-        &super::fetch_by_id(&mut **tx, &format!("{SELECT} WHERE m.id = ?"), "model", id).await?,
+        &super::fetch_by_id(&mut **tx, &format!("{SELECT} WHERE m.id = $1"), "model", id).await?,
     )
 }

@@ -3,7 +3,7 @@
 
 use chrono::{DateTime, Utc};
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::models::json_col;
@@ -23,14 +23,14 @@ pub struct Policy {
     pub created_at: DateTime<Utc>,
 }
 
-fn opt_uuid(row: &SqliteRow, col: &str) -> StoreResult<Option<Uuid>> {
+fn opt_uuid(row: &AnyRow, col: &str) -> StoreResult<Option<Uuid>> {
     row.try_get::<Option<String>, _>(col)?
         .as_deref()
         .map(parse_uuid)
         .transpose()
 }
 
-fn from_row(row: &SqliteRow) -> StoreResult<Policy> {
+fn from_row(row: &AnyRow) -> StoreResult<Policy> {
     Ok(Policy {
         id: parse_uuid(row.try_get::<&str, _>("id")?)?,
         model_id: opt_uuid(row, "model_id")?,
@@ -54,7 +54,7 @@ pub async fn insert_tx(
     let id = Uuid::now_v7();
     sqlx::query(
         "INSERT INTO policies (id, model_id, kind, params, summary, job_id, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7)",
     )
     .bind(id.to_string())
     .bind(model_id.map(|m| m.to_string()))
@@ -77,8 +77,8 @@ impl Store {
         page: &PageRequest,
     ) -> StoreResult<Page<Policy>> {
         let rows = sqlx::query(
-            "SELECT * FROM policies WHERE (?1 IS NULL OR model_id = ?1) AND (?2 IS NULL OR kind = ?2)
-                AND (?3 IS NULL OR id < ?3) ORDER BY id DESC LIMIT ?4",
+            "SELECT * FROM policies WHERE ($1 IS NULL OR model_id = $1) AND ($2 IS NULL OR kind = $2)
+                AND ($3 IS NULL OR id < $3) ORDER BY id DESC LIMIT $4",
         )
         .bind(model_id.map(|m| m.to_string()))
         .bind(kind)
@@ -96,7 +96,7 @@ impl Store {
         let mut tx = self.begin_write().await?;
         let key = id.to_string();
         let job: Option<Option<String>> =
-            sqlx::query_scalar("SELECT job_id FROM policies WHERE id = ?")
+            sqlx::query_scalar("SELECT job_id FROM policies WHERE id = $1")
                 .bind(&key)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -109,11 +109,11 @@ impl Store {
         refuse_if_in_use(
             &mut tx,
             &format!("policy {id}"),
-            "j.payload LIKE '%' || ?1 || '%'",
+            "j.payload LIKE '%' || $1 || '%'",
             &key,
         )
         .await?;
-        sqlx::query("DELETE FROM policies WHERE id = ?")
+        sqlx::query("DELETE FROM policies WHERE id = $1")
             .bind(&key)
             .execute(&mut *tx)
             .await?;
@@ -123,7 +123,7 @@ impl Store {
     }
 
     pub async fn get_policy(&self, id: Uuid) -> StoreResult<Policy> {
-        let row = sqlx::query("SELECT * FROM policies WHERE id = ?")
+        let row = sqlx::query("SELECT * FROM policies WHERE id = $1")
             .bind(id.to_string())
             .fetch_optional(self.pool())
             .await?

@@ -3,7 +3,7 @@
 
 use chrono::{DateTime, Utc};
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::{
@@ -82,7 +82,7 @@ pub struct Rollout {
     pub data: RolloutData,
 }
 
-fn meta_from_row(row: &SqliteRow) -> StoreResult<RolloutMeta> {
+fn meta_from_row(row: &AnyRow) -> StoreResult<RolloutMeta> {
     Ok(RolloutMeta {
         id: parse_uuid(row.try_get::<&str, _>("id")?)?,
         dataset_id: parse_uuid(row.try_get::<&str, _>("dataset_id")?)?,
@@ -93,7 +93,7 @@ fn meta_from_row(row: &SqliteRow) -> StoreResult<RolloutMeta> {
     })
 }
 
-fn data_from_row(row: &SqliteRow, state_dim: usize, action_dim: usize) -> StoreResult<RolloutData> {
+fn data_from_row(row: &AnyRow, state_dim: usize, action_dim: usize) -> StoreResult<RolloutData> {
     let kind: String = row.try_get("kind")?;
     let n = row.try_get::<i64, _>("n_transitions")? as usize;
     let states: Vec<u8> = row.try_get("states")?;
@@ -195,7 +195,7 @@ async fn insert_blobs_tx(
     let (kind, n_transitions) = (b.kind, b.n_transitions);
     sqlx::query(
         "INSERT INTO rollouts (id, dataset_id, kind, n_transitions, states, actions, next_states, source, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(id.to_string())
     .bind(dataset_id.to_string())
@@ -237,7 +237,7 @@ impl Store {
     pub async fn list_rollouts(&self, dataset_id: Uuid) -> StoreResult<Vec<RolloutMeta>> {
         let rows = sqlx::query(
             "SELECT id, dataset_id, kind, n_transitions, source, created_at FROM rollouts
-             WHERE dataset_id = ? ORDER BY rowid",
+             WHERE dataset_id = $1 ORDER BY rowid",
         )
         .bind(dataset_id.to_string())
         .fetch_all(self.pool())
@@ -253,7 +253,7 @@ impl Store {
     ) -> StoreResult<Page<RolloutMeta>> {
         let rows = sqlx::query(
             "SELECT id, dataset_id, kind, n_transitions, source, created_at FROM rollouts
-             WHERE dataset_id = ?1 AND (?2 IS NULL OR id < ?2) ORDER BY id DESC LIMIT ?3",
+             WHERE dataset_id = $1 AND ($2 IS NULL OR id < $2) ORDER BY id DESC LIMIT $3",
         )
         .bind(dataset_id.to_string())
         .bind(page.before())
@@ -269,7 +269,7 @@ impl Store {
     pub async fn delete_rollout(&self, dataset_id: Uuid, id: Uuid) -> StoreResult<()> {
         let mut tx = self.begin_write().await?;
         let user: Option<String> = sqlx::query_scalar(
-            "SELECT id FROM models WHERE dataset_id = ? AND spec LIKE '%' || ? || '%' LIMIT 1",
+            "SELECT id FROM models WHERE dataset_id = $1 AND spec LIKE '%' || $2 || '%' LIMIT 1",
         )
         .bind(dataset_id.to_string())
         .bind(id.to_string())
@@ -280,7 +280,7 @@ impl Store {
                 "rollout {id} is training data of model {m}; delete the model first"
             )));
         }
-        let n = sqlx::query("DELETE FROM rollouts WHERE dataset_id = ? AND id = ?")
+        let n = sqlx::query("DELETE FROM rollouts WHERE dataset_id = $1 AND id = $2")
             .bind(dataset_id.to_string())
             .bind(id.to_string())
             .execute(&mut *tx)
@@ -298,7 +298,7 @@ impl Store {
 
     pub async fn get_rollout(&self, dataset_id: Uuid, id: Uuid) -> StoreResult<Rollout> {
         let ds = self.get_dataset(dataset_id).await?;
-        let row = sqlx::query("SELECT * FROM rollouts WHERE dataset_id = ? AND id = ?")
+        let row = sqlx::query("SELECT * FROM rollouts WHERE dataset_id = $1 AND id = $2")
             .bind(dataset_id.to_string())
             .bind(id.to_string())
             .fetch_optional(self.pool())
@@ -321,7 +321,7 @@ impl Store {
         rollout_ids: Option<&[Uuid]>,
     ) -> StoreResult<Transitions> {
         let ds = self.get_dataset(dataset_id).await?;
-        let rows = sqlx::query("SELECT * FROM rollouts WHERE dataset_id = ? ORDER BY rowid")
+        let rows = sqlx::query("SELECT * FROM rollouts WHERE dataset_id = $1 ORDER BY rowid")
             .bind(dataset_id.to_string())
             .fetch_all(self.pool())
             .await?;

@@ -3,14 +3,14 @@
 
 use chrono::{DateTime, Utc};
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::jobs::JobStatus;
 use super::models::json_col;
 use super::{
-    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
-    parse_time, parse_uuid, refuse_if_in_use,
+    Backend, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs,
+    now_text, parse_time, parse_uuid, refuse_if_in_use,
 };
 
 #[derive(Debug, Clone, PartialEq)]
@@ -27,7 +27,7 @@ pub struct Study {
     pub updated_at: DateTime<Utc>,
 }
 
-fn from_row(row: &SqliteRow) -> StoreResult<Study> {
+fn from_row(row: &AnyRow) -> StoreResult<Study> {
     let job_id: Option<String> = row.try_get("job_id")?;
     let job_status: Option<String> = row.try_get("job_status")?;
     let figures: Option<String> = row.try_get("figures")?;
@@ -52,7 +52,7 @@ fn from_row(row: &SqliteRow) -> StoreResult<Study> {
 pub async fn insert_tx(tx: &mut WriteTx, spec: &serde_json::Value) -> StoreResult<Uuid> {
     let id = Uuid::now_v7();
     let now = now_text();
-    sqlx::query("INSERT INTO studies (id, spec, created_at, updated_at) VALUES (?, ?, ?, ?)")
+    sqlx::query("INSERT INTO studies (id, spec, created_at, updated_at) VALUES ($1, $2, $3, $4)")
         .bind(id.to_string())
         .bind(serde_json::to_string(spec)?)
         .bind(&now)
@@ -64,7 +64,7 @@ pub async fn insert_tx(tx: &mut WriteTx, spec: &serde_json::Value) -> StoreResul
 
 /// Links a study to the job that runs it.
 pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
-    sqlx::query("UPDATE studies SET job_id = ?, updated_at = ? WHERE id = ?")
+    sqlx::query("UPDATE studies SET job_id = $1, updated_at = $2 WHERE id = $3")
         .bind(job_id.to_string())
         .bind(now_text())
         .bind(id.to_string())
@@ -81,7 +81,7 @@ pub async fn set_result_tx(
     summary: &serde_json::Value,
     figures: &[(String, String)],
 ) -> StoreResult<()> {
-    let n = sqlx::query("UPDATE studies SET summary = ?, updated_at = ? WHERE id = ?")
+    let n = sqlx::query("UPDATE studies SET summary = $1, updated_at = $2 WHERE id = $3")
         .bind(serde_json::to_string(summary)?)
         .bind(now_text())
         .bind(id.to_string())
@@ -94,12 +94,12 @@ pub async fn set_result_tx(
             id: id.to_string(),
         });
     }
-    sqlx::query("DELETE FROM study_figures WHERE study_id = ?")
+    sqlx::query("DELETE FROM study_figures WHERE study_id = $1")
         .bind(id.to_string())
         .execute(&mut **tx)
         .await?;
     for (name, svg) in figures {
-        sqlx::query("INSERT INTO study_figures (study_id, name, svg) VALUES (?, ?, ?)")
+        sqlx::query("INSERT INTO study_figures (study_id, name, svg) VALUES ($1, $2, $3)")
             .bind(id.to_string())
             .bind(name)
             .bind(svg)
@@ -122,12 +122,12 @@ pub async fn insert_run_tx(
 ) -> StoreResult<bool> {
     let n = sqlx::query(
         "INSERT INTO study_runs (study_id, run, record, resumed, job_id, worker, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (study_id, run) DO NOTHING",
+         VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (study_id, run) DO NOTHING",
     )
     .bind(study.to_string())
     .bind(run as i64)
     .bind(serde_json::to_string(record)?)
-    .bind(resumed)
+    .bind(i64::from(resumed))
     .bind(job.map(|(id, _)| id.to_string()))
     .bind(job.map(|(_, w)| w))
     .bind(now_text())
@@ -140,7 +140,7 @@ pub async fn insert_run_tx(
 /// The stored runs of a study: (run index, resumed) in plan order.
 pub async fn stored_runs_tx(tx: &mut WriteTx, study: Uuid) -> StoreResult<Vec<(usize, bool)>> {
     let rows: Vec<(i64, i64)> =
-        sqlx::query_as("SELECT run, resumed FROM study_runs WHERE study_id = ? ORDER BY run")
+        sqlx::query_as("SELECT run, resumed FROM study_runs WHERE study_id = $1 ORDER BY run")
             .bind(study.to_string())
             .fetch_all(&mut **tx)
             .await?;
@@ -152,7 +152,7 @@ pub async fn stored_runs_tx(tx: &mut WriteTx, study: Uuid) -> StoreResult<Vec<(u
 
 /// How many runs of a study are stored, in the transaction that stores one.
 pub async fn count_runs_tx(tx: &mut WriteTx, study: Uuid) -> StoreResult<usize> {
-    let (n,): (i64,) = sqlx::query_as("SELECT COUNT(*) FROM study_runs WHERE study_id = ?")
+    let (n,): (i64,) = sqlx::query_as("SELECT COUNT(*) FROM study_runs WHERE study_id = $1")
         .bind(study.to_string())
         .fetch_one(&mut **tx)
         .await?;
@@ -169,18 +169,24 @@ pub struct StoredRun {
     pub imported: bool,
 }
 
-const SELECT: &str = "SELECT s.id, s.spec, s.summary, s.job_id, s.created_at, s.updated_at,
-        j.status AS job_status, j.error AS job_error,
-        (SELECT group_concat(f.name, char(10)) FROM study_figures f WHERE f.study_id = s.id)
-            AS figures
-    FROM studies s LEFT JOIN jobs j ON j.id = s.job_id";
+/// The studies with their job's status and their figures' names (one a
+/// line: the aggregate is the backend's).
+fn select(backend: Backend) -> String {
+    format!(
+        "SELECT s.id, s.spec, s.summary, s.job_id, s.created_at, s.updated_at,
+            j.status AS job_status, j.error AS job_error,
+            (SELECT {} FROM study_figures f WHERE f.study_id = s.id) AS figures
+        FROM studies s LEFT JOIN jobs j ON j.id = s.job_id",
+        backend.lines_agg("f.name")
+    )
+}
 
 impl Store {
     pub async fn get_study(&self, id: Uuid) -> StoreResult<Study> {
         from_row(
             &super::fetch_by_id(
                 self.pool(),
-                &format!("{SELECT} WHERE s.id = ?"),
+                &format!("{} WHERE s.id = $1", select(self.backend())),
                 "study",
                 id,
             )
@@ -195,8 +201,9 @@ impl Store {
         page: &PageRequest,
     ) -> StoreResult<Page<Study>> {
         let rows = sqlx::query(&format!(
-            "{SELECT} WHERE (?1 IS NULL OR j.status = ?1) AND (?2 IS NULL OR s.id < ?2)
-             ORDER BY s.id DESC LIMIT ?3"
+            "{} WHERE ($1 IS NULL OR j.status = $1) AND ($2 IS NULL OR s.id < $2)
+             ORDER BY s.id DESC LIMIT $3",
+            select(self.backend())
         ))
         .bind(status.map(JobStatus::as_str))
         .bind(page.before())
@@ -213,7 +220,7 @@ impl Store {
         let mut tx = self.begin_write().await?;
         let key = id.to_string();
         let job: Option<Option<String>> =
-            sqlx::query_scalar("SELECT job_id FROM studies WHERE id = ?")
+            sqlx::query_scalar("SELECT job_id FROM studies WHERE id = $1")
                 .bind(&key)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -226,15 +233,15 @@ impl Store {
         refuse_if_in_use(
             &mut tx,
             &format!("study {id}"),
-            "j.id IN (SELECT job_id FROM studies WHERE id = ?1)
-             OR j.parent_id IN (SELECT job_id FROM studies WHERE id = ?1)",
+            "j.id IN (SELECT job_id FROM studies WHERE id = $1)
+             OR j.parent_id IN (SELECT job_id FROM studies WHERE id = $1)",
             &key,
         )
         .await?;
         for sql in [
-            "DELETE FROM study_figures WHERE study_id = ?",
-            "DELETE FROM study_runs WHERE study_id = ?",
-            "DELETE FROM studies WHERE id = ?",
+            "DELETE FROM study_figures WHERE study_id = $1",
+            "DELETE FROM study_runs WHERE study_id = $1",
+            "DELETE FROM studies WHERE id = $1",
         ] {
             sqlx::query(sql).bind(&key).execute(&mut *tx).await?;
         }
@@ -245,7 +252,7 @@ impl Store {
 
     /// How many runs of a study are stored (a read, no write lock).
     pub async fn study_run_count(&self, id: Uuid) -> StoreResult<usize> {
-        let (n,): (i64,) = sqlx::query_as("SELECT COUNT(*) FROM study_runs WHERE study_id = ?")
+        let (n,): (i64,) = sqlx::query_as("SELECT COUNT(*) FROM study_runs WHERE study_id = $1")
             .bind(id.to_string())
             .fetch_one(self.pool())
             .await?;
@@ -255,8 +262,8 @@ impl Store {
     /// Every stored run of a study, in plan order.
     pub async fn study_runs(&self, id: Uuid) -> StoreResult<Vec<StoredRun>> {
         let rows = sqlx::query(
-            "SELECT run, record, resumed, job_id IS NULL AS imported FROM study_runs
-             WHERE study_id = ? ORDER BY run",
+            "SELECT run, record, resumed, CASE WHEN job_id IS NULL THEN 1 ELSE 0 END AS imported FROM study_runs
+             WHERE study_id = $1 ORDER BY run",
         )
         .bind(id.to_string())
         .fetch_all(self.pool())
@@ -277,7 +284,7 @@ impl Store {
     /// yet); errors if the study does not exist.
     pub async fn get_study_figure(&self, id: Uuid, name: &str) -> StoreResult<Option<String>> {
         let svg: Option<String> =
-            sqlx::query_scalar("SELECT svg FROM study_figures WHERE study_id = ? AND name = ?")
+            sqlx::query_scalar("SELECT svg FROM study_figures WHERE study_id = $1 AND name = $2")
                 .bind(id.to_string())
                 .bind(name)
                 .fetch_optional(self.pool())
@@ -293,7 +300,6 @@ impl Store {
 /// The study `id` as a write transaction sees it (before its commit, no worker
 /// can have claimed its job).
 pub async fn get_tx(tx: &mut WriteTx, id: Uuid) -> StoreResult<Study> {
-    from_row(
-        &super::fetch_by_id(&mut **tx, &format!("{SELECT} WHERE s.id = ?"), "study", id).await?,
-    )
+    let sql = format!("{} WHERE s.id = $1", select(tx.backend()));
+    from_row(&super::fetch_by_id(&mut **tx, &sql, "study", id).await?)
 }

@@ -30,8 +30,19 @@ fn start(db: &str) -> Server {
 /// every second) on `db`, and waits for the log line whose message is
 /// `ready`; returns the process and that line.
 pub(crate) fn start_process(args: &[&str], db: &str, ready: &str) -> (Child, Value) {
+    start_process_with(args, db, ready, &[])
+}
+
+/// [`start_process`] with more environment variables.
+pub(crate) fn start_process_with(
+    args: &[&str],
+    db: &str,
+    ready: &str,
+    env: &[(&str, &str)],
+) -> (Child, Value) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_pilcod"))
         .args(args)
+        .envs(env.iter().copied())
         .args(["--log-format", "json"])
         .env("PILCOD_DATABASE_URL", db)
         .env("PILCOD_LEASE_SECS", "2")

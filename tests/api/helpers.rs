@@ -21,11 +21,59 @@ pub struct TestApp {
     pub dir: TempDir,
 }
 
-/// A server on a fresh database, with `tweak` applied to the default config.
+/// The environment variable naming a PostgreSQL cluster to test on
+/// (`postgres://USER@HOST:PORT/DB`, a database the user may create
+/// databases from; `.ci/run` starts a throwaway one and sets it).
+pub const PG_ENV: &str = "PILCOD_TEST_DATABASE_URL";
+
+/// Whether the suite runs on PostgreSQL ([`PG_ENV`] is set).
+pub fn on_postgres() -> bool {
+    std::env::var(PG_ENV).is_ok_and(|v| !v.is_empty())
+}
+
+/// A fresh database for one test, as a URL: the SQLite file `name`.db in
+/// `dir`, or, when [`PG_ENV`] is set, a database of its own created on
+/// that PostgreSQL cluster (so tests stay isolated, as with files; the
+/// cluster is throwaway, so they are not dropped).
+pub async fn fresh_database(dir: &std::path::Path, name: &str) -> String {
+    if !on_postgres() {
+        return format!("sqlite://{}", dir.join(format!("{name}.db")).display());
+    }
+    use sqlx::Connection;
+    let base = std::env::var(PG_ENV).unwrap();
+    let mut conn = sqlx::PgConnection::connect(&base)
+        .await
+        .unwrap_or_else(|e| panic!("{PG_ENV}={base}: {e}"));
+    let db = format!("pilcod_{name}_{}", uuid::Uuid::now_v7().simple());
+    sqlx::query(&format!("CREATE DATABASE {db}"))
+        .execute(&mut conn)
+        .await
+        .expect("CREATE DATABASE");
+    let _ = conn.close().await;
+    // The same server and user, the new database (any ?options kept).
+    let (url, query) = base.split_once('?').unwrap_or((&base, ""));
+    let authority = url.find("://").map_or(0, |i| i + 3);
+    let root = match url[authority..].find('/') {
+        Some(i) => &url[..authority + i],
+        None => url,
+    };
+    if query.is_empty() {
+        format!("{root}/{db}")
+    } else {
+        format!("{root}/{db}?{query}")
+    }
+}
+
+/// A server on a fresh database (SQLite, or PostgreSQL when [`PG_ENV`] is
+/// set), with `tweak` applied to the default config.
 pub async fn spawn_app_with(tweak: impl FnOnce(&mut Config)) -> TestApp {
     let dir = tempfile::tempdir().expect("temp dir");
-    let url = format!("sqlite://{}", dir.path().join("pilcod.db").display());
+    let url = fresh_database(dir.path(), "pilcod").await;
     let mut config = Config::for_database(url);
+    if on_postgres() {
+        // Where the SQLite default puts them, so tests find the run files.
+        config.studies_dir = Some(dir.path().join("pilcod.db.studies"));
+    }
     config.workers = Some(2);
     config.lease_secs = 5;
     config.progress_interval_ms = 50;

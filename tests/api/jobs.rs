@@ -12,7 +12,7 @@ use crate::helpers::{spawn_app, spawn_app_with};
 
 async fn temp_store() -> (tempfile::TempDir, Store) {
     let dir = tempfile::tempdir().unwrap();
-    let url = format!("sqlite://{}", dir.path().join("q.db").display());
+    let url = crate::helpers::fresh_database(dir.path(), "q").await;
     let store = Store::connect(&url).await.unwrap();
     (dir, store)
 }

@@ -2,6 +2,14 @@
 //! 127.0.0.1:0 with a fresh temporary SQLite file and talks HTTP to it
 //! (zero2prod's `tests/api/helpers.rs` pattern). One test binary, so the
 //! suite links once.
+//!
+//! The same suite runs on PostgreSQL when `PILCOD_TEST_DATABASE_URL`
+//! names a cluster (`.ci/run` starts a throwaway one): every test that
+//! starts its server with [`helpers::spawn_app_with`] (or takes its URL
+//! from [`helpers::fresh_database`]) then gets a database of its own on
+//! that cluster instead of a file. Tests about SQLite itself (a read-only
+//! file, file descriptors, the crash tests that SIGKILL a server on one
+//! file) keep their file.
 
 mod helpers;
 

@@ -1,5 +1,6 @@
 //! Roles (issue 15, item 2): one `pilcod serve --workers 0` (the API only)
-//! and two `pilcod worker` processes on one SQLite file. Jobs posted to the
+//! and two `pilcod worker` processes on one database (a SQLite file, or a
+//! PostgreSQL database when `PILCOD_TEST_DATABASE_URL` is set). Jobs posted to the
 //! API are run by the worker processes; one worker is SIGKILLed while it
 //! runs a job; every job still succeeds exactly once (the dead worker's
 //! lease expires and the other worker reruns that job), and both workers
@@ -10,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-use crate::crash::{get, post, start_process};
+use crate::crash::{get, post, start_process_with};
 use crate::helpers::trajectory;
 
 fn pid_in(owner: &Value, pid: u32) -> bool {
@@ -23,16 +24,28 @@ fn pid_in(owner: &Value, pid: u32) -> bool {
 }
 
 /// One `pilcod serve --workers 0` and two single-slot `pilcod worker`
-/// processes on `db`: (API, its base URL, worker 1, worker 2).
-fn start_roles(db: &str) -> (Child, String, Child, Child) {
-    let (api, ready) = start_process(
+/// processes on `db`, their study run files in `dir`: (API, its base URL,
+/// worker 1, worker 2).
+fn start_roles(db: &str, dir: &std::path::Path) -> (Child, String, Child, Child) {
+    let studies = dir.join("studies").display().to_string();
+    let env = [("PILCOD_STUDIES_DIR", studies.as_str())];
+    let (api, ready) = start_process_with(
         &["serve", "--bind", "127.0.0.1:0", "--workers", "0"],
         db,
         "pilcod serving",
+        &env,
     );
     let base = format!("http://{}", ready["addr"].as_str().expect("addr"));
-    let (w1, _) = start_process(&["worker", "--workers", "1"], db, "pilcod worker running");
-    let (w2, _) = start_process(&["worker", "--workers", "1"], db, "pilcod worker running");
+    let worker = || {
+        start_process_with(
+            &["worker", "--workers", "1"],
+            db,
+            "pilcod worker running",
+            &env,
+        )
+        .0
+    };
+    let (w1, w2) = (worker(), worker());
     (api, base, w1, w2)
 }
 
@@ -67,9 +80,9 @@ fn stop(mut c: Child) {
 #[tokio::test]
 async fn worker_processes_share_the_queue_and_survive_a_sigkill() {
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}", dir.path().join("roles.db").display());
+    let db = crate::helpers::fresh_database(dir.path(), "roles").await;
     let c = reqwest::Client::new();
-    let (api, base, w1, w2) = start_roles(&db);
+    let (api, base, w1, w2) = start_roles(&db, dir.path());
     let (p1, p2) = (w1.id(), w2.id());
 
     let (st, ds) = post(
@@ -150,17 +163,18 @@ async fn worker_processes_share_the_queue_and_survive_a_sigkill() {
     stop(api);
 }
 
-/// Studies fan out (issue 15, item 3): one API process and two worker
-/// processes on one SQLite file run a 6-run study; one worker is SIGKILLed
+/// Studies fan out (issue 15, items 3 and 4): one API process and two
+/// worker processes on one database (SQLite, or PostgreSQL) run a 6-run
+/// study; one worker is SIGKILLed
 /// while it runs a run. The study completes, every run is one job that
 /// succeeded with its record stored exactly once, the killed run was rerun
 /// by the other worker, and both workers held runs' leases.
 #[tokio::test]
 async fn a_study_fans_out_over_worker_processes_and_survives_a_sigkill() {
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}", dir.path().join("fan.db").display());
+    let db = crate::helpers::fresh_database(dir.path(), "fan").await;
     let c = reqwest::Client::new();
-    let (api, base, w1, w2) = start_roles(&db);
+    let (api, base, w1, w2) = start_roles(&db, dir.path());
     let (p1, p2) = (w1.id(), w2.id());
     let (st, acc) = post(
         &c,
