@@ -23,7 +23,7 @@ pub mod model;
 mod tangent;
 pub mod training;
 
-pub use model::{DeltaPrediction, DynamicsModel, PairFit, TrainingMetrics};
+pub use model::{DeltaPrediction, DynamicsModel, FittedSupport, PairFit, TrainingMetrics};
 pub use training::TrainOptions;
 
 /// x_{t+1} ~ N(mean, cov) with derivatives along k directions of the input

@@ -31,7 +31,6 @@ use serde::Serialize;
 
 use crate::core::CoreError;
 use crate::core::augmented::{selection_moments, trig_inputs};
-use crate::core::cost::CostSpec;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::{Gaussian, ParametricBlock};
@@ -201,33 +200,12 @@ pub fn model_spec(
     Ok(spec)
 }
 
-/// The learning cost of a system as a block (matching its `true_cost`): the
-/// system's own if it defines one (the unicycle: PILCO's loss,
-/// `sim::unicycle`), else pendulum (1 + cos θ)/2 (paper VI-A, MATH.md §5)
-/// and cart-pole the saturating pole-tip cost (width 0.25).
+/// The learning cost of a system as a block: the system's own
+/// ([`System::learning_cost`]; e.g. the pendulum's (1 + cos θ)/2, paper
+/// VI-A, MATH.md §5; the cart-pole's pole-tip cost; the unicycle's PILCO
+/// loss).
 pub fn learning_cost(system: &dyn System) -> Result<crate::core::cost::Cost, CoreError> {
-    let d = system.state_dim();
-    if let Some(spec) = system.learning_cost() {
-        return spec.build(d);
-    }
-    let spec = match system.name() {
-        "pendulum" | "pendulum-pilco" => CostSpec::pendulum(1),
-        "pendulum-euler" => CostSpec::Pendulum {
-            angle: 1,
-            upright: 0.0,
-        },
-        "cartpole" => {
-            let mut target = DVector::zeros(d);
-            target[3] = std::f64::consts::PI;
-            CostSpec::pole_tip(target, 0.25, 3, Some(0), 0.5)?
-        }
-        other => {
-            return Err(CoreError::InvalidSpec(format!(
-                "no learning cost is defined for system {other:?}"
-            )));
-        }
-    };
-    spec.build(d)
+    system.learning_cost()?.build(system.state_dim())
 }
 
 /// The controller of a system, PILCO-style: the policy sees the non-angle

@@ -25,7 +25,6 @@ use super::options::{
 use super::relations::RelationDto;
 use super::{bounds, validate};
 use crate::config::Config;
-use crate::core::gp::sparse::SparseOptions;
 use crate::jobs::JobKind;
 use crate::jobs::studies::FIGURES;
 use crate::sim::{self, Variant};
@@ -81,9 +80,13 @@ pub struct CreateStudy {
     /// Budget of each GP (or pair) training (default: the CLI's, 100 line
     /// searches and 200 evaluations).
     pub train_budget: Option<LoopBudgetDto>,
-    /// Absent or `true`: the generic defaults (400, 250, 400; unlike
-    /// experiments, not the system's scenario's); `false` or `null`: full
-    /// GPs; an object: those settings.
+    /// When the runs' models go sparse (FITC): absent or `true`: the CLI's
+    /// defaults, as for experiments (the system's scenario, e.g. above 300
+    /// transitions with 300 inducing inputs for `cartpole` and `unicycle`;
+    /// else above 400 transitions, 250 inducing inputs, hyperparameters
+    /// from 400 transitions; each capped by the server's
+    /// `max_training_points`); `false` or `null`: full GPs; an object:
+    /// those settings, the missing ones as when absent.
     #[serde(default, deserialize_with = "present")]
     #[schema(value_type = Option<SparseOptionDto>)]
     pub sparse: Option<Option<SparseOptionDto>>,
@@ -356,9 +359,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     )?;
     let sparse = sparse_settings(
         body.sparse.as_ref().map(Option::as_ref),
-        // The generic sparse defaults, not the scenario's (which `pilcod
-        // study` and POST /v1/experiments take): a difference kept for now.
-        SparseOptions::default(),
+        d.sparse.unwrap_or_default(),
         config.max_training_points,
     )?;
     check_full_gp_size(

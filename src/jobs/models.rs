@@ -19,11 +19,10 @@ use uuid::Uuid;
 
 use crate::core::CoreError;
 use crate::core::data::Transitions;
-use crate::core::dynamics::model::{gp_inputs, modelled_targets};
 use crate::core::dynamics::training::TrainWatch;
-use crate::core::dynamics::{DynamicsModel, TrainOptions, TrainingMetrics};
-use crate::core::gp::sparse::{self, SparseOptions};
-use crate::core::gp::{PredictiveGp, SeArdHyper};
+use crate::core::dynamics::{DynamicsModel, FittedSupport, TrainOptions, TrainingMetrics};
+use crate::core::gp::SeArdHyper;
+use crate::core::gp::sparse::SparseOptions;
 use crate::core::optimize::Budget;
 use crate::core::relations::{
     Kappa, LearnedFit, Method, ModelSpec, PairLaw, PositionVelocityPair, Relation,
@@ -341,12 +340,11 @@ pub fn import(
     Ok((model, params))
 }
 
-/// Rebuilds a stored model on the data it was fitted to. A sparse model
-/// (`metrics.sparse`) is rebuilt as FITC on its stored inducing inputs or,
-/// for rows without them (models stored by experiments), on the inducing
-/// inputs training chose: the same seeded k-means++ selection
-/// (`sparse::select_inducing` in length-scale-scaled space, seed + 1) over
-/// the same GP inputs, which is deterministic.
+/// Rebuilds a stored model on the data it was fitted to
+/// ([`DynamicsModel::from_fitted`]). A sparse model (`metrics.sparse`) is
+/// rebuilt as FITC on its stored inducing inputs or, for rows without them
+/// (models stored by experiments), on the inducing inputs training chose
+/// ([`FittedSupport::Seeded`]: the same seeded selection, deterministic).
 pub fn rebuild(
     req: &ModelRequest,
     params: &FittedParams,
@@ -357,43 +355,29 @@ pub fn rebuild(
     if !params.fitted_laws.is_empty() {
         spec = spec.with_fitted_laws(&params.fitted_laws)?;
     }
-    let structure = spec.validate()?;
-    let z = gp_inputs(&structure, data);
-    let y = modelled_targets(&structure, data);
-    let hypers = params.hypers();
-    let inducing = match (&params.inducing, req.sparse) {
-        _ if !metrics.sparse => None,
+    let support = match (&params.inducing, req.sparse) {
+        _ if !metrics.sparse => FittedSupport::Full,
         (Some(rows), _) => {
-            let a = z.ncols();
+            let a = spec.validate()?.gp_input_dim();
             if rows.is_empty() || rows.iter().any(|r| r.len() != a) {
                 return Err(CoreError::InvalidSpec(format!(
                     "stored inducing inputs: need rows of {a} values"
                 )));
             }
-            Some(nalgebra::DMatrix::from_fn(rows.len(), a, |i, j| rows[i][j]))
+            FittedSupport::Inducing(nalgebra::DMatrix::from_fn(rows.len(), a, |i, j| rows[i][j]))
         }
-        (None, Some(sp)) => {
-            let scale = sparse::inducing_scale(&hypers, z.ncols());
-            Some(sparse::select_inducing(
-                &z,
-                sp.inducing,
-                &scale,
-                sp.seed.wrapping_add(1),
-            ))
-        }
+        (None, Some(sp)) => FittedSupport::Seeded(sp),
         (None, None) => {
             return Err(CoreError::InvalidSpec(
                 "a sparse model without inducing inputs or sparse settings".into(),
             ));
         }
     };
-    let gp = match inducing {
-        None => PredictiveGp::from_hyperparameters(&z, &y, &hypers)?.0,
-        Some(u) => sparse::fitc_from_hyperparameters(&z, &y, &u, &hypers, 1)?.0,
-    };
-    DynamicsModel::from_parts(
+    DynamicsModel::from_fitted(
         spec,
-        gp,
+        data,
+        &params.hypers(),
+        support,
         DVector::from_column_slice(&params.kappa_var),
         DVector::from_column_slice(&params.reconstructed_noise_var),
         metrics.to_core(),

@@ -22,6 +22,8 @@ use std::f64::consts::PI;
 use nalgebra::{DMatrix, DVector};
 
 use super::{Rollout, Scenario, SimError, System, holds_over_last, wrap_angle};
+use crate::core::CoreError;
+use crate::core::cost::CostSpec;
 use crate::core::gp::sparse::SparseOptions;
 
 /// Physical and task parameters of the cart-pole (PILCO's `cartPole`).
@@ -202,6 +204,14 @@ impl System for CartPole {
         let thdd = (-3.0 * m * l * w * w * s * c - 6.0 * (mc + m) * g * s - 6.0 * (f - b * v) * c)
             / (l * den);
         DVector::from_vec(vec![v, xdd, thdd, w])
+    }
+    /// The saturating cost on the pole tip's distance from its upright
+    /// target (width 0.25; PILCO's `loss_cp.m`, pole length 0.5 m from
+    /// the cart's position).
+    fn learning_cost(&self) -> Result<CostSpec, CoreError> {
+        let mut target = DVector::zeros(4);
+        target[THETA] = PI;
+        CostSpec::pole_tip(target, 0.25, THETA, Some(X), 0.5)
     }
     /// An RBF network of 10 centres (the studies' cart-pole setting).
     fn policy_class(&self) -> super::PolicyClass {

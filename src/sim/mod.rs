@@ -179,11 +179,10 @@ pub trait System: Send + Sync {
     fn scenario(&self) -> Scenario {
         Scenario::default()
     }
-    /// The system's own learning cost, if it defines one (otherwise the
-    /// experiment layer chooses it).
-    fn learning_cost(&self) -> Option<crate::core::cost::CostSpec> {
-        None
-    }
+    /// The cost the learner minimises, as a specification over the state
+    /// (matching [`System::true_cost`] in spirit; each system documents
+    /// its own).
+    fn learning_cost(&self) -> Result<crate::core::cost::CostSpec, crate::core::CoreError>;
 }
 
 /// A system's reference learning-loop settings ([`System::scenario`]);

@@ -15,6 +15,8 @@ use std::f64::consts::PI;
 use nalgebra::{DMatrix, DVector};
 
 use super::{Rollout, SimError, System, holds_over_last, wrap_angle};
+use crate::core::CoreError;
+use crate::core::cost::CostSpec;
 
 /// Physical and task parameters of the pendulum.
 #[derive(Debug, Clone, PartialEq)]
@@ -196,6 +198,10 @@ impl System for Pendulum {
     /// has |wrap(θ − π)| < 0.3 rad (≈ 17°), and the rollout lasts ≥ 2 s.
     fn solved(&self, rollout: &Rollout) -> bool {
         holds_over_last(rollout, 2.0, |x| wrap_angle(x[THETA] - PI).abs() < 0.3)
+    }
+    /// The true cost (1 + cos θ)/2 (paper VI-A, MATH.md §5).
+    fn learning_cost(&self) -> Result<CostSpec, CoreError> {
+        Ok(CostSpec::pendulum(THETA))
     }
 }
 

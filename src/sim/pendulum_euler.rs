@@ -25,6 +25,8 @@ use std::f64::consts::PI;
 use nalgebra::{DMatrix, DVector};
 
 use super::{Rollout, System, holds_over_last, wrap_angle};
+use crate::core::CoreError;
+use crate::core::cost::CostSpec;
 
 /// Index of θ̇ in the state.
 pub const THETA_DOT: usize = 0;
@@ -132,6 +134,13 @@ impl System for PendulumEuler {
     /// Solved: every true state of the last 1.5 s has |wrap(θ)| < 0.3 rad.
     fn solved(&self, rollout: &Rollout) -> bool {
         holds_over_last(rollout, 1.5, |x| wrap_angle(x[THETA]).abs() < 0.3)
+    }
+    /// The true cost (1 − cos θ)/2, upright at θ = 0.
+    fn learning_cost(&self) -> Result<CostSpec, CoreError> {
+        Ok(CostSpec::Pendulum {
+            angle: THETA,
+            upright: 0.0,
+        })
     }
 }
 

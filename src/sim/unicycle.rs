@@ -810,8 +810,9 @@ impl System for Unicycle {
             UnicycleSetup::Offset => Scenario::default(),
         }
     }
-    fn learning_cost(&self) -> Option<CostSpec> {
-        Some(self.learning_cost_spec())
+    /// [`Unicycle::learning_cost_spec`].
+    fn learning_cost(&self) -> Result<CostSpec, crate::core::CoreError> {
+        Ok(self.learning_cost_spec())
     }
 }
 

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-use crate::helpers::{TestApp, spawn_app};
+use crate::helpers::{TestApp, spawn_app, spawn_app_with};
 
 /// Tiny budgets (as `study::tests`' smoke test): 12 steps, the second
 /// model sparse.
@@ -143,6 +143,53 @@ async fn pendulum_study_end_to_end() {
     assert_eq!(r.status().as_u16(), 204);
     assert_eq!(app.get(&format!("/v1/studies/{id}")).await.0, 404);
     assert_eq!(app.get(&format!("/v1/jobs/{job}")).await.0, 404);
+    app.shutdown().await;
+}
+
+/// A bare study request (`{system}`) stores what `pilcod study SYSTEM`
+/// runs (`StudySpec::defaults`, the reference the command line is tested
+/// against in `study::tests`): the system's scenario, its sparse settings
+/// included, for every system; only the deprecated `threads` (1 over HTTP)
+/// and the run count (counted by the server) differ.
+#[tokio::test]
+async fn a_bare_request_is_the_command_lines_study() {
+    use pilcod::sim;
+    use pilcod::study::StudySpec;
+
+    let app = spawn_app_with(|c| c.workers = Some(0)).await;
+    for &system in sim::SYSTEM_NAMES {
+        let (s, acc) = app.post("/v1/studies", &json!({"system": system})).await;
+        assert_eq!(s, 202, "{system}: {acc}");
+        let id = acc["study"]["id"].as_str().unwrap();
+        let stored: StudySpec =
+            serde_json::from_value(app.store.get_study(id.parse().unwrap()).await.unwrap().spec)
+                .unwrap();
+        let cli = StudySpec::defaults(system).unwrap();
+        assert_eq!(
+            stored,
+            StudySpec {
+                threads: 1,
+                runs: stored.runs,
+                ..cli.clone()
+            },
+            "{system}"
+        );
+        let sparse = cli.sparse.unwrap();
+        assert_eq!(
+            acc["study"]["sparse"]["threshold"], sparse.threshold,
+            "{system}: {acc}"
+        );
+        assert_eq!(acc["study"]["sparse"]["inducing"], sparse.inducing);
+    }
+    // The scenarios are in it: PILCO's cart-pole goes sparse above 300.
+    assert_eq!(
+        StudySpec::defaults("cartpole")
+            .unwrap()
+            .sparse
+            .unwrap()
+            .threshold,
+        300
+    );
     app.shutdown().await;
 }
 

@@ -36,6 +36,7 @@ use super::{Dynamics, NextState, StateAdjoint, select_input};
 use crate::core::CoreError;
 use crate::core::augmented::AugmentedLayout;
 use crate::core::data::Transitions;
+use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::{PredictiveGp, SeArdHyper};
 use crate::core::moments::gp::{GpMoments, OutputVariance};
 use crate::core::moments::trig::TrigFeatures;
@@ -106,6 +107,20 @@ pub struct DynamicsModel {
     /// data; 0 when unknown.
     reconstructed_noise_var: DVector<f64>,
     metrics: TrainingMetrics,
+}
+
+/// Where a rebuilt model's GP gets its support
+/// ([`DynamicsModel::from_fitted`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FittedSupport {
+    /// A full GP on every training input.
+    Full,
+    /// FITC on these inducing inputs (M × A over the GP input z), as trained.
+    Inducing(DMatrix<f64>),
+    /// FITC on the inducing inputs training seeds with these settings
+    /// ([`sparse::seeded_inducing`]; deterministic): a model trained
+    /// without inducing-input optimisation and stored without them.
+    Seeded(SparseOptions),
 }
 
 /// GP inputs z (n × A) of a transition set (MATH.md §1; layout in
@@ -289,6 +304,47 @@ impl DynamicsModel {
             reconstructed_noise_var,
             metrics,
         })
+    }
+
+    /// Rebuilds a trained model from its fitted parameters on the data it
+    /// was fitted to: `spec` as trained (a learned relation's fitted law in
+    /// place, [`ModelSpec::with_fitted_laws`]), `hypers` per modelled
+    /// output, the GP's `support`, and the other parts as for
+    /// [`DynamicsModel::from_parts`]. With the same parameters and data the
+    /// rebuilt model predicts as the trained one did (training's own
+    /// predictive form: [`PredictiveGp::from_hyperparameters`], or FITC
+    /// with [`sparse::fitc_from_hyperparameters`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_fitted(
+        spec: ModelSpec,
+        data: &Transitions,
+        hypers: &[SeArdHyper],
+        support: FittedSupport,
+        kappa_var: DVector<f64>,
+        reconstructed_noise_var: DVector<f64>,
+        metrics: TrainingMetrics,
+    ) -> Result<Self, CoreError> {
+        let structure = spec.validate()?;
+        check_data(&structure, data)?;
+        let z = gp_inputs(&structure, data);
+        let y = modelled_targets(&structure, data);
+        let gp = match support {
+            FittedSupport::Full => PredictiveGp::from_hyperparameters(&z, &y, hypers)?.0,
+            FittedSupport::Inducing(u) => {
+                if u.nrows() == 0 || u.ncols() != z.ncols() {
+                    return Err(CoreError::InvalidSpec(format!(
+                        "stored inducing inputs: need rows of {} values",
+                        z.ncols()
+                    )));
+                }
+                sparse::fitc_from_hyperparameters(&z, &y, &u, hypers, 1)?.0
+            }
+            FittedSupport::Seeded(sp) => {
+                let u = sparse::seeded_inducing(&z, hypers, &sp);
+                sparse::fitc_from_hyperparameters(&z, &y, &u, hypers, 1)?.0
+            }
+        };
+        Self::from_parts(spec, gp, kappa_var, reconstructed_noise_var, metrics)
     }
 
     /// Lets each moment-matching call split the GP's output pairs over up

@@ -806,6 +806,19 @@ pub fn fitc_from_hyperparameters(
     ))
 }
 
+/// The seeded start of [`choose_inducing`] (M × A): k-means++ over
+/// `inputs` (n × A) in the metric of [`inducing_scale`] with trained
+/// `hypers`, seed `sp.seed + 1`; deterministic, so a model trained without
+/// inducing-input optimisation can be rebuilt on the same inputs.
+pub fn seeded_inducing(
+    inputs: &DMatrix<f64>,
+    hypers: &[SeArdHyper],
+    sp: &SparseOptions,
+) -> DMatrix<f64> {
+    let scale = inducing_scale(hypers, inputs.ncols());
+    select_inducing(inputs, sp.inducing, &scale, sp.seed.wrapping_add(1))
+}
+
 /// The inducing inputs (M × A) of a FITC model of `inputs` (n × A),
 /// `targets` (n × E) with trained `hypers` (E sets): k-means++ seeding
 /// ([`select_inducing`] in the metric of [`inducing_scale`], seed
@@ -822,7 +835,7 @@ pub fn choose_inducing(
     cancel: Option<&AtomicBool>,
 ) -> Result<(DMatrix<f64>, Option<InducingOptimisation>), CoreError> {
     let scale = inducing_scale(hypers, inputs.ncols());
-    let seeded = select_inducing(inputs, sp.inducing, &scale, sp.seed.wrapping_add(1));
+    let seeded = seeded_inducing(inputs, hypers, sp);
     if !sp.optimise_inducing {
         return Ok((seeded, None));
     }
