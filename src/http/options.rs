@@ -73,15 +73,25 @@ pub enum OneOrMany {
 /// newlines (trimmed). The numbers are written so that every match is in
 /// range: at most six integer digits, or one digit with an exponent up to
 /// 5 (the factor's negative exponent at most 99, so it stays above 0),
-/// or exactly 1e6. A few other spellings the parser also takes (`-0`,
-/// `+1`, `0.5e1`) are left out; the tests check both directions on
-/// samples.
+/// or exactly 1e6. [`SigmaKappaDto::check`] takes exactly the strings
+/// this pattern matches: a value the core's parser reads and the ranges
+/// allow but written otherwise (`-0`, `+1`, `x+5`) is refused, so the
+/// document and the server agree in both directions.
 pub const SIGMA_KAPPA_TEXT_PATTERN: &str = concat!(
     r"^[ \t\n\r]*(learned",
     r"|0*([0-9]{1,6}(\.[0-9]*)?|\.[0-9]+|1000000(\.0*)?|[0-9](\.[0-9]*)?[eE](-[0-9]+|\+?0*[0-5])|1(\.0*)?[eE]\+?0*6)",
     r"|x0*([1-9][0-9]{0,5}(\.[0-9]*)?|1000000(\.0*)?|\.0{0,300}[1-9][0-9]*|[1-9](\.[0-9]*)?[eE](-[0-9]{1,2}|\+?0*[0-5])|1(\.0*)?[eE]\+?0*6)",
     r")[ \t\n\r]*$"
 );
+
+/// [`SIGMA_KAPPA_TEXT_PATTERN`], compiled once.
+fn sigma_kappa_text_pattern() -> &'static regex::Regex {
+    static PATTERN: std::sync::LazyLock<regex::Regex> = std::sync::LazyLock::new(|| {
+        regex::Regex::new(SIGMA_KAPPA_TEXT_PATTERN)
+            .expect("SIGMA_KAPPA_TEXT_PATTERN is a valid regex")
+    });
+    &PATTERN
+}
 
 const EXPECTED_SIGMA_KAPPA: &str = "expected \"learned\", {\"variance\": v} or {\"factor\": f}";
 
@@ -202,11 +212,21 @@ impl SigmaKappaDto {
                         format!("{field}: {e} ({EXPECTED_SIGMA_KAPPA})"),
                     )
                 })?;
-                one(match k {
+                let k = match k {
                     Kappa::Variance(v) => Kappa::Variance(fixed(field, v, VARIANCE)?),
                     Kappa::Factor(f) => Kappa::Factor(factor(field, f)?),
                     Kappa::Learned => Kappa::Learned,
-                })
+                };
+                // In range, but maybe spelt outside the documented pattern.
+                if !sigma_kappa_text_pattern().is_match(s) {
+                    return Err(ApiError::invalid(
+                        "invalid_value",
+                        format!(
+                            "{field}: {s:?} is not written as the schema's pattern takes: \"learned\", a decimal variance (\"1e-8\", \"0.01\") or x and a factor (\"x100\"), without a sign"
+                        ),
+                    ));
+                }
+                one(k)
             }
             Self::Number(v) => vec![Kappa::Variance(fixed(field, *v, VARIANCE)?)],
             Self::Variance {
@@ -461,11 +481,11 @@ crate::objects_only!(FormerFields, SparseFields);
 mod tests {
     use super::*;
 
-    /// Both directions of [`SIGMA_KAPPA_TEXT_PATTERN`] on samples (the
-    /// crate has no regex engine; the samples' matching was checked with
-    /// Python's `re`, which scripts/schemathesis.sh's generator uses, and
-    /// is restated here): every string the pattern matches is taken, and
-    /// these non-matching ones are refused.
+    /// Both directions of [`SIGMA_KAPPA_TEXT_PATTERN`] on samples (their
+    /// matching was also checked with Python's `re`, which
+    /// scripts/schemathesis.sh's generator uses): every string the pattern
+    /// matches is taken, and these non-matching ones are refused, among
+    /// them spellings the core's parser reads (`-0`, `+1`, `x+5`).
     #[test]
     fn the_sigma_kappa_pattern_is_what_the_parser_takes() {
         let matching = [
@@ -486,6 +506,7 @@ mod tests {
             "1E+05",
             "x000001",
             "0.0e0",
+            "0.5e1",
         ];
         for s in matching {
             let dto = SigmaKappaDto::Text(s.to_string());
@@ -509,8 +530,16 @@ mod tests {
             "x1e-400",
             "x1e7",
             "2e6",
+            "-0",
+            "+1",
+            "x+5",
+            "+x5",
         ];
+        for s in matching {
+            assert!(sigma_kappa_text_pattern().is_match(s), "{s:?}");
+        }
         for s in not_matching {
+            assert!(!sigma_kappa_text_pattern().is_match(s), "{s:?}");
             let dto = SigmaKappaDto::Text(s.to_string());
             assert!(dto.check("sigma_kappa").is_err(), "{s:?} is taken");
         }

@@ -587,3 +587,27 @@ async fn experiment_option_bad_input() {
     assert_eq!(datasets["items"].as_array().unwrap().len(), 0, "{datasets}");
     app.shutdown().await;
 }
+
+/// The string form of Σ_κ takes exactly what the document's `pattern`
+/// matches (`options::SIGMA_KAPPA_TEXT_PATTERN`): spellings the core's
+/// parser would read but the pattern does not (a sign) are a 422 naming
+/// the field, and nothing is stored.
+#[tokio::test]
+async fn sigma_kappa_text_outside_the_documented_pattern_is_refused() {
+    let app = spawn_app().await;
+    for text in ["-0", "+1", "x+5"] {
+        let (s, b) = app
+            .post(
+                "/v1/experiments",
+                &json!({"system": "pendulum", "method": "integral", "iterations": 1,
+                        "sigma_kappa": text}),
+            )
+            .await;
+        assert_eq!(s, 422, "{text}: {b}");
+        let message = b["error"]["message"].as_str().unwrap();
+        assert!(message.starts_with("sigma_kappa: "), "{text}: {message}");
+    }
+    let (s, list) = app.get("/v1/experiments").await;
+    assert_eq!(s, 200);
+    assert_eq!(list["items"].as_array().unwrap().len(), 0, "{list}");
+}
