@@ -11,17 +11,28 @@
 //!   It knows nothing of HTTP, SQL or JSON.
 //! - [`sim`]: built-in simulated systems (pendulum, its semi-implicit
 //!   Euler twin, cart-pole, unicycle) behind one `System` trait,
-//!   integrated with Dormand–Prince (or stepped by their own map).
-//! - `store`, `jobs`, `http`: the service edge (SQLite repositories, the
-//!   durable job queue and worker pool, the axum API with its job event
-//!   stream and the HTML dashboard that renders what the API answers).
-//! - `experiment`, `study`, `checkpoint`: the learning loop on the built-in
-//!   systems from the command line; a run checkpoints after every iteration
-//!   and a killed run resumes from its last finished one. A study's
-//!   options are one [`study::StudySpec`], an experiment's one
+//!   integrated with Dormand–Prince (or stepped by their own map); each
+//!   system names its scenario, learning cost and policy class.
+//! - [`experiment`], [`study`], [`checkpoint`]: the learning loop on the
+//!   built-in systems from the command line; a run checkpoints after every
+//!   iteration and a killed run resumes from its last finished one. A
+//!   study's options are one [`study::StudySpec`], an experiment's one
 //!   [`experiment::ExperimentSpec`], from the command line or a request
-//!   alike; the experiment job runs the stored spec as it is.
-//! - `stored`: decoding the Σ_κ options of rows written by earlier versions.
+//!   alike; the experiment job runs the stored spec as it is. Each is split
+//!   by job: `experiment::{spec, args, problem, report, plot, run}` and
+//!   `study::{spec, args, plan, problem, run, report, plot, stats}`.
+//! - [`store`], [`jobs`], [`http`]: the service edge (SQLite repositories,
+//!   the durable job queue and worker pool, the axum API with its job event
+//!   stream and the HTML dashboard, `http::dashboard`, that renders what
+//!   the API answers).
+//! - [`config`], [`startup`]: the command line and settings; `pilcod
+//!   serve` (API and workers) and `pilcod worker` put together.
+//! - [`stored`]: decoding the Σ_κ options of rows written by earlier
+//!   versions.
+//! - `golden` (tests only): the byte-for-byte check of a small study's and
+//!   three experiments' outputs against `tests/golden`.
+//!
+//! `docs/ARCHITECTURE.md` names every folder and file group.
 
 pub mod checkpoint;
 pub mod config;

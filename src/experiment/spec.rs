@@ -156,6 +156,13 @@ impl ExperimentSpec {
 /// Its serialised form is what checkpoints already stored hold: a requeued
 /// experiment, or a `--checkpoint` file, written before a change must still
 /// be accepted after it, so its fields and their forms stay.
+///
+/// It is [`ExperimentSpec`] without `iterations`, on purpose a type of its
+/// own rather than the spec itself: a checkpoint of a run asked for N
+/// iterations stays valid for the same run asked for more (the loop
+/// continues from it), and Σ_κ is kept in its older text form
+/// ([`Kappa::label`]) that stored checkpoints hold. Folding it into the spec
+/// would reject every checkpoint already written.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunIdentity {
     pub system: String,

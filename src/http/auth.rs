@@ -17,16 +17,14 @@
 //! protected path accepts in place of the header (the header wins when
 //! both are sent). A write authenticated by the cookie must also come from
 //! the server's own origin (`Origin` or `Referer`), or it is 403.
+//!
+//! The rules live here; [`super::guard::require_token`] applies them to
+//! every request.
 
-use axum::extract::{Request, State};
-use axum::http::{Method, header};
-use axum::middleware::Next;
-use axum::response::{IntoResponse, Response};
+use axum::http::header;
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 
-use super::AppState;
-use super::error::ApiError;
 use crate::config::Config;
 
 /// What a token may do.
@@ -100,20 +98,6 @@ pub const LOGIN_PATH: &str = "/ui/login";
 /// dashboard and `GET /v1/jobs/{id}/events` accept the token this way too.
 pub const COOKIE: &str = "pilcod_token";
 
-/// How a request presented its token.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Via {
-    Header,
-    Cookie,
-}
-
-/// The token of an `Authorization: Bearer <token>` header.
-fn bearer(req: &Request) -> Option<&str> {
-    let value = req.headers().get(header::AUTHORIZATION)?.to_str().ok()?;
-    let (scheme, token) = value.split_once(' ')?;
-    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
-}
-
 /// The value of cookie `name` among the request's `Cookie` headers.
 pub fn cookie<'a>(headers: &'a axum::http::HeaderMap, name: &str) -> Option<&'a str> {
     headers
@@ -126,24 +110,10 @@ pub fn cookie<'a>(headers: &'a axum::http::HeaderMap, name: &str) -> Option<&'a 
         .map(|(_, v)| v.trim())
 }
 
-/// The presented token: the `Authorization` header when there is one,
-/// else the dashboard's cookie.
-fn presented(req: &Request) -> Option<(&str, Via)> {
-    if req.headers().contains_key(header::AUTHORIZATION) {
-        return bearer(req).map(|t| (t, Via::Header));
-    }
-    cookie(req.headers(), COOKIE).map(|t| (t, Via::Cookie))
-}
-
 /// Whether a request's `Origin` (else `Referer`) is this server (its
-/// `Host`): a cookie-authenticated request that changes anything must come
-/// from the dashboard's own pages (besides `SameSite=Strict`, against
-/// cross-site request forgery).
-fn same_origin(req: &Request) -> bool {
-    same_origin_headers(req.headers())
-}
-
-/// [`same_origin`] on a request's headers.
+/// `Host`), from its headers: a cookie-authenticated request that changes
+/// anything must come from the dashboard's own pages (besides
+/// `SameSite=Strict`, against cross-site request forgery).
 pub fn same_origin_headers(h: &axum::http::HeaderMap) -> bool {
     let Some(host) = h.get(header::HOST).and_then(|v| v.to_str().ok()) else {
         return false;
@@ -155,41 +125,6 @@ pub fn same_origin_headers(h: &axum::http::HeaderMap) -> bool {
     from.and_then(|o| o.split_once("://"))
         .map(|(_, rest)| rest.split('/').next().unwrap_or(""))
         .is_some_and(|authority| authority.eq_ignore_ascii_case(host))
-}
-
-/// Answers 401 (with `WWW-Authenticate`) without a valid token on a
-/// protected path — the login form instead on the dashboard's pages —,
-/// 403 for a read-only token on anything but GET/HEAD, and 403 for a
-/// cookie-authenticated write from another origin.
-pub async fn require_token(State(app): State<AppState>, req: Request, next: Next) -> Response {
-    let path = req.uri().path();
-    if !app.tokens.enabled() || !protected(path, &app.config) {
-        return next.run(req).await;
-    }
-    let reading = matches!(*req.method(), Method::GET | Method::HEAD);
-    let scope = presented(&req).and_then(|(t, via)| Some((app.tokens.scope_of(t)?, via)));
-    match scope {
-        None if !path.starts_with("/v1") && reading => {
-            super::dashboard::login_required(req.uri()).into_response()
-        }
-        None => ApiError::Unauthorized(
-            "a valid bearer token is required (Authorization: Bearer <token>, \
-             or the dashboard's login cookie)"
-                .into(),
-        )
-        .into_response(),
-        Some((Scope::ReadOnly, _)) if !reading => {
-            ApiError::Forbidden("this token is read-only (GET and HEAD only)".into())
-                .into_response()
-        }
-        Some((_, Via::Cookie)) if !reading && !same_origin(&req) => ApiError::Forbidden(
-            "a cookie-authenticated write must come from this server's own pages \
-             (Origin); other clients send Authorization: Bearer <token>"
-                .into(),
-        )
-        .into_response(),
-        Some(_) => next.run(req).await,
-    }
 }
 
 #[cfg(test)]

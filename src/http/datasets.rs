@@ -297,10 +297,10 @@ impl CreateDataset {
                         .collect(),
                 );
                 spec.validate()
-                    .map_err(|e| super::models::core_invalid("position_velocity_pairs", e))?;
+                    .map_err(|e| super::error::core_invalid("position_velocity_pairs", e))?;
                 spec.relations = rel.clone();
                 spec.validate()
-                    .map_err(|e| super::models::core_invalid("relations", e))?;
+                    .map_err(|e| super::error::core_invalid("relations", e))?;
                 rel
             }
         };

@@ -8,6 +8,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use crate::core::CoreError;
 use crate::store::StoreError;
 
 /// An error answer.
@@ -190,6 +191,18 @@ impl From<StoreError> for ApiError {
             other => ApiError::Internal(other.into()),
         }
     }
+}
+
+/// A core error from a user's request: 422 with the core's message.
+pub fn core_invalid(field: &str, e: CoreError) -> ApiError {
+    let code = match &e {
+        CoreError::DimensionMismatch { .. } => "invalid_shape",
+        CoreError::NonFinite { .. } => "non_finite",
+        CoreError::NotPositiveDefinite { .. } => "not_psd",
+        CoreError::NotEnoughData { .. } => "not_enough_data",
+        _ => "invalid_spec",
+    };
+    ApiError::invalid(code, format!("{field}: {e}"))
 }
 
 pub type ApiResult<T> = Result<T, ApiError>;

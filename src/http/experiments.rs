@@ -17,8 +17,7 @@ use super::extract::{ApiJson, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
 use super::options::{
-    MAX_FRESH_STARTS, SigmaKappaDto, SparseOptionDto, SparseShownDto, check_full_gp_size, present,
-    sparse_settings,
+    MAX_FRESH_STARTS, SigmaKappaDto, SparseOptionDto, SparseShownDto, loop_sparse, present,
 };
 use super::relations::RelationDto;
 use super::{bounds, validate};
@@ -242,7 +241,7 @@ pub(crate) fn loop_relation(
     );
     spec.relations = vec![relation.clone()];
     spec.validate()
-        .map_err(|e| super::models::core_invalid(field, e))?;
+        .map_err(|e| super::error::core_invalid(field, e))?;
     Ok(relation)
 }
 
@@ -360,21 +359,17 @@ fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<Experi
             "sigma_kappa: the standard method reconstructs nothing; omit sigma_kappa",
         ));
     }
-    let sparse = sparse_settings(
-        body.sparse.as_ref().map(Option::as_ref),
+    let sparse = loop_sparse(
+        &body.sparse,
         d.sparse.unwrap_or_default(),
+        initial_rollouts + iterations - 1,
+        body.horizon.unwrap_or(system.default_horizon()),
         config.max_training_points,
     )?;
     let relation = match &body.relation {
         None => d.relation.clone(),
         Some(dto) => loop_relation("relation", Some(dto), body.method, system.as_ref())?,
     };
-    check_full_gp_size(
-        sparse,
-        initial_rollouts + iterations - 1,
-        body.horizon.unwrap_or(system.default_horizon()),
-        config.max_training_points,
-    )?;
     if method != Method::Standard && system.position_velocity_pairs().is_empty() {
         return Err(ApiError::invalid(
             "invalid_spec",

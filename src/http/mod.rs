@@ -13,6 +13,7 @@ pub mod events;
 pub mod experiments;
 pub mod extract;
 pub mod flat;
+pub mod guard;
 pub mod health;
 pub mod jobs;
 pub mod limits;
@@ -21,6 +22,7 @@ pub mod models;
 pub mod openapi;
 pub mod options;
 pub mod policies;
+pub mod prediction;
 pub mod relations;
 pub mod server;
 pub mod studies;
@@ -137,7 +139,7 @@ pub fn router(state: AppState) -> Router {
         ))
         .layer(axum::middleware::from_fn_with_state(
             state,
-            auth::require_token,
+            guard::require_token,
         ))
         .layer(axum::middleware::from_fn(health::track_requests))
         .layer(axum::middleware::from_fn_with_state(

@@ -8,23 +8,22 @@ use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 use uuid::Uuid;
 
 use super::AppState;
-use super::error::{ApiError, ApiResult, ErrorBody};
+use super::error::{ApiError, ApiResult, ErrorBody, core_invalid};
 use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
 use super::limits;
 use super::options::{SigmaKappaDto, SparseDto, SparseShownDto};
+use super::prediction::{GaussianDto, GaussianInputDto, MultiStepPrediction, rows_of};
 use super::relations::{RelationDto, validate_list};
 use super::{bounds, validate};
-use crate::core::CoreError;
 use crate::core::dynamics::{DeltaPrediction, DynamicsModel, TrainOptions};
-use crate::core::moments::Gaussian;
 use crate::core::optimize::Budget;
 use crate::core::relations::{Kappa, Method, Relation};
 use crate::experiment::RelationReport;
@@ -81,9 +80,6 @@ pub struct TrainingDto {
     pub restarts: Option<usize>,
 }
 
-/// Largest number of inducing inputs accepted (M³ per output and n M² per
-/// output and prediction step beyond that would be no cheaper than a full GP).
-pub(crate) const MAX_INDUCING: usize = super::bounds::MAX_INDUCING;
 /// A sparse model may see this many times `max_training_points` transitions
 /// (its cost is O(n M²), not O(n³)).
 pub const SPARSE_POINTS_FACTOR: usize = 20;
@@ -335,18 +331,6 @@ pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
         created_at: m.created_at,
         updated_at: m.updated_at,
     })
-}
-
-/// A core error from a user's request: 422 with the core's message.
-pub(crate) fn core_invalid(field: &str, e: CoreError) -> ApiError {
-    let code = match &e {
-        CoreError::DimensionMismatch { .. } => "invalid_shape",
-        CoreError::NonFinite { .. } => "non_finite",
-        CoreError::NotPositiveDefinite { .. } => "not_psd",
-        CoreError::NotEnoughData { .. } => "not_enough_data",
-        _ => "invalid_spec",
-    };
-    ApiError::invalid(code, format!("{field}: {e}"))
 }
 
 /// Imported hyperparameters (PILCO `hyp` columns, log space) and Σ_κ (variances).
@@ -728,49 +712,6 @@ pub(crate) async fn load_model(app: &AppState, id: Uuid) -> ApiResult<(Arc<Dynam
     Ok((model, m))
 }
 
-/// A Gaussian N(mean, cov).
-#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
-#[serde(remote = "Self", deny_unknown_fields)]
-pub struct GaussianDto {
-    pub mean: Vec<f64>,
-    /// Symmetric positive semi-definite, rows of `mean.len()` values.
-    pub cov: Vec<Vec<f64>>,
-}
-
-/// [`GaussianDto`] as requests take it, for the document only: the same
-/// fields, every number within ±1e15 (`validate::MAX_ABS`, which the
-/// document states on every request number); the Gaussians of responses
-/// (predictions) carry no such bound.
-#[derive(ToSchema)]
-#[allow(dead_code)]
-pub struct GaussianInputDto {
-    pub mean: Vec<f64>,
-    /// Symmetric positive semi-definite, rows of `mean.len()` values.
-    pub cov: Vec<Vec<f64>>,
-}
-
-impl GaussianDto {
-    pub fn from_core(g: &Gaussian) -> Self {
-        Self {
-            mean: g.mean.iter().copied().collect(),
-            cov: rows_of(&g.cov),
-        }
-    }
-
-    /// Checks dimension, numbers, symmetry and PSD-ness.
-    pub fn validate(&self, field: &str, dim: usize, what: &str) -> ApiResult<Gaussian> {
-        let mean = validate::vector(&format!("{field}.mean"), &self.mean, dim, what)?;
-        let cov = validate::covariance(&format!("{field}.cov"), &self.cov, dim)?;
-        Ok(Gaussian { mean, cov })
-    }
-}
-
-pub(crate) fn rows_of(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
-    (0..m.nrows())
-        .map(|i| m.row(i).iter().copied().collect())
-        .collect()
-}
-
 /// Either one step from a Gaussian over (state, action) (`input`), or H
 /// steps from a Gaussian state (`initial`, `horizon`) under a policy
 /// (`policy_id`) or an open-loop action sequence (`actions`, H rows).
@@ -848,18 +789,6 @@ pub struct OneStepPrediction {
     pub next_state: GaussianDto,
     /// cov(input)⁻¹ cov(input, Δ), (D + U) × D (PILCO's convention).
     pub input_output_cov: Vec<Vec<f64>>,
-}
-
-/// H-step prediction: the Gaussians of x_1 … x_H.
-#[derive(Debug, Serialize, ToSchema)]
-pub struct MultiStepPrediction {
-    pub steps: Vec<GaussianDto>,
-    /// The actions' Gaussians u_0 … u_{H−1} under the policy (policy only).
-    pub actions: Option<Vec<GaussianDto>>,
-    /// Expected cost per step under the policy's stored cost (policy only).
-    pub cost: Option<Vec<f64>>,
-    /// The standard deviation of each step's cost (policy only).
-    pub cost_std: Option<Vec<f64>>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -1036,4 +965,4 @@ pub async fn delete_model(
     Ok(StatusCode::NO_CONTENT)
 }
 
-crate::objects_only!(TrainingDto, serialize: HyperparametersDto, CreateModel, serialize: GaussianDto, PredictRequest);
+crate::objects_only!(TrainingDto, serialize: HyperparametersDto, CreateModel, PredictRequest);

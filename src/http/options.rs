@@ -7,8 +7,8 @@
 use serde::{Deserialize, Deserializer, Serialize};
 use utoipa::ToSchema;
 
+use super::bounds::MAX_INDUCING;
 use super::error::{ApiError, ApiResult};
-use super::models::MAX_INDUCING;
 use super::validate;
 use crate::core::CoreError;
 use crate::core::gp::sparse::SparseOptions;
@@ -469,6 +469,26 @@ pub fn check_full_gp_size(
         ));
     }
     Ok(())
+}
+
+/// A learning loop's sparse settings, as experiments and studies take
+/// them: the option over `defaults` ([`sparse_settings`]) and, with full
+/// GPs, the last model's size within `max_training_points`
+/// ([`check_full_gp_size`], `rollouts` × `horizon` transitions).
+pub fn loop_sparse(
+    dto: &Option<Option<SparseOptionDto>>,
+    defaults: SparseOptions,
+    rollouts: usize,
+    horizon: usize,
+    max_training_points: usize,
+) -> ApiResult<Option<SparseOptions>> {
+    let sparse = sparse_settings(
+        dto.as_ref().map(Option::as_ref),
+        defaults,
+        max_training_points,
+    )?;
+    check_full_gp_size(sparse, rollouts, horizon, max_training_points)?;
+    Ok(sparse)
 }
 
 /// Most fresh policy starts per iteration (each costs one more policy

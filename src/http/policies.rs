@@ -12,10 +12,11 @@ use uuid::Uuid;
 
 use super::AppState;
 use super::datasets::ActionBoundDto;
+use super::error::core_invalid;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, ids, parse_id};
 use super::jobs::JobDto;
-use super::models::{GaussianDto, MultiStepPrediction, core_invalid};
+use super::prediction::{GaussianDto, MultiStepPrediction};
 use super::{bounds, validate};
 use crate::core::cost::CostSpec;
 use crate::core::dynamics::DynamicsModel;
@@ -130,7 +131,7 @@ pub struct OptimizePolicyRequest {
     pub policy: PolicySpecDto,
     pub cost: CostDto,
     /// x_0 ~ N(mean, cov) over the state (D).
-    #[schema(value_type = super::models::GaussianInputDto)]
+    #[schema(value_type = super::prediction::GaussianInputDto)]
     pub initial: GaussianDto,
     /// H ≥ 1, the number of predicted steps J(ψ) sums over (at most
     /// `--max-horizon`, default 500).
@@ -357,7 +358,7 @@ pub(crate) fn validate_cost(c: &CostDto, d: usize, angles: &[usize]) -> ApiResul
             let w = validate::covariance("cost.weights", weights, d)?;
             CostDoc::Quadratic {
                 target: target.clone(),
-                weights: super::models::rows_of(&w),
+                weights: super::prediction::rows_of(&w),
             }
         }
         CostDto::Pendulum { angle, upright } => {
@@ -502,7 +503,7 @@ pub async fn optimize(
         warm_start_policy_id: body.warm_start_policy_id,
         cost,
         initial_mean: x0.mean.iter().copied().collect(),
-        initial_cov: super::models::rows_of(&x0.cov),
+        initial_cov: super::prediction::rows_of(&x0.cov),
         horizon: body.horizon,
         budget: BudgetDoc {
             max_line_searches: line_searches,

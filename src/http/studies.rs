@@ -19,8 +19,7 @@ use super::extract::{ApiJson, ApiQuery, parse_id};
 use super::jobs::{JobDto, JobStatusDto};
 use super::models::MethodDto;
 use super::options::{
-    MAX_FRESH_STARTS, SigmaKappaDto, SparseOptionDto, SparseShownDto, check_full_gp_size, present,
-    sparse_settings,
+    MAX_FRESH_STARTS, SigmaKappaDto, SparseOptionDto, SparseShownDto, loop_sparse, present,
 };
 use super::relations::RelationDto;
 use super::{bounds, validate};
@@ -357,13 +356,9 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         d.train_line_searches,
         d.train_evaluations,
     )?;
-    let sparse = sparse_settings(
-        body.sparse.as_ref().map(Option::as_ref),
+    let sparse = loop_sparse(
+        &body.sparse,
         d.sparse.unwrap_or_default(),
-        config.max_training_points,
-    )?;
-    check_full_gp_size(
-        sparse,
         initial_rollouts + iterations - 1,
         horizon.unwrap_or(system.default_horizon()),
         config.max_training_points,

@@ -4,10 +4,15 @@
 //! system's learning cost), with the run's method, Σ_κ option, budgets,
 //! sparse settings and seed.
 
-use super::{ProblemFactory, RunSpec};
+use super::RunSpec;
 use crate::core::CoreError;
 use crate::core::pilco::LearningProblem;
 use crate::experiment::{ExperimentSpec, learning_problem};
+
+/// Builds the runs' learning problems (plant, trainer, policy, cost).
+pub trait ProblemFactory: Sync {
+    fn build(&self, spec: &RunSpec) -> Result<crate::core::pilco::LearningProblem, CoreError>;
+}
 
 /// Builds every run from `crate::sim::by_name` (the paper's parameters).
 pub struct BuiltinFactory;

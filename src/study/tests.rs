@@ -1,7 +1,12 @@
 //! The study machinery end to end on the pendulum with tiny budgets (the
 //! numbers are not the point: the files, their consistency and resuming are).
 
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use super::stats::median;
 use super::*;
+use crate::core::relations::{Kappa, Relation};
 
 fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
     StudyArgs {
