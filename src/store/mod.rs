@@ -613,3 +613,39 @@ impl Matrix {
         Ok(Self { rows, cols, data })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn urls_pick_their_backend() {
+        for url in ["postgres://u@h:5432/db", "postgresql://h/db"] {
+            assert_eq!(Backend::of_url(url).unwrap(), Backend::Postgres, "{url}");
+        }
+        for url in [
+            "sqlite://pilcod.db",
+            "sqlite:x.db",
+            "sqlite::memory:",
+            "pilcod.db",
+        ] {
+            assert_eq!(Backend::of_url(url).unwrap(), Backend::Sqlite, "{url}");
+        }
+        assert!(matches!(
+            Backend::of_url("mysql://h/db"),
+            Err(StoreError::UnsupportedUrl(_))
+        ));
+    }
+
+    #[test]
+    fn sqlite_urls_create_a_missing_file_unless_they_name_a_mode() {
+        assert_eq!(sqlite_url("sqlite://a.db"), "sqlite://a.db?mode=rwc");
+        assert_eq!(sqlite_url("a.db"), "sqlite://a.db?mode=rwc");
+        assert_eq!(
+            sqlite_url("sqlite://a.db?cache=shared"),
+            "sqlite://a.db?cache=shared&mode=rwc"
+        );
+        assert_eq!(sqlite_url("sqlite://a.db?mode=ro"), "sqlite://a.db?mode=ro");
+        assert_eq!(sqlite_url("sqlite::memory:"), "sqlite::memory:");
+    }
+}

@@ -288,3 +288,46 @@ async fn parts_follow_their_parent_and_fail_it() {
     // Nothing is left for a worker.
     assert!(store.claim_next_job("wc", 60_000).await.unwrap().is_none());
 }
+
+/// Both backends' unique violations are a `Conflict` of the store (the
+/// reference: the primary key of `readiness_probe`, inserted twice).
+#[tokio::test]
+async fn unique_violations_are_conflicts() {
+    let (_dir, store) = temp_store().await;
+    let mut tx = store.begin_write().await.unwrap();
+    let insert = "INSERT INTO readiness_probe (id, checked_at) VALUES (1, 'now')";
+    sqlx::query(insert).execute(&mut *tx).await.unwrap();
+    let err = sqlx::query(insert).execute(&mut *tx).await.unwrap_err();
+    let err = pilcod::store::StoreError::from(err);
+    assert!(
+        matches!(err, pilcod::store::StoreError::Conflict(_)),
+        "{err:?}"
+    );
+    drop(tx);
+}
+
+/// SQLite keeps today's durability through the `Any` driver: the file is
+/// in WAL mode and the pool's connections commit with `synchronous = FULL`
+/// (2), foreign keys enforced (reference: SQLite's PRAGMA documentation).
+#[tokio::test]
+async fn sqlite_connections_keep_wal_full_sync_and_foreign_keys() {
+    if crate::helpers::on_postgres() {
+        return;
+    }
+    let (_dir, store) = temp_store().await;
+    let mode: String = sqlx::query_scalar("PRAGMA journal_mode")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    assert_eq!(mode, "wal");
+    let sync: i64 = sqlx::query_scalar("PRAGMA synchronous")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    assert_eq!(sync, 2, "FULL");
+    let fk: i64 = sqlx::query_scalar("PRAGMA foreign_keys")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    assert_eq!(fk, 1);
+}
