@@ -69,12 +69,13 @@
 
 use std::borrow::Borrow;
 
-use nalgebra::{DMatrix, DMatrixViewMut, DVector, DVectorView};
+use nalgebra::{DMatrix, DVector};
 
 use super::{GaussianBlock, InputJacobians, Moments, check_input};
 use crate::core::CoreError;
 use crate::core::gp::{PredictiveGp, PredictiveOutput};
 
+mod exact;
 pub(crate) mod kernel;
 #[cfg(test)]
 mod reference;
@@ -391,8 +392,7 @@ struct PairScratch {
     y: DMatrix<f64>,
     diag: Vec<f64>,
     pcol: Vec<f64>,
-    /// Row-scaled copies (n × A) and A × A products.
-    scaled: DMatrix<f64>,
+    /// A × A products.
     h: DMatrix<f64>,
     x: DMatrix<f64>,
     gm: DVector<f64>,
@@ -444,7 +444,6 @@ impl PairScratch {
             y: DMatrix::zeros(n, a),
             diag: vec![0.0; n],
             pcol: vec![0.0; stride],
-            scaled: DMatrix::zeros(n, a),
             h: DMatrix::zeros(a, a),
             x: DMatrix::zeros(a, a),
             gm: DVector::zeros(a),
@@ -754,7 +753,7 @@ fn mean_part(
         }
     }
 
-    p.t.gemm(1.0, nu, &p.psi, 0.0);
+    exact::gemm_mat(opts.isa, &mut p.t, 1.0, nu, &p.psi, 0.0);
     let log_alpha2 = 2.0 * out.hyper.log_signal_std;
     let alpha2 = out.hyper.signal_var();
     for i in 0..n {
@@ -786,7 +785,14 @@ fn mean_part(
         }
     }
     p.mean = mean;
-    p.io.gemv_tr(1.0, &p.t, &ms.bq, 0.0);
+    exact::gemv_tr(
+        opts.isa,
+        p.io.as_mut_slice(),
+        1.0,
+        &p.t,
+        ms.bq.as_slice(),
+        0.0,
+    );
     if !opts.jacobians {
         return Ok(());
     }
@@ -796,7 +802,7 @@ fn mean_part(
             ms.wt[(i, d)] = ms.bq[i] * p.t[(i, d)];
         }
     }
-    p.dmean_ds.gemm_tr(0.5, &ms.wt, &p.t, 0.0);
+    exact::gemm_tr(opts.isa, &mut p.dmean_ds, 0.5, &ms.wt, &p.t, 0.0);
     for l in 0..a_dim {
         for k in 0..l {
             let v = 0.5 * (p.dmean_ds[(k, l)] + p.dmean_ds[(l, k)]);
@@ -818,7 +824,7 @@ fn mean_part(
             col += 1;
         }
     }
-    ms.cubic.gemm_tr(1.0, &ms.wt, &ms.tt, 0.0);
+    exact::gemm_tr(opts.isa, &mut ms.cubic, 1.0, &ms.wt, &ms.tt, 0.0);
     for l in 0..a_dim {
         for k in 0..a_dim {
             let c = tri_index(k.min(l), k.max(l));
@@ -877,7 +883,13 @@ pub(crate) fn pair_geometry(
 ) -> Result<PairGeometry, CoreError> {
     let a = s.nrows();
     let mut sc = PairScratch::new(0, a, padded_len(0));
-    let log_det_r = geometry_into(inv_lam_a.as_slice(), inv_lam_b.as_slice(), s, &mut sc)?;
+    let log_det_r = geometry_into(
+        Isa::detect(),
+        inv_lam_a.as_slice(),
+        inv_lam_b.as_slice(),
+        s,
+        &mut sc,
+    )?;
     Ok(PairGeometry { t: sc.t, log_det_r })
 }
 
@@ -885,6 +897,7 @@ pub(crate) fn pair_geometry(
 /// R̃ = D^½ s D^½ + I: R = D^{-½} R̃ D^½, |R| = |R̃|, T = R⁻¹ s
 /// (symmetrised). Returns log|R|.
 fn geometry_into(
+    isa: Isa,
     inv_lam_a: &[f64],
     inv_lam_b: &[f64],
     s: &DMatrix<f64>,
@@ -907,7 +920,7 @@ fn geometry_into(
             sc.r_inv[(i, k)] = sc.rt[(i, k)] * sc.sqd[k] / sc.sqd[i];
         }
     }
-    sc.t.gemm(1.0, &sc.r_inv, s, 0.0);
+    exact::gemm_mat(isa, &mut sc.t, 1.0, &sc.r_inv, s, 0.0);
     for l in 0..a_dim {
         for k in 0..l {
             let v = 0.5 * (sc.t[(k, l)] + sc.t[(l, k)]);
@@ -955,20 +968,20 @@ impl PairContext<'_> {
         let a_dim = s.nrows();
         let (n, stride) = (self.parts[ia].a.nrows(), self.stride);
         let (pa, pb) = (&self.parts[ia], &self.parts[ib]);
-        let log_det_r = geometry_into(pa.inv_lam.as_slice(), pb.inv_lam.as_slice(), s, sc)?;
+        let isa = self.opts.isa;
+        let log_det_r = geometry_into(isa, pa.inv_lam.as_slice(), pb.inv_lam.as_slice(), s, sc)?;
 
         // Rank-one terms and A_a T (into the padded buffer).
-        {
-            let mut at = DMatrixViewMut::from_slice_with_strides_mut(
-                &mut sc.at[..stride * a_dim],
-                n,
-                a_dim,
-                1,
-                stride,
-            );
-            at.gemm(1.0, &pa.a, &sc.t, 0.0);
-        }
-        sc.bt.gemm(1.0, &pb.a, &sc.t, 0.0);
+        exact::gemm(
+            isa,
+            (n, a_dim, a_dim),
+            1.0,
+            (pa.a.as_slice(), n),
+            (sc.t.as_slice(), a_dim),
+            0.0,
+            (&mut sc.at[..stride * a_dim], stride),
+        );
+        exact::gemm_mat(isa, &mut sc.bt, 1.0, &pb.a, &sc.t, 0.0);
         for i in 0..n {
             let mut qa = 0.0;
             let mut qb = 0.0;
@@ -1016,7 +1029,7 @@ impl PairContext<'_> {
             pcol: &mut sc.pcol,
         };
         res.sum = kernel::pair_kernel(self.opts.isa, &inputs, &mut sc.bj, Some(&mut sums));
-        pair_jacobian(pa, pb, lower, sc, res);
+        pair_jacobian(isa, pa, pb, lower, sc, res);
         Ok(())
     }
 }
@@ -1027,6 +1040,7 @@ impl PairContext<'_> {
 /// r_L + c_L − diag, and with Y_L = Lᵀ A_a, X = Y_Lᵀ A_a + (Y_Lᵀ A_a)ᵀ −
 /// A_aᵀ diag A_a, so H = 2 (A_aᵀ diag(r_full − diag) A_a + X_L + X_Lᵀ).
 fn pair_jacobian(
+    isa: Isa,
     pa: &MeanPart,
     pb: &MeanPart,
     lower: bool,
@@ -1040,26 +1054,20 @@ fn pair_jacobian(
             sc.r[i] += sc.c[i] - sc.diag[i];
             sc.c[i] = sc.r[i] - sc.diag[i];
         }
-        let r = DVectorView::from_slice(&sc.r[..n], n);
-        sc.gm.gemv_tr(2.0, &pa.a, &r, 0.0);
-        sc.x.gemm_tr(1.0, &sc.y, &pa.a, 0.0);
-        scale_rows(&pa.a, &sc.c, &mut sc.scaled);
-        sc.h.gemm_tr(2.0, &sc.scaled, &pa.a, 0.0);
+        exact::gemv_tr(isa, sc.gm.as_mut_slice(), 2.0, &pa.a, &sc.r[..n], 0.0);
+        exact::gemm_tr(isa, &mut sc.x, 1.0, &sc.y, &pa.a, 0.0);
+        exact::gemm_tr_scaled(isa, &mut sc.h, 2.0, &sc.c, &pa.a, &pa.a, 0.0);
         for l in 0..a_dim {
             for k in 0..a_dim {
                 sc.h[(k, l)] += 2.0 * (sc.x[(k, l)] + sc.x[(l, k)]);
             }
         }
     } else {
-        let r = DVectorView::from_slice(&sc.r[..n], n);
-        let c = DVectorView::from_slice(&sc.c[..n], n);
-        sc.gm.gemv_tr(1.0, &pa.a, &r, 0.0);
-        sc.gm.gemv_tr(1.0, &pb.a, &c, 1.0);
-        sc.x.gemm_tr(1.0, &sc.y, &pb.a, 0.0);
-        scale_rows(&pa.a, &sc.r[..n], &mut sc.scaled);
-        sc.h.gemm_tr(1.0, &sc.scaled, &pa.a, 0.0);
-        scale_rows(&pb.a, &sc.c, &mut sc.scaled);
-        sc.h.gemm_tr(1.0, &sc.scaled, &pb.a, 1.0);
+        exact::gemv_tr(isa, sc.gm.as_mut_slice(), 1.0, &pa.a, &sc.r[..n], 0.0);
+        exact::gemv_tr(isa, sc.gm.as_mut_slice(), 1.0, &pb.a, &sc.c[..n], 1.0);
+        exact::gemm_tr(isa, &mut sc.x, 1.0, &sc.y, &pb.a, 0.0);
+        exact::gemm_tr_scaled(isa, &mut sc.h, 1.0, &sc.r[..n], &pa.a, &pa.a, 0.0);
+        exact::gemm_tr_scaled(isa, &mut sc.h, 1.0, &sc.c, &pb.a, &pb.a, 1.0);
         for l in 0..a_dim {
             for k in 0..a_dim {
                 sc.h[(k, l)] += sc.x[(k, l)] + sc.x[(l, k)];
@@ -1067,9 +1075,16 @@ fn pair_jacobian(
         }
     }
     // dΣP/dm = R⁻ᵀ g_m; dΣP/ds = ½ (R⁻ᵀ H R⁻¹ − ΣP · D R⁻¹), symmetrised.
-    res.dm.gemv_tr(1.0, &sc.r_inv, &sc.gm, 0.0);
-    sc.x.gemm_tr(1.0, &sc.r_inv, &sc.h, 0.0);
-    res.ds.gemm(0.5, &sc.x, &sc.r_inv, 0.0);
+    exact::gemv_tr(
+        isa,
+        res.dm.as_mut_slice(),
+        1.0,
+        &sc.r_inv,
+        sc.gm.as_slice(),
+        0.0,
+    );
+    exact::gemm_tr(isa, &mut sc.x, 1.0, &sc.r_inv, &sc.h, 0.0);
+    exact::gemm_mat(isa, &mut res.ds, 0.5, &sc.x, &sc.r_inv, 0.0);
     for k in 0..a_dim {
         for i in 0..a_dim {
             res.ds[(i, k)] -= 0.5 * res.sum * sc.dvec[i] * sc.r_inv[(i, k)];
@@ -1080,21 +1095,6 @@ fn pair_jacobian(
             let v = 0.5 * (res.ds[(k, l)] + res.ds[(l, k)]);
             res.ds[(k, l)] = v;
             res.ds[(l, k)] = v;
-        }
-    }
-}
-
-/// out (n × A) = diag(w) x.
-fn scale_rows(x: &DMatrix<f64>, w: &[f64], out: &mut DMatrix<f64>) {
-    let n = x.nrows();
-    for d in 0..x.ncols() {
-        for ((o, &v), &wi) in out
-            .column_mut(d)
-            .iter_mut()
-            .zip(x.column(d).iter())
-            .zip(&w[..n])
-        {
-            *o = wi * v;
         }
     }
 }

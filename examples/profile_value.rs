@@ -1,0 +1,76 @@
+//! A profiling driver for J and dJ/dψ (the cases of `benches/value.rs`):
+//! builds the model once and calls the value (and gradient) `reps` times,
+//! so that `valgrind --tool=callgrind --collect-atstart=no
+//! --toggle-collect='*Propagator*value*'` counts only the calls.
+//!
+//! `cargo run --profile bench --example profile_value -- CASE WHAT REPS`
+//! with CASE one of `pendulum`, `unicycle-standard`, `unicycle-integral`,
+//! WHAT `value` or `gradient`.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use pilcod::core::data::Transitions;
+use pilcod::core::dynamics::{DynamicsModel, TrainOptions};
+use pilcod::core::moments::Gaussian;
+use pilcod::core::optimize::Budget;
+use pilcod::core::propagate::Propagator;
+use pilcod::core::relations::{Kappa, Method, Relation};
+use pilcod::experiment::{controller, learning_cost, model_spec};
+use pilcod::sim::{self, Variant};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let case = args.get(1).map_or("unicycle-standard", String::as_str);
+    let what = args.get(2).map_or("gradient", String::as_str);
+    let reps: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1);
+    let (name, method, min_n, steps, horizon, line_searches) = match case {
+        "pendulum" => ("pendulum", Method::Standard, 300, 100, 100, 30),
+        "unicycle-standard" => ("unicycle", Method::Standard, 60, 20, 67, 20),
+        "unicycle-integral" => ("unicycle", Method::Integral, 60, 20, 67, 20),
+        other => panic!("unknown case {other}"),
+    };
+    let system = sim::by_name(name, Variant::Paper).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(if name == "pendulum" { 1 } else { 2 });
+    let (d, u) = (system.state_dim(), system.action_dim());
+    let mut data = Transitions::empty(d, u);
+    while data.len() < min_n {
+        let r = sim::random_rollout(system.as_ref(), steps, &mut rng).unwrap();
+        data.extend(&r.transitions().unwrap()).unwrap();
+    }
+    let spec = model_spec(
+        system.as_ref(),
+        method,
+        Kappa::Learned,
+        &Relation::Trapezoid,
+    )
+    .unwrap();
+    let opts = TrainOptions {
+        budget: Budget {
+            max_line_searches: line_searches,
+            max_evaluations: 2 * line_searches,
+            ..Budget::default()
+        },
+        sparse: None,
+        threads: 1,
+    };
+    let model = DynamicsModel::train(spec, &data, &opts).unwrap();
+    let cost = learning_cost(system.as_ref()).unwrap();
+    let policy = controller(system.as_ref(), None, 1).unwrap();
+    let x0 = Gaussian {
+        mean: system.initial_mean(),
+        cov: system.initial_covariance(),
+    };
+    let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
+    let mut acc = 0.0;
+    for _ in 0..reps {
+        acc += match what {
+            "value" => prop.value(&x0, horizon).unwrap(),
+            _ => {
+                let g = prop.value_and_gradient(&x0, horizon).unwrap();
+                g.value + g.gradient.iter().sum::<f64>()
+            }
+        };
+    }
+    println!("{case} {what} n = {}: {acc:.17e}", data.len());
+}

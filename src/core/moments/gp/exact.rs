@@ -1,0 +1,427 @@
+//! Bit-exact, allocation-free replicas of the nalgebra products moment
+//! matching calls on its small operands (n × A, A × A).
+//!
+//! Results must not move by one ulp (the golden outputs of `crate::golden`
+//! are byte for byte), so each function here performs exactly the
+//! floating-point operations, in exactly the order, of the call it
+//! replaces; it only drops the generic-storage overhead, the packing
+//! buffers (allocated per call) and the separate row-scaling pass:
+//!
+//! - [`dot`], [`gemv_tr`], [`gemm_tr`] are nalgebra's `dot`, `gemv_tr` and
+//!   `gemm_tr` (`base/blas.rs`: each entry a dot product with eight partial
+//!   sums over rows i ≡ k (mod 8), combined as
+//!   ((((0 + (s₀ + s₄)) + (s₁ + s₅)) + (s₂ + s₆)) + (s₃ + s₇)), then the
+//!   tail row by row; separate multiply and add). [`gemm_tr_scaled`] is
+//!   `scale_rows` followed by `gemm_tr`, the product w_i x_ik rounded as
+//!   the scaled copy held it.
+//! - [`gemm`] is nalgebra's `gemm`: for operands with every dimension > 5
+//!   nalgebra calls `matrixmultiply::dgemm`, whose AVX2/FMA micro-kernel
+//!   (the one chosen on every CPU with AVX2 and FMA, i.e. whenever
+//!   [`Isa`] is not portable) forms each entry as one FMA chain over k in
+//!   order and then α·ab + β·c in one of two ways, depending on whether the
+//!   entry lies in a full 8 × 4 tile or an edge tile; the replica does the
+//!   same per entry. Otherwise (small dimensions, k > 256, the portable
+//!   build) it calls nalgebra itself.
+//!
+//! Tests compare every function with the nalgebra call bit for bit on
+//! shapes around each case boundary.
+
+use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut};
+
+use super::kernel::Isa;
+
+/// nalgebra's `dot` of two equal-length slices, in its summation order.
+#[inline(always)]
+pub(crate) fn dot(x: &[f64], y: &[f64]) -> f64 {
+    assert_eq!(x.len(), y.len());
+    let n = x.len();
+    let body = n - n % 8;
+    let mut acc = [0.0f64; 8];
+    for (xa, ya) in x[..body].chunks_exact(8).zip(y[..body].chunks_exact(8)) {
+        for k in 0..8 {
+            acc[k] += xa[k] * ya[k];
+        }
+    }
+    finish(acc, &x[body..], &y[body..])
+}
+
+/// Σ_i (w_i x_i) y_i in [`dot`]'s order, each w_i x_i rounded first (the
+/// dot of a row-scaled copy of x with y).
+#[inline(always)]
+pub(crate) fn dot_scaled(w: &[f64], x: &[f64], y: &[f64]) -> f64 {
+    assert!(x.len() == y.len() && w.len() == x.len());
+    let n = x.len();
+    let body = n - n % 8;
+    let mut acc = [0.0f64; 8];
+    for ((wa, xa), ya) in w[..body]
+        .chunks_exact(8)
+        .zip(x[..body].chunks_exact(8))
+        .zip(y[..body].chunks_exact(8))
+    {
+        for k in 0..8 {
+            acc[k] += (wa[k] * xa[k]) * ya[k];
+        }
+    }
+    let mut res = combine(acc);
+    for ((&wi, &xi), &yi) in w[body..].iter().zip(&x[body..]).zip(&y[body..]) {
+        res += (wi * xi) * yi;
+    }
+    res
+}
+
+#[inline(always)]
+fn combine(acc: [f64; 8]) -> f64 {
+    let mut res = 0.0;
+    res += acc[0] + acc[4];
+    res += acc[1] + acc[5];
+    res += acc[2] + acc[6];
+    res += acc[3] + acc[7];
+    res
+}
+
+#[inline(always)]
+fn finish(acc: [f64; 8], xt: &[f64], yt: &[f64]) -> f64 {
+    let mut res = combine(acc);
+    for (a, b) in xt.iter().zip(yt) {
+        res += a * b;
+    }
+    res
+}
+
+/// nalgebra's update of one output entry by `gemv_xx`: α d, or α d + β y.
+#[inline(always)]
+fn update(y: &mut f64, alpha: f64, d: f64, beta: f64) {
+    *y = if beta == 0.0 {
+        alpha * d
+    } else {
+        alpha * d + beta * *y
+    };
+}
+
+/// Defines `$name(isa, args…)`, which runs the body `$body(args…)`
+/// compiled for AVX2 when `isa` is not portable (the same operations in
+/// the same order, four lanes wide instead of two) and as is otherwise.
+macro_rules! multiversion {
+    ($(#[$doc:meta])* $name:ident, $avx2:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
+        $(#[$doc])*
+        pub(crate) fn $name(isa: Isa, $($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            if isa != Isa::Portable {
+                // SAFETY: `Isa::Avx2Fma` and `Isa::Avx512` are only
+                // constructed after detecting AVX2 (implied by AVX-512F).
+                unsafe { $avx2($($arg),*) };
+                return;
+            }
+            let _ = isa;
+            $body($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        unsafe fn $avx2($($arg: $ty),*) {
+            $body($($arg),*)
+        }
+    };
+}
+
+multiversion!(
+    /// y = α aᵀ x + β y (`a`: n × p, `x`: n, `y`: p), as nalgebra's `gemv_tr`.
+    gemv_tr, gemv_tr_avx2, gemv_tr_body,
+    (y: &mut [f64], alpha: f64, a: &DMatrix<f64>, x: &[f64], beta: f64)
+);
+
+multiversion!(
+    /// c = α aᵀ b + β c (`a`: n × p, `b`: n × q, `c`: p × q), as
+    /// nalgebra's `gemm_tr`.
+    gemm_tr, gemm_tr_avx2, gemm_tr_body,
+    (c: &mut DMatrix<f64>, alpha: f64, a: &DMatrix<f64>, b: &DMatrix<f64>, beta: f64)
+);
+
+multiversion!(
+    /// c = α (diag(w) a)ᵀ b + β c: nalgebra's `gemm_tr` on the row-scaled
+    /// copy of `a` (`w`: n), without the copy.
+    gemm_tr_scaled, gemm_tr_scaled_avx2, gemm_tr_scaled_body,
+    (c: &mut DMatrix<f64>, alpha: f64, w: &[f64], a: &DMatrix<f64>, b: &DMatrix<f64>, beta: f64)
+);
+
+#[inline(always)]
+fn gemv_tr_body(y: &mut [f64], alpha: f64, a: &DMatrix<f64>, x: &[f64], beta: f64) {
+    let n = a.nrows();
+    assert!(y.len() == a.ncols() && x.len() == n);
+    for (j, v) in y.iter_mut().enumerate() {
+        update(v, alpha, dot(&a.as_slice()[n * j..n * (j + 1)], x), beta);
+    }
+}
+
+#[inline(always)]
+fn gemm_tr_body(c: &mut DMatrix<f64>, alpha: f64, a: &DMatrix<f64>, b: &DMatrix<f64>, beta: f64) {
+    let n = a.nrows();
+    let (p, q) = (a.ncols(), b.ncols());
+    assert!(b.nrows() == n && c.shape() == (p, q));
+    let (as_, bs) = (a.as_slice(), b.as_slice());
+    let cs = c.as_mut_slice();
+    for j1 in 0..q {
+        let bc = &bs[n * j1..n * (j1 + 1)];
+        for j in 0..p {
+            update(
+                &mut cs[j + p * j1],
+                alpha,
+                dot(&as_[n * j..n * (j + 1)], bc),
+                beta,
+            );
+        }
+    }
+}
+
+#[inline(always)]
+fn gemm_tr_scaled_body(
+    c: &mut DMatrix<f64>,
+    alpha: f64,
+    w: &[f64],
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    beta: f64,
+) {
+    let n = a.nrows();
+    let (p, q) = (a.ncols(), b.ncols());
+    assert!(b.nrows() == n && c.shape() == (p, q) && w.len() >= n);
+    let w = &w[..n];
+    let (as_, bs) = (a.as_slice(), b.as_slice());
+    let cs = c.as_mut_slice();
+    for j1 in 0..q {
+        let bc = &bs[n * j1..n * (j1 + 1)];
+        for j in 0..p {
+            let d = dot_scaled(w, &as_[n * j..n * (j + 1)], bc);
+            update(&mut cs[j + p * j1], alpha, d, beta);
+        }
+    }
+}
+
+/// matrixmultiply's largest k handled in one pass (`D_KC`); beyond it the
+/// kernel accumulates C in several passes and [`gemm`] defers to nalgebra.
+const KC: usize = 256;
+
+/// C = α A B + β C for column-major operands given as slices with leading
+/// dimensions (A: m × k, B: k × n, C: m × n), as nalgebra's `gemm` computes
+/// it (module doc).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm(
+    isa: Isa,
+    (m, k, n): (usize, usize, usize),
+    alpha: f64,
+    (a, lda): (&[f64], usize),
+    (b, ldb): (&[f64], usize),
+    beta: f64,
+    (c, ldc): (&mut [f64], usize),
+) {
+    let nalgebra_kernel = m > 5 && n > 5 && k > 5 && k <= KC;
+    #[cfg(target_arch = "x86_64")]
+    if nalgebra_kernel && isa != Isa::Portable {
+        assert!(lda >= m && ldb >= k && ldc >= m);
+        assert!(a.len() >= lda * (k - 1) + m && b.len() >= ldb * (n - 1) + k);
+        assert!(c.len() >= ldc * (n - 1) + m);
+        // SAFETY: `Isa::Avx2Fma` and `Isa::Avx512` are only constructed
+        // after detecting AVX2 (implied by AVX-512F) and FMA.
+        unsafe { gemm_fma(m, k, n, alpha, a, lda, b, ldb, beta, c, ldc) };
+        return;
+    }
+    let _ = (isa, nalgebra_kernel);
+    let av = DMatrixView::from_slice_with_strides(a, m, k, 1, lda);
+    let bv = DMatrixView::from_slice_with_strides(b, k, n, 1, ldb);
+    let mut cv = DMatrixViewMut::from_slice_with_strides_mut(c, m, n, 1, ldc);
+    cv.gemm(alpha, &av, &bv, beta);
+}
+
+/// [`gemm`] on whole matrices.
+pub(crate) fn gemm_mat(
+    isa: Isa,
+    c: &mut DMatrix<f64>,
+    alpha: f64,
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    beta: f64,
+) {
+    let (m, k) = a.shape();
+    let n = b.ncols();
+    assert!(b.nrows() == k && c.shape() == (m, n));
+    gemm(
+        isa,
+        (m, k, n),
+        alpha,
+        (a.as_slice(), m),
+        (b.as_slice(), k),
+        beta,
+        (c.as_mut_slice(), m),
+    );
+}
+
+/// Rows of the micro-kernel's tile (MR) and its columns (NR).
+const MR: usize = 8;
+const NR: usize = 4;
+/// Rows of C computed per pass over k (a multiple of MR, so that the tile
+/// of a row does not depend on the pass).
+const CHUNK: usize = 64;
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_fma(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f64,
+    a: &[f64],
+    lda: usize,
+    b: &[f64],
+    ldb: usize,
+    beta: f64,
+    c: &mut [f64],
+    ldc: usize,
+) {
+    for j in 0..n {
+        let full_col = j / NR * NR + NR <= n;
+        let bj = &b[ldb * j..ldb * j + k];
+        let cj = &mut c[ldc * j..ldc * j + m];
+        let mut i0 = 0;
+        while i0 < m {
+            let len = CHUNK.min(m - i0);
+            let mut acc = [0.0f64; CHUNK];
+            let acc = &mut acc[..len];
+            for (p, &bpj) in bj.iter().enumerate() {
+                let ap = &a[lda * p + i0..lda * p + i0 + len];
+                for (s, &x) in acc.iter_mut().zip(ap) {
+                    *s = x.mul_add(bpj, *s);
+                }
+            }
+            for (ii, (cv, &s)) in cj[i0..i0 + len].iter_mut().zip(acc.iter()).enumerate() {
+                let i = i0 + ii;
+                let full = full_col && i / MR * MR + MR <= m;
+                *cv = if beta == 0.0 {
+                    alpha.mul_add(s, 0.0)
+                } else if full {
+                    alpha.mul_add(s, *cv * beta)
+                } else {
+                    *cv * beta + alpha.mul_add(s, 0.0)
+                };
+            }
+            i0 += len;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Reference: the nalgebra calls themselves; equality is bitwise.
+
+    use super::*;
+    use nalgebra::DVector;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random(rng: &mut ChaCha8Rng, r: usize, c: usize) -> DMatrix<f64> {
+        DMatrix::from_fn(r, c, |_, _| rng.random_range(-1.0..1.0))
+    }
+
+    fn same_bits(a: &[f64], b: &[f64]) {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert_eq!(x.to_bits(), y.to_bits(), "entry {i}: {x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn dot_family_equals_nalgebra_bit_for_bit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for isa in Isa::available() {
+            for n in [0, 1, 7, 8, 9, 15, 16, 17, 62, 300] {
+                for (p, q) in [(1, 1), (3, 4), (11, 11), (12, 7)] {
+                    let a = random(&mut rng, n, p);
+                    let b = random(&mut rng, n, q);
+                    let w: Vec<f64> = (0..n).map(|_| rng.random_range(-2.0..2.0)).collect();
+                    for (alpha, beta) in
+                        [(1.0, 0.0), (2.0, 0.0), (0.5, 1.0), (1.0, 1.0), (0.3, -0.7)]
+                    {
+                        let c0 = random(&mut rng, p, q);
+                        let mut want = c0.clone();
+                        want.gemm_tr(alpha, &a, &b, beta);
+                        let mut got = c0.clone();
+                        gemm_tr(isa, &mut got, alpha, &a, &b, beta);
+                        same_bits(want.as_slice(), got.as_slice());
+
+                        let mut scaled = a.clone();
+                        for j in 0..p {
+                            for i in 0..n {
+                                scaled[(i, j)] = w[i] * a[(i, j)];
+                            }
+                        }
+                        let mut want = c0.clone();
+                        want.gemm_tr(alpha, &scaled, &b, beta);
+                        let mut got = c0.clone();
+                        gemm_tr_scaled(isa, &mut got, alpha, &w, &a, &b, beta);
+                        same_bits(want.as_slice(), got.as_slice());
+
+                        let x = DVector::from_column_slice(&b.as_slice()[..n]);
+                        let y0 = DVector::from_fn(p, |_, _| rng.random_range(-1.0..1.0));
+                        let mut want = y0.clone();
+                        want.gemv_tr(alpha, &a, &x, beta);
+                        let mut got = y0.clone();
+                        gemv_tr(isa, got.as_mut_slice(), alpha, &a, x.as_slice(), beta);
+                        same_bits(want.as_slice(), got.as_slice());
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gemm_equals_nalgebra_bit_for_bit_in_every_build() {
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let dims = [1, 5, 6, 7, 8, 9, 11, 12, 13, 62, 65, 70, 130, 300];
+        for isa in Isa::available() {
+            for &m in &dims {
+                for &k in &[1, 5, 6, 11, 12, 62, 256, 257] {
+                    for &n in &[1, 5, 6, 7, 8, 11, 12, 13] {
+                        let a = random(&mut rng, m, k);
+                        let b = random(&mut rng, k, n);
+                        for (alpha, beta) in [
+                            (1.0, 0.0),
+                            (0.5, 0.0),
+                            (0.3, 0.0),
+                            (2.0, 1.0),
+                            (1.0, 1.0),
+                            (1.0, -0.5),
+                            (0.3, 0.7),
+                        ] {
+                            let c0 = random(&mut rng, m, n);
+                            let mut want = c0.clone();
+                            want.gemm(alpha, &a, &b, beta);
+                            let mut got = c0.clone();
+                            gemm_mat(isa, &mut got, alpha, &a, &b, beta);
+                            same_bits(want.as_slice(), got.as_slice());
+                        }
+                    }
+                }
+            }
+        }
+        // A padded destination (leading dimension > m), as the pair's A_a T.
+        let (m, k, n, ld) = (62, 11, 11, 72);
+        let a = random(&mut rng, m, k);
+        let b = random(&mut rng, k, n);
+        for isa in Isa::available() {
+            let mut want = vec![0.25; ld * n];
+            let mut got = want.clone();
+            DMatrixViewMut::from_slice_with_strides_mut(&mut want, m, n, 1, ld)
+                .gemm(1.0, &a, &b, 0.0);
+            gemm(
+                isa,
+                (m, k, n),
+                1.0,
+                (a.as_slice(), m),
+                (b.as_slice(), k),
+                0.0,
+                (&mut got, ld),
+            );
+            same_bits(&want, &got);
+        }
+    }
+}
