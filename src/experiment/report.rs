@@ -10,6 +10,14 @@ use crate::core::pilco::LoopReport;
 use crate::core::relations::{LearnedFit, RelationDiagnostics};
 use crate::sim::System;
 
+// The report's types repeat the fields of the core's report types
+// (`core::pilco::IterationReport`, `RelationDiagnostics`) on purpose: they
+// are the stored and documented JSON (experiments' `report`, the API's
+// `RelationReport` schema), whose field names and order must not follow
+// a change of the core's types; `study::run::IterationRecord` is the
+// study's run-file form of the same iteration, versioned by
+// `study::FORMAT`.
+
 /// One iteration of [`ExperimentReport`].
 #[derive(Debug, Clone, Serialize)]
 pub struct IterationDto {
