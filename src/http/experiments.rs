@@ -116,7 +116,7 @@ pub struct CreateExperiment {
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start, the lowest predicted cost kept (`--fresh-starts`;
     /// default: the CLI's, the system's scenario (0, PILCO's warm start
-    /// only, for `cartpole` and `unicycle`), else 1; at most 10).
+    /// only, for `unicycle`; 3 for `cartpole`), else 1; at most 10).
     pub fresh_starts: Option<usize>,
     /// The relation of every position–velocity pair (`--relation`; default
     /// `"trapezoid"`, eq. 8): any shape `POST /v1/models` takes in

@@ -94,8 +94,9 @@ pub struct CreateStudy {
     /// (`pilcod serve --workers`, `pilcod worker`), each single-threaded.
     pub threads: Option<usize>,
     /// Policy optimisations per iteration from fresh random policies besides
-    /// the warm start (`--fresh-starts`; default: the CLI's, 1; 0 is PILCO's
-    /// warm start only; at most 10).
+    /// the warm start (`--fresh-starts`; default: the CLI's, the system's
+    /// scenario (0, PILCO's warm start only, for `unicycle`; 3 for
+    /// `cartpole`), else 1; at most 10).
     pub fresh_starts: Option<usize>,
 }
 

@@ -222,10 +222,14 @@ impl System for CartPole {
     /// searches (`opt.length`; within 400 evaluations here, as
     /// [`crate::core::optimize::Budget::default`]), GP training with 300 line
     /// searches (`trainOpt(1)`; 300 evaluations), FITC with 300 inducing
-    /// inputs above 300 transitions (`dynmodel.induce = zeros(300,0,1)`),
-    /// warm-started policy search only (no fresh starts). With the studies'
-    /// generic 50-line-search budget no standard run solved the task in 15
-    /// iterations (docs/results.md, cart-pole).
+    /// inputs above 300 transitions (`dynmodel.induce = zeros(300,0,1)`).
+    /// One departure, measured: three fresh policy starts per iteration
+    /// beside PILCO's warm start (`--fresh-starts 3`; `--fresh-starts 0` is
+    /// `settings_cp.m` exactly). On seeds 1–5 they took standard from 4/5
+    /// to 5/5 solved within 15 iterations and integral from 3/5 to 4/5,
+    /// at 1.9–3.4× the optimisation time (docs/results.md, cart-pole).
+    /// With the studies' generic 50-line-search budget no standard run
+    /// solved the task in 15 iterations.
     fn scenario(&self) -> Scenario {
         Scenario {
             initial_rollouts: Some(1),
@@ -239,7 +243,7 @@ impl System for CartPole {
                 inducing: 300,
                 ..SparseOptions::default()
             }),
-            fresh_starts: Some(0),
+            fresh_starts: Some(3),
         }
     }
     /// 1 − exp(−d²/(2a²)), a = 0.25 m (module docs).
@@ -264,14 +268,15 @@ mod tests {
     use crate::sim::integrate;
 
     // Reference: PILCO's scenarios/cartPole/settings_cp.m (J = 1, N = 15,
-    // opt.length = 150, trainOpt = [300 500], induce = zeros(300,0,1)).
+    // opt.length = 150, trainOpt = [300 500], induce = zeros(300,0,1)),
+    // and the one measured departure: 3 fresh starts besides the warm start.
     #[test]
     fn the_scenario_is_pilcos_settings_cp() {
         let sc = CartPole::new(CartPoleParams::default()).unwrap().scenario();
         let budgets = (sc.policy_line_searches, sc.train_line_searches);
         assert_eq!(budgets, (Some(150), Some(300)));
         let loop_settings = (sc.initial_rollouts, sc.iterations, sc.fresh_starts);
-        assert_eq!(loop_settings, (Some(1), Some(15), Some(0)));
+        assert_eq!(loop_settings, (Some(1), Some(15), Some(3)));
         let fitc = sc.sparse.map(|s| (s.threshold, s.inducing));
         assert_eq!(fitc, Some((300, 300)));
     }
