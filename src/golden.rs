@@ -177,7 +177,8 @@ fn golden_experiments_are_reproduced() {
         (
             "cartpole",
             "pilcod experiment cartpole --method integral --iterations 1 --seed 2 --horizon 10 \
-             --policy-line-searches 4 --policy-evaluations 8 --train-line-searches 15",
+             --policy-line-searches 4 --policy-evaluations 8 --train-line-searches 15 \
+             --fresh-starts 0",
         ),
         (
             "unicycle",
