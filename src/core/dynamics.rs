@@ -48,6 +48,13 @@ pub trait Dynamics: GaussianBlock + Send + Sync {
         Vec::new()
     }
 
+    /// The GP model behind these dynamics, for evaluations that need its
+    /// point predictions (particles, [`crate::core::particles`]); `None`
+    /// (the default) for dynamics that are not a [`DynamicsModel`].
+    fn point_model(&self) -> Option<&DynamicsModel> {
+        None
+    }
+
     /// Bounds the threads each prediction may use (0 counts as 1); results
     /// must not depend on it. Default: ignored (single-threaded models).
     fn set_threads(&mut self, _threads: usize) {}

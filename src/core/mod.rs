@@ -14,6 +14,7 @@ pub mod gp;
 pub mod linalg;
 pub mod moments;
 pub mod optimize;
+pub mod particles;
 pub mod pilco;
 pub mod policy;
 pub mod propagate;

@@ -46,6 +46,7 @@ use super::data::Transitions;
 use super::dynamics::Dynamics;
 use super::moments::{Gaussian, GaussianBlock, ParametricBlock};
 use super::optimize::{Budget, OptimReport, Options, minimize};
+use super::particles::{ParticleEvaluator, PolicyEvaluation};
 use super::propagate::{Controller, Propagator, Trajectory};
 use super::relations::{LearnedFit, RelationDiagnostics};
 
@@ -66,11 +67,65 @@ pub fn optimize_policy(
     progress: &mut dyn FnMut(u64, f64),
     cancel: &dyn Fn() -> bool,
 ) -> Result<OptimReport, CoreError> {
+    let moments = PolicyEvaluation::MomentMatching;
+    let problem = PolicyProblem {
+        dynamics,
+        cost,
+        x0,
+        horizon,
+        evaluation: &moments,
+    };
+    optimize_policy_on(&problem, policy, budget, progress, cancel)
+}
+
+/// What a policy is optimised on: the model, the cost, x_0, H and how J is
+/// evaluated.
+#[derive(Clone, Copy)]
+pub struct PolicyProblem<'a> {
+    pub dynamics: &'a dyn Dynamics,
+    pub cost: &'a dyn GaussianBlock,
+    pub x0: &'a Gaussian,
+    pub horizon: usize,
+    pub evaluation: &'a PolicyEvaluation,
+}
+
+/// [`optimize_policy`] with the evaluation chosen: moment matching (PILCO),
+/// or particles through the model ([`ParticleEvaluator`], which needs the
+/// model's point predictions: a [`crate::core::dynamics::DynamicsModel`]).
+pub fn optimize_policy_on(
+    problem: &PolicyProblem<'_>,
+    policy: &mut Controller,
+    budget: &Budget,
+    progress: &mut dyn FnMut(u64, f64),
+    cancel: &dyn Fn() -> bool,
+) -> Result<OptimReport, CoreError> {
+    let PolicyProblem {
+        dynamics,
+        cost,
+        x0,
+        horizon,
+        evaluation,
+    } = *problem;
+    let particles = match evaluation {
+        PolicyEvaluation::MomentMatching => None,
+        PolicyEvaluation::Particles(options) => {
+            let model = dynamics.point_model().ok_or_else(|| {
+                CoreError::InvalidSpec(
+                    "particle policy evaluation needs a GP dynamics model".into(),
+                )
+            })?;
+            Some(ParticleEvaluator::new(model, cost, x0, horizon, options)?)
+        }
+    };
     let start = policy.params();
     let result = {
         let policy = &mut *policy;
         let mut objective = |p: &DVector<f64>| -> Result<(f64, DVector<f64>), CoreError> {
             policy.set_params(p)?;
+            if let Some(ev) = &particles {
+                let vg = ev.value_and_gradient(policy)?;
+                return Ok((vg.value, vg.gradient));
+            }
             let vg =
                 Propagator::new(dynamics, &*policy, Some(cost))?.value_and_gradient(x0, horizon)?;
             Ok((vg.value, vg.gradient))
@@ -268,6 +323,10 @@ pub struct LoopConfig {
     /// rest ([`Dynamics::set_threads`]: threads / concurrent starts).
     /// Results do not depend on it, bit for bit.
     pub threads: usize,
+    /// How J is evaluated while the policy is optimised (PILCO: moment
+    /// matching). The iteration's predicted cost-to-go in the report is
+    /// moment matching's either way.
+    pub evaluation: PolicyEvaluation,
 }
 
 impl Default for LoopConfig {
@@ -279,6 +338,7 @@ impl Default for LoopConfig {
             budget: Budget::default(),
             fresh_starts: 0,
             threads: 1,
+            evaluation: PolicyEvaluation::MomentMatching,
         }
     }
 }
@@ -483,6 +543,7 @@ struct ParallelStarts<'a> {
     x0: &'a Gaussian,
     horizon: usize,
     budget: &'a Budget,
+    evaluation: &'a PolicyEvaluation,
 }
 
 /// A message from a start's thread: (start, evaluations so far, J).
@@ -524,13 +585,17 @@ impl ParallelStarts<'_> {
                     scope.spawn(move || {
                         let mut done = Vec::new();
                         for k in (w..inits.len()).step_by(workers) {
+                            let problem = PolicyProblem {
+                                dynamics: self.dynamics,
+                                cost: self.cost,
+                                x0: self.x0,
+                                horizon: self.horizon,
+                                evaluation: self.evaluation,
+                            };
                             let r = ctrl.set_params(&inits[k]).and_then(|()| {
-                                optimize_policy(
-                                    self.dynamics,
+                                optimize_policy_on(
+                                    &problem,
                                     ctrl,
-                                    self.cost,
-                                    self.x0,
-                                    self.horizon,
                                     self.budget,
                                     &mut |e, j| {
                                         let _ = tx.send((k, e, j));
@@ -738,6 +803,7 @@ pub fn resume_learning_loop(
         }
         let threads = config.threads.max(1);
         let concurrent = threads.min(starts);
+        let evaluation = config.evaluation.for_iteration(it);
         let replicas: Option<Vec<Controller>> = (1..concurrent)
             .map(|_| problem.policy.replicate())
             .collect();
@@ -750,6 +816,7 @@ pub fn resume_learning_loop(
                     x0: &x0,
                     horizon,
                     budget: &config.budget,
+                    evaluation: &evaluation,
                 };
                 let mut report =
                     |e: u64, j: f64| progress(&stage(Stage::Optimising, e, of, Some(j)));
@@ -764,12 +831,16 @@ pub fn resume_learning_loop(
                         problem.policy.set_params(init)?;
                     }
                     let done = total;
-                    let opt = optimize_policy(
-                        model.dynamics.as_ref(),
-                        &mut problem.policy,
-                        problem.cost.as_ref(),
-                        &x0,
+                    let on = PolicyProblem {
+                        dynamics: model.dynamics.as_ref(),
+                        cost: problem.cost.as_ref(),
+                        x0: &x0,
                         horizon,
+                        evaluation: &evaluation,
+                    };
+                    let opt = optimize_policy_on(
+                        &on,
+                        &mut problem.policy,
                         &config.budget,
                         &mut |e, j| progress(&stage(Stage::Optimising, done + e, of, Some(j))),
                         cancel,

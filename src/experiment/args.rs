@@ -2,6 +2,7 @@
 //! given, else [`ExperimentSpec::defaults`]) and what only the command line
 //! has (where the report, plot and checkpoint go, and its threads).
 
+use crate::core::particles::{ParticleOptions, PolicyEvaluation};
 use std::path::PathBuf;
 
 use super::ExperimentSpec;
@@ -78,6 +79,17 @@ impl ExperimentArgs {
                 ..ds
             }),
             fresh_starts: c.fresh_starts.unwrap_or(d.fresh_starts),
+            evaluation: match c.evaluation.as_deref() {
+                Some("particles") => PolicyEvaluation::Particles(ParticleOptions {
+                    particles: c.particles.unwrap_or(50) as usize,
+                    seed: c.seed.unwrap_or(d.seed),
+                    observation_noise: true,
+                }),
+                _ if c.particles.is_some() => {
+                    anyhow::bail!("--particles needs --evaluation particles")
+                }
+                _ => PolicyEvaluation::MomentMatching,
+            },
             ..d
         };
         Ok(Self {
@@ -184,6 +196,15 @@ struct Cli {
     /// only; default: the system's scenario, else 1).
     #[arg(long)]
     fresh_starts: Option<usize>,
+    /// How J is evaluated while the policy is optimised: moment-matching
+    /// (PILCO, the default) or particles (J averaged over `--particles`
+    /// trajectories sampled through the model with fixed random numbers,
+    /// new ones each iteration; see `core::particles`).
+    #[arg(long, value_parser = ["moment-matching", "particles"])]
+    evaluation: Option<String>,
+    /// Particles of `--evaluation particles` (default 50).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    particles: Option<u64>,
     /// Threads the run's numerics may use: GP outputs trained at once,
     /// policy starts (the warm start and the fresh ones) optimised at once,
     /// moment-matching pairs split (default: the cores). Results do not
@@ -334,5 +355,46 @@ mod tests {
                 .iterations,
             Some(s.iterations)
         );
+    }
+
+    /// `--evaluation particles` reaches the loop, seeded by the run's seed;
+    /// `--particles` alone is refused; the spec and the checkpoint identity
+    /// of a particle run round-trip and differ from moment matching's (a
+    /// moment-matching checkpoint does not resume a particle run).
+    #[test]
+    fn the_particle_evaluation_is_an_option_of_its_own() {
+        use crate::core::particles::{ParticleOptions, PolicyEvaluation};
+        let a = ExperimentArgs::parse_cli(&[
+            "unicycle",
+            "--evaluation",
+            "particles",
+            "--particles",
+            "30",
+            "--seed",
+            "4",
+        ])
+        .unwrap();
+        let want = PolicyEvaluation::Particles(ParticleOptions {
+            particles: 30,
+            seed: 4,
+            observation_noise: true,
+        });
+        assert_eq!(a.spec.evaluation, want);
+        assert_eq!(a.loop_config().evaluation, want);
+        let v = serde_json::to_value(&a.spec).unwrap();
+        assert_eq!(v["evaluation"]["kind"], "particles");
+        assert_eq!(serde_json::from_value::<ExperimentSpec>(v).unwrap(), a.spec);
+        let mm = ExperimentArgs::parse_cli(&["unicycle", "--seed", "4"]).unwrap();
+        assert_eq!(mm.spec.evaluation, PolicyEvaluation::MomentMatching);
+        assert!(
+            serde_json::to_value(&mm.spec)
+                .unwrap()
+                .get("evaluation")
+                .is_none()
+        );
+        assert_ne!(mm.spec.identity(), a.spec.identity());
+        let e = ExperimentArgs::parse_cli(&["unicycle", "--particles", "30"]).unwrap_err();
+        assert!(e.to_string().contains("--evaluation particles"), "{e}");
+        assert!(ExperimentArgs::parse_cli(&["unicycle", "--evaluation", "bogus"]).is_err());
     }
 }

@@ -8,6 +8,7 @@
 //! stored before it (flat budget fields, older Σ_κ shapes, options that did
 //! not exist yet) keep decoding to the settings they ran with.
 
+use crate::core::particles::PolicyEvaluation;
 use serde::{Deserialize, Serialize};
 
 use crate::core::dynamics::TrainOptions;
@@ -52,6 +53,12 @@ pub struct ExperimentSpec {
     /// Policy optimisations per iteration from fresh random policies besides
     /// the warm start ([`LoopConfig::fresh_starts`]).
     pub fresh_starts: usize,
+    /// How J is evaluated while the policy is optimised
+    /// ([`LoopConfig::evaluation`]); moment matching (PILCO) is not written
+    /// out, so the specs and checkpoints stored before this option read and
+    /// write as they did.
+    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_moment_matching")]
+    pub evaluation: PolicyEvaluation,
 }
 
 impl ExperimentSpec {
@@ -79,6 +86,7 @@ impl ExperimentSpec {
             relation: Relation::Trapezoid,
             sparse: Some(SparseOptions::default()),
             fresh_starts: 1,
+            evaluation: PolicyEvaluation::MomentMatching,
         }
     }
 
@@ -135,6 +143,7 @@ impl ExperimentSpec {
             relation: self.relation.clone(),
             sparse: self.sparse,
             fresh_starts: self.fresh_starts,
+            evaluation: self.evaluation,
         }
     }
 
@@ -148,6 +157,7 @@ impl ExperimentSpec {
             budget: self.policy_budget.clone(),
             fresh_starts: self.fresh_starts,
             threads,
+            evaluation: self.evaluation,
         }
     }
 }
@@ -178,6 +188,9 @@ pub struct RunIdentity {
     pub relation: Relation,
     pub sparse: Option<SparseOptions>,
     pub fresh_starts: usize,
+    /// Absent (moment matching) in checkpoints written before this option.
+    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_moment_matching")]
+    pub evaluation: PolicyEvaluation,
 }
 
 /// `experiments.spec` in any stored form: [`ExperimentSpec`] as serde
@@ -215,6 +228,9 @@ struct StoredSpec {
     /// Rows from before this option: eq. 8's trapezoid.
     #[serde(default = "default_relation")]
     relation: Relation,
+    /// Rows from before this option: moment matching.
+    #[serde(default)]
+    evaluation: PolicyEvaluation,
 }
 
 fn default_relation() -> Relation {
@@ -280,6 +296,7 @@ impl TryFrom<StoredSpec> for ExperimentSpec {
             relation: s.relation,
             sparse: s.sparse,
             fresh_starts: s.fresh_starts,
+            evaluation: s.evaluation,
         })
     }
 }
@@ -333,6 +350,7 @@ mod tests {
                 relation: Relation::Trapezoid,
                 sparse: Some(SparseOptions::default()),
                 fresh_starts: 0,
+                evaluation: PolicyEvaluation::MomentMatching,
             }
         );
         let s = decode(LAST_FLAT_ROW);

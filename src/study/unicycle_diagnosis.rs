@@ -487,54 +487,128 @@ fn env_usize(name: &str, default: usize) -> usize {
         .map_or(default, |s| s.parse().unwrap())
 }
 
+/// A long unicycle run's checkpoint and what its iterations were computed
+/// with: the scenario's model spec, training options, learning cost, policy
+/// class and x_0 (`DIAG_CHECKPOINT=FILE`; the run must have used the
+/// scenario's defaults, which its identity is checked against).
+struct LoadedRun {
+    path: String,
+    loaded: crate::checkpoint::Loaded<crate::experiment::RunIdentity, serde_json::Value>,
+    args: crate::experiment::ExperimentArgs,
+    h: usize,
+    system: Unicycle,
+    spec: crate::core::relations::ModelSpec,
+    options: TrainOptions,
+    cost: crate::core::cost::Cost,
+    x0: Gaussian,
+}
+
+impl LoadedRun {
+    fn from_env() -> Self {
+        use crate::experiment::{ExperimentArgs, RunIdentity};
+        let path = std::env::var("DIAG_CHECKPOINT").expect("DIAG_CHECKPOINT=FILE (module docs)");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let loaded: crate::checkpoint::Loaded<RunIdentity, serde_json::Value> =
+            serde_json::from_str(&text).unwrap();
+        let id = &loaded.identity;
+        assert_eq!(id.system, "unicycle", "a unicycle run's checkpoint");
+        // The run's settings as `pilcod experiment` gave them (checked against
+        // the checkpoint's identity, so a run with other options is refused).
+        let seed = id.seed.to_string();
+        let args = ExperimentArgs::parse_cli(&[
+            "unicycle",
+            "--method",
+            id.method.as_str(),
+            "--seed",
+            &seed,
+        ])
+        .unwrap();
+        assert_eq!(
+            &args.spec.identity(),
+            id,
+            "this run used the scenario's defaults"
+        );
+        let h = loaded.state.report.horizon;
+        let system = Unicycle::new(UnicycleParams::default()).unwrap();
+        let spec = model_spec(
+            &system,
+            args.spec.method,
+            args.spec.sigma_kappa,
+            &args.spec.relation,
+        )
+        .unwrap();
+        // As `experiment::learning_problem_with_threads` trains (asserted
+        // through the hyperparameters by the tests that retrain).
+        let options = TrainOptions {
+            budget: args.spec.train_budget.clone(),
+            sparse: args.spec.sparse.map(|s| s.seeded_by(args.spec.seed)),
+            threads: crate::core::dynamics::training::available_cores(),
+        };
+        let cost = learning_cost(&system).unwrap();
+        let x0 = crate::core::pilco::Plant::initial_state(&SimPlant::new(
+            Box::new(Unicycle::new(UnicycleParams::default()).unwrap()),
+            0,
+        ));
+        Self {
+            path,
+            loaded,
+            args,
+            h,
+            system,
+            spec,
+            options,
+            cost,
+            x0,
+        }
+    }
+
+    /// The run's policy class (its parameters are set per iteration).
+    fn policy(&self) -> crate::core::propagate::Controller {
+        controller(&self.system, self.args.spec.centres, self.args.spec.seed).unwrap()
+    }
+
+    /// The model iteration `k` (1-based) trained on, retrained on the same
+    /// transitions; asserts it is the run's (same hyperparameters).
+    fn model(&self, k: usize) -> DynamicsModel {
+        let report = &self.loaded.state.report;
+        let data = dataset(report);
+        let it = &report.iterations[k - 1];
+        let n = it.training_set_size;
+        let before = Transitions::new(
+            data.states.rows(0, n).into_owned(),
+            data.actions.rows(0, n).into_owned(),
+            data.next_states.rows(0, n).into_owned(),
+        )
+        .unwrap();
+        let model = DynamicsModel::train(self.spec.clone(), &before, &self.options).unwrap();
+        let hyp: Vec<Vec<f64>> = model
+            .gp()
+            .outputs
+            .iter()
+            .map(|o| o.hyper.to_vec().iter().copied().collect())
+            .collect();
+        assert_eq!(hyp, it.hyperparameters, "iteration {k}: the run's model");
+        model
+    }
+}
+
 #[test]
 #[ignore = "a measurement, not a check: run by name with DIAG_CHECKPOINT (module docs)"]
 fn from_a_checkpoint() {
     use crate::core::moments::ParametricBlock;
     use crate::core::propagate::Propagator;
-    use crate::experiment::{ExperimentArgs, RunIdentity};
     use rand_distr::{Distribution, StandardNormal};
 
-    let path = std::env::var("DIAG_CHECKPOINT").expect("DIAG_CHECKPOINT=FILE (module docs)");
-    let text = std::fs::read_to_string(&path).unwrap();
-    let loaded: crate::checkpoint::Loaded<RunIdentity, serde_json::Value> =
-        serde_json::from_str(&text).unwrap();
-    let id = &loaded.identity;
-    assert_eq!(id.system, "unicycle", "a unicycle run's checkpoint");
-    // The run's settings as `pilcod experiment` gave them (checked against
-    // the checkpoint's identity, so a run with other options is refused).
-    let seed = id.seed.to_string();
-    let args =
-        ExperimentArgs::parse_cli(&["unicycle", "--method", id.method.as_str(), "--seed", &seed])
-            .unwrap();
-    assert_eq!(
-        &args.spec.identity(),
-        id,
-        "this run used the scenario's defaults"
+    let run = LoadedRun::from_env();
+    let (report, h, system, cost, x0) = (
+        &run.loaded.state.report,
+        run.h,
+        &run.system,
+        &run.cost,
+        &run.x0,
     );
-    let report = &loaded.state.report;
-    let h = report.horizon;
-    let system = Unicycle::new(UnicycleParams::default()).unwrap();
-    let spec = model_spec(
-        &system,
-        args.spec.method,
-        args.spec.sigma_kappa,
-        &args.spec.relation,
-    )
-    .unwrap();
-    // As `experiment::learning_problem_with_threads` trains (asserted below
-    // through the hyperparameters).
-    let options = TrainOptions {
-        budget: args.spec.train_budget.clone(),
-        sparse: args.spec.sparse.map(|s| s.seeded_by(args.spec.seed)),
-        threads: crate::core::dynamics::training::available_cores(),
-    };
-    let cost = learning_cost(&system).unwrap();
-    let mut policy = controller(&system, args.spec.centres, args.spec.seed).unwrap();
-    let x0 = crate::core::pilco::Plant::initial_state(&SimPlant::new(
-        Box::new(Unicycle::new(UnicycleParams::default()).unwrap()),
-        0,
-    ));
+    let path = &run.path;
+    let mut policy = run.policy();
     let l0 = x0.cov.clone().cholesky().unwrap().l();
     let d = x0.mean.len();
     let particles = env_usize("DIAG_PARTICLES", 200);
@@ -542,7 +616,6 @@ fn from_a_checkpoint() {
     let chosen =
         env_list("DIAG_ITERATIONS").unwrap_or_else(|| (1..=report.iterations.len()).collect());
     let names = system.state_names();
-    let data = dataset(report);
     let mut steps_table = Vec::new();
     println!(
         "{path}: {} iterations, H = {h}; {particles} particles, {rollouts} plant rollouts",
@@ -556,24 +629,11 @@ fn from_a_checkpoint() {
         let t0 = std::time::Instant::now();
         let it = &report.iterations[k - 1];
         let n = it.training_set_size;
-        let before = Transitions::new(
-            data.states.rows(0, n).into_owned(),
-            data.actions.rows(0, n).into_owned(),
-            data.next_states.rows(0, n).into_owned(),
-        )
-        .unwrap();
-        let model = DynamicsModel::train(spec.clone(), &before, &options).unwrap();
-        let hyp: Vec<Vec<f64>> = model
-            .gp()
-            .outputs
-            .iter()
-            .map(|o| o.hyper.to_vec().iter().copied().collect())
-            .collect();
-        assert_eq!(hyp, it.hyperparameters, "iteration {k}: the run's model");
+        let model = run.model(k);
         policy.set_params(&it.policy_params).unwrap();
-        let pred = Propagator::new(&model, &policy, Some(&cost))
+        let pred = Propagator::new(&model, &policy, Some(cost))
             .unwrap()
-            .trajectory(&x0, h)
+            .trajectory(x0, h)
             .unwrap();
         let j_mm: f64 = pred.states[1..]
             .iter()
@@ -606,14 +666,14 @@ fn from_a_checkpoint() {
         for _ in 0..particles {
             let x = draw(&mut rng);
             let latent = Draw::Latent(&noise, &mut rng);
-            let (f, j, path) = particle(&model, &policy, &cost, x.clone(), h, latent);
+            let (f, j, path) = particle(&model, &policy, cost, x.clone(), h, latent);
             fell_gp += usize::from(f.is_some());
             j_gp += j;
             paths.push(path);
             let observed = Draw::Observed(&mut rng);
-            let (f, _, _) = particle(&model, &policy, &cost, x.clone(), h, observed);
+            let (f, _, _) = particle(&model, &policy, cost, x.clone(), h, observed);
             fell_obs += usize::from(f.is_some());
-            let (f, _, _) = particle(&model, &policy, &cost, x, h, Draw::Means);
+            let (f, _, _) = particle(&model, &policy, cost, x, h, Draw::Means);
             fell_mean += usize::from(f.is_some());
         }
         steps_table.push((k, pred.states.clone(), paths));
@@ -707,5 +767,123 @@ fn from_a_checkpoint() {
                 up.len() as f64 / paths.len().max(1) as f64
             );
         }
+    }
+}
+
+/// Issue 18's lever, measured from a long run's checkpoint: for each chosen
+/// iteration, the policy that iteration optimised under moment matching
+/// against the same model's policy optimised under the particle evaluation
+/// ([`crate::core::particles`]: J_P with fixed random numbers), warm-started
+/// from it with the run's policy budget. Both are scored by moment matching,
+/// by J_P on particles the search never saw (another seed), and by plant
+/// rollouts from x_0 ~ N(μ_0, Σ_0): the share that fell and the mean
+/// cost-to-go. A better evaluation gives policies that fall less often on
+/// the plant.
+///
+/// ```text
+/// DIAG_CHECKPOINT=run.ck DIAG_ITERATIONS=9,20,34 DIAG_PARTICLES=50 DIAG_ROLLOUTS=100 \
+///     cargo test --release --lib particle_search_from_a_checkpoint -- --ignored --nocapture
+/// ```
+#[test]
+#[ignore = "a measurement, not a check: run by name with DIAG_CHECKPOINT (module docs)"]
+fn particle_search_from_a_checkpoint() {
+    use crate::core::moments::ParametricBlock;
+    use crate::core::optimize::{Options, minimize};
+    use crate::core::particles::{ParticleEvaluator, ParticleOptions};
+    use crate::core::propagate::{Controller, Propagator};
+
+    let run = LoadedRun::from_env();
+    let report = &run.loaded.state.report;
+    let h = run.h;
+    let d = run.x0.mean.len();
+    let particles = env_usize("DIAG_PARTICLES", 50);
+    let rollouts = env_usize("DIAG_ROLLOUTS", 100);
+    let chosen =
+        env_list("DIAG_ITERATIONS").unwrap_or_else(|| (1..=report.iterations.len()).collect());
+    let budget = run.args.spec.policy_budget.clone();
+    println!(
+        "{}: H = {h}; search on {particles} particles, scored on 200 others and {rollouts} plant rollouts; policy budget {budget:?}",
+        run.path
+    );
+    println!(
+        "  it    n | policy     | J mm   J_P(held out) | plant: fell  J     | search: evaluations  s"
+    );
+    let score = |model: &DynamicsModel, policy: &Controller, k: usize| {
+        let j_mm = Propagator::new(model, policy, Some(&run.cost))
+            .and_then(|p| p.value(&run.x0, h))
+            .unwrap_or(f64::NAN);
+        let held_out = ParticleOptions {
+            particles: 200,
+            seed: 90_000 + k as u64,
+            observation_noise: true,
+        };
+        let j_p = ParticleEvaluator::new(model, &run.cost, &run.x0, h, &held_out)
+            .unwrap()
+            .value(policy)
+            .unwrap();
+        let mut plant = SimPlant::new(
+            Box::new(Unicycle::new(UnicycleParams::default()).unwrap()),
+            2_000_000 + k as u64,
+        );
+        let (mut fell, mut j_plant) = (0, 0.0);
+        for _ in 0..rollouts {
+            let mut act = |y: &nalgebra::DVector<f64>| -> Result<_, CoreError> {
+                Ok(policy.moments(y, &DMatrix::zeros(d, d))?.mean)
+            };
+            let ep = crate::core::pilco::Plant::rollout(&mut plant, &mut act, h).unwrap();
+            fell += usize::from(ep.steps() < h);
+            j_plant += ep.cost_to_go(h);
+        }
+        (
+            j_mm,
+            j_p,
+            fell as f64 / rollouts as f64,
+            j_plant / rollouts as f64,
+        )
+    };
+    for k in chosen {
+        let it = &report.iterations[k - 1];
+        let model = run.model(k);
+        let mut policy = run.policy();
+        policy.set_params(&it.policy_params).unwrap();
+        let (a, b, c, e) = score(&model, &policy, k);
+        println!(
+            "  {k:2} {:4} | moment m.  | {a:5.1}  {b:5.1}          | {c:10.2}  {e:5.1} |",
+            it.training_set_size
+        );
+        let t0 = std::time::Instant::now();
+        let search = ParticleOptions {
+            particles,
+            seed: 10_000 + k as u64,
+            observation_noise: true,
+        };
+        let ev = ParticleEvaluator::new(&model, &run.cost, &run.x0, h, &search).unwrap();
+        let start = policy.params();
+        let result = {
+            let policy = &mut policy;
+            let mut objective = |p: &nalgebra::DVector<f64>| -> Result<_, CoreError> {
+                policy.set_params(p)?;
+                let vg = ev.value_and_gradient(policy)?;
+                Ok((vg.value, vg.gradient))
+            };
+            minimize(
+                &mut objective,
+                &start,
+                &Options::safe_first_step(&budget),
+                &mut |_| {},
+                &|| false,
+            )
+            .unwrap()
+        };
+        policy.set_params(&result.params).unwrap();
+        let (a, b, c, e) = score(&model, &policy, k);
+        println!(
+            "  {k:2} {:4} | particles  | {a:5.1}  {b:5.1}          | {c:10.2}  {e:5.1} | {:6} {:6.0} (J_P search {:.2} -> {:.2})",
+            it.training_set_size,
+            result.evaluations,
+            t0.elapsed().as_secs_f64(),
+            result.initial_value,
+            result.value
+        );
     }
 }

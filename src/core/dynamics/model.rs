@@ -409,6 +409,11 @@ impl DynamicsModel {
         self.gp.gp()
     }
 
+    /// The map ξ = [x; u; Δs] ↦ x_{t+1} (paper eq. 7) of this model.
+    pub fn reconstruction(&self) -> &Reconstruction {
+        &self.reconstruction
+    }
+
     /// σ_κ² per reconstructed state (F).
     pub fn kappa_var(&self) -> &DVector<f64> {
         &self.kappa_var
@@ -1019,6 +1024,10 @@ fn finite(m: Moments) -> Result<Moments, CoreError> {
 impl Dynamics for DynamicsModel {
     fn state_dim(&self) -> usize {
         self.structure.state_dim
+    }
+
+    fn point_model(&self) -> Option<&DynamicsModel> {
+        Some(self)
     }
 
     fn action_dim(&self) -> usize {
