@@ -593,20 +593,26 @@ fn run(
         cov[(ia, ib)] = sab;
         cov[(ib, ia)] = sab;
         if let Some(j) = jac.as_mut() {
-            let rows = [ia + e * ib, ib + e * ia];
+            // Rows (a, b) and (b, a) of the E² × A and E² × A² matrices.
+            let (r1, r2, e2) = (ia + e * ib, ib + e * ia, e * e);
+            let dm = j.dcov_dm.as_mut_slice();
+            let (rdm, pbio, paio) = (res.dm.as_slice(), pb.io.as_slice(), pa.io.as_slice());
             for k in 0..a_dim {
-                let val = res.dm[k] - pa.mean * pb.io[k] - pb.mean * pa.io[k];
-                for &row in &rows {
-                    j.dcov_dm[(row, k)] = val;
-                }
-                for l in 0..a_dim {
-                    let val = res.ds[(k, l)]
-                        - pa.mean * pb.dmean_ds[(k, l)]
-                        - pb.mean * pa.dmean_ds[(k, l)];
-                    for &row in &rows {
-                        j.dcov_ds[(row, k + a_dim * l)] = val;
-                    }
-                }
+                let val = rdm[k] - pa.mean * pbio[k] - pb.mean * paio[k];
+                dm[r1 + e2 * k] = val;
+                dm[r2 + e2 * k] = val;
+            }
+            let ds = j.dcov_ds.as_mut_slice();
+            let (rds, pbd, pad) = (
+                res.ds.as_slice(),
+                pb.dmean_ds.as_slice(),
+                pa.dmean_ds.as_slice(),
+            );
+            // Column k + A·l holds entry (k, l) of the A × A matrices.
+            for col in 0..a_dim * a_dim {
+                let val = rds[col] - pa.mean * pbd[col] - pb.mean * pad[col];
+                ds[r1 + e2 * col] = val;
+                ds[r2 + e2 * col] = val;
             }
         }
     }
@@ -854,14 +860,21 @@ fn fill_mean_jacobians(parts: &[MeanPart], j: &mut InputJacobians) {
                 j.dmean_ds[(ia, k + a_dim * l)] = p.dmean_ds[(k, l)];
             }
         }
-        // dC_a/dm = 2 dM_a/ds; dC_a/ds from the mean part.
-        for d in 0..a_dim {
-            for k in 0..a_dim {
-                j.dio_dm[(d + a_dim * ia, k)] = 2.0 * p.dmean_ds[(d, k)];
+        // dC_a/dm = 2 dM_a/ds; dC_a/ds from the mean part: rows
+        // A·a .. A·a + A, column by column.
+        let rows = j.dio_dm.nrows();
+        let dmds = p.dmean_ds.as_slice();
+        for (k, out) in j.dio_dm.as_mut_slice().chunks_exact_mut(rows).enumerate() {
+            for (o, &v) in out[a_dim * ia..a_dim * (ia + 1)]
+                .iter_mut()
+                .zip(&dmds[a_dim * k..a_dim * (k + 1)])
+            {
+                *o = 2.0 * v;
             }
-            for col in 0..a_dim * a_dim {
-                j.dio_ds[(d + a_dim * ia, col)] = p.dio_ds[(d, col)];
-            }
+        }
+        let src = p.dio_ds.as_slice();
+        for (col, out) in j.dio_ds.as_mut_slice().chunks_exact_mut(rows).enumerate() {
+            out[a_dim * ia..a_dim * (ia + 1)].copy_from_slice(&src[a_dim * col..a_dim * (col + 1)]);
         }
     }
 }

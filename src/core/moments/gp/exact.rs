@@ -18,10 +18,11 @@
 //!   nalgebra calls `matrixmultiply::dgemm`, whose AVX2/FMA micro-kernel
 //!   (the one chosen on every CPU with AVX2 and FMA, i.e. whenever
 //!   [`Isa`] is not portable) forms each entry as one FMA chain over k in
-//!   order and then α·ab + β·c in one of two ways, depending on whether the
-//!   entry lies in a full 8 × 4 tile or an edge tile; the replica does the
-//!   same per entry. Otherwise (small dimensions, k > 256, the portable
-//!   build) it calls nalgebra itself.
+//!   order and then α·ab + β·c (for β = 0, every call here, fma(α, ab, 0)
+//!   in full 8 × 4 tiles and edge tiles alike); the replica keeps the
+//!   accumulators of a block of 8 rows × up to 4 columns in registers as
+//!   the kernel does, without packing. Otherwise (β ≠ 0, small dimensions,
+//!   k > 256, the portable build) it calls nalgebra itself.
 //!
 //! Tests compare every function with the nalgebra call bit for bit on
 //! shapes around each case boundary.
@@ -216,13 +217,14 @@ pub(crate) fn gemm(
 ) {
     let nalgebra_kernel = m > 5 && n > 5 && k > 5 && k <= KC;
     #[cfg(target_arch = "x86_64")]
-    if nalgebra_kernel && isa != Isa::Portable {
+    if nalgebra_kernel && beta == 0.0 && isa != Isa::Portable {
         assert!(lda >= m && ldb >= k && ldc >= m);
         assert!(a.len() >= lda * (k - 1) + m && b.len() >= ldb * (n - 1) + k);
         assert!(c.len() >= ldc * (n - 1) + m);
         // SAFETY: `Isa::Avx2Fma` and `Isa::Avx512` are only constructed
-        // after detecting AVX2 (implied by AVX-512F) and FMA.
-        unsafe { gemm_fma(m, k, n, alpha, a, lda, b, ldb, beta, c, ldc) };
+        // after detecting AVX2 (implied by AVX-512F) and FMA; the lengths
+        // are checked above.
+        unsafe { gemm_fma(m, k, n, alpha, a, lda, b, ldb, c, ldc) };
         return;
     }
     let _ = (isa, nalgebra_kernel);
@@ -258,9 +260,6 @@ pub(crate) fn gemm_mat(
 /// Rows of the micro-kernel's tile (MR) and its columns (NR).
 const MR: usize = 8;
 const NR: usize = 4;
-/// Rows of C computed per pass over k (a multiple of MR, so that the tile
-/// of a row does not depend on the pass).
-const CHUNK: usize = 64;
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
@@ -274,37 +273,80 @@ unsafe fn gemm_fma(
     lda: usize,
     b: &[f64],
     ldb: usize,
-    beta: f64,
     c: &mut [f64],
     ldc: usize,
 ) {
-    for j in 0..n {
-        let full_col = j / NR * NR + NR <= n;
-        let bj = &b[ldb * j..ldb * j + k];
-        let cj = &mut c[ldc * j..ldc * j + m];
-        let mut i0 = 0;
-        while i0 < m {
-            let len = CHUNK.min(m - i0);
-            let mut acc = [0.0f64; CHUNK];
-            let acc = &mut acc[..len];
-            for (p, &bpj) in bj.iter().enumerate() {
-                let ap = &a[lda * p + i0..lda * p + i0 + len];
-                for (s, &x) in acc.iter_mut().zip(ap) {
-                    *s = x.mul_add(bpj, *s);
+    let mut j0 = 0;
+    while j0 < n {
+        // SAFETY (all blocks): the caller checked the slice lengths for
+        // m × k, k × n and m × n at these leading dimensions.
+        match n - j0 {
+            1 => unsafe { gemm_fma_cols::<1>(m, k, j0, alpha, a, lda, b, ldb, c, ldc) },
+            2 => unsafe { gemm_fma_cols::<2>(m, k, j0, alpha, a, lda, b, ldb, c, ldc) },
+            3 => unsafe { gemm_fma_cols::<3>(m, k, j0, alpha, a, lda, b, ldb, c, ldc) },
+            _ => unsafe { gemm_fma_cols::<NR>(m, k, j0, alpha, a, lda, b, ldb, c, ldc) },
+        }
+        j0 += NR;
+    }
+}
+
+/// Columns j0 .. j0 + NB of C = α A B (β = 0): rows in blocks of MR with
+/// the 2·NB accumulators in registers, the last m mod MR rows one by one;
+/// every entry is the FMA chain over k in order, then α·ab + 0.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_fma_cols<const NB: usize>(
+    m: usize,
+    k: usize,
+    j0: usize,
+    alpha: f64,
+    a: &[f64],
+    lda: usize,
+    b: &[f64],
+    ldb: usize,
+    c: &mut [f64],
+    ldc: usize,
+) {
+    use std::arch::x86_64::*;
+    let m8 = m - m % MR;
+    let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    let alphav = _mm256_set1_pd(alpha);
+    let zero = _mm256_setzero_pd();
+    let mut i0 = 0;
+    while i0 < m8 {
+        let mut acc = [[zero; 2]; NB];
+        for p in 0..k {
+            // SAFETY: rows i0 .. i0 + 8 < m of column p of A, entry
+            // (p, j0 + q) of B, within the checked lengths.
+            unsafe {
+                let col = ap.add(lda * p + i0);
+                let a0 = _mm256_loadu_pd(col);
+                let a1 = _mm256_loadu_pd(col.add(4));
+                for (q, acc) in acc.iter_mut().enumerate() {
+                    let bv = _mm256_set1_pd(*bp.add(ldb * (j0 + q) + p));
+                    acc[0] = _mm256_fmadd_pd(a0, bv, acc[0]);
+                    acc[1] = _mm256_fmadd_pd(a1, bv, acc[1]);
                 }
             }
-            for (ii, (cv, &s)) in cj[i0..i0 + len].iter_mut().zip(acc.iter()).enumerate() {
-                let i = i0 + ii;
-                let full = full_col && i / MR * MR + MR <= m;
-                *cv = if beta == 0.0 {
-                    alpha.mul_add(s, 0.0)
-                } else if full {
-                    alpha.mul_add(s, *cv * beta)
-                } else {
-                    *cv * beta + alpha.mul_add(s, 0.0)
-                };
+        }
+        for (q, acc) in acc.iter().enumerate() {
+            // SAFETY: rows i0 .. i0 + 8 of column j0 + q of C.
+            unsafe {
+                let out = cp.add(ldc * (j0 + q) + i0);
+                _mm256_storeu_pd(out, _mm256_fmadd_pd(alphav, acc[0], zero));
+                _mm256_storeu_pd(out.add(4), _mm256_fmadd_pd(alphav, acc[1], zero));
             }
-            i0 += len;
+        }
+        i0 += MR;
+    }
+    for i in m8..m {
+        for q in 0..NB {
+            let mut s = 0.0f64;
+            for p in 0..k {
+                s = a[lda * p + i].mul_add(b[ldb * (j0 + q) + p], s);
+            }
+            c[ldc * (j0 + q) + i] = alpha.mul_add(s, 0.0);
         }
     }
 }
