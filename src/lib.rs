@@ -21,10 +21,11 @@
 //!   alike; the experiment job runs the stored spec as it is. Each is split
 //!   by job: `experiment::{spec, args, problem, report, plot, run}` and
 //!   `study::{spec, args, plan, problem, run, report, plot, stats}`.
-//! - [`store`], [`jobs`], [`http`]: the service edge (SQLite repositories,
-//!   the durable job queue and worker pool, the axum API with its job event
-//!   stream and the HTML dashboard, `http::dashboard`, that renders what
-//!   the API answers).
+//! - [`store`], [`jobs`], [`http`]: the service edge (repositories on
+//!   SQLite or PostgreSQL, one set of statements through sqlx's `Any`
+//!   driver, the durable job queue and worker pool, the axum API with its
+//!   job event stream and the HTML dashboard, `http::dashboard`, that
+//!   renders what the API answers).
 //! - [`config`], [`startup`]: the command line and settings; `pilcod
 //!   serve` (API and workers) and `pilcod worker` put together.
 //! - [`stored`]: decoding the Σ_κ options of rows written by earlier
