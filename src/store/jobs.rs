@@ -22,8 +22,8 @@ use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::{
-    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, now_ms, now_text, parse_opt_time,
-    parse_time, parse_uuid,
+    Backend, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, now_ms, now_text,
+    parse_opt_time, parse_time, parse_uuid,
 };
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -413,41 +413,56 @@ impl Store {
     }
 
     /// Claims the oldest queued job for `worker` with a lease of `lease_ms`:
-    /// one statement, so two workers can never claim the same job (a read
-    /// first, so an empty queue costs no write transaction).
+    /// one statement, so two workers can never claim the same job.
+    ///
+    /// SQLite: a read first, so an empty queue costs no write transaction,
+    /// then the `UPDATE … RETURNING` in a write transaction (the file's
+    /// one writer at a time). PostgreSQL: the one statement alone, on its
+    /// own (autocommit, one round trip), without [`super::PG_WRITE_LOCK`]:
+    /// its subquery locks the oldest queued row it can (`FOR UPDATE SKIP
+    /// LOCKED`: a row another claim or a cancellation holds is skipped,
+    /// not waited for, and a row changed since the statement's snapshot is
+    /// re-checked against `status = 'queued'` once locked), so concurrent
+    /// claims from any number of connections each get a different job; on
+    /// an empty queue it locks and writes nothing.
     pub async fn claim_next_job(
         &self,
         worker: &str,
         lease_ms: i64,
     ) -> StoreResult<Option<ClaimedJob>> {
-        // An idle queue is seen with a read, so that polling workers never
-        // take the write lock (and never delay a client's write) for nothing.
-        let queued: Option<i64> =
-            sqlx::query_scalar("SELECT 1 FROM jobs WHERE status = 'queued' LIMIT 1")
-                .fetch_optional(self.pool())
-                .await?;
-        if queued.is_none() {
-            return Ok(None);
-        }
-        let now = now_text();
-        let mut tx = self.begin_write().await?;
         let claim = format!(
             "UPDATE jobs SET status = 'running', attempts = attempts + 1, lease_owner = $1,
-                    worker = $2, lease_expires_at_ms = $3, started_at = COALESCE(started_at, $4),
-                    updated_at = $5
+                    worker = $1, lease_expires_at_ms = $2, started_at = COALESCE(started_at, $3),
+                    updated_at = $3
              WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY rowid LIMIT 1{})
+                AND status = 'queued'
              RETURNING id, kind, payload, attempts",
             self.backend().claim_lock()
         );
-        let row = sqlx::query(&claim)
-            .bind(worker)
+        let now = now_text();
+        let query = sqlx::query(&claim)
             .bind(worker)
             .bind(now_ms() + lease_ms)
-            .bind(&now)
-            .bind(&now)
-            .fetch_optional(&mut *tx)
-            .await?;
-        tx.commit().await?;
+            .bind(&now);
+        let row = match self.backend() {
+            Backend::Postgres => query.fetch_optional(self.pool()).await?,
+            Backend::Sqlite => {
+                // An idle queue is seen with a read, so that polling
+                // workers never take the write lock (and never delay a
+                // client's write) for nothing.
+                let queued: Option<i64> =
+                    sqlx::query_scalar("SELECT 1 FROM jobs WHERE status = 'queued' LIMIT 1")
+                        .fetch_optional(self.pool())
+                        .await?;
+                if queued.is_none() {
+                    return Ok(None);
+                }
+                let mut tx = self.begin_write().await?;
+                let row = query.fetch_optional(&mut *tx).await?;
+                tx.commit().await?;
+                row
+            }
+        };
         let Some(row) = row else { return Ok(None) };
         Ok(Some(ClaimedJob {
             id: parse_uuid(row.try_get::<&str, _>("id")?)?,
@@ -458,8 +473,10 @@ impl Store {
     }
 
     /// Extends the lease and, if given, records progress; tells whether a
-    /// cancellation was requested or the job was lost. A relaxed write
-    /// ([`super::Store::begin_relaxed_write`]): no fsync of its own.
+    /// cancellation was requested or the job was lost. One guarded
+    /// `UPDATE … WHERE id = $4 AND status = 'running' AND lease_owner = $5`
+    /// in a relaxed row write ([`super::Store::begin_row_write`]: no fsync
+    /// of its own; on PostgreSQL no global write lock).
     pub async fn heartbeat_job(
         &self,
         id: Uuid,
@@ -468,7 +485,7 @@ impl Store {
         progress: Option<&Progress>,
     ) -> StoreResult<Heartbeat> {
         let progress = progress.map(serde_json::to_string).transpose()?;
-        let mut tx = self.begin_relaxed_write().await?;
+        let mut tx = self.begin_row_write(true).await?;
         let row = sqlx::query(
             "UPDATE jobs SET lease_expires_at_ms = $1, progress = COALESCE($2, progress), updated_at = $3
              WHERE id = $4 AND status = 'running' AND lease_owner = $5
@@ -525,10 +542,11 @@ impl Store {
 
     /// Gives a held job back to the queue without counting the attempt
     /// (graceful shutdown); a job whose cancellation was requested ends
-    /// `cancelled` instead.
+    /// `cancelled` instead. One guarded statement (a row write: on
+    /// PostgreSQL without the global write lock).
     pub async fn release_job(&self, id: Uuid, worker: &str) -> StoreResult<bool> {
         let now = now_text();
-        let mut tx = self.begin_write().await?;
+        let mut tx = self.begin_row_write(false).await?;
         let n = sqlx::query(
             "UPDATE jobs SET
                     status = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'queued' END,
@@ -604,13 +622,22 @@ impl Store {
     /// Cancels a job: a queued one (or one parked while its children run)
     /// at once, a running one by raising the flag its worker checks; its
     /// unfinished children likewise. A finished job is a conflict.
+    ///
+    /// A read-check-write: on PostgreSQL the status is read `FOR UPDATE`,
+    /// so the job's row stays as read until the commit (claims, which take
+    /// no global lock, skip it meanwhile; a claim already holding it makes
+    /// the read wait and see it `running`); a cancellation can never turn
+    /// a job a worker just claimed into `cancelled` under that worker.
     pub async fn cancel_job(&self, id: Uuid) -> StoreResult<Job> {
         let now = now_text();
         let mut tx = self.begin_write().await?;
-        let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = $1")
-            .bind(id.to_string())
-            .fetch_optional(&mut *tx)
-            .await?;
+        let status: Option<String> = sqlx::query_scalar(&format!(
+            "SELECT status FROM jobs WHERE id = $1{}",
+            tx.backend().row_lock()
+        ))
+        .bind(id.to_string())
+        .fetch_optional(&mut *tx)
+        .await?;
         let status = status.ok_or_else(|| StoreError::NotFound {
             what: "job",
             id: id.to_string(),

@@ -17,7 +17,8 @@
 //! decoded twice; `Any` costs one copy of each row into its own value
 //! type, small next to the queries. What must differ is named in
 //! [`Backend`] and in [`Store::begin_write`]: the write transaction's
-//! start, the claim's `FOR UPDATE SKIP LOCKED`, one string aggregate.
+//! start, the claim's `FOR UPDATE SKIP LOCKED` (and the claim without a
+//! write transaction), a row lock, one string aggregate.
 //! The schemas live in `migrations/sqlite` (unchanged files, so the
 //! checksums sqlx recorded in existing databases still match) and
 //! `migrations/postgres` (the same versions, PostgreSQL types: BIGINT,
@@ -40,7 +41,7 @@
 //! however soon the lock is free: the p99 of hundreds of milliseconds
 //! issue 14 measured); reads never wait for the turn (WAL readers do not
 //! block on the writer) and keep the pool's other connections. A job's
-//! heartbeats and progress ([`Store::begin_relaxed_write`]) commit on a
+//! heartbeats and progress ([`Store::begin_row_write`]) commit on a
 //! connection of their own with `synchronous = NORMAL`: no fsync of their
 //! own; the next acknowledged (`FULL`) commit's fsync of the same WAL
 //! makes them durable too. Power loss can only lose such progress and
@@ -49,18 +50,29 @@
 //!
 //! # PostgreSQL
 //!
-//! Every write transaction is `BEGIN` (READ COMMITTED) followed by
-//! `pg_advisory_xact_lock` on one key ([`PG_WRITE_LOCK`]), held until
-//! its commit or rollback: the writers of every process on every machine
-//! take turns, exactly as SQLite's `BEGIN IMMEDIATE` makes them, so each
-//! repository's read-check-write (in-use checks of deletions, the
-//! cancel-or-complete race, the last child waking its parent) stays
-//! atomic without re-arguing each one under a weaker isolation; every
-//! statement after the lock sees every write committed before it. Reads
-//! outside write transactions never wait (MVCC). The claim is also
-//! `FOR UPDATE SKIP LOCKED`, so it stays correct on its own should the
-//! claim ever leave the shared turn. The FIFO turn of this process is
-//! kept (it queues this process's writers before they hold a pooled
+//! A write transaction ([`Store::begin_write`]) is `BEGIN` (READ
+//! COMMITTED) followed by `pg_advisory_xact_lock` on one key
+//! ([`PG_WRITE_LOCK`]), held until its commit or rollback: those writers
+//! of every process on every machine take turns, as SQLite's `BEGIN
+//! IMMEDIATE` makes them, so each repository's read-check-write (in-use
+//! checks of deletions, a study run's commit that stores its record,
+//! counts the stored runs and wakes the study when it was the last, so a
+//! study is completed once and a run counted once) stays atomic; every
+//! statement after the lock sees every write committed before it.
+//!
+//! The queue's hot path takes no global lock, so it scales with the
+//! workers: the claim is one autocommit statement whose subquery is
+//! `FOR UPDATE SKIP LOCKED` ([`Store::claim_next_job`]), and heartbeats
+//! and releases are one guarded `UPDATE … WHERE id = $1 AND lease_owner
+//! = $2` ([`Store::begin_row_write`]); PostgreSQL's row locks order them
+//! against the locked writers, which re-check their own guards on the
+//! row as committed. The one locked writer that reads a job's status and
+//! then writes by it, `cancel_job`, reads it `FOR UPDATE`
+//! ([`Backend::row_lock`]); every other locked write to a job row is
+//! itself a single guarded statement (`… AND status = 'running' AND
+//! lease_owner = $N`, `… WHERE status = 'queued'`). Reads outside write
+//! transactions never wait (MVCC). The FIFO turn of this process is kept
+//! for the locked writers (it queues them before they hold a pooled
 //! connection). Commits are durable with PostgreSQL's defaults (`fsync`,
 //! `synchronous_commit = on`); relaxed writes set `synchronous_commit =
 //! off` for their transaction (the analogue of SQLite's `NORMAL`: the
@@ -168,6 +180,15 @@ impl Backend {
         }
     }
 
+    /// What follows a `SELECT` whose row a write transaction then changes
+    /// according to what it read (SQLite's write lock already covers it).
+    pub(crate) fn row_lock(self) -> &'static str {
+        match self {
+            Backend::Sqlite => "",
+            Backend::Postgres => " FOR UPDATE",
+        }
+    }
+
     /// The aggregate joining the texts of `expr` with newlines.
     pub(crate) fn lines_agg(self, expr: &str) -> String {
         match self {
@@ -191,8 +212,9 @@ pub struct WriteTx {
     backend: Backend,
     // Dropped after `tx` (fields drop in order): the rollback of a
     // dropped transaction is queued on its connection before the next
-    // writer gets the turn.
-    _turn: OwnedMutexGuard<()>,
+    // writer gets the turn. None: a PostgreSQL row write, which takes no
+    // turn ([`Store::begin_row_write`]).
+    _turn: Option<OwnedMutexGuard<()>>,
 }
 
 impl WriteTx {
@@ -336,28 +358,49 @@ impl Store {
     /// Starts a write transaction holding the write lock from its first
     /// statement, once the writes queued before it are done (FIFO).
     pub async fn begin_write(&self) -> StoreResult<WriteTx> {
-        self.begin_on(&self.pool, false).await
+        self.begin_on(&self.pool).await
     }
 
-    /// As [`Store::begin_write`], committed without waiting for its own
-    /// flush (SQLite `synchronous = NORMAL`, PostgreSQL `synchronous_commit
-    /// = off`; durable with the next acknowledged write): only for what a
-    /// crash may lose, a job's heartbeat and progress.
-    pub async fn begin_relaxed_write(&self) -> StoreResult<WriteTx> {
-        self.begin_on(&self.relaxed, true).await
-    }
-
-    async fn begin_on(&self, pool: &AnyPool, relaxed: bool) -> StoreResult<WriteTx> {
-        let turn = self.turn.clone().lock_owned().await;
-        let tx = match self.backend {
-            Backend::Sqlite => pool.begin_with("BEGIN IMMEDIATE").await?,
+    /// A write transaction of single guarded statements on job rows (a
+    /// heartbeat, a release): on SQLite the same as [`Store::begin_write`];
+    /// `relaxed` commits it without waiting for its own flush (SQLite
+    /// `synchronous = NORMAL` on a connection of its own, PostgreSQL
+    /// `synchronous_commit = off`; durable with the next acknowledged
+    /// write): only for what a crash may lose, a job's heartbeat and
+    /// progress. On PostgreSQL a plain `BEGIN` without
+    /// [`PG_WRITE_LOCK`] and without this process's turn, so it never
+    /// queues behind other writers: its statement is atomic on its own
+    /// (`UPDATE … WHERE id = $1 AND lease_owner = $2`; a concurrent
+    /// writer of the same row waits for its row lock and re-checks the
+    /// guard on the row as committed).
+    pub(crate) async fn begin_row_write(&self, relaxed: bool) -> StoreResult<WriteTx> {
+        match self.backend {
+            Backend::Sqlite => {
+                self.begin_on(if relaxed { &self.relaxed } else { &self.pool })
+                    .await
+            }
             Backend::Postgres => {
-                let mut tx = pool.begin().await?;
+                let mut tx = self.pool.begin().await?;
                 if relaxed {
                     sqlx::query("SET LOCAL synchronous_commit = off")
                         .execute(&mut *tx)
                         .await?;
                 }
+                Ok(WriteTx {
+                    tx,
+                    backend: self.backend,
+                    _turn: None,
+                })
+            }
+        }
+    }
+
+    async fn begin_on(&self, pool: &AnyPool) -> StoreResult<WriteTx> {
+        let turn = self.turn.clone().lock_owned().await;
+        let tx = match self.backend {
+            Backend::Sqlite => pool.begin_with("BEGIN IMMEDIATE").await?,
+            Backend::Postgres => {
+                let mut tx = pool.begin().await?;
                 sqlx::query("SELECT 1 FROM (SELECT pg_advisory_xact_lock($1)) AS turn")
                     .bind(PG_WRITE_LOCK)
                     .execute(&mut *tx)
@@ -368,7 +411,7 @@ impl Store {
         Ok(WriteTx {
             tx,
             backend: self.backend,
-            _turn: turn,
+            _turn: Some(turn),
         })
     }
 

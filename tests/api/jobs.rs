@@ -51,6 +51,157 @@ async fn concurrent_claims_are_exclusive() {
     assert_eq!(distinct.len(), 30);
 }
 
+/// Claims raced from several connection pools at once (as separate worker
+/// processes would: on PostgreSQL the claim is one `FOR UPDATE SKIP
+/// LOCKED` statement without the global write lock), with heartbeats of
+/// the claimed jobs and cancellations of every third job in the same
+/// race: no job is claimed twice (one attempt each, its lease owner the
+/// one claimer that got it), a cancellation never ends a job a worker
+/// holds (it stays `running` under that worker, its flag raised), and
+/// every job is either claimed or cancelled while queued.
+#[tokio::test]
+async fn claims_raced_from_many_connections_are_exclusive() {
+    let dir = tempfile::tempdir().unwrap();
+    let url = crate::helpers::fresh_database(dir.path(), "race").await;
+    let n = 150;
+    let mut stores = Vec::new();
+    for _ in 0..4 {
+        stores.push(Store::connect(&url).await.unwrap());
+    }
+    let mut ids = Vec::new();
+    for i in 0..n {
+        ids.push(
+            stores[0]
+                .enqueue_job("test", &json!({ "i": i }), 3)
+                .await
+                .unwrap(),
+        );
+    }
+    let start = std::sync::Arc::new(tokio::sync::Barrier::new(4 * 3 + 1));
+    let mut tasks = Vec::new();
+    for (p, store) in stores.iter().enumerate() {
+        for w in 0..3 {
+            let (store, start) = (store.clone(), start.clone());
+            tasks.push(tokio::spawn(async move {
+                let worker = format!("p{p}/w{w}");
+                start.wait().await;
+                let mut got = Vec::new();
+                while let Some(j) = store.claim_next_job(&worker, 60_000).await.unwrap() {
+                    let beat = store.heartbeat_job(j.id, &worker, 60_000, None).await;
+                    assert!(
+                        matches!(beat, Ok(pilcod::store::jobs::Heartbeat::Held { .. })),
+                        "{worker} lost {} at once: {beat:?}",
+                        j.id
+                    );
+                    got.push((j.id, worker.clone()));
+                }
+                got
+            }));
+        }
+    }
+    let canceller = {
+        let (store, start, ids) = (stores[1].clone(), start.clone(), ids.clone());
+        tokio::spawn(async move {
+            start.wait().await;
+            for id in ids.iter().step_by(3) {
+                store.cancel_job(*id).await.unwrap();
+            }
+        })
+    };
+    let mut claimed = std::collections::HashMap::new();
+    for t in tasks {
+        for (id, worker) in t.await.unwrap() {
+            assert!(
+                claimed.insert(id, worker.clone()).is_none(),
+                "job {id} claimed twice (again by {worker})"
+            );
+        }
+    }
+    canceller.await.unwrap();
+    for (i, id) in ids.iter().enumerate() {
+        let j = stores[0].get_job(*id).await.unwrap();
+        match claimed.get(id) {
+            Some(worker) => {
+                assert_eq!(j.status, JobStatus::Running, "{j:?}");
+                assert_eq!(j.attempts, 1, "{j:?}");
+                assert_eq!(j.lease_owner.as_deref(), Some(worker.as_str()), "{j:?}");
+                assert_eq!(j.cancel_requested, i % 3 == 0, "{j:?}");
+            }
+            None => {
+                assert_eq!(j.status, JobStatus::Cancelled, "never claimed: {j:?}");
+                assert_eq!(j.attempts, 0, "{j:?}");
+                assert_eq!(i % 3, 0, "only cancelled jobs go unclaimed: {j:?}");
+            }
+        }
+    }
+    for s in &stores {
+        s.close().await;
+    }
+}
+
+/// PostgreSQL only: claims, heartbeats and releases never wait for the
+/// global write lock ([`pilcod::store::PG_WRITE_LOCK`]), which the
+/// read-check-write transactions (an enqueue, a cancellation) still take:
+/// with another connection holding it, the first go through and the
+/// second waits.
+#[tokio::test]
+async fn pg_claims_and_heartbeats_take_no_global_lock() {
+    if !crate::helpers::on_postgres() {
+        return;
+    }
+    use sqlx::Connection;
+    let (_dir, store) = temp_store().await;
+    let id = store.enqueue_job("test", &json!({}), 3).await.unwrap();
+    let url = store_url(&store).await;
+    let mut holder = sqlx::PgConnection::connect(&url).await.unwrap();
+    let mut tx = holder.begin().await.unwrap();
+    sqlx::query("SELECT pg_advisory_xact_lock($1)")
+        .bind(pilcod::store::PG_WRITE_LOCK)
+        .execute(&mut *tx)
+        .await
+        .unwrap();
+    let quick = Duration::from_secs(5);
+    let j = tokio::time::timeout(quick, store.claim_next_job("w", 60_000))
+        .await
+        .expect("the claim waited for the global lock")
+        .unwrap()
+        .unwrap();
+    assert_eq!(j.id, id);
+    let beat = tokio::time::timeout(quick, store.heartbeat_job(id, "w", 60_000, None))
+        .await
+        .expect("the heartbeat waited for the global lock")
+        .unwrap();
+    assert!(matches!(beat, pilcod::store::jobs::Heartbeat::Held { .. }));
+    assert!(
+        tokio::time::timeout(quick, store.release_job(id, "w"))
+            .await
+            .expect("the release waited for the global lock")
+            .unwrap()
+    );
+    let cancel = tokio::time::timeout(Duration::from_millis(300), store.cancel_job(id)).await;
+    assert!(cancel.is_err(), "a cancellation takes the global lock");
+    tx.rollback().await.unwrap();
+    assert_eq!(
+        store.cancel_job(id).await.unwrap().status,
+        JobStatus::Cancelled
+    );
+}
+
+/// The URL of the database `store` is on (PostgreSQL).
+async fn store_url(store: &Store) -> String {
+    let db: String = sqlx::query_scalar("SELECT current_database()::text")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    let base = std::env::var(crate::helpers::PG_ENV).unwrap();
+    let (url, _) = base.split_once('?').unwrap_or((&base, ""));
+    let authority = url.find("://").map_or(0, |i| i + 3);
+    let root = url[authority..]
+        .find('/')
+        .map_or(url, |i| &url[..authority + i]);
+    format!("{root}/{db}")
+}
+
 /// Claims are FIFO, and an expired lease is requeued until the attempts
 /// run out, then the job fails with the reason.
 #[tokio::test]

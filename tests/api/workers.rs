@@ -2,7 +2,8 @@
 //! and two `pilcod worker` processes on one database (a SQLite file, or a
 //! PostgreSQL database when `PILCOD_TEST_DATABASE_URL` is set). Jobs posted to the
 //! API are run by the worker processes; one worker is SIGKILLed while it
-//! runs a job; every job still succeeds exactly once (the dead worker's
+//! runs a job (checked after the kill: a job is still `running` under the
+//! dead worker's lease; a kill that lands on an idle worker fails); every job still succeeds exactly once (the dead worker's
 //! lease expires and the other worker reruns that job), and both workers
 //! appear as lease owners, named by host, process and slot.
 
@@ -50,9 +51,9 @@ fn start_roles(db: &str, dir: &std::path::Path) -> (Child, String, Child, Child)
 }
 
 /// Polls the running jobs that `running` lists until worker process `p2`
-/// was seen holding one and `p1` holds one: that one's id (the job to kill
-/// `p1` in).
-async fn victim_of(c: &reqwest::Client, running: &str, p1: u32, p2: u32) -> String {
+/// was seen holding one and `p1` holds one: both workers have then
+/// appeared as lease owners.
+async fn both_hold_leases(c: &reqwest::Client, running: &str, p1: u32, p2: u32) {
     let mut seen_p2 = false;
     let deadline = Instant::now() + Duration::from_secs(300);
     loop {
@@ -65,11 +66,45 @@ async fn victim_of(c: &reqwest::Client, running: &str, p1: u32, p2: u32) -> Stri
         for j in list["items"].as_array().unwrap() {
             seen_p2 |= pid_in(&j["lease_owner"], p2);
             if seen_p2 && pid_in(&j["lease_owner"], p1) {
-                return j["id"].as_str().unwrap().to_string();
+                return;
             }
         }
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
+}
+
+/// The job that worker process `p1` (already SIGKILLed and reaped) was
+/// running when it died, among those `running` lists: a dead process
+/// cannot end or release a job, so a job still `running` under its lease
+/// was running at the moment of the kill (its lease outlives the kill by
+/// at least two thirds of `PILCOD_LEASE_SECS`, the time since the last
+/// heartbeat). Fails if there is none: the kill landed on an idle worker,
+/// and the test would prove nothing about a worker lost mid-job.
+async fn job_running_at_kill(c: &reqwest::Client, running: &str, p1: u32) -> String {
+    let (st, list) = get(c, running.to_string()).await;
+    assert_eq!(st, 200, "{list}");
+    let held: Vec<&Value> = list["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|j| j["status"] == "running" && pid_in(&j["lease_owner"], p1))
+        .collect();
+    assert_eq!(
+        held.len(),
+        1,
+        "the killed single-slot worker {p1} must have been running exactly one job \
+         when it was killed (none: the kill landed on an idle worker): {list}"
+    );
+    held[0]["id"].as_str().unwrap().to_string()
+}
+
+/// Waits until both workers hold leases, SIGKILLs the first while it runs
+/// a job, and returns that job (see [`job_running_at_kill`]).
+async fn kill_mid_job(c: &reqwest::Client, running: &str, w1: Child, p2: u32) -> String {
+    let p1 = w1.id();
+    both_hold_leases(c, running, p1, p2).await;
+    stop(w1);
+    job_running_at_kill(c, running, p1).await
 }
 
 fn stop(mut c: Child) {
@@ -117,9 +152,8 @@ async fn worker_processes_share_the_queue_and_survive_a_sigkill() {
     }
 
     // Wait until each worker process holds a lease, then kill the first
-    // while it runs its job.
-    let victim = victim_of(&c, &format!("{base}/v1/jobs?status=running"), p1, p2).await;
-    stop(w1);
+    // while it runs its job (asserted after the kill).
+    let victim = kill_mid_job(&c, &format!("{base}/v1/jobs?status=running"), w1, p2).await;
 
     let deadline = Instant::now() + Duration::from_secs(300);
     let mut finished = Vec::new();
@@ -165,17 +199,19 @@ async fn worker_processes_share_the_queue_and_survive_a_sigkill() {
 
 /// Studies fan out (issue 15, items 3 and 4): one API process and two
 /// worker processes on one database (SQLite, or PostgreSQL) run a 6-run
-/// study; one worker is SIGKILLed
-/// while it runs a run. The study completes, every run is one job that
-/// succeeded with its record stored exactly once, the killed run was rerun
-/// by the other worker, and both workers held runs' leases.
+/// study; one worker is SIGKILLed while it runs a run (asserted: after the
+/// kill a run is still `running` under the dead worker's lease, else the
+/// test fails). The study completes, every run is one job that succeeded
+/// with its record stored exactly once (one `study_runs` row per run,
+/// written by that job), the killed run was rerun by the other worker,
+/// and both workers held runs' leases.
 #[tokio::test]
 async fn a_study_fans_out_over_worker_processes_and_survives_a_sigkill() {
     let dir = tempfile::tempdir().unwrap();
     let db = crate::helpers::fresh_database(dir.path(), "fan").await;
     let c = reqwest::Client::new();
     let (api, base, w1, w2) = start_roles(&db, dir.path());
-    let (p1, p2) = (w1.id(), w2.id());
+    let p2 = w2.id();
     let (st, acc) = post(
         &c,
         format!("{base}/v1/studies"),
@@ -190,10 +226,10 @@ async fn a_study_fans_out_over_worker_processes_and_survives_a_sigkill() {
     let study = acc["study"]["id"].as_str().unwrap().to_string();
 
     // Both workers hold a run's lease at some point; kill the first while
-    // it holds one (after the second was seen).
-    let running = format!("{base}/v1/jobs?parent_id={job}&status=running");
-    let victim = victim_of(&c, &running, p1, p2).await;
-    stop(w1);
+    // it holds one (after the second was seen), and check after the kill
+    // that it was running a run then.
+    let running = format!("{base}/v1/jobs?parent_id={job}&status=running&limit=100");
+    let victim = kill_mid_job(&c, &running, w1, p2).await;
 
     let deadline = Instant::now() + Duration::from_secs(600);
     let j = loop {
@@ -224,6 +260,27 @@ async fn a_study_fans_out_over_worker_processes_and_survives_a_sigkill() {
     let killed = runs.iter().find(|r| r["id"] == victim.as_str()).unwrap();
     assert_eq!(killed["attempts"], 2, "killed once, rerun once: {killed}");
     assert!(pid_in(&killed["worker"], p2), "{killed}");
+    // The records as stored: one row per run, written by the commit of the
+    // job that succeeded for it (the killed attempt stored nothing).
+    let store = pilcod::store::Store::connect(&db).await.unwrap();
+    let stored: Vec<(i64, Option<String>, Option<String>)> = sqlx::query_as(
+        "SELECT run, job_id, worker FROM study_runs WHERE study_id = $1 ORDER BY run",
+    )
+    .bind(&study)
+    .fetch_all(store.pool())
+    .await
+    .unwrap();
+    assert_eq!(stored.len(), 6, "each run stored exactly once: {stored:?}");
+    for (i, (run, job_id, worker)) in stored.iter().enumerate() {
+        assert_eq!(*run, i as i64, "{stored:?}");
+        let r = runs
+            .iter()
+            .find(|r| r["result"]["run"] == *run)
+            .unwrap_or_else(|| panic!("no job for run {run}"));
+        assert_eq!(job_id.as_deref(), r["id"].as_str(), "run {run}: {r}");
+        assert_eq!(worker.as_deref(), r["worker"].as_str(), "run {run}: {r}");
+    }
+    store.close().await;
     let (st, sum) = get(&c, format!("{base}/v1/studies/{study}/summary")).await;
     assert_eq!(st, 200, "{sum}");
     assert_eq!(sum["groups"][0]["runs"], 6, "{sum}");
