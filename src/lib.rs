@@ -8,7 +8,10 @@
 //!   matching at Gaussian inputs with Jacobians, known state relations
 //!   (reconstruction with Σ_κ), policies, costs, multi-step propagation, the
 //!   value J(ψ) with its gradient, the optimiser and the PILCO learning loop.
-//!   It knows nothing of HTTP, SQL or JSON.
+//!   It knows nothing of HTTP, SQL or JSON, and imports nothing of the
+//!   crate outside itself, its tests included. Its option types (method,
+//!   Σ_κ, sparse settings, budgets, a policy's kind) are the one form of
+//!   those options from a request to the core.
 //! - [`sim`]: built-in simulated systems (pendulum, its semi-implicit
 //!   Euler twin, cart-pole, unicycle) behind one `System` trait,
 //!   integrated with Dormand–Prince (or stepped by their own map); each
@@ -20,7 +23,9 @@
 //!   [`experiment::ExperimentSpec`], from the command line or a request
 //!   alike; the experiment job runs the stored spec as it is. Each is split
 //!   by job: `experiment::{spec, args, problem, report, plot, run}` and
-//!   `study::{spec, args, plan, problem, run, report, plot, stats}`.
+//!   `study::{spec, args, plan, problem, run, report, plot, stats}`; the
+//!   core's tests on the built-in systems (training on simulated data, the
+//!   propagation through trained models) are `experiment`'s `core_tests`.
 //! - [`store`], [`jobs`], [`http`]: the service edge (repositories on
 //!   SQLite or PostgreSQL, one set of statements through sqlx's `Any`
 //!   driver, the durable job queue and worker pool, the axum API with its

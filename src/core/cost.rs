@@ -89,7 +89,7 @@ pub enum CostSpec {
 /// dz is the drop of the top below its upright height (r/2 (cos(θ + ψ) +
 /// cos(ψ − θ)) = r cos θ cos ψ) and weighs 16 times the horizontal offsets
 /// (dx, dy) of the top from the target. Roll sign: θ > 0 tilts the top
-/// towards −y_c, the convention of `crate::sim::unicycle`; PILCO's file,
+/// towards −y_c, the convention of the built-in unicycle (`src/sim/unicycle.rs`); PILCO's file,
 /// whose roll has the opposite sign, writes dy = y_c − (r + r_w) sin θ.
 /// The yaw enters raw (it is not compared modulo 2π).
 #[derive(Debug, Clone, PartialEq)]

@@ -90,6 +90,36 @@ impl Default for Budget {
     }
 }
 
+/// A [`Budget`]'s three limits without its L-BFGS memory: the stored form
+/// where a row holds only the limits (an `optimize_policy` job's payload, a
+/// study's run files), the memory being the optimiser's own default. The
+/// one type of that form; its field names are the rows'.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct BudgetLimits {
+    pub max_line_searches: u64,
+    pub max_evaluations: u64,
+    pub max_restarts: usize,
+}
+
+impl BudgetLimits {
+    /// These limits over the policy optimiser's other defaults
+    /// ([`Budget::default`]).
+    pub fn budget(&self) -> Budget {
+        self.budget_over(Budget::default())
+    }
+
+    /// These limits over `base`'s other settings (e.g. the model
+    /// trainer's L-BFGS memory, `TrainOptions::default().budget`).
+    pub fn budget_over(&self, base: Budget) -> Budget {
+        Budget {
+            max_line_searches: self.max_line_searches,
+            max_evaluations: self.max_evaluations,
+            max_restarts: self.max_restarts,
+            ..base
+        }
+    }
+}
+
 /// How a use of [`minimize`] differs from the others (module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Strategy {

@@ -17,8 +17,9 @@
 //! They cost one more policy optimisation each per iteration.
 //!
 //! The core knows nothing of the simulators: a [`Plant`] runs rollouts and a
-//! [`ModelTrainer`] trains models; `crate::experiment` adapts the built-in
-//! systems (`crate::sim`) and model methods (`crate::core::dynamics`) to them.
+//! [`ModelTrainer`] trains models; the experiment layer, outside the core,
+//! adapts the built-in systems (`src/sim`) and model methods
+//! (`crate::core::dynamics`) to them.
 //! Cancellation is checked between stages and inside training and
 //! optimisation; progress is reported per stage.
 //!

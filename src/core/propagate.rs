@@ -1367,19 +1367,13 @@ mod adjoint;
 pub(crate) mod test_blocks;
 
 #[cfg(test)]
-mod adjoint_tests;
+pub(crate) mod adjoint_tests;
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
+/// PILCO's propagation re-derived directly (test-only), the reference of the
+/// propagation tests on trained models (the experiment layer's
+/// `core_tests::propagate_reference`, outside the core).
 #[cfg(test)]
-mod model_tests;
-
-#[cfg(test)]
-mod unicycle_tests;
-
-#[cfg(test)]
-mod reference;
-
-#[cfg(test)]
-mod reference_tests;
+pub(crate) mod reference;

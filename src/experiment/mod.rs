@@ -38,4 +38,6 @@ pub use run::{progress_line, run};
 pub use spec::{ExperimentSpec, RunIdentity};
 
 #[cfg(test)]
+mod core_tests;
+#[cfg(test)]
 mod tests;

@@ -42,7 +42,10 @@ fn policy_class_describes_the_controller() {
     }
     let cartpole = sim::by_name("cartpole", Variant::Paper).unwrap();
     assert_eq!(cartpole.policy_class(), PolicyClass::Rbf { centres: 10 });
-    assert_eq!(policy_class(cartpole.as_ref(), Some(7)).kind(), "rbf");
+    assert_eq!(
+        policy_class(cartpole.as_ref(), Some(7)).kind().as_str(),
+        "rbf"
+    );
 }
 
 // Reference: the systems' own true costs (`sim`), written independently.

@@ -7,7 +7,6 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 use utoipa::ToSchema;
 use uuid::Uuid;
 
@@ -28,7 +27,7 @@ use crate::core::relations::{Method, ModelSpec, PositionVelocityPair, Relation};
 use crate::experiment::ExperimentSpec;
 use crate::jobs::JobKind;
 use crate::sim::{self, Variant};
-use crate::store::StoreError;
+use crate::store::WriteTx;
 use crate::store::experiments::Experiment;
 
 /// Policy-search budget per iteration.
@@ -412,25 +411,18 @@ pub async fn create_experiment(
     let new_ds = crate::jobs::experiments::dataset(&spec)
         .map_err(|e| ApiError::invalid("invalid_value", format!("system: {e}")))?;
     let spec_json = serde_json::to_value(&spec).map_err(ApiError::internal)?;
-
-    let mut tx = app.store.begin_write().await?;
-    let dataset_id = crate::store::datasets::insert_tx(&mut tx, &new_ds).await?;
-    let exp_id =
-        crate::store::experiments::insert_tx(&mut tx, &spec_json, Some(dataset_id), None).await?;
-    let job_id = crate::store::jobs::enqueue_tx(
-        &mut tx,
-        JobKind::Experiment.as_str(),
-        &json!({ "experiment_id": exp_id }),
-        app.config.max_attempts,
+    let (e, job) = super::jobs::create_with_job(
+        &app,
+        JobKind::Experiment,
+        "experiment_id",
+        async |tx: &mut WriteTx| {
+            let dataset_id = crate::store::datasets::insert_tx(tx, &new_ds).await?;
+            crate::store::experiments::insert_tx(tx, &spec_json, Some(dataset_id), None).await
+        },
+        crate::store::experiments::set_job_tx,
+        crate::store::experiments::get_tx,
     )
     .await?;
-    crate::store::experiments::set_job_tx(&mut tx, exp_id, job_id).await?;
-    // The answer shows the experiment as accepted (queued): read inside the
-    // transaction, before any worker (woken or polling) can claim the job.
-    let e = crate::store::experiments::get_tx(&mut tx, exp_id).await?;
-    let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
-    tx.commit().await.map_err(StoreError::from)?;
-    app.job_enqueued();
     Ok((
         StatusCode::ACCEPTED,
         Json(ExperimentAccepted {

@@ -11,9 +11,43 @@ use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiQuery, parse_id};
 use super::list::{List, page_request};
+use crate::jobs::JobKind;
 use crate::store::jobs::{Job, JobStatus, Parent};
+use crate::store::{StoreError, StoreResult, WriteTx};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
+
+/// Creates a resource that a job of `kind` runs, in one write transaction:
+/// `insert` writes its row (and what it needs) and gives its id, a job is
+/// queued with `{key: id}` as its payload, `set_job` links the row to the
+/// job, and `get` reads the row back. The answer shows the resource as
+/// accepted (queued): it is read inside the transaction, before any worker
+/// (woken after the commit, or polling) can claim the job. Models trained
+/// by a job, experiments and studies are created through it.
+pub(super) async fn create_with_job<R>(
+    app: &AppState,
+    kind: JobKind,
+    key: &str,
+    insert: impl AsyncFnOnce(&mut WriteTx) -> StoreResult<Uuid>,
+    set_job: impl AsyncFnOnce(&mut WriteTx, Uuid, Uuid) -> StoreResult<()>,
+    get: impl AsyncFnOnce(&mut WriteTx, Uuid) -> StoreResult<R>,
+) -> ApiResult<(R, Job)> {
+    let mut tx = app.store.begin_write().await?;
+    let id = insert(&mut tx).await?;
+    let job_id = crate::store::jobs::enqueue_tx(
+        &mut tx,
+        kind.as_str(),
+        &serde_json::json!({ key: id }),
+        app.config.max_attempts,
+    )
+    .await?;
+    set_job(&mut tx, id, job_id).await?;
+    let row = get(&mut tx, id).await?;
+    let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
+    tx.commit().await.map_err(StoreError::from)?;
+    app.job_enqueued();
+    Ok((row, job))
+}
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]

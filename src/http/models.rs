@@ -10,7 +10,6 @@ use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 use utoipa::ToSchema;
 use uuid::Uuid;
 
@@ -635,31 +634,26 @@ pub async fn create_model(
             Ok((StatusCode::CREATED, Json(model_dto(m, &ds)?)).into_response())
         }
         None => {
-            let mut tx = app.store.begin_write().await?;
-            let model_id = crate::store::models::insert_tx(
-                &mut tx,
-                ds.id,
-                &req.method,
-                &spec_json,
-                None,
-                None,
-                None,
+            let (m, job) = super::jobs::create_with_job(
+                &app,
+                JobKind::TrainModel,
+                "model_id",
+                async |tx: &mut crate::store::WriteTx| {
+                    crate::store::models::insert_tx(
+                        tx,
+                        ds.id,
+                        &req.method,
+                        &spec_json,
+                        None,
+                        None,
+                        None,
+                    )
+                    .await
+                },
+                crate::store::models::set_job_tx,
+                crate::store::models::get_tx,
             )
             .await?;
-            let job_id = crate::store::jobs::enqueue_tx(
-                &mut tx,
-                JobKind::TrainModel.as_str(),
-                &json!({ "model_id": model_id }),
-                app.config.max_attempts,
-            )
-            .await?;
-            crate::store::models::set_job_tx(&mut tx, model_id, job_id).await?;
-            // The answer shows the model as queued: read inside the
-            // transaction (see create_experiment).
-            let m = crate::store::models::get_tx(&mut tx, model_id).await?;
-            let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
-            tx.commit().await.map_err(crate::store::StoreError::from)?;
-            app.job_enqueued();
             Ok((
                 StatusCode::ACCEPTED,
                 Json(ModelAccepted {

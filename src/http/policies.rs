@@ -21,12 +21,14 @@ use super::{bounds, validate};
 use crate::core::cost::CostSpec;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::Gaussian;
+use crate::core::optimize::BudgetLimits;
+use crate::core::policy::PolicyKind;
 use crate::core::propagate::Propagator;
 use crate::jobs::JobKind;
 use crate::jobs::policies::{
-    BudgetDoc, CostDoc, OptimizePayload, PolicyDoc, PolicyInit, PolicySummary, build_cost,
-    initial_policy,
+    CostDoc, OptimizePayload, PolicyDoc, PolicyInit, PolicySummary, build_cost, initial_policy,
 };
+use crate::sim::PolicyClass;
 use crate::store::policies::Policy;
 
 /// The structure of a new policy.
@@ -44,11 +46,30 @@ pub struct PolicySpecDto {
     pub seed: Option<u64>,
 }
 
+/// A policy's kind: `rbf` (PILCO's RBF network) or `linear` (u = W z + b).
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum PolicyKindDto {
     Rbf,
     Linear,
+}
+
+impl From<PolicyKindDto> for PolicyKind {
+    fn from(k: PolicyKindDto) -> Self {
+        match k {
+            PolicyKindDto::Rbf => PolicyKind::Rbf,
+            PolicyKindDto::Linear => PolicyKind::Linear,
+        }
+    }
+}
+
+impl From<PolicyKind> for PolicyKindDto {
+    fn from(k: PolicyKind) -> Self {
+        match k {
+            PolicyKind::Rbf => PolicyKindDto::Rbf,
+            PolicyKind::Linear => PolicyKindDto::Linear,
+        }
+    }
 }
 
 /// A cost over the state (MATH.md §5). Every cost but `quadratic` lies in
@@ -69,6 +90,11 @@ pub enum PolicyKindDto {
 ///   the first angle): 0 at `upright`, 1 opposite it. `upright` defaults to
 ///   π (the paper's pendulum, θ = 0 hanging down); give 0 for a plant with
 ///   θ = 0 upright (the common RL benchmark's).
+// The request's cost has the shape of the stored one (`jobs::policies::
+// CostDoc`) on purpose but is a type of its own: its fields are optional
+// where the server fills defaults from the dataset (angles, the pendulum's
+// angle and upright), its weights take a diagonal or a matrix, and it
+// carries the document's schema; `optimize` checks it and converts it once.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(
     remote = "Self",
@@ -186,7 +212,7 @@ pub struct PolicyDto {
     pub model_id: Option<Uuid>,
     pub job_id: Option<Uuid>,
     #[serde(rename = "type")]
-    pub kind: String,
+    pub kind: PolicyKindDto,
     pub state_dim: usize,
     pub action_dim: usize,
     pub angle_states: Vec<usize>,
@@ -235,7 +261,7 @@ fn policy_dto(p: Policy) -> ApiResult<PolicyDto> {
         id: p.id,
         model_id: p.model_id,
         job_id: p.job_id,
-        kind: doc.kind,
+        kind: doc.kind.into(),
         state_dim: doc.state_dim,
         action_dim: doc.action_dim,
         angle_states: doc.angles,
@@ -447,12 +473,9 @@ pub async fn optimize(
             "budget: line_searches and evaluations must be ≥ 1",
         ));
     }
-    let kind = match body.policy.kind {
-        PolicyKindDto::Rbf => "rbf",
-        PolicyKindDto::Linear => "linear",
-    };
+    let kind = PolicyKind::from(body.policy.kind);
     let n_centres = body.policy.centres.unwrap_or(10);
-    if kind == "rbf" {
+    if kind == PolicyKind::Rbf {
         if n_centres == 0 {
             return Err(ApiError::invalid(
                 "invalid_value",
@@ -468,13 +491,17 @@ pub async fn optimize(
             if doc.kind != kind
                 || doc.state_dim != d
                 || doc.action_dim != u
-                || (kind == "rbf" && doc.n_centres != n_centres)
+                || (kind == PolicyKind::Rbf && doc.n_centres != n_centres)
             {
                 return Err(ApiError::invalid(
                     "invalid_spec",
                     format!(
-                        "warm_start_policy_id: policy {pid} is {} with {} centres over D = {}, U = {}; the request asks for {kind} with {n_centres} centres over D = {d}, U = {u}",
-                        doc.kind, doc.n_centres, doc.state_dim, doc.action_dim
+                        "warm_start_policy_id: policy {pid} is {} with {} centres over D = {}, U = {}; the request asks for {} with {n_centres} centres over D = {d}, U = {u}",
+                        doc.kind.as_str(),
+                        doc.n_centres,
+                        doc.state_dim,
+                        doc.action_dim,
+                        kind.as_str()
                     ),
                 ));
             }
@@ -482,8 +509,10 @@ pub async fn optimize(
         }
         None => {
             let init = PolicyInit {
-                kind: kind.to_string(),
-                n_centres,
+                class: match kind {
+                    PolicyKind::Rbf => PolicyClass::Rbf { centres: n_centres },
+                    PolicyKind::Linear => PolicyClass::Linear,
+                },
                 seed: body.policy.seed.unwrap_or(1),
             };
             initial_policy(
@@ -505,14 +534,14 @@ pub async fn optimize(
         initial_mean: x0.mean.iter().copied().collect(),
         initial_cov: super::prediction::rows_of(&x0.cov),
         horizon: body.horizon,
-        budget: BudgetDoc {
+        budget: BudgetLimits {
             max_line_searches: line_searches,
             max_evaluations: evaluations,
             max_restarts: restarts,
         },
     };
     let payload = serde_json::to_value(&payload).map_err(ApiError::internal)?;
-    // Read the queued job inside its transaction (see create_experiment).
+    // Read the queued job inside its transaction (see jobs::create_with_job).
     let mut tx = app.store.begin_write().await?;
     let job_id = crate::store::jobs::enqueue_tx(
         &mut tx,
@@ -668,10 +697,7 @@ pub async fn list_policies(
 ) -> ApiResult<Json<super::list::List<PolicyDto>>> {
     let page = super::list::page_request(q.limit, q.cursor.as_deref())?;
     let model = super::list::id_filter("model_id", q.model_id.as_deref())?;
-    let kind = q.kind.map(|k| match k {
-        PolicyKindDto::Rbf => "rbf",
-        PolicyKindDto::Linear => "linear",
-    });
+    let kind = q.kind.map(|k| PolicyKind::from(k).as_str());
     let ps = app.store.list_policies(model, kind, &page).await?;
     Ok(Json(super::list::List::of(ps, policy_dto)?))
 }

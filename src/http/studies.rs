@@ -8,7 +8,6 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 use utoipa::ToSchema;
 use uuid::Uuid;
 
@@ -27,7 +26,7 @@ use crate::config::Config;
 use crate::jobs::JobKind;
 use crate::jobs::studies::FIGURES;
 use crate::sim::{self, Variant};
-use crate::store::StoreError;
+use crate::store::WriteTx;
 use crate::store::studies::Study;
 use crate::study::{StudyPlan, StudySpec};
 
@@ -418,21 +417,15 @@ pub async fn create_study(
 ) -> ApiResult<(StatusCode, Json<StudyAccepted>)> {
     let spec = study_spec(&body, &app.config)?;
     let spec_json = serde_json::to_value(&spec).map_err(ApiError::internal)?;
-    let mut tx = app.store.begin_write().await?;
-    let id = crate::store::studies::insert_tx(&mut tx, &spec_json).await?;
-    let job_id = crate::store::jobs::enqueue_tx(
-        &mut tx,
-        JobKind::Study.as_str(),
-        &json!({ "study_id": id }),
-        app.config.max_attempts,
+    let (s, job) = super::jobs::create_with_job(
+        &app,
+        JobKind::Study,
+        "study_id",
+        async |tx: &mut WriteTx| crate::store::studies::insert_tx(tx, &spec_json).await,
+        crate::store::studies::set_job_tx,
+        crate::store::studies::get_tx,
     )
     .await?;
-    crate::store::studies::set_job_tx(&mut tx, id, job_id).await?;
-    // Read the queued study inside the transaction (see create_experiment).
-    let s = crate::store::studies::get_tx(&mut tx, id).await?;
-    let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
-    tx.commit().await.map_err(StoreError::from)?;
-    app.job_enqueued();
     Ok((
         StatusCode::ACCEPTED,
         Json(StudyAccepted {

@@ -116,11 +116,9 @@ pub async fn run(
     job: &crate::store::jobs::ClaimedJob,
     ctx: &JobContext,
 ) -> Result<(), JobError> {
-    let payload: ExperimentPayload = serde_json::from_value(job.payload.clone())
-        .map_err(|e| JobError::Internal(anyhow::anyhow!("experiment payload: {e}")))?;
+    let payload: ExperimentPayload = super::decode("experiment payload", &job.payload)?;
     let exp = env.store.get_experiment(payload.experiment_id).await?;
-    let spec: ExperimentSpec = serde_json::from_value(exp.spec.clone())
-        .map_err(|e| JobError::Internal(anyhow::anyhow!("experiment spec: {e}")))?;
+    let spec: ExperimentSpec = super::decode("experiment spec", &exp.spec)?;
     let dataset_id = exp.dataset_id.ok_or_else(|| {
         JobError::Internal(anyhow::anyhow!("experiment {} has no dataset", exp.id))
     })?;
@@ -394,7 +392,7 @@ async fn store_outcome(
         let policy_id = crate::store::policies::insert_tx(
             tx,
             Some(model_id),
-            &policy.kind,
+            policy.kind.as_str(),
             &to_json(&policy)?,
             Some(&to_json(&summary)?),
             Some(job_id),

@@ -119,6 +119,17 @@ impl From<crate::core::CoreError> for JobError {
     }
 }
 
+/// Decodes a stored JSON value (a job's payload, a row's spec) as `T`; one
+/// that does not decode is an internal error naming `what`. Every job
+/// handler reads its payload through it.
+pub(crate) fn decode<T: serde::de::DeserializeOwned>(
+    what: &str,
+    v: &serde_json::Value,
+) -> Result<T, JobError> {
+    serde_json::from_value(v.clone())
+        .map_err(|e| JobError::Internal(anyhow::anyhow!("{what}: {e}")))
+}
+
 /// Runs CPU-heavy work on a dedicated OS thread, carrying the current
 /// tracing span, and awaits its result without blocking the runtime. A
 /// panic becomes an internal error. The thread is not joined at process

@@ -20,7 +20,7 @@ use uuid::Uuid;
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::dynamics::training::TrainWatch;
-use crate::core::dynamics::{DynamicsModel, FittedSupport, TrainOptions, TrainingMetrics};
+use crate::core::dynamics::{DynamicsModel, FittedSupport, PairFit, TrainOptions, TrainingMetrics};
 use crate::core::gp::SeArdHyper;
 use crate::core::gp::sparse::SparseOptions;
 use crate::core::optimize::Budget;
@@ -158,7 +158,7 @@ pub struct FittedParams {
 pub struct MetricsDoc {
     pub n: usize,
     pub output_nlml: Vec<f64>,
-    pub pairs: Vec<PairFitDoc>,
+    pub pairs: Vec<PairFit>,
     pub max_jitter: f64,
     pub sparse: bool,
     pub imported: bool,
@@ -176,35 +176,12 @@ pub struct MetricsDoc {
     pub learned: Vec<(usize, LearnedFit)>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PairFitDoc {
-    pub pair: usize,
-    pub sigma_kappa: f64,
-    pub sigma_p: f64,
-    pub sigma_v: f64,
-    pub nlml_joint: f64,
-    pub nlml_aux: f64,
-    pub kappa_var: f64,
-}
-
 impl MetricsDoc {
     pub fn from_core(m: &TrainingMetrics, seconds: f64) -> Self {
         Self {
             n: m.n,
             output_nlml: m.output_nlml.clone(),
-            pairs: m
-                .pairs
-                .iter()
-                .map(|p| PairFitDoc {
-                    pair: p.pair,
-                    sigma_kappa: p.sigma_kappa,
-                    sigma_p: p.sigma_p,
-                    sigma_v: p.sigma_v,
-                    nlml_joint: p.nlml_joint,
-                    nlml_aux: p.nlml_aux,
-                    kappa_var: p.kappa_var,
-                })
-                .collect(),
+            pairs: m.pairs.clone(),
             max_jitter: m.max_jitter,
             sparse: m.sparse,
             imported: m.imported,
@@ -229,19 +206,7 @@ impl MetricsDoc {
         TrainingMetrics {
             n: self.n,
             output_nlml: self.output_nlml.clone(),
-            pairs: self
-                .pairs
-                .iter()
-                .map(|p| crate::core::dynamics::PairFit {
-                    pair: p.pair,
-                    sigma_kappa: p.sigma_kappa,
-                    sigma_p: p.sigma_p,
-                    sigma_v: p.sigma_v,
-                    nlml_joint: p.nlml_joint,
-                    nlml_aux: p.nlml_aux,
-                    kappa_var: p.kappa_var,
-                })
-                .collect(),
+            pairs: self.pairs.clone(),
             max_jitter: self.max_jitter,
             sparse: self.sparse,
             imported: self.imported,

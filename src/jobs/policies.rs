@@ -19,8 +19,9 @@ use crate::core::cost::{CostSpec, UnicycleLoss};
 use crate::core::dynamics::DynamicsModel;
 use crate::core::moments::saturate::SineSaturation;
 use crate::core::moments::{Gaussian, ParametricBlock};
-use crate::core::optimize::{Budget, OptimReport};
+use crate::core::optimize::{BudgetLimits, OptimReport};
 use crate::core::pilco::optimize_policy;
+use crate::core::policy::PolicyKind;
 use crate::core::policy::linear::LinearPolicy;
 use crate::core::policy::rbf::RbfPolicy;
 use crate::core::propagate::{BoxedBlock, BoxedPolicy, Controller, Propagator};
@@ -29,19 +30,23 @@ use crate::store::datasets::ActionBound;
 use crate::store::jobs::{ClaimedJob, complete_tx};
 use crate::store::{Store, StoreError};
 
-/// A policy's structure and parameters, as stored.
+/// A policy's structure and parameters, as stored: its kind and sizes
+/// (state, action and, for an RBF network, centre counts) are recorded, never
+/// inferred from a system or a parameter count.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicyDoc {
-    /// `rbf` or `linear`.
-    pub kind: String,
+    /// `rbf` or `linear` (the strings rows have always held).
+    pub kind: PolicyKind,
+    /// D, the state's dimension.
     pub state_dim: usize,
+    /// U, the action's dimension.
     pub action_dim: usize,
     /// Angle states: the policy sees (sin θ, cos θ) of them.
     pub angles: Vec<usize>,
     /// Each action's bounds (sine saturation to them), if bounded: u_max
     /// or [lo, hi].
     pub action_bounds: Option<Vec<ActionBound>>,
-    /// N (rbf only).
+    /// N (rbf only; 0 for linear).
     pub n_centres: usize,
     /// ψ in the policy's documented order (rbf: centres, pseudo-targets,
     /// log length-scales, each column-major; linear: as `LinearPolicy`).
@@ -85,7 +90,7 @@ impl PolicyDoc {
         params: Vec<f64>,
     ) -> Self {
         Self {
-            kind: class.kind().to_string(),
+            kind: class.kind(),
             state_dim,
             action_dim,
             angles: angles.to_vec(),
@@ -102,8 +107,8 @@ impl PolicyDoc {
     fn policy_block(&self) -> Result<BoxedPolicy, CoreError> {
         let a = policy_input_dim(self.state_dim, &self.angles);
         let u = self.action_dim;
-        match self.kind.as_str() {
-            "rbf" => {
+        match self.kind {
+            PolicyKind::Rbf => {
                 let n = self.n_centres;
                 let want = n * a + n * u + a * u;
                 if self.params.len() != want {
@@ -118,14 +123,11 @@ impl PolicyDoc {
                 let l = DMatrix::from_column_slice(a, u, &self.params[n * a + n * u..]);
                 Ok(Box::new(RbfPolicy::new(c, t, l)?))
             }
-            "linear" => {
+            PolicyKind::Linear => {
                 let mut p = LinearPolicy::new(DMatrix::zeros(u, a), DVector::zeros(u))?;
                 p.set_params(&DVector::from_column_slice(&self.params))?;
                 Ok(Box::new(p))
             }
-            other => Err(CoreError::InvalidSpec(format!(
-                "unknown policy type {other:?}"
-            ))),
         }
     }
 
@@ -137,6 +139,16 @@ impl PolicyDoc {
             self.policy_block()?,
             squash(&self.action_bounds)?,
         )
+    }
+
+    /// The policy's class: its kind with its centre count.
+    pub fn class(&self) -> PolicyClass {
+        match self.kind {
+            PolicyKind::Rbf => PolicyClass::Rbf {
+                centres: self.n_centres,
+            },
+            PolicyKind::Linear => PolicyClass::Linear,
+        }
     }
 
     /// The same structure with new parameters.
@@ -151,10 +163,11 @@ impl PolicyDoc {
 /// How a new policy starts (PILCO practice: RBF centres drawn from the
 /// initial state distribution in policy-input space, pseudo-targets
 /// N(0, 0.1²), unit length-scales; linear weights N(0, 0.1²)).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PolicyInit {
-    pub kind: String,
-    pub n_centres: usize,
+    /// The policy's kind and size.
+    pub class: PolicyClass,
+    /// Seeds the random initial parameters.
     pub seed: u64,
 }
 
@@ -168,39 +181,26 @@ pub fn initial_policy(
     x0: &Gaussian,
 ) -> Result<PolicyDoc, CoreError> {
     let a = policy_input_dim(state_dim, angles);
-    let (class, block): (PolicyClass, BoxedPolicy) = match init.kind.as_str() {
-        "rbf" => {
+    let block: BoxedPolicy = match init.class {
+        PolicyClass::Rbf { centres } => {
             let Gaussian { mean, cov } =
                 selection_moments(&inputs(state_dim, angles), &x0.mean, &x0.cov)?;
             // Centres need a covariance with a Cholesky factor.
             let cov = &cov + DMatrix::identity(a, a) * 1e-8;
-            (
-                PolicyClass::Rbf {
-                    centres: init.n_centres,
-                },
-                Box::new(RbfPolicy::random(
-                    init.n_centres,
-                    action_dim,
-                    &mean,
-                    &cov,
-                    &DVector::zeros(a),
-                    0.1,
-                    init.seed,
-                )?),
-            )
+            Box::new(RbfPolicy::random(
+                centres,
+                action_dim,
+                &mean,
+                &cov,
+                &DVector::zeros(a),
+                0.1,
+                init.seed,
+            )?)
         }
-        "linear" => (
-            PolicyClass::Linear,
-            Box::new(LinearPolicy::random(a, action_dim, 0.1, init.seed)?),
-        ),
-        other => {
-            return Err(CoreError::InvalidSpec(format!(
-                "unknown policy type {other:?}"
-            )));
-        }
+        PolicyClass::Linear => Box::new(LinearPolicy::random(a, action_dim, 0.1, init.seed)?),
     };
     Ok(PolicyDoc::new(
-        class,
+        init.class,
         state_dim,
         action_dim,
         angles,
@@ -209,7 +209,12 @@ pub fn initial_policy(
     ))
 }
 
-/// A cost over the state, as stored (mirrors [`CostSpec`]).
+/// A cost over the state, as stored (mirrors [`CostSpec`]). A type of its
+/// own on purpose: [`CostSpec`] holds nalgebra vectors and matrices, whose
+/// serde form (column-major data with dimensions) is not the rows that
+/// `policies.summary.cost` and jobs' payloads have always held, and the
+/// unicycle's loss is [`UnicycleLoss`] there; [`CostDoc::from_spec`] and
+/// [`build_cost`] are the two conversions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum CostDoc {
@@ -380,25 +385,6 @@ pub fn build_cost(doc: &CostDoc, state_dim: usize) -> Result<BoxedBlock, CoreErr
     Ok(Box::new(doc.to_spec()?.build(state_dim)?))
 }
 
-/// Optimiser budget, as stored.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct BudgetDoc {
-    pub max_line_searches: u64,
-    pub max_evaluations: u64,
-    pub max_restarts: usize,
-}
-
-impl BudgetDoc {
-    pub fn to_core(&self) -> Budget {
-        Budget {
-            max_line_searches: self.max_line_searches,
-            max_evaluations: self.max_evaluations,
-            max_restarts: self.max_restarts,
-            ..Budget::default()
-        }
-    }
-}
-
 /// The `optimize_policy` job's payload (validated at the edge).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OptimizePayload {
@@ -410,7 +396,7 @@ pub struct OptimizePayload {
     pub initial_mean: Vec<f64>,
     pub initial_cov: Vec<Vec<f64>>,
     pub horizon: usize,
-    pub budget: BudgetDoc,
+    pub budget: BudgetLimits,
 }
 
 impl OptimizePayload {
@@ -540,10 +526,9 @@ pub async fn run(
     job: &ClaimedJob,
     ctx: &JobContext,
 ) -> Result<(), JobError> {
-    let p: OptimizePayload = serde_json::from_value(job.payload.clone())
-        .map_err(|e| JobError::Internal(anyhow::anyhow!("optimize_policy payload: {e}")))?;
+    let p: OptimizePayload = super::decode("optimize_policy payload", &job.payload)?;
     let model = load_model(&env.store, &env.models, p.model_id).await?;
-    let budget = p.budget.to_core();
+    let budget = p.budget.budget();
     ctx.report("optimising", 0, Some(budget.max_line_searches), None);
     let cpu_ctx = ctx.clone();
     let payload = p.clone();
@@ -593,7 +578,7 @@ pub async fn run(
     let policy_id = crate::store::policies::insert_tx(
         &mut tx,
         Some(p.model_id),
-        &doc.kind,
+        doc.kind.as_str(),
         &doc_json,
         Some(&summary_json),
         Some(job.id),
@@ -617,4 +602,72 @@ pub async fn run(
     .await?;
     tx.commit().await.map_err(StoreError::from)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A pendulum policy row as the code before the typed kind wrote it
+    /// (`policies.params` of an `optimize_policy` job: 2 centres over
+    /// (θ̇, sin θ, cos θ), one action bounded by 3, ψ of N·A + N·U + A·U = 11).
+    const OLD_RBF_ROW: &str = r#"{"kind":"rbf","state_dim":2,"action_dim":1,"angles":[1],"action_bounds":[3.0],"n_centres":2,"params":[0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8,0.0,0.0,0.0]}"#;
+    /// A linear policy row as the old code wrote it (u = W z + b over
+    /// (x, sin θ, cos θ), asymmetric bounds, ψ of U·A + U = 4).
+    const OLD_LINEAR_ROW: &str = r#"{"kind":"linear","state_dim":2,"action_dim":1,"angles":[1],"action_bounds":[[-1.0,2.0]],"n_centres":0,"params":[0.1,-0.2,0.3,0.05]}"#;
+
+    // Reference: rows written by the code before `PolicyDoc.kind` was typed
+    // (a String holding `rbf` or `linear`) decode to the same kind and sizes,
+    // build their controllers, and encode back to the very same JSON.
+    #[test]
+    fn rows_of_the_string_kind_decode_and_encode_unchanged() {
+        for (row, kind, class) in [
+            (
+                OLD_RBF_ROW,
+                PolicyKind::Rbf,
+                PolicyClass::Rbf { centres: 2 },
+            ),
+            (OLD_LINEAR_ROW, PolicyKind::Linear, PolicyClass::Linear),
+        ] {
+            let json: serde_json::Value = serde_json::from_str(row).unwrap();
+            let doc: PolicyDoc = serde_json::from_value(json.clone()).unwrap();
+            assert_eq!(doc.kind, kind);
+            assert_eq!(doc.class(), class);
+            assert_eq!((doc.state_dim, doc.action_dim), (2, 1));
+            doc.controller().unwrap();
+            assert_eq!(serde_json::to_value(&doc).unwrap(), json);
+            assert_eq!(json["kind"], kind.as_str());
+        }
+    }
+
+    // Reference: the stored kinds are exactly `rbf` and `linear`; any other
+    // string is refused when the row is read, not guessed.
+    #[test]
+    fn an_unknown_kind_is_refused() {
+        let row = OLD_RBF_ROW.replace(r#""kind":"rbf""#, r#""kind":"mlp""#);
+        assert!(serde_json::from_str::<PolicyDoc>(&row).is_err());
+    }
+
+    // Reference: a new policy records the class it was made of (kind and
+    // centre count), which `class` gives back.
+    #[test]
+    fn a_new_policy_records_its_class() {
+        let x0 = Gaussian {
+            mean: DVector::zeros(2),
+            cov: DMatrix::identity(2, 2) * 0.01,
+        };
+        for class in [PolicyClass::Rbf { centres: 3 }, PolicyClass::Linear] {
+            let doc = initial_policy(
+                &PolicyInit { class, seed: 1 },
+                2,
+                1,
+                &[1],
+                &Some(vec![ActionBound::Symmetric(3.0)]),
+                &x0,
+            )
+            .unwrap();
+            assert_eq!(doc.class(), class);
+            assert_eq!(doc.kind, class.kind());
+        }
+    }
 }

@@ -90,8 +90,7 @@ fn internal(what: &str) -> impl FnOnce(serde_json::Error) -> JobError + '_ {
 /// The study's stored spec and the plan it runs, writing into its folder.
 async fn load_plan(env: &WorkerEnv, id: Uuid) -> Result<(Study, StudyPlan), JobError> {
     let study = env.store.get_study(id).await?;
-    let spec: StudySpec =
-        serde_json::from_value(study.spec.clone()).map_err(internal("study spec"))?;
+    let spec: StudySpec = super::decode("study spec", &study.spec)?;
     let mut plan = StudyPlan::new(&spec, folder(&env.config, id))
         .map_err(|e| JobError::Failed(format!("{e:#}")))?;
     plan.command = format!("pilcod serve: POST /v1/studies (study {id})");
@@ -115,8 +114,7 @@ pub async fn run(
     job: &crate::store::jobs::ClaimedJob,
     ctx: &JobContext,
 ) -> Result<Done, JobError> {
-    let payload: StudyPayload =
-        serde_json::from_value(job.payload.clone()).map_err(internal("study payload"))?;
+    let payload: StudyPayload = super::decode("study payload", &job.payload)?;
     let (study, plan) = load_plan(env, payload.study_id).await?;
     let id = study.id;
     let total = plan.runs.len();
@@ -269,8 +267,7 @@ pub async fn run_one(
     job: &crate::store::jobs::ClaimedJob,
     ctx: &JobContext,
 ) -> Result<(), JobError> {
-    let payload: StudyRunPayload =
-        serde_json::from_value(job.payload.clone()).map_err(internal("study run payload"))?;
+    let payload: StudyRunPayload = super::decode("study run payload", &job.payload)?;
     let (study, plan) = load_plan(env, payload.study_id).await?;
     let (id, run) = (study.id, payload.run);
     let parent = study

@@ -41,11 +41,9 @@ pub async fn run(
     job: &ClaimedJob,
     ctx: &JobContext,
 ) -> Result<(), JobError> {
-    let payload: TrainPayload = serde_json::from_value(job.payload.clone())
-        .map_err(|e| JobError::Internal(anyhow::anyhow!("train_model payload: {e}")))?;
+    let payload: TrainPayload = super::decode("train_model payload", &job.payload)?;
     let model = env.store.get_model(payload.model_id).await?;
-    let req: ModelRequest = serde_json::from_value(model.spec.clone())
-        .map_err(|e| JobError::Internal(anyhow::anyhow!("model {} spec: {e}", model.id)))?;
+    let req: ModelRequest = super::decode(&format!("model {} spec", model.id), &model.spec)?;
     let data = env
         .store
         .load_transitions(model.dataset_id, Some(&req.rollout_ids))

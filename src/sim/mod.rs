@@ -43,6 +43,7 @@ use thiserror::Error;
 
 use crate::core::data::Transitions;
 use crate::core::gp::sparse::SparseOptions;
+use crate::core::policy::PolicyKind;
 
 /// Relative and absolute tolerance of the Dormand–Prince integration
 /// (SYSTEMS.md: "tight tolerances (1e-10 or better)").
@@ -95,6 +96,10 @@ impl From<SimError> for crate::core::CoreError {
 ///
 /// Shapes: states are D-vectors, actions U-vectors, in the order of
 /// [`System::state_names`].
+///
+/// The systems' impls share one shape on purpose (`duplicates` pairs them):
+/// each states its own names, pairs, bounds, Δt and noise in full, so that
+/// a system reads in one place and no system's constants come from another's.
 pub trait System: Send + Sync {
     /// The name [`by_name`] knows it by.
     fn name(&self) -> &str;
@@ -222,11 +227,11 @@ pub enum PolicyClass {
 }
 
 impl PolicyClass {
-    /// The kind name stored policies carry (`linear`, `rbf`).
-    pub fn kind(&self) -> &'static str {
+    /// The kind stored policies carry (`linear`, `rbf`).
+    pub fn kind(&self) -> PolicyKind {
         match self {
-            PolicyClass::Linear => "linear",
-            PolicyClass::Rbf { .. } => "rbf",
+            PolicyClass::Linear => PolicyKind::Linear,
+            PolicyClass::Rbf { .. } => PolicyKind::Rbf,
         }
     }
 }

@@ -47,7 +47,7 @@ pub mod stats;
 pub use crate::checkpoint::write_atomic;
 pub use crate::core::gp::sparse::SparseOptions;
 pub use args::{StudyArgs, parse_method};
-pub use plan::{BudgetSettings, GroupKey, RunIdentity, RunSettings, RunSpec, StudyPlan};
+pub use plan::{GroupKey, RunIdentity, RunSettings, RunSpec, StudyPlan};
 pub use problem::ProblemFactory;
 pub use report::{GroupSummary, IterationSummary, Summary, format_table, summarise, write_outputs};
 pub use run::{

@@ -10,35 +10,9 @@ use serde::{Deserialize, Serialize};
 use super::args::{StudyArgs, parse_method};
 use super::spec::StudySpec;
 use crate::core::gp::sparse::SparseOptions;
-use crate::core::optimize::Budget;
+use crate::core::optimize::{Budget, BudgetLimits};
 use crate::core::pilco::LoopConfig;
 use crate::core::relations::{Kappa, Method, Relation};
-
-/// Optimiser limits as recorded in the run files.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct BudgetSettings {
-    pub max_line_searches: u64,
-    pub max_evaluations: u64,
-    pub max_restarts: usize,
-}
-
-impl BudgetSettings {
-    /// These limits over the policy optimiser's other defaults.
-    pub fn budget(&self) -> Budget {
-        self.budget_over(Budget::default())
-    }
-
-    /// These limits over `base`'s other settings (e.g. the model
-    /// trainer's L-BFGS memory, `TrainOptions::default().budget`).
-    pub fn budget_over(&self, base: Budget) -> Budget {
-        Budget {
-            max_line_searches: self.max_line_searches,
-            max_evaluations: self.max_evaluations,
-            max_restarts: self.max_restarts,
-            ..base
-        }
-    }
-}
 
 /// What every run of a study shares; a run file is reused only if its
 /// settings equal the study's.
@@ -49,8 +23,8 @@ pub struct RunSettings {
     /// `None`: the system's default.
     pub horizon: Option<usize>,
     pub initial_rollouts: usize,
-    pub policy_budget: BudgetSettings,
-    pub train_budget: BudgetSettings,
+    pub policy_budget: BudgetLimits,
+    pub train_budget: BudgetLimits,
     /// `None`: full GPs throughout.
     pub sparse: Option<SparseOptions>,
     /// Fresh policy starts per iteration (absent in older run files: 0).
@@ -168,12 +142,12 @@ impl StudyPlan {
             iterations: spec.iterations,
             horizon: spec.horizon,
             initial_rollouts: spec.initial_rollouts,
-            policy_budget: BudgetSettings {
+            policy_budget: BudgetLimits {
                 max_line_searches: spec.policy_line_searches,
                 max_evaluations: spec.policy_evaluations,
                 max_restarts: Budget::default().max_restarts,
             },
-            train_budget: BudgetSettings {
+            train_budget: BudgetLimits {
                 max_line_searches: spec.train_line_searches,
                 max_evaluations: spec.train_evaluations,
                 max_restarts: 3,

@@ -21,7 +21,12 @@ use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::pilco::{LoopReport, ModelTrainer, Stage, TrainedModel, resume_learning_loop};
 
-/// One learning iteration of a run, as recorded.
+/// One learning iteration of a run, as recorded in its run file. It has
+/// the shape of the experiment's report iteration
+/// (`experiment::report::IterationDto`) on purpose but is a type of its
+/// own: run files are versioned by [`FORMAT`] (a record of another format
+/// is run again), while the experiment's report is the stored and
+/// documented JSON of experiments; neither may change with the other.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IterationRecord {
     pub iteration: usize,

@@ -47,8 +47,9 @@ use crate::core::relations::diagnostics::{self, RelationDiagnostics};
 use crate::core::relations::relation::{LearnedFit, PairColumns, PairLaw, fit_learned};
 use crate::core::relations::{ModelSpec, Reconstruction, Relation, Structure};
 
-/// What training learned about one position–velocity pair.
-#[derive(Debug, Clone, PartialEq)]
+/// What training learned about one position–velocity pair; also its stored
+/// form (`models.metrics.pairs`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PairFit {
     /// Index into `ModelSpec::pairs`.
     pub pair: usize,

@@ -175,11 +175,11 @@ pub fn fitc_output(
 /// 8e-4 and finite differences of J could not check dJ/dψ. The noise is
 /// proportional to the entries of `inv_k`, which the ridge bounds by ~1/δ.
 ///
-/// Why this size: measured on the FITC pendulum models of
-/// `propagate::model_tests` (M = 30, n = 240, α ≈ 7.5) with the moment code's
-/// exponent kept O(1): relative round-off of S_aa 2e-4 / 3e-6 / 9e-7 / 2e-7
-/// and FD error of dJ/dψ 9e-4 / 1.5e-5 / 5e-6 / 2e-6 at ridge
-/// 0 / 1e-10 / 1e-9 / 1e-8 · α²; the M = n model (which equals the full GP
+/// Why this size: measured on the FITC pendulum models of the propagation
+/// model tests (`experiment/core_tests/propagate_model.rs`; M = 30, n = 240,
+/// α ≈ 7.5) with the moment code's exponent kept O(1): relative round-off
+/// of S_aa 2e-4 / 3e-6 / 9e-7 / 2e-7 and FD error of dJ/dψ 9e-4 / 1.5e-5 /
+/// 5e-6 / 2e-6 at ridge 0 / 1e-10 / 1e-9 / 1e-8 · α²; the M = n model (which equals the full GP
 /// without the ridge) moves from the full GP by 2.6e-4 / 2.6e-4 / 2.6e-4 /
 /// 1.0e-3 of its variance (the 2.6e-4 is round-off). 1e-9 is the largest
 /// ridge that leaves M = n at that round-off floor; PILCO's 1e-6 would move

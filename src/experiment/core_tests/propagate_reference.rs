@@ -28,14 +28,17 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::model_tests;
-use super::reference::{Features, RefController, RefDynamics, RefGp, RefPolicy, RefProblem};
-use super::*;
+use super::propagate_model;
 use crate::core::augmented::Source;
 use crate::core::cost::Cost;
 use crate::core::data::Transitions;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::gp::SeArdHyper;
+use crate::core::moments::{Gaussian, GaussianBlock, ParametricBlock};
+use crate::core::propagate::reference::{
+    Features, RefController, RefDynamics, RefGp, RefPolicy, RefProblem,
+};
+use crate::core::propagate::*;
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
 use crate::sim::{self, System, Variant};
 
@@ -254,10 +257,10 @@ fn compare(
 
 /// The cost of the per-step check is the reference's; keep the runs few.
 fn pendulum_case(method: Method) -> Agreement {
-    let model = model_tests::trained(method);
-    let data = model_tests::training_data();
-    let ctrl = model_tests::controller(&model_tests::policy_params(17, 1.0));
-    let cost = model_tests::cost();
+    let model = propagate_model::trained(method);
+    let data = propagate_model::training_data();
+    let ctrl = propagate_model::controller(&propagate_model::policy_params(17, 1.0));
+    let cost = propagate_model::cost();
     compare(
         &format!("pendulum {}", method.name()),
         model,
@@ -266,7 +269,7 @@ fn pendulum_case(method: Method) -> Agreement {
         true,
         &[3.0],
         &cost,
-        &model_tests::x0(),
+        &propagate_model::x0(),
     )
 }
 
@@ -419,9 +422,9 @@ fn unicycle_propagation_agrees_with_the_reference_at_every_step() {
 // re-derived variant, which is no closer.
 #[test]
 fn one_step_matches_monte_carlo_through_the_sampled_states() {
-    let model = model_tests::trained(Method::Standard);
-    let ctrl = model_tests::controller(&model_tests::policy_params(17, 1.0));
-    let x0 = model_tests::x0();
+    let model = propagate_model::trained(Method::Standard);
+    let ctrl = propagate_model::controller(&propagate_model::policy_params(17, 1.0));
+    let x0 = propagate_model::x0();
     let prop = Propagator::new(model, &ctrl, None).unwrap();
     let step = prop.step(&x0).unwrap();
     let st = model.structure();
@@ -635,7 +638,7 @@ fn bench_problem_floor_and_value() {
         (fast.cost_to_go() - j_s).abs() / j_s,
         (j_ref - j_s).abs() / j_s
     );
-    let floor_of = |p: &RefProblem, base: &[super::reference::RefStep]| {
+    let floor_of = |p: &RefProblem, base: &[crate::core::propagate::reference::RefStep]| {
         let bumped: Vec<_> = [1.0 + 1e-9, 1.0 - 1e-9]
             .iter()
             .map(|f| p.trajectory(&x0.mean, &(&x0.cov * *f), HORIZON).0)

@@ -26,15 +26,16 @@ use nalgebra::{DMatrix, DVector};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::tests::fd_value_gradient;
-use super::*;
 use crate::core::cost::Cost;
 use crate::core::data::Transitions;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::testing::{
     compare_input_jacobians, fd_input_jacobians, random_vector, rel_err, rng,
 };
+use crate::core::moments::{Gaussian, GaussianBlock, InputJacobians, Moments, ParametricBlock};
 use crate::core::policy::rbf::RbfPolicy;
+use crate::core::propagate::tests::fd_value_gradient;
+use crate::core::propagate::*;
 use crate::core::relations::Method;
 use crate::sim::pendulum::{Pendulum, PendulumParams};
 
@@ -48,7 +49,7 @@ fn pendulum() -> Pendulum {
     Pendulum::new(PendulumParams::paper()).unwrap()
 }
 
-use crate::core::dynamics::training::tests::{pendulum_data, spec};
+use super::training::{pendulum_data, spec};
 
 /// Which of the three cached test models belongs to `method`.
 fn model_slot(method: Method) -> usize {

@@ -12,11 +12,12 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::*;
 use crate::core::data::Transitions;
 use crate::core::dynamics::{DynamicsModel, TrainOptions};
 use crate::core::moments::testing::{random_spd, random_vector, rel_err, rng};
+use crate::core::moments::{Gaussian, GaussianBlock, ParametricBlock, Tangents};
 use crate::core::optimize::Budget;
+use crate::core::propagate::*;
 use crate::core::relations::Kappa;
 use crate::core::relations::Relation;
 use crate::experiment::{controller, learning_cost, model_spec};
