@@ -9,6 +9,19 @@
 //!    claim and complete them (`complete_tx` with a tiny result, in its
 //!    own write transaction, as a job's commit is) until the queue is
 //!    empty; jobs per second, and a check that each job succeeded once.
+//!    On PostgreSQL twice, in turn: with the claim as it is (one `FOR
+//!    UPDATE SKIP LOCKED` statement, no global lock) and as it was before
+//!    (the same statement inside a write transaction holding the global
+//!    advisory lock, after a read), so the two are measured under the same
+//!    load of this shared machine;
+//! 3. claim latency after an enqueue: `Q_WORKERS` idle workers, each with
+//!    a `Store` of its own, wait in the service's own wait
+//!    (`jobs::worker::next_job`: a wake-up or the 250 ms idle poll) while
+//!    another `Store` enqueues `Q_WAKE_JOBS` (40) jobs, one every 100–400
+//!    ms; from the start of the enqueue call to a worker's claim, p50 /
+//!    p99 / max. SQLite polls (no other process can wake its workers); on
+//!    PostgreSQL once polling only (as before LISTEN/NOTIFY) and once with
+//!    each worker's process listening (`forward_queue_notifications`).
 //!
 //! SQLite runs on a fresh file in a temporary directory; PostgreSQL on a
 //! fresh database created on the cluster `PILCOD_TEST_DATABASE_URL` names
@@ -25,10 +38,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-use pilcod::store::Store;
+use pilcod::jobs::worker;
 use pilcod::store::jobs::{self, JobStatus, Parent};
+use pilcod::store::{Backend, Store};
 use pilcod::store::{PageRequest, StoreError};
 use serde_json::json;
+use tokio::sync::Notify;
+use tokio_util::sync::CancellationToken;
 
 fn env_or(name: &str, default: u64) -> u64 {
     std::env::var(name)
@@ -69,6 +85,7 @@ async fn bench(
     jobs_n: usize,
     idle: Duration,
     poll: Duration,
+    wake_jobs: usize,
 ) {
     let mut stores = Vec::new();
     for _ in 0..workers {
@@ -110,9 +127,34 @@ async fn bench(
     );
 
     // 2. Claim + complete throughput.
+    throughput(name, &stores, jobs_n, false).await;
+    if stores[0].backend() == Backend::Postgres {
+        throughput(name, &stores, jobs_n, true).await;
+    }
+
+    // 3. Claim latency after an enqueue.
+    wake_latency(name, url, workers, wake_jobs, false).await;
+    if stores[0].backend() == Backend::Postgres {
+        wake_latency(name, url, workers, wake_jobs, true).await;
+    }
+    for s in &stores {
+        s.close().await;
+    }
+}
+
+/// Part 2: `jobs_n` trivial jobs claimed and completed by one worker per
+/// store; `locked`: claimed as before this issue's item 2 ([`claim_locked`]).
+async fn throughput(name: &str, stores: &[Store], jobs_n: usize, locked: bool) {
+    let workers = stores.len();
+    let kind = if locked { "bench-locked" } else { "bench" };
+    let how = if locked {
+        "under the global lock, as before"
+    } else {
+        "one statement"
+    };
     for i in 0..jobs_n {
         stores[0]
-            .enqueue_job("bench", &json!({ "i": i }), 3)
+            .enqueue_job(kind, &json!({ "i": i }), 3)
             .await
             .expect("enqueue");
     }
@@ -127,13 +169,21 @@ async fn bench(
             let mut claim_ms = Vec::new();
             loop {
                 let t = Instant::now();
-                let Some(job) = store.claim_next_job(&worker, 60_000).await.expect("claim") else {
+                let claimed = if locked {
+                    claim_locked(&store, &worker).await
+                } else {
+                    store
+                        .claim_next_job(&worker, 60_000)
+                        .await
+                        .expect("claim")
+                        .map(|j| j.id)
+                };
+                let Some(job) = claimed else {
                     break;
                 };
                 claim_ms.push(t.elapsed().as_secs_f64() * 1e3);
                 let mut tx = store.begin_write().await.expect("begin");
-                match jobs::complete_tx(&mut tx, job.id, &worker, &json!({"ok": true}), None).await
-                {
+                match jobs::complete_tx(&mut tx, job, &worker, &json!({"ok": true}), None).await {
                     Ok(()) => tx.commit().await.expect("commit"),
                     Err(StoreError::Conflict(m)) => panic!("lost a held job: {m}"),
                     Err(e) => panic!("{e}"),
@@ -154,7 +204,7 @@ async fn bench(
     let page = stores[0]
         .list_jobs(
             Some(JobStatus::Succeeded),
-            Some("bench"),
+            Some(kind),
             Parent::Any,
             None,
             &PageRequest {
@@ -170,11 +220,114 @@ async fn bench(
         "each claimed once"
     );
     println!(
-        "{name}: {jobs_n} trivial jobs claimed + completed by {workers} workers in {secs:.2} s: {:.0} jobs/s (claim under load p50 {:.2} ms, p99 {:.2} ms)",
+        "{name}: {jobs_n} trivial jobs claimed ({how}) + completed by {workers} workers in {secs:.2} s: {:.0} jobs/s (claim under load p50 {:.2} ms, p99 {:.2} ms)",
         n as f64 / secs,
         pct(&claim_ms, 50.0),
         pct(&claim_ms, 99.0)
     );
+}
+
+/// The claim as it was before the global lock left it: a read, then the
+/// same `UPDATE … FOR UPDATE SKIP LOCKED` in a write transaction, which
+/// on PostgreSQL takes the global advisory lock first.
+async fn claim_locked(store: &Store, worker: &str) -> Option<uuid::Uuid> {
+    let queued: Option<i64> =
+        sqlx::query_scalar("SELECT 1 FROM jobs WHERE status = 'queued' LIMIT 1")
+            .fetch_optional(store.pool())
+            .await
+            .expect("read");
+    queued?;
+    let now = pilcod::store::now_text();
+    let mut tx = store.begin_write().await.expect("begin");
+    let id: Option<String> = sqlx::query_scalar(
+        "UPDATE jobs SET status = 'running', attempts = attempts + 1, lease_owner = $1,
+                worker = $1, lease_expires_at_ms = $2, started_at = COALESCE(started_at, $3),
+                updated_at = $3
+         WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY rowid LIMIT 1
+                     FOR UPDATE SKIP LOCKED)
+         RETURNING id",
+    )
+    .bind(worker)
+    .bind(pilcod::store::now_ms() + 60_000)
+    .bind(&now)
+    .fetch_optional(&mut *tx)
+    .await
+    .expect("claim");
+    tx.commit().await.expect("commit");
+    id.map(|id| uuid::Uuid::parse_str(&id).expect("id"))
+}
+
+/// Part 3: `workers` idle workers (each a `Store`, a wake-up and, with
+/// `listen`, the queue's listener of its own, as a worker process has)
+/// waiting in `next_job` while another `Store` enqueues `n` jobs; the
+/// time from each enqueue call's start to its claim.
+async fn wake_latency(name: &str, url: &str, workers: usize, n: usize, listen: bool) {
+    let stop = CancellationToken::new();
+    let claims = Arc::new(std::sync::Mutex::new(Vec::<(uuid::Uuid, Instant)>::new()));
+    let mut stores = Vec::new();
+    let mut tasks = Vec::new();
+    for w in 0..workers {
+        let store = Store::connect(url).await.expect("connect");
+        let wake = Arc::new(Notify::new());
+        if listen {
+            tasks.push(tokio::spawn(worker::forward_queue_notifications(
+                store.clone(),
+                wake.clone(),
+                stop.clone(),
+            )));
+        }
+        let (s, stop, claims) = (store.clone(), stop.clone(), claims.clone());
+        tasks.push(tokio::spawn(async move {
+            let name = format!("wake/w{w}");
+            while let Some(job) =
+                worker::next_job(&s, &name, Duration::from_secs(60), &wake, &stop).await
+            {
+                claims.lock().unwrap().push((job.id, Instant::now()));
+            }
+        }));
+        stores.push(store);
+    }
+    // Let the listeners start listening (and the workers go idle).
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let enqueuer = Store::connect(url).await.expect("connect");
+    let mut sent = std::collections::HashMap::new();
+    for i in 0..n {
+        tokio::time::sleep(Duration::from_millis(100 + (i as u64 * 137) % 300)).await;
+        let t0 = Instant::now();
+        let id = enqueuer
+            .enqueue_job("wake", &json!({ "i": i }), 3)
+            .await
+            .expect("enqueue");
+        sent.insert(id, t0);
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while claims.lock().unwrap().len() < n && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    stop.cancel();
+    for t in tasks {
+        t.await.unwrap();
+    }
+    let claims = claims.lock().unwrap().clone();
+    assert_eq!(claims.len(), n, "every job claimed once");
+    let mut lat: Vec<f64> = claims
+        .iter()
+        .map(|(id, t1)| t1.duration_since(sent[id]).as_secs_f64() * 1e3)
+        .collect();
+    lat.sort_by(f64::total_cmp);
+    println!(
+        "{name}: claim after enqueue, {workers} idle workers, {}: n = {}, p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+        if listen {
+            "woken by LISTEN/NOTIFY (poll as fallback)"
+        } else {
+            "polling every 250 ms"
+        },
+        lat.len(),
+        pct(&lat, 50.0),
+        pct(&lat, 99.0),
+        lat.last().copied().unwrap_or(f64::NAN)
+    );
+    enqueuer.close().await;
     for s in &stores {
         s.close().await;
     }
@@ -193,6 +346,7 @@ async fn main() {
         (20, Duration::from_secs(1))
     };
     let poll = Duration::from_millis(env_or("Q_POLL_MS", 25));
+    let wake_jobs = env_or("Q_WAKE_JOBS", if full { 40 } else { 5 }) as usize;
     println!(
         "load average before: {}",
         std::fs::read_to_string("/proc/loadavg")
@@ -202,12 +356,12 @@ async fn main() {
 
     let dir = tempfile::tempdir().expect("temp dir");
     let sqlite = format!("sqlite://{}", dir.path().join("queue.db").display());
-    bench("sqlite", &sqlite, workers, jobs_n, idle, poll).await;
+    bench("sqlite", &sqlite, workers, jobs_n, idle, poll, wake_jobs).await;
 
     match std::env::var("PILCOD_TEST_DATABASE_URL") {
         Ok(base) if !base.is_empty() => {
             let url = pg_database(&base).await;
-            bench("postgres", &url, workers, jobs_n, idle, poll).await;
+            bench("postgres", &url, workers, jobs_n, idle, poll, wake_jobs).await;
         }
         _ => println!("postgres: skipped (PILCOD_TEST_DATABASE_URL is not set)"),
     }

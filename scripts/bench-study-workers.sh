@@ -1,12 +1,19 @@
 #!/usr/bin/env bash
 # Issue 15's speed check: a study of 8 short runs with one and with two
 # single-slot `pilcod worker` processes (and an API-only `pilcod serve
-# --workers 0`) on one SQLite file; prints the wall time of each and the
-# speed-up. The study fans out into one job per run, so two workers should
-# take about half the time on a machine with two free cores.
+# --workers 0`) on one database; prints the wall time of each, the
+# speed-up and the load average around each (the machine may be shared).
+# The study fans out into one job per run, so two workers should take
+# about half the time on a machine with two free cores.
 #
-#   scripts/bench-study-workers.sh                 # 1 and 2 workers, 8 runs
+#   scripts/bench-study-workers.sh                 # SQLite file, 1 and 2 workers, 8 runs
+#   DB=postgres scripts/bench-study-workers.sh     # a throwaway PostgreSQL cluster
 #   WORKERS="1 2 4" RUNS=8 scripts/bench-study-workers.sh
+#
+# DB=sqlite (default): a fresh SQLite file per measurement. DB=postgres: a
+# fresh database per measurement on the cluster PILCOD_TEST_DATABASE_URL
+# names, or on a throwaway one that .ci/postgres.sh starts (initdb in a
+# temporary directory, stopped on exit).
 #
 # Uses $PILCOD if set, else target/release/pilcod (build it first with
 # `cargo build --release`; a debug binary works too, slower).
@@ -20,9 +27,37 @@ study='{"system": "pendulum", "methods": ["standard"], "seeds": '"$runs"', "iter
         "horizon": 30, "policy_budget": {"line_searches": 15, "evaluations": 30},
         "train_budget": {"line_searches": 50, "evaluations": 100}}'
 
+db=${DB:-sqlite}
 pids=()
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; wait 2>/dev/null || true; }
-trap cleanup EXIT
+case $db in
+    sqlite) trap cleanup EXIT ;;
+    postgres)
+        # shellcheck source=../.ci/postgres.sh
+        source .ci/postgres.sh
+        if [ -z "${PILCOD_TEST_DATABASE_URL:-}" ]; then
+            pg_start
+            trap 'cleanup; pg_stop' EXIT
+        else
+            trap cleanup EXIT
+        fi
+        psql=$(pg_bin_dir)/psql
+        ;;
+    *) echo "DB must be sqlite or postgres, not $db" >&2; exit 2 ;;
+esac
+
+# A fresh database for one measurement, as a URL.
+fresh_db() {
+    local dir=$1 name=$2
+    if [ "$db" = sqlite ]; then
+        echo "sqlite://$dir/$name.db"
+    else
+        local base=${PILCOD_TEST_DATABASE_URL%%\?*} pg="bench_${name}_$$_$RANDOM"
+        "$psql" -q "$PILCOD_TEST_DATABASE_URL" -c "CREATE DATABASE $pg" >/dev/null
+        echo "${base%/*}/$pg"
+    fi
+}
+load() { cut -d' ' -f1-3 /proc/loadavg; }
 
 # Starts "$@" with JSON logs into $log and waits for the line whose message is $ready.
 start() {
@@ -40,13 +75,15 @@ start() {
 # (a VM's two vCPUs, or a busy neighbour, can give well under 2×).
 loop() { awk 'BEGIN { for (i = 0; i < 3e7; i++) s += i }'; }
 c0=$(date +%s.%N); loop; c1=$(date +%s.%N); loop & loop & wait; c2=$(date +%s.%N)
-printf 'machine ceiling: two CPU-bound processes run %.2f× the work of one per unit time\n' \
-    "$(echo "2 * ($c1 - $c0) / ($c2 - $c1)" | bc -l)"
+printf 'machine ceiling: two CPU-bound processes run %.2f× the work of one per unit time (%d cores; load average %s)\n' \
+    "$(echo "2 * ($c1 - $c0) / ($c2 - $c1)" | bc -l)" "$(nproc)" "$(load)"
 
 declare -A wall
 for n in $workers; do
     dir=$(mktemp -d)
-    export PILCOD_DATABASE_URL="sqlite://$dir/bench.db"
+    PILCOD_DATABASE_URL=$(fresh_db "$dir" "w$n")
+    export PILCOD_DATABASE_URL PILCOD_STUDIES_DIR="$dir/studies"
+    load0=$(load)
     start "pilcod serving" "$dir/api.log" serve --bind 127.0.0.1:0 --workers 0
     addr=$(grep '"message":"pilcod serving"' "$dir/api.log" | head -1 | jq -r '.addr // .fields.addr')
     for i in $(seq "$n"); do
@@ -65,12 +102,13 @@ for n in $workers; do
     t1=$(date +%s.%N)
     wall[$n]=$(echo "$t1 - $t0" | bc -l)
     owners=$(curl -sf "http://$addr/v1/jobs?parent_id=$job&limit=1000" | jq -r '[.items[].worker | split("/")[1] | split(".")[0]] | unique | length')
-    printf '%s worker process(es): %d runs in %.1f s (runs taken by %s processes)\n' "$n" "$runs" "${wall[$n]}" "$owners"
+    printf '%s: %s worker process(es): %d runs in %.1f s (runs taken by %s processes; load average %s before, %s after)\n' \
+        "$db" "$n" "$runs" "${wall[$n]}" "$owners" "$load0" "$(load)"
     cleanup; pids=()
     rm -rf "$dir"
 done
 first=${workers%% *}
 for n in $workers; do
     [ "$n" = "$first" ] && continue
-    printf 'speed-up %s → %s workers: %.2f×\n' "$first" "$n" "$(echo "${wall[$first]} / ${wall[$n]}" | bc -l)"
+    printf '%s: speed-up %s → %s workers: %.2f×\n' "$db" "$first" "$n" "$(echo "${wall[$first]} / ${wall[$n]}" | bc -l)"
 done

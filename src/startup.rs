@@ -156,8 +156,9 @@ pub async fn run_workers(config: Config, stop: CancellationToken) -> anyhow::Res
     let env = WorkerEnv {
         store: store.clone(),
         config: config.clone(),
-        // No API in this process: nothing enqueues here, so idle workers
-        // find new jobs by polling.
+        // No API in this process: idle workers are woken by the queue's
+        // notifications (PostgreSQL), by their own enqueues (a study's
+        // runs) and otherwise find new jobs by polling (SQLite).
         wake: Arc::new(Notify::new()),
         models: Default::default(),
     };

@@ -1,8 +1,10 @@
 //! The queue as the workers see it. The [`Store`] implements it on either
 //! backend: on one SQLite file, the processes of one machine share the
 //! queue; on PostgreSQL (claims `FOR UPDATE SKIP LOCKED`), worker
-//! processes on many machines do. Idle workers poll it (bounded: see
-//! `worker`), one read per poll while it is empty.
+//! processes on many machines do. Idle workers are woken in process, on
+//! PostgreSQL also by the queue's notifications, and poll it as the
+//! fallback (bounded: see `worker`), one statement per poll while it is
+//! empty.
 
 use std::future::Future;
 use std::time::Duration;

@@ -8,7 +8,10 @@
 //! `progress_interval`, and turns a cancellation request, a lost lease or
 //! server shutdown into the stop flag the numerics check.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+use tokio::sync::Notify;
 
 use tokio_util::sync::CancellationToken;
 use tracing::{Instrument, error, info, info_span, warn};
@@ -17,12 +20,17 @@ use uuid::Uuid;
 pub use super::env::WorkerEnv;
 use super::queue::JobQueue;
 use super::{Done, JobContext, JobError, StopReason, handlers};
+use crate::store::Store;
 use crate::store::jobs::{ClaimedJob, Heartbeat, JobStatus};
 
-/// How often idle workers look for jobs even without a wake-up: what
-/// finds the jobs another process enqueued (a study's runs, for the worker
-/// processes beside the one that fanned it out). An idle poll is one read.
-const IDLE_POLL: Duration = Duration::from_millis(250);
+/// How often idle workers look for jobs even without a wake-up. On
+/// SQLite this is what finds the jobs another process enqueued (a study's
+/// runs, for the worker processes beside the one that fanned it out); on
+/// PostgreSQL the queue's notifications wake them at once
+/// ([`forward_queue_notifications`]) and this is the fallback (a
+/// notification lost while the listener reconnects). An idle poll is one
+/// read (SQLite) or one claim statement that matches nothing (PostgreSQL).
+pub const IDLE_POLL: Duration = Duration::from_millis(250);
 
 /// Runs the reaper and `n` workers until `shutdown` is cancelled and every
 /// worker has stopped (running jobs are asked to stop and are released back
@@ -35,6 +43,11 @@ pub async fn run_pool(env: WorkerEnv, n: usize, shutdown: CancellationToken) {
     let pool = format!("{}.{}", process_name(), &pool[pool.len() - 8..]);
     let mut tasks = tokio::task::JoinSet::new();
     tasks.spawn(reaper(env.clone(), shutdown.clone()));
+    tasks.spawn(forward_queue_notifications(
+        env.store.clone(),
+        env.wake.clone(),
+        shutdown.clone(),
+    ));
     for i in 0..n {
         let name = format!("{pool}/w{i}");
         tasks.spawn(worker_loop(env.clone(), name, shutdown.clone()));
@@ -92,24 +105,84 @@ async fn reaper(env: WorkerEnv, shutdown: CancellationToken) {
     }
 }
 
-async fn worker_loop(env: WorkerEnv, name: String, shutdown: CancellationToken) {
+/// Wakes this process's idle workers (`wake`) whenever a commit of any
+/// process notifies the queue's channel (PostgreSQL LISTEN/NOTIFY, on a
+/// connection of its own); returns at once on SQLite, and on `shutdown`.
+/// A listener that cannot be opened is retried every few seconds; the
+/// workers' poll covers the gap.
+pub async fn forward_queue_notifications(
+    store: Store,
+    wake: Arc<Notify>,
+    shutdown: CancellationToken,
+) {
+    const RETRY: Duration = Duration::from_secs(5);
+    loop {
+        match store.listen_queue().await {
+            Ok(None) => return,
+            Ok(Some(mut listener)) => {
+                // Jobs queued before it listened: one look.
+                wake.notify_waiters();
+                loop {
+                    tokio::select! {
+                        _ = shutdown.cancelled() => return,
+                        got = listener.recv() => match got {
+                            Ok(()) => wake.notify_waiters(),
+                            Err(e) => {
+                                warn!(error = %e, "the queue's listener failed; workers poll until it is back");
+                                break;
+                            }
+                        }
+                    }
+                }
+            }
+            Err(e) => {
+                warn!(error = %e, "listening to the queue failed; workers poll until it works")
+            }
+        }
+        tokio::select! {
+            _ = shutdown.cancelled() => return,
+            _ = tokio::time::sleep(RETRY) => {}
+        }
+    }
+}
+
+/// The next job for worker `name`: claimed at once if one is queued, else
+/// after waiting for a wake-up (`wake`: an enqueue by this process's API,
+/// or a notification of the queue) or the idle poll; `None` on shutdown.
+/// The wake-up is armed before the claim looks, so one that comes while
+/// it looks is not missed.
+pub async fn next_job(
+    queue: &impl JobQueue,
+    name: &str,
+    lease: Duration,
+    wake: &Notify,
+    shutdown: &CancellationToken,
+) -> Option<ClaimedJob> {
     loop {
         if shutdown.is_cancelled() {
-            return;
+            return None;
         }
-        match env.store.claim_next(&name, env.config.lease()).await {
-            Ok(Some(job)) => {
-                run_one(&env, &name, job, &shutdown).await;
-                continue;
-            }
+        let woken = wake.notified();
+        tokio::pin!(woken);
+        woken.as_mut().enable();
+        match queue.claim_next(name, lease).await {
+            Ok(Some(job)) => return Some(job),
             Ok(None) => {}
             Err(e) => warn!(worker = %name, error = %e, "claiming a job failed"),
         }
         tokio::select! {
-            _ = shutdown.cancelled() => return,
-            _ = env.wake.notified() => {}
+            _ = shutdown.cancelled() => return None,
+            _ = &mut woken => {}
             _ = tokio::time::sleep(IDLE_POLL) => {}
         }
+    }
+}
+
+async fn worker_loop(env: WorkerEnv, name: String, shutdown: CancellationToken) {
+    while let Some(job) =
+        next_job(&env.store, &name, env.config.lease(), &env.wake, &shutdown).await
+    {
+        run_one(&env, &name, job, &shutdown).await;
     }
 }
 

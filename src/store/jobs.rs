@@ -175,6 +175,40 @@ fn from_row(row: &AnyRow) -> StoreResult<Job> {
     })
 }
 
+/// The PostgreSQL channel on which a commit that makes a job claimable
+/// (an enqueue, a parent woken for its final step, a release, a requeue
+/// of an expired lease) notifies idle workers ([`QueueListener`]).
+pub const JOBS_CHANNEL: &str = "pilcod_jobs";
+
+/// Queues a notification on [`JOBS_CHANNEL`] in `tx` (PostgreSQL sends it
+/// when `tx` commits, and only then; several in one transaction are one).
+/// Nothing on SQLite, whose workers poll the file (and are woken in
+/// process by the API that enqueued).
+pub(crate) async fn notify_queued_tx(tx: &mut WriteTx) -> StoreResult<()> {
+    if tx.backend() == Backend::Postgres {
+        sqlx::query("SELECT 1 FROM (SELECT pg_notify($1, '')) AS n")
+            .bind(JOBS_CHANNEL)
+            .execute(&mut **tx)
+            .await?;
+    }
+    Ok(())
+}
+
+/// A PostgreSQL connection of its own (sqlx's `PgListener`: the `Any`
+/// pool cannot `LISTEN`) listening on [`JOBS_CHANNEL`].
+#[derive(Debug)]
+pub struct QueueListener(sqlx::postgres::PgListener);
+
+impl QueueListener {
+    /// Waits for the next notification. A lost connection is reopened
+    /// (notifications sent meanwhile are lost: the workers' poll finds
+    /// their jobs); an error means it could not be.
+    pub async fn recv(&mut self) -> StoreResult<()> {
+        self.0.recv().await?;
+        Ok(())
+    }
+}
+
 /// Enqueues a job inside an open write transaction (so that a resource and
 /// the job that fills it are created together).
 pub async fn enqueue_tx(
@@ -209,6 +243,7 @@ pub async fn enqueue_child_tx(
     .bind(&now)
     .execute(&mut **tx)
     .await?;
+    notify_queued_tx(tx).await?;
     Ok(id)
 }
 
@@ -290,6 +325,9 @@ pub async fn wake_parent_tx(
     .execute(&mut **tx)
     .await?
     .rows_affected();
+    if n == 1 && wake {
+        notify_queued_tx(tx).await?;
+    }
     Ok(n == 1)
 }
 
@@ -472,6 +510,17 @@ impl Store {
         }))
     }
 
+    /// A listener of [`JOBS_CHANNEL`] on a connection of its own
+    /// (PostgreSQL); `None` on SQLite.
+    pub async fn listen_queue(&self) -> StoreResult<Option<QueueListener>> {
+        if self.backend() != Backend::Postgres {
+            return Ok(None);
+        }
+        let mut listener = sqlx::postgres::PgListener::connect(self.url()).await?;
+        listener.listen(JOBS_CHANNEL).await?;
+        Ok(Some(QueueListener(listener)))
+    }
+
     /// Extends the lease and, if given, records progress; tells whether a
     /// cancellation was requested or the job was lost. One guarded
     /// `UPDATE … WHERE id = $4 AND status = 'running' AND lease_owner = $5`
@@ -562,6 +611,9 @@ impl Store {
         .execute(&mut *tx)
         .await?
         .rows_affected();
+        if n == 1 {
+            notify_queued_tx(&mut tx).await?;
+        }
         tx.commit().await?;
         Ok(n == 1)
     }
@@ -612,11 +664,12 @@ impl Store {
         for &id in &failed {
             fail_parent_tx(&mut tx, id, "its lease expired too often (worker lost)").await?;
         }
+        let requeued = ids(requeued)?;
+        if !requeued.is_empty() {
+            notify_queued_tx(&mut tx).await?;
+        }
         tx.commit().await?;
-        Ok(Requeued {
-            requeued: ids(requeued)?,
-            failed,
-        })
+        Ok(Requeued { requeued, failed })
     }
 
     /// Cancels a job: a queued one (or one parked while its children run)

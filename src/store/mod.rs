@@ -272,6 +272,9 @@ pub struct Store {
     relaxed: AnyPool,
     turn: Arc<Mutex<()>>,
     backend: Backend,
+    /// The URL it was opened with (PostgreSQL: for the queue's listener,
+    /// a connection of its own outside the `Any` pool).
+    url: Arc<str>,
 }
 
 /// The SQLite URL as the `Any` driver opens it: creating a missing file
@@ -344,6 +347,7 @@ impl Store {
             relaxed,
             turn: Arc::new(Mutex::new(())),
             backend,
+            url: url.into(),
         })
     }
 
@@ -353,6 +357,10 @@ impl Store {
 
     pub fn backend(&self) -> Backend {
         self.backend
+    }
+
+    pub(crate) fn url(&self) -> &str {
+        &self.url
     }
 
     /// Starts a write transaction holding the write lock from its first

@@ -24,28 +24,22 @@ fn pid_in(owner: &Value, pid: u32) -> bool {
         .is_some_and(|p| p == pid.to_string())
 }
 
+/// The roles exactly as the README ("Scaling out") and docker-compose.yml
+/// run them (`scripts/check-compose.sh` checks all three agree); the API
+/// also gets `--bind 127.0.0.1:0` here.
+const API_ROLE: [&str; 3] = ["serve", "--workers", "0"];
+const WORKER_ROLE: [&str; 3] = ["worker", "--workers", "1"];
+
 /// One `pilcod serve --workers 0` and two single-slot `pilcod worker`
 /// processes on `db`, their study run files in `dir`: (API, its base URL,
 /// worker 1, worker 2).
 fn start_roles(db: &str, dir: &std::path::Path) -> (Child, String, Child, Child) {
     let studies = dir.join("studies").display().to_string();
     let env = [("PILCOD_STUDIES_DIR", studies.as_str())];
-    let (api, ready) = start_process_with(
-        &["serve", "--bind", "127.0.0.1:0", "--workers", "0"],
-        db,
-        "pilcod serving",
-        &env,
-    );
+    let api_args = [&API_ROLE[..], &["--bind", "127.0.0.1:0"]].concat();
+    let (api, ready) = start_process_with(&api_args, db, "pilcod serving", &env);
     let base = format!("http://{}", ready["addr"].as_str().expect("addr"));
-    let worker = || {
-        start_process_with(
-            &["worker", "--workers", "1"],
-            db,
-            "pilcod worker running",
-            &env,
-        )
-        .0
-    };
+    let worker = || start_process_with(&WORKER_ROLE, db, "pilcod worker running", &env).0;
     let (w1, w2) = (worker(), worker());
     (api, base, w1, w2)
 }
