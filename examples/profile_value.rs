@@ -5,7 +5,8 @@
 //!
 //! `cargo run --profile bench --example profile_value -- CASE WHAT REPS`
 //! with CASE one of `pendulum`, `unicycle-standard`, `unicycle-integral`,
-//! WHAT `value` or `gradient`.
+//! WHAT `value` or `gradient`; prints the sum of the results and the CPU
+//! time per call (min / median over the REPS calls) with the load average.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -63,7 +64,9 @@ fn main() {
     };
     let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
     let mut acc = 0.0;
+    let mut times = Vec::with_capacity(reps);
     for _ in 0..reps {
+        let t0 = thread_cpu_seconds();
         acc += match what {
             "value" => prop.value(&x0, horizon).unwrap(),
             _ => {
@@ -71,6 +74,25 @@ fn main() {
                 g.value + g.gradient.iter().sum::<f64>()
             }
         };
+        times.push(thread_cpu_seconds() - t0);
     }
-    println!("{case} {what} n = {}: {acc:.17e}", data.len());
+    times.sort_by(f64::total_cmp);
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    println!(
+        "{case} {what} n = {}: {acc:.17e}; CPU per call min / median {:.1} / {:.1} ms \
+         ({reps} calls, load {})",
+        data.len(),
+        times.first().copied().unwrap_or(0.0) * 1e3,
+        times.get(reps / 2).copied().unwrap_or(0.0) * 1e3,
+        load.split_whitespace().next().unwrap_or("?"),
+    );
+}
+
+/// CPU time of this thread in seconds (Linux `/proc/thread-self/schedstat`;
+/// 0 where unavailable).
+fn thread_cpu_seconds() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|t| t.split_whitespace().next()?.parse::<u64>().ok())
+        .map_or(0.0, |ns| ns as f64 * 1e-9)
 }

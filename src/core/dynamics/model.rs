@@ -38,7 +38,7 @@ use crate::core::augmented::AugmentedLayout;
 use crate::core::data::Transitions;
 use crate::core::gp::sparse::{self, SparseOptions};
 use crate::core::gp::{PredictiveGp, SeArdHyper};
-use crate::core::moments::gp::{GpMoments, OutputVariance};
+use crate::core::moments::gp::{GpMoments, GpPullback, OutputVariance};
 use crate::core::moments::trig::TrigFeatures;
 use crate::core::moments::{
     Gaussian, GaussianBlock, InputJacobians, Moments, Tangents, check_directions, check_input,
@@ -1060,8 +1060,8 @@ impl Dynamics for DynamicsModel {
     }
 
     /// [`Self::next_state`]'s moments with the pullback of
-    /// [`ModelAdjoint`]: the GP block's own Jacobians (at its input size
-    /// A), nothing at W² directions.
+    /// [`ModelAdjoint`]: the GP block's own pullback ([`GpPullback`], at
+    /// its input size A, no Jacobian matrices), nothing at W² directions.
     fn next_state_adjoint(
         &self,
         w: &AugmentedLayout,
@@ -1086,7 +1086,7 @@ impl Dynamics for DynamicsModel {
         let m_xu = DVector::from_fn(n, |i, _| m[xu_idx[i]]);
         let s_xu = DMatrix::from_fn(n, n, |i, j| s[(xu_idx[i], xu_idx[j])]);
         let s_xz = DMatrix::from_fn(n, a, |i, j| s[(xu_idx[i], z_idx[j])]);
-        let (g, gj) = self.gp.moments_with_jacobians(&mz, &sz)?;
+        let (g, gj) = self.gp.moments_with_gp_pullback(&mz, &sz)?;
         let x = &s_xz * &g.io;
         let rec = &self.reconstruction;
         let (mean, cov) = rec.next_state_cross(&m_xu, &s_xu, &g.mean, &g.cov, &x);
@@ -1114,7 +1114,7 @@ impl Dynamics for DynamicsModel {
 /// m̄_xu = N_1ᵀ μ̄', M̄_g = N_2ᵀ μ̄', s̄_xu = N_1ᵀ G N_1,
 /// X̄ = 2 N_1ᵀ G N_2 (T + Tᵀ with T = N_1 X N_2ᵀ), S̄_g = N_2ᵀ G N_2; then
 /// X = S_w[xu, z] C_g gives s̄_xz = X̄ C_gᵀ and C̄_g = S_w[xu, z]ᵀ X̄, and the
-/// GP block's Jacobians take (M̄_g, S̄_g, C̄_g) to (m̄_z, s̄_z); all scatter
+/// GP block's pullback takes (M̄_g, S̄_g, C̄_g) to (m̄_z, s̄_z); all scatter
 /// back to w's entries.
 struct ModelAdjoint {
     wdim: usize,
@@ -1124,7 +1124,7 @@ struct ModelAdjoint {
     n2: DMatrix<f64>,
     s_xz: DMatrix<f64>,
     gp_io: DMatrix<f64>,
-    gj: InputJacobians,
+    gj: GpPullback,
 }
 
 impl StateAdjoint for ModelAdjoint {
@@ -1135,8 +1135,7 @@ impl StateAdjoint for ModelAdjoint {
     ) -> (DVector<f64>, DMatrix<f64>) {
         let g = (cov_bar + cov_bar.transpose()) * 0.5;
         let m_xu = self.n1.tr_mul(mean_bar);
-        let mg =
-            DMatrix::from_column_slice(self.n2.ncols(), 1, self.n2.tr_mul(mean_bar).as_slice());
+        let mg = self.n2.tr_mul(mean_bar);
         let gn1 = &g * &self.n1;
         let gn2 = &g * &self.n2;
         let s_xu = self.n1.tr_mul(&gn1);
@@ -1144,7 +1143,7 @@ impl StateAdjoint for ModelAdjoint {
         let sg = self.n2.tr_mul(&gn2);
         let s_xz = &x_bar * self.gp_io.transpose();
         let cg = self.s_xz.tr_mul(&x_bar);
-        let (mz, sz) = self.gj.pullback(Some(&mg), Some(&sg), Some(&cg));
+        let (mz, sz) = self.gj.apply(Some(&mg), Some(&sg), Some(&cg));
         let w = self.wdim;
         let mut mbar = DVector::zeros(w);
         let mut sbar = DMatrix::zeros(w, w);

@@ -39,10 +39,19 @@
 //! symmetric and only its lower triangle is visited (MATH.md §2: "symmetric
 //! pairs computed once"), the full sums following from the triangle's
 //! (see [`pair_jacobian`]). Every other contraction is a matrix product
-//! (A × n by n × A); A × A inverses go through [`small::spd_inverse`].
-//! Cost per call: n²·(E(E−1)/2 + E/2) exponentials and as many A-term dot
-//! products, plus O(E² n A²); all buffers are a per-thread workspace reused
-//! across calls (no allocation per step beyond the returned moments).
+//! (A × n by n × A, [`fast`]: FMA chains over n, symmetric products
+//! computed once per entry pair); A × A inverses go through
+//! [`small::spd_inverse`]. Cost per call: n²·(E(E−1)/2 + E/2)
+//! exponentials and as many A-term dot products, plus O(E² n A²); all
+//! buffers are a per-thread workspace reused across calls (no allocation
+//! per step beyond the returned moments).
+//!
+//! The adjoint gradient of J needs only vector–Jacobian products:
+//! [`GpMoments::moments_with_gp_pullback`] keeps each pair's ∂ΣP/∂(m, s)
+//! and each output's mean-part derivatives and [`GpPullback::apply`]
+//! contracts the outputs' adjoints with them, never forming the E² × A²
+//! and A·E × A² Jacobian matrices nor the n × A × A(A+1)/2 cubic sums of
+//! ∂C/∂s (contracted with C̄ first: n·A(A+1)/2 per output).
 //!
 //! With `threads` > 1 ([`GpMoments::with_threads`]) and enough work
 //! (E(E+1)/2 · n² ≥ [`PARALLEL_MIN_WORK`]), the pairs are split over
@@ -76,6 +85,7 @@ use crate::core::CoreError;
 use crate::core::gp::{PredictiveGp, PredictiveOutput};
 
 mod exact;
+mod fast;
 pub(crate) mod kernel;
 #[cfg(test)]
 mod reference;
@@ -151,6 +161,215 @@ impl<G: Borrow<PredictiveGp>> GpMoments<G> {
     /// Which variance terms S carries.
     pub fn variance(&self) -> OutputVariance {
         self.variance
+    }
+    /// The moments and their pullback (reverse mode, MATH.md §6) without
+    /// the Jacobian matrices: [`GpPullback::apply`] contracts the outputs'
+    /// adjoints with each pair's and output's derivatives directly, so the
+    /// E² × A² and A·E × A² matrices of [`InputJacobians`] (and the
+    /// n × A × A(A+1)/2 sums behind ∂C/∂s) are never formed.
+    pub fn moments_with_gp_pullback(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, GpPullback), CoreError> {
+        let opts = Options::pullback(self.variance, self.threads);
+        with_workspace(self.gp(), |ws| {
+            let (mo, _) = run(self.gp(), &opts, m, s, ws)?;
+            let pb = GpPullback::from_workspace(ws, &mo, opts.isa)?;
+            Ok((mo, pb))
+        })
+    }
+}
+
+/// The vector–Jacobian product of one moment-matching call (reverse mode,
+/// MATH.md §6), from what the call computed: per output M_a, C_a, Ψ_a,
+/// ∂M_a/∂s, the rows t_i = Ψ_a ν_i and β_a ∘ q_a; per pair (b ≤ a) ∂ΣP/∂m
+/// and ∂ΣP/∂s.
+///
+/// With the adjoints M̄ (E), S̄ (E × E), C̄ (A × E) and
+/// μ̂ = M̄ − (S̄ + S̄ᵀ) M (the −M_a M_b of S_ab folded into the mean's
+/// adjoint), λ_ab = S̄_ab + S̄_ba (a ≠ b), λ_aa = S̄_aa:
+///
+/// - m̄ = Σ_a μ̂_a C_a + 2 Σ_a (∂M_a/∂s) c̄_a + Σ_{b≤a} λ_ab ∂ΣP_ab/∂m,
+/// - s̄ = Σ_a μ̂_a ∂M_a/∂s + Σ_{b≤a} λ_ab ∂ΣP_ab/∂s + Σ_a [½ Σ_i β_ai q_ai
+///   (t_i·c̄_a) t_i t_iᵀ − ½ (C_a·c̄_a) Ψ_a − ½ (Ψ_a c̄_a C_aᵀ + C_a c̄_aᵀ Ψ_a)],
+///
+/// the last term ∂C_a/∂s (the mean part's formula in `mean_part`)
+/// contracted with c̄_a before its cubic sum is formed: n·A(A+1)/2 per
+/// output instead of n·A·A(A+1)/2. Equal to [`InputJacobians::pullback`]
+/// of the same call to rounding (tested).
+#[derive(Debug, Clone)]
+pub struct GpPullback {
+    a: usize,
+    e: usize,
+    n: usize,
+    isa: Isa,
+    /// M (E).
+    mean: Vec<f64>,
+    /// C (A × E).
+    io: Vec<f64>,
+    /// Ψ_a, ∂M_a/∂s (A × A each, E of them).
+    psi: Vec<f64>,
+    dmean_ds: Vec<f64>,
+    /// t (n × A each), β ∘ q (n each).
+    t: Vec<f64>,
+    bq: Vec<f64>,
+    /// ∂ΣP/∂m (A each) and ∂ΣP/∂s (A × A each) of the pairs, in the order
+    /// of [`pair_list`].
+    pair_dm: Vec<f64>,
+    pair_ds: Vec<f64>,
+}
+
+impl GpPullback {
+    fn from_workspace(ws: &Workspace, mo: &Moments, isa: Isa) -> Result<Self, CoreError> {
+        let (n, a, e) = (ws.n, ws.a, ws.e);
+        let mut pb = GpPullback {
+            a,
+            e,
+            n,
+            isa,
+            mean: mo.mean.as_slice().to_vec(),
+            io: mo.io.as_slice().to_vec(),
+            psi: Vec::with_capacity(e * a * a),
+            dmean_ds: Vec::with_capacity(e * a * a),
+            t: Vec::with_capacity(e * n * a),
+            bq: Vec::with_capacity(e * n),
+            pair_dm: Vec::with_capacity(ws.results.len() * a),
+            pair_ds: Vec::with_capacity(ws.results.len() * a * a),
+        };
+        for p in &ws.parts {
+            pb.psi.extend_from_slice(p.psi.as_slice());
+            pb.dmean_ds.extend_from_slice(p.dmean_ds.as_slice());
+            pb.t.extend_from_slice(p.t.as_slice());
+            pb.bq.extend_from_slice(p.bq.as_slice());
+        }
+        for r in &ws.results {
+            pb.pair_dm.extend_from_slice(r.dm.as_slice());
+            pb.pair_ds.extend_from_slice(r.ds.as_slice());
+        }
+        let all = [&pb.dmean_ds, &pb.t, &pb.bq, &pb.pair_dm, &pb.pair_ds];
+        if all.iter().any(|v| v.iter().any(|x| !x.is_finite())) {
+            return Err(CoreError::NonFinite {
+                what: "moment-matching Jacobians",
+            });
+        }
+        Ok(pb)
+    }
+
+    /// A.
+    pub fn input_dim(&self) -> usize {
+        self.a
+    }
+
+    /// E.
+    pub fn output_dim(&self) -> usize {
+        self.e
+    }
+
+    /// (m̄ (A), s̄ (A × A, symmetric)) from M̄ (E), S̄ (E × E) and C̄
+    /// (A × E); a missing adjoint counts as zero.
+    pub fn apply(
+        &self,
+        mbar: Option<&DVector<f64>>,
+        sbar: Option<&DMatrix<f64>>,
+        cbar: Option<&DMatrix<f64>>,
+    ) -> (DVector<f64>, DMatrix<f64>) {
+        let (a, e, n, isa) = (self.a, self.e, self.n, self.isa);
+        let a2 = a * a;
+        let mut gm = DVector::zeros(a);
+        let mut gs = DMatrix::zeros(a, a);
+        // μ̂ = M̄ − (S̄ + S̄ᵀ) M.
+        let mut mu = vec![0.0; e];
+        if let Some(mb) = mbar {
+            mu.copy_from_slice(mb.as_slice());
+        }
+        if let Some(sb) = sbar {
+            for (k, v) in mu.iter_mut().enumerate() {
+                for l in 0..e {
+                    *v -= (sb[(k, l)] + sb[(l, k)]) * self.mean[l];
+                }
+            }
+        }
+        {
+            let (gms, gss) = (gm.as_mut_slice(), gs.as_mut_slice());
+            for (k, &w) in mu.iter().enumerate() {
+                if w == 0.0 {
+                    continue;
+                }
+                axpy(gms, w, &self.io[a * k..a * (k + 1)]);
+                axpy(gss, w, &self.dmean_ds[a2 * k..a2 * (k + 1)]);
+            }
+        }
+        if let Some(sb) = sbar {
+            let (gms, gss) = (gm.as_mut_slice(), gs.as_mut_slice());
+            for (k, (ia, ib)) in pair_list(e).enumerate() {
+                let lam = if ia == ib {
+                    sb[(ia, ia)]
+                } else {
+                    sb[(ia, ib)] + sb[(ib, ia)]
+                };
+                if lam == 0.0 {
+                    continue;
+                }
+                axpy(gms, lam, &self.pair_dm[a * k..a * (k + 1)]);
+                axpy(gss, lam, &self.pair_ds[a2 * k..a2 * (k + 1)]);
+            }
+        }
+        if let Some(cb) = cbar {
+            let mut tc = vec![0.0; n];
+            let mut psic = vec![0.0; a];
+            let mut cubic = vec![0.0; a2];
+            for k in 0..e {
+                let c = &cb.as_slice()[a * k..a * (k + 1)];
+                if c.iter().all(|&v| v == 0.0) {
+                    continue;
+                }
+                let (psi, dmds) = (
+                    &self.psi[a2 * k..a2 * (k + 1)],
+                    &self.dmean_ds[a2 * k..a2 * (k + 1)],
+                );
+                let io = &self.io[a * k..a * (k + 1)];
+                let t = &self.t[n * a * k..n * a * (k + 1)];
+                let bq = &self.bq[n * k..n * (k + 1)];
+                // m̄ += 2 (∂M_a/∂s) c̄_a (symmetric); Ψ_a c̄_a.
+                for l in 0..a {
+                    let (mut g, mut pc) = (0.0, 0.0);
+                    for d in 0..a {
+                        g += dmds[d + a * l] * c[d];
+                        pc += psi[d + a * l] * c[d];
+                    }
+                    gm[l] += 2.0 * g;
+                    psic[l] = pc;
+                }
+                // tc_i = β_i q_i (t_i · c̄_a).
+                tc.fill(0.0);
+                for (td, &cd) in t.chunks_exact(n).zip(c) {
+                    for (x, &v) in tc.iter_mut().zip(td) {
+                        *x += v * cd;
+                    }
+                }
+                for (x, &w) in tc.iter_mut().zip(bq) {
+                    *x *= w;
+                }
+                fast::atwa(isa, n, &tc, fast::Cols::new(t, n, a), 0.5, &mut cubic);
+                let cc: f64 = io.iter().zip(c).map(|(x, y)| x * y).sum();
+                for l in 0..a {
+                    for kk in 0..a {
+                        gs[(kk, l)] += cubic[kk + a * l]
+                            - 0.5 * cc * psi[kk + a * l]
+                            - 0.5 * (psic[kk] * io[l] + io[kk] * psic[l]);
+                    }
+                }
+            }
+        }
+        (gm, gs)
+    }
+}
+
+/// y += α x.
+fn axpy(y: &mut [f64], alpha: f64, x: &[f64]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y += alpha * x;
     }
 }
 
@@ -250,6 +469,8 @@ pub(crate) struct MeanPart {
     pub t: DMatrix<f64>,
     /// q_i (n).
     pub q: DVector<f64>,
+    /// β_i q_i (n).
+    pub bq: DVector<f64>,
     /// Λ⁻¹ ν_i as rows (n × A).
     pub a: DMatrix<f64>,
     /// log k(z_i, m) = log α² − ½ ν_iᵀ Λ⁻¹ ν_i (n).
@@ -274,6 +495,7 @@ impl MeanPart {
             psi: DMatrix::zeros(a, a),
             t: DMatrix::zeros(n, a),
             q: DVector::zeros(n),
+            bq: DVector::zeros(n),
             a: DMatrix::zeros(n, a),
             log_k: DVector::zeros(n),
             log_k_rel: DVector::zeros(n),
@@ -320,7 +542,11 @@ pub(crate) fn moment_match(
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Options {
     variance: OutputVariance,
+    /// The pairs' and mean parts' (m, s) derivatives.
     jacobians: bool,
+    /// Also ∂C/∂s and the assembled [`InputJacobians`] (not needed by
+    /// [`GpPullback`]).
+    full: bool,
     threads: usize,
     isa: Isa,
 }
@@ -330,8 +556,17 @@ impl Options {
         Self {
             variance,
             jacobians,
+            full: jacobians,
             threads: threads.max(1),
             isa: Isa::detect(),
+        }
+    }
+
+    /// What [`GpMoments::moments_with_pullback_gp`] needs.
+    fn pullback(variance: OutputVariance, threads: usize) -> Self {
+        Self {
+            full: false,
+            ..Self::new(variance, true, threads)
         }
     }
 }
@@ -356,8 +591,6 @@ struct MeanScratch {
     l: DMatrix<f64>,
     /// Exponents, then exp (n).
     arg: Vec<f64>,
-    /// β ∘ q (n).
-    bq: DVector<f64>,
     /// rows (β_i q_i) t_i (n × A).
     wt: DMatrix<f64>,
     /// t_ik t_il for k ≤ l (n × A(A+1)/2).
@@ -473,7 +706,6 @@ impl Workspace {
                 sq: vec![0.0; a],
                 l: DMatrix::zeros(a, a),
                 arg: vec![0.0; n],
-                bq: DVector::zeros(n),
                 wt: DMatrix::zeros(n, a),
                 tt: DMatrix::zeros(n, tri),
                 cubic: DMatrix::zeros(a, tri),
@@ -578,7 +810,7 @@ fn run(
         io.set_column(i, &p.io);
     }
     let mut cov = DMatrix::zeros(e, e);
-    let mut jac = opts.jacobians.then(|| {
+    let mut jac = opts.full.then(|| {
         let mut j = InputJacobians::zeros(a_dim, e);
         fill_mean_jacobians(&ws.parts, &mut j);
         j
@@ -783,44 +1015,51 @@ fn mean_part(
     let mut mean = 0.0;
     for i in 0..n {
         p.q[i] = alpha2 * ms.arg[i];
-        ms.bq[i] = out.beta[i] * p.q[i];
-        mean += ms.bq[i];
+        p.bq[i] = out.beta[i] * p.q[i];
+        mean += p.bq[i];
         pad.w[i] = alpha2 * out.beta[i];
         for d in 0..a_dim {
             pad.wa[d * stride + i] = pad.w[i] * pad.a[d * stride + i];
         }
     }
     p.mean = mean;
-    exact::gemv_tr(
+    let t = fast::Cols::of(&p.t);
+    fast::atx(
         opts.isa,
-        p.io.as_mut_slice(),
+        n,
+        t,
+        p.bq.as_slice(),
         1.0,
-        &p.t,
-        ms.bq.as_slice(),
         0.0,
+        p.io.as_mut_slice(),
     );
     if !opts.jacobians {
         return Ok(());
     }
-    // W = rows (β_i q_i) t_i; ∂M/∂s = ½ (Wᵀ t − M Ψ).
-    for d in 0..a_dim {
-        for i in 0..n {
-            ms.wt[(i, d)] = ms.bq[i] * p.t[(i, d)];
-        }
-    }
-    exact::gemm_tr(opts.isa, &mut p.dmean_ds, 0.5, &ms.wt, &p.t, 0.0);
-    for l in 0..a_dim {
-        for k in 0..l {
-            let v = 0.5 * (p.dmean_ds[(k, l)] + p.dmean_ds[(l, k)]);
-            p.dmean_ds[(k, l)] = v;
-            p.dmean_ds[(l, k)] = v;
-        }
-    }
+    // ∂M/∂s = ½ (tᵀ diag(β ∘ q) t − M Ψ) (exactly symmetric).
+    fast::atwa(
+        opts.isa,
+        n,
+        p.bq.as_slice(),
+        t,
+        0.5,
+        p.dmean_ds.as_mut_slice(),
+    );
     p.dmean_ds
         .zip_apply(&p.psi, |g, psi| *g -= 0.5 * mean * psi);
+    if !opts.full {
+        // The pullback contracts ∂C/∂s with its adjoint itself
+        // ([`GpPullback`]): no A × A² matrix here.
+        return Ok(());
+    }
     // ∂C_d/∂s_kl = ½ Σ_i β_i q_i t_id t_ik t_il − ½ Ψ_kl C_d
     //              − ½ (Ψ_dk C_l + Ψ_dl C_k); the cubic sums as one product
-    // Wᵀ [t_ik t_il]_{k ≤ l}.
+    // Wᵀ [t_ik t_il]_{k ≤ l}, W = rows (β_i q_i) t_i.
+    for d in 0..a_dim {
+        for i in 0..n {
+            ms.wt[(i, d)] = p.bq[i] * p.t[(i, d)];
+        }
+    }
     let mut col = 0;
     for l in 0..a_dim {
         for k in 0..=l {
@@ -830,7 +1069,14 @@ fn mean_part(
             col += 1;
         }
     }
-    exact::gemm_tr(opts.isa, &mut ms.cubic, 1.0, &ms.wt, &ms.tt, 0.0);
+    fast::atb(
+        opts.isa,
+        n,
+        fast::Cols::of(&ms.wt),
+        fast::Cols::of(&ms.tt),
+        1.0,
+        ms.cubic.as_mut_slice(),
+    );
     for l in 0..a_dim {
         for k in 0..a_dim {
             let c = tri_index(k.min(l), k.max(l));
@@ -1047,11 +1293,18 @@ impl PairContext<'_> {
     }
 }
 
-/// ∂ΣP/∂m and ∂ΣP/∂s of a pair from the kernel's sums (module doc). For
-/// a = b the kernel visited the lower triangle L (diagonal included) of
-/// the symmetric P = L + Lᵀ − diag: the full row (= column) sums are
-/// r_L + c_L − diag, and with Y_L = Lᵀ A_a, X = Y_Lᵀ A_a + (Y_Lᵀ A_a)ᵀ −
-/// A_aᵀ diag A_a, so H = 2 (A_aᵀ diag(r_full − diag) A_a + X_L + X_Lᵀ).
+/// ∂ΣP/∂m and ∂ΣP/∂s of a pair from the kernel's sums (module doc).
+///
+/// H = A_aᵀ diag(r) A_a + B_bᵀ diag(c) B_b + X + Xᵀ with X = Yᵀ B_b is
+/// formed as A_aᵀ diag(r) A_a + G + Gᵀ, G = Zᵀ B_b, Z = Y + ½ diag(c) B_b
+/// (so G + Gᵀ = X + Xᵀ + B_bᵀ diag(c) B_b): two products of n-long
+/// columns instead of three, the symmetric one computed once per entry
+/// pair. For a = b the kernel visited the lower triangle L (diagonal
+/// included) of the symmetric P = L + Lᵀ − diag: the full row (= column)
+/// sums are r_L + c_L − diag, and with Y_L = Lᵀ A_a,
+/// X = Y_Lᵀ A_a + (Y_Lᵀ A_a)ᵀ − A_aᵀ diag A_a, so
+/// H = 2 (A_aᵀ diag(r_full − diag) A_a + X_L + X_Lᵀ) = 2 (G + Gᵀ) with
+/// Z = Y_L + ½ diag(r_full − diag) A_a.
 fn pair_jacobian(
     isa: Isa,
     pa: &MeanPart,
@@ -1061,43 +1314,76 @@ fn pair_jacobian(
     res: &mut PairResult,
 ) {
     let (n, a_dim) = pa.a.shape();
-    if lower {
+    let (ca, cb) = (fast::Cols::of(&pa.a), fast::Cols::of(&pb.a));
+    let (zw, zb, hscale) = if lower {
         // r ← full row sums; c ← r − diag (the weights of A_aᵀ diag(·) A_a).
         for i in 0..n {
             sc.r[i] += sc.c[i] - sc.diag[i];
             sc.c[i] = sc.r[i] - sc.diag[i];
         }
-        exact::gemv_tr(isa, sc.gm.as_mut_slice(), 2.0, &pa.a, &sc.r[..n], 0.0);
-        exact::gemm_tr(isa, &mut sc.x, 1.0, &sc.y, &pa.a, 0.0);
-        exact::gemm_tr_scaled(isa, &mut sc.h, 2.0, &sc.c, &pa.a, &pa.a, 0.0);
-        for l in 0..a_dim {
-            for k in 0..a_dim {
-                sc.h[(k, l)] += 2.0 * (sc.x[(k, l)] + sc.x[(l, k)]);
-            }
-        }
+        fast::atx(isa, n, ca, &sc.r[..n], 2.0, 0.0, sc.gm.as_mut_slice());
+        (&sc.c, &pa.a, 2.0)
     } else {
-        exact::gemv_tr(isa, sc.gm.as_mut_slice(), 1.0, &pa.a, &sc.r[..n], 0.0);
-        exact::gemv_tr(isa, sc.gm.as_mut_slice(), 1.0, &pb.a, &sc.c[..n], 1.0);
-        exact::gemm_tr(isa, &mut sc.x, 1.0, &sc.y, &pb.a, 0.0);
-        exact::gemm_tr_scaled(isa, &mut sc.h, 1.0, &sc.r[..n], &pa.a, &pa.a, 0.0);
-        exact::gemm_tr_scaled(isa, &mut sc.h, 1.0, &sc.c, &pb.a, &pb.a, 1.0);
-        for l in 0..a_dim {
-            for k in 0..a_dim {
-                sc.h[(k, l)] += sc.x[(k, l)] + sc.x[(l, k)];
-            }
+        fast::atx(isa, n, ca, &sc.r[..n], 1.0, 0.0, sc.gm.as_mut_slice());
+        fast::atx(isa, n, cb, &sc.c, 1.0, 1.0, sc.gm.as_mut_slice());
+        fast::atwa(isa, n, &sc.r[..n], ca, 1.0, sc.h.as_mut_slice());
+        (&sc.c, &pb.a, 1.0)
+    };
+    // Z = Y + ½ diag(w) B (in place), G = Zᵀ B.
+    for (yd, bd) in
+        sc.y.as_mut_slice()
+            .chunks_exact_mut(n)
+            .zip(zb.as_slice().chunks_exact(n))
+    {
+        for ((y, &b), &w) in yd.iter_mut().zip(bd).zip(zw.iter()) {
+            *y += 0.5 * w * b;
         }
     }
-    // dΣP/dm = R⁻ᵀ g_m; dΣP/ds = ½ (R⁻ᵀ H R⁻¹ − ΣP · D R⁻¹), symmetrised.
-    exact::gemv_tr(
+    fast::atb(
         isa,
-        res.dm.as_mut_slice(),
+        n,
+        fast::Cols::of(&sc.y),
+        fast::Cols::of(zb),
         1.0,
-        &sc.r_inv,
-        sc.gm.as_slice(),
-        0.0,
+        sc.x.as_mut_slice(),
     );
-    exact::gemm_tr(isa, &mut sc.x, 1.0, &sc.r_inv, &sc.h, 0.0);
-    exact::gemm_mat(isa, &mut res.ds, 0.5, &sc.x, &sc.r_inv, 0.0);
+    for l in 0..a_dim {
+        for k in 0..=l {
+            let g = sc.x[(k, l)] + sc.x[(l, k)];
+            let v = if lower { hscale * g } else { sc.h[(k, l)] + g };
+            sc.h[(k, l)] = v;
+            sc.h[(l, k)] = v;
+        }
+    }
+    // dΣP/dm = R⁻ᵀ g_m; dΣP/ds = ½ (R⁻ᵀ H R⁻¹ − ΣP · D R⁻¹), symmetrised;
+    // R⁻ᵀ H R⁻¹ = R⁻ᵀ (R⁻ᵀ H)ᵀ as H is symmetric.
+    let ri = fast::Cols::of(&sc.r_inv);
+    fast::atx(
+        isa,
+        a_dim,
+        ri,
+        sc.gm.as_slice(),
+        1.0,
+        0.0,
+        res.dm.as_mut_slice(),
+    );
+    fast::atb(
+        isa,
+        a_dim,
+        ri,
+        fast::Cols::of(&sc.h),
+        1.0,
+        sc.x.as_mut_slice(),
+    );
+    sc.x.transpose_to(&mut sc.h);
+    fast::atb(
+        isa,
+        a_dim,
+        ri,
+        fast::Cols::of(&sc.h),
+        0.5,
+        res.ds.as_mut_slice(),
+    );
     for k in 0..a_dim {
         for i in 0..a_dim {
             res.ds[(i, k)] -= 0.5 * res.sum * sc.dvec[i] * sc.r_inv[(i, k)];

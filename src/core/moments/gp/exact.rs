@@ -1,202 +1,23 @@
-//! Bit-exact, allocation-free replicas of the nalgebra products moment
-//! matching calls on its small operands (n × A, A × A).
+//! A bit-exact, allocation-free replica of nalgebra's `gemm` on the small
+//! operands of moment matching (n × A by A × A, A × A by A × A).
 //!
-//! Results must not move by one ulp (the golden outputs of `crate::golden`
-//! are byte for byte), so each function here performs exactly the
-//! floating-point operations, in exactly the order, of the call it
-//! replaces; it only drops the generic-storage overhead, the packing
-//! buffers (allocated per call) and the separate row-scaling pass:
+//! For operands with every dimension > 5 nalgebra calls
+//! `matrixmultiply::dgemm`, whose AVX2/FMA micro-kernel (the one chosen on
+//! every CPU with AVX2 and FMA, i.e. whenever [`Isa`] is not portable)
+//! forms each entry as one FMA chain over k in order and then α·ab + β·c
+//! (for β = 0, every call here, fma(α, ab, 0) in full 8 × 4 tiles and
+//! edge tiles alike); [`gemm`] keeps the accumulators of a block of 8 rows
+//! × up to 4 columns in registers as the kernel does, without packing
+//! buffers (allocated per call). Otherwise (β ≠ 0, small dimensions,
+//! k > 256, the portable build) it calls nalgebra itself. The products
+//! with n-long summations (Aᵀ B, Aᵀ diag(w) A) are in [`super::fast`].
 //!
-//! - [`dot`], [`gemv_tr`], [`gemm_tr`] are nalgebra's `dot`, `gemv_tr` and
-//!   `gemm_tr` (`base/blas.rs`: each entry a dot product with eight partial
-//!   sums over rows i ≡ k (mod 8), combined as
-//!   ((((0 + (s₀ + s₄)) + (s₁ + s₅)) + (s₂ + s₆)) + (s₃ + s₇)), then the
-//!   tail row by row; separate multiply and add). [`gemm_tr_scaled`] is
-//!   `scale_rows` followed by `gemm_tr`, the product w_i x_ik rounded as
-//!   the scaled copy held it.
-//! - [`gemm`] is nalgebra's `gemm`: for operands with every dimension > 5
-//!   nalgebra calls `matrixmultiply::dgemm`, whose AVX2/FMA micro-kernel
-//!   (the one chosen on every CPU with AVX2 and FMA, i.e. whenever
-//!   [`Isa`] is not portable) forms each entry as one FMA chain over k in
-//!   order and then α·ab + β·c (for β = 0, every call here, fma(α, ab, 0)
-//!   in full 8 × 4 tiles and edge tiles alike); the replica keeps the
-//!   accumulators of a block of 8 rows × up to 4 columns in registers as
-//!   the kernel does, without packing. Otherwise (β ≠ 0, small dimensions,
-//!   k > 256, the portable build) it calls nalgebra itself.
-//!
-//! Tests compare every function with the nalgebra call bit for bit on
-//! shapes around each case boundary.
+//! Tests compare it with the nalgebra call bit for bit on shapes around
+//! each case boundary.
 
 use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut};
 
 use super::kernel::Isa;
-
-/// nalgebra's `dot` of two equal-length slices, in its summation order.
-#[inline(always)]
-pub(crate) fn dot(x: &[f64], y: &[f64]) -> f64 {
-    assert_eq!(x.len(), y.len());
-    let n = x.len();
-    let body = n - n % 8;
-    let mut acc = [0.0f64; 8];
-    for (xa, ya) in x[..body].chunks_exact(8).zip(y[..body].chunks_exact(8)) {
-        for k in 0..8 {
-            acc[k] += xa[k] * ya[k];
-        }
-    }
-    finish(acc, &x[body..], &y[body..])
-}
-
-/// Σ_i (w_i x_i) y_i in [`dot`]'s order, each w_i x_i rounded first (the
-/// dot of a row-scaled copy of x with y).
-#[inline(always)]
-pub(crate) fn dot_scaled(w: &[f64], x: &[f64], y: &[f64]) -> f64 {
-    assert!(x.len() == y.len() && w.len() == x.len());
-    let n = x.len();
-    let body = n - n % 8;
-    let mut acc = [0.0f64; 8];
-    for ((wa, xa), ya) in w[..body]
-        .chunks_exact(8)
-        .zip(x[..body].chunks_exact(8))
-        .zip(y[..body].chunks_exact(8))
-    {
-        for k in 0..8 {
-            acc[k] += (wa[k] * xa[k]) * ya[k];
-        }
-    }
-    let mut res = combine(acc);
-    for ((&wi, &xi), &yi) in w[body..].iter().zip(&x[body..]).zip(&y[body..]) {
-        res += (wi * xi) * yi;
-    }
-    res
-}
-
-#[inline(always)]
-fn combine(acc: [f64; 8]) -> f64 {
-    let mut res = 0.0;
-    res += acc[0] + acc[4];
-    res += acc[1] + acc[5];
-    res += acc[2] + acc[6];
-    res += acc[3] + acc[7];
-    res
-}
-
-#[inline(always)]
-fn finish(acc: [f64; 8], xt: &[f64], yt: &[f64]) -> f64 {
-    let mut res = combine(acc);
-    for (a, b) in xt.iter().zip(yt) {
-        res += a * b;
-    }
-    res
-}
-
-/// nalgebra's update of one output entry by `gemv_xx`: α d, or α d + β y.
-#[inline(always)]
-fn update(y: &mut f64, alpha: f64, d: f64, beta: f64) {
-    *y = if beta == 0.0 {
-        alpha * d
-    } else {
-        alpha * d + beta * *y
-    };
-}
-
-/// Defines `$name(isa, args…)`, which runs the body `$body(args…)`
-/// compiled for AVX2 when `isa` is not portable (the same operations in
-/// the same order, four lanes wide instead of two) and as is otherwise.
-macro_rules! multiversion {
-    ($(#[$doc:meta])* $name:ident, $avx2:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
-        $(#[$doc])*
-        pub(crate) fn $name(isa: Isa, $($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            if isa != Isa::Portable {
-                // SAFETY: `Isa::Avx2Fma` and `Isa::Avx512` are only
-                // constructed after detecting AVX2 (implied by AVX-512F).
-                unsafe { $avx2($($arg),*) };
-                return;
-            }
-            let _ = isa;
-            $body($($arg),*)
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2")]
-        unsafe fn $avx2($($arg: $ty),*) {
-            $body($($arg),*)
-        }
-    };
-}
-
-multiversion!(
-    /// y = α aᵀ x + β y (`a`: n × p, `x`: n, `y`: p), as nalgebra's `gemv_tr`.
-    gemv_tr, gemv_tr_avx2, gemv_tr_body,
-    (y: &mut [f64], alpha: f64, a: &DMatrix<f64>, x: &[f64], beta: f64)
-);
-
-multiversion!(
-    /// c = α aᵀ b + β c (`a`: n × p, `b`: n × q, `c`: p × q), as
-    /// nalgebra's `gemm_tr`.
-    gemm_tr, gemm_tr_avx2, gemm_tr_body,
-    (c: &mut DMatrix<f64>, alpha: f64, a: &DMatrix<f64>, b: &DMatrix<f64>, beta: f64)
-);
-
-multiversion!(
-    /// c = α (diag(w) a)ᵀ b + β c: nalgebra's `gemm_tr` on the row-scaled
-    /// copy of `a` (`w`: n), without the copy.
-    gemm_tr_scaled, gemm_tr_scaled_avx2, gemm_tr_scaled_body,
-    (c: &mut DMatrix<f64>, alpha: f64, w: &[f64], a: &DMatrix<f64>, b: &DMatrix<f64>, beta: f64)
-);
-
-#[inline(always)]
-fn gemv_tr_body(y: &mut [f64], alpha: f64, a: &DMatrix<f64>, x: &[f64], beta: f64) {
-    let n = a.nrows();
-    assert!(y.len() == a.ncols() && x.len() == n);
-    for (j, v) in y.iter_mut().enumerate() {
-        update(v, alpha, dot(&a.as_slice()[n * j..n * (j + 1)], x), beta);
-    }
-}
-
-#[inline(always)]
-fn gemm_tr_body(c: &mut DMatrix<f64>, alpha: f64, a: &DMatrix<f64>, b: &DMatrix<f64>, beta: f64) {
-    let n = a.nrows();
-    let (p, q) = (a.ncols(), b.ncols());
-    assert!(b.nrows() == n && c.shape() == (p, q));
-    let (as_, bs) = (a.as_slice(), b.as_slice());
-    let cs = c.as_mut_slice();
-    for j1 in 0..q {
-        let bc = &bs[n * j1..n * (j1 + 1)];
-        for j in 0..p {
-            update(
-                &mut cs[j + p * j1],
-                alpha,
-                dot(&as_[n * j..n * (j + 1)], bc),
-                beta,
-            );
-        }
-    }
-}
-
-#[inline(always)]
-fn gemm_tr_scaled_body(
-    c: &mut DMatrix<f64>,
-    alpha: f64,
-    w: &[f64],
-    a: &DMatrix<f64>,
-    b: &DMatrix<f64>,
-    beta: f64,
-) {
-    let n = a.nrows();
-    let (p, q) = (a.ncols(), b.ncols());
-    assert!(b.nrows() == n && c.shape() == (p, q) && w.len() >= n);
-    let w = &w[..n];
-    let (as_, bs) = (a.as_slice(), b.as_slice());
-    let cs = c.as_mut_slice();
-    for j1 in 0..q {
-        let bc = &bs[n * j1..n * (j1 + 1)];
-        for j in 0..p {
-            let d = dot_scaled(w, &as_[n * j..n * (j + 1)], bc);
-            update(&mut cs[j + p * j1], alpha, d, beta);
-        }
-    }
-}
 
 /// matrixmultiply's largest k handled in one pass (`D_KC`); beyond it the
 /// kernel accumulates C in several passes and [`gemm`] defers to nalgebra.
@@ -356,7 +177,6 @@ mod tests {
     //! Reference: the nalgebra calls themselves; equality is bitwise.
 
     use super::*;
-    use nalgebra::DVector;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -368,50 +188,6 @@ mod tests {
         assert_eq!(a.len(), b.len());
         for (i, (x, y)) in a.iter().zip(b).enumerate() {
             assert_eq!(x.to_bits(), y.to_bits(), "entry {i}: {x} vs {y}");
-        }
-    }
-
-    #[test]
-    fn dot_family_equals_nalgebra_bit_for_bit() {
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        for isa in Isa::available() {
-            for n in [0, 1, 7, 8, 9, 15, 16, 17, 62, 300] {
-                for (p, q) in [(1, 1), (3, 4), (11, 11), (12, 7)] {
-                    let a = random(&mut rng, n, p);
-                    let b = random(&mut rng, n, q);
-                    let w: Vec<f64> = (0..n).map(|_| rng.random_range(-2.0..2.0)).collect();
-                    for (alpha, beta) in
-                        [(1.0, 0.0), (2.0, 0.0), (0.5, 1.0), (1.0, 1.0), (0.3, -0.7)]
-                    {
-                        let c0 = random(&mut rng, p, q);
-                        let mut want = c0.clone();
-                        want.gemm_tr(alpha, &a, &b, beta);
-                        let mut got = c0.clone();
-                        gemm_tr(isa, &mut got, alpha, &a, &b, beta);
-                        same_bits(want.as_slice(), got.as_slice());
-
-                        let mut scaled = a.clone();
-                        for j in 0..p {
-                            for i in 0..n {
-                                scaled[(i, j)] = w[i] * a[(i, j)];
-                            }
-                        }
-                        let mut want = c0.clone();
-                        want.gemm_tr(alpha, &scaled, &b, beta);
-                        let mut got = c0.clone();
-                        gemm_tr_scaled(isa, &mut got, alpha, &w, &a, &b, beta);
-                        same_bits(want.as_slice(), got.as_slice());
-
-                        let x = DVector::from_column_slice(&b.as_slice()[..n]);
-                        let y0 = DVector::from_fn(p, |_, _| rng.random_range(-1.0..1.0));
-                        let mut want = y0.clone();
-                        want.gemv_tr(alpha, &a, &x, beta);
-                        let mut got = y0.clone();
-                        gemv_tr(isa, got.as_mut_slice(), alpha, &a, x.as_slice(), beta);
-                        same_bits(want.as_slice(), got.as_slice());
-                    }
-                }
-            }
         }
     }
 

@@ -476,6 +476,42 @@ fn input_jacobians_match_finite_differences() {
 }
 
 #[test]
+fn gp_pullback_equals_the_jacobians_transpose() {
+    // Reference: InputJacobians::pullback (the transpose of the full
+    // Jacobians, themselves checked against finite differences above) at
+    // random adjoints; the pullback reorders sums, so agreement is to
+    // rounding. Also the moments of both paths are the same bits.
+    for (seed, n, a, e) in [(1, 20, 3, 2), (2, 30, 5, 4), (3, 62, 11, 3)] {
+        let (gp, m, s) = setup(seed, n, a, e, 0.5);
+        let mut r = rng(seed + 100);
+        let mbar = random_vector(&mut r, e, 1.0);
+        let sbar = DMatrix::from_fn(e, e, |_, _| r.sample::<f64, _>(StandardNormal));
+        let cbar = DMatrix::from_fn(a, e, |_, _| r.sample::<f64, _>(StandardNormal));
+        for var in [OutputVariance::WithModelVariance, OutputVariance::MeanOnly] {
+            let block = GpMoments::new(&gp, var).unwrap();
+            let (mo, j) = block.moments_with_jacobians(&m, &s).unwrap();
+            let (mo2, pb) = block.moments_with_gp_pullback(&m, &s).unwrap();
+            assert_eq!(mo, mo2);
+            let mb = DMatrix::from_column_slice(e, 1, mbar.as_slice());
+            let cases = [
+                (Some(&mb), Some(&sbar), Some(&cbar)),
+                (Some(&mb), None, None),
+                (None, Some(&sbar), None),
+                (None, None, Some(&cbar)),
+            ];
+            for (mbo, sbo, cbo) in cases {
+                let (gm, gs) = j.pullback(mbo, sbo, cbo);
+                let (pm, ps) = pb.apply(mbo.map(|_| &mbar), sbo, cbo);
+                let gm = DMatrix::from_column_slice(a, 1, gm.as_slice());
+                let pm = DMatrix::from_column_slice(a, 1, pm.as_slice());
+                assert!(rel(&gm, &pm) < 1e-12, "{seed} m̄: {gm} vs {pm}");
+                assert!(rel(&gs, &ps) < 1e-12, "{seed} s̄: {gs} vs {ps}");
+            }
+        }
+    }
+}
+
+#[test]
 fn zero_input_variance_gives_deterministic_prediction() {
     // Reference: the GP posterior at z = m (MATH.md §1) and its gradient
     // (C = s⁻¹cov(z, f) → ∇μ(m) as s → 0).

@@ -1,0 +1,399 @@
+//! The small products of the Jacobian paths (Aᵀ B, Aᵀ diag(w) A, Aᵀ x
+//! with n-long columns, A × A at the end of a pair), vectorised over the
+//! summation index with FMA.
+//!
+//! Unlike [`super::exact`] these do not replay nalgebra's summation order:
+//! each entry is an eight-lane FMA chain over rows in chunks of eight,
+//! its lanes summed pairwise, then the last n mod 8 rows one by one
+//! (FMA). A symmetric product (Aᵀ diag(w) A) computes each entry k ≤ l
+//! once and mirrors it, so the result is exactly symmetric. Results
+//! differ from the plain products by rounding only (tested against
+//! nalgebra to 1e-14 relative).
+//!
+//! Every operand is column-major with a leading dimension ≥ its rows.
+
+#[cfg(target_arch = "x86_64")]
+use super::simd::{Avx2, Avx512};
+use super::simd::{Portable, Simd8};
+
+use super::kernel::{Isa, LANES};
+
+/// A column-major operand: its data, leading dimension and column count.
+#[derive(Clone, Copy)]
+pub(crate) struct Cols<'a> {
+    pub data: &'a [f64],
+    pub ld: usize,
+    pub cols: usize,
+}
+
+impl<'a> Cols<'a> {
+    pub(crate) fn new(data: &'a [f64], ld: usize, cols: usize) -> Self {
+        assert!(cols == 0 || data.len() >= ld * (cols - 1));
+        Self { data, ld, cols }
+    }
+
+    /// A whole nalgebra matrix.
+    pub(crate) fn of(m: &'a nalgebra::DMatrix<f64>) -> Self {
+        Self::new(m.as_slice(), m.nrows(), m.ncols())
+    }
+
+    fn col(&self, k: usize, n: usize) -> &'a [f64] {
+        &self.data[self.ld * k..self.ld * k + n]
+    }
+}
+
+macro_rules! dispatch {
+    ($isa:expr, $body:ident ( $($arg:expr),* )) => {{
+        match $isa {
+            // SAFETY: the portable build runs anywhere.
+            Isa::Portable => unsafe { $body(Portable, $($arg),*) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Isa::Avx2Fma` is only constructed after detecting AVX2 and FMA.
+            Isa::Avx2Fma => unsafe { avx2::$body($($arg),*) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Isa::Avx512` is only constructed after detecting AVX-512F and FMA.
+            Isa::Avx512 => unsafe { avx512::$body($($arg),*) },
+        }
+    }};
+}
+
+/// out (p × q, leading dimension p) = α Aᵀ B over the first n rows of
+/// A (p columns) and B (q columns).
+pub(crate) fn atb(isa: Isa, n: usize, a: Cols<'_>, b: Cols<'_>, alpha: f64, out: &mut [f64]) {
+    let (p, q) = (a.cols, b.cols);
+    assert!(out.len() >= p * q && a.ld >= n && b.ld >= n);
+    assert!(
+        (p == 0 || a.data.len() >= a.ld * (p - 1) + n)
+            && (q == 0 || b.data.len() >= b.ld * (q - 1) + n)
+    );
+    dispatch!(isa, atb_body(n, a, b, alpha, out))
+}
+
+/// out (p × p, leading dimension p) = α Aᵀ diag(w) A over the first n
+/// rows (`w`: n), entries k ≤ l computed once and mirrored.
+pub(crate) fn atwa(isa: Isa, n: usize, w: &[f64], a: Cols<'_>, alpha: f64, out: &mut [f64]) {
+    let p = a.cols;
+    assert!(out.len() >= p * p && a.ld >= n && w.len() >= n);
+    assert!(p == 0 || a.data.len() >= a.ld * (p - 1) + n);
+    dispatch!(isa, atwa_body(n, w, a, alpha, out))
+}
+
+/// y (p) = α Aᵀ x + β y over the first n rows (`x`: n).
+pub(crate) fn atx(
+    isa: Isa,
+    n: usize,
+    a: Cols<'_>,
+    x: &[f64],
+    alpha: f64,
+    beta: f64,
+    y: &mut [f64],
+) {
+    let p = a.cols;
+    assert!(y.len() >= p && a.ld >= n && x.len() >= n);
+    assert!(p == 0 || a.data.len() >= a.ld * (p - 1) + n);
+    dispatch!(isa, atx_body(n, a, x, alpha, beta, y))
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::*;
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn atb_body(n: usize, a: Cols<'_>, b: Cols<'_>, alpha: f64, out: &mut [f64]) {
+        // SAFETY: compiled for and only called with AVX2 + FMA.
+        unsafe { super::atb_body(Avx2, n, a, b, alpha, out) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn atwa_body(n: usize, w: &[f64], a: Cols<'_>, alpha: f64, out: &mut [f64]) {
+        // SAFETY: as above.
+        unsafe { super::atwa_body(Avx2, n, w, a, alpha, out) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn atx_body(
+        n: usize,
+        a: Cols<'_>,
+        x: &[f64],
+        alpha: f64,
+        beta: f64,
+        y: &mut [f64],
+    ) {
+        // SAFETY: as above.
+        unsafe { super::atx_body(Avx2, n, a, x, alpha, beta, y) }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::*;
+
+    #[target_feature(enable = "avx512f,fma")]
+    pub(super) unsafe fn atb_body(n: usize, a: Cols<'_>, b: Cols<'_>, alpha: f64, out: &mut [f64]) {
+        // SAFETY: compiled for and only called with AVX-512F + FMA.
+        unsafe { super::atb_body(Avx512, n, a, b, alpha, out) }
+    }
+
+    #[target_feature(enable = "avx512f,fma")]
+    pub(super) unsafe fn atwa_body(n: usize, w: &[f64], a: Cols<'_>, alpha: f64, out: &mut [f64]) {
+        // SAFETY: as above.
+        unsafe { super::atwa_body(Avx512, n, w, a, alpha, out) }
+    }
+
+    #[target_feature(enable = "avx512f,fma")]
+    pub(super) unsafe fn atx_body(
+        n: usize,
+        a: Cols<'_>,
+        x: &[f64],
+        alpha: f64,
+        beta: f64,
+        y: &mut [f64],
+    ) {
+        // SAFETY: as above.
+        unsafe { super::atx_body(Avx512, n, a, x, alpha, beta, y) }
+    }
+}
+
+/// Up to four dot products of x (optionally weighted by w) with columns
+/// `ys`, over n rows: eight-lane FMA chains, lanes summed, then the tail.
+///
+/// # Safety
+/// The CPU must have `S`'s instructions; every slice has ≥ n entries.
+#[inline(always)]
+unsafe fn dots4<S: Simd8, const K: usize, const W: bool>(
+    simd: S,
+    n: usize,
+    w: &[f64],
+    x: &[f64],
+    ys: [&[f64]; K],
+) -> [f64; K] {
+    let body = n - n % LANES;
+    // SAFETY: every offset i + 8 ≤ body ≤ n, within the slices (≥ n).
+    unsafe {
+        let mut acc = [simd.splat(0.0); K];
+        let mut i = 0;
+        while i < body {
+            let xv = if W {
+                simd.mul(
+                    simd.load_ptr(w.as_ptr().add(i)),
+                    simd.load_ptr(x.as_ptr().add(i)),
+                )
+            } else {
+                simd.load_ptr(x.as_ptr().add(i))
+            };
+            for (acc, y) in acc.iter_mut().zip(&ys) {
+                *acc = simd.fma(xv, simd.load_ptr(y.as_ptr().add(i)), *acc);
+            }
+            i += LANES;
+        }
+        let mut out = [0.0; K];
+        for (o, (acc, y)) in out.iter_mut().zip(acc.iter().zip(&ys)) {
+            let mut s = simd.sum(*acc);
+            for r in body..n {
+                let xr = if W { w[r] * x[r] } else { x[r] };
+                s = xr.mul_add(y[r], s);
+            }
+            *o = s;
+        }
+        out
+    }
+}
+
+/// # Safety
+/// The CPU must have `S`'s instructions; shapes as [`atb`] checks.
+#[inline(always)]
+unsafe fn atb_body<S: Simd8>(
+    simd: S,
+    n: usize,
+    a: Cols<'_>,
+    b: Cols<'_>,
+    alpha: f64,
+    out: &mut [f64],
+) {
+    let (p, q) = (a.cols, b.cols);
+    for k in 0..p {
+        let x = a.col(k, n);
+        let mut l = 0;
+        while l + 4 <= q {
+            let ys = [
+                b.col(l, n),
+                b.col(l + 1, n),
+                b.col(l + 2, n),
+                b.col(l + 3, n),
+            ];
+            // SAFETY: the caller guarantees S; columns have n entries.
+            let d = unsafe { dots4::<S, 4, false>(simd, n, &[], x, ys) };
+            for (t, v) in d.iter().enumerate() {
+                out[k + p * (l + t)] = alpha * v;
+            }
+            l += 4;
+        }
+        while l < q {
+            // SAFETY: as above.
+            let d = unsafe { dots4::<S, 1, false>(simd, n, &[], x, [b.col(l, n)]) };
+            out[k + p * l] = alpha * d[0];
+            l += 1;
+        }
+    }
+}
+
+/// # Safety
+/// The CPU must have `S`'s instructions; shapes as [`atwa`] checks.
+#[inline(always)]
+unsafe fn atwa_body<S: Simd8>(
+    simd: S,
+    n: usize,
+    w: &[f64],
+    a: Cols<'_>,
+    alpha: f64,
+    out: &mut [f64],
+) {
+    let p = a.cols;
+    for k in 0..p {
+        let x = a.col(k, n);
+        let mut l = k;
+        while l + 4 <= p {
+            let ys = [
+                a.col(l, n),
+                a.col(l + 1, n),
+                a.col(l + 2, n),
+                a.col(l + 3, n),
+            ];
+            // SAFETY: the caller guarantees S; columns have n entries.
+            let d = unsafe { dots4::<S, 4, true>(simd, n, w, x, ys) };
+            for (t, v) in d.iter().enumerate() {
+                out[k + p * (l + t)] = alpha * v;
+                out[l + t + p * k] = alpha * v;
+            }
+            l += 4;
+        }
+        while l < p {
+            // SAFETY: as above.
+            let d = unsafe { dots4::<S, 1, true>(simd, n, w, x, [a.col(l, n)]) };
+            out[k + p * l] = alpha * d[0];
+            out[l + p * k] = alpha * d[0];
+            l += 1;
+        }
+    }
+}
+
+/// # Safety
+/// The CPU must have `S`'s instructions; shapes as [`atx`] checks.
+#[inline(always)]
+unsafe fn atx_body<S: Simd8>(
+    simd: S,
+    n: usize,
+    a: Cols<'_>,
+    x: &[f64],
+    alpha: f64,
+    beta: f64,
+    y: &mut [f64],
+) {
+    let p = a.cols;
+    let x = &x[..n];
+    let mut k = 0;
+    let upd = |y: &mut f64, d: f64| {
+        *y = if beta == 0.0 {
+            alpha * d
+        } else {
+            alpha * d + beta * *y
+        };
+    };
+    while k + 4 <= p {
+        let ys = [
+            a.col(k, n),
+            a.col(k + 1, n),
+            a.col(k + 2, n),
+            a.col(k + 3, n),
+        ];
+        // SAFETY: the caller guarantees S; columns have n entries.
+        let d = unsafe { dots4::<S, 4, false>(simd, n, &[], x, ys) };
+        for (t, v) in d.iter().enumerate() {
+            upd(&mut y[k + t], *v);
+        }
+        k += 4;
+    }
+    while k < p {
+        // SAFETY: as above.
+        let d = unsafe { dots4::<S, 1, false>(simd, n, &[], x, [a.col(k, n)]) };
+        upd(&mut y[k], d[0]);
+        k += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Reference: nalgebra's products (to rounding).
+
+    use super::*;
+    use nalgebra::{DMatrix, DVector};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random(rng: &mut ChaCha8Rng, r: usize, c: usize) -> DMatrix<f64> {
+        DMatrix::from_fn(r, c, |_, _| rng.random_range(-1.0..1.0))
+    }
+
+    fn close(want: &[f64], got: &[f64], scale: f64) {
+        assert_eq!(want.len(), got.len());
+        for (i, (w, g)) in want.iter().zip(got).enumerate() {
+            assert!((w - g).abs() <= 1e-14 * scale, "entry {i}: {w} vs {g}");
+        }
+    }
+
+    #[test]
+    fn products_equal_nalgebra_to_rounding_in_every_build() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for isa in Isa::available() {
+            for n in [0, 1, 7, 8, 9, 15, 16, 17, 62, 300] {
+                for (p, q) in [(1, 1), (3, 4), (5, 9), (11, 11), (12, 7)] {
+                    let a = random(&mut rng, n, p);
+                    let b = random(&mut rng, n, q);
+                    let w: Vec<f64> = (0..n).map(|_| rng.random_range(-2.0..2.0)).collect();
+                    let scale = (n as f64).max(1.0) * 4.0;
+
+                    let want = a.tr_mul(&b) * 0.5;
+                    let mut got = vec![f64::NAN; p * q];
+                    atb(isa, n, Cols::of(&a), Cols::of(&b), 0.5, &mut got);
+                    close(want.as_slice(), &got, scale);
+
+                    let wd = DMatrix::from_diagonal(&DVector::from_column_slice(&w));
+                    let want = a.transpose() * &wd * &a * 2.0;
+                    let mut got = vec![f64::NAN; p * p];
+                    atwa(isa, n, &w, Cols::of(&a), 2.0, &mut got);
+                    close(want.as_slice(), &got, scale);
+                    for k in 0..p {
+                        for l in 0..p {
+                            assert_eq!(got[k + p * l].to_bits(), got[l + p * k].to_bits());
+                        }
+                    }
+
+                    let x = &w;
+                    let y0 = DVector::from_fn(p, |_, _| rng.random_range(-1.0..1.0));
+                    for (alpha, beta) in [(1.0, 0.0), (0.3, -0.7)] {
+                        let want = a.tr_mul(&DVector::from_column_slice(x)) * alpha + &y0 * beta;
+                        let mut got = y0.clone();
+                        atx(isa, n, Cols::of(&a), x, alpha, beta, got.as_mut_slice());
+                        close(want.as_slice(), got.as_slice(), scale);
+                    }
+                }
+            }
+        }
+        // A padded operand (leading dimension > n).
+        let (n, p, ld) = (62, 11, 72);
+        let a = random(&mut rng, ld, p);
+        let top = a.rows(0, n).into_owned();
+        for isa in Isa::available() {
+            let mut got = vec![0.0; p * p];
+            atb(
+                isa,
+                n,
+                Cols::new(a.as_slice(), ld, p),
+                Cols::of(&top),
+                1.0,
+                &mut got,
+            );
+            close(top.tr_mul(&top).as_slice(), &got, 300.0);
+        }
+    }
+}
