@@ -7,7 +7,9 @@
 //! - [`core`]: pure numerics. GP regression and training, exact moment
 //!   matching at Gaussian inputs with Jacobians, known state relations
 //!   (reconstruction with Σ_κ), policies, costs, multi-step propagation, the
-//!   value J(ψ) with its gradient, the optimiser and the PILCO learning loop.
+//!   value J(ψ) with its gradient, the policy evaluation by particles
+//!   through the model (`core::particles`: J_P with its exact gradient),
+//!   the optimiser and the PILCO learning loop.
 //!   It knows nothing of HTTP, SQL or JSON, and imports nothing of the
 //!   crate outside itself, its tests included. Its option types (method,
 //!   Σ_κ, sparse settings, budgets, a policy's kind) are the one form of
