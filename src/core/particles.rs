@@ -283,6 +283,14 @@ impl<'a> ParticleEvaluator<'a> {
         let mut ddelta: Vec<DMatrix<f64>> = vec![DMatrix::zeros(e, a_dim); np];
         let mut ks = DMatrix::zeros(np, n_sup);
         let mut kik = DMatrix::zeros(np, n_sup);
+        let mut next = DMatrix::zeros(np, d);
+        let (mut xw, mut xw2) = (vec![0.0; a_dim], vec![0.0; a_dim]);
+        // Λ⁻¹ and α² of each output, once per evaluation.
+        let kernels: Vec<(DVector<f64>, f64)> = gp
+            .outputs
+            .iter()
+            .map(|o| (o.hyper.inv_lengthscales_sq(), o.hyper.signal_var()))
+            .collect();
         for t in 0..self.horizon {
             // 1. Actions.
             for p in 0..np {
@@ -310,9 +318,8 @@ impl<'a> ParticleEvaluator<'a> {
                 }
             }
             // 3. The GP at every particle, output by output.
-            for (o, out) in gp.outputs.iter().enumerate() {
-                let lam = out.hyper.inv_lengthscales_sq();
-                let a2 = out.hyper.signal_var();
+            for (o, (out, (lam, a2))) in gp.outputs.iter().zip(&kernels).enumerate() {
+                let a2 = *a2;
                 for p in 0..np {
                     for i in 0..n_sup {
                         let mut q = 0.0;
@@ -339,8 +346,8 @@ impl<'a> ParticleEvaluator<'a> {
                     if want_gradient {
                         // ∂m/∂z and ∂v/∂z (module doc).
                         let (mut sw, mut sw2) = (0.0, 0.0);
-                        let mut xw = vec![0.0; a_dim];
-                        let mut xw2 = vec![0.0; a_dim];
+                        xw.fill(0.0);
+                        xw2.fill(0.0);
                         for i in 0..n_sup {
                             let w = out.beta[i] * ks[(p, i)];
                             let w2 = kik[(p, i)] * ks[(p, i)];
@@ -361,7 +368,6 @@ impl<'a> ParticleEvaluator<'a> {
                 }
             }
             // 4. Next states and their sensitivities.
-            let mut next = DMatrix::zeros(np, d);
             for p in 0..np {
                 let xp = x.row(p).transpose();
                 let up = u.row(p).transpose();
@@ -392,7 +398,7 @@ impl<'a> ParticleEvaluator<'a> {
                     sens[p] = &n1x * &sens[p] + &n1u * &du[p] + &rec.n_ds * dd;
                 }
             }
-            x = next;
+            std::mem::swap(&mut x, &mut next);
             visit(t + 1, &x);
             // 5. The cost.
             for (p, sp) in sens.iter().enumerate() {
