@@ -4,7 +4,8 @@
 //! --toggle-collect='*Propagator*value*'` counts only the calls.
 //!
 //! `cargo run --profile bench --example profile_value -- CASE WHAT REPS`
-//! with CASE one of `pendulum`, `unicycle-standard`, `unicycle-integral`,
+//! with CASE one of `pendulum`, `unicycle-standard`, `unicycle-integral`
+//! (n ≥ 60) or `unicycle-standard-300`, `unicycle-integral-300` (n ≥ 300),
 //! WHAT `value` or `gradient`; prints the sum of the results and the CPU
 //! time per call (min / median over the REPS calls) with the load average.
 
@@ -29,6 +30,8 @@ fn main() {
         "pendulum" => ("pendulum", Method::Standard, 300, 100, 100, 30),
         "unicycle-standard" => ("unicycle", Method::Standard, 60, 20, 67, 20),
         "unicycle-integral" => ("unicycle", Method::Integral, 60, 20, 67, 20),
+        "unicycle-standard-300" => ("unicycle", Method::Standard, 300, 20, 67, 20),
+        "unicycle-integral-300" => ("unicycle", Method::Integral, 300, 20, 67, 20),
         other => panic!("unknown case {other}"),
     };
     let system = sim::by_name(name, Variant::Paper).unwrap();
@@ -58,9 +61,16 @@ fn main() {
     let model = DynamicsModel::train(spec, &data, &opts).unwrap();
     let cost = learning_cost(system.as_ref()).unwrap();
     let policy = controller(system.as_ref(), None, 1).unwrap();
+    // PROFILE_PERTURB=ε moves the initial state by a rounding-sized
+    // amount (mean + ε, covariance × (1 + ε)): how much J moves for such a
+    // change of its input (its sensitivity to rounding).
+    let eps: f64 = std::env::var("PROFILE_PERTURB")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
     let x0 = Gaussian {
-        mean: system.initial_mean(),
-        cov: system.initial_covariance(),
+        mean: system.initial_mean().add_scalar(eps),
+        cov: system.initial_covariance() * (1.0 + eps),
     };
     let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
     let mut acc = 0.0;

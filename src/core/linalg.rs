@@ -187,16 +187,8 @@ impl Cholesky {
     /// triangles filled). Costs ⅔ n³ flops beyond the factorisation.
     pub fn inverse_into(&self, out: &mut DMatrix<f64>) {
         let n = self.dim();
-        debug_assert_eq!(out.shape(), (n, n));
-        let mut mem = MemBuffer::new(llt::inverse::inverse_scratch::<f64>(n, Par::Seq));
-        llt::inverse::inverse(
-            view_mut(out),
-            view(&self.l),
-            Par::Seq,
-            MemStack::new(&mut mem),
-        );
-        clear_upper_simd_state();
         // faer fills the lower triangle only.
+        self.inverse_lower_into(out);
         for j in 1..n {
             for i in 0..j {
                 out[(i, j)] = out[(j, i)];

@@ -580,6 +580,9 @@ struct OutputPad {
     wa: Vec<f64>,
     /// w_a = α_a² β_a (stride; rows ≥ n zero).
     w: Vec<f64>,
+    /// A_a G, rows Gᵀ a_i (stride × A; rows ≥ n zero): see
+    /// [`pair_exponents`].
+    at: Vec<f64>,
 }
 
 /// Scratch of the mean parts.
@@ -610,9 +613,12 @@ struct PairScratch {
     l: DMatrix<f64>,
     r_inv: DMatrix<f64>,
     t: DMatrix<f64>,
-    /// A_a T (stride × A, padded), B_b T (n × A).
+    /// X, Y of [`pair_exponents`] (stride × A each, padded) and the
+    /// squared norms of their rows (stride each).
     at: Vec<f64>,
-    bt: DMatrix<f64>,
+    bt: Vec<f64>,
+    qa: Vec<f64>,
+    qb: Vec<f64>,
     /// u (stride, padded with −∞), v (n).
     u: Vec<f64>,
     v: Vec<f64>,
@@ -647,6 +653,10 @@ struct Workspace {
     e: usize,
     stride: usize,
     nu: DMatrix<f64>,
+    /// s = G Gᵀ ([`small::psd_factor`]) and its scratch.
+    g: DMatrix<f64>,
+    g_work: DMatrix<f64>,
+    g_done: Vec<bool>,
     parts: Vec<MeanPart>,
     pads: Vec<OutputPad>,
     mean: MeanScratch,
@@ -668,7 +678,9 @@ impl PairScratch {
             r_inv: DMatrix::zeros(a, a),
             t: DMatrix::zeros(a, a),
             at: vec![0.0; stride * a],
-            bt: DMatrix::zeros(n, a),
+            bt: vec![0.0; stride * a],
+            qa: vec![0.0; stride],
+            qb: vec![0.0; stride],
             u,
             v: vec![0.0; n],
             bj: vec![0.0; a],
@@ -694,12 +706,16 @@ impl Workspace {
             e,
             stride,
             nu: DMatrix::zeros(n, a),
+            g: DMatrix::zeros(a, a),
+            g_work: DMatrix::zeros(a, a),
+            g_done: vec![false; a],
             parts: (0..e).map(|_| MeanPart::zeros(n, a)).collect(),
             pads: (0..e)
                 .map(|_| OutputPad {
                     a: vec![0.0; stride * a],
                     wa: vec![0.0; stride * a],
                     w: vec![0.0; stride],
+                    at: vec![0.0; stride * a],
                 })
                 .collect(),
             mean: MeanScratch {
@@ -788,11 +804,13 @@ fn run(
             *v = z - md;
         }
     }
+    small::psd_factor(s, &mut ws.g_work, &mut ws.g_done, &mut ws.g);
     for (k, out) in gp.outputs.iter().enumerate() {
         mean_part(
             out,
             &ws.nu,
             s,
+            &ws.g,
             opts,
             &mut ws.parts[k],
             &mut ws.pads[k],
@@ -901,6 +919,7 @@ fn all_pairs(
         gp,
         opts,
         s,
+        g: &ws.g,
         parts: &ws.parts,
         pads: &ws.pads,
         stride,
@@ -966,6 +985,7 @@ fn mean_part(
     out: &PredictiveOutput,
     nu: &DMatrix<f64>,
     s: &DMatrix<f64>,
+    g: &DMatrix<f64>,
     opts: &Options,
     p: &mut MeanPart,
     pad: &mut OutputPad,
@@ -1023,6 +1043,16 @@ fn mean_part(
         }
     }
     p.mean = mean;
+    // Rows Gᵀ a_i for the pairs' exponents (padded rows stay zero).
+    exact::gemm(
+        opts.isa,
+        (n, a_dim, a_dim),
+        1.0,
+        (p.a.as_slice(), n),
+        (g.as_slice(), a_dim),
+        0.0,
+        (&mut pad.at[..stride * a_dim], stride),
+    );
     let t = fast::Cols::of(&p.t);
     fast::atx(
         opts.isa,
@@ -1148,11 +1178,12 @@ pub(crate) fn pair_geometry(
         inv_lam_b.as_slice(),
         s,
         &mut sc,
+        true,
     )?;
     Ok(PairGeometry { t: sc.t, log_det_r })
 }
 
-/// D, R⁻¹ and T of a pair into the scratch, through the SPD
+/// D, R⁻¹ and (if `with_t`) T of a pair into the scratch, through the SPD
 /// R̃ = D^½ s D^½ + I: R = D^{-½} R̃ D^½, |R| = |R̃|, T = R⁻¹ s
 /// (symmetrised). Returns log|R|.
 fn geometry_into(
@@ -1161,6 +1192,7 @@ fn geometry_into(
     inv_lam_b: &[f64],
     s: &DMatrix<f64>,
     sc: &mut PairScratch,
+    with_t: bool,
 ) -> Result<f64, CoreError> {
     let a_dim = s.nrows();
     for d in 0..a_dim {
@@ -1179,6 +1211,9 @@ fn geometry_into(
             sc.r_inv[(i, k)] = sc.rt[(i, k)] * sc.sqd[k] / sc.sqd[i];
         }
     }
+    if !with_t {
+        return Ok(log_det_r);
+    }
     exact::gemm_mat(isa, &mut sc.t, 1.0, &sc.r_inv, s, 0.0);
     for l in 0..a_dim {
         for k in 0..l {
@@ -1190,11 +1225,74 @@ fn geometry_into(
     Ok(log_det_r)
 }
 
+/// The exponent's inputs of a pair (a, b) in the Woodbury form: with
+/// s = G Gᵀ ([`small::psd_factor`], once per call) and
+/// K = I + Gᵀ D G = C Cᵀ (A × A, K ≥ I so always positive definite),
+/// T = R⁻¹ s = G K⁻¹ Gᵀ and |R| = |K|, so a_iᵀ T b_j = x_i · y_j with
+/// x_i = C⁻¹ Gᵀ a_i and y_j = C⁻¹ Gᵀ b_j. The rows Gᵀ a_i of each
+/// output (`OutputPad::at`) are formed once per call, so a pair costs
+/// one A × A Cholesky and two triangular solves of n rows (one for
+/// a = b) instead of R̃⁻¹, T and the two n × A by A × A products A_a T,
+/// B_b T. Writes X (`sc.at`, padded rows zero), Y (`sc.bt`, not for
+/// a = b: the kernel reads X on both sides), u_i = log k_a,rel(z_i) +
+/// ½|x_i|² − ½ log|R| and v_j = log k_b,rel(z_j) + ½|y_j|².
+#[allow(clippy::too_many_arguments)]
+fn pair_exponents(
+    isa: Isa,
+    g: &DMatrix<f64>,
+    pa: &MeanPart,
+    pb: &MeanPart,
+    ga: &[f64],
+    gb: &[f64],
+    lower: bool,
+    stride: usize,
+    sc: &mut PairScratch,
+) -> Result<(), CoreError> {
+    let (n, a_dim) = pa.a.shape();
+    let gs = g.as_slice();
+    // H = D^½ G (in sc.x), K = I + Hᵀ H (lower triangle, in sc.rt).
+    {
+        for d in 0..a_dim {
+            sc.sqd[d] = (pa.inv_lam[d] + pb.inv_lam[d]).sqrt();
+        }
+        let hs = sc.x.as_mut_slice();
+        for k in 0..a_dim {
+            for d in 0..a_dim {
+                hs[d + a_dim * k] = sc.sqd[d] * gs[d + a_dim * k];
+            }
+        }
+        let ks = sc.rt.as_mut_slice();
+        for l in 0..a_dim {
+            let hl = &hs[a_dim * l..a_dim * (l + 1)];
+            for k in l..a_dim {
+                let hk = &hs[a_dim * k..a_dim * (k + 1)];
+                let dot: f64 = hk.iter().zip(hl).map(|(x, y)| x * y).sum();
+                ks[k + a_dim * l] = dot + if k == l { 1.0 } else { 0.0 };
+            }
+        }
+    }
+    let log_det = small::cholesky_in_place(&mut sc.rt).ok_or_else(not_pd)?;
+    let c = sc.rt.as_slice();
+    fast::solve_rows(isa, stride, c, a_dim, ga, stride, &mut sc.at, &mut sc.qa);
+    if !lower {
+        fast::solve_rows(isa, stride, c, a_dim, gb, stride, &mut sc.bt, &mut sc.qb);
+    }
+    let qb = if lower { &sc.qa } else { &sc.qb };
+    let rows = sc.u[..n].iter_mut().zip(&mut sc.v[..n]);
+    for (i, (u, v)) in rows.enumerate() {
+        *u = pa.log_k_rel[i] + 0.5 * sc.qa[i] - 0.5 * log_det;
+        *v = pb.log_k_rel[i] + 0.5 * qb[i];
+    }
+    Ok(())
+}
+
 /// What every pair of one call shares.
 struct PairContext<'a> {
     gp: &'a PredictiveGp,
     opts: &'a Options,
     s: &'a DMatrix<f64>,
+    /// s = G Gᵀ.
+    g: &'a DMatrix<f64>,
     parts: &'a [MeanPart],
     pads: &'a [OutputPad],
     stride: usize,
@@ -1228,33 +1326,32 @@ impl PairContext<'_> {
         let (n, stride) = (self.parts[ia].a.nrows(), self.stride);
         let (pa, pb) = (&self.parts[ia], &self.parts[ib]);
         let isa = self.opts.isa;
-        let log_det_r = geometry_into(isa, pa.inv_lam.as_slice(), pb.inv_lam.as_slice(), s, sc)?;
-
-        // Rank-one terms and A_a T (into the padded buffer).
-        exact::gemm(
-            isa,
-            (n, a_dim, a_dim),
-            1.0,
-            (pa.a.as_slice(), n),
-            (sc.t.as_slice(), a_dim),
-            0.0,
-            (&mut sc.at[..stride * a_dim], stride),
-        );
-        exact::gemm_mat(isa, &mut sc.bt, 1.0, &pb.a, &sc.t, 0.0);
-        for i in 0..n {
-            let mut qa = 0.0;
-            let mut qb = 0.0;
-            for d in 0..a_dim {
-                qa += sc.at[d * stride + i] * pa.a[(i, d)];
-                qb += sc.bt[(i, d)] * pb.a[(i, d)];
-            }
-            sc.u[i] = pa.log_k_rel[i] + 0.5 * qa - 0.5 * log_det_r;
-            sc.v[i] = pb.log_k_rel[i] + 0.5 * qb;
+        let lower = ia == ib;
+        if self.opts.jacobians {
+            // R⁻¹ and D for the pair's derivatives (not T).
+            geometry_into(
+                isa,
+                pa.inv_lam.as_slice(),
+                pb.inv_lam.as_slice(),
+                s,
+                sc,
+                false,
+            )?;
         }
-
+        pair_exponents(
+            isa,
+            self.g,
+            pa,
+            pb,
+            &self.pads[ia].at,
+            &self.pads[ib].at,
+            lower,
+            stride,
+            sc,
+        )?;
+        let ldb = stride;
         // Q_ij = α_a² α_b² exp(g_ij + u_i + v_j), the signal variances in the
         // weights: P_ij = (w_ai w_bj − α_a²α_b² K⁻¹_ij) exp(…) (module doc).
-        let lower = ia == ib;
         let with_var = lower && self.opts.variance == OutputVariance::WithModelVariance;
         let (sa, sb) = (
             self.gp.outputs[ia].hyper.signal_var(),
@@ -1265,7 +1362,8 @@ impl PairContext<'_> {
             stride,
             a_dim,
             at: &sc.at,
-            b: pb.a.as_slice(),
+            b: if lower { &sc.at } else { &sc.bt },
+            ldb,
             u: &sc.u,
             v: &sc.v,
             wa: &self.pads[ia].w,

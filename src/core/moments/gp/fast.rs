@@ -94,9 +94,46 @@ pub(crate) fn atx(
     dispatch!(isa, atx_body(n, a, x, alpha, beta, y))
 }
 
+/// X = S L⁻ᵀ over `len` rows (row i of X solves L x_i = s_i) for a
+/// lower-triangular L (A × A, column-major, leading dimension A; its
+/// strict upper triangle is not read), and q_i = |x_i|²: column k of X is
+/// (S_k − Σ_{l<k} L_kl X_l) / L_kk, an FMA chain over l per chunk of
+/// eight rows. `len` must be a multiple of [`LANES`]; S and X have
+/// leading dimension `ld` ≥ len, `q` ≥ len entries.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn solve_rows(
+    isa: Isa,
+    len: usize,
+    l: &[f64],
+    a: usize,
+    s: &[f64],
+    ld: usize,
+    x: &mut [f64],
+    q: &mut [f64],
+) {
+    assert!(len.is_multiple_of(LANES) && ld >= len && l.len() >= a * a && q.len() >= len);
+    assert!(a == 0 || (s.len() >= ld * (a - 1) + len && x.len() >= ld * (a - 1) + len));
+    dispatch!(isa, solve_rows_body(len, l, a, s, ld, x, q))
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::*;
+
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn solve_rows_body(
+        len: usize,
+        l: &[f64],
+        a: usize,
+        s: &[f64],
+        ld: usize,
+        x: &mut [f64],
+        q: &mut [f64],
+    ) {
+        // SAFETY: compiled for and only called with AVX2 + FMA.
+        unsafe { super::solve_rows_body(Avx2, len, l, a, s, ld, x, q) }
+    }
 
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn atb_body(n: usize, a: Cols<'_>, b: Cols<'_>, alpha: f64, out: &mut [f64]) {
@@ -127,6 +164,21 @@ mod avx2 {
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::*;
+
+    #[target_feature(enable = "avx512f,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn solve_rows_body(
+        len: usize,
+        l: &[f64],
+        a: usize,
+        s: &[f64],
+        ld: usize,
+        x: &mut [f64],
+        q: &mut [f64],
+    ) {
+        // SAFETY: compiled for and only called with AVX-512F + FMA.
+        unsafe { super::solve_rows_body(Avx512, len, l, a, s, ld, x, q) }
+    }
 
     #[target_feature(enable = "avx512f,fma")]
     pub(super) unsafe fn atb_body(n: usize, a: Cols<'_>, b: Cols<'_>, alpha: f64, out: &mut [f64]) {
@@ -318,6 +370,51 @@ unsafe fn atx_body<S: Simd8>(
         let d = unsafe { dots4::<S, 1, false>(simd, n, &[], x, [a.col(k, n)]) };
         upd(&mut y[k], d[0]);
         k += 1;
+    }
+}
+
+/// # Safety
+/// The CPU must have `S`'s instructions; shapes as [`solve_rows`] checks.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn solve_rows_body<S: Simd8>(
+    simd: S,
+    len: usize,
+    l: &[f64],
+    a: usize,
+    s: &[f64],
+    ld: usize,
+    x: &mut [f64],
+    q: &mut [f64],
+) {
+    let (sp, xp, qp) = (s.as_ptr(), x.as_mut_ptr(), q.as_mut_ptr());
+    // SAFETY: every offset is k·ld + i + 8 ≤ (A − 1)·ld + len (checked by
+    // the caller) or i + 8 ≤ len ≤ q.len(); columns l < k of X are
+    // written before column k reads them.
+    unsafe {
+        for k in 0..a {
+            let inv = simd.splat(1.0 / l[k + a * k]);
+            let mut i = 0;
+            while i < len {
+                let mut v = simd.load_ptr(sp.add(k * ld + i));
+                for j in 0..k {
+                    let c = simd.splat(-l[k + a * j]);
+                    v = simd.fma(c, simd.load_ptr(xp.add(j * ld + i)), v);
+                }
+                let v = simd.mul(v, inv);
+                simd.store_ptr(xp.add(k * ld + i), v);
+                let acc = if k == 0 {
+                    simd.mul(v, v)
+                } else {
+                    simd.fma(v, v, simd.load_ptr(qp.add(i)))
+                };
+                simd.store_ptr(qp.add(i), acc);
+                i += LANES;
+            }
+        }
+        if a == 0 {
+            q[..len].fill(0.0);
+        }
     }
 }
 

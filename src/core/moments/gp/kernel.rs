@@ -162,8 +162,9 @@ pub(crate) struct PairInputs<'a> {
     pub a_dim: usize,
     /// A_a T (stride × A, column-major; rows ≥ n zero).
     pub at: &'a [f64],
-    /// B_b (n × A, column-major): b_j = row j.
+    /// B_b (n × A, column-major, leading dimension `ldb` ≥ n): b_j = row j.
     pub b: &'a [f64],
+    pub ldb: usize,
     /// u (stride; rows ≥ n −∞).
     pub u: &'a [f64],
     /// v (n).
@@ -224,7 +225,8 @@ pub(crate) fn pair_kernel(
 fn check_shapes(inp: &PairInputs<'_>, bj: &[f64], sums: Option<&PairSums<'_>>) {
     let (n, st, a) = (inp.n, inp.stride, inp.a_dim);
     assert!(st >= n + LANES, "kernel stride too short");
-    assert!(inp.at.len() >= st * a && inp.b.len() >= n * a);
+    assert!(inp.at.len() >= st * a && inp.ldb >= n);
+    assert!(a == 0 || inp.b.len() >= inp.ldb * (a - 1) + n);
     assert!(inp.u.len() >= st && inp.wa.len() >= st);
     assert!(inp.v.len() >= n && inp.wb.len() >= n && bj.len() >= a);
     if let Some((k, _)) = inp.inv_k {
@@ -334,7 +336,7 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
         for j in 0..n {
             let start = if inp.lower { j } else { 0 };
             for (d, b) in bj.iter_mut().enumerate() {
-                *b = inp.b[j + n * d];
+                *b = inp.b[j + inp.ldb * d];
             }
             let wb_j = inp.wb[j];
             let col = Column {
@@ -421,10 +423,12 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
             }
         }
         if JAC && !WK {
-            // r_i = w_ai Σ_j w_bj e_ij.
+            // r_i = w_ai Σ_j w_bj e_ij; the padding rows back to zero (their
+            // e_ij is exp_finite(−∞), which may be a tiny positive number).
             for (ri, &w) in r[..n].iter_mut().zip(&inp.wa[..n]) {
                 *ri *= w;
             }
+            r[n..].fill(0.0);
         }
     }
     total

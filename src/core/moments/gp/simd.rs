@@ -310,7 +310,11 @@ mod x86 {
         }
         #[inline(always)]
         unsafe fn exp(self, x: Self::V) -> Self::V {
-            unsafe { (exp4(x.0), exp4(x.1)) }
+            unsafe { (exp4::<false>(x.0), exp4::<false>(x.1)) }
+        }
+        #[inline(always)]
+        unsafe fn exp_finite(self, x: Self::V) -> Self::V {
+            unsafe { (exp4::<true>(x.0), exp4::<true>(x.1)) }
         }
         #[inline(always)]
         unsafe fn sum(self, v: Self::V) -> f64 {
@@ -318,9 +322,15 @@ mod x86 {
         }
     }
 
-    /// The degree-12 exponential on four lanes (AVX2 + FMA).
+    /// The degree-12 exponential on four lanes (AVX2 + FMA). With FINITE
+    /// (the kernels' `exp_finite`) the two range tests are skipped: below
+    /// −708 (−∞ included) the result is exp(−708) ≈ 3.3e-308 instead of 0,
+    /// above 709 it is exp(709) instead of +∞ — 4 of the 26 vector
+    /// operations, for arguments whose exact values there do not matter
+    /// (the kernels' exponents are at most 0 up to rounding, and their
+    /// weights are zero where the padding makes them −∞).
     #[inline(always)]
-    unsafe fn exp4(x: __m256d) -> __m256d {
+    unsafe fn exp4<const FINITE: bool>(x: __m256d) -> __m256d {
         unsafe {
             let xc = _mm256_min_pd(
                 _mm256_set1_pd(709.0),
@@ -342,6 +352,9 @@ mod x86 {
                 _mm256_set1_epi64x(1023),
             ));
             let v = _mm256_mul_pd(p, _mm256_castsi256_pd(bits));
+            if FINITE {
+                return v;
+            }
             // 0 below −708, +∞ above 709 (ordered compares: NaN stays).
             let below = _mm256_cmp_pd::<_CMP_LT_OQ>(x, _mm256_set1_pd(-708.0));
             let above = _mm256_cmp_pd::<_CMP_GT_OQ>(x, _mm256_set1_pd(709.0));

@@ -8,6 +8,11 @@
 //! `cholesky().inverse()` allocates twice and solves A right-hand sides
 //! column by column (10 % of a unicycle step at A = 12, E = 10 in the
 //! profile of issue 13). The result is exactly symmetric.
+//!
+//! Also the factors of the pair geometry's Woodbury form (see
+//! `super::pair_exponents`): the Cholesky factor alone
+//! ([`cholesky_in_place`]) and a pivoted factor of the positive
+//! semi-definite input covariance ([`psd_factor`]).
 
 use nalgebra::DMatrix;
 
@@ -19,32 +24,8 @@ pub(crate) fn spd_inverse(m: &mut DMatrix<f64>, l: &mut DMatrix<f64>) -> Option<
     let a = m.nrows();
     debug_assert_eq!(m.shape(), (a, a));
     debug_assert_eq!(l.shape(), (a, a));
+    let log_det = cholesky_in_place(m)?;
     let ms = m.as_mut_slice();
-    // Cholesky, right-looking: column j of L, then the trailing update.
-    let mut log_det = 0.0;
-    for j in 0..a {
-        let pivot = ms[j + a * j];
-        // Written so that NaN fails too.
-        if pivot.is_nan() || pivot <= 0.0 || !pivot.is_finite() {
-            return None;
-        }
-        let ljj = pivot.sqrt();
-        log_det += 2.0 * ljj.ln();
-        let inv = 1.0 / ljj;
-        ms[j + a * j] = ljj;
-        for v in &mut ms[j + 1 + a * j..a * (j + 1)] {
-            *v *= inv;
-        }
-        for k in j + 1..a {
-            let lkj = ms[k + a * j];
-            let (head, tail) = ms.split_at_mut(a * k);
-            let colj = &head[a * j + k..a * (j + 1)];
-            let colk = &mut tail[k..a];
-            for (x, &y) in colk.iter_mut().zip(colj) {
-                *x -= y * lkj;
-            }
-        }
-    }
     // X = L⁻¹ (lower), column by column: L x = e_j.
     let ls = l.as_mut_slice();
     ls.fill(0.0);
@@ -75,6 +56,104 @@ pub(crate) fn spd_inverse(m: &mut DMatrix<f64>, l: &mut DMatrix<f64>) -> Option<
     }
 }
 
+/// Replaces the lower triangle of the SPD matrix `m` (A × A; only its
+/// lower triangle is read) by its Cholesky factor L (M = LLᵀ; the strict
+/// upper triangle is left as it was) and returns log|m|, or `None` if `m`
+/// is not numerically positive definite (a non-positive or non-finite
+/// pivot).
+pub(crate) fn cholesky_in_place(m: &mut DMatrix<f64>) -> Option<f64> {
+    let a = m.nrows();
+    debug_assert_eq!(m.shape(), (a, a));
+    let ms = m.as_mut_slice();
+    // Right-looking: column j of L, then the trailing update.
+    let mut log_det = 0.0;
+    for j in 0..a {
+        let pivot = ms[j + a * j];
+        // Written so that NaN fails too.
+        if pivot.is_nan() || pivot <= 0.0 || !pivot.is_finite() {
+            return None;
+        }
+        let ljj = pivot.sqrt();
+        log_det += 2.0 * ljj.ln();
+        let inv = 1.0 / ljj;
+        ms[j + a * j] = ljj;
+        for v in &mut ms[j + 1 + a * j..a * (j + 1)] {
+            *v *= inv;
+        }
+        for k in j + 1..a {
+            let lkj = ms[k + a * j];
+            let (head, tail) = ms.split_at_mut(a * k);
+            let colj = &head[a * j + k..a * (j + 1)];
+            let colk = &mut tail[k..a];
+            for (x, &y) in colk.iter_mut().zip(colj) {
+                *x -= y * lkj;
+            }
+        }
+    }
+    log_det.is_finite().then_some(log_det)
+}
+
+/// A factor G (A × A) of the symmetric positive semi-definite `s` with
+/// s = G Gᵀ to rounding: Cholesky with complete (diagonal) pivoting, so
+/// that a singular s (a deterministic input, an action that is a function
+/// of the state) needs no jitter: once the largest remaining pivot is not
+/// positive, the remaining columns of G are zero (what is left of the
+/// Schur complement is rounding noise of s). G's rows are in s's order
+/// (a row-permuted lower-triangular matrix). `w` (A × A) is scratch;
+/// `done` (A) too.
+pub(crate) fn psd_factor(
+    s: &DMatrix<f64>,
+    w: &mut DMatrix<f64>,
+    done: &mut [bool],
+    g: &mut DMatrix<f64>,
+) {
+    let a = s.nrows();
+    debug_assert_eq!(s.shape(), (a, a));
+    debug_assert_eq!(w.shape(), (a, a));
+    debug_assert_eq!(g.shape(), (a, a));
+    w.copy_from(s);
+    g.fill(0.0);
+    let done = &mut done[..a];
+    done.fill(false);
+    let (ws, gs) = (w.as_mut_slice(), g.as_mut_slice());
+    for k in 0..a {
+        let mut p = usize::MAX;
+        let mut best = 0.0;
+        for (i, &d) in done.iter().enumerate() {
+            let v = ws[i + a * i];
+            if !d && v > best {
+                best = v;
+                p = i;
+            }
+        }
+        if p == usize::MAX {
+            return;
+        }
+        done[p] = true;
+        let lpp = best.sqrt();
+        let inv = 1.0 / lpp;
+        let gk = &mut gs[a * k..a * (k + 1)];
+        for (i, &d) in done.iter().enumerate() {
+            if !d {
+                gk[i] = ws[i + a * p] * inv;
+            }
+        }
+        gk[p] = lpp;
+        // Schur complement of the remaining rows and columns.
+        for j in 0..a {
+            if done[j] {
+                continue;
+            }
+            let gj = gk[j];
+            for i in 0..a {
+                if !done[i] {
+                    ws[i + a * j] -= gk[i] * gj;
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -96,6 +175,32 @@ mod tests {
                 let err = (&got - &want_inv).norm() / want_inv.norm();
                 assert!(err < 1e-12, "A = {a}: relative error {err:e}");
                 assert_eq!(got, got.transpose(), "exactly symmetric");
+            }
+        }
+    }
+
+    #[test]
+    fn psd_factor_reproduces_definite_and_singular_covariances() {
+        // Reference: G Gᵀ against s itself, for definite s, singular s of
+        // rank 1 and 3 (s = V Vᵀ) and s = 0.
+        let mut r = rng(5);
+        for a in [1, 2, 6, 12] {
+            let mut cases = vec![random_spd(&mut r, a, 1.0), DMatrix::zeros(a, a)];
+            for rank in [1, 3] {
+                let v = random_spd(&mut r, a, 1.0)
+                    .columns(0, rank.min(a))
+                    .into_owned();
+                cases.push(&v * v.transpose());
+            }
+            for s in cases {
+                let (mut w, mut g) = (DMatrix::zeros(a, a), DMatrix::zeros(a, a));
+                let mut done = vec![false; a];
+                psd_factor(&s, &mut w, &mut done, &mut g);
+                let err = (&g * g.transpose() - &s).norm();
+                assert!(
+                    err <= 1e-14 * s.norm().max(1e-300),
+                    "A = {a}: error {err:e}"
+                );
             }
         }
     }

@@ -296,6 +296,7 @@ fn every_pair_kernel_build_matches_scalar_reference() {
                     a_dim: a,
                     at: &at_p,
                     b: b.as_slice(),
+                    ldb: n,
                     u: &u_p,
                     v: v.as_slice(),
                     wa: &wa_p,
