@@ -490,26 +490,35 @@ impl SaturatingGaussian {
     }
 }
 
-impl GaussianBlock for SaturatingGaussian {
-    fn input_dim(&self) -> usize {
-        self.w.nrows()
-    }
-    fn output_dim(&self) -> usize {
-        1
-    }
-    fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        self.compute(m, s, None)
-    }
-    fn moments_with_jacobians(
-        &self,
-        m: &DVector<f64>,
-        s: &DMatrix<f64>,
-    ) -> Result<(Moments, InputJacobians), CoreError> {
-        let mut j = InputJacobians::zeros(self.w.nrows(), 1);
-        let mo = self.compute(m, s, Some(&mut j))?;
-        Ok((mo, j))
-    }
+/// [`GaussianBlock`] for a scalar cost on `w.nrows()` inputs whose
+/// `compute(m, s, jacobians)` gives the moments and, when asked, fills the
+/// Jacobians (the saturating and the quadratic cost).
+macro_rules! scalar_cost_block {
+    ($($t:ty),*) => {$(
+        impl GaussianBlock for $t {
+            fn input_dim(&self) -> usize {
+                self.w.nrows()
+            }
+            fn output_dim(&self) -> usize {
+                1
+            }
+            fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
+                self.compute(m, s, None)
+            }
+            fn moments_with_jacobians(
+                &self,
+                m: &DVector<f64>,
+                s: &DMatrix<f64>,
+            ) -> Result<(Moments, InputJacobians), CoreError> {
+                let mut j = InputJacobians::zeros(self.w.nrows(), 1);
+                let mo = self.compute(m, s, Some(&mut j))?;
+                Ok((mo, j))
+            }
+        }
+    )*};
 }
+
+scalar_cost_block!(SaturatingGaussian, QuadraticCost);
 
 /// The angle-aware saturating cost: [x; trig] (moment matched) → y − y* =
 /// L g − L g(x*) (linear) → 1 − exp(−½ (y − y*)ᵀ W (y − y*)) (exact on the
@@ -771,27 +780,6 @@ impl QuadraticCost {
             cov: DMatrix::from_element(1, 1, var),
             io: DMatrix::from_column_slice(d, 1, (wd * 2.0).as_slice()),
         })
-    }
-}
-
-impl GaussianBlock for QuadraticCost {
-    fn input_dim(&self) -> usize {
-        self.w.nrows()
-    }
-    fn output_dim(&self) -> usize {
-        1
-    }
-    fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        self.compute(m, s, None)
-    }
-    fn moments_with_jacobians(
-        &self,
-        m: &DVector<f64>,
-        s: &DMatrix<f64>,
-    ) -> Result<(Moments, InputJacobians), CoreError> {
-        let mut j = InputJacobians::zeros(self.w.nrows(), 1);
-        let mo = self.compute(m, s, Some(&mut j))?;
-        Ok((mo, j))
     }
 }
 

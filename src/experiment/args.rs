@@ -2,7 +2,7 @@
 //! given, else [`ExperimentSpec::defaults`]) and what only the command line
 //! has (where the report, plot and checkpoint go, and its threads).
 
-use crate::core::particles::{ParticleOptions, PolicyEvaluation};
+use crate::core::particles::PolicyEvaluation;
 use std::path::PathBuf;
 
 use super::ExperimentSpec;
@@ -80,11 +80,10 @@ impl ExperimentArgs {
             }),
             fresh_starts: c.fresh_starts.unwrap_or(d.fresh_starts),
             evaluation: match c.evaluation.as_deref() {
-                Some("particles") => PolicyEvaluation::Particles(ParticleOptions {
-                    particles: c.particles.unwrap_or(50) as usize,
-                    seed: c.seed.unwrap_or(d.seed),
-                    observation_noise: true,
-                }),
+                Some("particles") => ExperimentSpec::particle_evaluation(
+                    c.particles.map(|p| p as usize),
+                    c.seed.unwrap_or(d.seed),
+                ),
                 _ if c.particles.is_some() => {
                     anyhow::bail!("--particles needs --evaluation particles")
                 }

@@ -35,7 +35,7 @@ pub use problem::{
 };
 pub use report::{ExperimentReport, IterationDto, LearnedReport, OptimiserDto, RelationReport};
 pub use run::{progress_line, run};
-pub use spec::{ExperimentSpec, RunIdentity};
+pub use spec::{DEFAULT_PARTICLES, ExperimentSpec, RunIdentity};
 
 #[cfg(test)]
 mod core_tests;

@@ -61,7 +61,25 @@ pub struct ExperimentSpec {
     pub evaluation: PolicyEvaluation,
 }
 
+/// Particles of a particle evaluation when none are asked for
+/// (`--particles`, `evaluation.particles` of `POST /v1/experiments`).
+pub const DEFAULT_PARTICLES: usize = 50;
+
 impl ExperimentSpec {
+    /// The particle evaluation an experiment asks for with `particles`
+    /// (absent: [`DEFAULT_PARTICLES`]): its random numbers seeded by the
+    /// run's `seed` (new ones each iteration,
+    /// [`PolicyEvaluation::for_iteration`]), the policy seeing each state
+    /// through the learned measurement noise. The command line and the API
+    /// both build it here.
+    pub fn particle_evaluation(particles: Option<usize>, seed: u64) -> PolicyEvaluation {
+        PolicyEvaluation::Particles(crate::core::particles::ParticleOptions {
+            particles: particles.unwrap_or(DEFAULT_PARTICLES),
+            seed,
+            observation_noise: true,
+        })
+    }
+
     /// The generic defaults, for any system: the standard method, 10
     /// iterations, seed 1, the system's horizon and policy, 1 random
     /// rollout, [`Budget::default`] per policy optimisation (150 line

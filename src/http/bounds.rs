@@ -36,6 +36,9 @@ pub const MAX_CENTRES: usize = 500;
 pub const MAX_INITIAL_ROLLOUTS: usize = 50;
 /// Most fresh-start policy optimisations per learning iteration.
 pub const MAX_FRESH_STARTS: usize = 10;
+/// Most particles of a learning loop's particle evaluation
+/// (`evaluation.particles` of an experiment).
+pub const MAX_PARTICLES: usize = 1000;
 /// Most inducing inputs of a sparse model (and at most
 /// `--max-training-points`).
 pub const MAX_INDUCING: usize = 1000;
@@ -276,6 +279,12 @@ pub fn documented(config: &Config) -> Vec<Documented> {
     out.extend([
         p("CreateExperiment", "centres", Minimum, 1.0),
         p("CreateExperiment", "centres", Maximum, MAX_CENTRES as f64),
+        s("EvaluationDto/oneOf/1/properties/particles", Minimum, 1.0),
+        s(
+            "EvaluationDto/oneOf/1/properties/particles",
+            Maximum,
+            MAX_PARTICLES as f64,
+        ),
         p("CreateStudy", "seeds", Minimum, 1.0),
         p(
             "CreateStudy",

@@ -180,12 +180,7 @@ impl CreateDataset {
         let name = validate::name("name", &self.name)?;
         let d = self.state_dim;
         let u = self.action_dim;
-        if d == 0 {
-            return Err(ApiError::invalid(
-                "invalid_value",
-                "state_dim: must be at least 1",
-            ));
-        }
+        validate::at_least_one("state_dim", d)?;
         validate::limit("state_dim", d, max_dim)?;
         validate::limit("action_dim", u, max_dim)?;
         validate::positive("dt", self.dt)?;

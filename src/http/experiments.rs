@@ -3,8 +3,8 @@
 
 use axum::Json;
 use axum::extract::{Path, State};
-use axum::http::{StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::http::StatusCode;
+use axum::response::Response;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -13,7 +13,7 @@ use uuid::Uuid;
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJson, parse_id};
-use super::jobs::{JobDto, JobStatusDto};
+use super::jobs::{JobDto, JobStatusDto, job_product, job_svg};
 use super::models::MethodDto;
 use super::options::{
     MAX_FRESH_STARTS, SigmaKappaDto, SparseOptionDto, SparseShownDto, loop_sparse, present,
@@ -22,6 +22,7 @@ use super::relations::RelationDto;
 use super::{bounds, validate};
 use crate::config::Config;
 use crate::core::optimize::Budget;
+use crate::core::particles::PolicyEvaluation;
 use crate::core::relations::Kappa;
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair, Relation};
 use crate::experiment::ExperimentSpec;
@@ -29,6 +30,7 @@ use crate::jobs::JobKind;
 use crate::sim::{self, Variant};
 use crate::store::WriteTx;
 use crate::store::experiments::Experiment;
+use crate::store::jobs::JobStatus;
 
 /// Policy-search budget per iteration.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
@@ -38,6 +40,57 @@ pub struct LoopBudgetDto {
     pub line_searches: Option<u64>,
     /// Objective evaluations per optimisation.
     pub evaluations: Option<u64>,
+}
+
+/// How the learning loop scores a policy while it optimises it
+/// (`pilcod experiment --evaluation`).
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(
+    remote = "Self",
+    tag = "kind",
+    rename_all = "snake_case",
+    deny_unknown_fields
+)]
+pub enum EvaluationDto {
+    /// PILCO's: J by moment matching, with its adjoint gradient (the
+    /// default).
+    // A struct variant: serde lets a unit variant of a tagged enum take
+    // unknown fields.
+    MomentMatching {},
+    /// J averaged over `particles` trajectories sampled through the model
+    /// with fixed random numbers (seeded by the experiment's `seed`, new
+    /// ones each iteration), the policy seeing each state through the
+    /// learned measurement noise; its gradient exact for that average.
+    Particles {
+        /// Trajectories averaged (`--particles`; default 50).
+        #[schema(example = 50)]
+        particles: Option<usize>,
+    },
+}
+
+/// How an experiment's loop scores its policies, as run.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum EvaluationShownDto {
+    MomentMatching,
+    Particles {
+        particles: usize,
+        /// The first iteration's random numbers' seed (each iteration
+        /// derives its own from it).
+        seed: u64,
+    },
+}
+
+impl From<PolicyEvaluation> for EvaluationShownDto {
+    fn from(e: PolicyEvaluation) -> Self {
+        match e {
+            PolicyEvaluation::MomentMatching => Self::MomentMatching,
+            PolicyEvaluation::Particles(o) => Self::Particles {
+                particles: o.particles,
+                seed: o.seed,
+            },
+        }
+    }
 }
 
 /// The schema of a `system` field: the names of [`sim::SYSTEM_NAMES`], the
@@ -122,6 +175,12 @@ pub struct CreateExperiment {
     /// `relations`, e.g. `"semi_implicit_euler"` or `"learned"`. Only for
     /// `integral` and `derivative`.
     pub relation: Option<RelationDto>,
+    /// How J is evaluated while the policy is optimised (`--evaluation`):
+    /// `{"kind": "moment_matching"}` (PILCO, the default) or
+    /// `{"kind": "particles", "particles": 50}`. The report's predicted
+    /// cost-to-go stays moment matching's.
+    #[schema(example = json!({"kind": "particles", "particles": 50}))]
+    pub evaluation: Option<EvaluationDto>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -146,6 +205,8 @@ pub struct ExperimentDto {
     pub fresh_starts: usize,
     /// The pairs' relation (unused by `standard`).
     pub relation: RelationDto,
+    /// How J was evaluated while the policies were optimised.
+    pub evaluation: EvaluationShownDto,
     /// The relation warnings of the last iteration's model (empty when its
     /// relation fits the plant, or before the experiment succeeded); each
     /// iteration of `report` carries its own.
@@ -173,12 +234,9 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         .map_err(|err| ApiError::internal(anyhow::anyhow!("experiment {} spec: {err}", e.id)))?;
     Ok(ExperimentDto {
         id: e.id,
-        status: e
-            .job_status
-            .unwrap_or(crate::store::jobs::JobStatus::Queued)
-            .into(),
-        job_id: e.job_id,
-        error: e.job_error.clone(),
+        status: e.job.status.unwrap_or(JobStatus::Queued).into(),
+        job_id: e.job.id,
+        error: e.job.error.clone(),
         system: spec.system,
         method: spec.method.name().to_string(),
         iterations: spec.iterations,
@@ -188,6 +246,7 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         sparse: spec.sparse.map(SparseShownDto::from),
         fresh_starts: spec.fresh_starts,
         relation: RelationDto::from_core(&spec.relation),
+        evaluation: spec.evaluation.into(),
         warnings: last_warnings(e.report.as_ref()),
         dataset_id: e.dataset_id,
         report: e.report,
@@ -278,6 +337,32 @@ pub(crate) fn budget(
     Ok((ls, ev))
 }
 
+/// Checks what every learning loop (an experiment, a study's runs) sizes
+/// alike: its horizon (absent: the system's) and its random rollouts.
+pub(crate) fn loop_sizes(
+    horizon: Option<usize>,
+    initial_rollouts: usize,
+    system: &dyn sim::System,
+    config: &Config,
+) -> ApiResult<()> {
+    if let Some(h) = horizon {
+        validate::at_least_one("horizon", h)?;
+        validate::limit("horizon", h, config.max_horizon)?;
+    } else {
+        validate::limit(
+            "horizon (the system's default)",
+            system.default_horizon(),
+            config.max_horizon,
+        )?;
+    }
+    validate::at_least_one("initial_rollouts", initial_rollouts)?;
+    validate::limit(
+        "initial_rollouts",
+        initial_rollouts,
+        bounds::MAX_INITIAL_ROLLOUTS,
+    )
+}
+
 /// A budget's limits as asked over `d`'s (`field` names it in messages).
 fn loop_budget(field: &str, dto: &Option<LoopBudgetDto>, d: &Budget) -> ApiResult<Budget> {
     let (max_line_searches, max_evaluations) =
@@ -298,51 +383,16 @@ fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<Experi
     let system = sim::by_name(&body.system, Variant::Paper).map_err(unknown)?;
     let d = ExperimentSpec::defaults(&body.system).map_err(unknown)?;
     let iterations = body.iterations.unwrap_or(d.iterations);
-    if iterations == 0 {
-        return Err(ApiError::invalid(
-            "invalid_value",
-            "iterations: must be at least 1",
-        ));
-    }
+    validate::at_least_one("iterations", iterations)?;
     let field = match body.iterations {
         Some(_) => "iterations",
         None => "iterations (the system's default)",
     };
     validate::limit(field, iterations, config.max_iterations)?;
-    if let Some(h) = body.horizon {
-        if h == 0 {
-            return Err(ApiError::invalid(
-                "invalid_value",
-                "horizon: must be at least 1",
-            ));
-        }
-        validate::limit("horizon", h, config.max_horizon)?;
-    } else {
-        validate::limit(
-            "horizon (the system's default)",
-            system.default_horizon(),
-            config.max_horizon,
-        )?;
-    }
     let initial_rollouts = body.initial_rollouts.unwrap_or(d.initial_rollouts);
-    if initial_rollouts == 0 {
-        return Err(ApiError::invalid(
-            "invalid_value",
-            "initial_rollouts: must be at least 1",
-        ));
-    }
-    validate::limit(
-        "initial_rollouts",
-        initial_rollouts,
-        bounds::MAX_INITIAL_ROLLOUTS,
-    )?;
+    loop_sizes(body.horizon, initial_rollouts, system.as_ref(), config)?;
     if let Some(c) = body.centres {
-        if c == 0 {
-            return Err(ApiError::invalid(
-                "invalid_value",
-                "centres: must be at least 1",
-            ));
-        }
+        validate::at_least_one("centres", c)?;
         validate::limit("centres", c, bounds::MAX_CENTRES)?;
     }
     let policy_budget = loop_budget("policy_budget", &body.policy_budget, &d.policy_budget)?;
@@ -380,10 +430,22 @@ fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<Experi
     }
     let fresh_starts = body.fresh_starts.unwrap_or(d.fresh_starts);
     validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
+    let seed = body.seed.unwrap_or(d.seed);
+    let evaluation = match &body.evaluation {
+        None => d.evaluation,
+        Some(EvaluationDto::MomentMatching {}) => PolicyEvaluation::MomentMatching,
+        Some(EvaluationDto::Particles { particles }) => {
+            if let Some(p) = *particles {
+                validate::at_least_one("evaluation.particles", p)?;
+                validate::limit("evaluation.particles", p, bounds::MAX_PARTICLES)?;
+            }
+            ExperimentSpec::particle_evaluation(*particles, seed)
+        }
+    };
     Ok(ExperimentSpec {
         method,
         iterations,
-        seed: body.seed.unwrap_or(d.seed),
+        seed,
         horizon: body.horizon,
         initial_rollouts,
         centres: body.centres,
@@ -393,6 +455,7 @@ fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<Experi
         relation,
         sparse,
         fresh_starts,
+        evaluation,
         ..d
     })
 }
@@ -456,13 +519,13 @@ pub async fn get_report(
 ) -> ApiResult<Json<serde_json::Value>> {
     let id = parse_id("experiment", &id)?;
     let e = app.store.get_experiment(id).await?;
-    match e.report {
-        Some(r) => Ok(Json(r)),
-        None => Err(ApiError::Conflict(format!(
-            "experiment {id} has no report yet (job {})",
-            e.job_status.map_or("unknown", |s| s.as_str())
-        ))),
-    }
+    let report = job_product(
+        &format!("experiment {id}"),
+        "report",
+        e.report,
+        e.job.status,
+    )?;
+    Ok(Json(report))
 }
 
 #[utoipa::path(get, path = "/v1/experiments/{id}/plot.svg", tag = "experiments",
@@ -474,12 +537,8 @@ pub async fn get_report(
     ))]
 pub async fn get_plot(State(app): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
     let id = parse_id("experiment", &id)?;
-    match app.store.get_experiment_plot(id).await? {
-        Some(svg) => Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response()),
-        None => Err(ApiError::Conflict(format!(
-            "experiment {id} has no plot yet"
-        ))),
-    }
+    let svg = app.store.get_experiment_plot(id).await?;
+    job_svg(&format!("experiment {id}"), "plot", svg)
 }
 
 /// Filters and paging of `GET /v1/experiments`.
@@ -525,4 +584,4 @@ pub async fn delete_experiment(
     Ok(StatusCode::NO_CONTENT)
 }
 
-crate::objects_only!(LoopBudgetDto, CreateExperiment);
+crate::objects_only!(LoopBudgetDto, EvaluationDto, CreateExperiment);

@@ -23,7 +23,8 @@ use axum::response::Response;
 /// job, and `get` reads the row back. The answer shows the resource as
 /// accepted (queued): it is read inside the transaction, before any worker
 /// (woken after the commit, or polling) can claim the job. Models trained
-/// by a job, experiments and studies are created through it.
+/// by a job, experiments and studies are created through it; a job that
+/// creates its row itself (a policy optimisation) through [`enqueue`].
 pub(super) async fn create_with_job<R>(
     app: &AppState,
     kind: JobKind,
@@ -34,19 +35,67 @@ pub(super) async fn create_with_job<R>(
 ) -> ApiResult<(R, Job)> {
     let mut tx = app.store.begin_write().await?;
     let id = insert(&mut tx).await?;
-    let job_id = crate::store::jobs::enqueue_tx(
-        &mut tx,
-        kind.as_str(),
-        &serde_json::json!({ key: id }),
-        app.config.max_attempts,
-    )
-    .await?;
-    set_job(&mut tx, id, job_id).await?;
+    let job = enqueue_tx(app, &mut tx, kind, &serde_json::json!({ key: id })).await?;
+    set_job(&mut tx, id, job.id).await?;
     let row = get(&mut tx, id).await?;
-    let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
     tx.commit().await.map_err(StoreError::from)?;
     app.job_enqueued();
     Ok((row, job))
+}
+
+/// Queues a job of `kind` with `payload` on its own, and answers with it as
+/// accepted (read before its commit, like [`create_with_job`]'s).
+pub(super) async fn enqueue(
+    app: &AppState,
+    kind: JobKind,
+    payload: &serde_json::Value,
+) -> ApiResult<Job> {
+    let mut tx = app.store.begin_write().await?;
+    let job = enqueue_tx(app, &mut tx, kind, payload).await?;
+    tx.commit().await.map_err(StoreError::from)?;
+    app.job_enqueued();
+    Ok(job)
+}
+
+/// Queues the job in `tx` and reads it back there (no worker can have
+/// claimed it before the commit).
+async fn enqueue_tx(
+    app: &AppState,
+    tx: &mut WriteTx,
+    kind: JobKind,
+    payload: &serde_json::Value,
+) -> StoreResult<Job> {
+    let job_id =
+        crate::store::jobs::enqueue_tx(tx, kind.as_str(), payload, app.config.max_attempts).await?;
+    crate::store::jobs::get_tx(tx, job_id).await
+}
+
+/// What the job of `owner` (e.g. `experiment {id}`) stored, its `what`
+/// (`report`, `summary`): a conflict naming the job's status until it has.
+pub(super) fn job_product<T>(
+    owner: &str,
+    what: &str,
+    product: Option<T>,
+    status: Option<JobStatus>,
+) -> ApiResult<T> {
+    product.ok_or_else(|| {
+        ApiError::Conflict(format!(
+            "{owner} has no {what} yet (job {})",
+            status.map_or("unknown", JobStatus::as_str)
+        ))
+    })
+}
+
+/// An SVG figure the job of `owner` stored, its `what` (`plot`, `figure
+/// cost_to_go.svg`): a conflict until it has.
+pub(super) fn job_svg(owner: &str, what: &str, svg: Option<String>) -> ApiResult<Response> {
+    use axum::response::IntoResponse;
+    match svg {
+        Some(svg) => {
+            Ok(([(axum::http::header::CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+        }
+        None => Err(ApiError::Conflict(format!("{owner} has no {what} yet"))),
+    }
 }
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]

@@ -307,8 +307,8 @@ pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
         dataset_id: m.dataset_id,
         method: m.method.clone(),
         status: m.status().to_string(),
-        job_id: m.job_id,
-        error: m.job_error.clone().filter(|_| m.params.is_none()),
+        job_id: m.job.id,
+        error: m.job.error.clone().filter(|_| m.params.is_none()),
         pairs: req.pairs.iter().map(|&(p, v)| [p, v]).collect(),
         relations: req
             .to_spec()
@@ -843,12 +843,7 @@ pub async fn predict(
             let horizon = body.horizon.ok_or_else(|| {
                 ApiError::invalid("invalid_shape", "horizon: required with `initial`")
             })?;
-            if horizon == 0 {
-                return Err(ApiError::invalid(
-                    "invalid_value",
-                    "horizon: must be at least 1",
-                ));
-            }
+            validate::at_least_one("horizon", horizon)?;
             validate::limit("horizon", horizon, app.config.max_horizon)?;
             match (&body.actions, body.policy_id) {
                 (Some(actions), None) => {

@@ -59,7 +59,13 @@ fn document(config: &Config) -> (utoipa::openapi::OpenApi, Vec<String>) {
 /// `deny_unknown_fields`, a hand-written `Deserialize`) where the derive
 /// does not say so: the component itself when it is an object, else each
 /// object among its `oneOf`, gets `additionalProperties: false`.
-pub const CLOSED: [&str; 4] = ["CostDto", "SigmaKappaDto", "SparseDto", "GaussianInputDto"];
+pub const CLOSED: [&str; 5] = [
+    "CostDto",
+    "SigmaKappaDto",
+    "SparseDto",
+    "GaussianInputDto",
+    "EvaluationDto",
+];
 
 /// The `[T; 2]` fields (serde takes exactly two items): the array schemas,
 /// as JSON pointers below `/components/schemas`, that get `minItems` and

@@ -440,12 +440,7 @@ pub async fn optimize(
     let x0 = body
         .initial
         .validate("initial", d, "the model (state_dim)")?;
-    if body.horizon == 0 {
-        return Err(ApiError::invalid(
-            "invalid_value",
-            "horizon: must be at least 1",
-        ));
-    }
+    validate::at_least_one("horizon", body.horizon)?;
     validate::limit("horizon", body.horizon, app.config.max_horizon)?;
     let cost = validate_cost(&body.cost, d, &ds.spec.angle_states)?;
     let b = body.budget.clone().unwrap_or(BudgetDto {
@@ -476,12 +471,7 @@ pub async fn optimize(
     let kind = PolicyKind::from(body.policy.kind);
     let n_centres = body.policy.centres.unwrap_or(10);
     if kind == PolicyKind::Rbf {
-        if n_centres == 0 {
-            return Err(ApiError::invalid(
-                "invalid_value",
-                "policy.centres: must be at least 1",
-            ));
-        }
+        validate::at_least_one("policy.centres", n_centres)?;
         validate::limit("policy.centres", n_centres, bounds::MAX_CENTRES)?;
     }
     let start = match body.warm_start_policy_id {
@@ -541,18 +531,7 @@ pub async fn optimize(
         },
     };
     let payload = serde_json::to_value(&payload).map_err(ApiError::internal)?;
-    // Read the queued job inside its transaction (see jobs::create_with_job).
-    let mut tx = app.store.begin_write().await?;
-    let job_id = crate::store::jobs::enqueue_tx(
-        &mut tx,
-        JobKind::OptimizePolicy.as_str(),
-        &payload,
-        app.config.max_attempts,
-    )
-    .await?;
-    let job = crate::store::jobs::get_tx(&mut tx, job_id).await?;
-    tx.commit().await.map_err(crate::store::StoreError::from)?;
-    app.job_enqueued();
+    let job = super::jobs::enqueue(&app, JobKind::OptimizePolicy, &payload).await?;
     Ok((
         StatusCode::ACCEPTED,
         Json(OptimizeAccepted { job: job.into() }),

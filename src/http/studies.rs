@@ -4,8 +4,8 @@
 
 use axum::Json;
 use axum::extract::{Path, State};
-use axum::http::{StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::http::StatusCode;
+use axum::response::Response;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -13,9 +13,9 @@ use uuid::Uuid;
 
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
-use super::experiments::{LoopBudgetDto, budget, loop_relation};
+use super::experiments::{LoopBudgetDto, budget, loop_relation, loop_sizes};
 use super::extract::{ApiJson, ApiQuery, parse_id};
-use super::jobs::{JobDto, JobStatusDto};
+use super::jobs::{JobDto, JobStatusDto, job_product, job_svg};
 use super::models::MethodDto;
 use super::options::{
     MAX_FRESH_STARTS, SigmaKappaDto, SparseOptionDto, SparseShownDto, loop_sparse, present,
@@ -27,6 +27,7 @@ use crate::jobs::JobKind;
 use crate::jobs::studies::FIGURES;
 use crate::sim::{self, Variant};
 use crate::store::WriteTx;
+use crate::store::jobs::JobStatus;
 use crate::store::studies::Study;
 use crate::study::{StudyPlan, StudySpec};
 
@@ -152,12 +153,9 @@ fn study_dto(s: Study) -> ApiResult<StudyDto> {
         .map_err(|err| ApiError::internal(anyhow::anyhow!("study {} spec: {err}", s.id)))?;
     Ok(StudyDto {
         id: s.id,
-        status: s
-            .job_status
-            .unwrap_or(crate::store::jobs::JobStatus::Queued)
-            .into(),
-        job_id: s.job_id,
-        error: s.job_error,
+        status: s.job.status.unwrap_or(JobStatus::Queued).into(),
+        job_id: s.job.id,
+        error: s.job.error,
         system: spec.system,
         methods: spec.methods,
         seeds: spec.seeds,
@@ -196,16 +194,6 @@ fn first_duplicate(names: &[String]) -> Option<&str> {
         .map(String::as_str)
 }
 
-fn at_least_one(field: &str, n: usize) -> ApiResult<()> {
-    if n == 0 {
-        return Err(ApiError::invalid(
-            "invalid_value",
-            format!("{field}: must be at least 1"),
-        ));
-    }
-    Ok(())
-}
-
 /// Checks a study request into its stored spec, every default resolved.
 fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     let system = sim::by_name(&body.system, Variant::Paper)
@@ -241,7 +229,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         ));
     }
     let seeds = body.seeds.unwrap_or(d.seeds);
-    at_least_one("seeds", seeds as usize)?;
+    validate::at_least_one("seeds", seeds as usize)?;
     // Every seed is at least one run of at least one iteration.
     validate::limit(
         "seeds (max_study_iterations)",
@@ -256,7 +244,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         ));
     }
     let iterations = body.iterations.unwrap_or(d.iterations);
-    at_least_one("iterations", iterations)?;
+    validate::at_least_one("iterations", iterations)?;
     validate::limit("iterations", iterations, config.max_iterations)?;
     let sigma_kappa = match &body.sigma_kappa {
         None => d.sigma_kappa.clone(),
@@ -327,23 +315,8 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     };
     validate::limit("relations", relations.len(), MAX_SIGMA_KAPPA_OPTIONS)?;
     let horizon = body.horizon.or(d.horizon);
-    if let Some(h) = horizon {
-        at_least_one("horizon", h)?;
-        validate::limit("horizon", h, config.max_horizon)?;
-    } else {
-        validate::limit(
-            "horizon (the system's default)",
-            system.default_horizon(),
-            config.max_horizon,
-        )?;
-    }
     let initial_rollouts = body.initial_rollouts.unwrap_or(d.initial_rollouts);
-    at_least_one("initial_rollouts", initial_rollouts)?;
-    validate::limit(
-        "initial_rollouts",
-        initial_rollouts,
-        bounds::MAX_INITIAL_ROLLOUTS,
-    )?;
+    loop_sizes(horizon, initial_rollouts, system.as_ref(), config)?;
     let (pls, pev) = budget(
         "policy_budget",
         &body.policy_budget,
@@ -365,7 +338,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     )?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = body.threads.unwrap_or(1);
-    at_least_one("threads", threads)?;
+    validate::at_least_one("threads", threads)?;
     validate::limit("threads (the machine's cores)", threads, cores)?;
     let fresh_starts = body.fresh_starts.unwrap_or(d.fresh_starts);
     validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
@@ -474,13 +447,8 @@ pub async fn get_summary(
 ) -> ApiResult<Json<serde_json::Value>> {
     let id = parse_id("study", &id)?;
     let s = app.store.get_study(id).await?;
-    match s.summary {
-        Some(summary) => Ok(Json(summary)),
-        None => Err(ApiError::Conflict(format!(
-            "study {id} has no summary yet (job {})",
-            s.job_status.map_or("unknown", |s| s.as_str())
-        ))),
-    }
+    let summary = job_product(&format!("study {id}"), "summary", s.summary, s.job.status)?;
+    Ok(Json(summary))
 }
 
 #[utoipa::path(get, path = "/v1/studies/{id}/figures/{name}", tag = "studies",
@@ -506,12 +474,8 @@ pub async fn get_figure(
     if !FIGURES.contains(&file.as_str()) {
         return Err(ApiError::not_found("figure", name));
     }
-    match app.store.get_study_figure(id, &file).await? {
-        Some(svg) => Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response()),
-        None => Err(ApiError::Conflict(format!(
-            "study {id} has no figure {file} yet"
-        ))),
-    }
+    let svg = app.store.get_study_figure(id, &file).await?;
+    job_svg(&format!("study {id}"), &format!("figure {file}"), svg)
 }
 
 /// Filters and paging of `GET /v1/studies`.

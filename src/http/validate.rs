@@ -190,6 +190,16 @@ pub const NAME_PATTERN: &str = concat!(
 );
 
 /// Checks that `n` does not exceed a configured limit.
+pub fn at_least_one(field: &str, n: usize) -> ApiResult<()> {
+    if n == 0 {
+        return Err(ApiError::invalid(
+            "invalid_value",
+            format!("{field}: must be at least 1"),
+        ));
+    }
+    Ok(())
+}
+
 pub fn limit(field: &str, n: usize, max: usize) -> ApiResult<()> {
     if n > max {
         return Err(ApiError::invalid(

@@ -8,9 +8,10 @@ use std::sync::{Arc, Mutex};
 
 use crate::store::jobs::Progress;
 
-/// Why a job was asked to stop.
+/// Why the worker asked a job to stop before it ended (the optimiser's own
+/// end of a run is [`crate::core::optimize::StopReason`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StopReason {
+pub enum Interruption {
     /// A client asked (`POST /v1/jobs/{id}/cancel`).
     Cancelled,
     /// The server is shutting down: the job goes back to the queue.
@@ -23,7 +24,7 @@ pub enum StopReason {
 struct Inner {
     /// Shared with numerics that take a plain flag (GP training's).
     stop: Arc<AtomicBool>,
-    reason: Mutex<Option<StopReason>>,
+    reason: Mutex<Option<Interruption>>,
     progress: Mutex<Option<Progress>>,
     /// Bumped on every progress update, so the heartbeat writes only news.
     version: AtomicU64,
@@ -46,7 +47,7 @@ impl JobContext {
     }
 
     /// Asks the job to stop (the first reason given wins).
-    pub fn stop(&self, reason: StopReason) {
+    pub fn stop(&self, reason: Interruption) {
         if let Ok(mut r) = self.inner.reason.lock() {
             r.get_or_insert(reason);
         }
@@ -58,7 +59,7 @@ impl JobContext {
         self.inner.stop.clone()
     }
 
-    pub fn stop_reason(&self) -> Option<StopReason> {
+    pub fn interruption(&self) -> Option<Interruption> {
         self.inner.reason.lock().ok().and_then(|r| *r)
     }
 

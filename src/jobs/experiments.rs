@@ -167,7 +167,7 @@ pub async fn run(
             if held {
                 Ok(())
             } else {
-                lease_ctx.stop(super::StopReason::LeaseLost);
+                lease_ctx.stop(super::Interruption::LeaseLost);
                 Err(CoreError::Cancelled)
             }
         };

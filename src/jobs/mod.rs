@@ -25,7 +25,7 @@ pub mod worker;
 
 use std::fmt;
 
-pub use context::{JobContext, StopReason};
+pub use context::{Interruption, JobContext};
 
 /// The kinds of job.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

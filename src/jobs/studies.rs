@@ -30,7 +30,7 @@ use serde_json::json;
 use uuid::Uuid;
 
 use super::env::WorkerEnv;
-use super::{Done, JobContext, JobError, JobKind, StopReason, run_cpu};
+use super::{Done, Interruption, JobContext, JobError, JobKind, run_cpu};
 use crate::store::StoreError;
 use crate::store::jobs::{Progress, complete_tx};
 use crate::store::studies::{Study, count_runs_tx, insert_run_tx, stored_runs_tx};
@@ -271,7 +271,8 @@ pub async fn run_one(
     let (study, plan) = load_plan(env, payload.study_id).await?;
     let (id, run) = (study.id, payload.run);
     let parent = study
-        .job_id
+        .job
+        .id
         .ok_or_else(|| JobError::Internal(anyhow::anyhow!("study {id} has no job")))?;
     let total = plan.runs.len();
     let iterations = plan.settings.iterations as u64;
@@ -296,7 +297,10 @@ pub async fn run_one(
         Ok(Some(s)) if !ctx.should_stop() => s,
         Ok(_) | Err(JobError::Stopped) => {
             // A cancelled run is not continued: its checkpoint goes.
-            if ctx.stop_reason().is_none_or(|r| r == StopReason::Cancelled) {
+            if ctx
+                .interruption()
+                .is_none_or(|r| r == Interruption::Cancelled)
+            {
                 remove_checkpoint(env, &checkpoint);
             }
             return Err(JobError::Stopped);

@@ -19,7 +19,7 @@ use uuid::Uuid;
 
 pub use super::env::WorkerEnv;
 use super::queue::JobQueue;
-use super::{Done, JobContext, JobError, StopReason, handlers};
+use super::{Done, Interruption, JobContext, JobError, handlers};
 use crate::store::Store;
 use crate::store::jobs::{ClaimedJob, Heartbeat, JobStatus};
 
@@ -218,17 +218,17 @@ async fn run_one(env: &WorkerEnv, worker: &str, job: ClaimedJob, shutdown: &Canc
             env.wake.notify_waiters();
             "waiting"
         }
-        Err(JobError::Stopped) => match ctx.stop_reason() {
-            Some(StopReason::Shutdown) => {
+        Err(JobError::Stopped) => match ctx.interruption() {
+            Some(Interruption::Shutdown) => {
                 info!("job released back to the queue for shutdown");
                 let _ = env.store.release(job.id, worker).await;
                 "released"
             }
-            Some(StopReason::LeaseLost) => {
+            Some(Interruption::LeaseLost) => {
                 warn!("job lease lost; leaving it to its new holder");
                 "lost"
             }
-            Some(StopReason::Cancelled) | None => {
+            Some(Interruption::Cancelled) | None => {
                 info!("job cancelled");
                 finish(
                     env,
@@ -300,7 +300,7 @@ async fn heartbeat_loop(
         tokio::select! {
             _ = shutdown.cancelled(), if !shutting_down => {
                 shutting_down = true;
-                ctx.stop(StopReason::Shutdown);
+                ctx.stop(Interruption::Shutdown);
                 continue;
             }
             _ = tokio::time::sleep(tick) => {}
@@ -320,11 +320,11 @@ async fn heartbeat_loop(
                 written = version;
                 last_beat = Instant::now();
                 if cancel_requested {
-                    ctx.stop(StopReason::Cancelled);
+                    ctx.stop(Interruption::Cancelled);
                 }
             }
             Ok(Heartbeat::Lost) => {
-                ctx.stop(StopReason::LeaseLost);
+                ctx.stop(Interruption::LeaseLost);
                 return;
             }
             Err(e) => warn!(error = %e, "heartbeat failed"),

@@ -821,6 +821,25 @@ mod tests {
     use super::*;
     use crate::sim::integrate;
 
+    /// Σ m_i d_i and Σ (I_i,roll + m_i d_i²) over wheel, frame and
+    /// turntable, d_i their centres' heights above the contact point when
+    /// upright (by hand, for the roll tests' references).
+    fn roll_moment_and_inertia(p: &UnicycleParams) -> (f64, f64) {
+        let r = p.wheel_radius;
+        let bodies = [
+            (p.wheel_mass, r, p.wheel_transverse_inertia),
+            (p.frame_mass, r + p.frame_height, p.frame_inertia_roll),
+            (
+                p.turntable_mass,
+                r + p.turntable_height,
+                p.turntable_transverse_inertia,
+            ),
+        ];
+        let moment: f64 = bodies.iter().map(|(m, d, _)| m * d).sum();
+        let inertia: f64 = bodies.iter().map(|(m, d, i)| i + m * d * d).sum();
+        (moment, inertia)
+    }
+
     fn sys() -> Unicycle {
         Unicycle::new(UnicycleParams::default()).unwrap()
     }
@@ -1351,18 +1370,7 @@ mod tests {
     fn sideways_fall_from_rest() {
         let u = sys();
         let p = u.params();
-        let r = p.wheel_radius;
-        let bodies = [
-            (p.wheel_mass, r, p.wheel_transverse_inertia),
-            (p.frame_mass, r + p.frame_height, p.frame_inertia_roll),
-            (
-                p.turntable_mass,
-                r + p.turntable_height,
-                p.turntable_transverse_inertia,
-            ),
-        ];
-        let moment: f64 = bodies.iter().map(|(m, d, _)| m * d).sum();
-        let inertia: f64 = bodies.iter().map(|(m, d, i)| i + m * d * d).sum();
+        let (moment, inertia) = roll_moment_and_inertia(p);
         for theta in [0.05, -0.4, 1.0] {
             let x = state([0.0, 0.0, theta, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
             let dx = u.rhs(&x, &DVector::zeros(2));
@@ -1385,17 +1393,7 @@ mod tests {
         let u = sys();
         let p = u.params();
         let r = p.wheel_radius;
-        let bodies = [
-            (p.wheel_mass, r, p.wheel_transverse_inertia),
-            (p.frame_mass, r + p.frame_height, p.frame_inertia_roll),
-            (
-                p.turntable_mass,
-                r + p.turntable_height,
-                p.turntable_transverse_inertia,
-            ),
-        ];
-        let moment: f64 = bodies.iter().map(|(m, d, _)| m * d).sum();
-        let inertia: f64 = bodies.iter().map(|(m, d, i)| i + m * d * d).sum();
+        let (moment, inertia) = roll_moment_and_inertia(p);
         for (phi_d, w_d) in [(0.5, 4.0), (-0.3, 10.0), (0.2, -6.0)] {
             let x = state([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, phi_d, 0.0, w_d, 0.0]);
             let dx = u.rhs(&x, &DVector::zeros(2));

@@ -8,7 +8,7 @@ use uuid::Uuid;
 
 use super::{
     Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
-    parse_time, parse_uuid, refuse_if_in_use,
+    refuse_if_in_use, time_col, uuid_col,
 };
 
 /// The descriptive part of a dataset, stored as JSON.
@@ -85,13 +85,13 @@ const SELECT: &str = "SELECT d.id, d.name, d.state_dim, d.action_dim, d.dt, d.sp
 
 fn from_row(row: &AnyRow) -> StoreResult<Dataset> {
     Ok(Dataset {
-        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        id: uuid_col(row, "id")?,
         name: row.try_get("name")?,
         state_dim: row.try_get::<i64, _>("state_dim")? as usize,
         action_dim: row.try_get::<i64, _>("action_dim")? as usize,
         dt: row.try_get("dt")?,
         spec: serde_json::from_str(row.try_get::<&str, _>("spec")?)?,
-        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        created_at: time_col(row, "created_at")?,
         n_transitions: row.try_get::<i64, _>("n_transitions")? as usize,
         n_rollouts: row.try_get::<i64, _>("n_rollouts")? as usize,
     })
@@ -129,10 +129,7 @@ impl Store {
             .bind(id.to_string())
             .fetch_optional(self.pool())
             .await?
-            .ok_or_else(|| StoreError::NotFound {
-                what: "dataset",
-                id: id.to_string(),
-            })?;
+            .ok_or_else(|| StoreError::not_found("dataset", id))?;
         from_row(&row)
     }
 

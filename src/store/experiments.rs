@@ -3,15 +3,13 @@
 //! and the plot.
 
 use chrono::{DateTime, Utc};
-use sqlx::Row;
 use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::jobs::JobStatus;
-use super::models::json_col;
 use super::{
-    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
-    parse_time, parse_uuid, refuse_if_in_use,
+    JobLink, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs,
+    json_col, now_text, opt_uuid_col, parse_uuid, refuse_if_in_use, time_col, uuid_col,
 };
 
 #[derive(Debug, Clone, PartialEq)]
@@ -20,31 +18,20 @@ pub struct Experiment {
     pub spec: serde_json::Value,
     pub dataset_id: Option<Uuid>,
     pub report: Option<serde_json::Value>,
-    pub job_id: Option<Uuid>,
-    pub job_status: Option<JobStatus>,
-    pub job_error: Option<String>,
+    pub job: JobLink,
     pub created_at: DateTime<Utc>,
     pub updated_at: DateTime<Utc>,
 }
 
 fn from_row(row: &AnyRow) -> StoreResult<Experiment> {
-    let opt_uuid = |col: &str| -> StoreResult<Option<Uuid>> {
-        row.try_get::<Option<String>, _>(col)?
-            .as_deref()
-            .map(parse_uuid)
-            .transpose()
-    };
-    let job_status: Option<String> = row.try_get("job_status")?;
     Ok(Experiment {
-        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        id: uuid_col(row, "id")?,
         spec: json_col(row, "spec")?.unwrap_or(serde_json::Value::Null),
-        dataset_id: opt_uuid("dataset_id")?,
+        dataset_id: opt_uuid_col(row, "dataset_id")?,
         report: json_col(row, "report")?,
-        job_id: opt_uuid("job_id")?,
-        job_status: job_status.as_deref().and_then(JobStatus::parse),
-        job_error: row.try_get("job_error")?,
-        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
-        updated_at: parse_time(row.try_get::<&str, _>("updated_at")?)?,
+        job: JobLink::from_row(row)?,
+        created_at: time_col(row, "created_at")?,
+        updated_at: time_col(row, "updated_at")?,
     })
 }
 
@@ -93,10 +80,7 @@ pub async fn set_report_tx(
     if n == 1 {
         Ok(())
     } else {
-        Err(StoreError::NotFound {
-            what: "experiment",
-            id: id.to_string(),
-        })
+        Err(StoreError::not_found("experiment", id))
     }
 }
 
@@ -112,17 +96,8 @@ impl Store {
         status: Option<JobStatus>,
         page: &PageRequest,
     ) -> StoreResult<Page<Experiment>> {
-        let rows = sqlx::query(&format!(
-            "{SELECT} WHERE ($1 IS NULL OR j.status = $1) AND ($2 IS NULL OR e.id < $2)
-             ORDER BY e.id DESC LIMIT $3"
-        ))
-        .bind(status.map(JobStatus::as_str))
-        .bind(page.before())
-        .bind(page.fetch())
-        .fetch_all(self.pool())
-        .await?;
-        let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;
-        Ok(Page::of(items, page, |e: &Experiment| e.id))
+        self.list_by_job_status(SELECT, "e", status, page, from_row, |e| e.id)
+            .await
     }
 
     /// Deletes a finished experiment with its dataset (rollouts, models,
@@ -136,10 +111,7 @@ impl Store {
                 .fetch_optional(&mut *tx)
                 .await?;
         let Some((dataset, job)) = row else {
-            return Err(StoreError::NotFound {
-                what: "experiment",
-                id: key,
-            });
+            return Err(StoreError::not_found("experiment", &key));
         };
         refuse_if_in_use(
             &mut tx,
@@ -203,40 +175,28 @@ impl Store {
 
     /// The checkpoint of an experiment in progress, if one was stored.
     pub async fn get_experiment_checkpoint(&self, id: Uuid) -> StoreResult<Option<String>> {
-        let row: Option<Option<String>> =
-            sqlx::query_scalar("SELECT checkpoint FROM experiments WHERE id = $1")
-                .bind(id.to_string())
-                .fetch_optional(self.pool())
-                .await?;
-        row.ok_or_else(|| StoreError::NotFound {
-            what: "experiment",
-            id: id.to_string(),
-        })
+        self.experiment_text(id, "checkpoint").await
     }
 
     /// The experiment's SVG plot, once it has one.
     pub async fn get_experiment_plot(&self, id: Uuid) -> StoreResult<Option<String>> {
+        self.experiment_text(id, "plot_svg").await
+    }
+
+    /// One TEXT column of experiment `id` (`None`: not stored yet).
+    async fn experiment_text(&self, id: Uuid, column: &'static str) -> StoreResult<Option<String>> {
         let row: Option<Option<String>> =
-            sqlx::query_scalar("SELECT plot_svg FROM experiments WHERE id = $1")
+            sqlx::query_scalar(&format!("SELECT {column} FROM experiments WHERE id = $1"))
                 .bind(id.to_string())
                 .fetch_optional(self.pool())
                 .await?;
-        row.ok_or_else(|| StoreError::NotFound {
-            what: "experiment",
-            id: id.to_string(),
-        })
+        row.ok_or_else(|| StoreError::not_found("experiment", id))
     }
 }
 
 /// Links an experiment to the job that runs it.
 pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
-    sqlx::query("UPDATE experiments SET job_id = $1, updated_at = $2 WHERE id = $3")
-        .bind(job_id.to_string())
-        .bind(now_text())
-        .bind(id.to_string())
-        .execute(&mut **tx)
-        .await?;
-    Ok(())
+    super::set_job_tx(tx, "experiments", id, job_id).await
 }
 
 /// The experiment `id` as a write transaction sees it (before its commit, no worker

@@ -22,8 +22,8 @@ use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::{
-    Backend, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, now_ms, now_text,
-    parse_opt_time, parse_time, parse_uuid,
+    Backend, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, json_col, now_ms,
+    now_text, opt_uuid_col, parse_opt_time, parse_uuid, time_col, uuid_col,
 };
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -145,33 +145,27 @@ pub struct Requeued {
 
 fn from_row(row: &AnyRow) -> StoreResult<Job> {
     let status: String = row.try_get("status")?;
-    let json = |col: &str| -> StoreResult<Option<serde_json::Value>> {
-        row.try_get::<Option<String>, _>(col)?
-            .map(|s| serde_json::from_str(&s).map_err(StoreError::from))
-            .transpose()
-    };
     Ok(Job {
-        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        id: uuid_col(row, "id")?,
         kind: row.try_get("kind")?,
         status: JobStatus::parse(&status)
             .ok_or_else(|| StoreError::Corrupt(format!("job status {status:?}")))?,
-        payload: json("payload")?.unwrap_or(serde_json::Value::Null),
-        result: json("result")?,
+        payload: json_col(row, "payload")?.unwrap_or(serde_json::Value::Null),
+        result: json_col(row, "result")?,
         error: row.try_get("error")?,
-        progress: json("progress")?.map(serde_json::from_value).transpose()?,
+        progress: json_col(row, "progress")?
+            .map(serde_json::from_value)
+            .transpose()?,
         attempts: row.try_get::<i64, _>("attempts")? as u32,
         max_attempts: row.try_get::<i64, _>("max_attempts")? as u32,
         cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
         lease_owner: row.try_get("lease_owner")?,
         worker: row.try_get("worker")?,
-        parent_id: row
-            .try_get::<Option<&str>, _>("parent_id")?
-            .map(parse_uuid)
-            .transpose()?,
-        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        parent_id: opt_uuid_col(row, "parent_id")?,
+        created_at: time_col(row, "created_at")?,
         started_at: parse_opt_time(row.try_get("started_at")?)?,
         finished_at: parse_opt_time(row.try_get("finished_at")?)?,
-        updated_at: parse_time(row.try_get::<&str, _>("updated_at")?)?,
+        updated_at: time_col(row, "updated_at")?,
     })
 }
 
@@ -285,21 +279,15 @@ pub async fn wait_for_children_tx(
     worker: &str,
     progress: &Progress,
 ) -> StoreResult<()> {
-    let n = sqlx::query(
+    let query = sqlx::query(
         "UPDATE jobs SET lease_owner = NULL, lease_expires_at_ms = NULL, progress = $1, updated_at = $2
          WHERE id = $3 AND status = 'running' AND lease_owner = $4 AND cancel_requested = 0",
     )
     .bind(serde_json::to_string(progress)?)
     .bind(now_text())
     .bind(id.to_string())
-    .bind(worker)
-    .execute(&mut **tx)
-    .await?
-    .rows_affected();
-    if n == 1 {
-        return Ok(());
-    }
-    Err(why_not_held(tx, id, worker).await)
+    .bind(worker);
+    held_write(tx, query, id, worker).await
 }
 
 /// Records the progress of parked job `id` (e.g. its children finished so
@@ -396,7 +384,7 @@ pub async fn complete_tx(
     progress: Option<&Progress>,
 ) -> StoreResult<()> {
     let now = now_text();
-    let done = sqlx::query(
+    let query = sqlx::query(
         "UPDATE jobs SET status = 'succeeded', result = $1, progress = COALESCE($2, progress), error = NULL,
                 finished_at = $3, updated_at = $4,
                 lease_owner = NULL, lease_expires_at_ms = NULL
@@ -407,11 +395,20 @@ pub async fn complete_tx(
     .bind(&now)
     .bind(&now)
     .bind(id.to_string())
-    .bind(worker)
-    .execute(&mut **tx)
-    .await?
-    .rows_affected();
-    if done == 1 {
+    .bind(worker);
+    held_write(tx, query, id, worker).await
+}
+
+/// Runs a write guarded by `worker`'s lease on job `id` (a `WHERE` that
+/// matches the job only while the worker holds it, no cancellation asked);
+/// if it matched no row, the error says why.
+async fn held_write<'q>(
+    tx: &mut WriteTx,
+    query: sqlx::query::Query<'q, sqlx::Any, sqlx::any::AnyArguments<'q>>,
+    id: Uuid,
+    worker: &str,
+) -> StoreResult<()> {
+    if query.execute(&mut **tx).await?.rows_affected() == 1 {
         return Ok(());
     }
     Err(why_not_held(tx, id, worker).await)
@@ -691,10 +688,7 @@ impl Store {
         .bind(id.to_string())
         .fetch_optional(&mut *tx)
         .await?;
-        let status = status.ok_or_else(|| StoreError::NotFound {
-            what: "job",
-            id: id.to_string(),
-        })?;
+        let status = status.ok_or_else(|| StoreError::not_found("job", id))?;
         match JobStatus::parse(&status) {
             Some(JobStatus::Queued) => {
                 sqlx::query(
@@ -791,10 +785,7 @@ impl Store {
             .fetch_optional(&mut *tx)
             .await?;
         let Some(status) = status else {
-            return Err(StoreError::NotFound {
-                what: "job",
-                id: key,
-            });
+            return Err(StoreError::not_found("job", &key));
         };
         if !JobStatus::parse(&status).is_some_and(JobStatus::is_terminal) {
             return Err(StoreError::Conflict(format!(

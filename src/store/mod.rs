@@ -95,7 +95,7 @@ use std::time::Duration;
 use chrono::{DateTime, SecondsFormat, Utc};
 use sqlx::any::{AnyConnectOptions, AnyPoolOptions, AnyRow};
 use sqlx::error::ErrorKind;
-use sqlx::{Any, AnyConnection, AnyPool, Transaction};
+use sqlx::{Any, AnyConnection, AnyPool, Row, Transaction};
 use thiserror::Error;
 use tokio::sync::{Mutex, OwnedMutexGuard};
 
@@ -118,6 +118,16 @@ pub enum StoreError {
     Sqlx(sqlx::Error),
     #[error(transparent)]
     Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+impl StoreError {
+    /// `what` `id` is not stored.
+    pub fn not_found(what: &'static str, id: impl ToString) -> Self {
+        Self::NotFound {
+            what,
+            id: id.to_string(),
+        }
+    }
 }
 
 impl From<sqlx::Error> for StoreError {
@@ -257,10 +267,26 @@ pub(crate) async fn fetch_by_id<'e, E: sqlx::Executor<'e, Database = Any>>(
         .bind(id.to_string())
         .fetch_optional(ex)
         .await?
-        .ok_or_else(|| StoreError::NotFound {
-            what,
-            id: id.to_string(),
-        })
+        .ok_or_else(|| StoreError::not_found(what, id))
+}
+
+/// Links row `id` of `table` (models, experiments, studies) to the job
+/// that runs it, inside the transaction that creates both.
+pub(crate) async fn set_job_tx(
+    tx: &mut WriteTx,
+    table: &'static str,
+    id: uuid::Uuid,
+    job_id: uuid::Uuid,
+) -> StoreResult<()> {
+    sqlx::query(&format!(
+        "UPDATE {table} SET job_id = $1, updated_at = $2 WHERE id = $3"
+    ))
+    .bind(job_id.to_string())
+    .bind(now_text())
+    .bind(id.to_string())
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
 }
 
 /// The database: a connection pool, the writers' turn, and the pool of
@@ -505,6 +531,33 @@ impl<T> Page<T> {
     }
 }
 
+impl Store {
+    /// A page of the rows `select` joins to their job as `j` (the row's
+    /// own table as `alias`), newest first, only those whose job has
+    /// `status` if one is given: the listing of experiments and studies.
+    async fn list_by_job_status<T>(
+        &self,
+        select: &str,
+        alias: &str,
+        status: Option<jobs::JobStatus>,
+        page: &PageRequest,
+        decode: fn(&AnyRow) -> StoreResult<T>,
+        id: fn(&T) -> uuid::Uuid,
+    ) -> StoreResult<Page<T>> {
+        let rows = sqlx::query(&format!(
+            "{select} WHERE ($1 IS NULL OR j.status = $1) AND ($2 IS NULL OR {alias}.id < $2)
+             ORDER BY {alias}.id DESC LIMIT $3"
+        ))
+        .bind(status.map(jobs::JobStatus::as_str))
+        .bind(page.before())
+        .bind(page.fetch())
+        .fetch_all(self.pool())
+        .await?;
+        let items = rows.iter().map(decode).collect::<StoreResult<_>>()?;
+        Ok(Page::of(items, page, id))
+    }
+}
+
 /// SQL for "no job that is still queued or running among these": the
 /// statuses of unfinished jobs, for the in-use checks of deletions.
 const ACTIVE: &str = "('queued', 'running')";
@@ -582,6 +635,51 @@ pub fn parse_opt_time(s: Option<String>) -> StoreResult<Option<DateTime<Utc>>> {
 
 pub fn parse_uuid(s: &str) -> StoreResult<uuid::Uuid> {
     uuid::Uuid::parse_str(s).map_err(|e| StoreError::Corrupt(format!("id {s:?}: {e}")))
+}
+
+/// Column `col` of a row, an id (TEXT).
+pub(crate) fn uuid_col(row: &AnyRow, col: &str) -> StoreResult<uuid::Uuid> {
+    parse_uuid(row.try_get::<&str, _>(col)?)
+}
+
+/// Column `col` of a row, an id or NULL.
+pub(crate) fn opt_uuid_col(row: &AnyRow, col: &str) -> StoreResult<Option<uuid::Uuid>> {
+    row.try_get::<Option<&str>, _>(col)?
+        .map(parse_uuid)
+        .transpose()
+}
+
+/// Column `col` of a row, a timestamp (RFC 3339 TEXT).
+pub(crate) fn time_col(row: &AnyRow, col: &str) -> StoreResult<DateTime<Utc>> {
+    parse_time(row.try_get::<&str, _>(col)?)
+}
+
+/// Column `col` of a row, a JSON document (TEXT) or NULL.
+pub(crate) fn json_col(row: &AnyRow, col: &str) -> StoreResult<Option<serde_json::Value>> {
+    row.try_get::<Option<String>, _>(col)?
+        .map(|s| serde_json::from_str(&s).map_err(StoreError::from))
+        .transpose()
+}
+
+/// The job a resource row links to (`job_id`) with the status and error
+/// its SELECT joins in (`job_status`, `job_error`): models, experiments
+/// and studies decode it alike.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct JobLink {
+    pub id: Option<uuid::Uuid>,
+    pub status: Option<jobs::JobStatus>,
+    pub error: Option<String>,
+}
+
+impl JobLink {
+    pub(crate) fn from_row(row: &AnyRow) -> StoreResult<Self> {
+        let status: Option<&str> = row.try_get("job_status")?;
+        Ok(Self {
+            id: opt_uuid_col(row, "job_id")?,
+            status: status.and_then(jobs::JobStatus::parse),
+            error: row.try_get("job_error")?,
+        })
+    }
 }
 
 /// A row-major matrix of f64, the storage form of states and actions.

@@ -11,8 +11,8 @@ use uuid::Uuid;
 
 use super::jobs::JobStatus;
 use super::{
-    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
-    parse_time, parse_uuid, refuse_if_in_use,
+    JobLink, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs,
+    json_col, now_text, refuse_if_in_use, time_col, uuid_col,
 };
 
 #[derive(Debug, Clone, PartialEq)]
@@ -23,10 +23,8 @@ pub struct Model {
     pub spec: serde_json::Value,
     pub params: Option<serde_json::Value>,
     pub metrics: Option<serde_json::Value>,
-    pub job_id: Option<Uuid>,
-    /// The training job's status and error, if there is a job.
-    pub job_status: Option<JobStatus>,
-    pub job_error: Option<String>,
+    /// The training job, with its status and error, if there is a job.
+    pub job: JobLink,
     pub created_at: DateTime<Utc>,
     pub updated_at: DateTime<Utc>,
 }
@@ -37,7 +35,7 @@ impl Model {
         if self.params.is_some() {
             return "ready";
         }
-        match self.job_status {
+        match self.job.status {
             Some(JobStatus::Queued) | Some(JobStatus::Running) | None => "training",
             Some(JobStatus::Succeeded) => "ready",
             Some(JobStatus::Failed) => "failed",
@@ -46,30 +44,17 @@ impl Model {
     }
 }
 
-pub(crate) fn json_col(row: &AnyRow, col: &str) -> StoreResult<Option<serde_json::Value>> {
-    row.try_get::<Option<String>, _>(col)?
-        .map(|s| serde_json::from_str(&s).map_err(StoreError::from))
-        .transpose()
-}
-
 fn from_row(row: &AnyRow) -> StoreResult<Model> {
-    let job_status: Option<String> = row.try_get("job_status")?;
     Ok(Model {
-        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
-        dataset_id: parse_uuid(row.try_get::<&str, _>("dataset_id")?)?,
+        id: uuid_col(row, "id")?,
+        dataset_id: uuid_col(row, "dataset_id")?,
         method: row.try_get("method")?,
         spec: json_col(row, "spec")?.unwrap_or(serde_json::Value::Null),
         params: json_col(row, "params")?,
         metrics: json_col(row, "metrics")?,
-        job_id: row
-            .try_get::<Option<String>, _>("job_id")?
-            .as_deref()
-            .map(parse_uuid)
-            .transpose()?,
-        job_status: job_status.as_deref().and_then(JobStatus::parse),
-        job_error: row.try_get("job_error")?,
-        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
-        updated_at: parse_time(row.try_get::<&str, _>("updated_at")?)?,
+        job: JobLink::from_row(row)?,
+        created_at: time_col(row, "created_at")?,
+        updated_at: time_col(row, "updated_at")?,
     })
 }
 
@@ -122,22 +107,13 @@ pub async fn set_trained_tx(
     if n == 1 {
         Ok(())
     } else {
-        Err(StoreError::NotFound {
-            what: "model",
-            id: id.to_string(),
-        })
+        Err(StoreError::not_found("model", id))
     }
 }
 
 /// Links a model to the job that trains it.
 pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
-    sqlx::query("UPDATE models SET job_id = $1, updated_at = $2 WHERE id = $3")
-        .bind(job_id.to_string())
-        .bind(now_text())
-        .bind(id.to_string())
-        .execute(&mut **tx)
-        .await?;
-    Ok(())
+    super::set_job_tx(tx, "models", id, job_id).await
 }
 
 const SELECT: &str = "SELECT m.*, j.status AS job_status, j.error AS job_error
@@ -187,10 +163,7 @@ impl Store {
             .fetch_optional(&mut *tx)
             .await?;
         if exists.is_none() {
-            return Err(StoreError::NotFound {
-                what: "model",
-                id: key,
-            });
+            return Err(StoreError::not_found("model", &key));
         }
         refuse_if_in_use(
             &mut tx,

@@ -6,10 +6,9 @@ use sqlx::Row;
 use sqlx::any::AnyRow;
 use uuid::Uuid;
 
-use super::models::json_col;
 use super::{
-    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, now_text,
-    parse_time, parse_uuid, refuse_if_in_use,
+    Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs, json_col,
+    now_text, opt_uuid_col, refuse_if_in_use, time_col, uuid_col,
 };
 
 #[derive(Debug, Clone, PartialEq)]
@@ -23,22 +22,15 @@ pub struct Policy {
     pub created_at: DateTime<Utc>,
 }
 
-fn opt_uuid(row: &AnyRow, col: &str) -> StoreResult<Option<Uuid>> {
-    row.try_get::<Option<String>, _>(col)?
-        .as_deref()
-        .map(parse_uuid)
-        .transpose()
-}
-
 fn from_row(row: &AnyRow) -> StoreResult<Policy> {
     Ok(Policy {
-        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
-        model_id: opt_uuid(row, "model_id")?,
+        id: uuid_col(row, "id")?,
+        model_id: opt_uuid_col(row, "model_id")?,
         kind: row.try_get("kind")?,
         params: json_col(row, "params")?.unwrap_or(serde_json::Value::Null),
         summary: json_col(row, "summary")?,
-        job_id: opt_uuid(row, "job_id")?,
-        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        job_id: opt_uuid_col(row, "job_id")?,
+        created_at: time_col(row, "created_at")?,
     })
 }
 
@@ -101,10 +93,7 @@ impl Store {
                 .fetch_optional(&mut *tx)
                 .await?;
         let Some(job) = job else {
-            return Err(StoreError::NotFound {
-                what: "policy",
-                id: key,
-            });
+            return Err(StoreError::not_found("policy", &key));
         };
         refuse_if_in_use(
             &mut tx,
@@ -127,10 +116,7 @@ impl Store {
             .bind(id.to_string())
             .fetch_optional(self.pool())
             .await?
-            .ok_or_else(|| StoreError::NotFound {
-                what: "policy",
-                id: id.to_string(),
-            })?;
+            .ok_or_else(|| StoreError::not_found("policy", id))?;
         from_row(&row)
     }
 }

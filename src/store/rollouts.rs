@@ -8,7 +8,7 @@ use uuid::Uuid;
 
 use super::{
     Matrix, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, now_text, parse_time,
-    parse_uuid,
+    time_col, uuid_col,
 };
 use crate::core::data::Transitions;
 
@@ -84,12 +84,12 @@ pub struct Rollout {
 
 fn meta_from_row(row: &AnyRow) -> StoreResult<RolloutMeta> {
     Ok(RolloutMeta {
-        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
-        dataset_id: parse_uuid(row.try_get::<&str, _>("dataset_id")?)?,
+        id: uuid_col(row, "id")?,
+        dataset_id: uuid_col(row, "dataset_id")?,
         kind: row.try_get("kind")?,
         n_transitions: row.try_get::<i64, _>("n_transitions")? as usize,
         source: row.try_get("source")?,
-        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
+        created_at: time_col(row, "created_at")?,
     })
 }
 
@@ -287,10 +287,7 @@ impl Store {
             .await?
             .rows_affected();
         if n == 0 {
-            return Err(StoreError::NotFound {
-                what: "rollout",
-                id: id.to_string(),
-            });
+            return Err(StoreError::not_found("rollout", id));
         }
         tx.commit().await?;
         Ok(())
@@ -303,10 +300,7 @@ impl Store {
             .bind(id.to_string())
             .fetch_optional(self.pool())
             .await?
-            .ok_or_else(|| StoreError::NotFound {
-                what: "rollout",
-                id: id.to_string(),
-            })?;
+            .ok_or_else(|| StoreError::not_found("rollout", id))?;
         Ok(Rollout {
             meta: meta_from_row(&row)?,
             data: data_from_row(&row, ds.state_dim, ds.action_dim)?,
@@ -343,10 +337,7 @@ impl Store {
         if let Some(ids) = rollout_ids
             && let Some(missing) = ids.iter().find(|id| !seen.contains(id))
         {
-            return Err(StoreError::NotFound {
-                what: "rollout",
-                id: missing.to_string(),
-            });
+            return Err(StoreError::not_found("rollout", missing));
         }
         Ok(concat(ds.state_dim, ds.action_dim, &parts))
     }

@@ -7,10 +7,9 @@ use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::jobs::JobStatus;
-use super::models::json_col;
 use super::{
-    Backend, Page, PageRequest, Store, StoreError, StoreResult, WriteTx, delete_finished_jobs,
-    now_text, parse_time, parse_uuid, refuse_if_in_use,
+    Backend, JobLink, Page, PageRequest, Store, StoreError, StoreResult, WriteTx,
+    delete_finished_jobs, json_col, now_text, refuse_if_in_use, time_col, uuid_col,
 };
 
 #[derive(Debug, Clone, PartialEq)]
@@ -20,31 +19,25 @@ pub struct Study {
     pub summary: Option<serde_json::Value>,
     /// Names of the stored figures (e.g. `cost_to_go.svg`), sorted.
     pub figures: Vec<String>,
-    pub job_id: Option<Uuid>,
-    pub job_status: Option<JobStatus>,
-    pub job_error: Option<String>,
+    pub job: JobLink,
     pub created_at: DateTime<Utc>,
     pub updated_at: DateTime<Utc>,
 }
 
 fn from_row(row: &AnyRow) -> StoreResult<Study> {
-    let job_id: Option<String> = row.try_get("job_id")?;
-    let job_status: Option<String> = row.try_get("job_status")?;
     let figures: Option<String> = row.try_get("figures")?;
     let mut figures: Vec<String> = figures
         .map(|f| f.split('\n').map(str::to_string).collect())
         .unwrap_or_default();
     figures.sort();
     Ok(Study {
-        id: parse_uuid(row.try_get::<&str, _>("id")?)?,
+        id: uuid_col(row, "id")?,
         spec: json_col(row, "spec")?.unwrap_or(serde_json::Value::Null),
         summary: json_col(row, "summary")?,
         figures,
-        job_id: job_id.as_deref().map(parse_uuid).transpose()?,
-        job_status: job_status.as_deref().and_then(JobStatus::parse),
-        job_error: row.try_get("job_error")?,
-        created_at: parse_time(row.try_get::<&str, _>("created_at")?)?,
-        updated_at: parse_time(row.try_get::<&str, _>("updated_at")?)?,
+        job: JobLink::from_row(row)?,
+        created_at: time_col(row, "created_at")?,
+        updated_at: time_col(row, "updated_at")?,
     })
 }
 
@@ -64,13 +57,7 @@ pub async fn insert_tx(tx: &mut WriteTx, spec: &serde_json::Value) -> StoreResul
 
 /// Links a study to the job that runs it.
 pub async fn set_job_tx(tx: &mut WriteTx, id: Uuid, job_id: Uuid) -> StoreResult<()> {
-    sqlx::query("UPDATE studies SET job_id = $1, updated_at = $2 WHERE id = $3")
-        .bind(job_id.to_string())
-        .bind(now_text())
-        .bind(id.to_string())
-        .execute(&mut **tx)
-        .await?;
-    Ok(())
+    super::set_job_tx(tx, "studies", id, job_id).await
 }
 
 /// Stores the finished summary and figures (inside the job's commit),
@@ -89,10 +76,7 @@ pub async fn set_result_tx(
         .await?
         .rows_affected();
     if n != 1 {
-        return Err(StoreError::NotFound {
-            what: "study",
-            id: id.to_string(),
-        });
+        return Err(StoreError::not_found("study", id));
     }
     sqlx::query("DELETE FROM study_figures WHERE study_id = $1")
         .bind(id.to_string())
@@ -200,18 +184,9 @@ impl Store {
         status: Option<JobStatus>,
         page: &PageRequest,
     ) -> StoreResult<Page<Study>> {
-        let rows = sqlx::query(&format!(
-            "{} WHERE ($1 IS NULL OR j.status = $1) AND ($2 IS NULL OR s.id < $2)
-             ORDER BY s.id DESC LIMIT $3",
-            select(self.backend())
-        ))
-        .bind(status.map(JobStatus::as_str))
-        .bind(page.before())
-        .bind(page.fetch())
-        .fetch_all(self.pool())
-        .await?;
-        let items = rows.iter().map(from_row).collect::<StoreResult<_>>()?;
-        Ok(Page::of(items, page, |s: &Study| s.id))
+        let select = select(self.backend());
+        self.list_by_job_status(&select, "s", status, page, from_row, |s| s.id)
+            .await
     }
 
     /// Deletes a finished study with its figures, runs and job (its runs'
@@ -225,10 +200,7 @@ impl Store {
                 .fetch_optional(&mut *tx)
                 .await?;
         let Some(job) = job else {
-            return Err(StoreError::NotFound {
-                what: "study",
-                id: key,
-            });
+            return Err(StoreError::not_found("study", &key));
         };
         refuse_if_in_use(
             &mut tx,

@@ -5,7 +5,6 @@
 //! is already the optimum.
 
 use std::f64::consts::PI;
-use std::time::Duration;
 
 use serde_json::{Value, json};
 
@@ -43,17 +42,7 @@ async fn dataset(app: &TestApp, bounds: Value) -> String {
 }
 
 async fn standard_model(app: &TestApp, ds: &str) -> String {
-    let (s, acc) = app
-        .post(
-            "/v1/models",
-            &json!({"dataset_id": ds, "method": "standard", "training": {"max_iters": 30, "restarts": 1}}),
-        )
-        .await;
-    assert_eq!(s, 202, "{acc}");
-    let job = app
-        .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
-        .await;
-    assert_eq!(job["status"], "succeeded", "{job}");
+    let job = app.run_job("/v1/models", &json!({"dataset_id": ds, "method": "standard", "training": {"max_iters": 30, "restarts": 1}})).await;
     job["result"]["model_id"].as_str().unwrap().to_string()
 }
 
@@ -64,20 +53,13 @@ async fn optimise(
     initial: Value,
     horizon: usize,
 ) -> Value {
-    let (s, acc) = app
-        .post(
-            "/v1/policies/optimize",
-            &json!({"model_id": model, "policy": {"type": "rbf", "centres": 4},
-                    "cost": cost, "initial": initial, "horizon": horizon,
-                    "budget": {"line_searches": 3, "evaluations": 8}}),
-        )
-        .await;
-    assert_eq!(s, 202, "{acc}");
-    let job = app
-        .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
-        .await;
-    assert_eq!(job["status"], "succeeded", "{job}");
-    job
+    app.run_job(
+        "/v1/policies/optimize",
+        &json!({"model_id": model, "policy": {"type": "rbf", "centres": 4},
+                "cost": cost, "initial": initial, "horizon": horizon,
+                "budget": {"line_searches": 3, "evaluations": 8}}),
+    )
+    .await
 }
 
 /// Asymmetric bounds [lo, hi] sit beside the symmetric number; an upload

@@ -79,6 +79,18 @@ pub(crate) async fn post(c: &reqwest::Client, url: String, body: &Value) -> (u16
     (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
 }
 
+/// Creates the pendulum-like test dataset on the server at `base`; its id.
+async fn post_dataset(c: &reqwest::Client, base: &str) -> String {
+    let (st, ds) = post(
+        c,
+        format!("{base}/v1/datasets"),
+        &crate::helpers::pendulum_dataset(),
+    )
+    .await;
+    assert_eq!(st, 201, "{ds}");
+    ds["id"].as_str().unwrap().to_string()
+}
+
 pub(crate) async fn get(c: &reqwest::Client, url: String) -> (u16, Value) {
     let r = c.get(url).send().await.expect("GET");
     (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
@@ -91,14 +103,7 @@ async fn sigkill_mid_job_loses_nothing_acknowledged() {
     let c = reqwest::Client::new();
 
     let mut s = start(&db);
-    let (st, ds) = post(
-        &c,
-        format!("{}/v1/datasets", s.base),
-        &crate::helpers::pendulum_dataset(),
-    )
-    .await;
-    assert_eq!(st, 201, "{ds}");
-    let ds = ds["id"].as_str().unwrap().to_string();
+    let ds = post_dataset(&c, &s.base).await;
     let mut acked = Vec::new();
     for i in 0..12 {
         let (st, r) = post(
@@ -185,13 +190,7 @@ async fn sigterm_shuts_down_gracefully() {
     let db = format!("sqlite://{}", dir.path().join("term.db").display());
     let c = reqwest::Client::new();
     let mut s = start(&db);
-    let (st, ds) = post(
-        &c,
-        format!("{}/v1/datasets", s.base),
-        &crate::helpers::pendulum_dataset(),
-    )
-    .await;
-    assert_eq!(st, 201, "{ds}");
+    let ds = post_dataset(&c, &s.base).await;
     let status = Command::new("kill")
         .args(["-TERM", &s.child.id().to_string()])
         .status()
@@ -207,11 +206,7 @@ async fn sigterm_shuts_down_gracefully() {
     };
     assert!(exit.success(), "exit status {exit:?}");
     let mut s = start(&db);
-    let (st, got) = get(
-        &c,
-        format!("{}/v1/datasets/{}", s.base, ds["id"].as_str().unwrap()),
-    )
-    .await;
+    let (st, got) = get(&c, format!("{}/v1/datasets/{ds}", s.base)).await;
     assert_eq!(st, 200, "{got}");
     s.child.kill().unwrap();
     s.child.wait().unwrap();

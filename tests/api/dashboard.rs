@@ -56,13 +56,7 @@ async fn every_page_renders_its_data_and_escapes_names() {
     }
     // A small experiment gives jobs, models, policies and its own dataset.
     let (s, acc) = app
-        .post(
-            "/v1/experiments",
-            &json!({"system": "pendulum", "method": "integral", "iterations": 2, "seed": 3,
-                    "horizon": 15, "centres": 5,
-                    "policy_budget": {"line_searches": 5, "evaluations": 12},
-                    "train_budget": {"line_searches": 30}}),
-        )
+        .post("/v1/experiments", &crate::helpers::small_experiment())
         .await;
     assert_eq!(s, 202, "{acc}");
     let exp = acc["experiment"]["id"].as_str().unwrap().to_string();

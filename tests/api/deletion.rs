@@ -94,14 +94,7 @@ async fn deleting_a_dataset_cascades() {
     let app = spawn_app().await;
     let (ds, rollouts) = dataset_with_rollouts(&app).await;
     let hyp = json!({"lengthscales": [2.0, 1.5, 1.5, 3.0], "signal_std": 0.5, "noise_std": 0.01});
-    let (s, m) = app
-        .post(
-            "/v1/models",
-            &json!({"dataset_id": ds, "method": "integral", "hyperparameters": [hyp],
-                    "sigma_kappa": {"fixed_std": [0.001]}}),
-        )
-        .await;
-    assert_eq!(s, 201, "{m}");
+    let m = app.import_integral_model(&ds, &hyp).await;
     let model = m["id"].as_str().unwrap().to_string();
     let (s, acc) = app
         .post(

@@ -73,6 +73,15 @@ async fn read_stream(r: reqwest::Response, limit: Duration) -> (Vec<Sse>, usize)
     (events, comments)
 }
 
+/// `GET /v1/jobs/{job}/events`, its answer as it starts.
+async fn open_events(app: &TestApp, job: &dyn std::fmt::Display) -> reqwest::Response {
+    app.client
+        .get(app.url(&format!("/v1/jobs/{job}/events")))
+        .send()
+        .await
+        .unwrap()
+}
+
 async fn small_experiment(app: &TestApp) -> String {
     let (s, acc) = app
         .post(
@@ -157,12 +166,7 @@ async fn the_event_stream_follows_a_job_to_its_end_and_closes() {
 
     // A finished job: its status, its last progress and its end at once,
     // then the close.
-    let r = app
-        .client
-        .get(app.url(&format!("/v1/jobs/{job}/events")))
-        .send()
-        .await
-        .unwrap();
+    let r = open_events(&app, &job).await;
     let (again, _) = read_stream(r, Duration::from_secs(10)).await;
     let names: Vec<&str> = again.iter().map(|e| e.event.as_str()).collect();
     assert_eq!(names, ["status", "progress", "end"]);
@@ -183,12 +187,7 @@ async fn a_cancelled_job_ends_the_stream_with_its_status() {
     // No workers: the job stays queued until cancelled.
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
     let job = app.queued_job().await;
-    let r = app
-        .client
-        .get(app.url(&format!("/v1/jobs/{job}/events")))
-        .send()
-        .await
-        .unwrap();
+    let r = open_events(&app, &job).await;
     assert_eq!(r.status(), 200);
     let reader = tokio::spawn(read_stream(r, Duration::from_secs(30)));
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -254,12 +253,7 @@ async fn streams_beyond_the_cap_get_503_until_one_closes() {
 async fn the_stream_closes_when_the_server_shuts_down() {
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
     let job = app.queued_job().await;
-    let r = app
-        .client
-        .get(app.url(&format!("/v1/jobs/{job}/events")))
-        .send()
-        .await
-        .unwrap();
+    let r = open_events(&app, &job).await;
     let reader = tokio::spawn(read_stream(r, Duration::from_secs(30)));
     tokio::time::sleep(Duration::from_millis(200)).await;
     let start = Instant::now();

@@ -12,13 +12,7 @@ use crate::helpers::{spawn_app, spawn_app_with};
 async fn pendulum_experiment_end_to_end() {
     let app = spawn_app().await;
     let (s, acc) = app
-        .post(
-            "/v1/experiments",
-            &json!({"system": "pendulum", "method": "integral", "iterations": 2, "seed": 3,
-                    "horizon": 15, "centres": 5,
-                    "policy_budget": {"line_searches": 5, "evaluations": 12},
-                    "train_budget": {"line_searches": 30}}),
-        )
+        .post("/v1/experiments", &crate::helpers::small_experiment())
         .await;
     assert_eq!(s, 202, "{acc}");
     let exp = acc["experiment"]["id"].as_str().unwrap().to_string();
@@ -610,4 +604,133 @@ async fn sigma_kappa_text_outside_the_documented_pattern_is_refused() {
     let (s, list) = app.get("/v1/experiments").await;
     assert_eq!(s, 200);
     assert_eq!(list["items"].as_array().unwrap().len(), 0, "{list}");
+}
+
+/// `evaluation` reaches the loop: the same experiment with particles and
+/// with moment matching (one seed, one random rollout, the warm start only,
+/// so both first optimisations start from the same model and policy)
+/// stores exactly the spec the command line builds for `--evaluation
+/// particles --particles 8` (reference: `ExperimentArgs::parse_cli`), and
+/// the optimiser's J of that first policy differs between the two (J_P over
+/// 8 particles against moment matching's J), while both runs succeed.
+#[tokio::test]
+async fn the_particle_evaluation_reaches_the_loop() {
+    use pilcod::experiment::{ExperimentArgs, ExperimentSpec};
+
+    let app = spawn_app().await;
+    let base = json!({"system": "pendulum", "method": "integral", "iterations": 1, "seed": 2,
+                      "horizon": 10, "centres": 4, "fresh_starts": 0,
+                      "policy_budget": {"line_searches": 3, "evaluations": 8},
+                      "train_budget": {"line_searches": 10}});
+    let cli_args = [
+        "pendulum",
+        "--method",
+        "integral",
+        "--iterations",
+        "1",
+        "--seed",
+        "2",
+        "--horizon",
+        "10",
+        "--centres",
+        "4",
+        "--fresh-starts",
+        "0",
+        "--policy-line-searches",
+        "3",
+        "--policy-evaluations",
+        "8",
+        "--train-line-searches",
+        "10",
+    ];
+    let mut first_values = Vec::new();
+    for (evaluation, shown, extra) in [
+        (
+            json!({"kind": "particles", "particles": 8}),
+            json!({"kind": "particles", "particles": 8, "seed": 2}),
+            vec!["--evaluation", "particles", "--particles", "8"],
+        ),
+        (
+            json!({"kind": "moment_matching"}),
+            json!({"kind": "moment_matching"}),
+            vec![],
+        ),
+    ] {
+        let mut body = base.clone();
+        body["evaluation"] = evaluation;
+        let (s, acc) = app.post("/v1/experiments", &body).await;
+        assert_eq!(s, 202, "{acc}");
+        assert_eq!(acc["experiment"]["evaluation"], shown, "{acc}");
+        let id = acc["experiment"]["id"].as_str().unwrap().to_string();
+        let job = acc["job"]["id"].as_str().unwrap().to_string();
+        let stored: ExperimentSpec = serde_json::from_value(
+            app.store
+                .get_experiment(id.parse().unwrap())
+                .await
+                .unwrap()
+                .spec,
+        )
+        .unwrap();
+        let args: Vec<&str> = cli_args.iter().copied().chain(extra).collect();
+        let cli = ExperimentArgs::parse_cli(&args).unwrap().spec;
+        assert_eq!(stored, cli, "{body}");
+        let done = app.wait_job(&job, Duration::from_secs(300)).await;
+        assert_eq!(done["status"], "succeeded", "{done}");
+        let (s, e) = app.get(&format!("/v1/experiments/{id}")).await;
+        assert_eq!(s, 200, "{e}");
+        assert_eq!(e["evaluation"], shown, "{e}");
+        let it = &e["report"]["iterations"][0];
+        let start = it["optimiser"]["initial_value"]
+            .as_f64()
+            .expect("initial_value");
+        assert!(start.is_finite(), "{it}");
+        assert!(
+            it["predicted_cost_to_go"].as_f64().unwrap().is_finite(),
+            "{it}"
+        );
+        first_values.push(start);
+    }
+    assert_ne!(
+        first_values[0], first_values[1],
+        "particles and moment matching gave the same J of the first policy"
+    );
+    app.shutdown().await;
+}
+
+/// Bad `evaluation` values: a 4xx naming the field, nothing stored.
+#[tokio::test]
+async fn evaluation_bad_input() {
+    let app = spawn_app_with(|c| c.workers = Some(0)).await;
+    let base = json!({"system": "pendulum", "method": "integral", "iterations": 1});
+    for (evaluation, mentions) in [
+        (
+            json!({"kind": "particles", "particles": 0}),
+            "evaluation.particles",
+        ),
+        (
+            json!({"kind": "particles", "particles": 1001}),
+            "evaluation.particles",
+        ),
+        (json!({"kind": "particles", "particles": -3}), "evaluation"),
+        (json!({"kind": "particles", "particles": 2.5}), "evaluation"),
+        (json!({"kind": "sampling"}), "evaluation"),
+        (json!({"particles": 8}), "evaluation"),
+        (
+            json!({"kind": "moment_matching", "particles": 8}),
+            "evaluation",
+        ),
+        (json!("particles"), "evaluation"),
+    ] {
+        let mut body = base.clone();
+        body["evaluation"] = evaluation;
+        let (s, b) = app.post("/v1/experiments", &body).await;
+        assert!((400..500).contains(&s), "{body} → {s} {b}");
+        assert!(
+            b["error"]["message"].as_str().unwrap().contains(mentions),
+            "{body} → {b}"
+        );
+    }
+    let (_, jobs) = app.get("/v1/jobs").await;
+    assert_eq!(jobs["items"].as_array().unwrap().len(), 0, "{jobs}");
+    app.shutdown().await;
 }

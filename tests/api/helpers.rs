@@ -98,6 +98,14 @@ pub async fn spawn_app() -> TestApp {
     spawn_app_with(|_| {}).await
 }
 
+/// Sends `request`: its status and JSON body (`null` if it has none).
+async fn answer(request: reqwest::RequestBuilder, what: &str) -> (u16, Value) {
+    let r = request.send().await.expect(what);
+    let status = r.status().as_u16();
+    let body = r.json::<Value>().await.unwrap_or(Value::Null);
+    (status, body)
+}
+
 impl TestApp {
     /// A `train_model` job put straight into the queue (3 attempts): with
     /// no workers it stays queued until cancelled.
@@ -113,38 +121,21 @@ impl TestApp {
     }
 
     pub async fn get(&self, path: &str) -> (u16, Value) {
-        let r = self.client.get(self.url(path)).send().await.expect("GET");
-        let status = r.status().as_u16();
-        let body = r.json::<Value>().await.unwrap_or(Value::Null);
-        (status, body)
+        answer(self.client.get(self.url(path)), "GET").await
     }
 
     pub async fn post(&self, path: &str, body: &Value) -> (u16, Value) {
-        let r = self
-            .client
-            .post(self.url(path))
-            .json(body)
-            .send()
-            .await
-            .expect("POST");
-        let status = r.status().as_u16();
-        let body = r.json::<Value>().await.unwrap_or(Value::Null);
-        (status, body)
+        answer(self.client.post(self.url(path)).json(body), "POST").await
     }
 
     /// POSTs raw bytes as JSON.
     pub async fn post_raw(&self, path: &str, body: impl Into<reqwest::Body>) -> (u16, Value) {
-        let r = self
+        let request = self
             .client
             .post(self.url(path))
             .header("content-type", "application/json")
-            .body(body)
-            .send()
-            .await
-            .expect("POST");
-        let status = r.status().as_u16();
-        let body = r.json::<Value>().await.unwrap_or(Value::Null);
-        (status, body)
+            .body(body);
+        answer(request, "POST").await
     }
 
     /// Creates the pendulum-like test dataset (D = 2, U = 1, angle state 1,
@@ -172,6 +163,33 @@ impl TestApp {
         m
     }
 
+    /// Imports an integral model on dataset `ds` of the pendulum-like shape
+    /// with the modelled GP's hyperparameters `hyp` and σ_κ fixed (std
+    /// 0.001); ready at once, no worker needed. Its JSON.
+    pub async fn import_integral_model(&self, ds: &str, hyp: &Value) -> Value {
+        let (s, m) = self
+            .post(
+                "/v1/models",
+                &json!({"dataset_id": ds, "method": "integral", "hyperparameters": [hyp],
+                        "sigma_kappa": {"fixed_std": [0.001]}}),
+            )
+            .await;
+        assert_eq!(s, 201, "{m}");
+        m
+    }
+
+    /// POSTs `body` to `path`, which accepts it as a job (202), and waits
+    /// (five minutes at most) for the job to succeed; the finished job.
+    pub async fn run_job(&self, path: &str, body: &Value) -> Value {
+        let (s, acc) = self.post(path, body).await;
+        assert_eq!(s, 202, "{acc}");
+        let job = self
+            .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
+            .await;
+        assert_eq!(job["status"], "succeeded", "{job}");
+        job
+    }
+
     /// Polls a job until it is terminal (or the timeout passes).
     pub async fn wait_job(&self, job_id: &str, timeout: Duration) -> Value {
         let start = std::time::Instant::now();
@@ -196,6 +214,16 @@ impl TestApp {
             let _ = h.await;
         }
     }
+}
+
+/// A small learning loop on the simulated pendulum (2 iterations of the
+/// integral method, horizon 15, 5 centres, small budgets): the experiment
+/// the end-to-end and dashboard tests run.
+pub fn small_experiment() -> Value {
+    json!({"system": "pendulum", "method": "integral", "iterations": 2, "seed": 3,
+           "horizon": 15, "centres": 5,
+           "policy_budget": {"line_searches": 5, "evaluations": 12},
+           "train_budget": {"line_searches": 30}})
 }
 
 pub fn pendulum_dataset() -> Value {

@@ -138,14 +138,7 @@ async fn imported_hyperparameters_match_core() {
     let app = spawn_app().await;
     let ds = dataset_with_data(&app, 1, 30).await;
     let hyp = json!({"lengthscales": [2.0, 1.5, 0.8, 3.0], "signal_std": 0.7, "noise_std": 0.01});
-    let (s, m) = app
-        .post(
-            "/v1/models",
-            &json!({"dataset_id": ds, "method": "integral", "hyperparameters": [hyp],
-                    "sigma_kappa": {"fixed_std": [0.001]}}),
-        )
-        .await;
-    assert_eq!(s, 201, "{m}");
+    let m = app.import_integral_model(&ds, &hyp).await;
     assert_eq!(m["status"], "ready");
     assert_eq!(m["metrics"]["imported"], true);
     assert_eq!(

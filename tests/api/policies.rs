@@ -1,8 +1,6 @@
 //! Policies over HTTP: optimise on a model (a job with progress), read,
 //! act within the bounds, predict H steps under the policy.
 
-use std::time::Duration;
-
 use serde_json::{Value, json};
 
 use crate::helpers::{TestApp, spawn_app, trajectory};
@@ -19,14 +17,7 @@ async fn imported_model(app: &TestApp) -> (String, String) {
         assert_eq!(s, 201, "{b}");
     }
     let hyp = json!({"lengthscales": [2.0, 1.5, 1.5, 3.0], "signal_std": 0.5, "noise_std": 0.01});
-    let (s, m) = app
-        .post(
-            "/v1/models",
-            &json!({"dataset_id": ds, "method": "integral", "hyperparameters": [hyp],
-                    "sigma_kappa": {"fixed_std": [0.001]}}),
-        )
-        .await;
-    assert_eq!(s, 201, "{m}");
+    let m = app.import_integral_model(&ds, &hyp).await;
     (ds, m["id"].as_str().unwrap().to_string())
 }
 
@@ -42,18 +33,13 @@ async fn optimize_act_and_predict_under_policy() {
         ("rbf", json!({"type": "rbf", "centres": 4})),
         ("linear", json!({"type": "linear"})),
     ] {
-        let (s, acc) = app
-            .post(
+        let job = app
+            .run_job(
                 "/v1/policies/optimize",
                 &json!({"model_id": model, "policy": extra, "cost": {"type": "pendulum"},
                         "initial": x0(), "horizon": 8, "budget": {"line_searches": 4}}),
             )
             .await;
-        assert_eq!(s, 202, "{acc}");
-        let job = app
-            .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
-            .await;
-        assert_eq!(job["status"], "succeeded", "{job}");
         assert_eq!(job["progress"]["stage"], "optimising", "{job}");
         let value = job["result"]["value"].as_f64().unwrap();
         let initial = job["result"]["initial_value"].as_f64().unwrap();
@@ -112,18 +98,8 @@ async fn optimize_act_and_predict_under_policy() {
         }
 
         // Warm start from it.
-        let (s, acc) = app
-            .post(
-                "/v1/policies/optimize",
-                &json!({"model_id": model, "policy": extra, "cost": {"type": "pendulum"},
-                        "initial": x0(), "horizon": 8, "budget": {"line_searches": 2}, "warm_start_policy_id": pid}),
-            )
-            .await;
-        assert_eq!(s, 202, "{acc}");
-        let job2 = app
-            .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
-            .await;
-        assert_eq!(job2["status"], "succeeded", "{job2}");
+        let job2 = app.run_job("/v1/policies/optimize", &json!({"model_id": model, "policy": extra, "cost": {"type": "pendulum"},
+                        "initial": x0(), "horizon": 8, "budget": {"line_searches": 2}, "warm_start_policy_id": pid})).await;
         assert!(
             (job2["result"]["initial_value"].as_f64().unwrap() - value).abs() < 1e-9,
             "{job2}"

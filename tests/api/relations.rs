@@ -97,12 +97,7 @@ async fn upload_plant_data(app: &TestApp, extra: Value) -> String {
 }
 
 async fn train(app: &TestApp, body: Value) -> Value {
-    let (s, acc) = app.post("/v1/models", &body).await;
-    assert_eq!(s, 202, "{acc}");
-    let job = app
-        .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
-        .await;
-    assert_eq!(job["status"], "succeeded", "{job}");
+    let job = app.run_job("/v1/models", &body).await;
     let id = job["result"]["model_id"].as_str().unwrap();
     let (s, m) = app.get(&format!("/v1/models/{id}")).await;
     assert_eq!(s, 200, "{m}");
@@ -221,8 +216,8 @@ async fn an_external_semi_implicit_plant_with_each_relation() {
 
     // Optimise a policy on the learned model: a cost on the angle alone
     // with θ = 0 upright (the saturating cost over (sin θ, cos θ)).
-    let (s, acc) = app
-        .post(
+    let job = app
+        .run_job(
             "/v1/policies/optimize",
             &json!({"model_id": learned, "policy": {"type": "rbf", "centres": 5},
                     "cost": {"type": "saturating", "target": [0.0, 0.0], "width": 0.5},
@@ -230,11 +225,6 @@ async fn an_external_semi_implicit_plant_with_each_relation() {
                     "horizon": 20, "budget": {"line_searches": 5, "evaluations": 15}}),
         )
         .await;
-    assert_eq!(s, 202, "{acc}");
-    let job = app
-        .wait_job(acc["job"]["id"].as_str().unwrap(), Duration::from_secs(300))
-        .await;
-    assert_eq!(job["status"], "succeeded", "{job}");
     let value = job["result"]["value"].as_f64().unwrap();
     assert!(value.is_finite() && value <= job["result"]["initial_value"].as_f64().unwrap());
     let policy = job["result"]["policy_id"].as_str().unwrap();

@@ -504,6 +504,13 @@ async fn documented_limits_match_the_validators() {
                     "/v1/experiments".into(),
                     merged(experiment.clone(), json!({ p: int(x) })),
                 ),
+                "EvaluationDto/oneOf/1/properties/particles" => (
+                    "/v1/experiments".into(),
+                    merged(
+                        experiment.clone(),
+                        json!({"evaluation": {"kind": "particles", "particles": int(x)}}),
+                    ),
+                ),
                 "CreateStudy" => {
                     let value = match p {
                         "sigma_kappa" => json!(
@@ -685,6 +692,7 @@ fn schema_field(pointer: &str) -> &'static str {
         p if p.ends_with("/length") => "cost.length",
         p if p.starts_with("CostWeightsDto/") => "weights",
         p if p.starts_with("OneOrMany/") || p.starts_with("SigmaKappaDto/") => "sigma_kappa",
+        p if p.starts_with("EvaluationDto/") => "evaluation.particles",
         other => panic!("{other}: no probe for this schema; add one"),
     }
 }
