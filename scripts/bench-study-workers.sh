@@ -78,37 +78,42 @@ c0=$(date +%s.%N); loop; c1=$(date +%s.%N); loop & loop & wait; c2=$(date +%s.%N
 printf 'machine ceiling: two CPU-bound processes run %.2f× the work of one per unit time (%d cores; load average %s)\n' \
     "$(echo "2 * ($c1 - $c0) / ($c2 - $c1)" | bc -l)" "$(nproc)" "$(load)"
 
-declare -A wall
+declare -A wall span
 for n in $workers; do
     dir=$(mktemp -d)
     PILCOD_DATABASE_URL=$(fresh_db "$dir" "w$n")
     export PILCOD_DATABASE_URL PILCOD_STUDIES_DIR="$dir/studies"
     load0=$(load)
-    start "pilcod serving" "$dir/api.log" serve --bind 127.0.0.1:0 --workers 0
+    start "pilcod serving" "$dir/api.log" serve --bind 127.0.0.1:0 --workers 0 --progress-interval-ms 50
     addr=$(grep '"message":"pilcod serving"' "$dir/api.log" | head -1 | jq -r '.addr // .fields.addr')
     for i in $(seq "$n"); do
         start "pilcod worker running" "$dir/worker$i.log" worker --workers 1
     done
     t0=$(date +%s.%N)
     job=$(curl -sf "http://$addr/v1/studies" -H 'content-type: application/json' -d "$study" | jq -r .job.id)
-    while :; do
-        status=$(curl -sf "http://$addr/v1/jobs/$job" | jq -r .status)
-        case $status in
-            succeeded) break ;;
-            failed|cancelled) echo "study $status" >&2; curl -s "http://$addr/v1/jobs/$job" >&2; exit 1 ;;
-        esac
-        sleep 0.2
-    done
+    # Wait on the job's event stream (no client polling to compete with the
+    # workers for the CPU; the API reads the row every 50 ms).
+    if ! { curl -sfN "http://$addr/v1/jobs/$job/events" || true; } | grep -q -m1 '^event: end'; then
+        echo "the study's event stream closed without an end event" >&2; exit 1
+    fi
     t1=$(date +%s.%N)
+    status=$(curl -sf "http://$addr/v1/jobs/$job" | jq -r .status)
+    [ "$status" = succeeded ] || { echo "study $status" >&2; curl -s "http://$addr/v1/jobs/$job" >&2; exit 1; }
     wall[$n]=$(echo "$t1 - $t0" | bc -l)
+    # The server's own record of the study, created → finished.
+    span[$n]=$(curl -sf "http://$addr/v1/jobs/$job" |
+        jq -r '(.finished_at | sub("\\.[0-9]+"; "") | fromdate) as $f0 | (.created_at | sub("\\.[0-9]+"; "") | fromdate) as $c0
+               | ($f0 + (.finished_at | capture("\\.(?<d>[0-9]+)").d | "0." + . | tonumber))
+               - ($c0 + (.created_at | capture("\\.(?<d>[0-9]+)").d | "0." + . | tonumber))')
     owners=$(curl -sf "http://$addr/v1/jobs?parent_id=$job&limit=1000" | jq -r '[.items[].worker | split("/")[1] | split(".")[0]] | unique | length')
-    printf '%s: %s worker process(es): %d runs in %.1f s (runs taken by %s processes; load average %s before, %s after)\n' \
-        "$db" "$n" "$runs" "${wall[$n]}" "$owners" "$load0" "$(load)"
+    printf '%s: %s worker process(es): %d runs in %.1f s, %.2f s created → finished (runs taken by %s processes; load average %s before, %s after)\n' \
+        "$db" "$n" "$runs" "${wall[$n]}" "${span[$n]}" "$owners" "$load0" "$(load)"
     cleanup; pids=()
     rm -rf "$dir"
 done
 first=${workers%% *}
 for n in $workers; do
     [ "$n" = "$first" ] && continue
-    printf '%s: speed-up %s → %s workers: %.2f×\n' "$db" "$first" "$n" "$(echo "${wall[$first]} / ${wall[$n]}" | bc -l)"
+    printf '%s: speed-up %s → %s workers: %.2f× on the event stream, %.2f× created → finished\n' "$db" "$first" "$n" \
+        "$(echo "${wall[$first]} / ${wall[$n]}" | bc -l)" "$(echo "${span[$first]} / ${span[$n]}" | bc -l)"
 done
