@@ -11,7 +11,12 @@
 %   - appends one line per iteration to summary.tsv in OUT, and the random
 %     rollouts to random.tsv;
 %   - leaves PILCO's own per-iteration workspace dumps (applyController's
-%     save: unicycle_<j>_H67, Octave binary format, no .mat suffix) in OUT.
+%     save: unicycle_<j>_H67, Octave binary format, no .mat suffix) in OUT;
+%   - resumes: when OUT holds dumps, it loads the last one (the workspace
+%     after iteration j0: data, model, policy, costs) and goes on with
+%     iteration j0 + 1. Octave's dump has no random-number state, so the
+%     generators are reseeded with 1000*SEED + j0: a resumed run is
+%     reproducible but not the uninterrupted run's continuation draw for draw.
 %
 % Environment: PILCO (the package root, default /work/pilco-matlab),
 % SEED (default 1), OUT (default pwd), NITER (default: settings' N = 40).
@@ -40,37 +45,59 @@ if ~isnan(niter), N = niter; end
 basename = 'unicycle_';
 fprintf('pilco-octave: seed %d, N %d, H %d, dt %g, out %s\n', seed, N, H, dt, out);
 
-% 2. Initial J random rollouts (as unicycle_learn.m, without drawing)
-fr = fopen(fullfile(out,'random.tsv'),'w');
-fprintf(fr, 'rollout\tsteps\tcost\n');
-for jj = 1:J
-  [xx, yy, realCost{jj}, latent{jj}] = ...
-    rollout(gaussian(mu0, S0), struct('maxU',policy.maxU/5), H, plant, cost);
-  x = [x; xx]; y = [y; yy];
-  fprintf(fr, '%d\t%d\t%.4f\n', jj, size(xx,1), sum(realCost{jj}));
-  fprintf('random rollout %d: %d steps, cost %.3f\n', jj, size(xx,1), sum(realCost{jj}));
+% Resume from the last workspace dump in OUT, if any.
+resume = 0; dumps = dir(fullfile(out, sprintf('%s*_H%d', basename, H)));
+for k = 1:numel(dumps)
+  tok = regexp(dumps(k).name, ['^' basename '(\d+)_H\d+$'], 'tokens');
+  if ~isempty(tok), resume = max(resume, str2double(tok{1}{1})); end
 end
-fclose(fr);
+if resume > 0
+  % The dump is the whole workspace of the run that wrote it: take all of
+  % it but this run's own settings and the resume bookkeeping.
+  ws = load(fullfile(out, sprintf('%s%d_H%d', basename, resume, H)));
+  own = {'pilco', 'seed', 'out', 'niter', 'resume', 'dumps', 'k', 'tok', 'ws', 'own', 'f'};
+  for f = fieldnames(ws)'
+    if ~any(strcmp(f{1}, own)), eval([f{1} ' = ws.(f{1});']); end
+  end
+  clear ws f;
+  if ~isnan(niter), N = niter; end
+  OCTAVE_HEADLESS = 1;
+  rand('seed', 1000*seed + resume); randn('seed', 1000*seed + resume);
+  fprintf('pilco-octave: resumed after iteration %d from %s\n', resume, ...
+    sprintf('%s%d_H%d', basename, resume, H));
+else
+  % 2. Initial J random rollouts (as unicycle_learn.m, without drawing)
+  fr = fopen(fullfile(out,'random.tsv'),'w');
+  fprintf(fr, 'rollout\tsteps\tcost\n');
+  for jj = 1:J
+    [xx, yy, realCost{jj}, latent{jj}] = ...
+      rollout(gaussian(mu0, S0), struct('maxU',policy.maxU/5), H, plant, cost);
+    x = [x; xx]; y = [y; yy];
+    fprintf(fr, '%d\t%d\t%.4f\n', jj, size(xx,1), sum(realCost{jj}));
+    fprintf('random rollout %d: %d steps, cost %.3f\n', jj, size(xx,1), sum(realCost{jj}));
+  end
+  fclose(fr);
 
-z(odei,:) = bsxfun(@plus, mu0, chol(S0)'*randn(length(odei),1000));
-for i = 1:size(z,2), z(augi,i) = plant.augment(z(:,i)'); end
-mu0Sim = mean(z,2); S0Sim = cov(z');
-mu0Sim(odei) = mu0; S0Sim(odei,odei) = S0;
-mu0Sim = mu0Sim(dyno); S0Sim = S0Sim(dyno,dyno); clear z i;
+  z(odei,:) = bsxfun(@plus, mu0, chol(S0)'*randn(length(odei),1000));
+  for i = 1:size(z,2), z(augi,i) = plant.augment(z(:,i)'); end
+  mu0Sim = mean(z,2); S0Sim = cov(z');
+  mu0Sim(odei) = mu0; S0Sim(odei,odei) = S0;
+  mu0Sim = mu0Sim(dyno); S0Sim = S0Sim(dyno,dyno); clear z i;
 
-% 3. Controlled learning, with one summary line per iteration.
-% steps: transitions kept before the stop rule (|theta| or |psi_f| > pi/2);
-% pred: sum(fantasy.mean{j}) over steps 0..H (PILCO's predicted cost
-% trajectory), predH: over steps 1..H (= value.m's J); actual:
-% sum(realCost), the costs of the kept steps; actual67: actual + one per
-% step lost to the stop rule; n: the transitions the model was trained on (pilcod's actual cost-to-go); up: the rollout
-% lasted all H steps; maxang: largest |theta|, |psi_f| of the rollout;
-% test: how many of applyController's 10 extra rollouts lasted H steps.
-fs = fopen(fullfile(out,'summary.tsv'),'a');
-fprintf(fs, ['it\tn\tsteps\tpred\tpredH\tactual\tactual67\tup\tmaxang' ...
-  '\ttest_up\ttrain_s\tpolicy_s\tapply_s\n']);
-fclose(fs);
-for j = 1:N
+  % 3. Controlled learning, with one summary line per iteration.
+  % steps: transitions kept before the stop rule (|theta| or |psi_f| > pi/2);
+  % pred: sum(fantasy.mean{j}) over steps 0..H (PILCO's predicted cost
+  % trajectory), predH: over steps 1..H (= value.m's J); actual:
+  % sum(realCost), the costs of the kept steps; actual67: actual + one per
+  % step lost to the stop rule; n: the transitions the model was trained on (pilcod's actual cost-to-go); up: the rollout
+  % lasted all H steps; maxang: largest |theta|, |psi_f| of the rollout;
+  % test: how many of applyController's 10 extra rollouts lasted H steps.
+  fs = fopen(fullfile(out,'summary.tsv'),'a');
+  fprintf(fs, ['it\tn\tsteps\tpred\tpredH\tactual\tactual67\tup\tmaxang' ...
+    '\ttest_up\ttrain_s\tpolicy_s\tapply_s\n']);
+  fclose(fs);
+end
+for j = resume+1:N
   t0 = tic; trainDynModel; t1 = toc(t0); nmod = size(dynmodel.inputs,1);
   learnPolicy; t2 = toc(t0);
   applyController; t3 = toc(t0);

@@ -266,6 +266,8 @@ impl<'a> ParticleEvaluator<'a> {
             });
         }
         let zero_d = DMatrix::zeros(d, d);
+        let one = DMatrix::from_element(1, 1, 1.0);
+        let zero_ds = DMatrix::zeros(d * d, npar);
         let n1x = rec.n_xu.columns(0, d).into_owned();
         let n1u = rec.n_xu.columns(d, u_dim).into_owned();
         let support = &gp.support;
@@ -298,9 +300,14 @@ impl<'a> ParticleEvaluator<'a> {
                     x[(p, i)] + self.obs_std[i] * self.eps_obs[t][(p, i)]
                 });
                 if want_gradient {
-                    let (mo, ij, pj) = policy.moments_with_param_jacobians(&y, &zero_d)?;
+                    // du/dψ = ∂u/∂y S + ∂u/∂ψ as the policy's tangents
+                    // along S's P_ψ columns (dy/dψ = S: the noise is
+                    // fixed), parameter i moving in column i; the full
+                    // (D + D² + P_ψ)-column Jacobians cost 5× more.
+                    let (mo, tan) =
+                        policy.moments_with_param_tangents(&y, &zero_d, &sens[p], &zero_ds, 0)?;
                     u.row_mut(p).copy_from(&mo.mean.transpose());
-                    du[p] = &ij.dmean_dm * &sens[p] + &pj.dmean_dp;
+                    du[p].copy_from(&tan.dmean);
                 } else {
                     let mo = policy.moments(&y, &zero_d)?;
                     u.row_mut(p).copy_from(&mo.mean.transpose());
@@ -404,9 +411,13 @@ impl<'a> ParticleEvaluator<'a> {
             for (p, sp) in sens.iter().enumerate() {
                 let xp = x.row(p).transpose();
                 if want_gradient {
-                    let (mo, ij) = self.cost.moments_with_jacobians(&xp, &zero_d)?;
+                    // ∂c/∂x through the cost's pullback (its composites pull
+                    // back through their parts; the full Jacobians of a
+                    // chain cost 60× more here).
+                    let (mo, pb) = self.cost.moments_with_pullback(&xp, &zero_d)?;
                     total += mo.mean[0];
-                    grad += (ij.dmean_dm.row(0) * sp).transpose();
+                    let (dc_dx, _) = pb.apply(Some(&one), None, None);
+                    grad += sp.tr_mul(&dc_dx);
                 } else {
                     total += self.cost.moments(&xp, &zero_d)?.mean[0];
                 }
@@ -444,4 +455,4 @@ fn psd_factor(cov: &DMatrix<f64>) -> Result<DMatrix<f64>, CoreError> {
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

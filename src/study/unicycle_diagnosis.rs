@@ -774,7 +774,9 @@ fn from_a_checkpoint() {
 /// iteration, the policy that iteration optimised under moment matching
 /// against the same model's policy optimised under the particle evaluation
 /// ([`crate::core::particles`]: J_P with fixed random numbers), warm-started
-/// from it with the run's policy budget. Both are scored by moment matching,
+/// from it with the run's policy budget (and, with `DIAG_FRESH=k`, from k
+/// fresh random policies as well, the lowest J_P winning). Both are scored
+/// by moment matching,
 /// by J_P on particles the search never saw (another seed), and by plant
 /// rollouts from x_0 ~ N(μ_0, Σ_0): the share that fell and the mean
 /// cost-to-go. A better evaluation gives policies that fall less often on
@@ -797,6 +799,7 @@ fn particle_search_from_a_checkpoint() {
     let h = run.h;
     let d = run.x0.mean.len();
     let particles = env_usize("DIAG_PARTICLES", 50);
+    let fresh = env_usize("DIAG_FRESH", 0);
     let rollouts = env_usize("DIAG_ROLLOUTS", 100);
     let chosen =
         env_list("DIAG_ITERATIONS").unwrap_or_else(|| (1..=report.iterations.len()).collect());
@@ -858,23 +861,51 @@ fn particle_search_from_a_checkpoint() {
             observation_noise: true,
         };
         let ev = ParticleEvaluator::new(&model, &run.cost, &run.x0, h, &search).unwrap();
-        let start = policy.params();
-        let result = {
+        // The warm start (the iteration's own policy) and `fresh` policies
+        // drawn as the run's fresh starts are (seeds of their own); the
+        // lowest J_P on the search particles wins.
+        let mut starts = vec![policy.params()];
+        for f in 0..fresh {
+            starts.push(
+                controller(
+                    &run.system,
+                    run.args.spec.centres,
+                    50_000 + 100 * k as u64 + f as u64,
+                )
+                .unwrap()
+                .params(),
+            );
+        }
+        let mut result: Option<crate::core::optimize::OptimReport> = None;
+        for (i, start) in starts.iter().enumerate() {
             let policy = &mut policy;
             let mut objective = |p: &nalgebra::DVector<f64>| -> Result<_, CoreError> {
                 policy.set_params(p)?;
                 let vg = ev.value_and_gradient(policy)?;
                 Ok((vg.value, vg.gradient))
             };
-            minimize(
+            let r = minimize(
                 &mut objective,
-                &start,
+                start,
                 &Options::safe_first_step(&budget),
                 &mut |_| {},
                 &|| false,
             )
-            .unwrap()
-        };
+            .unwrap();
+            if starts.len() > 1 {
+                println!(
+                    "       start {i} ({}): J_P {:.2} -> {:.2} ({} evaluations)",
+                    if i == 0 { "warm" } else { "fresh" },
+                    r.initial_value,
+                    r.value,
+                    r.evaluations
+                );
+            }
+            if result.as_ref().is_none_or(|b| r.value < b.value) {
+                result = Some(r);
+            }
+        }
+        let result = result.unwrap();
         policy.set_params(&result.params).unwrap();
         let (a, b, c, e) = score(&model, &policy, k);
         println!(

@@ -13,8 +13,8 @@ use crate::core::data::Transitions;
 use crate::core::dynamics::DynamicsModel;
 use crate::core::gp::SeArdHyper;
 use crate::core::moments::{Gaussian, GaussianBlock, ParametricBlock};
-use crate::core::propagate::Propagator;
 use crate::core::propagate::test_blocks::{test_controller, test_cost};
+use crate::core::propagate::{Controller, Propagator};
 use crate::core::relations::{Method, ModelSpec, PositionVelocityPair};
 
 const DT: f64 = 0.1;
@@ -81,6 +81,41 @@ fn x0() -> Gaussian {
     }
 }
 
+/// Asserts that `ev`'s dJ_P/dψ at `policy`'s parameters matches central
+/// differences of J_P with step `h` (same random numbers), entry by entry
+/// within 1e-6 of the gradient's largest entry plus `floor`, and that the
+/// value with the gradient equals the value alone within `value_tol`.
+/// `policy`'s parameters are restored before it returns.
+pub(crate) fn assert_gradient_matches_central_differences(
+    ev: &ParticleEvaluator<'_>,
+    policy: &mut Controller,
+    h: f64,
+    floor: f64,
+    value_tol: f64,
+    what: &str,
+) {
+    let p0 = policy.params();
+    let vg = ev.value_and_gradient(policy).unwrap();
+    assert!((vg.value - ev.value(policy).unwrap()).abs() < value_tol);
+    let scale = vg.gradient.amax().max(1e-3);
+    for i in 0..p0.len() {
+        let mut p = p0.clone();
+        p[i] += h;
+        policy.set_params(&p).unwrap();
+        let up = ev.value(policy).unwrap();
+        p[i] -= 2.0 * h;
+        policy.set_params(&p).unwrap();
+        let down = ev.value(policy).unwrap();
+        let fd = (up - down) / (2.0 * h);
+        assert!(
+            (fd - vg.gradient[i]).abs() < 1e-6 * scale + floor,
+            "{what}, parameter {i}: analytic {} vs central difference {fd}",
+            vg.gradient[i]
+        );
+    }
+    policy.set_params(&p0).unwrap();
+}
+
 fn check_gradient(model: &DynamicsModel) {
     let cost = test_cost();
     let options = ParticleOptions {
@@ -90,26 +125,7 @@ fn check_gradient(model: &DynamicsModel) {
     };
     let ev = ParticleEvaluator::new(model, &cost, &x0(), 12, &options).unwrap();
     let mut policy = test_controller(None);
-    let p0 = policy.params();
-    let vg = ev.value_and_gradient(&policy).unwrap();
-    assert!((vg.value - ev.value(&policy).unwrap()).abs() < 1e-14);
-    let h = 1e-6;
-    for i in 0..p0.len() {
-        let mut p = p0.clone();
-        p[i] += h;
-        policy.set_params(&p).unwrap();
-        let up = ev.value(&policy).unwrap();
-        p[i] -= 2.0 * h;
-        policy.set_params(&p).unwrap();
-        let down = ev.value(&policy).unwrap();
-        let fd = (up - down) / (2.0 * h);
-        let scale = vg.gradient.amax().max(1e-3);
-        assert!(
-            (fd - vg.gradient[i]).abs() < 1e-6 * scale + 1e-8,
-            "parameter {i}: analytic {} vs central difference {fd}",
-            vg.gradient[i]
-        );
-    }
+    assert_gradient_matches_central_differences(&ev, &mut policy, 1e-6, 1e-8, 1e-14, "test policy");
 }
 
 #[test]

@@ -16,10 +16,14 @@
 //!   re-derivation of PILCO's equations (`core::propagate`'s test-only
 //!   `reference`) on trained models of the pendulum, cart-pole and unicycle;
 //! - `propagate_adjoint.rs`: the adjoint dJ/dψ against the forward
-//!   accumulation through the trained pendulum and unicycle models.
+//!   accumulation through the trained pendulum and unicycle models;
+//! - `particles_unicycle.rs`: the sampled evaluation's gradient
+//!   (`core::particles`) through the unicycle's policy and cost, against
+//!   central differences.
 //!
 //! [`DynamicsModel::train`]: crate::core::dynamics::DynamicsModel::train
 
+mod particles_unicycle;
 mod propagate_adjoint;
 mod propagate_model;
 mod propagate_reference;
