@@ -12,19 +12,14 @@
 
 #[path = "common/limit.rs"]
 mod limit;
+#[path = "common/unicycle.rs"]
+mod unicycle;
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-
-use pilcod::core::data::Transitions;
-use pilcod::core::dynamics::{DynamicsModel, TrainOptions};
-use pilcod::core::moments::Gaussian;
-use pilcod::core::optimize::Budget;
 use pilcod::core::particles::{ParticleEvaluator, ParticleOptions};
 use pilcod::core::propagate::Propagator;
-use pilcod::core::relations::{Kappa, Method, Relation};
-use pilcod::experiment::{controller, learning_cost, model_spec};
-use pilcod::sim::{self, Variant};
+use pilcod::core::relations::Method;
+
+use unicycle::UnicycleCase;
 
 fn main() {
     // Without `--bench` (which `cargo bench` passes: `cargo test
@@ -33,76 +28,48 @@ fn main() {
     let smoke = !limit::benchmarking();
     let sizes: &[usize] = if smoke { &[40] } else { &[60, 180] };
     let runs = if smoke { 1 } else { 5 };
-    let system = sim::by_name("unicycle", Variant::Paper).expect("the unicycle exists");
-    let cost = learning_cost(system.as_ref()).expect("the unicycle's loss");
-    let policy = controller(system.as_ref(), None, 1).expect("the unicycle's policy");
-    let x0 = Gaussian {
-        mean: system.initial_mean(),
-        cov: system.initial_covariance(),
-    };
-    let horizon = 67;
+    let horizon = unicycle::HORIZON;
     println!(
         "particles: unicycle, H = {horizon}, P = 50; load {}",
         limit::load()
     );
     for &min_n in sizes {
-        let mut rng = ChaCha8Rng::seed_from_u64(2);
-        let mut data = Transitions::empty(10, 2);
-        while data.len() < min_n {
-            let r = sim::random_rollout(system.as_ref(), 20, &mut rng).expect("a random rollout");
-            data.extend(&r.transitions().expect("its transitions"))
-                .expect("same sizes");
-        }
-        let spec = model_spec(
-            system.as_ref(),
-            Method::Standard,
-            Kappa::Learned,
-            &Relation::Trapezoid,
-        )
-        .expect("a standard spec");
-        let opts = TrainOptions {
-            budget: Budget {
-                max_line_searches: 20,
-                max_evaluations: 40,
-                ..Budget::default()
-            },
-            sparse: None,
-            threads: 1,
-        };
-        let model = DynamicsModel::train(spec, &data, &opts).expect("training");
+        let case = UnicycleCase::new(min_n);
+        let model = case.train(Method::Standard);
+        let (cost, policy, x0, data) = (&case.cost, &case.policy, &case.x0, &case.data);
         let options = ParticleOptions {
             particles: 50,
             seed: 7,
             observation_noise: true,
         };
         let eval =
-            ParticleEvaluator::new(&model, &cost, &x0, horizon, &options).expect("an evaluator");
-        let prop = Propagator::new(&model, &policy, Some(&cost)).expect("a propagator");
+            ParticleEvaluator::new(&model, cost, x0, horizon, &options).expect("an evaluator");
+        let prop = Propagator::new(&model, policy, Some(cost)).expect("a propagator");
         let n = data.len();
         type Figure<'a> = (&'static str, Box<dyn Fn() + 'a>);
         let figures: [Figure; 4] = [
             (
                 "J_P",
                 Box::new(|| {
-                    std::hint::black_box(eval.value(&policy).unwrap());
+                    std::hint::black_box(eval.value(policy).unwrap());
                 }),
             ),
             (
                 "J_P + dJ_P/dψ",
                 Box::new(|| {
-                    std::hint::black_box(eval.value_and_gradient(&policy).unwrap());
+                    std::hint::black_box(eval.value_and_gradient(policy).unwrap());
                 }),
             ),
             (
                 "J (moment matching)",
                 Box::new(|| {
-                    std::hint::black_box(prop.value(&x0, horizon).unwrap());
+                    std::hint::black_box(prop.value(x0, horizon).unwrap());
                 }),
             ),
             (
                 "J + dJ/dψ (moment matching)",
                 Box::new(|| {
-                    std::hint::black_box(prop.value_and_gradient(&x0, horizon).unwrap());
+                    std::hint::black_box(prop.value_and_gradient(x0, horizon).unwrap());
                 }),
             ),
         ];

@@ -21,8 +21,12 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, criterion_group, criterion_main};
+
+#[path = "common/unicycle.rs"]
+mod unicycle;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use unicycle::UnicycleCase;
 
 use pilcod::core::data::Transitions;
 use pilcod::core::dynamics::{DynamicsModel, TrainOptions};
@@ -140,60 +144,33 @@ fn bench_unicycle(c: &mut Criterion) {
 /// 20 steps; the unicycle falls within a few); with `steps`, also one step
 /// with and without Jacobians.
 fn unicycle_group(c: &mut Criterion, min_n: usize, steps: bool) {
-    let system = sim::by_name("unicycle", Variant::Paper).unwrap();
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let mut data = Transitions::empty(10, 2);
-    while data.len() < min_n {
-        let r = sim::random_rollout(system.as_ref(), 20, &mut rng).unwrap();
-        data.extend(&r.transitions().unwrap()).unwrap();
-    }
-    let cost = learning_cost(system.as_ref()).unwrap();
-    let policy = controller(system.as_ref(), None, 1).unwrap();
-    let x0 = Gaussian {
-        mean: system.initial_mean(),
-        cov: system.initial_covariance(),
-    };
-    let horizon = 67;
-    let opts = TrainOptions {
-        budget: Budget {
-            max_line_searches: 20,
-            max_evaluations: 40,
-            ..Budget::default()
-        },
-        sparse: None,
-        threads: 1,
-    };
+    let case = UnicycleCase::new(min_n);
+    let (data, cost, policy, x0, horizon) =
+        (&case.data, &case.cost, &case.policy, &case.x0, case.horizon);
     let mut g = c.benchmark_group(format!("unicycle_n{}_h{horizon}", data.len()));
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(5));
     for method in [Method::Standard, Method::Integral] {
         let name = method.name();
-        let spec = model_spec(
-            system.as_ref(),
-            method,
-            Kappa::Learned,
-            &Relation::Trapezoid,
-        )
-        .unwrap();
-        let model = DynamicsModel::train(spec, &data, &opts).unwrap();
-        let prop = Propagator::new(&model, &policy, Some(&cost)).unwrap();
+        let model = case.train(method);
+        let prop = Propagator::new(&model, policy, Some(cost)).unwrap();
         g.bench_function(format!("{name}/value"), |b| {
-            b.iter_custom(|iters| timed(iters, || prop.value(&x0, horizon).unwrap()))
+            b.iter_custom(|iters| timed(iters, || prop.value(x0, horizon).unwrap()))
         });
         g.bench_function(format!("{name}/value_and_gradient"), |b| {
-            b.iter_custom(|iters| timed(iters, || prop.value_and_gradient(&x0, horizon).unwrap()))
+            b.iter_custom(|iters| timed(iters, || prop.value_and_gradient(x0, horizon).unwrap()))
         });
         print_ratio(
             &format!("unicycle n = {}, {name}", data.len()),
-            || prop.value(&x0, horizon).unwrap(),
-            || prop.value_and_gradient(&x0, horizon).unwrap(),
+            || prop.value(x0, horizon).unwrap(),
+            || prop.value_and_gradient(x0, horizon).unwrap(),
         );
         if !steps {
             continue;
         }
         // A state a few steps in (correlated covariance), for one step.
-        let x5 = prop.trajectory(&x0, 5).unwrap().states[5].clone();
+        let x5 = prop.trajectory(x0, 5).unwrap().states[5].clone();
         g.bench_function(format!("{name}/step_moments"), |b| {
             b.iter_custom(|iters| timed(iters, || prop.step(&x5).unwrap()))
         });

@@ -287,6 +287,10 @@ impl<'a> ParticleEvaluator<'a> {
         let mut kik = DMatrix::zeros(np, n_sup);
         let mut next = DMatrix::zeros(np, d);
         let (mut xw, mut xw2) = (vec![0.0; a_dim], vec![0.0; a_dim]);
+        // The sensitivity chain's buffers (A × P_ψ, E × P_ψ, D × P_ψ).
+        let mut dz = DMatrix::zeros(a_dim, npar);
+        let mut dd = DMatrix::zeros(e, npar);
+        let mut sens_next = DMatrix::zeros(d, npar);
         // Λ⁻¹ and α² of each output, once per evaluation.
         let kernels: Vec<(DVector<f64>, f64)> = gp
             .outputs
@@ -386,23 +390,26 @@ impl<'a> ParticleEvaluator<'a> {
                 next.row_mut(p).copy_from(&xn.transpose());
                 if want_gradient {
                     // dz/dψ = Jz_x S + Jz_u du (A × P_ψ).
-                    let mut dz = DMatrix::zeros(a_dim, npar);
                     for (c, s) in st.gp_inputs.iter().enumerate() {
                         match *s {
                             Source::State(i) => dz.row_mut(c).copy_from(&sens[p].row(i)),
                             Source::Sin(i) => {
-                                let f = x[(p, i)].cos();
-                                dz.row_mut(c).copy_from(&(sens[p].row(i) * f));
+                                dz.row_mut(c).copy_from(&sens[p].row(i));
+                                dz.row_mut(c).scale_mut(x[(p, i)].cos());
                             }
                             Source::Cos(i) => {
-                                let f = -x[(p, i)].sin();
-                                dz.row_mut(c).copy_from(&(sens[p].row(i) * f));
+                                dz.row_mut(c).copy_from(&sens[p].row(i));
+                                dz.row_mut(c).scale_mut(-x[(p, i)].sin());
                             }
                             Source::Action(j) => dz.row_mut(c).copy_from(&du[p].row(j)),
                         }
                     }
-                    let dd = &ddelta[p] * dz;
-                    sens[p] = &n1x * &sens[p] + &n1u * &du[p] + &rec.n_ds * dd;
+                    // S ← N_x S + N_u du + N_Δ (∂Δ/∂z dz), in the buffers.
+                    dd.gemm(1.0, &ddelta[p], &dz, 0.0);
+                    sens_next.gemm(1.0, &n1x, &sens[p], 0.0);
+                    sens_next.gemm(1.0, &n1u, &du[p], 1.0);
+                    sens_next.gemm(1.0, &rec.n_ds, &dd, 1.0);
+                    std::mem::swap(&mut sens[p], &mut sens_next);
                 }
             }
             std::mem::swap(&mut x, &mut next);
