@@ -387,18 +387,40 @@ unsafe fn solve_rows_body<S: Simd8>(
     x: &mut [f64],
     q: &mut [f64],
 ) {
-    let (sp, xp, qp) = (s.as_ptr(), x.as_mut_ptr(), q.as_mut_ptr());
+    let (sp, xp, qp, lp) = (s.as_ptr(), x.as_mut_ptr(), q.as_mut_ptr(), l.as_ptr());
     // SAFETY: every offset is k·ld + i + 8 ≤ (A − 1)·ld + len (checked by
-    // the caller) or i + 8 ≤ len ≤ q.len(); columns l < k of X are
-    // written before column k reads them.
+    // the caller) or i + 8 ≤ len ≤ q.len(), and k + A·j < A² ≤ l.len();
+    // columns l < k of X are written before column k reads them.
     unsafe {
         for k in 0..a {
-            let inv = simd.splat(1.0 / l[k + a * k]);
+            let inv = simd.splat(1.0 / *lp.add(k + a * k));
             let mut i = 0;
-            while i < len {
+            // Two chunks per pass where two remain (one broadcast of L_kj
+            // for both; each chunk the same FMA chain as alone).
+            while i + LANES < len {
+                let mut v = simd.load_ptr(sp.add(k * ld + i));
+                let mut w = simd.load_ptr(sp.add(k * ld + i + LANES));
+                for j in 0..k {
+                    let c = simd.splat(-*lp.add(k + a * j));
+                    v = simd.fma(c, simd.load_ptr(xp.add(j * ld + i)), v);
+                    w = simd.fma(c, simd.load_ptr(xp.add(j * ld + i + LANES)), w);
+                }
+                for (o, v) in [(i, v), (i + LANES, w)] {
+                    let v = simd.mul(v, inv);
+                    simd.store_ptr(xp.add(k * ld + o), v);
+                    let acc = if k == 0 {
+                        simd.mul(v, v)
+                    } else {
+                        simd.fma(v, v, simd.load_ptr(qp.add(o)))
+                    };
+                    simd.store_ptr(qp.add(o), acc);
+                }
+                i += 2 * LANES;
+            }
+            if i < len {
                 let mut v = simd.load_ptr(sp.add(k * ld + i));
                 for j in 0..k {
-                    let c = simd.splat(-l[k + a * j]);
+                    let c = simd.splat(-*lp.add(k + a * j));
                     v = simd.fma(c, simd.load_ptr(xp.add(j * ld + i)), v);
                 }
                 let v = simd.mul(v, inv);
@@ -409,7 +431,6 @@ unsafe fn solve_rows_body<S: Simd8>(
                     simd.fma(v, v, simd.load_ptr(qp.add(i)))
                 };
                 simd.store_ptr(qp.add(i), acc);
-                i += LANES;
             }
         }
         if a == 0 {

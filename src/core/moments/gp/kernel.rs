@@ -335,8 +335,10 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
         let neg_k = simd.splat(-kscale);
         for j in 0..n {
             let start = if inp.lower { j } else { 0 };
+            // b_j (offsets j + ldb·d < ldb·(A − 1) + n, checked).
+            let bcol = inp.b.as_ptr().add(j);
             for (d, b) in bj.iter_mut().enumerate() {
-                *b = inp.b[j + inp.ldb * d];
+                *b = *bcol.add(inp.ldb * d);
             }
             let wb_j = inp.wb[j];
             let col = Column {
@@ -357,36 +359,52 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
             let mut first = 0.0;
             let mut i = start;
             while i < n {
-                let e = simd.exp_finite(exponent(simd, &col, i));
-                let (p, acc_new) = if WK {
-                    let w = weight_chunk(simd, ikp, wa, wbj, neg_k, n, i);
-                    (simd.mul(w, e), simd.fma(w, e, acc))
+                // Two chunks at once where two remain: they share the
+                // broadcasts of b_j (the same FMA chains per chunk as one
+                // at a time, so the same values).
+                let two = i + LANES < n;
+                let (e0, e1) = if two {
+                    let (g0, g1) = exponent2(simd, &col, i);
+                    (simd.exp_finite(g0), simd.exp_finite(g1))
                 } else {
-                    let wav = simd.load_ptr(wa.add(i));
-                    (e, simd.fma(wav, e, acc))
+                    let e = simd.exp_finite(exponent(simd, &col, i));
+                    (e, e)
                 };
-                acc = acc_new;
-                if i == start {
-                    // Lane 0 of the first chunk is P_jj in lower mode.
-                    let mut t = [0.0; LANES];
-                    if WK {
-                        simd.store(&mut t, p);
-                        first = t[0];
+                for (k, e) in [(0, e0), (1, e1)] {
+                    if k == 1 && !two {
+                        break;
+                    }
+                    let i = i + k * LANES;
+                    let (p, acc_new) = if WK {
+                        let w = weight_chunk(simd, ikp, wa, wbj, neg_k, n, i);
+                        (simd.mul(w, e), simd.fma(w, e, acc))
                     } else {
-                        simd.store(&mut t, simd.mul(simd.load_ptr(wa.add(i)), e));
-                        first = wb_j * t[0];
+                        let wav = simd.load_ptr(wa.add(i));
+                        (e, simd.fma(wav, e, acc))
+                    };
+                    acc = acc_new;
+                    if i == start {
+                        // Lane 0 of the first chunk is P_jj in lower mode.
+                        let mut t = [0.0; LANES];
+                        if WK {
+                            simd.store(&mut t, p);
+                            first = t[0];
+                        } else {
+                            simd.store(&mut t, simd.mul(simd.load_ptr(wa.add(i)), e));
+                            first = wb_j * t[0];
+                        }
+                    }
+                    if JAC {
+                        let ri = if WK {
+                            simd.add(simd.load_ptr(rp.add(i)), p)
+                        } else {
+                            simd.fma(p, wbj, simd.load_ptr(rp.add(i)))
+                        };
+                        simd.store_ptr(rp.add(i), ri);
+                        simd.store_ptr(pp.add(i - start), p);
                     }
                 }
-                if JAC {
-                    let ri = if WK {
-                        simd.add(simd.load_ptr(rp.add(i)), p)
-                    } else {
-                        simd.fma(p, wbj, simd.load_ptr(rp.add(i)))
-                    };
-                    simd.store_ptr(rp.add(i), ri);
-                    simd.store_ptr(pp.add(i - start), p);
-                }
-                i += LANES;
+                i += if two { 2 * LANES } else { LANES };
             }
             let cj = if WK {
                 simd.sum(acc)
@@ -472,6 +490,37 @@ unsafe fn exponent<S: Simd8>(simd: S, c: &Column<S>, i: usize) -> S::V {
             g0 = simd.fma(simd.load_ptr(at.add(d * st)), simd.splat(*bj.add(d)), g0);
         }
         simd.add(g0, g1)
+    }
+}
+
+/// [`exponent`] on rows i..i + 8 and i + 8..i + 16 (i + 8 < n), each
+/// chunk by the same two FMA chains, one broadcast of b_jd for both.
+///
+/// # Safety
+/// As [`columns`]; i + 8 < n.
+#[inline(always)]
+unsafe fn exponent2<S: Simd8>(simd: S, c: &Column<S>, i: usize) -> (S::V, S::V) {
+    // SAFETY: offsets bounded as in `columns` (both chunks start below n).
+    unsafe {
+        let (at, st, bj) = (c.at.add(i), c.stride, c.bj);
+        let (mut g0, mut h0) = (simd.load_ptr(c.u.add(i)), simd.load_ptr(c.u.add(i + LANES)));
+        let (mut g1, mut h1) = (c.vj, c.vj);
+        let mut d = 0;
+        while d + 1 < c.a_dim {
+            let (b0, b1) = (simd.splat(*bj.add(d)), simd.splat(*bj.add(d + 1)));
+            let (p0, p1) = (at.add(d * st), at.add((d + 1) * st));
+            g0 = simd.fma(simd.load_ptr(p0), b0, g0);
+            h0 = simd.fma(simd.load_ptr(p0.add(LANES)), b0, h0);
+            g1 = simd.fma(simd.load_ptr(p1), b1, g1);
+            h1 = simd.fma(simd.load_ptr(p1.add(LANES)), b1, h1);
+            d += 2;
+        }
+        if d < c.a_dim {
+            let (b0, p0) = (simd.splat(*bj.add(d)), at.add(d * st));
+            g0 = simd.fma(simd.load_ptr(p0), b0, g0);
+            h0 = simd.fma(simd.load_ptr(p0.add(LANES)), b0, h0);
+        }
+        (simd.add(g0, g1), simd.add(h0, h1))
     }
 }
 

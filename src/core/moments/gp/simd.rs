@@ -22,6 +22,12 @@
 //!
 //! Either way within about 1 ulp of the correctly rounded value (tested
 //! against std's exp over [−700, 700], < 1e-15 relative); NaN propagates.
+//!
+//! The kernels' `exp_finite` (arguments ≤ 0 up to rounding, or the −∞
+//! padding) on AVX2 is cheaper: a degree-10 minimax polynomial instead of
+//! the degree-12 Taylor one, no upper clamp or range tests, 2ᵏ by one
+//! shift (17 vector operations per four lanes instead of 26; within 4 ulp
+//! on [−708, 0], tested).
 
 /// The kernels' vector operations (8 lanes of f64).
 ///
@@ -150,6 +156,24 @@ const TAYLOR12: [f64; 13] = [
     1.0,
 ];
 
+/// The degree-10 minimax polynomial of exp(r) on |r| ≤ ½ ln 2 for relative
+/// error (Remez exchange in 50-digit arithmetic; equioscillation 2.11e-16,
+/// 3.05e-16 with the coefficients rounded to f64), highest degree first
+/// (Horner order): the kernels' AVX2 exponential.
+const MINIMAX10: [f64; 11] = [
+    2.7488444636228427e-07,
+    2.7639768179962096e-06,
+    2.4801917684268042e-05,
+    0.00019841171384408064,
+    0.001388888849914246,
+    0.008333333384665643,
+    0.041666666668426,
+    0.16666666666557742,
+    0.49999999999997286,
+    1.0000000000000064,
+    1.0,
+];
+
 #[cfg(target_arch = "x86_64")]
 pub(crate) use x86::{Avx2, Avx512};
 
@@ -157,7 +181,7 @@ pub(crate) use x86::{Avx2, Avx512};
 mod x86 {
     use std::arch::x86_64::*;
 
-    use super::{LN2_HI, LN2_LO, LOG2E, SHIFT, Simd8, TAYLOR12};
+    use super::{LN2_HI, LN2_LO, LOG2E, MINIMAX10, SHIFT, Simd8, TAYLOR12};
 
     /// AVX-512F (+FMA): one `__m512d`.
     #[derive(Clone, Copy)]
@@ -310,11 +334,11 @@ mod x86 {
         }
         #[inline(always)]
         unsafe fn exp(self, x: Self::V) -> Self::V {
-            unsafe { (exp4::<false>(x.0), exp4::<false>(x.1)) }
+            unsafe { (exp4(x.0), exp4(x.1)) }
         }
         #[inline(always)]
         unsafe fn exp_finite(self, x: Self::V) -> Self::V {
-            unsafe { (exp4::<true>(x.0), exp4::<true>(x.1)) }
+            unsafe { (exp4_finite(x.0), exp4_finite(x.1)) }
         }
         #[inline(always)]
         unsafe fn sum(self, v: Self::V) -> f64 {
@@ -322,15 +346,10 @@ mod x86 {
         }
     }
 
-    /// The degree-12 exponential on four lanes (AVX2 + FMA). With FINITE
-    /// (the kernels' `exp_finite`) the two range tests are skipped: below
-    /// −708 (−∞ included) the result is exp(−708) ≈ 3.3e-308 instead of 0,
-    /// above 709 it is exp(709) instead of +∞ — 4 of the 26 vector
-    /// operations, for arguments whose exact values there do not matter
-    /// (the kernels' exponents are at most 0 up to rounding, and their
-    /// weights are zero where the padding makes them −∞).
+    /// The degree-12 exponential on four lanes (AVX2 + FMA): 0 below −708,
+    /// +∞ above 709, NaN propagates.
     #[inline(always)]
-    unsafe fn exp4<const FINITE: bool>(x: __m256d) -> __m256d {
+    unsafe fn exp4(x: __m256d) -> __m256d {
         unsafe {
             let xc = _mm256_min_pd(
                 _mm256_set1_pd(709.0),
@@ -352,9 +371,6 @@ mod x86 {
                 _mm256_set1_epi64x(1023),
             ));
             let v = _mm256_mul_pd(p, _mm256_castsi256_pd(bits));
-            if FINITE {
-                return v;
-            }
             // 0 below −708, +∞ above 709 (ordered compares: NaN stays).
             let below = _mm256_cmp_pd::<_CMP_LT_OQ>(x, _mm256_set1_pd(-708.0));
             let above = _mm256_cmp_pd::<_CMP_GT_OQ>(x, _mm256_set1_pd(709.0));
@@ -362,6 +378,42 @@ mod x86 {
             _mm256_blendv_pd(v, _mm256_set1_pd(f64::INFINITY), above)
         }
     }
+
+    /// The kernels' exponential on four lanes (AVX2 + FMA), for arguments
+    /// at most 0 up to rounding (the pair exponents, MATH.md §2) or −∞
+    /// (the padding): 17 vector operations instead of [`exp4`]'s 26.
+    ///
+    /// - No upper clamp and no range tests: below −708 (−∞ included) the
+    ///   result is exp(−708) ≈ 3.3e-308 instead of 0 (the padding's weight
+    ///   is zero), and arguments above 709 are outside the contract.
+    /// - The bias 1023 is added with the rounding constant, so 2ᵏ is one
+    ///   shift of y's bits (k + 1023 ∈ [2, 2046] sits in y's low mantissa
+    ///   bits): 1 integer operation instead of 3.
+    /// - exp(r) on |r| ≤ ½ ln 2 by the degree-10 minimax polynomial for
+    ///   relative error ([`MINIMAX10`]: 2.1e-16, 3.0e-16 with its
+    ///   coefficients rounded to f64) instead of the degree-12 Taylor one.
+    ///
+    /// Within 4 ulp of the correctly rounded value on [−708, 0] (tested).
+    #[inline(always)]
+    pub(crate) unsafe fn exp4_finite(x: __m256d) -> __m256d {
+        unsafe {
+            let xc = _mm256_max_pd(_mm256_set1_pd(-708.0), x);
+            let y = _mm256_fmadd_pd(xc, _mm256_set1_pd(LOG2E), _mm256_set1_pd(SHIFT_BIASED));
+            let kf = _mm256_sub_pd(y, _mm256_set1_pd(SHIFT_BIASED));
+            let r = _mm256_fnmadd_pd(kf, _mm256_set1_pd(LN2_HI), xc);
+            let r = _mm256_fnmadd_pd(kf, _mm256_set1_pd(LN2_LO), r);
+            let mut p = _mm256_set1_pd(MINIMAX10[0]);
+            for &c in &MINIMAX10[1..] {
+                p = _mm256_fmadd_pd(p, r, _mm256_set1_pd(c));
+            }
+            let bits = _mm256_slli_epi64::<52>(_mm256_castpd_si256(y));
+            _mm256_mul_pd(p, _mm256_castsi256_pd(bits))
+        }
+    }
+
+    /// SHIFT + 1023: y = x log₂e + SHIFT_BIASED holds k + 1023 in its low
+    /// mantissa bits (exactly, for |k| < 2⁵⁰).
+    const SHIFT_BIASED: f64 = SHIFT + 1023.0;
 
     /// (v0 + v1) + (v2 + v3) of four lanes.
     #[inline(always)]

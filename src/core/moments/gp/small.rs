@@ -65,16 +65,19 @@ pub(crate) fn cholesky_in_place(m: &mut DMatrix<f64>) -> Option<f64> {
     let a = m.nrows();
     debug_assert_eq!(m.shape(), (a, a));
     let ms = m.as_mut_slice();
-    // Right-looking: column j of L, then the trailing update.
-    let mut log_det = 0.0;
+    // Right-looking: column j of L, then the trailing update. log|m| is
+    // the log of the pivots' product, kept as a mantissa in [1, 2) and a
+    // power of two (exact rescaling, no overflow): one ln per call
+    // instead of one per pivot.
+    let mut det = Pivots::default();
     for j in 0..a {
         let pivot = ms[j + a * j];
         // Written so that NaN fails too.
         if pivot.is_nan() || pivot <= 0.0 || !pivot.is_finite() {
             return None;
         }
+        det.push(pivot);
         let ljj = pivot.sqrt();
-        log_det += 2.0 * ljj.ln();
         let inv = 1.0 / ljj;
         ms[j + a * j] = ljj;
         for v in &mut ms[j + 1 + a * j..a * (j + 1)] {
@@ -90,8 +93,49 @@ pub(crate) fn cholesky_in_place(m: &mut DMatrix<f64>) -> Option<f64> {
             }
         }
     }
+    let log_det = det.ln();
     log_det.is_finite().then_some(log_det)
 }
+
+/// A product of positive finite numbers as m · 2ᵉ, m ∈ [1, 2).
+#[derive(Debug, Clone, Copy)]
+struct Pivots {
+    mantissa: f64,
+    exponent: i64,
+}
+
+impl Default for Pivots {
+    fn default() -> Self {
+        Self {
+            mantissa: 1.0,
+            exponent: 0,
+        }
+    }
+}
+
+impl Pivots {
+    /// Multiplies by `x` (positive and finite).
+    fn push(&mut self, x: f64) {
+        let mut m = self.mantissa * x;
+        if m < f64::MIN_POSITIVE {
+            // Subnormal: scale into the normal range first (exact).
+            m *= TWO_POW_64;
+            self.exponent -= 64;
+        }
+        let e = ((m.to_bits() >> 52) & 0x7ff) as i64 - 1023;
+        // m · 2^{-e}: the exponent field set to 1023 (exact).
+        self.mantissa = f64::from_bits((m.to_bits() & !(0x7ff << 52)) | (1023 << 52));
+        self.exponent += e;
+    }
+
+    /// ln of the product.
+    fn ln(self) -> f64 {
+        self.mantissa.ln() + self.exponent as f64 * std::f64::consts::LN_2
+    }
+}
+
+/// 2⁶⁴.
+const TWO_POW_64: f64 = 18_446_744_073_709_551_616.0;
 
 /// A factor G (A × A) of the symmetric positive semi-definite `s` with
 /// s = G Gᵀ to rounding: Cholesky with complete (diagonal) pivoting, so

@@ -181,6 +181,50 @@ fn exp_fast_matches_std_exp() {
     assert_eq!(exp_fast(0.0), 1.0);
 }
 
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn kernel_exp_finite_matches_std_exp() {
+    // Reference: std's f64::exp; the AVX2 kernels' exponential (minimax,
+    // no range tests) within 4 ulp on its domain [−708, 0], and the −∞
+    // padding gives a tiny non-negative number.
+    use super::simd::{Avx2, Simd8};
+    if !Isa::available().contains(&Isa::Avx2Fma) {
+        return;
+    }
+    let xs: Vec<f64> = (0..400_000)
+        .map(|i| -708.0 * i as f64 / 399_999.0)
+        .chain((0..400_000).map(|i| -1.5 * i as f64 / 399_999.0))
+        .collect();
+    let mut worst: f64 = 0.0;
+    for ch in xs.chunks_exact(8) {
+        let ch: &[f64; 8] = ch.try_into().unwrap();
+        let mut out = [0.0; 8];
+        // SAFETY: AVX2 and FMA were detected above.
+        unsafe { Avx2.store(&mut out, Avx2.exp_finite(Avx2.load(ch))) };
+        for (&x, &y) in ch.iter().zip(&out) {
+            let r = x.exp();
+            worst = worst.max(((y - r) / r).abs());
+        }
+    }
+    assert!(worst < 1e-15, "worst relative error {worst:e}");
+    let mut out = [0.0; 8];
+    let pad = [
+        f64::NEG_INFINITY,
+        -708.0,
+        -1e300,
+        0.0,
+        -0.0,
+        -1e-300,
+        -745.0,
+        -709.0,
+    ];
+    // SAFETY: as above.
+    unsafe { Avx2.store(&mut out, Avx2.exp_finite(Avx2.load(&pad))) };
+    assert!(out.iter().all(|y| y.is_finite() && *y >= 0.0), "{out:?}");
+    assert_eq!(out[3], 1.0);
+    assert_eq!(out[4], 1.0);
+}
+
 /// Plain scalar reference of the pair kernel: the full n × n matrix
 /// P_ij = W_ij exp(g_ij + u_i + v_j) with std's exp, then ΣP, r, c, Y over
 /// the visited entries (lower triangle with diagonal when `lower`).
