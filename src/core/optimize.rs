@@ -171,7 +171,11 @@ impl Options {
     }
 }
 
-/// Why the optimiser stopped.
+/// Why an optimisation stopped, or why it did not run: the one stop type
+/// of every optimisation in pilcod. [`minimize`] returns the first four;
+/// the last two are for callers that decide not to call it (GP training,
+/// `core::gp::train`), and their names are the sentences those callers
+/// reported before the type existed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StopReason {
@@ -183,16 +187,33 @@ pub enum StopReason {
     EvaluationBudget,
     /// A line search failed and restarting no longer helped.
     LineSearchFailed,
+    /// Not run: the targets are constant, where a GP's nlml is unbounded
+    /// below (σ_ε, α → 0), so the initial hyperparameters are kept.
+    #[serde(rename = "constant targets: initial hyperparameters kept")]
+    ConstantTargets,
+    /// Not run: the budget asked for no iteration.
+    #[serde(rename = "no iterations requested")]
+    NoIterations,
 }
 
 impl StopReason {
+    /// The name, as serialised.
     pub fn as_str(self) -> &'static str {
         match self {
             StopReason::Converged => "converged",
             StopReason::LineSearchBudget => "line_search_budget",
             StopReason::EvaluationBudget => "evaluation_budget",
             StopReason::LineSearchFailed => "line_search_failed",
+            StopReason::ConstantTargets => "constant targets: initial hyperparameters kept",
+            StopReason::NoIterations => "no iterations requested",
         }
+    }
+}
+
+impl std::fmt::Display for StopReason {
+    /// [`StopReason::as_str`].
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 

@@ -27,8 +27,6 @@ pub struct InducingOptimisation {
     /// L-BFGS iterations and objective evaluations.
     pub iterations: u64,
     pub evaluations: u64,
-    /// Why optimisation ended: a [`crate::core::optimize::StopReason`]'s
-    /// name (`converged`, `line_search_budget`, `evaluation_budget`,
-    /// `line_search_failed`), or why it did not run.
-    pub termination: String,
+    /// Why optimisation ended.
+    pub termination: crate::core::optimize::StopReason,
 }

@@ -673,7 +673,7 @@ pub fn optimise_inducing(
             final_nlml: report.value,
             iterations: report.line_searches,
             evaluations: report.evaluations,
-            termination: report.stop.as_str().to_string(),
+            termination: report.stop,
         },
     ))
 }

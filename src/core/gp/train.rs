@@ -28,7 +28,7 @@ use super::predict::{fit_output, validate_data, validate_hyper};
 use super::{PredictiveGp, SeArdHyper};
 use crate::core::CoreError;
 use crate::core::linalg::Cholesky;
-use crate::core::optimize::{Options, Progress, minimize};
+use crate::core::optimize::{Options, Progress, StopReason, minimize};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
@@ -107,10 +107,9 @@ pub struct OutputReport {
     pub restarts: usize,
     /// Jitter added to K_y in the final predictive form (0 if none).
     pub jitter: f64,
-    /// Why optimisation ended: a [`crate::core::optimize::StopReason`]'s
-    /// name (`converged`, `line_search_budget`, `evaluation_budget`,
-    /// `line_search_failed`), or why it did not run.
-    pub termination: String,
+    /// Why optimisation ended, or why it did not run
+    /// ([`StopReason::ConstantTargets`], [`StopReason::NoIterations`]).
+    pub termination: StopReason,
 }
 
 /// A trained GP: predictive form plus one report per output.
@@ -470,9 +469,9 @@ fn train_output(
                 restarts: 0,
                 jitter: initial.jitter,
                 termination: if is_constant(y) {
-                    "constant targets: initial hyperparameters kept".into()
+                    StopReason::ConstantTargets
                 } else {
-                    "no iterations requested".into()
+                    StopReason::NoIterations
                 },
             },
         ));
@@ -539,7 +538,7 @@ fn train_output(
             evaluations: report.evaluations,
             restarts: report.restarts,
             jitter: 0.0,
-            termination: report.stop.as_str().to_string(),
+            termination: report.stop,
         },
     ))
 }
@@ -818,6 +817,7 @@ mod tests {
             m.column(2)
         );
         assert_eq!(t.reports[1].iterations, 0);
+        assert_eq!(t.reports[1].termination, StopReason::ConstantTargets);
         // Parallel equals sequential.
         let seq = train_gp(
             &x,
