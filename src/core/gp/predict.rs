@@ -92,6 +92,30 @@ pub fn validate_hyper(hyper: &SeArdHyper, input_dim: usize) -> Result<(), CoreEr
     Ok(())
 }
 
+/// What [`validate_hypers`] calls a model's hyperparameter sets.
+pub const PER_OUTPUT: &str = "GP hyperparameter sets (one per output)";
+
+/// Check one hyperparameter set per output (`what` names the sets in the
+/// error), each by [`validate_hyper`].
+pub fn validate_hypers(
+    hypers: &[SeArdHyper],
+    outputs: usize,
+    input_dim: usize,
+    what: &'static str,
+) -> Result<(), CoreError> {
+    if hypers.len() != outputs {
+        return Err(CoreError::DimensionMismatch {
+            what,
+            expected: outputs,
+            got: hypers.len(),
+        });
+    }
+    for h in hypers {
+        validate_hyper(h, input_dim)?;
+    }
+    Ok(())
+}
+
 /// One output's full-GP predictive form at `hyper`: β = K_y⁻¹ y and
 /// `inv_k` = K_y⁻¹ (n × n), K_y = K(X, X) + σ_ε² I, via the Cholesky factor
 /// (MATH.md §1). Inputs X (n × A), y (n). Inputs must be validated.
@@ -146,16 +170,7 @@ impl PredictiveGp {
         hypers: &[SeArdHyper],
     ) -> Result<(PredictiveGp, FitDiagnostics), CoreError> {
         validate_data(inputs, targets)?;
-        if hypers.len() != targets.ncols() {
-            return Err(CoreError::DimensionMismatch {
-                what: "GP hyperparameter sets (one per output)",
-                expected: targets.ncols(),
-                got: hypers.len(),
-            });
-        }
-        for h in hypers {
-            validate_hyper(h, inputs.ncols())?;
-        }
+        validate_hypers(hypers, targets.ncols(), inputs.ncols(), PER_OUTPUT)?;
         let mut outputs = Vec::with_capacity(hypers.len());
         let mut fits = Vec::with_capacity(hypers.len());
         for (e, h) in hypers.iter().enumerate() {

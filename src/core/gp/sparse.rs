@@ -35,7 +35,7 @@ use super::kernel::{
     column_means, scale_inputs_into, se_ard_cross, se_ard_from_scaled_into,
     se_ard_gram_from_scaled_into,
 };
-use super::predict::{validate_data, validate_hyper};
+use super::predict::{PER_OUTPUT, validate_data, validate_hyper, validate_hypers};
 pub use super::report::{InducingOptimisation, SparseSummary};
 use super::train::{TrainedGp, TrainingOptions, parallel_map, train_gp};
 use super::{PredictiveGp, PredictiveOutput, SeArdHyper};
@@ -767,16 +767,7 @@ pub fn fitc_from_hyperparameters(
     threads: usize,
 ) -> Result<(PredictiveGp, Vec<(f64, f64)>), CoreError> {
     validate_data(inputs, targets)?;
-    if hypers.len() != targets.ncols() {
-        return Err(CoreError::DimensionMismatch {
-            what: "GP hyperparameter sets (one per output)",
-            expected: targets.ncols(),
-            got: hypers.len(),
-        });
-    }
-    for h in hypers {
-        validate_hyper(h, inputs.ncols())?;
-    }
+    validate_hypers(hypers, targets.ncols(), inputs.ncols(), PER_OUTPUT)?;
     if inducing.nrows() == 0 {
         return Err(CoreError::NotEnoughData {
             reason: "FITC needs at least one inducing input".into(),

@@ -24,7 +24,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use nalgebra::{DMatrix, DVector};
 
 use super::kernel::{column_means, scale_inputs_into, se_ard_gram_lower_from_scaled_into};
-use super::predict::{fit_output, validate_data, validate_hyper};
+use super::predict::{fit_output, validate_data, validate_hypers};
 use super::{PredictiveGp, SeArdHyper};
 use crate::core::CoreError;
 use crate::core::linalg::Cholesky;
@@ -614,16 +614,12 @@ pub fn train_gp(
     }
     let e_count = targets.ncols();
     if let Some(init) = init {
-        if init.len() != e_count {
-            return Err(CoreError::DimensionMismatch {
-                what: "initial GP hyperparameter sets (one per output)",
-                expected: e_count,
-                got: init.len(),
-            });
-        }
-        for h in init {
-            validate_hyper(h, inputs.ncols())?;
-        }
+        validate_hypers(
+            init,
+            e_count,
+            inputs.ncols(),
+            "initial GP hyperparameter sets (one per output)",
+        )?;
     }
     let results = parallel_map(e_count, options.threads, |e| {
         let y = targets.column(e).into_owned();
