@@ -63,13 +63,16 @@ impl LinearMap {
     }
 }
 
-/// Moments of y = W z + b at z ~ N(m, s) (shared with the linear policy).
+/// Moments of y = W z + b at z ~ N(m, s), after checking (m, s) against
+/// W's columns: [`GaussianBlock::moments`] of the linear map and of the
+/// linear policy.
 pub(crate) fn linear_moments(
     w: &DMatrix<f64>,
     b: &DVector<f64>,
     m: &DVector<f64>,
     s: &DMatrix<f64>,
-) -> Moments {
+) -> Result<Moments, CoreError> {
+    check_input(w.ncols(), m, s)?;
     let ws = w * s;
     let mut cov = &ws * w.transpose();
     // W s Wᵀ is symmetric in exact arithmetic; make it so in floating point.
@@ -81,20 +84,28 @@ pub(crate) fn linear_moments(
             cov[(c, r)] = v;
         }
     }
-    Moments {
+    Ok(Moments {
         mean: w * m + b,
         cov,
         io: w.transpose(),
-    }
+    })
 }
 
-/// Input Jacobians of the linear map: dM/dm = W, dS/ds = W ⊗ W.
-pub(crate) fn linear_input_jacobians(w: &DMatrix<f64>) -> InputJacobians {
+/// [`linear_moments`] and the input Jacobians of the linear map: dM/dm = W,
+/// dS/ds = W ⊗ W ([`GaussianBlock::moments_with_jacobians`] of the linear
+/// map and of the linear policy).
+pub(crate) fn linear_moments_with_jacobians(
+    w: &DMatrix<f64>,
+    b: &DVector<f64>,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+) -> Result<(Moments, InputJacobians), CoreError> {
+    let mo = linear_moments(w, b, m, s)?;
     let (e, a) = w.shape();
     let mut j = InputJacobians::zeros(a, e);
     j.dmean_dm.copy_from(w);
     j.dcov_ds = w.kronecker(w);
-    j
+    Ok((mo, j))
 }
 
 impl GaussianBlock for LinearMap {
@@ -105,16 +116,14 @@ impl GaussianBlock for LinearMap {
         self.w.nrows()
     }
     fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        check_input(self.w.ncols(), m, s)?;
-        Ok(linear_moments(&self.w, &self.b, m, s))
+        linear_moments(&self.w, &self.b, m, s)
     }
     fn moments_with_jacobians(
         &self,
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        let mo = self.moments(m, s)?;
-        Ok((mo, linear_input_jacobians(&self.w)))
+        linear_moments_with_jacobians(&self.w, &self.b, m, s)
     }
 }
 

@@ -23,9 +23,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use crate::core::CoreError;
-use crate::core::moments::linear::{linear_input_jacobians, linear_moments};
+use crate::core::moments::linear::{linear_moments, linear_moments_with_jacobians};
 use crate::core::moments::{
-    GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, check_input,
+    GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock,
 };
 
 /// u = W x + b with W (U × D) and b (U) as the tunable parameters.
@@ -118,16 +118,14 @@ impl GaussianBlock for LinearPolicy {
         self.w.nrows()
     }
     fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        check_input(self.w.ncols(), m, s)?;
-        Ok(linear_moments(&self.w, &self.b, m, s))
+        linear_moments(&self.w, &self.b, m, s)
     }
     fn moments_with_jacobians(
         &self,
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        let mo = self.moments(m, s)?;
-        Ok((mo, linear_input_jacobians(&self.w)))
+        linear_moments_with_jacobians(&self.w, &self.b, m, s)
     }
 }
 
