@@ -55,7 +55,7 @@ use super::dynamics::Dynamics;
 use super::moments::trig::TrigFeatures;
 use super::moments::{
     Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Pullback,
-    Tangents, check_directions, check_input,
+    Tangents, check_directions, check_input, identity_directions,
 };
 use adjoint::{Tape, Var};
 
@@ -222,15 +222,7 @@ impl Dv {
     /// Seeds (m, s) with identity directions: m gets directions 0..A, the
     /// entries of s directions A..A + A² (column-major), out of `n ≥ A + A²`.
     pub fn seed_input(m: &DVector<f64>, s: &DMatrix<f64>, n: usize) -> (Dv, Dv) {
-        let a = m.len();
-        let mut dm = DMatrix::zeros(a, n);
-        for i in 0..a {
-            dm[(i, i)] = 1.0;
-        }
-        let mut ds = DMatrix::zeros(a * a, n);
-        for i in 0..a * a {
-            ds[(i, a + i)] = 1.0;
-        }
+        let (dm, ds) = identity_directions(m.len(), n);
         (
             Dv::column(m, dm),
             Dv {
@@ -311,15 +303,7 @@ fn tangents_to_dv(mo: Moments, t: Tangents) -> (Dv, Dv, Dv) {
 
 /// Reads block Jacobians off tracked outputs seeded by [`Dv::seed_input`].
 fn input_jacobians(mean: &Dv, cov: &Dv, io: &Dv, a: usize) -> InputJacobians {
-    let a2 = a * a;
-    InputJacobians {
-        dmean_dm: mean.d.columns(0, a).into_owned(),
-        dmean_ds: mean.d.columns(a, a2).into_owned(),
-        dcov_dm: cov.d.columns(0, a).into_owned(),
-        dcov_ds: cov.d.columns(a, a2).into_owned(),
-        dio_dm: io.d.columns(0, a).into_owned(),
-        dio_ds: io.d.columns(a, a2).into_owned(),
-    }
+    InputJacobians::from_identity_directions(&mean.d, &cov.d, &io.d, a)
 }
 
 fn to_moments(mean: Dv, cov: Dv, io: Dv) -> Moments {

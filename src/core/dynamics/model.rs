@@ -42,6 +42,7 @@ use crate::core::moments::gp::{GpMoments, GpPullback, OutputVariance};
 use crate::core::moments::trig::TrigFeatures;
 use crate::core::moments::{
     Gaussian, GaussianBlock, InputJacobians, Moments, Tangents, check_directions, check_input,
+    identity_directions,
 };
 use crate::core::relations::diagnostics::{self, RelationDiagnostics};
 use crate::core::relations::relation::{LearnedFit, PairColumns, PairLaw, fit_learned};
@@ -962,35 +963,11 @@ impl GaussianBlock for DynamicsModel {
     ) -> Result<(Moments, InputJacobians), CoreError> {
         let n = self.n_in();
         check_input(n, m, s)?;
-        let p = n + n * n;
-        let mut dm = DMatrix::zeros(n, p);
-        for i in 0..n {
-            dm[(i, i)] = 1.0;
-        }
-        let mut ds = DMatrix::zeros(n * n, p);
-        for i in 0..n * n {
-            ds[(i, n + i)] = 1.0;
-        }
+        let (dm, ds) = identity_directions(n, n + n * n);
         let (mo, t) = self.moments_and_tangents(m, s, &dm, &ds, true)?;
-        let split = |x: &DMatrix<f64>| {
-            (
-                x.columns(0, n).into_owned(),
-                x.columns(n, n * n).into_owned(),
-            )
-        };
-        let (dmean_dm, dmean_ds) = split(&t.dmean);
-        let (dcov_dm, dcov_ds) = split(&t.dcov);
-        let (dio_dm, dio_ds) = split(&t.dio);
         Ok((
             mo,
-            InputJacobians {
-                dmean_dm,
-                dmean_ds,
-                dcov_dm,
-                dcov_ds,
-                dio_dm,
-                dio_ds,
-            },
+            InputJacobians::from_identity_directions(&t.dmean, &t.dcov, &t.dio, n),
         ))
     }
 

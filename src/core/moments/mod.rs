@@ -65,7 +65,41 @@ impl InputJacobians {
     }
 }
 
+/// Identity directions of an input (m, s) of dimension A among `k ≥ A + A²`
+/// directions: m's entries are directions 0..A (`dm`, A × k), vec s's
+/// entries (column-major) directions A..A + A² (`ds`, A² × k).
+pub fn identity_directions(a: usize, k: usize) -> (DMatrix<f64>, DMatrix<f64>) {
+    let mut dm = DMatrix::zeros(a, k);
+    for i in 0..a {
+        dm[(i, i)] = 1.0;
+    }
+    let mut ds = DMatrix::zeros(a * a, k);
+    for i in 0..a * a {
+        ds[(i, a + i)] = 1.0;
+    }
+    (dm, ds)
+}
+
 impl InputJacobians {
+    /// The Jacobians read off derivatives of the moments along
+    /// [`identity_directions`] (columns 0..A: d/dm, A..A + A²: d/ds).
+    pub fn from_identity_directions(
+        dmean: &DMatrix<f64>,
+        dcov: &DMatrix<f64>,
+        dio: &DMatrix<f64>,
+        a: usize,
+    ) -> Self {
+        let a2 = a * a;
+        Self {
+            dmean_dm: dmean.columns(0, a).into_owned(),
+            dmean_ds: dmean.columns(a, a2).into_owned(),
+            dcov_dm: dcov.columns(0, a).into_owned(),
+            dcov_ds: dcov.columns(a, a2).into_owned(),
+            dio_dm: dio.columns(0, a).into_owned(),
+            dio_ds: dio.columns(a, a2).into_owned(),
+        }
+    }
+
     /// Derivatives of the moments along k input directions: `dm` (A × k)
     /// and `ds` (A² × k, column j = vec of ds in direction j, column-major)
     /// give dM = J_m dm + J_s ds and likewise for S and C (the chain rule of
