@@ -403,6 +403,28 @@ fn push_through(
     (dmean, dcov, dio)
 }
 
+/// g ∘ f's input Jacobians from f's (`j1`) and g's (`j2`): [`push_through`]
+/// along m's directions, then along s's.
+fn push_input_jacobians(
+    j1: &InputJacobians,
+    c1: &DMatrix<f64>,
+    c2: &DMatrix<f64>,
+    j2: &InputJacobians,
+) -> InputJacobians {
+    let (dmean_dm, dcov_dm, dio_dm) =
+        push_through((&j1.dmean_dm, &j1.dcov_dm, &j1.dio_dm), c1, c2, j2);
+    let (dmean_ds, dcov_ds, dio_ds) =
+        push_through((&j1.dmean_ds, &j1.dcov_ds, &j1.dio_ds), c1, c2, j2);
+    InputJacobians {
+        dmean_dm,
+        dmean_ds,
+        dcov_dm,
+        dcov_ds,
+        dio_dm,
+        dio_ds,
+    }
+}
+
 /// d vec(C₁C₂) = (C₂ᵀ ⊗ I_A) d vec(C₁) + (I ⊗ C₁) d vec(C₂) in n directions
 /// (`dc1`: (A·E₁) × n, `dc2`: (E₁·E₂) × n).
 fn compose_io(
@@ -482,21 +504,8 @@ impl<F: GaussianBlock, G: GaussianBlock> GaussianBlock for Chain<F, G> {
         let (mut f, mut jf) = self.first.moments_with_jacobians(m, s)?;
         symmetrise(&mut f.cov, &mut [&mut jf.dcov_dm, &mut jf.dcov_ds]);
         let (g, jg) = self.second.moments_with_jacobians(&f.mean, &f.cov)?;
-        let (dmean_dm, dcov_dm, dio_dm) =
-            push_through((&jf.dmean_dm, &jf.dcov_dm, &jf.dio_dm), &f.io, &g.io, &jg);
-        let (dmean_ds, dcov_ds, dio_ds) =
-            push_through((&jf.dmean_ds, &jf.dcov_ds, &jf.dio_ds), &f.io, &g.io, &jg);
-        Ok((
-            Self::finish(&f, g),
-            InputJacobians {
-                dmean_dm,
-                dmean_ds,
-                dcov_dm,
-                dcov_ds,
-                dio_dm,
-                dio_ds,
-            },
-        ))
+        let j = push_input_jacobians(&jf, &f.io, &g.io, &jg);
+        Ok((Self::finish(&f, g), j))
     }
     /// The k directions pushed through f, then g (no full Jacobians of the
     /// composite in between): the same chain rule as above.
@@ -550,22 +559,12 @@ impl<F: ParametricBlock, G: GaussianBlock> ParametricBlock for Chain<F, G> {
             &mut [&mut jf.dcov_dm, &mut jf.dcov_ds, &mut pf.dcov_dp],
         );
         let (g, jg) = self.second.moments_with_jacobians(&f.mean, &f.cov)?;
-        let (dmean_dm, dcov_dm, dio_dm) =
-            push_through((&jf.dmean_dm, &jf.dcov_dm, &jf.dio_dm), &f.io, &g.io, &jg);
-        let (dmean_ds, dcov_ds, dio_ds) =
-            push_through((&jf.dmean_ds, &jf.dcov_ds, &jf.dio_ds), &f.io, &g.io, &jg);
+        let j = push_input_jacobians(&jf, &f.io, &g.io, &jg);
         let (dmean_dp, dcov_dp, dio_dp) =
             push_through((&pf.dmean_dp, &pf.dcov_dp, &pf.dio_dp), &f.io, &g.io, &jg);
         Ok((
             Self::finish(&f, g),
-            InputJacobians {
-                dmean_dm,
-                dmean_ds,
-                dcov_dm,
-                dcov_ds,
-                dio_dm,
-                dio_ds,
-            },
+            j,
             ParamJacobians {
                 dmean_dp,
                 dcov_dp,
