@@ -384,12 +384,7 @@ impl GaussianBlock for WithPassthrough {
     }
 
     fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        check_input(self.input_dim(), m, s)?;
-        let (a, b, c) = self.chain(
-            &Dv::column(m, DMatrix::zeros(m.len(), 0)),
-            &Dv::constant(s.clone(), 0),
-        )?;
-        Ok(to_moments(a, b, c))
+        tracked_moments(self.input_dim(), m, s, |tm, ts| self.chain(tm, ts))
     }
 
     fn moments_with_jacobians(
@@ -397,12 +392,7 @@ impl GaussianBlock for WithPassthrough {
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        let a = self.input_dim();
-        check_input(a, m, s)?;
-        let (dm, ds) = Dv::seed_input(m, s, a + a * a);
-        let (mean, cov, io) = self.chain(&dm, &ds)?;
-        let j = input_jacobians(&mean, &cov, &io, a);
-        Ok((to_moments(mean, cov, io), j))
+        tracked_jacobians(self.input_dim(), m, s, |tm, ts| self.chain(tm, ts))
     }
 
     fn moments_with_tangents(
@@ -413,10 +403,55 @@ impl GaussianBlock for WithPassthrough {
         ds: &DMatrix<f64>,
         _want_io: bool,
     ) -> Result<(Moments, Tangents), CoreError> {
-        let (tm, ts) = tracked_input(self.input_dim(), m, s, dm, ds)?;
-        let (mean, cov, io) = self.chain(&tm, &ts)?;
-        Ok(split_tracked(mean, cov, io))
+        tracked_tangents(self.input_dim(), m, s, dm, ds, |tm, ts| self.chain(tm, ts))
     }
+}
+
+/// A block computed by tracked arithmetic (`chain` maps the tracked input
+/// (m, s) to the tracked (M, S, C)): its moments alone, with no direction
+/// tracked, after checking (m, s) against the input dimension `a`.
+fn tracked_moments(
+    a: usize,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+    chain: impl FnOnce(&Dv, &Dv) -> Result<(Dv, Dv, Dv), CoreError>,
+) -> Result<Moments, CoreError> {
+    check_input(a, m, s)?;
+    let (mean, cov, io) = chain(
+        &Dv::column(m, DMatrix::zeros(m.len(), 0)),
+        &Dv::constant(s.clone(), 0),
+    )?;
+    Ok(to_moments(mean, cov, io))
+}
+
+/// [`tracked_moments`] with the input Jacobians: `chain` along the identity
+/// directions of (m, s).
+fn tracked_jacobians(
+    a: usize,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+    chain: impl FnOnce(&Dv, &Dv) -> Result<(Dv, Dv, Dv), CoreError>,
+) -> Result<(Moments, InputJacobians), CoreError> {
+    check_input(a, m, s)?;
+    let (dm, ds) = Dv::seed_input(m, s, a + a * a);
+    let (mean, cov, io) = chain(&dm, &ds)?;
+    let j = input_jacobians(&mean, &cov, &io, a);
+    Ok((to_moments(mean, cov, io), j))
+}
+
+/// [`tracked_moments`] with tangents: `chain` along the caller's
+/// directions (dm, ds).
+fn tracked_tangents(
+    a: usize,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+    dm: &DMatrix<f64>,
+    ds: &DMatrix<f64>,
+    chain: impl FnOnce(&Dv, &Dv) -> Result<(Dv, Dv, Dv), CoreError>,
+) -> Result<(Moments, Tangents), CoreError> {
+    let (tm, ts) = tracked_input(a, m, s, dm, ds)?;
+    let (mean, cov, io) = chain(&tm, &ts)?;
+    Ok(split_tracked(mean, cov, io))
 }
 
 /// The input (m, s) tracked along the caller's directions.
@@ -698,13 +733,7 @@ impl GaussianBlock for Controller {
     }
 
     fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        check_input(self.state_dim, m, s)?;
-        let (a, b, c) = self.chain(
-            &Dv::column(m, DMatrix::zeros(m.len(), 0)),
-            &Dv::constant(s.clone(), 0),
-            None,
-        )?;
-        Ok(to_moments(a, b, c))
+        tracked_moments(self.state_dim, m, s, |tm, ts| self.chain(tm, ts, None))
     }
 
     fn moments_with_jacobians(
@@ -712,12 +741,7 @@ impl GaussianBlock for Controller {
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        let a = self.state_dim;
-        check_input(a, m, s)?;
-        let (dm, ds) = Dv::seed_input(m, s, a + a * a);
-        let (mean, cov, io) = self.chain(&dm, &ds, None)?;
-        let j = input_jacobians(&mean, &cov, &io, a);
-        Ok((to_moments(mean, cov, io), j))
+        tracked_jacobians(self.state_dim, m, s, |tm, ts| self.chain(tm, ts, None))
     }
 
     fn moments_with_tangents(
@@ -728,9 +752,9 @@ impl GaussianBlock for Controller {
         ds: &DMatrix<f64>,
         _want_io: bool,
     ) -> Result<(Moments, Tangents), CoreError> {
-        let (tm, ts) = tracked_input(self.state_dim, m, s, dm, ds)?;
-        let (mean, cov, io) = self.chain(&tm, &ts, None)?;
-        Ok(split_tracked(mean, cov, io))
+        tracked_tangents(self.state_dim, m, s, dm, ds, |tm, ts| {
+            self.chain(tm, ts, None)
+        })
     }
 }
 
@@ -777,9 +801,9 @@ impl ParametricBlock for Controller {
         ds: &DMatrix<f64>,
         param_offset: usize,
     ) -> Result<(Moments, Tangents), CoreError> {
-        let (tm, ts) = tracked_input(self.state_dim, m, s, dm, ds)?;
-        let (mean, cov, io) = self.chain(&tm, &ts, Some(param_offset))?;
-        Ok(split_tracked(mean, cov, io))
+        tracked_tangents(self.state_dim, m, s, dm, ds, |tm, ts| {
+            self.chain(tm, ts, Some(param_offset))
+        })
     }
 }
 
