@@ -55,7 +55,7 @@ use super::dynamics::Dynamics;
 use super::moments::trig::TrigFeatures;
 use super::moments::{
     Gaussian, GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Pullback,
-    Tangents, check_directions, check_input,
+    Tangents, check_directions, check_input, identity_directions,
 };
 use adjoint::{Tape, Var};
 
@@ -222,15 +222,7 @@ impl Dv {
     /// Seeds (m, s) with identity directions: m gets directions 0..A, the
     /// entries of s directions A..A + A² (column-major), out of `n ≥ A + A²`.
     pub fn seed_input(m: &DVector<f64>, s: &DMatrix<f64>, n: usize) -> (Dv, Dv) {
-        let a = m.len();
-        let mut dm = DMatrix::zeros(a, n);
-        for i in 0..a {
-            dm[(i, i)] = 1.0;
-        }
-        let mut ds = DMatrix::zeros(a * a, n);
-        for i in 0..a * a {
-            ds[(i, a + i)] = 1.0;
-        }
+        let (dm, ds) = identity_directions(m.len(), n);
         (
             Dv::column(m, dm),
             Dv {
@@ -311,15 +303,7 @@ fn tangents_to_dv(mo: Moments, t: Tangents) -> (Dv, Dv, Dv) {
 
 /// Reads block Jacobians off tracked outputs seeded by [`Dv::seed_input`].
 fn input_jacobians(mean: &Dv, cov: &Dv, io: &Dv, a: usize) -> InputJacobians {
-    let a2 = a * a;
-    InputJacobians {
-        dmean_dm: mean.d.columns(0, a).into_owned(),
-        dmean_ds: mean.d.columns(a, a2).into_owned(),
-        dcov_dm: cov.d.columns(0, a).into_owned(),
-        dcov_ds: cov.d.columns(a, a2).into_owned(),
-        dio_dm: io.d.columns(0, a).into_owned(),
-        dio_ds: io.d.columns(a, a2).into_owned(),
-    }
+    InputJacobians::from_identity_directions(&mean.d, &cov.d, &io.d, a)
 }
 
 fn to_moments(mean: Dv, cov: Dv, io: Dv) -> Moments {
@@ -400,12 +384,7 @@ impl GaussianBlock for WithPassthrough {
     }
 
     fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        check_input(self.input_dim(), m, s)?;
-        let (a, b, c) = self.chain(
-            &Dv::column(m, DMatrix::zeros(m.len(), 0)),
-            &Dv::constant(s.clone(), 0),
-        )?;
-        Ok(to_moments(a, b, c))
+        tracked_moments(self.input_dim(), m, s, |tm, ts| self.chain(tm, ts))
     }
 
     fn moments_with_jacobians(
@@ -413,12 +392,7 @@ impl GaussianBlock for WithPassthrough {
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        let a = self.input_dim();
-        check_input(a, m, s)?;
-        let (dm, ds) = Dv::seed_input(m, s, a + a * a);
-        let (mean, cov, io) = self.chain(&dm, &ds)?;
-        let j = input_jacobians(&mean, &cov, &io, a);
-        Ok((to_moments(mean, cov, io), j))
+        tracked_jacobians(self.input_dim(), m, s, |tm, ts| self.chain(tm, ts))
     }
 
     fn moments_with_tangents(
@@ -429,10 +403,55 @@ impl GaussianBlock for WithPassthrough {
         ds: &DMatrix<f64>,
         _want_io: bool,
     ) -> Result<(Moments, Tangents), CoreError> {
-        let (tm, ts) = tracked_input(self.input_dim(), m, s, dm, ds)?;
-        let (mean, cov, io) = self.chain(&tm, &ts)?;
-        Ok(split_tracked(mean, cov, io))
+        tracked_tangents(self.input_dim(), m, s, dm, ds, |tm, ts| self.chain(tm, ts))
     }
+}
+
+/// A block computed by tracked arithmetic (`chain` maps the tracked input
+/// (m, s) to the tracked (M, S, C)): its moments alone, with no direction
+/// tracked, after checking (m, s) against the input dimension `a`.
+fn tracked_moments(
+    a: usize,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+    chain: impl FnOnce(&Dv, &Dv) -> Result<(Dv, Dv, Dv), CoreError>,
+) -> Result<Moments, CoreError> {
+    check_input(a, m, s)?;
+    let (mean, cov, io) = chain(
+        &Dv::column(m, DMatrix::zeros(m.len(), 0)),
+        &Dv::constant(s.clone(), 0),
+    )?;
+    Ok(to_moments(mean, cov, io))
+}
+
+/// [`tracked_moments`] with the input Jacobians: `chain` along the identity
+/// directions of (m, s).
+fn tracked_jacobians(
+    a: usize,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+    chain: impl FnOnce(&Dv, &Dv) -> Result<(Dv, Dv, Dv), CoreError>,
+) -> Result<(Moments, InputJacobians), CoreError> {
+    check_input(a, m, s)?;
+    let (dm, ds) = Dv::seed_input(m, s, a + a * a);
+    let (mean, cov, io) = chain(&dm, &ds)?;
+    let j = input_jacobians(&mean, &cov, &io, a);
+    Ok((to_moments(mean, cov, io), j))
+}
+
+/// [`tracked_moments`] with tangents: `chain` along the caller's
+/// directions (dm, ds).
+fn tracked_tangents(
+    a: usize,
+    m: &DVector<f64>,
+    s: &DMatrix<f64>,
+    dm: &DMatrix<f64>,
+    ds: &DMatrix<f64>,
+    chain: impl FnOnce(&Dv, &Dv) -> Result<(Dv, Dv, Dv), CoreError>,
+) -> Result<(Moments, Tangents), CoreError> {
+    let (tm, ts) = tracked_input(a, m, s, dm, ds)?;
+    let (mean, cov, io) = chain(&tm, &ts)?;
+    Ok(split_tracked(mean, cov, io))
 }
 
 /// The input (m, s) tracked along the caller's directions.
@@ -714,13 +733,7 @@ impl GaussianBlock for Controller {
     }
 
     fn moments(&self, m: &DVector<f64>, s: &DMatrix<f64>) -> Result<Moments, CoreError> {
-        check_input(self.state_dim, m, s)?;
-        let (a, b, c) = self.chain(
-            &Dv::column(m, DMatrix::zeros(m.len(), 0)),
-            &Dv::constant(s.clone(), 0),
-            None,
-        )?;
-        Ok(to_moments(a, b, c))
+        tracked_moments(self.state_dim, m, s, |tm, ts| self.chain(tm, ts, None))
     }
 
     fn moments_with_jacobians(
@@ -728,12 +741,7 @@ impl GaussianBlock for Controller {
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        let a = self.state_dim;
-        check_input(a, m, s)?;
-        let (dm, ds) = Dv::seed_input(m, s, a + a * a);
-        let (mean, cov, io) = self.chain(&dm, &ds, None)?;
-        let j = input_jacobians(&mean, &cov, &io, a);
-        Ok((to_moments(mean, cov, io), j))
+        tracked_jacobians(self.state_dim, m, s, |tm, ts| self.chain(tm, ts, None))
     }
 
     fn moments_with_tangents(
@@ -744,9 +752,9 @@ impl GaussianBlock for Controller {
         ds: &DMatrix<f64>,
         _want_io: bool,
     ) -> Result<(Moments, Tangents), CoreError> {
-        let (tm, ts) = tracked_input(self.state_dim, m, s, dm, ds)?;
-        let (mean, cov, io) = self.chain(&tm, &ts, None)?;
-        Ok(split_tracked(mean, cov, io))
+        tracked_tangents(self.state_dim, m, s, dm, ds, |tm, ts| {
+            self.chain(tm, ts, None)
+        })
     }
 }
 
@@ -793,9 +801,9 @@ impl ParametricBlock for Controller {
         ds: &DMatrix<f64>,
         param_offset: usize,
     ) -> Result<(Moments, Tangents), CoreError> {
-        let (tm, ts) = tracked_input(self.state_dim, m, s, dm, ds)?;
-        let (mean, cov, io) = self.chain(&tm, &ts, Some(param_offset))?;
-        Ok(split_tracked(mean, cov, io))
+        tracked_tangents(self.state_dim, m, s, dm, ds, |tm, ts| {
+            self.chain(tm, ts, Some(param_offset))
+        })
     }
 }
 

@@ -24,11 +24,11 @@ use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use nalgebra::{DMatrix, DVector};
 
 use super::kernel::{column_means, scale_inputs_into, se_ard_gram_lower_from_scaled_into};
-use super::predict::{fit_output, validate_data, validate_hyper};
+use super::predict::{fit_output, validate_data, validate_hypers};
 use super::{PredictiveGp, SeArdHyper};
 use crate::core::CoreError;
 use crate::core::linalg::Cholesky;
-use crate::core::optimize::{Options, Progress, minimize};
+use crate::core::optimize::{Options, Progress, StopReason, minimize};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
@@ -107,10 +107,9 @@ pub struct OutputReport {
     pub restarts: usize,
     /// Jitter added to K_y in the final predictive form (0 if none).
     pub jitter: f64,
-    /// Why optimisation ended: a [`crate::core::optimize::StopReason`]'s
-    /// name (`converged`, `line_search_budget`, `evaluation_budget`,
-    /// `line_search_failed`), or why it did not run.
-    pub termination: String,
+    /// Why optimisation ended, or why it did not run
+    /// ([`StopReason::ConstantTargets`], [`StopReason::NoIterations`]).
+    pub termination: StopReason,
 }
 
 /// A trained GP: predictive form plus one report per output.
@@ -470,9 +469,9 @@ fn train_output(
                 restarts: 0,
                 jitter: initial.jitter,
                 termination: if is_constant(y) {
-                    "constant targets: initial hyperparameters kept".into()
+                    StopReason::ConstantTargets
                 } else {
-                    "no iterations requested".into()
+                    StopReason::NoIterations
                 },
             },
         ));
@@ -539,7 +538,7 @@ fn train_output(
             evaluations: report.evaluations,
             restarts: report.restarts,
             jitter: 0.0,
-            termination: report.stop.as_str().to_string(),
+            termination: report.stop,
         },
     ))
 }
@@ -615,16 +614,12 @@ pub fn train_gp(
     }
     let e_count = targets.ncols();
     if let Some(init) = init {
-        if init.len() != e_count {
-            return Err(CoreError::DimensionMismatch {
-                what: "initial GP hyperparameter sets (one per output)",
-                expected: e_count,
-                got: init.len(),
-            });
-        }
-        for h in init {
-            validate_hyper(h, inputs.ncols())?;
-        }
+        validate_hypers(
+            init,
+            e_count,
+            inputs.ncols(),
+            "initial GP hyperparameter sets (one per output)",
+        )?;
     }
     let results = parallel_map(e_count, options.threads, |e| {
         let y = targets.column(e).into_owned();
@@ -818,6 +813,7 @@ mod tests {
             m.column(2)
         );
         assert_eq!(t.reports[1].iterations, 0);
+        assert_eq!(t.reports[1].termination, StopReason::ConstantTargets);
         // Parallel equals sequential.
         let seq = train_gp(
             &x,
