@@ -103,6 +103,16 @@ impl PolicyEvaluation {
         }
     }
 
+    /// The same evaluation with its particles' random numbers seeded by
+    /// `seed` (a study's runs each seed their own from the run's seed);
+    /// moment matching has none.
+    pub fn with_seed(self, seed: u64) -> Self {
+        match self {
+            Self::MomentMatching => Self::MomentMatching,
+            Self::Particles(o) => Self::Particles(ParticleOptions { seed, ..o }),
+        }
+    }
+
     /// PILCO's (the default).
     pub fn is_moment_matching(&self) -> bool {
         matches!(self, Self::MomentMatching)

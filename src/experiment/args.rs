@@ -79,16 +79,7 @@ impl ExperimentArgs {
                 ..ds
             }),
             fresh_starts: c.fresh_starts.unwrap_or(d.fresh_starts),
-            evaluation: match c.evaluation.as_deref() {
-                Some("particles") => ExperimentSpec::particle_evaluation(
-                    c.particles.map(|p| p as usize),
-                    c.seed.unwrap_or(d.seed),
-                ),
-                _ if c.particles.is_some() => {
-                    anyhow::bail!("--particles needs --evaluation particles")
-                }
-                _ => PolicyEvaluation::MomentMatching,
-            },
+            evaluation: c.evaluation.evaluation(c.seed.unwrap_or(d.seed))?,
             ..d
         };
         Ok(Self {
@@ -195,21 +186,46 @@ struct Cli {
     /// only; default: the system's scenario, else 1).
     #[arg(long)]
     fresh_starts: Option<usize>,
-    /// How J is evaluated while the policy is optimised: moment-matching
-    /// (PILCO, the default) or particles (J averaged over `--particles`
-    /// trajectories sampled through the model with fixed random numbers,
-    /// new ones each iteration; see `core::particles`).
-    #[arg(long, value_parser = ["moment-matching", "particles"])]
-    evaluation: Option<String>,
-    /// Particles of `--evaluation particles` (default 50).
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100_000))]
-    particles: Option<u64>,
+    #[command(flatten)]
+    evaluation: EvaluationArgs,
     /// Threads the run's numerics may use: GP outputs trained at once,
     /// policy starts (the warm start and the fresh ones) optimised at once,
     /// moment-matching pairs split (default: the cores). Results do not
     /// depend on it.
     #[arg(long, env = "PILCOD_THREADS")]
     threads: Option<usize>,
+}
+
+/// `--evaluation` and `--particles`, as `pilcod experiment` and `pilcod
+/// study` take them.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct EvaluationArgs {
+    /// How J is evaluated while the policy is optimised: moment-matching
+    /// (PILCO, the default) or particles (J averaged over `--particles`
+    /// trajectories sampled through the model with fixed random numbers,
+    /// new ones each iteration; see `core::particles`).
+    #[arg(long, value_parser = ["moment-matching", "particles"])]
+    pub evaluation: Option<String>,
+    /// Particles of `--evaluation particles` (default 50).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    pub particles: Option<u64>,
+}
+
+impl EvaluationArgs {
+    /// The evaluation asked for, its particles seeded by `seed`
+    /// ([`ExperimentSpec::particle_evaluation`]); moment matching when none
+    /// is. Fails on `--particles` without `--evaluation particles`.
+    pub fn evaluation(&self, seed: u64) -> anyhow::Result<PolicyEvaluation> {
+        Ok(match self.evaluation.as_deref() {
+            Some("particles") => {
+                ExperimentSpec::particle_evaluation(self.particles.map(|p| p as usize), seed)
+            }
+            _ if self.particles.is_some() => {
+                anyhow::bail!("--particles needs --evaluation particles")
+            }
+            _ => PolicyEvaluation::MomentMatching,
+        })
+    }
 }
 
 /// A relation by name (`--relation`): the core's own names.

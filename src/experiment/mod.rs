@@ -27,7 +27,7 @@ mod report;
 mod run;
 mod spec;
 
-pub use args::{ExperimentArgs, parse_method, parse_relation};
+pub use args::{EvaluationArgs, ExperimentArgs, parse_method, parse_relation};
 pub use plot::{plotted_state, write_plot};
 pub use problem::{
     MethodTrainer, SimPlant, controller, learning_cost, learning_problem,

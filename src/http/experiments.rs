@@ -68,26 +68,62 @@ pub enum EvaluationDto {
     },
 }
 
-/// How an experiment's loop scores its policies, as run.
+/// A learning loop's `evaluation` (experiments and studies): absent, the
+/// `default`; particles checked (1 to [`bounds::MAX_PARTICLES`]) and seeded
+/// by `seed` ([`ExperimentSpec::particle_evaluation`]).
+pub fn loop_evaluation(
+    dto: &Option<EvaluationDto>,
+    default: PolicyEvaluation,
+    seed: u64,
+) -> ApiResult<PolicyEvaluation> {
+    Ok(match dto {
+        None => default,
+        Some(EvaluationDto::MomentMatching {}) => PolicyEvaluation::MomentMatching,
+        Some(EvaluationDto::Particles { particles }) => {
+            if let Some(p) = *particles {
+                validate::at_least_one("evaluation.particles", p)?;
+                validate::limit("evaluation.particles", p, bounds::MAX_PARTICLES)?;
+            }
+            ExperimentSpec::particle_evaluation(*particles, seed)
+        }
+    })
+}
+
+/// How a loop scores its policies, as run.
 #[derive(Debug, Serialize, ToSchema)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum EvaluationShownDto {
     MomentMatching,
     Particles {
         particles: usize,
-        /// The first iteration's random numbers' seed (each iteration
-        /// derives its own from it).
-        seed: u64,
+        /// An experiment's: the first iteration's random numbers' seed
+        /// (each iteration derives its own from it). Absent for a study,
+        /// whose runs each seed theirs from the run's seed.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        #[schema(nullable = false)]
+        seed: Option<u64>,
     },
 }
 
-impl From<PolicyEvaluation> for EvaluationShownDto {
-    fn from(e: PolicyEvaluation) -> Self {
+impl EvaluationShownDto {
+    /// An experiment's evaluation, with its seed.
+    pub fn experiment(e: PolicyEvaluation) -> Self {
         match e {
             PolicyEvaluation::MomentMatching => Self::MomentMatching,
             PolicyEvaluation::Particles(o) => Self::Particles {
                 particles: o.particles,
-                seed: o.seed,
+                seed: Some(o.seed),
+            },
+        }
+    }
+
+    /// A study's evaluation, without a seed (each run has its own).
+    pub fn study(e: PolicyEvaluation) -> Self {
+        match e {
+            PolicyEvaluation::MomentMatching => Self::MomentMatching,
+            PolicyEvaluation::Particles(o) => Self::Particles {
+                particles: o.particles,
+                seed: None,
             },
         }
     }
@@ -246,7 +282,7 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         sparse: spec.sparse.map(SparseShownDto::from),
         fresh_starts: spec.fresh_starts,
         relation: RelationDto::from_core(&spec.relation),
-        evaluation: spec.evaluation.into(),
+        evaluation: EvaluationShownDto::experiment(spec.evaluation),
         warnings: last_warnings(e.report.as_ref()),
         dataset_id: e.dataset_id,
         report: e.report,
@@ -431,17 +467,7 @@ fn experiment_spec(body: &CreateExperiment, config: &Config) -> ApiResult<Experi
     let fresh_starts = body.fresh_starts.unwrap_or(d.fresh_starts);
     validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
     let seed = body.seed.unwrap_or(d.seed);
-    let evaluation = match &body.evaluation {
-        None => d.evaluation,
-        Some(EvaluationDto::MomentMatching {}) => PolicyEvaluation::MomentMatching,
-        Some(EvaluationDto::Particles { particles }) => {
-            if let Some(p) = *particles {
-                validate::at_least_one("evaluation.particles", p)?;
-                validate::limit("evaluation.particles", p, bounds::MAX_PARTICLES)?;
-            }
-            ExperimentSpec::particle_evaluation(*particles, seed)
-        }
-    };
+    let evaluation = loop_evaluation(&body.evaluation, d.evaluation, seed)?;
     Ok(ExperimentSpec {
         method,
         iterations,

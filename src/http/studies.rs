@@ -13,7 +13,10 @@ use uuid::Uuid;
 
 use super::AppState;
 use super::error::{ApiError, ApiResult, ErrorBody};
-use super::experiments::{LoopBudgetDto, budget, loop_relation, loop_sizes};
+use super::experiments::{
+    EvaluationDto, EvaluationShownDto, LoopBudgetDto, budget, loop_evaluation, loop_relation,
+    loop_sizes,
+};
 use super::extract::{ApiJson, ApiQuery, parse_id};
 use super::jobs::{JobDto, JobStatusDto, job_product, job_svg};
 use super::models::MethodDto;
@@ -98,6 +101,12 @@ pub struct CreateStudy {
     /// scenario (0, PILCO's warm start only, for `unicycle`; 3 for
     /// `cartpole`), else 1; at most 10).
     pub fresh_starts: Option<usize>,
+    /// How every run's loop scores its policies, as for experiments
+    /// (`pilcod study --evaluation`): `{"kind": "moment_matching"}` (the
+    /// default) or `{"kind": "particles", "particles": P}` (P from 1 to
+    /// 1000, default 50), each run's particles seeded by the run's seed.
+    #[schema(example = json!({"kind": "particles", "particles": 20}))]
+    pub evaluation: Option<EvaluationDto>,
 }
 
 /// An optimiser budget as used.
@@ -133,6 +142,9 @@ pub struct StudyDto {
     pub sparse: Option<SparseShownDto>,
     pub threads: usize,
     pub fresh_starts: usize,
+    /// How the runs score their policies (each run's particles seeded by
+    /// its seed).
+    pub evaluation: EvaluationShownDto,
     /// Runs in the study (the job's progress counts them).
     pub runs: usize,
     /// Figures available at `/v1/studies/{id}/figures/{name}` (once succeeded).
@@ -176,6 +188,7 @@ fn study_dto(s: Study) -> ApiResult<StudyDto> {
         sparse: spec.sparse.map(SparseShownDto::from),
         threads: spec.threads,
         fresh_starts: spec.fresh_starts,
+        evaluation: EvaluationShownDto::study(spec.evaluation),
         runs: spec.runs,
         figures: s.figures,
         created_at: s.created_at,
@@ -342,6 +355,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
     validate::limit("threads (the machine's cores)", threads, cores)?;
     let fresh_starts = body.fresh_starts.unwrap_or(d.fresh_starts);
     validate::limit("fresh_starts", fresh_starts, MAX_FRESH_STARTS)?;
+    let evaluation = loop_evaluation(&body.evaluation, d.evaluation, 0)?;
     let mut spec = StudySpec {
         system: body.system.clone(),
         methods,
@@ -360,6 +374,7 @@ fn study_spec(body: &CreateStudy, config: &Config) -> ApiResult<StudySpec> {
         fresh_starts,
         runs: 0,
         relations,
+        evaluation,
     };
     // The plan the job will run: the CLI's own checks, and the run count.
     let plan = StudyPlan::new(&spec, ".".into())

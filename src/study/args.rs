@@ -92,6 +92,11 @@ pub struct StudyArgs {
     /// start only; default: the system's scenario, else 1).
     #[arg(long)]
     pub fresh_starts: Option<usize>,
+    /// How each run's loop scores its policies (`--evaluation`,
+    /// `--particles`, as for `pilcod experiment`; each run's particles
+    /// seeded by the run's seed).
+    #[command(flatten)]
+    pub evaluation: crate::experiment::EvaluationArgs,
     /// Run nothing: summarise and plot the runs already finished in --out
     /// (e.g. while a study is still running, or one that was stopped).
     #[arg(long)]

@@ -11,6 +11,7 @@ use super::args::{StudyArgs, parse_method};
 use super::spec::StudySpec;
 use crate::core::gp::sparse::SparseOptions;
 use crate::core::optimize::{Budget, BudgetLimits};
+use crate::core::particles::PolicyEvaluation;
 use crate::core::pilco::LoopConfig;
 use crate::core::relations::{Kappa, Method, Relation};
 
@@ -30,6 +31,11 @@ pub struct RunSettings {
     /// Fresh policy starts per iteration (absent in older run files: 0).
     #[serde(default)]
     pub fresh_starts: usize,
+    /// How each run scores its policies, its particles' seed 0 here (each
+    /// run seeds its own, [`RunSpec::evaluation`]); absent (so run files
+    /// from before this option stay equal): moment matching.
+    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_moment_matching")]
+    pub evaluation: PolicyEvaluation,
 }
 
 /// One run of a study.
@@ -86,6 +92,12 @@ impl RunSpec {
         format!("{}-{}-seed{}.json", g.method, g.sigma_kappa, self.seed)
     }
 
+    /// The run's evaluation: the study's, its particles seeded by the
+    /// run's seed (as `pilcod experiment --seed S --evaluation particles`).
+    pub fn evaluation(&self) -> PolicyEvaluation {
+        self.settings.evaluation.with_seed(self.seed)
+    }
+
     pub fn loop_config(&self) -> LoopConfig {
         LoopConfig {
             iterations: self.settings.iterations,
@@ -93,6 +105,7 @@ impl RunSpec {
             horizon: self.settings.horizon,
             budget: self.settings.policy_budget.budget(),
             fresh_starts: self.settings.fresh_starts,
+            evaluation: self.evaluation(),
             ..LoopConfig::default()
         }
     }
@@ -154,6 +167,7 @@ impl StudyPlan {
             },
             sparse: spec.sparse,
             fresh_starts: spec.fresh_starts,
+            evaluation: spec.evaluation.with_seed(0),
         };
         let mut runs = Vec::new();
         let mut seen = std::collections::HashSet::new();

@@ -36,7 +36,7 @@ pub fn experiment_spec(spec: &RunSpec) -> ExperimentSpec {
         relation: spec.relation.clone(),
         sparse: spec.settings.sparse,
         fresh_starts: spec.settings.fresh_starts,
-        evaluation: crate::core::particles::PolicyEvaluation::MomentMatching,
+        evaluation: spec.evaluation(),
     }
 }
 

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::args::StudyArgs;
 use crate::core::gp::sparse::SparseOptions;
+use crate::core::particles::PolicyEvaluation;
 use crate::core::relations::{Kappa, Relation};
 
 /// A study's settings with every option resolved (defaults included): the
@@ -48,6 +49,11 @@ pub struct StudySpec {
     /// this option: eq. 8's trapezoid).
     #[serde(default = "default_relations")]
     pub relations: Vec<Relation>,
+    /// How each run scores its policies; a particle evaluation's seed is
+    /// 0 here, each run seeding its own from the run's seed (specs from
+    /// before this option: moment matching).
+    #[serde(default)]
+    pub evaluation: PolicyEvaluation,
 }
 
 fn default_relations() -> Vec<Relation> {
@@ -61,7 +67,8 @@ impl StudySpec {
     /// 10 iterations, learned Σ_κ, eq. 8's trapezoid, the system's horizon,
     /// 1 random rollout, 50 line searches / 100 evaluations per policy
     /// optimisation and 100 / 200 per GP training, sparse models with
-    /// [`SparseOptions::default`], 1 fresh start, the machine's cores.
+    /// [`SparseOptions::default`], 1 fresh start, moment matching, the
+    /// machine's cores.
     /// Fails on an unknown system.
     pub fn defaults(system: &str) -> anyhow::Result<Self> {
         let sc = crate::sim::by_name(system, crate::sim::Variant::Paper)
@@ -87,6 +94,7 @@ impl StudySpec {
             fresh_starts: sc.fresh_starts.unwrap_or(1),
             runs: 0,
             relations: default_relations(),
+            evaluation: PolicyEvaluation::MomentMatching,
         })
     }
 
@@ -117,6 +125,7 @@ impl StudySpec {
             }),
             threads: args.threads.unwrap_or(d.threads),
             fresh_starts: args.fresh_starts.unwrap_or(d.fresh_starts),
+            evaluation: args.evaluation.evaluation(0)?,
             ..d
         })
     }

@@ -33,6 +33,7 @@ fn args(out: &Path, methods: &str, sigma: &str) -> StudyArgs {
         no_sparse: false,
         fresh_starts: Some(1),
         summary_only: false,
+        evaluation: Default::default(),
     }
 }
 
@@ -347,4 +348,64 @@ fn the_command_line_adds_no_defaults_of_its_own() {
         );
     }
     assert!(StudySpec::defaults("acrobot").is_err());
+}
+
+// `--evaluation particles` reaches every run, each seeding its particles
+// from its own seed as `pilcod experiment --seed S --evaluation particles`
+// does (reference: `ExperimentArgs::parse_cli`); moment matching stays out
+// of the run files' settings (older files stay equal) and an older spec
+// without the field reads as moment matching.
+#[test]
+fn the_particle_evaluation_reaches_every_run_with_its_seed() {
+    use crate::core::particles::PolicyEvaluation;
+    use crate::experiment::ExperimentArgs;
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = args(dir.path(), "standard,integral", "learned");
+    a.evaluation.evaluation = Some("particles".into());
+    a.evaluation.particles = Some(7);
+    let plan = StudyPlan::from_args(&a).unwrap();
+    assert_eq!(plan.runs.len(), 4);
+    for run in &plan.runs {
+        let seed = run.seed.to_string();
+        let cli = ExperimentArgs::parse_cli(&[
+            "pendulum",
+            "--seed",
+            &seed,
+            "--evaluation",
+            "particles",
+            "--particles",
+            "7",
+        ])
+        .unwrap();
+        assert_eq!(run.evaluation(), cli.spec.evaluation, "seed {seed}");
+        assert_eq!(run.loop_config().evaluation, cli.spec.evaluation);
+        assert_eq!(
+            problem::experiment_spec(run).evaluation,
+            cli.spec.evaluation
+        );
+    }
+    assert_ne!(plan.runs[0].evaluation(), plan.runs[2].evaluation());
+    let settings = serde_json::to_value(&plan.settings).unwrap();
+    assert_eq!(settings["evaluation"]["kind"], "particles", "{settings}");
+
+    let mm = StudyPlan::from_args(&args(dir.path(), "standard", "learned")).unwrap();
+    assert_eq!(
+        mm.runs[0].loop_config().evaluation,
+        PolicyEvaluation::MomentMatching
+    );
+    let settings = serde_json::to_value(&mm.settings).unwrap();
+    assert!(settings.get("evaluation").is_none(), "{settings}");
+
+    let mut old = serde_json::to_value(StudySpec::from_args(&a).unwrap()).unwrap();
+    old.as_object_mut().unwrap().remove("evaluation");
+    let old: StudySpec = serde_json::from_value(old).unwrap();
+    assert_eq!(old.evaluation, PolicyEvaluation::MomentMatching);
+
+    a.evaluation.evaluation = None;
+    let e = StudyPlan::from_args(&a).unwrap_err().to_string();
+    assert!(
+        e.contains("--particles needs --evaluation particles"),
+        "{e}"
+    );
 }

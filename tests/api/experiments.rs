@@ -697,11 +697,14 @@ async fn the_particle_evaluation_reaches_the_loop() {
     app.shutdown().await;
 }
 
-/// Bad `evaluation` values: a 4xx naming the field, nothing stored.
+/// Bad `evaluation` values, for experiments and studies (one check,
+/// `http::experiments::loop_evaluation`): a 4xx naming the field, nothing
+/// stored.
 #[tokio::test]
 async fn evaluation_bad_input() {
     let app = spawn_app_with(|c| c.workers = Some(0)).await;
-    let base = json!({"system": "pendulum", "method": "integral", "iterations": 1});
+    let experiment = json!({"system": "pendulum", "method": "integral", "iterations": 1});
+    let study = json!({"system": "pendulum", "methods": ["integral"], "seeds": 1, "iterations": 1});
     for (evaluation, mentions) in [
         (
             json!({"kind": "particles", "particles": 0}),
@@ -721,16 +724,22 @@ async fn evaluation_bad_input() {
         ),
         (json!("particles"), "evaluation"),
     ] {
-        let mut body = base.clone();
-        body["evaluation"] = evaluation;
-        let (s, b) = app.post("/v1/experiments", &body).await;
-        assert!((400..500).contains(&s), "{body} → {s} {b}");
-        assert!(
-            b["error"]["message"].as_str().unwrap().contains(mentions),
-            "{body} → {b}"
-        );
+        for (path, base) in [("/v1/experiments", &experiment), ("/v1/studies", &study)] {
+            let mut body = base.clone();
+            body["evaluation"] = evaluation.clone();
+            let (s, b) = app.post(path, &body).await;
+            assert!((400..500).contains(&s), "{path} {body} → {s} {b}");
+            assert!(
+                b["error"]["message"].as_str().unwrap().contains(mentions),
+                "{path} {body} → {b}"
+            );
+        }
     }
     let (_, jobs) = app.get("/v1/jobs").await;
     assert_eq!(jobs["items"].as_array().unwrap().len(), 0, "{jobs}");
+    for path in ["/v1/experiments", "/v1/studies"] {
+        let (_, list) = app.get(path).await;
+        assert_eq!(list["items"].as_array().unwrap().len(), 0, "{path}: {list}");
+    }
     app.shutdown().await;
 }

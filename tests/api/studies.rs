@@ -146,6 +146,60 @@ async fn pendulum_study_end_to_end() {
     app.shutdown().await;
 }
 
+/// `evaluation` reaches a study's runs: the same tiny study (the standard
+/// method, 2 seeds, the warm start only) with 4 particles and with moment
+/// matching; the particle study shows and stores the option (its summary's
+/// settings hold it with seed 0, each run seeding its own:
+/// `study::tests::the_particle_evaluation_reaches_every_run_with_its_seed`),
+/// both succeed, and their learned policies' actual cost-to-go differs.
+#[tokio::test]
+async fn a_particle_study_scores_its_runs_by_particles() {
+    let app = spawn_app().await;
+    let mut actual = Vec::new();
+    for (evaluation, shown) in [
+        (
+            json!({"kind": "particles", "particles": 4}),
+            json!({"kind": "particles", "particles": 4}),
+        ),
+        (json!(null), json!({"kind": "moment_matching"})),
+    ] {
+        let mut body = tiny(json!({"methods": ["standard"], "fresh_starts": 0}));
+        if !evaluation.is_null() {
+            body["evaluation"] = evaluation;
+        }
+        let (s, acc) = app.post("/v1/studies", &body).await;
+        assert_eq!(s, 202, "{acc}");
+        assert_eq!(acc["study"]["evaluation"], shown, "{acc}");
+        let id = acc["study"]["id"].as_str().unwrap().to_string();
+        let job = acc["job"]["id"].as_str().unwrap().to_string();
+        let done = app.wait_job(&job, Duration::from_secs(300)).await;
+        assert_eq!(done["status"], "succeeded", "{done}");
+        let (_, st) = app.get(&format!("/v1/studies/{id}")).await;
+        assert_eq!(st["evaluation"], shown, "{st}");
+        let (s, sum) = app.get(&format!("/v1/studies/{id}/summary")).await;
+        assert_eq!(s, 200, "{sum}");
+        if shown["kind"] == "particles" {
+            assert_eq!(
+                sum["settings"]["evaluation"],
+                json!({"kind": "particles", "particles": 4, "seed": 0,
+                       "observation_noise": true}),
+                "{sum}"
+            );
+        } else {
+            assert!(sum["settings"].get("evaluation").is_none(), "{sum}");
+        }
+        let it = &sum["groups"][0]["iterations"][0];
+        assert_eq!(it["runs"], 2, "{sum}");
+        actual.push(it["actual_median"].as_f64().expect("actual_median"));
+    }
+    assert!(actual.iter().all(|a| a.is_finite()), "{actual:?}");
+    assert_ne!(
+        actual[0], actual[1],
+        "particles and moment matching learned policies of the same cost"
+    );
+    app.shutdown().await;
+}
+
 /// A bare study request (`{system}`) stores what `pilcod study SYSTEM`
 /// runs (`StudySpec::defaults`, the reference the command line is tested
 /// against in `study::tests`): the system's scenario, its sparse settings
