@@ -1097,6 +1097,30 @@ impl<'a> Propagator<'a> {
         Ok(j)
     }
 
+    /// Where both gradient routes start: the cost (an error without one),
+    /// x_0 checked, and the trajectory holding x_0 and its cost's moments
+    /// (room for `horizon` steps).
+    fn value_start(
+        &self,
+        x0: &Gaussian,
+        horizon: usize,
+    ) -> Result<(&'a dyn GaussianBlock, Trajectory), CoreError> {
+        let cost = self
+            .cost
+            .ok_or_else(|| CoreError::InvalidSpec("the value needs a cost".into()))?;
+        self.check_state(x0)?;
+        let mut traj = Trajectory {
+            states: vec![x0.clone()],
+            actions: Vec::with_capacity(horizon),
+            cost_mean: Vec::with_capacity(horizon + 1),
+            cost_var: Vec::with_capacity(horizon + 1),
+        };
+        let c0 = cost.moments(&x0.mean, &x0.cov)?;
+        traj.cost_mean.push(c0.mean[0]);
+        traj.cost_var.push(c0.cov[(0, 0)]);
+        Ok((cost, traj))
+    }
+
     /// J(ψ) and its exact gradient dJ/dψ (MATH.md §6) by the adjoint
     /// (reverse-mode) pass: forward, each step is recorded on a [`Tape`]
     /// with its blocks' own Jacobians; backward, from λ_H = 0,
@@ -1112,21 +1136,9 @@ impl<'a> Propagator<'a> {
         x0: &Gaussian,
         horizon: usize,
     ) -> Result<ValueGradient, CoreError> {
-        let cost = self
-            .cost
-            .ok_or_else(|| CoreError::InvalidSpec("the value needs a cost".into()))?;
-        self.check_state(x0)?;
+        let (cost, mut traj) = self.value_start(x0, horizon)?;
         let d = self.state_dim();
         let p = self.policy.n_params();
-        let mut traj = Trajectory {
-            states: vec![x0.clone()],
-            actions: Vec::with_capacity(horizon),
-            cost_mean: Vec::with_capacity(horizon + 1),
-            cost_var: Vec::with_capacity(horizon + 1),
-        };
-        let c0 = cost.moments(&x0.mean, &x0.cov)?;
-        traj.cost_mean.push(c0.mean[0]);
-        traj.cost_var.push(c0.cov[(0, 0)]);
         let mut value = 0.0;
         let mut steps = Vec::with_capacity(horizon);
         let mut x = x0.clone();
@@ -1230,23 +1242,11 @@ impl<'a> Propagator<'a> {
         x0: &Gaussian,
         horizon: usize,
     ) -> Result<ValueGradient, CoreError> {
-        let cost = self
-            .cost
-            .ok_or_else(|| CoreError::InvalidSpec("the value needs a cost".into()))?;
-        self.check_state(x0)?;
+        let (cost, mut traj) = self.value_start(x0, horizon)?;
         let d = self.state_dim();
         let p = self.policy.n_params();
         let mut mu = Dv::column(&x0.mean, DMatrix::zeros(d, p));
         let mut sigma = Dv::constant(x0.cov.clone(), p);
-        let mut traj = Trajectory {
-            states: vec![x0.clone()],
-            actions: Vec::with_capacity(horizon),
-            cost_mean: Vec::with_capacity(horizon + 1),
-            cost_var: Vec::with_capacity(horizon + 1),
-        };
-        let c0 = cost.moments(&x0.mean, &x0.cov)?;
-        traj.cost_mean.push(c0.mean[0]);
-        traj.cost_var.push(c0.cov[(0, 0)]);
         let mut value = 0.0;
         let mut gradient = DVector::zeros(p);
         for _ in 0..horizon {

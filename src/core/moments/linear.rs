@@ -11,6 +11,29 @@ use nalgebra::{DMatrix, DVector};
 use super::{GaussianBlock, InputJacobians, Moments, check_input};
 use crate::core::CoreError;
 
+/// The checks of an affine (W, b), the linear map's and the linear
+/// policy's: b has W's row count (else [`CoreError::DimensionMismatch`]
+/// naming `offset`), every entry finite (else [`CoreError::NonFinite`]
+/// naming `values`).
+pub fn check_affine(
+    w: &DMatrix<f64>,
+    b: &DVector<f64>,
+    offset: &'static str,
+    values: &'static str,
+) -> Result<(), CoreError> {
+    if b.len() != w.nrows() {
+        return Err(CoreError::DimensionMismatch {
+            what: offset,
+            expected: w.nrows(),
+            got: b.len(),
+        });
+    }
+    if w.iter().chain(b.iter()).any(|v| !v.is_finite()) {
+        return Err(CoreError::NonFinite { what: values });
+    }
+    Ok(())
+}
+
 /// y = W z + b with fixed W (E × A) and b (E).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinearMap {
@@ -21,16 +44,7 @@ pub struct LinearMap {
 impl LinearMap {
     /// The map z ↦ W z + b; b must have W's row count, entries finite.
     pub fn new(w: DMatrix<f64>, b: DVector<f64>) -> Result<Self, CoreError> {
-        if b.len() != w.nrows() {
-            return Err(CoreError::DimensionMismatch {
-                what: "linear map offset",
-                expected: w.nrows(),
-                got: b.len(),
-            });
-        }
-        if w.iter().chain(b.iter()).any(|v| !v.is_finite()) {
-            return Err(CoreError::NonFinite { what: "linear map" });
-        }
+        check_affine(&w, &b, "linear map offset", "linear map")?;
         Ok(Self { w, b })
     }
 

@@ -23,7 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use crate::core::CoreError;
-use crate::core::moments::linear::{linear_moments, linear_moments_with_jacobians};
+use crate::core::moments::linear::{check_affine, linear_moments, linear_moments_with_jacobians};
 use crate::core::moments::{
     GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock,
 };
@@ -38,18 +38,7 @@ pub struct LinearPolicy {
 impl LinearPolicy {
     /// A policy with the given W (U × D) and b (U), entries finite.
     pub fn new(w: DMatrix<f64>, b: DVector<f64>) -> Result<Self, CoreError> {
-        if b.len() != w.nrows() {
-            return Err(CoreError::DimensionMismatch {
-                what: "linear policy offset",
-                expected: w.nrows(),
-                got: b.len(),
-            });
-        }
-        if w.iter().chain(b.iter()).any(|v| !v.is_finite()) {
-            return Err(CoreError::NonFinite {
-                what: "linear policy parameters",
-            });
-        }
+        check_affine(&w, &b, "linear policy offset", "linear policy parameters")?;
         Ok(Self { w, b })
     }
 
