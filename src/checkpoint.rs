@@ -96,6 +96,44 @@ pub fn save<I: Serialize, E: Serialize>(
     write_atomic(path, to_json(identity, elapsed_s, extra, state)?.as_bytes())
 }
 
+/// [`save`] into a folder that other writers may prune: a study's runs
+/// share `checkpoints/`, and a finishing run job removes it once empty
+/// (`jobs::studies::remove_checkpoint`), which can fall between another
+/// run's `create_dir_all` and its write. So the folder is made again before
+/// each attempt and a write that finds it gone is retried (up to 8 times;
+/// once the temporary file stands in the folder it is not empty, so it
+/// stays).
+pub fn save_in_shared_folder<I: Serialize, E: Serialize>(
+    path: &Path,
+    identity: &I,
+    elapsed_s: f64,
+    extra: &E,
+    state: &LoopCheckpoint,
+) -> anyhow::Result<()> {
+    write_in_shared_folder(path, to_json(identity, elapsed_s, extra, state)?.as_bytes())
+}
+
+/// [`write_atomic`], the folder made again before each attempt and the
+/// write retried if the folder vanished ([`save_in_shared_folder`]).
+pub fn write_in_shared_folder(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let mut attempt = 0;
+    loop {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        match write_atomic(path, bytes) {
+            Err(e) if attempt < 8 && folder_vanished(&e) => attempt += 1,
+            other => return other,
+        }
+    }
+}
+
+/// Whether a failed write found its folder gone (an `io::Error` NotFound).
+fn folder_vanished(e: &anyhow::Error) -> bool {
+    e.chain()
+        .filter_map(|c| c.downcast_ref::<std::io::Error>())
+        .any(|io| io.kind() == std::io::ErrorKind::NotFound)
+}
+
 /// Reads a checkpoint file if there is one; an error if it cannot be read
 /// or belongs to another run (`identity` differs): remove it or use another
 /// path.
@@ -136,4 +174,50 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     }
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Runs `writer` as two study runs that share `checkpoints/`: each
+    /// writes its checkpoint, reads it back, then removes it and the folders
+    /// once empty, as a finishing run job does
+    /// (`jobs::studies::remove_checkpoint`). The first error, if any.
+    fn two_runs_pruning(writer: fn(&Path, &[u8]) -> anyhow::Result<()>) -> Option<String> {
+        let root = tempfile::tempdir().unwrap();
+        let dir = root.path().join("study").join("checkpoints");
+        let run = |name: &'static str| {
+            let dir = dir.clone();
+            move || -> Option<String> {
+                let path = dir.join(name);
+                for i in 0..300 {
+                    if let Err(e) = writer(&path, i.to_string().as_bytes()) {
+                        return Some(format!("{e:#}"));
+                    }
+                    assert_eq!(std::fs::read_to_string(&path).unwrap(), i.to_string());
+                    std::fs::remove_file(&path).unwrap();
+                    let _ = std::fs::remove_dir(&dir);
+                    let _ = std::fs::remove_dir(dir.parent().unwrap());
+                }
+                None
+            }
+        };
+        let a = std::thread::spawn(run("a.json"));
+        let b = std::thread::spawn(run("b.json"));
+        let (a, b) = (a.join().unwrap(), b.join().unwrap());
+        a.or(b)
+    }
+
+    /// Every write succeeds although the shared folder keeps vanishing
+    /// under it (the race that failed a run of `tests/api/studies.rs`'s
+    /// end-to-end study: "creating …/checkpoints/.standard-none-seed2.json.tmp…:
+    /// No such file or directory"). Five trials: the pattern before it
+    /// (the folder made, then `write_atomic`) failed 2 of 5 here.
+    #[test]
+    fn writes_survive_a_folder_pruned_by_other_runs() {
+        for _ in 0..5 {
+            assert_eq!(two_runs_pruning(write_in_shared_folder), None);
+        }
+    }
 }

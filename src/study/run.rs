@@ -429,7 +429,7 @@ fn run_one(
         let mut save = |c: &crate::core::pilco::LoopCheckpoint| -> Result<(), CoreError> {
             let t = timings.lock().map(|t| t.clone()).unwrap_or_default();
             let elapsed = earlier_s + start.elapsed().as_secs_f64();
-            crate::checkpoint::save(checkpoint, &identity, elapsed, &t, c)
+            crate::checkpoint::save_in_shared_folder(checkpoint, &identity, elapsed, &t, c)
                 .map_err(|e| CoreError::Checkpoint(format!("{e:#}")))
         };
         resume_learning_loop(
