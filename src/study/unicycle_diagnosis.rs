@@ -45,8 +45,11 @@
 //! - particles through the same GPs, each step's next state drawn from
 //!   the GP's point prediction, the policy seeing it through the learned
 //!   measurement noise (PILCO's generative model without the Gaussian
-//!   approximation of the whole state distribution), and, as a pessimistic
-//!   bound, with the learned noise added to the state at every step;
+//!   approximation of the whole state distribution); the same particles
+//!   with the policy seeing the latent state itself ("sees x": moment
+//!   matching's assumption, as in PILCO's master `propagate.m`, whose
+//!   noise term is commented out); and, as a pessimistic bound, with the
+//!   learned noise added to the state at every step;
 //! - particles through the GP means only (only x_0's spread and no model
 //!   uncertainty: whether the model's mean dynamics under the policy are
 //!   stable);
@@ -55,6 +58,10 @@
 //! and, along the iteration's own rollout, the one-step z-scores of every
 //! state under the model (the model's calibration where the plant went,
 //! split into the steps before the last three and the last three).
+//! `DIAG_ONE_STEP=N` adds a Monte Carlo check of moment matching itself
+//! along its own trajectory: N draws from N(m_t, S_t) pushed one step
+//! through the GPs' latent posterior (the policy seeing x_t), their std of
+//! x_{t+1} beside S_{t+1}'s, at t = 0, 2, 5, 10, 20, 40.
 //!
 //! ```text
 //! DIAG_CHECKPOINT=run.ck DIAG_ITERATIONS=10,20,34 DIAG_PARTICLES=200 DIAG_ROLLOUTS=200 \
@@ -622,7 +629,7 @@ fn from_a_checkpoint() {
         report.iterations.len()
     );
     println!(
-        "  it    n   T | J run  J mm | max P(fall) mm | fell: GP latent  GP noisy  GP means  plant \
+        "  it    n   T | J run  J mm | max P(fall) mm | fell: GP latent  sees x  GP noisy  GP means  plant \
          | J: GP latent  plant | one-step |z|≤2 before, max |z| last 3 (state)"
     );
     for k in chosen {
@@ -662,6 +669,10 @@ fn from_a_checkpoint() {
             .collect();
         assert_eq!(noise.len(), d, "one GP per state (the standard model)");
         let (mut fell_gp, mut fell_obs, mut fell_mean, mut j_gp) = (0, 0, 0, 0.0);
+        // The same particles with the policy seeing the latent state itself
+        // (no measurement noise on its input), as moment matching assumes.
+        let exact = vec![0.0; d];
+        let mut fell_exact = 0;
         let mut paths = Vec::with_capacity(particles);
         for _ in 0..particles {
             let x = draw(&mut rng);
@@ -670,11 +681,72 @@ fn from_a_checkpoint() {
             fell_gp += usize::from(f.is_some());
             j_gp += j;
             paths.push(path);
+            let (f, _, _) = particle(
+                &model,
+                &policy,
+                cost,
+                x.clone(),
+                h,
+                Draw::Latent(&exact, &mut rng),
+            );
+            fell_exact += usize::from(f.is_some());
             let observed = Draw::Observed(&mut rng);
             let (f, _, _) = particle(&model, &policy, cost, x.clone(), h, observed);
             fell_obs += usize::from(f.is_some());
             let (f, _, _) = particle(&model, &policy, cost, x, h, Draw::Means);
             fell_mean += usize::from(f.is_some());
+        }
+        // Moment matching checked one step at a time along its own
+        // trajectory: x_t ~ N(m_t, S_t) sampled, pushed one step through
+        // the GP's latent posterior with the policy seeing x_t (what moment
+        // matching computes exactly), the sample std of x_{t+1} against
+        // S_{t+1}'s (Monte Carlo reference; ±std/sqrt(2N) sampling error).
+        let mc = env_usize("DIAG_ONE_STEP", 0);
+        if mc > 0 {
+            let mut rng1 = ChaCha8Rng::seed_from_u64(3_000 + k as u64);
+            let shown = [ROLL, PITCH, ROLL_RATE, PITCH_RATE, YAW_RATE, TURNTABLE_RATE];
+            println!(
+                "iteration {k}: one step from moment matching's N(m_t, S_t), {mc} samples: std of x_(t+1), mm | mc"
+            );
+            for t in [0usize, 2, 5, 10, 20, 40].into_iter().filter(|&t| t < h) {
+                let g = &pred.states[t];
+                let mut c = g.cov.clone();
+                for i in 0..d {
+                    c[(i, i)] += 1e-12;
+                }
+                let l = c.cholesky().unwrap().l();
+                let next: Vec<nalgebra::DVector<f64>> = (0..mc)
+                    .map(|_| {
+                        let z =
+                            nalgebra::DVector::from_fn(d, |_, _| StandardNormal.sample(&mut rng1));
+                        // One latent step without the fall rule (a draw
+                        // may already lie beyond π/2).
+                        let x = &g.mean + &l * z;
+                        let u = policy.moments(&x, &DMatrix::zeros(d, d)).unwrap().mean;
+                        let p = model.predict_point(x.as_slice(), u.as_slice()).unwrap();
+                        let e =
+                            nalgebra::DVector::from_fn(d, |_, _| StandardNormal.sample(&mut rng1));
+                        // The standard model's point prediction is diagonal.
+                        let sd = p.cov.diagonal().map(|v| v.max(0.0).sqrt());
+                        &p.mean + sd.component_mul(&e)
+                    })
+                    .collect();
+                let mut line = format!("  t = {t:2}:");
+                for &i in &shown {
+                    let n = next.len() as f64;
+                    let m = next.iter().map(|x| x[i]).sum::<f64>() / n;
+                    let sd =
+                        (next.iter().map(|x| (x[i] - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+                    let gm = &pred.states[t + 1];
+                    line += &format!(
+                        "  {} {:.3} | {:.3}",
+                        names[i],
+                        gm.cov[(i, i)].max(0.0).sqrt(),
+                        sd
+                    );
+                }
+                println!("{line}");
+            }
         }
         steps_table.push((k, pred.states.clone(), paths));
         let mut plant = SimPlant::new(
@@ -712,12 +784,13 @@ fn from_a_checkpoint() {
         }
         let share = |a: usize, b: usize| a as f64 / b.max(1) as f64;
         println!(
-            "  {k:2} {n:4} {:3} | {:5.1} {:5.1} | {p_fall:14.2} | {:15.2} {:9.2} {:9.2} {:6.2} \
+            "  {k:2} {n:4} {:3} | {:5.1} {:5.1} | {p_fall:14.2} | {:15.2} {:7.2} {:9.2} {:9.2} {:6.2} \
              | {:12.1} {:6.1} | {:.2}, {zlast:.1} ({zname}); {:.0} s",
             it.actual.steps(),
             it.predicted_cost_to_go,
             j_mm,
             share(fell_gp, particles),
+            share(fell_exact, particles),
             share(fell_obs, particles),
             share(fell_mean, particles),
             share(fell_plant, rollouts),
