@@ -119,8 +119,12 @@ pub fn write_in_shared_folder(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut attempt = 0;
     loop {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        match write_atomic(path, bytes) {
+        // Making the folder races the pruning too (its parent can go
+        // between the two levels `create_dir_all` makes): retried alike.
+        let written = std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating {}", dir.display()))
+            .and_then(|()| write_atomic(path, bytes));
+        match written {
             Err(e) if attempt < 8 && folder_vanished(&e) => attempt += 1,
             other => return other,
         }
