@@ -85,37 +85,50 @@ where
     Ok(loaded)
 }
 
-/// Writes a checkpoint file atomically.
-pub fn save<I: Serialize, E: Serialize>(
-    path: &Path,
-    identity: &I,
-    elapsed_s: f64,
-    extra: &E,
-    state: &LoopCheckpoint,
-) -> anyhow::Result<()> {
-    write_atomic(path, to_json(identity, elapsed_s, extra, state)?.as_bytes())
+/// The folder a checkpoint file is written into.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Folder {
+    /// The caller's own: it must exist (`pilcod experiment --checkpoint`
+    /// into a missing folder is an error).
+    Own,
+    /// One that other writers may prune: a study's runs share
+    /// `checkpoints/`, and a finishing run job removes it once empty
+    /// (`jobs::studies::remove_checkpoint`), which can fall between another
+    /// run's `create_dir_all` and its write. So the folder is made again
+    /// before each attempt and a write that finds it gone is retried (up to
+    /// 8 times; once the temporary file stands in the folder it is not
+    /// empty, so it stays).
+    Shared,
 }
 
-/// [`save`] into a folder that other writers may prune: a study's runs
-/// share `checkpoints/`, and a finishing run job removes it once empty
-/// (`jobs::studies::remove_checkpoint`), which can fall between another
-/// run's `create_dir_all` and its write. So the folder is made again before
-/// each attempt and a write that finds it gone is retried (up to 8 times;
-/// once the temporary file stands in the folder it is not empty, so it
-/// stays).
-pub fn save_in_shared_folder<I: Serialize, E: Serialize>(
+/// Writes a checkpoint file atomically into `folder`.
+pub fn save<I: Serialize, E: Serialize>(
     path: &Path,
+    folder: Folder,
     identity: &I,
     elapsed_s: f64,
     extra: &E,
     state: &LoopCheckpoint,
 ) -> anyhow::Result<()> {
-    write_in_shared_folder(path, to_json(identity, elapsed_s, extra, state)?.as_bytes())
+    write(
+        path,
+        folder,
+        to_json(identity, elapsed_s, extra, state)?.as_bytes(),
+    )
+}
+
+/// The one write path of [`save`]: [`write_atomic`], retried as
+/// [`Folder::Shared`] says.
+fn write(path: &Path, folder: Folder, bytes: &[u8]) -> anyhow::Result<()> {
+    match folder {
+        Folder::Own => write_atomic(path, bytes),
+        Folder::Shared => write_in_shared_folder(path, bytes),
+    }
 }
 
 /// [`write_atomic`], the folder made again before each attempt and the
-/// write retried if the folder vanished ([`save_in_shared_folder`]).
-pub fn write_in_shared_folder(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+/// write retried if the folder vanished ([`Folder::Shared`]).
+fn write_in_shared_folder(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut attempt = 0;
     loop {
@@ -223,5 +236,19 @@ mod tests {
         for _ in 0..5 {
             assert_eq!(two_runs_pruning(write_in_shared_folder), None);
         }
+    }
+
+    /// A file of the caller's own folder is not written into a folder that
+    /// is missing (`pilcod experiment --checkpoint` there is an error); a
+    /// shared one is made.
+    #[test]
+    fn only_a_shared_folder_is_made() {
+        let root = tempfile::tempdir().unwrap();
+        let path = root.path().join("missing").join("run.json");
+        let e = write(&path, Folder::Own, b"1").unwrap_err();
+        assert!(folder_vanished(&e), "{e:#}");
+        assert!(!path.parent().unwrap().exists());
+        write(&path, Folder::Shared, b"2").unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "2");
     }
 }

@@ -9,6 +9,7 @@ use super::plot::{plotted_state, write_plot};
 use super::problem::learning_problem_with_threads;
 use super::report::ExperimentReport;
 use super::{ExperimentArgs, RunIdentity};
+use crate::checkpoint::Folder;
 use crate::core::CoreError;
 use crate::core::pilco::{Progress, Stage, resume_learning_loop};
 use crate::sim::{self, Variant};
@@ -78,7 +79,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
             return Ok(());
         };
         let elapsed = earlier_s + start.elapsed().as_secs_f64();
-        crate::checkpoint::save(path, &identity, elapsed, &(), c)
+        crate::checkpoint::save(path, Folder::Own, &identity, elapsed, &(), c)
             .map_err(|e| CoreError::Checkpoint(format!("{e:#}")))
     };
     let report = resume_learning_loop(

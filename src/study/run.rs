@@ -16,7 +16,7 @@ use super::FORMAT;
 use super::plan::{GroupKey, RunIdentity, RunSettings, RunSpec, StudyPlan};
 use super::problem::ProblemFactory;
 use super::stats::median;
-use crate::checkpoint::write_atomic;
+use crate::checkpoint::{Folder, write_atomic};
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::pilco::{LoopReport, ModelTrainer, Stage, TrainedModel, resume_learning_loop};
@@ -429,7 +429,7 @@ fn run_one(
         let mut save = |c: &crate::core::pilco::LoopCheckpoint| -> Result<(), CoreError> {
             let t = timings.lock().map(|t| t.clone()).unwrap_or_default();
             let elapsed = earlier_s + start.elapsed().as_secs_f64();
-            crate::checkpoint::save_in_shared_folder(checkpoint, &identity, elapsed, &t, c)
+            crate::checkpoint::save(checkpoint, Folder::Shared, &identity, elapsed, &t, c)
                 .map_err(|e| CoreError::Checkpoint(format!("{e:#}")))
         };
         resume_learning_loop(
