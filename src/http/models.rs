@@ -22,7 +22,7 @@ use super::options::{SigmaKappaDto, SparseDto, SparseShownDto};
 use super::prediction::{GaussianDto, GaussianInputDto, MultiStepPrediction, rows_of};
 use super::relations::{RelationDto, validate_list};
 use super::{bounds, validate};
-use crate::core::dynamics::{DeltaPrediction, DynamicsModel, TrainOptions};
+use crate::core::dynamics::{DeltaPrediction, DynamicsModel, PairFit, TrainOptions};
 use crate::core::optimize::Budget;
 use crate::core::relations::{Kappa, Method, Relation};
 use crate::experiment::RelationReport;
@@ -192,6 +192,39 @@ pub struct ModelMetricsDto {
     pub warnings: Vec<String>,
 }
 
+impl From<&PairFit> for PairFitDto {
+    fn from(q: &PairFit) -> Self {
+        Self {
+            pair: q.pair,
+            sigma_kappa: q.sigma_kappa,
+            sigma_p: q.sigma_p,
+            sigma_v: q.sigma_v,
+            nlml_joint: q.nlml_joint,
+            nlml_aux: q.nlml_aux,
+        }
+    }
+}
+
+impl ModelMetricsDto {
+    /// The stored metrics as served: relations reported by the dataset's
+    /// state `names`, with their warnings gathered.
+    fn new(me: &MetricsDoc, names: &[String]) -> Self {
+        let t = &me.training;
+        Self {
+            n: t.n,
+            output_nlml: t.output_nlml.clone(),
+            pairs: t.pairs.iter().map(PairFitDto::from).collect(),
+            max_jitter: t.max_jitter,
+            sparse: t.sparse,
+            inducing: me.inducing,
+            imported: t.imported,
+            seconds: me.seconds,
+            relations: RelationReport::all(&t.relations, &t.learned, names),
+            warnings: RelationReport::warnings(&t.relations, names),
+        }
+    }
+}
+
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ModelDto {
     pub id: Uuid,
@@ -275,29 +308,7 @@ pub(crate) fn model_dto(m: Model, ds: &Dataset) -> ApiResult<ModelDto> {
                     std: v.max(0.0).sqrt(),
                 })
                 .collect();
-            let md = ModelMetricsDto {
-                n: me.n,
-                output_nlml: me.output_nlml.clone(),
-                pairs: me
-                    .pairs
-                    .iter()
-                    .map(|q| PairFitDto {
-                        pair: q.pair,
-                        sigma_kappa: q.sigma_kappa,
-                        sigma_p: q.sigma_p,
-                        sigma_v: q.sigma_v,
-                        nlml_joint: q.nlml_joint,
-                        nlml_aux: q.nlml_aux,
-                    })
-                    .collect(),
-                max_jitter: me.max_jitter,
-                sparse: me.sparse,
-                inducing: me.inducing,
-                imported: me.imported,
-                seconds: me.seconds,
-                relations: RelationReport::all(&me.relations, &me.learned, names),
-                warnings: RelationReport::warnings(&me.relations, names),
-            };
+            let md = ModelMetricsDto::new(&me, names);
             (Some(hs), Some(ks), Some(md))
         }
         None => (None, None, None),

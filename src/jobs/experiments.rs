@@ -21,6 +21,7 @@ use super::models::{FittedParams, MetricsDoc, ModelRequest};
 use super::policies::{CostDoc, PolicyDoc, PolicySummary};
 use super::{JobContext, JobError, run_cpu};
 use crate::core::CoreError;
+use crate::core::dynamics::TrainingMetrics;
 use crate::core::moments::Gaussian;
 use crate::core::pilco::{Episode, LoopCheckpoint, LoopReport, resume_learning_loop};
 use crate::core::relations::{Kappa, Method};
@@ -348,17 +349,19 @@ async fn store_outcome(
             },
         };
         let metrics = MetricsDoc {
-            n: it.training_set_size,
-            output_nlml: it.nlml.clone(),
+            training: TrainingMetrics {
+                n: it.training_set_size,
+                output_nlml: it.nlml.clone(),
+                sparse: went_sparse,
+                relations: it.relations.clone(),
+                learned: it.learned.clone(),
+                ..TrainingMetrics::default()
+            },
             seconds: it.timings.train_s,
-            sparse: went_sparse,
             inducing: req
                 .sparse
                 .filter(|_| went_sparse)
                 .map(|s| s.inducing.min(it.training_set_size)),
-            relations: it.relations.clone(),
-            learned: it.learned.clone(),
-            ..MetricsDoc::default()
         };
         let model_id = crate::store::models::insert_tx(
             tx,

@@ -20,14 +20,11 @@ use uuid::Uuid;
 use crate::core::CoreError;
 use crate::core::data::Transitions;
 use crate::core::dynamics::training::TrainWatch;
-use crate::core::dynamics::{DynamicsModel, FittedSupport, PairFit, TrainOptions, TrainingMetrics};
+use crate::core::dynamics::{DynamicsModel, FittedSupport, TrainOptions, TrainingMetrics};
 use crate::core::gp::SeArdHyper;
 use crate::core::gp::sparse::SparseOptions;
 use crate::core::optimize::Budget;
-use crate::core::relations::{
-    Kappa, LearnedFit, Method, ModelSpec, PairLaw, PositionVelocityPair, Relation,
-    RelationDiagnostics,
-};
+use crate::core::relations::{Kappa, Method, ModelSpec, PairLaw, PositionVelocityPair, Relation};
 use crate::store::datasets::Dataset;
 
 /// A validated model request, as stored in `models.spec`.
@@ -153,65 +150,29 @@ pub struct FittedParams {
     pub fitted_laws: Vec<Option<PairLaw>>,
 }
 
-/// What a model is stored with for the client to see, `models.metrics`.
+/// What a model is stored with for the client to see, `models.metrics`:
+/// the core's [`TrainingMetrics`] as they are (its fields at the top level
+/// of the row, as rows have always held them) with what only the job knows.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct MetricsDoc {
-    pub n: usize,
-    pub output_nlml: Vec<f64>,
-    pub pairs: Vec<PairFit>,
-    pub max_jitter: f64,
-    pub sparse: bool,
-    pub imported: bool,
+    #[serde(flatten)]
+    pub training: TrainingMetrics,
     /// Wall-clock seconds the training took.
     pub seconds: f64,
     /// Inducing inputs a sparse model predicts with (M); `None` for a full GP.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inducing: Option<usize>,
-    /// Per reconstructed state: how its relation fits the training data,
-    /// with its warnings ([`crate::core::relations::diagnostics`]).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub relations: Vec<RelationDiagnostics>,
-    /// Per pair with a learned relation: the fit and its standard errors.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub learned: Vec<(usize, LearnedFit)>,
 }
 
 impl MetricsDoc {
-    pub fn from_core(m: &TrainingMetrics, seconds: f64) -> Self {
-        Self {
-            n: m.n,
-            output_nlml: m.output_nlml.clone(),
-            pairs: m.pairs.clone(),
-            max_jitter: m.max_jitter,
-            sparse: m.sparse,
-            imported: m.imported,
-            seconds,
-            inducing: None,
-            relations: m.relations.clone(),
-            learned: m.learned.clone(),
-        }
-    }
-
-    /// As [`Self::from_core`] for a model, with the inducing-input count of
-    /// a sparse one.
+    /// A model's metrics, with the inducing-input count of a sparse one.
     pub fn from_model(model: &DynamicsModel, seconds: f64) -> Self {
-        let mut doc = Self::from_core(model.metrics(), seconds);
-        if model.metrics().sparse {
-            doc.inducing = Some(model.gp().support.nrows());
-        }
-        doc
-    }
-
-    fn to_core(&self) -> TrainingMetrics {
-        TrainingMetrics {
-            n: self.n,
-            output_nlml: self.output_nlml.clone(),
-            pairs: self.pairs.clone(),
-            max_jitter: self.max_jitter,
-            sparse: self.sparse,
-            imported: self.imported,
-            relations: self.relations.clone(),
-            learned: self.learned.clone(),
+        let training = model.metrics().clone();
+        let inducing = training.sparse.then(|| model.gp().support.nrows());
+        Self {
+            training,
+            seconds,
+            inducing,
         }
     }
 }
@@ -321,7 +282,7 @@ pub fn rebuild(
         spec = spec.with_fitted_laws(&params.fitted_laws)?;
     }
     let support = match (&params.inducing, req.sparse) {
-        _ if !metrics.sparse => FittedSupport::Full,
+        _ if !metrics.training.sparse => FittedSupport::Full,
         (Some(rows), _) => {
             let a = spec.validate()?.gp_input_dim();
             if rows.is_empty() || rows.iter().any(|r| r.len() != a) {
@@ -345,7 +306,7 @@ pub fn rebuild(
         support,
         DVector::from_column_slice(&params.kappa_var),
         DVector::from_column_slice(&params.reconstructed_noise_var),
-        metrics.to_core(),
+        metrics.training.clone(),
     )
 }
 
@@ -408,6 +369,7 @@ impl ModelCache {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::dynamics::PairFit;
     use crate::core::moments::GaussianBlock;
     use crate::core::moments::testing::rng;
     use crate::sim::pendulum::{Pendulum, PendulumParams};
@@ -519,9 +481,9 @@ mod tests {
             )
         );
         let metrics = MetricsDoc::from_model(&model, 0.0);
-        assert_eq!(metrics.relations.len(), 1);
-        assert_eq!(metrics.relations[0].relation, "learned");
-        assert_eq!(metrics.learned.len(), 1);
+        assert_eq!(metrics.training.relations.len(), 1);
+        assert_eq!(metrics.training.relations[0].relation, "learned");
+        assert_eq!(metrics.training.learned.len(), 1);
         let params: FittedParams =
             serde_json::from_value(serde_json::to_value(&params).unwrap()).unwrap();
         let metrics: MetricsDoc =
@@ -548,6 +510,69 @@ mod tests {
             old.to_spec().unwrap().pair_relations().unwrap(),
             vec![Relation::Trapezoid]
         );
+    }
+
+    /// Reference: a `models.metrics` row as the field-by-field document
+    /// of earlier versions wrote it (its fields at the top level; before
+    /// relation diagnostics existed, without `relations` and `learned`)
+    /// decodes into the core's metrics with the job's two fields beside
+    /// them, and is written back as the same document.
+    #[test]
+    fn metrics_of_stored_rows_keep_decoding() {
+        let row = serde_json::json!({
+            "n": 60,
+            "output_nlml": [1.5, -2.25],
+            "pairs": [{
+                "pair": 0,
+                "sigma_kappa": 0.01,
+                "sigma_p": 0.002,
+                "sigma_v": 0.03,
+                "nlml_joint": -40.5,
+                "nlml_aux": 3.0,
+                "kappa_var": 0.0001
+            }],
+            "max_jitter": 0.0,
+            "sparse": true,
+            "imported": false,
+            "seconds": 1.25,
+            "inducing": 20
+        });
+        let doc: MetricsDoc = serde_json::from_value(row.clone()).unwrap();
+        let want = MetricsDoc {
+            training: TrainingMetrics {
+                n: 60,
+                output_nlml: vec![1.5, -2.25],
+                pairs: vec![PairFit {
+                    pair: 0,
+                    sigma_kappa: 0.01,
+                    sigma_p: 0.002,
+                    sigma_v: 0.03,
+                    nlml_joint: -40.5,
+                    nlml_aux: 3.0,
+                    kappa_var: 0.0001,
+                }],
+                max_jitter: 0.0,
+                sparse: true,
+                imported: false,
+                relations: Vec::new(),
+                learned: Vec::new(),
+            },
+            seconds: 1.25,
+            inducing: Some(20),
+        };
+        assert_eq!(doc, want);
+        assert_eq!(serde_json::to_value(&doc).unwrap(), row);
+        // A full GP's row has no `inducing`.
+        let mut full = row.clone();
+        full.as_object_mut().unwrap().remove("inducing");
+        full["sparse"] = false.into();
+        let doc: MetricsDoc = serde_json::from_value(full.clone()).unwrap();
+        assert_eq!(doc.inducing, None);
+        assert_eq!(serde_json::to_value(&doc).unwrap(), full);
+        // The core's own fields stay required.
+        let mut partial = row;
+        partial.as_object_mut().unwrap().remove("max_jitter");
+        assert!(serde_json::from_value::<MetricsDoc>(partial).is_err());
     }
 
     /// Reference: the rows written before the one sparse type (its fields

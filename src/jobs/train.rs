@@ -80,7 +80,12 @@ pub async fn run(
         "training",
         planned,
         Some(planned),
-        metrics.output_nlml.iter().copied().reduce(|a, b| a + b),
+        metrics
+            .training
+            .output_nlml
+            .iter()
+            .copied()
+            .reduce(|a, b| a + b),
     );
     let params_json = serde_json::to_value(&params).map_err(|e| JobError::Internal(e.into()))?;
     let metrics_json = serde_json::to_value(&metrics).map_err(|e| JobError::Internal(e.into()))?;
@@ -91,7 +96,7 @@ pub async fn run(
         &mut tx,
         job.id,
         worker,
-        &json!({ "model_id": model.id, "n": metrics.n, "output_nlml": metrics.output_nlml }),
+        &json!({ "model_id": model.id, "n": metrics.training.n, "output_nlml": metrics.training.output_nlml }),
         ctx.latest().1.as_ref(),
     )
     .await?;

@@ -68,8 +68,11 @@ pub struct PairFit {
     pub kappa_var: f64,
 }
 
-/// Training diagnostics of a model.
-#[derive(Debug, Clone, PartialEq, Default)]
+/// Training diagnostics of a model; also the stored form of them (the
+/// `models.metrics` row, with the edge's wall-clock and inducing count
+/// beside it): rows written before `relations` and `learned` existed decode
+/// with them empty.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct TrainingMetrics {
     /// Number of transitions trained on.
     pub n: usize,
@@ -88,9 +91,11 @@ pub struct TrainingMetrics {
     /// Per reconstructed state (the order of [`Structure::reconstructed`]):
     /// how its relation fits the training data, with warnings
     /// ([`crate::core::relations::diagnostics`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub relations: Vec<RelationDiagnostics>,
     /// Per pair with a learned relation: the fitted law and its standard
     /// errors.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub learned: Vec<(usize, LearnedFit)>,
 }
 
