@@ -106,24 +106,15 @@ pub enum EvaluationShownDto {
 }
 
 impl EvaluationShownDto {
-    /// An experiment's evaluation, with its seed.
-    pub fn experiment(e: PolicyEvaluation) -> Self {
+    /// A loop's evaluation as shown: an experiment's with its particles'
+    /// seed (`with_seed`), a study's without (each run seeds its own from
+    /// the run's seed).
+    pub fn new(e: PolicyEvaluation, with_seed: bool) -> Self {
         match e {
             PolicyEvaluation::MomentMatching => Self::MomentMatching,
             PolicyEvaluation::Particles(o) => Self::Particles {
                 particles: o.particles,
-                seed: Some(o.seed),
-            },
-        }
-    }
-
-    /// A study's evaluation, without a seed (each run has its own).
-    pub fn study(e: PolicyEvaluation) -> Self {
-        match e {
-            PolicyEvaluation::MomentMatching => Self::MomentMatching,
-            PolicyEvaluation::Particles(o) => Self::Particles {
-                particles: o.particles,
-                seed: None,
+                seed: with_seed.then_some(o.seed),
             },
         }
     }
@@ -282,7 +273,7 @@ fn experiment_dto(e: Experiment) -> ApiResult<ExperimentDto> {
         sparse: spec.sparse.map(SparseShownDto::from),
         fresh_starts: spec.fresh_starts,
         relation: RelationDto::from_core(&spec.relation),
-        evaluation: EvaluationShownDto::experiment(spec.evaluation),
+        evaluation: EvaluationShownDto::new(spec.evaluation, true),
         warnings: last_warnings(e.report.as_ref()),
         dataset_id: e.dataset_id,
         report: e.report,

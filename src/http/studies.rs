@@ -188,7 +188,7 @@ fn study_dto(s: Study) -> ApiResult<StudyDto> {
         sparse: spec.sparse.map(SparseShownDto::from),
         threads: spec.threads,
         fresh_starts: spec.fresh_starts,
-        evaluation: EvaluationShownDto::study(spec.evaluation),
+        evaluation: EvaluationShownDto::new(spec.evaluation, false),
         runs: spec.runs,
         figures: s.figures,
         created_at: s.created_at,
