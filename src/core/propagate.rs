@@ -878,6 +878,28 @@ pub struct ValueGradient {
     pub trajectory: Trajectory,
 }
 
+impl ValueGradient {
+    /// J, dJ/dψ and their trajectory, or an error if J or any entry of
+    /// dJ/dψ is not finite (where the adjoint pass and its forward
+    /// reference both end).
+    fn checked(
+        value: f64,
+        gradient: DVector<f64>,
+        trajectory: Trajectory,
+    ) -> Result<Self, CoreError> {
+        if !value.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "value gradient",
+            });
+        }
+        Ok(Self {
+            value,
+            gradient,
+            trajectory,
+        })
+    }
+}
+
 /// Composes a dynamics model, a controller and (optionally) a cost into
 /// PILCO's multi-step prediction.
 pub struct Propagator<'a> {
@@ -1176,16 +1198,7 @@ impl<'a> Propagator<'a> {
             lambda_mu = adj.get(*mu, (d, 1));
             lambda_sigma = adj.get(*sigma, (d, d));
         }
-        if !value.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
-            return Err(CoreError::NonFinite {
-                what: "value gradient",
-            });
-        }
-        Ok(ValueGradient {
-            value,
-            gradient,
-            trajectory: traj,
-        })
+        ValueGradient::checked(value, gradient, traj)
     }
 
     /// One step recorded on a tape: [`Self::step_dv`]'s blocks in the same
@@ -1267,16 +1280,7 @@ impl<'a> Propagator<'a> {
             traj.cost_mean.push(cm.v[(0, 0)]);
             traj.cost_var.push(cv.v[(0, 0)]);
         }
-        if !value.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
-            return Err(CoreError::NonFinite {
-                what: "value gradient",
-            });
-        }
-        Ok(ValueGradient {
-            value,
-            gradient,
-            trajectory: traj,
-        })
+        ValueGradient::checked(value, gradient, traj)
     }
 }
 
