@@ -32,10 +32,11 @@
 //!
 //! # How it is computed
 //!
-//! P is never stored: the fused pair kernel ([`kernel`]) forms each chunk of
-//! a column — exponent, vectorised exponential, weight — and accumulates
-//! ΣP and, for the Jacobians, r, c and Y = Pᵀ A_a (so X = Yᵀ B_b) while the
-//! chunk is in registers. Pairs are visited once (b ≤ a); for a = b, P is
+//! P is never stored whole: the fused pair kernel ([`kernel`]) forms each
+//! chunk of a column — exponent, vectorised exponential, weight — and
+//! accumulates ΣP and, for the Jacobians, r and c while the chunk is in
+//! registers, and Y = Pᵀ A_a (so X = Yᵀ B_b) from a few columns of P at a
+//! time. Pairs are visited once (b ≤ a); for a = b, P is
 //! symmetric and only its lower triangle is visited (MATH.md §2: "symmetric
 //! pairs computed once"), the full sums following from the triangle's
 //! (see [`pair_jacobian`]). Every other contraction is a matrix product
@@ -625,7 +626,7 @@ struct PairScratch {
     /// b_j (A).
     bj: Vec<f64>,
     /// The kernel's Jacobian sums: r (stride), c (n), Y (n × A), P_jj (n),
-    /// one column (stride).
+    /// [`kernel::Y_BLOCK`] columns (stride each).
     r: Vec<f64>,
     c: Vec<f64>,
     y: DMatrix<f64>,
@@ -688,7 +689,7 @@ impl PairScratch {
             c: vec![0.0; n],
             y: DMatrix::zeros(n, a),
             diag: vec![0.0; n],
-            pcol: vec![0.0; stride],
+            pcol: vec![0.0; stride * kernel::Y_BLOCK],
             h: DMatrix::zeros(a, a),
             x: DMatrix::zeros(a, a),
             gm: DVector::zeros(a),

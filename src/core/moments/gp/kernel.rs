@@ -7,7 +7,9 @@
 //! of it: the exponent (one FMA per input dimension), the exponential, the
 //! weight and every sum the caller needs are computed while the chunk is in
 //! registers. Moments need only ΣP; the Jacobians also need the row sums
-//! r = P1, the column sums c = Pᵀ1 and Y = Pᵀ A_a (n × A, row j = Σ_i P_ij a_i).
+//! r = P1, the column sums c = Pᵀ1 and Y = Pᵀ A_a (n × A, row j = Σ_i P_ij a_i;
+//! the columns of P are kept [`Y_BLOCK`] at a time, and their rows of Y
+//! formed together, each chunk of A_a loaded once for the block).
 //! For a = b (W and the exponent symmetric) only the lower triangle i ≥ j is
 //! visited, and the caller recovers the full sums from the triangle's.
 //!
@@ -194,9 +196,14 @@ pub(crate) struct PairSums<'a> {
     pub y: &'a mut [f64],
     /// P_jj (n; written when `lower`).
     pub diag: &'a mut [f64],
-    /// One column of P (stride, scratch).
+    /// [`Y_BLOCK`] columns of P (stride each, scratch).
     pub pcol: &'a mut [f64],
 }
+
+/// Columns of P per pass of the Y = Pᵀ A_a product: each chunk of A_a is
+/// loaded once for this many columns (one FMA each), and their sums are
+/// reduced together ([`super::simd::Simd8::sum4`]).
+pub(crate) const Y_BLOCK: usize = 4;
 
 /// Runs the pair kernel in build `isa`; returns ΣP over all n² entries
 /// (for `lower`, Σ_j (2 c_j − P_jj), i.e. the full symmetric sum) and fills
@@ -234,7 +241,7 @@ fn check_shapes(inp: &PairInputs<'_>, bj: &[f64], sums: Option<&PairSums<'_>>) {
     }
     if let Some(s) = sums {
         assert!(s.aa.len() >= st * a && s.waa.len() >= st * a);
-        assert!(s.r.len() >= st && s.pcol.len() >= st);
+        assert!(s.r.len() >= st && s.pcol.len() >= st * Y_BLOCK);
         assert!(s.c.len() >= n && s.y.len() >= n * a && s.diag.len() >= n);
     }
 }
@@ -335,6 +342,17 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
         let neg_k = simd.splat(-kscale);
         for j in 0..n {
             let start = if inp.lower { j } else { 0 };
+            // Column j's place in the block of Y_BLOCK columns whose Y rows
+            // are formed together: rows from the block's first visited row
+            // `start0` (the rows between it and `start` zero in lower mode).
+            let blk = j % Y_BLOCK;
+            let j0 = j - blk;
+            let start0 = if inp.lower { j0 } else { 0 };
+            if JAC {
+                for o in 0..start - start0 {
+                    *pp.add(blk * st + o) = 0.0;
+                }
+            }
             // b_j (offsets j + ldb·d < ldb·(A − 1) + n, checked).
             let bcol = inp.b.as_ptr().add(j);
             for (d, b) in bj.iter_mut().enumerate() {
@@ -401,7 +419,7 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
                             simd.fma(p, wbj, simd.load_ptr(rp.add(i)))
                         };
                         simd.store_ptr(rp.add(i), ri);
-                        simd.store_ptr(pp.add(i - start), p);
+                        simd.store_ptr(pp.add(blk * st + (i - start0)), p);
                     }
                 }
                 i += if two { 2 * LANES } else { LANES };
@@ -415,28 +433,8 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
             if JAC {
                 c[j] = cj;
                 diag[j] = first;
-                // Y_j = Σ_i P_ij a_i over the visited rows (the padded part of
-                // the column is zero); without K⁻¹, w_bj Σ_i e_ij (w_a a)_i.
-                let len = (n - start).next_multiple_of(LANES);
-                let ap = aa.as_ptr();
-                for (d, yd) in y.chunks_exact_mut(n).enumerate().take(a_dim) {
-                    let (mut y0, mut y1) = (simd.splat(0.0), simd.splat(0.0));
-                    let base = ap.add(d * st + start);
-                    let mut o = 0;
-                    while o + LANES < len {
-                        y0 = simd.fma(simd.load_ptr(pp.add(o)), simd.load_ptr(base.add(o)), y0);
-                        y1 = simd.fma(
-                            simd.load_ptr(pp.add(o + LANES)),
-                            simd.load_ptr(base.add(o + LANES)),
-                            y1,
-                        );
-                        o += 2 * LANES;
-                    }
-                    if o < len {
-                        y0 = simd.fma(simd.load_ptr(pp.add(o)), simd.load_ptr(base.add(o)), y0);
-                    }
-                    let sum = simd.sum(simd.add(y0, y1));
-                    yd[j] = if WK { sum } else { wb_j * sum };
+                if blk + 1 == Y_BLOCK || j + 1 == n {
+                    y_block::<S, WK>(simd, pp, aa, y, inp.wb, n, st, a_dim, j0, blk + 1, start0);
                 }
             }
         }
@@ -450,6 +448,58 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
         }
     }
     total
+}
+
+/// Y_jd = Σ_i P_ij a_id for the `nb` ≤ [`Y_BLOCK`] columns j0 .. j0 + nb
+/// stored in `pp` (column j0 + k at `pp + k·stride`, its row i at offset
+/// i − start0): one load of each chunk of A_a's column d for the whole
+/// block, one FMA per column, the block's sums reduced together. Rows
+/// past a column's visited ones are either zero (lower mode, above the
+/// diagonal) or padding rows ≥ n, where A_a (and w_a ∘ A_a) is zero.
+/// Without K⁻¹ the column holds e_ij and A_a is w_a ∘ A_a:
+/// Y_j = w_bj Σ_i e_ij (w_a a)_i.
+///
+/// # Safety
+/// As [`columns`]; j0 + nb ≤ n, `pp` holds [`Y_BLOCK`] columns of stride.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn y_block<S: Simd8, const WK: bool>(
+    simd: S,
+    pp: *const f64,
+    aa: &[f64],
+    y: &mut [f64],
+    wb: &[f64],
+    n: usize,
+    st: usize,
+    a_dim: usize,
+    j0: usize,
+    nb: usize,
+    start0: usize,
+) {
+    // Chunks up to row start0 + len ≤ n + LANES − 1 < stride: within A_a's
+    // padded columns and the pcol columns.
+    let len = (n - start0).next_multiple_of(LANES);
+    // SAFETY: offsets as stated above and in `columns`.
+    unsafe {
+        let ap = aa.as_ptr();
+        for d in 0..a_dim {
+            let base = ap.add(d * st + start0);
+            let mut acc = [simd.splat(0.0); Y_BLOCK];
+            let mut o = 0;
+            while o < len {
+                let av = simd.load_ptr(base.add(o));
+                for (k, acc) in acc.iter_mut().enumerate() {
+                    *acc = simd.fma(simd.load_ptr(pp.add(k * st + o)), av, *acc);
+                }
+                o += LANES;
+            }
+            let sums = simd.sum4(acc);
+            let yd = &mut y[d * n + j0..d * n + j0 + nb];
+            for (k, yv) in yd.iter_mut().enumerate() {
+                *yv = if WK { sums[k] } else { wb[j0 + k] * sums[k] };
+            }
+        }
+    }
 }
 
 /// What the chunks of one column share (pointers as in [`columns`]).

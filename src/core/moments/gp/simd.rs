@@ -67,6 +67,20 @@ pub(crate) unsafe trait Simd8: Copy {
     }
     /// Σ of the lanes, pairwise in a fixed order.
     unsafe fn sum(self, v: Self::V) -> f64;
+    /// Σ of the lanes of four vectors, each in a fixed order (not
+    /// necessarily [`Self::sum`]'s; AVX2 reduces the four together).
+    #[inline(always)]
+    unsafe fn sum4(self, v: [Self::V; 4]) -> [f64; 4] {
+        // SAFETY: as `sum`.
+        unsafe {
+            [
+                self.sum(v[0]),
+                self.sum(v[1]),
+                self.sum(v[2]),
+                self.sum(v[3]),
+            ]
+        }
+    }
 }
 
 /// The portable build: arrays, separate multiplies and adds.
@@ -343,6 +357,23 @@ mod x86 {
         #[inline(always)]
         unsafe fn sum(self, v: Self::V) -> f64 {
             unsafe { super::pairwise4(v.0) + super::pairwise4(v.1) }
+        }
+        /// t_k = lo_k + hi_k, then ((t_k0 + t_k1) + (t_k2 + t_k3)) for the
+        /// four at once (two horizontal adds, two lane permutes, one add:
+        /// 9 instructions for what four `sum`s do in about 52).
+        #[inline(always)]
+        unsafe fn sum4(self, v: [Self::V; 4]) -> [f64; 4] {
+            unsafe {
+                let t: [__m256d; 4] = std::array::from_fn(|k| _mm256_add_pd(v[k].0, v[k].1));
+                // [t0₀+t0₁, t1₀+t1₁, t0₂+t0₃, t1₂+t1₃] and the same for t2, t3.
+                let h01 = _mm256_hadd_pd(t[0], t[1]);
+                let h23 = _mm256_hadd_pd(t[2], t[3]);
+                let lo = _mm256_permute2f128_pd::<0x20>(h01, h23);
+                let hi = _mm256_permute2f128_pd::<0x31>(h01, h23);
+                let mut out = [0.0; 4];
+                _mm256_storeu_pd(out.as_mut_ptr(), _mm256_add_pd(lo, hi));
+                out
+            }
         }
     }
 

@@ -276,10 +276,10 @@ fn every_pair_kernel_build_matches_scalar_reference() {
     // Reference: kernel_reference (the whole P with std's exp), for the
     // portable, AVX2 and AVX-512 builds (whichever this CPU runs), full and
     // lower-triangle modes, with and without the K⁻¹ term, with and without
-    // the Jacobian sums, at n not a multiple of the chunk (37), exactly one
-    // chunk (8) and one row.
+    // the Jacobian sums, at n not a multiple of the chunk (37; 14, whose
+    // last block of Y columns is partial), exactly one chunk (8) and one row.
     let mut rn = rng(9);
-    for n in [37, 8, 1] {
+    for n in [37, 14, 8, 1] {
         let a = 5;
         let stride = padded_len(n);
         let at = DMatrix::from_fn(n, a, |_, _| 0.3 * rn.sample::<f64, _>(StandardNormal));
@@ -363,7 +363,8 @@ fn every_pair_kernel_build_matches_scalar_reference() {
                         vec![0.0; n],
                         DMatrix::zeros(n, a),
                         vec![0.0; n],
-                        vec![0.0; stride],
+                        // Stale finite values must not matter.
+                        vec![1e3; stride * kernel::Y_BLOCK],
                     );
                     let waa_p: Vec<f64> = (0..stride * a)
                         .map(|k| aa_p[k] * wa_p[k % stride])
