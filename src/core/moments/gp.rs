@@ -625,7 +625,8 @@ struct PairScratch {
     v: Vec<f64>,
     /// b_j (A).
     bj: Vec<f64>,
-    /// The kernel's Jacobian sums: r (stride), c (n), Y (n × A), P_jj (n),
+    /// The kernel's Jacobian sums: r (stride), c (stride), Y (stride × A;
+    /// rows ≥ n of c and Y stay zero), P_jj (n),
     /// [`kernel::Y_BLOCK`] columns (stride each).
     r: Vec<f64>,
     c: Vec<f64>,
@@ -686,8 +687,8 @@ impl PairScratch {
             v: vec![0.0; n],
             bj: vec![0.0; a],
             r: vec![0.0; stride],
-            c: vec![0.0; n],
-            y: DMatrix::zeros(n, a),
+            c: vec![0.0; stride],
+            y: DMatrix::zeros(stride, a),
             diag: vec![0.0; n],
             pcol: vec![0.0; stride * kernel::Y_BLOCK],
             h: DMatrix::zeros(a, a),
@@ -1383,11 +1384,13 @@ impl PairContext<'_> {
             r: &mut sc.r,
             c: &mut sc.c,
             y: sc.y.as_mut_slice(),
+            ldy: stride,
             diag: &mut sc.diag,
             pcol: &mut sc.pcol,
         };
         res.sum = kernel::pair_kernel(self.opts.isa, &inputs, &mut sc.bj, Some(&mut sums));
-        pair_jacobian(isa, pa, pb, lower, sc, res);
+        let rows = (&self.pads[ia].a[..], &self.pads[ib].a[..]);
+        pair_jacobian(isa, (n, stride, a_dim), rows, lower, sc, res);
         Ok(())
     }
 }
@@ -1404,45 +1407,50 @@ impl PairContext<'_> {
 /// X = Y_Lᵀ A_a + (Y_Lᵀ A_a)ᵀ − A_aᵀ diag A_a, so
 /// H = 2 (A_aᵀ diag(r_full − diag) A_a + X_L + X_Lᵀ) = 2 (G + Gᵀ) with
 /// Z = Y_L + ½ diag(r_full − diag) A_a.
+///
+/// The n-long products run over the padded rows (`rows`: A_a and B_b,
+/// stride × A with zero rows ≥ n; r, c and Y zero there too) up to the
+/// next multiple of [`kernel::LANES`], so they have no scalar tail.
 fn pair_jacobian(
     isa: Isa,
-    pa: &MeanPart,
-    pb: &MeanPart,
+    (n, stride, a_dim): (usize, usize, usize),
+    (rows_a, rows_b): (&[f64], &[f64]),
     lower: bool,
     sc: &mut PairScratch,
     res: &mut PairResult,
 ) {
-    let (n, a_dim) = pa.a.shape();
-    let (ca, cb) = (fast::Cols::of(&pa.a), fast::Cols::of(&pb.a));
-    let (zw, zb, hscale) = if lower {
+    let np = n.next_multiple_of(kernel::LANES);
+    let ca = fast::Cols::new(rows_a, stride, a_dim);
+    let cb = fast::Cols::new(rows_b, stride, a_dim);
+    let (zb, hscale) = if lower {
         // r ← full row sums; c ← r − diag (the weights of A_aᵀ diag(·) A_a).
         for i in 0..n {
             sc.r[i] += sc.c[i] - sc.diag[i];
             sc.c[i] = sc.r[i] - sc.diag[i];
         }
-        fast::atx(isa, n, ca, &sc.r[..n], 2.0, 0.0, sc.gm.as_mut_slice());
-        (&sc.c, &pa.a, 2.0)
+        fast::atx(isa, np, ca, &sc.r[..np], 2.0, 0.0, sc.gm.as_mut_slice());
+        (rows_a, 2.0)
     } else {
-        fast::atx(isa, n, ca, &sc.r[..n], 1.0, 0.0, sc.gm.as_mut_slice());
-        fast::atx(isa, n, cb, &sc.c, 1.0, 1.0, sc.gm.as_mut_slice());
-        fast::atwa(isa, n, &sc.r[..n], ca, 1.0, sc.h.as_mut_slice());
-        (&sc.c, &pb.a, 1.0)
+        fast::atx(isa, np, ca, &sc.r[..np], 1.0, 0.0, sc.gm.as_mut_slice());
+        fast::atx(isa, np, cb, &sc.c[..np], 1.0, 1.0, sc.gm.as_mut_slice());
+        fast::atwa(isa, np, &sc.r[..np], ca, 1.0, sc.h.as_mut_slice());
+        (rows_b, 1.0)
     };
-    // Z = Y + ½ diag(w) B (in place), G = Zᵀ B.
+    // Z = Y + ½ diag(c) B (in place, rows < n), G = Zᵀ B.
     for (yd, bd) in
         sc.y.as_mut_slice()
-            .chunks_exact_mut(n)
-            .zip(zb.as_slice().chunks_exact(n))
+            .chunks_exact_mut(stride)
+            .zip(zb.chunks_exact(stride))
     {
-        for ((y, &b), &w) in yd.iter_mut().zip(bd).zip(zw.iter()) {
+        for ((y, &b), &w) in yd[..n].iter_mut().zip(&bd[..n]).zip(&sc.c[..n]) {
             *y += 0.5 * w * b;
         }
     }
     fast::atb(
         isa,
-        n,
+        np,
         fast::Cols::of(&sc.y),
-        fast::Cols::of(zb),
+        fast::Cols::new(zb, stride, a_dim),
         1.0,
         sc.x.as_mut_slice(),
     );

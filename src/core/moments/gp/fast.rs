@@ -4,7 +4,8 @@
 //!
 //! Unlike [`super::exact`] these do not replay nalgebra's summation order:
 //! each entry is an eight-lane FMA chain over rows in chunks of eight,
-//! its lanes summed pairwise, then the last n mod 8 rows one by one
+//! its lanes summed in a fixed order (four entries' lanes together,
+//! [`super::simd::Simd8::sum4`]), then the last n mod 8 rows one by one
 //! (FMA). A symmetric product (Aᵀ diag(w) A) computes each entry k ≤ l
 //! once and mirrors it, so the result is exactly symmetric. Results
 //! differ from the plain products by rounding only (tested against
@@ -239,8 +240,16 @@ unsafe fn dots4<S: Simd8, const K: usize, const W: bool>(
             i += LANES;
         }
         let mut out = [0.0; K];
-        for (o, (acc, y)) in out.iter_mut().zip(acc.iter().zip(&ys)) {
-            let mut s = simd.sum(*acc);
+        if let Ok(four) = <[S::V; 4]>::try_from(&acc[..]) {
+            // The four lane sums reduced together.
+            out.copy_from_slice(&simd.sum4(four));
+        } else {
+            for (o, acc) in out.iter_mut().zip(&acc) {
+                *o = simd.sum(*acc);
+            }
+        }
+        for (o, y) in out.iter_mut().zip(&ys) {
+            let mut s = *o;
             for r in body..n {
                 let xr = if W { w[r] * x[r] } else { x[r] };
                 s = xr.mul_add(y[r], s);

@@ -192,8 +192,10 @@ pub(crate) struct PairSums<'a> {
     pub r: &'a mut [f64],
     /// Column sums (n).
     pub c: &'a mut [f64],
-    /// Y (n × A, column-major): Y_jd = Σ_i P_ij (A_a)_id.
+    /// Y (n × A, column-major, leading dimension `ldy` ≥ n):
+    /// Y_jd = Σ_i P_ij (A_a)_id (rows ≥ n not written).
     pub y: &'a mut [f64],
+    pub ldy: usize,
     /// P_jj (n; written when `lower`).
     pub diag: &'a mut [f64],
     /// [`Y_BLOCK`] columns of P (stride each, scratch).
@@ -242,7 +244,8 @@ fn check_shapes(inp: &PairInputs<'_>, bj: &[f64], sums: Option<&PairSums<'_>>) {
     if let Some(s) = sums {
         assert!(s.aa.len() >= st * a && s.waa.len() >= st * a);
         assert!(s.r.len() >= st && s.pcol.len() >= st * Y_BLOCK);
-        assert!(s.c.len() >= n && s.y.len() >= n * a && s.diag.len() >= n);
+        assert!(s.c.len() >= n && s.diag.len() >= n && s.ldy >= n);
+        assert!(a == 0 || s.y.len() >= s.ldy * (a - 1) + n);
     }
 }
 
@@ -320,6 +323,7 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
 ) -> f64 {
     let (n, st) = (inp.n, inp.stride);
     let (ik, kscale) = inp.inv_k.unwrap_or((&[], 0.0));
+    let ldy = sums.as_ref().map_or(0, |s| s.ldy);
     let (aa, r, c, y, diag, pcol): KernelSlices<'_> = match sums {
         Some(s) => (
             if WK { s.aa } else { s.waa },
@@ -434,7 +438,13 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
                 c[j] = cj;
                 diag[j] = first;
                 if blk + 1 == Y_BLOCK || j + 1 == n {
-                    y_block::<S, WK>(simd, pp, aa, y, inp.wb, n, st, a_dim, j0, blk + 1, start0);
+                    let yb = YBlock {
+                        j0,
+                        nb: blk + 1,
+                        start0,
+                        ldy,
+                    };
+                    y_block::<S, WK>(simd, pp, aa, y, inp.wb, n, st, a_dim, yb);
                 }
             }
         }
@@ -448,6 +458,16 @@ unsafe fn columns<S: Simd8, const JAC: bool, const WK: bool>(
         }
     }
     total
+}
+
+/// Where [`y_block`]'s columns are: the first j0, how many (nb), the
+/// first visited row of the block (start0) and Y's leading dimension.
+#[derive(Clone, Copy)]
+struct YBlock {
+    j0: usize,
+    nb: usize,
+    start0: usize,
+    ldy: usize,
 }
 
 /// Y_jd = Σ_i P_ij a_id for the `nb` ≤ [`Y_BLOCK`] columns j0 .. j0 + nb
@@ -472,10 +492,14 @@ unsafe fn y_block<S: Simd8, const WK: bool>(
     n: usize,
     st: usize,
     a_dim: usize,
-    j0: usize,
-    nb: usize,
-    start0: usize,
+    yb: YBlock,
 ) {
+    let YBlock {
+        j0,
+        nb,
+        start0,
+        ldy,
+    } = yb;
     // Chunks up to row start0 + len ≤ n + LANES − 1 < stride: within A_a's
     // padded columns and the pcol columns.
     let len = (n - start0).next_multiple_of(LANES);
@@ -494,7 +518,7 @@ unsafe fn y_block<S: Simd8, const WK: bool>(
                 o += LANES;
             }
             let sums = simd.sum4(acc);
-            let yd = &mut y[d * n + j0..d * n + j0 + nb];
+            let yd = &mut y[d * ldy + j0..d * ldy + j0 + nb];
             for (k, yv) in yd.iter_mut().enumerate() {
                 *yv = if WK { sums[k] } else { wb[j0 + k] * sums[k] };
             }

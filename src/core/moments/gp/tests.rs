@@ -375,6 +375,7 @@ fn every_pair_kernel_build_matches_scalar_reference() {
                         r: &mut r,
                         c: &mut c,
                         y: y.as_mut_slice(),
+                        ldy: n,
                         diag: &mut diag,
                         pcol: &mut pcol,
                     };
