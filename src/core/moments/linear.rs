@@ -8,7 +8,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::{GaussianBlock, InputJacobians, Moments, check_input};
+use super::{GaussianBlock, InputJacobians, Moments, Pullback, check_input};
 use crate::core::CoreError;
 
 /// The checks of an affine (W, b), the linear map's and the linear
@@ -139,6 +139,16 @@ impl GaussianBlock for LinearMap {
     ) -> Result<(Moments, InputJacobians), CoreError> {
         linear_moments_with_jacobians(&self.w, &self.b, m, s)
     }
+    /// [`Pullback::Linear`]: no Jacobian matrices (the W ⊗ W of dS/ds and
+    /// the zero C-Jacobians are never formed).
+    fn moments_with_pullback(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, Pullback), CoreError> {
+        let mo = linear_moments(&self.w, &self.b, m, s)?;
+        Ok((mo, Pullback::Linear(self.w.clone())))
+    }
 }
 
 #[cfg(test)]
@@ -173,6 +183,38 @@ mod tests {
         let s = random_spd(&mut r, 4, 1.0);
         let mc = monte_carlo(&|z| b.apply(z).unwrap(), &m, &s, 100_000, 35);
         assert_close_to_mc(&b.moments(&m, &s).unwrap(), &mc, 5.0, 1e-12);
+    }
+
+    /// Reference: the transpose of the block's Jacobians
+    /// ([`InputJacobians::pullback`]) on random output adjoints, each alone
+    /// and all together, to round-off; the same moments.
+    #[test]
+    fn pullback_equals_the_jacobian_transpose() {
+        let b = block(37);
+        let mut r = rng(38);
+        let m = random_vector(&mut r, 4, 1.0);
+        let s = random_spd(&mut r, 4, 1.0);
+        let (mo, pb) = b.moments_with_pullback(&m, &s).unwrap();
+        let (mj, j) = b.moments_with_jacobians(&m, &s).unwrap();
+        assert_eq!(mo, mj);
+        let mbar = DMatrix::from_column_slice(2, 1, random_vector(&mut r, 2, 1.0).as_slice());
+        let sbar = DMatrix::from_fn(2, 2, |i, k| (i as f64 + 0.3) * (k as f64 - 0.7));
+        let cbar = DMatrix::from_fn(4, 2, |i, k| i as f64 - k as f64);
+        let cases = [
+            (Some(&mbar), None, None),
+            (None, Some(&sbar), None),
+            (None, None, Some(&cbar)),
+            (Some(&mbar), Some(&sbar), Some(&cbar)),
+        ];
+        for (k, (mb, sb, cb)) in cases.into_iter().enumerate() {
+            let (gm, gs) = pb.apply(mb, sb, cb);
+            let (rm, rs) = j.pullback(mb, sb, cb);
+            let scale = rm.amax().max(rs.amax()).max(1.0);
+            assert!(
+                (&gm - &rm).amax() < 1e-14 * scale && (&gs - &rs).amax() < 1e-14 * scale,
+                "case {k}: {gm} vs {rm}, {gs} vs {rs}"
+            );
+        }
     }
 
     /// Limit case: s = 0 gives the deterministic map and zero covariance.

@@ -174,6 +174,11 @@ impl InputJacobians {
 pub enum Pullback {
     /// Through the block's Jacobians ([`InputJacobians::pullback`]).
     Jacobians(Box<InputJacobians>),
+    /// A linear map y = W z + b (`linear.rs`; W: E × A): m̄ = Wᵀ M̄,
+    /// s̄ = Wᵀ S̄ W, and C = Wᵀ does not depend on (m, s), so C̄ adds
+    /// nothing. The transpose of its Jacobians (dM/dm = W, dS/ds = W ⊗ W)
+    /// without forming their E² × A² and A·E × A² matrices.
+    Linear(DMatrix<f64>),
     /// g ∘ f with C = C₁ C₂ (C₁: A × E₁, C₂: E₁ × E₂): C̄₁ = C̄ C₂ᵀ,
     /// C̄₂ = C₁ᵀ C̄; g's pullback gives (M̄₁, S̄₁), S̄₁ symmetrised (S₁ was),
     /// then f's.
@@ -208,6 +213,19 @@ impl Pullback {
     ) -> (DVector<f64>, DMatrix<f64>) {
         match self {
             Pullback::Jacobians(j) => j.pullback(mbar, sbar, cbar),
+            Pullback::Linear(w) => {
+                let a = w.ncols();
+                let mut gm = DVector::zeros(a);
+                if let Some(mb) = mbar {
+                    let v = DVectorView::from_slice(mb.as_slice(), mb.len());
+                    gm.gemv_tr(1.0, w, &v, 0.0);
+                }
+                let gs = match sbar {
+                    Some(sb) => w.tr_mul(&(sb * w)),
+                    None => DMatrix::zeros(a, a),
+                };
+                (gm, gs)
+            }
             Pullback::Chain {
                 first,
                 second,
