@@ -422,6 +422,31 @@ enum Draw<'a> {
     Observed(&'a mut ChaCha8Rng),
 }
 
+/// A lower factor L of a covariance (L Lᵀ = cov + 1e-12 I, negative
+/// diagonal rounding clipped; the standard model's point predictions are
+/// diagonal), its diagonal's square root if even that is not positive.
+fn jittered_factor(cov: &DMatrix<f64>) -> DMatrix<f64> {
+    let mut c = cov.clone();
+    for i in 0..c.nrows() {
+        c[(i, i)] = c[(i, i)].max(0.0) + 1e-12;
+    }
+    c.clone()
+        .cholesky()
+        .map(|f| f.l())
+        .unwrap_or_else(|| DMatrix::from_diagonal(&c.diagonal().map(f64::sqrt)))
+}
+
+/// One draw mean + L z, z ~ N(0, I).
+fn draw_gaussian(
+    mean: &nalgebra::DVector<f64>,
+    l: &DMatrix<f64>,
+    rng: &mut ChaCha8Rng,
+) -> nalgebra::DVector<f64> {
+    use rand_distr::{Distribution, StandardNormal};
+    let z = nalgebra::DVector::from_fn(mean.len(), |_, _| StandardNormal.sample(&mut *rng));
+    mean + l * z
+}
+
 /// One particle through the model from `x`: the step at which |θ| or |ψ|
 /// passed π/2 (`None`: it stayed up over `h` steps), its cost-to-go (each
 /// step not taken costing 1, as [`crate::core::pilco::Episode::cost_to_go`])
@@ -458,19 +483,7 @@ fn particle(
             Draw::Latent(_, rng) | Draw::Observed(rng) => Some(rng),
         };
         if let Some(r) = rng {
-            // The point prediction's covariance (diagonal for the standard
-            // model; a Cholesky factor in general, with a jitter).
-            let mut c = g.cov.clone();
-            for i in 0..d {
-                c[(i, i)] = c[(i, i)].max(0.0) + 1e-12;
-            }
-            let l = c
-                .clone()
-                .cholesky()
-                .map(|f| f.l())
-                .unwrap_or_else(|| DMatrix::from_diagonal(&c.diagonal().map(f64::sqrt)));
-            let z = nalgebra::DVector::from_fn(d, |_, _| StandardNormal.sample(&mut **r));
-            x += l * z;
+            x = draw_gaussian(&g.mean, &jittered_factor(&g.cov), r);
         }
         let half = std::f64::consts::FRAC_PI_2;
         if x[ROLL].abs() > half || x[PITCH].abs() > half {
@@ -604,7 +617,6 @@ impl LoadedRun {
 fn from_a_checkpoint() {
     use crate::core::moments::ParametricBlock;
     use crate::core::propagate::Propagator;
-    use rand_distr::{Distribution, StandardNormal};
 
     let run = LoadedRun::from_env();
     let (report, h, system, cost, x0) = (
@@ -656,10 +668,6 @@ fn from_a_checkpoint() {
             })
             .fold(0.0, f64::max);
         let mut rng = ChaCha8Rng::seed_from_u64(1_000 + k as u64);
-        let draw = |rng: &mut ChaCha8Rng| {
-            let z = nalgebra::DVector::from_fn(d, |_, _| StandardNormal.sample(&mut *rng));
-            &x0.mean + &l0 * z
-        };
         // The learned noise std of each state's GP (the standard model: one
         // GP per state, [log ℓ; log α; log σ_ε]).
         let noise: Vec<f64> = it
@@ -675,7 +683,7 @@ fn from_a_checkpoint() {
         let mut fell_exact = 0;
         let mut paths = Vec::with_capacity(particles);
         for _ in 0..particles {
-            let x = draw(&mut rng);
+            let x = draw_gaussian(&x0.mean, &l0, &mut rng);
             let latent = Draw::Latent(&noise, &mut rng);
             let (f, j, path) = particle(&model, &policy, cost, x.clone(), h, latent);
             fell_gp += usize::from(f.is_some());
@@ -710,25 +718,15 @@ fn from_a_checkpoint() {
             );
             for t in [0usize, 2, 5, 10, 20, 40].into_iter().filter(|&t| t < h) {
                 let g = &pred.states[t];
-                let mut c = g.cov.clone();
-                for i in 0..d {
-                    c[(i, i)] += 1e-12;
-                }
-                let l = c.cholesky().unwrap().l();
+                let l = jittered_factor(&g.cov);
                 let next: Vec<nalgebra::DVector<f64>> = (0..mc)
                     .map(|_| {
-                        let z =
-                            nalgebra::DVector::from_fn(d, |_, _| StandardNormal.sample(&mut rng1));
                         // One latent step without the fall rule (a draw
                         // may already lie beyond π/2).
-                        let x = &g.mean + &l * z;
+                        let x = draw_gaussian(&g.mean, &l, &mut rng1);
                         let u = policy.moments(&x, &DMatrix::zeros(d, d)).unwrap().mean;
                         let p = model.predict_point(x.as_slice(), u.as_slice()).unwrap();
-                        let e =
-                            nalgebra::DVector::from_fn(d, |_, _| StandardNormal.sample(&mut rng1));
-                        // The standard model's point prediction is diagonal.
-                        let sd = p.cov.diagonal().map(|v| v.max(0.0).sqrt());
-                        &p.mean + sd.component_mul(&e)
+                        draw_gaussian(&p.mean, &jittered_factor(&p.cov), &mut rng1)
                     })
                     .collect();
                 let mut line = format!("  t = {t:2}:");
