@@ -6,7 +6,8 @@
 //!
 //! - [`core`]: pure numerics. GP regression and training, exact moment
 //!   matching at Gaussian inputs with Jacobians, known state relations
-//!   (reconstruction with Σ_κ), policies, costs, multi-step propagation, the
+//!   (reconstruction with Σ_κ), policies, costs, multi-step propagation
+//!   (optionally with the policy seeing the learned measurement noise), the
 //!   value J(ψ) with its gradient, the policy evaluation by particles
 //!   through the model (`core::particles`: J_P with its exact gradient),
 //!   the optimiser and the PILCO learning loop.

@@ -77,25 +77,45 @@ impl Default for ParticleOptions {
 }
 
 /// How the learning loop scores a policy while it optimises it.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum PolicyEvaluation {
     /// PILCO: J by moment matching (MATH.md §3), its adjoint gradient.
-    #[default]
-    MomentMatching,
+    MomentMatching {
+        /// Whether the predicted policy sees y = x + ε, ε with half each
+        /// state's learned measurement-noise variance
+        /// ([`crate::core::propagate::Propagator::with_policy_input_noise`],
+        /// the older PILCO `propagate.m`), as the plant's policy sees its
+        /// sensor; `false` (PILCO's current master, the default): the
+        /// predicted policy sees x. Absent in older spec files: `false`.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        policy_input_noise: bool,
+    },
     /// J_P by particles through the model ([`ParticleEvaluator`]); the
     /// loop draws new random numbers every iteration
     /// ([`Self::for_iteration`]).
     Particles(ParticleOptions),
 }
 
+impl Default for PolicyEvaluation {
+    /// PILCO's: moment matching, the policy seeing x.
+    fn default() -> Self {
+        Self::MOMENT_MATCHING
+    }
+}
+
 impl PolicyEvaluation {
+    /// PILCO's (the default): moment matching, the policy seeing x.
+    pub const MOMENT_MATCHING: Self = Self::MomentMatching {
+        policy_input_noise: false,
+    };
+
     /// The evaluation iteration `it` of a learning loop uses: particles get
     /// a seed of their own per iteration (reproducible, so a resumed run
     /// repeats it), so no iteration's policy is fitted to the same draws.
     pub fn for_iteration(self, it: usize) -> Self {
         match self {
-            Self::MomentMatching => Self::MomentMatching,
+            Self::MomentMatching { .. } => self,
             Self::Particles(o) => Self::Particles(ParticleOptions {
                 seed: o.seed.wrapping_mul(1_000_003).wrapping_add(it as u64),
                 ..o
@@ -108,22 +128,25 @@ impl PolicyEvaluation {
     /// moment matching has none.
     pub fn with_seed(self, seed: u64) -> Self {
         match self {
-            Self::MomentMatching => Self::MomentMatching,
+            Self::MomentMatching { .. } => self,
             Self::Particles(o) => Self::Particles(ParticleOptions { seed, ..o }),
         }
     }
 
-    /// PILCO's (the default).
-    pub fn is_moment_matching(&self) -> bool {
-        matches!(self, Self::MomentMatching)
+    /// PILCO's, the default ([`Self::MOMENT_MATCHING`]): what spec files
+    /// leave out.
+    pub fn is_default(&self) -> bool {
+        *self == Self::MOMENT_MATCHING
     }
 
-    /// "moment_matching" or "particles".
-    pub fn label(&self) -> &'static str {
-        match self {
-            Self::MomentMatching => "moment_matching",
-            Self::Particles(_) => "particles",
-        }
+    /// Whether moment matching's policy sees the learned measurement noise.
+    pub fn policy_input_noise(&self) -> bool {
+        matches!(
+            self,
+            Self::MomentMatching {
+                policy_input_noise: true
+            }
+        )
     }
 }
 
@@ -203,15 +226,11 @@ impl<'a> ParticleEvaluator<'a> {
             eps_gp.push(normals(p, e, &mut rng));
             eps_kappa.push(normals(p, d, &mut rng));
         }
-        let mut obs_std = DVector::zeros(d);
-        if options.observation_noise {
-            for (j, &i) in st.modelled.iter().enumerate() {
-                obs_std[i] = (model.gp().outputs[j].hyper.noise_var() / 2.0).sqrt();
-            }
-            for (j, &i) in st.reconstructed.iter().enumerate() {
-                obs_std[i] = (model.reconstructed_noise_var()[j].max(0.0) / 2.0).sqrt();
-            }
-        }
+        let obs_std = if options.observation_noise {
+            model.measurement_noise_var().map(|v| (v / 2.0).sqrt())
+        } else {
+            DVector::zeros(d)
+        };
         let mut kappa_std = DVector::zeros(d);
         for (j, &i) in st.reconstructed.iter().enumerate() {
             kappa_std[i] = model.kappa_var()[j].max(0.0).sqrt();

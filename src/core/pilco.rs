@@ -68,7 +68,7 @@ pub fn optimize_policy(
     progress: &mut dyn FnMut(u64, f64),
     cancel: &dyn Fn() -> bool,
 ) -> Result<OptimReport, CoreError> {
-    let moments = PolicyEvaluation::MomentMatching;
+    let moments = PolicyEvaluation::MOMENT_MATCHING;
     let problem = PolicyProblem {
         dynamics,
         cost,
@@ -108,7 +108,7 @@ pub fn optimize_policy_on(
         evaluation,
     } = *problem;
     let particles = match evaluation {
-        PolicyEvaluation::MomentMatching => None,
+        PolicyEvaluation::MomentMatching { .. } => None,
         PolicyEvaluation::Particles(options) => {
             let model = dynamics.point_model().ok_or_else(|| {
                 CoreError::InvalidSpec(
@@ -127,8 +127,8 @@ pub fn optimize_policy_on(
                 let vg = ev.value_and_gradient(policy)?;
                 return Ok((vg.value, vg.gradient));
             }
-            let vg =
-                Propagator::new(dynamics, &*policy, Some(cost))?.value_and_gradient(x0, horizon)?;
+            let vg = moment_propagator(dynamics, &*policy, cost, evaluation)?
+                .value_and_gradient(x0, horizon)?;
             Ok((vg.value, vg.gradient))
         };
         minimize(
@@ -149,6 +149,30 @@ pub fn optimize_policy_on(
             Err(e)
         }
     }
+}
+
+/// The propagator moment matching scores a policy with under `evaluation`:
+/// with half the model's learned measurement-noise variance on the
+/// policy's input when it asks for it
+/// ([`PolicyEvaluation::policy_input_noise`],
+/// [`Propagator::with_policy_input_noise`]), which needs the model's
+/// noise ([`Dynamics::point_model`]); otherwise the policy sees x.
+pub fn moment_propagator<'a>(
+    dynamics: &'a dyn Dynamics,
+    policy: &'a Controller,
+    cost: &'a dyn GaussianBlock,
+    evaluation: &PolicyEvaluation,
+) -> Result<Propagator<'a>, CoreError> {
+    let prop = Propagator::new(dynamics, policy, Some(cost))?;
+    if !evaluation.policy_input_noise() {
+        return Ok(prop);
+    }
+    let model = dynamics.point_model().ok_or_else(|| {
+        CoreError::InvalidSpec(
+            "moment matching with policy input noise needs a GP dynamics model".into(),
+        )
+    })?;
+    prop.with_policy_input_noise(model.measurement_noise_var() / 2.0)
 }
 
 /// One rollout on the plant.
@@ -326,7 +350,8 @@ pub struct LoopConfig {
     pub threads: usize,
     /// How J is evaluated while the policy is optimised (PILCO: moment
     /// matching). The iteration's predicted cost-to-go in the report is
-    /// moment matching's either way.
+    /// moment matching's either way, with the policy-input noise when
+    /// moment matching is asked to include it ([`moment_propagator`]).
     pub evaluation: PolicyEvaluation,
 }
 
@@ -339,7 +364,7 @@ impl Default for LoopConfig {
             budget: Budget::default(),
             fresh_starts: 0,
             threads: 1,
-            evaluation: PolicyEvaluation::MomentMatching,
+            evaluation: PolicyEvaluation::MOMENT_MATCHING,
         }
     }
 }
@@ -866,10 +891,11 @@ pub fn resume_learning_loop(
             return Err(CoreError::Optimisation("no policy optimisation ran".into()));
         };
         problem.policy.set_params(&opt.params)?;
-        let predicted = Propagator::new(
+        let predicted = moment_propagator(
             model.dynamics.as_ref(),
             &problem.policy,
-            Some(problem.cost.as_ref()),
+            problem.cost.as_ref(),
+            &evaluation,
         )?
         .trajectory(&x0, horizon)?;
         let optimise_s = t.elapsed().as_secs_f64();

@@ -142,6 +142,16 @@ impl Dv {
         }
     }
 
+    /// v + diag(c) for a constant c (v square, c its size): the
+    /// derivatives are v's.
+    pub fn plus_diagonal(&self, c: &DVector<f64>) -> Dv {
+        let mut out = self.clone();
+        for (i, ci) in c.iter().enumerate() {
+            out.v[(i, i)] += ci;
+        }
+        out
+    }
+
     /// Transpose, with its derivatives.
     pub fn transpose(&self) -> Dv {
         let (r, c) = self.v.shape();
@@ -319,6 +329,48 @@ fn ensure_finite(what: &'static str, m: &Dv, s: &Dv) -> Result<(), CoreError> {
         return Err(CoreError::NonFinite { what });
     }
     Ok(())
+}
+
+/// The joint over v = [x; t] with t = trig(x) the angle features of `trig`
+/// (MATH.md §3a): N([μ; M_t], [[Σ, Σ C_t], [C_tᵀ Σ, S_t]]), and C_t
+/// (D × 2·angles; `None` without angles, when v = x).
+fn trig_joint(
+    trig: Option<&TrigFeatures>,
+    mu: &Dv,
+    sigma: &Dv,
+) -> Result<(Dv, Dv, Option<Dv>), CoreError> {
+    let Some(t) = trig else {
+        return Ok((mu.clone(), sigma.clone(), None));
+    };
+    let (mt, mut st, ct) = through(t, mu, sigma, true)?;
+    st.symmetrise();
+    let sxt = sigma.mul(&ct);
+    let sxt_t = sxt.transpose();
+    Ok((
+        Dv::grid(&[&[mu], &[&mt]]),
+        Dv::grid(&[&[sigma, &sxt], &[&sxt_t, &st]]),
+        Some(ct),
+    ))
+}
+
+/// [`trig_joint`] recorded on a tape: (m_v, S_v).
+fn trig_joint_on_tape(
+    tape: &mut Tape,
+    trig: Option<&TrigFeatures>,
+    mu: Var,
+    sigma: Var,
+) -> Result<(Var, Var), CoreError> {
+    let Some(t) = trig else {
+        return Ok((mu, sigma));
+    };
+    let (mt, st, ct) = block_on_tape(tape, t, mu, sigma)?;
+    let st = tape.symmetrise(st);
+    let sxt = tape.mul(sigma, ct);
+    let sxt_t = tape.transpose(sxt);
+    Ok((
+        tape.grid(&[&[mu], &[mt]]),
+        tape.grid(&[&[sigma, sxt], &[sxt_t, st]]),
+    ))
 }
 
 // ---------------------------------------------------------------------------
@@ -643,16 +695,33 @@ impl Controller {
     /// include [`Self::angles`]): p = v at the inputs' indices, then
     /// (M_u, S_u, C_pu) by [`Self::policy_and_squash`] and
     /// cov(v, u) = S_v[:, p] C_pu (MATH.md §3). Returns (M_u, S_u, cov(v, u)).
+    ///
+    /// With `noise` (σ² per state, D) the policy sees y = x + ε,
+    /// ε ~ N(0, diag σ²), as the older PILCO `propagate.m` has it: p is read
+    /// off the controller's own [y; trig(y)] with y ~ N(μ, Σ + diag σ²)
+    /// (the features recomputed on the wider Gaussian), and the
+    /// cross-covariance stays the noise-free S_v[:, p] C_pu (PILCO
+    /// `q = S(j,i)*C`; exact for inputs that are states, since ε is
+    /// independent of v; PILCO's approximation for feature inputs).
     pub(crate) fn act_on_joint(
         &self,
         v: &AugmentedLayout,
         m: &Dv,
         s: &Dv,
         param_offset: Option<usize>,
+        noise: Option<&DVector<f64>>,
     ) -> Result<(Dv, Dv, Dv), CoreError> {
         let idx = v.indices(&self.inputs)?;
-        let mp = m.select(&idx, &[0]);
-        let sp = s.select(&idx, &idx);
+        let (mp, sp) = match noise {
+            None => (m.select(&idx, &[0]), s.select(&idx, &idx)),
+            Some(n) => {
+                let x: Vec<usize> = (0..self.state_dim).collect();
+                let sy = s.select(&x, &x).plus_diagonal(n);
+                let (my, sy, _) = trig_joint(self.trig.as_ref(), &m.select(&x, &[0]), &sy)?;
+                let p = &self.input_idx;
+                (my.select(p, &[0]), sy.select(p, p))
+            }
+        };
         let (mu, su, cpu) = self.policy_and_squash(&mp, &sp, param_offset)?;
         let all: Vec<usize> = (0..s.v.nrows()).collect();
         let cross = s.select(&all, &idx).mul(&cpu);
@@ -668,10 +737,21 @@ impl Controller {
         tape: &mut Tape,
         m: Var,
         s: Var,
+        noise: Option<&DVector<f64>>,
     ) -> Result<(Var, Var, Var), CoreError> {
         let idx = v.indices(&self.inputs)?;
-        let mp = tape.select(m, &idx, &[0]);
-        let sp = tape.select(s, &idx, &idx);
+        let (mp, sp) = match noise {
+            None => (tape.select(m, &idx, &[0]), tape.select(s, &idx, &idx)),
+            Some(n) => {
+                let x: Vec<usize> = (0..self.state_dim).collect();
+                let my = tape.select(m, &x, &[0]);
+                let sy = tape.select(s, &x, &x);
+                let sy = tape.add_diagonal(sy, n);
+                let (my, sy) = trig_joint_on_tape(tape, self.trig.as_ref(), my, sy)?;
+                let p = &self.input_idx;
+                (tape.select(my, p, &[0]), tape.select(sy, p, p))
+            }
+        };
         let (mo, j, pj) = self
             .policy
             .moments_with_param_jacobians(&tape.vector(mp), tape.value(sp))?;
@@ -701,18 +781,10 @@ impl Controller {
         let n = m.n();
         let d = self.state_dim;
         let eye = Dv::constant(DMatrix::identity(d, d), n);
-        let (mv, sv, cv) = match &self.trig {
-            None => (m.clone(), s.clone(), eye),
-            Some(t) => {
-                let (mt, mut st, ct) = through(t, m, s, true)?;
-                st.symmetrise();
-                let sxt = s.mul(&ct);
-                (
-                    Dv::grid(&[&[m], &[&mt]]),
-                    Dv::grid(&[&[s, &sxt], &[&sxt.transpose(), &st]]),
-                    Dv::grid(&[&[&eye, &ct]]),
-                )
-            }
+        let (mv, sv, ct) = trig_joint(self.trig.as_ref(), m, s)?;
+        let cv = match ct {
+            None => eye,
+            Some(ct) => Dv::grid(&[&[&eye, &ct]]),
         };
         let idx = &self.input_idx;
         let mp = mv.select(idx, &[0]);
@@ -909,6 +981,9 @@ pub struct Propagator<'a> {
     /// w = [x; t; u], t covering the model's and the controller's angles.
     layout: AugmentedLayout,
     trig: Option<TrigFeatures>,
+    /// σ² per state of the noise on the policy's view of x
+    /// ([`Self::with_policy_input_noise`]); `None`: the policy sees x.
+    policy_input_noise: Option<DVector<f64>>,
 }
 
 impl<'a> Propagator<'a> {
@@ -955,7 +1030,34 @@ impl<'a> Propagator<'a> {
             cost,
             layout,
             trig,
+            policy_input_noise: None,
         })
+    }
+
+    /// The policy sees y = x + ε, ε ~ N(0, diag `var`) (D), at every step
+    /// of the prediction ([`Controller::act_on_joint`]): its action's
+    /// moments are taken at N(μ, Σ + diag var), the cross-covariance with
+    /// the state stays the noise-free one. The learning loop passes half the
+    /// model's learned measurement noise
+    /// ([`crate::core::dynamics::DynamicsModel::measurement_noise_var`] / 2,
+    /// the older PILCO `propagate.m`'s `S + diag(exp(2 hyp)/2)`). An error
+    /// unless `var` has D finite, non-negative entries.
+    pub fn with_policy_input_noise(mut self, var: DVector<f64>) -> Result<Self, CoreError> {
+        let d = self.state_dim();
+        if var.len() != d {
+            return Err(CoreError::DimensionMismatch {
+                what: "policy input noise",
+                expected: d,
+                got: var.len(),
+            });
+        }
+        if let Some(bad) = var.iter().find(|v| !v.is_finite() || **v < 0.0) {
+            return Err(CoreError::InvalidSpec(format!(
+                "policy input noise: every variance must be finite and non-negative, got {bad}"
+            )));
+        }
+        self.policy_input_noise = Some(var);
+        Ok(self)
     }
 
     /// D.
@@ -982,22 +1084,14 @@ impl<'a> Propagator<'a> {
         param_offset: Option<usize>,
     ) -> Result<StepDv, CoreError> {
         let d = self.state_dim();
-        let (m_v, s_v) = match &self.trig {
-            None => (mu.clone(), sigma.clone()),
-            Some(t) => {
-                let (mt, mut st, ct) = through(t, mu, sigma, true)?;
-                st.symmetrise();
-                let sxt = sigma.mul(&ct);
-                let sxt_t = sxt.transpose();
-                (
-                    Dv::grid(&[&[mu], &[&mt]]),
-                    Dv::grid(&[&[sigma, &sxt], &[&sxt_t, &st]]),
-                )
-            }
-        };
-        let (mu_u, s_u, s_vu) = self
-            .policy
-            .act_on_joint(&self.layout, &m_v, &s_v, param_offset)?;
+        let (m_v, s_v, _) = trig_joint(self.trig.as_ref(), mu, sigma)?;
+        let (mu_u, s_u, s_vu) = self.policy.act_on_joint(
+            &self.layout,
+            &m_v,
+            &s_v,
+            param_offset,
+            self.policy_input_noise.as_ref(),
+        )?;
         let s_uv = s_vu.transpose();
         let m_w = Dv::grid(&[&[&m_v], &[&mu_u]]);
         let s_w = Dv::grid(&[&[&s_v, &s_vu], &[&s_uv, &s_u]]);
@@ -1205,20 +1299,14 @@ impl<'a> Propagator<'a> {
     /// order (MATH.md §3 a–e), the dynamics model's pullback from
     /// [`Dynamics::next_state_adjoint`].
     fn step_on_tape(&self, tape: &mut Tape, mu: Var, sigma: Var) -> Result<TapeStep, CoreError> {
-        let (m_v, s_v) = match &self.trig {
-            None => (mu, sigma),
-            Some(t) => {
-                let (mt, st, ct) = block_on_tape(tape, t, mu, sigma)?;
-                let st = tape.symmetrise(st);
-                let sxt = tape.mul(sigma, ct);
-                let sxt_t = tape.transpose(sxt);
-                (
-                    tape.grid(&[&[mu], &[mt]]),
-                    tape.grid(&[&[sigma, sxt], &[sxt_t, st]]),
-                )
-            }
-        };
-        let (mu_u, s_u, s_vu) = self.policy.act_on_tape(&self.layout, tape, m_v, s_v)?;
+        let (m_v, s_v) = trig_joint_on_tape(tape, self.trig.as_ref(), mu, sigma)?;
+        let (mu_u, s_u, s_vu) = self.policy.act_on_tape(
+            &self.layout,
+            tape,
+            m_v,
+            s_v,
+            self.policy_input_noise.as_ref(),
+        )?;
         let s_uv = tape.transpose(s_vu);
         let m_w = tape.grid(&[&[m_v], &[mu_u]]);
         let s_w = tape.grid(&[&[s_v, s_vu], &[s_uv, s_u]]);
@@ -1380,6 +1468,9 @@ pub(crate) mod test_blocks;
 
 #[cfg(test)]
 pub(crate) mod adjoint_tests;
+
+#[cfg(test)]
+mod policy_input_noise_tests;
 
 #[cfg(test)]
 pub(crate) mod tests;

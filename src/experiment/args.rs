@@ -209,21 +209,34 @@ pub struct EvaluationArgs {
     /// Particles of `--evaluation particles` (default 50).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     pub particles: Option<u64>,
+    /// Moment matching's predicted policy sees the state through half the
+    /// model's learned measurement-noise variance, as the plant's policy
+    /// sees its sensor (the older PILCO `propagate.m`; off: PILCO's
+    /// current code). Not with `--evaluation particles`, whose policy
+    /// always sees the noise.
+    #[arg(long)]
+    pub policy_input_noise: bool,
 }
 
 impl EvaluationArgs {
     /// The evaluation asked for, its particles seeded by `seed`
     /// ([`ExperimentSpec::particle_evaluation`]); moment matching when none
-    /// is. Fails on `--particles` without `--evaluation particles`.
+    /// is. Fails on `--particles` without `--evaluation particles` and on
+    /// `--policy-input-noise` with it.
     pub fn evaluation(&self, seed: u64) -> anyhow::Result<PolicyEvaluation> {
         Ok(match self.evaluation.as_deref() {
+            Some("particles") if self.policy_input_noise => anyhow::bail!(
+                "--policy-input-noise is for moment matching: particles always see the noise"
+            ),
             Some("particles") => {
                 ExperimentSpec::particle_evaluation(self.particles.map(|p| p as usize), seed)
             }
             _ if self.particles.is_some() => {
                 anyhow::bail!("--particles needs --evaluation particles")
             }
-            _ => PolicyEvaluation::MomentMatching,
+            _ => PolicyEvaluation::MomentMatching {
+                policy_input_noise: self.policy_input_noise,
+            },
         })
     }
 }
@@ -400,7 +413,7 @@ mod tests {
         assert_eq!(v["evaluation"]["kind"], "particles");
         assert_eq!(serde_json::from_value::<ExperimentSpec>(v).unwrap(), a.spec);
         let mm = ExperimentArgs::parse_cli(&["unicycle", "--seed", "4"]).unwrap();
-        assert_eq!(mm.spec.evaluation, PolicyEvaluation::MomentMatching);
+        assert_eq!(mm.spec.evaluation, PolicyEvaluation::MOMENT_MATCHING);
         assert!(
             serde_json::to_value(&mm.spec)
                 .unwrap()
@@ -411,5 +424,35 @@ mod tests {
         let e = ExperimentArgs::parse_cli(&["unicycle", "--particles", "30"]).unwrap_err();
         assert!(e.to_string().contains("--evaluation particles"), "{e}");
         assert!(ExperimentArgs::parse_cli(&["unicycle", "--evaluation", "bogus"]).is_err());
+    }
+
+    /// `--policy-input-noise` reaches the loop as moment matching's option,
+    /// round-trips through the spec (and only appears in it when set, so
+    /// older spec files stay equal), changes the checkpoint identity, and
+    /// is refused with particles.
+    #[test]
+    fn the_policy_input_noise_is_an_option_of_moment_matching() {
+        use crate::core::particles::PolicyEvaluation;
+        let a = ExperimentArgs::parse_cli(&["unicycle", "--policy-input-noise", "--seed", "4"])
+            .unwrap();
+        let want = PolicyEvaluation::MomentMatching {
+            policy_input_noise: true,
+        };
+        assert_eq!(a.spec.evaluation, want);
+        assert_eq!(a.loop_config().evaluation, want);
+        let v = serde_json::to_value(&a.spec).unwrap();
+        assert_eq!(v["evaluation"]["kind"], "moment_matching");
+        assert_eq!(v["evaluation"]["policy_input_noise"], true);
+        assert_eq!(serde_json::from_value::<ExperimentSpec>(v).unwrap(), a.spec);
+        let mm = ExperimentArgs::parse_cli(&["unicycle", "--seed", "4"]).unwrap();
+        assert_ne!(mm.spec.identity(), a.spec.identity());
+        let e = ExperimentArgs::parse_cli(&[
+            "unicycle",
+            "--evaluation",
+            "particles",
+            "--policy-input-noise",
+        ])
+        .unwrap_err();
+        assert!(e.to_string().contains("--policy-input-noise"), "{e}");
     }
 }

@@ -57,7 +57,7 @@ pub struct ExperimentSpec {
     /// ([`LoopConfig::evaluation`]); moment matching (PILCO) is not written
     /// out, so the specs and checkpoints stored before this option read and
     /// write as they did.
-    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_moment_matching")]
+    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_default")]
     pub evaluation: PolicyEvaluation,
 }
 
@@ -104,7 +104,7 @@ impl ExperimentSpec {
             relation: Relation::Trapezoid,
             sparse: Some(SparseOptions::default()),
             fresh_starts: 1,
-            evaluation: PolicyEvaluation::MomentMatching,
+            evaluation: PolicyEvaluation::MOMENT_MATCHING,
         }
     }
 
@@ -207,7 +207,7 @@ pub struct RunIdentity {
     pub sparse: Option<SparseOptions>,
     pub fresh_starts: usize,
     /// Absent (moment matching) in checkpoints written before this option.
-    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_moment_matching")]
+    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_default")]
     pub evaluation: PolicyEvaluation,
 }
 
@@ -368,7 +368,7 @@ mod tests {
                 relation: Relation::Trapezoid,
                 sparse: Some(SparseOptions::default()),
                 fresh_starts: 0,
-                evaluation: PolicyEvaluation::MomentMatching,
+                evaluation: PolicyEvaluation::MOMENT_MATCHING,
             }
         );
         let s = decode(LAST_FLAT_ROW);

@@ -56,7 +56,15 @@ pub enum EvaluationDto {
     /// default).
     // A struct variant: serde lets a unit variant of a tagged enum take
     // unknown fields.
-    MomentMatching {},
+    MomentMatching {
+        /// Whether the predicted policy sees the state through half the
+        /// model's learned measurement-noise variance, as the plant's
+        /// policy sees its sensor (the older PILCO `propagate.m`;
+        /// `--policy-input-noise`). Default `false` (PILCO's current code:
+        /// the predicted policy sees the state itself).
+        #[serde(default)]
+        policy_input_noise: bool,
+    },
     /// J averaged over `particles` trajectories sampled through the model
     /// with fixed random numbers (seeded by the experiment's `seed`, new
     /// ones each iteration), the policy seeing each state through the
@@ -78,7 +86,11 @@ pub fn loop_evaluation(
 ) -> ApiResult<PolicyEvaluation> {
     Ok(match dto {
         None => default,
-        Some(EvaluationDto::MomentMatching {}) => PolicyEvaluation::MomentMatching,
+        Some(EvaluationDto::MomentMatching { policy_input_noise }) => {
+            PolicyEvaluation::MomentMatching {
+                policy_input_noise: *policy_input_noise,
+            }
+        }
         Some(EvaluationDto::Particles { particles }) => {
             if let Some(p) = *particles {
                 validate::at_least_one("evaluation.particles", p)?;
@@ -93,7 +105,10 @@ pub fn loop_evaluation(
 #[derive(Debug, Serialize, ToSchema)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum EvaluationShownDto {
-    MomentMatching,
+    MomentMatching {
+        /// Whether the predicted policy sees the learned measurement noise.
+        policy_input_noise: bool,
+    },
     Particles {
         particles: usize,
         /// An experiment's: the first iteration's random numbers' seed
@@ -111,7 +126,9 @@ impl EvaluationShownDto {
     /// the run's seed).
     pub fn new(e: PolicyEvaluation, with_seed: bool) -> Self {
         match e {
-            PolicyEvaluation::MomentMatching => Self::MomentMatching,
+            PolicyEvaluation::MomentMatching { policy_input_noise } => {
+                Self::MomentMatching { policy_input_noise }
+            }
             PolicyEvaluation::Particles(o) => Self::Particles {
                 particles: o.particles,
                 seed: with_seed.then_some(o.seed),
@@ -203,7 +220,9 @@ pub struct CreateExperiment {
     /// `integral` and `derivative`.
     pub relation: Option<RelationDto>,
     /// How J is evaluated while the policy is optimised (`--evaluation`):
-    /// `{"kind": "moment_matching"}` (PILCO, the default) or
+    /// `{"kind": "moment_matching"}` (PILCO, the default; with
+    /// `"policy_input_noise": true` the predicted policy sees the learned
+    /// measurement noise, `--policy-input-noise`) or
     /// `{"kind": "particles", "particles": 50}`. The report's predicted
     /// cost-to-go stays moment matching's.
     #[schema(example = json!({"kind": "particles", "particles": 50}))]

@@ -103,7 +103,7 @@ pub struct CreateStudy {
     pub fresh_starts: Option<usize>,
     /// How every run's loop scores its policies, as for experiments
     /// (`pilcod study --evaluation`): `{"kind": "moment_matching"}` (the
-    /// default) or `{"kind": "particles", "particles": P}` (P from 1 to
+    /// default; `"policy_input_noise": true` as for experiments) or `{"kind": "particles", "particles": P}` (P from 1 to
     /// 1000, default 50), each run's particles seeded by the run's seed.
     #[schema(example = json!({"kind": "particles", "particles": 20}))]
     pub evaluation: Option<EvaluationDto>,

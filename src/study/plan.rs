@@ -34,7 +34,7 @@ pub struct RunSettings {
     /// How each run scores its policies, its particles' seed 0 here (each
     /// run seeds its own, [`RunSpec::evaluation`]); absent (so run files
     /// from before this option stay equal): moment matching.
-    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_moment_matching")]
+    #[serde(default, skip_serializing_if = "PolicyEvaluation::is_default")]
     pub evaluation: PolicyEvaluation,
 }
 

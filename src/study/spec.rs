@@ -94,7 +94,7 @@ impl StudySpec {
             fresh_starts: sc.fresh_starts.unwrap_or(1),
             runs: 0,
             relations: default_relations(),
-            evaluation: PolicyEvaluation::MomentMatching,
+            evaluation: PolicyEvaluation::MOMENT_MATCHING,
         })
     }
 

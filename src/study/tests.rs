@@ -392,7 +392,7 @@ fn the_particle_evaluation_reaches_every_run_with_its_seed() {
     let mm = StudyPlan::from_args(&args(dir.path(), "standard", "learned")).unwrap();
     assert_eq!(
         mm.runs[0].loop_config().evaluation,
-        PolicyEvaluation::MomentMatching
+        PolicyEvaluation::MOMENT_MATCHING
     );
     let settings = serde_json::to_value(&mm.settings).unwrap();
     assert!(settings.get("evaluation").is_none(), "{settings}");
@@ -400,7 +400,7 @@ fn the_particle_evaluation_reaches_every_run_with_its_seed() {
     let mut old = serde_json::to_value(StudySpec::from_args(&a).unwrap()).unwrap();
     old.as_object_mut().unwrap().remove("evaluation");
     let old: StudySpec = serde_json::from_value(old).unwrap();
-    assert_eq!(old.evaluation, PolicyEvaluation::MomentMatching);
+    assert_eq!(old.evaluation, PolicyEvaluation::MOMENT_MATCHING);
 
     a.evaluation.evaluation = None;
     let e = StudyPlan::from_args(&a).unwrap_err().to_string();

@@ -606,13 +606,14 @@ async fn sigma_kappa_text_outside_the_documented_pattern_is_refused() {
     assert_eq!(list["items"].as_array().unwrap().len(), 0, "{list}");
 }
 
-/// `evaluation` reaches the loop: the same experiment with particles and
-/// with moment matching (one seed, one random rollout, the warm start only,
+/// `evaluation` reaches the loop: the same experiment with particles, with
+/// moment matching and with moment matching's policy-input noise (one seed, one random rollout, the warm start only,
 /// so both first optimisations start from the same model and policy)
 /// stores exactly the spec the command line builds for `--evaluation
-/// particles --particles 8` (reference: `ExperimentArgs::parse_cli`), and
-/// the optimiser's J of that first policy differs between the two (J_P over
-/// 8 particles against moment matching's J), while both runs succeed.
+/// particles --particles 8` / `--policy-input-noise` (reference:
+/// `ExperimentArgs::parse_cli`), and the optimiser's J of that first policy
+/// differs between them (J_P over 8 particles, moment matching's J, and J
+/// with the policy seeing the learned noise), while every run succeeds.
 #[tokio::test]
 async fn the_particle_evaluation_reaches_the_loop() {
     use pilcod::experiment::{ExperimentArgs, ExperimentSpec};
@@ -652,8 +653,13 @@ async fn the_particle_evaluation_reaches_the_loop() {
         ),
         (
             json!({"kind": "moment_matching"}),
-            json!({"kind": "moment_matching"}),
+            json!({"kind": "moment_matching", "policy_input_noise": false}),
             vec![],
+        ),
+        (
+            json!({"kind": "moment_matching", "policy_input_noise": true}),
+            json!({"kind": "moment_matching", "policy_input_noise": true}),
+            vec!["--policy-input-noise"],
         ),
     ] {
         let mut body = base.clone();
@@ -694,6 +700,10 @@ async fn the_particle_evaluation_reaches_the_loop() {
         first_values[0], first_values[1],
         "particles and moment matching gave the same J of the first policy"
     );
+    assert_ne!(
+        first_values[1], first_values[2],
+        "moment matching with and without the policy-input noise gave the same J"
+    );
     app.shutdown().await;
 }
 
@@ -720,6 +730,14 @@ async fn evaluation_bad_input() {
         (json!({"particles": 8}), "evaluation"),
         (
             json!({"kind": "moment_matching", "particles": 8}),
+            "evaluation",
+        ),
+        (
+            json!({"kind": "moment_matching", "policy_input_noise": "yes"}),
+            "evaluation",
+        ),
+        (
+            json!({"kind": "particles", "policy_input_noise": true}),
             "evaluation",
         ),
         (json!("particles"), "evaluation"),

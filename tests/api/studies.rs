@@ -161,7 +161,10 @@ async fn a_particle_study_scores_its_runs_by_particles() {
             json!({"kind": "particles", "particles": 4}),
             json!({"kind": "particles", "particles": 4}),
         ),
-        (json!(null), json!({"kind": "moment_matching"})),
+        (
+            json!(null),
+            json!({"kind": "moment_matching", "policy_input_noise": false}),
+        ),
     ] {
         let mut body = tiny(json!({"methods": ["standard"], "fresh_starts": 0}));
         if !evaluation.is_null() {

@@ -431,6 +431,24 @@ impl DynamicsModel {
         &self.reconstructed_noise_var
     }
 
+    /// The learned measurement-noise variance σ_ε² of every state (D): a
+    /// modelled state's is its GP output's noise variance, a reconstructed
+    /// state's its [`Self::reconstructed_noise_var`] (floored at 0). What
+    /// the plant's sensor adds to the state the policy sees (PILCO's
+    /// `dynmodel.hyp(end, :)`, used as `exp(2 hyp)/2` in the older
+    /// `propagate.m`).
+    pub fn measurement_noise_var(&self) -> DVector<f64> {
+        let st = &self.structure;
+        let mut var = DVector::zeros(st.state_dim);
+        for (j, &i) in st.modelled.iter().enumerate() {
+            var[i] = self.gp().outputs[j].hyper.noise_var();
+        }
+        for (j, &i) in st.reconstructed.iter().enumerate() {
+            var[i] = self.reconstructed_noise_var[j].max(0.0);
+        }
+        var
+    }
+
     pub fn metrics(&self) -> &TrainingMetrics {
         &self.metrics
     }

@@ -4,7 +4,8 @@
 //!
 //! A [`Tape`] records, while a step is computed forward, every operation
 //! that builds the step's joint Gaussian — matrix products, transposes,
-//! selections, block assembly, symmetrisation — and every block call with
+//! selections, block assembly, symmetrisation, a constant added to a
+//! diagonal — and every block call with
 //! what its pullback needs (the block's own Jacobians at its input size,
 //! or a [`StateAdjoint`] of the dynamics model). Walking the tape backward
 //! from the adjoints of the step's outputs (x̄_{t+1}, Σ̄_{t+1}, and 1 on the
@@ -42,6 +43,8 @@ enum Op {
     /// Rows of blocks (heights agree within a row, widths within a column).
     Grid(Vec<Vec<Var>>),
     Symmetrise(Var),
+    /// A + diag(c) for a constant c: the adjoint passes through unchanged.
+    AddDiagonal(Var),
     /// A block call; its outputs follow as [`Op::Out`] nodes.
     Call(usize),
     Out {
@@ -149,6 +152,15 @@ impl Tape {
         let x = self.value(a);
         let v = (x + x.transpose()) * 0.5;
         self.push(v, Op::Symmetrise(a))
+    }
+
+    /// A + diag(c) for a constant vector c (A square, c its size).
+    pub fn add_diagonal(&mut self, a: Var, c: &DVector<f64>) -> Var {
+        let mut v = self.value(a).clone();
+        for (i, ci) in c.iter().enumerate() {
+            v[(i, i)] += ci;
+        }
+        self.push(v, Op::AddDiagonal(a))
     }
 
     fn call(
@@ -284,6 +296,7 @@ impl Tape {
                     }
                 }
                 Op::Symmetrise(a) => add_into(&mut adj[a.0], &((&g + g.transpose()) * 0.5)),
+                Op::AddDiagonal(a) => add_into(&mut adj[a.0], &g),
                 Op::Out { call, which } => {
                     add_into(&mut call_adj[*call][*which], &g);
                 }

@@ -30,6 +30,11 @@ pub(crate) fn gap(
     what: &str,
 ) -> f64 {
     let prop = Propagator::new(dynamics, ctrl, Some(cost)).unwrap();
+    gap_of(&prop, x0, horizon, what)
+}
+
+/// [`gap`] for a propagator as built (e.g. with policy-input noise).
+pub(crate) fn gap_of(prop: &Propagator<'_>, x0: &Gaussian, horizon: usize, what: &str) -> f64 {
     let adj = prop.value_and_gradient(x0, horizon).unwrap();
     let fwd = prop.value_and_gradient_forward(x0, horizon).unwrap();
     assert!(

@@ -430,6 +430,7 @@ fn controller_on_the_joint_equals_the_controller_on_the_state() {
                 &Dv::column(&v.mean, DMatrix::zeros(4, 0)),
                 &Dv::constant(v.cov.clone(), 0),
                 None,
+                None,
             )
             .unwrap();
         let mo = ctrl.moments(&x.mean, &x.cov).unwrap();
@@ -445,6 +446,7 @@ fn controller_on_the_joint_equals_the_controller_on_the_state() {
         &bare,
         &Dv::column(&x.mean, DMatrix::zeros(2, 0)),
         &Dv::constant(x.cov.clone(), 0),
+        None,
         None,
     );
     assert!(r.is_err());
