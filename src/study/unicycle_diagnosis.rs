@@ -641,7 +641,7 @@ fn from_a_checkpoint() {
         report.iterations.len()
     );
     println!(
-        "  it    n   T | J run  J mm | max P(fall) mm | fell: GP latent  sees x  GP noisy  GP means  plant \
+        "  it    n   T | J run  J mm  J mm+ε | max P(fall) mm  mm+ε | fell: GP latent  sees x  GP noisy  GP means  plant \
          | J: GP latent  plant | one-step |z|≤2 before, max |z| last 3 (state)"
     );
     for k in chosen {
@@ -654,19 +654,32 @@ fn from_a_checkpoint() {
             .unwrap()
             .trajectory(x0, h)
             .unwrap();
-        let j_mm: f64 = pred.states[1..]
-            .iter()
-            .map(|g| cost.moments(&g.mean, &g.cov).unwrap().mean[0])
-            .sum();
-        let p_fall = pred
-            .states
-            .iter()
-            .map(|g| {
-                let m = |i: usize| (g.mean[i], g.cov[(i, i)].max(0.0).sqrt());
-                let (a, b) = (m(ROLL), m(PITCH));
-                p_beyond_half_pi(a.0, a.1).max(p_beyond_half_pi(b.0, b.1))
-            })
-            .fold(0.0, f64::max);
+        // Moment matching with the policy seeing y = x + ε, ε ~ N(0, σ_ε²/2)
+        // (`--policy-input-noise`), the particles' "GP latent" model.
+        let pred_noisy = Propagator::new(&model, &policy, Some(cost))
+            .unwrap()
+            .with_policy_input_noise(model.measurement_noise_var() / 2.0)
+            .unwrap()
+            .trajectory(x0, h)
+            .unwrap();
+        let j_and_fall = |pred: &crate::core::propagate::Trajectory| {
+            let j: f64 = pred.states[1..]
+                .iter()
+                .map(|g| cost.moments(&g.mean, &g.cov).unwrap().mean[0])
+                .sum();
+            let p = pred
+                .states
+                .iter()
+                .map(|g| {
+                    let m = |i: usize| (g.mean[i], g.cov[(i, i)].max(0.0).sqrt());
+                    let (a, b) = (m(ROLL), m(PITCH));
+                    p_beyond_half_pi(a.0, a.1).max(p_beyond_half_pi(b.0, b.1))
+                })
+                .fold(0.0, f64::max);
+            (j, p)
+        };
+        let (j_mm, p_fall) = j_and_fall(&pred);
+        let (j_mm_noisy, p_fall_noisy) = j_and_fall(&pred_noisy);
         let mut rng = ChaCha8Rng::seed_from_u64(1_000 + k as u64);
         // The learned noise std of each state's GP (the standard model: one
         // GP per state, [log ℓ; log α; log σ_ε]).
@@ -782,7 +795,7 @@ fn from_a_checkpoint() {
         }
         let share = |a: usize, b: usize| a as f64 / b.max(1) as f64;
         println!(
-            "  {k:2} {n:4} {:3} | {:5.1} {:5.1} | {p_fall:14.2} | {:15.2} {:7.2} {:9.2} {:9.2} {:6.2} \
+            "  {k:2} {n:4} {:3} | {:5.1} {:5.1} {j_mm_noisy:7.1} | {p_fall:14.2} {p_fall_noisy:5.2} | {:15.2} {:7.2} {:9.2} {:9.2} {:6.2} \
              | {:12.1} {:6.1} | {:.2}, {zlast:.1} ({zname}); {:.0} s",
             it.actual.steps(),
             it.predicted_cost_to_go,
