@@ -535,18 +535,15 @@ impl LoadedRun {
         // The run's settings as `pilcod experiment` gave them (checked against
         // the checkpoint's identity, so a run with other options is refused).
         let seed = id.seed.to_string();
-        let args = ExperimentArgs::parse_cli(&[
-            "unicycle",
-            "--method",
-            id.method.as_str(),
-            "--seed",
-            &seed,
-        ])
-        .unwrap();
+        let mut cli = vec!["unicycle", "--method", id.method.as_str(), "--seed", &seed];
+        if id.evaluation.policy_input_noise() {
+            cli.push("--policy-input-noise");
+        }
+        let args = ExperimentArgs::parse_cli(&cli).unwrap();
         assert_eq!(
             &args.spec.identity(),
             id,
-            "this run used the scenario's defaults"
+            "this run used the scenario's defaults (with or without --policy-input-noise)"
         );
         let h = loaded.state.report.horizon;
         let system = Unicycle::new(UnicycleParams::default()).unwrap();
