@@ -382,6 +382,37 @@ unsafe fn atx_body<S: Simd8>(
     }
 }
 
+/// A solved chunk of column k of [`solve_rows`]' X at row offset `o`:
+/// X_ok = v / L_kk (`inv` = 1 / L_kk) and q_o = X_ok² (`first`, k = 0)
+/// or q_o + X_ok², shared by the two-chunk pass and its one-chunk tail.
+///
+/// # Safety
+/// The CPU must have `S`'s instructions; `xk + o` and `q + o` must be
+/// valid for eight reads and writes.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn finish_chunk<S: Simd8>(
+    simd: S,
+    inv: S::V,
+    first: bool,
+    xk: *mut f64,
+    q: *mut f64,
+    o: usize,
+    v: S::V,
+) {
+    // SAFETY: the caller's guarantees.
+    unsafe {
+        let v = simd.mul(v, inv);
+        simd.store_ptr(xk.add(o), v);
+        let acc = if first {
+            simd.mul(v, v)
+        } else {
+            simd.fma(v, v, simd.load_ptr(q.add(o)))
+        };
+        simd.store_ptr(q.add(o), acc);
+    }
+}
+
 /// # Safety
 /// The CPU must have `S`'s instructions; shapes as [`solve_rows`] checks.
 #[inline(always)]
@@ -403,6 +434,7 @@ unsafe fn solve_rows_body<S: Simd8>(
     unsafe {
         for k in 0..a {
             let inv = simd.splat(1.0 / *lp.add(k + a * k));
+            let xk = xp.add(k * ld);
             let mut i = 0;
             // Two chunks per pass where two remain (one broadcast of L_kj
             // for both; each chunk the same FMA chain as alone).
@@ -414,16 +446,8 @@ unsafe fn solve_rows_body<S: Simd8>(
                     v = simd.fma(c, simd.load_ptr(xp.add(j * ld + i)), v);
                     w = simd.fma(c, simd.load_ptr(xp.add(j * ld + i + LANES)), w);
                 }
-                for (o, v) in [(i, v), (i + LANES, w)] {
-                    let v = simd.mul(v, inv);
-                    simd.store_ptr(xp.add(k * ld + o), v);
-                    let acc = if k == 0 {
-                        simd.mul(v, v)
-                    } else {
-                        simd.fma(v, v, simd.load_ptr(qp.add(o)))
-                    };
-                    simd.store_ptr(qp.add(o), acc);
-                }
+                finish_chunk(simd, inv, k == 0, xk, qp, i, v);
+                finish_chunk(simd, inv, k == 0, xk, qp, i + LANES, w);
                 i += 2 * LANES;
             }
             if i < len {
@@ -432,14 +456,7 @@ unsafe fn solve_rows_body<S: Simd8>(
                     let c = simd.splat(-*lp.add(k + a * j));
                     v = simd.fma(c, simd.load_ptr(xp.add(j * ld + i)), v);
                 }
-                let v = simd.mul(v, inv);
-                simd.store_ptr(xp.add(k * ld + i), v);
-                let acc = if k == 0 {
-                    simd.mul(v, v)
-                } else {
-                    simd.fma(v, v, simd.load_ptr(qp.add(i)))
-                };
-                simd.store_ptr(qp.add(i), acc);
+                finish_chunk(simd, inv, k == 0, xk, qp, i, v);
             }
         }
         if a == 0 {
