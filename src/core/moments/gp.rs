@@ -609,11 +609,17 @@ struct PairScratch {
     /// √diag D (A), diag D (A).
     sqd: Vec<f64>,
     dvec: Vec<f64>,
-    /// R̃ then R̃⁻¹, Cholesky scratch, R⁻¹, T (A × A).
+    /// K's Cholesky factor C (A × A, [`pair_exponents`]), T (A × A).
     rt: DMatrix<f64>,
-    l: DMatrix<f64>,
-    r_inv: DMatrix<f64>,
     t: DMatrix<f64>,
+    /// R⁻¹ (A_p × A, A_p = A rounded up to [`kernel::LANES`], rows ≥ A
+    /// zero) and [`r_inv_into`]'s W = G C⁻ᵀ (A_p × A), |w_i|² (A_p), Wᵀ
+    /// (A_p × A, rows ≥ A zero), ones (A_p).
+    r_inv: DMatrix<f64>,
+    w: Vec<f64>,
+    wq: Vec<f64>,
+    wt: Vec<f64>,
+    ones: Vec<f64>,
     /// X, Y of [`pair_exponents`] (stride × A each, padded) and the
     /// squared norms of their rows (stride each).
     at: Vec<f64>,
@@ -633,9 +639,11 @@ struct PairScratch {
     y: DMatrix<f64>,
     diag: Vec<f64>,
     pcol: Vec<f64>,
-    /// A × A products.
+    /// A × A products; H again padded (A_p × A, rows ≥ A zero); g_m (A_p,
+    /// entries ≥ A zero).
     h: DMatrix<f64>,
     x: DMatrix<f64>,
+    hp: DMatrix<f64>,
     gm: DVector<f64>,
 }
 
@@ -659,6 +667,8 @@ struct Workspace {
     g: DMatrix<f64>,
     g_work: DMatrix<f64>,
     g_done: Vec<bool>,
+    /// G again, padded (A_p × A, rows ≥ A zero; [`r_inv_into`]).
+    g_pad: Vec<f64>,
     parts: Vec<MeanPart>,
     pads: Vec<OutputPad>,
     mean: MeanScratch,
@@ -670,15 +680,19 @@ struct Workspace {
 
 impl PairScratch {
     fn new(n: usize, a: usize, stride: usize) -> Self {
+        let ap = a.next_multiple_of(kernel::LANES);
         let mut u = vec![0.0; stride];
         u[n..].fill(f64::NEG_INFINITY);
         Self {
             sqd: vec![0.0; a],
             dvec: vec![0.0; a],
             rt: DMatrix::zeros(a, a),
-            l: DMatrix::zeros(a, a),
-            r_inv: DMatrix::zeros(a, a),
             t: DMatrix::zeros(a, a),
+            r_inv: DMatrix::zeros(ap, a),
+            w: vec![0.0; ap * a],
+            wq: vec![0.0; ap],
+            wt: vec![0.0; ap * a],
+            ones: vec![1.0; ap],
             at: vec![0.0; stride * a],
             bt: vec![0.0; stride * a],
             qa: vec![0.0; stride],
@@ -693,7 +707,8 @@ impl PairScratch {
             pcol: vec![0.0; stride * kernel::Y_BLOCK],
             h: DMatrix::zeros(a, a),
             x: DMatrix::zeros(a, a),
-            gm: DVector::zeros(a),
+            hp: DMatrix::zeros(ap, a),
+            gm: DVector::zeros(ap),
         }
     }
 }
@@ -711,6 +726,7 @@ impl Workspace {
             g: DMatrix::zeros(a, a),
             g_work: DMatrix::zeros(a, a),
             g_done: vec![false; a],
+            g_pad: vec![0.0; a.next_multiple_of(kernel::LANES) * a],
             parts: (0..e).map(|_| MeanPart::zeros(n, a)).collect(),
             pads: (0..e)
                 .map(|_| OutputPad {
@@ -807,6 +823,16 @@ fn run(
         }
     }
     small::psd_factor(s, &mut ws.g_work, &mut ws.g_done, &mut ws.g);
+    if opts.jacobians && a_dim > 0 {
+        let ap = a_dim.next_multiple_of(kernel::LANES);
+        for (pad, col) in ws
+            .g_pad
+            .chunks_exact_mut(ap)
+            .zip(ws.g.as_slice().chunks_exact(a_dim))
+        {
+            pad[..a_dim].copy_from_slice(col);
+        }
+    }
     for (k, out) in gp.outputs.iter().enumerate() {
         mean_part(
             out,
@@ -922,6 +948,7 @@ fn all_pairs(
         opts,
         s,
         g: &ws.g,
+        g_pad: &ws.g_pad,
         parts: &ws.parts,
         pads: &ws.pads,
         stride,
@@ -1166,65 +1193,74 @@ pub(crate) struct PairGeometry {
 }
 
 /// R, T and log|R| of a pair from the two inverse squared length-scale
-/// vectors (see [`geometry_into`]).
+/// vectors, through the SPD R̃ = D^½ s D^½ + I: R = D^{-½} R̃ D^½,
+/// |R| = |R̃|, T = R⁻¹ s (symmetrised).
 pub(crate) fn pair_geometry(
     inv_lam_a: &DVector<f64>,
     inv_lam_b: &DVector<f64>,
     s: &DMatrix<f64>,
 ) -> Result<PairGeometry, CoreError> {
-    let a = s.nrows();
-    let mut sc = PairScratch::new(0, a, padded_len(0));
-    let log_det_r = geometry_into(
-        Isa::detect(),
-        inv_lam_a.as_slice(),
-        inv_lam_b.as_slice(),
-        s,
-        &mut sc,
-        true,
-    )?;
-    Ok(PairGeometry { t: sc.t, log_det_r })
-}
-
-/// D, R⁻¹ and (if `with_t`) T of a pair into the scratch, through the SPD
-/// R̃ = D^½ s D^½ + I: R = D^{-½} R̃ D^½, |R| = |R̃|, T = R⁻¹ s
-/// (symmetrised). Returns log|R|.
-fn geometry_into(
-    isa: Isa,
-    inv_lam_a: &[f64],
-    inv_lam_b: &[f64],
-    s: &DMatrix<f64>,
-    sc: &mut PairScratch,
-    with_t: bool,
-) -> Result<f64, CoreError> {
     let a_dim = s.nrows();
-    for d in 0..a_dim {
-        sc.dvec[d] = inv_lam_a[d] + inv_lam_b[d];
-        sc.sqd[d] = sc.dvec[d].sqrt();
-    }
-    for j in 0..a_dim {
-        for i in 0..a_dim {
-            let id = if i == j { 1.0 } else { 0.0 };
-            sc.rt[(i, j)] = sc.sqd[i] * s[(i, j)] * sc.sqd[j] + id;
-        }
-    }
-    let log_det_r = small::spd_inverse(&mut sc.rt, &mut sc.l).ok_or_else(not_pd)?;
-    for k in 0..a_dim {
-        for i in 0..a_dim {
-            sc.r_inv[(i, k)] = sc.rt[(i, k)] * sc.sqd[k] / sc.sqd[i];
-        }
-    }
-    if !with_t {
-        return Ok(log_det_r);
-    }
-    exact::gemm_mat(isa, &mut sc.t, 1.0, &sc.r_inv, s, 0.0);
+    let sqd: Vec<f64> = (0..a_dim)
+        .map(|d| (inv_lam_a[d] + inv_lam_b[d]).sqrt())
+        .collect();
+    let mut rt = DMatrix::from_fn(a_dim, a_dim, |i, j| {
+        sqd[i] * s[(i, j)] * sqd[j] + if i == j { 1.0 } else { 0.0 }
+    });
+    let mut l = DMatrix::zeros(a_dim, a_dim);
+    let log_det_r = small::spd_inverse(&mut rt, &mut l).ok_or_else(not_pd)?;
+    let r_inv = DMatrix::from_fn(a_dim, a_dim, |i, k| rt[(i, k)] * sqd[k] / sqd[i]);
+    let mut t = DMatrix::zeros(a_dim, a_dim);
+    exact::gemm_mat(Isa::detect(), &mut t, 1.0, &r_inv, s, 0.0);
     for l in 0..a_dim {
         for k in 0..l {
-            let v = 0.5 * (sc.t[(k, l)] + sc.t[(l, k)]);
-            sc.t[(k, l)] = v;
-            sc.t[(l, k)] = v;
+            let v = 0.5 * (t[(k, l)] + t[(l, k)]);
+            t[(k, l)] = v;
+            t[(l, k)] = v;
         }
     }
-    Ok(log_det_r)
+    Ok(PairGeometry { t, log_det_r })
+}
+
+/// D (`sc.dvec`) and R⁻¹ (`sc.r_inv`, padded) of a pair for its
+/// derivatives, from [`pair_exponents`]' Cholesky factor C of
+/// K = I + Gᵀ D G (in `sc.rt`): by Woodbury,
+/// R⁻¹ = (I + G Gᵀ D)⁻¹ = I − G K⁻¹ Gᵀ D = I − T D with T = W Wᵀ,
+/// W = G C⁻ᵀ (one triangular solve of A rows, [`fast::solve_rows`], and
+/// the symmetric A × A product, each entry k ≤ l once) instead of
+/// factoring and inverting R̃ = D^½ s D^½ + I anew. `g_pad` is G with
+/// rows padded to A_p.
+fn r_inv_into(isa: Isa, pa: &MeanPart, pb: &MeanPart, g_pad: &[f64], sc: &mut PairScratch) {
+    let a_dim = pa.inv_lam.len();
+    let ap = a_dim.next_multiple_of(kernel::LANES);
+    for d in 0..a_dim {
+        sc.dvec[d] = pa.inv_lam[d] + pb.inv_lam[d];
+    }
+    let c = sc.rt.as_slice();
+    fast::solve_rows(isa, ap, c, a_dim, g_pad, ap, &mut sc.w, &mut sc.wq);
+    // Wᵀ (column i = row i of W; rows ≥ A stay zero), T = (Wᵀ)ᵀ Wᵀ.
+    for i in 0..a_dim {
+        for (k, t) in sc.wt[ap * i..ap * i + a_dim].iter_mut().enumerate() {
+            *t = sc.w[i + ap * k];
+        }
+    }
+    fast::atwa(
+        isa,
+        ap,
+        &sc.ones,
+        fast::Cols::new(&sc.wt, ap, a_dim),
+        1.0,
+        sc.t.as_mut_slice(),
+    );
+    let (t, ri) = (sc.t.as_slice(), sc.r_inv.as_mut_slice());
+    for k in 0..a_dim {
+        let dk = sc.dvec[k];
+        let col = ri[ap * k..ap * k + a_dim].iter_mut();
+        for (i, (r, &t)) in col.zip(&t[a_dim * k..a_dim * (k + 1)]).enumerate() {
+            let id = if i == k { 1.0 } else { 0.0 };
+            *r = id - t * dk;
+        }
+    }
 }
 
 /// The exponent's inputs of a pair (a, b) in the Woodbury form: with
@@ -1293,8 +1329,9 @@ struct PairContext<'a> {
     gp: &'a PredictiveGp,
     opts: &'a Options,
     s: &'a DMatrix<f64>,
-    /// s = G Gᵀ.
+    /// s = G Gᵀ, and G padded to A_p rows.
     g: &'a DMatrix<f64>,
+    g_pad: &'a [f64],
     parts: &'a [MeanPart],
     pads: &'a [OutputPad],
     stride: usize,
@@ -1329,17 +1366,6 @@ impl PairContext<'_> {
         let (pa, pb) = (&self.parts[ia], &self.parts[ib]);
         let isa = self.opts.isa;
         let lower = ia == ib;
-        if self.opts.jacobians {
-            // R⁻¹ and D for the pair's derivatives (not T).
-            geometry_into(
-                isa,
-                pa.inv_lam.as_slice(),
-                pb.inv_lam.as_slice(),
-                s,
-                sc,
-                false,
-            )?;
-        }
         pair_exponents(
             isa,
             self.g,
@@ -1351,6 +1377,10 @@ impl PairContext<'_> {
             stride,
             sc,
         )?;
+        if self.opts.jacobians {
+            // R⁻¹ and D for the pair's derivatives, from K's factor.
+            r_inv_into(isa, pa, pb, self.g_pad, sc);
+        }
         let ldb = stride;
         // Q_ij = α_a² α_b² exp(g_ij + u_i + v_j), the signal variances in the
         // weights: P_ij = (w_ai w_bj − α_a²α_b² K⁻¹_ij) exp(…) (module doc).
@@ -1454,20 +1484,29 @@ fn pair_jacobian(
         1.0,
         sc.x.as_mut_slice(),
     );
-    for l in 0..a_dim {
-        for k in 0..=l {
-            let g = sc.x[(k, l)] + sc.x[(l, k)];
-            let v = if lower { hscale * g } else { sc.h[(k, l)] + g };
-            sc.h[(k, l)] = v;
-            sc.h[(l, k)] = v;
+    let ap = sc.r_inv.nrows();
+    {
+        let (x, h, hp) = (sc.x.as_slice(), sc.h.as_slice(), sc.hp.as_mut_slice());
+        for l in 0..a_dim {
+            for k in 0..=l {
+                let g = x[k + a_dim * l] + x[l + a_dim * k];
+                let v = if lower {
+                    hscale * g
+                } else {
+                    h[k + a_dim * l] + g
+                };
+                hp[k + ap * l] = v;
+                hp[l + ap * k] = v;
+            }
         }
     }
     // dΣP/dm = R⁻ᵀ g_m; dΣP/ds = ½ (R⁻ᵀ H R⁻¹ − ΣP · D R⁻¹), symmetrised;
-    // R⁻ᵀ H R⁻¹ = R⁻ᵀ (R⁻ᵀ H)ᵀ as H is symmetric.
+    // R⁻ᵀ H R⁻¹ = R⁻ᵀ (R⁻ᵀ H)ᵀ as H is symmetric. The A-long products
+    // run over R⁻¹, H and g_m padded to A_p rows (zero), no scalar tail.
     let ri = fast::Cols::of(&sc.r_inv);
     fast::atx(
         isa,
-        a_dim,
+        ap,
         ri,
         sc.gm.as_slice(),
         1.0,
@@ -1476,31 +1515,45 @@ fn pair_jacobian(
     );
     fast::atb(
         isa,
-        a_dim,
+        ap,
         ri,
-        fast::Cols::of(&sc.h),
+        fast::Cols::of(&sc.hp),
         1.0,
         sc.x.as_mut_slice(),
     );
-    sc.x.transpose_to(&mut sc.h);
+    {
+        let (x, hp) = (sc.x.as_slice(), sc.hp.as_mut_slice());
+        for l in 0..a_dim {
+            for (k, h) in hp[l..].iter_mut().step_by(ap).take(a_dim).enumerate() {
+                *h = x[k + a_dim * l];
+            }
+        }
+    }
     fast::atb(
         isa,
-        a_dim,
+        ap,
         ri,
-        fast::Cols::of(&sc.h),
+        fast::Cols::of(&sc.hp),
         0.5,
         res.ds.as_mut_slice(),
     );
+    let c = 0.5 * res.sum;
+    let (ri, ds) = (sc.r_inv.as_slice(), res.ds.as_mut_slice());
     for k in 0..a_dim {
-        for i in 0..a_dim {
-            res.ds[(i, k)] -= 0.5 * res.sum * sc.dvec[i] * sc.r_inv[(i, k)];
+        let rk = &ri[ap * k..ap * k + a_dim];
+        for ((d, &r), &dv) in ds[a_dim * k..a_dim * (k + 1)]
+            .iter_mut()
+            .zip(rk)
+            .zip(&sc.dvec)
+        {
+            *d -= c * dv * r;
         }
     }
     for l in 0..a_dim {
         for k in 0..l {
-            let v = 0.5 * (res.ds[(k, l)] + res.ds[(l, k)]);
-            res.ds[(k, l)] = v;
-            res.ds[(l, k)] = v;
+            let v = 0.5 * (ds[k + a_dim * l] + ds[l + a_dim * k]);
+            ds[k + a_dim * l] = v;
+            ds[l + a_dim * k] = v;
         }
     }
 }
