@@ -65,6 +65,80 @@ impl InputJacobians {
     }
 }
 
+/// One non-zero entry (row, column, value) of a Jacobian matrix.
+pub type Entry = (usize, usize, f64);
+
+/// [`InputJacobians`] of input dimension A and output dimension E as
+/// lists of non-zero entries, rows and columns indexed as there;
+/// entries at the same place add up. For blocks whose dense Jacobians
+/// are nearly all zero (their (A·E) × A² dC/ds alone would be zeroed and
+/// multiplied at every step).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SparseJacobians {
+    pub a: usize,
+    pub e: usize,
+    /// dM/dm, dS/dm, dC/dm.
+    pub dm: [Vec<Entry>; 3],
+    /// dM/ds, dS/ds, dC/ds.
+    pub ds: [Vec<Entry>; 3],
+}
+
+impl SparseJacobians {
+    /// No entries yet.
+    pub fn new(a: usize, e: usize) -> Self {
+        Self {
+            a,
+            e,
+            ..Self::default()
+        }
+    }
+
+    /// The dense Jacobians (entries added in their order).
+    pub fn to_dense(&self) -> InputJacobians {
+        let mut j = InputJacobians::zeros(self.a, self.e);
+        let [mm, cm, im] = &self.dm;
+        let [ms, cs, is] = &self.ds;
+        for (list, out) in [
+            (mm, &mut j.dmean_dm),
+            (cm, &mut j.dcov_dm),
+            (im, &mut j.dio_dm),
+            (ms, &mut j.dmean_ds),
+            (cs, &mut j.dcov_ds),
+            (is, &mut j.dio_ds),
+        ] {
+            for &(r, c, v) in list {
+                out[(r, c)] += v;
+            }
+        }
+        j
+    }
+
+    /// As [`InputJacobians::pullback`]: m̄ = J_mᵀ ō, s̄ = J_sᵀ ō summed
+    /// over the given adjoints, one multiply–add per entry.
+    pub fn pullback(
+        &self,
+        mbar: Option<&DMatrix<f64>>,
+        sbar: Option<&DMatrix<f64>>,
+        cbar: Option<&DMatrix<f64>>,
+    ) -> (DVector<f64>, DMatrix<f64>) {
+        let a = self.a;
+        let mut gm = DVector::zeros(a);
+        let mut gs = DMatrix::zeros(a, a);
+        for (k, o) in [mbar, sbar, cbar].into_iter().enumerate() {
+            let Some(o) = o else { continue };
+            let o = o.as_slice();
+            for &(r, c, v) in &self.dm[k] {
+                gm[c] += v * o[r];
+            }
+            let gs = gs.as_mut_slice();
+            for &(r, c, v) in &self.ds[k] {
+                gs[c] += v * o[r];
+            }
+        }
+        (gm, gs)
+    }
+}
+
 /// Identity directions of an input (m, s) of dimension A among `k ≥ A + A²`
 /// directions: m's entries are directions 0..A (`dm`, A × k), vec s's
 /// entries (column-major) directions A..A + A² (`ds`, A² × k).
@@ -174,6 +248,10 @@ impl InputJacobians {
 pub enum Pullback {
     /// Through the block's Jacobians ([`InputJacobians::pullback`]).
     Jacobians(Box<InputJacobians>),
+    /// Jacobians kept as their non-zero entries ([`SparseJacobians`]; the
+    /// trigonometric blocks, `trig.rs`, whose outputs each depend on one
+    /// or two inputs): the same transpose without the dense matrices.
+    Sparse(Box<SparseJacobians>),
     /// A linear map y = W z + b (`linear.rs`; W: E × A): m̄ = Wᵀ M̄,
     /// s̄ = Wᵀ S̄ W, and C = Wᵀ does not depend on (m, s), so C̄ adds
     /// nothing. The transpose of its Jacobians (dM/dm = W, dS/ds = W ⊗ W)
@@ -213,6 +291,7 @@ impl Pullback {
     ) -> (DVector<f64>, DMatrix<f64>) {
         match self {
             Pullback::Jacobians(j) => j.pullback(mbar, sbar, cbar),
+            Pullback::Sparse(j) => j.pullback(mbar, sbar, cbar),
             Pullback::Linear(w) => {
                 let a = w.ncols();
                 let mut gm = DVector::zeros(a);

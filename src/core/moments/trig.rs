@@ -33,7 +33,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::{GaussianBlock, InputJacobians, Moments, check_input};
+use super::{GaussianBlock, InputJacobians, Moments, Pullback, SparseJacobians, check_input};
 use crate::core::CoreError;
 
 /// One harmonic a sin(n z) + b cos(n z) of a [`TrigSeries`].
@@ -192,13 +192,15 @@ impl TrigPoly {
         &self,
         m: &DVector<f64>,
         s: &DMatrix<f64>,
-        mut jac: Option<&mut InputJacobians>,
+        mut jac: Option<&mut SparseJacobians>,
     ) -> Result<Moments, CoreError> {
         let a = self.input_dim;
         check_input(a, m, s)?;
         let e = self.outputs.len();
         let mut mean = DVector::zeros(e);
         let mut io = DMatrix::zeros(a, e);
+        // dM_k/dm_i and dM_k/ds_ii (i = output k's index).
+        let mut dmean = Vec::with_capacity(if jac.is_some() { e } else { 0 });
         for (k, o) in self.outputs.iter().enumerate() {
             let (mi, vi) = (m[o.index], s[(o.index, o.index)]);
             mean[k] = o.expect_derivative(0, mi, vi);
@@ -208,11 +210,12 @@ impl TrigPoly {
                 let f2 = o.expect_derivative(2, mi, vi);
                 let f3 = o.expect_derivative(3, mi, vi);
                 let ii = o.index + a * o.index;
-                j.dmean_dm[(k, o.index)] = f1;
-                j.dmean_ds[(k, ii)] = 0.5 * f2;
+                dmean.push((f1, 0.5 * f2));
+                j.dm[0].push((k, o.index, f1));
+                j.ds[0].push((k, ii, 0.5 * f2));
                 let c_row = o.index + a * k;
-                j.dio_dm[(c_row, o.index)] = f2;
-                j.dio_ds[(c_row, ii)] = 0.5 * f3;
+                j.dm[2].push((c_row, o.index, f2));
+                j.ds[2].push((c_row, ii, 0.5 * f3));
             }
         }
         let mut cov = DMatrix::zeros(e, e);
@@ -226,15 +229,14 @@ impl TrigPoly {
                 if let Some(j) = jac.as_deref_mut() {
                     let (i, l) = (fe.index, fg.index);
                     // d(M_k M_g): dM_k lives at m_i, s_ii; dM_g at m_l, s_ll.
-                    let (dmk, dmg) = (j.dmean_dm[(k, i)], j.dmean_dm[(g, l)]);
-                    let (dsk, dsg) = (j.dmean_ds[(k, i + a * i)], j.dmean_ds[(g, l + a * l)]);
+                    let ((dmk, dsk), (dmg, dsg)) = (dmean[k], dmean[g]);
                     for row in [k + e * g, g + e * k] {
-                        j.dcov_dm[(row, i)] += p.dm_i - dmk * mean[g];
-                        j.dcov_dm[(row, l)] += p.dm_j - dmg * mean[k];
-                        j.dcov_ds[(row, i + a * i)] += p.ds_ii - dsk * mean[g];
-                        j.dcov_ds[(row, l + a * l)] += p.ds_jj - dsg * mean[k];
-                        j.dcov_ds[(row, i + a * l)] += p.ds_ij;
-                        j.dcov_ds[(row, l + a * i)] += p.ds_ij;
+                        j.dm[1].push((row, i, p.dm_i - dmk * mean[g]));
+                        j.dm[1].push((row, l, p.dm_j - dmg * mean[k]));
+                        j.ds[1].push((row, i + a * i, p.ds_ii - dsk * mean[g]));
+                        j.ds[1].push((row, l + a * l, p.ds_jj - dsg * mean[k]));
+                        j.ds[1].push((row, i + a * l, p.ds_ij));
+                        j.ds[1].push((row, l + a * i, p.ds_ij));
                         if k == g {
                             break; // a diagonal entry has one row only
                         }
@@ -261,9 +263,20 @@ impl GaussianBlock for TrigPoly {
         m: &DVector<f64>,
         s: &DMatrix<f64>,
     ) -> Result<(Moments, InputJacobians), CoreError> {
-        let mut j = InputJacobians::zeros(self.input_dim, self.outputs.len());
+        let mut j = SparseJacobians::new(self.input_dim, self.outputs.len());
         let mo = self.compute(m, s, Some(&mut j))?;
-        Ok((mo, j))
+        Ok((mo, j.to_dense()))
+    }
+    /// [`Pullback::Sparse`]: each output depends on one or two inputs'
+    /// entries, so the dense Jacobians would be nearly all zero.
+    fn moments_with_pullback(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, Pullback), CoreError> {
+        let mut j = SparseJacobians::new(self.input_dim, self.outputs.len());
+        let mo = self.compute(m, s, Some(&mut j))?;
+        Ok((mo, Pullback::Sparse(Box::new(j))))
     }
 }
 
@@ -375,6 +388,13 @@ impl GaussianBlock for TrigFeatures {
     ) -> Result<(Moments, InputJacobians), CoreError> {
         self.poly.moments_with_jacobians(m, s)
     }
+    fn moments_with_pullback(
+        &self,
+        m: &DVector<f64>,
+        s: &DMatrix<f64>,
+    ) -> Result<(Moments, Pullback), CoreError> {
+        self.poly.moments_with_pullback(m, s)
+    }
 }
 
 #[cfg(test)]
@@ -397,6 +417,38 @@ mod tests {
             let m = random_vector(&mut r, 5, 1.5);
             let s = random_spd(&mut r, 5, 0.5);
             check_input_jacobians(&b, &m, &s, 1e-6);
+        }
+    }
+
+    /// Reference: the dense Jacobians' transpose
+    /// ([`InputJacobians::pullback`]), each adjoint alone and all together.
+    #[test]
+    fn pullback_equals_the_jacobian_transpose() {
+        let b = block();
+        let mut r = rng(14);
+        let m = random_vector(&mut r, 5, 1.0);
+        let s = random_spd(&mut r, 5, 0.5);
+        let (mo, pb) = b.moments_with_pullback(&m, &s).unwrap();
+        let (mj, j) = b.moments_with_jacobians(&m, &s).unwrap();
+        assert_eq!(mo, mj);
+        assert!(matches!(pb, Pullback::Sparse(_)));
+        let mbar = DMatrix::from_column_slice(6, 1, random_vector(&mut r, 6, 1.0).as_slice());
+        let sbar = DMatrix::from_fn(6, 6, |i, k| (i as f64 + 0.3) * (k as f64 - 0.7));
+        let cbar = DMatrix::from_fn(5, 6, |i, k| i as f64 - 0.5 * k as f64);
+        let cases = [
+            (Some(&mbar), None, None),
+            (None, Some(&sbar), None),
+            (None, None, Some(&cbar)),
+            (Some(&mbar), Some(&sbar), Some(&cbar)),
+        ];
+        for (k, (mb, sb, cb)) in cases.into_iter().enumerate() {
+            let (gm, gs) = pb.apply(mb, sb, cb);
+            let (rm, rs) = j.pullback(mb, sb, cb);
+            let scale = rm.amax().max(rs.amax()).max(1.0);
+            assert!(
+                (&gm - &rm).amax() < 1e-14 * scale && (&gs - &rs).amax() < 1e-14 * scale,
+                "case {k}: {gm} vs {rm}, {gs} vs {rs}"
+            );
         }
     }
 
