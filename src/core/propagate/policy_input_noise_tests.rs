@@ -11,7 +11,8 @@ use rand_distr::StandardNormal;
 
 use super::adjoint_tests::gap_of;
 use super::test_blocks::{
-    LinPolicy, gp_pendulum_dynamics, test_cost, test_dynamics, test_x0, trig_controller,
+    LinPolicy, gp_pendulum_dynamics, linear_feedback, test_cost, test_dynamics, test_x0,
+    trig_controller,
 };
 use super::tests::fd_value_gradient;
 use super::*;
@@ -55,21 +56,7 @@ fn linear_policy_on_noisy_states_is_exact() {
     // Reference: for x' = G_x x + G_u u, u = W (x + ε) + b, ε ~ N(0, N):
     // μ' = A μ + G_u b, Σ' = A Σ Aᵀ + G_u W N Wᵀ G_uᵀ with A = G_x + G_u W;
     // the action u ~ N(W μ + b, W (Σ + N) Wᵀ) and cov(x, u) = Σ Wᵀ.
-    let mut dyn_ = test_dynamics();
-    dyn_.e.fill(0.0);
-    let w = DMatrix::from_row_slice(1, 2, &[-0.4, -0.9]);
-    let b = DVector::from_column_slice(&[0.2]);
-    let policy = LinPolicy {
-        w: w.clone(),
-        b: b.clone(),
-    };
-    let ctrl = Controller::new(
-        2,
-        vec![Source::State(0), Source::State(1)],
-        Box::new(policy),
-        None,
-    )
-    .unwrap();
+    let (dyn_, ctrl, w, b) = linear_feedback();
     let x0 = test_x0();
     let n = DMatrix::from_diagonal(&noise());
     let prop = Propagator::new(&dyn_, &ctrl, None)

@@ -413,6 +413,28 @@ pub(crate) fn test_controller(params: Option<&DVector<f64>>) -> Controller {
     .unwrap()
 }
 
+/// The linear-Gaussian loop of the exactness tests: [`test_dynamics`] with
+/// its nonlinear term off (x' = G_x x + G_u u) and u = W x + b on both
+/// states, W = [−0.4, −0.9], b = 0.2. Returns (dynamics, controller, W, b).
+pub(crate) fn linear_feedback() -> (TestDynamics, Controller, DMatrix<f64>, DVector<f64>) {
+    let mut dynamics = test_dynamics();
+    dynamics.e.fill(0.0);
+    let w = DMatrix::from_row_slice(1, 2, &[-0.4, -0.9]);
+    let b = DVector::from_column_slice(&[0.2]);
+    let policy = LinPolicy {
+        w: w.clone(),
+        b: b.clone(),
+    };
+    let ctrl = Controller::new(
+        2,
+        vec![Source::State(0), Source::State(1)],
+        Box::new(policy),
+        None,
+    )
+    .unwrap();
+    (dynamics, ctrl, w, b)
+}
+
 /// The pendulum cost (1 + cos θ)/2 on x = [θ̇, θ].
 pub(crate) fn test_cost() -> SinBlock {
     sin(&[0.0, 1.0], std::f64::consts::FRAC_PI_2, 0.5, 0.5)

@@ -6,8 +6,8 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::test_blocks::{
-    LinPolicy, SinPolicy, gp_pendulum_dynamics, sin, test_controller, test_cost, test_dynamics,
-    test_x0, trig_controller,
+    LinPolicy, SinPolicy, gp_pendulum_dynamics, linear_feedback, sin, test_controller, test_cost,
+    test_dynamics, test_x0, trig_controller,
 };
 use super::*;
 use crate::core::moments::testing::{
@@ -247,21 +247,7 @@ fn value_gradient_matches_central_differences() {
 fn linear_gaussian_propagation_is_exact() {
     // Reference: the closed-form recursion for x' = G_x x + G_u u,
     // u = W x + b: μ' = (G_x + G_u W) μ + G_u b, Σ' = A Σ Aᵀ, A = G_x + G_u W.
-    let mut dyn_ = test_dynamics();
-    dyn_.e.fill(0.0);
-    let w = DMatrix::from_row_slice(1, 2, &[-0.4, -0.9]);
-    let b = DVector::from_column_slice(&[0.2]);
-    let policy = LinPolicy {
-        w: w.clone(),
-        b: b.clone(),
-    };
-    let ctrl = Controller::new(
-        2,
-        vec![Source::State(0), Source::State(1)],
-        Box::new(policy),
-        None,
-    )
-    .unwrap();
+    let (dyn_, ctrl, w, b) = linear_feedback();
     let x0 = test_x0();
     let traj = Propagator::new(&dyn_, &ctrl, None)
         .unwrap()
