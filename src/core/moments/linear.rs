@@ -155,7 +155,9 @@ impl GaussianBlock for LinearMap {
 mod tests {
     use super::*;
     use crate::core::moments::mc::{assert_close_to_mc, monte_carlo};
-    use crate::core::moments::testing::{check_input_jacobians, random_spd, random_vector, rng};
+    use crate::core::moments::testing::{
+        check_input_jacobians, check_pullback_against_jacobians, random_spd, random_vector, rng,
+    };
 
     fn block(seed: u64) -> LinearMap {
         let mut r = rng(seed);
@@ -200,21 +202,7 @@ mod tests {
         let mbar = DMatrix::from_column_slice(2, 1, random_vector(&mut r, 2, 1.0).as_slice());
         let sbar = DMatrix::from_fn(2, 2, |i, k| (i as f64 + 0.3) * (k as f64 - 0.7));
         let cbar = DMatrix::from_fn(4, 2, |i, k| i as f64 - k as f64);
-        let cases = [
-            (Some(&mbar), None, None),
-            (None, Some(&sbar), None),
-            (None, None, Some(&cbar)),
-            (Some(&mbar), Some(&sbar), Some(&cbar)),
-        ];
-        for (k, (mb, sb, cb)) in cases.into_iter().enumerate() {
-            let (gm, gs) = pb.apply(mb, sb, cb);
-            let (rm, rs) = j.pullback(mb, sb, cb);
-            let scale = rm.amax().max(rs.amax()).max(1.0);
-            assert!(
-                (&gm - &rm).amax() < 1e-14 * scale && (&gs - &rs).amax() < 1e-14 * scale,
-                "case {k}: {gm} vs {rm}, {gs} vs {rs}"
-            );
-        }
+        check_pullback_against_jacobians(&pb, &j, &mbar, &sbar, &cbar);
     }
 
     /// Limit case: s = 0 gives the deterministic map and zero covariance.

@@ -7,7 +7,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::{GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock};
+use super::{GaussianBlock, InputJacobians, Moments, ParamJacobians, ParametricBlock, Pullback};
 
 /// A seeded random vector with N(0, scale²) entries.
 pub fn random_vector(rng: &mut ChaCha8Rng, n: usize, scale: f64) -> DVector<f64> {
@@ -217,4 +217,31 @@ pub fn check_param_jacobians<B: ParametricBlock + Clone>(
         worst = worst.max(err);
     }
     worst
+}
+
+/// A structured pullback against the dense Jacobians' transpose
+/// ([`InputJacobians::pullback`], the reference): each adjoint alone and
+/// all three together, equal to 1e-14 relative.
+pub fn check_pullback_against_jacobians(
+    pb: &Pullback,
+    j: &InputJacobians,
+    mbar: &DMatrix<f64>,
+    sbar: &DMatrix<f64>,
+    cbar: &DMatrix<f64>,
+) {
+    let cases = [
+        (Some(mbar), None, None),
+        (None, Some(sbar), None),
+        (None, None, Some(cbar)),
+        (Some(mbar), Some(sbar), Some(cbar)),
+    ];
+    for (k, (mb, sb, cb)) in cases.into_iter().enumerate() {
+        let (gm, gs) = pb.apply(mb, sb, cb);
+        let (rm, rs) = j.pullback(mb, sb, cb);
+        let scale = rm.amax().max(rs.amax()).max(1.0);
+        assert!(
+            (&gm - &rm).amax() < 1e-14 * scale && (&gs - &rs).amax() < 1e-14 * scale,
+            "case {k}: {gm} vs {rm}, {gs} vs {rs}"
+        );
+    }
 }
